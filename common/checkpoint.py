@@ -1,0 +1,81 @@
+"""Checkpoints of the strategy state: every parent's θ, Adam moments and BC, the RNG state,
+the generation, the adaptive weights and the archive version.
+
+A checkpoint holds only tensors and a JSON string, so ``torch.load(path, weights_only=True)``
+opens it (never pickle of arbitrary objects). It is written to a temporary file, fsynced and
+renamed, so a crash mid-write leaves the previous checkpoint intact.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from common.strategy import Parent, State
+
+__all__ = ["CheckpointError", "load_checkpoint", "save_checkpoint"]
+
+FORMAT, VERSION = "nsres-checkpoint", 1
+
+
+class CheckpointError(ValueError):
+    """A checkpoint file is missing, foreign, damaged or of another version."""
+
+
+def _tensor(a: np.ndarray) -> torch.Tensor:
+    """A tensor that owns a copy of a (torch cannot wrap read-only arrays)."""
+    return torch.from_numpy(np.array(a, copy=True))
+
+
+def save_checkpoint(path: str | Path, state: State, extra: dict[str, Any] | None = None) -> None:
+    """Atomically write state (and JSON-able extra info) to path."""
+    path = Path(path)
+    meta = {
+        "generation": state.generation, "rng": state.rng, "reward_weight": state.reward_weight,
+        "knn_weight": state.knn_weight, "best_return": state.best_return, "stall": state.stall,
+        "archive_size": state.archive_size, "extra": extra or {},
+        "parents": [{"adam_t": p.adam_t, "bc_index": p.bc_index, "eval_return": p.eval_return,
+                     "has_bc": p.bc is not None} for p in state.parents],
+    }
+    tensors: dict[str, torch.Tensor] = {}
+    for i, p in enumerate(state.parents):
+        tensors |= {f"theta_{i}": _tensor(p.theta), f"adam_m_{i}": _tensor(p.adam_m),
+                    f"adam_v_{i}": _tensor(p.adam_v)}
+        if p.bc is not None:
+            tensors[f"bc_{i}"] = _tensor(p.bc)
+    blob = {"format": FORMAT, "version": VERSION, "meta": json.dumps(meta), "tensors": tensors}
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, "wb") as f:
+        torch.save(blob, f)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+def load_checkpoint(path: str | Path) -> tuple[State, dict[str, Any]]:
+    """Read a checkpoint written by save_checkpoint: (state, extra)."""
+    try:
+        blob = torch.load(Path(path), weights_only=True)
+    except FileNotFoundError:
+        raise CheckpointError(f"no checkpoint at {path}") from None
+    except Exception as err:  # torch raises many types for damaged files
+        raise CheckpointError(f"checkpoint {path} is damaged or not a checkpoint: {err}") from None
+    if not isinstance(blob, dict) or blob.get("format") != FORMAT:
+        raise CheckpointError(f"{path} is not an nsres checkpoint")
+    if blob.get("version") != VERSION:
+        raise CheckpointError(f"{path} has checkpoint version {blob.get('version')}, need {VERSION}")
+    meta, t = json.loads(blob["meta"]), blob["tensors"]
+    parents = tuple(
+        Parent(t[f"theta_{i}"].numpy(), t[f"adam_m_{i}"].numpy(), t[f"adam_v_{i}"].numpy(),
+               p["adam_t"], t[f"bc_{i}"].numpy() if p["has_bc"] else None, p["bc_index"],
+               p["eval_return"])
+        for i, p in enumerate(meta["parents"])
+    )
+    state = State(meta["generation"], parents, meta["rng"], meta["reward_weight"],
+                  meta["knn_weight"], meta["best_return"], meta["stall"], meta["archive_size"])
+    return state, meta["extra"]

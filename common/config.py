@@ -1,0 +1,370 @@
+"""Experiment configuration: one frozen dataclass per concern, loaded from TOML plus overrides.
+
+Presets live in ``configs/*.toml``; the CLI overrides single fields as ``section.field=value``.
+The resolved config is a plain dict (``to_dict``) that is written into every run folder and
+travels on the bus, so a worker started with only a router address learns what to run.
+Defaults are the paper settings (thesis Table 1 and the published NSR-ES Frostbite config).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import enum
+import re
+import tomllib
+from dataclasses import dataclass, field, fields
+from pathlib import Path
+from typing import Any, get_type_hints
+
+__all__ = [
+    "Algorithm",
+    "BCKind",
+    "Config",
+    "ConfigError",
+    "EnvConfig",
+    "NoveltyConfig",
+    "NoveltyKind",
+    "PolicyConfig",
+    "PolicyKind",
+    "RunConfig",
+    "StrategyConfig",
+    "load_config",
+    "preset_path",
+]
+
+CONFIG_DIR = Path(__file__).resolve().parent.parent / "configs"
+
+
+class ConfigError(ValueError):
+    """A config value is missing, of the wrong type or out of range; the message names it."""
+
+
+class Algorithm(enum.StrEnum):
+    """Which score drives the ES update (eq. 3 and its baselines)."""
+
+    ES = "es"
+    NS_ES = "ns-es"
+    NSR_ES = "nsr-es"
+    NSRA_ES = "nsra-es"
+
+
+class NoveltyKind(enum.StrEnum):
+    """Novelty estimator: KNN (eq. 5), LID (eq. 6) or an adaptive mix of both."""
+
+    KNN = "knn"
+    LID = "lid"
+    HYBRID = "hybrid"
+
+
+class BCKind(enum.StrEnum):
+    """Behaviour characterisation: RAM sequence (§4.1), final RAM, or final observation."""
+
+    AUTO = "auto"
+    RAM_SEQUENCE = "ram-sequence"
+    RAM_FINAL = "ram-final"
+    FINAL_OBS = "final-obs"
+
+
+class PolicyKind(enum.StrEnum):
+    """Policy network: the Atari CNN of §5.2.2, an MLP, or chosen from the env."""
+
+    AUTO = "auto"
+    ATARI_CNN = "atari-cnn"
+    MLP = "mlp"
+
+
+@dataclass(frozen=True)
+class EnvConfig:
+    """Which environment the episodes run in."""
+
+    id: str = "Frostbite"
+    """An ALE game name (``Frostbite``, ``SpaceInvaders``) or any gymnasium env id."""
+    frame_skip: int = 4
+    """Atari: emulator frames per agent step (the last two are max-pooled)."""
+    noop_max: int = 30
+    """Atari: up to this many random no-op frames at reset, drawn from the episode seed."""
+    sticky_actions: float = 0.0
+    """Atari: probability of repeating the previous action (0 = off, the thesis setting)."""
+    fire_reset: bool = True
+    """Atari: press FIRE at reset in games whose minimal action set has FIRE."""
+    timestep_limit: int = 5000
+    """Maximum agent steps per episode."""
+
+
+@dataclass(frozen=True)
+class PolicyConfig:
+    """The policy network; θ is always one flat float32 vector."""
+
+    kind: PolicyKind = PolicyKind.AUTO
+    """``auto`` takes the CNN for Atari and the MLP otherwise."""
+    hidden: tuple[int, ...] = (64, 64)
+    """MLP hidden layer sizes."""
+    ref_batch_size: int = 128
+    """Virtual batch normalisation: observations in the reference batch (§4.3.1)."""
+
+
+@dataclass(frozen=True)
+class NoveltyConfig:
+    """How novelty is measured against the archive."""
+
+    kind: NoveltyKind = NoveltyKind.LID
+    """The estimator that drives the search; both KNN and LID are always logged."""
+    k: int = 10
+    """Neighbourhood size for KNN and LID."""
+    bc: BCKind = BCKind.AUTO
+    """``auto``: RAM sequence for Atari, final observation otherwise."""
+    hybrid_knn_weight: float = 0.5
+    """Hybrid: initial weight of rank(KNN); 1 − weight goes to rank(LID)."""
+    hybrid_delta: float = 0.05
+    """Hybrid: step of the KNN weight (up on improvement, down on stall)."""
+
+
+@dataclass(frozen=True)
+class StrategyConfig:
+    """The evolution strategy (Algorithm 1)."""
+
+    algorithm: Algorithm = Algorithm.NSR_ES
+    """ES, NS-ES, NSR-ES or NSRA-ES."""
+    population: int = 1000
+    """Perturbed episodes per generation (mirrored pairs, so even)."""
+    meta_population: int = 3
+    """M, the number of parents θ_m (thesis Table 1)."""
+    learning_rate: float = 0.01
+    """Adam step size η."""
+    sigma: float = 0.02
+    """Noise standard deviation σ."""
+    l2: float = 0.005
+    """L2 coefficient (weight decay) in the ascent direction."""
+    adam_beta1: float = 0.9
+    """Adam β1."""
+    adam_beta2: float = 0.999
+    """Adam β2."""
+    adam_epsilon: float = 1e-8
+    """Adam ε."""
+    nsra_weight: float = 1.0
+    """NSRA-ES: initial reward weight w (Conti et al. 2018 start at 1)."""
+    nsra_delta: float = 0.05
+    """NSRA-ES: step of w."""
+    patience: int = 10
+    """NSRA-ES and hybrid: generations without a new best eval return before a stall step."""
+    noise_table_size: int = 2**25
+    """Floats in the shared noise table every ε is sliced from (33.5 M = 128 MiB)."""
+    noise_seed: int = 123
+    """Seed of the shared noise table."""
+
+
+@dataclass(frozen=True)
+class RunConfig:
+    """Budget, seed and output of one run."""
+
+    run_id: str = ""
+    """Run id used in bus keys and the run folder; empty means derived from preset and time."""
+    seed: int = 0
+    """Seed of everything that is random in the run."""
+    generations: int = 100
+    """Generations of Algorithm 1."""
+    eval_episodes: int = 1
+    """Episodes of the unperturbed θ after each update; the first one's BC joins the archive."""
+    out_dir: str = "runs"
+    """Folder that holds ``<run_id>/``."""
+
+
+@dataclass(frozen=True)
+class Config:
+    """A whole experiment."""
+
+    env: EnvConfig = field(default_factory=EnvConfig)
+    policy: PolicyConfig = field(default_factory=PolicyConfig)
+    novelty: NoveltyConfig = field(default_factory=NoveltyConfig)
+    strategy: StrategyConfig = field(default_factory=StrategyConfig)
+    run: RunConfig = field(default_factory=RunConfig)
+    preset: str = ""
+    """Name of the preset this config came from (informational)."""
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain, msgpack- and TOML-friendly dict of every field."""
+        return _plain(dataclasses.asdict(self))
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> Config:
+        """Build and validate a config from a nested dict (unknown keys are errors)."""
+        return _build(cls, data, "")
+
+    def replace(self, **overrides: Any) -> Config:
+        """A copy with dotted overrides applied, e.g. ``replace(**{"env.id": "Alien"})``."""
+        data = self.to_dict()
+        for dotted, value in overrides.items():
+            _set_dotted(data, dotted, value)
+        return Config.from_dict(data)
+
+
+def _plain(value: Any) -> Any:
+    """Enums to their values and tuples to lists, recursively."""
+    if isinstance(value, enum.Enum):
+        return value.value
+    if isinstance(value, dict):
+        return {k: _plain(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_plain(v) for v in value]
+    return value
+
+
+def _set_dotted(data: dict[str, Any], dotted: str, value: Any) -> None:
+    """Set data['a']['b'] for 'a.b', naming the key if a section does not exist."""
+    *sections, leaf = dotted.split(".")
+    node = data
+    for section in sections:
+        if not isinstance(node.get(section), dict):
+            raise ConfigError(f"unknown config section {section!r} in {dotted!r}")
+        node = node[section]
+    if leaf not in node:
+        raise ConfigError(f"unknown config field {dotted!r}")
+    node[leaf] = value
+
+
+def _build(cls: type, data: Any, prefix: str) -> Any:
+    """Recursively build dataclass cls from data, converting and validating each field."""
+    if not isinstance(data, dict):
+        raise ConfigError(f"{prefix or 'config'} must be a table, got {type(data).__name__}")
+    hints = get_type_hints(cls)
+    names = {f.name for f in fields(cls)}
+    unknown = set(data) - names
+    if unknown:
+        raise ConfigError(f"unknown config field {prefix}{sorted(unknown)[0]!r}")
+    kwargs = {}
+    for name in names & set(data):
+        kwargs[name] = _convert(hints[name], data[name], f"{prefix}{name}")
+    obj = cls(**kwargs)
+    _validate(obj, prefix)
+    return obj
+
+
+def _convert(hint: Any, value: Any, name: str) -> Any:
+    """Convert one TOML/CLI value to the field's type, or raise ConfigError naming the field."""
+    if dataclasses.is_dataclass(hint):
+        return _build(hint, value, f"{name}.")
+    if isinstance(hint, type) and issubclass(hint, enum.Enum):
+        try:
+            return hint(value)
+        except ValueError:
+            choices = ", ".join(m.value for m in hint)
+            raise ConfigError(f"{name} must be one of {choices}; got {value!r}") from None
+    if hint is bool:
+        if isinstance(value, str) and value.lower() in ("true", "false", "1", "0"):
+            return value.lower() in ("true", "1")
+        if not isinstance(value, bool):
+            raise ConfigError(f"{name} must be true or false, got {value!r}")
+        return value
+    if hint in (int, float, str):
+        return _scalar(hint, value, name)
+    if getattr(hint, "__origin__", None) is tuple:
+        if isinstance(value, str):
+            value = [v for v in re.split(r"[,\s]+", value.strip("[]() ")) if v]
+        if not isinstance(value, (list, tuple)):
+            raise ConfigError(f"{name} must be a list, got {value!r}")
+        return tuple(_scalar(int, v, name) for v in value)
+    raise ConfigError(f"{name}: unsupported field type {hint}")
+
+
+def _scalar(kind: type, value: Any, name: str) -> Any:
+    """int/float/str conversion that refuses lossy or surprising inputs."""
+    if isinstance(value, bool) and kind is not str:
+        raise ConfigError(f"{name} must be a number, got {value!r}")
+    try:
+        if kind is int:
+            if isinstance(value, float) and not value.is_integer():
+                raise ValueError
+            return int(value)
+        if kind is float:
+            out = float(value)
+            if out != out or out in (float("inf"), float("-inf")):
+                raise ValueError
+            return out
+        return str(value)
+    except (TypeError, ValueError):
+        raise ConfigError(f"{name} must be a finite {kind.__name__}, got {value!r}") from None
+
+
+_RULES: dict[str, tuple[str, Any]] = {
+    "env.frame_skip": ("int>=1", 1),
+    "env.noop_max": ("int>=0", 0),
+    "env.timestep_limit": ("int>=1", 1),
+    "policy.ref_batch_size": ("int>=1", 1),
+    "novelty.k": ("int>=1", 1),
+    "novelty.hybrid_knn_weight": ("in[0,1]", (0.0, 1.0)),
+    "novelty.hybrid_delta": ("in[0,1]", (0.0, 1.0)),
+    "env.sticky_actions": ("in[0,1]", (0.0, 1.0)),
+    "strategy.population": ("even>=2", 2),
+    "strategy.meta_population": ("int>=1", 1),
+    "strategy.learning_rate": (">0", 0.0),
+    "strategy.sigma": (">0", 0.0),
+    "strategy.l2": (">=0", 0.0),
+    "strategy.adam_beta1": ("in[0,1)", (0.0, 1.0)),
+    "strategy.adam_beta2": ("in[0,1)", (0.0, 1.0)),
+    "strategy.adam_epsilon": (">0", 0.0),
+    "strategy.nsra_weight": ("in[0,1]", (0.0, 1.0)),
+    "strategy.nsra_delta": ("in[0,1]", (0.0, 1.0)),
+    "strategy.patience": ("int>=1", 1),
+    "strategy.noise_table_size": ("int>=1", 1024),
+    "run.generations": ("int>=0", 0),
+    "run.eval_episodes": ("int>=1", 1),
+}
+
+
+def _validate(obj: Any, prefix: str) -> None:
+    """Check the range rules of every field of obj; the error names the field."""
+    for f in fields(obj):
+        name = f"{prefix}{f.name}"
+        if name not in _RULES:
+            continue
+        rule, bound = _RULES[name]
+        value = getattr(obj, f.name)
+        ok = {
+            "int>=1": lambda: value >= bound,
+            "int>=0": lambda: value >= bound,
+            "even>=2": lambda: value >= bound and value % 2 == 0,
+            ">0": lambda: value > bound,
+            ">=0": lambda: value >= bound,
+            "in[0,1]": lambda: bound[0] <= value <= bound[1],
+            "in[0,1)": lambda: bound[0] <= value < bound[1],
+        }[rule]()
+        if not ok:
+            want = {"even>=2": "an even integer >= 2", "in[0,1]": "in [0, 1]", "in[0,1)": "in [0, 1)"}
+            raise ConfigError(f"{name} must be {want.get(rule, rule.replace('int', ''))}, got {value!r}")
+    if prefix == "run." and obj.run_id and not re.fullmatch(r"[A-Za-z0-9_-]{1,64}", obj.run_id):
+        raise ConfigError(f"run.run_id must match [A-Za-z0-9_-]{{1,64}}, got {obj.run_id!r}")
+    if prefix == "policy." and any(h < 1 for h in obj.hidden):
+        raise ConfigError(f"policy.hidden sizes must be >= 1, got {obj.hidden!r}")
+
+
+def preset_path(name: str) -> Path:
+    """Path of a preset: a file path, or a name in configs/ (with or without .toml)."""
+    path = Path(name)
+    if path.suffix == ".toml" and path.exists():
+        return path
+    candidate = CONFIG_DIR / (name if name.endswith(".toml") else f"{name}.toml")
+    if not candidate.exists():
+        known = ", ".join(sorted(p.stem for p in CONFIG_DIR.glob("*.toml")))
+        raise ConfigError(f"unknown preset {name!r}; known presets: {known}")
+    return candidate
+
+
+def load_config(preset: str | None = None, overrides: dict[str, Any] | None = None) -> Config:
+    """Load a TOML preset (or the defaults) and apply dotted overrides."""
+    data: dict[str, Any] = Config().to_dict()
+    if preset:
+        path = preset_path(preset)
+        try:
+            loaded = tomllib.loads(path.read_text())
+        except tomllib.TOMLDecodeError as err:
+            raise ConfigError(f"preset {path}: {err}") from None
+        for section, values in loaded.items():
+            if isinstance(values, dict):
+                for key, value in values.items():
+                    _set_dotted(data, f"{section}.{key}", value)
+            else:
+                _set_dotted(data, section, values)
+        data["preset"] = path.stem
+    for dotted, value in (overrides or {}).items():
+        _set_dotted(data, dotted, value)
+    return Config.from_dict(data)

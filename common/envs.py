@@ -1,0 +1,175 @@
+"""Environments: Atari through ale-py with DeepMind preprocessing, and any gymnasium env.
+
+Atari follows the published NSR-ES setup: sticky actions off, up to ``noop_max`` random
+no-op frames at reset, FIRE at reset where the game has it, frame skip 4 with the max over
+the last two frames, grayscale, 84×84, a stack of 4. Preprocessing writes into preallocated
+buffers straight from ALE, so a step costs the emulator plus one resize. An episode is fully
+determined by its seed: the seed draws the no-ops, and with sticky actions on it also seeds
+ALE (which then reloads the ROM).
+"""
+
+from __future__ import annotations
+
+import re
+from typing import Protocol
+
+import cv2
+import numpy as np
+
+__all__ = ["AtariEnv", "Env", "GymEnv", "atari_game", "make_env"]
+
+OBS_SIZE = 84
+STACK = 4
+
+
+class Env(Protocol):
+    """What a rollout needs from an environment."""
+
+    observation_shape: tuple[int, ...]
+    num_actions: int
+    discrete: bool
+
+    def reset(self, seed: int) -> np.ndarray:
+        """Start an episode determined by seed; return the first observation."""
+
+    def step(self, action: np.ndarray | int) -> tuple[np.ndarray, float, bool]:
+        """Apply an action; return (observation, reward, done)."""
+
+
+def atari_game(env_id: str) -> str | None:
+    """The ALE ROM id for an env id like ``Frostbite`` or ``ALE/Frostbite-v5``, else None."""
+    from ale_py import roms
+
+    name = re.sub(r"^ALE/|NoFrameskip|-v\d+$|Deterministic", "", env_id)
+    snake = re.sub(r"(?<!^)(?=[A-Z])", "_", name).lower()
+    ids = set(roms.get_all_rom_ids())
+    for candidate in (snake, name.lower()):
+        if candidate in ids:
+            return candidate
+    return None
+
+
+class AtariEnv:
+    """An ALE game with DeepMind preprocessing; ``ram`` is the 128-byte RAM after each step."""
+
+    discrete = True
+
+    def __init__(
+        self,
+        game: str,
+        frame_skip: int = 4,
+        noop_max: int = 30,
+        sticky_actions: float = 0.0,
+        fire_reset: bool = True,
+    ) -> None:
+        import ale_py
+        from ale_py import roms
+
+        self.game, self.frame_skip, self.noop_max = game, frame_skip, noop_max
+        self.sticky_actions = sticky_actions
+        self.ale = ale_py.ALEInterface()
+        self.ale.setLoggerMode(ale_py.LoggerMode.Error)
+        self.ale.setFloat("repeat_action_probability", sticky_actions)
+        self.ale.setInt("frame_skip", 1)
+        self.rom = roms.get_rom_path(game)
+        self.ale.loadROM(self.rom)
+        self.actions = list(self.ale.getMinimalActionSet())
+        self.num_actions = len(self.actions)
+        self.fire = ale_py.Action.FIRE if fire_reset and ale_py.Action.FIRE in self.actions else None
+        self.observation_shape = (STACK, OBS_SIZE, OBS_SIZE)
+        height, width = self.ale.getScreenDims()
+        self._screens = np.zeros((2, height, width), dtype=np.uint8)
+        self._pooled = np.zeros((height, width), dtype=np.uint8)
+        self._stack = np.zeros(self.observation_shape, dtype=np.uint8)
+        self.ram = np.zeros(self.ale.getRAMSize(), dtype=np.uint8)
+
+    def reset(self, seed: int) -> np.ndarray:
+        """Reset, then the seed's no-ops and FIRE; the stack starts filled with the first frame."""
+        if self.sticky_actions > 0.0:
+            self.ale.setInt("random_seed", int(seed % 2**31))
+            self.ale.loadROM(self.rom)
+        self.ale.reset_game()
+        rng = np.random.default_rng(seed)
+        for _ in range(int(rng.integers(0, self.noop_max + 1))):
+            self._act_frame(0)
+        if self.fire is not None:
+            self.ale.act(self.fire)
+        if self.ale.game_over():
+            self.ale.reset_game()
+        self.ale.getScreenGrayscale(self._screens[1])
+        self._stack[:] = self._resize(self._screens[1])
+        self.ale.getRAM(self.ram)
+        return self._stack
+
+    def _act_frame(self, action: int) -> None:
+        """One raw emulator frame of a no-op, resetting if the game ends during the no-ops."""
+        self.ale.act(self.actions[action])
+        if self.ale.game_over():
+            self.ale.reset_game()
+
+    def _resize(self, frame: np.ndarray) -> np.ndarray:
+        """Area-interpolated 84×84 grayscale frame (as gymnasium's AtariPreprocessing)."""
+        return cv2.resize(frame, (OBS_SIZE, OBS_SIZE), interpolation=cv2.INTER_AREA)
+
+    def step(self, action: np.ndarray | int) -> tuple[np.ndarray, float, bool]:
+        """frame_skip emulator frames; observation = max of the last two, stacked."""
+        ale_action = self.actions[int(action)]
+        reward = 0.0
+        done = False
+        for frame in range(self.frame_skip):
+            reward += self.ale.act(ale_action)
+            if frame >= self.frame_skip - 2:
+                self.ale.getScreenGrayscale(self._screens[frame - self.frame_skip + 2])
+            done = self.ale.game_over() or self.ale.game_truncated()
+            if done:
+                break
+        if self.frame_skip == 1 or done:
+            self.ale.getScreenGrayscale(self._screens[1])
+            self._screens[0] = self._screens[1] if self.frame_skip == 1 else self._screens[0]
+        np.maximum(self._screens[0], self._screens[1], out=self._pooled)
+        self._stack[:-1] = self._stack[1:]
+        self._stack[-1] = self._resize(self._pooled)
+        self.ale.getRAM(self.ram)
+        return self._stack, reward, done
+
+
+class GymEnv:
+    """A gymnasium env with vector observations; discrete or box actions."""
+
+    def __init__(self, env_id: str) -> None:
+        import gymnasium as gym
+
+        try:
+            self.env = gym.make(env_id)
+        except gym.error.Error as err:
+            raise ValueError(f"unknown env id {env_id!r}: not an ALE game nor a gymnasium id ({err})") from None
+        space = self.env.action_space
+        self.discrete = isinstance(space, gym.spaces.Discrete)
+        if not self.discrete and not isinstance(space, gym.spaces.Box):
+            raise ValueError(f"env {env_id!r}: unsupported action space {space}")
+        self.num_actions = int(space.n) if self.discrete else int(np.prod(space.shape))
+        self.observation_shape = tuple(self.env.observation_space.shape or ())
+        self.low = None if self.discrete else space.low
+        self.high = None if self.discrete else space.high
+
+    def reset(self, seed: int) -> np.ndarray:
+        """Reset with the episode seed (gymnasium seeds its own RNG from it)."""
+        obs, _ = self.env.reset(seed=int(seed % 2**32))
+        self.env.action_space.seed(int(seed % 2**32))
+        return np.asarray(obs, dtype=np.float32)
+
+    def step(self, action: np.ndarray | int) -> tuple[np.ndarray, float, bool]:
+        """One env step; terminated or truncated ends the episode."""
+        if not self.discrete:
+            action = self.low + (np.asarray(action) + 1.0) * 0.5 * (self.high - self.low)
+        obs, reward, terminated, truncated, _ = self.env.step(action)
+        return np.asarray(obs, dtype=np.float32), float(reward), bool(terminated or truncated)
+
+
+def make_env(env_id: str, frame_skip: int = 4, noop_max: int = 30,
+             sticky_actions: float = 0.0, fire_reset: bool = True) -> AtariEnv | GymEnv:
+    """An AtariEnv if env_id names an ALE game, else a GymEnv; unknown ids raise ValueError."""
+    game = atari_game(env_id)
+    if game is not None:
+        return AtariEnv(game, frame_skip, noop_max, sticky_actions, fire_reset)
+    return GymEnv(env_id)

@@ -1,0 +1,174 @@
+"""Novelty of behaviour characterisations (BCs) against an archive: KNN (eq. 5) and LID (eq. 6).
+
+Every novelty here is a function of the distances from a query BC to its k nearest archive
+BCs, so the module has two layers: distance matrices (Euclidean for fixed-width BCs, the
+padded-sequence distance of the published NSR-ES code for RAM sequences) and the two
+estimators on top of them.
+
+Degenerate cases, chosen so that no NaN or inf ever escapes:
+
+* archive smaller than k: the estimate uses all archive BCs (k' = m);
+* empty archive (or every entry excluded): novelty 0 for KNN and LID;
+* zero distances (duplicate BCs, common in Atari when an agent dies at once): KNN counts
+  them as they are. LID drops them, because a duplicate carries no scale information
+  (log 0 is -inf); if every neighbour is a duplicate, LID is 0: the query sits on a point;
+* all k positive distances equal (including k' = 1): the MLE diverges, so LID takes its
+  upper bound, the dimension d of the BC space; every LID is clipped to [0, d].
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+
+from common.shaping import centered_ranks
+
+__all__ = [
+    "as_sequence",
+    "euclidean_distances",
+    "hybrid_novelty",
+    "knn_from_distances",
+    "knn_novelty",
+    "lid_from_distances",
+    "lid_novelty",
+    "sequence_distance",
+    "sequence_distance_matrix",
+    "sequence_novelty",
+]
+
+
+def _check_matrix(name: str, x: np.ndarray) -> np.ndarray:
+    """Return x as a finite 2-D float64 array or raise ValueError naming it."""
+    arr = np.asarray(x)
+    if arr.ndim != 2:
+        raise ValueError(f"{name} must be a 2-D array (one BC per row), got shape {arr.shape}")
+    arr = arr.astype(np.float64, copy=False)
+    if not np.isfinite(arr).all():
+        raise ValueError(f"{name} contains NaN or inf")
+    return arr
+
+
+def _check_k(k: int) -> int:
+    """Validate the neighbourhood size."""
+    if isinstance(k, bool) or not isinstance(k, (int, np.integer)) or k < 1:
+        raise ValueError(f"k must be an integer >= 1, got {k!r}")
+    return int(k)
+
+
+def euclidean_distances(queries: np.ndarray, archive: np.ndarray) -> np.ndarray:
+    """Pairwise Euclidean distances (n×m) between query rows and archive rows."""
+    q = _check_matrix("queries", queries)
+    a = _check_matrix("archive", archive)
+    if a.shape[0] and q.shape[1] != a.shape[1]:
+        raise ValueError(f"BC widths differ: queries have {q.shape[1]}, archive has {a.shape[1]}")
+    diff = q[:, None, :] - a[None, :, :]
+    return np.sqrt(np.einsum("nmd,nmd->nm", diff, diff))
+
+
+def _nearest(distances: np.ndarray, k: int) -> np.ndarray:
+    """The k' = min(k, #finite) smallest distances of each row, sorted; inf marks excluded."""
+    d = np.asarray(distances, dtype=np.float64)
+    if d.ndim != 2:
+        raise ValueError(f"distances must be 2-D, got shape {d.shape}")
+    if d.shape[1] == 0:
+        return np.empty((d.shape[0], 0))
+    kk = min(_check_k(k), d.shape[1])
+    part = np.partition(d, kk - 1, axis=1)[:, :kk] if kk < d.shape[1] else d.copy()
+    return np.sort(part, axis=1)
+
+
+def knn_from_distances(distances: np.ndarray, k: int) -> np.ndarray:
+    """Mean distance to the k nearest archive BCs (eq. 5); +inf entries are excluded."""
+    near = _nearest(distances, k)
+    finite = np.isfinite(near)
+    count = finite.sum(axis=1)
+    total = np.where(finite, near, 0.0).sum(axis=1)
+    return np.divide(total, count, out=np.zeros(near.shape[0]), where=count > 0)
+
+
+def lid_from_distances(distances: np.ndarray, k: int, dim: int) -> np.ndarray:
+    """MLE local intrinsic dimensionality over the k nearest (eq. 6), clipped to [0, dim]."""
+    near = _nearest(distances, k)
+    out = np.zeros(near.shape[0])
+    for row, r in enumerate(near):
+        r = r[np.isfinite(r) & (r > 0.0)]
+        if r.size == 0:
+            continue
+        mean_log = np.mean(np.log(r / r[-1]))
+        out[row] = float(dim) if mean_log >= 0.0 else min(-1.0 / mean_log, float(dim))
+    return out
+
+
+def knn_novelty(queries: np.ndarray, archive: np.ndarray, k: int) -> np.ndarray:
+    """KNN novelty (eq. 5) of each query row against the archive rows."""
+    return knn_from_distances(euclidean_distances(queries, archive), k)
+
+
+def lid_novelty(queries: np.ndarray, archive: np.ndarray, k: int) -> np.ndarray:
+    """LID novelty (eq. 6) of each query row against the archive rows."""
+    dim = np.asarray(queries).shape[-1] if np.asarray(queries).ndim == 2 else 1
+    return lid_from_distances(euclidean_distances(queries, archive), k, dim)
+
+
+def as_sequence(bc: np.ndarray) -> np.ndarray:
+    """View a BC as a (T, d) sequence: a fixed-width vector BC is a sequence of length 1."""
+    arr = np.asarray(bc)
+    if arr.ndim == 1:
+        arr = arr[None, :]
+    if arr.ndim != 2 or arr.shape[0] < 1 or arr.shape[1] < 1:
+        raise ValueError(f"a BC must be a non-empty (T, d) sequence or (d,) vector, got {arr.shape}")
+    if arr.dtype.kind == "f" and not np.isfinite(arr).all():
+        raise ValueError("BC contains NaN or inf")
+    return arr
+
+
+def _exact(x: np.ndarray) -> np.ndarray:
+    """Integer BCs (RAM bytes) compute in int64 so distances are exact; floats in float64."""
+    return x.astype(np.int64 if x.dtype.kind in "iub" else np.float64, copy=False)
+
+
+def sequence_distance(a: np.ndarray, b: np.ndarray) -> float:
+    """Euclidean distance of two BC sequences, padding the shorter with its last state."""
+    a, b = _exact(as_sequence(a)), _exact(as_sequence(b))
+    if a.shape[1] != b.shape[1]:
+        raise ValueError(f"BC widths differ: {a.shape[1]} vs {b.shape[1]}")
+    if a.shape[0] < b.shape[0]:
+        a, b = b, a
+    common = a[: b.shape[0]] - b
+    tail = a[b.shape[0] :] - b[-1]
+    return float(np.sqrt(np.sum(common * common) + np.sum(tail * tail)))
+
+
+def sequence_distance_matrix(
+    queries: Sequence[np.ndarray], archive: Sequence[np.ndarray]
+) -> np.ndarray:
+    """Padded-sequence distances (n×m) from every query BC to every archive BC."""
+    out = np.empty((len(queries), len(archive)))
+    for i, q in enumerate(queries):
+        for j, a in enumerate(archive):
+            out[i, j] = sequence_distance(q, a)
+    return out
+
+
+def sequence_novelty(
+    queries: Sequence[np.ndarray],
+    archive: Sequence[np.ndarray],
+    k: int,
+    exclude: Sequence[int] | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
+    """KNN and LID novelty of variable-length BC sequences; exclude[i] drops one archive entry."""
+    _check_k(k)
+    dist = sequence_distance_matrix(queries, archive)
+    for row, index in enumerate(exclude or ()):
+        if 0 <= index < dist.shape[1]:
+            dist[row, index] = np.inf
+    dim = max((as_sequence(q).size for q in queries), default=1)
+    return knn_from_distances(dist, k), lid_from_distances(dist, k, dim)
+
+
+def hybrid_novelty(knn: np.ndarray, lid: np.ndarray, knn_weight: float) -> np.ndarray:
+    """Hybrid novelty: knn_weight·rank(KNN) + (1 − knn_weight)·rank(LID), centred ranks."""
+    if not 0.0 <= knn_weight <= 1.0:
+        raise ValueError(f"knn_weight must lie in [0, 1], got {knn_weight}")
+    return knn_weight * centered_ranks(knn) + (1.0 - knn_weight) * centered_ranks(lid)

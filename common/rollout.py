@@ -1,0 +1,136 @@
+"""The unit of work: one episode of θ ± σε from a task, returning (return, length, BC).
+
+A task names its perturbation by a noise-table index and a sign (0 = the unperturbed θ for
+evaluation episodes) and its episode by a seed, so its result depends only on the task.
+``Evaluator`` holds everything a worker builds once per run (env, policy, BC recorder, noise
+table, reference batch) and runs tasks; ``perturbed`` writes θ + sign·σ·ε into a reused buffer.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from common.bc import BCRecorder, make_recorder
+from common.config import Config, PolicyKind
+from common.envs import AtariEnv, Env, make_env
+from common.noise import NoiseTable
+from common.policy import AtariNet, MlpNet, Policy
+
+__all__ = [
+    "EpisodeResult",
+    "Evaluator",
+    "Task",
+    "collect_reference_batch",
+    "env_from_config",
+    "policy_from_config",
+    "rollout",
+]
+
+REF_BATCH_STRIDE = 5
+"""Keep every 5th observation of random play, so the reference batch spans more of a game."""
+
+
+@dataclass(frozen=True)
+class Task:
+    """One episode to evaluate: θ + sign·σ·ε(noise_index), played from episode_seed."""
+
+    task_id: int
+    noise_index: int
+    sign: int
+    episode_seed: int
+
+
+@dataclass(frozen=True)
+class EpisodeResult:
+    """What an episode gives back: the return F, its length and its BC."""
+
+    episode_return: float
+    length: int
+    bc: np.ndarray
+
+
+def env_from_config(config: Config) -> AtariEnv | Env:
+    """The environment a config names."""
+    env = config.env
+    return make_env(env.id, env.frame_skip, env.noop_max, env.sticky_actions, env.fire_reset)
+
+
+def policy_from_config(config: Config, env: Env, ref_batch: np.ndarray | None) -> Policy:
+    """The policy a config names, for env's observation and action spaces."""
+    kind = config.policy.kind
+    if kind == PolicyKind.AUTO:
+        kind = PolicyKind.ATARI_CNN if isinstance(env, AtariEnv) else PolicyKind.MLP
+    if kind == PolicyKind.ATARI_CNN:
+        if not isinstance(env, AtariEnv):
+            raise ValueError("policy.kind = 'atari-cnn' needs an Atari env")
+        return Policy(AtariNet(env.num_actions), True, ref_batch)
+    if len(env.observation_shape) != 1:
+        raise ValueError(f"policy.kind = 'mlp' needs vector observations, got {env.observation_shape}")
+    net = MlpNet(env.observation_shape[0], env.num_actions, config.policy.hidden)
+    return Policy(net, env.discrete)
+
+
+def collect_reference_batch(env: Env, size: int, seed: int) -> np.ndarray:
+    """Observations of random play for VBN (§4.3.1), fully determined by seed."""
+    rng = np.random.default_rng(seed)
+    batch = np.zeros((size, *env.observation_shape), dtype=np.uint8)
+    obs, step, kept = env.reset(int(rng.integers(2**63))), 0, 0
+    while kept < size:
+        obs, _, done = env.step(int(rng.integers(env.num_actions)))
+        step += 1
+        if step % REF_BATCH_STRIDE == 0:
+            batch[kept] = obs
+            kept += 1
+        if done:
+            obs = env.reset(int(rng.integers(2**63)))
+    return batch
+
+
+def rollout(policy: Policy, env: Env, recorder: BCRecorder, limit: int, seed: int) -> EpisodeResult:
+    """Play one episode of the loaded policy: greedy actions, at most limit agent steps."""
+    obs = env.reset(seed)
+    recorder.reset(env, obs)
+    total, steps, done = 0.0, 0, False
+    while not done and steps < limit:
+        obs, reward, done = env.step(policy.act(obs))
+        recorder.step(env, obs)
+        total += reward
+        steps += 1
+    return EpisodeResult(float(total), steps, recorder.result())
+
+
+class Evaluator:
+    """Runs tasks of one experiment: everything heavy is built once, θ is loaded per episode."""
+
+    def __init__(self, config: Config, ref_batch: np.ndarray | None,
+                 noise: NoiseTable | None = None) -> None:
+        self.config = config
+        self.env = env_from_config(config)
+        self.policy = policy_from_config(config, self.env, ref_batch)
+        self.recorder = make_recorder(config.novelty.bc, self.env, config.env.timestep_limit)
+        strategy = config.strategy
+        self.noise = noise or NoiseTable(strategy.noise_seed, strategy.noise_table_size)
+        self._theta = np.empty(self.policy.num_params, dtype=np.float32)
+
+    def perturbed(self, theta: np.ndarray, task: Task, sigma: float) -> np.ndarray:
+        """θ + sign·σ·ε written into a reused buffer (valid until the next call)."""
+        if theta.shape != (self.policy.num_params,):
+            raise ValueError(f"θ has length {theta.size}, the policy needs {self.policy.num_params}")
+        if task.sign not in (-1, 0, 1):
+            raise ValueError(f"task sign must be -1, 0 or +1, got {task.sign}")
+        if task.sign == 0:
+            self._theta[:] = theta
+            return self._theta
+        eps = self.noise.get(task.noise_index, self.policy.num_params)
+        np.multiply(eps, np.float32(task.sign * sigma), out=self._theta)
+        self._theta += theta
+        return self._theta
+
+    def evaluate(self, theta: np.ndarray, task: Task, sigma: float,
+                 limit: int | None = None) -> EpisodeResult:
+        """Run one task: load θ ± σε, play one episode from the task's seed."""
+        self.policy.load(self.perturbed(theta, task, sigma))
+        return rollout(self.policy, self.env, self.recorder,
+                       limit or self.config.env.timestep_limit, task.episode_seed)

@@ -1,0 +1,221 @@
+"""NSR-ES and its baselines as pure functions on an explicit state (Algorithm 1, eqs. 2–4).
+
+The state is a plain value: M parents (θ and Adam moments each), the RNG state, the adaptive
+weights and the archive size. ``select_parent`` draws θ_m with probability ∝ its novelty
+(eq. 4), ``ask`` names the mirrored perturbations of a generation by noise index, sign and
+episode seed, ``tell`` turns returns and novelties into centred ranks, mixes them (eq. 3)
+and takes one Adam step, and ``record_eval`` stores the new θ's evaluation and BC.
+
+Algorithms differ only in the reward weight w of ``w·rank(F) + (1 − w)·rank(N)``: ES w=1,
+NS-ES w=0, NSR-ES w=½, NSRA-ES w adaptive (Conti et al. 2018: w starts at 1, rises by δ when
+the best evaluation return improves, falls by δ after ``patience`` generations without).
+
+Hybrid novelty (thesis §7 future work) mixes α·rank(KNN) + (1 − α)·rank(LID). KNN is the
+steadier signal and LID finds more, so α follows the same rule as NSRA's w: it rises towards
+KNN while the best return improves and falls towards LID when the run stalls.
+
+The gradient of eq. 3 with mirrored sampling is g = 1/(nσ) Σ_i s_i·sign_i·ε_i over the n
+perturbations; the update is Adam ascent on g − l2·θ (Salimans et al. 2017).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from common.config import Algorithm, Config, NoveltyKind
+from common.noise import NoiseTable
+from common.novelty import hybrid_novelty
+from common.rollout import Task
+from common.shaping import combine_scores
+
+__all__ = [
+    "Parent",
+    "State",
+    "ask",
+    "eval_tasks",
+    "init",
+    "parent_probabilities",
+    "record_eval",
+    "select_parent",
+    "shaped_scores",
+    "tell",
+]
+
+FIXED_REWARD_WEIGHT = {Algorithm.ES: 1.0, Algorithm.NS_ES: 0.0, Algorithm.NSR_ES: 0.5}
+
+
+@dataclass(frozen=True)
+class Parent:
+    """One member θ_m of the meta-population, with its optimiser state and latest BC."""
+
+    theta: np.ndarray
+    adam_m: np.ndarray
+    adam_v: np.ndarray
+    adam_t: int = 0
+    bc: np.ndarray | None = None
+    bc_index: int = -1
+    eval_return: float = 0.0
+
+
+@dataclass(frozen=True)
+class State:
+    """Everything the strategy knows between generations; checkpoint it and resume."""
+
+    generation: int
+    parents: tuple[Parent, ...]
+    rng: dict = field(repr=False)
+    reward_weight: float
+    knn_weight: float
+    best_return: float = -np.inf
+    stall: int = 0
+    archive_size: int = 0
+
+
+def _rng(state: State) -> np.random.Generator:
+    """A generator positioned at the state's RNG state."""
+    gen = np.random.Generator(np.random.PCG64())
+    gen.bit_generator.state = state.rng
+    return gen
+
+
+def init(config: Config, thetas: list[np.ndarray], seed: int) -> State:
+    """A fresh state with one parent per initial θ (Algorithm 1, first line)."""
+    if len(thetas) != config.strategy.meta_population:
+        raise ValueError(f"need {config.strategy.meta_population} initial θ, got {len(thetas)}")
+    parents = tuple(
+        Parent(np.asarray(t, np.float32).copy(), np.zeros(t.size, np.float32), np.zeros(t.size, np.float32))
+        for t in thetas
+    )
+    algorithm = config.strategy.algorithm
+    weight = FIXED_REWARD_WEIGHT.get(algorithm, config.strategy.nsra_weight)
+    rng = np.random.Generator(np.random.PCG64(seed)).bit_generator.state
+    return State(0, parents, rng, weight, config.novelty.hybrid_knn_weight)
+
+
+def parent_probabilities(config: Config, state: State, knn: np.ndarray, lid: np.ndarray) -> np.ndarray:
+    """P(θ_m) = N(θ_m, A) / Σ_i N(θ_i, A) (eq. 4); uniform for ES or when all novelty is 0."""
+
+    def normalise(values: np.ndarray) -> np.ndarray:
+        total = float(np.sum(values))
+        return values / total if total > 0 else np.full(values.size, 1.0 / values.size)
+
+    knn, lid = np.asarray(knn, np.float64), np.asarray(lid, np.float64)
+    if config.strategy.algorithm == Algorithm.ES:
+        return normalise(np.zeros(knn.size))
+    kind = config.novelty.kind
+    if kind == NoveltyKind.KNN:
+        return normalise(knn)
+    if kind == NoveltyKind.LID:
+        return normalise(lid)
+    return state.knn_weight * normalise(knn) + (1.0 - state.knn_weight) * normalise(lid)
+
+
+def select_parent(state: State, probabilities: np.ndarray) -> tuple[int, State]:
+    """Draw the parent index from probabilities with the state's RNG."""
+    gen = _rng(state)
+    index = int(gen.choice(len(probabilities), p=probabilities))
+    return index, dataclasses.replace(state, rng=gen.bit_generator.state)
+
+
+def ask(config: Config, state: State, noise: NoiseTable) -> tuple[list[Task], State]:
+    """The generation's mirrored tasks: pairs share a noise index and an episode seed."""
+    gen = _rng(state)
+    dim = state.parents[0].theta.size
+    tasks: list[Task] = []
+    for pair in range(config.strategy.population // 2):
+        index = noise.sample_index(gen, dim)
+        seed = int(gen.integers(2**63))
+        tasks += [Task(2 * pair, index, +1, seed), Task(2 * pair + 1, index, -1, seed)]
+    return tasks, dataclasses.replace(state, rng=gen.bit_generator.state)
+
+
+def eval_tasks(config: Config, state: State) -> tuple[list[Task], State]:
+    """Episodes of the unperturbed θ (sign 0), each with its own seed."""
+    gen = _rng(state)
+    tasks = [Task(i, 0, 0, int(gen.integers(2**63))) for i in range(config.run.eval_episodes)]
+    return tasks, dataclasses.replace(state, rng=gen.bit_generator.state)
+
+
+def shaped_scores(config: Config, state: State, returns: np.ndarray,
+                  knn: np.ndarray, lid: np.ndarray) -> np.ndarray:
+    """s_i = w·rank(F_i) + (1 − w)·rank(N_i) with N from the configured novelty (eq. 3)."""
+    kind = config.novelty.kind
+    novelty = {NoveltyKind.KNN: knn, NoveltyKind.LID: lid}.get(kind)
+    if novelty is None:
+        novelty = hybrid_novelty(knn, lid, state.knn_weight)
+    return combine_scores(returns, novelty, state.reward_weight)
+
+
+def gradient(tasks: list[Task], scores: np.ndarray, noise: NoiseTable, sigma: float,
+             dim: int) -> np.ndarray:
+    """g = 1/(nσ) Σ_i s_i·sign_i·ε_i, summed per noise index in task order (eq. 3)."""
+    weights: dict[int, float] = {}
+    for task, score in zip(tasks, scores, strict=True):
+        weights[task.noise_index] = weights.get(task.noise_index, 0.0) + task.sign * float(score)
+    indices = np.fromiter(weights, dtype=np.int64)
+    total = noise.weighted_sum(indices, np.fromiter(weights.values(), np.float64), dim)
+    return total / (len(tasks) * sigma)
+
+
+def adam_step(config: Config, parent: Parent, ascent: np.ndarray) -> Parent:
+    """One Adam ascent step (Kingma & Ba 2015) on the parent."""
+    s = config.strategy
+    t = parent.adam_t + 1
+    m = s.adam_beta1 * parent.adam_m + (1.0 - s.adam_beta1) * ascent
+    v = s.adam_beta2 * parent.adam_v + (1.0 - s.adam_beta2) * ascent * ascent
+    step = s.learning_rate * np.sqrt(1.0 - s.adam_beta2**t) / (1.0 - s.adam_beta1**t)
+    theta = parent.theta + step * m / (np.sqrt(v) + s.adam_epsilon)
+    return dataclasses.replace(parent, theta=theta.astype(np.float32), adam_m=m.astype(np.float32),
+                               adam_v=v.astype(np.float32), adam_t=t)
+
+
+def tell(config: Config, state: State, parent: int, tasks: list[Task], returns: np.ndarray,
+         knn: np.ndarray, lid: np.ndarray, noise: NoiseTable) -> tuple[State, dict[str, float]]:
+    """Update parent θ_m from its generation's returns and novelties (eq. 3, Adam)."""
+    returns, knn, lid = (np.asarray(x, np.float64) for x in (returns, knn, lid))
+    if not (len(tasks) == returns.size == knn.size == lid.size):
+        raise ValueError(f"{len(tasks)} tasks but {returns.size} returns, {knn.size} knn, {lid.size} lid")
+    old = state.parents[parent]
+    scores = shaped_scores(config, state, returns, knn, lid)
+    g = gradient(tasks, scores, noise, config.strategy.sigma, old.theta.size)
+    new = adam_step(config, old, g - config.strategy.l2 * old.theta)
+    parents = state.parents[:parent] + (new,) + state.parents[parent + 1 :]
+    metrics = {
+        "parent": parent,
+        "return_mean": float(returns.mean()), "return_std": float(returns.std()),
+        "return_min": float(returns.min()), "return_max": float(returns.max()),
+        "knn_mean": float(knn.mean()), "lid_mean": float(lid.mean()),
+        "grad_norm": float(np.linalg.norm(g)),
+        "update_norm": float(np.linalg.norm(new.theta - old.theta)),
+        "reward_weight": state.reward_weight, "knn_weight": state.knn_weight,
+    }
+    return dataclasses.replace(state, parents=parents), metrics
+
+
+def record_eval(config: Config, state: State, parent: int, eval_return: float, bc: np.ndarray,
+                adapt: bool = True) -> State:
+    """Store θ_m's evaluation and BC (now archive entry ``archive_size``); adapt w and α."""
+    p = dataclasses.replace(state.parents[parent], bc=bc, bc_index=state.archive_size,
+                            eval_return=float(eval_return))
+    parents = state.parents[:parent] + (p,) + state.parents[parent + 1 :]
+    improved = eval_return > state.best_return
+    best = max(state.best_return, float(eval_return))
+    stall = 0 if improved or not adapt else state.stall + 1
+    w, alpha = state.reward_weight, state.knn_weight
+    if adapt:
+        s, delta_h = config.strategy, config.novelty.hybrid_delta
+        nsra = s.algorithm == Algorithm.NSRA_ES
+        hybrid = config.novelty.kind == NoveltyKind.HYBRID
+        if improved:
+            w = min(1.0, w + s.nsra_delta) if nsra else w
+            alpha = min(1.0, alpha + delta_h) if hybrid else alpha
+        elif stall >= s.patience:
+            w = max(0.0, w - s.nsra_delta) if nsra else w
+            alpha = max(0.0, alpha - delta_h) if hybrid else alpha
+            stall = 0
+    return dataclasses.replace(state, parents=parents, best_return=best, stall=stall,
+                               reward_weight=w, knn_weight=alpha,
+                               archive_size=state.archive_size + 1)
