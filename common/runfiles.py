@@ -1,0 +1,93 @@
+"""The run folder ``runs/<run-id>/``: resolved config, per-generation metrics CSV, checkpoints.
+
+Plain file handling, no transport: the master writes here, ``plot``/``report`` read it.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import os
+from pathlib import Path
+from typing import Any
+
+from common.config import Config
+
+__all__ = ["METRIC_FIELDS", "RunFiles", "to_toml"]
+
+METRIC_FIELDS = [
+    "generation", "parent", "parent_probability", "return_mean", "return_std", "return_min",
+    "return_max", "eval_return", "best_eval_return", "knn_mean", "lid_mean", "archive_size",
+    "episodes", "timesteps", "reward_weight", "knn_weight", "grad_norm", "update_norm",
+    "dropped_results", "reassigned_tasks", "wall_s",
+]
+"""CSV columns; every one but wall_s is deterministic for a given config and seed."""
+
+
+def to_toml(data: dict[str, Any]) -> str:
+    """A TOML document for a config dict: top-level scalars first, then one table per section."""
+    lines = [f"{k} = {json.dumps(v)}" for k, v in data.items() if not isinstance(v, dict)]
+    for section, values in data.items():
+        if isinstance(values, dict):
+            lines += ["", f"[{section}]"] + [f"{k} = {json.dumps(v)}" for k, v in values.items()]
+    return "\n".join(lines) + "\n"
+
+
+class RunFiles:
+    """Paths and writers of one run folder."""
+
+    def __init__(self, root: str | Path) -> None:
+        self.root = Path(root)
+        self.config_path = self.root / "config.toml"
+        self.metrics_path = self.root / "metrics.csv"
+        self.checkpoints = self.root / "checkpoints"
+        self.latest = self.checkpoints / "latest.pt"
+        self.best = self.checkpoints / "best.pt"
+        self.archive_dir = self.root / "archive"
+        self.logs = self.root / "logs"
+
+    def create(self, config: Config) -> None:
+        """Make the folders and write the resolved config."""
+        for folder in (self.root, self.checkpoints, self.archive_dir, self.logs):
+            folder.mkdir(parents=True, exist_ok=True)
+        self.config_path.write_text(to_toml(config.to_dict()))
+
+    def load_config(self) -> Config:
+        """The resolved config written by create()."""
+        import tomllib
+
+        return Config.from_dict(tomllib.loads(self.config_path.read_text()))
+
+    def append_metrics(self, row: dict[str, Any]) -> None:
+        """Append one generation's row (header on first write), flushed to disk."""
+        new = not self.metrics_path.exists() or self.metrics_path.stat().st_size == 0
+        with open(self.metrics_path, "a", newline="") as f:
+            writer = csv.DictWriter(f, fieldnames=METRIC_FIELDS, extrasaction="ignore")
+            if new:
+                writer.writeheader()
+            writer.writerow({k: _cell(row.get(k, "")) for k in METRIC_FIELDS})
+            f.flush()
+            os.fsync(f.fileno())
+
+    def truncate_metrics(self, generations: int) -> None:
+        """Keep only rows of generations < generations (before resuming from a checkpoint)."""
+        rows = self.read_metrics()
+        self.metrics_path.unlink(missing_ok=True)
+        for row in rows:
+            if int(row["generation"]) < generations:
+                self.append_metrics(row)
+
+    def read_metrics(self) -> list[dict[str, str]]:
+        """Every row of the metrics CSV, as strings."""
+        if not self.metrics_path.exists():
+            return []
+        with open(self.metrics_path, newline="") as f:
+            return list(csv.DictReader(f))
+
+
+def _cell(value: Any) -> Any:
+    """Floats with full precision (repr) so reruns can be compared exactly; inf as text."""
+    if isinstance(value, float):
+        return repr(value) if math.isfinite(value) else str(value)
+    return value
