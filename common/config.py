@@ -32,7 +32,17 @@ __all__ = [
     "preset_path",
 ]
 
-CONFIG_DIR = Path(__file__).resolve().parent.parent / "configs"
+def _config_dir() -> Path:
+    """configs/ of a source checkout, else the presets shipped as package nsres_configs."""
+    source = Path(__file__).resolve().parent.parent / "configs"
+    if source.is_dir():
+        return source
+    import importlib.resources
+
+    return Path(str(importlib.resources.files("nsres_configs")))
+
+
+CONFIG_DIR = _config_dir()
 
 
 class ConfigError(ValueError):
@@ -230,7 +240,7 @@ def _build(cls: type, data: Any, prefix: str) -> Any:
     names = {f.name for f in fields(cls)}
     unknown = set(data) - names
     if unknown:
-        raise ConfigError(f"unknown config field {prefix}{sorted(unknown)[0]!r}")
+        raise ConfigError(f"unknown config field {prefix + sorted(unknown)[0]!r}")
     kwargs = {}
     for name in names & set(data):
         kwargs[name] = _convert(hints[name], data[name], f"{prefix}{name}")
@@ -330,7 +340,8 @@ def _validate(obj: Any, prefix: str) -> None:
         }[rule]()
         if not ok:
             want = {"even>=2": "an even integer >= 2", "in[0,1]": "in [0, 1]", "in[0,1)": "in [0, 1)"}
-            raise ConfigError(f"{name} must be {want.get(rule, rule.replace('int', ''))}, got {value!r}")
+            bound_text = rule.replace("int", "").rstrip("01") + str(bound)
+            raise ConfigError(f"{name} must be {want.get(rule, bound_text)}, got {value!r}")
     if prefix == "run." and obj.run_id and not re.fullmatch(r"[A-Za-z0-9_-]{1,64}", obj.run_id):
         raise ConfigError(f"run.run_id must match [A-Za-z0-9_-]{{1,64}}, got {obj.run_id!r}")
     if prefix == "policy." and any(h < 1 for h in obj.hidden):

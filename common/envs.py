@@ -73,6 +73,9 @@ class AtariEnv:
         self.ale.setInt("frame_skip", 1)
         self.rom = roms.get_rom_path(game)
         self.ale.loadROM(self.rom)
+        # reset_game alone leaves emulator state from earlier episodes behind (the reset RAM
+        # differs), so every reset starts from this snapshot of the freshly loaded ROM.
+        self._loaded = self.ale.cloneState(include_rng=True)
         self.actions = list(self.ale.getMinimalActionSet())
         self.num_actions = len(self.actions)
         self.fire = ale_py.Action.FIRE if fire_reset and ale_py.Action.FIRE in self.actions else None
@@ -88,6 +91,8 @@ class AtariEnv:
         if self.sticky_actions > 0.0:
             self.ale.setInt("random_seed", int(seed % 2**31))
             self.ale.loadROM(self.rom)
+        else:
+            self.ale.restoreState(self._loaded)
         self.ale.reset_game()
         rng = np.random.default_rng(seed)
         for _ in range(int(rng.integers(0, self.noop_max + 1))):

@@ -39,5 +39,6 @@ class NoiseTable:
         total = np.zeros(dim, dtype=np.float64)
         for index, weight in zip(indices, weights, strict=True):
             if weight != 0.0:
-                total += float(weight) * self.get(int(index), dim)
+                # np.float64, not float: a Python float times float32 stays float32 (NEP 50)
+                total += np.float64(weight) * self.get(int(index), dim)
         return total

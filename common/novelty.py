@@ -71,9 +71,10 @@ def _nearest(distances: np.ndarray, k: int) -> np.ndarray:
     d = np.asarray(distances, dtype=np.float64)
     if d.ndim != 2:
         raise ValueError(f"distances must be 2-D, got shape {d.shape}")
+    k = _check_k(k)
     if d.shape[1] == 0:
         return np.empty((d.shape[0], 0))
-    kk = min(_check_k(k), d.shape[1])
+    kk = min(k, d.shape[1])
     part = np.partition(d, kk - 1, axis=1)[:, :kk] if kk < d.shape[1] else d.copy()
     return np.sort(part, axis=1)
 
@@ -163,8 +164,10 @@ def sequence_novelty(
     for row, index in enumerate(exclude or ()):
         if 0 <= index < dist.shape[1]:
             dist[row, index] = np.inf
-    dim = max((as_sequence(q).size for q in queries), default=1)
-    return knn_from_distances(dist, k), lid_from_distances(dist, k, dim)
+    # Each query's own size bounds its LID, so a BC's novelty does not depend on the batch.
+    lid = np.array([lid_from_distances(dist[i : i + 1], k, as_sequence(q).size)[0]
+                    for i, q in enumerate(queries)])
+    return knn_from_distances(dist, k), lid
 
 
 def hybrid_novelty(knn: np.ndarray, lid: np.ndarray, knn_weight: float) -> np.ndarray:

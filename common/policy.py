@@ -108,7 +108,10 @@ class Policy:
         return nn.utils.parameters_to_vector(self.params).numpy().astype(np.float32)
 
     def load(self, theta: np.ndarray) -> None:
-        """Copy θ into the network and recompute the VBN statistics on the reference batch."""
+        """Point the network at θ and recompute the VBN statistics on the reference batch.
+
+        The parameters become views of θ (no copy); θ must not change until the next load.
+        """
         theta = np.asarray(theta)
         if theta.shape != (self.num_params,):
             raise ValueError(f"θ has shape {theta.shape}, this policy needs ({self.num_params},)")

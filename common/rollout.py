@@ -131,6 +131,9 @@ class Evaluator:
     def evaluate(self, theta: np.ndarray, task: Task, sigma: float,
                  limit: int | None = None) -> EpisodeResult:
         """Run one task: load θ ± σε, play one episode from the task's seed."""
+        limit = limit or self.config.env.timestep_limit
+        if not 0 < limit <= self.config.env.timestep_limit:
+            raise ValueError(f"timestep limit {limit} outside 1..{self.config.env.timestep_limit}"
+                             " (env.timestep_limit of the run)")
         self.policy.load(self.perturbed(theta, task, sigma))
-        return rollout(self.policy, self.env, self.recorder,
-                       limit or self.config.env.timestep_limit, task.episode_seed)
+        return rollout(self.policy, self.env, self.recorder, limit, task.episode_seed)

@@ -1,0 +1,155 @@
+"""Checkpoints: a saved state loads back whole, opens with weights_only, and resumes exactly."""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from common.algorithm import LocalBackend, run_generation
+from common.archive import Archive
+from common.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
+from common.experiment import reference_batch, run_local
+from common.noise import NoiseTable
+from common.rollout import Evaluator
+from common.strategy import State, init
+
+
+def assert_same_value(a, b, where: str) -> None:
+    """Equal values of equal types; arrays equal in dtype, shape and every element."""
+    if isinstance(a, np.ndarray) or isinstance(b, np.ndarray):
+        assert isinstance(a, np.ndarray) and isinstance(b, np.ndarray), where
+        assert a.dtype == b.dtype and a.shape == b.shape, where
+        np.testing.assert_array_equal(a, b, err_msg=where)
+    elif dataclasses.is_dataclass(a):
+        assert type(a) is type(b), where
+        for f in dataclasses.fields(a):
+            assert_same_value(getattr(a, f.name), getattr(b, f.name), f"{where}.{f.name}")
+    elif isinstance(a, (tuple, list)):
+        assert type(a) is type(b) and len(a) == len(b), where
+        for i, (x, y) in enumerate(zip(a, b, strict=True)):
+            assert_same_value(x, y, f"{where}[{i}]")
+    else:
+        assert a == b, where
+        assert type(a) is type(b) or {type(a), type(b)} <= {int, float}, where
+
+
+def assert_same_state(a: State, b: State) -> None:
+    assert_same_value(a, b, "state")
+
+
+@pytest.fixture
+def trained(cartpole_config, tmp_path: Path):
+    """(config, state after 2 generations, its archive path)."""
+    cfg = cartpole_config(**{"strategy.algorithm": "nsra-es", "novelty.kind": "hybrid",
+                             "strategy.patience": 1, "run.generations": 2})
+    archive = Archive(tmp_path / "archive")
+    state = run_local(cfg, archive=archive)
+    archive.close()
+    return cfg, state, tmp_path / "archive"
+
+
+def test_saved_state_loads_back_whole(trained, tmp_path: Path) -> None:
+    _, state, _ = trained
+    path = tmp_path / "state.pt"
+    save_checkpoint(path, state, {"note": "after two generations", "step": 2})
+    loaded, extra = load_checkpoint(path)
+    assert_same_state(loaded, state)
+    assert extra == {"note": "after two generations", "step": 2}
+    # The RNG state continues identically.
+    a, b = np.random.Generator(np.random.PCG64()), np.random.Generator(np.random.PCG64())
+    a.bit_generator.state, b.bit_generator.state = state.rng, loaded.rng
+    np.testing.assert_array_equal(a.integers(0, 2**62, 10), b.integers(0, 2**62, 10))
+    assert not list(tmp_path.glob("*.tmp"))  # the temporary file was renamed away
+
+
+def test_checkpoint_opens_with_weights_only(trained, tmp_path: Path) -> None:
+    _, state, _ = trained
+    path = tmp_path / "state.pt"
+    save_checkpoint(path, state)
+    blob = torch.load(path, weights_only=True)
+    assert blob["format"] == "nsres-checkpoint"
+    np.testing.assert_array_equal(blob["tensors"]["theta_0"].numpy(), state.parents[0].theta)
+
+
+def test_fresh_state_round_trips(cartpole_config, tmp_path: Path) -> None:
+    cfg = cartpole_config()
+    state = init(cfg, [np.arange(5, dtype=np.float32), -np.arange(5, dtype=np.float32)], 3)
+    assert state.best_return == -np.inf and state.parents[0].bc is None
+    save_checkpoint(tmp_path / "s.pt", state)
+    assert_same_state(load_checkpoint(tmp_path / "s.pt")[0], state)
+
+
+def test_state_with_uint8_ram_bc_round_trips(cartpole_config, tmp_path: Path) -> None:
+    cfg = cartpole_config(**{"strategy.meta_population": 1})
+    state = init(cfg, [np.zeros(3, np.float32)], 0)
+    bc = np.random.default_rng(0).integers(0, 256, (7, 128)).astype(np.uint8)
+    state = dataclasses.replace(
+        state, parents=(dataclasses.replace(state.parents[0], bc=bc, bc_index=4),))
+    save_checkpoint(tmp_path / "s.pt", state)
+    assert_same_state(load_checkpoint(tmp_path / "s.pt")[0], state)
+
+
+def test_resumed_run_matches_an_uninterrupted_one(cartpole_config, tmp_path: Path) -> None:
+    overrides = {"strategy.algorithm": "nsra-es", "novelty.kind": "hybrid",
+                 "strategy.patience": 1}
+    straight_archive = Archive()
+    straight = run_local(cartpole_config(**overrides, **{"run.generations": 4}),
+                         archive=straight_archive)
+
+    # First half, saved to disk together with its archive.
+    cfg = cartpole_config(**overrides, **{"run.generations": 2})
+    archive = Archive(tmp_path / "run")
+    half = run_local(cfg, archive=archive)
+    save_checkpoint(tmp_path / "run" / "state.pt", half)
+    archive.close()
+    del half
+
+    # Second half in a "new process": everything rebuilt, the state and archive from disk.
+    state, _ = load_checkpoint(tmp_path / "run" / "state.pt")
+    archive = Archive(tmp_path / "run")
+    noise = NoiseTable(cfg.strategy.noise_seed, cfg.strategy.noise_table_size)
+    backend = LocalBackend(cfg, Evaluator(cfg, reference_batch(cfg), noise), archive)
+    for _ in range(2):
+        state, _ = run_generation(cfg, state, backend, noise)
+    assert_same_state(state, straight)
+    assert len(archive) == len(straight_archive)
+    for a, b in zip(archive.bcs, straight_archive.bcs, strict=True):
+        np.testing.assert_array_equal(a, b)
+
+
+@pytest.mark.parametrize("damage", ["garbage", "empty", "truncated", "half", "flipped"])
+def test_damaged_checkpoint_raises(trained, tmp_path: Path, damage: str) -> None:
+    _, state, _ = trained
+    path = tmp_path / "state.pt"
+    save_checkpoint(path, state)
+    blob = path.read_bytes()
+    damaged = {
+        "garbage": b"this is not a checkpoint" * 10,
+        "empty": b"",
+        "truncated": blob[:-100],
+        "half": blob[: len(blob) // 2],
+        "flipped": blob[:200] + bytes(b ^ 0xFF for b in blob[200:400]) + blob[400:],
+    }[damage]
+    path.write_bytes(damaged)
+    with pytest.raises(CheckpointError):
+        load_checkpoint(path)
+
+
+def test_missing_foreign_and_other_version_checkpoints_raise(tmp_path: Path) -> None:
+    with pytest.raises(CheckpointError, match="no checkpoint"):
+        load_checkpoint(tmp_path / "missing.pt")
+    torch.save({"weights": torch.zeros(3)}, tmp_path / "foreign.pt")
+    with pytest.raises(CheckpointError, match="not an nsres checkpoint"):
+        load_checkpoint(tmp_path / "foreign.pt")
+    torch.save({"format": "nsres-checkpoint", "version": 999, "meta": "{}", "tensors": {}},
+               tmp_path / "future.pt")
+    with pytest.raises(CheckpointError, match="version 999"):
+        load_checkpoint(tmp_path / "future.pt")
+
+
+def test_checkpoint_error_is_a_value_error() -> None:
+    assert issubclass(CheckpointError, ValueError)

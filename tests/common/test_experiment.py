@@ -1,0 +1,165 @@
+"""Whole in-process experiments: what a run derives from its seed, NSR-ES learning CartPole,
+and ES / NS-ES / NSR-ES on the sparse-reward MountainCar."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from common.algorithm import LocalBackend, initialise, run_generation
+from common.config import load_config
+from common.envs import GymEnv
+from common.experiment import initial_thetas, num_params, reference_batch, run_local
+from common.noise import NoiseTable
+from common.rollout import Evaluator
+
+
+def test_initial_thetas_are_seeded_and_distinct(cartpole_config) -> None:
+    cfg = cartpole_config(**{"strategy.meta_population": 3})
+    policy = Evaluator(cfg, None).policy
+    a, b = initial_thetas(cfg, policy), initial_thetas(cfg, policy)
+    assert len(a) == 3
+    for x, y in zip(a, b, strict=True):
+        np.testing.assert_array_equal(x, y)
+    assert len({t.tobytes() for t in a}) == 3
+    other = initial_thetas(cartpole_config(**{"strategy.meta_population": 3, "run.seed": 1}),
+                           policy)
+    assert not any(np.array_equal(x, y) for x, y in zip(a, other, strict=True))
+
+
+def test_reference_batch_only_for_atari(cartpole_config, frostbite_config,
+                                        frostbite_ref_batch) -> None:
+    assert reference_batch(cartpole_config()) is None
+    np.testing.assert_array_equal(reference_batch(frostbite_config), frostbite_ref_batch)
+    assert frostbite_ref_batch.dtype == np.uint8
+
+
+def test_num_params_of_the_mlp(cartpole_config) -> None:
+    assert num_params(cartpole_config(**{"policy.hidden": [16, 4]})) == \
+        (4 * 16 + 16) + (16 * 4 + 4) + (4 * 2 + 2)
+
+
+LEARNING = {
+    "env.id": "CartPole-v1", "strategy.population": 40, "strategy.noise_table_size": 100_000,
+    "strategy.meta_population": 1, "policy.hidden": [16], "strategy.sigma": 0.1,
+    "strategy.learning_rate": 0.05, "env.timestep_limit": 500, "run.generations": 10,
+}
+
+
+@pytest.mark.parametrize("algorithm", ["nsr-es", "es"])
+def test_cartpole_returns_rise_within_ten_generations(algorithm: str) -> None:
+    """Mean training return of the last 3 generations > 2× the first generation's, pooled
+    over four seeds.
+
+    Per seed this is not robust: some initial MLPs push the cart one way whatever they see,
+    every perturbation then scores the same 9–10 steps, and the ranks carry no signal (on 24
+    seeds 21 of 24 NSR-ES runs at least doubled, the worst three stayed flat). Pooled over
+    any four consecutive seeds of those 24 the ratio was 2.8–5.3 for NSR-ES and 3.6–6.8 for
+    ES, so 2 is a safe bound.
+    """
+    first, last = [], []
+    for seed in range(4):
+        means: list[float] = []
+        cfg = load_config(None, {**LEARNING, "strategy.algorithm": algorithm, "run.seed": seed})
+        run_local(cfg, lambda _s, m, means=means: means.append(m["return_mean"]))
+        first.append(means[0])
+        last.append(float(np.mean(means[-3:])))
+    assert np.mean(last) > 2 * np.mean(first), (first, last)
+
+
+class MaxPosition:
+    """Wraps MountainCar to remember the largest position any step reached."""
+
+    def __init__(self, env: GymEnv) -> None:
+        self.env, self.max_position = env, -np.inf
+        self.observation_shape, self.num_actions = env.observation_shape, env.num_actions
+        self.discrete = env.discrete
+
+    def reset(self, seed: int) -> np.ndarray:
+        obs = self.env.reset(seed)
+        self.max_position = max(self.max_position, float(obs[0]))
+        return obs
+
+    def step(self, action):
+        obs, reward, done = self.env.step(action)
+        self.max_position = max(self.max_position, float(obs[0]))
+        return obs, reward, done
+
+
+class Recording(LocalBackend):
+    """A LocalBackend that keeps every training outcome."""
+
+    def __init__(self, *args) -> None:
+        super().__init__(*args)
+        self.outcomes = []
+
+    def evaluate(self, phase, *args):
+        out = super().evaluate(phase, *args)
+        if phase == "train":
+            self.outcomes += out
+        return out
+
+
+def mountaincar_run(algorithm: str, seed: int, generations: int = 8) -> dict:
+    cfg = load_config(None, {
+        "env.id": "MountainCar-v0", "env.timestep_limit": 200, "strategy.algorithm": algorithm,
+        "strategy.population": 20, "strategy.meta_population": 1, "policy.hidden": [16],
+        "strategy.sigma": 0.1, "strategy.learning_rate": 0.05, "novelty.kind": "knn",
+        "strategy.noise_table_size": 100_000, "run.seed": seed, "run.generations": generations,
+    })
+    noise = NoiseTable(cfg.strategy.noise_seed, cfg.strategy.noise_table_size)
+    evaluator = Evaluator(cfg, None, noise)
+    evaluator.env = tracker = MaxPosition(evaluator.env)
+    backend = Recording(cfg, evaluator)
+    state = initialise(cfg, backend, initial_thetas(cfg, evaluator.policy))
+    metrics = []
+    for _ in range(generations):
+        state, m = run_generation(cfg, state, backend, noise)
+        metrics.append(m)
+    finals = np.array([o.bc for o in backend.outcomes])
+    return {"metrics": metrics, "outcomes": backend.outcomes, "finals": finals,
+            "archive": np.array(backend.archive.bcs), "max_position": tracker.max_position}
+
+
+def test_mountaincar_es_ns_es_nsr_es_same_budget() -> None:
+    """Sparse reward: −1 per step until the flag at x ≥ 0.5, 200 steps at most.
+
+    Prints a table (run with -s to see it). It asserts only facts that hold whatever the
+    seed: MountainCar's returns and BCs are what its rules allow, a generation in which every
+    return ties gives ES no gradient (ranks all zero), and the novelty runs still move.
+    Which algorithm explores further is reported, not asserted: in this budget none reaches
+    the flag, and which one gets furthest changes with the seed.
+    """
+    rows = []
+    for seed in (0, 1):
+        for algorithm in ("es", "ns-es", "nsr-es"):
+            run = mountaincar_run(algorithm, seed)
+            for o in run["outcomes"]:
+                assert o.episode_return == -float(o.length)  # −1 per step, nothing else
+                assert 1 <= o.length <= 200
+            finals, archive = run["finals"], run["archive"]
+            assert finals.shape == (8 * 20, 2)
+            assert np.all((finals[:, 0] >= -1.2) & (finals[:, 0] <= 0.6))
+            assert np.all(np.abs(finals[:, 1]) <= 0.07 + 1e-6)
+            assert len(archive) == 1 + 8
+            for generation, m in enumerate(run["metrics"]):
+                outcomes = run["outcomes"][20 * generation : 20 * (generation + 1)]
+                returns = np.array([o.episode_return for o in outcomes])
+                knn = np.array([o.knn for o in outcomes])
+                signal = {"es": returns, "ns-es": knn, "nsr-es": knn}[algorithm]
+                if algorithm == "nsr-es" and returns.std() > 0:
+                    continue  # the return and novelty ranks could cancel within a pair
+                # The update sees a mirrored pair only through the difference of its scores:
+                # no pair differs in its signal ⇔ no gradient at all.
+                pairs_differ = bool(np.any(signal[0::2] != signal[1::2]))
+                assert (m["grad_norm"] > 0.0) == pairs_differ, (algorithm, generation)
+            best = max(m["eval_return"] for m in run["metrics"])
+            rows.append((seed, algorithm, best, max(o.episode_return for o in run["outcomes"]),
+                         run["max_position"], finals[:, 0].max(), archive[:, 0].std(),
+                         finals[:, 0].std()))
+    print("\nMountainCar-v0, population 20, 8 generations, MLP [16], KNN on the final (x, v)")
+    print("seed  algorithm  best-eval  best-train  max-x-any-step  max-final-x  "
+          "archive-x-std  train-final-x-std")
+    for seed, alg, best, best_train, max_x, max_final, arch_std, final_std in rows:
+        print(f"{seed:4d}  {alg:9s}  {best:9.0f}  {best_train:10.0f}  {max_x:14.3f}  "
+              f"{max_final:11.3f}  {arch_std:13.3f}  {final_std:17.3f}")
