@@ -41,24 +41,34 @@ class Outcome:
 class Backend(Protocol):
     """What Algorithm 1 needs from the world around it."""
 
-    def evaluate(self, phase: str, generation: int, parent: int, theta: np.ndarray,
-                 tasks: list[Task], archive_version: int) -> list[Outcome]:
+    def evaluate(
+        self,
+        phase: str,
+        generation: int,
+        parent: int,
+        theta: np.ndarray,
+        tasks: list[Task],
+        archive_version: int,
+    ) -> list[Outcome]:
         """Run tasks on θ; for phase 'train' also give each BC's novelty at archive_version."""
 
-    def novelty(self, bcs: list[np.ndarray], version: int,
-                exclude: list[int]) -> tuple[np.ndarray, np.ndarray]:
+    def novelty(
+        self, bcs: list[np.ndarray], version: int, exclude: list[int]
+    ) -> tuple[np.ndarray, np.ndarray]:
         """(KNN, LID) of bcs against the archive snapshot, leaving out entry exclude[i]."""
 
     def add_to_archive(self, index: int, bc: np.ndarray, generation: int, parent: int) -> None:
         """Durably record bc as archive entry index (idempotent)."""
 
 
-def _evaluate_parent(config: Config, state: State, backend: Backend, m: int, generation: int,
-                     phase: str, adapt: bool) -> tuple[State, float]:
+def _evaluate_parent(
+    config: Config, state: State, backend: Backend, m: int, generation: int, phase: str, adapt: bool
+) -> tuple[State, float]:
     """Evaluation episodes of θ_m; the first episode's BC joins the archive."""
     tasks, state = strategy.eval_tasks(config, state)
-    outcomes = backend.evaluate(phase, generation, m, state.parents[m].theta, tasks,
-                                state.archive_size)
+    outcomes = backend.evaluate(
+        phase, generation, m, state.parents[m].theta, tasks, state.archive_size
+    )
     eval_return = float(np.mean([o.episode_return for o in outcomes]))
     backend.add_to_archive(state.archive_size, outcomes[0].bc, generation, m)
     return strategy.record_eval(config, state, m, eval_return, outcomes[0].bc, adapt), eval_return
@@ -72,8 +82,9 @@ def initialise(config: Config, backend: Backend, thetas: list[np.ndarray]) -> St
     return state
 
 
-def run_generation(config: Config, state: State, backend: Backend,
-                   noise: NoiseTable) -> tuple[State, dict[str, float]]:
+def run_generation(
+    config: Config, state: State, backend: Backend, noise: NoiseTable
+) -> tuple[State, dict[str, float]]:
     """One generation of Algorithm 1; returns the new state and its metrics."""
     start, version = time.perf_counter(), state.archive_size
     bcs = [p.bc for p in state.parents]
@@ -81,16 +92,22 @@ def run_generation(config: Config, state: State, backend: Backend,
     probs = strategy.parent_probabilities(config, state, knn, lid)
     m, state = strategy.select_parent(state, probs)
     tasks, state = strategy.ask(config, state, noise)
-    outcomes = backend.evaluate("train", state.generation, m, state.parents[m].theta, tasks, version)
+    outcomes = backend.evaluate(
+        "train", state.generation, m, state.parents[m].theta, tasks, version
+    )
     returns = np.array([o.episode_return for o in outcomes])
     knn_t, lid_t = (np.array([getattr(o, f) for o in outcomes]) for f in ("knn", "lid"))
     state, metrics = strategy.tell(config, state, m, tasks, returns, knn_t, lid_t, noise)
     state, eval_return = _evaluate_parent(config, state, backend, m, state.generation, "eval", True)
     metrics |= {
-        "generation": state.generation, "eval_return": eval_return,
-        "best_eval_return": state.best_return, "archive_size": state.archive_size,
-        "episodes": len(tasks), "timesteps": int(sum(o.length for o in outcomes)),
-        "parent_probability": float(probs[m]), "wall_s": time.perf_counter() - start,
+        "generation": state.generation,
+        "eval_return": eval_return,
+        "best_eval_return": state.best_return,
+        "archive_size": state.archive_size,
+        "episodes": len(tasks),
+        "timesteps": int(sum(o.length for o in outcomes)),
+        "parent_probability": float(probs[m]),
+        "wall_s": time.perf_counter() - start,
     }
     return _next(state), metrics
 
@@ -103,23 +120,35 @@ def _next(state: State) -> State:
 class LocalBackend:
     """Runs every task in this process and keeps an in-memory (or on-disk) archive."""
 
-    def __init__(self, config: Config, evaluator: Evaluator, archive: Archive | None = None) -> None:
+    def __init__(
+        self, config: Config, evaluator: Evaluator, archive: Archive | None = None
+    ) -> None:
         self.config, self.evaluator = config, evaluator
         self.archive = archive if archive is not None else Archive()
 
-    def evaluate(self, phase: str, generation: int, parent: int, theta: np.ndarray,
-                 tasks: list[Task], archive_version: int) -> list[Outcome]:
+    def evaluate(
+        self,
+        phase: str,
+        generation: int,
+        parent: int,
+        theta: np.ndarray,
+        tasks: list[Task],
+        archive_version: int,
+    ) -> list[Outcome]:
         """Play each task in order; train tasks get their novelty against the snapshot."""
         sigma = self.config.strategy.sigma
         results = [self.evaluator.evaluate(theta, task, sigma) for task in tasks]
         if phase != "train":
             return [Outcome(r.episode_return, r.length, r.bc) for r in results]
         knn, lid = self.novelty([r.bc for r in results], archive_version, [])
-        return [Outcome(r.episode_return, r.length, r.bc, float(a), float(b))
-                for r, a, b in zip(results, knn, lid, strict=True)]
+        return [
+            Outcome(r.episode_return, r.length, r.bc, float(a), float(b))
+            for r, a, b in zip(results, knn, lid, strict=True)
+        ]
 
-    def novelty(self, bcs: list[np.ndarray], version: int,
-                exclude: list[int]) -> tuple[np.ndarray, np.ndarray]:
+    def novelty(
+        self, bcs: list[np.ndarray], version: int, exclude: list[int]
+    ) -> tuple[np.ndarray, np.ndarray]:
         """Novelty against the first version archive entries."""
         return self.archive.novelty(bcs, self.config.novelty.k, version, exclude)
 

@@ -35,8 +35,14 @@ class ArchiveError(ValueError):
 
 def _encode(index: int, bc: np.ndarray) -> bytes:
     """One framed record."""
-    payload = msgpack.packb({"index": index, "dtype": bc.dtype.str, "shape": list(bc.shape),
-                             "data": zlib.compress(np.ascontiguousarray(bc).tobytes(), 1)})
+    payload = msgpack.packb(
+        {
+            "index": index,
+            "dtype": bc.dtype.str,
+            "shape": list(bc.shape),
+            "data": zlib.compress(np.ascontiguousarray(bc).tobytes(), 1),
+        }
+    )
     return _HEADER.pack(len(payload), zlib.crc32(payload)) + payload
 
 
@@ -44,7 +50,9 @@ def _decode(payload: bytes) -> tuple[int, np.ndarray]:
     """(index, BC) of one record payload."""
     rec = msgpack.unpackb(payload)
     data = zlib.decompress(rec["data"])
-    return int(rec["index"]), np.frombuffer(data, dtype=np.dtype(rec["dtype"])).reshape(rec["shape"])
+    return int(rec["index"]), np.frombuffer(data, dtype=np.dtype(rec["dtype"])).reshape(
+        rec["shape"]
+    )
 
 
 class Archive:
@@ -79,8 +87,12 @@ class Archive:
             self.bcs.append(bc)
             offset += _HEADER.size + length
         if offset < len(blob):
-            log.warning("archive %s: dropped a torn or corrupt tail of %d bytes after %d BCs",
-                        self.path, len(blob) - offset, len(self.bcs))
+            log.warning(
+                "archive %s: dropped a torn or corrupt tail of %d bytes after %d BCs",
+                self.path,
+                len(blob) - offset,
+                len(self.bcs),
+            )
             with open(self.path, "r+b") as f:
                 f.truncate(offset)
 
@@ -91,8 +103,9 @@ class Archive:
             raise ArchiveError(f"BC dtype {bc.dtype} not allowed (use one of {ALLOWED_DTYPES})")
         width = as_sequence(bc).shape[1]
         if self.bcs and width != as_sequence(self.bcs[0]).shape[1]:
-            raise ArchiveError(f"BC width {width} differs from the archive's "
-                               f"{as_sequence(self.bcs[0]).shape[1]}")
+            raise ArchiveError(
+                f"BC width {width} differs from the archive's {as_sequence(self.bcs[0]).shape[1]}"
+            )
         if index < len(self.bcs):
             if np.array_equal(self.bcs[index], bc):
                 return False
@@ -106,8 +119,13 @@ class Archive:
         self.bcs.append(bc)
         return True
 
-    def novelty(self, queries: Sequence[np.ndarray], k: int, version: int | None = None,
-                exclude: Sequence[int] | None = None) -> tuple[np.ndarray, np.ndarray]:
+    def novelty(
+        self,
+        queries: Sequence[np.ndarray],
+        k: int,
+        version: int | None = None,
+        exclude: Sequence[int] | None = None,
+    ) -> tuple[np.ndarray, np.ndarray]:
         """(KNN, LID) of each query against snapshot ``version`` (the first version BCs)."""
         version = len(self.bcs) if version is None else version
         if not 0 <= version <= len(self.bcs):

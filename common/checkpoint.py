@@ -36,16 +36,31 @@ def save_checkpoint(path: str | Path, state: State, extra: dict[str, Any] | None
     """Atomically write state (and JSON-able extra info) to path."""
     path = Path(path)
     meta = {
-        "generation": state.generation, "rng": state.rng, "reward_weight": state.reward_weight,
-        "knn_weight": state.knn_weight, "best_return": state.best_return, "stall": state.stall,
-        "archive_size": state.archive_size, "extra": extra or {},
-        "parents": [{"adam_t": p.adam_t, "bc_index": p.bc_index, "eval_return": p.eval_return,
-                     "has_bc": p.bc is not None} for p in state.parents],
+        "generation": state.generation,
+        "rng": state.rng,
+        "reward_weight": state.reward_weight,
+        "knn_weight": state.knn_weight,
+        "best_return": state.best_return,
+        "stall": state.stall,
+        "archive_size": state.archive_size,
+        "extra": extra or {},
+        "parents": [
+            {
+                "adam_t": p.adam_t,
+                "bc_index": p.bc_index,
+                "eval_return": p.eval_return,
+                "has_bc": p.bc is not None,
+            }
+            for p in state.parents
+        ],
     }
     tensors: dict[str, torch.Tensor] = {}
     for i, p in enumerate(state.parents):
-        tensors |= {f"theta_{i}": _tensor(p.theta), f"adam_m_{i}": _tensor(p.adam_m),
-                    f"adam_v_{i}": _tensor(p.adam_v)}
+        tensors |= {
+            f"theta_{i}": _tensor(p.theta),
+            f"adam_m_{i}": _tensor(p.adam_m),
+            f"adam_v_{i}": _tensor(p.adam_v),
+        }
         if p.bc is not None:
             tensors[f"bc_{i}"] = _tensor(p.bc)
     blob = {"format": FORMAT, "version": VERSION, "meta": json.dumps(meta), "tensors": tensors}
@@ -68,14 +83,30 @@ def load_checkpoint(path: str | Path) -> tuple[State, dict[str, Any]]:
     if not isinstance(blob, dict) or blob.get("format") != FORMAT:
         raise CheckpointError(f"{path} is not an nsres checkpoint")
     if blob.get("version") != VERSION:
-        raise CheckpointError(f"{path} has checkpoint version {blob.get('version')}, need {VERSION}")
+        raise CheckpointError(
+            f"{path} has checkpoint version {blob.get('version')}, need {VERSION}"
+        )
     meta, t = json.loads(blob["meta"]), blob["tensors"]
     parents = tuple(
-        Parent(t[f"theta_{i}"].numpy(), t[f"adam_m_{i}"].numpy(), t[f"adam_v_{i}"].numpy(),
-               p["adam_t"], t[f"bc_{i}"].numpy() if p["has_bc"] else None, p["bc_index"],
-               p["eval_return"])
+        Parent(
+            t[f"theta_{i}"].numpy(),
+            t[f"adam_m_{i}"].numpy(),
+            t[f"adam_v_{i}"].numpy(),
+            p["adam_t"],
+            t[f"bc_{i}"].numpy() if p["has_bc"] else None,
+            p["bc_index"],
+            p["eval_return"],
+        )
         for i, p in enumerate(meta["parents"])
     )
-    state = State(meta["generation"], parents, meta["rng"], meta["reward_weight"],
-                  meta["knn_weight"], meta["best_return"], meta["stall"], meta["archive_size"])
+    state = State(
+        meta["generation"],
+        parents,
+        meta["rng"],
+        meta["reward_weight"],
+        meta["knn_weight"],
+        meta["best_return"],
+        meta["stall"],
+        meta["archive_size"],
+    )
     return state, meta["extra"]

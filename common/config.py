@@ -32,6 +32,7 @@ __all__ = [
     "preset_path",
 ]
 
+
 def _config_dir() -> Path:
     """configs/ of a source checkout, else the presets shipped as package nsres_configs."""
     source = Path(__file__).resolve().parent.parent / "configs"
@@ -321,6 +322,30 @@ _RULES: dict[str, tuple[str, Any]] = {
 }
 
 
+def _rule_holds(rule: str, bound: Any, value: Any) -> bool:
+    """Whether value satisfies one range rule of _RULES."""
+    if rule == "even>=2":
+        return value >= bound and value % 2 == 0
+    if rule == ">0":
+        return value > bound
+    if rule == "in[0,1]":
+        return bound[0] <= value <= bound[1]
+    if rule == "in[0,1)":
+        return bound[0] <= value < bound[1]
+    return value >= bound  # "int>=1", "int>=0", ">=0"
+
+
+_WANT = {
+    "even>=2": "an even integer >= {}",
+    "in[0,1]": "in [0, 1]",
+    "in[0,1)": "in [0, 1)",
+    ">0": "> {}",
+    ">=0": ">= {}",
+    "int>=1": ">= {}",
+    "int>=0": ">= {}",
+}
+
+
 def _validate(obj: Any, prefix: str) -> None:
     """Check the range rules of every field of obj; the error names the field."""
     for f in fields(obj):
@@ -329,19 +354,8 @@ def _validate(obj: Any, prefix: str) -> None:
             continue
         rule, bound = _RULES[name]
         value = getattr(obj, f.name)
-        ok = {
-            "int>=1": lambda: value >= bound,
-            "int>=0": lambda: value >= bound,
-            "even>=2": lambda: value >= bound and value % 2 == 0,
-            ">0": lambda: value > bound,
-            ">=0": lambda: value >= bound,
-            "in[0,1]": lambda: bound[0] <= value <= bound[1],
-            "in[0,1)": lambda: bound[0] <= value < bound[1],
-        }[rule]()
-        if not ok:
-            want = {"even>=2": "an even integer >= 2", "in[0,1]": "in [0, 1]", "in[0,1)": "in [0, 1)"}
-            bound_text = rule.replace("int", "").rstrip("01") + str(bound)
-            raise ConfigError(f"{name} must be {want.get(rule, bound_text)}, got {value!r}")
+        if not _rule_holds(rule, bound, value):
+            raise ConfigError(f"{name} must be {_WANT[rule].format(bound)}, got {value!r}")
     if prefix == "run." and obj.run_id and not re.fullmatch(r"[A-Za-z0-9_-]{1,64}", obj.run_id):
         raise ConfigError(f"run.run_id must match [A-Za-z0-9_-]{{1,64}}, got {obj.run_id!r}")
     if prefix == "policy." and any(h < 1 for h in obj.hidden):

@@ -78,7 +78,9 @@ class AtariEnv:
         self._loaded = self.ale.cloneState(include_rng=True)
         self.actions = list(self.ale.getMinimalActionSet())
         self.num_actions = len(self.actions)
-        self.fire = ale_py.Action.FIRE if fire_reset and ale_py.Action.FIRE in self.actions else None
+        self.fire = (
+            ale_py.Action.FIRE if fire_reset and ale_py.Action.FIRE in self.actions else None
+        )
         self.observation_shape = (STACK, OBS_SIZE, OBS_SIZE)
         height, width = self.ale.getScreenDims()
         self._screens = np.zeros((2, height, width), dtype=np.uint8)
@@ -147,7 +149,9 @@ class GymEnv:
         try:
             self.env = gym.make(env_id)
         except gym.error.Error as err:
-            raise ValueError(f"unknown env id {env_id!r}: not an ALE game nor a gymnasium id ({err})") from None
+            raise ValueError(
+                f"unknown env id {env_id!r}: not an ALE game nor a gymnasium id ({err})"
+            ) from None
         space = self.env.action_space
         self.discrete = isinstance(space, gym.spaces.Discrete)
         if not self.discrete and not isinstance(space, gym.spaces.Box):
@@ -171,8 +175,13 @@ class GymEnv:
         return np.asarray(obs, dtype=np.float32), float(reward), bool(terminated or truncated)
 
 
-def make_env(env_id: str, frame_skip: int = 4, noop_max: int = 30,
-             sticky_actions: float = 0.0, fire_reset: bool = True) -> AtariEnv | GymEnv:
+def make_env(
+    env_id: str,
+    frame_skip: int = 4,
+    noop_max: int = 30,
+    sticky_actions: float = 0.0,
+    fire_reset: bool = True,
+) -> AtariEnv | GymEnv:
     """An AtariEnv if env_id names an ALE game, else a GymEnv; unknown ids raise ValueError."""
     game = atari_game(env_id)
     if game is not None:

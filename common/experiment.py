@@ -33,13 +33,17 @@ def reference_batch(config: Config, env: Env | None = None) -> np.ndarray | None
     env = env if env is not None else env_from_config(config)
     if not isinstance(env, AtariEnv):
         return None
-    return collect_reference_batch(env, config.policy.ref_batch_size, _seed(config, REF_BATCH_STREAM))
+    return collect_reference_batch(
+        env, config.policy.ref_batch_size, _seed(config, REF_BATCH_STREAM)
+    )
 
 
 def initial_thetas(config: Config, policy: Policy) -> list[np.ndarray]:
     """θ_1^0 … θ_M^0, each from the network's default initialisation under its own seed."""
-    return [policy.initial_theta(_seed(config, THETA_STREAM, m))
-            for m in range(config.strategy.meta_population)]
+    return [
+        policy.initial_theta(_seed(config, THETA_STREAM, m))
+        for m in range(config.strategy.meta_population)
+    ]
 
 
 def num_params(config: Config) -> int:
@@ -49,8 +53,11 @@ def num_params(config: Config) -> int:
     return policy_from_config(config, env, ref).num_params
 
 
-def run_local(config: Config, on_generation: Callable[[State, dict], None] | None = None,
-              archive: Archive | None = None) -> State:
+def run_local(
+    config: Config,
+    on_generation: Callable[[State, dict], None] | None = None,
+    archive: Archive | None = None,
+) -> State:
     """Run the whole experiment in this process and return the final state."""
     env = env_from_config(config)
     ref = reference_batch(config, env)

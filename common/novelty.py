@@ -118,7 +118,9 @@ def as_sequence(bc: np.ndarray) -> np.ndarray:
     if arr.ndim == 1:
         arr = arr[None, :]
     if arr.ndim != 2 or arr.shape[0] < 1 or arr.shape[1] < 1:
-        raise ValueError(f"a BC must be a non-empty (T, d) sequence or (d,) vector, got {arr.shape}")
+        raise ValueError(
+            f"a BC must be a non-empty (T, d) sequence or (d,) vector, got {arr.shape}"
+        )
     if arr.dtype.kind == "f" and not np.isfinite(arr).all():
         raise ValueError("BC contains NaN or inf")
     return arr
@@ -165,8 +167,12 @@ def sequence_novelty(
         if 0 <= index < dist.shape[1]:
             dist[row, index] = np.inf
     # Each query's own size bounds its LID, so a BC's novelty does not depend on the batch.
-    lid = np.array([lid_from_distances(dist[i : i + 1], k, as_sequence(q).size)[0]
-                    for i, q in enumerate(queries)])
+    lid = np.array(
+        [
+            lid_from_distances(dist[i : i + 1], k, as_sequence(q).size)[0]
+            for i, q in enumerate(queries)
+        ]
+    )
     return knn_from_distances(dist, k), lid
 
 

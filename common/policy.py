@@ -84,14 +84,17 @@ class MlpNet(nn.Module):
 class Policy:
     """A network and its flat θ: load θ once per episode, then one forward pass per step."""
 
-    def __init__(self, net: nn.Module, discrete: bool = True,
-                 ref_batch: np.ndarray | None = None) -> None:
+    def __init__(
+        self, net: nn.Module, discrete: bool = True, ref_batch: np.ndarray | None = None
+    ) -> None:
         self.net = net.eval().requires_grad_(False)
         self.discrete = discrete
         self.params = list(self.net.parameters())
         self.num_params = sum(p.numel() for p in self.params)
         self.vbn = [m for m in self.net.modules() if isinstance(m, VirtualBatchNorm)]
-        self.ref_batch = None if ref_batch is None else torch.from_numpy(np.ascontiguousarray(ref_batch))
+        self.ref_batch = (
+            None if ref_batch is None else torch.from_numpy(np.ascontiguousarray(ref_batch))
+        )
         if self.vbn and self.ref_batch is None:
             raise ValueError("a policy with virtual batch norm needs a reference batch")
 

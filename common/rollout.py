@@ -67,7 +67,9 @@ def policy_from_config(config: Config, env: Env, ref_batch: np.ndarray | None) -
             raise ValueError("policy.kind = 'atari-cnn' needs an Atari env")
         return Policy(AtariNet(env.num_actions), True, ref_batch)
     if len(env.observation_shape) != 1:
-        raise ValueError(f"policy.kind = 'mlp' needs vector observations, got {env.observation_shape}")
+        raise ValueError(
+            f"policy.kind = 'mlp' needs vector observations, got {env.observation_shape}"
+        )
     net = MlpNet(env.observation_shape[0], env.num_actions, config.policy.hidden)
     return Policy(net, env.discrete)
 
@@ -104,8 +106,9 @@ def rollout(policy: Policy, env: Env, recorder: BCRecorder, limit: int, seed: in
 class Evaluator:
     """Runs tasks of one experiment: everything heavy is built once, θ is loaded per episode."""
 
-    def __init__(self, config: Config, ref_batch: np.ndarray | None,
-                 noise: NoiseTable | None = None) -> None:
+    def __init__(
+        self, config: Config, ref_batch: np.ndarray | None, noise: NoiseTable | None = None
+    ) -> None:
         self.config = config
         self.env = env_from_config(config)
         self.policy = policy_from_config(config, self.env, ref_batch)
@@ -117,7 +120,9 @@ class Evaluator:
     def perturbed(self, theta: np.ndarray, task: Task, sigma: float) -> np.ndarray:
         """θ + sign·σ·ε written into a reused buffer (valid until the next call)."""
         if theta.shape != (self.policy.num_params,):
-            raise ValueError(f"θ has length {theta.size}, the policy needs {self.policy.num_params}")
+            raise ValueError(
+                f"θ has length {theta.size}, the policy needs {self.policy.num_params}"
+            )
         if task.sign not in (-1, 0, 1):
             raise ValueError(f"task sign must be -1, 0 or +1, got {task.sign}")
         if task.sign == 0:
@@ -128,12 +133,15 @@ class Evaluator:
         self._theta += theta
         return self._theta
 
-    def evaluate(self, theta: np.ndarray, task: Task, sigma: float,
-                 limit: int | None = None) -> EpisodeResult:
+    def evaluate(
+        self, theta: np.ndarray, task: Task, sigma: float, limit: int | None = None
+    ) -> EpisodeResult:
         """Run one task: load θ ± σε, play one episode from the task's seed."""
         limit = limit or self.config.env.timestep_limit
         if not 0 < limit <= self.config.env.timestep_limit:
-            raise ValueError(f"timestep limit {limit} outside 1..{self.config.env.timestep_limit}"
-                             " (env.timestep_limit of the run)")
+            raise ValueError(
+                f"timestep limit {limit} outside 1..{self.config.env.timestep_limit}"
+                " (env.timestep_limit of the run)"
+            )
         self.policy.load(self.perturbed(theta, task, sigma))
         return rollout(self.policy, self.env, self.recorder, limit, task.episode_seed)

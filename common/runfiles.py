@@ -17,10 +17,27 @@ from common.config import Config
 __all__ = ["METRIC_FIELDS", "RunFiles", "to_toml"]
 
 METRIC_FIELDS = [
-    "generation", "parent", "parent_probability", "return_mean", "return_std", "return_min",
-    "return_max", "eval_return", "best_eval_return", "knn_mean", "lid_mean", "archive_size",
-    "episodes", "timesteps", "reward_weight", "knn_weight", "grad_norm", "update_norm",
-    "dropped_results", "reassigned_tasks", "wall_s",
+    "generation",
+    "parent",
+    "parent_probability",
+    "return_mean",
+    "return_std",
+    "return_min",
+    "return_max",
+    "eval_return",
+    "best_eval_return",
+    "knn_mean",
+    "lid_mean",
+    "archive_size",
+    "episodes",
+    "timesteps",
+    "reward_weight",
+    "knn_weight",
+    "grad_norm",
+    "update_norm",
+    "dropped_results",
+    "reassigned_tasks",
+    "wall_s",
 ]
 """CSV columns; every one but wall_s is deterministic for a given config and seed."""
 

@@ -26,9 +26,7 @@ def centered_ranks(x: np.ndarray) -> np.ndarray:
     return ranks / (arr.size - 1) - 0.5
 
 
-def combine_scores(
-    fitness: np.ndarray, novelty: np.ndarray, reward_weight: float
-) -> np.ndarray:
+def combine_scores(fitness: np.ndarray, novelty: np.ndarray, reward_weight: float) -> np.ndarray:
     """w·rank(F) + (1 − w)·rank(N): w=1 is ES, w=0 is NS-ES, w=0.5 is NSR-ES (eq. 3)."""
     if not 0.0 <= reward_weight <= 1.0:
         raise ValueError(f"reward_weight must lie in [0, 1], got {reward_weight}")

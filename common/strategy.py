@@ -86,7 +86,11 @@ def init(config: Config, thetas: list[np.ndarray], seed: int) -> State:
     if len(thetas) != config.strategy.meta_population:
         raise ValueError(f"need {config.strategy.meta_population} initial θ, got {len(thetas)}")
     parents = tuple(
-        Parent(np.asarray(t, np.float32).copy(), np.zeros(t.size, np.float32), np.zeros(t.size, np.float32))
+        Parent(
+            np.asarray(t, np.float32).copy(),
+            np.zeros(t.size, np.float32),
+            np.zeros(t.size, np.float32),
+        )
         for t in thetas
     )
     algorithm = config.strategy.algorithm
@@ -95,7 +99,9 @@ def init(config: Config, thetas: list[np.ndarray], seed: int) -> State:
     return State(0, parents, rng, weight, config.novelty.hybrid_knn_weight)
 
 
-def parent_probabilities(config: Config, state: State, knn: np.ndarray, lid: np.ndarray) -> np.ndarray:
+def parent_probabilities(
+    config: Config, state: State, knn: np.ndarray, lid: np.ndarray
+) -> np.ndarray:
     """P(θ_m) = N(θ_m, A) / Σ_i N(θ_i, A) (eq. 4); uniform for ES or when all novelty is 0."""
 
     def normalise(values: np.ndarray) -> np.ndarray:
@@ -139,8 +145,9 @@ def eval_tasks(config: Config, state: State) -> tuple[list[Task], State]:
     return tasks, dataclasses.replace(state, rng=gen.bit_generator.state)
 
 
-def shaped_scores(config: Config, state: State, returns: np.ndarray,
-                  knn: np.ndarray, lid: np.ndarray) -> np.ndarray:
+def shaped_scores(
+    config: Config, state: State, returns: np.ndarray, knn: np.ndarray, lid: np.ndarray
+) -> np.ndarray:
     """s_i = w·rank(F_i) + (1 − w)·rank(N_i) with N from the configured novelty (eq. 3)."""
     kind = config.novelty.kind
     novelty = {NoveltyKind.KNN: knn, NoveltyKind.LID: lid}.get(kind)
@@ -149,8 +156,9 @@ def shaped_scores(config: Config, state: State, returns: np.ndarray,
     return combine_scores(returns, novelty, state.reward_weight)
 
 
-def gradient(tasks: list[Task], scores: np.ndarray, noise: NoiseTable, sigma: float,
-             dim: int) -> np.ndarray:
+def gradient(
+    tasks: list[Task], scores: np.ndarray, noise: NoiseTable, sigma: float, dim: int
+) -> np.ndarray:
     """g = 1/(nσ) Σ_i s_i·sign_i·ε_i, summed per noise index in task order (eq. 3)."""
     weights: dict[int, float] = {}
     for task, score in zip(tasks, scores, strict=True):
@@ -168,39 +176,65 @@ def adam_step(config: Config, parent: Parent, ascent: np.ndarray) -> Parent:
     v = s.adam_beta2 * parent.adam_v + (1.0 - s.adam_beta2) * ascent * ascent
     step = s.learning_rate * np.sqrt(1.0 - s.adam_beta2**t) / (1.0 - s.adam_beta1**t)
     theta = parent.theta + step * m / (np.sqrt(v) + s.adam_epsilon)
-    return dataclasses.replace(parent, theta=theta.astype(np.float32), adam_m=m.astype(np.float32),
-                               adam_v=v.astype(np.float32), adam_t=t)
+    return dataclasses.replace(
+        parent,
+        theta=theta.astype(np.float32),
+        adam_m=m.astype(np.float32),
+        adam_v=v.astype(np.float32),
+        adam_t=t,
+    )
 
 
-def tell(config: Config, state: State, parent: int, tasks: list[Task], returns: np.ndarray,
-         knn: np.ndarray, lid: np.ndarray, noise: NoiseTable) -> tuple[State, dict[str, float]]:
+def tell(
+    config: Config,
+    state: State,
+    parent: int,
+    tasks: list[Task],
+    returns: np.ndarray,
+    knn: np.ndarray,
+    lid: np.ndarray,
+    noise: NoiseTable,
+) -> tuple[State, dict[str, float]]:
     """Update parent θ_m from its generation's returns and novelties (eq. 3, Adam)."""
     returns, knn, lid = (np.asarray(x, np.float64) for x in (returns, knn, lid))
     if not (len(tasks) == returns.size == knn.size == lid.size):
-        raise ValueError(f"{len(tasks)} tasks but {returns.size} returns, {knn.size} knn, {lid.size} lid")
+        raise ValueError(
+            f"{len(tasks)} tasks but {returns.size} returns, {knn.size} knn, {lid.size} lid"
+        )
     old = state.parents[parent]
     scores = shaped_scores(config, state, returns, knn, lid)
     g = gradient(tasks, scores, noise, config.strategy.sigma, old.theta.size)
     new = adam_step(config, old, g - config.strategy.l2 * old.theta)
-    parents = state.parents[:parent] + (new,) + state.parents[parent + 1 :]
+    parents = (*state.parents[:parent], new, *state.parents[parent + 1:])
     metrics = {
         "parent": parent,
-        "return_mean": float(returns.mean()), "return_std": float(returns.std()),
-        "return_min": float(returns.min()), "return_max": float(returns.max()),
-        "knn_mean": float(knn.mean()), "lid_mean": float(lid.mean()),
+        "return_mean": float(returns.mean()),
+        "return_std": float(returns.std()),
+        "return_min": float(returns.min()),
+        "return_max": float(returns.max()),
+        "knn_mean": float(knn.mean()),
+        "lid_mean": float(lid.mean()),
         "grad_norm": float(np.linalg.norm(g)),
         "update_norm": float(np.linalg.norm(new.theta - old.theta)),
-        "reward_weight": state.reward_weight, "knn_weight": state.knn_weight,
+        "reward_weight": state.reward_weight,
+        "knn_weight": state.knn_weight,
     }
     return dataclasses.replace(state, parents=parents), metrics
 
 
-def record_eval(config: Config, state: State, parent: int, eval_return: float, bc: np.ndarray,
-                adapt: bool = True) -> State:
+def record_eval(
+    config: Config,
+    state: State,
+    parent: int,
+    eval_return: float,
+    bc: np.ndarray,
+    adapt: bool = True,
+) -> State:
     """Store θ_m's evaluation and BC (now archive entry ``archive_size``); adapt w and α."""
-    p = dataclasses.replace(state.parents[parent], bc=bc, bc_index=state.archive_size,
-                            eval_return=float(eval_return))
-    parents = state.parents[:parent] + (p,) + state.parents[parent + 1 :]
+    p = dataclasses.replace(
+        state.parents[parent], bc=bc, bc_index=state.archive_size, eval_return=float(eval_return)
+    )
+    parents = (*state.parents[:parent], p, *state.parents[parent + 1:])
     improved = eval_return > state.best_return
     best = max(state.best_return, float(eval_return))
     stall = 0 if improved or not adapt else state.stall + 1
@@ -216,6 +250,12 @@ def record_eval(config: Config, state: State, parent: int, eval_return: float, b
             w = max(0.0, w - s.nsra_delta) if nsra else w
             alpha = max(0.0, alpha - delta_h) if hybrid else alpha
             stall = 0
-    return dataclasses.replace(state, parents=parents, best_return=best, stall=stall,
-                               reward_weight=w, knn_weight=alpha,
-                               archive_size=state.archive_size + 1)
+    return dataclasses.replace(
+        state,
+        parents=parents,
+        best_return=best,
+        stall=stall,
+        reward_weight=w,
+        knn_weight=alpha,
+        archive_size=state.archive_size + 1,
+    )
