@@ -1,0 +1,1 @@
+"""nsres services: master, archive and worker, thin shells around ``common`` over Zenoh."""

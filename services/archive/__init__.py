@@ -1,0 +1,1 @@
+"""The archive service: holds the BC archive, answers novelty queries, records promotions."""

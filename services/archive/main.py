@@ -1,0 +1,127 @@
+"""Archive service: a Zenoh storage of BCs that answers novelty queries (eqs. 5 and 6).
+
+It learns the run from the master's spec (or ``--run``), opens ``<data>/<run>/archive.bin``
+(reloading every BC recorded before a restart), and serves three queryables: novelty against
+a versioned snapshot, add (acknowledged only after the BC is on disk) and info. The maths and
+the storage are ``common.archive``.
+"""
+
+from __future__ import annotations
+
+import logging
+import signal
+import threading
+from dataclasses import dataclass
+from pathlib import Path
+
+import zenoh
+
+from common import wire
+from common.archive import Archive, ArchiveError
+from common.bus import ArchiveBus, WorkerBus, open_session
+from common.config import Config
+
+log = logging.getLogger("nsres.archive")
+
+
+@dataclass(frozen=True)
+class ArchiveSettings:
+    """How the archive service runs."""
+
+    run: str = ""
+    """Run id to serve; empty means the run of the first master spec found on the bus."""
+    data_dir: str = "runs"
+    """Folder that holds ``<run>/archive/archive.bin``."""
+    k: int = 0
+    """Default k when a query does not give one; 0 means from the spec."""
+    query_timeout_s: float = 5.0
+    """Timeout of one spec query while discovering the run (retried)."""
+
+
+class ArchiveService:
+    """Decodes queries, calls ``common.archive.Archive`` and encodes answers."""
+
+    def __init__(self, run: str, archive: Archive) -> None:
+        self.run, self.archive = run, archive
+        self._lock = threading.Lock()
+
+    def on_novelty(self, query: wire.NoveltyQuery) -> wire.NoveltyReply | wire.Error:
+        """KNN and LID of the query BCs against snapshot ``query.version``."""
+        try:
+            bcs = [wire.unpack_bc(b) for b in query.bcs]
+            with self._lock:
+                knn, lid = self.archive.novelty(bcs, query.k, query.version, query.exclude)
+        except (ArchiveError, ValueError, wire.WireError) as err:
+            log.warning("rejected novelty query: %s", err)
+            return wire.Error(run=self.run, reason=str(err))
+        return wire.NoveltyReply(run=self.run, version=query.version, knn=knn, lid=lid)
+
+    def on_add(self, add: wire.ArchiveAdd) -> wire.ArchiveAck | wire.Error:
+        """Record a promoted BC durably, then acknowledge it."""
+        try:
+            bc = wire.unpack_bc(add.bc)
+            with self._lock:
+                added = self.archive.add(add.index, bc)
+                size = len(self.archive)
+        except (ArchiveError, ValueError, wire.WireError) as err:
+            log.warning("rejected archive add at index %d: %s", add.index, err)
+            return wire.Error(run=self.run, reason=str(err))
+        if added:
+            log.info(
+                "recorded BC %d (generation %d, parent %d, %s)",
+                add.index,
+                add.generation,
+                add.parent,
+                "x".join(map(str, bc.shape)),
+            )
+        return wire.ArchiveAck(run=self.run, index=add.index, size=size, duplicate=not added)
+
+    def on_info(self) -> wire.ArchiveInfo:
+        """Archive size and where it lives."""
+        return wire.ArchiveInfo(
+            run=self.run, size=len(self.archive), k=0, path=str(self.archive.path or "")
+        )
+
+
+def _discover_run(
+    session: zenoh.Session, settings: ArchiveSettings, stopping: threading.Event
+) -> str | None:
+    """The run to serve: settings.run, or the newest master spec on the bus."""
+    if settings.run:
+        return settings.run
+    finder = WorkerBus(session, "_", "archive")
+    while not stopping.is_set():
+        specs = finder.discover_runs(settings.query_timeout_s, None)
+        if specs:
+            spec = sorted(specs, key=lambda s: s.created)[-1]
+            Config.from_dict(spec.config)
+            return spec.run
+        log.info("no master on the bus yet; waiting to learn the run id")
+        stopping.wait(1.0)
+    return None
+
+
+def main(conf: zenoh.Config, settings: ArchiveSettings) -> int:
+    """Serve the archive of one run until SIGINT/SIGTERM."""
+    stopping = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stopping.set())
+    with open_session(conf, "archive") as session:
+        run = _discover_run(session, settings, stopping)
+        if run is None:
+            return 0
+        archive = Archive(Path(settings.data_dir) / run / "archive")
+        log.info("archive of run %s: %d BCs loaded from %s", run, len(archive), archive.path)
+        service = ArchiveService(run, archive)
+        bus = ArchiveBus(session, run)
+        try:
+            bus.serve_novelty(service.on_novelty)
+            bus.serve_add(service.on_add)
+            bus.serve_info(service.on_info)
+            bus.declare_alive()
+            stopping.wait()
+        finally:
+            bus.close()
+            archive.close()
+    log.info("archive of run %s closed with %d BCs", run, len(archive))
+    return 0

@@ -1,0 +1,256 @@
+"""The ``nsres`` command: run a whole experiment locally, or one service for lab machines.
+
+    nsres run [--preset quickstart] [--workers N] [--set section.field=value ...]
+    nsres master  --config FILE | --preset NAME  [--resume] [--connect/--listen ...]
+    nsres archive [--run ID] [--data-dir runs]   [--connect/--listen ...]
+    nsres worker  [--run ID] [--batch 1]         [--connect/--listen ...]
+    nsres router  [--listen tcp/0.0.0.0:7447]
+
+Every option can also come from an environment variable NSRES_<OPTION> (``--data-dir`` is
+NSRES_DATA_DIR), so the same start-up lines work under systemd, slurm or ssh loops.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import os
+import sys
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+from common.config import Config, ConfigError, load_config
+
+log = logging.getLogger("nsres")
+
+
+class JsonFormatter(logging.Formatter):
+    """One JSON object per line, for machines."""
+
+    def format(self, record: logging.LogRecord) -> str:
+        return json.dumps(
+            {
+                "t": round(record.created, 3),
+                "level": record.levelname,
+                "logger": record.name,
+                "msg": record.getMessage(),
+            }
+        )
+
+
+def setup_logging(level: str, fmt: str) -> None:
+    """Plain lines (default) or JSON lines on stderr."""
+    handler = logging.StreamHandler()
+    handler.setFormatter(
+        JsonFormatter()
+        if fmt == "json"
+        else logging.Formatter("%(asctime)s %(name)s %(levelname)s %(message)s", "%H:%M:%S")
+    )
+    logging.basicConfig(level=getattr(logging, level.upper()), handlers=[handler], force=True)
+
+
+def _env_defaults(parser: argparse.ArgumentParser) -> None:
+    """Let NSRES_<DEST> environment variables provide every option's default."""
+    for action in parser._actions:
+        if action.dest in ("help", argparse.SUPPRESS) or not action.option_strings:
+            continue
+        value = os.environ.get(f"NSRES_{action.dest.upper()}")
+        if value is None:
+            continue
+        if isinstance(action, argparse._StoreTrueAction):
+            action.default = value.lower() in ("1", "true", "yes", "on")
+        elif isinstance(action, argparse._AppendAction):
+            action.default = [v for v in value.split(",") if v]
+        else:
+            action.default = value
+
+
+def _common(parser: argparse.ArgumentParser, zenoh_args: bool = True) -> None:
+    """Options every command shares: logging, and the zenoh --connect/--listen helpers."""
+    parser.add_argument(
+        "--log-level", default="info", choices=["debug", "info", "warning", "error"]
+    )
+    parser.add_argument(
+        "--log-format",
+        default="plain",
+        choices=["plain", "json"],
+        help="plain lines, or one JSON object per line",
+    )
+    if zenoh_args:
+        from common.bus import add_zenoh_args
+
+        add_zenoh_args(parser)
+
+
+def _experiment_args(parser: argparse.ArgumentParser, default_preset: str | None) -> None:
+    """Preset, config file and overrides."""
+    parser.add_argument(
+        "--preset",
+        default=default_preset,
+        help="a preset name from configs/ or a TOML file (default: %(default)s)",
+    )
+    parser.add_argument("--config", help="a resolved config.toml (e.g. runs/<id>/config.toml)")
+    parser.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        metavar="SECTION.FIELD=VALUE",
+        help="override one config field",
+    )
+    parser.add_argument("--run-id", help="run id (default: <preset>-<time>)")
+    parser.add_argument("--generations", type=int, help="shortcut for --set run.generations=N")
+    parser.add_argument("--seed", type=int, help="shortcut for --set run.seed=N")
+    parser.add_argument("--out-dir", help="shortcut for --set run.out_dir=DIR")
+
+
+def resolve_config(args: argparse.Namespace) -> Config:
+    """Preset or config file, then overrides; the run id is filled in."""
+    overrides: dict[str, object] = {}
+    for item in args.overrides:
+        if "=" not in item:
+            raise ConfigError(f"--set takes SECTION.FIELD=VALUE, got {item!r}")
+        key, value = item.split("=", 1)
+        overrides[key.strip()] = value.strip()
+    for flag, key in (
+        ("generations", "run.generations"),
+        ("seed", "run.seed"),
+        ("out_dir", "run.out_dir"),
+        ("run_id", "run.run_id"),
+    ):
+        if getattr(args, flag, None) is not None:
+            overrides[key] = getattr(args, flag)
+    if args.config:
+        path = Path(args.config)
+        if not path.exists():
+            raise ConfigError(f"--config {path}: no such file")
+        config = load_config(str(path), overrides)
+    else:
+        config = load_config(args.preset, overrides)
+    if not config.run.run_id:
+        stamp = time.strftime("%Y%m%d-%H%M%S")
+        config = config.replace(**{"run.run_id": f"{config.preset or 'run'}-{stamp}"})
+    return config
+
+
+def cmd_master(args: argparse.Namespace) -> int:
+    """Run the master service."""
+    from common.bus import zenoh_config_from_args
+    from services.master.main import MasterSettings, main
+
+    config = resolve_config(args)
+    settings = MasterSettings(
+        config=config, resume=args.resume, lease_s=float(args.lease), progress=not args.no_progress
+    )
+    main(zenoh_config_from_args(args), settings)
+    return 0
+
+
+def cmd_archive(args: argparse.Namespace) -> int:
+    """Run the archive service."""
+    from common.bus import zenoh_config_from_args
+    from services.archive.main import ArchiveSettings, main
+
+    return main(
+        zenoh_config_from_args(args), ArchiveSettings(run=args.run or "", data_dir=args.data_dir)
+    )
+
+
+def cmd_worker(args: argparse.Namespace) -> int:
+    """Run one worker."""
+    from common.bus import zenoh_config_from_args
+    from services.worker.main import WorkerSettings, main
+
+    if int(args.batch) < 1:
+        raise ConfigError(f"--batch must be >= 1, got {args.batch}")
+    settings = WorkerSettings(
+        run=args.run or "",
+        worker_id=args.worker_id or "",
+        batch=int(args.batch),
+        exit_when_done=not args.keep_alive,
+    )
+    return main(zenoh_config_from_args(args), settings)
+
+
+def cmd_run(args: argparse.Namespace) -> int:
+    """Start router, archive, master and N workers on this machine."""
+    from services.launcher import launch
+
+    config = resolve_config(args)
+    workers = int(args.workers) if args.workers else (os.cpu_count() or 1)
+    if workers < 1:
+        raise ConfigError(f"--workers must be >= 1, got {workers}")
+    return launch(
+        config, workers, resume=args.resume, log_format=args.log_format, log_level=args.log_level
+    )
+
+
+def cmd_router(args: argparse.Namespace) -> int:
+    """Run a zenoh router session until SIGINT/SIGTERM."""
+    from services.router import main
+
+    return main(args)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The nsres argument parser with every subcommand."""
+    parser = argparse.ArgumentParser(
+        prog="nsres",
+        description=__doc__.split("\n")[0],
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    sub = parser.add_subparsers(dest="command", required=True)
+    commands: dict[str, tuple[Callable[[argparse.Namespace], int], str]] = {
+        "run": (cmd_run, "run master, archive and workers on this machine (embedded zenoh)"),
+        "master": (cmd_master, "run the master service"),
+        "archive": (cmd_archive, "run the archive/novelty service"),
+        "worker": (cmd_worker, "run one worker"),
+        "router": (cmd_router, "run a zenoh router"),
+    }
+    for name, (func, help_text) in commands.items():
+        p = sub.add_parser(name, help=help_text, description=help_text)
+        p.set_defaults(func=func)
+        _common(p, zenoh_args=name != "run")
+        if name in ("run", "master"):
+            _experiment_args(p, "quickstart")
+            p.add_argument(
+                "--resume",
+                action="store_true",
+                help="continue runs/<run-id>/ from its last checkpoint",
+            )
+        if name == "run":
+            p.add_argument("--workers", help="worker processes (default: one per core)")
+        if name == "master":
+            p.add_argument("--lease", default="600", help="seconds a worker may hold a task")
+            p.add_argument("--no-progress", action="store_true", help="no progress bar")
+        if name in ("archive", "worker"):
+            p.add_argument("--run", help="run id to serve (default: the newest run on the bus)")
+        if name == "archive":
+            p.add_argument("--data-dir", default="runs", help="folder of <run>/archive/")
+        if name == "worker":
+            p.add_argument("--batch", default="1", help="tasks claimed at once")
+            p.add_argument("--worker-id", help="id on the bus (default: host-pid-random)")
+            p.add_argument(
+                "--keep-alive", action="store_true", help="keep running after the run ends"
+            )
+        _env_defaults(p)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point of the nsres console script."""
+    args = build_parser().parse_args(argv)
+    setup_logging(args.log_level, args.log_format)
+    try:
+        return int(args.func(args) or 0)
+    except ConfigError as err:
+        print(f"nsres {args.command}: config error: {err}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,1 @@
+"""The worker service: claims tasks, plays episodes, scores them with the archive."""
