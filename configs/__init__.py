@@ -1,0 +1,1 @@
+"""Experiment presets (TOML), shipped as a package so `pip install .` carries them."""
