@@ -76,8 +76,9 @@ WAIT_LOG_PERIOD: Final = 5.0
 CHANNEL_CAPACITY: Final = 1024
 """Samples or queries buffered per subscription before zenoh applies back-pressure."""
 
-_PROTOCOLS: Final = frozenset({"tcp", "udp", "tls", "quic", "ws", "unixsock-stream",
-                               "unixpipe", "serial", "vsock"})
+_PROTOCOLS: Final = frozenset(
+    {"tcp", "udp", "tls", "quic", "ws", "unixsock-stream", "unixpipe", "serial", "vsock"}
+)
 _IP_PROTOCOLS: Final = frozenset({"tcp", "udp", "tls", "quic", "ws"})
 _ENDPOINT_RE = re.compile(r"(?P<proto>[a-z0-9-]+)/(?P<addr>[^?#]+)(?P<meta>[?#].*)?")
 _HOST_PORT_RE = re.compile(r"(?P<host>\[[0-9A-Fa-f:.%a-z]+\]|[^:\[\]]+):(?P<port>\d{1,5})")
@@ -113,19 +114,41 @@ class ZenohArgsError(ValueError):
 def add_zenoh_args(parser: argparse.ArgumentParser) -> None:
     """Add --connect, --listen, --mode, --cfg and --zenoh-config to a command."""
     group = parser.add_argument_group("zenoh")
-    group.add_argument("--connect", metavar="ENDPOINT", action="append", default=None,
-                       help=f"endpoint to connect to, e.g. tcp/10.0.0.1:7447 (repeatable; "
-                            f"env {ENV_CONNECT}, comma-separated)")
-    group.add_argument("--listen", metavar="ENDPOINT", action="append", default=None,
-                       help=f"endpoint to listen on, e.g. tcp/0.0.0.0:7447 (repeatable; "
-                            f"env {ENV_LISTEN})")
-    group.add_argument("--mode", choices=["peer", "client", "router"], default=None,
-                       help=f"zenoh session mode (env {ENV_MODE}; default peer)")
-    group.add_argument("--cfg", metavar="KEY:JSON5", action="append", default=[],
-                       help="raw zenoh config override, e.g. "
-                            "transport/shared_memory/enabled:true (repeatable, applied last)")
-    group.add_argument("--zenoh-config", metavar="FILE", default=None,
-                       help=f"zenoh JSON5 config file used as the base (env {ENV_ZENOH_CONFIG})")
+    group.add_argument(
+        "--connect",
+        metavar="ENDPOINT",
+        action="append",
+        default=None,
+        help=f"endpoint to connect to, e.g. tcp/10.0.0.1:7447 (repeatable; "
+        f"env {ENV_CONNECT}, comma-separated)",
+    )
+    group.add_argument(
+        "--listen",
+        metavar="ENDPOINT",
+        action="append",
+        default=None,
+        help=f"endpoint to listen on, e.g. tcp/0.0.0.0:7447 (repeatable; env {ENV_LISTEN})",
+    )
+    group.add_argument(
+        "--mode",
+        choices=["peer", "client", "router"],
+        default=None,
+        help=f"zenoh session mode (env {ENV_MODE}; default peer)",
+    )
+    group.add_argument(
+        "--cfg",
+        metavar="KEY:JSON5",
+        action="append",
+        default=[],
+        help="raw zenoh config override, e.g. "
+        "transport/shared_memory/enabled:true (repeatable, applied last)",
+    )
+    group.add_argument(
+        "--zenoh-config",
+        metavar="FILE",
+        default=None,
+        help=f"zenoh JSON5 config file used as the base (env {ENV_ZENOH_CONFIG})",
+    )
 
 
 def check_endpoint(text: str, source: str, listen: bool = False) -> str:
@@ -185,8 +208,12 @@ def _mode(args: argparse.Namespace, conf: zenoh.Config) -> str:
 
 def _apply_defaults(conf: zenoh.Config, mode: str) -> None:
     _insert(conf, "transport/shared_memory/enabled", False, "defaults")
-    _insert(conf, "connect/retry", {"period_init_ms": 250, "period_max_ms": 2000,
-                                    "period_increase_factor": 2}, "defaults")
+    _insert(
+        conf,
+        "connect/retry",
+        {"period_init_ms": 250, "period_max_ms": 2000, "period_increase_factor": 2},
+        "defaults",
+    )
     if int(json.loads(conf.get_json("transport/link/rx/max_message_size"))) < wire.MAX_PAYLOAD:
         _insert(conf, "transport/link/rx/max_message_size", wire.MAX_PAYLOAD, "defaults")
     if mode == "client":  # wait for the router forever instead of failing at start
@@ -243,16 +270,17 @@ class LinkWatch:
     lets callers wait until some transport is up.
     """
 
-    def __init__(self, session: zenoh.Session, name: str, logger: logging.Logger,
-                 reconnects: bool = True) -> None:
+    def __init__(
+        self, session: zenoh.Session, name: str, logger: logging.Logger, reconnects: bool = True
+    ) -> None:
         self.name, self._log, self._reconnects = name, logger, reconnects
         self._remotes: dict[str, str] = {}
         self._lock = threading.Lock()
         self._up = threading.Event()
         self._listener = session.info.declare_transport_events_listener(
-            zenoh.handlers.FifoChannel(64), history=True)
-        self._thread = threading.Thread(target=self._run, name=f"nsres-links-{name}",
-                                        daemon=True)
+            zenoh.handlers.FifoChannel(64), history=True
+        )
+        self._thread = threading.Thread(target=self._run, name=f"nsres-links-{name}", daemon=True)
         self._thread.start()
         _LIVE.add(self)
 
@@ -292,8 +320,14 @@ class LinkWatch:
         self._thread.join(timeout=2.0)
 
 
-def _open_in_thread(conf: zenoh.Config, name: str, logger: logging.Logger,
-                    endpoints: list[str], log_every: float, start: float) -> zenoh.Session:
+def _open_in_thread(
+    conf: zenoh.Config,
+    name: str,
+    logger: logging.Logger,
+    endpoints: list[str],
+    log_every: float,
+    start: float,
+) -> zenoh.Session:
     box: dict[str, Any] = {}
     done = threading.Event()
 
@@ -312,16 +346,32 @@ def _open_in_thread(conf: zenoh.Config, name: str, logger: logging.Logger,
     return box["session"]
 
 
-def _wait_logging(wait: Callable[[float], bool], name: str, logger: logging.Logger,
-                  endpoints: list[str], log_every: float, start: float) -> None:
+def _wait_logging(
+    wait: Callable[[float], bool],
+    name: str,
+    logger: logging.Logger,
+    endpoints: list[str],
+    log_every: float,
+    start: float,
+) -> None:
     where = ", ".join(endpoints) or "(no endpoints)"
     while not wait(log_every):
-        logger.warning("%s: waiting for router at %s: unreachable, retrying (%.1f s)",
-                       name, where, time.monotonic() - start)
+        logger.warning(
+            "%s: waiting for router at %s: unreachable, retrying (%.1f s)",
+            name,
+            where,
+            time.monotonic() - start,
+        )
 
 
-def open_session(conf: zenoh.Config, name: str, logger: logging.Logger | None = None, *,
-                 wait: bool = True, log_every: float = WAIT_LOG_PERIOD) -> zenoh.Session:
+def open_session(
+    conf: zenoh.Config,
+    name: str,
+    logger: logging.Logger | None = None,
+    *,
+    wait: bool = True,
+    log_every: float = WAIT_LOG_PERIOD,
+) -> zenoh.Session:
     """Open a session, logging "waiting for router at ..." until its endpoints answer.
 
     With ``wait`` (default) and connect endpoints configured, returns only once a router
@@ -334,8 +384,13 @@ def open_session(conf: zenoh.Config, name: str, logger: logging.Logger | None = 
     watch = LinkWatch(session, name, logger, reconnects=bool(endpoints))
     if wait and endpoints:
         _wait_logging(watch.wait_connected, name, logger, endpoints, log_every, start)
-    logger.info("%s: zenoh session %s open (routers %d, peers %d)", name, session.zid(),
-                len(session.info.routers_zid()), len(session.info.peers_zid()))
+    logger.info(
+        "%s: zenoh session %s open (routers %d, peers %d)",
+        name,
+        session.zid(),
+        len(session.info.routers_zid()),
+        len(session.info.peers_zid()),
+    )
     return session
 
 
@@ -365,15 +420,23 @@ def _wait_matched(entity: _Matchable, timeout: float) -> bool:
         listener.undeclare()  # an undeclared callback does not keep the process alive
 
 
-def _get(session: zenoh.Session, key: str, payload: bytes | None,
-         timeout: float) -> list[zenoh.Reply]:
-    return list(session.get(key, payload=payload, timeout=max(timeout, 0.001),
-                            consolidation=zenoh.ConsolidationMode.NONE,
-                            congestion_control=zenoh.CongestionControl.BLOCK))
+def _get(
+    session: zenoh.Session, key: str, payload: bytes | None, timeout: float
+) -> list[zenoh.Reply]:
+    return list(
+        session.get(
+            key,
+            payload=payload,
+            timeout=max(timeout, 0.001),
+            consolidation=zenoh.ConsolidationMode.NONE,
+            congestion_control=zenoh.CongestionControl.BLOCK,
+        )
+    )
 
 
-def discover_runs(session: zenoh.Session, timeout: float = QUERY_TIMEOUT,
-                  run: str | None = None) -> list[wire.Spec]:
+def discover_runs(
+    session: zenoh.Session, timeout: float = QUERY_TIMEOUT, run: str | None = None
+) -> list[wire.Spec]:
     """Specs of the runs served on the network now (only ``run`` if given).
 
     For one run, waits up to ``timeout`` for its master; for all runs it returns whatever
@@ -451,7 +514,8 @@ class _Bus:
     def declare_alive(self) -> None:
         """Declare this process's liveliness token ``nsres/R/alive/<role>/<id>``."""
         token = self.session.liveliness().declare_token(
-            wire.alive_key(self.run, self.role, self.ident))
+            wire.alive_key(self.run, self.role, self.ident)
+        )
         self._keep(token)
 
     # -- plumbing
@@ -463,10 +527,12 @@ class _Bus:
     def _publisher(self, key: str, block: bool = True) -> zenoh.Publisher:
         with self._lock:
             if key not in self._publishers:
-                congestion = (zenoh.CongestionControl.BLOCK if block
-                              else zenoh.CongestionControl.DROP)
+                congestion = (
+                    zenoh.CongestionControl.BLOCK if block else zenoh.CongestionControl.DROP
+                )
                 self._publishers[key] = self.session.declare_publisher(
-                    key, congestion_control=congestion, reliability=zenoh.Reliability.RELIABLE)
+                    key, congestion_control=congestion, reliability=zenoh.Reliability.RELIABLE
+                )
                 self._entities.append(self._publishers[key])
             return self._publishers[key]
 
@@ -483,8 +549,12 @@ class _Bus:
         return msg.to_bytes()
 
     def _spawn(self, kind: str, entity: Any, fn: Callable[[Any], None]) -> None:
-        thread = threading.Thread(target=self._drain, args=(kind, entity.handler, fn),
-                                  name=f"nsres-{self.role}-{kind}", daemon=True)
+        thread = threading.Thread(
+            target=self._drain,
+            args=(kind, entity.handler, fn),
+            name=f"nsres-{self.role}-{kind}",
+            daemon=True,
+        )
         with self._lock:
             self._entities.append(entity)
             self._threads.append(thread)
@@ -515,8 +585,9 @@ class _Bus:
 
     # -- pub/sub
 
-    def _subscribe(self, kind: str, key: str, cls: type[M],
-                   handler: Callable[[M, str], None]) -> None:
+    def _subscribe(
+        self, kind: str, key: str, cls: type[M], handler: Callable[[M, str], None]
+    ) -> None:
         def on_sample(sample: zenoh.Sample) -> None:
             sample_key = str(sample.key_expr)
             msg = self._decode(kind, sample_key, sample.payload.to_bytes(), cls)
@@ -526,26 +597,36 @@ class _Bus:
         entity = self.session.declare_subscriber(key, zenoh.handlers.FifoChannel(CHANNEL_CAPACITY))
         self._spawn(kind, entity, on_sample)
 
-    def _watch_alive(self, role: str, on_join: Callable[[str], None],
-                     on_leave: Callable[[str], None]) -> None:
+    def _watch_alive(
+        self, role: str, on_join: Callable[[str], None], on_leave: Callable[[str], None]
+    ) -> None:
         def on_sample(sample: zenoh.Sample) -> None:
             ident = wire.parse_key(sample.key_expr).rest.split("/")[1]
             (on_join if sample.kind == zenoh.SampleKind.PUT else on_leave)(ident)
 
         entity = self.session.liveliness().declare_subscriber(
-            wire.alive_role_key(self.run, role), zenoh.handlers.FifoChannel(CHANNEL_CAPACITY),
-            history=True)
+            wire.alive_role_key(self.run, role),
+            zenoh.handlers.FifoChannel(CHANNEL_CAPACITY),
+            history=True,
+        )
         self._spawn(f"alive-{role}", entity, on_sample)
 
     # -- serving queries
 
-    def _serve(self, kind: str, key: str, cls: type[M] | None,
-               handler: Callable[..., wire.Message | None]) -> None:
+    def _serve(
+        self, kind: str, key: str, cls: type[M] | None, handler: Callable[..., wire.Message | None]
+    ) -> None:
         entity = self.session.declare_queryable(key, zenoh.handlers.FifoChannel(CHANNEL_CAPACITY))
         self._spawn(kind, entity, lambda query: self._answer(kind, key, cls, handler, query))
 
-    def _answer(self, kind: str, key: str, cls: type[M] | None,
-                handler: Callable[..., wire.Message | None], query: zenoh.Query) -> None:
+    def _answer(
+        self,
+        kind: str,
+        key: str,
+        cls: type[M] | None,
+        handler: Callable[..., wire.Message | None],
+        query: zenoh.Query,
+    ) -> None:
         with query:  # finalises the query even if nothing is sent
             reply = self._reply_for(kind, key, cls, handler, query)
             if reply is None:
@@ -564,9 +645,14 @@ class _Bus:
     def _error(self, reason: str) -> wire.Error:
         return wire.Error(run=self.run, reason=reason[: wire.MAX_TEXT])
 
-    def _reply_for(self, kind: str, key: str, cls: type[M] | None,
-                   handler: Callable[..., wire.Message | None],
-                   query: zenoh.Query) -> wire.Message | None:
+    def _reply_for(
+        self,
+        kind: str,
+        key: str,
+        cls: type[M] | None,
+        handler: Callable[..., wire.Message | None],
+        query: zenoh.Query,
+    ) -> wire.Message | None:
         if cls is None:
             return self._call(kind, handler)
         if query.payload is None:
@@ -582,8 +668,9 @@ class _Bus:
             return self._error(f"{kind}: message is for run {request.run!r}, not {self.run!r}")
         return self._call(kind, handler, request)
 
-    def _call(self, kind: str, handler: Callable[..., wire.Message | None],
-              *args: Any) -> wire.Message | None:
+    def _call(
+        self, kind: str, handler: Callable[..., wire.Message | None], *args: Any
+    ) -> wire.Message | None:
         try:
             reply = handler(*args)
             if reply is not None:
@@ -596,8 +683,9 @@ class _Bus:
 
     # -- asking queries
 
-    def _ask(self, kind: str, key: str, request: wire.Message | None,
-             cls: type[M], timeout: float) -> list[M | wire.Error]:
+    def _ask(
+        self, kind: str, key: str, request: wire.Message | None, cls: type[M], timeout: float
+    ) -> list[M | wire.Error]:
         payload = None if request is None else self._own(request)
         start = time.monotonic()
         if not _wait_matched(self._querier(key), timeout):
@@ -619,8 +707,9 @@ class _Bus:
             log.debug("%s: %s on %s: %r", self.run, kind, key, payload[:200])
             return None
 
-    def _request(self, kind: str, key: str, request: wire.Message | None, cls: type[M],
-                 timeout: float) -> M | wire.Error | None:
+    def _request(
+        self, kind: str, key: str, request: wire.Message | None, cls: type[M], timeout: float
+    ) -> M | wire.Error | None:
         replies = self._ask(kind, key, request, cls, timeout)
         if not replies:
             log.debug("%s: no %s reply on %s within %.3g s", self.run, kind, key, timeout)
@@ -628,14 +717,17 @@ class _Bus:
 
 
 class _NoveltyClient(_Bus):
-    def query_novelty(self, query: wire.NoveltyQuery, timeout: float = ARCHIVE_TIMEOUT
-                      ) -> wire.NoveltyReply | wire.Error | None:
+    def query_novelty(
+        self, query: wire.NoveltyQuery, timeout: float = ARCHIVE_TIMEOUT
+    ) -> wire.NoveltyReply | wire.Error | None:
         """Ask the archive for the novelty of ``query.bcs`` (one entry per BC)."""
-        reply = self._request("novelty", wire.novelty_key(self.run), query, wire.NoveltyReply,
-                              timeout)
+        reply = self._request(
+            "novelty", wire.novelty_key(self.run), query, wire.NoveltyReply, timeout
+        )
         if isinstance(reply, wire.NoveltyReply) and reply.knn.size != len(query.bcs):
-            raise BusError(f"{self.run}: archive answered {reply.knn.size} novelties for "
-                           f"{len(query.bcs)} BCs")
+            raise BusError(
+                f"{self.run}: archive answered {reply.knn.size} novelties for {len(query.bcs)} BCs"
+            )
         return reply
 
 
@@ -654,8 +746,11 @@ class MasterBus(_NoveltyClient):
 
     def put_spec(self, spec: wire.Spec) -> None:
         """Put the Spec once on ``nsres/R/spec``, for subscribers such as spies."""
-        self.session.put(wire.spec_key(self.run), self._own(spec),
-                         congestion_control=zenoh.CongestionControl.BLOCK)
+        self.session.put(
+            wire.spec_key(self.run),
+            self._own(spec),
+            congestion_control=zenoh.CongestionControl.BLOCK,
+        )
 
     def publish_job(self, job: wire.Job) -> None:
         """Publish a Job to every worker (reliable; blocks rather than drops)."""
@@ -671,6 +766,7 @@ class MasterBus(_NoveltyClient):
 
     def on_result(self, handler: Callable[[wire.Result], None]) -> None:
         """Call ``handler(result)`` for each valid Result whose worker matches its key."""
+
         def check(result: wire.Result, key: str) -> None:
             if result.worker != wire.parse_key(key).rest:
                 self._reject("result", key, f"worker {result.worker!r} does not match the key")
@@ -679,9 +775,13 @@ class MasterBus(_NoveltyClient):
 
         self._subscribe("result", wire.results_key(self.run), wire.Result, check)
 
-    def watch_workers(self, on_join: Callable[[str], None] | None = None,
-                      on_leave: Callable[[str], None] | None = None) -> None:
+    def watch_workers(
+        self,
+        on_join: Callable[[str], None] | None = None,
+        on_leave: Callable[[str], None] | None = None,
+    ) -> None:
         """Follow worker liveliness; workers already alive are reported as joins."""
+
         def join(worker: str) -> None:
             with self._lock:
                 self._workers.add(worker)
@@ -709,17 +809,19 @@ class MasterBus(_NoveltyClient):
         """Wait until the archive's novelty queryable is reachable; False on timeout."""
         return _wait_matched(self._querier(wire.novelty_key(self.run)), timeout)
 
-    def add_to_archive(self, add: wire.ArchiveAdd, timeout: float = ARCHIVE_TIMEOUT
-                       ) -> wire.ArchiveAck | wire.Error | None:
+    def add_to_archive(
+        self, add: wire.ArchiveAdd, timeout: float = ARCHIVE_TIMEOUT
+    ) -> wire.ArchiveAck | wire.Error | None:
         """Store a BC at ``add.index``; the ack comes once the archive has written it."""
-        return self._request("archive-add", wire.archive_add_key(self.run), add,
-                             wire.ArchiveAck, timeout)
+        return self._request(
+            "archive-add", wire.archive_add_key(self.run), add, wire.ArchiveAck, timeout
+        )
 
-    def archive_info(self, timeout: float = QUERY_TIMEOUT
-                     ) -> wire.ArchiveInfo | wire.Error | None:
+    def archive_info(self, timeout: float = QUERY_TIMEOUT) -> wire.ArchiveInfo | wire.Error | None:
         """Ask the archive for its size, k and path."""
-        return self._request("archive-info", wire.archive_info_key(self.run), None,
-                             wire.ArchiveInfo, timeout)
+        return self._request(
+            "archive-info", wire.archive_info_key(self.run), None, wire.ArchiveInfo, timeout
+        )
 
     def publish_status(self, status: wire.Status) -> None:
         """Publish progress (best effort: dropped rather than stalling the master)."""
@@ -739,8 +841,9 @@ class WorkerBus(_NoveltyClient):
         """This worker's id."""
         return self.ident
 
-    def discover_runs(self, timeout: float = QUERY_TIMEOUT,
-                      run: str | None = None) -> list[wire.Spec]:
+    def discover_runs(
+        self, timeout: float = QUERY_TIMEOUT, run: str | None = None
+    ) -> list[wire.Spec]:
         """Specs of every run on the network (or only ``run``); see :func:`discover_runs`."""
         return discover_runs(self.session, timeout, run)
 
@@ -750,8 +853,9 @@ class WorkerBus(_NoveltyClient):
 
     def fetch_current_job(self, timeout: float = QUERY_TIMEOUT) -> wire.Job | None:
         """Ask the master for its current Job; None if it has none or did not answer."""
-        reply = self._request("current-job", wire.current_job_key(self.run), None, wire.Job,
-                              timeout)
+        reply = self._request(
+            "current-job", wire.current_job_key(self.run), None, wire.Job, timeout
+        )
         return reply if isinstance(reply, wire.Job) else None
 
     def on_job(self, handler: Callable[[wire.Job], None]) -> None:
@@ -760,11 +864,13 @@ class WorkerBus(_NoveltyClient):
 
     def on_status(self, handler: Callable[[wire.Status], None]) -> None:
         """Call ``handler(status)`` for every valid Status the master publishes."""
-        self._subscribe("status", wire.status_key(self.run), wire.Status,
-                        lambda status, _key: handler(status))
+        self._subscribe(
+            "status", wire.status_key(self.run), wire.Status, lambda status, _key: handler(status)
+        )
 
-    def claim(self, job_id: int, max_tasks: int, timeout: float = QUERY_TIMEOUT
-              ) -> wire.Grant | wire.Error | None:
+    def claim(
+        self, job_id: int, max_tasks: int, timeout: float = QUERY_TIMEOUT
+    ) -> wire.Grant | wire.Error | None:
         """Ask the master for up to ``max_tasks`` tasks of ``job_id``."""
         request = wire.Claim(run=self.run, worker=self.ident, job_id=job_id, max_tasks=max_tasks)
         return self._request("claim", wire.claim_key(self.run), request, wire.Grant, timeout)
@@ -789,13 +895,13 @@ class ArchiveBus(_Bus):
 
     role = "archive"
 
-    def serve_novelty(self, handler: Callable[[wire.NoveltyQuery],
-                                              wire.NoveltyReply | wire.Error]) -> None:
+    def serve_novelty(
+        self, handler: Callable[[wire.NoveltyQuery], wire.NoveltyReply | wire.Error]
+    ) -> None:
         """Answer each NoveltyQuery with ``handler(query)``."""
         self._serve("novelty", wire.novelty_key(self.run), wire.NoveltyQuery, handler)
 
-    def serve_add(self, handler: Callable[[wire.ArchiveAdd],
-                                          wire.ArchiveAck | wire.Error]) -> None:
+    def serve_add(self, handler: Callable[[wire.ArchiveAdd], wire.ArchiveAck | wire.Error]) -> None:
         """Answer each ArchiveAdd with ``handler(add)``, which must write durably first."""
         self._serve("archive-add", wire.archive_add_key(self.run), wire.ArchiveAdd, handler)
 

@@ -67,8 +67,8 @@ class AtariEnv:
 
         self.game, self.frame_skip, self.noop_max = game, frame_skip, noop_max
         self.sticky_actions = sticky_actions
+        ale_py.ALEInterface.setLoggerMode(ale_py.LoggerMode.Error)  # before: no banner
         self.ale = ale_py.ALEInterface()
-        self.ale.setLoggerMode(ale_py.LoggerMode.Error)
         self.ale.setFloat("repeat_action_probability", sticky_actions)
         self.ale.setInt("frame_skip", 1)
         self.rom = roms.get_rom_path(game)

@@ -205,7 +205,7 @@ def tell(
     scores = shaped_scores(config, state, returns, knn, lid)
     g = gradient(tasks, scores, noise, config.strategy.sigma, old.theta.size)
     new = adam_step(config, old, g - config.strategy.l2 * old.theta)
-    parents = (*state.parents[:parent], new, *state.parents[parent + 1:])
+    parents = (*state.parents[:parent], new, *state.parents[parent + 1 :])
     metrics = {
         "parent": parent,
         "return_mean": float(returns.mean()),
@@ -234,7 +234,7 @@ def record_eval(
     p = dataclasses.replace(
         state.parents[parent], bc=bc, bc_index=state.archive_size, eval_return=float(eval_return)
     )
-    parents = (*state.parents[:parent], p, *state.parents[parent + 1:])
+    parents = (*state.parents[:parent], p, *state.parents[parent + 1 :])
     improved = eval_return > state.best_return
     best = max(state.best_return, float(eval_return))
     stall = 0 if improved or not adapt else state.stall + 1

@@ -289,8 +289,9 @@ def _dtype_name(dtype: np.dtype, where: str) -> str:
     raise WireError(f"{where}: dtype {dtype} is not allowed (allowed: {', '.join(_DTYPES)})")
 
 
-def _pack(arr: np.ndarray, where: str, compress: bool, delta: bool = False,
-          view: bool = False) -> dict[str, Any]:
+def _pack(
+    arr: np.ndarray, where: str, compress: bool, delta: bool = False, view: bool = False
+) -> dict[str, Any]:
     """Pack an array; ``view`` keeps raw data as a memoryview (for immediate encoding)."""
     name = _dtype_name(arr.dtype, where)
     if arr.ndim > MAX_NDIM:
@@ -317,8 +318,9 @@ def pack_array(a: np.ndarray, compress: bool = False) -> dict[str, Any]:
 
 def _check_shape(shape: object, where: str) -> tuple[int, ...]:
     if not isinstance(shape, list) or len(shape) > MAX_NDIM:
-        raise WireError(f"{where}: shape must be a list of at most {MAX_NDIM} ints, "
-                        f"got {shape!r:.80}")
+        raise WireError(
+            f"{where}: shape must be a list of at most {MAX_NDIM} ints, got {shape!r:.80}"
+        )
     if not all(isinstance(n, int) and not isinstance(n, bool) and n >= 0 for n in shape):
         raise WireError(f"{where}: shape must hold non-negative ints, got {shape!r:.80}")
     return tuple(shape)
@@ -344,8 +346,9 @@ def _array_header(obj: object, where: str) -> tuple[str, tuple[int, ...], int]:
         raise WireError(f"{where}: array map has unexpected keys {extra} / missing {missing}")
     name = obj["dtype"]
     if name not in _DTYPES:
-        raise WireError(f"{where}: dtype {name!r:.40} is not allowed "
-                        f"(allowed: {', '.join(_DTYPES)})")
+        raise WireError(
+            f"{where}: dtype {name!r:.40} is not allowed (allowed: {', '.join(_DTYPES)})"
+        )
     shape = _check_shape(obj["shape"], where)
     nbytes = math.prod(shape) * _DTYPES[name].itemsize
     if nbytes > MAX_PAYLOAD:
@@ -365,8 +368,9 @@ def _unpack(obj: object, where: str) -> np.ndarray:
     if compressed:  # a fresh buffer anyway: make the array writable
         data = bytearray(_inflate(data, nbytes, where))
     if len(data) != nbytes:
-        raise WireError(f"{where}: data has {len(data)} bytes but {name} shape {list(shape)} "
-                        f"needs {nbytes}")
+        raise WireError(
+            f"{where}: data has {len(data)} bytes but {name} shape {list(shape)} needs {nbytes}"
+        )
     arr = np.frombuffer(data, dtype=_DTYPES[name]).reshape(shape)  # raw data: zero-copy
     return _undelta(arr, obj.get("delta"), where)
 
@@ -386,11 +390,14 @@ def unpack_array(obj: object) -> np.ndarray:
 
 def _check_bc_form(name: str, shape: tuple[int, ...], where: str) -> None:
     if name not in _BC_DTYPES or len(shape) not in (1, 2):
-        raise WireError(f"{where}: a BC is a 1-D or 2-D uint8/float32/float64 array, "
-                        f"got {name}{list(shape)}")
+        raise WireError(
+            f"{where}: a BC is a 1-D or 2-D uint8/float32/float64 array, got {name}{list(shape)}"
+        )
     if shape[0] > MAX_BC_STEPS or (len(shape) == 2 and shape[1] > MAX_BC_DIM):
-        raise WireError(f"{where}: BC shape {list(shape)} exceeds MAX_BC_STEPS="
-                        f"{MAX_BC_STEPS} rows or MAX_BC_DIM={MAX_BC_DIM} columns")
+        raise WireError(
+            f"{where}: BC shape {list(shape)} exceeds MAX_BC_STEPS="
+            f"{MAX_BC_STEPS} rows or MAX_BC_DIM={MAX_BC_DIM} columns"
+        )
 
 
 def _check_bc(arr: object, where: str) -> np.ndarray:
@@ -468,8 +475,7 @@ class _Float(_Codec):
 
     def check(self, value: Any, where: str) -> float:
         if not isinstance(value, numbers.Real) or isinstance(value, bool | np.bool_):
-            raise WireError(f"{where}: expected a number, got {type(value).__name__} "
-                            f"{value!r:.40}")
+            raise WireError(f"{where}: expected a number, got {type(value).__name__} {value!r:.40}")
         value = float(value)
         if not math.isfinite(value):
             raise WireError(f"{where}: {value} is not a finite number")
@@ -495,8 +501,10 @@ class _Text(_Codec):
         if self.kind == "id":
             return check_id(value, where)
         if not isinstance(value, str) or len(value) > MAX_TEXT:
-            raise WireError(f"{where}: expected a string of at most {MAX_TEXT} characters, "
-                            f"got {type(value).__name__} {value!r:.40}")
+            raise WireError(
+                f"{where}: expected a string of at most {MAX_TEXT} characters, "
+                f"got {type(value).__name__} {value!r:.40}"
+            )
         return value
 
 
@@ -505,8 +513,9 @@ class _PhaseCodec(_Codec):
         try:
             return Phase(value)
         except ValueError:
-            raise WireError(f"{where}: {value!r:.40} is not one of "
-                            f"{', '.join(p.value for p in Phase)}") from None
+            raise WireError(
+                f"{where}: {value!r:.40} is not one of {', '.join(p.value for p in Phase)}"
+            ) from None
 
     def encode(self, value: Phase) -> str:
         return value.value
@@ -542,8 +551,10 @@ class _Array(_Codec):
     def check(self, value: Any, where: str) -> np.ndarray:
         arr = self._coerce(value, where)
         if _dtype_name(arr.dtype, where) not in self.dtypes:
-            raise WireError(f"{where}: dtype {arr.dtype} not allowed here "
-                            f"(expected {' or '.join(sorted(self.dtypes))})")
+            raise WireError(
+                f"{where}: dtype {arr.dtype} not allowed here "
+                f"(expected {' or '.join(sorted(self.dtypes))})"
+            )
         if self.ndim is not None and arr.ndim != self.ndim:
             raise WireError(f"{where}: expected {self.ndim}-D, got shape {list(arr.shape)}")
         if arr.ndim and arr.shape[0] > self.max_len:
@@ -555,8 +566,10 @@ class _Array(_Codec):
     def check_form(self, name: str, shape: tuple[int, ...], where: str) -> None:
         """Refuse a wire dtype or shape this field does not take, before inflating."""
         if name not in self.dtypes:
-            raise WireError(f"{where}: dtype {name} not allowed here "
-                            f"(expected {' or '.join(sorted(self.dtypes))})")
+            raise WireError(
+                f"{where}: dtype {name} not allowed here "
+                f"(expected {' or '.join(sorted(self.dtypes))})"
+            )
         if shape and shape[0] > self.max_len:
             raise WireError(f"{where}: {shape[0]} entries > cap {self.max_len}")
 
@@ -667,11 +680,14 @@ Text = Annotated[str, _Text()]
 PhaseField = Annotated[Phase, _PhaseCodec()]
 _PACKED_BC = _Packed(_check_bc_form, _check_bc, _pack_bc)
 PackedBc = Annotated[dict[str, Any], _PACKED_BC]
-PackedRefBatch = Annotated[dict[str, Any] | None, _Optional(
-    _Packed(_REF_BATCH.check_form, _REF_BATCH.check, _pack_compressed))]
+PackedRefBatch = Annotated[
+    dict[str, Any] | None,
+    _Optional(_Packed(_REF_BATCH.check_form, _REF_BATCH.check, _pack_compressed)),
+]
 Theta = Annotated[np.ndarray, _Array(frozenset({"float32"}), ndim=1, max_len=MAX_THETA)]
 NoveltyArray = Annotated[
-    np.ndarray, _Array(frozenset({"float64"}), ndim=1, max_len=MAX_QUERY_BCS, lo=0.0)]
+    np.ndarray, _Array(frozenset({"float64"}), ndim=1, max_len=MAX_QUERY_BCS, lo=0.0)
+]
 
 
 # ---------------------------------------------------------------------------- tasks
@@ -705,8 +721,7 @@ class Task:
     def from_wire(cls, raw: object) -> Self:
         """Build a Task from its compact wire form."""
         if not isinstance(raw, list) or len(raw) != 4:
-            raise WireError(f"expected [task_id, noise_index, sign, episode_seed], "
-                            f"got {raw!r:.80}")
+            raise WireError(f"expected [task_id, noise_index, sign, episode_seed], got {raw!r:.80}")
         return cls(*raw)
 
 
@@ -733,8 +748,12 @@ _REGISTRY: dict[str, type[Message]] = {}
 
 def _same(a: Any, b: Any) -> bool:
     if isinstance(a, np.ndarray) or isinstance(b, np.ndarray):
-        return (isinstance(a, np.ndarray) and isinstance(b, np.ndarray)
-                and a.dtype == b.dtype and np.array_equal(a, b))
+        return (
+            isinstance(a, np.ndarray)
+            and isinstance(b, np.ndarray)
+            and a.dtype == b.dtype
+            and np.array_equal(a, b)
+        )
     if isinstance(a, tuple) and isinstance(b, tuple):
         return len(a) == len(b) and all(map(_same, a, b))
     return bool(a == b)
@@ -835,8 +854,9 @@ def _unpack_body(payload: object) -> dict[str, Any]:
 def _message_class(body: dict[str, Any]) -> type[Message]:
     version = body.get("v")
     if version != SCHEMA_VERSION or isinstance(version, bool):
-        raise WireError(f"unsupported schema version {version!r:.40} (this build speaks "
-                        f"v{SCHEMA_VERSION})")
+        raise WireError(
+            f"unsupported schema version {version!r:.40} (this build speaks v{SCHEMA_VERSION})"
+        )
     kind = body.get("type")
     if not isinstance(kind, str) or kind not in _REGISTRY:
         raise WireError(f"unknown message type {kind!r:.80}")
@@ -901,8 +921,9 @@ class Job(Message):
         if self.run != spec.run:
             raise WireError(f"Job.run: {self.run!r} but the spec is for run {spec.run!r}")
         if self.theta.size != spec.num_params:
-            raise WireError(f"Job.theta: {self.theta.size} parameters but the spec says "
-                            f"{spec.num_params}")
+            raise WireError(
+                f"Job.theta: {self.theta.size} parameters but the spec says {spec.num_params}"
+            )
 
 
 @dataclass(frozen=True, kw_only=True, eq=False)
@@ -977,14 +998,14 @@ class NoveltyQuery(Message):
 
     version: NonNegInt
     k: Annotated[int, _Int(1, MAX_K)]
-    bcs: Annotated[tuple[dict[str, Any], ...],
-                   _Seq(_PACKED_BC, MAX_QUERY_BCS, min_len=1)]
+    bcs: Annotated[tuple[dict[str, Any], ...], _Seq(_PACKED_BC, MAX_QUERY_BCS, min_len=1)]
     exclude: Annotated[tuple[int, ...] | None, _Optional(_Seq(_Int(-1), MAX_QUERY_BCS))]
 
     def _check(self) -> None:
         if self.exclude is not None and len(self.exclude) != len(self.bcs):
-            raise WireError(f"NoveltyQuery.exclude: {len(self.exclude)} entries for "
-                            f"{len(self.bcs)} BCs")
+            raise WireError(
+                f"NoveltyQuery.exclude: {len(self.exclude)} entries for {len(self.bcs)} BCs"
+            )
 
 
 @dataclass(frozen=True, kw_only=True, eq=False)

@@ -13,6 +13,7 @@ NSRES_DATA_DIR), so the same start-up lines work under systemd, slurm or ssh loo
 from __future__ import annotations
 
 import argparse
+import importlib
 import json
 import logging
 import os
@@ -194,6 +195,12 @@ def cmd_router(args: argparse.Namespace) -> int:
     return main(args)
 
 
+PLUGINS: dict[str, tuple[str, str, bool]] = {
+    # name: (module with configure(parser) and run(args) -> int, help, takes zenoh args)
+}
+"""Commands that live in their own module (inspection, benchmarks, experiment tools)."""
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The nsres argument parser with every subcommand."""
     parser = argparse.ArgumentParser(
@@ -235,6 +242,13 @@ def build_parser() -> argparse.ArgumentParser:
             p.add_argument(
                 "--keep-alive", action="store_true", help="keep running after the run ends"
             )
+        _env_defaults(p)
+    for name, (module, help_text, zenoh_args) in PLUGINS.items():
+        p = sub.add_parser(name, help=help_text, description=help_text)
+        _common(p, zenoh_args=zenoh_args)
+        mod = importlib.import_module(module)
+        mod.configure(p)
+        p.set_defaults(func=mod.run)
         _env_defaults(p)
     return parser
 

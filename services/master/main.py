@@ -290,10 +290,13 @@ def run_master(bus: MasterBus, settings: MasterSettings) -> State:
         }
         files.append_metrics(metrics)
         save_checkpoint(files.latest, state, {"job_id": backend.job_id, "run": config.run.run_id})
-        if metrics["eval_return"] >= state.best_return:
-            save_checkpoint(
-                files.best, state, {"job_id": backend.job_id, "parent": metrics["parent"]}
-            )
+        if metrics["eval_return"] >= state.best_return or not files.best.exists():
+            extra = {
+                "job_id": backend.job_id,
+                "parent": metrics["parent"],
+                "eval_return": metrics["eval_return"],
+            }
+            save_checkpoint(files.best, state, extra)
         log.info("%s", _summary(metrics))
     backend.finish(state)
     return state
