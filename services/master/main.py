@@ -64,6 +64,11 @@ class BusBackend:
     def on_claim(self, claim: wire.Claim) -> wire.Grant:
         """Lease tasks of the current job to a worker."""
         board = self.board
+        if board is not None and claim.job_id != board.job_id:
+            # The worker holds another job (stale, or forged): the grant names the current one.
+            return wire.Grant(
+                run=self.bus.run, job_id=board.job_id, task_ids=[], lease_s=self.settings.lease_s
+            )
         tasks = board.claim(claim.worker, claim.job_id, claim.max_tasks) if board else []
         return wire.Grant(
             run=self.bus.run, job_id=claim.job_id, task_ids=tasks, lease_s=self.settings.lease_s

@@ -106,7 +106,10 @@ class Worker:
             if isinstance(grant, wire.Error):
                 log.warning("master refused a claim: %s", grant.reason)
                 grant = None
-            if grant is None or not grant.task_ids or grant.job_id != job.job_id:
+            if grant is not None and grant.job_id != job.job_id:
+                self.on_job_fetched(adopt=True)  # the master works on another job
+                continue
+            if grant is None or not grant.task_ids:
                 self.wake.wait(self.settings.idle_poll_s)
                 self.wake.clear()
                 if grant is None and job is None:
@@ -117,10 +120,15 @@ class Worker:
                 if self.stopping.is_set():
                     break
 
-    def on_job_fetched(self) -> None:
-        """Ask the master for its current job (late join, or a missed publication)."""
+    def on_job_fetched(self, adopt: bool = False) -> None:
+        """Ask the master for its current job (late join, a missed or a forged publication).
+
+        With adopt, the master's answer replaces the job held even if its id is lower.
+        """
         job = self.bus.fetch_current_job(self.settings.query_timeout_s)
         if isinstance(job, wire.Job):
+            if adopt and job.theta.size == self.spec.num_params:
+                self.job = job
             self.on_job(job)
 
     def _play(self, job: wire.Job, task: wire.Task) -> None:
