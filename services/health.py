@@ -1,0 +1,139 @@
+"""``nsres health --role ROLE``: a container healthcheck that asks the bus, not the process table.
+
+It opens a short-lived *client* session to the router (``--connect`` / ``NSRES_CONNECT``; for
+``--role router`` the router's own port on loopback) with a bounded connect timeout, then:
+
+- router: healthy if the session reaches a router, i.e. the router accepts zenoh sessions.
+- worker: healthy if this container's worker holds a liveliness token
+  ``nsres/<run>/alive/worker/<id>`` (the id is ``--worker-id`` or starts with this host name,
+  the default ``host-pid-xxxx``); a token only exists while that process's own session is
+  connected.  With no token, healthy only while no master is alive for the run(s) it could
+  join: an idle worker waiting for a run is fine, one that fails to join a live run is not.
+- archive: healthy if an archive token exists for ``--run`` (or every run with a live
+  master); with no master and no ``--run`` it is waiting, which is healthy.
+- master: healthy if a master token exists for ``--run-id`` (or for any run).
+
+Exit status 0 (healthy) or 1 (unhealthy), with one line saying why, as Docker expects.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import socket
+import sys
+from collections.abc import Iterable
+
+import zenoh
+
+from common import wire
+from common.bus import ZenohArgsError, zenoh_config_from_args
+
+ROUTER_ENDPOINT = "tcp/127.0.0.1:7447"
+"""Where ``--role router`` looks for the router when no --connect is given."""
+
+
+def configure(parser: argparse.ArgumentParser) -> None:
+    """Add the health options."""
+    parser.add_argument(
+        "--role", required=True, choices=["router", *wire.ROLES], help="what this container runs"
+    )
+    parser.add_argument("--run", help="run id the archive/worker serves (env NSRES_RUN)")
+    parser.add_argument("--run-id", help="run id of the master (env NSRES_RUN_ID)")
+    parser.add_argument("--worker-id", help="id of this worker (default: host name prefix)")
+    parser.add_argument(
+        "--timeout", default="5", help="seconds to reach the router and to ask (default 5)"
+    )
+
+
+def _config(args: argparse.Namespace, timeout: float) -> zenoh.Config:
+    """A client session that gives up after ``timeout`` and never listens."""
+    args.mode = "client"
+    args.listen = None
+    if args.role == "router" and not args.connect:
+        args.connect = [ROUTER_ENDPOINT]
+    conf = zenoh_config_from_args(args)
+    conf.insert_json5("listen/endpoints", "[]")
+    conf.insert_json5("connect/timeout_ms", json.dumps(int(timeout * 1000)))
+    conf.insert_json5("connect/exit_on_failure", "true")
+    return conf
+
+
+def _tokens(session: zenoh.Session, role: str, run: str | None, timeout: float) -> set[tuple]:
+    """(run, id) of every liveliness token of ``role`` (on ``run`` only, if given)."""
+    key = wire.alive_role_key(run, role) if run else f"{wire.PREFIX}/*/alive/{role}/*"
+    found = set()
+    for reply in session.liveliness().get(key, timeout=timeout):
+        if reply.ok is None:
+            continue
+        try:
+            parts = wire.parse_key(reply.ok.key_expr)
+        except wire.WireError:
+            continue
+        found.add((parts.run, parts.rest.split("/", 1)[1]))
+    return found
+
+
+def _runs(tokens: Iterable[tuple]) -> set[str]:
+    return {run for run, _ in tokens}
+
+
+def _check_worker(session: zenoh.Session, args: argparse.Namespace, t: float) -> tuple[bool, str]:
+    prefix = f"{socket.gethostname()}-"
+    mine = sorted(
+        (run, ident)
+        for run, ident in _tokens(session, "worker", args.run, t)
+        if ident == args.worker_id or (not args.worker_id and ident.startswith(prefix))
+    )
+    if mine:
+        return True, f"worker {mine[0][1]} is alive on run {mine[0][0]}"
+    masters = _runs(_tokens(session, "master", args.run, t))
+    if not masters:
+        return True, f"idle: router reachable, no master on run {args.run or '(any)'} yet"
+    return False, f"no worker of this host has joined run {', '.join(sorted(masters))}"
+
+
+def _check_archive(session: zenoh.Session, args: argparse.Namespace, t: float) -> tuple[bool, str]:
+    archives = _runs(_tokens(session, "archive", args.run, t))
+    wanted = {args.run} if args.run else _runs(_tokens(session, "master", None, t))
+    missing = sorted(wanted - archives)
+    if missing:
+        return False, f"no archive alive for run {', '.join(missing)}"
+    if not wanted:
+        return True, "idle: router reachable, no master to learn the run from yet"
+    return True, f"archive alive for run {', '.join(sorted(wanted))}"
+
+
+def _check_master(session: zenoh.Session, args: argparse.Namespace, t: float) -> tuple[bool, str]:
+    masters = _runs(_tokens(session, "master", args.run_id, t))
+    if not masters:
+        return False, f"no master alive on run {args.run_id or '(any)'}"
+    return True, f"master alive on run {', '.join(sorted(masters))}"
+
+
+def check(args: argparse.Namespace) -> tuple[bool, str]:
+    """(healthy, reason) for ``args.role``."""
+    timeout = float(args.timeout)
+    try:
+        conf = _config(args, timeout)
+        session = zenoh.open(conf)
+    except ZenohArgsError as err:
+        return False, str(err)
+    except zenoh.ZError as err:
+        return False, f"router unreachable: {err}"
+    with session:
+        routers = session.info.routers_zid()
+        if not routers:
+            return False, "session opened but no router connected"
+        if args.role == "router":
+            return True, f"router {routers[0]} accepts sessions"
+        checks = {"worker": _check_worker, "archive": _check_archive, "master": _check_master}
+        return checks[args.role](session, args, timeout)
+
+
+def run(args: argparse.Namespace) -> int:
+    """Print one line and return 0 if healthy, 1 if not."""
+    healthy, reason = check(args)
+    print(f"{'healthy' if healthy else 'unhealthy'}: {args.role}: {reason}")
+    sys.stdout.flush()
+    return 0 if healthy else 1

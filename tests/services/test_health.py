@@ -1,0 +1,87 @@
+"""``nsres health``: the container healthcheck against a real router on loopback."""
+
+from __future__ import annotations
+
+import socket
+from collections.abc import Iterator
+
+import pytest
+import zenoh
+
+from common import wire
+from services.cli import build_parser
+from services.health import check
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.fixture
+def router() -> Iterator[tuple[str, zenoh.Session]]:
+    """(endpoint, a client session) with a router session listening on loopback."""
+    endpoint = f"tcp/127.0.0.1:{_free_port()}"
+    conf = zenoh.Config()
+    conf.insert_json5("mode", '"router"')
+    conf.insert_json5("listen/endpoints", f'["{endpoint}"]')
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    with zenoh.open(conf):
+        client = zenoh.Config()
+        client.insert_json5("mode", '"client"')
+        client.insert_json5("connect/endpoints", f'["{endpoint}"]')
+        client.insert_json5("scouting/multicast/enabled", "false")
+        with zenoh.open(client) as session:
+            yield endpoint, session
+
+
+def health(endpoint: str, *argv: str) -> tuple[bool, str]:
+    """check() with the arguments `nsres health` would parse."""
+    args = build_parser().parse_args(["health", "--connect", endpoint, "--timeout", "2", *argv])
+    return check(args)
+
+
+def test_router_unreachable_is_unhealthy() -> None:
+    healthy, reason = health(f"tcp/127.0.0.1:{_free_port()}", "--role", "router")
+    assert not healthy and "unreachable" in reason
+
+
+def test_router_reachable_is_healthy(router: tuple[str, zenoh.Session]) -> None:
+    assert health(router[0], "--role", "router")[0]
+
+
+def test_idle_worker_is_healthy_until_a_master_appears(router: tuple[str, zenoh.Session]) -> None:
+    endpoint, session = router
+    assert health(endpoint, "--role", "worker")[0]
+    assert not health(endpoint, "--role", "master", "--run-id", "r1")[0]
+    master = session.liveliness().declare_token(wire.alive_key("r1", "master", "m"))
+    try:
+        assert health(endpoint, "--role", "master", "--run-id", "r1")[0]
+        healthy, reason = health(endpoint, "--role", "worker", "--run", "r1")
+        assert not healthy and "r1" in reason
+        worker = session.liveliness().declare_token(
+            wire.alive_key("r1", "worker", f"{socket.gethostname()}-1-abcd")
+        )
+        assert health(endpoint, "--role", "worker", "--run", "r1")[0]
+        assert not health(endpoint, "--role", "worker", "--worker-id", "someone-else")[0]
+        worker.undeclare()
+    finally:
+        master.undeclare()
+
+
+def test_archive_follows_the_runs_of_live_masters(router: tuple[str, zenoh.Session]) -> None:
+    endpoint, session = router
+    assert health(endpoint, "--role", "archive")[0]
+    assert not health(endpoint, "--role", "archive", "--run", "r2")[0]
+    master = session.liveliness().declare_token(wire.alive_key("r2", "master", "m"))
+    archive = None
+    try:
+        assert not health(endpoint, "--role", "archive")[0]
+        archive = session.liveliness().declare_token(wire.alive_key("r2", "archive", "a"))
+        assert health(endpoint, "--role", "archive")[0]
+        assert health(endpoint, "--role", "archive", "--run", "r2")[0]
+    finally:
+        master.undeclare()
+        if archive is not None:
+            archive.undeclare()
