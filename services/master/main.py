@@ -286,13 +286,14 @@ def run_master(bus: MasterBus, settings: MasterSettings) -> State:
     bus.declare_alive()
     noise = NoiseTable(config.strategy.noise_seed, config.strategy.noise_table_size)
     state = _start_state(settings, files, backend, policy)
+    dropped, reassigned = 0, 0  # counted from the start, so the first row includes init
     while state.generation < config.run.generations:
-        dropped, reassigned = backend.dropped, backend.reassigned
         state, metrics = run_generation(config, state, backend, noise)
         metrics |= {
             "dropped_results": backend.dropped - dropped,
             "reassigned_tasks": backend.reassigned - reassigned,
         }
+        dropped, reassigned = backend.dropped, backend.reassigned
         files.append_metrics(metrics)
         save_checkpoint(files.latest, state, {"job_id": backend.job_id, "run": config.run.run_id})
         if metrics["eval_return"] >= state.best_return or not files.best.exists():
