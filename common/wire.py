@@ -1153,6 +1153,10 @@ def describe_payload(payload: bytes) -> str:
         return f"<rejected: {exc}>"
 
 
-def zenoh_cli_decoder(key: str, value: bytes) -> str:
-    """Decoder for zenoh-cli (entry point group ``zenoh_cli.codecs.decoders``)."""
+def zenoh_cli_decoder(key: object, value: bytes) -> str:
+    """Decoder for zenoh-cli (entry point group ``zenoh_cli.codecs.decoders``).
+
+    zenoh-cli 0.7.0 calls ``decoder(sample.key_expr, sample.payload.to_bytes())``: the key is
+    a ``zenoh.KeyExpr``, not a str, and is not used.  A bad payload prints ``<rejected: ...>``.
+    """
     return describe_payload(value)

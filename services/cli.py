@@ -197,6 +197,8 @@ def cmd_router(args: argparse.Namespace) -> int:
 
 PLUGINS: dict[str, tuple[str, str, bool]] = {
     # name: (module with configure(parser) and run(args) -> int, help, takes zenoh args)
+    "spy": ("services.spy", "print live nsres traffic, one readable line per message", True),
+    "status": ("services.status", "generation, workers, episodes, archive size of a run", True),
     "health": ("services.health", "container healthcheck: is this role up on the bus?", True),
 }
 """Commands that live in their own module (inspection, benchmarks, experiment tools)."""

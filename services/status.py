@@ -1,0 +1,259 @@
+"""``nsres status [--run ID]``: one look at a run in progress.
+
+It asks the bus, within ``--timeout`` seconds: the master's Spec (which run, which
+experiment), the liveliness tokens ``nsres/<run>/alive/<role>/*`` (who is alive), the
+archive's info (its size) and the next Status the master publishes (generation, phase,
+episodes done out of total, last returns).  Without ``--run`` it picks the newest run whose
+master answers, or else a run that still has live processes.  It exits 1 with one clear
+line on stderr when nothing answers: no router, or no run on the bus.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import logging
+import queue
+import sys
+import time
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from typing import Any, Final
+
+import zenoh
+
+from common import bus, wire
+from services.spy import ConnectError, open_bounded
+
+DEFAULT_TIMEOUT: Final = 3.0
+"""Seconds to wait for each answer (the master publishes Status twice a second)."""
+
+
+class NothingAnswered(RuntimeError):
+    """No run could be found on the bus."""
+
+
+@dataclass
+class Snapshot:
+    """What the bus said about one run."""
+
+    run: str
+    experiment: dict[str, Any] = field(default_factory=dict)
+    """env, algorithm, population, generations from the Spec (empty if no master answered)."""
+    alive: dict[str, list[str]] = field(default_factory=dict)
+    """Live ids by role (master, archive, worker)."""
+    archive_size: int | None = None
+    """BCs in the archive, or None if the archive did not answer."""
+    status: dict[str, Any] | None = None
+    """The master's last Status as a plain dict, or None if none came in time."""
+
+
+# ---------------------------------------------------------------------------- asking the bus
+
+
+def newest_run(session: zenoh.Session, timeout: float) -> tuple[str, wire.Spec | None]:
+    """The newest run whose master answers, else one with live tokens; raise if none."""
+    specs = bus.discover_runs(session, timeout)
+    if specs:
+        spec = max(specs, key=lambda s: s.created)
+        return spec.run, spec
+    runs = sorted({run for run, _role, _ident in alive_tokens(session, None, timeout)})
+    if not runs:
+        raise NothingAnswered(
+            f"no nsres run on the bus: no master answered on {wire.all_specs_key()} and no "
+            f"liveliness token under {wire.PREFIX}/*/alive within {timeout:g} s"
+        )
+    return runs[-1], None
+
+
+def alive_tokens(
+    session: zenoh.Session, run: str | None, timeout: float
+) -> list[tuple[str, str, str]]:
+    """(run, role, id) of every liveliness token of ``run`` (or of every run)."""
+    key = f"{wire.PREFIX}/{run or '*'}/alive/**"
+    out = []
+    for reply in session.liveliness().get(key, timeout=timeout):
+        if reply.ok is None:
+            continue
+        try:
+            parts = wire.parse_key(reply.ok.key_expr)
+        except wire.WireError:
+            continue
+        role, ident = parts.rest.split("/", 1)
+        out.append((parts.run, role, ident))
+    return out
+
+
+def archive_size(session: zenoh.Session, run: str, timeout: float) -> int | None:
+    """Size from the archive's info queryable, or None if it did not answer."""
+    replies = session.get(
+        wire.archive_info_key(run), timeout=timeout, consolidation=zenoh.ConsolidationMode.NONE
+    )
+    for reply in replies:
+        if reply.ok is None:
+            continue
+        try:
+            info = wire.ArchiveInfo.from_bytes(reply.ok.payload.to_bytes())
+        except wire.WireError:
+            continue
+        if info.run == run:
+            return info.size
+    return None
+
+
+def experiment_summary(spec: wire.Spec) -> dict[str, Any]:
+    """The few config fields a person wants to see."""
+    config: Mapping[str, Any] = spec.config
+
+    def get(section: str, name: str) -> Any:
+        return (config.get(section) or {}).get(name)
+
+    return {
+        "env": get("env", "id"),
+        "algorithm": get("strategy", "algorithm"),
+        "novelty": get("novelty", "kind"),
+        "population": get("strategy", "population"),
+        "generations": get("run", "generations"),
+        "num_params": spec.num_params,
+    }
+
+
+def status_dict(status: wire.Status) -> dict[str, Any]:
+    """A Status as plain JSON-able values."""
+    return {
+        "generation": status.generation,
+        "phase": str(status.phase),
+        "done": status.done,
+        "total": status.total,
+        "workers": status.workers,
+        "last_returns": list(status.last_returns),
+        "best_return": status.best_return,
+    }
+
+
+def snapshot(session: zenoh.Session, run: str | None, timeout: float) -> Snapshot:
+    """Ask everything at once; every part waits at most ``timeout`` seconds."""
+    spec = None
+    if run is None:
+        run, spec = newest_run(session, timeout)
+    statuses: queue.SimpleQueue[bytes] = queue.SimpleQueue()
+    sub = session.declare_subscriber(  # first, so the wait for Status overlaps the queries
+        wire.status_key(run), lambda s: statuses.put(s.payload.to_bytes())
+    )
+    start = time.monotonic()
+    try:
+        if spec is None:
+            found = bus.discover_runs(session, timeout, run)
+            spec = found[0] if found else None
+        snap = Snapshot(run=run, experiment=experiment_summary(spec) if spec else {})
+        for _run, role, ident in alive_tokens(session, run, timeout):
+            snap.alive.setdefault(role, []).append(ident)
+        snap.archive_size = archive_size(session, run, timeout)
+        if snap.alive.get("master") or spec is not None:
+            snap.status = _next_status(statuses, run, start + timeout)
+    finally:
+        sub.undeclare()
+    if not (snap.experiment or snap.alive or snap.archive_size is not None or snap.status):
+        raise NothingAnswered(f"nothing on the bus answered for run {run} within {timeout:g} s")
+    return snap
+
+
+def _next_status(
+    statuses: queue.SimpleQueue[bytes], run: str, deadline: float
+) -> dict[str, Any] | None:
+    while (left := deadline - time.monotonic()) > 0:
+        try:
+            payload = statuses.get(timeout=left)
+        except queue.Empty:
+            break
+        try:
+            status = wire.Status.from_bytes(payload)
+        except wire.WireError:
+            continue
+        if status.run == run:
+            return status_dict(status)
+    return None
+
+
+# ---------------------------------------------------------------------------- printing
+
+
+def _returns(values: list[float], best: float) -> str:
+    if not values:
+        return "none yet"
+    shown = " ".join(f"{v:.4g}" for v in values[-8:])
+    more = f" (last 8 of {len(values)})" if len(values) > 8 else ""
+    mean = sum(values) / len(values)
+    return f"{shown}{more}; mean {mean:.4g}, best so far {best:.4g}"
+
+
+def render(snap: Snapshot) -> str:
+    """The human-readable report."""
+    exp, status = snap.experiment, snap.status
+    what = ", ".join(
+        f"{v} {k}" if k in ("population", "generations") else str(v)
+        for k, v in exp.items()
+        if v is not None and k != "num_params"
+    )
+    lines = [f"run          {snap.run}" + (f"  ({what})" if what else "  (no master answered)")]
+    if status is None:
+        lines.append("generation   ? (no Status from the master)")
+    else:
+        total = exp.get("generations")
+        of = f" of {total}" if total else ""
+        lines.append(f"generation   {status['generation']}{of}, phase {status['phase']}")
+        if status["phase"] != "done":
+            lines.append(f"episodes     {status['done']} / {status['total']} done")
+    workers = sorted(snap.alive.get("worker", []))
+    names = f": {', '.join(workers[:8])}{', ...' if len(workers) > 8 else ''}" if workers else ""
+    lines.append(f"workers      {len(workers)} alive{names}")
+    for role in ("master", "archive"):
+        ids = snap.alive.get(role, [])
+        lines.append(f"{role:<12} {'alive (' + ', '.join(ids) + ')' if ids else 'not alive'}")
+    size = "no answer" if snap.archive_size is None else f"{snap.archive_size} BCs"
+    lines.append(f"archive size {size}")
+    if status is not None:
+        lines.append(f"last returns {_returns(status['last_returns'], status['best_return'])}")
+    return "\n".join(lines)
+
+
+# ---------------------------------------------------------------------------- command line
+
+
+def configure(parser: argparse.ArgumentParser) -> None:
+    """Add the status options (the zenoh options come from the CLI)."""
+    parser.add_argument("--run", help="run id (default: the newest run on the bus)")
+    parser.add_argument(
+        "--timeout",
+        type=float,
+        default=DEFAULT_TIMEOUT,
+        help="seconds to wait for the router and for each answer (default: %(default)s)",
+    )
+    parser.add_argument("--json", action="store_true", help="print one JSON object instead")
+
+
+def run(args: argparse.Namespace) -> int:
+    """Entry point of ``nsres status``."""
+    timeout = float(args.timeout)
+    if timeout <= 0:
+        print(f"nsres status: --timeout must be > 0, got {args.timeout}", file=sys.stderr)
+        return 2
+    if args.log_level == "info":  # the report is the output: session chatter only on request
+        logging.getLogger("nsres.bus").setLevel(logging.WARNING)
+    conf = bus.zenoh_config_from_args(args)
+    hint = "" if bus.connect_endpoints(conf) else " (give --connect tcp/ROUTER:7447)"
+    try:
+        with open_bounded(conf, "status", timeout) as session:
+            snap = snapshot(session, wire.check_run(args.run) if args.run else None, timeout)
+    except ConnectError as exc:
+        print(f"nsres status: {exc}", file=sys.stderr)
+        return 1
+    except NothingAnswered as exc:
+        print(f"nsres status: {exc}{hint}", file=sys.stderr)
+        return 1
+    except wire.WireError as exc:
+        print(f"nsres status: {exc}", file=sys.stderr)
+        return 2
+    print(json.dumps(dataclasses.asdict(snap)) if args.json else render(snap), flush=True)
+    return 0
