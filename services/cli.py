@@ -22,6 +22,7 @@ import time
 from collections.abc import Callable
 from pathlib import Path
 
+from common.bus import ZenohArgsError
 from common.config import Config, ConfigError, load_config
 
 log = logging.getLogger("nsres")
@@ -264,6 +265,9 @@ def main(argv: list[str] | None = None) -> int:
         return int(args.func(args) or 0)
     except ConfigError as err:
         print(f"nsres {args.command}: config error: {err}", file=sys.stderr)
+        return 2
+    except ZenohArgsError as err:
+        print(f"nsres {args.command}: {err}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         return 130

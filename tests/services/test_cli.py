@@ -1,0 +1,121 @@
+"""The nsres command line: bad values fail at start naming the field; dead routers are said."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+
+import pytest
+
+from tests.services.conftest import free_port, wait_for
+
+
+def nsres(*args: str, timeout: float = 60) -> subprocess.CompletedProcess:
+    """Run `python -m services.cli ARGS` to completion."""
+    return subprocess.run(
+        [sys.executable, "-m", "services.cli", *args],
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+    )
+
+
+@pytest.mark.parametrize(
+    ("args", "named"),
+    [
+        (["run", "--set", "strategy.population=7"], "strategy.population"),
+        (["run", "--set", "strategy.sigma=-1"], "strategy.sigma"),
+        (["run", "--set", "novelty.kind=cosine"], "novelty.kind"),
+        (["run", "--set", "strategy.nonsense=1"], "strategy.nonsense"),
+        (["run", "--set", "population"], "--set"),
+        (["run", "--preset", "no-such-preset"], "no-such-preset"),
+        (["run", "--workers", "0"], "--workers"),
+        (["master", "--config", "/nonexistent/config.toml"], "--config"),
+        (["worker", "--batch", "0"], "--batch"),
+        (["worker", "--connect", "not an endpoint"], "--connect"),
+    ],
+)
+def test_bad_values_fail_at_start_naming_the_field(args: list[str], named: str) -> None:
+    result = nsres(*args)
+    assert result.returncode == 2, result.stderr
+    assert named in result.stderr
+    assert "Traceback" not in result.stderr
+
+
+def test_environment_variables_set_options(tmp_path) -> None:
+    env_result = subprocess.run(
+        [sys.executable, "-m", "services.cli", "run"],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        env={"NSRES_WORKERS": "0", "PATH": "/usr/bin:/bin"},
+    )
+    assert env_result.returncode == 2 and "--workers" in env_result.stderr
+
+
+def test_worker_with_unreachable_router_says_so_and_joins_when_it_comes_up(tmp_path) -> None:
+    port = free_port()
+    log = tmp_path / "worker.log"
+    with open(log, "wb") as out:
+        worker = subprocess.Popen(
+            [
+                sys.executable,
+                "-m",
+                "services.cli",
+                "worker",
+                "--mode",
+                "client",
+                "--connect",
+                f"tcp/127.0.0.1:{port}",
+            ],
+            stdout=out,
+            stderr=subprocess.STDOUT,
+        )
+    router = None
+    try:
+        wait_for(lambda: "waiting for router" in log.read_text(), 60, "a waiting line")
+        assert worker.poll() is None
+        router = subprocess.Popen(
+            [sys.executable, "-m", "services.cli", "router", "--listen", f"tcp/127.0.0.1:{port}"],
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.DEVNULL,
+        )
+        wait_for(lambda: "no run" in log.read_text(), 60, "the worker looking for a run")
+    finally:
+        for proc in (worker, router):
+            if proc is not None:
+                proc.terminate()
+                proc.wait(30)
+    assert worker.returncode == 0, log.read_text()
+
+
+def test_nsres_run_runs_everything_with_one_command(tmp_path) -> None:
+    result = nsres(
+        "run",
+        "--workers",
+        "2",
+        "--out-dir",
+        str(tmp_path),
+        "--run-id",
+        "cli",
+        "--set",
+        "env.id=CartPole-v1",
+        "--set",
+        "strategy.population=10",
+        "--set",
+        "strategy.noise_table_size=100000",
+        "--generations",
+        "2",
+        timeout=300,
+    )
+    assert result.returncode == 0, result.stderr[-3000:]
+    folder = tmp_path / "cli"
+    rows = (folder / "metrics.csv").read_text().splitlines()
+    assert len(rows) == 3
+    assert (folder / "checkpoints" / "latest.pt").exists()
+    assert (folder / "config.toml").exists() and (folder / "archive" / "archive.bin").exists()
+    assert sorted(p.name for p in (folder / "logs").iterdir()) == [
+        "archive.log",
+        "worker-0.log",
+        "worker-1.log",
+    ]
