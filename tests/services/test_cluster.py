@@ -84,11 +84,13 @@ class ResultWatch:
 def test_kill_9_of_a_worker_mid_generation_loses_and_doubles_nothing(
     cluster_factory, reference_runs
 ) -> None:
-    cluster = cluster_factory("kill-worker", **{"strategy.population": 16})
+    cluster = cluster_factory("kill-worker", **{"strategy.population": 16, "run.generations": 3})
     victim_seen = threading.Event()
+    workers_seen: set[str] = set()
 
     def on_result(result: wire.Result) -> None:
-        if result.worker == "victim" and result.generation == 1 and result.knn >= 0:
+        workers_seen.add(result.worker)
+        if result.worker == "victim" and result.generation == 1:
             victim_seen.set()
 
     watch = ResultWatch(cluster, on_result)
@@ -99,6 +101,7 @@ def test_kill_9_of_a_worker_mid_generation_loses_and_doubles_nothing(
         cluster.master()
         wait_for(victim_seen.is_set, 120, "a generation-1 result from the victim")
         cluster.kill("victim", signal.SIGKILL)
+        cluster.worker("latecomer")  # joins mid-run: fetches the spec and the current job
         assert cluster.wait_exit("master") == 0, cluster.log("master")
     finally:
         watch.close()
@@ -106,6 +109,7 @@ def test_kill_9_of_a_worker_mid_generation_loses_and_doubles_nothing(
     assert all(int(r["episodes"]) == 16 for r in rows)
     assert sum(int(r["reassigned_tasks"]) for r in rows) >= 1  # the victim held 3 more
     assert "left holding" in cluster.log("master")
+    assert "latecomer" in workers_seen, cluster.log("latecomer")
     _assert_matches_reference(cluster, reference_runs)
 
 
