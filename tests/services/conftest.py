@@ -58,9 +58,9 @@ def wait_for(predicate: Callable[[], object], timeout: float, what: str) -> obje
 class Cluster:
     """A router plus any number of nsres service processes, with logs in tmp."""
 
-    def __init__(self, root: Path, config: Config) -> None:
+    def __init__(self, root: Path, config: Config, endpoint: str | None = None) -> None:
         self.root, self.config = root, config
-        self.endpoint = f"tcp/127.0.0.1:{free_port()}"
+        self.endpoint = endpoint or f"tcp/127.0.0.1:{free_port()}"
         self.logs = root / "logs"
         self.logs.mkdir(parents=True, exist_ok=True)
         self.preset = root / "preset.toml"
@@ -69,8 +69,9 @@ class Cluster:
         self.preset.write_text(to_toml(config.to_dict()))
         self.procs: dict[str, subprocess.Popen] = {}
         self.files = RunFiles(Path(config.run.out_dir) / config.run.run_id)
-        self.start("router", "router", "--listen", self.endpoint, client=False)
-        self.wait_log("router", "router listening", 30)
+        if endpoint is None:  # otherwise share another cluster's router
+            self.start("router", "router", "--listen", self.endpoint, client=False)
+            self.wait_log("router", "router listening", 30)
 
     def start(self, name: str, command: str, *args: str, client: bool = True) -> subprocess.Popen:
         """Start one service process, logging to logs/<name>.log."""
@@ -167,9 +168,10 @@ def cluster_factory(tmp_path: Path) -> Iterator[Callable[..., Cluster]]:
     """Make clusters (each with its own router) that are torn down after the test."""
     clusters: list[Cluster] = []
 
-    def make(run_id: str, **overrides: object) -> Cluster:
+    def make(run_id: str, router_of: Cluster | None = None, **overrides: object) -> Cluster:
         root = tmp_path / run_id
-        cluster = Cluster(root, tiny_config(root, run_id, **overrides))
+        endpoint = router_of.endpoint if router_of else None
+        cluster = Cluster(root, tiny_config(root, run_id, **overrides), endpoint)
         clusters.append(cluster)
         return cluster
 

@@ -257,3 +257,18 @@ def test_garbage_on_every_key_is_rejected_counted_and_changes_nothing(
         assert cluster.log(service).count("rejected") == expected, cluster.log(service)[-4000:]
     assert sum(int(r["dropped_results"]) for r in cluster.metrics()) == 1
     _assert_matches_reference(cluster, reference_runs)
+
+
+def test_two_runs_share_one_bus_without_mixing(cluster_factory, reference_runs) -> None:
+    first = cluster_factory("shared-a", **{"env.id": "CartPole-v1"})
+    second = cluster_factory(
+        "shared-b", router_of=first, **{"env.id": "CartPole-v1", "run.seed": 8}
+    )
+    for cluster in (first, second):
+        cluster.archive()
+        cluster.worker(f"{cluster.config.run.run_id}-w", "--run", cluster.config.run.run_id)
+        cluster.master()
+    for cluster in (first, second):
+        assert cluster.wait_exit("master") == 0, cluster.log("master")
+        _assert_matches_reference(cluster, reference_runs)
+    assert deterministic(first.metrics()) != deterministic(second.metrics())
