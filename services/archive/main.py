@@ -32,8 +32,6 @@ class ArchiveSettings:
     """Run id to serve; empty means the run of the first master spec found on the bus."""
     data_dir: str = "runs"
     """Folder that holds ``<run>/archive/archive.bin``."""
-    k: int = 0
-    """Default k when a query does not give one; 0 means from the spec."""
     query_timeout_s: float = 5.0
     """Timeout of one spec query while discovering the run (retried)."""
 

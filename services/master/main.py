@@ -12,21 +12,27 @@ import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 import zenoh
 
 from common import wire
 from common.algorithm import Outcome, initialise, run_generation
+from common.analysis import tensorboard_scalars
 from common.bus import MasterBus, open_session
 from common.checkpoint import load_checkpoint, save_checkpoint
-from common.config import Config
+from common.config import Config, ConfigError
 from common.experiment import initial_thetas, reference_batch
 from common.noise import NoiseTable
+from common.policy import Policy
 from common.rollout import Task, env_from_config, policy_from_config
 from common.runfiles import RunFiles
 from common.strategy import State
 from common.taskboard import TaskBoard
+
+if TYPE_CHECKING:
+    from torch.utils.tensorboard import SummaryWriter
 
 log = logging.getLogger("nsres.master")
 
@@ -45,6 +51,8 @@ class MasterSettings:
     """Timeout of one archive query; queries are retried until the archive answers."""
     progress: bool = True
     """Show a progress bar (when stderr is a terminal)."""
+    tensorboard: bool = False
+    """Also write every generation's metrics as TensorBoard scalars to runs/<id>/tensorboard/."""
 
 
 class BusBackend:
@@ -136,21 +144,25 @@ class BusBackend:
         return [self._outcome(r, phase) for r in board.ordered_results()]
 
     def _wait(self, board: TaskBoard, phase: str, generation: int) -> None:
-        """Wait for the job, showing progress and publishing status."""
+        """Wait for the job, showing progress (episodes, steps/s, workers, ETA) and status."""
         from tqdm import tqdm
 
+        self._run_start = getattr(self, "_run_start", time.monotonic())
         bar = tqdm(
             total=board.num_tasks,
             desc=f"gen {generation} {phase}",
             unit="ep",
             leave=False,
+            dynamic_ncols=True,
             disable=None if self.settings.progress else True,
         )
-        last_note = time.monotonic()
+        start = last_note = time.monotonic()
         while not board.wait(0.5):
             done, _, _ = board.progress()
             bar.update(done - bar.n)
-            bar.set_postfix(workers=len(self.workers))
+            steps = sum(r.length for r in list(board.results.values()))
+            rate = steps / max(time.monotonic() - start, 1e-9)
+            bar.set_postfix_str(f"{rate:,.0f} steps/s, {len(self.workers)} workers", refresh=False)
             self._status(board, phase, generation)
             if not self.workers and time.monotonic() - last_note > 10:
                 log.info("waiting for workers (none alive) on run %s", self.bus.run)
@@ -162,6 +174,7 @@ class BusBackend:
         """Publish progress for ``nsres status`` and the spy."""
         done, _, _ = board.progress()
         returns = [float(r.episode_return) for r in list(board.results.values())[-64:]]
+        job = self.job
         self.bus.publish_status(
             wire.Status(
                 run=self.bus.run,
@@ -170,10 +183,10 @@ class BusBackend:
                 done=done,
                 total=board.num_tasks,
                 workers=len(self.workers),
-                archive_size=0,
+                archive_size=job.archive_version if job is not None else 0,
                 last_returns=returns,
                 best_return=max(returns, default=0.0),
-                elapsed_s=0.0,
+                elapsed_s=time.monotonic() - getattr(self, "_run_start", time.monotonic()),
             )
         )
 
@@ -234,7 +247,7 @@ class BusBackend:
             log.warning("%s: no answer from the archive of run %s; retrying", what, self.bus.run)
 
 
-def make_spec(config: Config) -> tuple[wire.Spec, int]:
+def make_spec(config: Config) -> tuple[wire.Spec, Policy]:
     """The experiment spec workers need (config, θ length, reference batch)."""
     env = env_from_config(config)
     ref = reference_batch(config, env)
@@ -249,7 +262,9 @@ def make_spec(config: Config) -> tuple[wire.Spec, int]:
     return spec, policy
 
 
-def _start_state(settings: MasterSettings, files: RunFiles, backend: BusBackend, policy) -> State:
+def _start_state(
+    settings: MasterSettings, files: RunFiles, backend: BusBackend, policy: Policy
+) -> State:
     """A fresh initialised state, or the checkpoint's when resuming."""
     config = settings.config
     if settings.resume and files.latest.exists():
@@ -262,12 +277,39 @@ def _start_state(settings: MasterSettings, files: RunFiles, backend: BusBackend,
 
 
 def _summary(metrics: dict) -> str:
-    """One line per generation."""
+    """One line per generation: best and mean return, eval return, KNN, LID, archive size."""
+    steps_per_s = metrics["timesteps"] / max(metrics["wall_s"], 1e-9)
     return (
-        "gen {generation:>3} parent {parent} return mean {return_mean:.1f} max {return_max:.1f}"
+        "gen {generation:>3} parent {parent} | return max {return_max:.1f} mean {return_mean:.1f}"
         " | eval {eval_return:.1f} (best {best_eval_return:.1f}) | knn {knn_mean:.3g}"
-        " lid {lid_mean:.3g} | archive {archive_size} | {wall_s:.1f}s"
-    ).format(**metrics)
+        " lid {lid_mean:.3g} | archive {archive_size} | {episodes} ep {timesteps} steps"
+        " {steps_per_s:,.0f} steps/s | {wall_s:.1f}s"
+    ).format(**metrics, steps_per_s=steps_per_s)
+
+
+TENSORBOARD_FIX = "pip install 'nsres[tensorboard]' (or: pip install tensorboard==2.21.0)"
+
+
+def require_tensorboard() -> None:
+    """Fail at start, naming the fix, when TensorBoard output is asked for but not installed."""
+    try:
+        from torch.utils.tensorboard import SummaryWriter  # noqa: F401
+    except ImportError:
+        raise ConfigError(
+            f"--tensorboard needs the tensorboard package: {TENSORBOARD_FIX}"
+        ) from None
+
+
+def _tensorboard(
+    settings: MasterSettings, files: RunFiles, generation: int
+) -> SummaryWriter | None:
+    """A SummaryWriter on runs/<id>/tensorboard/, or None; redone generations are purged."""
+    if not settings.tensorboard:
+        return None
+    require_tensorboard()
+    from torch.utils.tensorboard import SummaryWriter
+
+    return SummaryWriter(str(files.root / "tensorboard"), purge_step=generation or None)
 
 
 def run_master(bus: MasterBus, settings: MasterSettings) -> State:
@@ -286,6 +328,7 @@ def run_master(bus: MasterBus, settings: MasterSettings) -> State:
     bus.declare_alive()
     noise = NoiseTable(config.strategy.noise_seed, config.strategy.noise_table_size)
     state = _start_state(settings, files, backend, policy)
+    writer = _tensorboard(settings, files, state.generation)
     dropped, reassigned = 0, 0  # counted from the start, so the first row includes init
     while state.generation < config.run.generations:
         state, metrics = run_generation(config, state, backend, noise)
@@ -304,6 +347,12 @@ def run_master(bus: MasterBus, settings: MasterSettings) -> State:
             }
             save_checkpoint(files.best, state, extra)
         log.info("%s", _summary(metrics))
+        if writer is not None:
+            for tag, value in tensorboard_scalars(metrics).items():
+                writer.add_scalar(tag, value, metrics["generation"])
+            writer.flush()
+    if writer is not None:
+        writer.close()
     backend.finish(state)
     return state
 
