@@ -1,0 +1,578 @@
+"""Run folders as numbers: repeats grouped, the thesis' figures and comparison table, sweeps,
+and episodes of a checkpoint's parent.
+
+Thesis §5.3: a score curve per group of repeated runs with the mean as a line and the
+per-generation minimum and maximum over the repeats as a band (Figs. 5–7); the mean KNN and
+LID novelty per generation, each min–max normalised to [0, 1] (Fig. 8, §5.3.3); maximum and
+average scores, and how many generations a method needs to reach a score (§5.3.2).
+
+Everything here reads run folders (``common.runfiles``) or plays episodes in-process; nothing
+draws, prints or touches the bus. ``services/plot.py``, ``report.py``, ``sweep.py`` and
+``replay.py`` are the thin commands on top.
+"""
+
+from __future__ import annotations
+
+import enum
+import json
+import math
+import re
+from collections.abc import Callable, Iterable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from common.checkpoint import load_checkpoint
+from common.config import Config
+from common.envs import AtariEnv
+from common.runfiles import METRIC_FIELDS, RunFiles
+
+__all__ = [
+    "GROUP_IGNORED",
+    "SCORE_COLUMNS",
+    "Band",
+    "CheckpointPlayer",
+    "Group",
+    "GroupSummary",
+    "Run",
+    "RunStatus",
+    "config_difference",
+    "default_threshold",
+    "find_runs",
+    "first_reach",
+    "group_key",
+    "group_runs",
+    "load_run",
+    "minmax",
+    "novelty_curves",
+    "parse_int_list",
+    "run_status",
+    "score_band",
+    "series",
+    "summarise",
+    "summary_table",
+    "sweep_configs",
+    "tensorboard_scalars",
+]
+
+SCORE_COLUMNS = ("eval_return", "best_eval_return", "return_max", "return_mean")
+"""Columns that can serve as "the score"; ``eval_return`` (the updated θ's episode) is the
+default, as in the NSR-ES papers' learning curves."""
+
+GROUP_IGNORED = ("preset", "run.run_id", "run.seed", "run.out_dir")
+"""Config fields that may differ between repeats of one experiment."""
+
+NOVELTY_ORDER = ("knn", "lid", "hybrid")
+
+
+# --- runs and groups ------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Run:
+    """One run folder: its resolved config and its metrics, one float array per column."""
+
+    path: Path
+    config: Config
+    metrics: dict[str, np.ndarray]
+
+    @property
+    def run_id(self) -> str:
+        """The run id (the folder name for runs made by nsres)."""
+        return self.config.run.run_id or self.path.name
+
+    @property
+    def generations(self) -> int:
+        """Generations with a metrics row."""
+        return len(self.metrics["generation"])
+
+
+def _float(cell: str) -> float:
+    """A CSV cell as a float; empty or unparsable cells are NaN."""
+    try:
+        return float(cell)
+    except (TypeError, ValueError):
+        return math.nan
+
+
+def load_run(path: str | Path) -> Run:
+    """Read config.toml and metrics.csv of one run folder (rows ordered by generation)."""
+    files = RunFiles(path)
+    if not files.config_path.exists():
+        raise FileNotFoundError(f"{path} is not a run folder (no config.toml)")
+    rows = sorted(files.read_metrics(), key=lambda r: _float(r["generation"]))
+    metrics = {c: np.array([_float(r.get(c, "")) for r in rows]) for c in METRIC_FIELDS}
+    return Run(Path(path), files.load_config(), metrics)
+
+
+def find_runs(paths: Iterable[str | Path]) -> list[Run]:
+    """Runs named by paths: each a run folder, or a folder whose subfolders are run folders."""
+    runs: list[Run] = []
+    for raw in paths:
+        path = Path(raw)
+        if (path / "config.toml").exists():
+            runs.append(load_run(path))
+            continue
+        children = sorted(p for p in path.glob("*/config.toml")) if path.is_dir() else []
+        if not children:
+            raise FileNotFoundError(f"{path}: not a run folder nor a folder of run folders")
+        runs += [load_run(c.parent) for c in children]
+    return runs
+
+
+def _flat(data: dict[str, Any], prefix: str = "") -> dict[str, Any]:
+    """A nested config dict as {dotted.key: value}."""
+    out: dict[str, Any] = {}
+    for key, value in data.items():
+        if isinstance(value, dict):
+            out |= _flat(value, f"{prefix}{key}.")
+        else:
+            out[f"{prefix}{key}"] = value
+    return out
+
+
+def _grouping_fields(config: Config) -> dict[str, Any]:
+    """The config fields that define an experiment (everything but seed, id and folder)."""
+    return {k: v for k, v in _flat(config.to_dict()).items() if k not in GROUP_IGNORED}
+
+
+def group_key(config: Config) -> str:
+    """Runs with equal keys are repeats of one experiment (same config up to the seed)."""
+    return json.dumps(_grouping_fields(config), sort_keys=True)
+
+
+@dataclass(frozen=True)
+class Group:
+    """Repeated runs of one experiment, with a short human label."""
+
+    label: str
+    runs: tuple[Run, ...]
+
+    @property
+    def config(self) -> Config:
+        """The config of the first run (equal to the others' up to the seed)."""
+        return self.runs[0].config
+
+    @property
+    def env_id(self) -> str:
+        """The game or gymnasium id."""
+        return self.config.env.id
+
+    @property
+    def novelty(self) -> str:
+        """The novelty measure that drives the search: knn, lid or hybrid."""
+        return self.config.novelty.kind.value
+
+    @property
+    def generations(self) -> int:
+        """Generations every run of the group has reached."""
+        return min(r.generations for r in self.runs)
+
+
+def _base_label(config: Config) -> str:
+    """'Frostbite LID k=10', with the algorithm when it is not NSR-ES."""
+    label = f"{config.env.id} {config.novelty.kind.value.upper()} k={config.novelty.k}"
+    algorithm = config.strategy.algorithm.value
+    return label if algorithm == "nsr-es" else f"{label} {algorithm.upper()}"
+
+
+def _labels(configs: list[Config]) -> list[str]:
+    """Base labels, extended by the fields that tell groups with equal base labels apart."""
+    bases = [_base_label(c) for c in configs]
+    labels = list(bases)
+    for base in set(bases):
+        same = [i for i, b in enumerate(bases) if b == base]
+        if len(same) < 2:
+            continue
+        fields = [_grouping_fields(configs[i]) for i in same]
+        differing = sorted(k for k in fields[0] if len({json.dumps(f[k]) for f in fields}) > 1)
+        for i, f in zip(same, fields, strict=True):
+            extra = " ".join(f"{k.split('.')[-1]}={f[k]}" for k in differing)
+            labels[i] = f"{base} {extra}"
+    return labels
+
+
+def group_runs(runs: Sequence[Run]) -> list[Group]:
+    """Runs grouped into repeats, ordered by game, novelty (KNN, LID, hybrid), k and label.
+
+    Runs without any metrics row are left out.
+    """
+    by_key: dict[str, list[Run]] = {}
+    for run in runs:
+        if run.generations:
+            by_key.setdefault(group_key(run.config), []).append(run)
+    members = [sorted(rs, key=lambda r: (r.config.run.seed, r.run_id)) for rs in by_key.values()]
+    labels = _labels([rs[0].config for rs in members])
+    groups = [Group(label, tuple(rs)) for label, rs in zip(labels, members, strict=True)]
+
+    def order(g: Group) -> tuple:
+        kind = NOVELTY_ORDER.index(g.novelty) if g.novelty in NOVELTY_ORDER else 99
+        return (g.env_id, kind, g.config.novelty.k, g.label)
+
+    return sorted(groups, key=order)
+
+
+# --- curves (Figs. 5–8) ---------------------------------------------------------------
+
+
+def series(group: Group, column: str) -> np.ndarray:
+    """(runs, generations) values of a metrics column over the generations all runs reached."""
+    if column not in METRIC_FIELDS:
+        raise ValueError(f"unknown metrics column {column!r}")
+    n = group.generations
+    return np.stack([run.metrics[column][:n] for run in group.runs])
+
+
+@dataclass(frozen=True)
+class Band:
+    """A score curve over repeats: the mean as a line, min and max as a band (Figs. 5–7)."""
+
+    generation: np.ndarray
+    mean: np.ndarray
+    low: np.ndarray
+    high: np.ndarray
+
+
+def score_band(group: Group, column: str = "eval_return") -> Band:
+    """Mean, minimum and maximum over the group's runs of column, per generation."""
+    values = series(group, column)
+    generation = group.runs[0].metrics["generation"][: group.generations]
+    return Band(generation, values.mean(axis=0), values.min(axis=0), values.max(axis=0))
+
+
+def minmax(values: np.ndarray) -> np.ndarray:
+    """values scaled to [0, 1] by their min and max (NaNs ignored); a constant gives 0."""
+    values = np.asarray(values, dtype=np.float64)
+    finite = values[np.isfinite(values)]
+    if finite.size == 0:
+        return np.zeros_like(values)
+    low, high = finite.min(), finite.max()
+    if high == low:
+        return np.where(np.isfinite(values), 0.0, np.nan)
+    return (values - low) / (high - low)
+
+
+def novelty_curves(group: Group) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(generation, KNN, LID): each the mean over runs, then min–max normalised (Fig. 8)."""
+    generation = group.runs[0].metrics["generation"][: group.generations]
+    knn = minmax(series(group, "knn_mean").mean(axis=0))
+    lid = minmax(series(group, "lid_mean").mean(axis=0))
+    return generation, knn, lid
+
+
+# --- the comparison table (§5.3.2, §5.3.3) --------------------------------------------
+
+
+def first_reach(scores: np.ndarray, threshold: float) -> int | None:
+    """Generations run until a score first reached threshold (row g counts g + 1), or None."""
+    hits = np.flatnonzero(np.asarray(scores) >= threshold)
+    return int(hits[0]) + 1 if hits.size else None
+
+
+def default_threshold(groups: Sequence[Group], column: str = "eval_return") -> float:
+    """The median over all runs of each run's maximum score: half the runs reach it."""
+    maxima = [float(np.nanmax(series(g, column)[i])) for g in groups for i in range(len(g.runs))]
+    if not maxima:
+        raise ValueError("no runs with metrics")
+    return float(np.median(maxima))
+
+
+@dataclass(frozen=True)
+class GroupSummary:
+    """One row of the thesis' comparison of KNN- and LID-driven NSR-ES."""
+
+    group: str
+    env: str
+    novelty: str
+    k: int
+    runs: int
+    generations: int
+    max_score: float
+    """Highest score of any run in any generation."""
+    mean_score: float
+    """Average score over runs and generations."""
+    final_score: float
+    """Average over runs of the last common generation's score."""
+    threshold: float
+    first_reach: int | None
+    """Fewest generations any run needed to reach threshold."""
+    runs_reaching: int
+    """Runs that reached threshold at all."""
+    knn_mean: float
+    lid_mean: float
+    knn_lid_corr: float
+    """Pearson correlation of the mean KNN and mean LID curves (same trend: near 1)."""
+    knn_fluctuation: float
+    """Mean absolute change per generation of the normalised KNN curve (Fig. 8)."""
+    lid_fluctuation: float
+    """The same for LID."""
+
+
+def _corr(a: np.ndarray, b: np.ndarray) -> float:
+    """Pearson correlation, NaN when either series is constant or too short."""
+    if a.size < 2 or np.ptp(a) == 0 or np.ptp(b) == 0:
+        return math.nan
+    return float(np.corrcoef(a, b)[0, 1])
+
+
+def _fluctuation(curve: np.ndarray) -> float:
+    """Mean absolute step of a curve (NaN for fewer than two points)."""
+    return float(np.mean(np.abs(np.diff(curve)))) if curve.size > 1 else math.nan
+
+
+def summarise(group: Group, column: str, threshold: float) -> GroupSummary:
+    """The comparison row of one group, scored by column."""
+    scores = series(group, column)
+    reach = [first_reach(s, threshold) for s in scores]
+    reached = [r for r in reach if r is not None]
+    knn, lid = series(group, "knn_mean").mean(axis=0), series(group, "lid_mean").mean(axis=0)
+    _, knn_norm, lid_norm = novelty_curves(group)
+    return GroupSummary(
+        group=group.label,
+        env=group.env_id,
+        novelty=group.novelty,
+        k=group.config.novelty.k,
+        runs=len(group.runs),
+        generations=group.generations,
+        max_score=float(np.nanmax(scores)),
+        mean_score=float(np.nanmean(scores)),
+        final_score=float(np.nanmean(scores[:, -1])),
+        threshold=float(threshold),
+        first_reach=min(reached) if reached else None,
+        runs_reaching=len(reached),
+        knn_mean=float(np.nanmean(knn)),
+        lid_mean=float(np.nanmean(lid)),
+        knn_lid_corr=_corr(knn, lid),
+        knn_fluctuation=_fluctuation(knn_norm),
+        lid_fluctuation=_fluctuation(lid_norm),
+    )
+
+
+SUMMARY_HEADERS = (
+    ("group", "group"),
+    ("runs", "runs"),
+    ("generations", "generations"),
+    ("max_score", "max score"),
+    ("mean_score", "mean score"),
+    ("final_score", "final score"),
+    ("first_reach", "generations to {threshold}"),
+    ("runs_reaching", "runs reaching {threshold}"),
+    ("knn_mean", "mean KNN"),
+    ("lid_mean", "mean LID"),
+    ("knn_lid_corr", "KNN–LID corr"),
+    ("knn_fluctuation", "KNN fluctuation"),
+    ("lid_fluctuation", "LID fluctuation"),
+)
+"""(field, human header) of the comparison table, in order."""
+
+
+def _fmt(value: Any) -> str:
+    """A table cell: 4 significant digits for floats, '–' for missing values."""
+    if value is None or (isinstance(value, float) and math.isnan(value)):
+        return "–"
+    if isinstance(value, float):
+        return f"{value:.4g}"
+    return str(value)
+
+
+def summary_table(summaries: Sequence[GroupSummary], machine: bool = False) -> list[list[str]]:
+    """Header row plus one row per group; machine=True gives field names and full floats."""
+    if not summaries:
+        return []
+    threshold = _fmt(summaries[0].threshold)
+    head = [f if machine else h.format(threshold=threshold) for f, h in SUMMARY_HEADERS]
+    if machine:
+        head += ["env", "novelty", "k", "threshold"]
+    rows = [head]
+    for s in summaries:
+        values = [getattr(s, f) for f, _ in SUMMARY_HEADERS]
+        if machine:
+            values += [s.env, s.novelty, s.k, s.threshold]
+            rows.append(
+                ["" if v is None else repr(v) if isinstance(v, float) else str(v) for v in values]
+            )
+        else:
+            rows.append([_fmt(v) for v in values])
+    return rows
+
+
+# --- sweeps ---------------------------------------------------------------------------
+
+
+def parse_int_list(text: str, what: str) -> list[int]:
+    """'0,1,2' or '0-4' (inclusive) as a list of distinct non-negative ints, in order."""
+    values: list[int] = []
+    for part in (p.strip() for p in text.split(",") if p.strip()):
+        match = re.fullmatch(r"(\d+)(?:-(\d+))?", part)
+        if match is None:
+            raise ValueError(f"{what}: expected integers like 0,1,2 or 0-4, got {text!r}")
+        start, end = int(match[1]), int(match[2] or match[1])
+        values += range(start, end + 1)
+    if not values:
+        raise ValueError(f"{what}: no values in {text!r}")
+    return list(dict.fromkeys(values))
+
+
+def sweep_configs(base: Config, name: str, seeds: Sequence[int], ks: Sequence[int]) -> list[Config]:
+    """One config per (k, seed), with run id '<name>-k<k>-s<seed>' (stable, so it can resume)."""
+    return [
+        base.replace(**{"novelty.k": k, "run.seed": seed, "run.run_id": f"{name}-k{k}-s{seed}"})
+        for k in ks
+        for seed in seeds
+    ]
+
+
+class RunStatus(enum.StrEnum):
+    """Where a sweep's run stands on disk."""
+
+    NEW = "new"
+    """No folder, or a folder without a checkpoint: start from scratch."""
+    PARTIAL = "partial"
+    """A checkpoint but fewer metrics rows than generations: resume."""
+    DONE = "done"
+    """Metrics for every generation: skip."""
+
+
+def run_status(path: str | Path, generations: int) -> RunStatus:
+    """NEW, PARTIAL or DONE for the run folder at path with this generation budget."""
+    files = RunFiles(path)
+    rows = {int(_float(r["generation"])) for r in files.read_metrics()}
+    if rows >= set(range(generations)) and files.latest.exists():
+        return RunStatus.DONE
+    return RunStatus.PARTIAL if files.latest.exists() else RunStatus.NEW
+
+
+def config_difference(a: Config, b: Config) -> str | None:
+    """The first field (besides the preset name) where two configs differ, as text, or None."""
+    fa, fb = _flat(a.to_dict()), _flat(b.to_dict())
+    for key in sorted(set(fa) | set(fb)):
+        if key != "preset" and fa.get(key) != fb.get(key):
+            return f"{key}: {fa.get(key)!r} on disk, {fb.get(key)!r} requested"
+    return None
+
+
+# --- TensorBoard ----------------------------------------------------------------------
+
+_TB_GROUPS = {
+    "return_mean": "return/mean",
+    "return_std": "return/std",
+    "return_min": "return/min",
+    "return_max": "return/max",
+    "eval_return": "eval/return",
+    "best_eval_return": "eval/best_return",
+    "knn_mean": "novelty/knn_mean",
+    "lid_mean": "novelty/lid_mean",
+    "archive_size": "novelty/archive_size",
+    "parent": "search/parent",
+    "parent_probability": "search/parent_probability",
+    "reward_weight": "search/reward_weight",
+    "knn_weight": "search/knn_weight",
+    "grad_norm": "search/grad_norm",
+    "update_norm": "search/update_norm",
+    "episodes": "run/episodes",
+    "timesteps": "run/timesteps",
+    "dropped_results": "run/dropped_results",
+    "reassigned_tasks": "run/reassigned_tasks",
+    "wall_s": "run/wall_s",
+}
+
+
+def tensorboard_scalars(metrics: dict[str, Any]) -> dict[str, float]:
+    """TensorBoard tag → value for one generation's metrics (finite numbers only)."""
+    out: dict[str, float] = {}
+    for column, tag in _TB_GROUPS.items():
+        value = metrics.get(column)
+        if isinstance(value, (int, float, np.number)) and math.isfinite(float(value)):
+            out[tag] = float(value)
+    return out
+
+
+# --- episodes of a checkpoint (replay, eval) ------------------------------------------
+
+
+class _FrameTap:
+    """An env that passes everything through and hands each screen to a callback."""
+
+    def __init__(self, env: AtariEnv, on_frame: Callable[[np.ndarray, float], None]) -> None:
+        self._env, self._on_frame, self._return = env, on_frame, 0.0
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self._env, name)
+
+    def reset(self, seed: int) -> np.ndarray:
+        """Reset the env; the first screen goes to the callback."""
+        obs = self._env.reset(seed)
+        self._return = 0.0
+        self._on_frame(self._env.ale.getScreenRGB(), self._return)
+        return obs
+
+    def step(self, action: np.ndarray | int) -> tuple[np.ndarray, float, bool]:
+        """Step the env; the screen after the step goes to the callback."""
+        obs, reward, done = self._env.step(action)
+        self._return += reward
+        self._on_frame(self._env.ale.getScreenRGB(), self._return)
+        return obs, reward, done
+
+
+class CheckpointPlayer:
+    """Plays the unperturbed θ of one parent of a run's checkpoint, as evaluation episodes do."""
+
+    def __init__(self, run: str | Path, checkpoint: str = "best", parent: int | None = None):
+        from common.experiment import reference_batch
+        from common.noise import NoiseTable
+        from common.rollout import Evaluator, env_from_config
+
+        files = RunFiles(run)
+        self.config = files.load_config()
+        path = {"best": files.best, "latest": files.latest}.get(checkpoint, Path(checkpoint))
+        self.state, self.extra = load_checkpoint(path)
+        self.checkpoint = path
+        self.parent = self._choose_parent(parent)
+        self.theta = self.state.parents[self.parent].theta
+        env = env_from_config(self.config)
+        # Sign-0 episodes never read the noise table: a minimal one spares building 128 MiB.
+        noise = NoiseTable(self.config.strategy.noise_seed, 1024)
+        self.evaluator = Evaluator(self.config, reference_batch(self.config, env), noise)
+
+    def _choose_parent(self, parent: int | None) -> int:
+        """The given parent, else the one with the best evaluation return (ties: extra's)."""
+        count = len(self.state.parents)
+        if parent is not None:
+            if not 0 <= parent < count:
+                raise ValueError(f"parent {parent} out of range: the checkpoint has {count}")
+            return parent
+        returns = [p.eval_return for p in self.state.parents]
+        best = max(returns)
+        hinted = self.extra.get("parent")
+        if isinstance(hinted, int) and 0 <= hinted < count and returns[hinted] == best:
+            return hinted
+        return int(np.argmax(returns))
+
+    @property
+    def is_atari(self) -> bool:
+        """Whether the env has an ALE screen to record."""
+        return isinstance(self.evaluator.env, AtariEnv)
+
+    def play(self, seed: int, on_frame: Callable[[np.ndarray, float], None] | None = None):
+        """One episode from seed; on_frame(rgb, return so far) gets every screen (Atari only).
+
+        The episode is exactly an evaluation episode (sign 0) of Evaluator.evaluate.
+        """
+        from common.rollout import Task
+
+        ev = self.evaluator
+        task = Task(0, 0, 0, int(seed))
+        if on_frame is None:
+            return ev.evaluate(self.theta, task, self.config.strategy.sigma)
+        if not self.is_atari:
+            raise ValueError(
+                f"replay records ALE screens; env {self.config.env.id!r} is not an Atari game"
+            )
+        env = ev.env
+        ev.env = _FrameTap(env, on_frame)  # the very same evaluate(), watched from outside
+        try:
+            return ev.evaluate(self.theta, task, self.config.strategy.sigma)
+        finally:
+            ev.env = env
