@@ -144,8 +144,16 @@ def cmd_master(args: argparse.Namespace) -> int:
 
     config = resolve_config(args)
     settings = MasterSettings(
-        config=config, resume=args.resume, lease_s=float(args.lease), progress=not args.no_progress
+        config=config,
+        resume=args.resume,
+        lease_s=float(args.lease),
+        progress=not args.no_progress,
+        tensorboard=args.tensorboard,
     )
+    if settings.tensorboard:
+        from services.master.main import require_tensorboard
+
+        require_tensorboard()
     main(zenoh_config_from_args(args), settings)
     return 0
 
@@ -184,9 +192,17 @@ def cmd_run(args: argparse.Namespace) -> int:
     workers = int(args.workers) if args.workers else (os.cpu_count() or 1)
     if workers < 1:
         raise ConfigError(f"--workers must be >= 1, got {workers}")
-    return launch(
-        config, workers, resume=args.resume, log_format=args.log_format, log_level=args.log_level
-    )
+    previous = os.environ.get("NSRES_TENSORBOARD")
+    if args.tensorboard:
+        from services.master.main import require_tensorboard
+
+        require_tensorboard()
+        os.environ["NSRES_TENSORBOARD"] = "1"  # the master child takes its flag from here
+    try:
+        return launch(config, workers, args.resume, args.log_format, args.log_level)
+    finally:
+        if args.tensorboard and previous is None:
+            del os.environ["NSRES_TENSORBOARD"]
 
 
 def cmd_router(args: argparse.Namespace) -> int:
@@ -230,6 +246,11 @@ def build_parser() -> argparse.ArgumentParser:
                 "--resume",
                 action="store_true",
                 help="continue runs/<run-id>/ from its last checkpoint",
+            )
+            p.add_argument(
+                "--tensorboard",
+                action="store_true",
+                help="also write TensorBoard scalars to runs/<run-id>/tensorboard/",
             )
         if name == "run":
             p.add_argument("--workers", help="worker processes (default: one per core)")
