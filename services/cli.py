@@ -217,6 +217,11 @@ PLUGINS: dict[str, tuple[str, str, bool]] = {
     "spy": ("services.spy", "print live nsres traffic, one readable line per message", True),
     "status": ("services.status", "generation, workers, episodes, archive size of a run", True),
     "health": ("services.health", "container healthcheck: is this role up on the bus?", True),
+    "plot": ("services.plot", "thesis figures (scores, KNN vs LID) of run folders", False),
+    "report": ("services.report", "comparison table of runs (Markdown or CSV)", False),
+    "sweep": ("services.sweep", "run a preset over seeds and values of k, resumable", False),
+    "replay": ("services.replay", "play a checkpoint's parent, write MP4 or GIF", False),
+    "eval": ("services.replay", "mean, max and std of a checkpoint's return", False),
 }
 """Commands that live in their own module (inspection, benchmarks, experiment tools)."""
 

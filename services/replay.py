@@ -1,0 +1,224 @@
+"""``nsres replay RUN`` and ``nsres eval RUN``: play a checkpoint's parent again.
+
+    nsres replay RUN [--checkpoint best|latest|FILE] [--parent M] [--seed S] [--out FILE.mp4|.gif]
+    nsres eval   RUN --episodes N [--checkpoint ...] [--parent M] [--seed S] [--json]
+
+Both play the unperturbed θ of one parent exactly as an evaluation episode of the run does
+(``common.analysis.CheckpointPlayer``): the same env settings, VBN reference batch, greedy
+actions and timestep limit, so an episode depends only on its seed. The default parent is
+the checkpoint's one with the best evaluation return. ``eval`` plays seeds S, S+1, …, S+N−1
+and reports the mean, max and (population) std of the return; ``replay`` plays seed S, so
+its return equals the first episode of ``eval`` with the same seed.
+
+``replay`` records the ALE screen (Atari only) after reset and after every agent step, i.e.
+length + 1 frames at 60 / frame_skip frames per second, with the return so far written in a
+strip above the game. MP4 uses OpenCV's mp4v codec, GIF uses pillow.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+from pathlib import Path
+from typing import Protocol
+
+import cv2
+import numpy as np
+
+from common.analysis import CheckpointPlayer
+from common.checkpoint import CheckpointError
+
+STRIP = 24
+"""Height in pixels of the text strip above the (scaled) game screen."""
+
+
+def configure(parser: argparse.ArgumentParser) -> None:
+    """Arguments of nsres replay or nsres eval (one module serves both commands)."""
+    command = parser.prog.split()[-1]
+    parser.add_argument("run", metavar="RUN", help="a run folder, e.g. runs/<run-id>")
+    parser.add_argument(
+        "--checkpoint",
+        default="best",
+        help="best, latest, or a checkpoint file (default: %(default)s)",
+    )
+    parser.add_argument("--parent", type=int, help="parent index (default: best eval return)")
+    parser.add_argument("--seed", type=int, default=0, help="episode seed (default: 0)")
+    if command == "eval":
+        parser.add_argument("--episodes", type=int, default=10, help="episodes (default: 10)")
+        parser.add_argument("--json", action="store_true", help="one JSON object on stdout")
+    else:
+        parser.add_argument(
+            "--out", help="FILE.mp4 or FILE.gif (default: RUN/replays/<checkpoint>-…-return<R>.mp4)"
+        )
+        parser.add_argument("--scale", type=int, default=2, help="pixel scale (default: 2)")
+        parser.add_argument(
+            "--every", type=int, default=1, help="keep every Nth frame (default: 1, all)"
+        )
+
+
+class FrameSink(Protocol):
+    """Where annotated frames go."""
+
+    def add(self, frame: np.ndarray) -> None:
+        """Take one RGB frame."""
+
+    def close(self) -> None:
+        """Finish the file."""
+
+
+class Mp4Sink:
+    """An MP4 (mp4v) file written frame by frame with OpenCV."""
+
+    def __init__(self, path: Path, fps: float) -> None:
+        self.path, self.fps = path, fps
+        self.writer: cv2.VideoWriter | None = None
+
+    def add(self, frame: np.ndarray) -> None:
+        """Append one RGB frame (opened on the first, when the size is known)."""
+        if self.writer is None:
+            height, width = frame.shape[:2]
+            fourcc = cv2.VideoWriter_fourcc(*"mp4v")
+            self.writer = cv2.VideoWriter(str(self.path), fourcc, self.fps, (width, height))
+            if not self.writer.isOpened():
+                raise RuntimeError(f"OpenCV cannot write mp4v video to {self.path}")
+        self.writer.write(cv2.cvtColor(frame, cv2.COLOR_RGB2BGR))
+
+    def close(self) -> None:
+        """Flush and close the file."""
+        if self.writer is not None:
+            self.writer.release()
+
+
+class GifSink:
+    """A looping GIF; frames are kept palette-quantised until close."""
+
+    def __init__(self, path: Path, fps: float) -> None:
+        self.path, self.duration_ms = path, round(1000.0 / fps)
+        self.frames: list = []
+
+    def add(self, frame: np.ndarray) -> None:
+        """Keep one RGB frame (Atari screens have few colours: the palette is exact)."""
+        from PIL import Image
+
+        self.frames.append(Image.fromarray(frame).quantize(colors=256))
+
+    def close(self) -> None:
+        """Write every frame."""
+        if self.frames:
+            first, *rest = self.frames
+            first.save(
+                self.path, save_all=True, append_images=rest, duration=self.duration_ms, loop=0
+            )
+
+
+def annotate(rgb: np.ndarray, scale: int, text: str) -> np.ndarray:
+    """The screen scaled up (nearest) under a black strip holding text."""
+    screen = np.repeat(np.repeat(rgb, scale, axis=0), scale, axis=1)
+    frame = np.zeros((screen.shape[0] + STRIP, screen.shape[1], 3), np.uint8)
+    frame[STRIP:] = screen
+    cv2.putText(frame, text, (4, STRIP - 7), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (255, 255, 255), 1)
+    return frame
+
+
+def _player(args: argparse.Namespace) -> CheckpointPlayer:
+    """The checkpoint player the arguments name (errors become SystemExit messages)."""
+    try:
+        return CheckpointPlayer(args.run, args.checkpoint, args.parent)
+    except (CheckpointError, FileNotFoundError, ValueError) as err:
+        raise SystemExit(f"nsres {args.command}: {err}") from None
+
+
+def _describe(player: CheckpointPlayer) -> str:
+    """'run X, best.pt (generation G), parent M'."""
+    return (
+        f"run {player.config.run.run_id}, {player.checkpoint.name}"
+        f" (generation {player.state.generation}), parent {player.parent}"
+    )
+
+
+def run_replay(args: argparse.Namespace) -> int:
+    """Play one episode and write it as MP4 or GIF."""
+    if args.scale < 1 or args.every < 1:
+        raise SystemExit("nsres replay: --scale and --every must be >= 1")
+    player = _player(args)
+    if not player.is_atari:
+        print(
+            f"nsres replay: records ALE screens; {player.config.env.id} is not an Atari game"
+            " (nsres eval works for any env)",
+            file=sys.stderr,
+        )
+        return 2
+    out = Path(args.out) if args.out else None
+    if out is not None and out.suffix.lower() not in (".mp4", ".gif"):
+        print(f"nsres replay: --out must end in .mp4 or .gif, got {out}", file=sys.stderr)
+        return 2
+    name = Path(args.checkpoint).stem
+    target = out or Path(args.run) / "replays" / f"{name}-p{player.parent}-seed{args.seed}.mp4"
+    target.parent.mkdir(parents=True, exist_ok=True)
+    fps = 60.0 / player.config.env.frame_skip
+    sink: FrameSink = (
+        GifSink(target, fps) if target.suffix.lower() == ".gif" else Mp4Sink(target, fps)
+    )
+    count = {"seen": 0, "kept": 0}
+
+    def on_frame(rgb: np.ndarray, so_far: float) -> None:
+        if count["seen"] % args.every == 0:
+            text = f"return {so_far:g}  step {count['seen']}"
+            sink.add(annotate(rgb, args.scale, text))
+            count["kept"] += 1
+        count["seen"] += 1
+
+    try:
+        result = player.play(args.seed, on_frame)
+    finally:
+        sink.close()
+    if out is None:  # the default name carries the return
+        final = target.with_name(f"{target.stem}-return{result.episode_return:g}{target.suffix}")
+        target = target.replace(final)
+    print(f"{_describe(player)}, seed {args.seed}")
+    print(f"return {result.episode_return:g} in {result.length} steps")
+    print(f"wrote {target} ({count['kept']} frames, {fps:g} fps)")
+    return 0
+
+
+def episode_stats(returns: list[float]) -> dict[str, float]:
+    """Mean, max and population std (ddof = 0) of returns."""
+    values = np.asarray(returns, dtype=np.float64)
+    return {"mean": float(values.mean()), "max": float(values.max()), "std": float(values.std())}
+
+
+def run_eval(args: argparse.Namespace) -> int:
+    """Play --episodes episodes with seeds S..S+N-1 and report the return's statistics."""
+    if args.episodes < 1:
+        raise SystemExit("nsres eval: --episodes must be >= 1")
+    player = _player(args)
+    seeds = list(range(args.seed, args.seed + args.episodes))
+    results = [player.play(seed) for seed in seeds]
+    returns = [r.episode_return for r in results]
+    stats = episode_stats(returns)
+    if args.json:
+        record = {
+            "run": player.config.run.run_id,
+            "checkpoint": str(player.checkpoint),
+            "generation": player.state.generation,
+            "parent": player.parent,
+            "seeds": seeds,
+            "returns": returns,
+            "lengths": [r.length for r in results],
+            **stats,
+        }
+        print(json.dumps(record))
+        return 0
+    print(f"{_describe(player)}: {len(seeds)} episodes, seeds {seeds[0]}..{seeds[-1]}")
+    print(
+        f"return mean {stats['mean']:.6g}  max {stats['max']:.6g}  std {stats['std']:.6g}"
+        f"  (mean length {math.fsum(r.length for r in results) / len(results):.1f} steps)"
+    )
+    return 0
+
+
+def run(args: argparse.Namespace) -> int:
+    """nsres replay or nsres eval, by the command's name."""
+    return run_eval(args) if args.command == "eval" else run_replay(args)
