@@ -1,0 +1,436 @@
+"""Experiment tools on tiny real runs: sweep, plot, report, eval, replay, TensorBoard.
+
+Once per module: a real 2-seed KNN sweep on CartPole (``nsres sweep``, real processes on a
+real router), two in-process LID runs of the same config (``common.experiment.run_local``,
+written like the master writes), and a one-generation Frostbite run for the video. Every
+number a command prints is checked against one computed here independently, from the CSV
+(via the csv module) or by running the Evaluator.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import math
+import shutil
+import statistics
+import sys
+import xml.etree.ElementTree as ET
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+from PIL import Image
+
+from common import analysis
+from common.checkpoint import load_checkpoint, save_checkpoint
+from common.config import Config, load_config
+from common.experiment import reference_batch, run_local
+from common.noise import NoiseTable
+from common.rollout import Evaluator, Task
+from common.runfiles import RunFiles
+from services import cli
+
+CARTPOLE = [
+    "env.id=CartPole-v1",
+    "strategy.population=10",
+    "strategy.noise_table_size=100000",
+    "run.generations=3",
+]
+TIMING = {"wall_s", "dropped_results", "reassigned_tasks"}
+
+
+def has_tensorboard() -> bool:
+    """Whether the optional tensorboard package is installed."""
+    try:
+        import tensorboard  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
+def sweep_argv(out: Path, *extra: str) -> list[str]:
+    """nsres sweep of CARTPOLE with KNN over seeds 0 and 1, k = 10."""
+    sets = [a for s in CARTPOLE for a in ("--set", s)]
+    return [
+        "sweep",
+        "--preset",
+        "quickstart",
+        *sets,
+        "--set",
+        "novelty.kind=knn",
+        "--seeds",
+        "0,1",
+        "--k",
+        "10",
+        "--workers",
+        "1",
+        "--name",
+        "cp-knn",
+        "--out-dir",
+        str(out),
+        *extra,
+    ]
+
+
+def local_run(config: Config) -> Path:
+    """Run config in-process and write its run folder as the master does."""
+    files = RunFiles(Path(config.run.out_dir) / config.run.run_id)
+    files.create(config)
+
+    def record(state, metrics: dict) -> None:
+        files.append_metrics(metrics)
+        save_checkpoint(files.latest, state, {"run": config.run.run_id})
+        if metrics["eval_return"] >= state.best_return or not files.best.exists():
+            extra = {"parent": metrics["parent"], "eval_return": metrics["eval_return"]}
+            save_checkpoint(files.best, state, extra)
+
+    run_local(config, record)
+    return files.root
+
+
+def read_csv(path: Path) -> list[dict[str, str]]:
+    """Rows of a CSV file, read without nsres code."""
+    with open(path, newline="") as f:
+        return list(csv.DictReader(f))
+
+
+def column(path: Path, name: str) -> list[float]:
+    """One column of a run's metrics.csv as floats."""
+    return [float(r[name]) for r in read_csv(path / "metrics.csv")]
+
+
+def nsres(capsys: pytest.CaptureFixture[str], *argv: str) -> tuple[int, str, str]:
+    """Run an nsres command in this process: (exit code, stdout, stderr)."""
+    capsys.readouterr()
+    code = cli.main(list(argv))
+    out, err = capsys.readouterr()
+    return code, out, err
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory: pytest.TempPathFactory) -> dict[str, object]:
+    """The module's tiny real runs: KNN sweep (real processes), LID local, Frostbite local."""
+    root = tmp_path_factory.mktemp("tools")
+    out = root / "sweep"
+    extra = ["--tensorboard"] if has_tensorboard() else []
+    stdout = io.StringIO()
+    real_stdout, sys.stdout = sys.stdout, stdout
+    try:
+        code = cli.main(sweep_argv(out, *extra))
+    finally:
+        sys.stdout = real_stdout
+    lid_dir = root / "local"
+    base = {k: v for k, v in (s.split("=") for s in CARTPOLE)}
+    lid = [
+        local_run(
+            load_config(
+                "quickstart",
+                base
+                | {
+                    "novelty.kind": "lid",
+                    "run.seed": seed,
+                    "run.run_id": f"cp-lid-k10-s{seed}",
+                    "run.out_dir": str(lid_dir),
+                },
+            )
+        )
+        for seed in (0, 1)
+    ]
+    frostbite = local_run(
+        load_config(
+            "quickstart",
+            {
+                "env.timestep_limit": 40,
+                "policy.ref_batch_size": 16,
+                "strategy.population": 4,
+                "strategy.noise_table_size": 1_000_000,
+                "run.generations": 1,
+                "run.run_id": "fb-tiny",
+                "run.out_dir": str(root / "atari"),
+            },
+        )
+    )
+    return {
+        "code": code,
+        "stdout": stdout.getvalue(),
+        "sweep": out,
+        "knn": [out / "cp-knn-k10-s0", out / "cp-knn-k10-s1"],
+        "lid": lid,
+        "frostbite": frostbite,
+        "root": root,
+    }
+
+
+# --- sweep ----------------------------------------------------------------------------
+
+
+def test_sweep_runs_every_seed_and_summarises_them(runs) -> None:
+    assert runs["code"] == 0
+    for seed, path in enumerate(runs["knn"]):
+        config = RunFiles(path).load_config()
+        assert (config.run.seed, config.novelty.k, config.novelty.kind.value) == (seed, 10, "knn")
+        assert [r["generation"] for r in read_csv(path / "metrics.csv")] == ["0", "1", "2"]
+        assert (path / "checkpoints" / "best.pt").exists()
+    summary = read_csv(runs["sweep"] / "cp-knn-sweep.csv")
+    assert [r["run_id"] for r in summary] == ["cp-knn-k10-s0", "cp-knn-k10-s1"]
+    assert [r["status"] for r in summary] == ["ran", "ran"]
+    for row, path in zip(summary, runs["knn"], strict=True):
+        assert float(row["max_eval_return"]) == max(column(path, "eval_return"))
+        assert float(row["max_return"]) == max(column(path, "return_max"))
+        assert int(row["generations"]) == 3
+
+
+# --- plot -----------------------------------------------------------------------------
+
+
+def test_plot_writes_valid_png_and_svg(runs, capsys, tmp_path) -> None:
+    out = tmp_path / "plots"
+    code, stdout, _ = nsres(
+        capsys, "plot", str(runs["sweep"]), *map(str, runs["lid"]), "--out", str(out)
+    )
+    assert code == 0
+    assert "CartPole-v1 KNN k=10: 2 runs" in stdout and "CartPole-v1 LID k=10: 2 runs" in stdout
+    for name in ("scores", "novelty"):
+        with Image.open(out / f"{name}.png") as image:
+            assert image.format == "PNG" and image.width > 300 and image.height > 200
+            image.verify()
+        assert ET.parse(out / f"{name}.svg").getroot().tag.endswith("svg")
+
+
+def test_score_band_and_novelty_curves_hold_the_csv_numbers(runs) -> None:
+    groups = analysis.group_runs(analysis.find_runs([runs["sweep"], *runs["lid"]]))
+    assert [(g.novelty, len(g.runs)) for g in groups] == [("knn", 2), ("lid", 2)]
+    for group, paths in zip(groups, (runs["knn"], runs["lid"]), strict=True):
+        scores = np.array([column(p, "eval_return") for p in paths])
+        band = analysis.score_band(group, "eval_return")
+        assert band.generation.tolist() == [0, 1, 2]
+        assert band.mean.tolist() == scores.mean(axis=0).tolist()
+        assert band.low.tolist() == scores.min(axis=0).tolist()
+        assert band.high.tolist() == scores.max(axis=0).tolist()
+        _, knn, lid = analysis.novelty_curves(group)
+        raw = np.array([column(p, "knn_mean") for p in paths]).mean(axis=0)
+        assert knn == pytest.approx((raw - raw.min()) / (raw.max() - raw.min()), rel=1e-12)
+        assert min(lid) == 0.0 and max(lid) == 1.0
+
+
+# --- report ---------------------------------------------------------------------------
+
+
+def test_report_csv_holds_the_metrics_numbers(runs, capsys) -> None:
+    paths = [str(runs["sweep"]), *map(str, runs["lid"])]
+    code, stdout, _ = nsres(capsys, "report", *paths, "--format", "csv", "--score", "12")
+    assert code == 0
+    rows = list(csv.DictReader(io.StringIO(stdout)))
+    assert [r["novelty"] for r in rows] == ["knn", "lid"]
+    for row, group in zip(rows, (runs["knn"], runs["lid"]), strict=True):
+        scores = [column(p, "eval_return") for p in group]
+        assert float(row["max_score"]) == max(max(s) for s in scores)
+        assert math.isclose(
+            float(row["mean_score"]), statistics.fmean(v for s in scores for v in s)
+        )
+        assert float(row["final_score"]) == statistics.fmean(s[-1] for s in scores)
+        reach = [next((g + 1 for g, v in enumerate(s) if v >= 12), None) for s in scores]
+        reached = [r for r in reach if r is not None]
+        assert row["first_reach"] == (str(min(reached)) if reached else "")
+        assert int(row["runs_reaching"]) == len(reached)
+        knn = [
+            statistics.fmean(v) for v in zip(*(column(p, "knn_mean") for p in group), strict=True)
+        ]
+        assert math.isclose(float(row["knn_mean"]), statistics.fmean(knn))
+        assert (int(row["runs"]), int(row["generations"]), int(row["k"])) == (2, 3, 10)
+
+
+def test_report_markdown_defaults_to_the_median_of_the_maxima(runs, capsys) -> None:
+    code, stdout, _ = nsres(capsys, "report", str(runs["sweep"]), *map(str, runs["lid"]))
+    assert code == 0
+    maxima = [max(column(p, "eval_return")) for p in [*runs["knn"], *runs["lid"]]]
+    threshold = f"{statistics.median(maxima):.4g}"
+    lines = stdout.splitlines()
+    assert lines[0].startswith("| group |") and f"generations to {threshold}" in lines[0]
+    assert lines[1].startswith("| --- |")
+    knn_line = next(line for line in lines if line.startswith("| CartPole-v1 KNN k=10 |"))
+    best = max(max(column(p, "eval_return")) for p in runs["knn"])
+    assert knn_line.split(" | ")[3] == f"{best:.4g}"
+
+
+# --- eval and replay ------------------------------------------------------------------
+
+
+def independent_returns(run: Path, seeds: list[int]) -> list[tuple[float, int]]:
+    """(return, length) of best.pt's best parent on each seed, straight from the Evaluator."""
+    config = RunFiles(run).load_config()
+    state, _ = load_checkpoint(run / "checkpoints" / "best.pt")
+    theta = max(state.parents, key=lambda p: p.eval_return).theta
+    noise = NoiseTable(config.strategy.noise_seed, config.strategy.noise_table_size)
+    evaluator = Evaluator(config, reference_batch(config), noise)
+    results = [evaluator.evaluate(theta, Task(0, 0, 0, s), 0.02) for s in seeds]
+    return [(r.episode_return, r.length) for r in results]
+
+
+def test_eval_reports_mean_max_std_of_distinct_seeds(runs, capsys) -> None:
+    run = runs["frostbite"]
+    code, stdout, _ = nsres(capsys, "eval", str(run), "--episodes", "3", "--seed", "5", "--json")
+    assert code == 0
+    report = json.loads(stdout)
+    expected = independent_returns(run, [5, 6, 7])
+    returns = [r for r, _ in expected]
+    assert report["seeds"] == [5, 6, 7]
+    assert report["returns"] == returns and report["lengths"] == [n for _, n in expected]
+    assert report["mean"] == statistics.fmean(returns)
+    assert report["max"] == max(returns)
+    assert math.isclose(report["std"], statistics.pstdev(returns), abs_tol=1e-12)
+    code, text, _ = nsres(capsys, "eval", str(run), "--episodes", "3", "--seed", "5")
+    assert f"max {max(returns):.6g}" in text and "seeds 5..7" in text
+
+
+def test_eval_works_for_non_atari_runs(runs, capsys) -> None:
+    run = runs["knn"][1]
+    code, stdout, _ = nsres(capsys, "eval", str(run), "--episodes", "2", "--json")
+    assert code == 0
+    assert json.loads(stdout)["returns"] == [r for r, _ in independent_returns(run, [0, 1])]
+
+
+def test_replay_writes_a_playable_video_of_the_eval_episode(runs, capsys, tmp_path) -> None:
+    run = runs["frostbite"]
+    ((ret, length),) = independent_returns(run, [6])
+    video = tmp_path / "episode.mp4"
+    code, stdout, _ = nsres(capsys, "replay", str(run), "--seed", "6", "--out", str(video))
+    assert code == 0
+    assert f"return {ret:g} in {length} steps" in stdout
+    capture = cv2.VideoCapture(str(video))
+    frames = []
+    while True:
+        ok, frame = capture.read()
+        if not ok:
+            break
+        frames.append(frame)
+    capture.release()
+    assert len(frames) == length + 1  # the screen after reset and after every step
+    assert frames[0].shape == (210 * 2 + 24, 160 * 2, 3)
+    code, stdout, _ = nsres(capsys, "eval", str(run), "--episodes", "1", "--seed", "6")
+    assert f"return mean {ret:.6g}" in stdout
+
+
+def test_replay_gif_and_default_name_carry_the_return(runs, capsys, tmp_path) -> None:
+    run = runs["frostbite"]
+    ((ret, length),) = independent_returns(run, [0])
+    gif = tmp_path / "episode.gif"
+    code, _, _ = nsres(
+        capsys, "replay", str(run), "--out", str(gif), "--scale", "1", "--every", "2"
+    )
+    assert code == 0
+    with Image.open(gif) as image:
+        assert image.n_frames == (length + 2) // 2 and image.size == (160, 210 + 24)
+    code, stdout, _ = nsres(capsys, "replay", str(run))
+    assert code == 0
+    written = Path(stdout.split("wrote ")[1].split(" (")[0])
+    assert written.exists() and written.parent == run / "replays"
+    assert written.name.startswith("best-p") and written.name.endswith(f"-seed0-return{ret:g}.mp4")
+
+
+def test_replay_refuses_runs_without_a_screen(runs, capsys) -> None:
+    code, _, stderr = nsres(capsys, "replay", str(runs["knn"][0]))
+    assert code == 2 and "not an Atari game" in stderr
+
+
+# --- analysis details -----------------------------------------------------------------
+
+
+def test_minmax_first_reach_and_int_lists() -> None:
+    assert analysis.minmax(np.array([2.0, 4.0, 3.0])).tolist() == [0.0, 1.0, 0.5]
+    assert analysis.minmax(np.array([5.0, 5.0])).tolist() == [0.0, 0.0]
+    scaled = analysis.minmax(np.array([1.0, np.nan, 3.0]))
+    assert scaled[0] == 0.0 and np.isnan(scaled[1]) and scaled[2] == 1.0
+    assert analysis.first_reach(np.array([1.0, 5.0, 9.0]), 5.0) == 2
+    assert analysis.first_reach(np.array([1.0, 2.0]), 5.0) is None
+    assert analysis.parse_int_list("0-2,5,1", "--seeds") == [0, 1, 2, 5]
+    with pytest.raises(ValueError, match="--k"):
+        analysis.parse_int_list("10,x", "--k")
+
+
+def test_groups_ignore_seed_and_labels_tell_apart_what_differs(runs) -> None:
+    base = RunFiles(runs["lid"][0]).load_config()
+    other = base.replace(**{"run.seed": 9, "run.run_id": "x"})
+    assert analysis.group_key(base) == analysis.group_key(other)
+    longer = base.replace(**{"run.generations": 7})
+    labels = analysis._labels([base, longer])
+    assert labels == ["CartPole-v1 LID k=10 generations=3", "CartPole-v1 LID k=10 generations=7"]
+
+
+def test_run_status(tmp_path, runs) -> None:
+    assert analysis.run_status(tmp_path / "none", 3) == analysis.RunStatus.NEW
+    done = runs["lid"][0]
+    assert analysis.run_status(done, 3) == analysis.RunStatus.DONE
+    assert analysis.run_status(done, 4) == analysis.RunStatus.PARTIAL
+
+
+def test_summary_line_has_returns_eval_novelty_and_archive() -> None:
+    from services.master.main import _summary
+
+    metrics = {
+        "generation": 4, "parent": 1, "return_max": 30.0, "return_mean": 12.5,
+        "eval_return": 20.0, "best_eval_return": 25.0, "knn_mean": 3.5, "lid_mean": 1.25,
+        "archive_size": 8, "episodes": 10, "timesteps": 200, "wall_s": 2.0,
+    }  # fmt: skip
+    line = _summary(metrics)
+    for part in ("gen   4", "return max 30.0 mean 12.5", "eval 20.0 (best 25.0)", "knn 3.5",
+                 "lid 1.25", "archive 8", "100 steps/s"):  # fmt: skip
+        assert part in line
+
+
+# --- TensorBoard ----------------------------------------------------------------------
+
+
+def test_tensorboard_asked_but_missing_fails_at_start_naming_the_fix(
+    capsys, monkeypatch, tmp_path
+) -> None:
+    for name in list(sys.modules):
+        if name == "tensorboard" or name.startswith(("tensorboard.", "torch.utils.tensorboard")):
+            monkeypatch.delitem(sys.modules, name)
+    monkeypatch.setitem(sys.modules, "tensorboard", None)  # import raises ImportError
+    argv = ["run", "--tensorboard", "--generations", "0", "--out-dir", str(tmp_path)]
+    code, _, stderr = nsres(capsys, *argv)
+    assert code == 2 and "pip install 'nsres[tensorboard]'" in stderr
+
+
+@pytest.mark.skipif(not has_tensorboard(), reason="tensorboard (nsres[tensorboard]) not installed")
+def test_tensorboard_scalars_equal_the_metrics(runs) -> None:
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    run = runs["knn"][0]
+    events = EventAccumulator(str(run / "tensorboard"))
+    events.Reload()
+    for tag, name in (("eval/return", "eval_return"), ("novelty/lid_mean", "lid_mean")):
+        scalars = events.Scalars(tag)
+        assert [s.step for s in scalars] == [0, 1, 2]
+        assert [s.value for s in scalars] == pytest.approx(column(run, name), rel=1e-6)
+
+
+# --- resume (last: it rewinds a sweep run and lets the sweep finish it again) ----------
+
+
+def test_sweep_again_skips_finished_runs_and_resumes_an_interrupted_one(runs, capsys) -> None:
+    finished, rewound = runs["knn"]
+    before = {p: (p / "metrics.csv").read_bytes() for p in runs["knn"]}
+    mtime = (finished / "metrics.csv").stat().st_mtime_ns
+    # An interrupted run: the checkpoint of an earlier generation and only the rows before it.
+    best, _ = load_checkpoint(rewound / "checkpoints" / "best.pt")
+    assert best.generation < 3, "this seed's best checkpoint is its last: pick another seed"
+    shutil.copy(rewound / "checkpoints" / "best.pt", rewound / "checkpoints" / "latest.pt")
+    RunFiles(rewound).truncate_metrics(best.generation)
+    code, _, _ = nsres(capsys, *sweep_argv(runs["sweep"]))
+    assert code == 0
+    summary = read_csv(runs["sweep"] / "cp-knn-sweep.csv")
+    assert [r["status"] for r in summary] == ["done", "resumed"]
+    assert (finished / "metrics.csv").read_bytes() == before[finished]
+    assert (finished / "metrics.csv").stat().st_mtime_ns == mtime
+
+    def deterministic(data: bytes) -> list[dict[str, str]]:
+        rows = csv.DictReader(io.StringIO(data.decode()))
+        return [{k: v for k, v in r.items() if k not in TIMING} for r in rows]
+
+    again = (rewound / "metrics.csv").read_bytes()
+    assert deterministic(again) == deterministic(before[rewound])
