@@ -14,6 +14,10 @@ It opens a short-lived *client* session to the router (``--connect`` / ``NSRES_C
 - master: healthy if a master token exists for ``--run-id`` (or for any run).
 
 Exit status 0 (healthy) or 1 (unhealthy), with one line saying why, as Docker expects.
+
+Healthchecks run every few seconds in every container, so compose calls
+``python -m services.health --role ROLE``: the same check without building the whole
+``nsres`` parser, which imports every plugin module (some import torch; seconds of CPU).
 """
 
 from __future__ import annotations
@@ -137,3 +141,18 @@ def run(args: argparse.Namespace) -> int:
     print(f"{'healthy' if healthy else 'unhealthy'}: {args.role}: {reason}")
     sys.stdout.flush()
     return 0 if healthy else 1
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m services.health``: parse only this command's options (and NSRES_* vars)."""
+    from services.cli import _common, _env_defaults
+
+    parser = argparse.ArgumentParser(prog="python -m services.health", description=__doc__)
+    _common(parser)
+    configure(parser)
+    _env_defaults(parser)
+    return run(parser.parse_args(argv))
+
+
+if __name__ == "__main__":
+    sys.exit(main())

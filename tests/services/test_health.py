@@ -10,7 +10,7 @@ import zenoh
 
 from common import wire
 from services.cli import build_parser
-from services.health import check
+from services.health import check, main
 
 
 def _free_port() -> int:
@@ -49,6 +49,14 @@ def test_router_unreachable_is_unhealthy() -> None:
 
 def test_router_reachable_is_healthy(router: tuple[str, zenoh.Session]) -> None:
     assert health(router[0], "--role", "router")[0]
+
+
+def test_module_entry_point_exit_status(
+    router: tuple[str, zenoh.Session], capsys: pytest.CaptureFixture[str]
+) -> None:
+    assert main(["--connect", router[0], "--role", "router"]) == 0
+    assert main(["--connect", router[0], "--role", "master", "--timeout", "1"]) == 1
+    assert capsys.readouterr().out.splitlines()[-1].startswith("unhealthy: master:")
 
 
 def test_idle_worker_is_healthy_until_a_master_appears(router: tuple[str, zenoh.Session]) -> None:
