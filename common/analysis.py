@@ -27,6 +27,7 @@ import numpy as np
 from common.checkpoint import load_checkpoint
 from common.config import Config
 from common.envs import AtariEnv
+from common.rollout import EpisodeResult
 from common.runfiles import METRIC_FIELDS, RunFiles
 
 __all__ = [
@@ -519,7 +520,9 @@ class _FrameTap:
 class CheckpointPlayer:
     """Plays the unperturbed θ of one parent of a run's checkpoint, as evaluation episodes do."""
 
-    def __init__(self, run: str | Path, checkpoint: str = "best", parent: int | None = None):
+    def __init__(
+        self, run: str | Path, checkpoint: str = "best", parent: int | None = None
+    ) -> None:
         from common.experiment import reference_batch
         from common.noise import NoiseTable
         from common.rollout import Evaluator, env_from_config
@@ -555,7 +558,9 @@ class CheckpointPlayer:
         """Whether the env has an ALE screen to record."""
         return isinstance(self.evaluator.env, AtariEnv)
 
-    def play(self, seed: int, on_frame: Callable[[np.ndarray, float], None] | None = None):
+    def play(
+        self, seed: int, on_frame: Callable[[np.ndarray, float], None] | None = None
+    ) -> EpisodeResult:
         """One episode from seed; on_frame(rgb, return so far) gets every screen (Atari only).
 
         The episode is exactly an evaluation episode (sign 0) of Evaluator.evaluate.

@@ -22,13 +22,16 @@ import json
 import math
 import sys
 from pathlib import Path
-from typing import Protocol
+from typing import TYPE_CHECKING, Protocol
 
 import cv2
 import numpy as np
 
 from common.analysis import CheckpointPlayer
 from common.checkpoint import CheckpointError
+
+if TYPE_CHECKING:
+    from PIL import Image
 
 STRIP = 24
 """Height in pixels of the text strip above the (scaled) game screen."""
@@ -96,7 +99,7 @@ class GifSink:
 
     def __init__(self, path: Path, fps: float) -> None:
         self.path, self.duration_ms = path, round(1000.0 / fps)
-        self.frames: list = []
+        self.frames: list[Image.Image] = []
 
     def add(self, frame: np.ndarray) -> None:
         """Keep one RGB frame (Atari screens have few colours: the palette is exact)."""
