@@ -20,15 +20,16 @@ import re
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from common.checkpoint import load_checkpoint
 from common.config import Config
-from common.envs import AtariEnv
-from common.rollout import EpisodeResult
 from common.runfiles import METRIC_FIELDS, RunFiles
+
+if TYPE_CHECKING:  # torch, ALE and OpenCV load only when a checkpoint is played
+    from common.envs import AtariEnv
+    from common.rollout import EpisodeResult
 
 __all__ = [
     "GROUP_IGNORED",
@@ -523,6 +524,7 @@ class CheckpointPlayer:
     def __init__(
         self, run: str | Path, checkpoint: str = "best", parent: int | None = None
     ) -> None:
+        from common.checkpoint import load_checkpoint
         from common.experiment import reference_batch
         from common.noise import NoiseTable
         from common.rollout import Evaluator, env_from_config
@@ -556,6 +558,8 @@ class CheckpointPlayer:
     @property
     def is_atari(self) -> bool:
         """Whether the env has an ALE screen to record."""
+        from common.envs import AtariEnv
+
         return isinstance(self.evaluator.env, AtariEnv)
 
     def play(

@@ -24,14 +24,13 @@ import sys
 from pathlib import Path
 from typing import TYPE_CHECKING, Protocol
 
-import cv2
 import numpy as np
 
-from common.analysis import CheckpointPlayer
-from common.checkpoint import CheckpointError
-
-if TYPE_CHECKING:
+if TYPE_CHECKING:  # the nsres parser imports this module: torch and OpenCV load on use
+    import cv2
     from PIL import Image
+
+    from common.analysis import CheckpointPlayer
 
 STRIP = 24
 """Height in pixels of the text strip above the (scaled) game screen."""
@@ -80,6 +79,8 @@ class Mp4Sink:
 
     def add(self, frame: np.ndarray) -> None:
         """Append one RGB frame (opened on the first, when the size is known)."""
+        import cv2
+
         if self.writer is None:
             height, width = frame.shape[:2]
             fourcc = cv2.VideoWriter_fourcc(*"mp4v")
@@ -118,6 +119,8 @@ class GifSink:
 
 def annotate(rgb: np.ndarray, scale: int, text: str) -> np.ndarray:
     """The screen scaled up (nearest) under a black strip holding text."""
+    import cv2
+
     screen = np.repeat(np.repeat(rgb, scale, axis=0), scale, axis=1)
     frame = np.zeros((screen.shape[0] + STRIP, screen.shape[1], 3), np.uint8)
     frame[STRIP:] = screen
@@ -127,6 +130,9 @@ def annotate(rgb: np.ndarray, scale: int, text: str) -> np.ndarray:
 
 def _player(args: argparse.Namespace) -> CheckpointPlayer:
     """The checkpoint player the arguments name (errors become SystemExit messages)."""
+    from common.analysis import CheckpointPlayer
+    from common.checkpoint import CheckpointError
+
     try:
         return CheckpointPlayer(args.run, args.checkpoint, args.parent)
     except (CheckpointError, FileNotFoundError, ValueError) as err:
