@@ -286,6 +286,8 @@ def live(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Live]:
     finally:
         if session is not None:
             session.close()
+        if "worker" in procs.procs:  # first, while the master still answers its claims
+            procs.stop("worker")
         procs.stop_all()
 
 
