@@ -9,7 +9,6 @@ the storage are ``common.archive``.
 from __future__ import annotations
 
 import logging
-import signal
 import threading
 from dataclasses import dataclass
 from pathlib import Path
@@ -20,6 +19,7 @@ from common import wire
 from common.archive import Archive, ArchiveError
 from common.bus import ArchiveBus, WorkerBus, open_session
 from common.config import Config
+from services.signals import Shutdown
 
 log = logging.getLogger("nsres.archive")
 
@@ -101,10 +101,10 @@ def _discover_run(
 
 def main(conf: zenoh.Config, settings: ArchiveSettings) -> int:
     """Serve the archive of one run until SIGINT/SIGTERM."""
-    stopping = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stopping.set())
+    shutdown = Shutdown("archive").install()
+    stopping = shutdown.event
     with open_session(conf, "archive") as session:
+        shutdown.opened()
         run = _discover_run(session, settings, stopping)
         if run is None:
             return 0

@@ -30,6 +30,7 @@ from common.rollout import Task, env_from_config, policy_from_config
 from common.runfiles import RunFiles
 from common.strategy import State
 from common.taskboard import TaskBoard
+from services.signals import Shutdown
 
 if TYPE_CHECKING:
     from torch.utils.tensorboard import SummaryWriter
@@ -157,7 +158,11 @@ class BusBackend:
             disable=None if self.settings.progress else True,
         )
         start = last_note = time.monotonic()
+        next_tick = start
         while not board.wait(0.5):
+            if time.monotonic() < next_tick:
+                continue  # wait() returns on every result; refresh twice a second at most
+            next_tick = time.monotonic() + 0.5
             done, _, _ = board.progress()
             bar.update(done - bar.n)
             steps = sum(r.length for r in list(board.results.values()))
@@ -359,7 +364,13 @@ def run_master(bus: MasterBus, settings: MasterSettings) -> State:
 
 def main(conf: zenoh.Config, settings: MasterSettings) -> State:
     """Open a session and run the master until the last generation."""
+
+    def interrupt() -> None:
+        raise KeyboardInterrupt  # unwinds the generation loop; the session closes below
+
+    shutdown = Shutdown("master", interrupt).install()
     with open_session(conf, "master") as session:
+        shutdown.opened()
         bus = MasterBus(session, settings.config.run.run_id)
         try:
             return run_master(bus, settings)
