@@ -4,15 +4,25 @@ A policy is a torch module plus one flat float32 vector θ (``num_params`` long)
 moves a θ into the module once per episode (no copy per step) and, for the CNN, runs the
 reference batch through the new parameters so that every later forward pass of the episode
 is normalised by those fixed statistics (VBN, §4.3.1; Salimans et al. 2016).
+
+The module's forward pass is the reference. ``AtariForward`` is the fast per-step path the
+workers use: the VBN affine (fixed for an episode) folded into the layer weights, the
+convolutions as three matrix products on preallocated buffers, a ring of frames instead of a
+re-stacked observation, and the ReLU sparsity of the fc input used. Its argmax is certified:
+when the two best logits are closer than a margin far above the float32 rounding difference
+between the two paths, the step is recomputed on the reference module, so the actions are
+those of the reference whatever the rounding.
 """
 
 from __future__ import annotations
 
 import numpy as np
 import torch
+import torch.nn.functional as F
+from numpy.lib.stride_tricks import as_strided
 from torch import nn
 
-__all__ = ["AtariNet", "MlpNet", "Policy", "VirtualBatchNorm"]
+__all__ = ["AtariForward", "AtariNet", "MlpNet", "Policy", "VirtualBatchNorm"]
 
 
 class VirtualBatchNorm(nn.Module):
@@ -34,11 +44,15 @@ class VirtualBatchNorm(nn.Module):
         shape = (1, -1, 1, 1) if x.dim() == 4 else (1, -1)
         if self.calibrating:
             dims = (0, 2, 3) if x.dim() == 4 else (0,)
-            self.mean = x.mean(dims)
-            self.var = x.var(dims, unbiased=False)
-            self.scale = self.gamma / torch.sqrt(self.var + self.eps)
-            self.shift = self.beta - self.mean * self.scale
+            self.set_statistics(x.mean(dims), x.var(dims, unbiased=False))
         return x * self.scale.view(shape) + self.shift.view(shape)
+
+    def set_statistics(self, mean: torch.Tensor, var: torch.Tensor) -> None:
+        """Fix the reference mean and (biased) variance, and the affine map they give."""
+        self.mean = mean.float()
+        self.var = var.float()
+        self.scale = self.gamma / torch.sqrt(self.var + self.eps)
+        self.shift = self.beta - self.mean * self.scale
 
 
 class AtariNet(nn.Module):
@@ -81,6 +95,35 @@ class MlpNet(nn.Module):
         return self.body(obs.float())
 
 
+def _column_statistics(x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Mean and biased variance of each column of a 2-D float32 tensor, summed in float64."""
+    rows = x.shape[0]
+    mean = x.sum(0, dtype=torch.float64) / rows
+    centred = x - mean.float()
+    return mean, (centred * centred).sum(0, dtype=torch.float64) / rows
+
+
+def atari_reference_statistics(net: AtariNet, frames: torch.Tensor) -> None:
+    """Fix net's three VBN statistics from the reference batch (float32 frames/255, NCHW).
+
+    The same pass as a calibrating forward (§4.3.1), laid out channels-last so that each
+    layer is one convolution or matrix product and each statistic a column reduction.
+    """
+    n = frames.shape[0]
+    conv1 = F.conv2d(frames, net.conv1.weight, net.conv1.bias, stride=4)
+    act1 = conv1.permute(0, 2, 3, 1).contiguous()  # (n, 20, 20, 16)
+    flat1 = act1.view(-1, act1.shape[-1])
+    net.vbn1.set_statistics(*_column_statistics(flat1))
+    flat1.mul_(net.vbn1.scale).add_(net.vbn1.shift).relu_()
+    windows = act1.as_strided((n, 9, 9, 4, 4, 16), (6400, 640, 32, 320, 16, 1))
+    weight2 = net.conv2.weight.permute(0, 2, 3, 1).reshape(32, 256)  # (out, ky, kx, in)
+    act2 = torch.addmm(net.conv2.bias, windows.reshape(n * 81, 256), weight2.t())
+    net.vbn2.set_statistics(*_column_statistics(act2))
+    act2.mul_(net.vbn2.scale).add_(net.vbn2.shift).relu_()
+    flat2 = act2.view(n, 9, 9, 32).permute(0, 3, 1, 2).reshape(n, -1)  # torch's (c, y, x)
+    net.vbn3.set_statistics(*_column_statistics(F.linear(flat2, net.fc.weight, net.fc.bias)))
+
+
 class Policy:
     """A network and its flat θ: load θ once per episode, then one forward pass per step."""
 
@@ -97,6 +140,9 @@ class Policy:
         )
         if self.vbn and self.ref_batch is None:
             raise ValueError("a policy with virtual batch norm needs a reference batch")
+        self._ref_frames = None
+        if isinstance(self.net, AtariNet):  # the CNN's input scaling, done once per run
+            self._ref_frames = self.ref_batch.float() * (1.0 / 255.0)
 
     def initial_theta(self, seed: int) -> np.ndarray:
         """A fresh θ from the layers' default initialisation under a fixed torch seed."""
@@ -126,6 +172,10 @@ class Policy:
 
     def _calibrate(self) -> None:
         """One pass of the reference batch through the current parameters (VBN, §4.3.1)."""
+        if self._ref_frames is not None:
+            with torch.inference_mode():
+                atari_reference_statistics(self.net, self._ref_frames)
+            return
         for vbn in self.vbn:
             vbn.calibrating = True
         try:
@@ -140,3 +190,145 @@ class Policy:
         with torch.inference_mode():
             out = self.net(torch.from_numpy(obs).unsqueeze(0))[0]
         return int(out.argmax()) if self.discrete else torch.tanh(out).numpy()
+
+
+CERTIFY_MARGIN = 1e-3
+"""A fast argmax stands when its lead is ≥ this × the logits' magnitude scale. The float32
+difference between the two paths measures ≤ 1e-5 of that scale (docs/performance.md)."""
+
+SPARSE_FC_FILL = 0.7
+"""Below this fraction of non-zero fc inputs, the fc layer sums only the rows it needs."""
+
+
+def _blocks(frame: np.ndarray) -> np.ndarray:
+    """The (21, 21, 4, 4) view of an 84×84 frame as 4×4 pixel blocks (no copy)."""
+    return frame.reshape(21, 4, 21, 4).transpose(0, 2, 1, 3)
+
+
+class AtariForward:
+    """AtariNet's forward pass for one episode at a time, on folded weights and fixed buffers.
+
+    ``load`` takes a policy whose θ and VBN statistics are loaded and folds the per-episode
+    constants into the weights: conv1 with the 1/255 input scale and VBN1, conv2 with VBN2,
+    the fc rows permuted to the channels-last layout with VBN3's scale. conv1 (8×8, stride 4)
+    is one matrix product over 2×2 windows of 4×4 pixel blocks: each new frame's blocks are
+    written once into its ring slot of the window matrix, and the weight rows are rotated
+    instead of the frames. The fc layer sums only the rows of its non-zero inputs while they
+    are few. ``act`` is the certified greedy action (module docstring).
+    """
+
+    def __init__(self, policy: Policy) -> None:
+        if not isinstance(policy.net, AtariNet):
+            raise ValueError("AtariForward needs a policy with an AtariNet")
+        self.policy = policy
+        self.num_actions = policy.net.out.out_features
+        self.fallbacks = 0
+        """Steps whose action came from the reference module (a near tie of two logits)."""
+        self._oldest = 0
+        self._stack: np.ndarray | None = None
+        self._frame = np.zeros((21, 21, 16), np.float32)
+        s0, s1, s2 = self._frame.strides
+        self._frame_windows = as_strided(self._frame, (20, 20, 2, 2, 16), (s0, s1, s0, s1, s2))
+        # conv1 windows: rows (y, x), columns (sy, sx, ring slot, dy, dx)
+        self._windows1 = np.zeros((400, 256), np.float32)
+        self._slots = self._windows1.reshape(20, 20, 2, 2, 4, 16)
+        self._act1 = np.zeros((400, 16), np.float32)
+        r0 = self._act1.strides[0]
+        self._act1_windows = as_strided(
+            self._act1, (9, 9, 4, 4, 16), (2 * 20 * r0, 2 * r0, 20 * r0, r0, 4)
+        )
+        self._windows2 = np.zeros((81, 256), np.float32)  # rows (y, x), columns (ky, kx, c)
+        self._windows2_blocks = self._windows2.reshape(9, 9, 4, 4, 16)
+        self._act2 = np.zeros(81 * 32, np.float32)  # (y, x, c)
+        self._positive = np.zeros(81 * 32, bool)
+        self._hidden = np.zeros(256, np.float32)
+        self._logits = np.zeros(self.num_actions, np.float32)
+        self._windows1_t = torch.from_numpy(self._windows1)
+        self._act1_t = torch.from_numpy(self._act1)
+        self._windows2_t = torch.from_numpy(self._windows2)
+        self._act2_t = torch.from_numpy(self._act2).view(81, 32)
+        self._act2_flat_t = torch.from_numpy(self._act2)
+        self._hidden_t = torch.from_numpy(self._hidden)
+        self._offsets = torch.zeros(1, dtype=torch.long)
+
+    def load(self) -> None:
+        """Fold the loaded policy's θ and VBN statistics into this episode's weights."""
+        net = self.policy.net
+        s1, t1 = net.vbn1.scale.numpy(), net.vbn1.shift.numpy()
+        s2, t2 = net.vbn2.scale.numpy(), net.vbn2.shift.numpy()
+        s3, t3 = net.vbn3.scale.numpy(), net.vbn3.shift.numpy()
+        w1 = net.conv1.weight.numpy().reshape(16, 4, 2, 4, 2, 4)  # o, c, sy, dy, sx, dx
+        base = w1.transpose(2, 4, 1, 3, 5, 0) * (s1 / np.float32(255.0))
+        self._w1 = [
+            torch.from_numpy(np.ascontiguousarray(np.roll(base, r, axis=2).reshape(256, 16)))
+            for r in range(4)
+        ]
+        self._b1 = torch.from_numpy(net.conv1.bias.numpy() * s1 + t1)
+        w2 = net.conv2.weight.numpy().transpose(2, 3, 1, 0).reshape(256, 32) * s2
+        self._w2 = torch.from_numpy(np.ascontiguousarray(w2))
+        self._b2 = torch.from_numpy(net.conv2.bias.numpy() * s2 + t2)
+        fc = net.fc.weight.view(256, 32, 81).permute(2, 1, 0).reshape(-1, 256)  # rows (y, x, c)
+        self._fc = (fc * net.vbn3.scale).contiguous()
+        self._fc_dense = self._fc.t()
+        self._b3 = net.fc.bias.numpy() * s3 + t3
+        self._out = net.out.weight.numpy().copy()
+        self._out_abs = np.abs(self._out)
+        self._b4 = net.out.bias.numpy().copy()
+        self._b4_abs = float(np.abs(self._b4).max())
+
+    def reset(self, stack: np.ndarray) -> None:
+        """Start an episode from its first (4, 84, 84) observation."""
+        for slot in range(4):
+            self._push(stack[slot], slot)
+        self._oldest = 0
+        self._stack = stack
+
+    def _push(self, frame: np.ndarray, slot: int) -> None:
+        """Write a frame's 4×4 blocks into its ring slot of every conv1 window."""
+        np.copyto(self._frame.reshape(21, 21, 4, 4), _blocks(frame), casting="unsafe")
+        self._slots[:, :, :, :, slot, :] = self._frame_windows
+
+    def step(self, stack: np.ndarray) -> None:
+        """Take in the observation after a step: its newest frame replaces the oldest."""
+        self._push(stack[-1], self._oldest)
+        self._oldest = (self._oldest + 1) % 4
+        self._stack = stack
+
+    def logits(self) -> np.ndarray:
+        """The fast logits of the current observation (a reused buffer)."""
+        torch.addmm(self._b1, self._windows1_t, self._w1[self._oldest], out=self._act1_t)
+        np.maximum(self._act1_windows, 0.0, out=self._windows2_blocks)  # ReLU, then windows
+        torch.addmm(self._b2, self._windows2_t, self._w2, out=self._act2_t)
+        np.greater(self._act2, 0.0, out=self._positive)
+        (active,) = self._positive.nonzero()
+        if active.size < SPARSE_FC_FILL * self._act2.size:
+            hidden = torch.embedding_bag(
+                self._fc,
+                torch.from_numpy(active),
+                self._offsets,
+                False,
+                0,
+                False,
+                torch.from_numpy(self._act2[active]),
+            )[0].numpy()[0]
+        else:
+            np.maximum(self._act2, 0.0, out=self._act2)
+            hidden = torch.mv(self._fc_dense, self._act2_flat_t).numpy()
+        np.add(hidden, self._b3, out=self._hidden)
+        np.maximum(self._hidden, 0.0, out=self._hidden)
+        np.dot(self._out, self._hidden, out=self._logits)
+        self._logits += self._b4
+        return self._logits
+
+    def act(self) -> int:
+        """The greedy action, certified against the reference module (module docstring)."""
+        logits = self.logits()
+        best = int(logits.argmax())
+        lead = logits[best]
+        logits[best] = -np.inf
+        lead -= logits.max()
+        scale = float(np.dot(self._out_abs, self._hidden).max()) + self._b4_abs
+        if lead > CERTIFY_MARGIN * scale:
+            return best
+        self.fallbacks += 1
+        return self.policy.act(self._stack)

@@ -8,15 +8,18 @@ table, reference batch) and runs tasks; ``perturbed`` writes θ + sign·σ·ε i
 
 from __future__ import annotations
 
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 
 import numpy as np
+import torch
 
 from common.bc import BCRecorder, make_recorder
 from common.config import Config, PolicyKind
 from common.envs import AtariEnv, Env, make_env
 from common.noise import NoiseTable
-from common.policy import AtariNet, MlpNet, Policy
+from common.policy import AtariForward, AtariNet, MlpNet, Policy
 
 __all__ = [
     "EpisodeResult",
@@ -24,6 +27,8 @@ __all__ = [
     "Task",
     "collect_reference_batch",
     "env_from_config",
+    "fast_rollout",
+    "one_torch_thread",
     "policy_from_config",
     "rollout",
 ]
@@ -103,15 +108,56 @@ def rollout(policy: Policy, env: Env, recorder: BCRecorder, limit: int, seed: in
     return EpisodeResult(float(total), steps, recorder.result())
 
 
+@contextmanager
+def one_torch_thread() -> Iterator[None]:
+    """Run the block on one intra-op torch thread, then restore the process's setting.
+
+    An episode's matrix products are small: split over threads they only wait on each
+    other, and on a busy machine a step can then take milliseconds instead of microseconds.
+    """
+    threads = torch.get_num_threads()
+    if threads > 1:
+        torch.set_num_threads(1)
+    try:
+        yield
+    finally:
+        if threads > 1:
+            torch.set_num_threads(threads)
+
+
+def fast_rollout(
+    forward: AtariForward, env: AtariEnv, recorder: BCRecorder, limit: int, seed: int
+) -> EpisodeResult:
+    """``rollout`` on the fast forward pass: the same actions, return and BC."""
+    obs = env.reset(seed)
+    recorder.reset(env, obs)
+    forward.reset(obs)
+    total, steps, done = 0.0, 0, False
+    while not done and steps < limit:
+        obs, reward, done = env.step(forward.act())
+        forward.step(obs)
+        recorder.step(env, obs)
+        total += reward
+        steps += 1
+    return EpisodeResult(float(total), steps, recorder.result())
+
+
 class Evaluator:
     """Runs tasks of one experiment: everything heavy is built once, θ is loaded per episode."""
 
     def __init__(
-        self, config: Config, ref_batch: np.ndarray | None, noise: NoiseTable | None = None
+        self,
+        config: Config,
+        ref_batch: np.ndarray | None,
+        noise: NoiseTable | None = None,
+        fast: bool = True,
     ) -> None:
         self.config = config
         self.env = env_from_config(config)
         self.policy = policy_from_config(config, self.env, ref_batch)
+        self.forward = (
+            AtariForward(self.policy) if fast and isinstance(self.policy.net, AtariNet) else None
+        )
         self.recorder = make_recorder(config.novelty.bc, self.env, config.env.timestep_limit)
         strategy = config.strategy
         self.noise = noise or NoiseTable(strategy.noise_seed, strategy.noise_table_size)
@@ -143,5 +189,9 @@ class Evaluator:
                 f"timestep limit {limit} outside 1..{self.config.env.timestep_limit}"
                 " (env.timestep_limit of the run)"
             )
-        self.policy.load(self.perturbed(theta, task, sigma))
-        return rollout(self.policy, self.env, self.recorder, limit, task.episode_seed)
+        with one_torch_thread():
+            self.policy.load(self.perturbed(theta, task, sigma))
+            if self.forward is None:
+                return rollout(self.policy, self.env, self.recorder, limit, task.episode_seed)
+            self.forward.load()
+            return fast_rollout(self.forward, self.env, self.recorder, limit, task.episode_seed)

@@ -18,6 +18,7 @@ import time
 import uuid
 from dataclasses import dataclass
 
+import cv2
 import numpy as np
 import torch
 import zenoh
@@ -202,6 +203,7 @@ def discover_spec(
 def main(conf: zenoh.Config, settings: WorkerSettings) -> int:
     """Open a session, join a run and work until it ends or a signal arrives."""
     torch.set_num_threads(1)
+    cv2.setNumThreads(1)  # one core per worker: a resize split over threads only contends
     np.seterr(all="ignore")
     stopping = threading.Event()
     worker: Worker | None = None
