@@ -389,7 +389,7 @@ def load_config(preset: str | None = None, overrides: dict[str, Any] | None = No
                     _set_dotted(data, f"{section}.{key}", value)
             else:
                 _set_dotted(data, section, values)
-        data["preset"] = path.stem
+        data["preset"] = loaded.get("preset") or path.stem  # a resolved config keeps its own
     for dotted, value in (overrides or {}).items():
         _set_dotted(data, dotted, value)
     return Config.from_dict(data)
