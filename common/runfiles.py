@@ -64,6 +64,10 @@ class RunFiles:
         self.archive_dir = self.root / "archive"
         self.logs = self.root / "logs"
 
+    def holds_run(self) -> bool:
+        """Whether a run already wrote generations or checkpoints here."""
+        return self.latest.exists() or bool(self.read_metrics())
+
     def create(self, config: Config) -> None:
         """Make the folders and write the resolved config."""
         for folder in (self.root, self.checkpoints, self.archive_dir, self.logs):

@@ -226,8 +226,8 @@ PLUGINS: dict[str, tuple[str, str, bool]] = {
 """Commands that live in their own module (inspection, benchmarks, experiment tools)."""
 
 
-def build_parser() -> argparse.ArgumentParser:
-    """The nsres argument parser with every subcommand."""
+def build_parser(only: str | None = None) -> argparse.ArgumentParser:
+    """The nsres argument parser; with ``only``, just that plugin's module is imported."""
     parser = argparse.ArgumentParser(
         prog="nsres",
         description=__doc__.split("\n")[0],
@@ -275,6 +275,8 @@ def build_parser() -> argparse.ArgumentParser:
         _env_defaults(p)
     for name, (module, help_text, zenoh_args) in PLUGINS.items():
         p = sub.add_parser(name, help=help_text, description=help_text)
+        if only is not None and name != only:
+            continue  # light commands do not pay for the imports of heavy ones
         _common(p, zenoh_args=zenoh_args)
         mod = importlib.import_module(module)
         mod.configure(p)
@@ -283,9 +285,15 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _command(argv: list[str]) -> str | None:
+    """The subcommand named in argv, if any (the first argument that is not an option)."""
+    return next((a for a in argv if not a.startswith("-")), None)
+
+
 def main(argv: list[str] | None = None) -> int:
-    """Entry point of the nsres console script."""
-    args = build_parser().parse_args(argv)
+    """Parse argv, run the command, return its exit code (usable in-process)."""
+    argv = sys.argv[1:] if argv is None else list(argv)
+    args = build_parser(_command(argv)).parse_args(argv)
     setup_logging(args.log_level, args.log_format)
     try:
         return int(args.func(args) or 0)
@@ -299,5 +307,18 @@ def main(argv: list[str] | None = None) -> int:
         return 130
 
 
+def console() -> None:
+    """The nsres console script: run main, then leave without interpreter teardown.
+
+    Every session is closed by the time main returns; skipping teardown avoids a many-second
+    wait in zenoh's native shutdown when a process held many links.
+    """
+    code = main()
+    logging.shutdown()
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(code)
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    console()

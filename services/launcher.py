@@ -90,9 +90,12 @@ def launch(
     log_level: str = "info",
 ) -> int:
     """Run one experiment on this machine; returns the master's exit code."""
+    from services.master.main import check_run_folder
+
     files = RunFiles(Path(config.run.out_dir) / config.run.run_id)
     if resume and files.config_path.exists():
         config = files.load_config()
+    check_run_folder(config, resume)
     files.create(config)
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     with zenoh.open(router_config(endpoint)):

@@ -362,8 +362,19 @@ def run_master(bus: MasterBus, settings: MasterSettings) -> State:
     return state
 
 
+def check_run_folder(config: Config, resume: bool) -> None:
+    """Refuse to start a fresh run on top of another one's metrics and checkpoints."""
+    files = RunFiles(Path(config.run.out_dir) / config.run.run_id)
+    if not resume and files.holds_run():
+        raise ConfigError(
+            f"run.run_id {config.run.run_id!r}: {files.root} already holds a run; "
+            "pass --resume to continue it, or choose another --run-id"
+        )
+
+
 def main(conf: zenoh.Config, settings: MasterSettings) -> State:
     """Open a session and run the master until the last generation."""
+    check_run_folder(settings.config, settings.resume)
 
     def interrupt() -> None:
         raise KeyboardInterrupt  # unwinds the generation loop; the session closes below

@@ -119,3 +119,28 @@ def test_nsres_run_runs_everything_with_one_command(tmp_path) -> None:
         "worker-0.log",
         "worker-1.log",
     ]
+
+
+def test_a_fresh_run_refuses_a_folder_that_holds_a_run(tmp_path) -> None:
+    args = [
+        "run",
+        "--workers",
+        "1",
+        "--out-dir",
+        str(tmp_path),
+        "--run-id",
+        "taken",
+        "--set",
+        "env.id=CartPole-v1",
+        "--set",
+        "strategy.population=4",
+        "--set",
+        "strategy.noise_table_size=100000",
+        "--generations",
+        "1",
+    ]
+    assert nsres(*args, timeout=300).returncode == 0
+    before = (tmp_path / "taken" / "metrics.csv").read_text()
+    again = nsres(*args)
+    assert again.returncode == 2 and "already holds a run" in again.stderr
+    assert (tmp_path / "taken" / "metrics.csv").read_text() == before
