@@ -6,9 +6,15 @@ process rebuilds from the same seed, so the master recovers ε_i from (index, si
 
 from __future__ import annotations
 
+import os
+from concurrent.futures import ThreadPoolExecutor
+
 import numpy as np
 
 __all__ = ["NoiseTable"]
+
+SUM_BLOCK = 32_768
+"""Elements of Σ w_i ε_i summed at a time: the running block stays in the core's cache."""
 
 
 class NoiseTable:
@@ -21,6 +27,7 @@ class NoiseTable:
         self.size = int(size)
         self.table = np.random.default_rng(self.seed).standard_normal(self.size, dtype=np.float32)
         self.table.setflags(write=False)
+        self._wide: np.ndarray | None = None  # float64 copy for weighted_sum
 
     def get(self, index: int, dim: int) -> np.ndarray:
         """The read-only noise vector ε of length dim starting at index (a view, no copy)."""
@@ -35,10 +42,44 @@ class NoiseTable:
         return int(rng.integers(0, self.size - dim + 1))
 
     def weighted_sum(self, indices: np.ndarray, weights: np.ndarray, dim: int) -> np.ndarray:
-        """Σ_i w_i ε_i in float64, summed in index order so the result is reproducible."""
+        """Σ_i w_i ε_i in float64, summed in index order so the result is reproducible.
+
+        Every element is the same sequence of float64 roundings as the plain loop
+        ``total += w_i * ε_i`` (ε_i widened exactly, then scaled, then added, in index
+        order), so the result is bit-identical to it. The loop runs block by block over a
+        float64 copy of the table (made once, on first use: only the master sums), and the
+        blocks are shared among threads (numpy releases the GIL): each block depends on
+        nothing else.
+        """
+        pairs = [
+            (int(index), np.float64(weight))  # np.float64: a Python float keeps float32 (NEP 50)
+            for index, weight in zip(indices, weights, strict=True)
+            if weight != 0.0
+        ]
+        for index, _ in pairs:
+            self.get(index, dim)  # range check
+        if self._wide is None:
+            self._wide = self.table.astype(np.float64)
         total = np.zeros(dim, dtype=np.float64)
-        for index, weight in zip(indices, weights, strict=True):
-            if weight != 0.0:
-                # np.float64, not float: a Python float times float32 stays float32 (NEP 50)
-                total += np.float64(weight) * self.get(int(index), dim)
+        starts = range(0, dim, SUM_BLOCK)
+        workers = min(len(starts), os.cpu_count() or 1, 4)
+        if workers <= 1 or len(pairs) * dim < 4 * SUM_BLOCK:
+            for start in starts:
+                self._sum_block(pairs, total, start, min(dim, start + SUM_BLOCK))
+            return total
+        with ThreadPoolExecutor(workers) as pool:
+            for _ in pool.map(
+                lambda s: self._sum_block(pairs, total, s, min(dim, s + SUM_BLOCK)), starts
+            ):
+                pass
         return total
+
+    def _sum_block(
+        self, pairs: list[tuple[int, np.float64]], total: np.ndarray, start: int, stop: int
+    ) -> None:
+        """total[start:stop] += w_i · ε_i[start:stop] for every pair, in order."""
+        block = total[start:stop]
+        scratch = np.empty(stop - start)
+        for index, weight in pairs:
+            np.multiply(self._wide[index + start : index + stop], weight, out=scratch)
+            block += scratch
