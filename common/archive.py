@@ -6,6 +6,9 @@ generation began, however many BCs arrive meanwhile. ``add`` is idempotent by in
 after a crash does not add twice). With a path, each BC is appended to ``archive.bin`` as a
 length- and CRC-framed msgpack record and fsynced before ``add`` returns; on open, a torn or
 corrupt tail (a crash mid-write) is cut off with a warning and everything before it is kept.
+
+Novelty queries on uint8 (RAM) BCs go through ``common.novelty.SequenceIndex``, kept next
+to the list: exact pruned search, the same answers as the plain ``sequence_novelty``.
 """
 
 from __future__ import annotations
@@ -20,7 +23,7 @@ from pathlib import Path
 import msgpack
 import numpy as np
 
-from common.novelty import as_sequence, sequence_novelty
+from common.novelty import SequenceIndex, as_sequence, sequence_novelty
 
 __all__ = ["Archive", "ArchiveError"]
 
@@ -60,6 +63,9 @@ class Archive:
 
     def __init__(self, path: str | Path | None = None) -> None:
         self.bcs: list[np.ndarray] = []
+        self.index = SequenceIndex()
+        """The fast path's summaries of the BCs, while every BC is uint8."""
+        self._indexed = True
         self.path = Path(path) / "archive.bin" if path is not None else None
         self._file = None
         if self.path is not None:
@@ -84,7 +90,7 @@ class Archive:
             index, bc = _decode(payload)
             if index != len(self.bcs):
                 break
-            self.bcs.append(bc)
+            self._append(bc)
             offset += _HEADER.size + length
         if offset < len(blob):
             log.warning(
@@ -116,8 +122,17 @@ class Archive:
             self._file.write(_encode(index, bc))
             self._file.flush()
             os.fsync(self._file.fileno())
-        self.bcs.append(bc)
+        self._append(bc)
         return True
+
+    def _append(self, bc: np.ndarray) -> None:
+        """Keep bc, and index it while the archive holds only uint8 BCs."""
+        if not bc.flags.writeable:  # decoded in place from a message: own it (torch reads it)
+            bc = bc.copy()
+        self.bcs.append(bc)
+        self._indexed = self._indexed and SequenceIndex.supports(bc)
+        if self._indexed:
+            self.index.add(bc)
 
     def novelty(
         self,
@@ -130,6 +145,9 @@ class Archive:
         version = len(self.bcs) if version is None else version
         if not 0 <= version <= len(self.bcs):
             raise ArchiveError(f"archive version {version} does not exist (size {len(self.bcs)})")
+        fast = self._indexed and all(SequenceIndex.supports(q) for q in queries)
+        if fast and version > 0:
+            return self.index.novelty(queries, k, version, exclude)
         return sequence_novelty(queries, self.bcs[:version], k, exclude)
 
     def close(self) -> None:

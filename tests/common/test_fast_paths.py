@@ -13,9 +13,11 @@ import numpy as np
 import pytest
 import torch
 
+from common.archive import Archive
 from common.config import Config
 from common.experiment import initial_thetas
 from common.noise import NoiseTable
+from common.novelty import SequenceIndex, sequence_novelty
 from common.policy import AtariForward, AtariNet, Policy
 from common.rollout import EpisodeResult, Evaluator, Task, one_torch_thread
 
@@ -127,3 +129,132 @@ def test_a_fast_result_depends_only_on_its_task(
     assert_same(fast.evaluate(theta, Task(0, 5000, -1, 21), 0.02), first)
     fresh = Evaluator(frostbite_config, frostbite_ref_batch.copy(), noise)
     assert_same(fresh.evaluate(theta, Task(0, 5000, -1, 21), 0.02), first)
+
+
+# --- the archive's novelty ------------------------------------------------------------------
+
+
+def plain_and_fast(queries, archive, k, size=None, exclude=None, **index_args):
+    index = SequenceIndex(**index_args)
+    for bc in archive:
+        index.add(bc)
+    size = len(archive) if size is None else size
+    return sequence_novelty(queries, archive[:size], k, exclude), index.novelty(
+        queries, k, size, exclude
+    )
+
+
+def assert_identical(plain, fast) -> None:
+    for a, b in zip(plain, fast, strict=True):
+        assert a.dtype == b.dtype and a.shape == b.shape
+        assert np.array_equal(a, b), (a, b)  # bit for bit, not approximately
+
+
+def ram_like(rng: np.random.Generator, length: int, width: int = 128) -> np.ndarray:
+    """A BC with RAM's structure: constant bytes, slow bytes, a fast counter."""
+    bc = np.repeat(rng.integers(0, 256, (1, width), dtype=np.uint8), length, axis=0)
+    slow = rng.integers(0, width, 6)
+    bc[:, slow] = np.cumsum(rng.integers(-1, 2, (length, slow.size)), axis=0) % 256
+    bc[:, 0] = (np.arange(length) * 4 + rng.integers(0, 256)) % 256
+    return bc
+
+
+@pytest.mark.parametrize("seed", range(12))
+def test_fast_archive_novelty_equals_the_plain_reference_on_random_archives(seed) -> None:
+    rng = np.random.default_rng(seed)
+    width = int(rng.choice([1, 3, 128]))
+    k = int(rng.integers(1, 12))
+
+    def bc() -> np.ndarray:
+        length = int(rng.integers(1, 400))
+        kind = rng.integers(3)
+        if kind == 0:
+            return rng.integers(0, 256, (length, width), dtype=np.uint8)
+        if kind == 1:
+            return rng.integers(0, 3, (length, width), dtype=np.uint8)
+        return ram_like(rng, length, width)
+
+    archive = [bc() for _ in range(int(rng.integers(1, 40)))]
+    queries = [bc() for _ in range(3)] + [archive[0].copy()]
+    block = {"fine_block": int(rng.choice([1, 3, 50])), "coarse_blocks": int(rng.choice([1, 5]))}
+    assert_identical(*plain_and_fast(queries, archive, k, **block))
+
+
+def test_fast_archive_novelty_on_adversarial_cases() -> None:
+    rng = np.random.default_rng(0)
+    base = ram_like(rng, 300)
+    archive = [
+        base.copy(),
+        base.copy(),  # duplicates: distance 0 to a copy of base
+        base[:1].copy(),  # length 1
+        base[:299].copy(),  # one step shorter: the padding differs by one row
+        np.concatenate([base, np.repeat(base[-1:], 700, axis=0)]),  # same after padding
+        base[::-1].copy(),
+        np.zeros((1000, 128), np.uint8),
+        np.full((5, 128), 255, np.uint8),
+    ]
+    archive += [ram_like(rng, int(rng.integers(1, 1200))) for _ in range(30)]
+    twin = base.copy()
+    twin[10, 5] ^= 1
+    archive += [twin, twin.copy()]  # ties at the k-th distance
+    queries = [base, base[:1], np.zeros((1, 128), np.uint8), twin, archive[-5]]
+    for k in (1, 2, 3, 10, 50):
+        assert_identical(*plain_and_fast(queries, archive, k))
+        for size in (1, 2, 7, len(archive)):  # version snapshots
+            exclude = [0, 1, size - 1, -1, 10**6][: len(queries)]
+            assert_identical(*plain_and_fast(queries, archive, k, size, exclude))
+
+
+def test_fast_archive_novelty_on_long_sequences() -> None:
+    rng = np.random.default_rng(3)
+    archive = [ram_like(rng, int(rng.integers(1, 5001))) for _ in range(25)]
+    queries = [ram_like(rng, 5000), archive[3][:4000].copy(), ram_like(rng, 7)]
+    assert_identical(*plain_and_fast(queries, archive, 10))
+    assert_identical(*plain_and_fast(queries, archive, 10, exclude=[3, 3, 3]))
+
+
+def test_the_archive_answers_through_the_index_and_matches_the_plain_reference(tmp_path):
+    rng = np.random.default_rng(7)
+    archive = Archive(tmp_path)
+    bcs = [ram_like(rng, int(rng.integers(1, 600))) for _ in range(20)]
+    for i, bc in enumerate(bcs):
+        archive.add(i, bc)
+    assert len(archive.index) == len(bcs)
+    queries = [ram_like(rng, 500), bcs[4]]
+    for version in (0, 1, 5, 20):
+        got = archive.novelty(queries, 10, version, [4, 4])
+        assert_identical(sequence_novelty(queries, bcs[:version], 10, [4, 4]), got)
+    archive.close()
+    reopened = Archive(tmp_path)  # the index is rebuilt from the file
+    assert len(reopened.index) == len(bcs)
+    assert_identical(sequence_novelty(queries, bcs, 10), reopened.novelty(queries, 10))
+    reopened.close()
+
+
+def test_float_bcs_take_the_plain_path() -> None:
+    archive = Archive()
+    rng = np.random.default_rng(1)
+    bcs = [rng.normal(size=4).astype(np.float32) for _ in range(6)]
+    for i, bc in enumerate(bcs):
+        archive.add(i, bc)
+    assert len(archive.index) == 0
+    assert_identical(sequence_novelty(bcs[:2], bcs, 3), archive.novelty(bcs[:2], 3))
+
+
+# --- the master's gradient ------------------------------------------------------------------
+
+
+def test_blocked_weighted_sum_is_bit_identical_to_the_plain_loop() -> None:
+    noise = NoiseTable(11, 400_000)
+    rng = np.random.default_rng(2)
+    dim = 150_000  # several blocks, so the threaded path runs
+    indices = rng.integers(0, noise.size - dim, 40)
+    weights = rng.normal(size=40)
+    weights[::7] = 0.0
+    expected = np.zeros(dim)
+    for index, weight in zip(indices, weights, strict=True):
+        if weight != 0.0:
+            expected += np.float64(weight) * noise.get(int(index), dim)
+    got = noise.weighted_sum(indices, weights, dim)
+    assert got.dtype == np.float64
+    assert np.array_equal(got.view(np.int64), expected.view(np.int64))
