@@ -115,7 +115,7 @@ def runs(tmp_path_factory: pytest.TempPathFactory) -> dict[str, object]:
     """The module's tiny real runs: KNN sweep (real processes), LID local, Frostbite local."""
     root = tmp_path_factory.mktemp("tools")
     out = root / "sweep"
-    extra = ["--tensorboard"] if has_tensorboard() else []
+    extra = ["--tensorboard"]
     stdout = io.StringIO()
     real_stdout, sys.stdout = sys.stdout, stdout
     try:
@@ -396,8 +396,8 @@ def test_tensorboard_asked_but_missing_fails_at_start_naming_the_fix(
     assert code == 2 and "pip install 'nsres[tensorboard]'" in stderr
 
 
-@pytest.mark.skipif(not has_tensorboard(), reason="tensorboard (nsres[tensorboard]) not installed")
 def test_tensorboard_scalars_equal_the_metrics(runs) -> None:
+    assert has_tensorboard(), "tensorboard is missing: pip install -e '.[test]' installs it"
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
     run = runs["knn"][0]
