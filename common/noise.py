@@ -13,7 +13,7 @@ import numpy as np
 
 __all__ = ["NoiseTable"]
 
-SUM_BLOCK = 32_768
+SUM_BLOCK = 65_536
 """Elements of Σ w_i ε_i summed at a time: the running block stays in the core's cache."""
 
 
@@ -27,7 +27,6 @@ class NoiseTable:
         self.size = int(size)
         self.table = np.random.default_rng(self.seed).standard_normal(self.size, dtype=np.float32)
         self.table.setflags(write=False)
-        self._wide: np.ndarray | None = None  # float64 copy for weighted_sum
 
     def get(self, index: int, dim: int) -> np.ndarray:
         """The read-only noise vector ε of length dim starting at index (a view, no copy)."""
@@ -46,10 +45,9 @@ class NoiseTable:
 
         Every element is the same sequence of float64 roundings as the plain loop
         ``total += w_i * ε_i`` (ε_i widened exactly, then scaled, then added, in index
-        order), so the result is bit-identical to it. The loop runs block by block over a
-        float64 copy of the table (made once, on first use: only the master sums), and the
-        blocks are shared among threads (numpy releases the GIL): each block depends on
-        nothing else.
+        order), so the result is bit-identical to it. The loop runs block by block, so that
+        the running block stays in cache, and the blocks are shared among threads (numpy
+        releases the GIL): each block depends on nothing else.
         """
         pairs = [
             (int(index), np.float64(weight))  # np.float64: a Python float keeps float32 (NEP 50)
@@ -58,8 +56,6 @@ class NoiseTable:
         ]
         for index, _ in pairs:
             self.get(index, dim)  # range check
-        if self._wide is None:
-            self._wide = self.table.astype(np.float64)
         total = np.zeros(dim, dtype=np.float64)
         starts = range(0, dim, SUM_BLOCK)
         workers = min(len(starts), os.cpu_count() or 1, 4)
@@ -81,5 +77,6 @@ class NoiseTable:
         block = total[start:stop]
         scratch = np.empty(stop - start)
         for index, weight in pairs:
-            np.multiply(self._wide[index + start : index + stop], weight, out=scratch)
+            scratch[...] = self.table[index + start : index + stop]  # widened exactly
+            scratch *= weight
             block += scratch
