@@ -95,33 +95,68 @@ class MlpNet(nn.Module):
         return self.body(obs.float())
 
 
-def _column_statistics(x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+def _column_statistics(
+    x: torch.Tensor, scratch: torch.Tensor | None = None
+) -> tuple[torch.Tensor, torch.Tensor]:
     """Mean and biased variance of each column of a 2-D float32 tensor, summed in float64."""
     rows = x.shape[0]
     mean = x.sum(0, dtype=torch.float64) / rows
-    centred = x - mean.float()
-    return mean, (centred * centred).sum(0, dtype=torch.float64) / rows
+    centred = torch.sub(
+        x, mean.float(), out=scratch if scratch is not None else torch.empty_like(x)
+    )
+    return mean, centred.mul_(centred).sum(0, dtype=torch.float64) / rows
 
 
-def atari_reference_statistics(net: AtariNet, frames: torch.Tensor) -> None:
-    """Fix net's three VBN statistics from the reference batch (float32 frames/255, NCHW).
+REFERENCE_CHUNK = 32
+"""Reference frames per convolution call of the VBN pass: bounds its scratch memory."""
+
+
+class ReferencePass:
+    """The CNN's VBN statistics pass over a fixed reference batch, on buffers kept per run.
 
     The same pass as a calibrating forward (§4.3.1), laid out channels-last so that each
-    layer is one convolution or matrix product and each statistic a column reduction.
+    layer is a convolution or a matrix product and each statistic a column reduction; run in
+    chunks of frames so that the convolution's scratch memory stays small.
     """
-    n = frames.shape[0]
-    conv1 = F.conv2d(frames, net.conv1.weight, net.conv1.bias, stride=4)
-    act1 = conv1.permute(0, 2, 3, 1).contiguous()  # (n, 20, 20, 16)
-    flat1 = act1.view(-1, act1.shape[-1])
-    net.vbn1.set_statistics(*_column_statistics(flat1))
-    flat1.mul_(net.vbn1.scale).add_(net.vbn1.shift).relu_()
-    windows = act1.as_strided((n, 9, 9, 4, 4, 16), (6400, 640, 32, 320, 16, 1))
-    weight2 = net.conv2.weight.permute(0, 2, 3, 1).reshape(32, 256)  # (out, ky, kx, in)
-    act2 = torch.addmm(net.conv2.bias, windows.reshape(n * 81, 256), weight2.t())
-    net.vbn2.set_statistics(*_column_statistics(act2))
-    act2.mul_(net.vbn2.scale).add_(net.vbn2.shift).relu_()
-    flat2 = act2.view(n, 9, 9, 32).permute(0, 3, 1, 2).reshape(n, -1)  # torch's (c, y, x)
-    net.vbn3.set_statistics(*_column_statistics(F.linear(flat2, net.fc.weight, net.fc.bias)))
+
+    def __init__(self, ref_batch: torch.Tensor) -> None:
+        self.frames = ref_batch.float() * (1.0 / 255.0)  # the CNN's input scaling, once
+        n = self.frames.shape[0]
+        self.act1 = torch.empty(n, 20, 20, 16)
+        self.act2 = torch.empty(n * 81, 32)
+        self.flat2 = torch.empty(n, 32 * 81)
+        self.act3 = torch.empty(n, 256)
+        self.scratch = torch.empty(n * 400 * 16)
+
+    def _statistics(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Column statistics of x, centred in the reused scratch buffer."""
+        return _column_statistics(x, self.scratch[: x.numel()].view(x.shape))
+
+    def __call__(self, net: AtariNet) -> None:
+        """Fix net's three VBN statistics from the reference batch."""
+        n = self.frames.shape[0]
+        chunks = [(s, min(n, s + REFERENCE_CHUNK)) for s in range(0, n, REFERENCE_CHUNK)]
+        for start, stop in chunks:
+            conv = F.conv2d(self.frames[start:stop], net.conv1.weight, net.conv1.bias, stride=4)
+            self.act1[start:stop].copy_(conv.permute(0, 2, 3, 1))
+        flat1 = self.act1.view(-1, 16)
+        net.vbn1.set_statistics(*self._statistics(flat1))
+        flat1.mul_(net.vbn1.scale).add_(net.vbn1.shift).relu_()
+        weight2 = net.conv2.weight.permute(0, 2, 3, 1).reshape(32, 256).t()  # (ky, kx, in)
+        for start, stop in chunks:
+            block = self.act1[start:stop]
+            windows = block.as_strided(
+                (stop - start, 9, 9, 4, 4, 16),
+                (6400, 640, 32, 320, 16, 1),
+                block.storage_offset(),
+            )
+            rows = self.act2[start * 81 : stop * 81]
+            torch.addmm(net.conv2.bias, windows.reshape(-1, 256), weight2, out=rows)
+        net.vbn2.set_statistics(*self._statistics(self.act2))
+        self.act2.mul_(net.vbn2.scale).add_(net.vbn2.shift).relu_()
+        self.flat2.view(n, 32, 9, 9).copy_(self.act2.view(n, 9, 9, 32).permute(0, 3, 1, 2))
+        torch.addmm(net.fc.bias, self.flat2, net.fc.weight.t(), out=self.act3)
+        net.vbn3.set_statistics(*self._statistics(self.act3))
 
 
 class Policy:
@@ -140,9 +175,9 @@ class Policy:
         )
         if self.vbn and self.ref_batch is None:
             raise ValueError("a policy with virtual batch norm needs a reference batch")
-        self._ref_frames = None
-        if isinstance(self.net, AtariNet):  # the CNN's input scaling, done once per run
-            self._ref_frames = self.ref_batch.float() * (1.0 / 255.0)
+        self._reference_pass = None
+        if isinstance(self.net, AtariNet):
+            self._reference_pass = ReferencePass(self.ref_batch)
 
     def initial_theta(self, seed: int) -> np.ndarray:
         """A fresh θ from the layers' default initialisation under a fixed torch seed."""
@@ -172,9 +207,9 @@ class Policy:
 
     def _calibrate(self) -> None:
         """One pass of the reference batch through the current parameters (VBN, §4.3.1)."""
-        if self._ref_frames is not None:
+        if self._reference_pass is not None:
             with torch.inference_mode():
-                atari_reference_statistics(self.net, self._ref_frames)
+                self._reference_pass(self.net)
             return
         for vbn in self.vbn:
             vbn.calibrating = True
@@ -250,6 +285,8 @@ class AtariForward:
         self._act2_flat_t = torch.from_numpy(self._act2)
         self._hidden_t = torch.from_numpy(self._hidden)
         self._offsets = torch.zeros(1, dtype=torch.long)
+        self._fc = torch.empty(81 * 32, 256)  # this episode's fc rows, VBN3's scale folded in
+        self._fc_dense = self._fc.t()
 
     def load(self) -> None:
         """Fold the loaded policy's θ and VBN statistics into this episode's weights."""
@@ -267,9 +304,8 @@ class AtariForward:
         w2 = net.conv2.weight.numpy().transpose(2, 3, 1, 0).reshape(256, 32) * s2
         self._w2 = torch.from_numpy(np.ascontiguousarray(w2))
         self._b2 = torch.from_numpy(net.conv2.bias.numpy() * s2 + t2)
-        fc = net.fc.weight.view(256, 32, 81).permute(2, 1, 0).reshape(-1, 256)  # rows (y, x, c)
-        self._fc = (fc * net.vbn3.scale).contiguous()
-        self._fc_dense = self._fc.t()
+        fc = net.fc.weight.view(256, 32, 81).permute(2, 1, 0)  # rows (y, x, c)
+        torch.mul(fc, net.vbn3.scale, out=self._fc.view(81, 32, 256))
         self._b3 = net.fc.bias.numpy() * s3 + t3
         self._out = net.out.weight.numpy().copy()
         self._out_abs = np.abs(self._out)

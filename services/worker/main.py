@@ -9,6 +9,9 @@ archive snapshot, publish each result. A result depends only on its task.
 
 from __future__ import annotations
 
+import contextlib
+import ctypes
+import ctypes.util
 import logging
 import os
 import signal
@@ -200,8 +203,25 @@ def discover_spec(
     return None
 
 
+def tame_malloc() -> None:
+    """Fixed glibc malloc thresholds: freed episode buffers go back to the system.
+
+    With the default dynamic mmap threshold, the large per-episode buffers (VBN pass, fc
+    weights) end up on the heap once one is freed, and the heap only grows: about 25 MB of
+    resident memory per worker that no one uses. Two arenas are enough for one worker.
+    """
+    name = ctypes.util.find_library("c")
+    if not name:
+        return
+    with contextlib.suppress(OSError, AttributeError):
+        libc = ctypes.CDLL(name)
+        for option, value in ((-3, 256 * 1024), (-1, 1024 * 1024), (-8, 2)):
+            libc.mallopt(option, value)  # M_MMAP_THRESHOLD, M_TRIM_THRESHOLD, M_ARENA_MAX
+
+
 def main(conf: zenoh.Config, settings: WorkerSettings) -> int:
     """Open a session, join a run and work until it ends or a signal arrives."""
+    tame_malloc()
     torch.set_num_threads(1)
     cv2.setNumThreads(1)  # one core per worker: a resize split over threads only contends
     np.seterr(all="ignore")
