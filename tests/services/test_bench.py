@@ -1,0 +1,113 @@
+"""``nsres bench``: the JSON shape other tools read, and every measurement on tiny sizes.
+
+The real sizes take minutes; here each measurement runs end to end on sizes that take
+seconds, and the tests check what comes out (names, units, finite values, exactness
+checks inside the measurements), never how fast anything was.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+from pathlib import Path
+
+import pytest
+
+from services import bench
+
+TINY_MASTER = {
+    "strategy.population": 8,
+    "env.timestep_limit": 50,
+    "strategy.noise_table_size": 1_000_000,
+    "policy.ref_batch_size": 16,
+}
+
+
+def tiny(root: Path, **changes) -> bench.BenchSettings:
+    """Sizes that take seconds."""
+    base = {
+        "quick": True,
+        "root": root,
+        "worker_rounds": 1,
+        "worker_block_s": 0.05,
+        "scaling": {"env.timestep_limit": 40, "strategy.population": 4},
+        "master": TINY_MASTER,
+        "fake_workers": 3,
+        "fake_episode_s": 0.01,
+        "master_generations": 1,
+        "archive_entries": 30,
+        "archive_steps": 200,
+        "archive_queries": 3,
+        "plain_queries": 2,
+        "broadcasts": 2,
+    }
+    return bench.BenchSettings(**(base | changes))
+
+
+def check(figures: list[bench.Figure], names: tuple[str, ...]) -> None:
+    assert [f.name for f in figures] == list(names)
+    for f in figures:
+        assert math.isfinite(f.ours) and f.ours > 0, f
+        assert math.isfinite(f.reference) and f.reference > 0, f
+        assert f.ratio == pytest.approx(f.ours / f.reference)
+        assert isinstance(f.met, bool) and f.unit and f.goal and f.reference_is
+
+
+def fixed(name: str, ours: float = 2.0) -> bench.Figure:
+    return bench.Figure(name, ours, 4.0, "ms", "a reference", "≤ 1", True)
+
+
+def test_json_has_every_figure_with_exactly_its_four_fields(monkeypatch, capsys, tmp_path):
+    stubs = {
+        group: (lambda _settings, names=names: [fixed(n) for n in names])
+        for group, names in bench.GROUPS.items()
+    }
+    monkeypatch.setattr(bench, "MEASURES", stubs)
+    args = argparse.Namespace(quick=True, json=True, only=None, dir=str(tmp_path))
+    assert bench.run(args) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert list(out) == list(bench.FIGURES)
+    for entry in out.values():
+        assert entry == {"ours": 2.0, "reference": 4.0, "ratio": 0.5, "unit": "ms"}
+
+
+def test_the_table_names_the_machine_and_every_figure(monkeypatch, capsys, tmp_path):
+    monkeypatch.setattr(bench, "MEASURES", {"bus": lambda _s: [fixed("theta_broadcast_ms")]})
+    args = argparse.Namespace(quick=False, json=False, only=None, dir=str(tmp_path))
+    assert bench.run(args) == 0
+    out = capsys.readouterr().out
+    assert bench.machine() in out and "theta_broadcast_ms" in out and "| 0.5 |" in out
+
+
+def test_the_groups_cover_the_figures_once() -> None:
+    assert sorted(n for names in bench.GROUPS.values() for n in names) == sorted(bench.FIGURES)
+    assert set(bench.GROUPS) == set(bench.MEASURES)
+
+
+def test_worker_figures(tmp_path) -> None:
+    check(bench.measure_worker(tiny(tmp_path)), bench.GROUPS["worker"])
+
+
+def test_archive_figure_checks_the_fast_path_against_the_plain_one(tmp_path) -> None:
+    (figure,) = bench.measure_archive(tiny(tmp_path))
+    check([figure], bench.GROUPS["archive"])
+
+
+def test_broadcast_figure(tmp_path) -> None:
+    (figure,) = bench.measure_broadcast(tiny(tmp_path))
+    check([figure], bench.GROUPS["bus"])
+    assert figure.details["arrival_ms"] > 0 and figure.details["decode_ms"] > 0
+
+
+def test_master_figures_from_a_real_master_with_fake_workers(tmp_path) -> None:
+    figures = bench.measure_master(tiny(tmp_path))
+    check(figures, bench.GROUPS["master"])
+    details = figures[0].details
+    assert details["generations"] == 1
+    assert 0 < details["overhead_s"] < details["generation_s"]
+    assert bench.notes(figures)
+
+
+def test_scaling_figure_from_real_runs(tmp_path) -> None:
+    check(bench.measure_scaling(tiny(tmp_path)), bench.GROUPS["scaling"])
