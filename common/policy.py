@@ -95,28 +95,25 @@ class MlpNet(nn.Module):
         return self.body(obs.float())
 
 
-def _column_statistics(
-    x: torch.Tensor, scratch: torch.Tensor | None = None
+def _statistics(
+    x: torch.Tensor, dims: tuple[int, ...], scratch: torch.Tensor
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """Mean and biased variance of each column of a 2-D float32 tensor, summed in float64."""
-    rows = x.shape[0]
-    mean = x.sum(0, dtype=torch.float64) / rows
-    centred = torch.sub(
-        x, mean.float(), out=scratch if scratch is not None else torch.empty_like(x)
-    )
-    return mean, centred.mul_(centred).sum(0, dtype=torch.float64) / rows
+    """Mean and biased variance of x over dims (float32, cascaded sums), centred in scratch."""
+    mean = x.mean(dims, keepdim=True)
+    centred = torch.sub(x, mean, out=scratch)
+    return mean.flatten(), centred.mul_(centred).mean(dims)
 
 
 REFERENCE_CHUNK = 32
-"""Reference frames per convolution call of the VBN pass: bounds its scratch memory."""
+"""Reference frames per conv2 product of the VBN pass: bounds its window copies."""
 
 
 class ReferencePass:
     """The CNN's VBN statistics pass over a fixed reference batch, on buffers kept per run.
 
-    The same pass as a calibrating forward (§4.3.1), laid out channels-last so that each
-    layer is a convolution or a matrix product and each statistic a column reduction; run in
-    chunks of frames so that the convolution's scratch memory stays small.
+    The same pass as a calibrating forward (§4.3.1) with the statistics taken where their
+    reductions are cheapest: conv1's in its NCHW output, the others as column means of a
+    channels-last layout in which conv2 is a matrix product over 4×4 windows.
     """
 
     def __init__(self, ref_batch: torch.Tensor) -> None:
@@ -128,35 +125,31 @@ class ReferencePass:
         self.act3 = torch.empty(n, 256)
         self.scratch = torch.empty(n * 400 * 16)
 
-    def _statistics(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """Column statistics of x, centred in the reused scratch buffer."""
-        return _column_statistics(x, self.scratch[: x.numel()].view(x.shape))
+    def _scratch(self, x: torch.Tensor) -> torch.Tensor:
+        return self.scratch[: x.numel()].view(x.shape)
 
     def __call__(self, net: AtariNet) -> None:
         """Fix net's three VBN statistics from the reference batch."""
         n = self.frames.shape[0]
-        chunks = [(s, min(n, s + REFERENCE_CHUNK)) for s in range(0, n, REFERENCE_CHUNK)]
-        for start, stop in chunks:
-            conv = F.conv2d(self.frames[start:stop], net.conv1.weight, net.conv1.bias, stride=4)
-            self.act1[start:stop].copy_(conv.permute(0, 2, 3, 1))
-        flat1 = self.act1.view(-1, 16)
-        net.vbn1.set_statistics(*self._statistics(flat1))
-        flat1.mul_(net.vbn1.scale).add_(net.vbn1.shift).relu_()
+        conv1 = F.conv2d(self.frames, net.conv1.weight, net.conv1.bias, stride=4)
+        channels = conv1.view(n, 16, 400)
+        net.vbn1.set_statistics(*_statistics(channels, (0, 2), self._scratch(channels)))
+        channels.mul_(net.vbn1.scale.view(1, 16, 1)).add_(net.vbn1.shift.view(1, 16, 1)).relu_()
+        self.act1.copy_(conv1.permute(0, 2, 3, 1))
         weight2 = net.conv2.weight.permute(0, 2, 3, 1).reshape(32, 256).t()  # (ky, kx, in)
-        for start, stop in chunks:
+        for start in range(0, n, REFERENCE_CHUNK):
+            stop = min(n, start + REFERENCE_CHUNK)
             block = self.act1[start:stop]
             windows = block.as_strided(
-                (stop - start, 9, 9, 4, 4, 16),
-                (6400, 640, 32, 320, 16, 1),
-                block.storage_offset(),
+                (stop - start, 9, 9, 4, 4, 16), (6400, 640, 32, 320, 16, 1), block.storage_offset()
             )
             rows = self.act2[start * 81 : stop * 81]
             torch.addmm(net.conv2.bias, windows.reshape(-1, 256), weight2, out=rows)
-        net.vbn2.set_statistics(*self._statistics(self.act2))
+        net.vbn2.set_statistics(*_statistics(self.act2, (0,), self._scratch(self.act2)))
         self.act2.mul_(net.vbn2.scale).add_(net.vbn2.shift).relu_()
         self.flat2.view(n, 32, 9, 9).copy_(self.act2.view(n, 9, 9, 32).permute(0, 3, 1, 2))
         torch.addmm(net.fc.bias, self.flat2, net.fc.weight.t(), out=self.act3)
-        net.vbn3.set_statistics(*self._statistics(self.act3))
+        net.vbn3.set_statistics(*_statistics(self.act3, (0,), self._scratch(self.act3)))
 
 
 class Policy:
