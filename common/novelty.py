@@ -407,6 +407,7 @@ class _Search:
         gap = float(q_last @ q_last) + np.einsum("ij,ij->i", last, last) - 2.0 * cross
         longest = np.maximum(np.array(index._lengths[:size]), len(seq))
         self.longest = longest
+        self.gap = gap
         self.padding = index.coarse_block * (self.steps - longest) * gap
         padded = np.concatenate([seq, np.repeat(seq[-1:], self.steps - len(seq), axis=0)])
         self.query = torch.from_numpy(padded).float()
@@ -462,21 +463,26 @@ class _Search:
 
         Per chunk, D² gains Σ‖q̃_t‖² + Σ‖ã_t‖² − 2 Σ q̃_t·ã_t. The products of bytes and each
         row's sum of them (≤ d·255² < 2^24 for d ≤ 258) are integers that float32 holds
-        exactly; the norms are prefix sums; everything adds up in float64, exactly. After
-        each chunk, exact-so-far plus the bound of the rest is a lower bound of D².
+        exactly; the norms are prefix sums; everything adds up in float64, exactly. Chunks
+        go in order of their share of the bound, largest first, and after each one the
+        exact part so far plus the bound of the chunks left is a lower bound of D².
         """
         entry, steps = self.index.bcs[j], int(self.longest[j])
         if entry.shape[1] * 255**2 >= 2**24:  # too wide for exact float32 rows
             return float(_int64_squared_distance(self.query.numpy(), entry, steps))
         scale, chunk = self.index.coarse_block, self.index.chunk
-        rest = None
+        starts = list(range(0, steps, chunk))
+        shares = np.zeros(len(starts))
         if np.isfinite(tau):
-            terms = self.block_terms(j)
-            rest = np.concatenate([np.cumsum(terms[::-1])[::-1], [0.0]]) - self.padding[j]
+            shares = self.chunk_bounds(j, steps)
+            starts = [starts[c] for c in np.argsort(-shares, kind="stable")]
+            shares = np.sort(shares)[::-1]
+        rest = float(shares.sum())
         source, length = torch.from_numpy(entry), entry.shape[0]
         norms, last_norm = self.index._norms[j], float(self.index._last[j] @ self.index._last[j])
         total = 0.0
-        for start in range(0, steps, chunk):
+        last = len(starts) - 1
+        for number, (share, start) in enumerate(zip(shares, starts, strict=True)):
             stop = min(steps, start + chunk)
             rows = self.buffer[: stop - start]
             real = min(max(length - start, 0), stop - start)
@@ -486,13 +492,30 @@ class _Search:
             own = float(norms[min(stop, length)] - norms[min(start, length)])
             own += last_norm * (stop - max(start, length) if stop > length else 0)
             total += float(self.query_norms[stop] - self.query_norms[start]) + own - 2.0 * cross
-            if (
-                rest is not None
-                and stop < steps
-                and scale * total + rest[stop // scale] >= scale * tau
-            ):
+            rest -= share
+            if number < last and scale * total + rest >= scale * tau:
                 return None
         return total
+
+    def chunk_bounds(self, j: int, steps: int) -> np.ndarray:
+        """Entry j's bound split over the chunks of [0, M): each chunk's share ≤ its exact part.
+
+        Each coarse block's term, less what padding adds within it, bounds that block's exact
+        part; blocks wholly past M contribute exactly 0, and the block holding M goes to its
+        chunk. The shares add up to ``bounds()[j]``.
+        """
+        index = self.index
+        scale = index.coarse_block
+        blocks = index._blocks // index.coarse_blocks
+        first = np.arange(blocks) * scale
+        padded = np.minimum(np.maximum(first + scale - np.maximum(first, steps), 0), scale)
+        per_block = self.block_terms(j) - scale * padded * self.gap[j]
+        per_chunk, chunks = index.chunk // scale, -(-steps // index.chunk)
+        grid = np.zeros(max(blocks, chunks * per_chunk))
+        grid[:blocks] = per_block
+        shares = grid[: chunks * per_chunk].reshape(chunks, per_chunk).sum(axis=1)
+        shares[-1] += grid[chunks * per_chunk :].sum()  # exactly 0: blocks wholly past M
+        return shares
 
 
 def _prefix_norms(seq: np.ndarray) -> np.ndarray:
