@@ -14,7 +14,6 @@ import ctypes
 import ctypes.util
 import logging
 import os
-import signal
 import socket
 import threading
 import time
@@ -30,6 +29,7 @@ from common import wire
 from common.bus import WorkerBus, open_session
 from common.config import Config
 from common.rollout import EpisodeResult, Evaluator, Task
+from services.signals import Shutdown
 
 log = logging.getLogger("nsres.worker")
 
@@ -225,19 +225,17 @@ def main(conf: zenoh.Config, settings: WorkerSettings) -> int:
     torch.set_num_threads(1)
     cv2.setNumThreads(1)  # one core per worker: a resize split over threads only contends
     np.seterr(all="ignore")
-    stopping = threading.Event()
     worker: Worker | None = None
 
-    def on_signal(signum: int, _frame: object) -> None:
-        log.info("signal %d: finishing the current task, then leaving", signum)
-        stopping.set()
+    def on_stop() -> None:
         if worker is not None:
-            worker.stop()
+            worker.stop()  # finish the current task; the rest go back to the master
 
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, on_signal)
+    shutdown = Shutdown("worker", on_stop).install()
+    stopping = shutdown.event
     worker_id = settings.worker_id or default_worker_id()
     with open_session(conf, f"worker {worker_id}") as session:
+        shutdown.opened()
         bus = WorkerBus(session, settings.run or "_", worker_id)
         try:
             spec = discover_spec(bus, settings, stopping)
