@@ -374,6 +374,17 @@ def preset_path(name: str) -> Path:
     return candidate
 
 
+def parse_overrides(items: list[str]) -> dict[str, str]:
+    """``["section.field=value", ...]`` (the CLI's --set) as a dict of dotted overrides."""
+    overrides: dict[str, str] = {}
+    for item in items:
+        if "=" not in item:
+            raise ConfigError(f"--set takes SECTION.FIELD=VALUE, got {item!r}")
+        key, value = item.split("=", 1)
+        overrides[key.strip()] = value.strip()
+    return overrides
+
+
 def load_config(preset: str | None = None, overrides: dict[str, Any] | None = None) -> Config:
     """Load a TOML preset (or the defaults) and apply dotted overrides."""
     data: dict[str, Any] = Config().to_dict()

@@ -23,7 +23,7 @@ from collections.abc import Callable
 from pathlib import Path
 
 from common.bus import ZenohArgsError
-from common.config import Config, ConfigError, load_config
+from common.config import Config, ConfigError, load_config, parse_overrides
 
 log = logging.getLogger("nsres")
 
@@ -110,12 +110,7 @@ def _experiment_args(parser: argparse.ArgumentParser, default_preset: str | None
 
 def resolve_config(args: argparse.Namespace) -> Config:
     """Preset or config file, then overrides; the run id is filled in."""
-    overrides: dict[str, object] = {}
-    for item in args.overrides:
-        if "=" not in item:
-            raise ConfigError(f"--set takes SECTION.FIELD=VALUE, got {item!r}")
-        key, value = item.split("=", 1)
-        overrides[key.strip()] = value.strip()
+    overrides: dict[str, object] = dict(parse_overrides(args.overrides))
     for flag, key in (
         ("generations", "run.generations"),
         ("seed", "run.seed"),

@@ -30,7 +30,7 @@ from common.analysis import (
     run_status,
     sweep_configs,
 )
-from common.config import Config, ConfigError, load_config
+from common.config import Config, ConfigError, load_config, parse_overrides
 from common.runfiles import RunFiles
 
 log = logging.getLogger("nsres.sweep")
@@ -79,12 +79,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
 
 def base_config(args: argparse.Namespace) -> Config:
     """The preset with --set, --generations and --out-dir applied."""
-    overrides: dict[str, object] = {}
-    for item in args.overrides:
-        if "=" not in item:
-            raise ConfigError(f"--set takes SECTION.FIELD=VALUE, got {item!r}")
-        key, value = item.split("=", 1)
-        overrides[key.strip()] = value.strip()
+    overrides: dict[str, object] = dict(parse_overrides(args.overrides))
     if args.generations is not None:
         overrides["run.generations"] = args.generations
     overrides["run.out_dir"] = args.out_dir
