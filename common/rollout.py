@@ -4,6 +4,8 @@ A task names its perturbation by a noise-table index and a sign (0 = the unpertu
 evaluation episodes) and its episode by a seed, so its result depends only on the task.
 ``Evaluator`` holds everything a worker builds once per run (env, policy, BC recorder, noise
 table, reference batch) and runs tasks; ``perturbed`` writes θ + sign·σ·ε into a reused buffer.
+For the Atari CNN it plays with ``fast_rollout`` on ``common.policy.AtariForward`` (the same
+actions, return and BC as ``rollout`` on the torch module, which ``fast=False`` keeps).
 """
 
 from __future__ import annotations
@@ -143,7 +145,11 @@ def fast_rollout(
 
 
 class Evaluator:
-    """Runs tasks of one experiment: everything heavy is built once, θ is loaded per episode."""
+    """Runs tasks of one experiment: everything heavy is built once, θ is loaded per episode.
+
+    ``fast`` (default) plays the Atari CNN through ``AtariForward``; False plays the plain
+    path, the torch module step by step, which the fast path reproduces.
+    """
 
     def __init__(
         self,

@@ -552,11 +552,28 @@ def _serve_archive(session, run: str, path: Path):
     return bus, service
 
 
+def _wait_alive(session, run: str, ident: str, timeout: float, log_file: Path) -> None:
+    """Wait until a worker's liveliness token is on the bus (it has built its evaluator)."""
+    from common import wire
+
+    key, deadline = wire.alive_key(run, "worker", ident), time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if any(reply.ok is not None for reply in session.liveliness().get(key, timeout=1.0)):
+            return
+        time.sleep(0.1)
+    raise RuntimeError(f"worker {ident} did not join in {timeout:.0f} s; see {log_file}")
+
+
 def _poll_rss(proc: subprocess.Popen, peak: list[float]) -> None:
-    """Keep the highest VmHWM of a child until it exits."""
+    """Keep the highest VmHWM of a child until it exits (and log how its RSS splits)."""
     while proc.poll() is None:
         with contextlib.suppress(OSError, ValueError):
-            peak[0] = max(peak[0], peak_rss_mb(proc.pid))
+            now = peak_rss_mb(proc.pid)
+            if now > peak[0]:
+                status = Path(f"/proc/{proc.pid}/status").read_text().splitlines()
+                split = [line for line in status if line.startswith(("RssAnon", "RssFile"))]
+                log.info("real worker peak RSS %.0f MB: %s", now, " ".join(" ".join(split).split()))
+            peak[0] = max(peak[0], now)
         time.sleep(0.2)
 
 
@@ -593,16 +610,19 @@ def measure_master(settings: BenchSettings) -> list[Figure]:
         worker = _service(
             "worker", endpoint, ["--run", run, "--worker-id", "real-0"], logs / "worker.log", 19
         )
-        fakes = [
-            FakeWorker(session, run, f"fake-{i}", bc, settings.fake_episode_s)
-            for i in range(settings.fake_workers)
-        ]
-        for fake in fakes:
-            fake.thread.start()
         worker_peak = [0.0]
         poller = threading.Thread(target=_poll_rss, args=(worker, worker_peak), daemon=True)
         poller.start()
+        fakes = []
         try:
+            # The fakes start once the real worker has joined, so it plays from the start.
+            _wait_alive(session, run, "real-0", 120, logs / "worker.log")
+            fakes = [
+                FakeWorker(session, run, f"fake-{i}", bc, settings.fake_episode_s)
+                for i in range(settings.fake_workers)
+            ]
+            for fake in fakes:
+                fake.thread.start()
             _wait_exit(master, 900, "the paper-settings master", logs / "master.log")
             _wait_exit(worker, 60, "the real worker", logs / "worker.log")
         finally:
