@@ -23,12 +23,12 @@ then hands the same k smallest distances to the same estimators (details in its 
 
 from __future__ import annotations
 
-from collections.abc import Iterator, Sequence
-from contextlib import contextmanager
+from collections.abc import Sequence
 
 import numpy as np
 import torch
 
+from common.policy import one_torch_thread
 from common.shaping import centered_ranks
 
 __all__ = [
@@ -345,7 +345,7 @@ class SequenceIndex:
         out = np.full(size, np.inf)
         if size == 0:
             return out
-        with _one_torch_thread():
+        with one_torch_thread():
             exact = _Search(self, as_sequence(query), size).run(k, exclude)
         for j, squared in exact.items():
             out[j] = np.sqrt(np.float64(squared))
@@ -367,19 +367,6 @@ class SequenceIndex:
             left_out = skip[row] if row < len(skip) and 0 <= skip[row] < size else None
             dist[row] = self.nearest(query, k, size, left_out)
         return sequence_novelty_from_distances(queries, dist, k)
-
-
-@contextmanager
-def _one_torch_thread() -> Iterator[None]:
-    """One intra-op torch thread for the block: these products are small (see rollout)."""
-    threads = torch.get_num_threads()
-    if threads > 1:
-        torch.set_num_threads(1)
-    try:
-        yield
-    finally:
-        if threads > 1:
-            torch.set_num_threads(threads)
 
 
 class _Search:

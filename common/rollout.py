@@ -10,18 +10,15 @@ actions, return and BC as ``rollout`` on the torch module, which ``fast=False`` 
 
 from __future__ import annotations
 
-from collections.abc import Iterator
-from contextlib import contextmanager
 from dataclasses import dataclass
 
 import numpy as np
-import torch
 
 from common.bc import BCRecorder, make_recorder
 from common.config import Config, PolicyKind
 from common.envs import AtariEnv, Env, make_env
 from common.noise import NoiseTable
-from common.policy import AtariForward, AtariNet, MlpNet, Policy
+from common.policy import AtariForward, AtariNet, MlpNet, Policy, one_torch_thread
 
 __all__ = [
     "EpisodeResult",
@@ -108,23 +105,6 @@ def rollout(policy: Policy, env: Env, recorder: BCRecorder, limit: int, seed: in
         total += reward
         steps += 1
     return EpisodeResult(float(total), steps, recorder.result())
-
-
-@contextmanager
-def one_torch_thread() -> Iterator[None]:
-    """Run the block on one intra-op torch thread, then restore the process's setting.
-
-    An episode's matrix products are small: split over threads they only wait on each
-    other, and on a busy machine a step can then take milliseconds instead of microseconds.
-    """
-    threads = torch.get_num_threads()
-    if threads > 1:
-        torch.set_num_threads(1)
-    try:
-        yield
-    finally:
-        if threads > 1:
-            torch.set_num_threads(threads)
 
 
 def fast_rollout(

@@ -32,6 +32,7 @@ import zenoh
 
 from common import wire
 from common.bus import ZenohArgsError, zenoh_config_from_args
+from services.status import alive_tokens
 
 ROUTER_ENDPOINT = "tcp/127.0.0.1:7447"
 """Where ``--role router`` looks for the router when no --connect is given."""
@@ -65,17 +66,7 @@ def _config(args: argparse.Namespace, timeout: float) -> zenoh.Config:
 
 def _tokens(session: zenoh.Session, role: str, run: str | None, timeout: float) -> set[tuple]:
     """(run, id) of every liveliness token of ``role`` (on ``run`` only, if given)."""
-    key = wire.alive_role_key(run, role) if run else f"{wire.PREFIX}/*/alive/{role}/*"
-    found = set()
-    for reply in session.liveliness().get(key, timeout=timeout):
-        if reply.ok is None:
-            continue
-        try:
-            parts = wire.parse_key(reply.ok.key_expr)
-        except wire.WireError:
-            continue
-        found.add((parts.run, parts.rest.split("/", 1)[1]))
-    return found
+    return {(r, ident) for r, kind, ident in alive_tokens(session, run, timeout) if kind == role}
 
 
 def _runs(tokens: Iterable[tuple]) -> set[str]:
