@@ -8,8 +8,8 @@ Every figure is measured in this run on this machine, ours and the reference sid
   skip, random actions) and against the naive loop (gymnasium AtariPreprocessing +
   FrameStackObservation, one torch forward pass of the same network per step). The three
   run in interleaved blocks, so a busy machine slows them alike.
-- ``scaling_2_workers``: episodes/s of a real ``nsres run``-style generation (router,
-  archive, master and worker processes) with 2 workers against 1.
+- ``scaling_2_workers``: episodes/s of real ``nsres run``-style generations (router,
+  archive, master and worker processes) with 2 workers against 1, runs in ABBA order.
 - ``master_overhead_fraction``: a real master process at the paper settings (population
   1000, M = 3, θ of 0.68M, noise table 2^25) on the real bus, with 16 fake workers that
   sleep an episode's duration per task and one real worker: the share of a generation's
@@ -122,9 +122,16 @@ class BenchSettings:
     worker_block_s: float = 4.0
     """CPU seconds per block."""
     scaling: dict = field(
-        default_factory=lambda: {"env.timestep_limit": 1000, "strategy.population": 60}
+        default_factory=lambda: {
+            "env.timestep_limit": 1000,
+            "strategy.population": 60,
+            "run.generations": 2,
+        }
     )
-    """Config overrides of the scaling run (on top of the quickstart preset)."""
+    """Config overrides of the scaling runs (on top of the quickstart preset)."""
+    scaling_order: tuple[int, ...] = (1, 2, 2, 1)
+    """Worker counts of the scaling runs, in order: ABBA, so a drift in the machine's load
+    weighs on both counts alike."""
     master: dict = field(default_factory=dict)
     """Config overrides of the master run (on top of the paper's frostbite-lid preset)."""
     fake_workers: int = 16
@@ -154,7 +161,12 @@ class BenchSettings:
             root=root,
             worker_rounds=3,
             worker_block_s=1.5,
-            scaling={"env.timestep_limit": 300, "strategy.population": 24},
+            # 48 episodes of ≤ 150 steps: the work of 24 of 300, with half the serial tail
+            scaling={
+                "env.timestep_limit": 150,
+                "strategy.population": 48,
+                "run.generations": 1,
+            },
             fake_episode_s=0.4,  # ~500 steps: the short episodes of an early generation
             master_generations=1,
             archive_queries=15,
@@ -388,17 +400,17 @@ def measure_worker(settings: BenchSettings) -> list[Figure]:
 # --- scaling ----------------------------------------------------------------------------------
 
 
-def _scaling_config(settings: BenchSettings, workers: int):
-    """A small Frostbite run: the same tasks for every worker count."""
+def _scaling_config(settings: BenchSettings, workers: int, repeat: int):
+    """A small Frostbite run: the same tasks for every worker count and repeat."""
     from common.config import load_config
 
     overrides = {
+        "run.generations": 2,
         **settings.scaling,
         "strategy.noise_table_size": 4_000_000,
-        "run.generations": 2,
         "run.seed": 3,
         "run.out_dir": str(settings.root / "runs"),
-        "run.run_id": f"bench-scaling-{workers}-{os.getpid()}",
+        "run.run_id": f"bench-scaling-{workers}-{repeat}-{os.getpid()}",
     }
     return load_config("quickstart", overrides)
 
@@ -436,14 +448,25 @@ def run_cluster(config, workers: int, root: Path) -> list[dict]:
 
 
 def measure_scaling(settings: BenchSettings) -> list[Figure]:
-    """Episodes/s of the last generation with 2 workers against 1."""
-    rates = {}
-    for workers in (1, 2):
-        config = _scaling_config(settings, workers)
-        last = run_cluster(config, workers, settings.root)[-1]
-        episodes = config.strategy.population + config.run.eval_episodes
-        rates[workers] = episodes / last["wall_s"]
-        log.info("scaling: %d worker(s): %.2f episodes/s (%s)", workers, rates[workers], last)
+    """Episodes/s of the generations with 2 workers against 1, runs in ABBA order.
+
+    Every run is the same experiment, so every generation plays the same episodes whatever
+    the worker count; each count's rate pools all its generations (episodes over wall time).
+    """
+    episodes: dict[int, float] = {}
+    wall: dict[int, float] = {}
+    for repeat, workers in enumerate(settings.scaling_order):
+        config = _scaling_config(settings, workers, repeat)
+        rows = run_cluster(config, workers, settings.root)
+        per_generation = config.strategy.population + config.run.eval_episodes
+        episodes[workers] = episodes.get(workers, 0.0) + per_generation * len(rows)
+        wall[workers] = wall.get(workers, 0.0) + sum(row["wall_s"] for row in rows)
+        log.info(
+            "scaling: %d worker(s): %s episodes/s by generation",
+            workers,
+            ", ".join(f"{per_generation / row['wall_s']:.2f}" for row in rows),
+        )
+    rates = {workers: episodes[workers] / wall[workers] for workers in episodes}
     goal, met = _at_least(rates[2] / rates[1], 1.8)
     return [
         Figure(
@@ -451,7 +474,9 @@ def measure_scaling(settings: BenchSettings) -> list[Figure]:
             rates[2],
             rates[1],
             "episodes/s",
-            "the same generation with 1 worker",
+            "the same generations with 1 worker (runs in order "
+            + ", ".join(map(str, settings.scaling_order))
+            + ")",
             goal,
             met,
         )

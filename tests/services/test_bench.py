@@ -32,6 +32,7 @@ def tiny(root: Path, **changes) -> bench.BenchSettings:
         "worker_rounds": 1,
         "worker_block_s": 0.05,
         "scaling": {"env.timestep_limit": 40, "strategy.population": 4},
+        "scaling_order": (1, 2),
         "master": TINY_MASTER,
         "fake_workers": 3,
         "fake_episode_s": 0.01,
