@@ -23,7 +23,9 @@ then hands the same k smallest distances to the same estimators (details in its 
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+import heapq
+import math
+from collections.abc import Callable, Sequence
 
 import numpy as np
 import torch
@@ -200,15 +202,32 @@ def hybrid_novelty(knn: np.ndarray, lid: np.ndarray, knn_weight: float) -> np.nd
     return knn_weight * centered_ranks(knn) + (1.0 - knn_weight) * centered_ranks(lid)
 
 
-FINE_BLOCK = 50
-"""Steps per fine block of the lower bound, for the BC columns that change."""
+FINE_BLOCK = 25
+"""Steps per fine block of the first bound, for the fine columns (see SELECTED_GAIN)."""
 
-COARSE_BLOCKS = 5
-"""Fine blocks per coarse block, for the columns constant within every sequence."""
+COARSE_BLOCKS = 10
+"""Fine blocks per coarse block, for the other columns."""
 
-EXACT_CHUNK = 1000
+MID_BLOCK = 10
+"""Steps per block of the second bound (fine columns), taken only for the entries the
+first bound cannot rule out (the largest divisor of the coarse block up to this)."""
+
+MID_BATCH = 8
+"""Entries whose second bound is computed together (fewer, larger array operations)."""
+
+EXACT_CHUNK = 500
 """Steps an exact distance adds up at a time before it checks its bound (rounded to whole
 coarse blocks)."""
+
+SELECTED_GAIN = 0.99
+"""Share of what fine blocks add to the bound (over sampled pairs) that the fine and mid
+columns must carry; the other columns take coarse blocks."""
+
+GAIN_PAIRS = 64
+"""Random pairs of entries that the choice of fine columns is made on."""
+
+_UNIT = 2.0**-24
+"""The unit roundoff u of float32."""
 
 
 class SequenceIndex:
@@ -218,38 +237,65 @@ class SequenceIndex:
     D(q, a)² = Σ_{t<M} ‖q̃_t − ã_t‖² with M = max(T_q, T_a). Over P = n·L steps (n blocks of
     L) the sum only grows by (P − M)·‖q_last − a_last‖², since both sequences sit on their
     last state past M; and within a block, Cauchy–Schwarz gives Σ_{t∈B} v_t² ≥ (Σ_{t∈B}
-    v_t)² / L for each BC column. With the block sums S(x)_B = Σ_{t∈B} x̃_t kept per entry,
+    v_t)² / L for each BC column. With the block sums S(x)_B = Σ_{t∈B} x̃_t,
 
         D² ≥ Σ_columns Σ_B (S(q)_B − S(a)_B)² / L_column − (P − M)·‖q_last − a_last‖²,
 
-    where each column may use its own block length: fine blocks (50 steps) for the columns
-    that change within some BC, coarse ones (250) for the rest, which lose nothing there.
-    Scaled by 250 every term is an integer below 2^53 (for BCs up to 10^6 steps), so the
-    bound is exact in float64 whatever the summation order: two matrix-vector products give
-    it for all entries. The k entries with the lowest bound are measured exactly, which
-    bounds the k-th distance by τ; the others are measured in order of their bound while it
-    is below τ, lowering τ, and a measurement stops early once its exact part plus the bound
-    of its unmeasured rest reaches τ. Every entry left out is at least τ away, so the k
-    smallest distances, hence KNN and LID, are the plain reference's bit for bit.
+    where each column may use its own block length. Scaled by the coarse block length
+    (250) every term is an integer, below 2^53 for BCs up to 10^6 steps. The search takes
+    three steps, each only for the entries the step before cannot rule out:
+
+    1. first bound, every entry, two matrix-vector products: fine blocks (25 steps) for
+       the fine columns, coarse ones (250) for the rest. The fine columns are the bytes
+       that change and carry nearly all that fine blocks add to the bound on a sample of
+       entry pairs (``choose_columns``; about 40 of Frostbite's 128 RAM bytes); a column
+       constant within every sequence loses nothing with coarse blocks. The coarse
+       product is exact in float64. The fine one runs in float32 (half the bytes to
+       stream) on exact integers ≥ 0 and is rounded up by its worst-case error
+       (``_upper``), so the bound is rounded down: still a lower bound, and an integer;
+    2. second bound, per entry on demand: the fine columns over mid blocks of 10 steps
+       (their sums kept per entry in float32, rounded the same safe way), the others as
+       in step 1, split per chunk of the exact distance (``_Search.refine``);
+    3. exact D² in integer-valued float arithmetic, chunk by chunk, largest share of the
+       second bound first, stopping once the exact part plus the rest's shares reach τ.
+
+    Entries go best-first: the lowest pending bound (first or second) is refined next, so
+    an entry is measured only when its second bound is the lowest of all that is left, and
+    the search stops when that lowest bound reaches τ, the k-th smallest exact D² so far.
+    Every entry left out is then at least τ away, so the k smallest distances, hence KNN
+    and LID, are the plain reference's bit for bit.
     """
 
-    def __init__(self, fine_block: int = FINE_BLOCK, coarse_blocks: int = COARSE_BLOCKS) -> None:
+    def __init__(
+        self,
+        fine_block: int = FINE_BLOCK,
+        coarse_blocks: int = COARSE_BLOCKS,
+        mid_block: int = MID_BLOCK,
+    ) -> None:
         self.fine_block, self.coarse_blocks = fine_block, coarse_blocks
         self.coarse_block = fine_block * coarse_blocks
+        self.mid_block = math.gcd(self.coarse_block, mid_block)
         self.chunk = self.coarse_block * max(1, EXACT_CHUNK // self.coarse_block)
         self.bcs: list[np.ndarray] = []
         self._lengths: list[int] = []
-        self._last: list[np.ndarray] = []
-        self._own_sums: list[np.ndarray] = []  # per entry: its fine blocks, the last padded
+        self._last: list[np.ndarray] = []  # per entry: its last state, float64
         self._norms: list[np.ndarray] = []  # per entry: Σ_{s<t} ‖a_s‖² for t = 0..T
         self._changing = np.zeros(0, bool)  # columns that change within some entry
-        self._longest = 0  # most fine blocks of any entry
+        self._longest = 0  # steps of the longest entry
+        # The layout of everything below, chosen at each rebuild (``summaries``):
+        self._columns = np.zeros(0, bool)  # the fine (and mid) columns
+        self._seen = np.zeros(0, bool)  # the changing columns then
+        self._chosen_at = 0  # the entries then
         self._blocks = 0  # fine blocks in the dense summaries (a multiple of coarse_blocks)
-        self._rows = 0  # entries written into the dense summaries
-        self._fine = np.zeros((0, 0))  # changing columns: padded fine block sums
+        self._rows = 0  # entries written into the summaries
+        self._mid: list[tuple[np.ndarray, np.ndarray]] = []  # per entry: ``_mid_sums``
+        self._fine = np.zeros((0, 0), np.float32)  # fine columns: padded fine block sums
         self._coarse = np.zeros((0, 0))  # the other columns: padded coarse block sums
-        self._fine_squares = np.zeros(0)
+        self._fine_squares = np.zeros(0)  # per entry: ‖its fine row‖², exact
         self._coarse_squares = np.zeros(0)
+        self._last_rows = np.zeros((0, 0))  # every entry's last state
+        self._last_squares = np.zeros(0)  # ‖a_last‖²
+        self._length_rows = np.zeros(0, np.int64)  # T_a
 
     def __len__(self) -> int:
         return len(self.bcs)
@@ -268,74 +314,118 @@ class SequenceIndex:
             seq = seq.copy()
         if self.bcs and seq.shape[1] != self.bcs[0].shape[1]:
             raise ValueError(f"BC widths differ: {seq.shape[1]} vs {self.bcs[0].shape[1]}")
-        changing = (seq != seq[:1]).any(axis=0)
         if not self.bcs:
             self._changing = np.zeros(seq.shape[1], bool)
-        if (changing & ~self._changing).any():  # the column split changes: rebuild
-            self._changing |= changing
-            self._blocks = 0
+        self._changing |= (seq != seq[:1]).any(axis=0)
         self.bcs.append(seq)
         self._lengths.append(seq.shape[0])
         self._last.append(seq[-1].astype(np.float64))
         self._norms.append(_prefix_norms(seq))
-        sums = self._block_sums(seq, self._blocks_for(seq.shape[0]))
-        self._own_sums.append(sums.astype(np.float32))  # exact: integers below 2^24
-        self._longest = max(self._longest, len(sums))
+        self._longest = max(self._longest, seq.shape[0])
 
     def _blocks_for(self, length: int) -> int:
         """Fine blocks covering length steps, rounded up to whole coarse blocks."""
         return -(-length // self.coarse_block) * self.coarse_blocks
 
-    def _block_sums(self, seq: np.ndarray, blocks: int) -> np.ndarray:
-        """Fine block sums (blocks, width) of the last-state-padded sequence, float64."""
-        length, width = seq.shape
-        step = self.fine_block
-        full = min(length // step, blocks)
-        sums = np.empty((blocks, width), dtype=np.float64)
-        if full:
-            sums[:full] = seq[: full * step].reshape(full, step, width).sum(axis=1, dtype=np.int64)
-        if full < blocks:
-            last = seq[-1].astype(np.int64)
-            rest = seq[full * step :].sum(axis=0, dtype=np.int64)
-            sums[full] = rest + ((full + 1) * step - length) * last
-            sums[full + 1 :] = step * last
-        return sums
+    def _mid_sums(self, seq: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The entry's own coarse blocks of mid block sums (fine columns, last padded).
 
-    def split(self, sums: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(fine sums of the changing columns, coarse sums of the others), both flat."""
-        fine = sums[:, self._changing]
-        other = sums[:, ~self._changing]
-        blocks = sums.shape[0] // self.coarse_blocks
-        coarse = other.reshape(blocks, self.coarse_blocks, other.shape[1]).sum(axis=1)
+        One row per coarse block: its mid block sums side by side, float32 (integers up to
+        255·mid, exact); and, per row, Σ ‖S_b‖² in float64 (exact integers).
+        """
+        coarse = -(-seq.shape[0] // self.coarse_block)
+        mids = coarse * (self.coarse_block // self.mid_block)
+        sums = _padded_block_sums(seq[:, self._columns], self.mid_block, mids)
+        rows = sums.reshape(coarse, -1)
+        return rows.astype(np.float32), np.einsum("ij,ij->i", rows, rows)
+
+    def split(self, seq: np.ndarray, blocks: int) -> tuple[np.ndarray, np.ndarray]:
+        """(fine sums of the fine columns, coarse sums of the others) of the padded
+        sequence over blocks fine blocks, both flat, float64."""
+        sums = _padded_block_sums(seq, self.fine_block, blocks)
+        fine = sums[:, self._columns]
+        other = sums[:, ~self._columns]
+        coarse = other.reshape(blocks // self.coarse_blocks, self.coarse_blocks, -1).sum(axis=1)
         return fine.reshape(-1), coarse.reshape(-1)
 
-    def summaries(self, blocks: int) -> tuple[np.ndarray, np.ndarray]:
-        """The dense (entries × ·) fine and coarse summaries, grown or rebuilt as needed."""
-        if blocks > self._blocks:
-            self._blocks, self._rows = blocks, 0
-            fine, coarse = self.split(np.zeros((blocks, self.bcs[0].shape[1])))
+    def choose_columns(self) -> np.ndarray:
+        """The changing columns that carry nearly all that fine blocks add to the bound.
+
+        Only speed depends on this choice: a column left to coarse blocks still has a
+        valid (Cauchy–Schwarz) bound, exact when it is constant in both sequences. The
+        gain of a column is Σ_B ΔS_B²/L_fine − Σ_C ΔS_C²/L_coarse over GAIN_PAIRS random
+        (fixed-seed) pairs of entries; the columns with the largest gains that make up
+        SELECTED_GAIN of the total are chosen.
+        """
+        gain = np.zeros(self.bcs[0].shape[1])
+        count = len(self.bcs)
+        pairs = np.random.default_rng(0).integers(0, count, (GAIN_PAIRS, 2)) if count > 1 else []
+        for i, j in pairs:
+            blocks = self._blocks_for(max(self._lengths[i], self._lengths[j]))
+            diff = _padded_block_sums(self.bcs[i], self.fine_block, blocks)
+            diff -= _padded_block_sums(self.bcs[j], self.fine_block, blocks)
+            coarse = diff.reshape(blocks // self.coarse_blocks, self.coarse_blocks, -1).sum(1)
+            gain += np.einsum("bc,bc->c", diff, diff) / self.fine_block
+            gain -= np.einsum("bc,bc->c", coarse, coarse) / self.coarse_block
+        gain = np.where(self._changing, np.maximum(gain, 0.0), 0.0)
+        if gain.sum() <= 0.0:
+            return self._changing.copy()
+        order = np.argsort(-gain, kind="stable")
+        total = np.cumsum(gain[order])
+        chosen = np.zeros(gain.size, bool)
+        chosen[order[: int(np.searchsorted(total, SELECTED_GAIN * total[-1])) + 1]] = True
+        return chosen & self._changing
+
+    def summaries(self, blocks: int) -> None:
+        """Bring the summaries to blocks fine blocks and every entry.
+
+        They are rebuilt from the BCs, with the columns chosen again, when the padded
+        length grows, when a column starts changing (at most d times), or when the
+        archive has doubled since the last choice; else new entries are appended. The
+        fine ones are float32 (exact: integers below 2^24) unless a row is so long that
+        float32's rounding margin would be large.
+        """
+        width = self.bcs[0].shape[1]
+        if (
+            blocks > self._blocks
+            or (self._changing & ~self._seen).any()
+            or len(self.bcs) >= 2 * self._chosen_at
+        ):
+            self._columns, self._seen = self.choose_columns(), self._changing.copy()
+            self._chosen_at, self._blocks, self._rows, self._mid = len(self.bcs), blocks, 0, []
+            fine, coarse = self.split(self.bcs[0][:1], blocks)
+            dtype = np.float32 if fine.size * _UNIT <= 2**-6 else np.float64
             capacity = max(2 * len(self.bcs), 16)
-            self._fine, self._coarse = (
-                np.zeros((capacity, fine.size)),
-                np.zeros((capacity, coarse.size)),
-            )
+            self._fine = np.zeros((capacity, fine.size), dtype)
+            self._coarse = np.zeros((capacity, coarse.size))
             self._fine_squares, self._coarse_squares = np.zeros(capacity), np.zeros(capacity)
+            self._last_rows = np.zeros((capacity, width))
+            self._last_squares = np.zeros(capacity)
+            self._length_rows = np.zeros(capacity, np.int64)
         if len(self.bcs) > self._fine.shape[0]:
-            for name in ("_fine", "_coarse", "_fine_squares", "_coarse_squares"):
+            for name in (
+                "_fine",
+                "_coarse",
+                "_fine_squares",
+                "_coarse_squares",
+                "_last_rows",
+                "_last_squares",
+                "_length_rows",
+            ):
                 old = getattr(self, name)
-                grown = np.zeros((2 * len(self.bcs), *old.shape[1:]))
+                grown = np.zeros((2 * len(self.bcs), *old.shape[1:]), old.dtype)
                 grown[: self._rows] = old[: self._rows]
                 setattr(self, name, grown)
         for row in range(self._rows, len(self.bcs)):
-            own = self._own_sums[row]
-            padded = np.empty((self._blocks, own.shape[1]))
-            padded[: own.shape[0]] = own
-            padded[own.shape[0] :] = self.fine_block * self._last[row]
-            self._fine[row], self._coarse[row] = self.split(padded)
-            self._fine_squares[row] = self._fine[row] @ self._fine[row]
-            self._coarse_squares[row] = self._coarse[row] @ self._coarse[row]
+            fine, coarse = self.split(self.bcs[row], self._blocks)
+            self._fine[row], self._coarse[row] = fine, coarse
+            self._fine_squares[row] = fine @ fine
+            self._coarse_squares[row] = coarse @ coarse
+            self._last_rows[row] = self._last[row]
+            self._last_squares[row] = self._last[row] @ self._last[row]
+            self._length_rows[row] = self._lengths[row]
+            self._mid.append(self._mid_sums(self.bcs[row]))
         self._rows = len(self.bcs)
-        return self._fine[: self._rows], self._coarse[: self._rows]
 
     def nearest(
         self, query: np.ndarray, k: int, size: int, exclude: int | None = None
@@ -381,138 +471,292 @@ class _Search:
             raise ValueError(
                 f"query must be a uint8 BC of width {width}, got {seq.dtype} {seq.shape}"
             )
-        self.index, self.size = index, size
-        fine, coarse = index.summaries(
-            max(index._blocks, index._longest, index._blocks_for(len(seq)))
-        )
-        self.fine, self.coarse = fine[:size], coarse[:size]
+        self.index, self.size, self.seq = index, size, seq
+        longest = max(index._longest, len(seq))
+        index.summaries(max(index._blocks, index._blocks_for(longest)))
         self.steps = index._blocks * index.fine_block  # P: every block sum covers P steps
-        self.own_fine, self.own_coarse = index.split(index._block_sums(seq, index._blocks))
-        last = np.array(index._last[:size])
+        self.own_fine, self.own_coarse = index.split(seq, index._blocks)
         q_last = seq[-1].astype(np.float64)
-        cross = np.einsum("ij,j->i", last, q_last)
-        gap = float(q_last @ q_last) + np.einsum("ij,ij->i", last, last) - 2.0 * cross
-        longest = np.maximum(np.array(index._lengths[:size]), len(seq))
-        self.longest = longest
-        self.gap = gap
-        self.padding = index.coarse_block * (self.steps - longest) * gap
-        padded = np.concatenate([seq, np.repeat(seq[-1:], self.steps - len(seq), axis=0)])
-        self.query = torch.from_numpy(padded).float()
-        self.query_norms = _prefix_norms(padded)
-        self.buffer = torch.empty(index.chunk, width)
+        self.q_last_norm = float(q_last @ q_last)
+        cross = index._last_rows[:size] @ q_last
+        self.gap = self.q_last_norm + index._last_squares[:size] - 2.0 * cross
+        self.longest = np.maximum(index._length_rows[:size], len(seq))
+        self.padding = index.coarse_block * (self.steps - self.longest) * self.gap
+        self.query_norms = _prefix_norms(seq)
+        self.query_rows: dict[int, np.ndarray] = {}  # chunk start: padded query, float32
+        self.buffer = np.empty((index.chunk, width), np.float32)
+        self.block_starts = np.arange(0, self.steps, index.coarse_block)  # coarse blocks
+        self.block_ends = self.block_starts + index.coarse_block
+        self.mid_rows = self.mid_squares = self.mid_block_sums = np.zeros((0, 0))
 
     def bounds(self) -> np.ndarray:
-        """coarse block × a lower bound of D² for every entry (exact integers)."""
+        """coarse block × the first lower bound of D² for every entry (exact integers)."""
         index, rows = self.index, slice(0, self.size)
-
-        def squared_differences(dense: np.ndarray, own: np.ndarray, squares: np.ndarray):
-            cross = torch.mv(torch.from_numpy(dense), torch.from_numpy(own)).numpy()
-            return float(own @ own) + squares[rows] - 2.0 * cross
-
-        fine = squared_differences(self.fine, self.own_fine, index._fine_squares)
-        coarse = squared_differences(self.coarse, self.own_coarse, index._coarse_squares)
+        fine = _squared_differences(
+            index._fine[rows], self.own_fine, index._fine_squares[rows], _upper
+        )
+        coarse = _squared_differences(
+            index._coarse[rows], self.own_coarse, index._coarse_squares[rows], _upper
+        )
         return index.coarse_blocks * fine + coarse - self.padding
 
-    def block_terms(self, j: int) -> np.ndarray:
-        """Entry j's bound per coarse block, scaled like ``bounds`` (before the padding)."""
-        index = self.index
-        fine = (self.fine[j] - self.own_fine).reshape(index._blocks, -1)
-        coarse = (self.coarse[j] - self.own_coarse).reshape(
-            index._blocks // index.coarse_blocks, -1
-        )
-        per_fine = np.einsum("bc,bc->b", fine, fine).reshape(-1, index.coarse_blocks).sum(axis=1)
-        return index.coarse_blocks * per_fine + np.einsum("bc,bc->b", coarse, coarse)
-
     def run(self, k: int, exclude: int | None) -> dict[int, float]:
-        """Exact D² of (at least) the k nearest allowed entries, by entry index."""
-        bounds = self.bounds()
+        """Exact D² of (at least) the k nearest allowed entries, by entry index.
+
+        Best-first over two kinds of pending entries: those with only their first bound
+        (in sorted order) and those with their second (a heap). The lowest is refined: a
+        first bound is replaced by the second (a few entries at a time, in first-bound
+        order), a second by the exact D², or dropped when the measurement shows D² ≥ τ.
+        It stops once the lowest bound left reaches τ.
+        """
+        first = self.bounds()
         allowed = np.ones(self.size, bool)
         if exclude is not None:
             allowed[exclude] = False
-        order = np.argsort(bounds, kind="stable")
+        order = np.argsort(first, kind="stable")
         order = order[allowed[order]]
-        exact = {int(j): self.measure(int(j)) for j in order[:k]}
-        if len(exact) < k:  # no more than k entries: every one is measured
-            return exact
+        first = first[order].tolist()
         scale = self.index.coarse_block
-        tau = sorted(exact.values())[k - 1]
-        for j in order[k:].tolist():
-            if bounds[j] >= scale * tau:
+        exact: dict[int, float] = {}
+        nearest: list[float] = []  # the k smallest exact D², negated: a max-heap
+        tau = np.inf
+        pending: list[tuple[float, int]] = []
+        shares: dict[int, np.ndarray] = {}
+        position = 0
+        while True:
+            low = first[position] if position < len(first) else np.inf
+            if min(low, pending[0][0] if pending else np.inf) >= scale * tau:
                 break
-            squared = self.measure(j, tau)
-            if squared is not None:
-                exact[j] = squared
-                tau = min(tau, sorted(exact.values())[k - 1])
+            if not pending or low <= pending[0][0]:
+                batch = position + 1
+                while batch < min(len(first), position + MID_BATCH) and first[batch] < scale * tau:
+                    batch += 1
+                for j, bound, share in self.refine(order[position:batch]):
+                    heapq.heappush(pending, (bound, j))
+                    shares[j] = share
+                position = batch
+                continue
+            j = heapq.heappop(pending)[1]
+            squared = self.measure(j, tau, shares.pop(j))
+            if squared is None:
+                continue
+            exact[j] = squared
+            heapq.heappush(nearest, -squared)
+            if len(nearest) > k:
+                heapq.heappop(nearest)
+            if len(nearest) == k:
+                tau = -nearest[0]
         return exact
 
-    def measure(self, j: int, tau: float = np.inf) -> float | None:
+    def refine(self, entries: np.ndarray) -> list[tuple[int, float, np.ndarray]]:
+        """(j, second bound, its shares per chunk of [0, M)) for each entry, scaled like
+        ``bounds``.
+
+        Per coarse block: (coarse / mid) × E_B, + ‖ΔS‖² of the other columns (exact, as in
+        ``bounds``), − coarse × (its steps past M) × ‖Δlast‖², where E_B ≤ Σ over its mid
+        blocks b of ‖S(q)_b − S(a)_b‖² (changing columns; see ``mid_terms``). Past M both
+        sequences sit on their last state, so a block's exact part is its padded exact
+        part less exactly the last term, and Cauchy–Schwarz bounds the padded part: each
+        share is at most its chunk's exact part. Blocks wholly past M add exactly 0 (every
+        term is then the same exact integer), and the shares add up to the second bound.
+        """
+        index = self.index
+        scale, blocks = index.coarse_block, self.block_starts.size
+        other = index._coarse[entries] - self.own_coarse
+        other = other.reshape(len(entries), blocks, -1)
+        longest = self.longest[entries]
+        past = np.maximum(self.block_ends - np.maximum(self.block_starts, longest[:, None]), 0)
+        per_block = (scale // index.mid_block) * self.mid_terms(entries)
+        per_block += np.einsum("ebc,ebc->eb", other, other)
+        per_block -= (scale * self.gap[entries])[:, None] * past
+        per_chunk = index.chunk // scale
+        chunks = -(-blocks // per_chunk)
+        grid = np.zeros((len(entries), chunks * per_chunk))
+        grid[:, :blocks] = per_block
+        grid = grid.reshape(len(entries), chunks, per_chunk).sum(axis=2)
+        out = []
+        for j, row, steps in zip(entries.tolist(), grid, longest.tolist(), strict=True):
+            used = -(-steps // index.chunk)
+            share = row[:used].copy()
+            share[-1] += row[used:].sum()  # exactly 0: chunks wholly past M
+            out.append((j, float(share.sum()), share))
+        return out
+
+    def mid_terms(self, entries: np.ndarray) -> np.ndarray:
+        """E_B per entry and coarse block B: integers ≤ Σ_{b∈B} ‖S(q)_b − S(a)_b‖².
+
+        The sum is Q_B + A_B − 2 X_B with Q_B = Σ‖S(q)_b‖², A_B = Σ‖S(a)_b‖² (exact, kept)
+        and X_B = Σ S(q)_b·S(a)_b. Past the entry's own blocks S(a)_b = mid·a_last, so X_B
+        is an exact float64 product of integers; over its own blocks it is a float32 dot
+        product, rounded up by ``_upper``, and the difference rounded down (``_floor``).
+        """
+        index, single = self.index, self.mid_query()
+        own = np.zeros((len(entries), self.block_starts.size))
+        own_squares = np.zeros_like(own)
+        mine = np.zeros(own.shape, bool)
+        for row, j in enumerate(entries.tolist()):
+            sums, squares = index._mid[j]
+            own[row, : len(sums)] = np.einsum("ij,ij->i", sums, single[: len(sums)])
+            own_squares[row, : len(sums)] = squares
+            mine[row, : len(sums)] = True
+        mid = index.mid_block
+        lasts = index._last_rows[entries][:, index._columns]
+        tail_cross = mid * (lasts @ self.mid_block_sums.T)
+        tail_squares = (index.coarse_block // mid) * mid**2 * np.einsum("ec,ec->e", lasts, lasts)
+        cross = np.where(mine, own * _inflation(single.shape[1]), tail_cross)
+        squares = np.where(mine, own_squares, tail_squares[:, None])
+        return _floor(self.mid_squares + squares - 2.0 * cross)
+
+    def mid_query(self) -> np.ndarray:
+        """The padded query's mid block sums (changing columns) as float32 rows, one per
+        coarse block; on first use also Σ‖S(q)_b‖² and Σ S(q)_b per coarse block."""
+        if self.mid_rows.size:
+            return self.mid_rows
+        index = self.index
+        mids = self.steps // index.mid_block
+        sums = _padded_block_sums(self.seq[:, index._columns], index.mid_block, mids)
+        rows = sums.reshape(self.block_starts.size, -1)
+        self.mid_rows = rows.astype(np.float32)
+        self.mid_squares = np.einsum("ij,ij->i", rows, rows)
+        self.mid_block_sums = sums.reshape(self.block_starts.size, -1, sums.shape[1]).sum(1)
+        return self.mid_rows
+
+    def measure(self, j: int, tau: float, shares: np.ndarray) -> float | None:
         """Exact D²(query, entry j), or None once a lower bound shows D² ≥ τ.
 
         Per chunk, D² gains Σ‖q̃_t‖² + Σ‖ã_t‖² − 2 Σ q̃_t·ã_t. The products of bytes and each
         row's sum of them (≤ d·255² < 2^24 for d ≤ 258) are integers that float32 holds
         exactly; the norms are prefix sums; everything adds up in float64, exactly. Chunks
-        go in order of their share of the bound, largest first, and after each one the
-        exact part so far plus the bound of the chunks left is a lower bound of D².
+        go in order of their share of the second bound, largest first, and after each one
+        the exact part so far plus the shares of the chunks left is a lower bound of D².
         """
         entry, steps = self.index.bcs[j], int(self.longest[j])
         if entry.shape[1] * 255**2 >= 2**24:  # too wide for exact float32 rows
-            return float(_int64_squared_distance(self.query.numpy(), entry, steps))
+            return float(_int64_squared_distance(self.seq, entry, steps))
         scale, chunk = self.index.coarse_block, self.index.chunk
-        starts = list(range(0, steps, chunk))
-        shares = np.zeros(len(starts))
-        if np.isfinite(tau):
-            shares = self.chunk_bounds(j, steps)
-            starts = [starts[c] for c in np.argsort(-shares, kind="stable")]
-            shares = np.sort(shares)[::-1]
+        order = np.argsort(-shares, kind="stable")
         rest = float(shares.sum())
-        source, length = torch.from_numpy(entry), entry.shape[0]
-        norms, last_norm = self.index._norms[j], float(self.index._last[j] @ self.index._last[j])
+        length, last = entry.shape[0], entry[-1]
+        norms, last_norm = self.index._norms[j], float(self.index._last_squares[j])
         total = 0.0
-        last = len(starts) - 1
-        for number, (share, start) in enumerate(zip(shares, starts, strict=True)):
+        for number, c in enumerate(order.tolist()):
+            start = c * chunk
             stop = min(steps, start + chunk)
             rows = self.buffer[: stop - start]
             real = min(max(length - start, 0), stop - start)
-            rows[:real].copy_(source[start : start + real])
-            rows[real:].copy_(source[-1])
-            cross = float(rows.mul_(self.query[start:stop]).sum(1).sum(dtype=torch.float64))
-            own = float(norms[min(stop, length)] - norms[min(start, length)])
-            own += last_norm * (stop - max(start, length) if stop > length else 0)
-            total += float(self.query_norms[stop] - self.query_norms[start]) + own - 2.0 * cross
-            rest -= share
-            if number < last and scale * total + rest >= scale * tau:
+            if real:
+                np.copyto(rows[:real], entry[start : start + real])
+            if real < len(rows):
+                rows[real:] = last
+            products = np.einsum("td,td->t", rows, self.query_chunk(start)[: stop - start])
+            cross = float(products.sum(dtype=np.float64))
+            own = _span_norm(norms, last_norm, start, stop)
+            own += _span_norm(self.query_norms, self.q_last_norm, start, stop)
+            total += own - 2.0 * cross
+            rest -= float(shares[c])
+            if number < len(order) - 1 and scale * total + rest >= scale * tau:
                 return None
         return total
 
-    def chunk_bounds(self, j: int, steps: int) -> np.ndarray:
-        """Entry j's bound split over the chunks of [0, M): each chunk's share ≤ its exact part.
+    def query_chunk(self, start: int) -> np.ndarray:
+        """The padded query's rows [start, start + chunk) ∩ [0, P) as float32, cached."""
+        if start not in self.query_rows:
+            seq, stop = self.seq, min(self.steps, start + self.index.chunk)
+            rows = np.empty((stop - start, seq.shape[1]), np.float32)
+            real = min(max(len(seq) - start, 0), stop - start)
+            rows[:real] = seq[start : start + real]
+            rows[real:] = seq[-1]
+            self.query_rows[start] = rows
+        return self.query_rows[start]
 
-        Each coarse block's term, less what padding adds within it, bounds that block's exact
-        part; blocks wholly past M contribute exactly 0, and the block holding M goes to its
-        chunk. The shares add up to ``bounds()[j]``.
-        """
-        index = self.index
-        scale = index.coarse_block
-        blocks = index._blocks // index.coarse_blocks
-        first = np.arange(blocks) * scale
-        padded = np.minimum(np.maximum(first + scale - np.maximum(first, steps), 0), scale)
-        per_block = self.block_terms(j) - scale * padded * self.gap[j]
-        per_chunk, chunks = index.chunk // scale, -(-steps // index.chunk)
-        grid = np.zeros(max(blocks, chunks * per_chunk))
-        grid[:blocks] = per_block
-        shares = grid[: chunks * per_chunk].reshape(chunks, per_chunk).sum(axis=1)
-        shares[-1] += grid[chunks * per_chunk :].sum()  # exactly 0: blocks wholly past M
-        return shares
+
+def _inflation(terms: int) -> float:
+    """A factor c with fl(c·x̃) ≥ x for x̃ the float32 value of a dot product x of terms ≥ 0.
+
+    Whatever the order of evaluation (FMA or not), |x̃ − x| ≤ γ_n·x with γ_n = nu/(1 − nu),
+    u = 2^-24, n terms (Higham, Accuracy and Stability of Numerical Algorithms, eq. 3.5),
+    so x ≤ x̃/(1 − γ_n) = x̃·(1 + nu/(1 − 2nu)). The factor adds a quarter of that again,
+    far more than the float64 roundings of c and of c·x̃ (≤ 2^-52 relative each).
+    """
+    nu = terms * _UNIT
+    return 1.0 + 1.25 * nu / (1.0 - 2.0 * nu)
+
+
+def _upper(matrix: np.ndarray, vector: np.ndarray) -> np.ndarray:
+    """matrix @ vector exactly when float64, else an upper bound (``_inflation``), float64.
+
+    Both hold integers ≥ 0 below 2^24 (float32) or with products and sums below 2^53
+    (float64, exact whatever the order).
+    """
+    product = torch.mv(
+        torch.from_numpy(matrix), torch.from_numpy(vector.astype(matrix.dtype))
+    ).numpy()
+    if matrix.dtype == np.float64:
+        return product
+    return product.astype(np.float64) * _inflation(matrix.shape[1])
+
+
+def _floor(values: np.ndarray) -> np.ndarray:
+    """Integers ≤ the real values whose float64 roundings these are, and ≥ 0.
+
+    Each value is the float64 result v of Q − 2·X_up with Q an exact integer below 2^53 and
+    X_up at least the true X, so the real Q − 2·X_up is ≤ the integer Q − 2X (≥ 0, a sum of
+    squares) and within 1/2 of v: ⌊v⌋ ≤ Q − 2X.
+    """
+    return np.maximum(np.floor(values), 0.0)
+
+
+def _squared_differences(
+    dense: np.ndarray, own: np.ndarray, squares: np.ndarray, cross: Callable
+) -> np.ndarray:
+    """‖own‖² + ‖row‖² − 2 row·own for every dense row, rounded down to an integer."""
+    return _floor(float(own @ own) + squares - 2.0 * cross(dense, own))
+
+
+def _padded_block_sums(seq: np.ndarray, step: int, blocks: int) -> np.ndarray:
+    """Block sums (blocks, width) of seq padded with its last state to blocks·step, float64."""
+    length, width = seq.shape
+    full = min(length // step, blocks)
+    sums = np.empty((blocks, width), dtype=np.float64)
+    if full:  # float64 sums of bytes: exact integers
+        whole = seq[: full * step].reshape(full, step, width)
+        np.add.reduce(whole, axis=1, dtype=np.float64, out=sums[:full])
+    if full < blocks:
+        last = seq[-1].astype(np.float64)
+        rest = np.add.reduce(seq[full * step :], axis=0, dtype=np.float64)
+        sums[full] = rest + ((full + 1) * step - length) * last
+        sums[full + 1 :] = step * last
+    return sums
+
+
+def _span_norm(norms: np.ndarray, last_norm: float, start: int, stop: int) -> float:
+    """Σ_{start≤t<stop} ‖x̃_t‖² of a last-state-padded sequence from its prefix norms."""
+    length = len(norms) - 1
+    own = float(norms[min(stop, length)] - norms[min(start, length)])
+    return own + last_norm * max(stop - max(start, length), 0)
 
 
 def _prefix_norms(seq: np.ndarray) -> np.ndarray:
-    """Σ_{s<t} ‖x_s‖² for t = 0..T, exact (float64 holds these integers)."""
-    rows = np.einsum("td,td->t", seq.astype(np.int64), seq.astype(np.int64))
-    return np.concatenate([[0], np.cumsum(rows)]).astype(np.float64)
+    """Σ_{s<t} ‖x_s‖² for t = 0..T, exact (float64 holds these integers).
+
+    A row's norm is summed in float32 when it is exactly representable (d·255² < 2^24:
+    every partial sum is an integer below 2^24), else in int64.
+    """
+    if seq.shape[1] * 255**2 < 2**24:
+        rows = seq.astype(np.float32)
+        squares = np.einsum("td,td->t", rows, rows).astype(np.float64)
+    else:
+        wide = seq.astype(np.int64)
+        squares = np.einsum("td,td->t", wide, wide).astype(np.float64)
+    return np.concatenate([[0.0], np.cumsum(squares)])
 
 
 def _int64_squared_distance(query: np.ndarray, entry: np.ndarray, steps: int) -> int:
-    """D² in int64 for BCs too wide for the float32 rows (query: padded, float32)."""
-    padded = np.concatenate([entry, np.repeat(entry[-1:], steps - entry.shape[0], axis=0)])
-    diff = query[:steps].astype(np.int64) - padded.astype(np.int64)
+    """D² in int64 for BCs too wide for the float32 rows (both unpadded, uint8)."""
+
+    def padded(x: np.ndarray) -> np.ndarray:
+        rows = np.concatenate([x, np.repeat(x[-1:], steps - x.shape[0], axis=0)])
+        return rows.astype(np.int64)
+
+    diff = padded(query) - padded(entry)
     return int(np.sum(diff * diff))
