@@ -331,13 +331,14 @@ class SequenceIndex:
         """The entry's own coarse blocks of mid block sums (fine columns, last padded).
 
         One row per coarse block: its mid block sums side by side, float32 (integers up to
-        255·mid, exact); and, per row, Σ ‖S_b‖² in float64 (exact integers).
+        255·mid, exact; float64 for very wide rows, ``_float_type``); and, per row,
+        Σ ‖S_b‖² in float64 (exact integers).
         """
         coarse = -(-seq.shape[0] // self.coarse_block)
         mids = coarse * (self.coarse_block // self.mid_block)
         sums = _padded_block_sums(seq[:, self._columns], self.mid_block, mids)
         rows = sums.reshape(coarse, -1)
-        return rows.astype(np.float32), np.einsum("ij,ij->i", rows, rows)
+        return rows.astype(_float_type(rows.shape[1])), np.einsum("ij,ij->i", rows, rows)
 
     def split(self, seq: np.ndarray, blocks: int) -> tuple[np.ndarray, np.ndarray]:
         """(fine sums of the fine columns, coarse sums of the others) of the padded
@@ -394,7 +395,7 @@ class SequenceIndex:
             self._columns, self._seen = self.choose_columns(), self._changing.copy()
             self._chosen_at, self._blocks, self._rows, self._mid = len(self.bcs), blocks, 0, []
             fine, coarse = self.split(self.bcs[0][:1], blocks)
-            dtype = np.float32 if fine.size * _UNIT <= 2**-6 else np.float64
+            dtype = _float_type(fine.size)
             capacity = max(2 * len(self.bcs), 16)
             self._fine = np.zeros((capacity, fine.size), dtype)
             self._coarse = np.zeros((capacity, coarse.size))
@@ -603,7 +604,7 @@ class _Search:
         lasts = index._last_rows[entries][:, index._columns]
         tail_cross = mid * (lasts @ self.mid_block_sums.T)
         tail_squares = (index.coarse_block // mid) * mid**2 * np.einsum("ec,ec->e", lasts, lasts)
-        cross = np.where(mine, own * _inflation(single.shape[1]), tail_cross)
+        cross = np.where(mine, own * _inflation(single), tail_cross)
         squares = np.where(mine, own_squares, tail_squares[:, None])
         return _floor(self.mid_squares + squares - 2.0 * cross)
 
@@ -616,7 +617,7 @@ class _Search:
         mids = self.steps // index.mid_block
         sums = _padded_block_sums(self.seq[:, index._columns], index.mid_block, mids)
         rows = sums.reshape(self.block_starts.size, -1)
-        self.mid_rows = rows.astype(np.float32)
+        self.mid_rows = rows.astype(_float_type(rows.shape[1]))
         self.mid_squares = np.einsum("ij,ij->i", rows, rows)
         self.mid_block_sums = sums.reshape(self.block_starts.size, -1, sums.shape[1]).sum(1)
         return self.mid_rows
@@ -670,15 +671,24 @@ class _Search:
         return self.query_rows[start]
 
 
-def _inflation(terms: int) -> float:
-    """A factor c with fl(c·x̃) ≥ x for x̃ the float32 value of a dot product x of terms ≥ 0.
+def _float_type(terms: int) -> type:
+    """float32 for dot products of terms integers ≥ 0 below 2^24 when its rounding margin
+    (``_inflation``) stays under ~2%, else float64 (exact: products and sums below 2^53)."""
+    return np.float32 if terms * _UNIT <= 2**-6 else np.float64
 
-    Whatever the order of evaluation (FMA or not), |x̃ − x| ≤ γ_n·x with γ_n = nu/(1 − nu),
-    u = 2^-24, n terms (Higham, Accuracy and Stability of Numerical Algorithms, eq. 3.5),
-    so x ≤ x̃/(1 − γ_n) = x̃·(1 + nu/(1 − 2nu)). The factor adds a quarter of that again,
-    far more than the float64 roundings of c and of c·x̃ (≤ 2^-52 relative each).
+
+def _inflation(rows: np.ndarray) -> float:
+    """A factor c with fl(c·x̃) ≥ x for x̃ the computed value of a dot product x of n terms
+    ≥ 0 along the last axis of rows (1 for float64, where the dot products are exact).
+
+    In float32, whatever the order of evaluation (FMA or not), |x̃ − x| ≤ γ_n·x with
+    γ_n = nu/(1 − nu), u = 2^-24 (Higham, Accuracy and Stability of Numerical Algorithms,
+    eq. 3.5), so x ≤ x̃/(1 − γ_n) = x̃·(1 + nu/(1 − 2nu)). The factor adds a quarter of that
+    again, far more than the float64 roundings of c and of c·x̃ (≤ 2^-52 relative each).
     """
-    nu = terms * _UNIT
+    if rows.dtype == np.float64:
+        return 1.0
+    nu = rows.shape[-1] * _UNIT
     return 1.0 + 1.25 * nu / (1.0 - 2.0 * nu)
 
 
@@ -691,9 +701,7 @@ def _upper(matrix: np.ndarray, vector: np.ndarray) -> np.ndarray:
     product = torch.mv(
         torch.from_numpy(matrix), torch.from_numpy(vector.astype(matrix.dtype))
     ).numpy()
-    if matrix.dtype == np.float64:
-        return product
-    return product.astype(np.float64) * _inflation(matrix.shape[1])
+    return product.astype(np.float64) * _inflation(matrix)
 
 
 def _floor(values: np.ndarray) -> np.ndarray:
