@@ -249,15 +249,17 @@ class SequenceIndex:
        the fine columns, coarse ones (250) for the rest. The fine columns are the bytes
        that change and carry nearly all that fine blocks add to the bound on a sample of
        entry pairs (``choose_columns``; about 40 of Frostbite's 128 RAM bytes); a column
-       constant within every sequence loses nothing with coarse blocks. The coarse
-       product is exact in float64. The fine one runs in float32 (half the bytes to
-       stream) on exact integers ≥ 0 and is rounded up by its worst-case error
-       (``_upper``), so the bound is rounded down: still a lower bound, and an integer;
+       constant within every sequence loses nothing with coarse blocks. Both products
+       run in float32 (half the bytes of float64 to stream) on exact integers ≥ 0; each
+       is rounded up by its worst-case error (``_upper``), and each squared difference
+       rounded down (``_floor``): still a lower bound, and an integer;
     2. second bound, per entry on demand: the fine columns over mid blocks of 10 steps
        (their sums kept per entry in float32, rounded the same safe way), the others as
        in step 1, split per chunk of the exact distance (``_Search.refine``);
     3. exact D² in integer-valued float arithmetic, chunk by chunk, largest share of the
-       second bound first, stopping once the exact part plus the rest's shares reach τ.
+       second bound first, stopping once the exact part plus the rest's shares reach τ; a
+       chunk whose share is 0 is first compared byte for byte (related BCs share long
+       prefixes), and one that is the same adds exactly 0.
 
     Entries go best-first: the lowest pending bound (first or second) is refined next, so
     an entry is measured only when its second bound is the lowest of all that is left, and
@@ -290,12 +292,13 @@ class SequenceIndex:
         self._rows = 0  # entries written into the summaries
         self._mid: list[tuple[np.ndarray, np.ndarray]] = []  # per entry: ``_mid_sums``
         self._fine = np.zeros((0, 0), np.float32)  # fine columns: padded fine block sums
-        self._coarse = np.zeros((0, 0))  # the other columns: padded coarse block sums
+        self._coarse = np.zeros((0, 0), np.float32)  # the others: padded coarse block sums
         self._fine_squares = np.zeros(0)  # per entry: ‖its fine row‖², exact
         self._coarse_squares = np.zeros(0)
         self._last_rows = np.zeros((0, 0))  # every entry's last state
         self._last_squares = np.zeros(0)  # ‖a_last‖²
         self._length_rows = np.zeros(0, np.int64)  # T_a
+        self._buffer = np.zeros((0, 0), np.float32)  # rows of an entry being measured
 
     def __len__(self) -> int:
         return len(self.bcs)
@@ -382,9 +385,9 @@ class SequenceIndex:
 
         They are rebuilt from the BCs, with the columns chosen again, when the padded
         length grows, when a column starts changing (at most d times), or when the
-        archive has doubled since the last choice; else new entries are appended. The
-        fine ones are float32 (exact: integers below 2^24) unless a row is so long that
-        float32's rounding margin would be large.
+        archive has doubled since the last choice; else new entries are appended. They
+        are float32 (exact: integers below 2^24) unless a row is so long that float32's
+        rounding margin would be large (``_float_type``).
         """
         width = self.bcs[0].shape[1]
         if (
@@ -398,7 +401,7 @@ class SequenceIndex:
             dtype = _float_type(fine.size)
             capacity = max(2 * len(self.bcs), 16)
             self._fine = np.zeros((capacity, fine.size), dtype)
-            self._coarse = np.zeros((capacity, coarse.size))
+            self._coarse = np.zeros((capacity, coarse.size), _float_type(coarse.size))
             self._fine_squares, self._coarse_squares = np.zeros(capacity), np.zeros(capacity)
             self._last_rows = np.zeros((capacity, width))
             self._last_squares = np.zeros(capacity)
@@ -427,6 +430,12 @@ class SequenceIndex:
             self._length_rows[row] = self._lengths[row]
             self._mid.append(self._mid_sums(self.bcs[row]))
         self._rows = len(self.bcs)
+
+    def buffer(self, rows: int) -> np.ndarray:
+        """A float32 scratch of rows BC rows, kept between queries (no fresh pages)."""
+        if len(self._buffer) < rows:
+            self._buffer = np.empty((rows, self.bcs[0].shape[1]), np.float32)
+        return self._buffer[:rows]
 
     def nearest(
         self, query: np.ndarray, k: int, size: int, exclude: int | None = None
@@ -484,8 +493,7 @@ class _Search:
         self.longest = np.maximum(index._length_rows[:size], len(seq))
         self.padding = index.coarse_block * (self.steps - self.longest) * self.gap
         self.query_norms = _prefix_norms(seq)
-        self.query_rows: dict[int, np.ndarray] = {}  # chunk start: padded query, float32
-        self.buffer = np.empty((index.chunk, width), np.float32)
+        self.query32 = np.zeros((0, width), np.float32)  # the padded query, on first use
         self.block_starts = np.arange(0, self.steps, index.coarse_block)  # coarse blocks
         self.block_ends = self.block_starts + index.coarse_block
         self.mid_rows = self.mid_squares = self.mid_block_sums = np.zeros((0, 0))
@@ -635,40 +643,47 @@ class _Search:
         if entry.shape[1] * 255**2 >= 2**24:  # too wide for exact float32 rows
             return float(_int64_squared_distance(self.seq, entry, steps))
         scale, chunk = self.index.coarse_block, self.index.chunk
-        order = np.argsort(-shares, kind="stable")
-        rest = float(shares.sum())
-        length, last = entry.shape[0], entry[-1]
-        norms, last_norm = self.index._norms[j], float(self.index._last_squares[j])
-        total = 0.0
-        for number, c in enumerate(order.tolist()):
-            start = c * chunk
-            stop = min(steps, start + chunk)
-            rows = self.buffer[: stop - start]
-            real = min(max(length - start, 0), stop - start)
-            if real:
-                np.copyto(rows[:real], entry[start : start + real])
-            if real < len(rows):
-                rows[real:] = last
-            products = np.einsum("td,td->t", rows, self.query_chunk(start)[: stop - start])
-            cross = float(products.sum(dtype=np.float64))
-            own = _span_norm(norms, last_norm, start, stop)
-            own += _span_norm(self.query_norms, self.q_last_norm, start, stop)
-            total += own - 2.0 * cross
+        order = np.argsort(-shares, kind="stable").tolist()
+        rest, total = float(shares.sum()), 0.0
+        for number, c in enumerate(order):
+            start, stop = c * chunk, min(steps, (c + 1) * chunk)
+            if shares[c] != 0.0 or not self.same_rows(entry, start, stop):
+                total += self.exact_part(j, start, stop)
             rest -= float(shares[c])
             if number < len(order) - 1 and scale * total + rest >= scale * tau:
                 return None
         return total
 
-    def query_chunk(self, start: int) -> np.ndarray:
-        """The padded query's rows [start, start + chunk) ∩ [0, P) as float32, cached."""
-        if start not in self.query_rows:
-            seq, stop = self.seq, min(self.steps, start + self.index.chunk)
-            rows = np.empty((stop - start, seq.shape[1]), np.float32)
-            real = min(max(len(seq) - start, 0), stop - start)
-            rows[:real] = seq[start : start + real]
-            rows[real:] = seq[-1]
-            self.query_rows[start] = rows
-        return self.query_rows[start]
+    def same_rows(self, entry: np.ndarray, start: int, stop: int) -> bool:
+        """True if the query's and the entry's own rows [start, stop) are the same bytes
+        (then that part of D² is exactly 0). Tried only where the second bound's share is
+        0, which it is on such rows: archives of related BCs share long prefixes."""
+        if stop > min(len(entry), len(self.seq)):
+            return False
+        return np.array_equal(entry[start:stop], self.seq[start:stop])
+
+    def exact_part(self, j: int, start: int, stop: int) -> float:
+        """Σ_{start≤t<stop} ‖q̃_t − ã_t‖² for entry j, exact (see ``measure``)."""
+        entry, index = self.index.bcs[j], self.index
+        rows = index.buffer(stop - start)
+        real = min(max(len(entry) - start, 0), stop - start)
+        if real:
+            np.copyto(rows[:real], entry[start : start + real])
+        if real < len(rows):
+            rows[real:] = entry[-1]
+        products = np.einsum("td,td->t", rows, self.query_rows()[start:stop])
+        own = _span_norm(index._norms[j], float(index._last_squares[j]), start, stop)
+        own += _span_norm(self.query_norms, self.q_last_norm, start, stop)
+        return own - 2.0 * float(products.sum(dtype=np.float64))
+
+    def query_rows(self) -> np.ndarray:
+        """The query padded to P steps, float32 (exact), built on first use."""
+        if not self.query32.size:
+            seq = self.seq
+            self.query32 = np.empty((self.steps, seq.shape[1]), np.float32)
+            self.query32[: len(seq)] = seq
+            self.query32[len(seq) :] = seq[-1]
+        return self.query32
 
 
 def _float_type(terms: int) -> type:

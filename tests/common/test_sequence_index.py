@@ -159,6 +159,28 @@ def test_a_measurement_is_exact_or_stops_only_at_or_above_tau(args: dict) -> Non
                     assert got == exact
 
 
+def test_rows_swapped_within_a_block_have_zero_bounds_but_are_measured() -> None:
+    # Block sums cannot see a swap of two rows inside one block, so every bound and every
+    # share is 0; the measurement must still add those rows up (they are not the same).
+    rng = np.random.default_rng(7)
+    base = bright(rng, 1500)
+    archive = []
+    for t in (20, 520, 1203):  # both rows inside one mid, fine and coarse block
+        bc = base.copy()
+        bc[[t, t + 1]] = bc[[t + 1, t]]
+        archive.append(bc)
+    archive += [base[:700].copy(), wiggle(rng, base, 50), base.copy()]
+    index = index_of(archive)
+    search = _Search(index, base, len(archive))
+    assert (search.bounds()[:3] == 0).all()
+    for j, _, shares in search.refine(np.arange(3)):
+        assert (shares == 0).all()
+        assert search.measure(j, np.inf, shares) == squared(base, archive[j]) > 0
+        assert search.measure(j, 1.0, shares) in (None, squared(base, archive[j]))
+    for k in (1, 2, 4):
+        assert_identical(sequence_novelty([base], archive, k), index.novelty([base], k))
+
+
 @pytest.mark.parametrize("seed", range(3))
 def test_near_duplicate_archives_answer_like_the_plain_reference(seed: int) -> None:
     archive, queries = near_duplicates(10 + seed)
