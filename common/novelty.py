@@ -346,10 +346,14 @@ class SequenceIndex:
     def split(self, seq: np.ndarray, blocks: int) -> tuple[np.ndarray, np.ndarray]:
         """(fine sums of the fine columns, coarse sums of the others) of the padded
         sequence over blocks fine blocks, both flat, float64."""
-        sums = _padded_block_sums(seq, self.fine_block, blocks)
+        return self.split_sums(_padded_block_sums(seq, self.fine_block, blocks))
+
+    def split_sums(self, sums: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``split`` from the fine block sums (blocks, width) of the padded sequence."""
         fine = sums[:, self._columns]
         other = sums[:, ~self._columns]
-        coarse = other.reshape(blocks // self.coarse_blocks, self.coarse_blocks, -1).sum(axis=1)
+        blocks = sums.shape[0] // self.coarse_blocks
+        coarse = other.reshape(blocks, self.coarse_blocks, other.shape[1]).sum(axis=1)
         return fine.reshape(-1), coarse.reshape(-1)
 
     def choose_columns(self) -> np.ndarray:
@@ -485,15 +489,17 @@ class _Search:
         longest = max(index._longest, len(seq))
         index.summaries(max(index._blocks, index._blocks_for(longest)))
         self.steps = index._blocks * index.fine_block  # P: every block sum covers P steps
-        self.own_fine, self.own_coarse = index.split(seq, index._blocks)
+        self.query32 = np.empty((self.steps, width), np.float32)  # padded, exact
+        self.query32[: len(seq)] = seq
+        self.query32[len(seq) :] = seq[-1]
+        self.own_fine, self.own_coarse = index.split_sums(self.block_sums(index.fine_block))
         q_last = seq[-1].astype(np.float64)
         self.q_last_norm = float(q_last @ q_last)
         cross = index._last_rows[:size] @ q_last
         self.gap = self.q_last_norm + index._last_squares[:size] - 2.0 * cross
         self.longest = np.maximum(index._length_rows[:size], len(seq))
         self.padding = index.coarse_block * (self.steps - self.longest) * self.gap
-        self.query_norms = _prefix_norms(seq)
-        self.query32 = np.zeros((0, width), np.float32)  # the padded query, on first use
+        self.query_norms = _prefix_norms(seq, self.query32[: len(seq)])
         self.block_starts = np.arange(0, self.steps, index.coarse_block)  # coarse blocks
         self.block_ends = self.block_starts + index.coarse_block
         self.mid_rows = self.mid_squares = self.mid_block_sums = np.zeros((0, 0))
@@ -563,7 +569,7 @@ class _Search:
 
         Per coarse block: (coarse / mid) × E_B, + ‖ΔS‖² of the other columns (exact, as in
         ``bounds``), − coarse × (its steps past M) × ‖Δlast‖², where E_B ≤ Σ over its mid
-        blocks b of ‖S(q)_b − S(a)_b‖² (changing columns; see ``mid_terms``). Past M both
+        blocks b of ‖S(q)_b − S(a)_b‖² (fine columns; see ``mid_terms``). Past M both
         sequences sit on their last state, so a block's exact part is its padded exact
         part less exactly the last term, and Cauchy–Schwarz bounds the padded part: each
         share is at most its chunk's exact part. Blocks wholly past M add exactly 0 (every
@@ -597,7 +603,7 @@ class _Search:
         The sum is Q_B + A_B − 2 X_B with Q_B = Σ‖S(q)_b‖², A_B = Σ‖S(a)_b‖² (exact, kept)
         and X_B = Σ S(q)_b·S(a)_b. Past the entry's own blocks S(a)_b = mid·a_last, so X_B
         is an exact float64 product of integers; over its own blocks it is a float32 dot
-        product, rounded up by ``_upper``, and the difference rounded down (``_floor``).
+        product, rounded up (``_inflation``), and the difference rounded down (``_floor``).
         """
         index, single = self.index, self.mid_query()
         own = np.zeros((len(entries), self.block_starts.size))
@@ -617,13 +623,12 @@ class _Search:
         return _floor(self.mid_squares + squares - 2.0 * cross)
 
     def mid_query(self) -> np.ndarray:
-        """The padded query's mid block sums (changing columns) as float32 rows, one per
+        """The padded query's mid block sums (fine columns) as float32 rows, one per
         coarse block; on first use also Σ‖S(q)_b‖² and Σ S(q)_b per coarse block."""
         if self.mid_rows.size:
             return self.mid_rows
         index = self.index
-        mids = self.steps // index.mid_block
-        sums = _padded_block_sums(self.seq[:, index._columns], index.mid_block, mids)
+        sums = self.block_sums(index.mid_block)[:, index._columns]
         rows = sums.reshape(self.block_starts.size, -1)
         self.mid_rows = rows.astype(_float_type(rows.shape[1]))
         self.mid_squares = np.einsum("ij,ij->i", rows, rows)
@@ -671,19 +676,17 @@ class _Search:
             np.copyto(rows[:real], entry[start : start + real])
         if real < len(rows):
             rows[real:] = entry[-1]
-        products = np.einsum("td,td->t", rows, self.query_rows()[start:stop])
+        products = np.einsum("td,td->t", rows, self.query32[start:stop])
         own = _span_norm(index._norms[j], float(index._last_squares[j]), start, stop)
         own += _span_norm(self.query_norms, self.q_last_norm, start, stop)
         return own - 2.0 * float(products.sum(dtype=np.float64))
 
-    def query_rows(self) -> np.ndarray:
-        """The query padded to P steps, float32 (exact), built on first use."""
-        if not self.query32.size:
-            seq = self.seq
-            self.query32 = np.empty((self.steps, seq.shape[1]), np.float32)
-            self.query32[: len(seq)] = seq
-            self.query32[len(seq) :] = seq[-1]
-        return self.query32
+    def block_sums(self, step: int) -> np.ndarray:
+        """The padded query's block sums over blocks of step steps (a divisor of P), as
+        float64; summed in float32 when exact (integers up to 255·step < 2^24)."""
+        rows = self.query32.reshape(-1, step, self.query32.shape[1])
+        dtype = np.float32 if 255 * step < 2**24 else np.float64
+        return rows.sum(axis=1, dtype=dtype).astype(np.float64)
 
 
 def _float_type(terms: int) -> type:
@@ -759,14 +762,15 @@ def _span_norm(norms: np.ndarray, last_norm: float, start: int, stop: int) -> fl
     return own + last_norm * max(stop - max(start, length), 0)
 
 
-def _prefix_norms(seq: np.ndarray) -> np.ndarray:
-    """Σ_{s<t} ‖x_s‖² for t = 0..T, exact (float64 holds these integers).
+def _prefix_norms(seq: np.ndarray, rows: np.ndarray | None = None) -> np.ndarray:
+    """Σ_{s<t} ‖x_s‖² for t = 0..T, exact (float64 holds these integers); rows: seq as
+    float32, if at hand.
 
     A row's norm is summed in float32 when it is exactly representable (d·255² < 2^24:
     every partial sum is an integer below 2^24), else in int64.
     """
     if seq.shape[1] * 255**2 < 2**24:
-        rows = seq.astype(np.float32)
+        rows = seq.astype(np.float32) if rows is None else rows
         squares = np.einsum("td,td->t", rows, rows).astype(np.float64)
     else:
         wide = seq.astype(np.int64)
