@@ -23,9 +23,10 @@ then hands the same k smallest distances to the same estimators (details in its 
 
 from __future__ import annotations
 
+import contextlib
 import heapq
 import math
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 
 import numpy as np
 import torch
@@ -427,8 +428,8 @@ class SequenceIndex:
         for row in range(self._rows, len(self.bcs)):
             fine, coarse = self.split(self.bcs[row], self._blocks)
             self._fine[row], self._coarse[row] = fine, coarse
-            self._fine_squares[row] = fine @ fine
-            self._coarse_squares[row] = coarse @ coarse
+            self._fine_squares[row] = np.einsum("i,i->", fine, fine)  # no BLAS threads
+            self._coarse_squares[row] = np.einsum("i,i->", coarse, coarse)
             self._last_rows[row] = self._last[row]
             self._last_squares[row] = self._last[row] @ self._last[row]
             self._length_rows[row] = self._lengths[row]
@@ -495,7 +496,7 @@ class _Search:
         self.own_fine, self.own_coarse = index.split_sums(self.block_sums(index.fine_block))
         q_last = seq[-1].astype(np.float64)
         self.q_last_norm = float(q_last @ q_last)
-        cross = index._last_rows[:size] @ q_last
+        cross = np.einsum("ij,j->i", index._last_rows[:size], q_last)  # one thread
         self.gap = self.q_last_norm + index._last_squares[:size] - 2.0 * cross
         self.longest = np.maximum(index._length_rows[:size], len(seq))
         self.padding = index.coarse_block * (self.steps - self.longest) * self.gap
@@ -616,7 +617,7 @@ class _Search:
             mine[row, : len(sums)] = True
         mid = index.mid_block
         lasts = index._last_rows[entries][:, index._columns]
-        tail_cross = mid * (lasts @ self.mid_block_sums.T)
+        tail_cross = mid * np.einsum("ec,bc->eb", lasts, self.mid_block_sums)
         tail_squares = (index.coarse_block // mid) * mid**2 * np.einsum("ec,ec->e", lasts, lasts)
         cross = np.where(mine, own * _inflation(single), tail_cross)
         squares = np.where(mine, own_squares, tail_squares[:, None])
@@ -716,10 +717,28 @@ def _upper(matrix: np.ndarray, vector: np.ndarray) -> np.ndarray:
     Both hold integers ≥ 0 below 2^24 (float32) or with products and sums below 2^53
     (float64, exact whatever the order).
     """
-    product = torch.mv(
-        torch.from_numpy(matrix), torch.from_numpy(vector.astype(matrix.dtype))
-    ).numpy()
+    with _ieee_products():
+        product = torch.mv(
+            torch.from_numpy(matrix), torch.from_numpy(vector.astype(matrix.dtype))
+        ).numpy()
     return product.astype(np.float64) * _inflation(matrix)
+
+
+@contextlib.contextmanager
+def _ieee_products() -> Iterator[None]:
+    """Run float32 products in IEEE float32, whatever precision the process allowed.
+
+    torch may compute float32 matrix products through bfloat16 on this CPU (oneDNN) once
+    ``torch.set_float32_matmul_precision`` or ``torch.backends.mkldnn.matmul.fp32_precision``
+    allows it; ``_inflation``'s error bound holds only for float32 arithmetic.
+    """
+    matmul = torch.backends.mkldnn.matmul
+    saved = matmul.fp32_precision
+    matmul.fp32_precision = "ieee"
+    try:
+        yield
+    finally:
+        matmul.fp32_precision = saved
 
 
 def _floor(values: np.ndarray) -> np.ndarray:
@@ -736,7 +755,7 @@ def _squared_differences(
     dense: np.ndarray, own: np.ndarray, squares: np.ndarray, cross: Callable
 ) -> np.ndarray:
     """‖own‖² + ‖row‖² − 2 row·own for every dense row, rounded down to an integer."""
-    return _floor(float(own @ own) + squares - 2.0 * cross(dense, own))
+    return _floor(float(np.einsum("i,i->", own, own)) + squares - 2.0 * cross(dense, own))
 
 
 def _padded_block_sums(seq: np.ndarray, step: int, blocks: int) -> np.ndarray:

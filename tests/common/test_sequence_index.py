@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+import torch
 
 from common.novelty import SequenceIndex, _inflation, _Search, _upper, sequence_novelty
 
@@ -111,6 +112,26 @@ def test_the_rounding_margin_covers_a_sum_that_float32_cannot_hold() -> None:
     rows = np.ones((1, terms), np.float32)
     assert 2**24 * _inflation(rows) >= 2**24 + terms
     assert _inflation(rows.astype(np.float64)) == 1.0
+
+
+def test_float32_products_run_in_float32_whatever_the_process_allowed(monkeypatch) -> None:
+    # With bf16 allowed, torch may round every factor to 8 bits: the margin assumes float32.
+    seen, matmul = [], torch.backends.mkldnn.matmul
+    real_mv = torch.mv
+
+    def spy(*args):
+        seen.append(matmul.fp32_precision)
+        return real_mv(*args)
+
+    monkeypatch.setattr(torch, "mv", spy)
+    saved = matmul.fp32_precision
+    try:
+        matmul.fp32_precision = "bf16"
+        rows = np.full((2, 8200), 257.0, np.float32)  # 257 is not a bfloat16
+        assert (_upper(rows, np.full(8200, 257.0)) >= 8200 * 257**2).all()
+        assert seen == ["ieee"] and matmul.fp32_precision == "bf16"
+    finally:
+        matmul.fp32_precision = saved
 
 
 # --- each bound, each share, each measurement ---------------------------------------------
