@@ -493,6 +493,7 @@ class _Search:
         self.query32 = np.empty((self.steps, width), np.float32)  # padded, exact
         self.query32[: len(seq)] = seq
         self.query32[len(seq) :] = seq[-1]
+        self.base_sums = np.zeros((0, width), np.float32)  # see ``block_sums``
         self.own_fine, self.own_coarse = index.split_sums(self.block_sums(index.fine_block))
         q_last = seq[-1].astype(np.float64)
         self.q_last_norm = float(q_last @ q_last)
@@ -683,11 +684,20 @@ class _Search:
         return own - 2.0 * float(products.sum(dtype=np.float64))
 
     def block_sums(self, step: int) -> np.ndarray:
-        """The padded query's block sums over blocks of step steps (a divisor of P), as
-        float64; summed in float32 when exact (integers up to 255·step < 2^24)."""
-        rows = self.query32.reshape(-1, step, self.query32.shape[1])
-        dtype = np.float32 if 255 * step < 2**24 else np.float64
-        return rows.sum(axis=1, dtype=dtype).astype(np.float64)
+        """The padded query's block sums over blocks of step steps (a multiple of the
+        fine and mid blocks' gcd g, and a divisor of P), as float64.
+
+        The rows are summed once over blocks of g steps, then those sums over step / g;
+        in float32 when exact (integers up to 255·step < 2^24), else float64.
+        """
+        index, width = self.index, self.query32.shape[1]
+        base = math.gcd(index.fine_block, index.mid_block)
+        dtype = np.float32 if 255 * max(step, base) < 2**24 else np.float64
+        if self.base_sums.dtype != dtype or not self.base_sums.size:
+            rows = self.query32.reshape(-1, base, width)
+            self.base_sums = rows.sum(axis=1, dtype=dtype)
+        sums = self.base_sums.reshape(-1, step // base, width).sum(axis=1, dtype=dtype)
+        return sums.astype(np.float64)
 
 
 def _float_type(terms: int) -> type:
