@@ -190,11 +190,17 @@ def machine() -> str:
 
 
 def peak_rss_mb(pid: int | None = None) -> float:
-    """VmHWM (peak resident set) of a process, in MB (10^6 bytes)."""
+    """VmHWM (peak resident set) of a process, in MB (10^6 bytes); 0 for a zombie.
+
+    A process that has exited but is not reaped yet has no VmHWM line; only for this
+    process itself does the answer then come from getrusage.
+    """
     path = Path(f"/proc/{pid or 'self'}/status")
     for line in path.read_text().splitlines():
         if line.startswith("VmHWM:"):
             return int(line.split()[1]) * 1024 / 1e6
+    if pid is not None:
+        return 0.0
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024 / 1e6
 
 

@@ -10,6 +10,9 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -112,3 +115,15 @@ def test_master_figures_from_a_real_master_with_fake_workers(tmp_path) -> None:
 
 def test_scaling_figure_from_real_runs(tmp_path) -> None:
     check(bench.measure_scaling(tiny(tmp_path)), bench.GROUPS["scaling"])
+
+
+def test_peak_rss_of_an_exited_child_is_not_this_process(tmp_path) -> None:
+    """An exited, not yet reaped child has no VmHWM: it reads 0, not the bench's own peak."""
+    child = subprocess.Popen([sys.executable, "-c", "pass"])
+    try:
+        os.waitid(os.P_PID, child.pid, os.WEXITED | os.WNOWAIT)  # exited, left unreaped
+        assert "zombie" in Path(f"/proc/{child.pid}/status").read_text()
+        assert bench.peak_rss_mb(child.pid) == 0.0
+        assert bench.peak_rss_mb() > 10.0
+    finally:
+        child.wait()
