@@ -46,6 +46,7 @@ __all__ = [
     "first_reach",
     "group_key",
     "group_runs",
+    "load_groups",
     "load_run",
     "minmax",
     "novelty_curves",
@@ -214,6 +215,14 @@ def group_runs(runs: Sequence[Run]) -> list[Group]:
         return (g.env_id, kind, g.config.novelty.k, g.label)
 
     return sorted(groups, key=order)
+
+
+def load_groups(paths: Iterable[str | Path]) -> list[Group]:
+    """``group_runs(find_runs(paths))``; ValueError if no run has a metrics row yet."""
+    groups = group_runs(find_runs(paths))
+    if not groups:
+        raise ValueError("none of these runs has a metrics row yet")
+    return groups
 
 
 # --- curves (Figs. 5–8) ---------------------------------------------------------------

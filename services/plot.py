@@ -19,7 +19,7 @@ from pathlib import Path
 from types import ModuleType
 from typing import TYPE_CHECKING
 
-from common.analysis import SCORE_COLUMNS, Group, find_runs, group_runs, novelty_curves, score_band
+from common.analysis import SCORE_COLUMNS, Group, load_groups, novelty_curves, score_band
 
 if TYPE_CHECKING:
     from matplotlib.figure import Figure
@@ -142,12 +142,9 @@ def write_figure(fig: Figure, out: Path, name: str) -> list[Path]:
 def run(args: argparse.Namespace) -> int:
     """Draw the figures of the given runs into --out."""
     try:
-        groups = group_runs(find_runs(args.runs))
-    except FileNotFoundError as err:
+        groups = load_groups(args.runs)
+    except (FileNotFoundError, ValueError) as err:
         print(f"nsres plot: {err}", file=sys.stderr)
-        return 2
-    if not groups:
-        print("nsres plot: none of these runs has a metrics row yet", file=sys.stderr)
         return 2
     out = Path(args.out)
     paths = write_figure(plot_scores(groups, args.score, args.dpi), out, "scores")

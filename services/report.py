@@ -16,8 +16,7 @@ import sys
 from common.analysis import (
     SCORE_COLUMNS,
     default_threshold,
-    find_runs,
-    group_runs,
+    load_groups,
     summarise,
     summary_table,
 )
@@ -51,12 +50,9 @@ def markdown(rows: list[list[str]]) -> str:
 def run(args: argparse.Namespace) -> int:
     """Print the comparison table of the given runs."""
     try:
-        groups = group_runs(find_runs(args.runs))
-    except FileNotFoundError as err:
+        groups = load_groups(args.runs)
+    except (FileNotFoundError, ValueError) as err:
         print(f"nsres report: {err}", file=sys.stderr)
-        return 2
-    if not groups:
-        print("nsres report: none of these runs has a metrics row yet", file=sys.stderr)
         return 2
     threshold = args.score if args.score is not None else default_threshold(groups, args.column)
     summaries = [summarise(g, args.column, threshold) for g in groups]

@@ -434,3 +434,16 @@ def test_sweep_again_skips_finished_runs_and_resumes_an_interrupted_one(runs, ca
 
     again = (rewound / "metrics.csv").read_bytes()
     assert deterministic(again) == deterministic(before[rewound])
+
+
+@pytest.mark.parametrize("tool", ["plot", "report"])
+def test_plot_and_report_refuse_folders_without_runs_or_metrics(
+    tool, runs, capsys, tmp_path
+) -> None:
+    code, _, err = nsres(capsys, tool, str(tmp_path / "nothing"))
+    assert code == 2 and f"nsres {tool}:" in err and "not a run folder" in err
+    fresh = tmp_path / "fresh"
+    fresh.mkdir()
+    shutil.copy(runs["lid"][0] / "config.toml", fresh / "config.toml")
+    code, _, err = nsres(capsys, tool, str(fresh))
+    assert code == 2 and f"nsres {tool}: none of these runs has a metrics row yet" in err
