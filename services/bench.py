@@ -6,8 +6,10 @@ Every figure is measured in this run on this machine, ours and the reference sid
   path (``Evaluator.evaluate``: per-episode θ load and VBN statistics, preprocessing, the
   certified fast forward pass, RAM capture, BC) against ALE alone (same game and frame
   skip, random actions) and against the naive loop (gymnasium AtariPreprocessing +
-  FrameStackObservation, one torch forward pass of the same network per step). The three
-  run in interleaved blocks, so a busy machine slows them alike.
+  FrameStackObservation, one torch forward pass of the same network per step). They run
+  in interleaved blocks, so a busy machine slows them alike, beside two parts of the
+  worker path timed alone (its env with the preprocessing; its forward pass on recorded
+  frames) and the VBN pass: a note under the table weighs them against the 0.6 goal.
 - ``scaling_2_workers``: episodes/s of real ``nsres run``-style generations (router,
   archive, master and worker processes) with 2 workers against 1, runs in ABBA order.
 - ``master_overhead_fraction``: a real master process at the paper settings (population
@@ -119,7 +121,7 @@ class BenchSettings:
     """Where run folders and logs go."""
     worker_rounds: int = 6
     """Interleaved rounds of emulator, worker and naive blocks."""
-    worker_block_s: float = 4.0
+    worker_block_s: float = 3.0
     """CPU seconds per block."""
     scaling: dict = field(
         default_factory=lambda: {
@@ -160,7 +162,7 @@ class BenchSettings:
             quick=True,
             root=root,
             worker_rounds=3,
-            worker_block_s=1.5,
+            worker_block_s=1.0,
             # 48 episodes of ≤ 150 steps: the work of 24 of 300, with half the serial tail
             scaling={
                 "env.timestep_limit": 150,
@@ -330,7 +332,66 @@ def _ours_block(seconds: float, state: dict) -> int:
     steps, start = 0, time.process_time()
     while time.process_time() - start < seconds:
         steps += evaluator.evaluate(theta, next(tasks), sigma).length
+        state["episodes"] = state.get("episodes", 0) + 1
     return steps
+
+
+def _env_block(seconds: float, state: dict) -> int:
+    """The worker's env alone (ALE, the paper's preprocessing, RAM), random actions."""
+    env, rng = state["env"], state["rng"]
+    steps, start = 0, time.process_time()
+    while time.process_time() - start < seconds:
+        _, _, done = env.step(int(rng.integers(env.num_actions)))
+        steps += 1
+        if done:
+            env.reset(steps)
+    return steps
+
+
+def _network_block(seconds: float, state: dict) -> int:
+    """The fast forward pass alone (fixed θ, no emulator) on recorded observations."""
+    forward, stacks = state["forward"], state["stacks"]
+    steps, start = 0, time.process_time()
+    while time.process_time() - start < seconds:
+        forward.reset(stacks[0])
+        for stack in stacks[1:]:
+            forward.step(stack)
+            forward.act()
+        steps += len(stacks) - 1
+    return steps
+
+
+def _network_state(config, ref: np.ndarray, theta: np.ndarray, rng) -> dict:
+    """A forward pass of its own with θ loaded, and 500 observations of random play."""
+    from numpy.lib.stride_tricks import sliding_window_view
+
+    from common.policy import AtariForward
+    from common.rollout import env_from_config, policy_from_config
+
+    env = env_from_config(config)
+    policy = policy_from_config(config, env, ref)
+    policy.load(theta)
+    forward = AtariForward(policy)
+    forward.load()
+    frames = list(env.reset(0))
+    while len(frames) < 503:
+        stack, _, done = env.step(int(rng.integers(env.num_actions)))
+        frames.append(stack[-1].copy())
+        if done:
+            frames.extend(env.reset(len(frames)))
+    stacks = np.ascontiguousarray(sliding_window_view(np.stack(frames), (4, 84, 84))[:, 0, 0])
+    return {"forward": forward, "stacks": stacks}
+
+
+def _vbn_pass_ms(evaluator, theta: np.ndarray, tasks: Iterator, sigma: float) -> float:
+    """CPU ms of one episode's θ ± σε load with its VBN statistics pass (median of 9)."""
+    times = []
+    for _ in range(9):
+        perturbed = evaluator.perturbed(theta, next(tasks), sigma)
+        start = time.process_time()
+        evaluator.policy.load(perturbed)
+        times.append(time.process_time() - start)
+    return 1e3 * float(np.median(times))
 
 
 def measure_worker(settings: BenchSettings) -> list[Figure]:
@@ -340,6 +401,7 @@ def measure_worker(settings: BenchSettings) -> list[Figure]:
     from gymnasium.wrappers import AtariPreprocessing, FrameStackObservation
 
     from common.policy import AtariNet, Policy
+    from common.rollout import env_from_config
 
     config, ref, evaluator, theta, tasks = _worker_setup()
     ale_py.ALEInterface.setLoggerMode(ale_py.LoggerMode.Error)
@@ -353,21 +415,17 @@ def measure_worker(settings: BenchSettings) -> list[Figure]:
     policy = Policy(AtariNet(env.action_space.n), True, ref)
     policy.load(theta)
     obs, _ = env.reset(seed=0)
+    ours = {"evaluator": evaluator, "theta": theta, "tasks": tasks, "sigma": config.strategy.sigma}
     blocks: dict[str, tuple[Callable[[float, dict], int], dict]] = {
         "emulator": (
             _emulator_block,
             {"ale": ale, "actions": ale.getMinimalActionSet(), "rng": np.random.default_rng(1)},
         ),
-        "ours": (
-            _ours_block,
-            {
-                "evaluator": evaluator,
-                "theta": theta,
-                "tasks": tasks,
-                "sigma": config.strategy.sigma,
-            },
-        ),
+        "ours": (_ours_block, ours),
         "naive": (_naive_block, {"env": env, "policy": policy, "obs": obs}),
+        # the worker path's parts, for the notes: what the 0.6 goal leaves for the network
+        "env": (_env_block, {"env": env_from_config(config), "rng": np.random.default_rng(2)}),
+        "network": (_network_block, _network_state(config, ref, theta, np.random.default_rng(3))),
     }
     steps = dict.fromkeys(blocks, 0)
     cpu = dict.fromkeys(blocks, 0.0)
@@ -379,6 +437,9 @@ def measure_worker(settings: BenchSettings) -> list[Figure]:
     rate = {name: steps[name] / cpu[name] for name in blocks}
     fallbacks = evaluator.forward.fallbacks if evaluator.forward is not None else 0
     log.info("worker: %s steps/s, %d certified-argmax fallbacks", rate, fallbacks)
+    parts = {f"{name}_us": 1e6 / rate[name] for name in ("emulator", "env", "network", "ours")}
+    parts["vbn_ms"] = _vbn_pass_ms(evaluator, theta, tasks, config.strategy.sigma)
+    parts["episode_steps"] = steps["ours"] / max(1, ours.get("episodes", 0))
     emulator_goal, emulator_met = _at_least(rate["ours"] / rate["emulator"], 0.6)
     naive_goal, naive_met = _at_least(rate["ours"] / rate["naive"], 2.0)
     return [
@@ -390,6 +451,7 @@ def measure_worker(settings: BenchSettings) -> list[Figure]:
             "ALE alone, random actions, frame skip 4",
             emulator_goal,
             emulator_met,
+            parts,
         ),
         Figure(
             "worker_vs_naive",
@@ -978,6 +1040,9 @@ def notes(figures: list[Figure]) -> list[str]:
     """What the side measurements say, as lines under the table."""
     by_name = {f.name: f for f in figures}
     lines = []
+    worker = by_name.get("worker_vs_emulator")
+    if worker is not None and "env_us" in worker.details:
+        lines.append(worker_parts(worker.details))
     master = by_name.get("master_overhead_fraction")
     if master is not None and "generation_s" not in master.details:
         master = None
@@ -1002,6 +1067,20 @@ def notes(figures: list[Figure]) -> list[str]:
             f"has the bytes, + {bus.details['decode_ms']:.1f} ms to decode them"
         )
     return lines
+
+
+def worker_parts(d: dict[str, float]) -> str:
+    """A worker step's parts, each timed alone, against what 0.6 × the emulator allows."""
+    budget = d["emulator_us"] / 0.6
+    vbn_us = 1e3 * d["vbn_ms"] / d["episode_steps"]
+    return (
+        f"worker, µs a step: ALE alone {d['emulator_us']:.0f}; the worker's env alone (ALE, "
+        f"preprocessing, RAM) {d['env_us']:.0f}; the forward pass alone on recorded frames "
+        f"{d['network_us']:.0f}; the VBN pass {d['vbn_ms']:.1f} ms an episode ({vbn_us:.0f} a "
+        f"step at {d['episode_steps']:.0f} steps); the whole worker {d['ours_us']:.0f}. 0.6× "
+        f"ALE allows {budget:.0f}: the env leaves {budget - d['env_us']:.0f} for the forward "
+        f"and VBN passes, which alone take {d['network_us'] + vbn_us:.0f}"
+    )
 
 
 def table(figures: list[Figure], settings: BenchSettings, elapsed: float, load: str) -> str:

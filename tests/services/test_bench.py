@@ -89,8 +89,23 @@ def test_the_groups_cover_the_figures_once() -> None:
     assert set(bench.GROUPS) == set(bench.MEASURES)
 
 
-def test_worker_figures(tmp_path) -> None:
-    check(bench.measure_worker(tiny(tmp_path)), bench.GROUPS["worker"])
+def test_worker_figures_and_the_parts_of_a_step(tmp_path) -> None:
+    figures = bench.measure_worker(tiny(tmp_path))
+    check(figures, bench.GROUPS["worker"])
+    parts = figures[0].details
+    assert set(parts) == {
+        "emulator_us",
+        "env_us",
+        "network_us",
+        "ours_us",
+        "vbn_ms",
+        "episode_steps",
+    }
+    assert all(math.isfinite(v) and v > 0 for v in parts.values()), parts
+    assert parts["emulator_us"] == pytest.approx(1e6 / figures[0].reference)
+    (line,) = [n for n in bench.notes(figures) if n.startswith("worker, µs a step")]
+    assert f"ALE alone {parts['emulator_us']:.0f};" in line
+    assert f"0.6× ALE allows {parts['emulator_us'] / 0.6:.0f}" in line
 
 
 def test_archive_figure_checks_the_fast_path_against_the_plain_one(tmp_path) -> None:
