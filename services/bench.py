@@ -11,7 +11,8 @@ Every figure is measured in this run on this machine, ours and the reference sid
   worker path timed alone (its env with the preprocessing; its forward pass on recorded
   frames) and the VBN pass: a note under the table weighs them against the 0.6 goal.
 - ``scaling_2_workers``: episodes/s of real ``nsres run``-style generations (router,
-  archive, master and worker processes) with 2 workers against 1, runs in ABBA order.
+  archive, master and worker processes) with 2 workers against 1, runs in ABBA order
+  (2, 1, 2 with --quick).
 - ``master_overhead_fraction``: a real master process at the paper settings (population
   1000, M = 3, θ of 0.68M, noise table 2^25) on the real bus, with 16 fake workers that
   sleep an episode's duration per task and one real worker: the share of a generation's
@@ -161,14 +162,15 @@ class BenchSettings:
         return cls(
             quick=True,
             root=root,
-            worker_rounds=3,
-            worker_block_s=1.0,
-            # 48 episodes of ≤ 150 steps: the work of 24 of 300, with half the serial tail
+            worker_rounds=4,
+            worker_block_s=0.6,
+            # 32 episodes of ≤ 150 steps: the work of 16 of 300, with half the serial tail
             scaling={
                 "env.timestep_limit": 150,
-                "strategy.population": 48,
+                "strategy.population": 32,
                 "run.generations": 1,
             },
+            scaling_order=(2, 1, 2),  # still symmetric about the middle, one run fewer
             fake_episode_s=0.4,  # ~500 steps: the short episodes of an early generation
             master_generations=1,
             archive_queries=15,
@@ -516,7 +518,7 @@ def run_cluster(config, workers: int, root: Path) -> list[dict]:
 
 
 def measure_scaling(settings: BenchSettings) -> list[Figure]:
-    """Episodes/s of the generations with 2 workers against 1, runs in ABBA order.
+    """Episodes/s of the generations with 2 workers against 1, runs in a symmetric order.
 
     Every run is the same experiment, so every generation plays the same episodes whatever
     the worker count; each count's rate pools all its generations (episodes over wall time).
