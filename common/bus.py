@@ -63,6 +63,7 @@ ENV_CONNECT: Final = "NSRES_CONNECT"
 ENV_LISTEN: Final = "NSRES_LISTEN"
 ENV_MODE: Final = "NSRES_MODE"
 ENV_ZENOH_CONFIG: Final = "NSRES_ZENOH_CONFIG"
+ENV_ROUTER_TIMEOUT: Final = "NSRES_ROUTER_TIMEOUT"
 
 QUERY_TIMEOUT: Final = 5.0
 """Default seconds to wait for spec, job, claim and info replies."""
@@ -149,6 +150,13 @@ def add_zenoh_args(parser: argparse.ArgumentParser) -> None:
         default=None,
         help=f"zenoh JSON5 config file used as the base (env {ENV_ZENOH_CONFIG})",
     )
+    group.add_argument(
+        "--router-timeout",
+        metavar="SECONDS",
+        default=None,
+        help="give up at start when no --connect endpoint answers within SECONDS "
+        f"(env {ENV_ROUTER_TIMEOUT}; default: keep waiting)",
+    )
 
 
 def check_endpoint(text: str, source: str, listen: bool = False) -> str:
@@ -221,6 +229,22 @@ def _apply_defaults(conf: zenoh.Config, mode: str) -> None:
         _insert(conf, "connect/exit_on_failure", False, "defaults")
 
 
+def _router_timeout(args: argparse.Namespace) -> float | None:
+    """--router-timeout (or its env variable) in seconds, None for "keep waiting"."""
+    flag = getattr(args, "router_timeout", None)
+    value = flag if flag is not None else os.environ.get(ENV_ROUTER_TIMEOUT)
+    if value is None or value == "":
+        return None
+    source = "--router-timeout" if flag is not None else ENV_ROUTER_TIMEOUT
+    try:
+        seconds = float(value)
+    except ValueError:
+        seconds = float("nan")
+    if not 0.0 < seconds < 1e9:  # also rejects nan and inf
+        raise ZenohArgsError(f"{source} {value!r}: expected a number of seconds > 0")
+    return seconds
+
+
 def _apply_cfg(conf: zenoh.Config, items: Iterable[str]) -> None:
     for item in items:
         key, sep, value = item.partition(":")
@@ -241,6 +265,10 @@ def zenoh_config_from_args(args: argparse.Namespace) -> zenoh.Config:
         _insert(conf, "connect/endpoints", connect, "--connect")
     if listen is not None:
         _insert(conf, "listen/endpoints", listen, "--listen")
+    timeout = _router_timeout(args)
+    if timeout is not None:  # zenoh's own: open fails once no endpoint answered in time
+        _insert(conf, "connect/timeout_ms", max(1, round(1000 * timeout)), "--router-timeout")
+        _insert(conf, "connect/exit_on_failure", True, "--router-timeout")
     _apply_cfg(conf, getattr(args, "cfg", None) or [])
     _insert(conf, "scouting/multicast/enabled", False, "defaults")  # always: no surprises
     return conf
@@ -342,8 +370,20 @@ def _open_in_thread(
     threading.Thread(target=target, name=f"nsres-open-{name}", daemon=True).start()
     _wait_logging(done.wait, name, logger, endpoints, log_every, start)
     if "error" in box:
-        raise BusError(f"{name}: cannot open zenoh session: {box['error']}") from box["error"]
+        raise BusError(_open_failure(conf, name, endpoints, box["error"])) from box["error"]
     return box["session"]
+
+
+def _open_failure(conf: zenoh.Config, name: str, endpoints: list[str], error: Exception) -> str:
+    """Why zenoh.open failed, in one line without zenoh's source locations."""
+    reason = re.sub(r" at \S+\.rs:\d+\.?", "", str(error)).strip()
+    timeout_ms = json.loads(conf.get_json("connect/timeout_ms"))
+    if "Unable to connect" in reason and isinstance(timeout_ms, int | float) and timeout_ms > 0:
+        return (
+            f"{name}: no router answered at {', '.join(endpoints)} within "
+            f"{timeout_ms / 1000:g} s (--router-timeout); giving up"
+        )
+    return f"{name}: cannot open zenoh session: {reason}"
 
 
 def _wait_logging(

@@ -22,7 +22,7 @@ import time
 from collections.abc import Callable
 from pathlib import Path
 
-from common.bus import ZenohArgsError
+from common.bus import BusError, ZenohArgsError
 from common.config import Config, ConfigError, load_config, parse_overrides
 
 log = logging.getLogger("nsres")
@@ -299,6 +299,9 @@ def main(argv: list[str] | None = None) -> int:
     except ZenohArgsError as err:
         print(f"nsres {args.command}: {err}", file=sys.stderr)
         return 2
+    except BusError as err:  # the bus could not start: a port in use, no router in time
+        print(f"nsres {args.command}: {err}", file=sys.stderr)
+        return 1
     except KeyboardInterrupt:
         return 130
 

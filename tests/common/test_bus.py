@@ -387,6 +387,25 @@ def test_zenoh_config_from_flags_and_environment(monkeypatch: pytest.MonkeyPatch
     assert bus.connect_endpoints(env) == ["tcp/10.0.0.2:1", "tcp/10.0.0.3:2"]
 
 
+def test_router_timeout_sets_zenohs_own_connect_timeout(monkeypatch: pytest.MonkeyPatch) -> None:
+    conf = config("--mode", "client", "--connect", "tcp/127.0.0.1:7447", "--router-timeout", "2.5")
+    assert setting(conf, "connect/timeout_ms") == 2500
+    assert setting(conf, "connect/exit_on_failure") is True
+    monkeypatch.setenv("NSRES_ROUTER_TIMEOUT", "1")
+    assert setting(config("--mode", "peer"), "connect/timeout_ms") == 1000
+    assert setting(config("--router-timeout", "0.25"), "connect/timeout_ms") == 250  # flag wins
+
+
+@pytest.mark.parametrize("mode", ["peer", "client"])
+def test_open_session_gives_up_after_the_router_timeout_naming_the_endpoint(mode: str) -> None:
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    conf = config("--mode", mode, "--connect", endpoint, "--router-timeout", "1")
+    start = time.monotonic()
+    with pytest.raises(bus.BusError, match=rf"no router answered at {endpoint} within 1 s"):
+        bus.open_session(conf, "test", log_every=0.2)
+    assert time.monotonic() - start < 30
+
+
 @pytest.mark.parametrize(("argv", "env", "match"), [
     (["--connect", "127.0.0.1:7447"], {}, r"--connect '127.0.0.1:7447': expected PROTO/ADDRESS"),
     (["--connect", "tcp/127.0.0.1"], {}, r"--connect 'tcp/127.0.0.1': expected tcp/HOST:PORT"),
@@ -397,6 +416,9 @@ def test_zenoh_config_from_flags_and_environment(monkeypatch: pytest.MonkeyPatch
     (["--cfg", "no-colon"], {}, r"--cfg 'no-colon': expected KEY:JSON5VALUE"),
     (["--cfg", "no/such/key:1"], {}, r"--cfg 'no/such/key:1': zenoh rejected no/such/key=1"),
     (["--zenoh-config", "/no/such.json5"], {}, r"--zenoh-config '/no/such.json5': No such file"),
+    (["--router-timeout", "0"], {}, r"--router-timeout '0': expected a number of seconds > 0"),
+    (["--router-timeout", "nan"], {}, r"--router-timeout 'nan': expected a number of seconds"),
+    ([], {"NSRES_ROUTER_TIMEOUT": "soon"}, r"NSRES_ROUTER_TIMEOUT 'soon': expected a number"),
 ])
 def test_bad_zenoh_options_name_the_flag(argv: list[str], env: dict[str, str], match: str,
                                          monkeypatch: pytest.MonkeyPatch) -> None:

@@ -89,6 +89,34 @@ def test_worker_with_unreachable_router_says_so_and_joins_when_it_comes_up(tmp_p
     assert worker.returncode == 0, log.read_text()
 
 
+def test_worker_gives_up_after_the_router_timeout_with_one_line(tmp_path) -> None:
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    result = nsres("worker", "--mode", "client", "--connect", endpoint, "--router-timeout", "1")
+    assert result.returncode == 1, result.stderr
+    assert f"no router answered at {endpoint} within 1 s" in result.stderr
+    assert "Traceback" not in result.stderr
+
+
+def test_a_port_in_use_is_said_in_one_line(tmp_path) -> None:
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    router = subprocess.Popen(
+        [sys.executable, "-m", "services.cli", "router", "--listen", endpoint],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
+    try:
+        assert router.stdout is not None
+        wait_for(lambda: "listening" in router.stdout.readline(), 60, "the first router")
+        result = nsres("archive", "--listen", endpoint)
+    finally:
+        router.terminate()
+        router.wait(30)
+    assert result.returncode == 1, result.stderr
+    assert "Address already in use" in result.stderr and endpoint.split("/")[1] in result.stderr
+    assert "Traceback" not in result.stderr and ".rs:" not in result.stderr
+
+
 def test_nsres_run_runs_everything_with_one_command(tmp_path) -> None:
     result = nsres(
         "run",
