@@ -538,6 +538,8 @@ class CheckpointPlayer:
         from common.noise import NoiseTable
         from common.rollout import Evaluator, env_from_config
 
+        if not (Path(run) / "config.toml").is_file():
+            raise ValueError(f"{run}: not a run folder (no config.toml in it)")
         files = RunFiles(run)
         self.config = files.load_config()
         path = {"best": files.best, "latest": files.latest}.get(checkpoint, Path(checkpoint))

@@ -72,6 +72,14 @@ def save_checkpoint(path: str | Path, state: State, extra: dict[str, Any] | None
     os.replace(tmp, path)
 
 
+def _load_failure(err: Exception) -> str:
+    """torch.load's complaint in one short line."""
+    lines = str(err).strip().splitlines() or [type(err).__name__]
+    if lines[0].startswith("Weights only load failed"):
+        return "torch.load (weights_only) refused its contents"
+    return lines[0][:200]
+
+
 def load_checkpoint(path: str | Path) -> tuple[State, dict[str, Any]]:
     """Read a checkpoint written by save_checkpoint: (state, extra)."""
     try:
@@ -79,7 +87,9 @@ def load_checkpoint(path: str | Path) -> tuple[State, dict[str, Any]]:
     except FileNotFoundError:
         raise CheckpointError(f"no checkpoint at {path}") from None
     except Exception as err:  # torch raises many types for damaged files
-        raise CheckpointError(f"checkpoint {path} is damaged or not a checkpoint: {err}") from None
+        raise CheckpointError(
+            f"checkpoint {path} is damaged or not a checkpoint: {_load_failure(err)}"
+        ) from None
     if not isinstance(blob, dict) or blob.get("format") != FORMAT:
         raise CheckpointError(f"{path} is not an nsres checkpoint")
     if blob.get("version") != VERSION:

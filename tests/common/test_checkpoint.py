@@ -135,8 +135,9 @@ def test_damaged_checkpoint_raises(trained, tmp_path: Path, damage: str) -> None
         "flipped": blob[:200] + bytes(b ^ 0xFF for b in blob[200:400]) + blob[400:],
     }[damage]
     path.write_bytes(damaged)
-    with pytest.raises(CheckpointError):
+    with pytest.raises(CheckpointError) as raised:
         load_checkpoint(path)
+    assert "\n" not in str(raised.value) and len(str(raised.value)) < 400  # one short line
 
 
 def test_missing_foreign_and_other_version_checkpoints_raise(tmp_path: Path) -> None:

@@ -336,6 +336,19 @@ def test_replay_refuses_runs_without_a_screen(runs, capsys) -> None:
     assert code == 2 and "not an Atari game" in stderr
 
 
+def test_replay_and_eval_refuse_what_is_not_a_run_or_a_checkpoint(runs, tmp_path) -> None:
+    garbage = tmp_path / "ckpt.bin"
+    garbage.write_text("garbage")
+    for tool in ("replay", "eval"):
+        with pytest.raises(SystemExit, match=rf"^nsres {tool}: .*ckpt.bin: not a run folder"):
+            cli.main([tool, str(garbage)])
+    with pytest.raises(SystemExit) as refused:
+        cli.main(["eval", str(runs["knn"][0]), "--checkpoint", str(garbage)])
+    message = str(refused.value)
+    assert "is damaged or not a checkpoint: torch.load (weights_only) refused" in message
+    assert "\n" not in message
+
+
 # --- analysis details -----------------------------------------------------------------
 
 
