@@ -381,7 +381,7 @@ def _open_failure(conf: zenoh.Config, name: str, endpoints: list[str], error: Ex
     if "Unable to connect" in reason and isinstance(timeout_ms, int | float) and timeout_ms > 0:
         return (
             f"{name}: no router answered at {', '.join(endpoints)} within "
-            f"{timeout_ms / 1000:g} s (--router-timeout); giving up"
+            f"{timeout_ms / 1000:g} s; giving up"
         )
     return f"{name}: cannot open zenoh session: {reason}"
 

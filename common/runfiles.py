@@ -12,7 +12,7 @@ import os
 from pathlib import Path
 from typing import Any
 
-from common.config import Config
+from common.config import Config, ConfigError
 
 __all__ = ["METRIC_FIELDS", "RunFiles", "to_toml"]
 
@@ -69,10 +69,15 @@ class RunFiles:
         return self.latest.exists() or bool(self.read_metrics())
 
     def create(self, config: Config) -> None:
-        """Make the folders and write the resolved config."""
-        for folder in (self.root, self.checkpoints, self.archive_dir, self.logs):
-            folder.mkdir(parents=True, exist_ok=True)
-        self.config_path.write_text(to_toml(config.to_dict()))
+        """Make the folders and write the resolved config (ConfigError if it cannot)."""
+        try:
+            for folder in (self.root, self.checkpoints, self.archive_dir, self.logs):
+                folder.mkdir(parents=True, exist_ok=True)
+            self.config_path.write_text(to_toml(config.to_dict()))
+        except OSError as err:
+            raise ConfigError(
+                f"run.out_dir: cannot write the run folder {self.root}: {err.strerror or err}"
+            ) from None
 
     def load_config(self) -> Config:
         """The resolved config written by create()."""

@@ -147,8 +147,12 @@ def run(args: argparse.Namespace) -> int:
         print(f"nsres plot: {err}", file=sys.stderr)
         return 2
     out = Path(args.out)
-    paths = write_figure(plot_scores(groups, args.score, args.dpi), out, "scores")
-    paths += write_figure(plot_novelty(groups, args.dpi), out, "novelty")
+    try:
+        paths = write_figure(plot_scores(groups, args.score, args.dpi), out, "scores")
+        paths += write_figure(plot_novelty(groups, args.dpi), out, "novelty")
+    except OSError as err:
+        print(f"nsres plot: cannot write the figures to --out {out}: {err}", file=sys.stderr)
+        return 1
     for group in groups:
         runs = ", ".join(r.run_id for r in group.runs)
         print(f"{group.label}: {len(group.runs)} runs ({runs}), {group.generations} generations")

@@ -136,7 +136,9 @@ def open_bounded(conf: zenoh.Config, name: str, timeout: float | None) -> zenoh.
     try:
         session = bus.open_session(conf, name, wait=False)
     except bus.BusError as exc:
-        raise ConnectError(f"no router answered at {where} within {timeout:g} s ({exc})") from None
+        if "no router answered" in str(exc):
+            raise ConnectError(f"no router answered at {where} within {timeout:g} s") from None
+        raise ConnectError(str(exc)) from None
     if endpoints and mode != "client":
         quiet = logging.getLogger(f"nsres.{name}.link")
         quiet.setLevel(logging.ERROR)

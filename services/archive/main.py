@@ -108,7 +108,13 @@ def main(conf: zenoh.Config, settings: ArchiveSettings) -> int:
         run = _discover_run(session, settings, stopping)
         if run is None:
             return 0
-        archive = Archive(Path(settings.data_dir) / run / "archive")
+        try:
+            archive = Archive(Path(settings.data_dir) / run / "archive")
+        except OSError as err:
+            log.error(
+                "archive of run %s: cannot use --data-dir %s: %s", run, settings.data_dir, err
+            )
+            return 1
         log.info("archive of run %s: %d BCs loaded from %s", run, len(archive), archive.path)
         service = ArchiveService(run, archive)
         bus = ArchiveBus(session, run)

@@ -33,6 +33,8 @@ def nsres(*args: str, timeout: float = 60) -> subprocess.CompletedProcess:
         (["master", "--config", "/nonexistent/config.toml"], "--config"),
         (["worker", "--batch", "0"], "--batch"),
         (["worker", "--connect", "not an endpoint"], "--connect"),
+        (["worker", "--router-timeout", "-5"], "--router-timeout"),
+        (["run", "--out-dir", "/proc/nsres-no-such-dir", "--generations", "1"], "run.out_dir"),
     ],
 )
 def test_bad_values_fail_at_start_naming_the_field(args: list[str], named: str) -> None:
@@ -115,6 +117,20 @@ def test_a_port_in_use_is_said_in_one_line(tmp_path) -> None:
     assert result.returncode == 1, result.stderr
     assert "Address already in use" in result.stderr and endpoint.split("/")[1] in result.stderr
     assert "Traceback" not in result.stderr and ".rs:" not in result.stderr
+
+
+def test_an_archive_that_cannot_use_its_data_dir_says_so_and_exits_1(caplog) -> None:
+    import argparse
+
+    from common import bus
+    from services.archive.main import ArchiveSettings, main
+
+    parser = argparse.ArgumentParser()
+    bus.add_zenoh_args(parser)
+    conf = bus.zenoh_config_from_args(parser.parse_args(["--mode", "peer"]))
+    settings = ArchiveSettings(run="r", data_dir="/proc/nsres-no-such-dir")
+    assert main(conf, settings) == 1
+    assert "cannot use --data-dir /proc/nsres-no-such-dir" in caplog.text
 
 
 def test_nsres_run_runs_everything_with_one_command(tmp_path) -> None:

@@ -449,6 +449,11 @@ def test_sweep_again_skips_finished_runs_and_resumes_an_interrupted_one(runs, ca
     assert deterministic(again) == deterministic(before[rewound])
 
 
+def test_plot_to_an_unwritable_folder_is_one_line(runs, capsys) -> None:
+    code, _, err = nsres(capsys, "plot", str(runs["lid"][0]), "--out", "/proc/nsres-no-such/x")
+    assert code == 1 and "nsres plot: cannot write the figures to --out /proc/nsres-no-such" in err
+
+
 @pytest.mark.parametrize("tool", ["plot", "report"])
 def test_plot_and_report_refuse_folders_without_runs_or_metrics(
     tool, runs, capsys, tmp_path
