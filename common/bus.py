@@ -105,6 +105,10 @@ class BusError(RuntimeError):
     """The bus was used wrongly, or a peer broke the protocol."""
 
 
+class NoRouterError(BusError):
+    """No connect endpoint answered within the session's connect timeout."""
+
+
 class ZenohArgsError(ValueError):
     """A zenoh command-line option or environment variable is invalid."""
 
@@ -245,6 +249,12 @@ def _router_timeout(args: argparse.Namespace) -> float | None:
     return seconds
 
 
+def give_up_after(conf: zenoh.Config, seconds: float) -> None:
+    """Zenoh's own connect timeout: opening fails (NoRouterError) if no endpoint answers."""
+    _insert(conf, "connect/timeout_ms", max(1, round(1000 * seconds)), "--router-timeout")
+    _insert(conf, "connect/exit_on_failure", True, "--router-timeout")
+
+
 def _apply_cfg(conf: zenoh.Config, items: Iterable[str]) -> None:
     for item in items:
         key, sep, value = item.partition(":")
@@ -266,9 +276,8 @@ def zenoh_config_from_args(args: argparse.Namespace) -> zenoh.Config:
     if listen is not None:
         _insert(conf, "listen/endpoints", listen, "--listen")
     timeout = _router_timeout(args)
-    if timeout is not None:  # zenoh's own: open fails once no endpoint answered in time
-        _insert(conf, "connect/timeout_ms", max(1, round(1000 * timeout)), "--router-timeout")
-        _insert(conf, "connect/exit_on_failure", True, "--router-timeout")
+    if timeout is not None:
+        give_up_after(conf, timeout)
     _apply_cfg(conf, getattr(args, "cfg", None) or [])
     _insert(conf, "scouting/multicast/enabled", False, "defaults")  # always: no surprises
     return conf
@@ -370,20 +379,22 @@ def _open_in_thread(
     threading.Thread(target=target, name=f"nsres-open-{name}", daemon=True).start()
     _wait_logging(done.wait, name, logger, endpoints, log_every, start)
     if "error" in box:
-        raise BusError(_open_failure(conf, name, endpoints, box["error"])) from box["error"]
+        raise _open_failure(conf, name, endpoints, box["error"]) from box["error"]
     return box["session"]
 
 
-def _open_failure(conf: zenoh.Config, name: str, endpoints: list[str], error: Exception) -> str:
+def _open_failure(
+    conf: zenoh.Config, name: str, endpoints: list[str], error: Exception
+) -> BusError:
     """Why zenoh.open failed, in one line without zenoh's source locations."""
     reason = re.sub(r" at \S+\.rs:\d+\.?", "", str(error)).strip()
     timeout_ms = json.loads(conf.get_json("connect/timeout_ms"))
     if "Unable to connect" in reason and isinstance(timeout_ms, int | float) and timeout_ms > 0:
-        return (
+        return NoRouterError(
             f"{name}: no router answered at {', '.join(endpoints)} within "
             f"{timeout_ms / 1000:g} s; giving up"
         )
-    return f"{name}: cannot open zenoh session: {reason}"
+    return BusError(f"{name}: cannot open zenoh session: {reason}")
 
 
 def _wait_logging(

@@ -131,13 +131,12 @@ def open_bounded(conf: zenoh.Config, name: str, timeout: float | None) -> zenoh.
     where = ", ".join(endpoints) or "(no --connect endpoint)"
     mode = str(zenoh_setting(conf, "mode") or "peer")
     if mode == "client":
-        conf.insert_json5("connect/timeout_ms", str(max(1, int(timeout * 1000))))
-        conf.insert_json5("connect/exit_on_failure", "true")
+        bus.give_up_after(conf, timeout)
     try:
         session = bus.open_session(conf, name, wait=False)
+    except bus.NoRouterError:
+        raise ConnectError(f"no router answered at {where} within {timeout:g} s") from None
     except bus.BusError as exc:
-        if "no router answered" in str(exc):
-            raise ConnectError(f"no router answered at {where} within {timeout:g} s") from None
         raise ConnectError(str(exc)) from None
     if endpoints and mode != "client":
         quiet = logging.getLogger(f"nsres.{name}.link")

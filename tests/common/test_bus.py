@@ -401,7 +401,7 @@ def test_open_session_gives_up_after_the_router_timeout_naming_the_endpoint(mode
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     conf = config("--mode", mode, "--connect", endpoint, "--router-timeout", "1")
     start = time.monotonic()
-    with pytest.raises(bus.BusError, match=rf"no router answered at {endpoint} within 1 s"):
+    with pytest.raises(bus.NoRouterError, match=rf"no router answered at {endpoint} within 1 s"):
         bus.open_session(conf, "test", log_every=0.2)
     assert time.monotonic() - start < 30
 
