@@ -48,6 +48,7 @@ __all__ = [
     "group_runs",
     "load_groups",
     "load_run",
+    "method_label",
     "minmax",
     "novelty_curves",
     "parse_int_list",
@@ -67,7 +68,12 @@ default, as in the NSR-ES papers' learning curves."""
 GROUP_IGNORED = ("preset", "run.run_id", "run.seed", "run.out_dir")
 """Config fields that may differ between repeats of one experiment."""
 
+ES_IGNORED = ("novelty.kind", "novelty.hybrid_knn_weight", "novelty.hybrid_delta")
+"""Config fields plain ES never reads (w = 1): ES runs of any novelty kind are one experiment."""
+
+ALGORITHM_ORDER = ("es", "ns-es", "nsr-es", "nsra-es")
 NOVELTY_ORDER = ("knn", "lid", "hybrid")
+NOVELTY_NAMES = {"knn": "KNN", "lid": "LID", "hybrid": "hybrid"}
 
 
 # --- runs and groups ------------------------------------------------------------------
@@ -137,8 +143,9 @@ def _flat(data: dict[str, Any], prefix: str = "") -> dict[str, Any]:
 
 
 def _grouping_fields(config: Config) -> dict[str, Any]:
-    """The config fields that define an experiment (everything but seed, id and folder)."""
-    return {k: v for k, v in _flat(config.to_dict()).items() if k not in GROUP_IGNORED}
+    """The config fields that define an experiment (not seed, id, folder, nor unread ones)."""
+    ignored = GROUP_IGNORED + (ES_IGNORED if config.strategy.algorithm.value == "es" else ())
+    return {k: v for k, v in _flat(config.to_dict()).items() if k not in ignored}
 
 
 def group_key(config: Config) -> str:
@@ -164,9 +171,24 @@ class Group:
         return self.config.env.id
 
     @property
-    def novelty(self) -> str:
-        """The novelty measure that drives the search: knn, lid or hybrid."""
-        return self.config.novelty.kind.value
+    def algorithm(self) -> str:
+        """The strategy: es, ns-es, nsr-es or nsra-es."""
+        return self.config.strategy.algorithm.value
+
+    @property
+    def novelty(self) -> str | None:
+        """The novelty measure that drives the search (knn, lid, hybrid); None for ES."""
+        return None if self.algorithm == "es" else self.config.novelty.kind.value
+
+    @property
+    def method(self) -> str:
+        """What drives the search, as 'ES', 'NSR-ES (LID)' or 'NSRA-ES (hybrid)'."""
+        return method_label(self.config)
+
+    @property
+    def short_label(self) -> str:
+        """The label without its game, for a panel that names the game: 'NSR-ES (LID) k=10'."""
+        return self.label.removeprefix(f"{self.env_id} ")
 
     @property
     def generations(self) -> int:
@@ -174,11 +196,20 @@ class Group:
         return min(r.generations for r in self.runs)
 
 
+def method_label(config: Config) -> str:
+    """The algorithm and the novelty that drives it: 'ES', 'NS-ES (KNN)', 'NSR-ES (LID)'."""
+    algorithm = config.strategy.algorithm.value.upper()
+    if algorithm == "ES":
+        return algorithm
+    kind = config.novelty.kind.value
+    return f"{algorithm} ({NOVELTY_NAMES.get(kind, kind)})"
+
+
 def _base_label(config: Config) -> str:
-    """'Frostbite LID k=10', with the algorithm when it is not NSR-ES."""
-    label = f"{config.env.id} {config.novelty.kind.value.upper()} k={config.novelty.k}"
-    algorithm = config.strategy.algorithm.value
-    return label if algorithm == "nsr-es" else f"{label} {algorithm.upper()}"
+    """'Frostbite NSR-ES (LID) k=10', or 'Frostbite ES' (k only matters to novelty search)."""
+    method = method_label(config)
+    label = f"{config.env.id} {method}"
+    return label if method == "ES" else f"{label} k={config.novelty.k}"
 
 
 def _labels(configs: list[Config]) -> list[str]:
@@ -198,7 +229,7 @@ def _labels(configs: list[Config]) -> list[str]:
 
 
 def group_runs(runs: Sequence[Run]) -> list[Group]:
-    """Runs grouped into repeats, ordered by game, novelty (KNN, LID, hybrid), k and label.
+    """Runs grouped into repeats, ordered by game, algorithm, novelty (KNN, LID, hybrid), k.
 
     Runs without any metrics row are left out.
     """
@@ -211,8 +242,9 @@ def group_runs(runs: Sequence[Run]) -> list[Group]:
     groups = [Group(label, tuple(rs)) for label, rs in zip(labels, members, strict=True)]
 
     def order(g: Group) -> tuple:
-        kind = NOVELTY_ORDER.index(g.novelty) if g.novelty in NOVELTY_ORDER else 99
-        return (g.env_id, kind, g.config.novelty.k, g.label)
+        algorithm = ALGORITHM_ORDER.index(g.algorithm) if g.algorithm in ALGORITHM_ORDER else 99
+        kind = NOVELTY_ORDER.index(g.novelty) if g.novelty in NOVELTY_ORDER else -1
+        return (g.env_id, algorithm, kind, g.config.novelty.k, g.label)
 
     return sorted(groups, key=order)
 

@@ -192,7 +192,8 @@ def test_plot_writes_valid_png_and_svg(runs, capsys, tmp_path) -> None:
         capsys, "plot", str(runs["sweep"]), *map(str, runs["lid"]), "--out", str(out)
     )
     assert code == 0
-    assert "CartPole-v1 KNN k=10: 2 runs" in stdout and "CartPole-v1 LID k=10: 2 runs" in stdout
+    assert "CartPole-v1 NSR-ES (KNN) k=10: 2 runs" in stdout
+    assert "CartPole-v1 NSR-ES (LID) k=10: 2 runs" in stdout
     for name in ("scores", "novelty"):
         with Image.open(out / f"{name}.png") as image:
             assert image.format == "PNG" and image.width > 300 and image.height > 200
@@ -251,7 +252,7 @@ def test_report_markdown_defaults_to_the_median_of_the_maxima(runs, capsys) -> N
     lines = stdout.splitlines()
     assert lines[0].startswith("| group |") and f"generations to {threshold}" in lines[0]
     assert lines[1].startswith("| --- |")
-    knn_line = next(line for line in lines if line.startswith("| CartPole-v1 KNN k=10 |"))
+    knn_line = next(line for line in lines if line.startswith("| CartPole-v1 NSR-ES (KNN) k=10 |"))
     best = max(max(column(p, "eval_return")) for p in runs["knn"])
     assert knn_line.split(" | ")[3] == f"{best:.4g}"
 
@@ -370,7 +371,10 @@ def test_groups_ignore_seed_and_labels_tell_apart_what_differs(runs) -> None:
     assert analysis.group_key(base) == analysis.group_key(other)
     longer = base.replace(**{"run.generations": 7})
     labels = analysis._labels([base, longer])
-    assert labels == ["CartPole-v1 LID k=10 generations=3", "CartPole-v1 LID k=10 generations=7"]
+    assert labels == [
+        "CartPole-v1 NSR-ES (LID) k=10 generations=3",
+        "CartPole-v1 NSR-ES (LID) k=10 generations=7",
+    ]
 
 
 def test_run_status(tmp_path, runs) -> None:

@@ -1,0 +1,99 @@
+"""Grouping, labels and the comparison rows of common.analysis, on hand-made run folders.
+
+Each run folder holds a config.toml written as a real run writes it and a small metrics.csv
+written here with the csv module, holding only the columns the analysis reads.
+"""
+
+from __future__ import annotations
+
+import csv
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from common import analysis
+from common.config import load_config
+from common.runfiles import RunFiles
+
+
+def fake_run(
+    root: Path, env: str, algorithm: str, kind: str, seed: int, scores: list[float], k: int = 10
+) -> Path:
+    """A run folder: the quickstart config with these fields, one metrics row per score."""
+    run_id = f"{env}-{algorithm}-{kind}-k{k}-s{seed}"
+    overrides = {
+        "env.id": env,
+        "strategy.algorithm": algorithm,
+        "novelty.kind": kind,
+        "novelty.k": k,
+        "run.seed": seed,
+        "run.run_id": run_id,
+        "run.out_dir": str(root),
+    }
+    files = RunFiles(root / run_id)
+    files.create(load_config("quickstart", overrides))
+    with open(files.metrics_path, "w", newline="") as f:
+        writer = csv.writer(f)
+        writer.writerow(["generation", "eval_return", "knn_mean", "lid_mean"])
+        for g, score in enumerate(scores):
+            writer.writerow([g, score, 10.0 - g, 2.0 + (g % 2)])
+    return files.root
+
+
+def groups_of(root: Path) -> list[analysis.Group]:
+    """The groups of every run folder under root."""
+    return analysis.load_groups([root])
+
+
+def test_es_runs_of_any_novelty_kind_are_one_es_group(tmp_path) -> None:
+    fake_run(tmp_path, "Frostbite", "es", "lid", 0, [1.0, 2.0])
+    fake_run(tmp_path, "Frostbite", "es", "knn", 1, [3.0, 4.0])
+    (group,) = groups_of(tmp_path)
+    assert (group.label, group.method, group.algorithm) == ("Frostbite ES", "ES", "es")
+    assert group.novelty is None and len(group.runs) == 2
+    assert "LID" not in group.label and "KNN" not in group.label
+
+
+def test_labels_name_the_algorithm_and_the_novelty_that_drives_it(tmp_path) -> None:
+    for algorithm, kind in [("nsra-es", "hybrid"), ("ns-es", "knn"), ("nsr-es", "lid")]:
+        fake_run(tmp_path, "Seaquest", algorithm, kind, 0, [1.0])
+    fake_run(tmp_path, "Seaquest", "es", "hybrid", 0, [1.0])
+    labels = [g.label for g in groups_of(tmp_path)]
+    assert labels == [
+        "Seaquest ES",
+        "Seaquest NS-ES (KNN) k=10",
+        "Seaquest NSR-ES (LID) k=10",
+        "Seaquest NSRA-ES (hybrid) k=10",
+    ]
+    assert [g.short_label for g in groups_of(tmp_path)][-1] == "NSRA-ES (hybrid) k=10"
+
+
+def test_groups_that_differ_only_in_k_keep_their_algorithm_in_the_label(tmp_path) -> None:
+    for k in (10, 20):
+        fake_run(tmp_path, "Alien", "nsr-es", "knn", 0, [1.0], k=k)
+    assert [g.label for g in groups_of(tmp_path)] == [
+        "Alien NSR-ES (KNN) k=10",
+        "Alien NSR-ES (KNN) k=20",
+    ]
+
+
+def test_novelty_search_runs_of_different_kinds_stay_apart(tmp_path) -> None:
+    fake_run(tmp_path, "Frostbite", "nsr-es", "knn", 0, [1.0])
+    fake_run(tmp_path, "Frostbite", "nsr-es", "lid", 0, [1.0])
+    assert [g.novelty for g in groups_of(tmp_path)] == ["knn", "lid"]
+
+
+def test_score_band_is_mean_min_and_max_over_the_runs(tmp_path) -> None:
+    fake_run(tmp_path, "Alien", "es", "lid", 0, [1.0, 4.0])
+    fake_run(tmp_path, "Alien", "es", "lid", 1, [3.0, 2.0])
+    band = analysis.score_band(groups_of(tmp_path)[0])
+    assert band.mean.tolist() == [2.0, 3.0]
+    assert (band.low.tolist(), band.high.tolist()) == ([1.0, 2.0], [3.0, 4.0])
+    assert np.array_equal(band.generation, [0, 1])
+
+
+def test_a_folder_without_metrics_rows_is_refused(tmp_path) -> None:
+    fake_run(tmp_path, "Alien", "es", "lid", 0, [])
+    with pytest.raises(ValueError, match="none of these runs has a metrics row yet"):
+        groups_of(tmp_path)
