@@ -1,13 +1,13 @@
 """``nsres plot RUN…``: the thesis' figures from run folders, as PNG and SVG.
 
-- ``scores``: score per generation of each group of repeated runs, the mean as a line and
-  the min–max over the repeats as a band (thesis Figs. 5–7). One row per game, one column
-  per novelty measure that drives the search, so KNN-driven and LID-driven runs sit side by
-  side on one page with a shared score axis.
+- ``scores``: score per generation, one panel per game (thesis Figs. 5–7). Every group of
+  repeated runs of that game sits in it side by side, e.g. ES, NSR-ES (KNN) and NSR-ES (LID),
+  each as its mean over the repeats (line) and their per-generation min–max (band).
 - ``novelty``: the mean KNN and mean LID novelty of the perturbations per generation, each
   min–max normalised to [0, 1], one panel per group (Fig. 8, §5.3.3).
 
-The numbers come from ``common.analysis``; this module only draws (Agg backend, no display).
+Legends sit outside the axes, so they never hide a curve. The numbers come from
+``common.analysis``; this module only draws (Agg backend, no display).
 """
 
 from __future__ import annotations
@@ -15,6 +15,7 @@ from __future__ import annotations
 import argparse
 import logging
 import sys
+import textwrap
 from pathlib import Path
 from types import ModuleType
 from typing import TYPE_CHECKING
@@ -22,6 +23,7 @@ from typing import TYPE_CHECKING
 from common.analysis import SCORE_COLUMNS, Group, load_groups, novelty_curves, score_band
 
 if TYPE_CHECKING:
+    from matplotlib.axes import Axes
     from matplotlib.figure import Figure
 
 log = logging.getLogger("nsres.plot")
@@ -32,6 +34,8 @@ SCORE_LABELS = {
     "return_max": "best perturbation return",
     "return_mean": "mean perturbation return",
 }
+PANEL_WIDTH, PANEL_HEIGHT = 8.0, 4.2
+"""Inches per score panel, its legend (on the right) included."""
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
@@ -39,10 +43,18 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("runs", nargs="+", metavar="RUN", help="run folders, or folders of runs")
     parser.add_argument("--out", default="plots", help="output folder (default: %(default)s)")
     parser.add_argument(
-        "--score",
+        "--column",
         default="eval_return",
         choices=SCORE_COLUMNS,
         help="metrics column plotted as the score (default: %(default)s)",
+    )
+    # Deprecated name of --column (report's --score was a threshold; both now say what they are).
+    parser.add_argument(
+        "--score",
+        dest="column",
+        choices=SCORE_COLUMNS,
+        default=argparse.SUPPRESS,
+        help=argparse.SUPPRESS,
     )
     parser.add_argument("--dpi", type=int, default=100, help="PNG resolution (default: 100)")
 
@@ -57,50 +69,61 @@ def _pyplot() -> ModuleType:
     return plt
 
 
-def _columns(groups: list[Group]) -> list[str]:
-    """Novelty kinds present, KNN first (the thesis' left panels), then LID, then hybrid."""
-    present = {g.novelty for g in groups}
-    return [k for k in ("knn", "lid", "hybrid") if k in present] + sorted(
-        present - {"knn", "lid", "hybrid"}
-    )
+def _runs(group: Group) -> str:
+    """'1 run' or 'n runs'."""
+    count = len(group.runs)
+    return f"{count} run{'s' if count > 1 else ''}"
+
+
+def _colours(groups: list[Group]) -> dict[str, str]:
+    """One colour per group label without its game, the same in every panel."""
+    names = list(dict.fromkeys(g.short_label for g in groups))
+    return {name: f"C{i % 10}" for i, name in enumerate(names)}
+
+
+def _panel_title(game: str, cell: list[Group]) -> str:
+    """'Frostbite: ES vs NSR-ES (KNN) vs NSR-ES (LID)', wrapped to fit the panel."""
+    methods = " vs ".join(dict.fromkeys(g.method for g in cell))
+    return textwrap.fill(f"{game}: {methods}", width=70)
+
+
+def _draw_scores(ax: Axes, cell: list[Group], column: str, colours: dict[str, str]) -> None:
+    """One game's groups as mean lines and min–max bands, legend to the right of the axes."""
+    for group in cell:
+        band = score_band(group, column)
+        colour = colours[group.short_label]
+        label = f"{group.short_label} ({_runs(group)})"
+        ax.plot(band.generation, band.mean, color=colour, lw=1.6, label=label)
+        ax.fill_between(band.generation, band.low, band.high, color=colour, alpha=0.2, lw=0)
+    ax.set_xlabel("generation")
+    ax.set_ylabel(SCORE_LABELS[column])
+    ax.xaxis.get_major_locator().set_params(integer=True)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.02, 1.0), frameon=False)
 
 
 def plot_scores(groups: list[Group], column: str, dpi: int) -> Figure:
-    """Figs. 5–7: rows are games, columns novelty measures; a line and band per group."""
+    """Figs. 5–7: one panel per game, every group of it side by side as a line and a band."""
     plt = _pyplot()
-    games = sorted({g.env_id for g in groups})
-    kinds = _columns(groups)
+    games = list(dict.fromkeys(g.env_id for g in sorted(groups, key=lambda g: g.env_id)))
+    cols = min(len(games), 2)
+    rows = -(-len(games) // cols)
     fig, axes = plt.subplots(
-        len(games),
-        len(kinds),
-        figsize=(5.0 * len(kinds), 3.3 * len(games)),
-        sharey="row",
+        rows,
+        cols,
+        figsize=(PANEL_WIDTH * cols, PANEL_HEIGHT * rows + 0.4),
         squeeze=False,
         dpi=dpi,
+        layout="constrained",
     )
-    for row, game in enumerate(games):
-        for col, kind in enumerate(kinds):
-            ax = axes[row][col]
-            cell = [g for g in groups if g.env_id == game and g.novelty == kind]
-            for index, group in enumerate(cell):
-                band = score_band(group, column)
-                colour = f"C{index}"
-                runs = len(group.runs)
-                label = f"{group.label} (mean of {runs} run{'s' if runs > 1 else ''})"
-                ax.plot(band.generation, band.mean, color=colour, lw=1.6, label=label)
-                ax.fill_between(band.generation, band.low, band.high, color=colour, alpha=0.25)
-            ax.set_title(f"{game} — {kind.upper()}-driven NSR-ES", fontsize=10)
-            ax.set_xlabel("generation")
-            ax.xaxis.get_major_locator().set_params(integer=True)
-            if col == 0:
-                ax.set_ylabel(SCORE_LABELS[column])
-            if cell:
-                ax.legend(fontsize=7, loc="best")
-            else:
-                ax.text(0.5, 0.5, "no runs", ha="center", va="center", transform=ax.transAxes)
-            ax.grid(alpha=0.3)
+    colours = _colours(groups)
+    for ax, game in zip(axes.flat, games, strict=False):
+        cell = [g for g in groups if g.env_id == game]
+        _draw_scores(ax, cell, column, colours)
+        ax.set_title(_panel_title(game, cell), fontsize=10)
+    for ax in list(axes.flat)[len(games) :]:
+        fig.delaxes(ax)
     fig.suptitle("Score per generation: mean over repeats (line), min–max (band)", fontsize=11)
-    fig.tight_layout()
     return fig
 
 
@@ -109,23 +132,29 @@ def plot_novelty(groups: list[Group], dpi: int) -> Figure:
     plt = _pyplot()
     cols = min(len(groups), 3)
     rows = -(-len(groups) // cols)
-    fig, axes = plt.subplots(rows, cols, figsize=(5.0 * cols, 3.3 * rows), squeeze=False, dpi=dpi)
+    fig, axes = plt.subplots(
+        rows,
+        cols,
+        figsize=(5.0 * cols, 3.3 * rows + 0.6),
+        squeeze=False,
+        dpi=dpi,
+        layout="constrained",
+    )
     for ax, group in zip(axes.flat, groups, strict=False):
         generation, knn, lid = novelty_curves(group)
         ax.plot(generation, knn, color="C0", lw=1.4, label="KNN (mean, min–max normalised)")
         ax.plot(generation, lid, color="C3", lw=1.4, label="LID (mean, min–max normalised)")
-        runs = len(group.runs)
-        ax.set_title(f"{group.label}: {runs} run{'s' if runs > 1 else ''}", fontsize=10)
+        ax.set_title(textwrap.fill(f"{group.label}: {_runs(group)}", width=50), fontsize=10)
         ax.set_xlabel("generation")
         ax.xaxis.get_major_locator().set_params(integer=True)
         ax.set_ylabel("normalised novelty")
         ax.set_ylim(-0.05, 1.05)
-        ax.legend(fontsize=7, loc="best")
         ax.grid(alpha=0.3)
     for ax in list(axes.flat)[len(groups) :]:
-        ax.set_visible(False)
+        fig.delaxes(ax)
+    handles, labels = axes.flat[0].get_legend_handles_labels()
+    fig.legend(handles, labels, loc="outside lower center", ncols=2, fontsize=8, frameon=False)
     fig.suptitle("Novelty of the perturbations against the archive (KNN vs LID)", fontsize=11)
-    fig.tight_layout()
     return fig
 
 
@@ -148,14 +177,14 @@ def run(args: argparse.Namespace) -> int:
         return 2
     out = Path(args.out)
     try:
-        paths = write_figure(plot_scores(groups, args.score, args.dpi), out, "scores")
+        paths = write_figure(plot_scores(groups, args.column, args.dpi), out, "scores")
         paths += write_figure(plot_novelty(groups, args.dpi), out, "novelty")
     except OSError as err:
         print(f"nsres plot: cannot write the figures to --out {out}: {err}", file=sys.stderr)
         return 1
     for group in groups:
         runs = ", ".join(r.run_id for r in group.runs)
-        print(f"{group.label}: {len(group.runs)} runs ({runs}), {group.generations} generations")
+        print(f"{group.label}: {_runs(group)} ({runs}), {group.generations} generations")
     for path in paths:
         print(path)
     return 0

@@ -102,6 +102,20 @@ def column(path: Path, name: str) -> list[float]:
     return [float(r[name]) for r in read_csv(path / "metrics.csv")]
 
 
+def fake_run(
+    root: Path, env: str, algorithm: str, kind: str, seed: int, scores: list[float]
+) -> None:
+    """A hand-made run folder: a real config.toml and a metrics.csv of these eval returns."""
+    run_id = f"{env}-{algorithm}-{kind}-s{seed}"
+    fields = {"env.id": env, "strategy.algorithm": algorithm, "novelty.kind": kind}
+    fields |= {"run.seed": seed, "run.run_id": run_id, "run.out_dir": str(root)}
+    files = RunFiles(root / run_id)
+    files.create(load_config("quickstart", fields))
+    with open(files.metrics_path, "w", newline="") as f:
+        rows = [[g, v, 5.0 - g, 1.0 + g % 2] for g, v in enumerate(scores)]
+        csv.writer(f).writerows([["generation", "eval_return", "knn_mean", "lid_mean"], *rows])
+
+
 def nsres(capsys: pytest.CaptureFixture[str], *argv: str) -> tuple[int, str, str]:
     """Run an nsres command in this process: (exit code, stdout, stderr)."""
     capsys.readouterr()
@@ -199,6 +213,71 @@ def test_plot_writes_valid_png_and_svg(runs, capsys, tmp_path) -> None:
             assert image.format == "PNG" and image.width > 300 and image.height > 200
             image.verify()
         assert ET.parse(out / f"{name}.svg").getroot().tag.endswith("svg")
+
+
+def lines_of(ax) -> dict[str, list[float]]:
+    """Legend label → y values of every labelled line of an axes."""
+    return {ln.get_label(): list(ln.get_ydata()) for ln in ax.get_lines()}
+
+
+def test_plot_puts_es_and_both_nsr_es_of_a_game_in_one_panel(tmp_path) -> None:
+    from services import plot
+
+    for seed in (0, 1):
+        fake_run(tmp_path, "Frostbite", "es", "lid", seed, [1.0 + seed, 2.0])
+        fake_run(tmp_path, "Frostbite", "nsr-es", "knn", seed, [3.0, 4.0 + seed])
+        fake_run(tmp_path, "Frostbite", "nsr-es", "lid", seed, [5.0, 6.0 * (1 + seed)])
+    fig = plot.plot_scores(analysis.load_groups([tmp_path]), "eval_return", 50)
+    (ax,) = fig.axes
+    assert ax.get_title() == "Frostbite: ES vs NSR-ES (KNN) vs NSR-ES (LID)"
+    assert lines_of(ax) == {
+        "ES (2 runs)": [1.5, 2.0],
+        "NSR-ES (KNN) k=10 (2 runs)": [3.0, 4.5],
+        "NSR-ES (LID) k=10 (2 runs)": [5.0, 9.0],
+    }
+    assert [t.get_text() for t in ax.get_legend().get_texts()] == list(lines_of(ax))
+    fig.canvas.draw()
+    legend, box = ax.get_legend().get_window_extent(), ax.get_window_extent()
+    assert legend.x0 >= box.x1, "the legend sits on the data"
+    assert legend.x1 <= fig.bbox.x1 and legend.y0 >= fig.bbox.y0, "the legend is clipped"
+    plot._pyplot().close(fig)
+
+
+def test_plot_titles_es_and_nsra_es_by_their_algorithm_and_has_no_empty_panel(tmp_path) -> None:
+    from services import plot
+
+    fake_run(tmp_path, "Frostbite", "es", "lid", 0, [1.0, 2.0])
+    fake_run(tmp_path, "Seaquest", "nsra-es", "hybrid", 0, [1.0, 2.0])
+    fake_run(tmp_path, "Alien", "nsr-es", "knn", 0, [1.0, 2.0])
+    groups = analysis.load_groups([tmp_path])
+    fig = plot.plot_scores(groups, "eval_return", 50)
+    titles = [ax.get_title() for ax in fig.axes]
+    assert titles == ["Alien: NSR-ES (KNN)", "Frostbite: ES", "Seaquest: NSRA-ES (hybrid)"]
+    assert [list(lines_of(ax)) for ax in fig.axes] == [
+        ["NSR-ES (KNN) k=10 (1 run)"],
+        ["ES (1 run)"],
+        ["NSRA-ES (hybrid) k=10 (1 run)"],
+    ]
+    novelty = plot.plot_novelty(groups, 50)
+    assert [ax.get_title() for ax in novelty.axes] == [
+        "Alien NSR-ES (KNN) k=10: 1 run",
+        "Frostbite ES: 1 run",
+        "Seaquest NSRA-ES (hybrid) k=10: 1 run",
+    ]
+    assert all(ax.get_legend() is None for ax in novelty.axes) and novelty.legends
+    plot._pyplot().close(fig)
+    plot._pyplot().close(novelty)
+
+
+def test_plot_column_option_and_its_old_name(capsys) -> None:
+    parse = cli.build_parser("plot").parse_args
+    assert parse(["plot", "r"]).column == "eval_return"
+    assert parse(["plot", "r", "--column", "return_max"]).column == "return_max"
+    assert parse(["plot", "r", "--score", "return_mean"]).column == "return_mean"
+    with pytest.raises(SystemExit):
+        nsres(capsys, "plot", "--help")
+    helptext = capsys.readouterr().out
+    assert "--column {eval_return," in helptext and "--score" not in helptext
 
 
 def test_score_band_and_novelty_curves_hold_the_csv_numbers(runs) -> None:
