@@ -324,11 +324,13 @@ def default_threshold(groups: Sequence[Group], column: str = "eval_return") -> f
 
 @dataclass(frozen=True)
 class GroupSummary:
-    """One row of the thesis' comparison of KNN- and LID-driven NSR-ES."""
+    """One row of the thesis' comparison of ES and KNN- and LID-driven NSR-ES."""
 
     group: str
     env: str
-    novelty: str
+    algorithm: str
+    novelty: str | None
+    """The novelty that drives the search; None for ES."""
     k: int
     runs: int
     generations: int
@@ -339,10 +341,14 @@ class GroupSummary:
     final_score: float
     """Average over runs of the last common generation's score."""
     threshold: float
-    first_reach: int | None
-    """Fewest generations any run needed to reach threshold."""
     runs_reaching: int
     """Runs that reached threshold at all."""
+    success_rate: float
+    """runs_reaching / runs."""
+    median_reach: float | None
+    """Median over the runs that reached threshold of the generations each needed."""
+    first_reach: int | None
+    """Fewest generations any run needed to reach threshold."""
     knn_mean: float
     lid_mean: float
     knn_lid_corr: float
@@ -375,6 +381,7 @@ def summarise(group: Group, column: str, threshold: float) -> GroupSummary:
     return GroupSummary(
         group=group.label,
         env=group.env_id,
+        algorithm=group.algorithm,
         novelty=group.novelty,
         k=group.config.novelty.k,
         runs=len(group.runs),
@@ -383,8 +390,10 @@ def summarise(group: Group, column: str, threshold: float) -> GroupSummary:
         mean_score=float(np.nanmean(scores)),
         final_score=float(np.nanmean(scores[:, -1])),
         threshold=float(threshold),
-        first_reach=min(reached) if reached else None,
         runs_reaching=len(reached),
+        success_rate=len(reached) / len(reach),
+        median_reach=float(np.median(reached)) if reached else None,
+        first_reach=min(reached) if reached else None,
         knn_mean=float(np.nanmean(knn)),
         lid_mean=float(np.nanmean(lid)),
         knn_lid_corr=_corr(knn, lid),
@@ -400,8 +409,10 @@ SUMMARY_HEADERS = (
     ("max_score", "max score"),
     ("mean_score", "mean score"),
     ("final_score", "final score"),
-    ("first_reach", "generations to {threshold}"),
     ("runs_reaching", "runs reaching {threshold}"),
+    ("success_rate", "success rate"),
+    ("median_reach", "median generations to {threshold}"),
+    ("first_reach", "fewest generations to {threshold}"),
     ("knn_mean", "mean KNN"),
     ("lid_mean", "mean LID"),
     ("knn_lid_corr", "KNN–LID corr"),
@@ -411,34 +422,38 @@ SUMMARY_HEADERS = (
 """(field, human header) of the comparison table, in order."""
 
 
-def _fmt(value: Any) -> str:
-    """A table cell: 4 significant digits for floats, '–' for missing values."""
+def _fmt(value: Any, field: str = "") -> str:
+    """A table cell: 4 significant digits for floats, rates in %, '–' for missing values."""
     if value is None or (isinstance(value, float) and math.isnan(value)):
         return "–"
+    if field == "success_rate":
+        return f"{value:.0%}"
     if isinstance(value, float):
         return f"{value:.4g}"
     return str(value)
+
+
+MACHINE_EXTRA = ("env", "algorithm", "novelty", "k", "threshold")
+"""Fields the CSV table adds after SUMMARY_HEADERS' columns."""
+
+
+def _machine_cell(value: Any) -> str:
+    """A CSV cell: full-precision floats (repr), '' for missing values."""
+    if value is None:
+        return ""
+    return repr(value) if isinstance(value, float) else str(value)
 
 
 def summary_table(summaries: Sequence[GroupSummary], machine: bool = False) -> list[list[str]]:
     """Header row plus one row per group; machine=True gives field names and full floats."""
     if not summaries:
         return []
-    threshold = _fmt(summaries[0].threshold)
-    head = [f if machine else h.format(threshold=threshold) for f, h in SUMMARY_HEADERS]
     if machine:
-        head += ["env", "novelty", "k", "threshold"]
-    rows = [head]
-    for s in summaries:
-        values = [getattr(s, f) for f, _ in SUMMARY_HEADERS]
-        if machine:
-            values += [s.env, s.novelty, s.k, s.threshold]
-            rows.append(
-                ["" if v is None else repr(v) if isinstance(v, float) else str(v) for v in values]
-            )
-        else:
-            rows.append([_fmt(v) for v in values])
-    return rows
+        fields = [f for f, _ in SUMMARY_HEADERS] + list(MACHINE_EXTRA)
+        return [fields] + [[_machine_cell(getattr(s, f)) for f in fields] for s in summaries]
+    threshold = _fmt(summaries[0].threshold)
+    head = [h.format(threshold=threshold) for _, h in SUMMARY_HEADERS]
+    return [head] + [[_fmt(getattr(s, f), f) for f, _ in SUMMARY_HEADERS] for s in summaries]
 
 
 # --- sweeps ---------------------------------------------------------------------------

@@ -84,6 +84,50 @@ def test_novelty_search_runs_of_different_kinds_stay_apart(tmp_path) -> None:
     assert [g.novelty for g in groups_of(tmp_path)] == ["knn", "lid"]
 
 
+def test_summary_counts_success_rate_and_median_generations_to_the_threshold(tmp_path) -> None:
+    # Generations to reach 5 (row g counts g + 1): 2, 3, 6 and never.
+    for seed, scores in enumerate(
+        [[0, 5, 5, 5, 5, 5], [0, 1, 6, 2, 2, 2], [0, 0, 0, 0, 0, 9], [1, 1, 1, 1, 1, 1]]
+    ):
+        fake_run(tmp_path, "Frostbite", "nsr-es", "lid", seed, [float(s) for s in scores])
+    for seed in (0, 1):
+        fake_run(tmp_path, "Frostbite", "es", "knn", seed, [0.0, 1.0, 4.0, 2.0, 3.0, 4.9])
+    es, lid = (analysis.summarise(g, "eval_return", 5.0) for g in groups_of(tmp_path))
+    assert (lid.runs, lid.runs_reaching, lid.success_rate) == (4, 3, 0.75)
+    assert (lid.median_reach, lid.first_reach) == (3.0, 2)
+    assert (es.runs, es.runs_reaching, es.success_rate) == (2, 0, 0.0)
+    assert es.median_reach is None and es.first_reach is None
+    assert (es.algorithm, es.novelty, lid.algorithm, lid.novelty) == ("es", None, "nsr-es", "lid")
+
+
+def test_median_of_an_even_number_of_reaching_runs_is_the_midpoint(tmp_path) -> None:
+    fake_run(tmp_path, "Alien", "nsr-es", "knn", 0, [9.0, 9.0, 9.0, 9.0])
+    fake_run(tmp_path, "Alien", "nsr-es", "knn", 1, [0.0, 0.0, 0.0, 9.0])
+    (summary,) = (analysis.summarise(g, "eval_return", 9.0) for g in groups_of(tmp_path))
+    assert (summary.median_reach, summary.first_reach, summary.success_rate) == (2.5, 1, 1.0)
+
+
+def test_summary_table_shows_rates_in_percent_and_missing_reaches_as_a_dash(tmp_path) -> None:
+    fake_run(tmp_path, "Alien", "nsr-es", "knn", 0, [9.0, 9.0])
+    fake_run(tmp_path, "Alien", "nsr-es", "knn", 1, [0.0, 0.0])
+    fake_run(tmp_path, "Alien", "es", "lid", 0, [0.0, 0.0])
+    summaries = [analysis.summarise(g, "eval_return", 9.0) for g in groups_of(tmp_path)]
+    head, es, knn = analysis.summary_table(summaries)
+    cell = dict(zip(head, knn, strict=True))
+    assert cell["success rate"] == "50%" and cell["median generations to 9"] == "1"
+    assert cell["fewest generations to 9"] == "1" and cell["runs reaching 9"] == "1"
+    cell = dict(zip(head, es, strict=True))
+    assert (cell["group"], cell["success rate"], cell["median generations to 9"]) == (
+        "Alien ES",
+        "0%",
+        "–",
+    )
+    machine = analysis.summary_table(summaries, machine=True)
+    rows = [dict(zip(machine[0], r, strict=True)) for r in machine[1:]]
+    assert [(r["algorithm"], r["novelty"]) for r in rows] == [("es", ""), ("nsr-es", "knn")]
+    assert [(r["success_rate"], r["median_reach"]) for r in rows] == [("0.0", ""), ("0.5", "1.0")]
+
+
 def test_score_band_is_mean_min_and_max_over_the_runs(tmp_path) -> None:
     fake_run(tmp_path, "Alien", "es", "lid", 0, [1.0, 4.0])
     fake_run(tmp_path, "Alien", "es", "lid", 1, [3.0, 2.0])

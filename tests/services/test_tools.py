@@ -301,7 +301,7 @@ def test_score_band_and_novelty_curves_hold_the_csv_numbers(runs) -> None:
 
 def test_report_csv_holds_the_metrics_numbers(runs, capsys) -> None:
     paths = [str(runs["sweep"]), *map(str, runs["lid"])]
-    code, stdout, _ = nsres(capsys, "report", *paths, "--format", "csv", "--score", "12")
+    code, stdout, _ = nsres(capsys, "report", *paths, "--format", "csv", "--threshold", "12")
     assert code == 0
     rows = list(csv.DictReader(io.StringIO(stdout)))
     assert [r["novelty"] for r in rows] == ["knn", "lid"]
@@ -316,6 +316,9 @@ def test_report_csv_holds_the_metrics_numbers(runs, capsys) -> None:
         reached = [r for r in reach if r is not None]
         assert row["first_reach"] == (str(min(reached)) if reached else "")
         assert int(row["runs_reaching"]) == len(reached)
+        assert float(row["success_rate"]) == len(reached) / len(scores)
+        median = statistics.median(reached) if reached else None
+        assert (float(row["median_reach"]) if row["median_reach"] else None) == median
         knn = [
             statistics.fmean(v) for v in zip(*(column(p, "knn_mean") for p in group), strict=True)
         ]
@@ -334,6 +337,52 @@ def test_report_markdown_defaults_to_the_median_of_the_maxima(runs, capsys) -> N
     knn_line = next(line for line in lines if line.startswith("| CartPole-v1 NSR-ES (KNN) k=10 |"))
     best = max(max(column(p, "eval_return")) for p in runs["knn"])
     assert knn_line.split(" | ")[3] == f"{best:.4g}"
+
+
+def hand_made_report_runs(root: Path) -> None:
+    """NSR-ES (LID) runs reaching 5 after 2, 3 and 6 generations and one never; ES never."""
+    for seed, scores in enumerate(
+        [[0, 5, 5, 5, 5, 5], [0, 1, 6, 2, 2, 2], [0, 0, 0, 0, 0, 9], [1, 1, 1, 1, 1, 1]]
+    ):
+        fake_run(root, "Frostbite", "nsr-es", "lid", seed, [float(v) for v in scores])
+    for seed in (0, 1):
+        fake_run(root, "Frostbite", "es", "knn", seed, [0.0, 4.0, 4.9, 1.0, 2.0, 3.0])
+
+
+def test_report_success_rate_and_median_generations_on_hand_made_runs(capsys, tmp_path) -> None:
+    hand_made_report_runs(tmp_path)
+    code, stdout, _ = nsres(capsys, "report", str(tmp_path), "--format", "csv", "--threshold", "5")
+    assert code == 0
+    es, lid = csv.DictReader(io.StringIO(stdout))
+    assert (es["group"], es["algorithm"], es["novelty"]) == ("Frostbite ES", "es", "")
+    assert (es["runs_reaching"], es["success_rate"], es["median_reach"]) == ("0", "0.0", "")
+    assert es["first_reach"] == ""
+    assert (lid["group"], lid["runs_reaching"], lid["success_rate"]) == (
+        "Frostbite NSR-ES (LID) k=10",
+        "3",
+        "0.75",
+    )
+    assert (lid["median_reach"], lid["first_reach"]) == ("3.0", "2")
+    code, text, _ = nsres(capsys, "report", str(tmp_path), "--threshold", "5")
+    head, _, es_line, lid_line = (
+        [c.strip() for c in line.strip("|").split("|")] for line in text.splitlines()[:4]
+    )
+    assert dict(zip(head, es_line, strict=True))["success rate"] == "0%"
+    assert dict(zip(head, es_line, strict=True))["median generations to 5"] == "–"
+    cells = dict(zip(head, lid_line, strict=True))
+    assert (cells["success rate"], cells["median generations to 5"]) == ("75%", "3")
+    assert cells["fewest generations to 5"] == "2" and "success rate is runs reaching" in text
+
+
+def test_report_threshold_option_and_its_old_name(capsys, tmp_path) -> None:
+    hand_made_report_runs(tmp_path)
+    _, new, _ = nsres(capsys, "report", str(tmp_path), "--threshold", "9")
+    _, old, _ = nsres(capsys, "report", str(tmp_path), "--score", "9")
+    assert new == old and "runs reaching 9" in new and "Threshold 9 (given)" in new
+    with pytest.raises(SystemExit):
+        nsres(capsys, "report", "--help")
+    helptext = capsys.readouterr().out
+    assert "--threshold X" in helptext and "--score" not in helptext
 
 
 # --- eval and replay ------------------------------------------------------------------
