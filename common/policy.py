@@ -45,10 +45,28 @@ def one_torch_thread() -> Iterator[None]:
             torch.set_num_threads(threads)
 
 
+VBN_EPSILON = 1e-3
+"""ε of the published code's ``tf.contrib.layers.batch_norm(..., epsilon=1e-3)``."""
+
+
+def same_padding(size: int, kernel: int, stride: int) -> tuple[int, int]:
+    """TensorFlow's SAME padding (before, after) of one spatial axis; the odd pixel goes after."""
+    out = -(-size // stride)
+    total = max((out - 1) * stride + kernel - size, 0)
+    return total // 2, total - total // 2
+
+
+CONV1_PAD = same_padding(84, 8, 4)
+"""(2, 2): 84 → 21."""
+CONV2_PAD = same_padding(21, 4, 2)
+"""(1, 2): 21 → 11."""
+CONV1_SIZE, CONV2_SIZE = 21, 11
+
+
 class VirtualBatchNorm(nn.Module):
     """Batch norm whose statistics come from a fixed reference batch, not the current batch."""
 
-    def __init__(self, features: int, eps: float = 1e-5) -> None:
+    def __init__(self, features: int, eps: float = VBN_EPSILON) -> None:
         super().__init__()
         self.gamma = nn.Parameter(torch.ones(features))
         self.beta = nn.Parameter(torch.zeros(features))
@@ -76,22 +94,34 @@ class VirtualBatchNorm(nn.Module):
 
 
 class AtariNet(nn.Module):
-    """conv 16@8×8/4 → VBN → ReLU → conv 32@4×4/2 → VBN → ReLU → fc 256 → VBN → ReLU → out."""
+    """conv 16@8×8/4 → VBN → ReLU → conv 32@4×4/2 → VBN → ReLU → fc 256 → VBN → ReLU → out.
+
+    The layers of the published NSR-ES code (``ESAtariPolicy``, ``tf.contrib.layers``): SAME
+    padding, so 84×84 → 21×21 → 11×11 and the fc layer sees 11·11·32 = 3,872 inputs, and
+    Glorot-uniform weights with zero biases (``reset_parameters``).
+    """
 
     def __init__(self, num_actions: int, in_channels: int = 4) -> None:
         super().__init__()
-        self.conv1 = nn.Conv2d(in_channels, 16, kernel_size=8, stride=4)
+        self.conv1 = nn.Conv2d(in_channels, 16, kernel_size=8, stride=4, padding=CONV1_PAD[0])
         self.vbn1 = VirtualBatchNorm(16)
         self.conv2 = nn.Conv2d(16, 32, kernel_size=4, stride=2)
         self.vbn2 = VirtualBatchNorm(32)
-        self.fc = nn.Linear(32 * 9 * 9, 256)
+        self.fc = nn.Linear(32 * CONV2_SIZE * CONV2_SIZE, 256)
         self.vbn3 = VirtualBatchNorm(256)
         self.out = nn.Linear(256, num_actions)
+
+    def reset_parameters(self) -> None:
+        """Glorot/Xavier-uniform weights and zero biases (TensorFlow's layer defaults)."""
+        for layer in (self.conv1, self.conv2, self.fc, self.out):
+            nn.init.xavier_uniform_(layer.weight)
+            nn.init.zeros_(layer.bias)
 
     def forward(self, frames: torch.Tensor) -> torch.Tensor:
         """Action logits for a batch of uint8 (N, 4, 84, 84) frame stacks."""
         x = frames.float() * (1.0 / 255.0)
         x = torch.relu(self.vbn1(self.conv1(x)))
+        x = F.pad(x, (*CONV2_PAD, *CONV2_PAD))  # SAME: one row/column before, two after
         x = torch.relu(self.vbn2(self.conv2(x)))
         x = torch.relu(self.vbn3(self.fc(x.flatten(1))))
         return self.out(x)
@@ -133,41 +163,52 @@ class ReferencePass:
 
     The same pass as a calibrating forward (§4.3.1) with the statistics taken where their
     reductions are cheapest: conv1's in its NCHW output, the others as column means of a
-    channels-last layout in which conv2 is a matrix product over 4×4 windows.
+    channels-last layout in which conv2 is a matrix product over 4×4 windows of conv1's
+    output, zero-padded as SAME asks (its border is written once and stays zero).
     """
 
     def __init__(self, ref_batch: torch.Tensor) -> None:
         self.frames = ref_batch.float() * (1.0 / 255.0)  # the CNN's input scaling, once
         n = self.frames.shape[0]
-        self.act1 = torch.empty(n, 20, 20, 16)
-        self.act2 = torch.empty(n * 81, 32)
-        self.flat2 = torch.empty(n, 32 * 81)
+        side = CONV1_SIZE + sum(CONV2_PAD)
+        self.act1 = torch.zeros(n, side, side, 16)
+        self.interior = self.act1[:, CONV2_PAD[0] : CONV2_PAD[0] + CONV1_SIZE,
+                                  CONV2_PAD[0] : CONV2_PAD[0] + CONV1_SIZE]
+        self.act2 = torch.empty(n * CONV2_SIZE**2, 32)
+        self.flat2 = torch.empty(n, 32 * CONV2_SIZE**2)
         self.act3 = torch.empty(n, 256)
-        self.scratch = torch.empty(n * 400 * 16)
+        self.scratch = torch.empty(n * CONV1_SIZE**2 * 16)
 
     def _scratch(self, x: torch.Tensor) -> torch.Tensor:
         return self.scratch[: x.numel()].view(x.shape)
 
     def __call__(self, net: AtariNet) -> None:
         """Fix net's three VBN statistics from the reference batch."""
-        n = self.frames.shape[0]
-        conv1 = F.conv2d(self.frames, net.conv1.weight, net.conv1.bias, stride=4)
-        channels = conv1.view(n, 16, 400)
+        n, cells = self.frames.shape[0], CONV2_SIZE**2
+        conv1 = F.conv2d(
+            self.frames, net.conv1.weight, net.conv1.bias, stride=4, padding=CONV1_PAD[0]
+        )
+        channels = conv1.view(n, 16, CONV1_SIZE**2)
         net.vbn1.set_statistics(*_statistics(channels, (0, 2), self._scratch(channels)))
         channels.mul_(net.vbn1.scale.view(1, 16, 1)).add_(net.vbn1.shift.view(1, 16, 1)).relu_()
-        self.act1.copy_(conv1.permute(0, 2, 3, 1))
+        self.interior.copy_(conv1.permute(0, 2, 3, 1))
         weight2 = net.conv2.weight.permute(0, 2, 3, 1).reshape(32, 256).t()  # (ky, kx, in)
+        side = self.act1.shape[1]
         for start in range(0, n, REFERENCE_CHUNK):
             stop = min(n, start + REFERENCE_CHUNK)
             block = self.act1[start:stop]
             windows = block.as_strided(
-                (stop - start, 9, 9, 4, 4, 16), (6400, 640, 32, 320, 16, 1), block.storage_offset()
+                (stop - start, CONV2_SIZE, CONV2_SIZE, 4, 4, 16),
+                (side * side * 16, 2 * side * 16, 32, side * 16, 16, 1),
+                block.storage_offset(),
             )
-            rows = self.act2[start * 81 : stop * 81]
+            rows = self.act2[start * cells : stop * cells]
             torch.addmm(net.conv2.bias, windows.reshape(-1, 256), weight2, out=rows)
         net.vbn2.set_statistics(*_statistics(self.act2, (0,), self._scratch(self.act2)))
         self.act2.mul_(net.vbn2.scale).add_(net.vbn2.shift).relu_()
-        self.flat2.view(n, 32, 9, 9).copy_(self.act2.view(n, 9, 9, 32).permute(0, 3, 1, 2))
+        self.flat2.view(n, 32, CONV2_SIZE, CONV2_SIZE).copy_(
+            self.act2.view(n, CONV2_SIZE, CONV2_SIZE, 32).permute(0, 3, 1, 2)
+        )
         torch.addmm(net.fc.bias, self.flat2, net.fc.weight.t(), out=self.act3)
         net.vbn3.set_statistics(*_statistics(self.act3, (0,), self._scratch(self.act3)))
 
@@ -193,12 +234,19 @@ class Policy:
             self._reference_pass = ReferencePass(self.ref_batch)
 
     def initial_theta(self, seed: int) -> np.ndarray:
-        """A fresh θ from the layers' default initialisation under a fixed torch seed."""
+        """A fresh θ from the network's initialisation under a fixed torch seed.
+
+        The CNN has its own (the published code's Glorot-uniform); other networks take each
+        layer's torch default.
+        """
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(int(seed) % 2**63)
-            for module in self.net.modules():
-                if hasattr(module, "reset_parameters") and not isinstance(module, VirtualBatchNorm):
-                    module.reset_parameters()
+            if isinstance(self.net, AtariNet):
+                self.net.reset_parameters()
+            else:
+                for module in self.net.modules():
+                    if hasattr(module, "reset_parameters"):
+                        module.reset_parameters()
         for vbn in self.vbn:
             vbn.gamma.fill_(1.0)
             vbn.beta.zero_()
@@ -249,8 +297,9 @@ SPARSE_FC_FILL = 0.7
 
 
 def _blocks(frame: np.ndarray) -> np.ndarray:
-    """The (21, 21, 4, 4) view of an 84×84 frame as 4×4 pixel blocks (no copy)."""
-    return frame.reshape(21, 4, 21, 4).transpose(0, 2, 1, 3)
+    """The (n, n, 4, 4) view of a 4n×4n frame as 4×4 pixel blocks (no copy)."""
+    n = frame.shape[0] // 4
+    return frame.reshape(n, 4, n, 4).transpose(0, 2, 1, 3)
 
 
 class AtariForward:
@@ -259,10 +308,12 @@ class AtariForward:
     ``load`` takes a policy whose θ and VBN statistics are loaded and folds the per-episode
     constants into the weights: conv1 with the 1/255 input scale and VBN1, conv2 with VBN2,
     the fc rows permuted to the channels-last layout with VBN3's scale. conv1 (8×8, stride 4)
-    is one matrix product over 2×2 windows of 4×4 pixel blocks: each new frame's blocks are
-    written once into its ring slot of the window matrix, and the weight rows are rotated
-    instead of the frames. The fc layer sums only the rows of its non-zero inputs while they
-    are few. ``act`` is the certified greedy action (module docstring).
+    is one matrix product over 2×2 windows of 4×4 pixel blocks of the zero-padded 88×88
+    frame (SAME): each new frame's blocks are written once into its ring slot of the window
+    matrix, and the weight rows are rotated instead of the frames. conv2 reads its 4×4
+    windows from a zero-bordered copy of conv1's output. The fc layer sums only the rows of
+    its non-zero inputs while they are few. ``act`` is the certified greedy action (module
+    docstring).
     """
 
     def __init__(self, policy: Policy) -> None:
@@ -274,31 +325,37 @@ class AtariForward:
         """Steps whose action came from the reference module (a near tie of two logits)."""
         self._oldest = 0
         self._stack: np.ndarray | None = None
-        self._frame = np.zeros((21, 21, 16), np.float32)
+        n1, n2, pad1, pad2 = CONV1_SIZE, CONV2_SIZE, CONV1_PAD[0], CONV2_PAD[0]
+        self._padded = np.zeros((4 * (n1 + 1),) * 2, np.uint8)  # the frame inside a zero border
+        self._padded_frame = self._padded[pad1 : pad1 + 84, pad1 : pad1 + 84]
+        self._frame = np.zeros((n1 + 1, n1 + 1, 16), np.float32)
         s0, s1, s2 = self._frame.strides
-        self._frame_windows = as_strided(self._frame, (20, 20, 2, 2, 16), (s0, s1, s0, s1, s2))
+        self._frame_windows = as_strided(self._frame, (n1, n1, 2, 2, 16), (s0, s1, s0, s1, s2))
         # conv1 windows: rows (y, x), columns (sy, sx, ring slot, dy, dx)
-        self._windows1 = np.zeros((400, 256), np.float32)
-        self._slots = self._windows1.reshape(20, 20, 2, 2, 4, 16)
-        self._act1 = np.zeros((400, 16), np.float32)
-        r0 = self._act1.strides[0]
-        self._act1_windows = as_strided(
-            self._act1, (9, 9, 4, 4, 16), (2 * 20 * r0, 2 * r0, 20 * r0, r0, 4)
+        self._windows1 = np.zeros((n1 * n1, 256), np.float32)
+        self._slots = self._windows1.reshape(n1, n1, 2, 2, 4, 16)
+        self._act1 = np.zeros((n1 * n1, 16), np.float32)
+        side = n1 + sum(CONV2_PAD)
+        self._relu1 = np.zeros((side, side, 16), np.float32)  # ReLU(conv1), zero border
+        self._relu1_interior = self._relu1[pad2 : pad2 + n1, pad2 : pad2 + n1]
+        r0 = self._relu1.strides[1]
+        self._relu1_windows = as_strided(
+            self._relu1, (n2, n2, 4, 4, 16), (2 * side * r0, 2 * r0, side * r0, r0, 4)
         )
-        self._windows2 = np.zeros((81, 256), np.float32)  # rows (y, x), columns (ky, kx, c)
-        self._windows2_blocks = self._windows2.reshape(9, 9, 4, 4, 16)
-        self._act2 = np.zeros(81 * 32, np.float32)  # (y, x, c)
-        self._positive = np.zeros(81 * 32, bool)
+        self._windows2 = np.zeros((n2 * n2, 256), np.float32)  # rows (y, x), cols (ky, kx, c)
+        self._windows2_blocks = self._windows2.reshape(n2, n2, 4, 4, 16)
+        self._act2 = np.zeros(n2 * n2 * 32, np.float32)  # (y, x, c)
+        self._positive = np.zeros(n2 * n2 * 32, bool)
         self._hidden = np.zeros(256, np.float32)
         self._logits = np.zeros(self.num_actions, np.float32)
         self._windows1_t = torch.from_numpy(self._windows1)
         self._act1_t = torch.from_numpy(self._act1)
         self._windows2_t = torch.from_numpy(self._windows2)
-        self._act2_t = torch.from_numpy(self._act2).view(81, 32)
+        self._act2_t = torch.from_numpy(self._act2).view(n2 * n2, 32)
         self._act2_flat_t = torch.from_numpy(self._act2)
         self._hidden_t = torch.from_numpy(self._hidden)
         self._offsets = torch.zeros(1, dtype=torch.long)
-        self._fc = torch.empty(81 * 32, 256)  # this episode's fc rows, VBN3's scale folded in
+        self._fc = torch.empty(n2 * n2 * 32, 256)  # this episode's fc rows, VBN3's scale in
         self._fc_dense = self._fc.t()
 
     def load(self) -> None:
@@ -317,8 +374,9 @@ class AtariForward:
         w2 = net.conv2.weight.numpy().transpose(2, 3, 1, 0).reshape(256, 32) * s2
         self._w2 = torch.from_numpy(np.ascontiguousarray(w2))
         self._b2 = torch.from_numpy(net.conv2.bias.numpy() * s2 + t2)
-        fc = net.fc.weight.view(256, 32, 81).permute(2, 1, 0)  # rows (y, x, c)
-        torch.mul(fc, net.vbn3.scale, out=self._fc.view(81, 32, 256))
+        cells = CONV2_SIZE * CONV2_SIZE
+        fc = net.fc.weight.view(256, 32, cells).permute(2, 1, 0)  # rows (y, x, c)
+        torch.mul(fc, net.vbn3.scale, out=self._fc.view(cells, 32, 256))
         self._b3 = net.fc.bias.numpy() * s3 + t3
         self._out = net.out.weight.numpy().copy()
         self._out_abs = np.abs(self._out)
@@ -334,7 +392,9 @@ class AtariForward:
 
     def _push(self, frame: np.ndarray, slot: int) -> None:
         """Write a frame's 4×4 blocks into its ring slot of every conv1 window."""
-        np.copyto(self._frame.reshape(21, 21, 4, 4), _blocks(frame), casting="unsafe")
+        self._padded_frame[...] = frame
+        side = CONV1_SIZE + 1
+        np.copyto(self._frame.reshape(side, side, 4, 4), _blocks(self._padded), casting="unsafe")
         self._slots[:, :, :, :, slot, :] = self._frame_windows
 
     def step(self, stack: np.ndarray) -> None:
@@ -346,7 +406,9 @@ class AtariForward:
     def logits(self) -> np.ndarray:
         """The fast logits of the current observation (a reused buffer)."""
         torch.addmm(self._b1, self._windows1_t, self._w1[self._oldest], out=self._act1_t)
-        np.maximum(self._act1_windows, 0.0, out=self._windows2_blocks)  # ReLU, then windows
+        side = CONV1_SIZE
+        np.maximum(self._act1.reshape(side, side, 16), 0.0, out=self._relu1_interior)
+        np.copyto(self._windows2_blocks, self._relu1_windows)
         torch.addmm(self._b2, self._windows2_t, self._w2, out=self._act2_t)
         np.greater(self._act2, 0.0, out=self._positive)
         (active,) = self._positive.nonzero()

@@ -922,9 +922,11 @@ def measure_archive(settings: BenchSettings) -> list[Figure]:
 def _train_job(run: str):
     """A paper-size train job: θ of the Frostbite network, 1000 mirrored tasks."""
     from common import wire
+    from common.config import load_config
+    from common.experiment import num_params
 
     rng = np.random.default_rng(0)
-    theta = rng.standard_normal(681_490 + 18 * 256 + 18, dtype=np.float32)
+    theta = rng.standard_normal(num_params(load_config("frostbite-lid")), dtype=np.float32)
     tasks = [
         wire.Task(
             i, int(rng.integers(2**25 - theta.size)), 1 - 2 * (i % 2), int(rng.integers(2**62))

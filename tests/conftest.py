@@ -30,7 +30,7 @@ FROSTBITE = {
     "env.id": "Frostbite",
     "env.timestep_limit": 200,
     "policy.ref_batch_size": 16,
-    "strategy.noise_table_size": 1_000_000,
+    "strategy.noise_table_size": 2_000_000,
 }
 """Frostbite with short episodes and a small VBN reference batch; the table fits the CNN's θ."""
 

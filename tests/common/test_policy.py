@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pytest
 import torch
@@ -14,19 +16,20 @@ from common.policy import AtariNet, MlpNet, Policy, VirtualBatchNorm
 
 FROSTBITE_ACTIONS = 18
 
-# Hand count for 4×84×84 input and 18 actions. Spatial sizes: (84 − 8)/4 + 1 = 20, then
-# (20 − 4)/2 + 1 = 9, so fc sees 32·9·9 = 2592 inputs. Each VBN has γ and β per feature.
+# Hand count for 4×84×84 input and 18 actions, with TensorFlow's SAME padding as the published
+# code (tf.contrib.layers defaults): ceil(84/4) = 21, then ceil(21/2) = 11, so fc sees
+# 32·11·11 = 3872 inputs. Each VBN has γ and β per feature (batch_norm's scale and centre).
 CNN_LAYERS = [
     ("conv1.weight", (16, 4, 8, 8)), ("conv1.bias", (16,)),
     ("vbn1.gamma", (16,)), ("vbn1.beta", (16,)),
     ("conv2.weight", (32, 16, 4, 4)), ("conv2.bias", (32,)),
     ("vbn2.gamma", (32,)), ("vbn2.beta", (32,)),
-    ("fc.weight", (256, 2592)), ("fc.bias", (256,)),
+    ("fc.weight", (256, 3872)), ("fc.bias", (256,)),
     ("vbn3.gamma", (256,)), ("vbn3.beta", (256,)),
     ("out.weight", (FROSTBITE_ACTIONS, 256)), ("out.bias", (FROSTBITE_ACTIONS,)),
 ]
 CNN_PARAMS = (16 * 4 * 8 * 8 + 16) + 2 * 16 + (32 * 16 * 4 * 4 + 32) + 2 * 32 \
-    + (256 * 2592 + 256) + 2 * 256 + (18 * 256 + 18)
+    + (256 * 3872 + 256) + 2 * 256 + (18 * 256 + 18)
 
 
 def slice_theta(theta: np.ndarray) -> dict[str, torch.Tensor]:
@@ -58,12 +61,12 @@ def test_cnn_layer_shapes() -> None:
         vbn.calibrating = True
     with torch.no_grad():
         net(torch.zeros((2, 4, 84, 84), dtype=torch.uint8))
-    assert shapes == {"conv1": (2, 16, 20, 20), "conv2": (2, 32, 9, 9), "fc": (2, 256),
+    assert shapes == {"conv1": (2, 16, 21, 21), "conv2": (2, 32, 11, 11), "fc": (2, 256),
                       "out": (2, FROSTBITE_ACTIONS)}
 
 
 def test_num_params_matches_the_hand_count(cnn_policy: Policy, frostbite_config) -> None:
-    assert CNN_PARAMS == 681_378
+    assert CNN_PARAMS == 1_009_058  # "about 1,009,000" in the published code's log
     assert cnn_policy.num_params == CNN_PARAMS
     assert num_params(frostbite_config) == CNN_PARAMS
 
@@ -102,11 +105,13 @@ def hand_forward(params: dict, x: torch.Tensor, stats: dict | None):
         else:
             mean, var = stats[name]
         shape = (1, -1) + (1,) * (h.dim() - 2)
-        normed = (h - mean.view(shape)) / torch.sqrt(var.view(shape) + 1e-5)
+        normed = (h - mean.view(shape)) / torch.sqrt(var.view(shape) + 1e-3)  # TF's ε
         return normed * params[f"{name}.gamma"].view(shape) + params[f"{name}.beta"].view(shape)
 
     h = x.double() / 255.0
+    h = F.pad(h, (2, 2, 2, 2))  # SAME for 8×8/4 on 84: 4 pixels in all, 2 before, 2 after
     h = torch.relu(vbn(F.conv2d(h, params["conv1.weight"], params["conv1.bias"], stride=4), "vbn1"))
+    h = F.pad(h, (1, 2, 1, 2))  # SAME for 4×4/2 on 21: 3 in all, the odd one after (TF)
     h = torch.relu(vbn(F.conv2d(h, params["conv2.weight"], params["conv2.bias"], stride=2), "vbn2"))
     h = torch.relu(vbn(F.linear(h.flatten(1), params["fc.weight"], params["fc.bias"]), "vbn3"))
     return F.linear(h, params["out.weight"], params["out.bias"]), measured
@@ -199,8 +204,35 @@ def test_initial_theta_is_seeded_and_leaves_vbn_identity(cnn_policy: Policy) -> 
     params = slice_theta(a)
     for i in (1, 2, 3):
         assert torch.all(params[f"vbn{i}.gamma"] == 1.0) and torch.all(params[f"vbn{i}.beta"] == 0)
-    # default init: conv1 weights uniform in ±1/sqrt(fan_in) (fan_in = 4·8·8)
-    assert params["conv1.weight"].abs().max() <= 1 / np.sqrt(256) + 1e-7
+    # zero biases, Glorot-uniform weights: U(±sqrt(6/(fan_in + fan_out))), as the published code
+    for name in ("conv1", "conv2", "fc", "out"):
+        assert torch.all(params[f"{name}.bias"] == 0.0)
+
+
+GLOROT_FANS = {
+    "conv1.weight": (4 * 64, 16 * 64),
+    "conv2.weight": (16 * 16, 32 * 16),
+    "fc.weight": (3872, 256),
+    "out.weight": (256, FROSTBITE_ACTIONS),
+}
+
+
+@pytest.mark.parametrize("name", sorted(GLOROT_FANS))
+def test_initial_weights_have_the_glorot_uniform_statistics(cnn_policy: Policy, name) -> None:
+    fan_in, fan_out = GLOROT_FANS[name]
+    limit = math.sqrt(6.0 / (fan_in + fan_out))
+    w = slice_theta(cnn_policy.initial_theta(3))[name].numpy().ravel()
+    assert np.abs(w).max() <= limit + 1e-7
+    assert np.abs(w).max() > 0.95 * limit  # fills the range: not a narrower init
+    std_error = limit / math.sqrt(3) / math.sqrt(2 * w.size)  # of a uniform sample's std
+    assert w.std() == pytest.approx(limit / math.sqrt(3), abs=5 * std_error + 1e-4)
+    assert abs(w.mean()) < 5 * limit / math.sqrt(3 * w.size)
+
+
+def test_sigma_is_about_the_fc_weights_std_as_in_the_published_setup(cnn_policy) -> None:
+    """σ = 0.02 against the fc std: 0.9× with the published init (1.8× with PyTorch's)."""
+    fc = slice_theta(cnn_policy.initial_theta(0))["fc.weight"].numpy()
+    assert 0.02 / fc.std() == pytest.approx(0.91, abs=0.01)
 
 
 def test_vbn_module_normalises_like_batch_norm_on_its_reference() -> None:
@@ -209,12 +241,13 @@ def test_vbn_module_normalises_like_batch_norm_on_its_reference() -> None:
     vbn.calibrating = True
     out = vbn(x)
     vbn.calibrating = False
-    bn = F.batch_norm(x, None, None, training=True, eps=1e-5)
+    assert vbn.eps == 1e-3  # tf.contrib.layers.batch_norm(..., epsilon=1e-3)
+    bn = F.batch_norm(x, None, None, training=True, eps=1e-3)
     np.testing.assert_allclose(out.numpy(), bn.numpy(), rtol=1e-4, atol=1e-5)
     # afterwards the fixed statistics apply to any input, whatever else is in its batch
     y = torch.ones(1, 3, 4, 4)
     expected = (y - x.mean((0, 2, 3)).view(1, -1, 1, 1)) / torch.sqrt(
-        x.var((0, 2, 3), unbiased=False).view(1, -1, 1, 1) + 1e-5)
+        x.var((0, 2, 3), unbiased=False).view(1, -1, 1, 1) + 1e-3)
     np.testing.assert_allclose(vbn(y).numpy(), expected.numpy(), rtol=1e-4, atol=1e-5)
     np.testing.assert_allclose(vbn(torch.cat([y, 9 * y]))[:1].numpy(), expected.numpy(),
                                rtol=1e-4, atol=1e-5)

@@ -31,7 +31,7 @@ TINY_ATARI = {
     "env.id": "Frostbite",
     "env.timestep_limit": 60,
     "strategy.population": 8,
-    "strategy.noise_table_size": 1_000_000,
+    "strategy.noise_table_size": 2_000_000,
     "run.generations": 2,
     "run.seed": 7,
 }
