@@ -22,6 +22,7 @@ __all__ = [
     "Config",
     "ConfigError",
     "EnvConfig",
+    "GradientScale",
     "NoveltyConfig",
     "NoveltyKind",
     "PolicyConfig",
@@ -68,12 +69,29 @@ class NoveltyKind(enum.StrEnum):
 
 
 class BCKind(enum.StrEnum):
-    """Behaviour characterisation: RAM sequence (§4.1), final RAM, or final observation."""
+    """Behaviour characterisation: RAM sequence (§4.1), final RAM, final observation, or the
+    env's own behaviour vector (``env-behaviour``: e.g. the maze's final (x, y), as in
+    Lehman & Stanley 2011; float32, read from the env when the episode ends).
+    """
 
     AUTO = "auto"
     RAM_SEQUENCE = "ram-sequence"
     RAM_FINAL = "ram-final"
     FINAL_OBS = "final-obs"
+    ENV_BEHAVIOUR = "env-behaviour"
+
+
+class GradientScale(enum.StrEnum):
+    """The factor in front of the ES gradient's sum Σ_i s_i·sign_i·ε_i.
+
+    ``published``: 1/(number of episodes), as the code the thesis ran (Conti et al.'s
+    ``nses.py``: ``g /= returns_n2.size``, no 1/σ). ``eq3``: 1/(nσ), as eq. 3 is written.
+    Under Adam the factor matters only against the L2 term: with ``eq3`` and σ = 0.02, l2·θ
+    weighs 50× less than in the setup the hyper-parameters come from.
+    """
+
+    PUBLISHED = "published"
+    EQ3 = "eq3"
 
 
 class PolicyKind(enum.StrEnum):
@@ -93,11 +111,11 @@ class EnvConfig:
     frame_skip: int = 4
     """Atari: emulator frames per agent step (the last two are max-pooled)."""
     noop_max: int = 30
-    """Atari: up to this many random no-op frames at reset, drawn from the episode seed."""
+    """Atari: 1 to this many random no-op frames at reset, drawn from the episode seed (0: none)."""
     sticky_actions: float = 0.0
     """Atari: probability of repeating the previous action (0 = off, the thesis setting)."""
     fire_reset: bool = True
-    """Atari: press FIRE at reset in games whose minimal action set has FIRE."""
+    """Atari: FIRE, then action 2, each for a frame skip, at reset where the game has FIRE."""
     timestep_limit: int = 5000
     """Maximum agent steps per episode."""
 
@@ -123,7 +141,8 @@ class NoveltyConfig:
     k: int = 10
     """Neighbourhood size for KNN and LID."""
     bc: BCKind = BCKind.AUTO
-    """``auto``: RAM sequence for Atari, final observation otherwise."""
+    """``auto``: RAM sequence for Atari, the env's behaviour vector if it has one, else the
+    final observation."""
     hybrid_knn_weight: float = 0.5
     """Hybrid: initial weight of rank(KNN); 1 − weight goes to rank(LID)."""
     hybrid_delta: float = 0.05
@@ -146,6 +165,8 @@ class StrategyConfig:
     """Noise standard deviation σ."""
     l2: float = 0.005
     """L2 coefficient (weight decay) in the ascent direction."""
+    gradient_scale: GradientScale = GradientScale.PUBLISHED
+    """``published`` (the reference code: 1/episodes) or ``eq3`` (1/(nσ))."""
     adam_beta1: float = 0.9
     """Adam β1."""
     adam_beta2: float = 0.999

@@ -14,8 +14,10 @@ Hybrid novelty (thesis §7 future work) mixes α·rank(KNN) + (1 − α)·rank(L
 steadier signal and LID finds more, so α follows the same rule as NSRA's w: it rises towards
 KNN while the best return improves and falls towards LID when the run stalls.
 
-The gradient of eq. 3 with mirrored sampling is g = 1/(nσ) Σ_i s_i·sign_i·ε_i over the n
-perturbations; the update is Adam ascent on g − l2·θ (Salimans et al. 2017).
+The gradient of eq. 3 with mirrored sampling is g = c·Σ_i s_i·sign_i·ε_i over the n
+perturbed episodes. The published NSR-ES code takes c = 1/n (no 1/σ) and this is the default;
+``strategy.gradient_scale = "eq3"`` takes eq. 3's c = 1/(nσ). The update is Adam ascent on
+g − l2·θ (Salimans et al. 2017; ``optimizer.update(-g + l2coeff * theta)`` in the code).
 """
 
 from __future__ import annotations
@@ -25,11 +27,11 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from common.config import Algorithm, Config, NoveltyKind
+from common.config import Algorithm, Config, GradientScale, NoveltyKind
 from common.noise import NoiseTable
 from common.novelty import hybrid_novelty
 from common.rollout import Task
-from common.shaping import combine_scores
+from common.shaping import combine_scores, weight_decay
 
 __all__ = [
     "Parent",
@@ -156,16 +158,21 @@ def shaped_scores(
     return combine_scores(returns, novelty, state.reward_weight)
 
 
+def gradient_factor(scale: GradientScale, episodes: int, sigma: float) -> float:
+    """c in g = c·Σ s_i·sign_i·ε_i: 1/n (published code) or 1/(nσ) (eq. 3)."""
+    return 1.0 / (episodes * sigma) if scale == GradientScale.EQ3 else 1.0 / episodes
+
+
 def gradient(
-    tasks: list[Task], scores: np.ndarray, noise: NoiseTable, sigma: float, dim: int
+    tasks: list[Task], scores: np.ndarray, noise: NoiseTable, factor: float, dim: int
 ) -> np.ndarray:
-    """g = 1/(nσ) Σ_i s_i·sign_i·ε_i, summed per noise index in task order (eq. 3)."""
+    """g = c·Σ_i s_i·sign_i·ε_i, summed per noise index in task order (eq. 3)."""
     weights: dict[int, float] = {}
     for task, score in zip(tasks, scores, strict=True):
         weights[task.noise_index] = weights.get(task.noise_index, 0.0) + task.sign * float(score)
     indices = np.fromiter(weights, dtype=np.int64)
     total = noise.weighted_sum(indices, np.fromiter(weights.values(), np.float64), dim)
-    return total / (len(tasks) * sigma)
+    return total * factor
 
 
 def adam_step(config: Config, parent: Parent, ascent: np.ndarray) -> Parent:
@@ -203,8 +210,10 @@ def tell(
         )
     old = state.parents[parent]
     scores = shaped_scores(config, state, returns, knn, lid)
-    g = gradient(tasks, scores, noise, config.strategy.sigma, old.theta.size)
-    new = adam_step(config, old, g - config.strategy.l2 * old.theta)
+    s = config.strategy
+    factor = gradient_factor(s.gradient_scale, len(tasks), s.sigma)
+    g = gradient(tasks, scores, noise, factor, old.theta.size)
+    new = adam_step(config, old, g - weight_decay(old.theta, s.l2))
     parents = (*state.parents[:parent], new, *state.parents[parent + 1 :])
     metrics = {
         "parent": parent,

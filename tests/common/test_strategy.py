@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from common import strategy
-from common.config import Config, load_config
+from common.config import Config, GradientScale, load_config
 from common.noise import NoiseTable
 from common.rollout import Task
 
@@ -31,15 +31,17 @@ def test_gradient_hand_computed_on_a_tiny_table() -> None:
     eps0, eps2 = noise.table[0:3].astype(float), noise.table[2:5].astype(float)
     tasks = [Task(0, 0, +1, 11), Task(1, 0, -1, 11), Task(2, 2, +1, 12), Task(3, 2, -1, 12)]
     scores = np.array([0.5, -0.5, 0.25, 0.25])
-    sigma = 0.5
-    # g = 1/(nσ) Σ s_i·sign_i·ε_i = ((0.5 + 0.5)·ε0 + (0.25 − 0.25)·ε2) / (4 · 0.5) = ε0 / 2
-    expected = eps0 / 2
-    got = strategy.gradient(tasks, scores, noise, sigma, 3)
-    np.testing.assert_allclose(got, expected, rtol=1e-12)
+    # published: g = 1/n Σ s_i·sign_i·ε_i = ((0.5 + 0.5)·ε0 + (0.25 − 0.25)·ε2) / 4 = ε0 / 4
+    factor = strategy.gradient_factor(GradientScale.PUBLISHED, len(tasks), 0.5)
+    assert factor == 0.25
+    got = strategy.gradient(tasks, scores, noise, factor, 3)
+    np.testing.assert_allclose(got, eps0 / 4, rtol=1e-12)
+    # eq. 3: 1/(nσ) with σ = 0.5 doubles it
+    assert strategy.gradient_factor(GradientScale.EQ3, len(tasks), 0.5) == 0.5
     # Swap the pair's scores: the ε0 term flips sign and the ε2 term appears.
     scores = np.array([-0.5, 0.5, 0.5, -0.5])
-    expected = (-1.0 * eps0 + 1.0 * eps2) / 2
-    np.testing.assert_allclose(strategy.gradient(tasks, scores, noise, sigma, 3), expected,
+    expected = (-1.0 * eps0 + 1.0 * eps2) / 4
+    np.testing.assert_allclose(strategy.gradient(tasks, scores, noise, factor, 3), expected,
                                rtol=1e-12)
 
 
@@ -56,7 +58,8 @@ def test_gradient_matches_an_explicit_sum_on_random_tasks() -> None:
     for task, score in zip(tasks, scores, strict=True):
         expected += score * task.sign * noise.table[task.noise_index : task.noise_index + dim]
     expected /= len(tasks) * sigma
-    np.testing.assert_allclose(strategy.gradient(tasks, scores, noise, sigma, dim), expected,
+    factor = strategy.gradient_factor(GradientScale.EQ3, len(tasks), sigma)
+    np.testing.assert_allclose(strategy.gradient(tasks, scores, noise, factor, dim), expected,
                                rtol=1e-10, atol=1e-12)
 
 
@@ -281,11 +284,11 @@ def test_tell_updates_only_the_chosen_parent() -> None:
         float(np.linalg.norm(new.parents[1].theta - state.parents[1].theta)))
     # The step follows the shaped-score gradient minus weight decay, through Adam's first step.
     scores = strategy.shaped_scores(cfg, state, returns, knn, lid)
-    g = strategy.gradient(tasks, scores, noise, 0.1, 20) - cfg.strategy.l2 * state.parents[1].theta
+    raw = strategy.gradient(tasks, scores, noise, 1.0 / len(tasks), 20)  # published: 1/n
+    g = raw - cfg.strategy.l2 * state.parents[1].theta
     expected = strategy.adam_step(cfg, state.parents[1], g).theta
     np.testing.assert_array_equal(new.parents[1].theta, expected)
-    assert metrics["grad_norm"] == pytest.approx(
-        float(np.linalg.norm(strategy.gradient(tasks, scores, noise, 0.1, 20))))
+    assert metrics["grad_norm"] == pytest.approx(float(np.linalg.norm(raw)))
 
 
 def test_tell_rejects_mismatched_lengths() -> None:
@@ -417,3 +420,39 @@ def test_record_eval_stores_the_bc_and_grows_the_archive_count() -> None:
     assert state.reward_weight == before and state.stall == 0 and state.archive_size == 2
     assert state.parents[0].bc_index == 1
     assert state.best_return == 7.5  # a worse return does not lower the best
+
+
+# --- the update's scale against the published code ----------------------------------------
+
+
+def l2_share(scale: str) -> float:
+    """|l2·θ| / |g| for Frostbite's published-init θ and one fixed generation of 200 scores."""
+    cfg = load_config("frostbite-lid", {
+        "strategy.population": 200, "strategy.gradient_scale": scale,
+        "strategy.noise_table_size": 2_000_000, "policy.ref_batch_size": 2,
+    })
+    from common.experiment import initial_thetas
+    from common.policy import AtariNet, Policy
+
+    policy = Policy(AtariNet(18), True, np.zeros((2, 4, 84, 84), np.uint8))
+    theta = initial_thetas(cfg, policy)[0]
+    noise = NoiseTable(cfg.strategy.noise_seed, cfg.strategy.noise_table_size)
+    state = strategy.init(cfg, [theta] * 3, 0)
+    tasks, _ = strategy.ask(cfg, state, noise)
+    scores = np.random.default_rng(0).permutation(np.linspace(-0.5, 0.5, len(tasks)))
+    s = cfg.strategy
+    factor = strategy.gradient_factor(s.gradient_scale, len(tasks), s.sigma)
+    g = strategy.gradient(tasks, scores, noise, factor, theta.size)
+    return float(np.linalg.norm(s.l2 * theta) / np.linalg.norm(g))
+
+
+def test_the_l2_term_weighs_what_it_weighs_in_the_published_code() -> None:
+    """With the published 1/n, l2·θ is 0.7 % of g here (1.6 % at 1,000 episodes); eq. 3's
+    1/(nσ) makes it σ times that (50× weaker at σ = 0.02), which is why 1/n is the default."""
+    published, eq3 = l2_share("published"), l2_share("eq3")
+    # Independent estimate. |g| ≈ sqrt(dim · pairs · Var(s⁺ − s⁻)) / n, Var = 2/12 for uniform
+    # ranks: sqrt(1,009,058 · 100 / 6) / 200 = 20.5. |θ|² from the Glorot init, Var = 2/(in +
+    # out) per weight: fc 480 + conv1 6.4 + conv2 21.3 + out 33.6, plus 304 VBN γ = 1, so
+    # |θ| = 29.1 and 0.005 · 29.1 / 20.5 = 0.0071.
+    assert published == pytest.approx(0.0071, rel=0.05)
+    assert eq3 == pytest.approx(0.02 * published, rel=1e-6)
