@@ -9,9 +9,10 @@ Degenerate cases, chosen so that no NaN or inf ever escapes:
 
 * archive smaller than k: the estimate uses all archive BCs (k' = m);
 * empty archive (or every entry excluded): novelty 0 for KNN and LID;
-* zero distances (duplicate BCs, common in Atari when an agent dies at once): KNN counts
-  them as they are. LID drops them, because a duplicate carries no scale information
-  (log 0 is -inf); if every neighbour is a duplicate, LID is 0: the query sits on a point;
+* zero distances (duplicate BCs, common in Atari when many offspring die the same way): KNN
+  counts them as they are. LID takes eq. 6's limit as r_1 → 0: log(r_1/r_max) → −∞, so the
+  mean log-ratio → −∞ and LID → 0. A BC that replays an archived one is the least novel,
+  whatever its other neighbours (also when every neighbour is a duplicate);
 * all k positive distances equal (including k' = 1): the MLE diverges, so LID takes its
   upper bound, the dimension d of the BC space; every LID is clipped to [0, d].
 
@@ -101,12 +102,15 @@ def knn_from_distances(distances: np.ndarray, k: int) -> np.ndarray:
 
 
 def lid_from_distances(distances: np.ndarray, k: int, dim: int) -> np.ndarray:
-    """MLE local intrinsic dimensionality over the k nearest (eq. 6), clipped to [0, dim]."""
+    """MLE local intrinsic dimensionality over the k nearest (eq. 6), clipped to [0, dim].
+
+    A zero distance among the k gives eq. 6's limit as r_1 → 0, which is 0.
+    """
     near = _nearest(distances, k)
     out = np.zeros(near.shape[0])
     for row, r in enumerate(near):
-        r = r[np.isfinite(r) & (r > 0.0)]
-        if r.size == 0:
+        r = r[np.isfinite(r)]
+        if r.size == 0 or r[0] == 0.0:
             continue
         mean_log = np.mean(np.log(r / r[-1]))
         out[row] = float(dim) if mean_log >= 0.0 else min(-1.0 / mean_log, float(dim))

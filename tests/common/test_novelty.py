@@ -6,6 +6,7 @@ scikit-learn, or from a hand computation in the comments; nothing is copied from
 
 from __future__ import annotations
 
+import itertools
 import math
 
 import numpy as np
@@ -16,6 +17,7 @@ from common.novelty import (
     euclidean_distances,
     hybrid_novelty,
     knn_novelty,
+    lid_from_distances,
     lid_novelty,
     sequence_distance,
     sequence_distance_matrix,
@@ -46,18 +48,17 @@ def plain_knn(distances: list[float], k: int) -> float:
 def plain_lid(distances: list[float], k: int, dim: int) -> float:
     """Eq. 6 with the module's documented degenerate handling, as a loop.
 
-    The neighbourhood is the k nearest; duplicates (distance 0) are dropped from it; no
-    positive distance left → 0; all positive distances equal → dim; clipped to [0, dim].
+    The neighbourhood is the k nearest; a duplicate (distance 0) in it gives eq. 6's limit
+    as r_1 → 0, which is 0; all distances equal → dim; clipped to [0, dim].
     """
     near = sorted(distances)[:k]
-    positive = [d for d in near if d > 0.0]
-    if not positive:
+    if not near or near[0] == 0.0:
         return 0.0
-    r_max = max(positive)
+    r_max = max(near)
     total = 0.0
-    for r in positive:
+    for r in near:
         total += math.log(r / r_max)
-    mean_log = total / len(positive)
+    mean_log = total / len(near)
     if mean_log == 0.0:
         return float(dim)
     return max(0.0, min(-1.0 / mean_log, float(dim)))
@@ -137,9 +138,10 @@ ORIGIN = np.array([[0.0, 0.0]])
         # archive (2) smaller than k: both use all of it. Distances 1 and 4:
         # KNN = 2.5, LID = -1 / mean(log(1/4), log(4/4)) = -1 / (-ln 4 / 2) = 1 / ln 2.
         pytest.param([[1.0, 0.0], [0.0, 4.0]], 10, 2.5, 1.0 / math.log(2.0), id="archive<k"),
-        # two duplicates of the query among the 4 nearest: KNN counts them, LID drops them.
+        # two duplicates of the query among the 4 nearest: KNN counts them; LID takes eq. 6's
+        # limit as r_1 → 0, which is 0: a replayed BC is the least novel.
         pytest.param([[0.0, 0.0], [0.0, 0.0], [1.0, 0.0], [0.0, 4.0]], 4, 1.25,
-                     1.0 / math.log(2.0), id="duplicates"),
+                     0.0, id="duplicates"),
         # every neighbour is a duplicate: KNN 0, LID 0 (the query sits on a point).
         pytest.param([[0.0, 0.0], [0.0, 0.0], [1.0, 0.0]], 2, 0.0, 0.0, id="all-duplicates"),
         # the 4 nearest are all at distance 1: the MLE diverges, LID takes dim = 2.
@@ -147,8 +149,8 @@ ORIGIN = np.array([[0.0, 0.0]])
                      1.0, 2.0, id="all-equal"),
         # k = 1: a single distance is "all equal" too, so LID = dim; KNN the nearest distance.
         pytest.param([[3.0, 4.0], [6.0, 8.0]], 1, 5.0, 2.0, id="k=1"),
-        # one duplicate and one positive distance: the positive one alone → dim.
-        pytest.param([[0.0, 0.0], [0.0, 3.0]], 2, 1.5, 2.0, id="duplicate+single"),
+        # one duplicate and one positive distance: the limit r_1 → 0 again, LID 0.
+        pytest.param([[0.0, 0.0], [0.0, 3.0]], 2, 1.5, 0.0, id="duplicate+single"),
     ],
 )
 def test_degenerate_cases_give_documented_values(
@@ -433,3 +435,18 @@ def test_lid_ranks_the_off_structure_point_most_novel_where_knn_does_not(
     # Both on-structure points look 1-dimensional to LID, at very different scales.
     assert lid[on_sparse] == pytest.approx(lid[on_dense], rel=0.05)
     assert 0.8 < lid[on_dense] < 1.6
+
+
+def test_lid_of_a_duplicate_is_the_limit_of_a_vanishing_nearest_distance() -> None:
+    """Eq. 6 as r_1 → 0 falls towards 0, and the duplicate itself gives exactly that limit.
+
+    Dropping the zero distance instead (the earlier rule) gave ≈ 2.4 here while moving the
+    duplicate to 1e-6 gave ≈ 0.5: novelty jumped up as the neighbour got closer.
+    """
+    rest = [1.0, 1.3, 1.7, 2.0, 2.2, 2.5, 2.9, 3.1, 3.6]
+    values = [lid_from_distances(np.array([[r1, *rest]]), 10, 128)[0] for r1 in
+              (0.5, 1e-2, 1e-6, 1e-12, 1e-100, 0.0)]
+    assert all(a > b for a, b in itertools.pairwise(values)), values
+    assert values[-2] < 0.1 and values[-1] == 0.0  # log-slow, but towards 0
+    dropped = lid_from_distances(np.array([rest]), 10, 128)[0]
+    assert dropped > values[0]  # ignoring the duplicate ranked it above a real neighbour
