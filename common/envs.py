@@ -1,8 +1,9 @@
 """Environments: Atari through ale-py with DeepMind preprocessing, and any gymnasium env.
 
-Atari follows the published NSR-ES setup: sticky actions off, up to ``noop_max`` random
-no-op frames at reset, FIRE at reset where the game has it, frame skip 4 with the max over
-the last two frames, grayscale, 84×84, a stack of 4. Preprocessing writes into preallocated
+Atari follows the published NSR-ES setup (its ``wrap_deepmind``): sticky actions off, 1 to
+``noop_max`` random no-op frames at reset, then, where the game has FIRE, FIRE and action 2
+each held for a whole frame skip, frame skip 4 with the max over the last two frames,
+grayscale, 84×84, a stack of 4. Preprocessing writes into preallocated
 buffers straight from ALE, so a step costs the emulator plus one resize. An episode is fully
 determined by its seed: the seed draws the no-ops, and with sticky actions on it also seeds
 ALE (which then reloads the ROM).
@@ -89,7 +90,12 @@ class AtariEnv:
         self.ram = np.zeros(self.ale.getRAMSize(), dtype=np.uint8)
 
     def reset(self, seed: int) -> np.ndarray:
-        """Reset, then the seed's no-ops and FIRE; the stack starts filled with the first frame."""
+        """Reset, the seed's no-ops, then FIRE; the stack starts filled with the first frame.
+
+        As the published wrappers: 1..noop_max raw no-op frames (``NoopResetEnv``), then
+        FIRE and action 2 as two agent steps of frame_skip frames each (``FireResetEnv``
+        over ``MaxAndSkipEnv``); their rewards are dropped.
+        """
         if self.sticky_actions > 0.0:
             self.ale.setInt("random_seed", int(seed % 2**31))
             self.ale.loadROM(self.rom)
@@ -97,16 +103,25 @@ class AtariEnv:
             self.ale.restoreState(self._loaded)
         self.ale.reset_game()
         rng = np.random.default_rng(seed)
-        for _ in range(int(rng.integers(0, self.noop_max + 1))):
+        for _ in range(int(rng.integers(1, self.noop_max + 1)) if self.noop_max else 0):
             self._act_frame(0)
-        if self.fire is not None:
-            self.ale.act(self.fire)
-        if self.ale.game_over():
-            self.ale.reset_game()
         self.ale.getScreenGrayscale(self._screens[1])
-        self._stack[:] = self._resize(self._screens[1])
+        self._screens[0] = self._screens[1]
+        if self.fire is not None:
+            presses = [self.actions.index(self.fire), 2][: len(self.actions) - 1]
+            for action in presses:
+                if self._skip(self.actions[action])[1]:
+                    self._reset_after_game_over()
+        np.maximum(self._screens[0], self._screens[1], out=self._pooled)
+        self._stack[:] = self._resize(self._pooled)
         self.ale.getRAM(self.ram)
         return self._stack
+
+    def _reset_after_game_over(self) -> None:
+        """The wrappers' ``if done: env.reset()`` inside a reset: a new game, its first frame."""
+        self.ale.reset_game()
+        self.ale.getScreenGrayscale(self._screens[1])
+        self._screens[0] = self._screens[1]
 
     def _act_frame(self, action: int) -> None:
         """One raw emulator frame of a no-op, resetting if the game ends during the no-ops."""
@@ -118,9 +133,8 @@ class AtariEnv:
         """Area-interpolated 84×84 grayscale frame (as gymnasium's AtariPreprocessing)."""
         return cv2.resize(frame, (OBS_SIZE, OBS_SIZE), interpolation=cv2.INTER_AREA)
 
-    def step(self, action: np.ndarray | int) -> tuple[np.ndarray, float, bool]:
-        """frame_skip emulator frames; observation = max of the last two, stacked."""
-        ale_action = self.actions[int(action)]
+    def _skip(self, ale_action: object) -> tuple[float, bool]:
+        """frame_skip frames of one action, the last two screens kept; (reward, done)."""
         reward = 0.0
         done = False
         for frame in range(self.frame_skip):
@@ -133,6 +147,11 @@ class AtariEnv:
         if self.frame_skip == 1 or done:
             self.ale.getScreenGrayscale(self._screens[1])
             self._screens[0] = self._screens[1] if self.frame_skip == 1 else self._screens[0]
+        return reward, done
+
+    def step(self, action: np.ndarray | int) -> tuple[np.ndarray, float, bool]:
+        """frame_skip emulator frames; observation = max of the last two, stacked."""
+        reward, done = self._skip(self.actions[int(action)])
         np.maximum(self._screens[0], self._screens[1], out=self._pooled)
         self._stack[:-1] = self._stack[1:]
         self._stack[-1] = self._resize(self._pooled)
@@ -141,10 +160,16 @@ class AtariEnv:
 
 
 class GymEnv:
-    """A gymnasium env with vector observations; discrete or box actions."""
+    """A gymnasium env with vector observations; discrete or box actions.
+
+    ``behaviour`` is the env's own BC callable (``env.unwrapped.behaviour``, e.g. the maze's
+    final (x, y)) or None; the ``env-behaviour`` BC reads it.
+    """
 
     def __init__(self, env_id: str) -> None:
         import gymnasium as gym
+
+        import common.maze  # noqa: F401 - registers nsres/HardMaze-v0 before gym.make
 
         try:
             self.env = gym.make(env_id)
@@ -160,6 +185,7 @@ class GymEnv:
         self.observation_shape = tuple(self.env.observation_space.shape or ())
         self.low = None if self.discrete else space.low
         self.high = None if self.discrete else space.high
+        self.behaviour = getattr(self.env.unwrapped, "behaviour", None)
 
     def reset(self, seed: int) -> np.ndarray:
         """Reset with the episode seed (gymnasium seeds its own RNG from it)."""

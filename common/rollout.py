@@ -32,10 +32,6 @@ __all__ = [
     "rollout",
 ]
 
-REF_BATCH_STRIDE = 5
-"""Keep every 5th observation of random play, so the reference batch spans more of a game."""
-
-
 @dataclass(frozen=True)
 class Task:
     """One episode to evaluate: θ + sign·σ·ε(noise_index), played from episode_seed."""
@@ -79,18 +75,19 @@ def policy_from_config(config: Config, env: Env, ref_batch: np.ndarray | None) -
 
 
 def collect_reference_batch(env: Env, size: int, seed: int) -> np.ndarray:
-    """Observations of random play for VBN (§4.3.1), fully determined by seed."""
+    """size consecutive observations of random play for VBN (§4.3.1), determined by seed.
+
+    As the published code's ``get_ref_batch``: the observation after each random step from
+    a reset, a new episode when one ends.
+    """
     rng = np.random.default_rng(seed)
     batch = np.zeros((size, *env.observation_shape), dtype=np.uint8)
-    obs, step, kept = env.reset(int(rng.integers(2**63))), 0, 0
-    while kept < size:
+    env.reset(int(rng.integers(2**63)))
+    for kept in range(size):
         obs, _, done = env.step(int(rng.integers(env.num_actions)))
-        step += 1
-        if step % REF_BATCH_STRIDE == 0:
-            batch[kept] = obs
-            kept += 1
+        batch[kept] = obs
         if done:
-            obs = env.reset(int(rng.integers(2**63)))
+            env.reset(int(rng.integers(2**63)))
     return batch
 
 

@@ -93,8 +93,28 @@ def test_with_sticky_actions_an_episode_is_still_determined_by_its_seed() -> Non
 
 
 def noops(seed: int, noop_max: int = 30) -> int:
-    """The number of no-op frames the docs say a seed draws: rng(seed).integers(0, max + 1)."""
-    return int(np.random.default_rng(seed).integers(0, noop_max + 1))
+    """The no-op frames the docs say a seed draws: rng(seed).integers(1, max + 1), as the
+    published ``NoopResetEnv`` (1..30, never 0)."""
+    return int(np.random.default_rng(seed).integers(1, noop_max + 1))
+
+
+def test_a_reset_plays_the_noops_then_fire_and_action_2_for_a_frame_skip_each(
+    frostbite: AtariEnv,
+) -> None:
+    # FireResetEnv over MaxAndSkipEnv: FIRE for 4 frames, then action 2 for 4 frames.
+    assert frostbite.fire is not None and frostbite.frame_skip == 4
+    counts = set()
+    for seed in range(6):
+        frostbite.reset(seed)
+        assert frostbite.ale.getEpisodeFrameNumber() == noops(seed) + 2 * 4
+        counts.add(noops(seed))
+    assert min(counts) >= 1
+    env = AtariEnv("frostbite", noop_max=0)
+    env.reset(0)
+    assert env.ale.getEpisodeFrameNumber() == 8
+    quiet = AtariEnv("frostbite", noop_max=0, fire_reset=False)
+    quiet.reset(0)
+    assert quiet.ale.getEpisodeFrameNumber() == 0
 
 
 def test_seeds_with_equal_noop_counts_start_alike_and_others_differ(frostbite: AtariEnv) -> None:
