@@ -22,7 +22,7 @@ from services import bench
 TINY_MASTER = {
     "strategy.population": 8,
     "env.timestep_limit": 50,
-    "strategy.noise_table_size": 1_000_000,
+    "strategy.noise_table_size": 2_000_000,
     "policy.ref_batch_size": 16,
 }
 

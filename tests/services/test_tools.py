@@ -160,7 +160,7 @@ def runs(tmp_path_factory: pytest.TempPathFactory) -> dict[str, object]:
                 "env.timestep_limit": 40,
                 "policy.ref_batch_size": 16,
                 "strategy.population": 4,
-                "strategy.noise_table_size": 1_000_000,
+                "strategy.noise_table_size": 2_000_000,
                 "run.generations": 1,
                 "run.run_id": "fb-tiny",
                 "run.out_dir": str(root / "atari"),
