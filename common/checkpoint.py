@@ -3,7 +3,8 @@ the generation, the adaptive weights and the archive version.
 
 A checkpoint holds only tensors and a JSON string, so ``torch.load(path, weights_only=True)``
 opens it (never pickle of arbitrary objects). It is written to a temporary file, fsynced and
-renamed, so a crash mid-write leaves the previous checkpoint intact.
+renamed, and the folder is fsynced after the rename, so a crash at any point leaves either the
+previous checkpoint or the new one, and a completed save survives a power loss.
 """
 
 from __future__ import annotations
@@ -16,6 +17,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from common.runfiles import replace_durably
 from common.strategy import Parent, State
 
 __all__ = ["CheckpointError", "load_checkpoint", "save_checkpoint"]
@@ -69,7 +71,7 @@ def save_checkpoint(path: str | Path, state: State, extra: dict[str, Any] | None
         torch.save(blob, f)
         f.flush()
         os.fsync(f.fileno())
-    os.replace(tmp, path)
+    replace_durably(tmp, path)
 
 
 def _load_failure(err: Exception) -> str:

@@ -1,11 +1,14 @@
 """The run folder ``runs/<run-id>/``: resolved config, per-generation metrics CSV, checkpoints.
 
 Plain file handling, no transport: the master writes here, ``plot``/``report`` read it.
+Every file that must survive a crash is fsynced, and so is the folder that holds its name
+(after a create or a rename); a file is rewritten as a new file renamed over the old one.
 """
 
 from __future__ import annotations
 
 import csv
+import errno
 import json
 import math
 import os
@@ -14,7 +17,15 @@ from typing import Any
 
 from common.config import Config, ConfigError
 
-__all__ = ["METRIC_FIELDS", "RunFiles", "to_toml"]
+__all__ = [
+    "METRIC_FIELDS",
+    "RunFiles",
+    "free_path",
+    "fsync_dir",
+    "make_dirs",
+    "replace_durably",
+    "to_toml",
+]
 
 METRIC_FIELDS = [
     "generation",
@@ -51,6 +62,45 @@ def to_toml(data: dict[str, Any]) -> str:
     return "\n".join(lines) + "\n"
 
 
+def fsync_dir(folder: str | Path) -> None:
+    """fsync a folder, so the names created or renamed in it survive a crash."""
+    fd = os.open(folder, os.O_RDONLY | getattr(os, "O_DIRECTORY", 0))
+    try:
+        os.fsync(fd)
+    except OSError as err:  # a filesystem that cannot fsync folders has nothing to flush
+        if err.errno not in (errno.EINVAL, errno.ENOTSUP, errno.EBADF):
+            raise
+    finally:
+        os.close(fd)
+
+
+def make_dirs(folder: str | Path) -> None:
+    """``mkdir -p`` folder, fsyncing the parent of every folder it creates."""
+    missing: list[Path] = []
+    path = Path(folder)
+    while not path.is_dir():
+        missing.append(path)
+        path = path.parent
+    for path in reversed(missing):
+        path.mkdir(exist_ok=True)
+        fsync_dir(path.parent)
+
+
+def replace_durably(tmp: str | Path, path: str | Path) -> None:
+    """Rename the (already fsynced) tmp over path, then fsync the folder that holds both."""
+    os.replace(tmp, path)
+    fsync_dir(Path(path).parent)
+
+
+def free_path(path: str | Path, suffix: str) -> Path:
+    """``path.suffix``, or ``path.suffix.N`` for the first N that is not taken yet."""
+    base = Path(path)
+    candidate, n = base.with_name(f"{base.name}.{suffix}"), 1
+    while candidate.exists():
+        candidate, n = base.with_name(f"{base.name}.{suffix}.{n}"), n + 1
+    return candidate
+
+
 class RunFiles:
     """Paths and writers of one run folder."""
 
@@ -72,7 +122,7 @@ class RunFiles:
         """Make the folders and write the resolved config (ConfigError if it cannot)."""
         try:
             for folder in (self.root, self.checkpoints, self.archive_dir, self.logs):
-                folder.mkdir(parents=True, exist_ok=True)
+                make_dirs(folder)
             self.config_path.write_text(to_toml(config.to_dict()))
         except OSError as err:
             raise ConfigError(
@@ -87,7 +137,8 @@ class RunFiles:
 
     def append_metrics(self, row: dict[str, Any]) -> None:
         """Append one generation's row (header on first write), flushed to disk."""
-        new = not self.metrics_path.exists() or self.metrics_path.stat().st_size == 0
+        created = not self.metrics_path.exists()
+        new = created or self.metrics_path.stat().st_size == 0
         with open(self.metrics_path, "a", newline="") as f:
             writer = csv.DictWriter(f, fieldnames=METRIC_FIELDS, extrasaction="ignore")
             if new:
@@ -95,14 +146,24 @@ class RunFiles:
             writer.writerow({k: _cell(row.get(k, "")) for k in METRIC_FIELDS})
             f.flush()
             os.fsync(f.fileno())
+        if created:
+            fsync_dir(self.root)
 
     def truncate_metrics(self, generations: int) -> None:
-        """Keep only rows of generations < generations (before resuming from a checkpoint)."""
-        rows = self.read_metrics()
-        self.metrics_path.unlink(missing_ok=True)
-        for row in rows:
-            if int(row["generation"]) < generations:
-                self.append_metrics(row)
+        """Keep only rows of generations < generations (before resuming from a checkpoint).
+
+        The kept rows go to a new file that is fsynced and renamed over ``metrics.csv``, so a
+        crash at any point leaves either the old history or the truncated one, never less.
+        """
+        rows = [row for row in self.read_metrics() if int(row["generation"]) < generations]
+        tmp = self.metrics_path.with_name(self.metrics_path.name + ".tmp")
+        with open(tmp, "w", newline="") as f:
+            writer = csv.DictWriter(f, fieldnames=METRIC_FIELDS, extrasaction="ignore")
+            writer.writeheader()
+            writer.writerows({k: _cell(row.get(k, "")) for k in METRIC_FIELDS} for row in rows)
+            f.flush()
+            os.fsync(f.fileno())
+        replace_durably(tmp, self.metrics_path)
 
     def read_metrics(self) -> list[dict[str, str]]:
         """Every row of the metrics CSV, as strings."""

@@ -154,3 +154,48 @@ def test_missing_foreign_and_other_version_checkpoints_raise(tmp_path: Path) -> 
 
 def test_checkpoint_error_is_a_value_error() -> None:
     assert issubclass(CheckpointError, ValueError)
+
+
+def test_save_fsyncs_the_file_then_renames_then_fsyncs_the_folder(
+    cartpole_config, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import os
+
+    state = init(cartpole_config(), [np.arange(5, dtype=np.float32)] * 2, 3)
+    events: list[tuple[str, str]] = []
+    real_fsync, real_replace = os.fsync, os.replace
+
+    def fsync(fd: int) -> None:
+        events.append(("fsync", os.readlink(f"/proc/self/fd/{fd}")))
+        real_fsync(fd)
+
+    def replace(src, dst) -> None:
+        events.append(("replace", str(dst)))
+        real_replace(src, dst)
+
+    monkeypatch.setattr(os, "fsync", fsync)
+    monkeypatch.setattr(os, "replace", replace)
+    save_checkpoint(tmp_path / "latest.pt", state)
+    # Without the last fsync a power loss after the rename could bring the old file back.
+    assert events == [("fsync", str(tmp_path / "latest.pt.tmp")),
+                      ("replace", str(tmp_path / "latest.pt")),
+                      ("fsync", str(tmp_path))]
+
+
+def test_a_crash_before_the_rename_keeps_the_previous_checkpoint(
+    cartpole_config, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import os
+
+    first = init(cartpole_config(), [np.arange(5, dtype=np.float32)] * 2, 3)
+    save_checkpoint(tmp_path / "latest.pt", first)
+    second = dataclasses.replace(first, generation=first.generation + 1)
+
+    def crash(*_args) -> None:
+        raise KeyboardInterrupt  # the process dies here
+
+    monkeypatch.setattr(os, "replace", crash)
+    with pytest.raises(KeyboardInterrupt):
+        save_checkpoint(tmp_path / "latest.pt", second)
+    monkeypatch.undo()
+    assert_same_state(load_checkpoint(tmp_path / "latest.pt")[0], first)
