@@ -1,10 +1,11 @@
 """The ``nsres`` command: run a whole experiment locally, or one service for lab machines.
 
     nsres run [--preset quickstart] [--workers N] [--set section.field=value ...]
+              [--listen tcp/0.0.0.0:7447]
     nsres master  --config FILE | --preset NAME  [--resume] [--connect/--listen ...]
     nsres archive [--run ID] [--data-dir runs]   [--connect/--listen ...]
     nsres worker  [--run ID] [--batch 1]         [--connect/--listen ...]
-    nsres router  [--listen tcp/0.0.0.0:7447]
+    nsres router  [--listen tcp/127.0.0.1:7447]
 
 Every option can also come from an environment variable NSRES_<OPTION> (``--data-dir`` is
 NSRES_DATA_DIR), so the same start-up lines work under systemd, slurm or ssh loops.
@@ -194,7 +195,7 @@ def cmd_run(args: argparse.Namespace) -> int:
         require_tensorboard()
         os.environ["NSRES_TENSORBOARD"] = "1"  # the master child takes its flag from here
     try:
-        return launch(config, workers, args.resume, args.log_format, args.log_level)
+        return launch(config, workers, args.resume, args.log_format, args.log_level, args.listen)
     finally:
         if args.tensorboard and previous is None:
             del os.environ["NSRES_TENSORBOARD"]
@@ -255,6 +256,15 @@ def build_parser(only: str | None = None) -> argparse.ArgumentParser:
             )
         if name == "run":
             p.add_argument("--workers", help="worker processes (default: one per core)")
+            p.add_argument(
+                "--listen",
+                metavar="ENDPOINT",
+                action="append",
+                default=None,
+                help="also listen here so others can attach (status, spy, more workers), "
+                "e.g. tcp/0.0.0.0:7447; the bus is open to anyone who reaches it "
+                "(repeatable; env NSRES_LISTEN, comma-separated)",
+            )
         if name == "master":
             p.add_argument("--lease", default="600", help="seconds a worker may hold a task")
             p.add_argument("--no-progress", action="store_true", help="no progress bar")

@@ -1,27 +1,63 @@
-"""``nsres run``: an in-process zenoh router on loopback, then archive, master and workers
-as separate processes (spawned as fresh interpreters: a forked child hangs in zenoh.open).
+"""``nsres run``: an in-process zenoh router, then archive, master and workers as separate
+processes (spawned as fresh interpreters: a forked child hangs in zenoh.open), supervised.
 
+The router always listens on a private loopback port, which the children connect to;
+``--listen`` adds endpoints for others (``nsres status``, ``nsres spy``, extra workers).
 The master inherits the terminal (progress bar and one line per generation); archive and
-workers log to ``runs/<run-id>/logs/``. When the master finishes, everything else is
-stopped with SIGTERM; Ctrl-C stops everything.
+workers log to ``runs/<run-id>/logs/``.
+
+Supervision, as compose's restart policies: an archive that exits, or a worker that fails,
+is started again with a log line; one that dies ``RESTART_LIMIT`` times within
+``RESTART_WINDOW_S`` ends the run with one error line.  A master that dies ends the run
+with its exit code and the ``--resume`` command that continues it.  When the master
+finishes, everything else is stopped with SIGTERM; Ctrl-C or SIGTERM stops everything.
 """
 
 from __future__ import annotations
 
+import contextlib
 import logging
+import os
+import re
+import shlex
 import signal
 import socket
 import subprocess
 import sys
+import threading
 import time
+from collections import deque
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass, field
 from pathlib import Path
+from types import FrameType
+from typing import Final
 
 import zenoh
 
+from common.bus import BusError, ZenohArgsError, check_endpoint
 from common.config import Config
 from common.runfiles import RunFiles
 
 log = logging.getLogger("nsres.run")
+
+RESTART_LIMIT: Final = 3
+"""Deaths of one child within RESTART_WINDOW_S that end the run instead of a restart."""
+
+RESTART_WINDOW_S: Final = 60.0
+"""The window, in seconds, of the give-up rule."""
+
+POLL_S: Final = 0.1
+"""Seconds between two looks at the children."""
+
+_WILDCARD_HOSTS: Final = frozenset({"0.0.0.0", "[::]", "::"})
+
+
+class GiveUp(RuntimeError):
+    """A child keeps dying: the run ends instead of restarting it again."""
+
+
+# ---------------------------------------------------------------------------- the router
 
 
 def free_port() -> int:
@@ -31,25 +67,78 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
-def router_config(endpoint: str) -> zenoh.Config:
-    """Router mode on one loopback endpoint, multicast scouting off."""
+def check_listen(endpoints: list[str], source: str = "--listen") -> list[str]:
+    """Valid ``--listen`` endpoints with a fixed port (one can attach to them), else raise."""
+    checked = [check_endpoint(e, source, listen=True) for e in endpoints if e.strip()]
+    for endpoint in checked:
+        if re.search(r":0(?:[?#].*)?$", endpoint):
+            raise ZenohArgsError(
+                f"{source} {endpoint!r}: nsres run needs a fixed port to say where to "
+                "attach, e.g. tcp/0.0.0.0:7447"
+            )
+    return checked
+
+
+def router_config(endpoints: list[str]) -> zenoh.Config:
+    """Router mode on the given listen endpoints, multicast scouting off."""
     conf = zenoh.Config()
     conf.insert_json5("mode", '"router"')
-    conf.insert_json5("listen/endpoints", f'["{endpoint}"]')
+    conf.insert_json5("listen/endpoints", "[" + ", ".join(f'"{e}"' for e in endpoints) + "]")
     conf.insert_json5("scouting/multicast/enabled", "false")
     return conf
 
 
-def _service(
-    command: str,
-    endpoint: str,
-    extra: list[str],
-    log_file: Path | None,
-    log_format: str,
-    log_level: str,
-) -> subprocess.Popen:
-    """Start `python -m services.cli COMMAND` connected as a client to endpoint."""
-    argv = [
+def open_router(endpoints: list[str]) -> zenoh.Session:
+    """Open the run's router, or raise a one-line BusError (e.g. a port already in use)."""
+    try:
+        return zenoh.open(router_config(endpoints))
+    except zenoh.ZError as exc:
+        reason = re.sub(r" at \S+\.rs:\d+\.?", "", str(exc)).strip()
+        raise BusError(f"cannot start the router on {', '.join(endpoints)}: {reason}") from None
+
+
+def this_host() -> str:
+    """This machine's address as others would reach it (the host name if there is no route)."""
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        try:
+            s.connect(("10.255.255.255", 1))  # UDP: picks the outgoing interface, sends nothing
+            return s.getsockname()[0]
+        except OSError:
+            return socket.gethostname()
+
+
+def _host(endpoint: str) -> str:
+    """The host part of PROTO/HOST:PORT (empty for other endpoints)."""
+    addr = re.split(r"[?#]", endpoint.partition("/")[2], maxsplit=1)[0]
+    return addr.rpartition(":")[0]
+
+
+def is_loopback(endpoint: str) -> bool:
+    """Whether an endpoint is reachable from this machine only."""
+    if endpoint.partition("/")[0] in ("unixsock-stream", "unixpipe"):
+        return True
+    host = _host(endpoint).strip("[]")
+    return host == "localhost" or host.startswith("127.") or host == "::1"
+
+
+def attach_endpoint(listen: str) -> str:
+    """The endpoint to --connect to for a listen endpoint (a wildcard host becomes ours)."""
+    proto, _, rest = listen.partition("/")
+    addr = re.split(r"[?#]", rest, maxsplit=1)[0]
+    host, sep, port = addr.rpartition(":")
+    if not sep or host not in _WILDCARD_HOSTS:
+        return f"{proto}/{addr}"
+    return f"{proto}/{this_host()}:{port}"
+
+
+# ---------------------------------------------------------------------------- children
+
+
+def service_argv(
+    command: str, endpoint: str, extra: list[str], log_format: str, log_level: str
+) -> list[str]:
+    """`python -m services.cli COMMAND` as a client of endpoint."""
+    return [
         sys.executable,
         "-m",
         "services.cli",
@@ -64,11 +153,114 @@ def _service(
         log_level,
         *extra,
     ]
-    out = open(log_file, "ab") if log_file else None  # noqa: SIM115 - owned by the child
-    return subprocess.Popen(argv, stdout=out, stderr=subprocess.STDOUT if out else None)
 
 
-def _stop(procs: list[subprocess.Popen], timeout: float = 15.0) -> None:
+def spawn(argv: list[str], log_file: Path | None) -> subprocess.Popen:
+    """Start argv, appending its output to log_file (or inheriting the terminal)."""
+    if log_file is None:
+        return subprocess.Popen(argv)
+    with open(log_file, "ab") as out:  # the child keeps its own copy of the descriptor
+        return subprocess.Popen(argv, stdout=out, stderr=subprocess.STDOUT)
+
+
+def describe_exit(code: int) -> str:
+    """'exit code 3' or 'killed by SIGKILL'."""
+    if code >= 0:
+        return f"exit code {code}"
+    with contextlib.suppress(ValueError):
+        return f"killed by {signal.Signals(-code).name}"
+    return f"killed by signal {-code}"
+
+
+def shell_code(code: int) -> int:
+    """A Popen return code as a shell reports it: 128 + N for death by signal N."""
+    return 128 - code if code < 0 else code
+
+
+@dataclass
+class Child:
+    """One supervised service: how to start it (given its restart count) and its history."""
+
+    name: str
+    start: Callable[[int], subprocess.Popen]
+    restart_after_exit_0: bool
+    """True for a service that never leaves by itself (the archive); workers leave with 0."""
+    log_file: Path | None = None
+    proc: subprocess.Popen | None = None
+    restarts: int = 0
+    deaths: deque[float] = field(default_factory=deque)
+    finished: bool = False
+
+    def launch(self) -> None:
+        """Start (or start again) the process."""
+        self.proc = self.start(self.restarts)
+
+
+class Supervisor:
+    """Restarts children that die, and gives up on one that dies too often."""
+
+    def __init__(
+        self,
+        children: list[Child],
+        limit: int = RESTART_LIMIT,
+        window: float = RESTART_WINDOW_S,
+        clock: Callable[[], float] = time.monotonic,
+    ) -> None:
+        self.children, self.limit, self.window, self.clock = children, limit, window, clock
+
+    def start(self) -> None:
+        """Start every child."""
+        for child in self.children:
+            child.launch()
+
+    def check(self) -> None:
+        """Handle every child that has exited since the last check (GiveUp if one must)."""
+        for child in self.children:
+            code = None if child.finished or child.proc is None else child.proc.poll()
+            if code is not None:
+                self._exited(child, code)
+
+    def _exited(self, child: Child, code: int) -> None:
+        """Restart a child that died, or mark one that left as finished."""
+        if code == 0 and not child.restart_after_exit_0:
+            child.finished = True
+            log.debug("%s left (exit code 0)", child.name)
+            return
+        now = self.clock()
+        child.deaths.append(now)
+        while child.deaths and child.deaths[0] < now - self.window:
+            child.deaths.popleft()
+        if len(child.deaths) >= self.limit:
+            where = f"; see {child.log_file}" if child.log_file else ""
+            raise GiveUp(
+                f"{child.name} died {len(child.deaths)} times within {self.window:g} s "
+                f"(last: {describe_exit(code)}); giving up{where}"
+            )
+        child.restarts += 1
+        log.warning(
+            "%s died (%s); restarting it (death %d within %g s; the run gives up at %d)",
+            child.name,
+            describe_exit(code),
+            len(child.deaths),
+            self.window,
+            self.limit,
+        )
+        child.launch()
+
+    def watch(self, main: subprocess.Popen) -> int:
+        """Supervise until main exits; return its exit code (GiveUp if a child must stop)."""
+        while main.poll() is None:
+            self.check()
+            with contextlib.suppress(subprocess.TimeoutExpired):
+                main.wait(POLL_S)
+        return main.returncode
+
+    def procs(self) -> list[subprocess.Popen]:
+        """The current process of every child."""
+        return [c.proc for c in self.children if c.proc is not None]
+
+
+def stop(procs: list[subprocess.Popen], timeout: float = 15.0) -> None:
     """SIGTERM every child still running, then SIGKILL the ones that do not leave in time."""
     for p in procs:
         if p.poll() is None:
@@ -82,62 +274,155 @@ def _stop(procs: list[subprocess.Popen], timeout: float = 15.0) -> None:
             p.wait()
 
 
+def _interrupt(_signum: int, _frame: FrameType | None) -> None:
+    """SIGTERM ends the run as Ctrl-C does."""
+    raise KeyboardInterrupt
+
+
+@contextlib.contextmanager
+def sigterm_interrupts() -> Iterator[None]:
+    """While inside, SIGTERM raises KeyboardInterrupt (main thread only)."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    previous = signal.signal(signal.SIGTERM, _interrupt)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+
+
+# ---------------------------------------------------------------------------- the run
+
+
+@dataclass(frozen=True)
+class RunPlan:
+    """What one `nsres run` starts, and how to say it again with --resume."""
+
+    config: Config
+    files: RunFiles
+    workers: int
+    listen: list[str]
+    log_format: str
+    log_level: str
+
+    def resume_command(self) -> str:
+        """The exact `nsres run --resume` line that continues this run."""
+        words = ["nsres", "run", "--resume", "--run-id", self.config.run.run_id]
+        if self.config.run.out_dir != "runs":
+            words += ["--out-dir", self.config.run.out_dir]
+        words += ["--workers", str(self.workers)]
+        for endpoint in self.listen:
+            words += ["--listen", endpoint]
+        if os.environ.get("NSRES_TENSORBOARD", "").lower() in ("1", "true", "yes", "on"):
+            words.append("--tensorboard")
+        return shlex.join(words)
+
+    def children(self, endpoint: str) -> list[Child]:
+        """The archive and the workers, each started as a client of endpoint."""
+        run = ["--run", self.config.run.run_id]
+        archive_log = self.files.logs / "archive.log"
+        archive_args = [*run, "--data-dir", self.config.run.out_dir]
+        archive = Child(
+            "archive",
+            lambda _n: spawn(self._argv("archive", endpoint, archive_args), archive_log),
+            restart_after_exit_0=True,
+            log_file=archive_log,
+        )
+        return [archive, *(self._worker(i, endpoint) for i in range(self.workers))]
+
+    def _worker(self, i: int, endpoint: str) -> Child:
+        """Worker i; a restarted one takes a fresh id (local-i-rN) on the bus."""
+        log_file = self.files.logs / f"worker-{i}.log"
+
+        def start(restarts: int) -> subprocess.Popen:
+            worker_id = f"local-{i}" + (f"-r{restarts}" if restarts else "")
+            extra = ["--run", self.config.run.run_id, "--worker-id", worker_id]
+            return spawn(self._argv("worker", endpoint, extra), log_file)
+
+        return Child(f"worker {i}", start, restart_after_exit_0=False, log_file=log_file)
+
+    def master(self, endpoint: str, resume: bool) -> subprocess.Popen:
+        """The master, on the terminal."""
+        extra = ["--config", str(self.files.config_path)] + (["--resume"] if resume else [])
+        return spawn(self._argv("master", endpoint, extra), None)
+
+    def _argv(self, command: str, endpoint: str, extra: list[str]) -> list[str]:
+        return service_argv(command, endpoint, extra, self.log_format, self.log_level)
+
+
+def _announce(plan: RunPlan, private: str) -> None:
+    """Log the run's router and, in one line, where others can attach."""
+    workers = f"{plan.workers} worker{'s' if plan.workers != 1 else ''}"
+    log.info(
+        "run %s: %s, logs in %s; services on %s",
+        plan.config.run.run_id,
+        workers,
+        plan.files.logs,
+        private,
+    )
+    public = attach_endpoint(plan.listen[0]) if plan.listen else private
+    log.info("attach with: nsres status --mode client --connect %s", public)
+    for endpoint in plan.listen:
+        if not is_loopback(endpoint):
+            log.warning(
+                "--listen %s: the bus has no authentication; anyone who can reach it can "
+                "steer the run (docs/security.md secures it)",
+                endpoint,
+            )
+
+
+def _supervise(plan: RunPlan, endpoint: str, resume: bool) -> int:
+    """Start the services, supervise them until the master exits; return the run's code."""
+    supervisor = Supervisor(plan.children(endpoint))
+    supervisor.start()
+    master = plan.master(endpoint, resume)
+    run_id = plan.config.run.run_id
+    try:
+        with sigterm_interrupts():
+            code = supervisor.watch(master)
+    except KeyboardInterrupt:
+        log.info("interrupted: stopping the run; continue with: %s", plan.resume_command())
+        return 130
+    except GiveUp as err:
+        log.error("run %s: %s", run_id, err)
+        log.info("continue with: %s", plan.resume_command())
+        return 1
+    finally:
+        stop([master, *supervisor.procs()])
+    if code != 0:
+        log.error(
+            "run %s: the master died (%s); the run ends with exit code %d",
+            run_id,
+            describe_exit(code),
+            shell_code(code),
+        )
+        log.info("continue with: %s", plan.resume_command())
+    return shell_code(code)
+
+
 def launch(
     config: Config,
     workers: int,
     resume: bool = False,
     log_format: str = "plain",
     log_level: str = "info",
+    listen: list[str] | None = None,
 ) -> int:
-    """Run one experiment on this machine; returns the master's exit code."""
+    """Run one experiment on this machine; returns the master's exit code (1 on give-up)."""
     from services.master.main import check_run_folder
 
+    endpoints = check_listen(listen or [])
     files = RunFiles(Path(config.run.out_dir) / config.run.run_id)
     if resume and files.config_path.exists():
         config = files.load_config()
     check_run_folder(config, resume)
     files.create(config)
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
-    with zenoh.open(router_config(endpoint)):
-        log.info(
-            "run %s: router %s, %d workers, logs in %s",
-            config.run.run_id,
-            endpoint,
-            workers,
-            files.logs,
-        )
-        run = ["--run", config.run.run_id]
-        archive = _service(
-            "archive",
-            endpoint,
-            [*run, "--data-dir", config.run.out_dir],
-            files.logs / "archive.log",
-            log_format,
-            log_level,
-        )
-        pool = [
-            _service(
-                "worker",
-                endpoint,
-                [*run, "--worker-id", f"local-{i}"],
-                files.logs / f"worker-{i}.log",
-                log_format,
-                log_level,
-            )
-            for i in range(workers)
-        ]
-        master_args = ["--config", str(files.config_path)] + (["--resume"] if resume else [])
-        master = _service("master", endpoint, master_args, None, log_format, log_level)
-        try:
-            code = master.wait()
-        except KeyboardInterrupt:
-            log.info(
-                "interrupted: stopping the run (resume with --resume --run-id %s)",
-                config.run.run_id,
-            )
-            code = 130
-        finally:
-            _stop([master, *pool, archive])
+    plan = RunPlan(config, files, workers, endpoints, log_format, log_level)
+    private = f"tcp/127.0.0.1:{free_port()}"
+    with open_router([private, *plan.listen]):
+        _announce(plan, private)
+        code = _supervise(plan, private, resume)
     if code == 0:
         log.info("run %s finished: %s", config.run.run_id, files.root)
     return code

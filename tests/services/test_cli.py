@@ -35,6 +35,8 @@ def nsres(*args: str, timeout: float = 60) -> subprocess.CompletedProcess:
         (["worker", "--connect", "not an endpoint"], "--connect"),
         (["worker", "--router-timeout", "-5"], "--router-timeout"),
         (["run", "--out-dir", "/proc/nsres-no-such-dir", "--generations", "1"], "run.out_dir"),
+        (["run", "--listen", "not an endpoint"], "--listen"),
+        (["run", "--listen", "tcp/0.0.0.0:0"], "--listen"),
     ],
 )
 def test_bad_values_fail_at_start_naming_the_field(args: list[str], named: str) -> None:
@@ -53,6 +55,28 @@ def test_environment_variables_set_options(tmp_path) -> None:
         env={"NSRES_WORKERS": "0", "PATH": "/usr/bin:/bin"},
     )
     assert env_result.returncode == 2 and "--workers" in env_result.stderr
+    listen_result = subprocess.run(
+        [sys.executable, "-m", "services.cli", "run"],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        env={"NSRES_LISTEN": "tcp/0.0.0.0:0", "PATH": "/usr/bin:/bin"},
+    )
+    assert listen_result.returncode == 2 and "--listen 'tcp/0.0.0.0:0'" in listen_result.stderr
+
+
+def test_nsres_run_on_a_listen_port_in_use_says_so_in_one_line(tmp_path) -> None:
+    import socket
+
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen()
+        endpoint = f"tcp/127.0.0.1:{taken.getsockname()[1]}"
+        result = nsres("run", "--out-dir", str(tmp_path), "--listen", endpoint)
+    assert result.returncode == 1, result.stderr
+    assert "nsres run: cannot start the router on " in result.stderr
+    assert endpoint in result.stderr and "Address already in use" in result.stderr
+    assert "Traceback" not in result.stderr and ".rs:" not in result.stderr
 
 
 def test_worker_with_unreachable_router_says_so_and_joins_when_it_comes_up(tmp_path) -> None:
