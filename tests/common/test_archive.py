@@ -1,4 +1,5 @@
-"""The archive: append-only, idempotent by index, durable, torn tails dropped, versioned reads."""
+"""The archive: append-only, idempotent by index, durable, torn final records dropped,
+versioned reads."""
 
 from __future__ import annotations
 
@@ -132,7 +133,8 @@ def test_appended_garbage_is_dropped(tmp_path: Path, garbage: bytes) -> None:
     assert same(Archive(tmp_path).bcs, [*bcs, new])
 
 
-def test_corrupt_middle_record_keeps_the_prefix(tmp_path: Path) -> None:
+def test_corrupt_final_record_is_dropped_as_a_torn_one(tmp_path: Path) -> None:
+    # A bad record anywhere else stops the open: tests/common/test_archive_durability.py
     bcs = filled(tmp_path, 3)
     blob = bytearray((tmp_path / "archive.bin").read_bytes())
     blob[-5] ^= 0xFF  # flip a byte inside the last record's payload: its CRC fails
