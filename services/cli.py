@@ -219,6 +219,11 @@ PLUGINS: dict[str, tuple[str, str, bool]] = {
     "replay": ("services.replay", "play a checkpoint's parent, write MP4 or GIF", False),
     "eval": ("services.replay", "mean, max and std of a checkpoint's return", False),
     "bench": ("services.bench", "performance figures beside their references (issue 5)", False),
+    "archive-repair": (
+        "services.archive.repair",
+        "copy the good records of a damaged archive.bin to a new file, keep the old aside",
+        False,
+    ),
 }
 """Commands that live in their own module (inspection, benchmarks, experiment tools)."""
 

@@ -1,0 +1,278 @@
+"""Faults of archive.bin against the real archive service on a real router, and the repair.
+
+A damaged record in the middle stops the service at start with one line naming the file and
+the byte offset, leaving the file as it was; ``nsres archive-repair`` keeps the good records
+and the damaged file; a failed fsync or write inside the running service (injected into that
+process) is answered with an error, never an ack, and a restarted service holds every BC it
+acknowledged.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import signal
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import zenoh
+
+from common import wire
+from common.archive import Archive, ArchiveFileError, try_lock
+from common.bus import MasterBus
+from services.cli import main as nsres
+from tests.common.test_archive_durability import filled, flip, ram_bcs, same
+from tests.services.conftest import Cluster, wait_for
+
+
+def repair(capsys: pytest.CaptureFixture[str], *args: str) -> tuple[int, str, str]:
+    code = nsres(["archive-repair", *args])
+    out, err = capsys.readouterr()
+    return code, out, err
+
+
+def test_repair_keeps_the_good_records_and_the_damaged_file(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    run = tmp_path / "run"
+    bcs, starts = filled(run / "archive", 10)
+    damaged = flip(run / "archive", starts[3] + 30)
+    code, out, _ = repair(capsys, str(run))
+    assert code == 0, out
+    assert "3 good records (indices 0-2) are kept" in out
+    assert f"dropped: bytes {starts[3]}-{starts[4] - 1}" in out  # record 3 itself
+    assert "6 records from index 4 on, which follow the lost record 3" in out
+    asides = list((run / "archive").glob("archive.bin.damaged-*"))
+    assert len(asides) == 1 and asides[0].read_bytes() == damaged
+    assert str(asides[0]) in out
+    repaired = Archive(run / "archive")
+    assert same(repaired.bcs, bcs[:3])
+    assert repaired.add(3, bcs[3])  # and it grows again from there
+    repaired.close()
+    code, out, _ = repair(capsys, str(run / "archive" / "archive.bin"))
+    assert code == 0 and "is intact: nothing to repair" in out
+
+
+def test_repair_drops_a_second_copy_and_keeps_everything_else(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    bcs, starts = filled(tmp_path, 4)
+    blob = (tmp_path / "archive.bin").read_bytes()
+    twice = blob[: starts[2]] + blob[starts[1] : starts[2]] + blob[starts[2] :]
+    (tmp_path / "archive.bin").write_bytes(twice)
+    code, out, _ = repair(capsys, str(tmp_path))
+    assert code == 0 and "a second copy of record 1" in out
+    assert same(Archive(tmp_path).bcs, bcs)
+
+
+def test_repair_dry_run_changes_nothing(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    _, starts = filled(tmp_path, 6)
+    damaged = flip(tmp_path, starts[2] + 5)
+    code, out, _ = repair(capsys, str(tmp_path), "--dry-run")
+    assert code == 0 and "dry run: nothing was changed" in out and "dropped: bytes" in out
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["archive.bin"]
+    assert (tmp_path / "archive.bin").read_bytes() == damaged
+
+
+def test_repair_refuses_a_file_held_by_a_live_archive_and_vice_versa(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    filled(tmp_path, 2)
+    live = Archive(tmp_path)
+    code, _, err = repair(capsys, str(tmp_path))
+    assert code == 2 and "open in a running archive service; stop it first" in err
+    live.close()
+    fd = os.open(tmp_path / "archive.bin", os.O_RDONLY)
+    assert try_lock(fd, exclusive=True)  # a repair in progress
+    with pytest.raises(ArchiveFileError, match="locked by a running nsres archive-repair"):
+        Archive(tmp_path)
+    os.close(fd)
+
+
+@pytest.mark.parametrize("make", ["missing", "empty folder"])
+def test_repair_of_a_path_without_an_archive_is_one_line(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], make: str
+) -> None:
+    target = tmp_path / "nothing"
+    if make == "empty folder":
+        target.mkdir()
+    code, out, err = repair(capsys, str(target))
+    assert code == 2 and out == "" and err.count("\n") == 1
+    assert err.startswith(f"nsres archive-repair: {target}:")
+
+
+def test_repair_warns_when_the_checkpoint_needs_lost_bcs(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], cartpole_config
+) -> None:
+    import dataclasses
+
+    from common.checkpoint import save_checkpoint
+    from common.strategy import init
+
+    run = tmp_path / "run"
+    _, starts = filled(run / "archive", 6)
+    state = init(cartpole_config(), [np.zeros(3, np.float32)] * 2, 3)
+    (run / "checkpoints").mkdir()
+    save_checkpoint(run / "checkpoints" / "latest.pt", dataclasses.replace(state, archive_size=6))
+    flip(run / "archive", starts[4] + 30)
+    code, out, _ = repair(capsys, str(run))
+    assert code == 0
+    assert "taken with 6 BCs in the archive and only 4 are left" in out
+
+
+# -- the real archive service -------------------------------------------------------------
+
+FAULTY_ARCHIVE = """
+import errno, os, sys
+kind, at = os.environ["NSRES_TEST_FAIL"], int(os.environ["NSRES_TEST_FAIL_AT"])
+real, calls = getattr(os, kind), []
+
+def on_archive(fd):
+    try:
+        return os.readlink(f"/proc/self/fd/{fd}").endswith("/archive.bin")
+    except OSError:
+        return False
+
+def fsync(fd):
+    if on_archive(fd):
+        calls.append(fd)
+        if len(calls) == at:
+            raise OSError(errno.EIO, "Input/output error (injected)")
+    return real(fd)
+
+def write(fd, data):
+    if on_archive(fd):
+        calls.append(fd)
+        if len(calls) == at:
+            real(fd, bytes(data[: len(data) // 2]))
+            raise OSError(errno.ENOSPC, "No space left on device (injected)")
+    return real(fd, data)
+
+setattr(os, kind, fsync if kind == "fsync" else write)
+from services.cli import console
+console()
+"""
+"""``nsres archive ...`` whose kind-th (write or fsync) call on archive.bin fails, once."""
+
+
+def start_faulty_archive(cluster: Cluster, name: str, kind: str, at: int) -> None:
+    """The archive service of the cluster's run, with one injected failure of os.<kind>."""
+    run = cluster.config.run
+    argv = [sys.executable, "-c", FAULTY_ARCHIVE, "archive", "--run", run.run_id,
+            "--data-dir", run.out_dir, "--mode", "client", "--connect", cluster.endpoint]
+    env = dict(os.environ, PYTHONUNBUFFERED="1", NSRES_TEST_FAIL=kind,
+               NSRES_TEST_FAIL_AT=str(at))
+    log = open(cluster.logs / f"{name}.log", "ab")  # noqa: SIM115 - closed with the process
+    cluster.procs[name] = subprocess.Popen(argv, stdout=log, stderr=subprocess.STDOUT, env=env)
+
+
+class Master:
+    """The test's own client of the archive, as the master would be."""
+
+    def __init__(self, cluster: Cluster) -> None:
+        conf = zenoh.Config()
+        conf.insert_json5("mode", '"client"')
+        conf.insert_json5("connect/endpoints", f'["{cluster.endpoint}"]')
+        conf.insert_json5("scouting/multicast/enabled", "false")
+        self.session = zenoh.open(conf)
+        self.bus = MasterBus(self.session, cluster.config.run.run_id)
+
+    def add(self, index: int, bc: np.ndarray) -> wire.ArchiveAck | wire.Error:
+        """Send one add, waiting for the archive to come up and answer."""
+        add = wire.ArchiveAdd(run=self.bus.run, index=index, bc=wire.pack_bc(bc),
+                              generation=index, parent=0)
+        return wait_for(lambda: self.bus.add_to_archive(add, 5.0), 120, f"an answer to add {index}")
+
+    def size(self) -> int:
+        info = wait_for(lambda: self.bus.archive_info(5.0), 60, "archive info")
+        assert isinstance(info, wire.ArchiveInfo), info
+        return info.size
+
+    def close(self) -> None:
+        self.bus.close()
+        self.session.close()
+
+
+@pytest.fixture
+def master_of():
+    """Make test-side archive clients, closed after the test."""
+    made: list[Master] = []
+
+    def make(cluster: Cluster) -> Master:
+        made.append(Master(cluster))
+        return made[-1]
+
+    yield make
+    for master in made:
+        master.close()
+
+
+def test_the_service_refuses_a_damaged_archive_then_serves_the_repaired_one(
+    cluster_factory, master_of
+) -> None:
+    cluster = cluster_factory("damaged")
+    where = cluster.files.archive_dir
+    bcs, starts = filled(where, 10)
+    damaged = flip(where, starts[3] + 30)
+    cluster.archive()
+    assert cluster.wait_exit("archive", 120) == 1
+    log = cluster.log("archive")
+    line = re.search(r".*is damaged at byte offset (\d+) .*", log)
+    assert line and int(line.group(1)) == starts[3], log
+    assert str(where / "archive.bin") in line.group(0) and "Traceback" not in log
+    assert (where / "archive.bin").read_bytes() == damaged  # kept as it was
+
+    repaired = subprocess.run(
+        [sys.executable, "-m", "services.cli", "archive-repair", str(cluster.files.root)],
+        capture_output=True, text=True, timeout=120,
+    )
+    assert repaired.returncode == 0, repaired.stdout + repaired.stderr
+    assert "3 good records (indices 0-2) are kept" in repaired.stdout
+    aside = next(where.glob("archive.bin.damaged-*"))
+    assert aside.read_bytes() == damaged
+
+    cluster.archive(name="archive-again")
+    cluster.wait_log("archive-again", r"3 BCs loaded", 120)
+    master = master_of(cluster)
+    assert master.size() == 3
+    assert isinstance(master.add(3, bcs[3]), wire.ArchiveAck)
+    cluster.kill("archive-again", signal.SIGTERM)
+    reopened = Archive(where)
+    assert same(reopened.bcs, bcs[:4])
+    reopened.close()
+
+
+@pytest.mark.parametrize("kind", ["fsync", "write"])
+def test_a_failed_fsync_or_write_in_the_service_loses_no_acknowledged_bc(
+    cluster_factory, master_of, kind: str
+) -> None:
+    cluster = cluster_factory(f"fail-{kind}")
+    bcs, acked = ram_bcs(8), {}
+    start_faulty_archive(cluster, "archive", kind, at=5)  # the add of index 4 fails
+    master = master_of(cluster)
+    for i in range(4):
+        assert isinstance(master.add(i, bcs[i]), wire.ArchiveAck)
+        acked[i] = bcs[i]
+    failed = master.add(4, bcs[4])
+    assert isinstance(failed, wire.Error) and "not acknowledged" in failed.reason, failed
+    retried = master.add(4, bcs[4])  # what used to write a second copy, or the rest of one
+    assert isinstance(retried, wire.Error) and "no more adds" in retried.reason, retried
+    assert master.size() == 4
+    cluster.kill("archive", signal.SIGKILL)  # the restart a supervisor or an operator does
+
+    cluster.archive(name="archive-again")
+    cluster.wait_log("archive-again", r"4 BCs loaded", 120)
+    for i in range(4, 8):
+        ack = master.add(i, bcs[i])
+        assert isinstance(ack, wire.ArchiveAck) and not ack.duplicate, ack
+        acked[i] = bcs[i]
+    assert isinstance(master.add(2, bcs[2]), wire.ArchiveAck)  # an old one: a duplicate ack
+    cluster.kill("archive-again", signal.SIGTERM)
+    reopened = Archive(cluster.files.archive_dir)
+    assert same(reopened.bcs, [acked[i] for i in range(8)])
+    reopened.close()
