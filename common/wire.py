@@ -22,12 +22,20 @@ can neither be sent nor received.  :meth:`Message.from_bytes` checks the structu
 msgpack, version, type, field names, array maps) and then builds the dataclass.  Every
 problem raises :class:`WireError` naming the message, the field and what is wrong.
 
+Bounded decoding.  msgpack runs with limits taken from the schema (string, binary, array
+and map lengths, and :data:`MAX_CONTAINERS` arrays and maps in all), and the packed arrays
+of one message may inflate to :data:`MAX_INFLATE` bytes in all, counted from their headers
+before anything is inflated.  A packed array is inflated once: a message that is used at
+once (NoveltyQuery, ArchiveAdd, Spec) keeps the array it validated, and :func:`unpack_bc`
+hands it back; a Result, which the master holds by the thousand, is checked by streaming
+through its data and keeps only the compressed form.
+
 Key space (``R`` is a run id matching :data:`RUN_ID_PATTERN`)::
 
     nsres/R/spec                 master queryable -> Spec (also put once at start)
     nsres/R/job                  master publishes Job
     nsres/R/job/current          master queryable -> current Job (late joiners)
-    nsres/R/claim                master queryable: Claim -> Grant
+    nsres/R/claim/<worker>       master queryable: Claim -> Grant (also bare nsres/R/claim)
     nsres/R/result/<worker>      worker publishes Result
     nsres/R/archive/novelty      archive queryable: NoveltyQuery -> NoveltyReply
     nsres/R/archive/add          archive queryable: ArchiveAdd -> ArchiveAck
@@ -45,8 +53,10 @@ import hashlib
 import math
 import numbers
 import re
+import threading
 import zlib
-from collections.abc import Callable, Iterable, Mapping
+from collections.abc import Callable, Iterable, Iterator, Mapping
+from contextlib import contextmanager
 from dataclasses import dataclass
 from enum import StrEnum
 from functools import cache
@@ -77,8 +87,24 @@ MAX_TASKS: Final = 100_000
 MAX_CLAIM: Final = 1024
 """Most tasks one Claim may ask for and one Grant may hand out."""
 
-MAX_QUERY_BCS: Final = 1024
-"""Most BCs in one NoveltyQuery (and entries in its NoveltyReply)."""
+MAX_QUERY_BCS: Final = 16
+"""Most BCs in one NoveltyQuery (and entries in its NoveltyReply): a worker sends one, the
+master its parents, in chunks of at most this many."""
+
+MAX_INFLATE: Final = 64 * 2**20
+"""Most bytes the packed arrays (BCs, reference batch) of one message may take unpacked."""
+
+MAX_CONTAINERS: Final = MAX_TASKS + 4096
+"""Most msgpack arrays and maps in one message (a Job's tasks are one array each)."""
+
+MAX_MAP_LEN: Final = 1024
+"""Most entries of one msgpack map (a message, an array map, a config section)."""
+
+BUSY: Final = "busy"
+"""First word of an Error reason that means "try again later" (a full queue)."""
+
+RUN_OVER: Final = "run over"
+"""First words of the master's Error answer on job/current once the run has ended."""
 
 MAX_K: Final = 10_000
 """Largest k for k-nearest-neighbour novelty."""
@@ -183,9 +209,15 @@ def current_job_key(run: str) -> str:
     return f"{_run_prefix(run)}/job/current"
 
 
-def claim_key(run: str) -> str:
-    """Key of the master's queryable that answers a Claim with a Grant."""
-    return f"{_run_prefix(run)}/claim"
+def claim_key(run: str, worker: str | None = None) -> str:
+    """Key a worker sends its Claims on (``claim/<worker>``); bare ``claim`` without one."""
+    bare = f"{_run_prefix(run)}/claim"
+    return bare if worker is None else f"{bare}/{check_id(worker, 'worker')}"
+
+
+def claims_key(run: str) -> str:
+    """Key expression of the master's claim queryable: the bare key and every worker's."""
+    return f"{_run_prefix(run)}/claim/**"
 
 
 def result_key(run: str, worker: str) -> str:
@@ -254,8 +286,10 @@ class KeyParts(NamedTuple):
 
 def _rest_ok(kind: str, rest: str) -> bool:
     chunks = rest.split("/") if rest else []
-    if kind in ("spec", "claim", "status"):
+    if kind in ("spec", "status"):
         return not chunks
+    if kind == "claim":
+        return not chunks or (len(chunks) == 1 and bool(_ID_RE.fullmatch(chunks[0])))
     if kind == "job":
         return chunks in ([], ["current"])
     if kind == "result":
@@ -326,6 +360,49 @@ def _check_shape(shape: object, where: str) -> tuple[int, ...]:
     return tuple(shape)
 
 
+_BUDGET = threading.local()  # .left: bytes the packed arrays of the message being decoded may use
+_STREAM_CHUNK: Final = 2**20  # bytes inflated at a time when only the length is checked
+
+
+@contextmanager
+def _inflate_budget() -> Iterator[None]:
+    """While decoding one message: its packed arrays share :data:`MAX_INFLATE` bytes."""
+    _BUDGET.left = MAX_INFLATE
+    try:
+        yield
+    finally:
+        _BUDGET.left = None
+
+
+def _charge(nbytes: int, where: str) -> None:
+    """Count a packed array against the message's budget (only while decoding)."""
+    left = getattr(_BUDGET, "left", None)
+    if left is None:
+        return
+    if nbytes > left:
+        raise WireError(
+            f"{where}: the packed arrays of this message need more than "
+            f"MAX_INFLATE={MAX_INFLATE} bytes unpacked"
+        )
+    _BUDGET.left = left - nbytes
+
+
+def _stream_length(data: bytes, nbytes: int, where: str) -> None:
+    """Check that zlib data inflates to exactly nbytes, holding one chunk at a time."""
+    inflater, total, tail = zlib.decompressobj(), 0, data
+    try:
+        while not inflater.eof and total <= nbytes:
+            out = inflater.decompress(tail, _STREAM_CHUNK)
+            tail = inflater.unconsumed_tail
+            if not out and not tail:
+                break
+            total += len(out)
+    except zlib.error as exc:
+        raise WireError(f"{where}: corrupt zlib data ({exc})") from None
+    if total != nbytes or not inflater.eof or inflater.unused_data:
+        raise WireError(f"{where}: compressed data does not inflate to exactly {nbytes} bytes")
+
+
 def _inflate(data: bytes, nbytes: int, where: str) -> bytes:
     inflater = zlib.decompressobj()
     try:
@@ -385,7 +462,19 @@ def _undelta(arr: np.ndarray, delta: object, where: str) -> np.ndarray:
 
 def unpack_array(obj: object) -> np.ndarray:
     """Decode a wire array map: raw data zero-copy (read-only), compressed data writable."""
+    if isinstance(obj, _PackedArray):
+        return obj.array
     return _unpack(obj, "array")
+
+
+class _PackedArray(dict):
+    """A packed array of a decoded message, with the array its validation unpacked."""
+
+    __slots__ = ("array",)
+
+    def __init__(self, packed: dict[str, Any], array: np.ndarray) -> None:
+        super().__init__(packed)
+        self.array = array
 
 
 def _check_bc_form(name: str, shape: tuple[int, ...], where: str) -> None:
@@ -422,10 +511,55 @@ def pack_bc(bc: np.ndarray) -> dict[str, Any]:
 
 
 def unpack_bc(obj: object) -> np.ndarray:
-    """Decode and validate a BC packed by :func:`pack_bc`."""
+    """Decode and validate a BC packed by :func:`pack_bc` (a decoded message's is kept)."""
+    if isinstance(obj, _PackedArray):
+        return obj.array
     name, shape, _ = _array_header(obj, "bc")
     _check_bc_form(name, shape, "bc")  # before inflating anything
     return _check_bc(_unpack(obj, "bc"), "bc")
+
+
+@dataclass(frozen=True)
+class BcForm:
+    """What every BC of one run looks like; a packed BC is checked from its header alone.
+
+    dtype: the wire dtype. width: entries of a 1-D BC, or columns of a 2-D one (128 for
+    Atari RAM). max_rows: None for a 1-D BC, else the most rows of a (rows, width) one.
+    """
+
+    dtype: str
+    width: int
+    max_rows: int | None = None
+
+    @classmethod
+    def of(cls, bc: np.ndarray, max_rows: int) -> BcForm:
+        """The form of BCs shaped like ``bc``; a 2-D one may have 1..max_rows rows."""
+        name = _dtype_name(bc.dtype, "bc")
+        _check_bc_form(name, bc.shape, "bc")
+        return cls(name, int(bc.shape[-1]), max_rows if bc.ndim == 2 else None)
+
+    def describe(self) -> str:
+        """E.g. ``uint8[1..60, 128]`` or ``float32[4]``."""
+        if self.max_rows is None:
+            return f"{self.dtype}[{self.width}]"
+        return f"{self.dtype}[1..{self.max_rows}, {self.width}]"
+
+    def check(self, packed: object, where: str = "bc") -> None:
+        """Raise WireError unless ``packed`` is a packed BC of this form (nothing inflated)."""
+        if packed is None:
+            raise WireError(f"{where}: no BC, expected {self.describe()}")
+        name, shape, _ = _array_header(packed, where)
+        if self.max_rows is None:
+            fits = shape == (self.width,)
+        else:
+            fits = len(shape) == 2 and 1 <= shape[0] <= self.max_rows and shape[1] == self.width
+        if name != self.dtype or not fits:
+            raise WireError(f"{where}: {name}{list(shape)} is not {self.describe()}")
+
+    def max_packed_bytes(self) -> int:
+        """Most bytes a packed BC of this form can take (zlib may grow data a little)."""
+        nbytes = self.width * (self.max_rows or 1) * _DTYPES[self.dtype].itemsize
+        return nbytes + nbytes // 1000 + 64
 
 
 def digest(arr: np.ndarray) -> str:
@@ -584,19 +718,46 @@ class _Array(_Codec):
 
 @dataclass(frozen=True)
 class _Packed(_Codec):
-    """A field holding an array in packed wire form; an ndarray given is packed."""
+    """A field holding an array in packed wire form; an ndarray given is packed.
+
+    keep: a decoded message keeps the array its check unpacked (see :func:`unpack_bc`);
+    without it a uint8 array is checked by streaming and only the packed form is kept.
+    """
 
     check_form: Callable[[str, tuple[int, ...], str], None]  # wire dtype and shape
     validate: Callable[[Any, str], np.ndarray]  # unpacked array -> checked array
     pack: Callable[[np.ndarray, str], dict[str, Any]]
+    keep: bool = True
 
     def check(self, value: Any, where: str) -> dict[str, Any]:
         if isinstance(value, np.ndarray):
             return self.pack(self.validate(value, where), where)
-        name, shape, _ = _array_header(value, where)
+        if isinstance(value, _PackedArray):
+            return value  # checked when it was decoded
+        name, shape, nbytes = _array_header(value, where)
         self.check_form(name, shape, where)
-        self.validate(_unpack(value, where), where)  # inflates: checks length and values
-        return value
+        _charge(nbytes, where)
+        if not self.keep and name == "uint8":  # every byte is valid: only the length counts
+            _check_length(value, nbytes, where)
+            return value
+        array = self.validate(_unpack(value, where), where)  # checks length and values
+        return _PackedArray(value, array) if self.keep else value
+
+
+def _check_length(obj: dict[str, Any], nbytes: int, where: str) -> None:
+    """The checks of :func:`_unpack` that do not need the data kept (uint8 arrays)."""
+    data, compressed = obj["data"], obj.get("z", False)
+    if not isinstance(data, bytes):
+        raise WireError(f"{where}: data must be bytes, got {type(data).__name__}")
+    if not isinstance(compressed, bool):
+        raise WireError(f"{where}: z must be a bool, got {compressed!r:.40}")
+    if compressed:
+        _stream_length(data, nbytes, where)
+    elif len(data) != nbytes:
+        raise WireError(f"{where}: data has {len(data)} bytes but the shape needs {nbytes}")
+    delta = obj.get("delta")
+    if delta is not None and (delta != "sub" or not obj["shape"]):
+        raise WireError(f"{where}: delta {delta!r:.40} is only defined as 'sub' on uint8 arrays")
 
 
 def _pack_compressed(arr: np.ndarray, where: str) -> dict[str, Any]:
@@ -679,6 +840,7 @@ Ident = Annotated[str, _Text("id")]
 Text = Annotated[str, _Text()]
 PhaseField = Annotated[Phase, _PhaseCodec()]
 _PACKED_BC = _Packed(_check_bc_form, _check_bc, _pack_bc)
+_LEAN_BC = _Packed(_check_bc_form, _check_bc, _pack_bc, keep=False)
 PackedBc = Annotated[dict[str, Any], _PACKED_BC]
 PackedRefBatch = Annotated[
     dict[str, Any] | None,
@@ -805,7 +967,8 @@ class Message:
         target = _message_class(body)
         if cls is not Message and target is not cls:
             raise WireError(f"expected a {cls.TYPE} message, got {target.TYPE}")
-        return target._from_body(body)  # type: ignore[return-value]
+        with _inflate_budget():
+            return target._from_body(body)  # type: ignore[return-value]
 
     @classmethod
     def _from_body(cls, body: dict[str, Any]) -> Self:
@@ -841,7 +1004,7 @@ def _unpack_body(payload: object) -> dict[str, Any]:
     if len(payload) > MAX_PAYLOAD:
         raise WireError(f"payload of {len(payload)} bytes > MAX_PAYLOAD={MAX_PAYLOAD}")
     try:
-        body = msgpack.unpackb(payload, raw=False, strict_map_key=True)
+        body = msgpack.unpackb(payload, raw=False, strict_map_key=True, **_unpack_limits())
     except msgpack.ExtraData:
         raise WireError("not valid msgpack: trailing bytes after the message") from None
     except (ValueError, TypeError, msgpack.UnpackException) as exc:
@@ -849,6 +1012,27 @@ def _unpack_body(payload: object) -> dict[str, Any]:
     if not isinstance(body, dict):
         raise WireError(f"expected a msgpack map, got {type(body).__name__}")
     return body
+
+
+def _unpack_limits() -> dict[str, Any]:
+    """msgpack limits from the schema, and hooks that count every array and map."""
+    left = [MAX_CONTAINERS]
+
+    def count(obj: Any) -> Any:
+        left[0] -= 1
+        if left[0] < 0:
+            raise ValueError(f"more than MAX_CONTAINERS={MAX_CONTAINERS} arrays and maps")
+        return obj
+
+    return {
+        "max_str_len": 4 * MAX_TEXT,  # UTF-8 takes at most 4 bytes a character
+        "max_bin_len": MAX_PAYLOAD,
+        "max_array_len": max(MAX_TASKS, MAX_CLAIM, MAX_QUERY_BCS),
+        "max_map_len": MAX_MAP_LEN,
+        "max_ext_len": 64,  # no field takes one: refused by the schema, naming the field
+        "list_hook": count,
+        "object_hook": count,
+    }
 
 
 def _message_class(body: dict[str, Any]) -> type[Message]:
@@ -978,7 +1162,7 @@ class Result(Message):
     task_id: NonNegInt
     episode_return: Finite
     length: NonNegInt
-    bc: Annotated[dict[str, Any] | None, _Optional(_PACKED_BC)]
+    bc: Annotated[dict[str, Any] | None, _Optional(_LEAN_BC)]
     knn: NonNegFinite
     lid: NonNegFinite
     steps_per_s: NonNegFinite

@@ -278,7 +278,7 @@ def test_bad_result_fields_are_named(field: str, value: object, match: str) -> N
     (lambda: wire.Grant(run=RUN, job_id=0, task_ids=[1, 1], lease_s=1), r"not unique"),
     (lambda: wire.Grant(run=RUN, job_id=0, task_ids=[], lease_s=-1), r"Grant.lease_s: -1.0 must"),
     (lambda: wire.NoveltyQuery(run=RUN, version=0, k=1, bcs=[], exclude=None),
-     r"NoveltyQuery.bcs: 0 items, expected 1..1024"),
+     r"NoveltyQuery.bcs: 0 items, expected 1..16"),
     (lambda: wire.NoveltyQuery(run=RUN, version=0, k=1, bcs=[np.zeros(2, np.float32)],
                                exclude=[1, 2]), r"NoveltyQuery.exclude: 2 entries for 1 BCs"),
     (lambda: wire.NoveltyQuery(run=RUN, version=0, k=1, bcs=[np.zeros(2, np.float32)],
@@ -315,6 +315,108 @@ def test_job_is_checked_against_its_spec() -> None:
                                          ref_batch=None, created=0.0))
 
 
+# ---------------------------------------------------------------------------- bounded decoding
+
+
+def peak_bytes(action: Callable[[], object]) -> int:
+    """Peak Python allocations (tracemalloc) while ``action`` runs, in bytes."""
+    import tracemalloc
+
+    tracemalloc.start()
+    try:
+        action()
+        return tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+
+
+def query_with(bcs: list[dict[str, Any]]) -> bytes:
+    """A NoveltyQuery's bytes with its BCs replaced by raw (unchecked) array maps."""
+    good = wire.NoveltyQuery(run=RUN, version=0, k=1, bcs=[np.zeros(2, np.float32)],
+                             exclude=None)
+    return tampered(good, lambda b: b.update(bcs=bcs))
+
+
+def zero_bc(rows: int, width: int = 1024) -> dict[str, Any]:
+    """A compressed uint8 BC of zeros: tiny on the wire, rows × width bytes inflated."""
+    return {"dtype": "uint8", "shape": [rows, width], "z": True,
+            "data": zlib.compress(bytes(rows * width), 9)}
+
+
+def test_one_bomb_bc_is_refused_before_anything_is_inflated() -> None:
+    payload = query_with([zero_bc(100_000)])  # ~100 kB that would inflate to 102 MB
+    assert len(payload) < 200_000
+    peak = peak_bytes(lambda: raises(payload, r"NoveltyQuery.bcs\[0\]: .* MAX_INFLATE"))
+    assert peak < 8 * 2**20
+
+
+def test_the_packed_arrays_of_one_message_share_one_inflate_budget() -> None:
+    each = wire.MAX_INFLATE // 1024 // 3  # three fit, four do not
+    assert wire.decode(query_with([zero_bc(each)] * 3))
+    payload = query_with([zero_bc(each)] * 4)
+    peak = peak_bytes(lambda: raises(payload, r"NoveltyQuery.bcs\[3\]: .* MAX_INFLATE"))
+    assert peak < wire.MAX_INFLATE + 2 * each * 1024 + 2**20  # three kept, one being copied
+
+
+def test_a_query_keeps_the_bcs_it_inflated_and_a_result_only_the_packed_one() -> None:
+    ram = ram_sequence(50)
+    query = wire.decode(wire.NoveltyQuery(run=RUN, version=0, k=1, bcs=[ram],
+                                          exclude=None).to_bytes())
+    assert isinstance(query, wire.NoveltyQuery)
+    kept = query.bcs[0]
+    assert wire.unpack_bc(kept) is wire.unpack_bc(kept)  # inflated once, when decoded
+    np.testing.assert_array_equal(wire.unpack_bc(kept), ram)
+    got = wire.decode(result(bc=ram).to_bytes())
+    assert isinstance(got, wire.Result) and type(got.bc) is dict  # compressed form only
+    np.testing.assert_array_equal(wire.unpack_bc(got.bc), ram)
+
+
+@pytest.mark.parametrize(("data", "match"), [
+    (zlib.compress(bytes(40 * 128 - 1)), r"does not inflate to exactly 5120 bytes"),
+    (zlib.compress(bytes(40 * 128 + 1)), r"does not inflate to exactly 5120 bytes"),
+    (zlib.compress(bytes(40 * 128)) + b"x", r"does not inflate to exactly 5120 bytes"),
+    (b"\x78\x9cnot zlib", r"corrupt zlib data"),
+])
+def test_a_result_bc_checked_by_streaming_still_refuses_bad_data(data: bytes, match: str) -> None:
+    bc = {**wire.pack_bc(ram_sequence(40)), "data": data}
+    raises(tampered(result(), lambda b: b.update(bc=bc)), rf"Result.bc: .*{match}")
+
+
+def test_msgpack_is_bounded_by_the_schema_before_it_expands() -> None:
+    nested = msgpack.packb({"v": 1, "type": "Job", "tasks": [[[]] * 100_000] * 160})
+    assert len(nested) > 16 * 10**6  # 16 M empty arrays would take over 1 GB as lists
+    peak = peak_bytes(lambda: raises(nested, r"more than MAX_CONTAINERS=\d+ arrays and maps"))
+    assert peak < 64 * 2**20
+    raises(msgpack.packb({"v": 1, "type": "Job", "tasks": [0] * (wire.MAX_TASKS + 1)}),
+           r"exceeds max_array_len")
+    raises(msgpack.packb({"v": 1, "type": "Error", "reason": "x" * 20_000}),
+           r"exceeds max_str_len")
+    raises(msgpack.packb({str(i): i for i in range(wire.MAX_MAP_LEN + 1)}),
+           r"exceeds max_map_len")
+
+
+def test_bc_form_checks_a_packed_bc_from_its_header() -> None:
+    ram = wire.BcForm.of(np.zeros((1, 128), np.uint8), max_rows=60)
+    assert ram == wire.BcForm("uint8", 128, 60) and ram.describe() == "uint8[1..60, 128]"
+    ram.check(wire.pack_bc(ram_sequence(60)))
+    for bad, match in [
+        (None, r"no BC, expected uint8\[1..60, 128\]"),
+        (wire.pack_bc(np.zeros((61, 128), np.uint8)), r"uint8\[61, 128\] is not"),
+        (wire.pack_bc(np.zeros((5, 127), np.uint8)), r"uint8\[5, 127\] is not"),
+        (wire.pack_bc(np.zeros((0, 128), np.uint8)), r"uint8\[0, 128\] is not"),
+        (wire.pack_bc(np.zeros(128, np.uint8)), r"uint8\[128\] is not"),
+        (wire.pack_bc(np.zeros((5, 128), np.float32)), r"float32\[5, 128\] is not"),
+    ]:
+        with pytest.raises(wire.WireError, match=match):
+            ram.check(bad)
+    obs = wire.BcForm.of(np.zeros(4, np.float32), max_rows=500)
+    assert obs == wire.BcForm("float32", 4, None)
+    obs.check(wire.pack_bc(np.ones(4, np.float32)))
+    with pytest.raises(wire.WireError, match=r"float32\[5\] is not float32\[4\]"):
+        obs.check(wire.pack_bc(np.ones(5, np.float32)))
+    assert ram.max_packed_bytes() >= 60 * 128 and obs.max_packed_bytes() >= 16
+
+
 # ---------------------------------------------------------------------------- keys
 
 
@@ -323,6 +425,9 @@ def test_keys_are_built_and_parsed_back() -> None:
     assert wire.job_key(RUN) == "nsres/run-1/job"
     assert wire.current_job_key(RUN) == "nsres/run-1/job/current"
     assert wire.claim_key(RUN) == "nsres/run-1/claim"
+    assert wire.claim_key(RUN, "w.1") == "nsres/run-1/claim/w.1"
+    assert wire.claims_key(RUN) == "nsres/run-1/claim/**"
+    assert wire.parse_key("nsres/run-1/claim/w.1") == (RUN, "claim", "w.1")
     assert wire.result_key(RUN, "w.1") == "nsres/run-1/result/w.1"
     assert wire.results_key(RUN) == "nsres/run-1/result/*"
     assert wire.novelty_key(RUN) == "nsres/run-1/archive/novelty"
