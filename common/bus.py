@@ -18,9 +18,17 @@ Bad input.  A payload that fails to decode is never passed to a handler: it is l
 
 Queries.  Every query has an explicit timeout and uses consolidation NONE.  A query verb
 first waits (within its timeout) for a matching queryable to be reachable, then asks.  It
-returns the reply message; the other side's :class:`wire.Error` if it refused; or None if
-nothing answered within the timeout.  It never raises for a missing peer, so callers retry
-in their own loop.  :func:`discover_runs` returns a possibly empty list.
+returns the reply message (a valid answer before any Error, should several answer); the
+other side's :class:`wire.Error` if it refused; or None if nothing answered within the
+timeout.  It never raises for a missing peer, so callers retry in their own loop.
+:func:`discover_runs` returns a possibly empty list.
+
+Serving.  A query carries its timeout as its attachment (ASCII seconds).  One thread per
+queryable takes queries off zenoh's channel, refuses at once those too large for the kind
+and, when its bounded backlog is full, answers ``Error("busy: ...")``; ``workers`` threads
+answer the rest in order, dropping unanswered (and counting in ``bus.expired``) each query
+whose caller has stopped waiting.  A query without a timeout is worth
+:data:`DEFAULT_DEADLINE` seconds.
 
 Measured with eclipse-zenoh 1.10.2:
 
@@ -41,6 +49,7 @@ from __future__ import annotations
 
 import argparse
 import atexit
+import collections
 import contextlib
 import json
 import logging
@@ -51,7 +60,7 @@ import time
 import weakref
 from collections import Counter
 from collections.abc import Callable, Iterable
-from typing import Any, ClassVar, Final, Protocol, Self, TypeVar
+from typing import Any, ClassVar, Final, NamedTuple, Protocol, Self, TypeVar
 
 import zenoh
 
@@ -76,6 +85,21 @@ WAIT_LOG_PERIOD: Final = 5.0
 
 CHANNEL_CAPACITY: Final = 1024
 """Samples or queries buffered per subscription before zenoh applies back-pressure."""
+
+DEFAULT_DEADLINE: Final = 10.0
+"""Seconds a query that states no timeout is worth answering (zenoh's default timeout)."""
+
+MAX_DEADLINE: Final = 300.0
+"""Longest a query is kept waiting for an answer, whatever timeout it states."""
+
+BACKLOG: Final = 1024
+"""Queries one queryable holds waiting for a thread before it answers busy."""
+
+BACKLOG_BYTES: Final = 256 * 2**20
+"""Payload bytes one queryable holds waiting for a thread before it answers busy."""
+
+MAX_ARRAYS_PAYLOAD: Final = wire.MAX_INFLATE + wire.MAX_INFLATE // 1000 + 2**16
+"""Largest valid NoveltyQuery or ArchiveAdd: packed BCs of MAX_INFLATE bytes, and a header."""
 
 _PROTOCOLS: Final = frozenset(
     {"tcp", "udp", "tls", "quic", "ws", "unixsock-stream", "unixpipe", "serial", "vsock"}
@@ -474,15 +498,76 @@ def _wait_matched(entity: _Matchable, timeout: float) -> bool:
 def _get(
     session: zenoh.Session, key: str, payload: bytes | None, timeout: float
 ) -> list[zenoh.Reply]:
+    timeout = max(timeout, 0.001)
     return list(
         session.get(
             key,
             payload=payload,
-            timeout=max(timeout, 0.001),
+            timeout=timeout,
             consolidation=zenoh.ConsolidationMode.NONE,
             congestion_control=zenoh.CongestionControl.BLOCK,
+            attachment=f"{timeout:.3f}".encode(),  # the queryable's deadline
         )
     )
+
+
+def query_deadline(query: zenoh.Query, received: float) -> float:
+    """When the caller of a query received at ``received`` (monotonic) stops waiting."""
+    seconds = DEFAULT_DEADLINE
+    if query.attachment is not None:
+        with contextlib.suppress(ValueError, UnicodeDecodeError):
+            seconds = float(query.attachment.to_bytes()[:32].decode("ascii"))
+    if seconds != seconds:  # nan
+        seconds = DEFAULT_DEADLINE
+    return received + min(max(seconds, 0.0), MAX_DEADLINE)
+
+
+class _Pending(NamedTuple):
+    """A query waiting for a serving thread."""
+
+    query: zenoh.Query
+    deadline: float
+    size: int
+
+
+class _Backlog:
+    """The bounded queue between a queryable's intake thread and its serving threads."""
+
+    def __init__(self, items: int, nbytes: int) -> None:
+        self._items, self._nbytes = items, nbytes
+        self._queue: collections.deque[_Pending] = collections.deque()
+        self._bytes = 0
+        self._closed = False
+        self._ready = threading.Condition()
+
+    def offer(self, item: _Pending) -> bool:
+        """Queue item; False (nothing queued) when full."""
+        with self._ready:
+            full = len(self._queue) >= self._items or self._bytes + item.size > self._nbytes
+            if full or self._closed:
+                return False
+            self._queue.append(item)
+            self._bytes += item.size
+            self._ready.notify()
+            return True
+
+    def take(self) -> _Pending | None:
+        """The oldest item, waiting for one; None once closed."""
+        with self._ready:
+            while not self._queue and not self._closed:
+                self._ready.wait()
+            if self._closed:
+                return None
+            item = self._queue.popleft()
+            self._bytes -= item.size
+            return item
+
+    def undeclare(self) -> None:
+        """Wake every serving thread and drop what is queued (its queries go unanswered)."""
+        with self._ready:
+            self._closed = True
+            self._queue.clear()
+            self._ready.notify_all()
 
 
 def discover_runs(
@@ -513,6 +598,16 @@ def discover_runs(
     return specs
 
 
+class _Served(NamedTuple):
+    """What one queryable answers with: its kind, key, request type, handler, key check."""
+
+    kind: str
+    key: str
+    cls: type[wire.Message] | None
+    handler: Callable[..., wire.Message | None]
+    check_key: Callable[[str, Any], str | None] | None
+
+
 class _Bus:
     """Shared plumbing of the role clients; not used directly."""
 
@@ -526,6 +621,10 @@ class _Bus:
         """Payloads refused, by kind (result, claim, novelty, ...)."""
         self.handler_errors: Counter[str] = Counter()
         """Handler exceptions, by kind."""
+        self.busy: Counter[str] = Counter()
+        """Queries answered busy (the backlog was full), by kind."""
+        self.expired: Counter[str] = Counter()
+        """Queries dropped because their caller had stopped waiting, by kind."""
         self._entities: list[_Undeclarable] = []
         self._threads: list[threading.Thread] = []
         self._publishers: dict[str, zenoh.Publisher] = {}
@@ -637,10 +736,18 @@ class _Bus:
     # -- pub/sub
 
     def _subscribe(
-        self, kind: str, key: str, cls: type[M], handler: Callable[[M, str], None]
+        self,
+        kind: str,
+        key: str,
+        cls: type[M],
+        handler: Callable[[M, str], None],
+        max_bytes: int = wire.MAX_PAYLOAD,
     ) -> None:
         def on_sample(sample: zenoh.Sample) -> None:
             sample_key = str(sample.key_expr)
+            if len(sample.payload) > max_bytes:  # refused before it is decoded
+                self._reject(kind, sample_key, self._too_large(cls, len(sample.payload), max_bytes))
+                return
             msg = self._decode(kind, sample_key, sample.payload.to_bytes(), cls)
             if msg is not None:
                 handler(msg, sample_key)
@@ -662,50 +769,103 @@ class _Bus:
         )
         self._spawn(f"alive-{role}", entity, on_sample)
 
+    @staticmethod
+    def _too_large(cls: type[wire.Message] | None, size: int, max_bytes: int) -> str:
+        what = cls.TYPE if cls is not None else "query"
+        return f"payload of {size} bytes > the {max_bytes} a valid {what} here can take"
+
     # -- serving queries
 
     def _serve(
-        self, kind: str, key: str, cls: type[M] | None, handler: Callable[..., wire.Message | None]
-    ) -> None:
-        entity = self.session.declare_queryable(key, zenoh.handlers.FifoChannel(CHANNEL_CAPACITY))
-        self._spawn(kind, entity, lambda query: self._answer(kind, key, cls, handler, query))
-
-    def _answer(
         self,
         kind: str,
         key: str,
         cls: type[M] | None,
         handler: Callable[..., wire.Message | None],
-        query: zenoh.Query,
+        *,
+        workers: int = 1,
+        backlog: int = BACKLOG,
+        max_bytes: int = wire.MAX_PAYLOAD,
+        check_key: Callable[[str, M], str | None] | None = None,
     ) -> None:
+        """Serve ``key``: one intake thread, a bounded backlog, ``workers`` serving threads."""
+        entity = self.session.declare_queryable(key, zenoh.handlers.FifoChannel(CHANNEL_CAPACITY))
+        pending = _Backlog(backlog, BACKLOG_BYTES)
+        self._keep(pending)
+        serve = _Served(kind, key, cls, handler, check_key)
+        for i in range(workers):
+            self._start(f"{kind}-{i}", lambda: self._serve_backlog(serve, pending))
+        self._spawn(kind, entity, lambda query: self._intake(serve, query, pending, max_bytes))
+
+    def _start(self, name: str, target: Callable[[], None]) -> None:
+        thread = threading.Thread(target=target, name=f"nsres-{self.role}-{name}", daemon=True)
+        with self._lock:
+            self._threads.append(thread)
+        thread.start()
+
+    def _intake(
+        self, serve: _Served, query: zenoh.Query, pending: _Backlog, max_bytes: int
+    ) -> None:
+        """Queue a query for a serving thread, or refuse it at once (too large, or busy)."""
+        received = time.monotonic()
+        size = len(query.payload) if query.payload is not None else 0
+        if size > max_bytes:
+            reason = self._too_large(serve.cls, size, max_bytes)
+            self._reject(serve.kind, str(query.key_expr), reason)
+            self._refuse(query, f"{serve.kind}: {reason}")
+        elif not pending.offer(_Pending(query, query_deadline(query, received), size)):
+            self.busy[serve.kind] += 1
+            log.warning("%s: %s busy: refused a query (backlog full)", self.run, serve.kind)
+            self._refuse(query, f"{wire.BUSY}: {serve.kind} has too many queries waiting")
+
+    def _refuse(self, query: zenoh.Query, reason: str) -> None:
+        with query:
+            query.reply_err(self._error(reason).to_bytes())
+
+    def _serve_backlog(self, serve: _Served, pending: _Backlog) -> None:
+        """Answer queued queries until the backlog closes; drop those nobody waits for."""
+        while (item := pending.take()) is not None:
+            if time.monotonic() > item.deadline:
+                self.expired[serve.kind] += 1
+                log.info("%s: %s: dropped a query its caller no longer waits for", self.run,
+                         serve.kind)  # fmt: skip
+                with item.query:
+                    continue
+            try:
+                self._answer(serve, item.query)
+            except Exception:  # never let one query end the serving thread
+                self.handler_errors[serve.kind] += 1
+                log.exception("%s: %s: answering a query failed", self.run, serve.kind)
+
+    def _answer(self, serve: _Served, query: zenoh.Query) -> None:
         with query:  # finalises the query even if nothing is sent
-            reply = self._reply_for(kind, key, cls, handler, query)
+            reply = self._reply_for(serve, query)
             if reply is None:
                 return
             try:
                 payload = reply.to_bytes()
             except wire.WireError as exc:  # e.g. above MAX_PAYLOAD
-                log.error("%s: cannot send %s reply: %s", self.run, kind, exc)
-                reply = self._error(f"{kind}: {exc}")
+                log.error("%s: cannot send %s reply: %s", self.run, serve.kind, exc)
+                reply = self._error(f"{serve.kind}: {exc}")
                 payload = reply.to_bytes()
             if isinstance(reply, wire.Error):
                 query.reply_err(payload)
-            else:
-                query.reply(key, payload)
+            else:  # a wildcard queryable answers on the key it was asked on
+                query.reply(serve.key if "*" not in serve.key else query.key_expr, payload)
 
     def _error(self, reason: str) -> wire.Error:
         return wire.Error(run=self.run, reason=reason[: wire.MAX_TEXT])
 
-    def _reply_for(
-        self,
-        kind: str,
-        key: str,
-        cls: type[M] | None,
-        handler: Callable[..., wire.Message | None],
-        query: zenoh.Query,
-    ) -> wire.Message | None:
+    def _reply_for(self, serve: _Served, query: zenoh.Query) -> wire.Message | None:
+        kind, key, cls = serve.kind, str(query.key_expr), serve.cls
+        if "*" in serve.key:  # asked on a key the wildcard matches: it must be a real one
+            try:
+                wire.parse_key(key)
+            except wire.WireError as exc:
+                self._reject(kind, key, str(exc))
+                return self._error(f"{kind}: {exc}")
         if cls is None:
-            return self._call(kind, handler)
+            return self._call(kind, serve.handler)
         if query.payload is None:
             self._reject(kind, key, "query has no payload")
             return self._error(f"{kind}: query has no payload (expected {cls.TYPE})")
@@ -714,10 +874,13 @@ class _Bus:
         except wire.WireError as exc:
             self._reject(kind, key, str(exc))
             return self._error(f"{kind}: {exc}")
-        if request.run != self.run:
-            self._reject(kind, key, f"message is for run {request.run!r}, not {self.run!r}")
-            return self._error(f"{kind}: message is for run {request.run!r}, not {self.run!r}")
-        return self._call(kind, handler, request)
+        problem = f"message is for run {request.run!r}, not {self.run!r}"
+        if request.run == self.run:
+            problem = serve.check_key(key, request) if serve.check_key else None
+        if problem is not None:
+            self._reject(kind, key, problem)
+            return self._error(f"{kind}: {problem}")
+        return self._call(kind, serve.handler, request)
 
     def _call(
         self, kind: str, handler: Callable[..., wire.Message | None], *args: Any
@@ -764,7 +927,9 @@ class _Bus:
         replies = self._ask(kind, key, request, cls, timeout)
         if not replies:
             log.debug("%s: no %s reply on %s within %.3g s", self.run, kind, key, timeout)
-        return replies[0] if replies else None
+            return None
+        answers = [r for r in replies if not isinstance(r, wire.Error)]
+        return (answers or replies)[0]
 
 
 class _NoveltyClient(_Bus):
@@ -807,24 +972,42 @@ class MasterBus(_NoveltyClient):
         """Publish a Job to every worker (reliable; blocks rather than drops)."""
         self._publisher(wire.job_key(self.run)).put(self._own(job))
 
-    def serve_current_job(self, current: Callable[[], wire.Job | None]) -> None:
+    def serve_current_job(self, current: Callable[[], wire.Job | wire.Error | None]) -> None:
         """Answer ``nsres/R/job/current`` with ``current()``; None sends no reply."""
         self._serve("current-job", wire.current_job_key(self.run), None, current)
 
     def serve_claims(self, handler: Callable[[wire.Claim], wire.Grant | wire.Error]) -> None:
-        """Answer each Claim with ``handler(claim)``."""
-        self._serve("claim", wire.claim_key(self.run), wire.Claim, handler)
+        """Answer each Claim with ``handler(claim)``; one on ``claim/<w>`` must name ``w``."""
 
-    def on_result(self, handler: Callable[[wire.Result], None]) -> None:
-        """Call ``handler(result)`` for each valid Result whose worker matches its key."""
+        def check(key: str, claim: wire.Claim) -> str | None:
+            owner = wire.parse_key(key).rest
+            if owner and owner != claim.worker:
+                return f"claim for worker {claim.worker!r} on the key of {owner!r}"
+            return None
+
+        self._serve("claim", wire.claims_key(self.run), wire.Claim, handler, check_key=check)
+
+    def on_result(
+        self,
+        handler: Callable[[wire.Result], None],
+        max_bytes: int = wire.MAX_PAYLOAD,
+        on_mismatch: Callable[[wire.Result, str], None] | None = None,
+    ) -> None:
+        """Call ``handler(result)`` for each valid Result whose worker matches its key.
+
+        A payload above ``max_bytes`` is refused before it is decoded.  A Result for another
+        worker than its key names is rejected and also given to ``on_mismatch(result, key)``.
+        """
 
         def check(result: wire.Result, key: str) -> None:
             if result.worker != wire.parse_key(key).rest:
                 self._reject("result", key, f"worker {result.worker!r} does not match the key")
+                if on_mismatch is not None:
+                    on_mismatch(result, key)
             else:
                 handler(result)
 
-        self._subscribe("result", wire.results_key(self.run), wire.Result, check)
+        self._subscribe("result", wire.results_key(self.run), wire.Result, check, max_bytes)
 
     def watch_workers(
         self,
@@ -922,9 +1105,21 @@ class WorkerBus(_NoveltyClient):
     def claim(
         self, job_id: int, max_tasks: int, timeout: float = QUERY_TIMEOUT
     ) -> wire.Grant | wire.Error | None:
-        """Ask the master for up to ``max_tasks`` tasks of ``job_id``."""
+        """Ask the master for up to ``max_tasks`` tasks of ``job_id`` (on ``claim/<id>``)."""
         request = wire.Claim(run=self.run, worker=self.ident, job_id=job_id, max_tasks=max_tasks)
-        return self._request("claim", wire.claim_key(self.run), request, wire.Grant, timeout)
+        key = wire.claim_key(self.run, self.ident)
+        return self._request("claim", key, request, wire.Grant, timeout)
+
+    def master_says_done(self, timeout: float = QUERY_TIMEOUT) -> bool | None:
+        """Whether the run is over: True if no master serves it or the master says it ended,
+        False if the master serves a job, None if it did not say (no job yet, no answer)."""
+        key = wire.current_job_key(self.run)
+        if not _wait_matched(self._querier(key), min(1.0, timeout)):  # a fresh querier learns
+            return True
+        reply = self._request("current-job", key, None, wire.Job, timeout)
+        if isinstance(reply, wire.Error):
+            return reply.reason.startswith(wire.RUN_OVER)
+        return False if isinstance(reply, wire.Job) else None
 
     def publish_result(self, result: wire.Result) -> None:
         """Publish one finished episode (reliable; blocks rather than drops)."""
@@ -934,7 +1129,7 @@ class WorkerBus(_NoveltyClient):
 
     def wait_for_master(self, timeout: float) -> bool:
         """Wait until the master's claim queryable is reachable; False on timeout."""
-        return _wait_matched(self._querier(wire.claim_key(self.run)), timeout)
+        return _wait_matched(self._querier(wire.claim_key(self.run, self.ident)), timeout)
 
     def wait_result_listener(self, timeout: float) -> bool:
         """Wait until some subscriber (the master) matches this worker's result key."""
@@ -947,14 +1142,23 @@ class ArchiveBus(_Bus):
     role = "archive"
 
     def serve_novelty(
-        self, handler: Callable[[wire.NoveltyQuery], wire.NoveltyReply | wire.Error]
+        self,
+        handler: Callable[[wire.NoveltyQuery], wire.NoveltyReply | wire.Error],
+        workers: int = 1,
+        backlog: int = BACKLOG,
     ) -> None:
-        """Answer each NoveltyQuery with ``handler(query)``."""
-        self._serve("novelty", wire.novelty_key(self.run), wire.NoveltyQuery, handler)
+        """Answer each NoveltyQuery with ``handler(query)``, on ``workers`` threads at once."""
+        self._serve(
+            "novelty", wire.novelty_key(self.run), wire.NoveltyQuery, handler,
+            workers=workers, backlog=backlog, max_bytes=MAX_ARRAYS_PAYLOAD,
+        )  # fmt: skip
 
     def serve_add(self, handler: Callable[[wire.ArchiveAdd], wire.ArchiveAck | wire.Error]) -> None:
         """Answer each ArchiveAdd with ``handler(add)``, which must write durably first."""
-        self._serve("archive-add", wire.archive_add_key(self.run), wire.ArchiveAdd, handler)
+        self._serve(
+            "archive-add", wire.archive_add_key(self.run), wire.ArchiveAdd, handler,
+            max_bytes=MAX_ARRAYS_PAYLOAD,
+        )  # fmt: skip
 
     def serve_info(self, handler: Callable[[], wire.ArchiveInfo]) -> None:
         """Answer info queries with ``handler()``."""
