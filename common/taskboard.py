@@ -1,124 +1,338 @@
 """Exactly-once bookkeeping for the tasks of one job, free of any transport.
 
 The master hands tasks to workers that ask (pull, so a fast worker simply asks more often),
-each under a lease. A task whose worker leaves (its liveliness token disappears) or whose
-lease runs out goes back to the pending pool and is handed to someone else. The first valid
-result of a task is kept; any later one (a duplicate, a straggler from a revoked lease, a
-result for another job) is dropped and counted. Because a task's result depends only on the
-task, it does not matter which worker's copy is kept.
+each under a lease, and believes a result only from a worker that holds the task's lease
+when the result arrives. A worker holds at most as many unfinished tasks as its claim asks
+for, and no more than its share of the job. A task whose worker leaves (its liveliness
+token disappears) or whose lease runs out goes back to the pool and is handed to someone
+else; a worker whose lease on a task ran out does not get that task again while another
+can take it. Everything else (a duplicate, a straggler from a revoked lease, a result from
+a worker that was not given the task, a result for another job) is dropped and counted.
+Because a task's result depends only on the task, it does not matter which worker's copy
+is kept.
+
+Backups. Once nothing is left to hand out, a worker that asks may get a second copy of a
+task someone has held for ``backup_after_s``: a holder that died unseen (its token kept
+alive by someone else) or that never plays delays the job by that long, not by the lease.
+
+Verification. Each task in ``verify`` needs results from two different workers, and the
+two must ``agree``; when they do not, the task is a conflict that the caller settles
+(:meth:`TaskBoard.settle`, :meth:`TaskBoard.discard_worker`). A check that no other live
+worker can take is an orphan (:meth:`TaskBoard.orphans`) for the caller to play itself.
 """
 
 from __future__ import annotations
 
+import bisect
+import math
 import threading
 import time
 from collections import Counter
-from collections.abc import Callable
+from collections.abc import Callable, Collection, Iterator
 from dataclasses import dataclass, field
 from typing import Generic, TypeVar
 
-__all__ = ["TaskBoard"]
+__all__ = ["ARBITER", "TaskBoard"]
 
 R = TypeVar("R")
+
+ARBITER = "(master)"
+"""Name under which :meth:`TaskBoard.settle` records the caller's own result of a task."""
 
 
 @dataclass
 class _Lease:
-    worker: str
+    granted: float
     deadline: float
 
 
 @dataclass
 class TaskBoard(Generic[R]):
-    """Pending, leased and done task ids of the current job; thread-safe."""
+    """Leased and finished task ids of the current job; thread-safe."""
 
     job_id: int
     num_tasks: int
     lease_s: float = 300.0
     clock: Callable[[], float] = time.monotonic
-    pending: list[int] = field(init=False)
-    leases: dict[int, _Lease] = field(default_factory=dict, init=False)
+    verify: frozenset[int] = frozenset()
+    """Tasks that need two agreeing results from two different workers."""
+    agree: Callable[[R, R], bool] = field(default=lambda a, b: a == b)
+    """Whether two results of one task are the same (bit for bit)."""
+    backup_after_s: float = math.inf
+    """Seconds a task is held before an idle worker may get a second copy of it."""
+    leases: dict[int, dict[str, _Lease]] = field(default_factory=dict, init=False)
+    outcomes: dict[int, dict[str, R]] = field(default_factory=dict, init=False)
+    """Accepted results by task and worker."""
     results: dict[int, R] = field(default_factory=dict, init=False)
+    """The result kept for each task (its first accepted one still standing)."""
+    durations: list[float] = field(default_factory=list, init=False)
+    """Seconds from grant to accepted result, one entry per accepted result."""
     dropped: Counter = field(default_factory=Counter, init=False)
     reassigned: int = field(default=0, init=False)
+    conflicts: set[int] = field(default_factory=set, init=False)
+    _expired: dict[int, set[str]] = field(default_factory=dict, init=False)
+    _fresh: list[int] = field(default_factory=list, init=False)  # no holder, no result: sorted
+    _done: set[int] = field(default_factory=set, init=False)  # complete tasks
     _lock: threading.Condition = field(default_factory=threading.Condition, init=False)
 
     def __post_init__(self) -> None:
-        self.pending = list(range(self.num_tasks))
+        self.verify = frozenset(t for t in self.verify if 0 <= t < self.num_tasks)
+        for task in range(self.num_tasks):
+            self.leases[task], self.outcomes[task] = {}, {}
+        self._fresh = list(range(self.num_tasks))
 
-    def claim(self, worker: str, job_id: int, max_tasks: int) -> list[int]:
-        """Lease up to max_tasks pending tasks (lowest ids first) to worker."""
+    # -- granting
+
+    def claim(
+        self, worker: str, job_id: int, max_tasks: int, alive: Collection[str] | None = None
+    ) -> list[int]:
+        """Lease tasks to worker: it then holds at most max_tasks (and its share) unfinished.
+
+        ``alive`` are the workers that may take tasks now (None: do not limit shares).
+        """
         with self._lock:
             self._expire()
             if job_id != self.job_id:
                 return []
-            granted, self.pending = self.pending[:max_tasks], self.pending[max_tasks:]
-            deadline = self.clock() + self.lease_s
-            for task in granted:
-                self.leases[task] = _Lease(worker, deadline)
+            held = sum(worker in holders for holders in self.leases.values())
+            room = min(max_tasks, self._share(alive)) - held
+            granted: list[int] = []
+            for task in self._grantable(worker, alive):
+                if len(granted) >= room:
+                    break
+                self._lease(task, worker)
+                granted.append(task)
             return granted
 
-    def submit(self, job_id: int, task_id: int, result: R) -> str:
+    def _lease(self, task: int, worker: str) -> None:
+        now = self.clock()
+        self.leases[task][worker] = _Lease(now, now + self.lease_s)
+        index = bisect.bisect_left(self._fresh, task)
+        if index < len(self._fresh) and self._fresh[index] == task:
+            del self._fresh[index]
+
+    def _refresh(self, task: int) -> None:
+        """Put task back among the fresh ones if nobody holds it and it has no result."""
+        if not self.leases[task] and not self.outcomes[task]:
+            index = bisect.bisect_left(self._fresh, task)
+            if index == len(self._fresh) or self._fresh[index] != task:
+                self._fresh.insert(index, task)
+
+    def _share(self, alive: Collection[str] | None) -> int | float:
+        """The most unfinished tasks one worker may hold when alive workers share the job."""
+        if alive is None:
+            return math.inf
+        copies = self.num_tasks + len(self.verify)
+        return max(1, math.ceil(copies / max(1, len(alive))))
+
+    def _grantable(self, worker: str, alive: Collection[str] | None) -> Iterator[int]:
+        """Tasks worker may take, first untouched ones, then second copies, then backups."""
+        found = False
+        for task in list(self._fresh):  # a copy: granting edits the list
+            if not self._timed_out(task, worker, alive):
+                found = True
+                yield task
+        for task in sorted(self.verify - self._done):
+            if self._wants(task, worker, alive, spare=0):
+                found = True
+                yield task
+        if found or math.isinf(self.backup_after_s):
+            return
+        now = self.clock()
+        for task, holders in list(self.leases.items()):
+            held = [lease.granted for lease in holders.values()]
+            late = bool(held) and now - min(held) >= self.backup_after_s
+            if late and self._wants(task, worker, alive, spare=1):
+                yield task
+
+    def _wants(self, task: int, worker: str, alive: Collection[str] | None, spare: int) -> bool:
+        """Whether task needs another holder (``spare`` more than it needs) and worker may be it."""
+        outcomes, holders = self.outcomes[task], self.leases[task]
+        if self._complete(task) or worker in outcomes or worker in holders:
+            return False
+        if len(outcomes) + len(holders) >= self._needs(task) + spare:
+            return False
+        return not self._timed_out(task, worker, alive)
+
+    def _timed_out(self, task: int, worker: str, alive: Collection[str] | None) -> bool:
+        """Whether worker let a lease on task run out while someone else could take it."""
+        expired = self._expired.get(task, set())
+        if worker not in expired:
+            return False
+        others = set(alive or ()) - expired - set(self.outcomes[task]) - {worker}
+        return alive is None or bool(others)
+
+    def _needs(self, task: int) -> int:
+        return 2 if task in self.verify else 1
+
+    def _complete(self, task: int) -> bool:
+        return task in self._done
+
+    def _update(self, task: int) -> None:
+        """Recompute whether task is complete (after its results changed)."""
+        outcomes = self.outcomes[task]
+        if ARBITER in outcomes or len(outcomes) >= self._needs(task):
+            self._done.add(task)
+        else:
+            self._done.discard(task)
+
+    # -- results
+
+    def submit(self, job_id: int, task_id: int, worker: str, result: R) -> str:
         """Record a result; returns 'accepted' or the reason it was dropped (and counts it)."""
         with self._lock:
-            if job_id != self.job_id:
-                reason = "old-job" if job_id < self.job_id else "unknown-job"
-            elif not 0 <= task_id < self.num_tasks:
-                reason = "unknown-task"
-            elif task_id in self.results:
-                reason = "duplicate"
-            else:
-                self.results[task_id] = result
-                self.leases.pop(task_id, None)
-                if task_id in self.pending:
-                    self.pending.remove(task_id)
-                self._lock.notify_all()
-                return "accepted"
-            self.dropped[reason] += 1
-            return reason
+            reason = self._refusal(job_id, task_id, worker)
+            if reason is not None:
+                self.dropped[reason] += 1
+                return reason
+            lease = self.leases[task_id].pop(worker)
+            self.durations.append(self.clock() - lease.granted)
+            self.outcomes[task_id][worker] = result
+            self.results.setdefault(task_id, result)
+            self._update(task_id)
+            if self._complete(task_id):
+                self.leases[task_id].clear()  # other copies are no longer needed
+                if not self._agreeing(task_id):
+                    self.conflicts.add(task_id)
+            self._lock.notify_all()
+            return "accepted"
+
+    def _refusal(self, job_id: int, task_id: int, worker: str) -> str | None:
+        """Why a result cannot count, or None."""
+        if job_id != self.job_id:
+            return "old-job" if job_id < self.job_id else "unknown-job"
+        if not 0 <= task_id < self.num_tasks:
+            return "unknown-task"
+        if self._complete(task_id):
+            return "duplicate"
+        if worker not in self.leases[task_id]:
+            return "not-leased"
+        return None
+
+    def _agreeing(self, task: int) -> bool:
+        first, *rest = self.outcomes[task].values()
+        return all(self.agree(first, other) for other in rest)
+
+    # -- settling verification
+
+    def take_conflicts(self) -> dict[int, dict[str, R]]:
+        """The conflicting tasks with their results by worker (each handed out once)."""
+        with self._lock:
+            taken = {t: dict(self.outcomes[t]) for t in sorted(self.conflicts)}
+            self.conflicts.clear()
+            return taken
+
+    def orphans(self, alive: Collection[str]) -> list[int]:
+        """Checks no alive worker may take: tasks with a result, no holder, not complete."""
+        with self._lock:
+            return [
+                t
+                for t in sorted(self.verify - self._done)
+                if self.outcomes[t]
+                and not self.leases[t]
+                and not set(alive) - set(self.outcomes[t])
+            ]
+
+    def outcome_of(self, task: int) -> dict[str, R]:
+        """The accepted results of task, by worker."""
+        with self._lock:
+            return dict(self.outcomes[task])
+
+    def settle(self, task: int, result: R) -> None:
+        """Record the caller's own result of task: it completes the task and ends a conflict."""
+        with self._lock:
+            self.outcomes[task][ARBITER] = result
+            self.results.setdefault(task, result)
+            self.leases[task].clear()
+            if task in self._fresh:
+                self._fresh.remove(task)
+            self._update(task)
+            self.conflicts.discard(task)
+            self._lock.notify_all()
+
+    def discard_worker(self, worker: str) -> int:
+        """Forget every result and lease of worker in this job; how many results it had."""
+        with self._lock:
+            count = 0
+            for task in range(self.num_tasks):
+                self.leases[task].pop(worker, None)
+                if self.outcomes[task].pop(worker, None) is not None:
+                    count += 1
+                    self._keep_standing(task)
+            self._lock.notify_all()
+            return count
+
+    def _keep_standing(self, task: int) -> None:
+        """After a result was discarded: keep the first one left, if any."""
+        self.results.pop(task, None)
+        for result in self.outcomes[task].values():
+            self.results[task] = result
+            break
+        self._update(task)
+        self._refresh(task)
+        self.conflicts.discard(task)
+
+    # -- departures and expiry
 
     def release_worker(self, worker: str) -> int:
-        """Return every task leased to worker to the pending pool; how many there were."""
+        """Return every task leased to worker to the pool; how many there were."""
         with self._lock:
-            tasks = [t for t, lease in self.leases.items() if lease.worker == worker]
-            self._requeue(tasks)
+            tasks = [t for t, holders in self.leases.items() if worker in holders]
+            for task in tasks:
+                del self.leases[task][worker]
+                self._refresh(task)
+            self._requeued(len(tasks))
             return len(tasks)
 
     def _expire(self) -> None:
-        """Requeue the tasks whose lease has run out (caller holds the lock)."""
-        now = self.clock()
-        self._requeue([t for t, lease in self.leases.items() if lease.deadline <= now])
+        """Revoke the leases that have run out (caller holds the lock)."""
+        now, count = self.clock(), 0
+        for task, holders in self.leases.items():
+            for worker in [w for w, lease in holders.items() if lease.deadline <= now]:
+                del holders[worker]
+                self._expired.setdefault(task, set()).add(worker)
+                self._refresh(task)
+                count += 1
+        self._requeued(count)
 
-    def _requeue(self, tasks: list[int]) -> None:
-        """Put leased tasks back in the pending pool, keeping it sorted."""
-        for task in tasks:
-            del self.leases[task]
-        if tasks:
-            self.reassigned += len(tasks)
-            self.pending = sorted(self.pending + tasks)
+    def _requeued(self, count: int) -> None:
+        if count:
+            self.reassigned += count
             self._lock.notify_all()
 
+    # -- progress
+
     def done(self) -> bool:
-        """Whether every task has a result."""
+        """Whether every task is complete and no conflict is waiting to be settled."""
         with self._lock:
-            return len(self.results) == self.num_tasks
+            return self._all_done()
+
+    def _all_done(self) -> bool:
+        return not self.conflicts and len(self._done) == self.num_tasks
 
     def wait(self, timeout: float) -> bool:
-        """Block until all results are in or timeout passes; expire leases meanwhile."""
+        """Block until the job is done or timeout passes (or something changes)."""
         with self._lock:
             self._expire()
-            if len(self.results) < self.num_tasks:
+            if not self._all_done():
                 self._lock.wait(timeout)
-            return len(self.results) == self.num_tasks
+            return self._all_done()
 
     def ordered_results(self) -> list[R]:
         """Results in task order (only once done)."""
         with self._lock:
-            if len(self.results) != self.num_tasks:
-                raise RuntimeError(f"job {self.job_id}: {len(self.results)}/{self.num_tasks} done")
+            if not self._all_done():
+                raise RuntimeError(f"job {self.job_id}: {len(self._done)}/{self.num_tasks} done")
             return [self.results[t] for t in range(self.num_tasks)]
 
     def progress(self) -> tuple[int, int, int]:
-        """(done, leased, pending) counts."""
+        """(done, leased, pending) counts of tasks."""
         with self._lock:
-            return len(self.results), len(self.leases), len(self.pending)
+            done = len(self._done)
+            leased = sum(bool(h) for t, h in self.leases.items() if t not in self._done)
+            return done, leased, self.num_tasks - done - leased
+
+    def holders(self, task: int) -> list[str]:
+        """Workers holding a lease on task now."""
+        with self._lock:
+            return list(self.leases[task])
