@@ -40,6 +40,8 @@ services:
     build: .
     init: true
     # Swap in the official zenohd (REST plugin on 8000): see docs/deploy.md.
+    # --listen is required: without it the router listens on loopback only, and the other
+    # containers cannot reach it. The compose network is the trust boundary (docs/security.md).
     command: ["router", "--listen", "tcp/0.0.0.0:7447"]
     environment:
       NSRES_LOG_LEVEL: ${NSRES_LOG_LEVEL:-info}
