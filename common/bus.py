@@ -98,6 +98,9 @@ BACKLOG: Final = 1024
 BACKLOG_BYTES: Final = 256 * 2**20
 """Payload bytes one queryable holds waiting for a thread before it answers busy."""
 
+LOG_EVERY: Final = 10.0
+"""Seconds between two log lines about the same recurring event (busy, expired queries)."""
+
 MAX_ARRAYS_PAYLOAD: Final = wire.MAX_INFLATE + wire.MAX_INFLATE // 1000 + 2**16
 """Largest valid NoveltyQuery or ArchiveAdd: packed BCs of MAX_INFLATE bytes, and a header."""
 
@@ -271,6 +274,18 @@ def _router_timeout(args: argparse.Namespace) -> float | None:
     if not 0.0 < seconds < 1e9:  # also rejects nan and inf
         raise ZenohArgsError(f"{source} {value!r}: expected a number of seconds > 0")
     return seconds
+
+
+def limit_rx(conf: zenoh.Config, nbytes: int) -> int:
+    """Make the session drop any message above nbytes before reassembling it; the limit set.
+
+    A service that never receives large messages (the master takes results and claims, the
+    archive queries of at most MAX_ARRAYS_PAYLOAD) so never holds a forged huge one.
+    """
+    key = "transport/link/rx/max_message_size"
+    limit = min(int(json.loads(conf.get_json(key))), max(int(nbytes), 2**16))
+    _insert(conf, key, limit, "limit_rx")
+    return limit
 
 
 def give_up_after(conf: zenoh.Config, seconds: float) -> None:
@@ -625,6 +640,7 @@ class _Bus:
         """Queries answered busy (the backlog was full), by kind."""
         self.expired: Counter[str] = Counter()
         """Queries dropped because their caller had stopped waiting, by kind."""
+        self._quiet_until: dict[str, float] = {}
         self._entities: list[_Undeclarable] = []
         self._threads: list[threading.Thread] = []
         self._publishers: dict[str, zenoh.Publisher] = {}
@@ -815,8 +831,22 @@ class _Bus:
             self._refuse(query, f"{serve.kind}: {reason}")
         elif not pending.offer(_Pending(query, query_deadline(query, received), size)):
             self.busy[serve.kind] += 1
-            log.warning("%s: %s busy: refused a query (backlog full)", self.run, serve.kind)
+            count = self.busy[serve.kind]
+            self._now_and_then(
+                f"busy-{serve.kind}",
+                "%s: %s busy: refused %d queries so far (backlog full)",
+                self.run, serve.kind, count,
+            )  # fmt: skip
             self._refuse(query, f"{wire.BUSY}: {serve.kind} has too many queries waiting")
+
+    def _now_and_then(self, topic: str, message: str, *args: object) -> None:
+        """Log a warning the first time, then at most once every LOG_EVERY seconds."""
+        now = time.monotonic()
+        with self._lock:
+            if now < self._quiet_until.get(topic, 0.0):
+                return
+            self._quiet_until[topic] = now + LOG_EVERY
+        log.warning(message, *args)
 
     def _refuse(self, query: zenoh.Query, reason: str) -> None:
         with query:
@@ -827,8 +857,12 @@ class _Bus:
         while (item := pending.take()) is not None:
             if time.monotonic() > item.deadline:
                 self.expired[serve.kind] += 1
-                log.info("%s: %s: dropped a query its caller no longer waits for", self.run,
-                         serve.kind)  # fmt: skip
+                count = self.expired[serve.kind]
+                self._now_and_then(
+                    f"expired-{serve.kind}",
+                    "%s: %s: dropped a query its caller no longer waits for (%d so far)",
+                    self.run, serve.kind, count,
+                )  # fmt: skip
                 with item.query:
                     continue
             try:
