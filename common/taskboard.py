@@ -71,6 +71,7 @@ class TaskBoard(Generic[R]):
     reassigned: int = field(default=0, init=False)
     conflicts: set[int] = field(default_factory=set, init=False)
     _expired: dict[int, set[str]] = field(default_factory=dict, init=False)
+    _first_at: dict[int, float] = field(default_factory=dict, init=False)  # first result's time
     _fresh: list[int] = field(default_factory=list, init=False)  # no holder, no result: sorted
     _done: set[int] = field(default_factory=set, init=False)  # complete tasks
     _lock: threading.Condition = field(default_factory=threading.Condition, init=False)
@@ -189,6 +190,7 @@ class TaskBoard(Generic[R]):
             self.durations.append(self.clock() - lease.granted)
             self.outcomes[task_id][worker] = result
             self.results.setdefault(task_id, result)
+            self._first_at.setdefault(task_id, self.clock())
             self._update(task_id)
             if self._complete(task_id):
                 self.leases[task_id].clear()  # other copies are no longer needed
@@ -222,13 +224,16 @@ class TaskBoard(Generic[R]):
             self.conflicts.clear()
             return taken
 
-    def orphans(self, alive: Collection[str]) -> list[int]:
-        """Checks no alive worker may take: tasks with a result, no holder, not complete."""
+    def orphans(self, alive: Collection[str], after_s: float = 0.0) -> list[int]:
+        """Checks no alive worker may take: tasks with a result (for at least after_s), no
+        holder, not complete."""
         with self._lock:
+            now = self.clock()
             return [
                 t
                 for t in sorted(self.verify - self._done)
                 if self.outcomes[t]
+                and now - self._first_at.get(t, now) >= after_s
                 and not self.leases[t]
                 and not set(alive) - set(self.outcomes[t])
             ]
@@ -283,6 +288,16 @@ class TaskBoard(Generic[R]):
                 self._refresh(task)
             self._requeued(len(tasks))
             return len(tasks)
+
+    def revoke(self, task: int, worker: str) -> bool:
+        """Take task back from worker (its result did not fit); whether worker held it."""
+        with self._lock:
+            if not 0 <= task < self.num_tasks or self.leases[task].pop(worker, None) is None:
+                return False
+            self._expired.setdefault(task, set()).add(worker)  # to others first, as on expiry
+            self._refresh(task)
+            self._requeued(1)
+            return True
 
     def _expire(self) -> None:
         """Revoke the leases that have run out (caller holds the lock)."""

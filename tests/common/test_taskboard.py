@@ -90,6 +90,16 @@ def test_expired_lease_goes_to_another_worker_not_back_to_its_holder() -> None:
     assert board.reassigned == 1
 
 
+def test_a_revoked_task_goes_to_another_worker_first() -> None:
+    board: TaskBoard[str] = TaskBoard(job_id=0, num_tasks=1)
+    assert board.claim("bad", 0, 1) == [0]
+    assert board.revoke(0, "other") is False
+    assert board.revoke(0, "bad") is True
+    assert board.claim("bad", 0, 1, {"bad", "good"}) == []
+    assert board.claim("good", 0, 1, {"bad", "good"}) == [0]
+    assert board.reassigned == 1
+
+
 def test_a_lone_worker_gets_back_the_task_whose_lease_it_let_expire() -> None:
     clock = FakeClock()
     board: TaskBoard[str] = TaskBoard(job_id=0, num_tasks=1, lease_s=10.0, clock=clock)
@@ -148,9 +158,14 @@ def test_disagreeing_results_are_a_conflict_settled_by_the_caller() -> None:
 
 
 def test_a_check_no_other_worker_can_take_is_an_orphan() -> None:
-    board: TaskBoard[str] = TaskBoard(job_id=0, num_tasks=2, verify=frozenset({0, 1}))
+    clock = FakeClock()
+    board: TaskBoard[str] = TaskBoard(job_id=0, num_tasks=2, verify=frozenset({0, 1}),
+                                      clock=clock)
     assert board.claim("only", 0, 5) == [0, 1]
     board.submit(0, 0, "only", "r0")
+    assert board.orphans({"only"}, after_s=5.0) == []  # another worker may yet come
+    clock.now = 5.0
+    assert board.orphans({"only"}, after_s=5.0) == [0]
     assert board.orphans({"only"}) == [0]  # task 1 is still held
     assert board.orphans({"only", "other"}) == []
     board.settle(0, "r0")
