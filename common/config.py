@@ -199,6 +199,9 @@ class RunConfig:
     """Episodes of the unperturbed θ after each update; the first one's BC joins the archive."""
     out_dir: str = "runs"
     """Folder that holds ``<run_id>/``."""
+    verify_fraction: float = 0.0
+    """Fraction of each job's tasks the master has a second, different worker play again and
+    compares bit for bit (0: none, 1: every task, at twice the episodes)."""
 
 
 @dataclass(frozen=True)
@@ -340,6 +343,7 @@ _RULES: dict[str, tuple[str, Any]] = {
     "strategy.noise_table_size": ("int>=1", 1024),
     "run.generations": ("int>=0", 0),
     "run.eval_episodes": ("int>=1", 1),
+    "run.verify_fraction": ("in[0,1]", (0.0, 1.0)),
 }
 
 

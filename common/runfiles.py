@@ -49,8 +49,10 @@ METRIC_FIELDS = [
     "dropped_results",
     "reassigned_tasks",
     "wall_s",
+    "verify_mismatches",
 ]
-"""CSV columns; every one but wall_s is deterministic for a given config and seed."""
+"""CSV columns; every one but wall_s and the fault counters (dropped_results,
+reassigned_tasks, verify_mismatches) is deterministic for a given config and seed."""
 
 
 def to_toml(data: dict[str, Any]) -> str:

@@ -24,7 +24,7 @@ from common.checkpoint import load_checkpoint
 from common.config import Config, load_config
 from common.runfiles import METRIC_FIELDS, RunFiles
 
-TIMING_FIELDS = {"wall_s", "dropped_results", "reassigned_tasks"}
+TIMING_FIELDS = {"wall_s", "dropped_results", "reassigned_tasks", "verify_mismatches"}
 """Metric columns that may differ between runs of one config and seed."""
 
 TINY_ATARI = {
