@@ -5,6 +5,13 @@ the spec (config, θ length, VBN reference batch) and builds an ``Evaluator`` on
 loops: take the current job (pushed, or fetched when joining late), claim up to ``batch``
 tasks, play them, ask the archive for the novelty of train-phase BCs against the job's
 archive snapshot, publish each result. A result depends only on its task.
+
+Bad input. A Job, Grant or Status it cannot act on (a θ or timestep limit that does not
+fit the spec, task ids not in the job, a ``done`` status while the master still serves a
+job) is logged once per kind, counted in ``Worker.bad_input`` and otherwise ignored; a
+``done`` status is believed only once the master's job/current says the run is over, or no
+master serves the run any more. A task it could not finish honestly (it was told to stop
+while the archive did not answer) is not published: its lease hands it to another worker.
 """
 
 from __future__ import annotations
@@ -12,12 +19,14 @@ from __future__ import annotations
 import contextlib
 import ctypes
 import ctypes.util
+import json
 import logging
 import os
 import socket
 import threading
 import time
 import uuid
+from collections import Counter
 from dataclasses import dataclass
 
 import cv2
@@ -57,6 +66,22 @@ def default_worker_id() -> str:
     return f"{socket.gethostname()}-{os.getpid()}-{uuid.uuid4().hex[:4]}"
 
 
+def login_id(conf: zenoh.Config) -> str:
+    """The user name the session logs in with, if it is a valid id (else empty).
+
+    On a secured bus each worker has its own login and the ACL lets it use only its own
+    result, claim and liveliness keys, so its id must be that login.
+    """
+    try:
+        user = json.loads(conf.get_json("transport/auth/usrpwd/user"))
+    except (zenoh.ZError, ValueError):
+        return ""
+    try:
+        return wire.check_id(user) if user else ""
+    except wire.WireError:
+        return ""
+
+
 class Worker:
     """One worker's loop; stop() makes it finish the current task and leave."""
 
@@ -72,29 +97,60 @@ class Worker:
             )
         self.job: wire.Job | None = None
         self.done = False
+        self.done_said = False
+        """A status said the run is over; believed once the master confirms it."""
         self.stopping = threading.Event()
         self.wake = threading.Event()
         self.episodes = 0
+        self.bad_input: Counter[str] = Counter()
+        """Jobs, grants, statuses and tasks this worker could not act on, by kind."""
+        self._tasks: tuple[int, dict[int, wire.Task]] = (-1, {})
+
+    def _bad(self, kind: str, detail: str) -> None:
+        """Count input this worker cannot act on; log the first of each kind."""
+        self.bad_input[kind] += 1
+        if self.bad_input[kind] == 1:
+            log.warning("ignoring a bad %s: %s (further ones are only counted)", kind, detail)
+        else:
+            log.debug("ignoring a bad %s: %s", kind, detail)
+
+    def _unfit(self, job: wire.Job) -> str | None:
+        """Why this worker cannot play a job of its run, or None."""
+        if job.theta.size != self.spec.num_params:
+            return (
+                f"job {job.job_id}: θ has {job.theta.size} params, expected {self.spec.num_params}"
+            )
+        limit = self.config.env.timestep_limit
+        if job.timestep_limit > limit:
+            return f"job {job.job_id}: timestep limit {job.timestep_limit} > the run's {limit}"
+        return None
 
     def on_job(self, job: wire.Job) -> None:
         """A new job was published."""
-        if job.theta.size != self.spec.num_params:
-            log.warning(
-                "ignoring job %d: θ has %d params, expected %d",
-                job.job_id,
-                job.theta.size,
-                self.spec.num_params,
-            )
+        problem = self._unfit(job)
+        if problem is not None:
+            self._bad("job", problem)
             return
         if self.job is None or job.job_id > self.job.job_id:
             self.job = job
             self.wake.set()
 
     def on_status(self, status: wire.Status) -> None:
-        """The master says the run is over."""
+        """A status says the run is over: check with the master before leaving."""
         if status.phase == "done":
-            self.done = True
+            self.done_said = True
             self.wake.set()
+
+    def _check_done(self) -> None:
+        """Believe a done status only if the master confirms it (or serves the run no more)."""
+        verdict = self.bus.master_says_done(self.settings.query_timeout_s)
+        if verdict is None:
+            return  # no answer: ask again next round
+        self.done_said = False
+        if verdict:
+            self.done = True
+        else:
+            self._bad("status", "a 'done' status while the master still serves a job")
 
     def stop(self) -> None:
         """Finish the current task, then leave."""
@@ -105,6 +161,10 @@ class Worker:
         """Claim and play until stopped or the run is done."""
         self.on_job_fetched()
         while not self.stopping.is_set() and not (self.done and self.settings.exit_when_done):
+            if self.done_said:
+                self._check_done()
+                if self.done and self.settings.exit_when_done:
+                    break
             job = self.job
             grant = self.bus.claim(job.job_id, self.settings.batch) if job else None
             if isinstance(grant, wire.Error):
@@ -119,10 +179,27 @@ class Worker:
                 if grant is None and job is None:
                     self.on_job_fetched()
                 continue
-            for task_id in grant.task_ids:
-                self._play(job, job.tasks[task_id])
+            for task in self._granted(job, grant):
+                self._play_safely(job, task)
                 if self.stopping.is_set():
                     break
+
+    def _granted(self, job: wire.Job, grant: wire.Grant) -> list[wire.Task]:
+        """The tasks of job a grant names; ids the job does not have are bad input."""
+        if self._tasks[0] != job.job_id:
+            self._tasks = (job.job_id, {t.task_id: t for t in job.tasks})
+        tasks = self._tasks[1]
+        unknown = [i for i in grant.task_ids if i not in tasks]
+        if unknown:
+            self._bad("grant", f"task ids {unknown[:8]} are not in job {job.job_id}")
+        return [tasks[i] for i in grant.task_ids if i in tasks]
+
+    def _play_safely(self, job: wire.Job, task: wire.Task) -> None:
+        """Play a task; one this worker cannot play is bad input, not the end of the worker."""
+        try:
+            self._play(job, task)
+        except (ValueError, IndexError, wire.WireError) as exc:
+            self._bad("task", f"job {job.job_id} task {task.task_id}: {exc}")
 
     def on_job_fetched(self, adopt: bool = False) -> None:
         """Ask the master for its current job (late join, a missed or a forged publication).
@@ -144,7 +221,12 @@ class Worker:
             job.sigma,
             job.timestep_limit,
         )
-        knn, lid = self._novelty(job, result) if job.phase == "train" else (0.0, 0.0)
+        scores = self._novelty(job, result) if job.phase == "train" else (0.0, 0.0)
+        if scores is None:  # stopped before the archive answered: not an honest result
+            log.info("task %d of job %d not published: its lease returns it", task.task_id,
+                     job.job_id)  # fmt: skip
+            return
+        knn, lid = scores
         elapsed = time.perf_counter() - start
         self.bus.publish_result(
             wire.Result(
@@ -163,8 +245,12 @@ class Worker:
         )
         self.episodes += 1
 
-    def _novelty(self, job: wire.Job, result: EpisodeResult) -> tuple[float, float]:
-        """KNN and LID of the episode's BC against the job's archive snapshot."""
+    def _novelty(self, job: wire.Job, result: EpisodeResult) -> tuple[float, float] | None:
+        """KNN and LID of the episode's BC against the job's archive snapshot.
+
+        Retried, backing off, while the archive is away, busy or refusing; None if the
+        worker is told to stop first.
+        """
         query = wire.NoveltyQuery(
             run=self.bus.run,
             version=job.archive_version,
@@ -172,15 +258,19 @@ class Worker:
             bcs=[wire.pack_bc(result.bc)],
             exclude=None,
         )
-        while True:
+        attempt = 0
+        while not self.stopping.is_set():
             reply = self.bus.query_novelty(query, self.settings.query_timeout_s)
             if isinstance(reply, wire.NoveltyReply):
                 return float(reply.knn[0]), float(reply.lid[0])
+            attempt += 1
             if isinstance(reply, wire.Error):
-                raise RuntimeError(f"archive refused a novelty query: {reply.reason}")
-            log.warning("no answer from the archive of run %s; retrying", self.bus.run)
-            if self.stopping.is_set():
-                return 0.0, 0.0
+                level = logging.INFO if reply.reason.startswith(wire.BUSY) else logging.WARNING
+                log.log(level, "archive refused a novelty query (%s); retrying", reply.reason)
+            else:
+                log.warning("no answer from the archive of run %s; retrying", self.bus.run)
+            self.stopping.wait(min(0.05 * 2**attempt, 2.0))
+        return None
 
 
 def discover_spec(
@@ -233,7 +323,7 @@ def main(conf: zenoh.Config, settings: WorkerSettings) -> int:
 
     shutdown = Shutdown("worker", on_stop).install()
     stopping = shutdown.event
-    worker_id = settings.worker_id or default_worker_id()
+    worker_id = settings.worker_id or login_id(conf) or default_worker_id()
     with open_session(conf, f"worker {worker_id}") as session:
         shutdown.opened()
         bus = WorkerBus(session, settings.run or "_", worker_id)
