@@ -4,24 +4,39 @@ It learns the run from the master's spec (or ``--run``), opens ``<data>/<run>/ar
 (reloading every BC recorded before a restart), and serves three queryables: novelty against
 a versioned snapshot, add (acknowledged only after the BC is on disk) and info. The maths and
 the storage are ``common.archive``.
+
+Novelty queries are answered on NOVELTY_THREADS threads at once, each with its own
+in-memory replica of the archive (the same BC arrays; its own search index), brought up to
+date before each query; adds go to the durable archive one at a time. At most
+NOVELTY_BACKLOG queries wait for a thread: beyond that a query is answered ``busy``, and a
+query whose caller has stopped waiting is dropped unanswered (``common.bus``).
 """
 
 from __future__ import annotations
 
 import logging
+import os
+import queue
 import threading
 from dataclasses import dataclass
 from pathlib import Path
 
+import torch
 import zenoh
 
 from common import wire
 from common.archive import Archive, ArchiveError
-from common.bus import ArchiveBus, WorkerBus, open_session
+from common.bus import MAX_ARRAYS_PAYLOAD, ArchiveBus, WorkerBus, limit_rx, open_session
 from common.config import Config
 from services.signals import Shutdown
 
 log = logging.getLogger("nsres.archive")
+
+NOVELTY_THREADS = max(2, min(4, os.cpu_count() or 2))
+"""Novelty queries answered at once (the distance work runs in numpy and torch, GIL-free)."""
+
+NOVELTY_BACKLOG = 32
+"""Novelty queries that may wait for a thread before more are answered busy."""
 
 
 @dataclass(frozen=True)
@@ -39,20 +54,32 @@ class ArchiveSettings:
 class ArchiveService:
     """Decodes queries, calls ``common.archive.Archive`` and encodes answers."""
 
-    def __init__(self, run: str, archive: Archive) -> None:
+    def __init__(self, run: str, archive: Archive, readers: int = NOVELTY_THREADS) -> None:
         self.run, self.archive = run, archive
-        self._lock = threading.Lock()
+        self._lock = threading.Lock()  # one add at a time
+        self._replicas: queue.SimpleQueue[Archive] = queue.SimpleQueue()
+        for _ in range(max(1, readers)):
+            self._replicas.put(Archive())
 
     def on_novelty(self, query: wire.NoveltyQuery) -> wire.NoveltyReply | wire.Error:
-        """KNN and LID of the query BCs against snapshot ``query.version``."""
+        """KNN and LID of the query BCs against snapshot ``query.version`` (thread-safe)."""
+        replica = self._replicas.get()  # one per serving thread: never shared by two queries
         try:
             bcs = [wire.unpack_bc(b) for b in query.bcs]
-            with self._lock:
-                knn, lid = self.archive.novelty(bcs, query.k, query.version, query.exclude)
+            self._catch_up(replica)
+            knn, lid = replica.novelty(bcs, query.k, query.version, query.exclude)
         except (ArchiveError, ValueError, wire.WireError) as err:
             log.warning("rejected novelty query: %s", err)
             return wire.Error(run=self.run, reason=str(err))
+        finally:
+            self._replicas.put(replica)
         return wire.NoveltyReply(run=self.run, version=query.version, knn=knn, lid=lid)
+
+    def _catch_up(self, replica: Archive) -> None:
+        """Give a replica the BCs the durable archive has acknowledged since its last query."""
+        bcs = self.archive.bcs  # only appended to: entries below its length are final
+        for index in range(len(replica), len(bcs)):
+            replica.add(index, bcs[index])
 
     def on_add(self, add: wire.ArchiveAdd) -> wire.ArchiveAck | wire.Error:
         """Record a promoted BC durably, then acknowledge it."""
@@ -101,6 +128,8 @@ def _discover_run(
 
 def main(conf: zenoh.Config, settings: ArchiveSettings) -> int:
     """Serve the archive of one run until SIGINT/SIGTERM."""
+    torch.set_num_threads(1)  # queries run side by side, one thread each
+    limit_rx(conf, MAX_ARRAYS_PAYLOAD + 2**20)  # a bigger message is dropped on arrival
     shutdown = Shutdown("archive").install()
     stopping = shutdown.event
     with open_session(conf, "archive") as session:
@@ -119,7 +148,7 @@ def main(conf: zenoh.Config, settings: ArchiveSettings) -> int:
         service = ArchiveService(run, archive)
         bus = ArchiveBus(session, run)
         try:
-            bus.serve_novelty(service.on_novelty)
+            bus.serve_novelty(service.on_novelty, NOVELTY_THREADS, NOVELTY_BACKLOG)
             bus.serve_add(service.on_add)
             bus.serve_info(service.on_info)
             bus.declare_alive()
