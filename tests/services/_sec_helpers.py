@@ -139,11 +139,17 @@ class Procs:
             handle.close()
 
 
+WORKER_LOGINS = 4
+"""Worker logins (worker-1 ... worker-4) the tests' make-certs.sh runs make."""
+
+
 def make_certs(out: Path, *names: str) -> Path:
     """Run deploy/security/make-certs.sh into ``out``; fail clearly without openssl."""
+    env = dict(env_without_nsres(), NSRES_WORKER_LOGINS=str(WORKER_LOGINS))
     done = subprocess.run(
-        ["bash", str(MAKE_CERTS), str(out), *names], capture_output=True, text=True, check=False
-    )
+        ["bash", str(MAKE_CERTS), str(out), *names],
+        capture_output=True, text=True, check=False, env=env,
+    )  # fmt: skip
     assert done.returncode == 0, f"make-certs.sh failed ({done.returncode}):\n{done.stderr}"
     return out
 

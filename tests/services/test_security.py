@@ -22,7 +22,16 @@ from pathlib import Path
 import numpy as np
 import pytest
 import zenoh
-from _sec_helpers import CARTPOLE, Procs, free_port, make_certs, nsres, open_client, wait_for
+from _sec_helpers import (
+    CARTPOLE,
+    WORKER_LOGINS,
+    Procs,
+    free_port,
+    make_certs,
+    nsres,
+    open_client,
+    wait_for,
+)
 
 from common import wire
 
@@ -41,7 +50,7 @@ class SecureBus:
     sessions: list[zenoh.Session] = field(default_factory=list)
 
     def config(self, role: str) -> Path:
-        """The filled-in client config of a role (master, archive, worker, observer)."""
+        """The filled-in client config of a login (master, archive, observer, worker-<i>)."""
         return self.certs / f"{role}.json5"
 
     def open(self, role: str, **settings: object) -> zenoh.Session:
@@ -87,13 +96,15 @@ def run_cli(*args: str, timeout: float = 30) -> subprocess.CompletedProcess[str]
 # ---------------------------------------------------------------------------- certificates
 
 
+WORKERS = [f"worker-{i}" for i in range(1, WORKER_LOGINS + 1)]
+
+
 def test_make_certs_writes_a_ca_a_router_certificate_and_configs(secure: SecureBus) -> None:
     names = {p.name for p in secure.certs.iterdir()}
     expected = {"ca.pem", "ca-key.pem", "router.pem", "router-key.pem", "users.txt"}
-    assert (
-        expected | {f"{r}.json5" for r in ("router", "master", "archive", "worker", "observer")}
-        <= names
-    )
+    logins = ["router", "master", "archive", "observer", *WORKERS]
+    assert expected | {f"{r}.json5" for r in logins} <= names
+    assert "worker.json5" not in names  # no login shared by all workers
     verify = subprocess.run(
         ["openssl", "verify", "-CAfile", str(secure.certs / "ca.pem"),
          str(secure.certs / "router.pem")],
@@ -101,11 +112,16 @@ def test_make_certs_writes_a_ca_a_router_certificate_and_configs(secure: SecureB
     )  # fmt: skip
     assert verify.returncode == 0, verify.stderr
     users = dict(line.split(":", 1) for line in (secure.certs / "users.txt").read_text().split())
-    assert set(users) == {"master", "archive", "worker", "observer"}
-    assert len(set(users.values())) == 4 and all(len(p) == 32 for p in users.values())
-    worker = (secure.certs / "worker.json5").read_text()
-    assert f'password: "{users["worker"]}"' in worker and "CHANGE-ME" not in worker
-    assert f'"{secure.certs}/ca.pem"' in worker
+    assert set(users) == {"master", "archive", "observer", *WORKERS}
+    assert len(set(users.values())) == len(users) and all(len(p) == 32 for p in users.values())
+    for login in WORKERS:
+        worker = (secure.certs / f"{login}.json5").read_text()
+        assert f'user: "{login}", password: "{users[login]}"' in worker
+        assert "CHANGE-ME" not in worker and "WORKER-ID" not in worker
+        assert f'"{secure.certs}/ca.pem"' in worker
+    router = (secure.certs / "router.json5").read_text()
+    assert "@WORKER-" not in router.split("access_control")[1]
+    assert router.count('"nsres/*/result/worker-') == WORKER_LOGINS
     assert (secure.certs / "ca-key.pem").stat().st_mode & 0o077 == 0  # keys are private
 
 
@@ -113,7 +129,7 @@ def test_make_certs_writes_a_ca_a_router_certificate_and_configs(secure: SecureB
 
 
 def test_valid_credentials_over_tls_connect(secure: SecureBus) -> None:
-    session = secure.open("worker")
+    session = secure.open("worker-1")
     assert session.info.routers_zid()
 
 
@@ -130,7 +146,7 @@ def test_a_client_without_valid_credentials_is_refused(
     secure: SecureBus, settings: dict[str, object]
 ) -> None:
     with pytest.raises(zenoh.ZError, match="Unable to connect"):
-        secure.open("worker", timeout_ms=2000, **settings)
+        secure.open("worker-1", timeout_ms=2000, **settings)
 
 
 def test_nsres_commands_with_a_wrong_password_cannot_reach_the_router(secure: SecureBus) -> None:
@@ -178,7 +194,8 @@ def test_a_run_with_every_role_on_its_own_credentials_completes(
         procs.wait_log("spy", "spying on", 30, suffix="err")
         procs.start("archive", nsres("archive", *secure.service("archive"), "--run", RUN,
                                      "--data-dir", str(runs)))  # fmt: skip
-        procs.start("worker", nsres("worker", *secure.service("worker"), "--run", RUN))
+        # no --worker-id: a worker takes its login as its id
+        procs.start("worker", nsres("worker", *secure.service("worker-1"), "--run", RUN))
         master = ["--run-id", RUN, "--out-dir", str(runs), "--no-progress", *CARTPOLE]
         procs.start("master", nsres("master", *secure.service("master"), *master))
         assert procs.wait_exit("master", 60) == 0, procs.tails()
@@ -195,7 +212,7 @@ def test_a_run_with_every_role_on_its_own_credentials_completes(
         assert procs.wait_exit("spy", 30) == 0, procs.tails()
         spied = procs.text("spy")
         assert re.search(rf"nsres/{RUN}/job \S+ Job run={RUN} ", spied), spied[-2000:]
-        assert re.search(rf"nsres/{RUN}/result/\S+ \S+ Result run={RUN} ", spied)
+        assert re.search(rf"nsres/{RUN}/result/worker-1 \S+ Result run={RUN} ", spied)
     finally:
         procs.stop_all()
 
@@ -214,7 +231,7 @@ def a_job(job_id: int) -> wire.Job:
 
 def test_a_worker_cannot_publish_a_job(secure: SecureBus) -> None:
     jobs: queue.SimpleQueue[int] = queue.SimpleQueue()
-    victim = secure.open("worker")  # a worker listening for jobs, as every worker does
+    victim = secure.open("worker-1")  # a worker listening for jobs, as every worker does
     victim.declare_subscriber(
         wire.job_key(ACL_RUN), lambda s: jobs.put(wire.Job.from_bytes(s.payload.to_bytes()).job_id)
     )
@@ -230,13 +247,14 @@ def test_a_worker_cannot_publish_a_job(secure: SecureBus) -> None:
         grant = wire.Grant(run=ACL_RUN, job_id=3, task_ids=[0], lease_s=60.0)
         query.reply(query.key_expr, grant.to_bytes())
 
-    master.declare_queryable(wire.claim_key(ACL_RUN), claim)
-    intruder = secure.open("worker")
-    querier = intruder.declare_querier(wire.claim_key(ACL_RUN))
+    master.declare_queryable(wire.claims_key(ACL_RUN), claim)
+    intruder = secure.open("worker-2")
+    own_claims = wire.claim_key(ACL_RUN, "worker-2")
+    querier = intruder.declare_querier(own_claims)
     wait_for(lambda: querier.matching_status.matching, 10, "the master's claim queryable")
     intruder.put(wire.job_key(ACL_RUN), a_job(2).to_bytes())  # denied by the router
-    request = wire.Claim(run=ACL_RUN, worker="intruder", job_id=3, max_tasks=1)
-    replies = list(intruder.get(wire.claim_key(ACL_RUN), payload=request.to_bytes(), timeout=10))
+    request = wire.Claim(run=ACL_RUN, worker="worker-2", job_id=3, max_tasks=1)
+    replies = list(intruder.get(own_claims, payload=request.to_bytes(), timeout=10))
     assert [r.ok is not None for r in replies] == [True]  # workers may still claim
     # Job 2 went to the router before the claim that made the master publish job 3, so had
     # the router let it through, the victim would have received it before job 3.
@@ -270,7 +288,7 @@ def test_a_worker_cannot_add_to_the_archive(secure: SecureBus, tmp_path: Path) -
     try:
         procs.start("archive", nsres("archive", *secure.service("archive"), "--run", ACL_RUN,
                                      "--data-dir", str(tmp_path / "runs")))  # fmt: skip
-        observer, intruder, master = (secure.open(r) for r in ("observer", "worker", "master"))
+        observer, intruder, master = (secure.open(r) for r in ("observer", "worker-1", "master"))
         assert wait_for(lambda: archive_size(observer) == 0, 30, "the archive to answer")
         intruder_adds = add(intruder, 0)
         master_adds = add(master, 0)  # the same add by the master is stored
@@ -286,9 +304,9 @@ def test_a_worker_cannot_add_to_the_archive(secure: SecureBus, tmp_path: Path) -
 
 
 def test_a_worker_cannot_pose_as_the_master(secure: SecureBus) -> None:
-    intruder, observer = secure.open("worker"), secure.open("observer")
+    intruder, observer = secure.open("worker-3"), secure.open("observer")
     fake = intruder.liveliness().declare_token(wire.alive_key(ACL_RUN, "master", "fake"))
-    own = intruder.liveliness().declare_token(wire.alive_key(ACL_RUN, "worker", "intruder"))
+    own = intruder.liveliness().declare_token(wire.alive_key(ACL_RUN, "worker", "worker-3"))
 
     def tokens() -> set[str]:
         replies = observer.liveliness().get(f"nsres/{ACL_RUN}/alive/**", timeout=5)
@@ -296,10 +314,65 @@ def test_a_worker_cannot_pose_as_the_master(secure: SecureBus) -> None:
 
     # the worker token was declared after the master one, on the same link
     seen = wait_for(
-        lambda: (t := tokens()) and wire.alive_key(ACL_RUN, "worker", "intruder") in t and t,
+        lambda: (t := tokens()) and wire.alive_key(ACL_RUN, "worker", "worker-3") in t and t,
         10,
         "the intruder's worker token",
     )
-    assert seen == {wire.alive_key(ACL_RUN, "worker", "intruder")}
+    assert seen == {wire.alive_key(ACL_RUN, "worker", "worker-3")}
     own.undeclare()
     fake.undeclare()
+
+
+def test_a_worker_login_uses_only_its_own_result_claim_and_token_keys(secure: SecureBus) -> None:
+    master, observer, intruder = (secure.open(r) for r in ("master", "observer", "worker-2"))
+    results: queue.SimpleQueue[tuple[str, str]] = queue.SimpleQueue()
+
+    def on_result(sample: zenoh.Sample) -> None:
+        result = wire.Result.from_bytes(sample.payload.to_bytes())
+        results.put((str(sample.key_expr), result.worker))
+
+    master.declare_subscriber(wire.results_key(ACL_RUN), on_result)
+    claims: queue.SimpleQueue[str] = queue.SimpleQueue()
+
+    def on_claim(query: zenoh.Query) -> None:
+        claims.put(wire.Claim.from_bytes(query.payload.to_bytes()).worker)
+        grant = wire.Grant(run=ACL_RUN, job_id=0, task_ids=[], lease_s=60.0)
+        query.reply(query.key_expr, grant.to_bytes())
+
+    master.declare_queryable(wire.claims_key(ACL_RUN), on_claim)
+    publisher = intruder.declare_publisher(wire.result_key(ACL_RUN, "worker-2"))
+    wait_for(lambda: publisher.matching_status.matching, 10, "the master's result subscriber")
+
+    def result(worker: str) -> bytes:
+        return wire.Result(
+            run=ACL_RUN, worker=worker, job_id=0, generation=0, task_id=0, episode_return=1e9,
+            length=1, bc=None, knn=0.0, lid=0.0, steps_per_s=0.0,
+        ).to_bytes()  # fmt: skip
+
+    intruder.put(wire.result_key(ACL_RUN, "worker-1"), result("worker-1"))  # denied
+    publisher.put(result("worker-2"))  # its own: allowed, and comes after the denied one
+    assert results.get(timeout=10) == (wire.result_key(ACL_RUN, "worker-2"), "worker-2")
+    assert results.empty()
+
+    def claim(as_worker: str) -> list[zenoh.Reply]:
+        request = wire.Claim(run=ACL_RUN, worker=as_worker, job_id=0, max_tasks=1)
+        key = wire.claim_key(ACL_RUN, as_worker)
+        return list(intruder.get(key, payload=request.to_bytes(), timeout=5))
+
+    assert claim("worker-1") == []  # denied: no reply, and the master never sees it
+    assert [r.ok is not None for r in claim("worker-2")] == [True]
+    assert claims.get(timeout=10) == "worker-2" and claims.empty()
+    bare = wire.Claim(run=ACL_RUN, worker="worker-2", job_id=0, max_tasks=1).to_bytes()
+    assert list(intruder.get(wire.claim_key(ACL_RUN), payload=bare, timeout=5)) == []
+
+    stolen = intruder.liveliness().declare_token(wire.alive_key(ACL_RUN, "worker", "worker-1"))
+    own = intruder.liveliness().declare_token(wire.alive_key(ACL_RUN, "worker", "worker-2"))
+
+    def tokens() -> set[str]:
+        replies = observer.liveliness().get(wire.alive_role_key(ACL_RUN, "worker"), timeout=5)
+        return {str(r.ok.key_expr) for r in replies if r.ok is not None}
+
+    mine = wire.alive_key(ACL_RUN, "worker", "worker-2")
+    assert wait_for(lambda: (t := tokens()) and mine in t and t, 10, "worker-2's token") == {mine}
+    own.undeclare()
+    stolen.undeclare()
