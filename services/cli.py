@@ -25,6 +25,7 @@ from pathlib import Path
 
 from common.bus import BusError, ZenohArgsError
 from common.config import Config, ConfigError, load_config, parse_overrides
+from common.version import describe
 
 log = logging.getLogger("nsres")
 
@@ -235,6 +236,7 @@ def build_parser(only: str | None = None) -> argparse.ArgumentParser:
         description=__doc__.split("\n")[0],
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
+    parser.add_argument("--version", action="version", version=describe())
     sub = parser.add_subparsers(dest="command", required=True)
     commands: dict[str, tuple[Callable[[argparse.Namespace], int], str]] = {
         "run": (cmd_run, "run master, archive and workers on this machine (embedded zenoh)"),

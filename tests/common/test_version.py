@@ -1,0 +1,32 @@
+"""The version and commit that ``nsres --version`` prints and every run folder records."""
+
+from __future__ import annotations
+
+import re
+
+import pytest
+
+from common import version
+from services import cli
+
+
+def test_version_is_the_installed_package_version() -> None:
+    assert re.fullmatch(r"\d+\.\d+\.\d+.*", version.version())
+
+
+def test_git_commit_in_a_checkout_names_head() -> None:
+    commit = version.git_commit()
+    if not (version.SOURCE / ".git").exists():
+        assert commit is None
+        return
+    assert commit is not None and re.fullmatch(r"[0-9a-f]{40}(-dirty)?", commit)
+    assert commit.split("-")[0] == version._git("rev-parse", "HEAD")
+
+
+def test_nsres_version_prints_version_and_commit(capsys) -> None:
+    with pytest.raises(SystemExit) as exit_info:
+        cli.main(["--version"])
+    assert exit_info.value.code == 0
+    out = capsys.readouterr().out.strip()
+    assert out == version.describe()
+    assert out.startswith(f"nsres {version.version()}")
