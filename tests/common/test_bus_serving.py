@@ -1,0 +1,228 @@
+"""How the bus serves queries and takes results from peers it does not trust.
+
+Two real zenoh sessions in this process, linked over loopback TCP, as in test_bus: deadlines
+that drop abandoned queries, a bounded backlog that answers busy, concurrent serving, claim
+keys, an answer preferred to an Error, results refused by size, and the worker's check of
+a done status.  Waits are on events and queues with timeouts.
+"""
+
+from __future__ import annotations
+
+import argparse
+import queue
+import socket
+import threading
+import time
+from collections.abc import Iterator
+
+import numpy as np
+import pytest
+import zenoh
+
+from common import bus, wire
+
+WAIT = 5.0
+
+
+def free_port() -> int:
+    """An unused TCP port on loopback."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def config(*argv: str) -> zenoh.Config:
+    """A zenoh config built the way every nsres command builds it."""
+    parser = argparse.ArgumentParser()
+    bus.add_zenoh_args(parser)
+    return bus.zenoh_config_from_args(parser.parse_args(list(argv)))
+
+
+@pytest.fixture
+def sessions() -> Iterator[tuple[zenoh.Session, zenoh.Session]]:
+    """(listener, connector) peer sessions linked over loopback TCP."""
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    a = bus.open_session(config("--listen", endpoint), "a")
+    b = bus.open_session(config("--connect", endpoint), "b")
+    yield a, b
+    b.close()
+    a.close()
+
+
+@pytest.fixture
+def run(request: pytest.FixtureRequest) -> str:
+    """A run id unique to the test."""
+    return wire.safe_id(request.node.name)[:64].replace(".", "-")
+
+
+def novelty_query(run: str) -> wire.NoveltyQuery:
+    """A valid one-BC query."""
+    return wire.NoveltyQuery(run=run, version=0, k=1, bcs=[np.zeros(2, np.float32)],
+                             exclude=None)  # fmt: skip
+
+
+def reply(run: str) -> wire.NoveltyReply:
+    """A valid answer to novelty_query."""
+    return wire.NoveltyReply(run=run, version=0, knn=[1.0], lid=[0.5])
+
+
+def ask_in_background(client: bus.WorkerBus, run: str, timeout: float) -> queue.Queue:
+    """Send a novelty query from a thread; its answer lands in the returned queue."""
+    answers: queue.Queue = queue.Queue()
+    threading.Thread(
+        target=lambda: answers.put(client.query_novelty(novelty_query(run), timeout)),
+        daemon=True,
+    ).start()
+    return answers
+
+
+def test_a_query_whose_caller_stopped_waiting_is_dropped_unanswered(
+        sessions: tuple[zenoh.Session, zenoh.Session], run: str) -> None:
+    archive, client = bus.ArchiveBus(sessions[0], run), bus.WorkerBus(sessions[1], run, "w1")
+    entered, release, calls = threading.Event(), threading.Event(), []
+
+    def slow(query: wire.NoveltyQuery) -> wire.NoveltyReply:
+        calls.append(query)
+        entered.set()
+        release.wait(WAIT)
+        return reply(run)
+
+    archive.serve_novelty(slow)
+    first = ask_in_background(client, run, WAIT)
+    assert entered.wait(WAIT)
+    abandoned = ask_in_background(client, run, 0.3)  # waits behind the first, then gives up
+    assert abandoned.get(timeout=WAIT) is None
+    release.set()
+    assert first.get(timeout=WAIT) == reply(run)
+    wait_until = time.monotonic() + WAIT
+    while not archive.expired and time.monotonic() < wait_until:
+        time.sleep(0.02)
+    assert archive.expired == {"novelty": 1} and len(calls) == 1
+    archive.close()
+    client.close()
+
+
+def test_a_full_backlog_answers_busy_and_serving_threads_work_side_by_side(
+        sessions: tuple[zenoh.Session, zenoh.Session], run: str) -> None:
+    archive, client = bus.ArchiveBus(sessions[0], run), bus.WorkerBus(sessions[1], run, "w1")
+    both, release = threading.Barrier(3), threading.Event()
+
+    def parallel(query: wire.NoveltyQuery) -> wire.NoveltyReply:
+        both.wait(WAIT)  # only passes when two queries are being answered at once
+        release.wait(WAIT)
+        return reply(run)
+
+    archive.serve_novelty(parallel, workers=2, backlog=1)
+    answers = [ask_in_background(client, run, WAIT) for _ in range(2)]
+    both.wait(WAIT)  # two threads inside the handler together
+    answered: queue.Queue = queue.Queue()
+    for _ in range(2):  # one waits in the backlog, the other finds it full
+        threading.Thread(
+            target=lambda: answered.put(client.query_novelty(novelty_query(run), 2 * WAIT)),
+            daemon=True,
+        ).start()
+    busy = answered.get(timeout=WAIT)
+    assert isinstance(busy, wire.Error) and busy.reason.startswith(wire.BUSY), busy
+    assert archive.busy == {"novelty": 1}
+    release.set()
+    both.reset()
+    for _ in range(3):  # the queued query passes the barrier with these two
+        threading.Thread(target=lambda: both.wait(WAIT), daemon=True).start()
+    assert [a.get(timeout=WAIT) for a in answers] == [reply(run)] * 2
+    assert answered.get(timeout=2 * WAIT) == reply(run)
+    archive.close()
+    client.close()
+
+
+def test_a_claim_must_name_the_worker_of_its_key(
+        sessions: tuple[zenoh.Session, zenoh.Session], run: str) -> None:
+    master, worker = bus.MasterBus(sessions[0], run), bus.WorkerBus(sessions[1], run, "w1")
+    claims: list[wire.Claim] = []
+
+    def grant(claim: wire.Claim) -> wire.Grant:
+        claims.append(claim)
+        return wire.Grant(run=run, job_id=claim.job_id, task_ids=[], lease_s=1.0)
+
+    master.serve_claims(grant)
+    assert worker.wait_for_master(WAIT)
+    assert isinstance(worker.claim(3, 1), wire.Grant)  # on nsres/R/claim/w1
+    forged = wire.Claim(run=run, worker="w1", job_id=3, max_tasks=1).to_bytes()
+    (answer,) = list(sessions[1].get(wire.claim_key(run, "w2"), payload=forged, timeout=WAIT))
+    error = wire.Error.from_bytes(answer.err.payload.to_bytes())
+    assert "claim for worker 'w1' on the key of 'w2'" in error.reason
+    assert [c.worker for c in claims] == ["w1"] and master.rejected == {"claim": 1}
+    master.close()
+    worker.close()
+
+
+def test_a_valid_answer_wins_over_an_error(
+        sessions: tuple[zenoh.Session, zenoh.Session], run: str) -> None:
+    spec = wire.Spec(run=run, config={}, num_params=4, ref_batch=None, created=1.0)
+    liar, honest = bus.MasterBus(sessions[0], run), bus.MasterBus(sessions[0], run)
+    liar.serve_spec(lambda: wire.Error(run=run, reason="go away"))
+    honest.serve_spec(lambda: spec)
+    worker = bus.WorkerBus(sessions[1], run, "w1")
+    assert worker.fetch_spec(WAIT) == spec
+    for client in (liar, honest, worker):
+        client.close()
+
+
+def test_results_too_large_or_on_another_workers_key_are_refused(
+        sessions: tuple[zenoh.Session, zenoh.Session], run: str) -> None:
+    master, worker = bus.MasterBus(sessions[0], run), bus.WorkerBus(sessions[1], run, "w1")
+    results: queue.Queue[wire.Result] = queue.Queue()
+    forged: queue.Queue[tuple[str, str]] = queue.Queue()
+    master.on_result(results.put, 2000, lambda r, key: forged.put((r.worker, key)))
+    assert worker.wait_result_listener(WAIT)
+
+    def result(worker_id: str, bc: np.ndarray) -> bytes:
+        return wire.Result(run=run, worker=worker_id, job_id=0, generation=0, task_id=0,
+                           episode_return=1.0, length=1, bc=bc, knn=0.0, lid=0.0,
+                           steps_per_s=0.0).to_bytes()  # fmt: skip
+
+    key = wire.result_key(run, "w1")
+    sessions[1].put(key, result("w1", np.zeros(1000, np.float32)))  # 4 kB > 2000 bytes
+    sessions[1].put(key, result("w2", np.zeros(4, np.float32)))
+    sessions[1].put(key, result("w1", np.zeros(4, np.float32)))  # sentinel
+    assert results.get(timeout=WAIT).worker == "w1" and results.empty()
+    assert forged.get(timeout=WAIT) == ("w2", key)
+    assert master.rejected == {"result": 2}
+    master.close()
+    worker.close()
+
+
+def test_a_done_status_is_confirmed_with_the_master(
+        sessions: tuple[zenoh.Session, zenoh.Session], run: str) -> None:
+    worker = bus.WorkerBus(sessions[1], run, "w1")
+    assert worker.master_says_done(0.5) is True  # nobody serves the run
+    master = bus.MasterBus(sessions[0], run)
+    answer: list[wire.Job | wire.Error | None] = [None]
+    master.serve_current_job(lambda: answer[0])
+    assert worker.master_says_done(WAIT) is None  # served, but no job yet
+    answer[0] = wire.Job(run=run, job_id=1, generation=0, phase="train", parent=0,
+                         theta=np.zeros(4, np.float32), archive_version=0,
+                         tasks=[wire.Task(0, 0, 1, 0)], sigma=0.1, timestep_limit=5)  # fmt: skip
+    assert worker.master_says_done(WAIT) is False
+    answer[0] = wire.Error(run=run, reason=f"{wire.RUN_OVER}: no more jobs")
+    assert worker.master_says_done(WAIT) is True
+    master.close()
+    worker.close()
+
+
+@pytest.mark.parametrize(("attachment", "seconds"), [
+    (None, bus.DEFAULT_DEADLINE), (b"2.5", 2.5), (b"junk", bus.DEFAULT_DEADLINE),
+    (b"nan", bus.DEFAULT_DEADLINE), (b"-3", 0.0), (b"1e9", bus.MAX_DEADLINE),
+])
+def test_a_query_states_its_own_deadline(attachment: bytes | None, seconds: float) -> None:
+    class FakeQuery:
+        def __init__(self) -> None:
+            self.attachment = None if attachment is None else zenoh.ZBytes(attachment)
+
+    assert bus.query_deadline(FakeQuery(), 100.0) == 100.0 + seconds  # type: ignore[arg-type]
+
+
+def test_limit_rx_only_lowers_the_message_limit() -> None:
+    conf = config()
+    assert bus.limit_rx(conf, 2**20) == 2**20
+    assert bus.limit_rx(conf, 2**30) == 2**20  # never raised again
+    assert bus.limit_rx(conf, 10) == 2**16  # a floor: control messages still fit
