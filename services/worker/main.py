@@ -208,7 +208,7 @@ class Worker:
         """
         job = self.bus.fetch_current_job(self.settings.query_timeout_s)
         if isinstance(job, wire.Job):
-            if adopt and job.theta.size == self.spec.num_params:
+            if adopt and self._unfit(job) is None:
                 self.job = job
             self.on_job(job)
 
