@@ -105,16 +105,19 @@ def test_a_query_whose_caller_stopped_waiting_is_dropped_unanswered(
 def test_a_full_backlog_answers_busy_and_serving_threads_work_side_by_side(
         sessions: tuple[zenoh.Session, zenoh.Session], run: str) -> None:
     archive, client = bus.ArchiveBus(sessions[0], run), bus.WorkerBus(sessions[1], run, "w1")
-    both, release = threading.Barrier(3), threading.Event()
+    inside, release = threading.Semaphore(0), threading.Event()
 
     def parallel(query: wire.NoveltyQuery) -> wire.NoveltyReply:
-        both.wait(WAIT)  # only passes when two queries are being answered at once
-        release.wait(WAIT)
+        if not release.is_set():  # the first two stay inside until released
+            inside.release()
+            release.wait(WAIT)
         return reply(run)
 
     archive.serve_novelty(parallel, workers=2, backlog=1)
-    answers = [ask_in_background(client, run, WAIT) for _ in range(2)]
-    both.wait(WAIT)  # two threads inside the handler together
+    answers = []
+    for _ in range(2):  # the second enters while the first is still inside: two threads
+        answers.append(ask_in_background(client, run, WAIT))
+        assert inside.acquire(timeout=WAIT)
     answered: queue.Queue = queue.Queue()
     for _ in range(2):  # one waits in the backlog, the other finds it full
         threading.Thread(
@@ -125,9 +128,6 @@ def test_a_full_backlog_answers_busy_and_serving_threads_work_side_by_side(
     assert isinstance(busy, wire.Error) and busy.reason.startswith(wire.BUSY), busy
     assert archive.busy == {"novelty": 1}
     release.set()
-    both.reset()
-    for _ in range(3):  # the queued query passes the barrier with these two
-        threading.Thread(target=lambda: both.wait(WAIT), daemon=True).start()
     assert [a.get(timeout=WAIT) for a in answers] == [reply(run)] * 2
     assert answered.get(timeout=2 * WAIT) == reply(run)
     archive.close()
