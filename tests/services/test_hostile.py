@@ -208,10 +208,10 @@ def test_results_that_do_not_fit_the_run_and_huge_payloads_never_end_the_master(
         run=run, job_id=0, generation=0, phase="init", parent=0, theta=np.zeros(1, np.float32),
         archive_version=0, tasks=[], sigma=1.0, timestep_limit=1,
     )  # fmt: skip
-    big = forged_result(run, "evil", nowhere, 0,  # 50 MB, valid on the wire
-                        bc=wire.pack_array(np.zeros((100_000, 500), np.uint8))).to_bytes()
-    sentinel = forged_result(run, "evil", nowhere, 0,  # 400 kB: far more than a CartPole BC
-                             bc=np.zeros(100_000, np.float32)).to_bytes()  # fmt: skip
+    huge = wire.pack_array(np.zeros((100_000, 500), np.uint8))  # 50 MB, valid on the wire
+    big = forged_result(run, "evil", nowhere, 0, bc=huge).to_bytes()
+    large = np.zeros(100_000, np.float32)  # 400 kB: far more than a CartPole BC
+    sentinel = forged_result(run, "evil", nowhere, 0, bc=large).to_bytes()
     thread = threading.Thread(target=evil, daemon=True)
     try:
         attacker.token("evil")
