@@ -3,7 +3,11 @@
 A recorder is its own small interface, apart from env and policy: ``reset`` at the start of
 an episode, ``step`` after every agent step, ``result`` at the end. For Atari the thesis' BC
 is the sequence of 128-byte RAM states, one per agent step, in a preallocated buffer.
-Defaults: ``ram-sequence`` for Atari, ``final-obs`` (the last observation, float32) otherwise.
+An env may also define its own BC: ``env-behaviour`` reads ``env.behaviour()`` when the
+episode ends (the maze of ``common.maze`` gives its final (x, y), Lehman & Stanley 2011).
+Defaults: ``ram-sequence`` for Atari, ``env-behaviour`` for an env that offers one,
+``final-obs`` (the last observation, float32) otherwise. Every float BC is a 1-D float32
+vector, which the wire format and the archive take as they are.
 """
 
 from __future__ import annotations
@@ -15,7 +19,14 @@ import numpy as np
 from common.config import BCKind
 from common.envs import AtariEnv
 
-__all__ = ["BCRecorder", "FinalObservation", "RamFinal", "RamSequence", "make_recorder"]
+__all__ = [
+    "BCRecorder",
+    "EnvBehaviour",
+    "FinalObservation",
+    "RamFinal",
+    "RamSequence",
+    "make_recorder",
+]
 
 
 class BCRecorder(Protocol):
@@ -92,12 +103,43 @@ class FinalObservation:
         return np.array(self.obs, dtype=np.float32).reshape(-1)
 
 
+class EnvBehaviour:
+    """The env's own behaviour vector at the end of the episode, as float32 (e.g. final x, y)."""
+
+    def __init__(self) -> None:
+        self.env: object | None = None
+
+    def reset(self, env: object, obs: np.ndarray) -> None:
+        """Remember the env whose behaviour() is read at the end."""
+        self.env = env
+
+    def step(self, env: object, obs: np.ndarray) -> None:
+        """Nothing to store per step: the env holds its current behaviour."""
+
+    def result(self) -> np.ndarray:
+        """A float32 copy of env.behaviour(), flattened."""
+        return np.array(self.env.behaviour(), dtype=np.float32).reshape(-1)
+
+
+def _has_behaviour(env: object) -> bool:
+    """Whether env offers its own BC (a callable ``behaviour``, as GymEnv exposes)."""
+    return callable(getattr(env, "behaviour", None))
+
+
 def make_recorder(kind: BCKind, env: object, timestep_limit: int) -> BCRecorder:
-    """The recorder for kind; RAM kinds need an Atari env."""
+    """The recorder for kind; RAM kinds need an Atari env, env-behaviour an env that has one."""
     if kind == BCKind.AUTO:
         kind = BCKind.RAM_SEQUENCE if isinstance(env, AtariEnv) else BCKind.FINAL_OBS
+        kind = BCKind.ENV_BEHAVIOUR if _has_behaviour(env) else kind
     if kind in (BCKind.RAM_SEQUENCE, BCKind.RAM_FINAL) and not isinstance(env, AtariEnv):
         raise ValueError(f"novelty.bc = {kind.value!r} needs an Atari env (it reads the RAM)")
+    if kind == BCKind.ENV_BEHAVIOUR:
+        if not _has_behaviour(env):
+            raise ValueError(
+                "novelty.bc = 'env-behaviour' needs an env with a behaviour() method"
+                " (e.g. nsres/HardMaze-v0)"
+            )
+        return EnvBehaviour()
     if kind == BCKind.RAM_SEQUENCE:
         return RamSequence(timestep_limit, env.ram.size)
     if kind == BCKind.RAM_FINAL:

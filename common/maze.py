@@ -1,0 +1,338 @@
+"""A deceptive point-agent maze after Lehman & Stanley's "hard maze" (2011), in plain Python.
+
+The world is the square [0, 10]², walled all round. The agent starts at the bottom left and
+the goal sits at the top left, behind one wall that reaches in from the left border and
+stops 3 short of the right one (``WALLS``). The dead end under that wall (``TRAP``) is 3.25
+from the goal in a straight line, against the start's 8.25, so following the distance to
+the goal leads into it; the way round first moves away from the goal, to the gap on the
+right, as in Lehman & Stanley's hard maze (whose walls are more numerous and diagonal).
+
+* Actions: a Box(2) in [-1, 1], the velocity (vx, vy) in units of ``MAX_SPEED`` a step
+  (nsres' MLP gives tanh outputs). Motion is axis by axis, so an agent pushed against a
+  wall slides along it and never crosses one (it stops ``EPS`` short).
+* Observations (7 float32): the position scaled to [-1, 1]; four axis-aligned
+  rangefinders (east, north, west, south) scaled by the world's size, in the spirit of the
+  original's rangefinders; and the time, t / ``HORIZON`` scaled to [-1, 1].
+* Reward: the progress towards the goal each step, d(t−1) − d(t). An episode's return is
+  therefore d(start) − d(final), the original's "minus the final distance" up to a constant,
+  without the env having to know where the rollout's timestep limit falls.
+* The episode ends on reaching the goal (within ``GOAL_RADIUS``); gymnasium's TimeLimit
+  truncates at ``HORIZON`` steps. The start is fixed, so an episode is a function of the
+  policy alone (the seed is accepted and ignored).
+* BC: ``behaviour()`` is the final (x, y), float32, as in Lehman & Stanley; nsres picks it up
+  as ``novelty.bc = "env-behaviour"`` (``auto`` chooses it for any env that offers one).
+
+``register()`` makes ``gym.make("nsres/HardMaze-v0")`` work; importing this module calls it,
+and ``common.envs.GymEnv`` imports this module before every ``gym.make``, so the id works in
+every process that builds an env (master, workers, ``run_local``).
+
+Speed (``benchmark``, random actions, one core of the 2-vCPU Xeon KVM guest while a 2-worker
+Atari run and other tests shared the machine, load average 3–7): the env alone ≈ 270,000
+steps/s; through ``gym.make`` and ``GymEnv`` ≈ 145,000 steps/s. A whole rollout step costs
+≈ 45–65 µs, ~32 of them the torch MLP's forward pass.
+
+The helpers at the end read a run's archive and score exploration: ``coverage`` (share of a
+grid's cells holding an archived final position) and ``spread`` (mean pairwise distance),
+``summarise_run`` for one run folder, and ``draw`` for a figure of walls and final positions.
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+import time
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, ClassVar
+
+import gymnasium as gym
+import numpy as np
+
+__all__ = [
+    "ENV_ID",
+    "GOAL",
+    "START",
+    "TRAP",
+    "WALLS",
+    "HardMazeEnv",
+    "RunSummary",
+    "archive_points",
+    "benchmark",
+    "coverage",
+    "crosses_wall",
+    "draw",
+    "register",
+    "spread",
+    "summarise_run",
+]
+
+ENV_ID = "nsres/HardMaze-v0"
+SIZE = 10.0
+"""The world is [0, SIZE]²."""
+START = (1.0, 1.0)
+GOAL = (1.0, 9.25)
+GOAL_RADIUS = 1.0
+"""Reaching within this distance of GOAL ends the episode (success)."""
+TRAP = (GOAL[0], 6.0)
+"""The dead end's point nearest the goal: right under it, through the wall, 3.25 away."""
+MAX_SPEED = 0.4
+"""Largest move along each axis in one step (an action of ±1)."""
+HORIZON = 60
+"""Steps of an episode (gymnasium's TimeLimit, and the scale of the time input); the
+shortest way to the goal takes about 40."""
+EPS = 1e-6
+"""A move that would cross a wall stops this far short of it."""
+
+Segment = tuple[tuple[float, float], tuple[float, float]]
+WALLS: tuple[Segment, ...] = (
+    ((0.0, 0.0), (SIZE, 0.0)),
+    ((SIZE, 0.0), (SIZE, SIZE)),
+    ((SIZE, SIZE), (0.0, SIZE)),
+    ((0.0, SIZE), (0.0, 0.0)),
+    ((0.0, 6.0), (7.0, 6.0)),  # the trap's ceiling, right under the goal; the gap is on the right
+)
+"""Axis-aligned wall segments: the world's border and one wall from the left, 3 short of
+the right border."""
+
+
+def _split(walls: Iterable[Segment]) -> tuple[tuple, tuple]:
+    """Horizontal walls as (y, x0, x1) and vertical ones as (x, y0, y1)."""
+    horizontal, vertical = [], []
+    for (x0, y0), (x1, y1) in walls:
+        if y0 == y1:
+            horizontal.append((y0, min(x0, x1), max(x0, x1)))
+        elif x0 == x1:
+            vertical.append((x0, min(y0, y1), max(y0, y1)))
+        else:
+            raise ValueError(f"wall {((x0, y0), (x1, y1))} is not axis-aligned")
+    return tuple(horizontal), tuple(vertical)
+
+
+HORIZONTAL, VERTICAL = _split(WALLS)
+
+
+def _move(pos: float, other: float, delta: float, walls: tuple) -> float:
+    """Move along one axis by delta, stopping EPS short of the first wall crossed."""
+    target = pos + delta
+    for at, lo, hi in walls:
+        if lo <= other <= hi:
+            if pos < at <= target:
+                target = at - EPS
+            elif target <= at < pos:
+                target = at + EPS
+    return target
+
+
+def _ray(pos: float, other: float, direction: int, walls: tuple) -> float:
+    """Distance to the nearest wall along one axis in direction ±1 (a rangefinder)."""
+    best = 2.0 * SIZE
+    for at, lo, hi in walls:
+        if lo <= other <= hi:
+            gap = (at - pos) * direction
+            if 0.0 < gap < best:
+                best = gap
+    return best
+
+
+def _distance(x: float, y: float) -> float:
+    """Straight-line distance to the goal (the original's fitness is minus this, at the end)."""
+    return math.hypot(x - GOAL[0], y - GOAL[1])
+
+
+class HardMazeEnv(gym.Env):
+    """The deceptive maze as a gymnasium env: a point agent, Box(2) velocity actions."""
+
+    metadata: ClassVar[dict[str, Any]] = {"render_modes": []}
+
+    def __init__(self) -> None:
+        self.observation_space = gym.spaces.Box(-1.0, 1.0, (7,), np.float32)
+        self.action_space = gym.spaces.Box(-1.0, 1.0, (2,), np.float32)
+        self.x, self.y = START
+        self.dist = _distance(*START)
+        self.t = 0
+
+    def _obs(self) -> np.ndarray:
+        """Scaled position, four rangefinders (east, north, west, south), scaled time."""
+        x, y, scale = self.x, self.y, 2.0 / SIZE
+        return np.array(
+            (
+                x * scale - 1.0,
+                y * scale - 1.0,
+                _ray(x, y, 1, VERTICAL) / SIZE,
+                _ray(y, x, 1, HORIZONTAL) / SIZE,
+                _ray(x, y, -1, VERTICAL) / SIZE,
+                _ray(y, x, -1, HORIZONTAL) / SIZE,
+                min(1.0, 2.0 * self.t / HORIZON - 1.0),
+            ),
+            dtype=np.float32,
+        )
+
+    def reset(
+        self, *, seed: int | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[np.ndarray, dict[str, Any]]:
+        """Back to the fixed start (the seed only seeds gymnasium's np_random)."""
+        super().reset(seed=seed)
+        self.x, self.y = START
+        self.dist = _distance(*START)
+        self.t = 0
+        return self._obs(), {}
+
+    def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
+        """Move x then y (sliding along walls); reward = progress towards the goal."""
+        vx = min(1.0, max(-1.0, float(action[0]))) * MAX_SPEED
+        vy = min(1.0, max(-1.0, float(action[1]))) * MAX_SPEED
+        self.x = _move(self.x, self.y, vx, VERTICAL)
+        self.y = _move(self.y, self.x, vy, HORIZONTAL)
+        self.t += 1
+        dist = _distance(self.x, self.y)
+        reward, self.dist = self.dist - dist, dist
+        return self._obs(), reward, dist <= GOAL_RADIUS, False, {}
+
+    def behaviour(self) -> np.ndarray:
+        """The BC of Lehman & Stanley's maze: the agent's (final) position (x, y)."""
+        return np.array((self.x, self.y), dtype=np.float32)
+
+
+def register() -> None:
+    """Register ENV_ID with gymnasium (idempotent)."""
+    if ENV_ID not in gym.registry:
+        gym.register(ENV_ID, entry_point=HardMazeEnv, max_episode_steps=HORIZON)
+
+
+register()
+
+
+def benchmark(steps: int = 200_000, seed: int = 0, wrapped: bool = False) -> float:
+    """Steps per second of the env under random actions (``wrapped``: via gym.make/GymEnv)."""
+    actions = np.random.default_rng(seed).uniform(-1, 1, (steps, 2)).astype(np.float32)
+    if wrapped:
+        from common.envs import GymEnv
+
+        env: Any = GymEnv(ENV_ID)
+        reset, step = (lambda: env.reset(seed)), env.step
+    else:
+        env = HardMazeEnv()
+        reset, step = (lambda: env.reset(seed=seed)), env.step
+    reset()
+    start = time.perf_counter()
+    for action in actions:
+        if step(action)[2]:
+            reset()
+    return steps / (time.perf_counter() - start)
+
+
+def _cross(o: Sequence[float], a: Sequence[float], b: Sequence[float]) -> float:
+    """z of (a − o) × (b − o)."""
+    return (a[0] - o[0]) * (b[1] - o[1]) - (a[1] - o[1]) * (b[0] - o[0])
+
+
+def crosses_wall(p: Sequence[float], q: Sequence[float], walls: Iterable[Segment] = WALLS) -> bool:
+    """Whether segment pq touches any wall (orientation test; for tests and checks)."""
+    for a, b in walls:
+        d1, d2 = _cross(a, b, p), _cross(a, b, q)
+        d3, d4 = _cross(p, q, a), _cross(p, q, b)
+        if d1 * d2 <= 0 and d3 * d4 <= 0:
+            lo_x, hi_x = min(a[0], b[0]), max(a[0], b[0])
+            lo_y, hi_y = min(a[1], b[1]), max(a[1], b[1])
+            box = max(p[0], q[0]) >= lo_x and min(p[0], q[0]) <= hi_x
+            if box and max(p[1], q[1]) >= lo_y and min(p[1], q[1]) <= hi_y:
+                return True
+    return False
+
+
+def coverage(points: np.ndarray, cells: int = 10) -> float:
+    """Share of a cells × cells grid over the maze holding at least one point."""
+    pts = np.asarray(points, np.float64).reshape(-1, 2)
+    if pts.size == 0:
+        return 0.0
+    index = np.clip((pts / SIZE * cells).astype(np.int64), 0, cells - 1)
+    return len({(int(i), int(j)) for i, j in index}) / cells**2
+
+
+def spread(points: np.ndarray) -> float:
+    """Mean pairwise Euclidean distance of the points (0 for fewer than two)."""
+    pts = np.asarray(points, np.float64).reshape(-1, 2)
+    n = len(pts)
+    if n < 2:
+        return 0.0
+    dist = np.sqrt(((pts[:, None, :] - pts[None, :, :]) ** 2).sum(-1))
+    return float(dist.sum() / (n * (n - 1)))
+
+
+def archive_points(run_dir: str | Path) -> np.ndarray:
+    """Every archived BC of a maze run (runs/<id>/archive/) as an (n, 2) array, in order."""
+    from common.archive import Archive
+
+    archive = Archive(Path(run_dir) / "archive")
+    try:
+        return np.array([np.asarray(bc, np.float64).reshape(-1) for bc in archive.bcs])
+    finally:
+        archive.close()
+
+
+@dataclass(frozen=True)
+class RunSummary:
+    """One maze run: did an evaluation reach the goal, when, and how far it explored."""
+
+    run_id: str
+    seed: int
+    generations: int
+    success: bool
+    first_success: int | None
+    final_distance: float
+    coverage: float
+    spread: float
+
+
+SUCCESS_RETURN = _distance(*START) - GOAL_RADIUS
+"""An evaluation return ≥ this means the episode ended at the goal (return = d0 − d_final)."""
+
+
+def summarise_run(run_dir: str | Path, cells: int = 10) -> RunSummary:
+    """Success, generation of the first evaluation at the goal, coverage and spread of a run."""
+    from common.runfiles import RunFiles
+
+    run_dir = Path(run_dir)
+    config = RunFiles(run_dir).load_config()
+    with open(run_dir / "metrics.csv", newline="") as f:
+        returns = [float(row["eval_return"]) for row in csv.DictReader(f)]
+    hits = [g for g, r in enumerate(returns, 1) if r >= SUCCESS_RETURN - 1e-4]
+    points = archive_points(run_dir)
+    return RunSummary(
+        run_id=run_dir.name,
+        seed=config.run.seed,
+        generations=len(returns),
+        success=bool(hits),
+        first_success=hits[0] if hits else None,
+        final_distance=float(_distance(*points[-1])) if len(points) else math.nan,
+        coverage=coverage(points, cells),
+        spread=spread(points),
+    )
+
+
+def draw(arms: dict[str, Sequence[np.ndarray]], path: str | Path, columns: int = 3) -> None:
+    """One panel per arm: the walls, start, goal, and each seed's archived final positions."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows = max(1, math.ceil(len(arms) / columns))
+    fig, axes = plt.subplots(rows, columns, figsize=(3.2 * columns, 3.3 * rows), squeeze=False)
+    for ax in axes.flat[len(arms) :]:
+        ax.set_visible(False)
+    for ax, (name, runs) in zip(axes.flat, arms.items(), strict=False):
+        for (x0, y0), (x1, y1) in WALLS:
+            ax.plot((x0, x1), (y0, y1), color="black", linewidth=2)
+        for seed, pts in enumerate(runs):
+            pts = np.asarray(pts).reshape(-1, 2)
+            ax.scatter(pts[:, 0], pts[:, 1], s=6, alpha=0.6, label=f"run {seed}")
+        ax.add_patch(plt.Circle(GOAL, GOAL_RADIUS, color="green", alpha=0.4))
+        ax.plot(*START, marker="s", color="blue")
+        ax.set(title=name, xlim=(-0.3, SIZE + 0.3), ylim=(-0.3, SIZE + 0.3), aspect="equal")
+        ax.set_xticks([])
+        ax.set_yticks([])
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
