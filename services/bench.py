@@ -226,7 +226,7 @@ def _router() -> Iterator[str]:
     from services.launcher import free_port, router_config
 
     endpoint = f"tcp/127.0.0.1:{free_port()}"
-    with zenoh.open(router_config(endpoint)):
+    with zenoh.open(router_config([endpoint])):
         yield endpoint
 
 
@@ -250,7 +250,7 @@ def _service(
 
 def _stop(procs: list[subprocess.Popen]) -> None:
     """Stop children that are still running."""
-    from services.launcher import _stop as stop
+    from services.launcher import stop
 
     stop(procs, timeout=10.0)
 
@@ -559,11 +559,13 @@ def measure_scaling(settings: BenchSettings) -> list[Figure]:
 class FakeWorker:
     """A worker that claims tasks and sleeps an episode's duration instead of playing it."""
 
-    def __init__(self, session, run: str, ident: str, bc: dict, mean_s: float) -> None:
+    def __init__(
+        self, session, run: str, ident: str, bc: tuple[dict, int], mean_s: float
+    ) -> None:
         from common.bus import WorkerBus
 
         self.bus = WorkerBus(session, run, ident)
-        self.bc, self.mean_s = bc, mean_s
+        (self.bc, self.length), self.mean_s = bc, mean_s
         self.job = None
         self.done = threading.Event()
         self.wake = threading.Event()
@@ -602,7 +604,7 @@ class FakeWorker:
                         generation=job.generation,
                         task_id=task_id,
                         episode_return=float(task_id % 7),
-                        length=1000,
+                        length=self.length,
                         bc=self.bc,
                         knn=float(task_id % 11),
                         lid=float(task_id % 5),
@@ -618,18 +620,18 @@ class FakeWorker:
         self.bus.close()
 
 
-def _real_bc() -> dict:
-    """A packed RAM BC of real Frostbite play, as the fake workers send it."""
+def _real_bc(limit: int) -> tuple[dict, int]:
+    """A packed RAM BC of real Frostbite play of at most limit steps, and its length."""
     from common import wire
     from common.envs import AtariEnv
 
     env, rng = AtariEnv("frostbite"), np.random.default_rng(0)
     env.reset(0)
     rows, done = [], False
-    while not done and len(rows) < 1000:
+    while not done and len(rows) < min(limit, 1000):
         _, _, done = env.step(int(rng.integers(env.num_actions)) if len(rows) % 8 == 0 else 0)
         rows.append(env.ram.copy())
-    return wire.pack_bc(np.array(rows, dtype=np.uint8))
+    return wire.pack_bc(np.array(rows, dtype=np.uint8)), len(rows)
 
 
 def _serve_archive(session, run: str, path: Path):
@@ -693,7 +695,7 @@ def measure_master(settings: BenchSettings) -> list[Figure]:
     logs.mkdir(parents=True, exist_ok=True)
     preset, probe_out = logs / "config.toml", logs / "probe.json"
     preset.write_text(to_toml(config.to_dict()))
-    bc = _real_bc()
+    bc = _real_bc(config.env.timestep_limit)
     with _router() as endpoint, zenoh.open(_client_config(endpoint)) as session:
         archive_bus, _ = _serve_archive(session, run, settings.root / "runs" / run / "archive")
         master = _spawn(
