@@ -25,7 +25,7 @@ import torch
 import zenoh
 
 from common import wire
-from common.archive import Archive, ArchiveError
+from common.archive import Archive, ArchiveError, ArchiveFileError
 from common.bus import MAX_ARRAYS_PAYLOAD, ArchiveBus, WorkerBus, limit_rx, open_session
 from common.config import Config
 from services.signals import Shutdown
@@ -54,8 +54,17 @@ class ArchiveSettings:
 class ArchiveService:
     """Decodes queries, calls ``common.archive.Archive`` and encodes answers."""
 
-    def __init__(self, run: str, archive: Archive, readers: int = NOVELTY_THREADS) -> None:
+    def __init__(
+        self,
+        run: str,
+        archive: Archive,
+        readers: int = NOVELTY_THREADS,
+        stopping: threading.Event | None = None,
+    ) -> None:
         self.run, self.archive = run, archive
+        self.stopping = stopping or threading.Event()
+        self.failed = False
+        """A write or fsync failed: the service stops, unanswered, to be restarted."""
         self._lock = threading.Lock()  # one add at a time
         self._replicas: queue.SimpleQueue[Archive] = queue.SimpleQueue()
         for _ in range(max(1, readers)):
@@ -81,13 +90,24 @@ class ArchiveService:
         for index in range(len(replica), len(bcs)):
             replica.add(index, bcs[index])
 
-    def on_add(self, add: wire.ArchiveAdd) -> wire.ArchiveAck | wire.Error:
-        """Record a promoted BC durably, then acknowledge it."""
+    def on_add(self, add: wire.ArchiveAdd) -> wire.ArchiveAck | wire.Error | None:
+        """Record a promoted BC durably, then acknowledge it.
+
+        A failed write or fsync is not answered at all: the service stops (exit 1), the
+        master keeps asking, and a restarted archive rereads the file and takes the add.
+        """
         try:
             bc = wire.unpack_bc(add.bc)
             with self._lock:
                 added = self.archive.add(add.index, bc)
                 size = len(self.archive)
+        except ArchiveFileError as err:
+            if self.archive.stopped is None:
+                raise
+            self.failed = True
+            self.stopping.set()
+            log.error("stopping, so that a restart rereads the file: %s", err)
+            return None
         except (ArchiveError, ValueError, wire.WireError) as err:
             log.warning("rejected archive add at index %d: %s", add.index, err)
             return wire.Error(run=self.run, reason=str(err))
@@ -145,7 +165,7 @@ def main(conf: zenoh.Config, settings: ArchiveSettings) -> int:
             )
             return 1
         log.info("archive of run %s: %d BCs loaded from %s", run, len(archive), archive.path)
-        service = ArchiveService(run, archive)
+        service = ArchiveService(run, archive, stopping=stopping)
         bus = ArchiveBus(session, run)
         try:
             bus.serve_novelty(service.on_novelty, NOVELTY_THREADS, NOVELTY_BACKLOG)
@@ -157,4 +177,4 @@ def main(conf: zenoh.Config, settings: ArchiveSettings) -> int:
             bus.close()
             archive.close()
     log.info("archive of run %s closed with %d BCs", run, len(archive))
-    return 0
+    return 1 if service.failed else 0

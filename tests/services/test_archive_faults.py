@@ -258,12 +258,16 @@ def test_a_failed_fsync_or_write_in_the_service_loses_no_acknowledged_bc(
     for i in range(4):
         assert isinstance(master.add(i, bcs[i]), wire.ArchiveAck)
         acked[i] = bcs[i]
-    failed = master.add(4, bcs[4])
-    assert isinstance(failed, wire.Error) and "not acknowledged" in failed.reason, failed
-    retried = master.add(4, bcs[4])  # what used to write a second copy, or the rest of one
-    assert isinstance(retried, wire.Error) and "no more adds" in retried.reason, retried
-    assert master.size() == 4
-    cluster.kill("archive", signal.SIGKILL)  # the restart a supervisor or an operator does
+    add = wire.ArchiveAdd(run=master.bus.run, index=4, bc=wire.pack_bc(bcs[4]),
+                          generation=4, parent=0)
+    assert master.bus.add_to_archive(add, 5.0) is None  # never acknowledged, never refused
+    # The service stops with exit code 1, so that a supervisor (nsres run, compose) restarts
+    # it; the master only sees no answer, and keeps asking.
+    assert cluster.procs["archive"].wait(60) == 1
+    cluster.wait_log("archive", r"not acknowledged", 10)
+    reopened = Archive(cluster.files.archive_dir)  # cut back to the acknowledged records
+    assert same(reopened.bcs, bcs[:4])
+    reopened.close()
 
     cluster.archive(name="archive-again")
     cluster.wait_log("archive-again", r"4 BCs loaded", 120)
