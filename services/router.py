@@ -4,6 +4,12 @@ It listens on loopback (``tcp/127.0.0.1:7447``) unless told otherwise by ``--lis
 ``NSRES_LISTEN`` or the listen endpoints of a ``--zenoh-config`` file.  The bus has no
 authentication of its own: anyone who reaches it can steer the run, so listen on other
 interfaces only on a trusted network or with the TLS and access control of docs/security.md.
+
+With ``--connect tcp/CENTRAL:7447`` it is a *host router*: it joins the central router and
+serves the clients of its own machine, which connect to it on loopback.  A publication then
+crosses the network once per host instead of once per worker (docs/deploy.md, "A router per
+host").  It listens and serves its local clients at once, while it waits for the central
+router, and rejoins it when it comes back.
 """
 
 from __future__ import annotations
@@ -11,11 +17,19 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import threading
+import time
 from typing import Final
 
 import zenoh
 
-from common.bus import open_session, zenoh_config_from_args
+from common.bus import (
+    ENV_MODE,
+    WAIT_LOG_PERIOD,
+    connect_endpoints,
+    open_session,
+    zenoh_config_from_args,
+)
 from services.signals import Shutdown
 
 log = logging.getLogger("nsres.router")
@@ -35,9 +49,15 @@ def listen_endpoints(conf: zenoh.Config) -> list[str] | None:
 
 
 def router_config(args: argparse.Namespace) -> tuple[zenoh.Config, list[str]]:
-    """The router's zenoh config and its listen endpoints (loopback unless told otherwise)."""
-    if not args.mode:
-        args.mode = "router"
+    """The router's zenoh config and its listen endpoints (loopback unless told otherwise).
+
+    Always router mode: a mode from ``NSRES_MODE`` (say ``client``, set for the workers of
+    the same machine) or ``--mode`` is ignored with a warning.
+    """
+    if args.mode not in (None, "router"):
+        log.warning("nsres router runs in router mode; ignoring mode %s (--mode or %s)",
+                    args.mode, ENV_MODE)  # fmt: skip
+    args.mode = "router"
     conf = zenoh_config_from_args(args)
     endpoints = listen_endpoints(conf)
     if endpoints is None:
@@ -46,14 +66,42 @@ def router_config(args: argparse.Namespace) -> tuple[zenoh.Config, list[str]]:
     return conf, endpoints
 
 
+def wait_upstream(
+    session: zenoh.Session,
+    endpoints: list[str],
+    stop: threading.Event,
+    log_every: float = WAIT_LOG_PERIOD,
+) -> bool:
+    """Wait until another router is connected, warning every ``log_every`` seconds; False
+    if ``stop`` came first."""
+    start = time.monotonic()
+    next_note = start + log_every
+    while not session.info.routers_zid():
+        if stop.wait(0.1):
+            return False
+        if time.monotonic() >= next_note:
+            log.warning(
+                "router: waiting for router at %s: unreachable, retrying (%.1f s)",
+                ", ".join(endpoints),
+                time.monotonic() - start,
+            )
+            next_note += log_every
+    return True
+
+
 def main(args: argparse.Namespace) -> int:
     """Route until SIGINT or SIGTERM."""
     conf, endpoints = router_config(args)
+    upstream = connect_endpoints(conf)
     shutdown = Shutdown("router").install()
-    with open_session(conf, "router"):
+    # no waiting in open_session: a host router serves its local clients meanwhile
+    with open_session(conf, "router", wait=False) as session:
         shutdown.opened()
         log.info("zenoh router listening on %s", ", ".join(endpoints))
-        if endpoints == [DEFAULT_LISTEN]:
+        if upstream:
+            log.info("joining the router at %s", ", ".join(upstream))
+            wait_upstream(session, upstream, shutdown.event)
+        elif endpoints == [DEFAULT_LISTEN]:
             log.info("loopback only: pass --listen tcp/0.0.0.0:7447 to let other machines in")
         shutdown.event.wait()
     return 0
