@@ -55,6 +55,15 @@ def setup_logging(level: str, fmt: str) -> None:
     logging.basicConfig(level=getattr(logging, level.upper()), handlers=[handler], force=True)
 
 
+class _AppendOverEnv(argparse._AppendAction):
+    """``append`` whose first flag replaces a default taken from the environment."""
+
+    def __call__(self, parser, namespace, values, option_string=None):  # type: ignore[no-untyped-def]
+        if getattr(namespace, self.dest, None) is self.default:
+            setattr(namespace, self.dest, [])
+        super().__call__(parser, namespace, values, option_string)
+
+
 def _env_defaults(parser: argparse.ArgumentParser) -> None:
     """Let NSRES_<DEST> environment variables provide every option's default."""
     for action in parser._actions:
@@ -67,6 +76,7 @@ def _env_defaults(parser: argparse.ArgumentParser) -> None:
             action.default = value.lower() in ("1", "true", "yes", "on")
         elif isinstance(action, argparse._AppendAction):
             action.default = [v for v in value.split(",") if v]
+            action.__class__ = _AppendOverEnv  # a flag wins over the variable, not adds to it
         else:
             action.default = value
 

@@ -7,6 +7,7 @@ import sys
 
 import pytest
 
+from services import cli
 from tests.services.conftest import free_port, wait_for
 
 
@@ -212,3 +213,12 @@ def test_a_fresh_run_refuses_a_folder_that_holds_a_run(tmp_path) -> None:
     again = nsres(*args)
     assert again.returncode == 2 and "already holds a run" in again.stderr
     assert (tmp_path / "taken" / "metrics.csv").read_text() == before
+
+
+def test_a_repeatable_flag_replaces_its_environment_default(monkeypatch) -> None:
+    """NSRES_CONNECT=a with --connect b connects to b only: the flag wins, as documented."""
+    monkeypatch.setenv("NSRES_CONNECT", "tcp/10.0.0.1:7447,tcp/10.0.0.2:7447")
+    parser = cli.build_parser("worker")
+    assert parser.parse_args(["worker"]).connect == ["tcp/10.0.0.1:7447", "tcp/10.0.0.2:7447"]
+    args = parser.parse_args(["worker", "--connect", "tcp/b:1", "--connect", "tcp/c:2"])
+    assert args.connect == ["tcp/b:1", "tcp/c:2"]
