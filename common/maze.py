@@ -80,7 +80,7 @@ MAX_SPEED = 0.4
 """Largest move along each axis in one step (an action of ±1)."""
 HORIZON = 60
 """Steps of an episode (gymnasium's TimeLimit, and the scale of the time input); the
-shortest way to the goal takes about 40."""
+hand-made route of the tests (up-right under the wall, up-left above it) takes 29."""
 EPS = 1e-6
 """A move that would cross a wall stops this far short of it."""
 

@@ -1,4 +1,5 @@
-"""Behaviour characterisations: RAM sequence and final RAM (Atari), final observation (others).
+"""Behaviour characterisations: RAM sequence and final RAM (Atari), final observation (others),
+the env's own behaviour vector (the maze).
 
 Each BC is checked against a replay of the same episode written out step by step here.
 """
@@ -8,8 +9,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from common.bc import FinalObservation, RamFinal, RamSequence, make_recorder
-from common.config import BCKind
+from common.bc import EnvBehaviour, FinalObservation, RamFinal, RamSequence, make_recorder
+from common.config import BCKind, load_config
 from common.envs import AtariEnv, GymEnv
 from common.experiment import initial_thetas
 from common.rollout import Evaluator, Task
@@ -107,3 +108,17 @@ def test_zero_step_ram_sequence_is_the_reset_ram() -> None:
     np.testing.assert_array_equal(recorder.result(), env.ram[None])
     recorder.reset(env, env.reset(3))  # a new episode forgets the old rows
     assert recorder.result().shape == (1, 128)
+
+
+def test_env_behaviour_is_the_mazes_final_position() -> None:
+    cfg = load_config("maze-nsr-es-knn", {"novelty.bc": "auto"})
+    evaluator = Evaluator(cfg, None)
+    assert isinstance(evaluator.recorder, EnvBehaviour)  # auto → env-behaviour
+    theta = initial_thetas(cfg, evaluator.policy)[0]
+    for task in (Task(0, 10, 1, 3), Task(1, 10, -1, 3), Task(2, 0, 0, 4)):
+        result = evaluator.evaluate(theta, task, cfg.strategy.sigma)
+        _, observations = replay(evaluator, theta, task, cfg.env.timestep_limit, cfg.strategy.sigma)
+        assert result.bc.dtype == np.float32 and result.bc.shape == (2,)
+        position = (observations[-1][:2].astype(np.float64) + 1.0) * 5.0  # obs scales to [-1, 1]
+        np.testing.assert_allclose(result.bc, position, atol=1e-5)
+        assert result.length == len(observations)
