@@ -64,6 +64,7 @@ __all__ = [
     "draw",
     "register",
     "spread",
+    "summarise_arm",
     "summarise_run",
 ]
 
@@ -311,8 +312,27 @@ def summarise_run(run_dir: str | Path, cells: int = 10) -> RunSummary:
     )
 
 
+def summarise_arm(runs: Sequence[RunSummary]) -> dict[str, Any]:
+    """One arm's row: success rate, median generations to the goal, coverage and spread."""
+    firsts = sorted(r.first_success for r in runs if r.first_success is not None)
+    cover = np.array([r.coverage for r in runs])
+    spreads = np.array([r.spread for r in runs])
+    return {
+        "runs": len(runs),
+        "successes": len(firsts),
+        "success_rate": len(firsts) / len(runs) if runs else math.nan,
+        "median_generations": float(np.median(firsts)) if firsts else math.nan,
+        "generations_to_goal": firsts,
+        "coverage_mean": float(cover.mean()) if runs else math.nan,
+        "coverage_sd": float(cover.std(ddof=1)) if len(runs) > 1 else math.nan,
+        "spread_mean": float(spreads.mean()) if runs else math.nan,
+        "spread_sd": float(spreads.std(ddof=1)) if len(runs) > 1 else math.nan,
+        "seeds": sorted(r.seed for r in runs),
+    }
+
+
 def draw(arms: dict[str, Sequence[np.ndarray]], path: str | Path, columns: int = 3) -> None:
-    """One panel per arm: the walls, start, goal, and each seed's archived final positions."""
+    """One panel per arm: walls, start (square), goal (disc), trap (cross), archived finals."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -330,6 +350,7 @@ def draw(arms: dict[str, Sequence[np.ndarray]], path: str | Path, columns: int =
             ax.scatter(pts[:, 0], pts[:, 1], s=6, alpha=0.6, label=f"run {seed}")
         ax.add_patch(plt.Circle(GOAL, GOAL_RADIUS, color="green", alpha=0.4))
         ax.plot(*START, marker="s", color="blue")
+        ax.plot(*TRAP, marker="x", color="red", markersize=8)
         ax.set(title=name, xlim=(-0.3, SIZE + 0.3), ylim=(-0.3, SIZE + 0.3), aspect="equal")
         ax.set_xticks([])
         ax.set_yticks([])

@@ -223,3 +223,15 @@ def test_benchmark_reports_steps_per_second() -> None:
     wrapped = maze.benchmark(20_000, wrapped=True)
     print(f"maze env: {raw:,.0f} steps/s alone, {wrapped:,.0f} through gym.make and GymEnv")
     assert raw > 0 and wrapped > 0
+
+
+def test_summarise_arm_on_hand_made_runs() -> None:
+    def run(seed: int, first: int | None, cover: float, spread: float) -> maze.RunSummary:
+        return maze.RunSummary(f"r{seed}", seed, 60, first is not None, first, 1.0, cover, spread)
+
+    row = maze.summarise_arm([run(2, 30, 0.2, 5.0), run(0, None, 0.1, 3.0), run(1, 10, 0.3, 4.0)])
+    assert row["successes"] == 2 and row["success_rate"] == pytest.approx(2 / 3)
+    assert row["median_generations"] == 20.0 and row["generations_to_goal"] == [10, 30]
+    assert row["coverage_mean"] == pytest.approx(0.2) and row["coverage_sd"] == pytest.approx(0.1)
+    assert row["spread_mean"] == pytest.approx(4.0) and row["seeds"] == [0, 1, 2]
+    assert math.isnan(maze.summarise_arm([run(0, None, 0.1, 3.0)])["median_generations"])
