@@ -318,6 +318,9 @@ def test_a_killed_master_ends_the_run_with_its_code_and_the_resume_command_finis
     run = _start(runs, tmp_path, "master-kill")
     master = run.service("master")
     assert run.wait_rows(1) < GENERATIONS
+    # A row is written just before its checkpoint: kill once there is one to resume from.
+    wait_for(run.files.latest.exists, 120, "the first checkpoint")
+    assert len(run.rows()) < GENERATIONS
     os.kill(master, signal.SIGKILL)
     assert run.wait(60) == 128 + signal.SIGKILL
     assert "the master died (killed by SIGKILL)" in run.output()
