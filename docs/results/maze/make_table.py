@@ -61,14 +61,27 @@ def main() -> None:
         " coverage (mean ± sd) | spread (mean ± sd) | seeds |",
         "|---|---|---|---|---|---|",
     ]
-    points = {}
+    points, per_run = (
+        {},
+        [
+            "| run | first eval at the goal | last eval's final (x, y) | coverage | spread |",
+            "|---|---|---|---|---|",
+        ],
+    )
     for arm, label in ARMS.items():
         folders = arm_runs(args.runs, arm)
         if not folders:
             continue
-        lines.append(row(label, maze.summarise_arm([maze.summarise_run(f) for f in folders])))
+        summaries = [maze.summarise_run(f) for f in folders]
+        lines.append(row(label, maze.summarise_arm(summaries)))
         points[label] = [maze.archive_points(f) for f in folders]
-    table = "\n".join(lines) + "\n"
+        for summary, pts in zip(summaries, points[label], strict=True):
+            per_run.append(
+                f"| {summary.run_id} | {summary.first_success or '–'} |"
+                f" ({pts[-1][0]:.2f}, {pts[-1][1]:.2f}) | {summary.coverage:.2f} |"
+                f" {summary.spread:.2f} |"
+            )
+    table = "\n".join(lines) + "\n\n" + "\n".join(per_run) + "\n"
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "table.md").write_text(table)
     maze.draw(points, args.out / "final-positions.png")
