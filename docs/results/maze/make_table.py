@@ -8,7 +8,7 @@ For every arm (a maze-* preset), it reads each run's metrics.csv, config.toml an
 generations to the goal, coverage and spread with their spread over seeds) and
 ``final-positions.png`` (walls and every archived final position, one panel per arm).
 ``--copy`` also copies each run's metrics.csv and config.toml and the sweep CSVs into
-``<out>/runs/``.
+``<out>/sweep/``.
 """
 
 from __future__ import annotations
@@ -89,12 +89,12 @@ def main() -> None:
     if args.copy:
         for arm in ARMS:
             for folder in arm_runs(args.runs, arm):
-                target = args.out / "runs" / folder.name
+                target = args.out / "sweep" / folder.name
                 target.mkdir(parents=True, exist_ok=True)
                 for name in ("metrics.csv", "config.toml"):
                     shutil.copy(folder / name, target / name)
         for sweep in args.runs.glob("maze-*-sweep.csv"):
-            shutil.copy(sweep, args.out / "runs" / sweep.name)
+            shutil.copy(sweep, args.out / "sweep" / sweep.name)
 
 
 if __name__ == "__main__":
