@@ -52,7 +52,11 @@ import numpy as np
 __all__ = [
     "ENV_ID",
     "GOAL",
+    "GOAL_RADIUS",
+    "HORIZON",
+    "SIZE",
     "START",
+    "SUCCESS_RETURN",
     "TRAP",
     "WALLS",
     "HardMazeEnv",
