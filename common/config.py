@@ -118,6 +118,8 @@ class EnvConfig:
     """Atari: FIRE, then action 2, each for a frame skip, at reset where the game has FIRE."""
     timestep_limit: int = 5000
     """Maximum agent steps per episode."""
+    scale_observations: bool = True
+    """Non-Atari: map each observation dimension with finite bounds onto [-1, 1]."""
 
 
 @dataclass(frozen=True)

@@ -163,10 +163,14 @@ class GymEnv:
     """A gymnasium env with vector observations; discrete or box actions.
 
     ``behaviour`` is the env's own BC callable (``env.unwrapped.behaviour``, e.g. the maze's
-    final (x, y)) or None; the ``env-behaviour`` BC reads it.
+    final (x, y)) or None; the ``env-behaviour`` BC reads it. With ``scale`` (the default),
+    every observation dimension with finite bounds is mapped linearly onto [-1, 1] (a
+    dimension already in [-1, 1] is left exactly as it is); unbounded ones are kept. An MLP
+    at its default initialisation then sees every input on one scale: MountainCar's velocity
+    (±0.07) otherwise moves no action, and every episode of every perturbation is the same.
     """
 
-    def __init__(self, env_id: str) -> None:
+    def __init__(self, env_id: str, scale: bool = True) -> None:
         import gymnasium as gym
 
         import common.maze  # noqa: F401 - registers nsres/HardMaze-v0 before gym.make
@@ -186,19 +190,49 @@ class GymEnv:
         self.low = None if self.discrete else space.low
         self.high = None if self.discrete else space.high
         self.behaviour = getattr(self.env.unwrapped, "behaviour", None)
+        self.centre, self.half_range = observation_scaling(self.env.observation_space, scale)
+
+    def _observe(self, obs: object) -> np.ndarray:
+        """The observation as float32, scaled onto [-1, 1] where its bounds are finite."""
+        out = np.asarray(obs, dtype=np.float32)
+        if self.centre is None:
+            return out
+        return (out - self.centre) / self.half_range
 
     def reset(self, seed: int) -> np.ndarray:
         """Reset with the episode seed (gymnasium seeds its own RNG from it)."""
         obs, _ = self.env.reset(seed=int(seed % 2**32))
         self.env.action_space.seed(int(seed % 2**32))
-        return np.asarray(obs, dtype=np.float32)
+        return self._observe(obs)
 
     def step(self, action: np.ndarray | int) -> tuple[np.ndarray, float, bool]:
         """One env step; terminated or truncated ends the episode."""
         if not self.discrete:
             action = self.low + (np.asarray(action) + 1.0) * 0.5 * (self.high - self.low)
         obs, reward, terminated, truncated, _ = self.env.step(action)
-        return np.asarray(obs, dtype=np.float32), float(reward), bool(terminated or truncated)
+        return self._observe(obs), float(reward), bool(terminated or truncated)
+
+
+def observation_scaling(
+    space: object, scale: bool = True
+) -> tuple[np.ndarray, np.ndarray] | tuple[None, None]:
+    """(centre, half range) that map a Box's finite bounds onto [-1, 1], or (None, None).
+
+    Unbounded dimensions get (0, 1), so they pass unchanged; so does a space already in
+    [-1, 1], which needs no scaling at all.
+    """
+    import gymnasium as gym
+
+    if not scale or not isinstance(space, gym.spaces.Box):
+        return None, None
+    low, high = space.low.astype(np.float64), space.high.astype(np.float64)
+    finite = np.isfinite(low) & np.isfinite(high) & (high > low)
+    centre, half = np.zeros(low.shape, np.float32), np.ones(low.shape, np.float32)
+    centre[finite] = (high[finite] + low[finite]) / 2.0
+    half[finite] = (high[finite] - low[finite]) / 2.0
+    if not centre.any() and np.all(half == 1.0):
+        return None, None
+    return centre, half
 
 
 def make_env(
@@ -207,9 +241,10 @@ def make_env(
     noop_max: int = 30,
     sticky_actions: float = 0.0,
     fire_reset: bool = True,
+    scale_observations: bool = True,
 ) -> AtariEnv | GymEnv:
     """An AtariEnv if env_id names an ALE game, else a GymEnv; unknown ids raise ValueError."""
     game = atari_game(env_id)
     if game is not None:
         return AtariEnv(game, frame_skip, noop_max, sticky_actions, fire_reset)
-    return GymEnv(env_id)
+    return GymEnv(env_id, scale_observations)

@@ -54,7 +54,14 @@ class EpisodeResult:
 def env_from_config(config: Config) -> AtariEnv | Env:
     """The environment a config names."""
     env = config.env
-    return make_env(env.id, env.frame_skip, env.noop_max, env.sticky_actions, env.fire_reset)
+    return make_env(
+        env.id,
+        env.frame_skip,
+        env.noop_max,
+        env.sticky_actions,
+        env.fire_reset,
+        env.scale_observations,
+    )
 
 
 def policy_from_config(config: Config, env: Env, ref_batch: np.ndarray | None) -> Policy:

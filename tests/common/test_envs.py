@@ -152,7 +152,7 @@ def test_cartpole_env() -> None:
 
 def test_box_actions_are_scaled_from_unit_interval() -> None:
     # Pendulum's torque lies in [-2, 2]; our action +1 must be the torque 2, -1 the torque -2.
-    env = GymEnv("Pendulum-v1")
+    env = GymEnv("Pendulum-v1", scale=False)  # raw observations, to compare with gymnasium's
     assert not env.discrete and env.num_actions == 1
     reference = gym.make("Pendulum-v1")
     for ours, theirs in [(1.0, 2.0), (-1.0, -2.0), (0.0, 0.0)]:
@@ -162,3 +162,21 @@ def test_box_actions_are_scaled_from_unit_interval() -> None:
         ref_obs, ref_reward, *_ = reference.step(np.array([theirs], dtype=np.float32))
         np.testing.assert_allclose(obs, ref_obs, rtol=1e-6)
         assert reward == pytest.approx(float(ref_reward))
+
+
+def test_observations_with_finite_bounds_are_scaled_onto_the_unit_interval() -> None:
+    raw = gym.make("MountainCar-v0")
+    env = GymEnv("MountainCar-v0")
+    x, v = raw.reset(seed=4)[0]
+    np.testing.assert_allclose(env.reset(4), [(x + 0.3) / 0.9, v / 0.07], rtol=1e-6)
+    obs, _, _ = env.step(2)
+    x, v = raw.step(2)[0]
+    np.testing.assert_allclose(obs, [(x + 0.3) / 0.9, v / 0.07], rtol=1e-5, atol=1e-7)
+    assert np.all(np.abs(obs) <= 1.0)
+    # CartPole's velocities are unbounded: kept; its position and angle are scaled.
+    cart = GymEnv("CartPole-v1")
+    raw_cart = gym.make("CartPole-v1").reset(seed=1)[0]
+    np.testing.assert_allclose(cart.reset(1), raw_cart / [4.8, 1.0, 0.41887903, 1.0], rtol=1e-6)
+    # Already in [-1, 1] (the maze): nothing is done at all.
+    assert GymEnv("nsres/HardMaze-v0").centre is None
+    assert GymEnv("MountainCar-v0", scale=False).centre is None

@@ -68,21 +68,24 @@ def test_cartpole_returns_rise_within_ten_generations(algorithm: str) -> None:
 
 
 class MaxPosition:
-    """Wraps MountainCar to remember the largest position any step reached."""
+    """Wraps MountainCar to remember the largest raw position any step reached."""
 
     def __init__(self, env: GymEnv) -> None:
         self.env, self.max_position = env, -np.inf
         self.observation_shape, self.num_actions = env.observation_shape, env.num_actions
         self.discrete = env.discrete
 
+    def _track(self) -> None:
+        self.max_position = max(self.max_position, float(self.env.env.unwrapped.state[0]))
+
     def reset(self, seed: int) -> np.ndarray:
         obs = self.env.reset(seed)
-        self.max_position = max(self.max_position, float(obs[0]))
+        self._track()
         return obs
 
     def step(self, action):
         obs, reward, done = self.env.step(action)
-        self.max_position = max(self.max_position, float(obs[0]))
+        self._track()
         return obs, reward, done
 
 
@@ -100,66 +103,76 @@ class Recording(LocalBackend):
         return out
 
 
-def mountaincar_run(algorithm: str, seed: int, generations: int = 8) -> dict:
-    cfg = load_config(None, {
-        "env.id": "MountainCar-v0", "env.timestep_limit": 200, "strategy.algorithm": algorithm,
-        "strategy.population": 20, "strategy.meta_population": 1, "policy.hidden": [16],
-        "strategy.sigma": 0.1, "strategy.learning_rate": 0.05, "novelty.kind": "knn",
-        "strategy.noise_table_size": 100_000, "run.seed": seed, "run.generations": generations,
-    })
+MOUNTAINCAR = {
+    "env.id": "MountainCar-v0", "env.timestep_limit": 200, "strategy.population": 20,
+    "strategy.meta_population": 1, "policy.hidden": [16], "strategy.sigma": 0.3,
+    "strategy.learning_rate": 0.05, "strategy.l2": 0.0, "novelty.kind": "knn",
+    "strategy.noise_table_size": 100_000, "run.generations": 8,
+}
+"""The README's MountainCar budget: population 20, 8 generations, KNN on the final (x, v)."""
+
+
+def mountaincar_run(algorithm: str, seed: int, scale: bool = True) -> dict:
+    cfg = load_config(None, {**MOUNTAINCAR, "strategy.algorithm": algorithm, "run.seed": seed,
+                             "env.scale_observations": scale})
     noise = NoiseTable(cfg.strategy.noise_seed, cfg.strategy.noise_table_size)
     evaluator = Evaluator(cfg, None, noise)
     evaluator.env = tracker = MaxPosition(evaluator.env)
     backend = Recording(cfg, evaluator)
     state = initialise(cfg, backend, initial_thetas(cfg, evaluator.policy))
     metrics = []
-    for _ in range(generations):
+    for _ in range(cfg.run.generations):
         state, m = run_generation(cfg, state, backend, noise)
         metrics.append(m)
     finals = np.array([o.bc for o in backend.outcomes])
+    returns = [m["eval_return"] for m in metrics] + [o.episode_return for o in backend.outcomes]
     return {"metrics": metrics, "outcomes": backend.outcomes, "finals": finals,
-            "archive": np.array(backend.archive.bcs), "max_position": tracker.max_position}
+            "archive": np.array(backend.archive.bcs), "max_position": tracker.max_position,
+            "reached": max(returns) > -200.0}
 
 
-def test_mountaincar_es_ns_es_nsr_es_same_budget() -> None:
+def check_mountaincar_facts(algorithm: str, run: dict) -> None:
+    """What MountainCar's rules and the update's definition always give, whatever the seed."""
+    for o in run["outcomes"]:
+        assert o.episode_return == -float(o.length)  # −1 per step, nothing else
+        assert 1 <= o.length <= 200
+    finals, archive = run["finals"], run["archive"]
+    assert finals.shape == (8 * 20, 2)
+    assert np.all(np.abs(finals) <= 1.0 + 1e-6)  # (x, v) scaled onto [-1, 1]
+    assert len(archive) == 1 + 8
+    for generation, m in enumerate(run["metrics"]):
+        outcomes = run["outcomes"][20 * generation : 20 * (generation + 1)]
+        returns = np.array([o.episode_return for o in outcomes])
+        knn = np.array([o.knn for o in outcomes])
+        signal = {"es": returns, "ns-es": knn, "nsr-es": knn}[algorithm]
+        if algorithm == "nsr-es" and returns.std() > 0:
+            continue  # the return and novelty ranks could cancel within a pair
+        # The update sees a mirrored pair only through the difference of its scores:
+        # no pair differs in its signal ⇔ no gradient at all.
+        pairs_differ = bool(np.any(signal[0::2] != signal[1::2]))
+        assert (m["grad_norm"] > 0.0) == pairs_differ, (algorithm, generation)
+
+
+def test_mountaincar_with_scaled_inputs_every_algorithm_reaches_the_flag() -> None:
     """Sparse reward: −1 per step until the flag at x ≥ 0.5, 200 steps at most.
 
-    Prints a table (run with -s to see it). It asserts only facts that hold whatever the
-    seed: MountainCar's returns and BCs are what its rules allow, a generation in which every
-    return ties gives ES no gradient (ranks all zero), and the novelty runs still move.
-    Which algorithm explores further is reported, not asserted: in this budget none reaches
-    the flag, and which one gets furthest changes with the seed.
+    With the observations scaled onto [-1, 1] (the default), ES, NS-ES and NSR-ES each reach
+    the flag at this budget (docs/results/mountaincar: 10 of 10 seeds for each at σ 0.3).
+    With raw observations none does: the velocity, ±0.07, moves no action of an MLP at its
+    default initialisation, so every perturbation plays the same episode and neither the
+    return nor the novelty has anything to rank. Run with -s to see the table.
     """
     rows = []
     for seed in (0, 1):
         for algorithm in ("es", "ns-es", "nsr-es"):
             run = mountaincar_run(algorithm, seed)
-            for o in run["outcomes"]:
-                assert o.episode_return == -float(o.length)  # −1 per step, nothing else
-                assert 1 <= o.length <= 200
-            finals, archive = run["finals"], run["archive"]
-            assert finals.shape == (8 * 20, 2)
-            assert np.all((finals[:, 0] >= -1.2) & (finals[:, 0] <= 0.6))
-            assert np.all(np.abs(finals[:, 1]) <= 0.07 + 1e-6)
-            assert len(archive) == 1 + 8
-            for generation, m in enumerate(run["metrics"]):
-                outcomes = run["outcomes"][20 * generation : 20 * (generation + 1)]
-                returns = np.array([o.episode_return for o in outcomes])
-                knn = np.array([o.knn for o in outcomes])
-                signal = {"es": returns, "ns-es": knn, "nsr-es": knn}[algorithm]
-                if algorithm == "nsr-es" and returns.std() > 0:
-                    continue  # the return and novelty ranks could cancel within a pair
-                # The update sees a mirrored pair only through the difference of its scores:
-                # no pair differs in its signal ⇔ no gradient at all.
-                pairs_differ = bool(np.any(signal[0::2] != signal[1::2]))
-                assert (m["grad_norm"] > 0.0) == pairs_differ, (algorithm, generation)
-            best = max(m["eval_return"] for m in run["metrics"])
-            rows.append((seed, algorithm, best, max(o.episode_return for o in run["outcomes"]),
-                         run["max_position"], finals[:, 0].max(), archive[:, 0].std(),
-                         finals[:, 0].std()))
-    print("\nMountainCar-v0, population 20, 8 generations, MLP [16], KNN on the final (x, v)")
-    print("seed  algorithm  best-eval  best-train  max-x-any-step  max-final-x  "
-          "archive-x-std  train-final-x-std")
-    for seed, alg, best, best_train, max_x, max_final, arch_std, final_std in rows:
-        print(f"{seed:4d}  {alg:9s}  {best:9.0f}  {best_train:10.0f}  {max_x:14.3f}  "
-              f"{max_final:11.3f}  {arch_std:13.3f}  {final_std:17.3f}")
+            check_mountaincar_facts(algorithm, run)
+            rows.append((seed, algorithm, True, run["reached"], run["max_position"]))
+        raw = mountaincar_run("ns-es", seed, scale=False)
+        rows.append((seed, "ns-es", False, raw["reached"], raw["max_position"]))
+    print("\nMountainCar-v0, population 20, 8 generations, MLP [16], σ 0.3, KNN on final (x, v)")
+    print("seed  algorithm  scaled  reached-flag  max-x")
+    for seed, alg, scaled, reached, max_x in rows:
+        print(f"{seed:4d}  {alg:9s}  {scaled!s:6s}  {reached!s:12s}  {max_x:6.3f}")
+    assert all(reached for _, _, scaled, reached, _ in rows if scaled)
+    assert not any(reached for _, _, scaled, reached, _ in rows if not scaled)
