@@ -1,6 +1,6 @@
 """``nsres sweep``: one preset over seeds and values of k, resumable (thesis §5.3.1–5.3.2).
 
-    nsres sweep --preset frostbite-lid --seeds 0-4 --k 10,20,30 [--workers N] [--out-dir runs]
+    nsres sweep --preset frostbite-lid --seeds 0-4 [--k 10,20,30] [--workers N] [--out-dir runs]
                 [--name NAME] [--generations N] [--set section.field=value ...] [--tensorboard]
 
 Each (k, seed) is one ``nsres run``-style launch (``services.launcher.launch``) with run id
@@ -59,7 +59,9 @@ def configure(parser: argparse.ArgumentParser) -> None:
     """Arguments of nsres sweep."""
     parser.add_argument("--preset", default="quickstart", help="preset name or TOML file")
     parser.add_argument("--seeds", default="0,1,2,3,4", help="e.g. 0,1,2 or 0-4 (default: 0-4)")
-    parser.add_argument("--k", default="10", help="values of novelty.k, e.g. 10,20,30")
+    parser.add_argument(
+        "--k", help="values of novelty.k, e.g. 10,20,30 (default: the preset's own k)"
+    )
     parser.add_argument("--workers", help="workers per run (default: one per core)")
     parser.add_argument("--out-dir", default="runs", help="folder of the runs (default: runs)")
     parser.add_argument("--name", help="run id prefix (default: the preset's name)")
@@ -166,14 +168,19 @@ def run(args: argparse.Namespace) -> int:
             del os.environ["NSRES_TENSORBOARD"]
 
 
+def sweep_ks(args: argparse.Namespace, base: Config) -> list[int]:
+    """The values of novelty.k to sweep: --k's list, or the preset's own k."""
+    return parse_int_list(args.k, "--k") if args.k else [base.novelty.k]
+
+
 def _sweep(args: argparse.Namespace) -> int:
     """The sweep itself."""
+    base = base_config(args)
     try:
         seeds = parse_int_list(args.seeds, "--seeds")
-        ks = parse_int_list(args.k, "--k")
+        ks = sweep_ks(args, base)
     except ValueError as err:
         raise ConfigError(str(err)) from None
-    base = base_config(args)
     workers = int(args.workers) if args.workers else (os.cpu_count() or 1)
     if workers < 1:
         raise ConfigError(f"--workers must be >= 1, got {workers}")

@@ -597,3 +597,14 @@ def test_plot_and_report_refuse_folders_without_runs_or_metrics(
     shutil.copy(runs["lid"][0] / "config.toml", fresh / "config.toml")
     code, _, err = nsres(capsys, tool, str(fresh))
     assert code == 2 and f"nsres {tool}: none of these runs has a metrics row yet" in err
+
+
+def test_sweep_takes_the_presets_own_k_unless_told() -> None:
+    from services import sweep
+
+    parser = cli.build_parser("sweep")
+    args = parser.parse_args(["sweep", "--preset", "maze-nsr-es-knn"])
+    base = sweep.base_config(args)
+    assert base.novelty.k == 5 and sweep.sweep_ks(args, base) == [5]
+    args = parser.parse_args(["sweep", "--preset", "maze-nsr-es-knn", "--k", "3,10"])
+    assert sweep.sweep_ks(args, sweep.base_config(args)) == [3, 10]
