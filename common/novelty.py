@@ -32,8 +32,8 @@ from collections.abc import Callable, Iterator, Sequence
 import numpy as np
 import torch
 
-from common.policy import one_torch_thread
 from common.shaping import centered_ranks
+from common.threads import one_torch_thread
 
 __all__ = [
     "SequenceIndex",

@@ -16,9 +16,6 @@ those of the reference whatever the rounding.
 
 from __future__ import annotations
 
-from collections.abc import Iterator
-from contextlib import contextmanager
-
 import numpy as np
 import torch
 import torch.nn.functional as F
@@ -26,23 +23,6 @@ from numpy.lib.stride_tricks import as_strided
 from torch import nn
 
 __all__ = ["AtariForward", "AtariNet", "MlpNet", "Policy", "VirtualBatchNorm"]
-
-
-@contextmanager
-def one_torch_thread() -> Iterator[None]:
-    """Run the block on one intra-op torch thread, then restore the process's setting.
-
-    An episode's matrix products are small: split over threads they only wait on each
-    other, and on a busy machine a step can then take milliseconds instead of microseconds.
-    """
-    threads = torch.get_num_threads()
-    if threads > 1:
-        torch.set_num_threads(1)
-    try:
-        yield
-    finally:
-        if threads > 1:
-            torch.set_num_threads(threads)
 
 
 VBN_EPSILON = 1e-3

@@ -18,7 +18,8 @@ from common.bc import BCRecorder, make_recorder
 from common.config import Config, PolicyKind
 from common.envs import AtariEnv, Env, make_env
 from common.noise import NoiseTable
-from common.policy import AtariForward, AtariNet, MlpNet, Policy, one_torch_thread
+from common.policy import AtariForward, AtariNet, MlpNet, Policy
+from common.threads import one_torch_thread
 
 __all__ = [
     "EpisodeResult",
@@ -27,7 +28,6 @@ __all__ = [
     "collect_reference_batch",
     "env_from_config",
     "fast_rollout",
-    "one_torch_thread",
     "policy_from_config",
     "rollout",
 ]

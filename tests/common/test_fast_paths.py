@@ -19,7 +19,8 @@ from common.experiment import initial_thetas
 from common.noise import NoiseTable
 from common.novelty import SequenceIndex, sequence_novelty
 from common.policy import AtariForward, AtariNet, Policy
-from common.rollout import EpisodeResult, Evaluator, Task, one_torch_thread
+from common.rollout import EpisodeResult, Evaluator, Task
+from common.threads import one_torch_thread
 
 # --- the worker's forward pass ------------------------------------------------------------
 
