@@ -23,7 +23,7 @@ file's name is durable too). No acknowledged record is ever dropped:
 The open file holds a shared ``flock``; ``nsres archive-repair`` takes it exclusively, so a
 repair never runs under a live archive.
 
-Novelty queries on uint8 (RAM) BCs go through ``common.novelty.SequenceIndex``, kept next
+Novelty queries on uint8 (RAM) BCs go through ``common.sequence_index.SequenceIndex``, kept next
 to the list: exact pruned search, the same answers as the plain ``sequence_novelty``.
 """
 
@@ -42,8 +42,9 @@ from pathlib import Path
 import msgpack
 import numpy as np
 
-from common.novelty import SequenceIndex, as_sequence, sequence_novelty
+from common.novelty import as_sequence, sequence_novelty
 from common.runfiles import free_path, fsync_dir, make_dirs
+from common.sequence_index import SequenceIndex
 
 __all__ = [
     "Archive",

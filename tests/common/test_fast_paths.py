@@ -17,9 +17,10 @@ from common.archive import Archive
 from common.config import Config
 from common.experiment import initial_thetas
 from common.noise import NoiseTable
-from common.novelty import SequenceIndex, sequence_novelty
+from common.novelty import sequence_novelty
 from common.policy import AtariForward, AtariNet, Policy
 from common.rollout import EpisodeResult, Evaluator, Task
+from common.sequence_index import SequenceIndex
 from common.threads import one_torch_thread
 
 # --- the worker's forward pass ------------------------------------------------------------

@@ -14,7 +14,8 @@ import numpy as np
 import pytest
 import torch
 
-from common.novelty import SequenceIndex, _inflation, _Search, _upper, sequence_novelty
+from common.novelty import sequence_novelty
+from common.sequence_index import SequenceIndex, _inflation, _Search, _upper
 
 # --- plain references and data --------------------------------------------------------------
 
