@@ -4,7 +4,7 @@ A task names its perturbation by a noise-table index and a sign (0 = the unpertu
 evaluation episodes) and its episode by a seed, so its result depends only on the task.
 ``Evaluator`` holds everything a worker builds once per run (env, policy, BC recorder, noise
 table, reference batch) and runs tasks; ``perturbed`` writes θ + sign·σ·ε into a reused buffer.
-For the Atari CNN it plays with ``fast_rollout`` on ``common.policy.AtariForward`` (the same
+For the Atari CNN it plays with ``fast_rollout`` on ``common.fast_policy.AtariForward`` (the same
 actions, return and BC as ``rollout`` on the torch module, which ``fast=False`` keeps).
 """
 
@@ -17,8 +17,9 @@ import numpy as np
 from common.bc import BCRecorder, make_recorder
 from common.config import Config, PolicyKind
 from common.envs import AtariEnv, Env, make_env
+from common.fast_policy import AtariForward
 from common.noise import NoiseTable
-from common.policy import AtariForward, AtariNet, MlpNet, Policy
+from common.policy import AtariNet, MlpNet, Policy
 from common.threads import one_torch_thread
 
 __all__ = [

@@ -367,7 +367,7 @@ def _network_state(config, ref: np.ndarray, theta: np.ndarray, rng) -> dict:
     """A forward pass of its own with θ loaded, and 500 observations of random play."""
     from numpy.lib.stride_tricks import sliding_window_view
 
-    from common.policy import AtariForward
+    from common.fast_policy import AtariForward
     from common.rollout import env_from_config, policy_from_config
 
     env = env_from_config(config)

@@ -16,9 +16,10 @@ import torch
 from common.archive import Archive
 from common.config import Config
 from common.experiment import initial_thetas
+from common.fast_policy import AtariForward
 from common.noise import NoiseTable
 from common.novelty import sequence_novelty
-from common.policy import AtariForward, AtariNet, Policy
+from common.policy import AtariNet, Policy
 from common.rollout import EpisodeResult, Evaluator, Task
 from common.sequence_index import SequenceIndex
 from common.threads import one_torch_thread
