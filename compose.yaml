@@ -11,7 +11,7 @@
 #
 # Every service is a zenoh CLIENT of the router (tcp/router:7447): never peer mode, in
 # which 16 workers would gossip into a full mesh and advertise container addresses.
-# Multicast scouting is always off and shared memory is off by default (common/bus.py).
+# Multicast scouting is always off and shared memory is off by default (common/bus/config.py).
 #
 # Format 2.4 so that docker-compose 1.29 (Debian) and the compose plugin both read it.
 version: "2.4"

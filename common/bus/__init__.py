@@ -1,0 +1,90 @@
+"""Zenoh plumbing for nsres: command-line options, sessions and role clients.
+
+The algorithm never sees zenoh: services hold a role client (:class:`MasterBus`,
+:class:`WorkerBus`, :class:`ArchiveBus`) and call domain verbs on it, such as
+``publish_job``, ``claim`` or ``query_novelty``.  All key expressions and messages come from
+:mod:`common.wire`.
+
+- :mod:`common.bus.config`: the ``--connect``/``--listen`` options and the zenoh configs;
+- :mod:`common.bus.session`: opening sessions (waiting for the router, watching links);
+- :mod:`common.bus.base`: what the role clients share (threads, bad input, queries, serving);
+- :mod:`common.bus.roles`: the role clients and their verbs.
+
+Every public name is importable from ``common.bus`` itself.
+"""
+
+from common.bus.base import (
+    BACKLOG,
+    BACKLOG_BYTES,
+    CHANNEL_CAPACITY,
+    DEFAULT_DEADLINE,
+    LOG_EVERY,
+    MAX_DEADLINE,
+    query_deadline,
+)
+from common.bus.config import (
+    ENV_CONNECT,
+    ENV_LISTEN,
+    ENV_MODE,
+    ENV_ROUTER_TIMEOUT,
+    ENV_ZENOH_CONFIG,
+    ZenohArgsError,
+    add_zenoh_args,
+    check_endpoint,
+    connect_endpoints,
+    give_up_after,
+    limit_rx,
+    zenoh_config_from_args,
+)
+from common.bus.roles import (
+    ARCHIVE_TIMEOUT,
+    MAX_ARRAYS_PAYLOAD,
+    QUERY_TIMEOUT,
+    ArchiveBus,
+    MasterBus,
+    WorkerBus,
+    discover_runs,
+)
+from common.bus.session import (
+    WAIT_LOG_PERIOD,
+    BusError,
+    LinkWatch,
+    NoRouterError,
+    is_connected,
+    open_session,
+)
+
+__all__ = [
+    "ARCHIVE_TIMEOUT",
+    "BACKLOG",
+    "BACKLOG_BYTES",
+    "CHANNEL_CAPACITY",
+    "DEFAULT_DEADLINE",
+    "ENV_CONNECT",
+    "ENV_LISTEN",
+    "ENV_MODE",
+    "ENV_ROUTER_TIMEOUT",
+    "ENV_ZENOH_CONFIG",
+    "LOG_EVERY",
+    "MAX_ARRAYS_PAYLOAD",
+    "MAX_DEADLINE",
+    "QUERY_TIMEOUT",
+    "WAIT_LOG_PERIOD",
+    "ArchiveBus",
+    "BusError",
+    "LinkWatch",
+    "MasterBus",
+    "NoRouterError",
+    "WorkerBus",
+    "ZenohArgsError",
+    "add_zenoh_args",
+    "check_endpoint",
+    "connect_endpoints",
+    "discover_runs",
+    "give_up_after",
+    "is_connected",
+    "limit_rx",
+    "open_session",
+    "query_deadline",
+    "zenoh_config_from_args",
+]

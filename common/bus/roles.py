@@ -1,0 +1,293 @@
+"""The role clients: what each nsres process says on the bus, in domain verbs.
+
+A service holds one role client for its run (:class:`MasterBus`, :class:`WorkerBus`,
+:class:`ArchiveBus`) and calls verbs on it, such as ``publish_job``, ``claim`` or
+``query_novelty``.  All key expressions and messages come from :mod:`common.wire`; the
+threads, decoding and serving they share are :mod:`common.bus.base`.  :func:`discover_runs`
+returns a possibly empty list.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Callable
+from typing import Final
+
+import zenoh
+
+from common import wire
+from common.bus.base import BACKLOG, _Bus, _get, _wait_matched
+from common.bus.session import BusError
+
+log = logging.getLogger("nsres.bus")
+
+QUERY_TIMEOUT: Final = 5.0
+"""Default seconds to wait for spec, job, claim and info replies."""
+
+ARCHIVE_TIMEOUT: Final = 30.0
+"""Default seconds to wait for novelty and archive-add replies (they may hit the disk)."""
+
+MAX_ARRAYS_PAYLOAD: Final = wire.MAX_INFLATE + wire.MAX_INFLATE // 1000 + 2**16
+"""Largest valid NoveltyQuery or ArchiveAdd: packed BCs of MAX_INFLATE bytes, and a header."""
+
+
+def discover_runs(
+    session: zenoh.Session, timeout: float = QUERY_TIMEOUT, run: str | None = None
+) -> list[wire.Spec]:
+    """Specs of the runs served on the network now (only ``run`` if given).
+
+    For one run, waits up to ``timeout`` for its master; for all runs it returns whatever
+    answers (zenoh 1.10 does not report remote matches for a wildcard querier).
+    """
+    key = wire.all_specs_key() if run is None else wire.spec_key(run)
+    start = time.monotonic()
+    if run is not None:
+        querier = session.declare_querier(key)
+        try:
+            if not _wait_matched(querier, timeout):
+                return []
+        finally:
+            querier.undeclare()
+    specs = []
+    for reply in _get(session, key, None, timeout - (time.monotonic() - start)):
+        if reply.ok is None:
+            continue
+        try:
+            specs.append(wire.Spec.from_bytes(reply.ok.payload.to_bytes()))
+        except wire.WireError as exc:
+            log.warning("discover: rejected spec on %s: %s", reply.ok.key_expr, exc)
+    return specs
+
+
+class _NoveltyClient(_Bus):
+    def query_novelty(
+        self, query: wire.NoveltyQuery, timeout: float = ARCHIVE_TIMEOUT
+    ) -> wire.NoveltyReply | wire.Error | None:
+        """Ask the archive for the novelty of ``query.bcs`` (one entry per BC)."""
+        reply = self._request(
+            "novelty", wire.novelty_key(self.run), query, wire.NoveltyReply, timeout
+        )
+        if isinstance(reply, wire.NoveltyReply) and reply.knn.size != len(query.bcs):
+            raise BusError(
+                f"{self.run}: archive answered {reply.knn.size} novelties for {len(query.bcs)} BCs"
+            )
+        return reply
+
+
+class MasterBus(_NoveltyClient):
+    """The master's side: spec and jobs out, claims and results in, archive queries."""
+
+    role = "master"
+
+    def __init__(self, session: zenoh.Session, run: str) -> None:
+        super().__init__(session, run)
+        self._workers: set[str] = set()
+
+    def serve_spec(self, spec: Callable[[], wire.Spec]) -> None:
+        """Answer queries on ``nsres/R/spec`` (and ``nsres/*/spec``) with ``spec()``."""
+        self._serve("spec", wire.spec_key(self.run), None, spec)
+
+    def put_spec(self, spec: wire.Spec) -> None:
+        """Put the Spec once on ``nsres/R/spec``, for subscribers such as spies."""
+        self.session.put(
+            wire.spec_key(self.run),
+            self._own(spec),
+            congestion_control=zenoh.CongestionControl.BLOCK,
+        )
+
+    def publish_job(self, job: wire.Job) -> None:
+        """Publish a Job to every worker (reliable; blocks rather than drops)."""
+        self._publisher(wire.job_key(self.run)).put(self._own(job))
+
+    def serve_current_job(self, current: Callable[[], wire.Job | wire.Error | None]) -> None:
+        """Answer ``nsres/R/job/current`` with ``current()``; None sends no reply."""
+        self._serve("current-job", wire.current_job_key(self.run), None, current)
+
+    def serve_claims(self, handler: Callable[[wire.Claim], wire.Grant | wire.Error]) -> None:
+        """Answer each Claim with ``handler(claim)``; one on ``claim/<w>`` must name ``w``."""
+
+        def check(key: str, claim: wire.Claim) -> str | None:
+            owner = wire.parse_key(key).rest
+            if owner and owner != claim.worker:
+                return f"claim for worker {claim.worker!r} on the key of {owner!r}"
+            return None
+
+        self._serve("claim", wire.claims_key(self.run), wire.Claim, handler, check_key=check)
+
+    def on_result(
+        self,
+        handler: Callable[[wire.Result], None],
+        max_bytes: int = wire.MAX_PAYLOAD,
+        on_mismatch: Callable[[wire.Result, str], None] | None = None,
+    ) -> None:
+        """Call ``handler(result)`` for each valid Result whose worker matches its key.
+
+        A payload above ``max_bytes`` is refused before it is decoded.  A Result for another
+        worker than its key names is rejected and also given to ``on_mismatch(result, key)``.
+        """
+
+        def check(result: wire.Result, key: str) -> None:
+            if result.worker != wire.parse_key(key).rest:
+                self._reject("result", key, f"worker {result.worker!r} does not match the key")
+                if on_mismatch is not None:
+                    on_mismatch(result, key)
+            else:
+                handler(result)
+
+        self._subscribe("result", wire.results_key(self.run), wire.Result, check, max_bytes)
+
+    def watch_workers(
+        self,
+        on_join: Callable[[str], None] | None = None,
+        on_leave: Callable[[str], None] | None = None,
+    ) -> None:
+        """Follow worker liveliness; workers already alive are reported as joins."""
+
+        def join(worker: str) -> None:
+            with self._lock:
+                self._workers.add(worker)
+            if on_join is not None:
+                on_join(worker)
+
+        def leave(worker: str) -> None:
+            with self._lock:
+                self._workers.discard(worker)
+            if on_leave is not None:
+                on_leave(worker)
+
+        self._watch_alive("worker", join, leave)
+
+    def alive_workers(self) -> frozenset[str]:
+        """Workers alive now, as seen by :meth:`watch_workers`."""
+        with self._lock:
+            return frozenset(self._workers)
+
+    def wait_job_listeners(self, timeout: float) -> bool:
+        """Wait until some subscriber (a worker) matches the job key; False on timeout."""
+        return _wait_matched(self._publisher(wire.job_key(self.run)), timeout)
+
+    def wait_for_archive(self, timeout: float) -> bool:
+        """Wait until the archive's novelty queryable is reachable; False on timeout."""
+        return _wait_matched(self._querier(wire.novelty_key(self.run)), timeout)
+
+    def add_to_archive(
+        self, add: wire.ArchiveAdd, timeout: float = ARCHIVE_TIMEOUT
+    ) -> wire.ArchiveAck | wire.Error | None:
+        """Store a BC at ``add.index``; the ack comes once the archive has written it."""
+        return self._request(
+            "archive-add", wire.archive_add_key(self.run), add, wire.ArchiveAck, timeout
+        )
+
+    def archive_info(self, timeout: float = QUERY_TIMEOUT) -> wire.ArchiveInfo | wire.Error | None:
+        """Ask the archive for its size, k and path."""
+        return self._request(
+            "archive-info", wire.archive_info_key(self.run), None, wire.ArchiveInfo, timeout
+        )
+
+    def publish_status(self, status: wire.Status) -> None:
+        """Publish progress (best effort: dropped rather than stalling the master)."""
+        self._publisher(wire.status_key(self.run), block=False).put(self._own(status))
+
+
+class WorkerBus(_NoveltyClient):
+    """A worker's side: spec and jobs in, claims, results out."""
+
+    role = "worker"
+
+    def __init__(self, session: zenoh.Session, run: str, worker_id: str) -> None:
+        super().__init__(session, run, worker_id)
+
+    @property
+    def worker_id(self) -> str:
+        """This worker's id."""
+        return self.ident
+
+    def discover_runs(
+        self, timeout: float = QUERY_TIMEOUT, run: str | None = None
+    ) -> list[wire.Spec]:
+        """Specs of every run on the network (or only ``run``); see :func:`discover_runs`."""
+        return discover_runs(self.session, timeout, run)
+
+    def fetch_spec(self, timeout: float = QUERY_TIMEOUT) -> wire.Spec | wire.Error | None:
+        """Ask the master for this run's Spec."""
+        return self._request("spec", wire.spec_key(self.run), None, wire.Spec, timeout)
+
+    def fetch_current_job(self, timeout: float = QUERY_TIMEOUT) -> wire.Job | None:
+        """Ask the master for its current Job; None if it has none or did not answer."""
+        reply = self._request(
+            "current-job", wire.current_job_key(self.run), None, wire.Job, timeout
+        )
+        return reply if isinstance(reply, wire.Job) else None
+
+    def on_job(self, handler: Callable[[wire.Job], None]) -> None:
+        """Call ``handler(job)`` for every valid Job the master publishes."""
+        self._subscribe("job", wire.job_key(self.run), wire.Job, lambda job, _key: handler(job))
+
+    def on_status(self, handler: Callable[[wire.Status], None]) -> None:
+        """Call ``handler(status)`` for every valid Status the master publishes."""
+        self._subscribe(
+            "status", wire.status_key(self.run), wire.Status, lambda status, _key: handler(status)
+        )
+
+    def claim(
+        self, job_id: int, max_tasks: int, timeout: float = QUERY_TIMEOUT
+    ) -> wire.Grant | wire.Error | None:
+        """Ask the master for up to ``max_tasks`` tasks of ``job_id`` (on ``claim/<id>``)."""
+        request = wire.Claim(run=self.run, worker=self.ident, job_id=job_id, max_tasks=max_tasks)
+        key = wire.claim_key(self.run, self.ident)
+        return self._request("claim", key, request, wire.Grant, timeout)
+
+    def master_says_done(self, timeout: float = QUERY_TIMEOUT) -> bool | None:
+        """Whether the run is over: True if no master serves it or the master says it ended,
+        False if the master serves a job, None if it did not say (no job yet, no answer)."""
+        key = wire.current_job_key(self.run)
+        if not _wait_matched(self._querier(key), min(1.0, timeout)):  # a fresh querier learns
+            return True
+        reply = self._request("current-job", key, None, wire.Job, timeout)
+        if isinstance(reply, wire.Error):
+            return reply.reason.startswith(wire.RUN_OVER)
+        return False if isinstance(reply, wire.Job) else None
+
+    def publish_result(self, result: wire.Result) -> None:
+        """Publish one finished episode (reliable; blocks rather than drops)."""
+        if result.worker != self.ident:
+            raise BusError(f"Result.worker {result.worker!r} is not this worker {self.ident!r}")
+        self._publisher(wire.result_key(self.run, self.ident)).put(self._own(result))
+
+    def wait_for_master(self, timeout: float) -> bool:
+        """Wait until the master's claim queryable is reachable; False on timeout."""
+        return _wait_matched(self._querier(wire.claim_key(self.run, self.ident)), timeout)
+
+    def wait_result_listener(self, timeout: float) -> bool:
+        """Wait until some subscriber (the master) matches this worker's result key."""
+        return _wait_matched(self._publisher(wire.result_key(self.run, self.ident)), timeout)
+
+
+class ArchiveBus(_Bus):
+    """The archive's side: novelty, add and info queryables."""
+
+    role = "archive"
+
+    def serve_novelty(
+        self,
+        handler: Callable[[wire.NoveltyQuery], wire.NoveltyReply | wire.Error],
+        workers: int = 1,
+        backlog: int = BACKLOG,
+    ) -> None:
+        """Answer each NoveltyQuery with ``handler(query)``, on ``workers`` threads at once."""
+        self._serve(
+            "novelty", wire.novelty_key(self.run), wire.NoveltyQuery, handler,
+            workers=workers, backlog=backlog, max_bytes=MAX_ARRAYS_PAYLOAD,
+        )  # fmt: skip
+
+    def serve_add(self, handler: Callable[[wire.ArchiveAdd], wire.ArchiveAck | wire.Error]) -> None:
+        """Answer each ArchiveAdd with ``handler(add)``, which must write durably first."""
+        self._serve(
+            "archive-add", wire.archive_add_key(self.run), wire.ArchiveAdd, handler,
+            max_bytes=MAX_ARRAYS_PAYLOAD,
+        )  # fmt: skip
+
+    def serve_info(self, handler: Callable[[], wire.ArchiveInfo]) -> None:
+        """Answer info queries with ``handler()``."""
+        self._serve("archive-info", wire.archive_info_key(self.run), None, handler)
