@@ -10,7 +10,8 @@ Algorithms differ only in the reward weight w of ``w·rank(F) + (1 − w)·rank(
 NS-ES w=0, NSR-ES w=½, NSRA-ES w adaptive (Conti et al. 2018: w starts at 1, rises by δ when
 the best evaluation return improves, falls by δ after ``patience`` generations without).
 
-Hybrid novelty (thesis §7 future work) mixes α·rank(KNN) + (1 − α)·rank(LID). KNN is the
+Hybrid novelty (thesis §7 future work) mixes α·rank(KNN) + (1 − α)·rank(LID) in the update
+and α·P_KNN + (1 − α)·P_LID in parent selection (``hybrid_parent_probabilities``). KNN is the
 steadier signal and LID finds more, so α follows the same rule as NSRA's w: it rises towards
 KNN while the best return improves and falls towards LID when the run stalls.
 
@@ -38,7 +39,11 @@ __all__ = [
     "State",
     "ask",
     "eval_tasks",
+    "hybrid_knn_weight",
+    "hybrid_parent_probabilities",
     "init",
+    "novelty_probabilities",
+    "nsra_reward_weight",
     "parent_probabilities",
     "record_eval",
     "select_parent",
@@ -101,24 +106,41 @@ def init(config: Config, thetas: list[np.ndarray], seed: int) -> State:
     return State(0, parents, rng, weight, config.novelty.hybrid_knn_weight)
 
 
+def novelty_probabilities(novelty: np.ndarray) -> np.ndarray:
+    """P(θ_m) = N(θ_m, A) / Σ_i N(θ_i, A) (eq. 4); uniform when every novelty is 0."""
+    total = float(np.sum(novelty))
+    return novelty / total if total > 0 else np.full(novelty.size, 1.0 / novelty.size)
+
+
+def hybrid_parent_probabilities(knn: np.ndarray, lid: np.ndarray, knn_weight: float) -> np.ndarray:
+    """α·P_KNN(θ_m) + (1 − α)·P_LID(θ_m): the mix of the two eq. 4 distributions.
+
+    Thesis §7 leaves as future work a dynamic weighting between KNN, the steadier signal,
+    and LID, which finds more; α = knn_weight adapts in ``record_eval``. For the update
+    (eq. 3) ``hybrid_novelty`` mixes centred ranks, but eq. 4 needs positive novelties and
+    centred ranks sum to 0, so selection mixes the two eq. 4 distributions instead: still
+    a distribution, uniform only where both are.
+    """
+    if not 0.0 <= knn_weight <= 1.0:
+        raise ValueError(f"knn_weight must lie in [0, 1], got {knn_weight}")
+    knn, lid = np.asarray(knn, np.float64), np.asarray(lid, np.float64)
+    by_knn, by_lid = novelty_probabilities(knn), novelty_probabilities(lid)
+    return knn_weight * by_knn + (1.0 - knn_weight) * by_lid
+
+
 def parent_probabilities(
     config: Config, state: State, knn: np.ndarray, lid: np.ndarray
 ) -> np.ndarray:
-    """P(θ_m) = N(θ_m, A) / Σ_i N(θ_i, A) (eq. 4); uniform for ES or when all novelty is 0."""
-
-    def normalise(values: np.ndarray) -> np.ndarray:
-        total = float(np.sum(values))
-        return values / total if total > 0 else np.full(values.size, 1.0 / values.size)
-
+    """P(θ_m) of the configured novelty (eq. 4); uniform for ES or when all novelty is 0."""
     knn, lid = np.asarray(knn, np.float64), np.asarray(lid, np.float64)
     if config.strategy.algorithm == Algorithm.ES:
-        return normalise(np.zeros(knn.size))
+        return novelty_probabilities(np.zeros(knn.size))
     kind = config.novelty.kind
     if kind == NoveltyKind.KNN:
-        return normalise(knn)
+        return novelty_probabilities(knn)
     if kind == NoveltyKind.LID:
-        return normalise(lid)
-    return state.knn_weight * normalise(knn) + (1.0 - state.knn_weight) * normalise(lid)
+        return novelty_probabilities(lid)
+    return hybrid_parent_probabilities(knn, lid, state.knn_weight)
 
 
 def select_parent(state: State, probabilities: np.ndarray) -> tuple[int, State]:
@@ -231,6 +253,27 @@ def tell(
     return dataclasses.replace(state, parents=parents), metrics
 
 
+def _nudged(weight: float, improved: bool, stalled: bool, delta: float) -> float:
+    """weight + δ on improvement, − δ after a stall, else unchanged; kept in [0, 1]."""
+    if improved:
+        return min(1.0, weight + delta)
+    if stalled:
+        return max(0.0, weight - delta)
+    return weight
+
+
+def nsra_reward_weight(weight: float, improved: bool, stalled: bool, delta: float) -> float:
+    """NSRA-ES's w in w·rank(F) + (1 − w)·rank(N) (eq. 3; Conti et al. 2018): +δ when the
+    best evaluation return improves, −δ after ``patience`` generations without, in [0, 1]."""
+    return _nudged(weight, improved, stalled, delta)
+
+
+def hybrid_knn_weight(weight: float, improved: bool, stalled: bool, delta: float) -> float:
+    """Hybrid novelty's α (thesis §7): towards KNN (+δ) while the best evaluation return
+    improves, towards LID (−δ) after ``patience`` generations without, in [0, 1]."""
+    return _nudged(weight, improved, stalled, delta)
+
+
 def record_eval(
     config: Config,
     state: State,
@@ -249,15 +292,12 @@ def record_eval(
     stall = 0 if improved or not adapt else state.stall + 1
     w, alpha = state.reward_weight, state.knn_weight
     if adapt:
-        s, delta_h = config.strategy, config.novelty.hybrid_delta
-        nsra = s.algorithm == Algorithm.NSRA_ES
-        hybrid = config.novelty.kind == NoveltyKind.HYBRID
-        if improved:
-            w = min(1.0, w + s.nsra_delta) if nsra else w
-            alpha = min(1.0, alpha + delta_h) if hybrid else alpha
-        elif stall >= s.patience:
-            w = max(0.0, w - s.nsra_delta) if nsra else w
-            alpha = max(0.0, alpha - delta_h) if hybrid else alpha
+        stalled = not improved and stall >= config.strategy.patience
+        if config.strategy.algorithm == Algorithm.NSRA_ES:
+            w = nsra_reward_weight(w, improved, stalled, config.strategy.nsra_delta)
+        if config.novelty.kind == NoveltyKind.HYBRID:
+            alpha = hybrid_knn_weight(alpha, improved, stalled, config.novelty.hybrid_delta)
+        if stalled:
             stall = 0
     return dataclasses.replace(
         state,

@@ -11,6 +11,7 @@ import pytest
 from common import strategy
 from common.config import Config, GradientScale, load_config
 from common.noise import NoiseTable
+from common.novelty import hybrid_novelty
 from common.rollout import Task
 
 
@@ -177,6 +178,51 @@ def test_hybrid_with_one_zero_novelty_kind_stays_a_distribution() -> None:
                                           np.zeros(2))
     # 0.5·[¼, ¾] + 0.5·uniform
     np.testing.assert_allclose(probs, [0.375, 0.625])
+
+
+def test_novelty_probabilities_normalise_and_fall_back_to_uniform() -> None:
+    np.testing.assert_array_equal(strategy.novelty_probabilities(np.array([1.0, 3.0, 0.0, 4.0])),
+                                  [1 / 8, 3 / 8, 0.0, 4 / 8])
+    np.testing.assert_array_equal(strategy.novelty_probabilities(np.zeros(4)), [0.25] * 4)
+    np.testing.assert_array_equal(strategy.novelty_probabilities(np.array([5.0])), [1.0])
+
+
+@pytest.mark.parametrize(("weight", "expected"), [
+    (1.0, [1 / 8, 3 / 8, 0.0, 4 / 8]),  # KNN's eq. 4 alone
+    (0.0, [2 / 8, 2 / 8, 4 / 8, 0.0]),  # LID's eq. 4 alone
+    (0.25, [0.25 / 8 + 1.5 / 8, 0.75 / 8 + 1.5 / 8, 3 / 8, 1 / 8]),
+])
+def test_hybrid_parent_probabilities_mix_the_two_eq_4_distributions(
+    weight: float, expected: list[float]
+) -> None:
+    probs = strategy.hybrid_parent_probabilities(KNN, LID, weight)
+    np.testing.assert_allclose(probs, expected, atol=1e-15)
+    assert probs.sum() == pytest.approx(1.0) and (probs >= 0).all()
+    # not the centred-rank mix of the update (eq. 3), which sums to 0 and goes negative
+    assert not np.allclose(probs, hybrid_novelty(KNN, LID, weight))
+
+
+def test_hybrid_parent_probabilities_exact_and_degenerate() -> None:
+    # bit for bit the mix parent selection used before it had a name
+    got = strategy.hybrid_parent_probabilities(KNN, LID, 0.3)
+    assert got.tobytes() == (0.3 * (KNN / KNN.sum()) + 0.7 * (LID / LID.sum())).tobytes()
+    np.testing.assert_array_equal(strategy.hybrid_parent_probabilities(np.zeros(3), np.zeros(3),
+                                                                       0.6), [1 / 3] * 3)
+    for bad in (-0.1, 1.5):
+        with pytest.raises(ValueError, match="knn_weight"):
+            strategy.hybrid_parent_probabilities(KNN, LID, bad)
+
+
+@pytest.mark.parametrize("update", [strategy.nsra_reward_weight, strategy.hybrid_knn_weight])
+def test_weight_updates_step_by_delta_within_the_unit_interval(update) -> None:
+    assert update(0.5, True, False, 0.1) == 0.5 + 0.1
+    assert update(0.5, False, True, 0.1) == 0.5 - 0.1
+    assert update(0.5, False, False, 0.1) == 0.5  # neither improved nor stalled yet
+    assert update(0.95, True, False, 0.1) == 1.0
+    assert update(0.05, False, True, 0.1) == 0.0
+    assert update(0.0, False, True, 0.1) == 0.0 and update(1.0, True, False, 0.1) == 1.0
+    assert update(0.3, True, True, 0.1) == 0.3 + 0.1  # an improvement is never a stall
+    assert update(0.3, True, False, 0.0) == 0.3
 
 
 @pytest.mark.parametrize("probs", [[0.1, 0.2, 0.7], [0.5, 0.0, 0.5], [1.0, 0.0, 0.0]])
