@@ -50,7 +50,6 @@ from common.bus.session import (
     BusError,
     LinkWatch,
     NoRouterError,
-    is_connected,
     open_session,
 )
 
@@ -82,7 +81,6 @@ __all__ = [
     "connect_endpoints",
     "discover_runs",
     "give_up_after",
-    "is_connected",
     "limit_rx",
     "open_session",
     "query_deadline",

@@ -80,10 +80,6 @@ class MasterBus(_NoveltyClient):
 
     role = "master"
 
-    def __init__(self, session: zenoh.Session, run: str) -> None:
-        super().__init__(session, run)
-        self._workers: set[str] = set()
-
     def serve_spec(self, spec: Callable[[], wire.Spec]) -> None:
         """Answer queries on ``nsres/R/spec`` (and ``nsres/*/spec``) with ``spec()``."""
         self._serve("spec", wire.spec_key(self.run), None, spec)
@@ -144,24 +140,10 @@ class MasterBus(_NoveltyClient):
     ) -> None:
         """Follow worker liveliness; workers already alive are reported as joins."""
 
-        def join(worker: str) -> None:
-            with self._lock:
-                self._workers.add(worker)
-            if on_join is not None:
-                on_join(worker)
+        def ignore(_worker: str) -> None:
+            pass
 
-        def leave(worker: str) -> None:
-            with self._lock:
-                self._workers.discard(worker)
-            if on_leave is not None:
-                on_leave(worker)
-
-        self._watch_alive("worker", join, leave)
-
-    def alive_workers(self) -> frozenset[str]:
-        """Workers alive now, as seen by :meth:`watch_workers`."""
-        with self._lock:
-            return frozenset(self._workers)
+        self._watch_alive("worker", on_join or ignore, on_leave or ignore)
 
     def wait_job_listeners(self, timeout: float) -> bool:
         """Wait until some subscriber (a worker) matches the job key; False on timeout."""

@@ -58,11 +58,6 @@ class NoRouterError(BusError):
     """No connect endpoint answered within the session's connect timeout."""
 
 
-def is_connected(session: zenoh.Session) -> bool:
-    """True if the session currently has a transport to at least one router or peer."""
-    return bool(session.info.routers_zid() or session.info.peers_zid())
-
-
 class LinkWatch:
     """Logs when a session gains or loses its routers and peers; lives as long as it.
 

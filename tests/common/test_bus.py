@@ -292,12 +292,10 @@ def test_watch_workers_sees_joins_and_leaves(sessions: tuple[zenoh.Session, zeno
     assert events.get(timeout=WAIT) == ("join", "early")
     late.declare_alive()
     assert events.get(timeout=WAIT) == ("join", "late")
-    assert master.alive_workers() == {"early", "late"}
     late.close()  # undeclares its token
     assert events.get(timeout=WAIT) == ("leave", "late")
     sessions[1].close()  # the whole session goes away
     assert events.get(timeout=WAIT) == ("leave", "early")
-    assert master.alive_workers() == frozenset()
     master.close()
 
 
@@ -355,7 +353,7 @@ def test_open_session_logs_while_the_router_is_unreachable_then_connects(mode: s
     assert opened.empty()
     with zenoh.open(config("--mode", "router", "--listen", endpoint)):
         session = opened.get(timeout=WAIT)
-        assert session.info.routers_zid() and bus.is_connected(session)
+        assert session.info.routers_zid()
         wait_for_line(handler.lines, "w: connected to router")
         session.close()
     logger.removeHandler(handler)
