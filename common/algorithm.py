@@ -1,8 +1,9 @@
 """Algorithm 1 (NSR-ES) as a loop over a backend that evaluates tasks and keeps the archive.
 
 The loop is transport-free: the master plugs in a backend that dispatches tasks to workers
-over the bus and queries the archive service, ``LocalBackend`` runs everything in-process.
-Both run exactly the same code here, so a distributed run reproduces a local one.
+over the bus and queries the archive service, ``common.experiment.LocalBackend`` runs
+everything in-process. Both run exactly the same code here, so a distributed run reproduces
+a local one; and this module needs neither torch nor an environment.
 
 A generation: parent novelties against the archive → eq. 4 selection → mirrored tasks →
 episodes and their novelty against the snapshot taken at generation start → eq. 3 update →
@@ -18,13 +19,12 @@ from typing import Protocol
 import numpy as np
 
 from common import strategy
-from common.archive import Archive
 from common.config import Config
 from common.noise import NoiseTable
-from common.rollout import Evaluator, Task
 from common.strategy import State
+from common.tasks import Phase, Task
 
-__all__ = ["Backend", "LocalBackend", "Outcome", "initialise", "run_generation"]
+__all__ = ["Backend", "Outcome", "initialise", "run_generation"]
 
 
 @dataclass(frozen=True)
@@ -43,14 +43,14 @@ class Backend(Protocol):
 
     def evaluate(
         self,
-        phase: str,
+        phase: Phase,
         generation: int,
         parent: int,
         theta: np.ndarray,
         tasks: list[Task],
         archive_version: int,
     ) -> list[Outcome]:
-        """Run tasks on θ; for phase 'train' also give each BC's novelty at archive_version."""
+        """Run tasks on θ; for Phase.TRAIN also give each BC's novelty at archive_version."""
 
     def novelty(
         self, bcs: list[np.ndarray], version: int, exclude: list[int]
@@ -62,7 +62,13 @@ class Backend(Protocol):
 
 
 def _evaluate_parent(
-    config: Config, state: State, backend: Backend, m: int, generation: int, phase: str, adapt: bool
+    config: Config,
+    state: State,
+    backend: Backend,
+    m: int,
+    generation: int,
+    phase: Phase,
+    adapt: bool,
 ) -> tuple[State, float]:
     """Evaluation episodes of θ_m; the first episode's BC joins the archive."""
     tasks, state = strategy.eval_tasks(config, state)
@@ -78,7 +84,7 @@ def initialise(config: Config, backend: Backend, thetas: list[np.ndarray]) -> St
     """Algorithm 1, first loop: every initial θ_m plays an episode and its BC joins A."""
     state = strategy.init(config, thetas, config.run.seed)
     for m in range(len(thetas)):
-        state, _ = _evaluate_parent(config, state, backend, m, 0, "init", adapt=False)
+        state, _ = _evaluate_parent(config, state, backend, m, 0, Phase.INIT, adapt=False)
     return state
 
 
@@ -93,12 +99,14 @@ def run_generation(
     m, state = strategy.select_parent(state, probs)
     tasks, state = strategy.ask(config, state, noise)
     outcomes = backend.evaluate(
-        "train", state.generation, m, state.parents[m].theta, tasks, version
+        Phase.TRAIN, state.generation, m, state.parents[m].theta, tasks, version
     )
     returns = np.array([o.episode_return for o in outcomes])
     knn_t, lid_t = (np.array([getattr(o, f) for o in outcomes]) for f in ("knn", "lid"))
     state, metrics = strategy.tell(config, state, m, tasks, returns, knn_t, lid_t, noise)
-    state, eval_return = _evaluate_parent(config, state, backend, m, state.generation, "eval", True)
+    state, eval_return = _evaluate_parent(
+        config, state, backend, m, state.generation, Phase.EVAL, True
+    )
     metrics |= {
         "generation": state.generation,
         "eval_return": eval_return,
@@ -115,43 +123,3 @@ def run_generation(
 def _next(state: State) -> State:
     """The state after a finished generation."""
     return replace(state, generation=state.generation + 1)
-
-
-class LocalBackend:
-    """Runs every task in this process and keeps an in-memory (or on-disk) archive."""
-
-    def __init__(
-        self, config: Config, evaluator: Evaluator, archive: Archive | None = None
-    ) -> None:
-        self.config, self.evaluator = config, evaluator
-        self.archive = archive if archive is not None else Archive()
-
-    def evaluate(
-        self,
-        phase: str,
-        generation: int,
-        parent: int,
-        theta: np.ndarray,
-        tasks: list[Task],
-        archive_version: int,
-    ) -> list[Outcome]:
-        """Play each task in order; train tasks get their novelty against the snapshot."""
-        sigma = self.config.strategy.sigma
-        results = [self.evaluator.evaluate(theta, task, sigma) for task in tasks]
-        if phase != "train":
-            return [Outcome(r.episode_return, r.length, r.bc) for r in results]
-        knn, lid = self.novelty([r.bc for r in results], archive_version, [])
-        return [
-            Outcome(r.episode_return, r.length, r.bc, float(a), float(b))
-            for r, a, b in zip(results, knn, lid, strict=True)
-        ]
-
-    def novelty(
-        self, bcs: list[np.ndarray], version: int, exclude: list[int]
-    ) -> tuple[np.ndarray, np.ndarray]:
-        """Novelty against the first version archive entries."""
-        return self.archive.novelty(bcs, self.config.novelty.k, version, exclude)
-
-    def add_to_archive(self, index: int, bc: np.ndarray, generation: int, parent: int) -> None:
-        """Append to the archive (idempotent by index)."""
-        self.archive.add(index, bc)

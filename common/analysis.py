@@ -627,7 +627,7 @@ class CheckpointPlayer:
 
         The episode is exactly an evaluation episode (sign 0) of Evaluator.evaluate.
         """
-        from common.rollout import Task
+        from common.tasks import Task
 
         ev = self.evaluator
         task = Task(0, 0, 0, int(seed))

@@ -1,5 +1,6 @@
 """Everything an experiment derives from its config and seed: reference batch, initial θ,
-and an in-process run of Algorithm 1 (the reference the distributed services reproduce).
+and an in-process run of Algorithm 1 (the reference the distributed services reproduce):
+``LocalBackend`` is ``common.algorithm.Backend`` with every task played in this process.
 """
 
 from __future__ import annotations
@@ -8,7 +9,7 @@ from collections.abc import Callable
 
 import numpy as np
 
-from common.algorithm import LocalBackend, initialise, run_generation
+from common.algorithm import Outcome, initialise, run_generation
 from common.archive import Archive
 from common.config import Config
 from common.envs import AtariEnv, Env
@@ -16,8 +17,9 @@ from common.noise import NoiseTable
 from common.policy import Policy
 from common.rollout import Evaluator, collect_reference_batch, env_from_config, policy_from_config
 from common.strategy import State
+from common.tasks import Phase, Task
 
-__all__ = ["initial_thetas", "num_params", "reference_batch", "run_local"]
+__all__ = ["LocalBackend", "initial_thetas", "num_params", "reference_batch", "run_local"]
 
 REF_BATCH_STREAM, THETA_STREAM = 1, 2
 
@@ -51,6 +53,46 @@ def num_params(config: Config) -> int:
     env = env_from_config(config)
     ref = np.zeros((1, *env.observation_shape), np.uint8) if isinstance(env, AtariEnv) else None
     return policy_from_config(config, env, ref).num_params
+
+
+class LocalBackend:
+    """Runs every task in this process and keeps an in-memory (or on-disk) archive."""
+
+    def __init__(
+        self, config: Config, evaluator: Evaluator, archive: Archive | None = None
+    ) -> None:
+        self.config, self.evaluator = config, evaluator
+        self.archive = archive if archive is not None else Archive()
+
+    def evaluate(
+        self,
+        phase: Phase,
+        generation: int,
+        parent: int,
+        theta: np.ndarray,
+        tasks: list[Task],
+        archive_version: int,
+    ) -> list[Outcome]:
+        """Play each task in order; train tasks get their novelty against the snapshot."""
+        sigma = self.config.strategy.sigma
+        results = [self.evaluator.evaluate(theta, task, sigma) for task in tasks]
+        if phase != Phase.TRAIN:
+            return [Outcome(r.episode_return, r.length, r.bc) for r in results]
+        knn, lid = self.novelty([r.bc for r in results], archive_version, [])
+        return [
+            Outcome(r.episode_return, r.length, r.bc, float(a), float(b))
+            for r, a, b in zip(results, knn, lid, strict=True)
+        ]
+
+    def novelty(
+        self, bcs: list[np.ndarray], version: int, exclude: list[int]
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Novelty against the first version archive entries."""
+        return self.archive.novelty(bcs, self.config.novelty.k, version, exclude)
+
+    def add_to_archive(self, index: int, bc: np.ndarray, generation: int, parent: int) -> None:
+        """Append to the archive (idempotent by index)."""
+        self.archive.add(index, bc)
 
 
 def run_local(

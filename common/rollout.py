@@ -1,11 +1,12 @@
 """The unit of work: one episode of θ ± σε from a task, returning (return, length, BC).
 
-A task names its perturbation by a noise-table index and a sign (0 = the unperturbed θ for
-evaluation episodes) and its episode by a seed, so its result depends only on the task.
-``Evaluator`` holds everything a worker builds once per run (env, policy, BC recorder, noise
-table, reference batch) and runs tasks; ``perturbed`` writes θ + sign·σ·ε into a reused buffer.
-For the Atari CNN it plays with ``fast_rollout`` on ``common.fast_policy.AtariForward`` (the same
-actions, return and BC as ``rollout`` on the torch module, which ``fast=False`` keeps).
+A task (``common.tasks.Task``) names its perturbation by a noise-table index and a sign
+(0 = the unperturbed θ for evaluation episodes) and its episode by a seed, so its result
+depends only on the task. ``Evaluator`` holds everything a worker builds once per run (env,
+policy, BC recorder, noise table, reference batch) and runs tasks; ``perturbed`` writes
+θ + sign·σ·ε into a reused buffer. For the Atari CNN it plays with ``fast_rollout`` on
+``common.fast_policy.AtariForward`` (the same actions, return and BC as ``rollout`` on the
+torch module, which ``fast=False`` keeps).
 """
 
 from __future__ import annotations
@@ -20,28 +21,18 @@ from common.envs import AtariEnv, Env, make_env
 from common.fast_policy import AtariForward
 from common.noise import NoiseTable
 from common.policy import AtariNet, MlpNet, Policy
+from common.tasks import Task
 from common.threads import one_torch_thread
 
 __all__ = [
     "EpisodeResult",
     "Evaluator",
-    "Task",
     "collect_reference_batch",
     "env_from_config",
     "fast_rollout",
     "policy_from_config",
     "rollout",
 ]
-
-@dataclass(frozen=True)
-class Task:
-    """One episode to evaluate: θ + sign·σ·ε(noise_index), played from episode_seed."""
-
-    task_id: int
-    noise_index: int
-    sign: int
-    episode_seed: int
-
 
 @dataclass(frozen=True)
 class EpisodeResult:

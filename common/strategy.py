@@ -31,8 +31,8 @@ import numpy as np
 from common.config import Algorithm, Config, GradientScale, NoveltyKind
 from common.noise import NoiseTable
 from common.novelty import hybrid_novelty
-from common.rollout import Task
 from common.shaping import combine_scores, weight_decay
+from common.tasks import Task
 
 __all__ = [
     "Parent",

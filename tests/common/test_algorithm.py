@@ -4,18 +4,22 @@ novelty, and the archive-snapshot rules of a generation (LocalBackend, CartPole)
 from __future__ import annotations
 
 import math
+import subprocess
+import sys
 from collections.abc import Callable
+from pathlib import Path
 
 import numpy as np
 import pytest
 
-from common.algorithm import LocalBackend, Outcome, initialise, run_generation
+from common.algorithm import Outcome, initialise, run_generation
 from common.archive import Archive
 from common.config import Config
-from common.experiment import initial_thetas, run_local
+from common.experiment import LocalBackend, initial_thetas, run_local
 from common.noise import NoiseTable
-from common.rollout import Evaluator, Task
+from common.rollout import Evaluator
 from common.strategy import FIXED_REWARD_WEIGHT
+from common.tasks import Task
 
 ALGORITHMS = ["es", "ns-es", "nsr-es", "nsra-es"]
 NOVELTIES = ["knn", "lid", "hybrid"]
@@ -55,6 +59,19 @@ def test_every_variant_runs_the_same_loop(
         assert np.isfinite(parent.theta).all()
         assert 0 <= parent.bc_index < len(archive)
         np.testing.assert_array_equal(archive.bcs[parent.bc_index], parent.bc)
+
+
+def test_the_algorithm_loads_without_torch_opencv_or_ale() -> None:
+    # strategy and Algorithm 1 are plain maths: a fresh process imports them without the
+    # modules that play episodes.
+    code = (
+        "import sys, common.strategy, common.algorithm\n"
+        "heavy = {'torch', 'cv2', 'ale_py'} & set(sys.modules)\n"
+        "assert not heavy, heavy"
+    )
+    root = Path(__file__).resolve().parents[2]
+    done = subprocess.run([sys.executable, "-c", code], cwd=root, capture_output=True, text=True)
+    assert done.returncode == 0, done.stderr
 
 
 class SpyBackend(LocalBackend):

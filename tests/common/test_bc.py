@@ -13,7 +13,8 @@ from common.bc import EnvBehaviour, FinalObservation, RamFinal, RamSequence, mak
 from common.config import BCKind, load_config
 from common.envs import AtariEnv, GymEnv
 from common.experiment import initial_thetas
-from common.rollout import Evaluator, Task
+from common.rollout import Evaluator
+from common.tasks import Task
 
 TASK = Task(0, 321, -1, 2024)
 SIGMA = 0.02

@@ -9,10 +9,10 @@ import numpy as np
 import pytest
 import torch
 
-from common.algorithm import LocalBackend, run_generation
+from common.algorithm import run_generation
 from common.archive import Archive
 from common.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
-from common.experiment import reference_batch, run_local
+from common.experiment import LocalBackend, reference_batch, run_local
 from common.noise import NoiseTable
 from common.rollout import Evaluator
 from common.strategy import State, init

@@ -6,10 +6,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from common.algorithm import LocalBackend, initialise, run_generation
+from common.algorithm import initialise, run_generation
 from common.config import load_config
 from common.envs import GymEnv
-from common.experiment import initial_thetas, num_params, reference_batch, run_local
+from common.experiment import LocalBackend, initial_thetas, num_params, reference_batch, run_local
 from common.noise import NoiseTable
 from common.rollout import Evaluator
 

@@ -20,8 +20,9 @@ from common.fast_policy import AtariForward
 from common.noise import NoiseTable
 from common.novelty import sequence_novelty
 from common.policy import AtariNet, Policy
-from common.rollout import EpisodeResult, Evaluator, Task
+from common.rollout import EpisodeResult, Evaluator
 from common.sequence_index import SequenceIndex
+from common.tasks import Task
 from common.threads import one_torch_thread
 
 # --- the worker's forward pass ------------------------------------------------------------

@@ -19,8 +19,9 @@ from common.bc import EnvBehaviour, make_recorder
 from common.config import BCKind, load_config
 from common.envs import GymEnv, make_env
 from common.experiment import initial_thetas, run_local
-from common.rollout import Evaluator, Task, env_from_config
+from common.rollout import Evaluator, env_from_config
 from common.runfiles import RunFiles
+from common.tasks import Task
 from common.wire import pack_bc, unpack_bc
 
 ARMS = {

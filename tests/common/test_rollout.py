@@ -13,12 +13,12 @@ from common.policy import Policy
 from common.rollout import (
     EpisodeResult,
     Evaluator,
-    Task,
     collect_reference_batch,
     env_from_config,
     policy_from_config,
     rollout,
 )
+from common.tasks import Task
 
 
 @pytest.fixture(scope="module")

@@ -12,7 +12,7 @@ from common import strategy
 from common.config import Config, GradientScale, load_config
 from common.noise import NoiseTable
 from common.novelty import hybrid_novelty
-from common.rollout import Task
+from common.tasks import Task
 
 
 def config(**overrides) -> Config:

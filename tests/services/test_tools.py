@@ -29,8 +29,9 @@ from common.checkpoint import load_checkpoint, save_checkpoint
 from common.config import Config, load_config
 from common.experiment import reference_batch, run_local
 from common.noise import NoiseTable
-from common.rollout import Evaluator, Task
+from common.rollout import Evaluator
 from common.runfiles import RunFiles
+from common.tasks import Task
 from services import cli
 
 CARTPOLE = [
