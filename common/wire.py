@@ -266,6 +266,11 @@ def alive_role_key(run: str, role: str) -> str:
     return f"{_alive_prefix(run, role)}/*"
 
 
+def alive_keys(run: str | None = None) -> str:
+    """Wildcard matching every liveliness token of one run (of every run if None)."""
+    return f"{_run_prefix(run) if run is not None else PREFIX + '/*'}/alive/**"
+
+
 def run_keys(run: str) -> str:
     """Wildcard matching every key of one run."""
     return f"{_run_prefix(run)}/**"

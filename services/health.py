@@ -23,7 +23,7 @@ Healthchecks run every few seconds in every container, so compose calls
 from __future__ import annotations
 
 import argparse
-import json
+import logging
 import socket
 import sys
 from collections.abc import Iterable
@@ -31,11 +31,20 @@ from collections.abc import Iterable
 import zenoh
 
 from common import wire
-from common.bus import ZenohArgsError, zenoh_config_from_args
-from services.status import alive_tokens
+from common.bus import (
+    ConnectError,
+    ObserverBus,
+    ZenohArgsError,
+    open_bounded,
+    set_listen,
+    zenoh_config_from_args,
+)
 
 ROUTER_ENDPOINT = "tcp/127.0.0.1:7447"
 """Where ``--role router`` looks for the router when no --connect is given."""
+
+_QUIET = logging.getLogger("nsres.health.session")
+_QUIET.setLevel(logging.ERROR)  # the one line a healthcheck prints is its verdict
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
@@ -51,46 +60,44 @@ def configure(parser: argparse.ArgumentParser) -> None:
     )
 
 
-def _config(args: argparse.Namespace, timeout: float) -> zenoh.Config:
-    """A client session that gives up after ``timeout`` and never listens."""
+def _config(args: argparse.Namespace) -> zenoh.Config:
+    """A client session that never listens (open_bounded bounds its wait for the router)."""
     args.mode = "client"
     args.listen = None
     if args.role == "router" and not args.connect:
         args.connect = [ROUTER_ENDPOINT]
     conf = zenoh_config_from_args(args)
-    conf.insert_json5("listen/endpoints", "[]")
-    conf.insert_json5("connect/timeout_ms", json.dumps(int(timeout * 1000)))
-    conf.insert_json5("connect/exit_on_failure", "true")
+    set_listen(conf, [])
     return conf
 
 
-def _tokens(session: zenoh.Session, role: str, run: str | None, timeout: float) -> set[tuple]:
+def _tokens(observer: ObserverBus, role: str, run: str | None, timeout: float) -> set[tuple]:
     """(run, id) of every liveliness token of ``role`` (on ``run`` only, if given)."""
-    return {(r, ident) for r, kind, ident in alive_tokens(session, run, timeout) if kind == role}
+    return {(a.run, a.ident) for a in observer.alive(run, timeout) if a.role == role}
 
 
 def _runs(tokens: Iterable[tuple]) -> set[str]:
     return {run for run, _ in tokens}
 
 
-def _check_worker(session: zenoh.Session, args: argparse.Namespace, t: float) -> tuple[bool, str]:
+def _check_worker(bus: ObserverBus, args: argparse.Namespace, t: float) -> tuple[bool, str]:
     prefix = f"{socket.gethostname()}-"
     mine = sorted(
         (run, ident)
-        for run, ident in _tokens(session, "worker", args.run, t)
+        for run, ident in _tokens(bus, "worker", args.run, t)
         if ident == args.worker_id or (not args.worker_id and ident.startswith(prefix))
     )
     if mine:
         return True, f"worker {mine[0][1]} is alive on run {mine[0][0]}"
-    masters = _runs(_tokens(session, "master", args.run, t))
+    masters = _runs(_tokens(bus, "master", args.run, t))
     if not masters:
         return True, f"idle: router reachable, no master on run {args.run or '(any)'} yet"
     return False, f"no worker of this host has joined run {', '.join(sorted(masters))}"
 
 
-def _check_archive(session: zenoh.Session, args: argparse.Namespace, t: float) -> tuple[bool, str]:
-    archives = _runs(_tokens(session, "archive", args.run, t))
-    wanted = {args.run} if args.run else _runs(_tokens(session, "master", None, t))
+def _check_archive(bus: ObserverBus, args: argparse.Namespace, t: float) -> tuple[bool, str]:
+    archives = _runs(_tokens(bus, "archive", args.run, t))
+    wanted = {args.run} if args.run else _runs(_tokens(bus, "master", None, t))
     missing = sorted(wanted - archives)
     if missing:
         return False, f"no archive alive for run {', '.join(missing)}"
@@ -99,8 +106,8 @@ def _check_archive(session: zenoh.Session, args: argparse.Namespace, t: float) -
     return True, f"archive alive for run {', '.join(sorted(wanted))}"
 
 
-def _check_master(session: zenoh.Session, args: argparse.Namespace, t: float) -> tuple[bool, str]:
-    masters = _runs(_tokens(session, "master", args.run_id, t))
+def _check_master(bus: ObserverBus, args: argparse.Namespace, t: float) -> tuple[bool, str]:
+    masters = _runs(_tokens(bus, "master", args.run_id, t))
     if not masters:
         return False, f"no master alive on run {args.run_id or '(any)'}"
     return True, f"master alive on run {', '.join(sorted(masters))}"
@@ -110,20 +117,19 @@ def check(args: argparse.Namespace) -> tuple[bool, str]:
     """(healthy, reason) for ``args.role``."""
     timeout = float(args.timeout)
     try:
-        conf = _config(args, timeout)
-        session = zenoh.open(conf)
+        session = open_bounded(_config(args), "health", timeout, _QUIET)
     except ZenohArgsError as err:
         return False, str(err)
-    except zenoh.ZError as err:
+    except ConnectError as err:
         return False, f"router unreachable: {err}"
-    with session:
-        routers = session.info.routers_zid()
+    with session, ObserverBus(session) as bus:
+        routers = bus.routers()
         if not routers:
             return False, "session opened but no router connected"
         if args.role == "router":
             return True, f"router {routers[0]} accepts sessions"
         checks = {"worker": _check_worker, "archive": _check_archive, "master": _check_master}
-        return checks[args.role](session, args, timeout)
+        return checks[args.role](bus, args, timeout)
 
 
 def run(args: argparse.Namespace) -> int:

@@ -15,7 +15,6 @@ router, and rejoins it when it comes back.
 from __future__ import annotations
 
 import argparse
-import json
 import logging
 import threading
 import time
@@ -27,7 +26,9 @@ from common.bus import (
     ENV_MODE,
     WAIT_LOG_PERIOD,
     connect_endpoints,
+    listen_endpoints,
     open_session,
+    set_listen,
     zenoh_config_from_args,
 )
 from services.signals import Shutdown
@@ -36,16 +37,6 @@ log = logging.getLogger("nsres.router")
 
 DEFAULT_LISTEN: Final = "tcp/127.0.0.1:7447"
 """Loopback only: other machines need an explicit --listen (e.g. tcp/0.0.0.0:7447)."""
-
-
-def listen_endpoints(conf: zenoh.Config) -> list[str] | None:
-    """The endpoints a config sets explicitly, or None if it keeps zenoh's default."""
-    if conf.get_json("listen/endpoints") == zenoh.Config().get_json("listen/endpoints"):
-        return None  # zenoh's own default for routers is every interface (tcp/[::]:7447)
-    raw = json.loads(conf.get_json("listen/endpoints"))
-    if isinstance(raw, dict):  # per-mode form {router: [...], peer: [...]}
-        raw = raw.get("router", [])
-    return [str(e) for e in raw]
 
 
 def router_config(args: argparse.Namespace) -> tuple[zenoh.Config, list[str]]:
@@ -62,7 +53,7 @@ def router_config(args: argparse.Namespace) -> tuple[zenoh.Config, list[str]]:
     endpoints = listen_endpoints(conf)
     if endpoints is None:
         endpoints = [DEFAULT_LISTEN]
-        conf.insert_json5("listen/endpoints", json.dumps(endpoints))
+        set_listen(conf, endpoints)
     return conf, endpoints
 
 

@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import json
 import logging
 import queue
 import signal
@@ -33,10 +32,6 @@ log = logging.getLogger("nsres.spy")
 
 DEFAULT_KEYEXPR: Final = f"{wire.PREFIX}/**"
 """What the spy watches unless told otherwise: every key of every run."""
-
-
-class ConnectError(RuntimeError):
-    """No router or peer could be reached within the allowed time."""
 
 
 # ---------------------------------------------------------------------------- formatting
@@ -115,47 +110,6 @@ class RateTable:
         return lines
 
 
-# ---------------------------------------------------------------------------- sessions
-
-
-def open_bounded(conf: zenoh.Config, name: str, timeout: float | None) -> zenoh.Session:
-    """Open a session; with ``timeout``, raise ConnectError if no router answers in time.
-
-    Without a timeout this waits for the router as every service does (logging while it
-    waits).  With one, client mode gives up after ``timeout`` seconds, and peer mode waits
-    at most that long for its first transport.
-    """
-    if timeout is None:
-        return bus.open_session(conf, name)
-    endpoints = bus.connect_endpoints(conf)
-    where = ", ".join(endpoints) or "(no --connect endpoint)"
-    mode = str(zenoh_setting(conf, "mode") or "peer")
-    if mode == "client":
-        bus.give_up_after(conf, timeout)
-    try:
-        session = bus.open_session(conf, name, wait=False)
-    except bus.NoRouterError:
-        raise ConnectError(f"no router answered at {where} within {timeout:g} s") from None
-    except bus.BusError as exc:
-        raise ConnectError(str(exc)) from None
-    if endpoints and mode != "client":
-        quiet = logging.getLogger(f"nsres.{name}.link")
-        quiet.setLevel(logging.ERROR)
-        watch = bus.LinkWatch(session, name, quiet)
-        try:
-            if not watch.wait_connected(timeout):
-                session.close()
-                raise ConnectError(f"no router or peer answered at {where} within {timeout:g} s")
-        finally:
-            watch.close()
-    return session
-
-
-def zenoh_setting(conf: zenoh.Config, key: str) -> object:
-    """One config value decoded from JSON."""
-    return json.loads(conf.get_json(key))
-
-
 # ---------------------------------------------------------------------------- the spy
 
 
@@ -187,25 +141,18 @@ class Spy:
         self.inbox: queue.SimpleQueue[tuple[str, float, str, bytes | bool]] = queue.SimpleQueue()
         self.seen = 0
 
-    def on_sample(self, sample: zenoh.Sample) -> None:
+    def on_data(self, key: str, payload: bytes) -> None:
         """A publication (zenoh thread): queue it."""
-        self.inbox.put(("data", time.time(), str(sample.key_expr), sample.payload.to_bytes()))
+        self.inbox.put(("data", time.time(), key, payload))
 
-    def on_liveliness(self, sample: zenoh.Sample) -> None:
+    def on_liveliness(self, key: str, alive: bool) -> None:
         """A liveliness change (zenoh thread): queue it."""
-        alive = sample.kind == zenoh.SampleKind.PUT
-        self.inbox.put(("alive", time.time(), str(sample.key_expr), alive))
+        self.inbox.put(("alive", time.time(), key, alive))
 
-    def declare(self, session: zenoh.Session) -> list[zenoh.Subscriber]:
+    def declare(self, observer: bus.ObserverBus) -> None:
         """Subscribe to the data and (if asked) the liveliness of the key expression."""
-        subs = [session.declare_subscriber(self.settings.keyexpr, self.on_sample)]
-        if self.settings.liveliness:
-            subs.append(
-                session.liveliness().declare_subscriber(
-                    self.settings.keyexpr, self.on_liveliness, history=True
-                )
-            )
-        return subs
+        liveliness = self.on_liveliness if self.settings.liveliness else None
+        observer.watch(self.settings.keyexpr, self.on_data, liveliness)
 
     def emit(self, line: str) -> None:
         """Print one line now (flushed: the spy is often piped)."""
@@ -259,16 +206,16 @@ def main(conf: zenoh.Config, settings: SpySettings) -> int:
     start = time.monotonic()
     deadline = None if settings.duration is None else start + settings.duration
     try:
-        session = open_bounded(conf, "spy", settings.duration)
-    except ConnectError as exc:
+        session = bus.open_bounded(conf, "spy", settings.duration)
+    except bus.ConnectError as exc:
         print(f"nsres spy: {exc}", file=sys.stderr)
         return 1
-    with session:
+    with session, bus.ObserverBus(session) as observer:
         spy = Spy(settings)
         try:
-            subs = spy.declare(session)
-        except zenoh.ZError as exc:
-            print(f"nsres spy: cannot subscribe to {settings.keyexpr!r}: {exc}", file=sys.stderr)
+            spy.declare(observer)
+        except bus.BusError as exc:  # e.g. an invalid key expression
+            print(f"nsres spy: {exc}", file=sys.stderr)
             return 2
         log.info("spying on %s", settings.keyexpr)
         try:
@@ -278,9 +225,6 @@ def main(conf: zenoh.Config, settings: SpySettings) -> int:
         except BrokenPipeError:  # e.g. nsres spy | head
             with contextlib.suppress(OSError):
                 sys.stdout = open("/dev/null", "w")  # noqa: SIM115 - silences the exit flush
-        for sub in subs:
-            with contextlib.suppress(zenoh.ZError):
-                sub.undeclare()
     return 0
 
 

@@ -14,17 +14,13 @@ import argparse
 import dataclasses
 import json
 import logging
-import queue
 import sys
 import time
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any, Final
 
-import zenoh
-
 from common import bus, wire
-from services.spy import ConnectError, open_bounded
 
 DEFAULT_TIMEOUT: Final = 3.0
 """Seconds to wait for each answer (the master publishes Status twice a second)."""
@@ -52,54 +48,19 @@ class Snapshot:
 # ---------------------------------------------------------------------------- asking the bus
 
 
-def newest_run(session: zenoh.Session, timeout: float) -> tuple[str, wire.Spec | None]:
+def newest_run(observer: bus.ObserverBus, timeout: float) -> tuple[str, wire.Spec | None]:
     """The newest run whose master answers, else one with live tokens; raise if none."""
-    specs = bus.discover_runs(session, timeout)
+    specs = observer.discover_runs(timeout)
     if specs:
         spec = max(specs, key=lambda s: s.created)
         return spec.run, spec
-    runs = sorted({run for run, _role, _ident in alive_tokens(session, None, timeout)})
+    runs = sorted({alive.run for alive in observer.alive(None, timeout)})
     if not runs:
         raise NothingAnswered(
             f"no nsres run on the bus: no master answered on {wire.all_specs_key()} and no "
-            f"liveliness token under {wire.PREFIX}/*/alive within {timeout:g} s"
+            f"liveliness token under {wire.alive_keys()} within {timeout:g} s"
         )
     return runs[-1], None
-
-
-def alive_tokens(
-    session: zenoh.Session, run: str | None, timeout: float
-) -> list[tuple[str, str, str]]:
-    """(run, role, id) of every liveliness token of ``run`` (or of every run)."""
-    key = f"{wire.PREFIX}/{run or '*'}/alive/**"
-    out = []
-    for reply in session.liveliness().get(key, timeout=timeout):
-        if reply.ok is None:
-            continue
-        try:
-            parts = wire.parse_key(reply.ok.key_expr)
-        except wire.WireError:
-            continue
-        role, ident = parts.rest.split("/", 1)
-        out.append((parts.run, role, ident))
-    return out
-
-
-def archive_size(session: zenoh.Session, run: str, timeout: float) -> int | None:
-    """Size from the archive's info queryable, or None if it did not answer."""
-    replies = session.get(
-        wire.archive_info_key(run), timeout=timeout, consolidation=zenoh.ConsolidationMode.NONE
-    )
-    for reply in replies:
-        if reply.ok is None:
-            continue
-        try:
-            info = wire.ArchiveInfo.from_bytes(reply.ok.payload.to_bytes())
-        except wire.WireError:
-            continue
-        if info.run == run:
-            return info.size
-    return None
 
 
 def experiment_summary(spec: wire.Spec) -> dict[str, Any]:
@@ -132,48 +93,27 @@ def status_dict(status: wire.Status) -> dict[str, Any]:
     }
 
 
-def snapshot(session: zenoh.Session, run: str | None, timeout: float) -> Snapshot:
+def snapshot(observer: bus.ObserverBus, run: str | None, timeout: float) -> Snapshot:
     """Ask everything at once; every part waits at most ``timeout`` seconds."""
     spec = None
     if run is None:
-        run, spec = newest_run(session, timeout)
-    statuses: queue.SimpleQueue[bytes] = queue.SimpleQueue()
-    sub = session.declare_subscriber(  # first, so the wait for Status overlaps the queries
-        wire.status_key(run), lambda s: statuses.put(s.payload.to_bytes())
-    )
+        run, spec = newest_run(observer, timeout)
+    observer.follow_status(run)  # first, so the wait for Status overlaps the queries
     start = time.monotonic()
-    try:
-        if spec is None:
-            found = bus.discover_runs(session, timeout, run)
-            spec = found[0] if found else None
-        snap = Snapshot(run=run, experiment=experiment_summary(spec) if spec else {})
-        for _run, role, ident in alive_tokens(session, run, timeout):
-            snap.alive.setdefault(role, []).append(ident)
-        snap.archive_size = archive_size(session, run, timeout)
-        if snap.alive.get("master") or spec is not None:
-            snap.status = _next_status(statuses, run, start + timeout)
-    finally:
-        sub.undeclare()
+    if spec is None:
+        found = observer.discover_runs(timeout, run)
+        spec = found[0] if found else None
+    snap = Snapshot(run=run, experiment=experiment_summary(spec) if spec else {})
+    for alive in observer.alive(run, timeout):
+        snap.alive.setdefault(alive.role, []).append(alive.ident)
+    info = observer.archive_info(run, timeout)
+    snap.archive_size = None if info is None else info.size
+    if snap.alive.get("master") or spec is not None:
+        status = observer.next_status(start + timeout - time.monotonic())
+        snap.status = None if status is None else status_dict(status)
     if not (snap.experiment or snap.alive or snap.archive_size is not None or snap.status):
         raise NothingAnswered(f"nothing on the bus answered for run {run} within {timeout:g} s")
     return snap
-
-
-def _next_status(
-    statuses: queue.SimpleQueue[bytes], run: str, deadline: float
-) -> dict[str, Any] | None:
-    while (left := deadline - time.monotonic()) > 0:
-        try:
-            payload = statuses.get(timeout=left)
-        except queue.Empty:
-            break
-        try:
-            status = wire.Status.from_bytes(payload)
-        except wire.WireError:
-            continue
-        if status.run == run:
-            return status_dict(status)
-    return None
 
 
 # ---------------------------------------------------------------------------- printing
@@ -244,9 +184,12 @@ def run(args: argparse.Namespace) -> int:
     conf = bus.zenoh_config_from_args(args)
     hint = "" if bus.connect_endpoints(conf) else " (give --connect tcp/ROUTER:7447)"
     try:
-        with open_bounded(conf, "status", timeout) as session:
-            snap = snapshot(session, wire.check_run(args.run) if args.run else None, timeout)
-    except ConnectError as exc:
+        with (
+            bus.open_bounded(conf, "status", timeout) as session,
+            bus.ObserverBus(session) as observer,
+        ):
+            snap = snapshot(observer, wire.check_run(args.run) if args.run else None, timeout)
+    except bus.ConnectError as exc:
         print(f"nsres status: {exc}", file=sys.stderr)
         return 1
     except NothingAnswered as exc:

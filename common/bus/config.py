@@ -19,7 +19,7 @@ import argparse
 import json
 import os
 import re
-from collections.abc import Iterable
+from collections.abc import Iterable, Mapping, Sequence
 from typing import Any, Final
 
 import zenoh
@@ -31,6 +31,9 @@ ENV_LISTEN: Final = "NSRES_LISTEN"
 ENV_MODE: Final = "NSRES_MODE"
 ENV_ZENOH_CONFIG: Final = "NSRES_ZENOH_CONFIG"
 ENV_ROUTER_TIMEOUT: Final = "NSRES_ROUTER_TIMEOUT"
+
+MODES: Final = ("peer", "client", "router")
+"""Zenoh session modes."""
 
 _PROTOCOLS: Final = frozenset(
     {"tcp", "udp", "tls", "quic", "ws", "unixsock-stream", "unixpipe", "serial", "vsock"}
@@ -64,7 +67,7 @@ def add_zenoh_args(parser: argparse.ArgumentParser) -> None:
     )
     group.add_argument(
         "--mode",
-        choices=["peer", "client", "router"],
+        choices=list(MODES),
         default=None,
         help=f"zenoh session mode (env {ENV_MODE}; default peer)",
     )
@@ -129,19 +132,23 @@ def _insert(conf: zenoh.Config, key: str, value: Any, source: str) -> None:
 
 def _base_config(args: argparse.Namespace) -> zenoh.Config:
     path = getattr(args, "zenoh_config", None) or os.environ.get(ENV_ZENOH_CONFIG)
+    return _from_file(path, "--zenoh-config")
+
+
+def _from_file(path: str | os.PathLike[str] | None, source: str) -> zenoh.Config:
     if not path:
         return zenoh.Config()
     try:
-        return zenoh.Config.from_file(path)
+        return zenoh.Config.from_file(str(path))
     except zenoh.ZError as exc:
-        raise ZenohArgsError(f"--zenoh-config {path!r}: {exc}") from None
+        raise ZenohArgsError(f"{source} {str(path)!r}: {exc}") from None
 
 
 def _mode(args: argparse.Namespace, conf: zenoh.Config) -> str:
     mode = getattr(args, "mode", None) or os.environ.get(ENV_MODE)
     if mode is None:
-        return json.loads(conf.get_json("mode")) or "peer"
-    if mode not in ("peer", "client", "router"):
+        return config_mode(conf)
+    if mode not in MODES:
         raise ZenohArgsError(f"{ENV_MODE} {mode!r}: expected peer, client or router")
     return mode
 
@@ -203,30 +210,85 @@ def _apply_cfg(conf: zenoh.Config, items: Iterable[str]) -> None:
         _insert_json5(conf, key, value, f"--cfg {item!r}")
 
 
-def zenoh_config_from_args(args: argparse.Namespace) -> zenoh.Config:
-    """Build the zenoh Config: file, then nsres defaults, flags/env, --cfg; multicast off."""
-    conf = _base_config(args)
-    mode = _mode(args, conf)
+def _configure(
+    conf: zenoh.Config, mode: str, connect: list[str] | None, listen: list[str] | None
+) -> None:
+    """Mode, the nsres defaults for it, then the endpoints (None keeps the config's own)."""
     _insert(conf, "mode", mode, "--mode")
     _apply_defaults(conf, mode)
-    connect = _endpoints(getattr(args, "connect", None), ENV_CONNECT, "--connect", False)
-    listen = _endpoints(getattr(args, "listen", None), ENV_LISTEN, "--listen", True)
     if connect is not None:
         _insert(conf, "connect/endpoints", connect, "--connect")
     if listen is not None:
         _insert(conf, "listen/endpoints", listen, "--listen")
+
+
+def _no_multicast(conf: zenoh.Config) -> zenoh.Config:
+    _insert(conf, "scouting/multicast/enabled", False, "defaults")  # always: no surprises
+    return conf
+
+
+def zenoh_config_from_args(args: argparse.Namespace) -> zenoh.Config:
+    """Build the zenoh Config: file, then nsres defaults, flags/env, --cfg; multicast off."""
+    conf = _base_config(args)
+    mode = _mode(args, conf)
+    connect = _endpoints(getattr(args, "connect", None), ENV_CONNECT, "--connect", False)
+    listen = _endpoints(getattr(args, "listen", None), ENV_LISTEN, "--listen", True)
+    _configure(conf, mode, connect, listen)
     timeout = _router_timeout(args)
     if timeout is not None:
         give_up_after(conf, timeout)
     _apply_cfg(conf, getattr(args, "cfg", None) or [])
-    _insert(conf, "scouting/multicast/enabled", False, "defaults")  # always: no surprises
-    return conf
+    return _no_multicast(conf)
+
+
+def zenoh_config(
+    mode: str,
+    connect: Sequence[str] = (),
+    listen: Sequence[str] = (),
+    *,
+    base: str | os.PathLike[str] | None = None,
+    settings: Mapping[str, Any] | None = None,
+) -> zenoh.Config:
+    """A config built in code the way a command builds its own, reading no flag or variable.
+
+    The ``base`` JSON5 file (if any), the nsres defaults for ``mode``, the endpoints (none
+    given: the file's own), then ``settings`` such as ``{"connect/timeout_ms": 2000}``;
+    multicast scouting off.  For routers started in-process, benchmarks and tests.
+    """
+    if mode not in MODES:
+        raise ZenohArgsError(f"mode {mode!r}: expected {', '.join(MODES)}")
+    conf = _from_file(base, "base config")
+    connect_to = [check_endpoint(e, "connect") for e in connect] or None
+    listen_on = [check_endpoint(e, "listen", listen=True) for e in listen] or None
+    _configure(conf, mode, connect_to, listen_on)
+    for key, value in (settings or {}).items():
+        _insert(conf, key, value, "settings")
+    return _no_multicast(conf)
+
+
+def set_listen(conf: zenoh.Config, endpoints: Sequence[str]) -> None:
+    """Listen on exactly these endpoints (none: nowhere), whatever flags, files or --cfg said."""
+    _insert(conf, "listen/endpoints", list(endpoints), "listen")
+
+
+def listen_endpoints(conf: zenoh.Config) -> list[str] | None:
+    """The endpoints a config sets explicitly, or None if it keeps zenoh's default."""
+    if conf.get_json("listen/endpoints") == zenoh.Config().get_json("listen/endpoints"):
+        return None  # zenoh's own default for routers is every interface (tcp/[::]:7447)
+    raw = json.loads(conf.get_json("listen/endpoints"))
+    if isinstance(raw, dict):  # per-mode form {router: [...], peer: [...]}
+        raw = raw.get(config_mode(conf), [])
+    return [str(e) for e in raw]
+
+
+def config_mode(conf: zenoh.Config) -> str:
+    """The session mode a config asks for (zenoh's default: peer)."""
+    return str(json.loads(conf.get_json("mode")) or "peer")
 
 
 def connect_endpoints(conf: zenoh.Config) -> list[str]:
     """The endpoints a config connects to (plain strings)."""
     raw = json.loads(conf.get_json("connect/endpoints"))
     if isinstance(raw, dict):  # per-mode form {router: [...], peer: [...], client: [...]}
-        mode = json.loads(conf.get_json("mode")) or "peer"
-        raw = raw.get(mode, [])
+        raw = raw.get(config_mode(conf), [])
     return [str(e) for e in raw]

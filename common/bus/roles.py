@@ -2,23 +2,28 @@
 
 A service holds one role client for its run (:class:`MasterBus`, :class:`WorkerBus`,
 :class:`ArchiveBus`) and calls verbs on it, such as ``publish_job``, ``claim`` or
-``query_novelty``.  All key expressions and messages come from :mod:`common.wire`; the
-threads, decoding and serving they share are :mod:`common.bus.base`.  :func:`discover_runs`
-returns a possibly empty list.
+``query_novelty``.  A tool that only looks (``nsres status``, ``health``, ``spy``, the
+archive learning its run) holds an :class:`ObserverBus`, which serves nothing and is not
+tied to one run.  All key expressions and messages come from :mod:`common.wire`; the
+threads, decoding and serving the run's clients share are :mod:`common.bus.base`.
+:func:`discover_runs` returns a possibly empty list.
 """
 
 from __future__ import annotations
 
+import contextlib
 import logging
+import queue
+import threading
 import time
 from collections.abc import Callable
-from typing import Final
+from typing import Final, NamedTuple, Self
 
 import zenoh
 
 from common import wire
-from common.bus.base import BACKLOG, _Bus, _get, _wait_matched
-from common.bus.session import BusError
+from common.bus.base import BACKLOG, _Bus, _get, _Undeclarable, _wait_matched
+from common.bus.session import _LIVE, BusError
 
 log = logging.getLogger("nsres.bus")
 
@@ -273,3 +278,132 @@ class ArchiveBus(_Bus):
     def serve_info(self, handler: Callable[[], wire.ArchiveInfo]) -> None:
         """Answer info queries with ``handler()``."""
         self._serve("archive-info", wire.archive_info_key(self.run), None, handler)
+
+
+class Alive(NamedTuple):
+    """One liveliness token: a process of ``role`` with id ``ident`` on ``run``."""
+
+    run: str
+    role: str
+    ident: str
+
+
+class ObserverBus:
+    """A watcher's side: asks who is alive, what runs and archives there are, and listens.
+
+    It declares no liveliness token and serves nothing.  Callbacks given to :meth:`watch`
+    run on zenoh's threads, so they should only queue what they get.
+    """
+
+    def __init__(self, session: zenoh.Session) -> None:
+        self.session = session
+        self._entities: list[_Undeclarable] = []
+        self._lock = threading.Lock()
+        self._statuses: queue.SimpleQueue[bytes] = queue.SimpleQueue()
+        self._status_run: str | None = None
+        _LIVE.add(self)
+
+    def __enter__(self) -> Self:
+        return self
+
+    def __exit__(self, *_exc: object) -> None:
+        self.close()
+
+    def close(self) -> None:
+        """Undeclare every subscription (the session stays open)."""
+        _LIVE.discard(self)
+        with self._lock:
+            entities, self._entities = self._entities, []
+        for entity in reversed(entities):
+            with contextlib.suppress(zenoh.ZError):  # already gone with its session
+                entity.undeclare()
+
+    def _keep(self, entity: _Undeclarable) -> None:
+        with self._lock:
+            self._entities.append(entity)
+
+    def routers(self) -> list[str]:
+        """Zenoh ids of the routers the session is connected to now."""
+        return [str(zid) for zid in self.session.info.routers_zid()]
+
+    def discover_runs(
+        self, timeout: float = QUERY_TIMEOUT, run: str | None = None
+    ) -> list[wire.Spec]:
+        """Specs of every run on the network (or only ``run``); see :func:`discover_runs`."""
+        return discover_runs(self.session, timeout, run)
+
+    def alive(self, run: str | None = None, timeout: float = QUERY_TIMEOUT) -> list[Alive]:
+        """Every liveliness token of ``run`` (of every run if None) that answers in time."""
+        out = []
+        for reply in self.session.liveliness().get(wire.alive_keys(run), timeout=timeout):
+            if reply.ok is None:
+                continue
+            try:
+                parts = wire.parse_key(reply.ok.key_expr)
+            except wire.WireError:
+                continue
+            role, ident = parts.rest.split("/", 1)
+            out.append(Alive(parts.run, role, ident))
+        return out
+
+    def archive_info(self, run: str, timeout: float = QUERY_TIMEOUT) -> wire.ArchiveInfo | None:
+        """The archive of ``run``: its size, k and path; None if no archive answered."""
+        for reply in _get(self.session, wire.archive_info_key(run), None, timeout):
+            if reply.ok is None:
+                continue
+            try:
+                info = wire.ArchiveInfo.from_bytes(reply.ok.payload.to_bytes())
+            except wire.WireError:
+                continue
+            if info.run == run:
+                return info
+        return None
+
+    def follow_status(self, run: str) -> None:
+        """Keep every Status the master of ``run`` publishes from now on (see next_status)."""
+        self._status_run = wire.check_run(run)
+        subscriber = self.session.declare_subscriber(
+            wire.status_key(run), lambda sample: self._statuses.put(sample.payload.to_bytes())
+        )
+        self._keep(subscriber)
+
+    def next_status(self, timeout: float) -> wire.Status | None:
+        """The next valid Status of the followed run within ``timeout`` seconds, or None."""
+        deadline = time.monotonic() + timeout
+        while (left := deadline - time.monotonic()) > 0:
+            try:
+                payload = self._statuses.get(timeout=left)
+            except queue.Empty:
+                break
+            try:
+                status = wire.Status.from_bytes(payload)
+            except wire.WireError:
+                continue
+            if status.run == self._status_run:
+                return status
+        return None
+
+    def watch(
+        self,
+        keyexpr: str,
+        on_data: Callable[[str, bytes], None],
+        on_liveliness: Callable[[str, bool], None] | None = None,
+    ) -> None:
+        """Call ``on_data(key, payload)`` for every publication on ``keyexpr``, valid or not,
+        and ``on_liveliness(key, alive)`` as tokens appear and go (those alive now first)."""
+        try:
+            self._keep(
+                self.session.declare_subscriber(
+                    keyexpr, lambda s: on_data(str(s.key_expr), s.payload.to_bytes())
+                )
+            )
+            if on_liveliness is not None:
+                self._keep(
+                    self.session.liveliness().declare_subscriber(
+                        keyexpr,
+                        lambda s: on_liveliness(str(s.key_expr), s.kind == zenoh.SampleKind.PUT),
+                        history=True,
+                    )
+                )
+        except zenoh.ZError as exc:
+            raise BusError(f"cannot subscribe to {keyexpr!r}: {exc}") from None

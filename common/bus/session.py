@@ -28,7 +28,7 @@ from typing import Any, Final
 
 import zenoh
 
-from common.bus.config import connect_endpoints
+from common.bus.config import config_mode, connect_endpoints, give_up_after, zenoh_config
 
 log = logging.getLogger("nsres.bus")
 
@@ -56,6 +56,10 @@ class BusError(RuntimeError):
 
 class NoRouterError(BusError):
     """No connect endpoint answered within the session's connect timeout."""
+
+
+class ConnectError(BusError):
+    """No router or peer could be reached within the time :func:`open_bounded` was given."""
 
 
 class LinkWatch:
@@ -145,7 +149,7 @@ def _open_failure(
     conf: zenoh.Config, name: str, endpoints: list[str], error: Exception
 ) -> BusError:
     """Why zenoh.open failed, in one line without zenoh's source locations."""
-    reason = re.sub(r" at \S+\.rs:\d+\.?", "", str(error)).strip()
+    reason = _reason(error)
     timeout_ms = json.loads(conf.get_json("connect/timeout_ms"))
     if "Unable to connect" in reason and isinstance(timeout_ms, int | float) and timeout_ms > 0:
         return NoRouterError(
@@ -201,3 +205,54 @@ def open_session(
         len(session.info.peers_zid()),
     )
     return session
+
+
+def open_bounded(
+    conf: zenoh.Config, name: str, timeout: float | None, logger: logging.Logger | None = None
+) -> zenoh.Session:
+    """Open a session; with ``timeout``, raise ConnectError if no router answers in time.
+
+    Without a timeout this waits for the router as every service does (logging while it
+    waits).  With one, client mode gives up after ``timeout`` seconds, and peer mode waits
+    at most that long for its first transport.  For tools that look and leave (status,
+    spy, health).
+    """
+    if timeout is None:
+        return open_session(conf, name, logger)
+    endpoints = connect_endpoints(conf)
+    where = ", ".join(endpoints) or "(no --connect endpoint)"
+    mode = config_mode(conf)
+    if mode == "client":
+        give_up_after(conf, timeout)
+    try:
+        session = open_session(conf, name, logger, wait=False)
+    except NoRouterError:
+        raise ConnectError(f"no router answered at {where} within {timeout:g} s") from None
+    except BusError as exc:
+        raise ConnectError(str(exc)) from None
+    if endpoints and mode != "client":
+        quiet = logging.getLogger(f"nsres.{name}.link")
+        quiet.setLevel(logging.ERROR)
+        watch = LinkWatch(session, name, quiet)
+        try:
+            if not watch.wait_connected(timeout):
+                session.close()
+                raise ConnectError(f"no router or peer answered at {where} within {timeout:g} s")
+        finally:
+            watch.close()
+    return session
+
+
+def open_router(endpoints: list[str]) -> zenoh.Session:
+    """A router session in this process, listening on ``endpoints``; BusError in one line
+    (e.g. a port already in use).  It logs nothing: its clients do."""
+    try:
+        return zenoh.open(zenoh_config("router", listen=endpoints))
+    except zenoh.ZError as exc:
+        where = ", ".join(endpoints)
+        raise BusError(f"cannot start the router on {where}: {_reason(exc)}") from None
+
+
+def _reason(error: Exception) -> str:
+    """A zenoh error in one line, without zenoh's source locations."""
+    return re.sub(r" at \S+\.rs:\d+\.?", "", str(error)).strip()

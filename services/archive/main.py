@@ -26,7 +26,7 @@ import zenoh
 
 from common import wire
 from common.archive import Archive, ArchiveError, ArchiveFileError
-from common.bus import MAX_ARRAYS_PAYLOAD, ArchiveBus, WorkerBus, limit_rx, open_session
+from common.bus import MAX_ARRAYS_PAYLOAD, ArchiveBus, ObserverBus, limit_rx, open_session
 from common.config import Config
 from services.signals import Shutdown
 
@@ -134,7 +134,7 @@ def _discover_run(
     """The run to serve: settings.run, or the newest master spec on the bus."""
     if settings.run:
         return settings.run
-    finder = WorkerBus(session, "_", "archive")
+    finder = ObserverBus(session)  # declares nothing: there is nothing to close
     while not stopping.is_set():
         specs = finder.discover_runs(settings.query_timeout_s, None)
         if specs:

@@ -436,6 +436,8 @@ def test_keys_are_built_and_parsed_back() -> None:
     assert wire.status_key(RUN) == "nsres/run-1/status"
     assert wire.alive_key(RUN, "worker", "w1") == "nsres/run-1/alive/worker/w1"
     assert wire.alive_role_key(RUN, "archive") == "nsres/run-1/alive/archive/*"
+    assert wire.alive_keys(RUN) == "nsres/run-1/alive/**"
+    assert wire.alive_keys() == "nsres/*/alive/**"
     assert wire.run_keys(RUN) == "nsres/run-1/**"
     assert wire.all_specs_key() == "nsres/*/spec"
     assert wire.parse_key("nsres/run-1/result/w.1") == (RUN, "result", "w.1")
