@@ -58,13 +58,14 @@ import zlib
 from collections.abc import Callable, Iterable, Iterator, Mapping
 from contextlib import contextmanager
 from dataclasses import dataclass
-from enum import StrEnum
 from functools import cache
 from types import MappingProxyType
 from typing import Annotated, Any, ClassVar, Final, NamedTuple, Self, get_type_hints
 
 import msgpack
 import numpy as np
+
+from common.tasks import Phase, Task
 
 SCHEMA_VERSION: Final = 1
 """Version written in every message as ``v``; a decoder accepts only this version."""
@@ -153,19 +154,6 @@ _ARRAY_KEYS: Final = frozenset({"dtype", "shape", "data", "z", "delta"})
 
 class WireError(ValueError):
     """A payload, key or message value that does not follow the nsres wire format."""
-
-
-class Phase(StrEnum):
-    """What a Job asks of workers, or (in Status) where the run is."""
-
-    INIT = "init"
-    """Evaluate the initial meta-population members (to seed the archive)."""
-    TRAIN = "train"
-    """Evaluate mirrored perturbations θ ± σε of one parent (mirrored sampling)."""
-    EVAL = "eval"
-    """Evaluate the unperturbed parent θ (sign 0)."""
-    DONE = "done"
-    """The run is over (Status only; never a Job's phase)."""
 
 
 # ---------------------------------------------------------------------------- ids and keys
@@ -860,52 +848,43 @@ NoveltyArray = Annotated[
 # ---------------------------------------------------------------------------- tasks
 
 
-@dataclass(frozen=True)
-class Task:
-    """One episode to run: θ + sign·σ·ε[noise_index], played from a seed (mirrored sampling).
+def _wire_ints(task_id: Any, noise_index: Any, sign: Any, episode_seed: Any) -> bool:
+    """Whether a task's fields are plain ints in the wire's ranges (the common case, fast)."""
+    return (
+        type(task_id) is type(noise_index) is type(sign) is type(episode_seed) is int
+        and min(task_id, noise_index, episode_seed) >= 0
+        and max(task_id, noise_index, episode_seed) <= MAX_INT
+        and -1 <= sign <= 1
+    )
 
-    task_id: index of the task in its Job (≥ 0, unique per Job).
-    noise_index: offset of ε in the shared noise table (≥ 0).
-    sign: +1 or -1 for the mirrored pair; 0 = the unperturbed θ (init/eval).
-    episode_seed: environment seed in [0, 2**63).
-    """
 
-    task_id: int
-    noise_index: int
-    sign: int
-    episode_seed: int
-
-    def __post_init__(self) -> None:
-        for name in ("task_id", "noise_index", "episode_seed"):
-            object.__setattr__(self, name, _Int(0).check(getattr(self, name), f"Task.{name}"))
-        object.__setattr__(self, "sign", _Int(-1, 1).check(self.sign, "Task.sign"))
-
-    def to_wire(self) -> list[int]:
-        """Compact wire form ``[task_id, noise_index, sign, episode_seed]``."""
-        return [self.task_id, self.noise_index, self.sign, self.episode_seed]
-
-    @classmethod
-    def from_wire(cls, raw: object) -> Self:
-        """Build a Task from its compact wire form."""
-        if not isinstance(raw, list) or len(raw) != 4:
-            raise WireError(f"expected [task_id, noise_index, sign, episode_seed], got {raw!r:.80}")
-        return cls(*raw)
+def _wire_task(task_id: Any, noise_index: Any, sign: Any, episode_seed: Any, where: str) -> Task:
+    """A Task of wire ints (ids and seed in [0, MAX_INT], sign in -1..1), else WireError."""
+    if _wire_ints(task_id, noise_index, sign, episode_seed):
+        return Task(task_id, noise_index, sign, episode_seed)
+    ids = {"task_id": task_id, "noise_index": noise_index, "episode_seed": episode_seed}
+    checked = {name: _Int(0).check(v, f"{where}Task.{name}") for name, v in ids.items()}
+    return Task(sign=_Int(-1, 1).check(sign, f"{where}Task.sign"), **checked)
 
 
 class _TaskCodec(_Codec):
+    """A ``common.tasks.Task`` as ``[task_id, noise_index, sign, episode_seed]``."""
+
     def check(self, value: Any, where: str) -> Task:
         if not isinstance(value, Task):
             raise WireError(f"{where}: expected a Task, got {type(value).__name__}")
-        return value
+        fields = value.task_id, value.noise_index, value.sign, value.episode_seed
+        return value if _wire_ints(*fields) else _wire_task(*fields, f"{where}: ")
 
     def decode(self, raw: Any, where: str) -> Task:
-        try:
-            return Task.from_wire(raw)
-        except WireError as exc:
-            raise WireError(f"{where}: {exc}") from None
+        if not isinstance(raw, list) or len(raw) != 4:
+            raise WireError(
+                f"{where}: expected [task_id, noise_index, sign, episode_seed], got {raw!r:.80}"
+            )
+        return _wire_task(*raw, f"{where}: ")
 
     def encode(self, value: Task) -> list[int]:
-        return value.to_wire()
+        return [value.task_id, value.noise_index, value.sign, value.episode_seed]
 
 
 # ---------------------------------------------------------------------------- messages

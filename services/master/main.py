@@ -41,10 +41,11 @@ from common.envs import Env
 from common.experiment import initial_thetas, reference_batch
 from common.noise import NoiseTable
 from common.policy import Policy
-from common.rollout import Evaluator, Task, env_from_config, policy_from_config
+from common.rollout import Evaluator, env_from_config, policy_from_config
 from common.runfiles import RunFiles
 from common.strategy import State
 from common.taskboard import ARBITER, TaskBoard
+from common.tasks import Phase, Task
 from services.signals import Shutdown
 
 if TYPE_CHECKING:
@@ -248,7 +249,7 @@ class BusBackend:
     # --- common.algorithm.Backend -----------------------------------------------------
     def evaluate(
         self,
-        phase: str,
+        phase: Phase,
         generation: int,
         parent: int,
         theta: np.ndarray,
@@ -273,7 +274,7 @@ class BusBackend:
             parent=parent,
             theta=np.asarray(theta, np.float32),
             archive_version=archive_version,
-            tasks=[wire.Task(t.task_id, t.noise_index, t.sign, t.episode_seed) for t in tasks],
+            tasks=tasks,
             sigma=self.config.strategy.sigma,
             timestep_limit=self.config.env.timestep_limit,
         )
@@ -291,7 +292,7 @@ class BusBackend:
         typical = sorted(self._durations)[len(self._durations) // 2] if self._durations else 0.0
         return max(self.settings.backup_after_s, BACKUP_FACTOR * typical)
 
-    def _wait(self, board: TaskBoard, phase: str, generation: int) -> None:
+    def _wait(self, board: TaskBoard, phase: Phase, generation: int) -> None:
         """Wait for the job, showing progress (episodes, steps/s, workers, ETA) and status."""
         from tqdm import tqdm
 
@@ -373,20 +374,15 @@ class BusBackend:
             worker, job.job_id, task, wrong.episode_return, wrong.length, count,
         )  # fmt: skip
 
-    def _replay(self, job: wire.Job, task: wire.Task) -> wire.Result:
+    def _replay(self, job: wire.Job, task: Task) -> wire.Result:
         """Play one task of the current job on the master, as a worker would."""
         if self._evaluator is None:
             if self._replay_factory is None:
                 raise RuntimeError("verification needs the master's evaluator")
             self._evaluator = self._replay_factory()
-        played = self._evaluator.evaluate(
-            job.theta,
-            Task(task.task_id, task.noise_index, task.sign, task.episode_seed),
-            job.sigma,
-            job.timestep_limit,
-        )
+        played = self._evaluator.evaluate(job.theta, task, job.sigma, job.timestep_limit)
         knn = lid = 0.0
-        if job.phase == "train":
+        if job.phase == Phase.TRAIN:
             scores = self.novelty([played.bc], job.archive_version, [-1])
             knn, lid = float(scores[0][0]), float(scores[1][0])
         return wire.Result(
@@ -396,7 +392,7 @@ class BusBackend:
             bc=wire.pack_bc(played.bc), knn=knn, lid=lid, steps_per_s=0.0,
         )  # fmt: skip
 
-    def _status(self, board: TaskBoard, phase: str, generation: int) -> None:
+    def _status(self, board: TaskBoard, phase: Phase, generation: int) -> None:
         """Publish progress for ``nsres status`` and the spy."""
         done, _, _ = board.progress()
         returns = [float(r.episode_return) for r in list(board.results.values())[-64:]]
@@ -424,7 +420,7 @@ class BusBackend:
             wire.Status(
                 run=self.bus.run,
                 generation=state.generation,
-                phase="done",
+                phase=Phase.DONE,
                 done=0,
                 total=0,
                 workers=len(self.workers),
@@ -435,9 +431,9 @@ class BusBackend:
             )
         )
 
-    def _outcome(self, result: wire.Result, phase: str) -> Outcome:
+    def _outcome(self, result: wire.Result, phase: Phase) -> Outcome:
         """The algorithm's view of a result; only evaluation BCs are decoded."""
-        bc = wire.unpack_bc(result.bc) if phase != "train" and result.bc is not None else None
+        bc = wire.unpack_bc(result.bc) if phase != Phase.TRAIN and result.bc is not None else None
         return Outcome(result.episode_return, result.length, bc, result.knn, result.lid)
 
     def novelty(

@@ -37,7 +37,8 @@ import zenoh
 from common import wire
 from common.bus import WorkerBus, open_session
 from common.config import Config
-from common.rollout import EpisodeResult, Evaluator, Task
+from common.rollout import EpisodeResult, Evaluator
+from common.tasks import Phase, Task
 from services.signals import Shutdown
 
 log = logging.getLogger("nsres.worker")
@@ -104,7 +105,7 @@ class Worker:
         self.episodes = 0
         self.bad_input: Counter[str] = Counter()
         """Jobs, grants, statuses and tasks this worker could not act on, by kind."""
-        self._tasks: tuple[int, dict[int, wire.Task]] = (-1, {})
+        self._tasks: tuple[int, dict[int, Task]] = (-1, {})
 
     def _bad(self, kind: str, detail: str) -> None:
         """Count input this worker cannot act on; log the first of each kind."""
@@ -137,7 +138,7 @@ class Worker:
 
     def on_status(self, status: wire.Status) -> None:
         """A status says the run is over: check with the master before leaving."""
-        if status.phase == "done":
+        if status.phase == Phase.DONE:
             self.done_said = True
             self.wake.set()
 
@@ -184,7 +185,7 @@ class Worker:
                 if self.stopping.is_set():
                     break
 
-    def _granted(self, job: wire.Job, grant: wire.Grant) -> list[wire.Task]:
+    def _granted(self, job: wire.Job, grant: wire.Grant) -> list[Task]:
         """The tasks of job a grant names; ids the job does not have are bad input."""
         if self._tasks[0] != job.job_id:
             self._tasks = (job.job_id, {t.task_id: t for t in job.tasks})
@@ -194,7 +195,7 @@ class Worker:
             self._bad("grant", f"task ids {unknown[:8]} are not in job {job.job_id}")
         return [tasks[i] for i in grant.task_ids if i in tasks]
 
-    def _play_safely(self, job: wire.Job, task: wire.Task) -> None:
+    def _play_safely(self, job: wire.Job, task: Task) -> None:
         """Play a task; one this worker cannot play is bad input, not the end of the worker."""
         try:
             self._play(job, task)
@@ -212,16 +213,11 @@ class Worker:
                 self.job = job
             self.on_job(job)
 
-    def _play(self, job: wire.Job, task: wire.Task) -> None:
+    def _play(self, job: wire.Job, task: Task) -> None:
         """Play one task, score it, publish the result."""
         start = time.perf_counter()
-        result = self.evaluator.evaluate(
-            job.theta,
-            Task(task.task_id, task.noise_index, task.sign, task.episode_seed),
-            job.sigma,
-            job.timestep_limit,
-        )
-        scores = self._novelty(job, result) if job.phase == "train" else (0.0, 0.0)
+        result = self.evaluator.evaluate(job.theta, task, job.sigma, job.timestep_limit)
+        scores = self._novelty(job, result) if job.phase == Phase.TRAIN else (0.0, 0.0)
         if scores is None:  # stopped before the archive answered: not an honest result
             log.info("task %d of job %d not published: its lease returns it", task.task_id,
                      job.job_id)  # fmt: skip
