@@ -16,6 +16,8 @@ from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any, get_type_hints
 
+from common.wire import RUN_ID_PATTERN
+
 __all__ = [
     "Algorithm",
     "BCKind",
@@ -383,8 +385,8 @@ def _validate(obj: Any, prefix: str) -> None:
         value = getattr(obj, f.name)
         if not _rule_holds(rule, bound, value):
             raise ConfigError(f"{name} must be {_WANT[rule].format(bound)}, got {value!r}")
-    if prefix == "run." and obj.run_id and not re.fullmatch(r"[A-Za-z0-9_-]{1,64}", obj.run_id):
-        raise ConfigError(f"run.run_id must match [A-Za-z0-9_-]{{1,64}}, got {obj.run_id!r}")
+    if prefix == "run." and obj.run_id and not re.fullmatch(RUN_ID_PATTERN, obj.run_id):
+        raise ConfigError(f"run.run_id must match {RUN_ID_PATTERN}, got {obj.run_id!r}")
     if prefix == "policy." and any(h < 1 for h in obj.hidden):
         raise ConfigError(f"policy.hidden sizes must be >= 1, got {obj.hidden!r}")
 
