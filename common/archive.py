@@ -45,6 +45,7 @@ import numpy as np
 from common.novelty import as_sequence, sequence_novelty
 from common.runfiles import free_path, fsync_dir, make_dirs
 from common.sequence_index import SequenceIndex
+from common.wire import BC_DTYPES
 
 __all__ = [
     "Archive",
@@ -60,7 +61,6 @@ log = logging.getLogger("nsres.archive")
 _HEADER = struct.Struct("<II")  # payload length, crc32
 _MAGIC = b"\x84\xa5index"
 """How every payload begins (a msgpack map of four keys, "index" first): the resync mark."""
-ALLOWED_DTYPES = ("uint8", "float32", "float64")
 
 
 class ArchiveError(ValueError):
@@ -71,8 +71,20 @@ class ArchiveFileError(ArchiveError, OSError):
     """archive.bin is damaged or locked, or a write to it failed; the message says which."""
 
 
+def _checked_dtype(dtype: np.dtype) -> np.dtype:
+    """dtype if a BC may have it (the wire's allow-list, ``common.wire.BC_DTYPES``)."""
+    if dtype.name not in BC_DTYPES:
+        allowed = ", ".join(sorted(BC_DTYPES))
+        raise ArchiveError(f"BC dtype {dtype} not allowed (use one of {allowed})")
+    return dtype
+
+
 def _encode(index: int, bc: np.ndarray) -> bytes:
-    """One framed record."""
+    """One framed record: the BC's numpy dtype string, shape and zlib-compressed bytes.
+
+    Not ``wire.pack_array``: the file keeps its own record layout (numpy dtype strings, the
+    "index" key first for ``_MAGIC``) so that every archive.bin written so far reads back.
+    """
     payload = msgpack.packb(
         {
             "index": index,
@@ -85,12 +97,11 @@ def _encode(index: int, bc: np.ndarray) -> bytes:
 
 
 def _decode(payload: bytes) -> tuple[int, np.ndarray]:
-    """(index, BC) of one record payload."""
+    """(index, BC) of one record payload; a dtype a BC may not have is an ArchiveError."""
     rec = msgpack.unpackb(payload)
+    dtype = _checked_dtype(np.dtype(rec["dtype"]))
     data = zlib.decompress(rec["data"])
-    return int(rec["index"]), np.frombuffer(data, dtype=np.dtype(rec["dtype"])).reshape(
-        rec["shape"]
-    )
+    return int(rec["index"]), np.frombuffer(data, dtype=dtype).reshape(rec["shape"])
 
 
 def _why(err: OSError) -> str:
@@ -352,8 +363,7 @@ class Archive:
     def add(self, index: int, bc: np.ndarray) -> bool:
         """Append bc as entry index, durably; returns False if index already holds this BC."""
         bc = np.ascontiguousarray(bc)
-        if bc.dtype.name not in ALLOWED_DTYPES:
-            raise ArchiveError(f"BC dtype {bc.dtype} not allowed (use one of {ALLOWED_DTYPES})")
+        _checked_dtype(bc.dtype)
         width = as_sequence(bc).shape[1]
         if self.bcs and width != as_sequence(self.bcs[0]).shape[1]:
             raise ArchiveError(

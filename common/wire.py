@@ -148,7 +148,8 @@ _DTYPES: Final = {
     "float32": np.dtype("<f4"),
     "float64": np.dtype("<f8"),
 }
-_BC_DTYPES: Final = frozenset({"uint8", "float32", "float64"})
+BC_DTYPES: Final = frozenset({"uint8", "float32", "float64"})
+"""Wire dtypes a BC may have (also the archive file's allow-list)."""
 _ARRAY_KEYS: Final = frozenset({"dtype", "shape", "data", "z", "delta"})
 
 
@@ -471,7 +472,7 @@ class _PackedArray(dict):
 
 
 def _check_bc_form(name: str, shape: tuple[int, ...], where: str) -> None:
-    if name not in _BC_DTYPES or len(shape) not in (1, 2):
+    if name not in BC_DTYPES or len(shape) not in (1, 2):
         raise WireError(
             f"{where}: a BC is a 1-D or 2-D uint8/float32/float64 array, got {name}{list(shape)}"
         )

@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from common.archive import Archive, ArchiveError, ArchiveFileError
+from common.archive import Archive, ArchiveError, ArchiveFileError, _encode
 
 
 def ram_bcs(n: int, seed: int = 0) -> list[np.ndarray]:
@@ -96,6 +96,20 @@ def test_a_record_out_of_place_stops_the_open(tmp_path: Path) -> None:
         Archive(tmp_path)
     assert_one_line_naming(raised.value, tmp_path, starts[2])
     assert (tmp_path / "archive.bin").read_bytes() == twice
+
+
+def test_a_valid_record_of_a_dtype_no_bc_has_stops_the_open(tmp_path: Path) -> None:
+    # The file's reader keeps to the wire's BC dtypes too: a CRC-valid int64 record (one
+    # add() would refuse) is damage, not a BC.
+    filled(tmp_path, 2)
+    file = tmp_path / "archive.bin"
+    end = file.stat().st_size
+    file.write_bytes(file.read_bytes() + _encode(2, np.zeros((3, 128), np.int64)))
+    blob = file.read_bytes()
+    with pytest.raises(ArchiveFileError, match="does not decode") as raised:
+        Archive(tmp_path)
+    assert_one_line_naming(raised.value, tmp_path, end)
+    assert file.read_bytes() == blob
 
 
 def test_the_error_is_an_archive_error_and_an_os_error() -> None:
