@@ -20,7 +20,9 @@ packed form is expected packs it.
 Validation.  Building a message validates it (``__post_init__``), so an invalid message
 can neither be sent nor received.  :meth:`Message.from_bytes` checks the structure (size,
 msgpack, version, type, field names, array maps) and then builds the dataclass.  Every
-problem raises :class:`WireError` naming the message, the field and what is wrong.
+problem raises :class:`WireError` naming the message, the field and what is wrong.  The
+field names must match exactly (none missing, none unknown), so adding or dropping a field
+takes a new :data:`SCHEMA_VERSION`, which every peer of a run must then speak.
 
 Bounded decoding.  msgpack runs with limits taken from the schema (string, binary, array
 and map lengths, and :data:`MAX_CONTAINERS` arrays and maps in all), and the packed arrays
@@ -1138,7 +1140,8 @@ class Result(Message):
     bc: the behaviour characterisation, packed by :func:`pack_bc`, or None.
     knn: kNN novelty N(θ, A) of the BC: mean distance to its k nearest archive BCs (≥ 0).
     lid: local-intrinsic-dimensionality novelty of the BC (finite, ≥ 0).
-    steps_per_s: environment throughput of this episode (finite, ≥ 0).
+    steps_per_s: environment throughput of this episode (finite, ≥ 0); informational, nsres
+        reads it nowhere (kept: a v1 decoder needs every field, see :meth:`Message._from_body`).
     """
 
     worker: Ident
@@ -1230,7 +1233,8 @@ class ArchiveInfo(Message):
     """The archive's description (reply on ``nsres/R/archive/info``).
 
     size: number of BCs stored.
-    k: default k used for novelty, or 0 if none.
+    k: default k used for novelty, or 0 if none; the archive has none (each NoveltyQuery
+        names its k), so it is always 0, kept only because a v1 decoder needs every field.
     path: where the archive lives on disk (informational, ≤ MAX_TEXT).
     """
 
@@ -1250,8 +1254,9 @@ class Status(Message):
     workers: workers currently alive.
     archive_size: BCs in the archive.
     last_returns: most recent episode returns (≤ MAX_LAST_RETURNS, finite).
-    best_return: best return so far (finite).
-    elapsed_s: seconds since the run started (finite, ≥ 0).
+    best_return: best episode return of the run so far, any phase (finite; 0 before any).
+    elapsed_s: seconds since the run started (finite, ≥ 0); informational, nsres reads it
+        nowhere (kept: a v1 decoder needs every field).
     """
 
     generation: NonNegInt

@@ -148,6 +148,9 @@ class BusBackend:
         self.reassigned = 0
         self.mismatches = 0
         """Verification events: a worker's result differed from the master's replay."""
+        self.best_return = -np.inf
+        """The best episode return of the run's finished jobs (since this master started,
+        and at least the checkpoint's best evaluation return when it resumed)."""
         self.workers: set[str] = set()
         self.banned: set[str] = set()
         """Workers caught with a wrong result: they get no more tasks this run."""
@@ -285,7 +288,9 @@ class BusBackend:
         self._wait(board, phase, generation)
         self.reassigned += board.reassigned
         self._durations.extend(board.durations)
-        return [self._outcome(r, phase) for r in board.ordered_results()]
+        results = board.ordered_results()
+        self.best_return = max([self.best_return, *(r.episode_return for r in results)])
+        return [self._outcome(r, phase) for r in results]
 
     def _backup_after(self) -> float:
         """Seconds before a held task may be copied: the floor, or 4 × the median task time."""
@@ -395,7 +400,7 @@ class BusBackend:
     def _status(self, board: TaskBoard, phase: Phase, generation: int) -> None:
         """Publish progress for ``nsres status`` and the spy."""
         done, _, _ = board.progress()
-        returns = [float(r.episode_return) for r in list(board.results.values())[-64:]]
+        returns = [float(r.episode_return) for r in list(board.results.values())]
         job = self.job
         self.bus.publish_status(
             wire.Status(
@@ -406,8 +411,8 @@ class BusBackend:
                 total=board.num_tasks,
                 workers=len(self.workers),
                 archive_size=job.archive_version if job is not None else 0,
-                last_returns=returns,
-                best_return=max(returns, default=0.0),
+                last_returns=returns[-wire.MAX_LAST_RETURNS :],
+                best_return=self._best_so_far(returns),
                 elapsed_s=time.monotonic() - getattr(self, "_run_start", time.monotonic()),
             )
         )
@@ -426,10 +431,15 @@ class BusBackend:
                 workers=len(self.workers),
                 archive_size=state.archive_size,
                 last_returns=[],
-                best_return=float(state.best_return) if np.isfinite(state.best_return) else 0.0,
+                best_return=self._best_so_far([]),
                 elapsed_s=0.0,
             )
         )
+
+    def _best_so_far(self, returns: list[float]) -> float:
+        """The best episode return so far: finished jobs' and these; 0 before any."""
+        best = max([self.best_return, *returns])
+        return float(best) if np.isfinite(best) else 0.0
 
     def _outcome(self, result: wire.Result, phase: Phase) -> Outcome:
         """The algorithm's view of a result; only evaluation BCs are decoded."""
@@ -574,6 +584,7 @@ def run_master(bus: MasterBus, settings: MasterSettings) -> State:
     bus.watch_workers(lambda w: backend.on_worker(w, True), lambda w: backend.on_worker(w, False))
     bus.declare_alive()
     state = _start_state(settings, files, backend, policy)
+    backend.best_return = max(backend.best_return, state.best_return)
     writer = _tensorboard(settings, files, state.generation)
     dropped, reassigned, mismatches = 0, 0, 0  # from the start: the first row includes init
     while state.generation < config.run.generations:
