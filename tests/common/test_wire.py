@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 
 from common import bus, wire
+from common.tasks import Phase, Task
 
 RUN = "run-1"
 RNG = np.random.default_rng(1234)
@@ -33,7 +34,7 @@ def job(**overrides: Any) -> wire.Job:
     fields: dict[str, Any] = {
         "run": RUN, "job_id": 3, "generation": 1, "phase": "train", "parent": 2,
         "theta": RNG.standard_normal(1000).astype(np.float32), "archive_version": 5,
-        "tasks": [wire.Task(i, 17 * i, 1 - 2 * (i % 2), 2**63 - 1 - i) for i in range(4)],
+        "tasks": [Task(i, 17 * i, 1 - 2 * (i % 2), 2**63 - 1 - i) for i in range(4)],
         "sigma": 0.02, "timestep_limit": 2000}
     return wire.Job(**{**fields, **overrides})
 
@@ -45,6 +46,26 @@ def result(**overrides: Any) -> wire.Result:
         "episode_return": -12.5, "length": 40, "bc": ram_sequence(40), "knn": 3.5, "lid": 0.25,
         "steps_per_s": 900.0}
     return wire.Result(**{**fields, **overrides})
+
+
+def test_core_tasks_and_phases_travel_as_plain_ints_and_strings() -> None:
+    # common.tasks' Task and Phase are the wire's: a task is [task_id, noise_index, sign,
+    # episode_seed] (numpy ints as plain ints), a phase its value, byte for byte.
+    theta = np.zeros(3, np.float32)
+    tasks = [Task(0, np.int64(7), 1, 2**63 - 1), Task(1, 7, np.int8(-1), 5)]
+    msg = wire.Job(run=RUN, job_id=1, generation=0, phase=Phase.TRAIN, parent=0, theta=theta,
+                   archive_version=0, tasks=tasks, sigma=0.5, timestep_limit=9)
+    expected = {
+        "v": wire.SCHEMA_VERSION, "type": "Job", "run": RUN, "job_id": 1, "generation": 0,
+        "phase": "train", "parent": 0,
+        "theta": {"dtype": "float32", "shape": [3], "data": theta.tobytes()},
+        "archive_version": 0, "tasks": [[0, 7, 1, 2**63 - 1], [1, 7, -1, 5]], "sigma": 0.5,
+        "timestep_limit": 9}
+    assert msg.to_bytes() == msgpack.packb(expected, use_bin_type=True)
+    back = wire.Job.from_bytes(msg.to_bytes())
+    assert back.phase is Phase.TRAIN and back.tasks == (Task(0, 7, 1, 2**63 - 1), Task(1, 7, -1, 5))
+    assert all(type(t) is Task and type(t.noise_index) is int for t in back.tasks)
+    assert wire.Task is Task and wire.Phase is Phase
 
 
 def every_message() -> list[wire.Message]:
