@@ -15,6 +15,8 @@ for run in "$out"/frostbite-reduced-*-k10-s*/; do
 done
 cp "$out"/*-sweep.csv "$here/" 2>/dev/null || true
 nsres plot "$here/runs" --out "$here"
+nsres plot "$here/runs" --out "$here/return-max" --column return_max
 nsres report "$here/runs" --threshold 3000 > "$here/report-3000.md"
 nsres report "$here/runs" > "$here/report.md"
 nsres report "$here/runs" --format csv > "$here/report.csv"
+nsres report "$here/runs" --column return_max --threshold 1000 > "$here/report-return-max.md"
