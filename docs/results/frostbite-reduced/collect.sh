@@ -16,6 +16,7 @@ done
 cp "$out"/*-sweep.csv "$here/" 2>/dev/null || true
 nsres plot "$here/runs" --out "$here"
 nsres plot "$here/runs" --out "$here/return-max" --column return_max
+rm -f "$here"/return-max/novelty.*  # the same figure as "$here"/novelty.*
 nsres report "$here/runs" --threshold 3000 > "$here/report-3000.md"
 nsres report "$here/runs" > "$here/report.md"
 nsres report "$here/runs" --format csv > "$here/report.csv"
