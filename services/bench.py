@@ -49,7 +49,12 @@ from pathlib import Path
 
 import numpy as np
 
+from services.processes import cli_argv, router, spawn, stop
+
 log = logging.getLogger("nsres.bench")
+
+_QUIET = logging.getLogger("nsres.bench.session")
+_QUIET.setLevel(logging.WARNING)  # seventeen sessions would say "connected" seventeen times
 
 FIGURES = (
     "worker_vs_emulator",
@@ -210,48 +215,28 @@ def peak_rss_mb(pid: int | None = None) -> float:
 
 def _client_config(endpoint: str):
     """A zenoh client config on one loopback endpoint, as the services build it."""
-    from common.bus import zenoh_config_from_args
+    from common.bus import zenoh_config
 
-    args = argparse.Namespace(
-        connect=[endpoint], listen=None, mode="client", cfg=[], zenoh_config=None
-    )
-    return zenoh_config_from_args(args)
+    return zenoh_config("client", [endpoint])
 
 
-@contextlib.contextmanager
-def _router() -> Iterator[str]:
-    """An in-process zenoh router on a free loopback port; yields its endpoint."""
-    import zenoh
+def _session(endpoint: str):
+    """A client session of the bench on endpoint (its connection lines are not logged)."""
+    from common.bus import open_session
 
-    from services.launcher import free_port, router_config
-
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
-    with zenoh.open(router_config([endpoint])):
-        yield endpoint
-
-
-def _spawn(argv: list[str], log_file: Path, nice: int = 0) -> subprocess.Popen:
-    """A child Python process with its output in log_file (at a lower priority if nice)."""
-    out = open(log_file, "ab")  # noqa: SIM115 - owned by the child
-    env = dict(os.environ, PYTHONUNBUFFERED="1")
-    prefix = ["nice", "-n", str(nice)] if nice else []
-    return subprocess.Popen(
-        [*prefix, sys.executable, *argv], stdout=out, stderr=subprocess.STDOUT, env=env
-    )
+    return open_session(_client_config(endpoint), "bench", _QUIET)
 
 
 def _service(
     command: str, endpoint: str, extra: list[str], log_file: Path, nice: int = 0
 ) -> subprocess.Popen:
     """``python -m services.cli COMMAND`` as a client of endpoint."""
-    argv = ["-m", "services.cli", command, "--mode", "client", "--connect", endpoint]
-    return _spawn([*argv, "--log-level", "info", *extra], log_file, nice)
+    argv = cli_argv(command, "--log-level", "info", *extra, connect=endpoint)
+    return spawn(argv, log_file, nice=nice)
 
 
 def _stop(procs: list[subprocess.Popen]) -> None:
     """Stop children that are still running."""
-    from services.launcher import stop
-
     stop(procs, timeout=10.0)
 
 
@@ -495,7 +480,7 @@ def run_cluster(config, workers: int, root: Path) -> list[dict]:
     preset = logs / "config.toml"
     preset.write_text(to_toml(config.to_dict()))
     run = ["--run", config.run.run_id]
-    with _router() as endpoint:
+    with router() as endpoint:
         procs = [
             _service(
                 "archive", endpoint, [*run, "--data-dir", config.run.out_dir], logs / "archive.log"
@@ -651,11 +636,11 @@ def _serve_archive(session, run: str, path: Path):
 
 def _wait_alive(session, run: str, ident: str, timeout: float, log_file: Path) -> None:
     """Wait until a worker's liveliness token is on the bus (it has built its evaluator)."""
-    from common import wire
+    from common.bus import Alive, ObserverBus
 
-    key, deadline = wire.alive_key(run, "worker", ident), time.monotonic() + timeout
+    observer, deadline = ObserverBus(session), time.monotonic() + timeout
     while time.monotonic() < deadline:
-        if any(reply.ok is not None for reply in session.liveliness().get(key, timeout=1.0)):
+        if Alive(run, "worker", ident) in observer.alive(run, timeout=1.0):
             return
         time.sleep(0.1)
     raise RuntimeError(f"worker {ident} did not join in {timeout:.0f} s; see {log_file}")
@@ -676,8 +661,6 @@ def _poll_rss(proc: subprocess.Popen, peak: list[float]) -> None:
 
 def measure_master(settings: BenchSettings) -> list[Figure]:
     """The paper-settings master on the real bus with 16 fake workers and one real worker."""
-    import zenoh
-
     from common.config import load_config
     from common.runfiles import to_toml
 
@@ -696,12 +679,10 @@ def measure_master(settings: BenchSettings) -> list[Figure]:
     preset, probe_out = logs / "config.toml", logs / "probe.json"
     preset.write_text(to_toml(config.to_dict()))
     bc = _real_bc(config.env.timestep_limit)
-    with _router() as endpoint, zenoh.open(_client_config(endpoint)) as session:
+    with router() as endpoint, _session(endpoint) as session:
         archive_bus, _ = _serve_archive(session, run, settings.root / "runs" / run / "archive")
-        master = _spawn(
-            ["-m", "services.bench", "probe-master", str(preset), endpoint, str(probe_out)],
-            logs / "master.log",
-        )
+        probe = [sys.executable, "-m", "services.bench", "probe-master", str(preset), endpoint]
+        master = spawn([*probe, str(probe_out)], logs / "master.log")
         # The real worker is there for its memory; niced, it takes only CPU the master leaves,
         # as if the master had a core of its own.
         worker = _service(
@@ -951,8 +932,6 @@ def _train_job(run: str):
 
 def measure_broadcast(settings: BenchSettings) -> list[Figure]:
     """θ from publication until each of 16 subscribers has it; + one decode (per process)."""
-    import zenoh
-
     from common import wire
     from common.bus import MasterBus
 
@@ -974,11 +953,10 @@ def measure_broadcast(settings: BenchSettings) -> list[Figure]:
                 arrived.set()
 
     latencies = []
-    with _router() as endpoint, contextlib.ExitStack() as stack:
-        conf = _client_config(endpoint)
-        publisher = stack.enter_context(zenoh.open(conf))
-        subscribers = [stack.enter_context(zenoh.open(_client_config(endpoint))) for _ in range(16)]
-        for session in subscribers:
+    with router() as endpoint, contextlib.ExitStack() as stack:
+        publisher = stack.enter_context(_session(endpoint))
+        subscribers = [stack.enter_context(_session(endpoint)) for _ in range(16)]
+        for session in subscribers:  # raw: they time the bytes' arrival, not a copy or a decode
             session.declare_subscriber(wire.job_key(run), on_sample)
         bus = MasterBus(publisher, run)
         stack.callback(bus.close)

@@ -199,17 +199,19 @@ def cmd_run(args: argparse.Namespace) -> int:
     workers = int(args.workers) if args.workers else (os.cpu_count() or 1)
     if workers < 1:
         raise ConfigError(f"--workers must be >= 1, got {workers}")
-    previous = os.environ.get("NSRES_TENSORBOARD")
     if args.tensorboard:
         from services.master.main import require_tensorboard
 
         require_tensorboard()
-        os.environ["NSRES_TENSORBOARD"] = "1"  # the master child takes its flag from here
-    try:
-        return launch(config, workers, args.resume, args.log_format, args.log_level, args.listen)
-    finally:
-        if args.tensorboard and previous is None:
-            del os.environ["NSRES_TENSORBOARD"]
+    return launch(
+        config,
+        workers,
+        args.resume,
+        args.log_format,
+        args.log_level,
+        args.listen,
+        tensorboard=args.tensorboard,
+    )
 
 
 def cmd_router(args: argparse.Namespace) -> int:

@@ -17,13 +17,11 @@ from __future__ import annotations
 
 import contextlib
 import logging
-import os
 import re
 import shlex
 import signal
 import socket
 import subprocess
-import sys
 import threading
 import time
 from collections import deque
@@ -33,11 +31,10 @@ from pathlib import Path
 from types import FrameType
 from typing import Final
 
-import zenoh
-
-from common.bus import BusError, ZenohArgsError, check_endpoint
+from common.bus import ZenohArgsError, check_endpoint
 from common.config import Config
 from common.runfiles import RunFiles
+from services.processes import cli_argv, router, spawn, stop
 
 log = logging.getLogger("nsres.run")
 
@@ -60,13 +57,6 @@ class GiveUp(RuntimeError):
 # ---------------------------------------------------------------------------- the router
 
 
-def free_port() -> int:
-    """An unused TCP port on loopback."""
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 def check_listen(endpoints: list[str], source: str = "--listen") -> list[str]:
     """Valid ``--listen`` endpoints with a fixed port (one can attach to them), else raise."""
     checked = [check_endpoint(e, source, listen=True) for e in endpoints if e.strip()]
@@ -77,24 +67,6 @@ def check_listen(endpoints: list[str], source: str = "--listen") -> list[str]:
                 "attach, e.g. tcp/0.0.0.0:7447"
             )
     return checked
-
-
-def router_config(endpoints: list[str]) -> zenoh.Config:
-    """Router mode on the given listen endpoints, multicast scouting off."""
-    conf = zenoh.Config()
-    conf.insert_json5("mode", '"router"')
-    conf.insert_json5("listen/endpoints", "[" + ", ".join(f'"{e}"' for e in endpoints) + "]")
-    conf.insert_json5("scouting/multicast/enabled", "false")
-    return conf
-
-
-def open_router(endpoints: list[str]) -> zenoh.Session:
-    """Open the run's router, or raise a one-line BusError (e.g. a port already in use)."""
-    try:
-        return zenoh.open(router_config(endpoints))
-    except zenoh.ZError as exc:
-        reason = re.sub(r" at \S+\.rs:\d+\.?", "", str(exc)).strip()
-        raise BusError(f"cannot start the router on {', '.join(endpoints)}: {reason}") from None
 
 
 def this_host() -> str:
@@ -132,35 +104,6 @@ def attach_endpoint(listen: str) -> str:
 
 
 # ---------------------------------------------------------------------------- children
-
-
-def service_argv(
-    command: str, endpoint: str, extra: list[str], log_format: str, log_level: str
-) -> list[str]:
-    """`python -m services.cli COMMAND` as a client of endpoint."""
-    return [
-        sys.executable,
-        "-m",
-        "services.cli",
-        command,
-        "--mode",
-        "client",
-        "--connect",
-        endpoint,
-        "--log-format",
-        log_format,
-        "--log-level",
-        log_level,
-        *extra,
-    ]
-
-
-def spawn(argv: list[str], log_file: Path | None) -> subprocess.Popen:
-    """Start argv, appending its output to log_file (or inheriting the terminal)."""
-    if log_file is None:
-        return subprocess.Popen(argv)
-    with open(log_file, "ab") as out:  # the child keeps its own copy of the descriptor
-        return subprocess.Popen(argv, stdout=out, stderr=subprocess.STDOUT)
 
 
 def describe_exit(code: int) -> str:
@@ -260,20 +203,6 @@ class Supervisor:
         return [c.proc for c in self.children if c.proc is not None]
 
 
-def stop(procs: list[subprocess.Popen], timeout: float = 15.0) -> None:
-    """SIGTERM every child still running, then SIGKILL the ones that do not leave in time."""
-    for p in procs:
-        if p.poll() is None:
-            p.send_signal(signal.SIGTERM)
-    deadline = time.monotonic() + timeout
-    for p in procs:
-        try:
-            p.wait(max(0.1, deadline - time.monotonic()))
-        except subprocess.TimeoutExpired:
-            p.kill()
-            p.wait()
-
-
 def _interrupt(_signum: int, _frame: FrameType | None) -> None:
     """SIGTERM ends the run as Ctrl-C does."""
     raise KeyboardInterrupt
@@ -305,6 +234,8 @@ class RunPlan:
     listen: list[str]
     log_format: str
     log_level: str
+    tensorboard: bool = False
+    """The master also writes TensorBoard scalars."""
 
     def resume_command(self) -> str:
         """The exact `nsres run --resume` line that continues this run."""
@@ -314,7 +245,7 @@ class RunPlan:
         words += ["--workers", str(self.workers)]
         for endpoint in self.listen:
             words += ["--listen", endpoint]
-        if os.environ.get("NSRES_TENSORBOARD", "").lower() in ("1", "true", "yes", "on"):
+        if self.tensorboard:
             words.append("--tensorboard")
         return shlex.join(words)
 
@@ -345,10 +276,12 @@ class RunPlan:
     def master(self, endpoint: str, resume: bool) -> subprocess.Popen:
         """The master, on the terminal."""
         extra = ["--config", str(self.files.config_path)] + (["--resume"] if resume else [])
+        extra += ["--tensorboard"] if self.tensorboard else []
         return spawn(self._argv("master", endpoint, extra), None)
 
     def _argv(self, command: str, endpoint: str, extra: list[str]) -> list[str]:
-        return service_argv(command, endpoint, extra, self.log_format, self.log_level)
+        logging_options = ["--log-format", self.log_format, "--log-level", self.log_level]
+        return cli_argv(command, *logging_options, *extra, connect=endpoint)
 
 
 def _announce(plan: RunPlan, private: str) -> None:
@@ -408,8 +341,12 @@ def launch(
     log_format: str = "plain",
     log_level: str = "info",
     listen: list[str] | None = None,
+    tensorboard: bool = False,
 ) -> int:
-    """Run one experiment on this machine; returns the master's exit code (1 on give-up)."""
+    """Run one experiment on this machine; returns the master's exit code (1 on give-up).
+
+    With ``tensorboard`` the master also writes TensorBoard scalars of every generation.
+    """
     from services.master.main import check_run_folder
 
     endpoints = check_listen(listen or [])
@@ -418,9 +355,8 @@ def launch(
         config = files.load_config()
     check_run_folder(config, resume)
     files.create(config)
-    plan = RunPlan(config, files, workers, endpoints, log_format, log_level)
-    private = f"tcp/127.0.0.1:{free_port()}"
-    with open_router([private, *plan.listen]):
+    plan = RunPlan(config, files, workers, endpoints, log_format, log_level, tensorboard)
+    with router(*plan.listen) as private:
         _announce(plan, private)
         code = _supervise(plan, private, resume)
     if code == 0:

@@ -128,7 +128,9 @@ def write_summary(path: Path, rows: list[dict[str, object]]) -> None:
     os.replace(tmp, path)
 
 
-def run_one(config: Config, workers: int, log_format: str, log_level: str) -> tuple[str, int]:
+def run_one(
+    config: Config, workers: int, log_format: str, log_level: str, tensorboard: bool = False
+) -> tuple[str, int]:
     """Skip, resume or start one run; returns (what happened, exit code)."""
     from services.launcher import launch
 
@@ -148,24 +150,24 @@ def run_one(config: Config, workers: int, log_format: str, log_level: str) -> tu
         files.truncate_metrics(0)  # rows from before any checkpoint are redone from scratch
     resume = status == RunStatus.PARTIAL
     log.info("sweep: %s %s", "resuming" if resume else "starting", config.run.run_id)
-    code = launch(config, workers, resume=resume, log_format=log_format, log_level=log_level)
+    code = launch(
+        config,
+        workers,
+        resume=resume,
+        log_format=log_format,
+        log_level=log_level,
+        tensorboard=tensorboard,
+    )
     return ("resumed" if resume else "ran") if code == 0 else "failed", code
 
 
 def run(args: argparse.Namespace) -> int:
     """Run every (k, seed) of the sweep, writing the summary as it goes."""
-    if not args.tensorboard:
-        return _sweep(args)
-    from services.master.main import require_tensorboard
+    if args.tensorboard:
+        from services.master.main import require_tensorboard
 
-    require_tensorboard()
-    previous = os.environ.get("NSRES_TENSORBOARD")
-    os.environ["NSRES_TENSORBOARD"] = "1"  # each run's master takes its flag from here
-    try:
-        return _sweep(args)
-    finally:
-        if previous is None:
-            del os.environ["NSRES_TENSORBOARD"]
+        require_tensorboard()
+    return _sweep(args)
 
 
 def sweep_ks(args: argparse.Namespace, base: Config) -> list[int]:
@@ -191,7 +193,7 @@ def _sweep(args: argparse.Namespace) -> int:
     failed = 0
     for index, config in enumerate(configs, 1):
         log.info("sweep %s: run %d of %d: %s", name, index, len(configs), config.run.run_id)
-        status, code = run_one(config, workers, args.log_format, args.log_level)
+        status, code = run_one(config, workers, args.log_format, args.log_level, args.tensorboard)
         failed += code != 0
         rows.append(summary_row(config, status, code))
         write_summary(summary, rows)

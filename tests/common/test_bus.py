@@ -10,7 +10,6 @@ import argparse
 import json
 import logging
 import queue
-import socket
 import subprocess
 import sys
 import threading
@@ -24,16 +23,10 @@ import pytest
 import zenoh
 
 from common import bus, wire
+from services.processes import free_port
 
 WAIT = 5.0
 """Upper bound for anything that should happen promptly on loopback."""
-
-
-def free_port() -> int:
-    """An unused TCP port on loopback."""
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def config(*argv: str) -> zenoh.Config:
@@ -351,7 +344,7 @@ def test_open_session_logs_while_the_router_is_unreachable_then_connects(mode: s
     line = wait_for_line(handler.lines, "waiting for router")
     assert f"w: waiting for router at {endpoint}: unreachable, retrying" in line
     assert opened.empty()
-    with zenoh.open(config("--mode", "router", "--listen", endpoint)):
+    with bus.open_router([endpoint]):
         session = opened.get(timeout=WAIT)
         assert session.info.routers_zid()
         wait_for_line(handler.lines, "w: connected to router")

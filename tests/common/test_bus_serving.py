@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import argparse
 import queue
-import socket
 import threading
 import time
 from collections.abc import Iterator
@@ -20,15 +19,9 @@ import pytest
 import zenoh
 
 from common import bus, wire
+from services.processes import free_port
 
 WAIT = 5.0
-
-
-def free_port() -> int:
-    """An unused TCP port on loopback."""
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def config(*argv: str) -> zenoh.Config:

@@ -1,25 +1,25 @@
 """Helpers of the spy/status, security and network-namespace tests: processes, waits, certs.
 
 Every nsres service runs as its own OS process (``python -m services.cli ...``), logging
-to a file; tests wait for log lines, files or exits with bounded timeouts, never sleeps
-used as synchronisation.  :class:`Procs` kills whatever it started.
+to a file (started and stopped by :mod:`services.processes`); tests wait for log lines,
+files or exits with bounded timeouts, never sleeps used as synchronisation.  :class:`Procs`
+kills whatever it started.
 """
 
 from __future__ import annotations
 
-import json
 import os
 import re
-import signal
-import socket
 import subprocess
-import sys
 import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any, TypeVar
 
 import zenoh
+
+from common import bus
+from services.processes import cli_argv, spawn, stop
 
 REPO = Path(__file__).resolve().parents[2]
 MAKE_CERTS = REPO / "deploy" / "security" / "make-certs.sh"
@@ -35,13 +35,6 @@ CARTPOLE = [
 T = TypeVar("T")
 
 
-def free_port() -> int:
-    """An unused TCP port on loopback."""
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 def wait_for(predicate: Callable[[], T], timeout: float, what: str | Callable[[], str]) -> T:
     """Poll ``predicate`` until it returns something truthy; fail naming what was awaited."""
     deadline = time.monotonic() + timeout
@@ -55,9 +48,9 @@ def wait_for(predicate: Callable[[], T], timeout: float, what: str | Callable[[]
         time.sleep(0.05)
 
 
-def nsres(*args: str) -> list[str]:
+def nsres(command: str, *args: str) -> list[str]:
     """argv of one nsres command run by this interpreter."""
-    return [sys.executable, "-m", "services.cli", *args]
+    return cli_argv(command, *args)
 
 
 class Procs:
@@ -67,21 +60,13 @@ class Procs:
         self.logs = logs
         self.logs.mkdir(parents=True, exist_ok=True)
         self.procs: dict[str, subprocess.Popen] = {}
-        self._files: list[Any] = []
 
     def start(self, name: str, argv: Sequence[str], stderr_apart: bool = False) -> subprocess.Popen:
         """Start ``argv``; with ``stderr_apart`` stderr goes to ``<name>.err``."""
-        out = open(self.logs / f"{name}.log", "wb")  # noqa: SIM115 - closed by stop_all()
-        self._files.append(out)
-        err: Any = subprocess.STDOUT
-        if stderr_apart:
-            err = open(self.logs / f"{name}.err", "wb")  # noqa: SIM115 - closed by stop_all()
-            self._files.append(err)
-        proc = subprocess.Popen(
-            list(argv), stdout=out, stderr=err, stdin=subprocess.DEVNULL, env=env_without_nsres()
-        )
-        self.procs[name] = proc
-        return proc
+        err = self.logs / f"{name}.err" if stderr_apart else None
+        log = self.logs / f"{name}.log"
+        self.procs[name] = spawn(argv, log, err_file=err, env=env_without_nsres())
+        return self.procs[name]
 
     def text(self, name: str, suffix: str = "log") -> str:
         """What a process has written so far."""
@@ -121,22 +106,13 @@ class Procs:
 
     def stop(self, name: str, timeout: float = 10.0) -> int:
         """SIGTERM one process, SIGKILL it if it does not leave in time."""
-        proc = self.procs[name]
-        if proc.poll() is None:
-            proc.send_signal(signal.SIGTERM)
-            try:
-                proc.wait(timeout)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait()
-        return proc.returncode
+        stop([self.procs[name]], timeout)
+        return self.procs[name].returncode
 
     def stop_all(self) -> None:
         """Stop every process this object started (last started first)."""
         for name in reversed(list(self.procs)):
             self.stop(name)
-        for handle in self._files:
-            handle.close()
 
 
 WORKER_LOGINS = 4
@@ -159,22 +135,18 @@ def client_config(path: Path, endpoint: str, **settings: Any) -> zenoh.Config:
 
     Keyword names use ``__`` for ``/``: ``transport__auth__usrpwd__password="x"``.
     """
-    conf = zenoh.Config.from_file(str(path))
-    conf.insert_json5("connect/endpoints", json.dumps([endpoint]))
-    conf.insert_json5("scouting/multicast/enabled", "false")
-    for key, value in settings.items():
-        conf.insert_json5(key.replace("__", "/"), json.dumps(value))
-    return conf
+    settings = {key.replace("__", "/"): value for key, value in settings.items()}
+    return bus.zenoh_config("client", [endpoint], base=path, settings=settings)
 
 
 def open_client(
     path: Path, endpoint: str, timeout_ms: int = 10_000, **settings: Any
 ) -> zenoh.Session:
-    """Open a client session that fails (ZError) if the router refuses it within the timeout."""
+    """Open a client session; NoRouterError if the router refuses it within the timeout."""
     conf = client_config(
         path, endpoint, connect__timeout_ms=timeout_ms, connect__exit_on_failure=True, **settings
     )
-    return zenoh.open(conf)
+    return bus.open_session(conf, "test")
 
 
 def env_without_nsres() -> dict[str, str]:

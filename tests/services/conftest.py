@@ -1,28 +1,29 @@
 """Real processes on a real zenoh router on loopback: fixtures for the service tests.
 
-Every service runs as its own OS process (``python -m services.cli ...``) connected in
-client mode to a router process on a free loopback port, exactly as on lab machines.
-Waiting is on events (files, log lines, bus messages) with bounded timeouts, never sleeps.
+Every service runs as its own OS process (``python -m services.cli ...``, started by
+:mod:`services.processes` as ``nsres run`` starts them) connected in client mode to a
+router process on a free loopback port, exactly as on lab machines.  Waiting is on events
+(files, log lines, bus messages) with bounded timeouts, never sleeps.
 """
 
 from __future__ import annotations
 
-import os
 import re
 import signal
-import socket
 import subprocess
-import sys
 import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import numpy as np
 import pytest
+import zenoh
 
+from common import bus
 from common.checkpoint import load_checkpoint
 from common.config import Config, load_config
 from common.runfiles import METRIC_FIELDS, RunFiles
+from services.processes import cli_argv, loopback_endpoint, spawn, stop
 
 TIMING_FIELDS = {"wall_s", "dropped_results", "reassigned_tasks", "verify_mismatches"}
 """Metric columns that may differ between runs of one config and seed."""
@@ -35,13 +36,6 @@ TINY_ATARI = {
     "run.generations": 2,
     "run.seed": 7,
 }
-
-
-def free_port() -> int:
-    """An unused TCP port on loopback."""
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def wait_for(predicate: Callable[[], object], timeout: float, what: str) -> object:
@@ -60,7 +54,7 @@ class Cluster:
 
     def __init__(self, root: Path, config: Config, endpoint: str | None = None) -> None:
         self.root, self.config = root, config
-        self.endpoint = endpoint or f"tcp/127.0.0.1:{free_port()}"
+        self.endpoint = endpoint or loopback_endpoint()
         self.logs = root / "logs"
         self.logs.mkdir(parents=True, exist_ok=True)
         self.preset = root / "preset.toml"
@@ -75,12 +69,14 @@ class Cluster:
 
     def start(self, name: str, command: str, *args: str, client: bool = True) -> subprocess.Popen:
         """Start one service process, logging to logs/<name>.log."""
-        argv = [sys.executable, "-m", "services.cli", command, *args]
-        if client:
-            argv += ["--mode", "client", "--connect", self.endpoint]
-        log = open(self.logs / f"{name}.log", "ab")  # noqa: SIM115 - closed with the process
-        env = dict(os.environ, PYTHONUNBUFFERED="1")
-        self.procs[name] = subprocess.Popen(argv, stdout=log, stderr=subprocess.STDOUT, env=env)
+        argv = cli_argv(command, *args, connect=self.endpoint if client else None)
+        return self.spawn(name, argv)
+
+    def spawn(
+        self, name: str, argv: list[str], env: dict[str, str] | None = None
+    ) -> subprocess.Popen:
+        """Start any process, logging to logs/<name>.log, stopped with the cluster."""
+        self.procs[name] = spawn(argv, self.logs / f"{name}.log", env=env)
         return self.procs[name]
 
     def master(self, *extra: str, name: str = "master") -> subprocess.Popen:
@@ -95,6 +91,11 @@ class Cluster:
     def worker(self, name: str, *extra: str) -> subprocess.Popen:
         """One worker with a fixed id (its name)."""
         return self.start(name, "worker", "--worker-id", name, *extra)
+
+    def session(self, **settings: object) -> zenoh.Session:
+        """A client session of this test on the cluster's router (``settings``: "a/b": value)."""
+        conf = bus.zenoh_config("client", [self.endpoint], settings=settings)
+        return bus.open_session(conf, "test")
 
     def log(self, name: str) -> str:
         """Everything a process has logged so far."""
@@ -127,15 +128,7 @@ class Cluster:
 
     def close(self) -> None:
         """Stop everything still running (SIGTERM, then SIGKILL)."""
-        for proc in self.procs.values():
-            if proc.poll() is None:
-                proc.send_signal(signal.SIGTERM)
-        for proc in self.procs.values():
-            try:
-                proc.wait(10)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait()
+        stop(list(self.procs.values()), timeout=10.0)
 
     def metrics(self) -> list[dict[str, str]]:
         """The run's metrics rows."""

@@ -18,7 +18,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-import zenoh
 
 from common import wire
 from common.archive import Archive, ArchiveFileError, try_lock
@@ -165,21 +164,15 @@ def start_faulty_archive(cluster: Cluster, name: str, kind: str, at: int) -> Non
     run = cluster.config.run
     argv = [sys.executable, "-c", FAULTY_ARCHIVE, "archive", "--run", run.run_id,
             "--data-dir", run.out_dir, "--mode", "client", "--connect", cluster.endpoint]
-    env = dict(os.environ, PYTHONUNBUFFERED="1", NSRES_TEST_FAIL=kind,
-               NSRES_TEST_FAIL_AT=str(at))
-    log = open(cluster.logs / f"{name}.log", "ab")  # noqa: SIM115 - closed with the process
-    cluster.procs[name] = subprocess.Popen(argv, stdout=log, stderr=subprocess.STDOUT, env=env)
+    env = dict(os.environ, NSRES_TEST_FAIL=kind, NSRES_TEST_FAIL_AT=str(at))
+    cluster.spawn(name, argv, env=env)
 
 
 class Master:
     """The test's own client of the archive, as the master would be."""
 
     def __init__(self, cluster: Cluster) -> None:
-        conf = zenoh.Config()
-        conf.insert_json5("mode", '"client"')
-        conf.insert_json5("connect/endpoints", f'["{cluster.endpoint}"]')
-        conf.insert_json5("scouting/multicast/enabled", "false")
-        self.session = zenoh.open(conf)
+        self.session = cluster.session()
         self.bus = MasterBus(self.session, cluster.config.run.run_id)
 
     def add(self, index: int, bc: np.ndarray) -> wire.ArchiveAck | wire.Error:

@@ -8,7 +8,8 @@ import sys
 import pytest
 
 from services import cli
-from tests.services.conftest import free_port, wait_for
+from services.processes import free_port
+from tests.services.conftest import wait_for
 
 
 def nsres(*args: str, timeout: float = 60) -> subprocess.CompletedProcess:

@@ -61,11 +61,7 @@ class ResultWatch:
     """Calls back on every Result a worker publishes (the test's own zenoh session)."""
 
     def __init__(self, cluster: Cluster, on_result) -> None:
-        conf = zenoh.Config()
-        conf.insert_json5("mode", '"client"')
-        conf.insert_json5("connect/endpoints", f'["{cluster.endpoint}"]')
-        conf.insert_json5("scouting/multicast/enabled", "false")
-        self.session = zenoh.open(conf)
+        self.session = cluster.session()
         key = wire.results_key(cluster.config.run.run_id)
 
         def handler(sample: zenoh.Sample) -> None:

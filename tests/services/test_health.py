@@ -8,32 +8,21 @@ from collections.abc import Iterator
 import pytest
 import zenoh
 
-from common import wire
+from common import bus, wire
 from services.cli import build_parser
 from services.health import check, main
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+from services.processes import free_port
 
 
 @pytest.fixture
 def router() -> Iterator[tuple[str, zenoh.Session]]:
     """(endpoint, a client session) with a router session listening on loopback."""
-    endpoint = f"tcp/127.0.0.1:{_free_port()}"
-    conf = zenoh.Config()
-    conf.insert_json5("mode", '"router"')
-    conf.insert_json5("listen/endpoints", f'["{endpoint}"]')
-    conf.insert_json5("scouting/multicast/enabled", "false")
-    with zenoh.open(conf):
-        client = zenoh.Config()
-        client.insert_json5("mode", '"client"')
-        client.insert_json5("connect/endpoints", f'["{endpoint}"]')
-        client.insert_json5("scouting/multicast/enabled", "false")
-        with zenoh.open(client) as session:
-            yield endpoint, session
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    with (
+        bus.open_router([endpoint]),
+        bus.open_session(bus.zenoh_config("client", [endpoint]), "test") as session,
+    ):
+        yield endpoint, session
 
 
 def health(endpoint: str, *argv: str) -> tuple[bool, str]:
@@ -43,7 +32,7 @@ def health(endpoint: str, *argv: str) -> tuple[bool, str]:
 
 
 def test_router_unreachable_is_unhealthy() -> None:
-    healthy, reason = health(f"tcp/127.0.0.1:{_free_port()}", "--role", "router")
+    healthy, reason = health(f"tcp/127.0.0.1:{free_port()}", "--role", "router")
     assert not healthy and "unreachable" in reason
 
 

@@ -51,12 +51,7 @@ class Attacker:
     """A raw zenoh client of this test on the cluster's router."""
 
     def __init__(self, cluster: Cluster) -> None:
-        conf = zenoh.Config()
-        conf.insert_json5("mode", '"client"')
-        conf.insert_json5("connect/endpoints", f'["{cluster.endpoint}"]')
-        conf.insert_json5("scouting/multicast/enabled", "false")
-        conf.insert_json5("transport/link/rx/max_message_size", str(wire.MAX_PAYLOAD))
-        self.session = zenoh.open(conf)
+        self.session = cluster.session(**{"transport/link/rx/max_message_size": wire.MAX_PAYLOAD})
         self.run = cluster.config.run.run_id
         self.jobs: queue.SimpleQueue[wire.Job] = queue.SimpleQueue()
         self.results: list[tuple[float, wire.Result]] = []
@@ -131,10 +126,7 @@ def forged_result(run: str, worker: str, job: wire.Job, task_id: int, **changes)
 def start_module(cluster: Cluster, name: str, module: str, *args: str) -> subprocess.Popen:
     """Start ``python -m module args`` connected to the cluster, stopped at teardown."""
     argv = [sys.executable, "-m", module, *args, "--mode", "client", "--connect", cluster.endpoint]
-    log = open(cluster.logs / f"{name}.log", "ab")  # noqa: SIM115 - closed with the process
-    env = dict(os.environ, PYTHONUNBUFFERED="1")
-    cluster.procs[name] = subprocess.Popen(argv, stdout=log, stderr=subprocess.STDOUT, env=env)
-    return cluster.procs[name]
+    return cluster.spawn(name, argv)
 
 
 # ---------------------------------------------------------------------------- findings 1 and 4

@@ -26,14 +26,14 @@ from _sec_helpers import (
     CARTPOLE,
     WORKER_LOGINS,
     Procs,
-    free_port,
     make_certs,
     nsres,
     open_client,
     wait_for,
 )
 
-from common import wire
+from common import bus, wire
+from services.processes import free_port
 
 RUN = "secrun"
 ACL_RUN = "aclrun"
@@ -145,7 +145,7 @@ def test_valid_credentials_over_tls_connect(secure: SecureBus) -> None:
 def test_a_client_without_valid_credentials_is_refused(
     secure: SecureBus, settings: dict[str, object]
 ) -> None:
-    with pytest.raises(zenoh.ZError, match="Unable to connect"):
+    with pytest.raises(bus.NoRouterError):
         secure.open("worker-1", timeout_ms=2000, **settings)
 
 
@@ -165,7 +165,7 @@ def test_nsres_commands_with_a_wrong_password_cannot_reach_the_router(secure: Se
 
 def test_a_tls_client_must_trust_the_routers_ca(secure: SecureBus) -> None:
     assert secure.open("observer").info.routers_zid()  # the CA of make-certs.sh: accepted
-    with pytest.raises(zenoh.ZError, match="Unable to connect"):
+    with pytest.raises(bus.NoRouterError):
         secure.open(
             "observer",
             timeout_ms=2000,
@@ -174,7 +174,7 @@ def test_a_tls_client_must_trust_the_routers_ca(secure: SecureBus) -> None:
 
 
 def test_plain_tcp_to_the_tls_endpoint_is_refused(secure: SecureBus) -> None:
-    with pytest.raises(zenoh.ZError, match="Unable to connect"):
+    with pytest.raises(bus.NoRouterError):
         open_client(
             secure.config("observer"), secure.endpoint.replace("tls/", "tcp/"), timeout_ms=2000
         )
@@ -309,7 +309,7 @@ def test_a_worker_cannot_pose_as_the_master(secure: SecureBus) -> None:
     own = intruder.liveliness().declare_token(wire.alive_key(ACL_RUN, "worker", "worker-3"))
 
     def tokens() -> set[str]:
-        replies = observer.liveliness().get(f"nsres/{ACL_RUN}/alive/**", timeout=5)
+        replies = observer.liveliness().get(wire.alive_keys(ACL_RUN), timeout=5)
         return {str(r.ok.key_expr) for r in replies if r.ok is not None}
 
     # the worker token was declared after the master one, on the same link

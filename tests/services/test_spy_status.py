@@ -22,14 +22,17 @@ from pathlib import Path
 import numpy as np
 import pytest
 import zenoh
-from _sec_helpers import Procs, free_port, nsres, wait_for
+from _sec_helpers import Procs, nsres, wait_for
 
-from common import wire
+from common import bus, wire
 from services import spy, status
+from services.processes import free_port
 
 RUN = "spyrun"
 SPY_COUNT = 60
 GARBAGE = b"\xc1garbage"
+GARBAGE_KEY = f"{wire.PREFIX}/{RUN}/garbage"
+"""A key under the run that is of no nsres kind."""
 LINE = re.compile(r"^\d\d:\d\d:\d\d\.\d{3} (?P<key>nsres/\S+) (?P<rest>.*)$")
 DATA = re.compile(r"^(?P<size>\d+B|[\d.]+[kMG]B) (?P<what>.*)$")
 
@@ -52,11 +55,7 @@ def a_status(run: str = RUN, **fields: object) -> wire.Status:
 
 def client_session(endpoint: str) -> zenoh.Session:
     """An in-test client session (multicast scouting off)."""
-    conf = zenoh.Config()
-    conf.insert_json5("mode", '"client"')
-    conf.insert_json5("connect/endpoints", json.dumps([endpoint]))
-    conf.insert_json5("scouting/multicast/enabled", "false")
-    return zenoh.open(conf)
+    return bus.open_session(bus.zenoh_config("client", [endpoint]), "test")
 
 
 def put_when_heard(session: zenoh.Session, key: str, payloads: list[bytes]) -> None:
@@ -225,8 +224,8 @@ def test_zenoh_cli_prints_decoded_messages(empty_router: tuple[Procs, str]) -> N
     procs.start("zenoh-cli", argv, stderr_apart=True)
     session = client_session(endpoint)
     try:
-        put_when_heard(session, f"nsres/{RUN}/status", [a_status().to_bytes()])
-        put_when_heard(session, f"nsres/{RUN}/job", [GARBAGE])
+        put_when_heard(session, wire.status_key(RUN), [a_status().to_bytes()])
+        put_when_heard(session, wire.job_key(RUN), [GARBAGE])
         lines = wait_for(
             lambda: (t := procs.text("zenoh-cli")).count("\n") >= 2 and t.splitlines(),
             20,
@@ -272,8 +271,8 @@ def live(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Live]:
                          "--rates", "--interval", "1")  # fmt: skip
         procs.start("spy", spy_argv, stderr_apart=True)
         session = client_session(endpoint)
-        put_when_heard(session, f"nsres/{RUN}/garbage", [GARBAGE])
-        put_when_heard(session, f"nsres/{RUN}/status", [a_status(run="other").to_bytes()])
+        put_when_heard(session, GARBAGE_KEY, [GARBAGE])
+        put_when_heard(session, wire.status_key(RUN), [a_status(run="other").to_bytes()])
         procs.start("archive", nsres("archive", *live.client, "--run", RUN, "--data-dir", runs))
         procs.start("worker", nsres("worker", *live.client, "--run", RUN, "--worker-id", "spy-w1"))
         procs.start(
@@ -311,7 +310,7 @@ def test_spy_prints_one_readable_line_per_message(live: Live) -> None:
 
     garbage = spy.describe_sample("k", GARBAGE).split(" ", 1)[1]
     assert garbage.startswith("undecodable: not valid msgpack")
-    assert by_key[f"nsres/{RUN}/garbage"] == [garbage]
+    assert by_key[GARBAGE_KEY] == [garbage]
     assert by_key[f"nsres/{RUN}/status"][0].endswith("(foreign: message is for run other)")
     spec = by_key[f"nsres/{RUN}/spec"][0]
     assert re.fullmatch(rf"Spec run={RUN} config=\{{\d+ keys\}}#[0-9a-f]{{8}} num_params=\d+ "

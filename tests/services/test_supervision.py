@@ -28,7 +28,8 @@ from common.bus import ZenohArgsError
 from common.config import load_config
 from common.runfiles import RunFiles
 from services import launcher, router
-from tests.services.conftest import deterministic, free_port, wait_for
+from services.processes import cli_argv, free_port, spawn
+from tests.services.conftest import deterministic, wait_for
 
 GENERATIONS = 20
 BUDGET = [
@@ -195,11 +196,8 @@ class Run:
         self.out, self.run_id = out, run_id
         self.files = RunFiles(out / run_id)
         self.stderr = out / f"{run_id}.stderr"
-        argv = [*CLI, "run", "--workers", str(workers), "--out-dir", str(out)]
-        argv += ["--run-id", run_id, *BUDGET, *extra]
-        env = dict(os.environ, PYTHONUNBUFFERED="1")
-        with open(self.stderr, "ab") as err:
-            self.proc = subprocess.Popen(argv, stdout=err, stderr=subprocess.STDOUT, env=env)
+        argv = ["--workers", str(workers), "--out-dir", str(out), "--run-id", run_id]
+        self.proc = spawn(cli_argv("run", *argv, *BUDGET, *extra), self.stderr)
 
     def output(self) -> str:
         """Everything the run printed so far (its own lines and the master's)."""

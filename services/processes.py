@@ -1,0 +1,88 @@
+"""Starting and stopping nsres processes, one way for ``nsres run``, ``nsres bench`` and tests.
+
+A service runs in a fresh interpreter, ``python -m services.cli COMMAND`` (a forked child
+hangs in ``zenoh.open``), as a client of a router on a free loopback port.  Its output is
+appended to a log file, or stays on the terminal.  It is stopped with SIGTERM, then SIGKILL
+if it does not leave in time.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from collections.abc import Iterator, Mapping, Sequence
+from pathlib import Path
+
+from common.bus import open_router
+
+
+def free_port() -> int:
+    """An unused TCP port on loopback."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def loopback_endpoint(port: int | None = None) -> str:
+    """``tcp/127.0.0.1:PORT``, on a free port unless one is given."""
+    return f"tcp/127.0.0.1:{port or free_port()}"
+
+
+@contextlib.contextmanager
+def router(*more: str) -> Iterator[str]:
+    """A zenoh router in this process on a free loopback port (and on ``more`` endpoints);
+    yields the loopback endpoint.  BusError if it cannot listen (e.g. a port in use)."""
+    endpoint = loopback_endpoint()
+    with open_router([endpoint, *more]):
+        yield endpoint
+
+
+def cli_argv(command: str, *args: str, connect: str | None = None) -> list[str]:
+    """``python -m services.cli COMMAND ARGS``; with ``connect``, as a client of that endpoint."""
+    client = ["--mode", "client", "--connect", connect] if connect else []
+    return [sys.executable, "-m", "services.cli", command, *client, *args]
+
+
+def spawn(
+    argv: Sequence[str],
+    log_file: Path | None = None,
+    *,
+    err_file: Path | None = None,
+    env: Mapping[str, str] | None = None,
+    nice: int = 0,
+) -> subprocess.Popen:
+    """Start ``argv`` with its output appended to ``log_file`` (stderr to ``err_file`` if
+    given), or on the terminal without a log file; ``nice`` lowers its priority.
+
+    A logged child reads nothing (stdin is /dev/null) and writes unbuffered, so its log
+    always shows what it has done so far.
+    """
+    argv = [*(["nice", "-n", str(nice)] if nice else []), *argv]
+    if log_file is None:
+        return subprocess.Popen(argv, env=env)
+    child_env = dict(os.environ if env is None else env, PYTHONUNBUFFERED="1")
+    with contextlib.ExitStack() as files:  # the child keeps its own copies of the descriptors
+        out = files.enter_context(open(log_file, "ab"))
+        err = files.enter_context(open(err_file, "ab")) if err_file else subprocess.STDOUT
+        return subprocess.Popen(
+            argv, stdout=out, stderr=err, stdin=subprocess.DEVNULL, env=child_env
+        )
+
+
+def stop(procs: Sequence[subprocess.Popen], timeout: float = 15.0) -> None:
+    """SIGTERM every child still running, then SIGKILL the ones that do not leave in time."""
+    for p in procs:
+        if p.poll() is None:
+            p.send_signal(signal.SIGTERM)
+    deadline = time.monotonic() + timeout
+    for p in procs:
+        try:
+            p.wait(max(0.1, deadline - time.monotonic()))
+        except subprocess.TimeoutExpired:
+            p.kill()
+            p.wait()
