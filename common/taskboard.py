@@ -340,6 +340,12 @@ class TaskBoard(Generic[R]):
                 raise RuntimeError(f"job {self.job_id}: {len(self._done)}/{self.num_tasks} done")
             return [self.results[t] for t in range(self.num_tasks)]
 
+    def accepted(self) -> list[R]:
+        """The results accepted so far, in the order they came (a copy taken under the lock,
+        so another thread may submit meanwhile)."""
+        with self._lock:
+            return list(self.results.values())
+
     def progress(self) -> tuple[int, int, int]:
         """(done, leased, pending) counts of tasks."""
         with self._lock:

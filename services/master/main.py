@@ -319,7 +319,7 @@ class BusBackend:
             next_tick = time.monotonic() + 0.5
             done, _, _ = board.progress()
             bar.update(done - bar.n)
-            steps = sum(r.length for r in list(board.results.values()))
+            steps = sum(r.length for r in board.accepted())
             rate = steps / max(time.monotonic() - start, 1e-9)
             bar.set_postfix_str(f"{rate:,.0f} steps/s, {len(self.workers)} workers", refresh=False)
             self._status(board, phase, generation)
@@ -400,7 +400,7 @@ class BusBackend:
     def _status(self, board: TaskBoard, phase: Phase, generation: int) -> None:
         """Publish progress for ``nsres status`` and the spy."""
         done, _, _ = board.progress()
-        returns = [float(r.episode_return) for r in list(board.results.values())]
+        returns = [float(r.episode_return) for r in board.accepted()]
         job = self.job
         self.bus.publish_status(
             wire.Status(

@@ -182,3 +182,22 @@ def test_wait_returns_when_the_last_result_arrives() -> None:
     assert board.wait(30.0)
     thread.join()
     assert board.progress() == (2, 0, 0)
+
+
+def test_accepted_results_are_a_copy_taken_under_the_lock() -> None:
+    board: TaskBoard[str] = TaskBoard(job_id=0, num_tasks=3)
+    board.claim("a", 0, 3)
+    board.submit(0, 2, "a", "r2")
+    board.submit(0, 0, "a", "r0")
+    seen = board.accepted()
+    assert seen == ["r2", "r0"]  # in the order they came
+    board.submit(0, 1, "a", "r1")
+    assert seen == ["r2", "r0"] and board.accepted() == ["r2", "r0", "r1"]
+    got: list[list[str]] = []
+    reader = threading.Thread(target=lambda: got.append(board.accepted()))
+    with board._lock:  # as while a submit is under way
+        reader.start()
+        reader.join(0.2)
+        assert reader.is_alive() and not got  # the reader waits for the lock
+    reader.join(30.0)
+    assert got == [["r2", "r0", "r1"]]
