@@ -26,8 +26,8 @@ Every figure is measured in this run on this machine, ours and the reference sid
   above. References: the 500 MB and 1.5 GB goals.
 
 ``--json`` prints one object keyed by figure name, each entry ``{ours, reference, ratio,
-unit}``. Run with ``python -m services.bench probe-master ...`` it is the instrumented
-master process the master figure starts (not for direct use).
+unit}``. Run with ``python -m services.bench probe-master ...`` it is the master process
+the master figure starts, writing the timings the master reports (not for direct use).
 """
 
 from __future__ import annotations
@@ -749,62 +749,34 @@ def measure_master(settings: BenchSettings) -> list[Figure]:
 
 
 def probe_master(config_path: str, endpoint: str, out_path: str) -> int:
-    """Run the master with its waits for workers timed; write what was measured as JSON.
+    """Run the master, taking the timings it reports after each generation; write their
+    means per generation (and the peak RSS) as JSON.
 
-    A generation runs from the entry of ``run_generation`` to the next one (or to the
-    end of the run), so it includes the metrics and checkpoint writes that follow it.
+    A generation runs from its start until its metrics and checkpoints are written.
     """
-    import services.master.main as master
-    from common import strategy
     from common.config import load_config
+    from services.master.main import GenerationTimings, MasterSettings, main
 
-    marks: list[float] = []
-    spans: dict[str, list[tuple[float, float]]] = {
-        "wait": [],
-        "tell_s": [],
-        "checkpoint_s": [],
-        "archive_s": [],
-    }
+    timings: list[GenerationTimings] = []
+    settings = MasterSettings(
+        config=load_config(config_path), progress=False, on_generation=timings.append
+    )
+    main(_client_config(endpoint), settings)
+    count = len(timings)
 
-    def timed(function: Callable, key: str) -> Callable:
-        def wrapper(*args, **kwargs):
-            start = time.perf_counter()
-            try:
-                return function(*args, **kwargs)
-            finally:
-                spans[key].append((start, time.perf_counter()))
+    def mean(field: str) -> float:
+        return sum(getattr(t, field) for t in timings) / count
 
-        return wrapper
-
-    def marked(function: Callable) -> Callable:
-        def wrapper(*args, **kwargs):
-            marks.append(time.perf_counter())
-            return function(*args, **kwargs)
-
-        return wrapper
-
-    backend = master.BusBackend
-    backend._wait = timed(backend._wait, "wait")
-    backend.novelty = timed(backend.novelty, "archive_s")
-    backend.add_to_archive = timed(backend.add_to_archive, "archive_s")
-    backend.finish = marked(backend.finish)
-    master.run_generation = marked(master.run_generation)
-    master.save_checkpoint = timed(master.save_checkpoint, "checkpoint_s")
-    strategy.tell = timed(strategy.tell, "tell_s")
-    settings = master.MasterSettings(config=load_config(config_path), progress=False)
-    master.main(_client_config(endpoint), settings)
-    first, last, count = marks[0], marks[-1], len(marks) - 1
-
-    def within(key: str) -> float:
-        return sum(min(b, last) - max(a, first) for a, b in spans[key] if b > first and a < last)
-
+    overhead = mean("wall_s") - mean("waiting_s")
     result = {
-        "generation_s": (last - first) / count,
-        "overhead_s": (last - first - within("wait")) / count,
+        "generation_s": mean("wall_s"),
+        "overhead_s": overhead,
         "generations": count,
         "rss_mb": peak_rss_mb(),
+        "tell_s": mean("update_s"),
+        "checkpoint_s": mean("checkpoint_s"),
+        "archive_s": mean("archive_s"),
     }
-    result |= {key: within(key) / count for key in spans if key != "wait"}
     Path(out_path).write_text(json.dumps(result))
     return 0
 

@@ -66,6 +66,23 @@ LOGGED_DROPS = 5
 
 
 @dataclass(frozen=True)
+class GenerationTimings:
+    """Where one generation's wall time went, in seconds (see ``MasterSettings.on_generation``)."""
+
+    generation: int
+    wall_s: float
+    """From the start of the generation until its metrics and checkpoints are written."""
+    waiting_s: float
+    """Waiting for the workers' results (the master's replays of checked tasks included)."""
+    archive_s: float
+    """Novelty queries and archive adds, retries included."""
+    update_s: float
+    """From the end of the train job to the start of the eval job: the ES update (eq. 3)."""
+    checkpoint_s: float
+    """Writing the latest (and best) checkpoint."""
+
+
+@dataclass(frozen=True)
 class MasterSettings:
     """How this master runs (the experiment itself is ``config``)."""
 
@@ -84,6 +101,8 @@ class MasterSettings:
     backup_after_s: float = 10.0
     """Least seconds a task is held before an idle worker may get a second copy of it (the
     bound is also BACKUP_FACTOR × the median task time)."""
+    on_generation: Callable[[GenerationTimings], None] | None = None
+    """Called after every generation with where its time went (``nsres bench`` uses it)."""
 
 
 def same_result(a: wire.Result, b: wire.Result) -> bool:
@@ -160,6 +179,10 @@ class BusBackend:
         self._drops_logged: collections.Counter[str] = collections.Counter()
         self._orphans_noted = False
         self._lock = threading.Lock()
+        self.seconds: collections.defaultdict[str, float] = collections.defaultdict(float)
+        """Seconds spent so far waiting for workers ("waiting"), on the archive ("archive")
+        and between a train job and the next eval job ("update")."""
+        self._train_end: float | None = None
 
     # --- handlers called from zenoh threads -------------------------------------------
     def eligible(self) -> frozenset[str]:
@@ -260,6 +283,9 @@ class BusBackend:
         archive_version: int,
     ) -> list[Outcome]:
         """Publish a job and block until every task has its (verified) result."""
+        if phase == Phase.EVAL and self._train_end is not None:  # the ES update ran since
+            self.seconds["update"] += time.perf_counter() - self._train_end
+            self._train_end = None
         self.job_id += 1
         board: TaskBoard = TaskBoard(
             self.job_id,
@@ -285,12 +311,17 @@ class BusBackend:
         with self._lock:
             self._drops_logged.clear()
         self.bus.publish_job(self.job)
+        start = time.perf_counter()
         self._wait(board, phase, generation)
+        self.seconds["waiting"] += time.perf_counter() - start
         self.reassigned += board.reassigned
         self._durations.extend(board.durations)
         results = board.ordered_results()
         self.best_return = max([self.best_return, *(r.episode_return for r in results)])
-        return [self._outcome(r, phase) for r in results]
+        outcomes = [self._outcome(r, phase) for r in results]
+        if phase == Phase.TRAIN:
+            self._train_end = time.perf_counter()
+        return outcomes
 
     def _backup_after(self) -> float:
         """Seconds before a held task may be copied: the floor, or 4 × the median task time."""
@@ -450,6 +481,7 @@ class BusBackend:
         self, bcs: list[np.ndarray], version: int, exclude: list[int]
     ) -> tuple[np.ndarray, np.ndarray]:
         """Ask the archive service in queries of at most MAX_QUERY_BCS, retrying each."""
+        start = time.perf_counter()
         knn: list[np.ndarray] = []
         lid: list[np.ndarray] = []
         for part in chunked(bcs, [np.asarray(b).nbytes for b in bcs]):
@@ -465,14 +497,17 @@ class BusBackend:
             )
             knn.append(np.asarray(reply.knn))
             lid.append(np.asarray(reply.lid))
+        self.seconds["archive"] += time.perf_counter() - start
         return np.concatenate(knn), np.concatenate(lid)
 
     def add_to_archive(self, index: int, bc: np.ndarray, generation: int, parent: int) -> None:
         """Promote a BC; returns once the archive has written it durably."""
+        start = time.perf_counter()
         add = wire.ArchiveAdd(
             run=self.bus.run, index=index, bc=wire.pack_bc(bc), generation=generation, parent=parent
         )
         self._retry("archive add", lambda: self.bus.add_to_archive(add, self.settings.retry_s))
+        self.seconds["archive"] += time.perf_counter() - start
 
     def _retry(self, what: str, call: Callable[[], T | wire.Error | None]) -> T:
         """Call until it returns a reply, backing off while the archive is away or busy.
@@ -588,6 +623,7 @@ def run_master(bus: MasterBus, settings: MasterSettings) -> State:
     writer = _tensorboard(settings, files, state.generation)
     dropped, reassigned, mismatches = 0, 0, 0  # from the start: the first row includes init
     while state.generation < config.run.generations:
+        start, spent = time.perf_counter(), dict(backend.seconds)
         state, metrics = run_generation(config, state, backend, noise)
         metrics |= {
             "dropped_results": backend.dropped - dropped,
@@ -597,23 +633,41 @@ def run_master(bus: MasterBus, settings: MasterSettings) -> State:
         dropped, reassigned = backend.dropped, backend.reassigned
         mismatches = backend.mismatches
         files.append_metrics(metrics)
-        save_checkpoint(files.latest, state, {"job_id": backend.job_id, "run": config.run.run_id})
-        if metrics["eval_return"] >= state.best_return or not files.best.exists():
-            extra = {
-                "job_id": backend.job_id,
-                "parent": metrics["parent"],
-                "eval_return": metrics["eval_return"],
-            }
-            save_checkpoint(files.best, state, extra)
+        checkpoint_s = _save_checkpoints(files, state, metrics, backend.job_id, config.run.run_id)
         log.info("%s", _summary(metrics))
         if writer is not None:
             for tag, value in tensorboard_scalars(metrics).items():
                 writer.add_scalar(tag, value, metrics["generation"])
             writer.flush()
+        if settings.on_generation is not None:
+            settings.on_generation(
+                GenerationTimings(
+                    generation=metrics["generation"],
+                    wall_s=time.perf_counter() - start,
+                    waiting_s=backend.seconds["waiting"] - spent.get("waiting", 0.0),
+                    archive_s=backend.seconds["archive"] - spent.get("archive", 0.0),
+                    update_s=backend.seconds["update"] - spent.get("update", 0.0),
+                    checkpoint_s=checkpoint_s,
+                )
+            )
     if writer is not None:
         writer.close()
     backend.finish(state)
     return state
+
+
+def _save_checkpoints(files: RunFiles, state: State, metrics: dict, job_id: int, run: str) -> float:
+    """Write the latest checkpoint, and the best when this evaluation is the best; seconds."""
+    start = time.perf_counter()
+    save_checkpoint(files.latest, state, {"job_id": job_id, "run": run})
+    if metrics["eval_return"] >= state.best_return or not files.best.exists():
+        extra = {
+            "job_id": job_id,
+            "parent": metrics["parent"],
+            "eval_return": metrics["eval_return"],
+        }
+        save_checkpoint(files.best, state, extra)
+    return time.perf_counter() - start
 
 
 def check_run_folder(config: Config, resume: bool) -> None:

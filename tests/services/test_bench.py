@@ -125,6 +125,8 @@ def test_master_figures_from_a_real_master_with_fake_workers(tmp_path) -> None:
     details = figures[0].details
     assert details["generations"] == 1
     assert 0 < details["overhead_s"] < details["generation_s"]
+    parts = [details[key] for key in ("tell_s", "checkpoint_s", "archive_s")]
+    assert all(part > 0 for part in parts) and sum(parts) < details["overhead_s"], details
     assert bench.notes(figures)
 
 
