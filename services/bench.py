@@ -1,4 +1,4 @@
-"""``nsres bench``: the performance goals of issue 5, each measured beside its reference.
+"""``nsres bench``: the project's performance goals, each measured beside its reference.
 
 Every figure is measured in this run on this machine, ours and the reference side by side:
 

@@ -231,7 +231,7 @@ PLUGINS: dict[str, tuple[str, str, bool]] = {
     "sweep": ("services.sweep", "run a preset over seeds and values of k, resumable", False),
     "replay": ("services.replay", "play a checkpoint's parent, write MP4 or GIF", False),
     "eval": ("services.replay", "mean, max and std of a checkpoint's return", False),
-    "bench": ("services.bench", "performance figures beside their references (issue 5)", False),
+    "bench": ("services.bench", "performance figures beside their references and goals", False),
     "archive-repair": (
         "services.archive.repair",
         "copy the good records of a damaged archive.bin to a new file, keep the old aside",
