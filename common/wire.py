@@ -272,6 +272,11 @@ def all_specs_key() -> str:
     return f"{PREFIX}/*/spec"
 
 
+def all_keys() -> str:
+    """Wildcard matching every nsres key of every run."""
+    return f"{PREFIX}/**"
+
+
 class KeyParts(NamedTuple):
     """A parsed nsres key ``nsres/<run>/<kind>[/<rest>]``; e.g. rest ``worker/w1``."""
 

@@ -30,7 +30,7 @@ from common import bus, wire
 
 log = logging.getLogger("nsres.spy")
 
-DEFAULT_KEYEXPR: Final = f"{wire.PREFIX}/**"
+DEFAULT_KEYEXPR: Final = wire.all_keys()
 """What the spy watches unless told otherwise: every key of every run."""
 
 

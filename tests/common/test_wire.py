@@ -461,6 +461,7 @@ def test_keys_are_built_and_parsed_back() -> None:
     assert wire.alive_keys() == "nsres/*/alive/**"
     assert wire.run_keys(RUN) == "nsres/run-1/**"
     assert wire.all_specs_key() == "nsres/*/spec"
+    assert wire.all_keys() == "nsres/**"
     assert wire.parse_key("nsres/run-1/result/w.1") == (RUN, "result", "w.1")
     assert wire.parse_key("nsres/run-1/alive/worker/w1") == (RUN, "alive", "worker/w1")
     assert wire.parse_key("nsres/run-1/job/current") == (RUN, "job", "current")

@@ -188,7 +188,7 @@ def test_a_run_with_every_role_on_its_own_credentials_completes(
 ) -> None:
     runs, procs = tmp_path / "runs", Procs(tmp_path / "logs")
     try:
-        spy_argv = nsres("spy", *secure.service("observer"), f"nsres/{RUN}/**",
+        spy_argv = nsres("spy", *secure.service("observer"), wire.run_keys(RUN),
                          "--count", "20", "--duration", "50")  # fmt: skip
         procs.start("spy", spy_argv, stderr_apart=True)
         procs.wait_log("spy", "spying on", 30, suffix="err")

@@ -77,7 +77,7 @@ def test_describe_sample_decodes_and_summarises_arrays() -> None:
         archive_version=0, tasks=[wire.Task(0, 5, 1, 9)], sigma=0.02, timestep_limit=10,
     )  # fmt: skip
     payload = job.to_bytes()
-    text = spy.describe_sample(f"nsres/{RUN}/job", payload)
+    text = spy.describe_sample(wire.job_key(RUN), payload)
     assert text.startswith(f"{len(payload)}B Job run={RUN} job_id=1 ")
     assert f"theta=float32[6]#{wire.digest(theta)}" in text
     assert "foreign" not in text
@@ -93,13 +93,13 @@ def test_describe_sample_decodes_and_summarises_arrays() -> None:
     ],
 )
 def test_describe_sample_says_why_a_payload_is_undecodable(payload: bytes, reason: str) -> None:
-    text = spy.describe_sample(f"nsres/{RUN}/job", payload)
+    text = spy.describe_sample(wire.job_key(RUN), payload)
     assert text.startswith(f"{len(payload)}B undecodable: ")
     assert reason in text
 
 
 def test_describe_sample_flags_a_message_for_another_run() -> None:
-    text = spy.describe_sample(f"nsres/{RUN}/status", a_status(run="other").to_bytes())
+    text = spy.describe_sample(wire.status_key(RUN), a_status(run="other").to_bytes())
     assert "Status run=other" in text
     assert text.endswith("(foreign: message is for run other)")
 
@@ -219,7 +219,7 @@ def test_zenoh_cli_prints_decoded_messages(empty_router: tuple[Procs, str]) -> N
     argv = [
         zenoh_cli(), "--mode", "client", "--connect", endpoint,
         "--cfg", "scouting/multicast/enabled:false",
-        "subscribe", "-k", "nsres/**", "--decoder", "msgpack", "--line", "{key} {value}",
+        "subscribe", "-k", wire.all_keys(), "--decoder", "msgpack", "--line", "{key} {value}",
     ]  # fmt: skip
     procs.start("zenoh-cli", argv, stderr_apart=True)
     session = client_session(endpoint)
@@ -233,9 +233,9 @@ def test_zenoh_cli_prints_decoded_messages(empty_router: tuple[Procs, str]) -> N
         )
     finally:
         session.close()
-    assert lines[0].startswith(f"nsres/{RUN}/status Status run={RUN} generation=3 phase=train ")
+    assert lines[0].startswith(f"{wire.status_key(RUN)} Status run={RUN} generation=3 phase=train ")
     assert "last_returns=[1.5, 2]" in lines[0]
-    assert lines[1].startswith(f"nsres/{RUN}/job <rejected: not valid msgpack")
+    assert lines[1].startswith(f"{wire.job_key(RUN)} <rejected: not valid msgpack")
 
 
 # ---------------------------------------------------------------------------- a live run
@@ -311,15 +311,15 @@ def test_spy_prints_one_readable_line_per_message(live: Live) -> None:
     garbage = spy.describe_sample("k", GARBAGE).split(" ", 1)[1]
     assert garbage.startswith("undecodable: not valid msgpack")
     assert by_key[GARBAGE_KEY] == [garbage]
-    assert by_key[f"nsres/{RUN}/status"][0].endswith("(foreign: message is for run other)")
-    spec = by_key[f"nsres/{RUN}/spec"][0]
+    assert by_key[wire.status_key(RUN)][0].endswith("(foreign: message is for run other)")
+    spec = by_key[wire.spec_key(RUN)][0]
     assert re.fullmatch(rf"Spec run={RUN} config=\{{\d+ keys\}}#[0-9a-f]{{8}} num_params=\d+ "
                         r"ref_batch=None created=\S+", spec), spec  # fmt: skip
     num_params = int(re.search(r"num_params=(\d+)", spec)[1])
-    jobs = by_key[f"nsres/{RUN}/job"]
+    jobs = by_key[wire.job_key(RUN)]
     assert all(re.search(rf" theta=float32\[{num_params}\]#[0-9a-f]{{8}} ", j) for j in jobs)
     assert jobs[0].startswith(f"Job run={RUN} job_id=0 generation=0 phase=init ")
-    results = by_key[f"nsres/{RUN}/result/spy-w1"]
+    results = by_key[wire.result_key(RUN, "spy-w1")]
     assert all(r.startswith(f"Result run={RUN} worker=spy-w1 ") for r in results)
     assert all(re.search(r" bc=float32\[4\]#[0-9a-f]{8}\(16B\) ", r) for r in results)
 
