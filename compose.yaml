@@ -24,7 +24,7 @@ x-nsres: &nsres
     router:
       condition: service_healthy
 
-# Healthchecks run `python -m services.health --role ROLE` (the same as `nsres health`, without
+# Healthchecks run `python -m services.inspection.health --role ROLE` (the same as `nsres health`, without
 # importing every nsres plugin): it opens a short client session to the router and looks for
 # the role's liveliness token; see services/health.py.
 
@@ -52,7 +52,7 @@ services:
       - "${NSRES_ROUTER_BIND:-127.0.0.1}:${NSRES_ROUTER_PORT:-7447}:7447"
     healthcheck:
       # A client session to tcp/127.0.0.1:7447 inside this container must reach a router.
-      test: ["CMD", "python", "-m", "services.health", "--role", "router"]
+      test: ["CMD", "python", "-m", "services.inspection.health", "--role", "router"]
       interval: 5s
       timeout: 15s
       retries: 3
@@ -69,7 +69,7 @@ services:
       - archive-data:/data
     healthcheck:
       # Its liveliness token for the run (or for every run with a live master) is on the bus.
-      test: ["CMD", "python", "-m", "services.health", "--role", "archive"]
+      test: ["CMD", "python", "-m", "services.inspection.health", "--role", "archive"]
       interval: 10s
       timeout: 15s
       retries: 3
@@ -89,7 +89,7 @@ services:
       - runs:/app/runs # runs/<run-id>/: config.toml, metrics.csv, checkpoints/
     healthcheck:
       # Its liveliness token for NSRES_RUN_ID (or any run) is on the bus.
-      test: ["CMD", "python", "-m", "services.health", "--role", "master"]
+      test: ["CMD", "python", "-m", "services.inspection.health", "--role", "master"]
       interval: 10s
       timeout: 15s
       retries: 3
@@ -107,7 +107,7 @@ services:
       NSRES_BATCH: ${NSRES_WORKER_BATCH:-1}
     healthcheck:
       # This container's worker token is on the bus, or no master is there to join yet.
-      test: ["CMD", "python", "-m", "services.health", "--role", "worker"]
+      test: ["CMD", "python", "-m", "services.inspection.health", "--role", "worker"]
       interval: 30s
       timeout: 15s
       retries: 3

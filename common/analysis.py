@@ -1,64 +1,51 @@
-"""Run folders as numbers: repeats grouped, the thesis' figures and comparison table, sweeps,
-and episodes of a checkpoint's parent.
+"""Run folders as numbers: repeats grouped, the thesis' figures and the comparison table.
 
 Thesis §5.3: a score curve per group of repeated runs with the mean as a line and the
 per-generation minimum and maximum over the repeats as a band (Figs. 5–7); the mean KNN and
 LID novelty per generation, each min–max normalised to [0, 1] (Fig. 8, §5.3.3); maximum and
 average scores, and how many generations a method needs to reach a score (§5.3.2).
 
-Everything here reads run folders (``common.runfiles``) or plays episodes in-process; nothing
-draws, prints or touches the bus. ``services/plot.py``, ``report.py``, ``sweep.py`` and
-``replay.py`` are the thin commands on top.
+Everything here reads run folders (``common.runfiles``); nothing draws, prints or touches the
+bus. ``services/experiments/plot.py`` and ``report.py`` are the thin commands on top.
 """
 
 from __future__ import annotations
 
-import enum
 import json
 import math
-import re
-from collections.abc import Callable, Iterable, Sequence
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 
 from common.config import Config
 from common.runfiles import METRIC_FIELDS, RunFiles
 
-if TYPE_CHECKING:  # torch, ALE and OpenCV load only when a checkpoint is played
-    from common.envs import AtariEnv
-    from common.rollout import EpisodeResult
-
 __all__ = [
     "GROUP_IGNORED",
     "SCORE_COLUMNS",
     "Band",
-    "CheckpointPlayer",
     "Group",
     "GroupSummary",
     "Run",
-    "RunStatus",
-    "config_difference",
     "default_threshold",
     "find_runs",
     "first_reach",
+    "flat_config",
     "group_key",
     "group_runs",
     "load_groups",
     "load_run",
     "method_label",
+    "metric_value",
     "minmax",
     "novelty_curves",
-    "parse_int_list",
-    "run_status",
     "score_band",
     "series",
     "summarise",
     "summary_table",
-    "sweep_configs",
-    "tensorboard_scalars",
 ]
 
 SCORE_COLUMNS = ("eval_return", "best_eval_return", "return_max", "return_mean")
@@ -98,7 +85,7 @@ class Run:
         return len(self.metrics["generation"])
 
 
-def _float(cell: str) -> float:
+def metric_value(cell: str) -> float:
     """A CSV cell as a float; empty or unparsable cells are NaN."""
     try:
         return float(cell)
@@ -111,8 +98,8 @@ def load_run(path: str | Path) -> Run:
     files = RunFiles(path)
     if not files.config_path.exists():
         raise FileNotFoundError(f"{path} is not a run folder (no config.toml)")
-    rows = sorted(files.read_metrics(), key=lambda r: _float(r["generation"]))
-    metrics = {c: np.array([_float(r.get(c, "")) for r in rows]) for c in METRIC_FIELDS}
+    rows = sorted(files.read_metrics(), key=lambda r: metric_value(r["generation"]))
+    metrics = {c: np.array([metric_value(r.get(c, "")) for r in rows]) for c in METRIC_FIELDS}
     return Run(Path(path), files.load_config(), metrics)
 
 
@@ -131,12 +118,12 @@ def find_runs(paths: Iterable[str | Path]) -> list[Run]:
     return runs
 
 
-def _flat(data: dict[str, Any], prefix: str = "") -> dict[str, Any]:
+def flat_config(data: dict[str, Any], prefix: str = "") -> dict[str, Any]:
     """A nested config dict as {dotted.key: value}."""
     out: dict[str, Any] = {}
     for key, value in data.items():
         if isinstance(value, dict):
-            out |= _flat(value, f"{prefix}{key}.")
+            out |= flat_config(value, f"{prefix}{key}.")
         else:
             out[f"{prefix}{key}"] = value
     return out
@@ -145,7 +132,7 @@ def _flat(data: dict[str, Any], prefix: str = "") -> dict[str, Any]:
 def _grouping_fields(config: Config) -> dict[str, Any]:
     """The config fields that define an experiment (not seed, id, folder, nor unread ones)."""
     ignored = GROUP_IGNORED + (ES_IGNORED if config.strategy.algorithm.value == "es" else ())
-    return {k: v for k, v in _flat(config.to_dict()).items() if k not in ignored}
+    return {k: v for k, v in flat_config(config.to_dict()).items() if k not in ignored}
 
 
 def group_key(config: Config) -> str:
@@ -454,192 +441,3 @@ def summary_table(summaries: Sequence[GroupSummary], machine: bool = False) -> l
     threshold = _fmt(summaries[0].threshold)
     head = [h.format(threshold=threshold) for _, h in SUMMARY_HEADERS]
     return [head] + [[_fmt(getattr(s, f), f) for f, _ in SUMMARY_HEADERS] for s in summaries]
-
-
-# --- sweeps ---------------------------------------------------------------------------
-
-
-def parse_int_list(text: str, what: str) -> list[int]:
-    """'0,1,2' or '0-4' (inclusive) as a list of distinct non-negative ints, in order."""
-    values: list[int] = []
-    for part in (p.strip() for p in text.split(",") if p.strip()):
-        match = re.fullmatch(r"(\d+)(?:-(\d+))?", part)
-        if match is None:
-            raise ValueError(f"{what}: expected integers like 0,1,2 or 0-4, got {text!r}")
-        start, end = int(match[1]), int(match[2] or match[1])
-        values += range(start, end + 1)
-    if not values:
-        raise ValueError(f"{what}: no values in {text!r}")
-    return list(dict.fromkeys(values))
-
-
-def sweep_configs(base: Config, name: str, seeds: Sequence[int], ks: Sequence[int]) -> list[Config]:
-    """One config per (k, seed), with run id '<name>-k<k>-s<seed>' (stable, so it can resume)."""
-    return [
-        base.replace(**{"novelty.k": k, "run.seed": seed, "run.run_id": f"{name}-k{k}-s{seed}"})
-        for k in ks
-        for seed in seeds
-    ]
-
-
-class RunStatus(enum.StrEnum):
-    """Where a sweep's run stands on disk."""
-
-    NEW = "new"
-    """No folder, or a folder without a checkpoint: start from scratch."""
-    PARTIAL = "partial"
-    """A checkpoint but fewer metrics rows than generations: resume."""
-    DONE = "done"
-    """Metrics for every generation: skip."""
-
-
-def run_status(path: str | Path, generations: int) -> RunStatus:
-    """NEW, PARTIAL or DONE for the run folder at path with this generation budget."""
-    files = RunFiles(path)
-    rows = {int(_float(r["generation"])) for r in files.read_metrics()}
-    if rows >= set(range(generations)) and files.latest.exists():
-        return RunStatus.DONE
-    return RunStatus.PARTIAL if files.latest.exists() else RunStatus.NEW
-
-
-def config_difference(a: Config, b: Config) -> str | None:
-    """The first field (besides the preset name) where two configs differ, as text, or None."""
-    fa, fb = _flat(a.to_dict()), _flat(b.to_dict())
-    for key in sorted(set(fa) | set(fb)):
-        if key != "preset" and fa.get(key) != fb.get(key):
-            return f"{key}: {fa.get(key)!r} on disk, {fb.get(key)!r} requested"
-    return None
-
-
-# --- TensorBoard ----------------------------------------------------------------------
-
-_TB_GROUPS = {
-    "return_mean": "return/mean",
-    "return_std": "return/std",
-    "return_min": "return/min",
-    "return_max": "return/max",
-    "eval_return": "eval/return",
-    "best_eval_return": "eval/best_return",
-    "knn_mean": "novelty/knn_mean",
-    "lid_mean": "novelty/lid_mean",
-    "archive_size": "novelty/archive_size",
-    "parent": "search/parent",
-    "parent_probability": "search/parent_probability",
-    "reward_weight": "search/reward_weight",
-    "knn_weight": "search/knn_weight",
-    "grad_norm": "search/grad_norm",
-    "update_norm": "search/update_norm",
-    "episodes": "run/episodes",
-    "timesteps": "run/timesteps",
-    "dropped_results": "run/dropped_results",
-    "reassigned_tasks": "run/reassigned_tasks",
-    "wall_s": "run/wall_s",
-}
-
-
-def tensorboard_scalars(metrics: dict[str, Any]) -> dict[str, float]:
-    """TensorBoard tag → value for one generation's metrics (finite numbers only)."""
-    out: dict[str, float] = {}
-    for column, tag in _TB_GROUPS.items():
-        value = metrics.get(column)
-        if isinstance(value, (int, float, np.number)) and math.isfinite(float(value)):
-            out[tag] = float(value)
-    return out
-
-
-# --- episodes of a checkpoint (replay, eval) ------------------------------------------
-
-
-class _FrameTap:
-    """An env that passes everything through and hands each screen to a callback."""
-
-    def __init__(self, env: AtariEnv, on_frame: Callable[[np.ndarray, float], None]) -> None:
-        self._env, self._on_frame, self._return = env, on_frame, 0.0
-
-    def __getattr__(self, name: str) -> Any:
-        return getattr(self._env, name)
-
-    def reset(self, seed: int) -> np.ndarray:
-        """Reset the env; the first screen goes to the callback."""
-        obs = self._env.reset(seed)
-        self._return = 0.0
-        self._on_frame(self._env.ale.getScreenRGB(), self._return)
-        return obs
-
-    def step(self, action: np.ndarray | int) -> tuple[np.ndarray, float, bool]:
-        """Step the env; the screen after the step goes to the callback."""
-        obs, reward, done = self._env.step(action)
-        self._return += reward
-        self._on_frame(self._env.ale.getScreenRGB(), self._return)
-        return obs, reward, done
-
-
-class CheckpointPlayer:
-    """Plays the unperturbed θ of one parent of a run's checkpoint, as evaluation episodes do."""
-
-    def __init__(
-        self, run: str | Path, checkpoint: str = "best", parent: int | None = None
-    ) -> None:
-        from common.checkpoint import load_checkpoint
-        from common.experiment import reference_batch
-        from common.noise import NoiseTable
-        from common.rollout import Evaluator, env_from_config
-
-        if not (Path(run) / "config.toml").is_file():
-            raise ValueError(f"{run}: not a run folder (no config.toml in it)")
-        files = RunFiles(run)
-        self.config = files.load_config()
-        path = {"best": files.best, "latest": files.latest}.get(checkpoint, Path(checkpoint))
-        self.state, self.extra = load_checkpoint(path)
-        self.checkpoint = path
-        self.parent = self._choose_parent(parent)
-        self.theta = self.state.parents[self.parent].theta
-        env = env_from_config(self.config)
-        # Sign-0 episodes never read the noise table: a minimal one spares building 128 MiB.
-        noise = NoiseTable(self.config.strategy.noise_seed, 1024)
-        self.evaluator = Evaluator(self.config, reference_batch(self.config, env), noise)
-
-    def _choose_parent(self, parent: int | None) -> int:
-        """The given parent, else the one with the best evaluation return (ties: extra's)."""
-        count = len(self.state.parents)
-        if parent is not None:
-            if not 0 <= parent < count:
-                raise ValueError(f"parent {parent} out of range: the checkpoint has {count}")
-            return parent
-        returns = [p.eval_return for p in self.state.parents]
-        best = max(returns)
-        hinted = self.extra.get("parent")
-        if isinstance(hinted, int) and 0 <= hinted < count and returns[hinted] == best:
-            return hinted
-        return int(np.argmax(returns))
-
-    @property
-    def is_atari(self) -> bool:
-        """Whether the env has an ALE screen to record."""
-        from common.envs import AtariEnv
-
-        return isinstance(self.evaluator.env, AtariEnv)
-
-    def play(
-        self, seed: int, on_frame: Callable[[np.ndarray, float], None] | None = None
-    ) -> EpisodeResult:
-        """One episode from seed; on_frame(rgb, return so far) gets every screen (Atari only).
-
-        The episode is exactly an evaluation episode (sign 0) of Evaluator.evaluate.
-        """
-        from common.tasks import Task
-
-        ev = self.evaluator
-        task = Task(0, 0, 0, int(seed))
-        if on_frame is None:
-            return ev.evaluate(self.theta, task, self.config.strategy.sigma)
-        if not self.is_atari:
-            raise ValueError(
-                f"replay records ALE screens; env {self.config.env.id!r} is not an Atari game"
-            )
-        env = ev.env
-        ev.env = _FrameTap(env, on_frame)  # the very same evaluate(), watched from outside
-        try:
-            return ev.evaluate(self.theta, task, self.config.strategy.sigma)
-        finally:
-            ev.env = env

@@ -216,21 +216,45 @@ def cmd_run(args: argparse.Namespace) -> int:
 
 def cmd_router(args: argparse.Namespace) -> int:
     """Run a zenoh router session until SIGINT/SIGTERM."""
-    from services.router import main
+    from services.router.main import main
 
     return main(args)
 
 
 PLUGINS: dict[str, tuple[str, str, bool]] = {
     # name: (module with configure(parser) and run(args) -> int, help, takes zenoh args)
-    "spy": ("services.spy", "print live nsres traffic, one readable line per message", True),
-    "status": ("services.status", "generation, workers, episodes, archive size of a run", True),
-    "health": ("services.health", "container healthcheck: is this role up on the bus?", True),
-    "plot": ("services.plot", "thesis figures (scores, KNN vs LID) of run folders", False),
-    "report": ("services.report", "comparison table of runs (Markdown or CSV)", False),
-    "sweep": ("services.sweep", "run a preset over seeds and values of k, resumable", False),
-    "replay": ("services.replay", "play a checkpoint's parent, write MP4 or GIF", False),
-    "eval": ("services.replay", "mean, max and std of a checkpoint's return", False),
+    "spy": (
+        "services.inspection.spy",
+        "print live nsres traffic, one readable line per message",
+        True,
+    ),
+    "status": (
+        "services.inspection.status",
+        "generation, workers, episodes, archive size of a run",
+        True,
+    ),
+    "health": (
+        "services.inspection.health",
+        "container healthcheck: is this role up on the bus?",
+        True,
+    ),
+    "plot": (
+        "services.experiments.plot",
+        "thesis figures (scores, KNN vs LID) of run folders",
+        False,
+    ),
+    "report": ("services.experiments.report", "comparison table of runs (Markdown or CSV)", False),
+    "sweep": (
+        "services.experiments.sweep",
+        "run a preset over seeds and values of k, resumable",
+        False,
+    ),
+    "replay": (
+        "services.experiments.replay",
+        "play a checkpoint's parent, write MP4 or GIF",
+        False,
+    ),
+    "eval": ("services.experiments.replay", "mean, max and std of a checkpoint's return", False),
     "bench": ("services.bench", "performance figures beside their references and goals", False),
     "archive-repair": (
         "services.archive.repair",

@@ -32,7 +32,6 @@ import zenoh
 
 from common import wire
 from common.algorithm import Outcome, initialise, run_generation
-from common.analysis import tensorboard_scalars
 from common.bc import make_recorder
 from common.bus import MasterBus, limit_rx, open_session
 from common.checkpoint import load_checkpoint, save_checkpoint
@@ -46,6 +45,7 @@ from common.runfiles import RunFiles
 from common.strategy import State
 from common.taskboard import ARBITER, TaskBoard
 from common.tasks import Phase, Task
+from services.master.tensorboard import tensorboard_scalars
 from services.signals import Shutdown
 
 if TYPE_CHECKING:

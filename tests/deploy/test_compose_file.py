@@ -38,7 +38,7 @@ def test_every_service_has_a_healthcheck_and_the_project_image(name: str) -> Non
         assert "<<: *nsres" in block
     else:
         assert "image: ${NSRES_IMAGE:-nsres:latest}" in block
-    assert "healthcheck:" in block and "services.health" in block
+    assert "healthcheck:" in block and "services.inspection.health" in block
     assert f'"--role", "{name}"' in block
 
 

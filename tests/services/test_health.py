@@ -10,7 +10,7 @@ import zenoh
 
 from common import bus, wire
 from services.cli import build_parser
-from services.health import check, main
+from services.inspection.health import check, main
 from services.processes import free_port
 
 

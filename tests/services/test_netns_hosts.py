@@ -450,7 +450,7 @@ def test_a_host_router_listens_on_loopback_for_its_workers(
     router mode even with the NSRES_MODE=client meant for the workers of its host."""
     from common.bus import connect_endpoints
     from services.cli import build_parser
-    from services.router import DEFAULT_LISTEN, router_config
+    from services.router.main import DEFAULT_LISTEN, router_config
 
     for key in [k for k in os.environ if k.startswith("NSRES_")]:
         monkeypatch.delenv(key)

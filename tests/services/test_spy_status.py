@@ -25,7 +25,7 @@ import zenoh
 from _sec_helpers import Procs, nsres, wait_for
 
 from common import bus, wire
-from services import spy, status
+from services.inspection import spy, status
 from services.processes import free_port
 
 RUN = "spyrun"

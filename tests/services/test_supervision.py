@@ -27,8 +27,9 @@ from common import bus
 from common.bus import ZenohArgsError
 from common.config import load_config
 from common.runfiles import RunFiles
-from services import launcher, router
+from services import launcher
 from services.processes import cli_argv, free_port, spawn
+from services.router import main as router
 from tests.services.conftest import deterministic, wait_for
 
 GENERATIONS = 20

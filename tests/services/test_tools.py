@@ -24,7 +24,7 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from common import analysis
+from common import analysis, sweeps
 from common.checkpoint import load_checkpoint, save_checkpoint
 from common.config import Config, load_config
 from common.experiment import reference_batch, run_local
@@ -222,7 +222,7 @@ def lines_of(ax) -> dict[str, list[float]]:
 
 
 def test_plot_puts_es_and_both_nsr_es_of_a_game_in_one_panel(tmp_path) -> None:
-    from services import plot
+    from services.experiments import plot
 
     for seed in (0, 1):
         fake_run(tmp_path, "Frostbite", "es", "lid", seed, [1.0 + seed, 2.0])
@@ -245,7 +245,7 @@ def test_plot_puts_es_and_both_nsr_es_of_a_game_in_one_panel(tmp_path) -> None:
 
 
 def test_plot_titles_es_and_nsra_es_by_their_algorithm_and_has_no_empty_panel(tmp_path) -> None:
-    from services import plot
+    from services.experiments import plot
 
     fake_run(tmp_path, "Frostbite", "es", "lid", 0, [1.0, 2.0])
     fake_run(tmp_path, "Seaquest", "nsra-es", "hybrid", 0, [1.0, 2.0])
@@ -489,9 +489,9 @@ def test_minmax_first_reach_and_int_lists() -> None:
     assert scaled[0] == 0.0 and np.isnan(scaled[1]) and scaled[2] == 1.0
     assert analysis.first_reach(np.array([1.0, 5.0, 9.0]), 5.0) == 2
     assert analysis.first_reach(np.array([1.0, 2.0]), 5.0) is None
-    assert analysis.parse_int_list("0-2,5,1", "--seeds") == [0, 1, 2, 5]
+    assert sweeps.parse_int_list("0-2,5,1", "--seeds") == [0, 1, 2, 5]
     with pytest.raises(ValueError, match="--k"):
-        analysis.parse_int_list("10,x", "--k")
+        sweeps.parse_int_list("10,x", "--k")
 
 
 def test_groups_ignore_seed_and_labels_tell_apart_what_differs(runs) -> None:
@@ -507,10 +507,10 @@ def test_groups_ignore_seed_and_labels_tell_apart_what_differs(runs) -> None:
 
 
 def test_run_status(tmp_path, runs) -> None:
-    assert analysis.run_status(tmp_path / "none", 3) == analysis.RunStatus.NEW
+    assert sweeps.run_status(tmp_path / "none", 3) == sweeps.RunStatus.NEW
     done = runs["lid"][0]
-    assert analysis.run_status(done, 3) == analysis.RunStatus.DONE
-    assert analysis.run_status(done, 4) == analysis.RunStatus.PARTIAL
+    assert sweeps.run_status(done, 3) == sweeps.RunStatus.DONE
+    assert sweeps.run_status(done, 4) == sweeps.RunStatus.PARTIAL
 
 
 def test_summary_line_has_returns_eval_novelty_and_archive() -> None:
@@ -601,7 +601,7 @@ def test_plot_and_report_refuse_folders_without_runs_or_metrics(
 
 
 def test_sweep_takes_the_presets_own_k_unless_told() -> None:
-    from services import sweep
+    from services.experiments import sweep
 
     parser = cli.build_parser("sweep")
     args = parser.parse_args(["sweep", "--preset", "maze-nsr-es-knn"])

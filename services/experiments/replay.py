@@ -4,7 +4,7 @@
     nsres eval   RUN --episodes N [--checkpoint ...] [--parent M] [--seed S] [--json]
 
 Both play the unperturbed θ of one parent exactly as an evaluation episode of the run does
-(``common.analysis.CheckpointPlayer``): the same env settings, VBN reference batch, greedy
+(``common.playback.CheckpointPlayer``): the same env settings, VBN reference batch, greedy
 actions and timestep limit, so an episode depends only on its seed. The default parent is
 the checkpoint's one with the best evaluation return. ``eval`` plays seeds S, S+1, …, S+N−1
 and reports the mean, max and (population) std of the return; ``replay`` plays seed S, so
@@ -30,7 +30,7 @@ if TYPE_CHECKING:  # the nsres parser imports this module: torch and OpenCV load
     import cv2
     from PIL import Image
 
-    from common.analysis import CheckpointPlayer
+    from common.playback import CheckpointPlayer
 
 STRIP = 24
 """Height in pixels of the text strip above the (scaled) game screen."""
@@ -130,8 +130,8 @@ def annotate(rgb: np.ndarray, scale: int, text: str) -> np.ndarray:
 
 def _player(args: argparse.Namespace) -> CheckpointPlayer:
     """The checkpoint player the arguments name (errors become SystemExit messages)."""
-    from common.analysis import CheckpointPlayer
     from common.checkpoint import CheckpointError
+    from common.playback import CheckpointPlayer
 
     try:
         return CheckpointPlayer(args.run, args.checkpoint, args.parent)

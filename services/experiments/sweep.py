@@ -22,16 +22,16 @@ from pathlib import Path
 
 import numpy as np
 
-from common.analysis import (
+from common.analysis import load_run
+from common.config import Config, ConfigError, load_config, parse_overrides
+from common.runfiles import RunFiles
+from common.sweeps import (
     RunStatus,
     config_difference,
-    load_run,
     parse_int_list,
     run_status,
     sweep_configs,
 )
-from common.config import Config, ConfigError, load_config, parse_overrides
-from common.runfiles import RunFiles
 
 log = logging.getLogger("nsres.sweep")
 

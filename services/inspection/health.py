@@ -16,8 +16,8 @@ It opens a short-lived *client* session to the router (``--connect`` / ``NSRES_C
 Exit status 0 (healthy) or 1 (unhealthy), with one line saying why, as Docker expects.
 
 Healthchecks run every few seconds in every container, so compose calls
-``python -m services.health --role ROLE``: the same check without building the whole
-``nsres`` parser, which imports every plugin module (some import torch; seconds of CPU).
+``python -m services.inspection.health --role ROLE``: the same check without building the
+whole ``nsres`` parser, which imports every plugin module (some import torch; seconds of CPU).
 """
 
 from __future__ import annotations
@@ -141,10 +141,12 @@ def run(args: argparse.Namespace) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """``python -m services.health``: parse only this command's options (and NSRES_* vars)."""
+    """``python -m services.inspection.health``: this command's options (and NSRES_* vars) only."""
     from services.cli import _common, _env_defaults
 
-    parser = argparse.ArgumentParser(prog="python -m services.health", description=__doc__)
+    parser = argparse.ArgumentParser(
+        prog="python -m services.inspection.health", description=__doc__
+    )
     _common(parser)
     configure(parser)
     _env_defaults(parser)

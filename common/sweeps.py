@@ -1,0 +1,70 @@
+"""Sweeps of one preset over seeds and values of k: their configs and what a run folder holds.
+
+``nsres sweep`` (``services/experiments/sweep.py``) names each run ``<name>-k<k>-s<seed>``,
+skips the finished ones, resumes the interrupted ones and refuses a folder whose config
+differs from the one asked for; these are the pieces it decides with.
+"""
+
+from __future__ import annotations
+
+import enum
+import re
+from collections.abc import Sequence
+from pathlib import Path
+
+from common.analysis import flat_config, metric_value
+from common.config import Config
+from common.runfiles import RunFiles
+
+__all__ = ["RunStatus", "config_difference", "parse_int_list", "run_status", "sweep_configs"]
+
+def parse_int_list(text: str, what: str) -> list[int]:
+    """'0,1,2' or '0-4' (inclusive) as a list of distinct non-negative ints, in order."""
+    values: list[int] = []
+    for part in (p.strip() for p in text.split(",") if p.strip()):
+        match = re.fullmatch(r"(\d+)(?:-(\d+))?", part)
+        if match is None:
+            raise ValueError(f"{what}: expected integers like 0,1,2 or 0-4, got {text!r}")
+        start, end = int(match[1]), int(match[2] or match[1])
+        values += range(start, end + 1)
+    if not values:
+        raise ValueError(f"{what}: no values in {text!r}")
+    return list(dict.fromkeys(values))
+
+
+def sweep_configs(base: Config, name: str, seeds: Sequence[int], ks: Sequence[int]) -> list[Config]:
+    """One config per (k, seed), with run id '<name>-k<k>-s<seed>' (stable, so it can resume)."""
+    return [
+        base.replace(**{"novelty.k": k, "run.seed": seed, "run.run_id": f"{name}-k{k}-s{seed}"})
+        for k in ks
+        for seed in seeds
+    ]
+
+
+class RunStatus(enum.StrEnum):
+    """Where a sweep's run stands on disk."""
+
+    NEW = "new"
+    """No folder, or a folder without a checkpoint: start from scratch."""
+    PARTIAL = "partial"
+    """A checkpoint but fewer metrics rows than generations: resume."""
+    DONE = "done"
+    """Metrics for every generation: skip."""
+
+
+def run_status(path: str | Path, generations: int) -> RunStatus:
+    """NEW, PARTIAL or DONE for the run folder at path with this generation budget."""
+    files = RunFiles(path)
+    rows = {int(metric_value(r["generation"])) for r in files.read_metrics()}
+    if rows >= set(range(generations)) and files.latest.exists():
+        return RunStatus.DONE
+    return RunStatus.PARTIAL if files.latest.exists() else RunStatus.NEW
+
+
+def config_difference(a: Config, b: Config) -> str | None:
+    """The first field (besides the preset name) where two configs differ, as text, or None."""
+    fa, fb = flat_config(a.to_dict()), flat_config(b.to_dict())
+    for key in sorted(set(fa) | set(fb)):
+        if key != "preset" and fa.get(key) != fb.get(key):
+            return f"{key}: {fa.get(key)!r} on disk, {fb.get(key)!r} requested"
+    return None

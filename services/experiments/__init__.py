@@ -1,0 +1,1 @@
+"""Experiment tools: sweep runs, plot and report them, replay and evaluate checkpoints."""

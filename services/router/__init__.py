@@ -1,0 +1,1 @@
+"""The zenoh router service (nsres router)."""
