@@ -19,6 +19,7 @@ from typing import Any, get_type_hints
 from common.wire import RUN_ID_PATTERN
 
 __all__ = [
+    "PROVENANCE",
     "Algorithm",
     "BCKind",
     "Config",
@@ -414,6 +415,11 @@ def parse_overrides(items: list[str]) -> dict[str, str]:
     return overrides
 
 
+PROVENANCE = "provenance"
+"""A run's config.toml also records the nsres version and git commit in this table; it is not
+a config section, and loading the file skips it."""
+
+
 def load_config(preset: str | None = None, overrides: dict[str, Any] | None = None) -> Config:
     """Load a TOML preset (or the defaults) and apply dotted overrides."""
     data: dict[str, Any] = Config().to_dict()
@@ -423,6 +429,7 @@ def load_config(preset: str | None = None, overrides: dict[str, Any] | None = No
             loaded = tomllib.loads(path.read_text())
         except tomllib.TOMLDecodeError as err:
             raise ConfigError(f"preset {path}: {err}") from None
+        loaded.pop(PROVENANCE, None)
         for section, values in loaded.items():
             if isinstance(values, dict):
                 for key, value in values.items():

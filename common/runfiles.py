@@ -15,7 +15,7 @@ import os
 from pathlib import Path
 from typing import Any
 
-from common.config import Config, ConfigError
+from common.config import PROVENANCE, Config, ConfigError
 
 __all__ = [
     "METRIC_FIELDS",
@@ -53,6 +53,17 @@ METRIC_FIELDS = [
 ]
 """CSV columns; every one but wall_s and the fault counters (dropped_results,
 reassigned_tasks, verify_mismatches) is deterministic for a given config and seed."""
+
+
+def provenance() -> dict[str, dict[str, str]]:
+    """The ``[provenance]`` table of a run's config.toml: the nsres version and git commit.
+
+    Runs made on different machines can then be checked to come from the same code. It is
+    not part of the config: loading a run's config.toml ignores it.
+    """
+    from common.version import git_commit, version
+
+    return {PROVENANCE: {"nsres_version": version(), "git_commit": git_commit() or "unknown"}}
 
 
 def to_toml(data: dict[str, Any]) -> str:
@@ -125,7 +136,7 @@ class RunFiles:
         try:
             for folder in (self.root, self.checkpoints, self.archive_dir, self.logs):
                 make_dirs(folder)
-            self.config_path.write_text(to_toml(config.to_dict()))
+            self.config_path.write_text(to_toml({**config.to_dict(), **provenance()}))
         except OSError as err:
             raise ConfigError(
                 f"run.out_dir: cannot write the run folder {self.root}: {err.strerror or err}"
@@ -135,7 +146,9 @@ class RunFiles:
         """The resolved config written by create()."""
         import tomllib
 
-        return Config.from_dict(tomllib.loads(self.config_path.read_text()))
+        data = tomllib.loads(self.config_path.read_text())
+        data.pop(PROVENANCE, None)
+        return Config.from_dict(data)
 
     def append_metrics(self, row: dict[str, Any]) -> None:
         """Append one generation's row (header on first write), flushed to disk."""

@@ -30,3 +30,20 @@ def test_nsres_version_prints_version_and_commit(capsys) -> None:
     out = capsys.readouterr().out.strip()
     assert out == version.describe()
     assert out.startswith(f"nsres {version.version()}")
+
+
+def test_every_run_folder_records_the_version_and_commit(tmp_path) -> None:
+    import tomllib
+
+    from common.config import load_config
+    from common.runfiles import RunFiles
+
+    files, config = RunFiles(tmp_path / "r1"), load_config("quickstart")
+    files.create(config)
+    written = tomllib.loads(files.config_path.read_text())
+    assert written["provenance"] == {
+        "nsres_version": version.version(),
+        "git_commit": version.git_commit() or "unknown",
+    }
+    assert files.load_config() == config  # the table is not part of the config
+    assert load_config(str(files.config_path)).to_dict() == config.to_dict()
