@@ -51,8 +51,9 @@ class ReferencePass:
         n = self.frames.shape[0]
         side = CONV1_SIZE + sum(CONV2_PAD)
         self.act1 = torch.zeros(n, side, side, 16)
-        self.interior = self.act1[:, CONV2_PAD[0] : CONV2_PAD[0] + CONV1_SIZE,
-                                  CONV2_PAD[0] : CONV2_PAD[0] + CONV1_SIZE]
+        self.interior = self.act1[
+            :, CONV2_PAD[0] : CONV2_PAD[0] + CONV1_SIZE, CONV2_PAD[0] : CONV2_PAD[0] + CONV1_SIZE
+        ]
         self.act2 = torch.empty(n * CONV2_SIZE**2, 32)
         self.flat2 = torch.empty(n, 32 * CONV2_SIZE**2)
         self.act3 = torch.empty(n, 256)

@@ -20,6 +20,7 @@ if TYPE_CHECKING:  # torch, ALE and OpenCV load only when a checkpoint is played
 
 __all__ = ["CheckpointPlayer"]
 
+
 class _FrameTap:
     """An env that passes everything through and hands each screen to a callback."""
 

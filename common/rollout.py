@@ -34,6 +34,7 @@ __all__ = [
     "rollout",
 ]
 
+
 @dataclass(frozen=True)
 class EpisodeResult:
     """What an episode gives back: the return F, its length and its BC."""

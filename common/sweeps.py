@@ -18,6 +18,7 @@ from common.runfiles import RunFiles
 
 __all__ = ["RunStatus", "config_difference", "parse_int_list", "run_status", "sweep_configs"]
 
+
 def parse_int_list(text: str, what: str) -> list[int]:
     """'0,1,2' or '0-4' (inclusive) as a list of distinct non-negative ints, in order."""
     values: list[int] = []

@@ -544,9 +544,7 @@ def measure_scaling(settings: BenchSettings) -> list[Figure]:
 class FakeWorker:
     """A worker that claims tasks and sleeps an episode's duration instead of playing it."""
 
-    def __init__(
-        self, session, run: str, ident: str, bc: tuple[dict, int], mean_s: float
-    ) -> None:
+    def __init__(self, session, run: str, ident: str, bc: tuple[dict, int], mean_s: float) -> None:
         from common.bus import WorkerBus
 
         self.bus = WorkerBus(session, run, ident)

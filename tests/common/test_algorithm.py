@@ -30,8 +30,14 @@ NOVELTIES = ["knn", "lid", "hybrid"]
 def test_every_variant_runs_the_same_loop(
     cartpole_config: Callable[..., Config], algorithm: str, kind: str
 ) -> None:
-    cfg = cartpole_config(**{"strategy.algorithm": algorithm, "novelty.kind": kind,
-                             "run.generations": 3, "strategy.patience": 1})
+    cfg = cartpole_config(
+        **{
+            "strategy.algorithm": algorithm,
+            "novelty.kind": kind,
+            "run.generations": 3,
+            "strategy.patience": 1,
+        }
+    )
     archive = Archive()
     seen: list[dict] = []
 
@@ -105,8 +111,9 @@ def test_a_generation_reads_the_snapshot_from_its_start(cartpole_config) -> None
     cfg = cartpole_config(**{"strategy.meta_population": 3, "strategy.population": 6})
     noise, evaluator, backend = build(cfg, SpyBackend)
     state = initialise(cfg, backend, initial_thetas(cfg, evaluator.policy))
-    assert backend.calls == [c for m in range(3) for c in
-                             [("evaluate", "init", 0, m, 1, m), ("add", m, 0, m)]]
+    assert backend.calls == [
+        c for m in range(3) for c in [("evaluate", "init", 0, m, 1, m), ("add", m, 0, m)]
+    ]
     backend.calls.clear()
     parents_bc_index = [p.bc_index for p in state.parents]
     state, metrics = run_generation(cfg, state, backend, noise)
@@ -146,8 +153,9 @@ def test_run_local_is_deterministic(cartpole_config) -> None:
     for pa, pb in zip(a.parents, b.parents, strict=True):
         np.testing.assert_array_equal(pa.theta, pb.theta)
     assert a.rng == b.rng
-    other = run_local(cartpole_config(**{"run.generations": 3, "novelty.kind": "lid",
-                                         "run.seed": 1}))
+    other = run_local(
+        cartpole_config(**{"run.generations": 3, "novelty.kind": "lid", "run.seed": 1})
+    )
     assert not np.array_equal(a.parents[0].theta, other.parents[0].theta)
 
 

@@ -16,13 +16,15 @@ from common.novelty import sequence_novelty
 def ram_bcs(n: int, seed: int = 0) -> list[np.ndarray]:
     """n RAM-sequence BCs of different lengths."""
     rng = np.random.default_rng(seed)
-    return [rng.integers(0, 256, (int(rng.integers(1, 12)), 128)).astype(np.uint8)
-            for _ in range(n)]
+    return [
+        rng.integers(0, 256, (int(rng.integers(1, 12)), 128)).astype(np.uint8) for _ in range(n)
+    ]
 
 
 def same(a: list[np.ndarray], b: list[np.ndarray]) -> bool:
-    return len(a) == len(b) and all(x.dtype == y.dtype and np.array_equal(x, y)
-                                    for x, y in zip(a, b, strict=True))
+    return len(a) == len(b) and all(
+        x.dtype == y.dtype and np.array_equal(x, y) for x, y in zip(a, b, strict=True)
+    )
 
 
 @pytest.mark.parametrize("dtype", [np.uint8, np.float32, np.float64])
@@ -92,8 +94,9 @@ def filled(path: Path, n: int) -> list[np.ndarray]:
     return bcs
 
 
-@pytest.mark.parametrize("cut", [1, 7, 20, -1], ids=["1-byte", "header", "mid-payload",
-                                                     "last-byte"])
+@pytest.mark.parametrize(
+    "cut", [1, 7, 20, -1], ids=["1-byte", "header", "mid-payload", "last-byte"]
+)
 def test_torn_tail_is_dropped_and_later_appends_are_readable(
     tmp_path: Path, cut: int, caplog: pytest.LogCaptureFixture
 ) -> None:
@@ -119,8 +122,9 @@ def test_torn_tail_is_dropped_and_later_appends_are_readable(
     assert same(Archive(tmp_path).bcs, [*bcs, new])
 
 
-@pytest.mark.parametrize("garbage", [b"\x00", b"garbage!", b"\xff" * 64,
-                                     b"\x10\x00\x00\x00\x00\x00\x00\x00" + b"x" * 16])
+@pytest.mark.parametrize(
+    "garbage", [b"\x00", b"garbage!", b"\xff" * 64, b"\x10\x00\x00\x00\x00\x00\x00\x00" + b"x" * 16]
+)
 def test_appended_garbage_is_dropped(tmp_path: Path, garbage: bytes) -> None:
     bcs = filled(tmp_path, 3)
     with open(tmp_path / "archive.bin", "ab") as f:
@@ -158,8 +162,7 @@ def test_novelty_at_a_version_ignores_later_entries() -> None:
     assert archive.novelty([queries[0]], 1)[0][0] == 0.0
     assert archive.novelty([queries[0]], 1, version=8)[0][0] > 0.0
     # default version is the whole archive
-    np.testing.assert_array_equal(archive.novelty(queries, 3)[0],
-                                  archive.novelty(queries, 3, 9)[0])
+    np.testing.assert_array_equal(archive.novelty(queries, 3)[0], archive.novelty(queries, 3, 9)[0])
 
 
 def test_novelty_at_a_missing_version_raises() -> None:

@@ -32,8 +32,7 @@ def frostbite_runs(frostbite_config, frostbite_ref_batch):
     return runs
 
 
-def replay(evaluator: Evaluator, theta: np.ndarray, task: Task, limit: int,
-           sigma: float = SIGMA):
+def replay(evaluator: Evaluator, theta: np.ndarray, task: Task, limit: int, sigma: float = SIGMA):
     """The episode again by hand: every RAM (Atari) and observation after each agent step."""
     evaluator.policy.load(evaluator.perturbed(theta, task, sigma))
     env = evaluator.env

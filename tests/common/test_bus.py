@@ -61,25 +61,44 @@ def run(request: pytest.FixtureRequest) -> str:
 def job(run: str, num_params: int) -> wire.Job:
     """A valid Job with a random θ."""
     theta = np.random.default_rng(7).standard_normal(num_params).astype(np.float32)
-    return wire.Job(run=run, job_id=4, generation=2, phase="train", parent=1, theta=theta,
-                    archive_version=3, tasks=[wire.Task(i, 10 * i, 1 - 2 * (i % 2), i)
-                                              for i in range(8)],
-                    sigma=0.02, timestep_limit=100)
+    return wire.Job(
+        run=run,
+        job_id=4,
+        generation=2,
+        phase="train",
+        parent=1,
+        theta=theta,
+        archive_version=3,
+        tasks=[wire.Task(i, 10 * i, 1 - 2 * (i % 2), i) for i in range(8)],
+        sigma=0.02,
+        timestep_limit=100,
+    )
 
 
 def result(run: str, worker: str, task_id: int) -> wire.Result:
     """A valid Result."""
-    return wire.Result(run=run, worker=worker, job_id=4, generation=2, task_id=task_id,
-                       episode_return=1.5, length=10, bc=np.zeros((10, 128), np.uint8),
-                       knn=0.5, lid=0.25, steps_per_s=100.0)
+    return wire.Result(
+        run=run,
+        worker=worker,
+        job_id=4,
+        generation=2,
+        task_id=task_id,
+        episode_return=1.5,
+        length=10,
+        bc=np.zeros((10, 128), np.uint8),
+        knn=0.5,
+        lid=0.25,
+        steps_per_s=100.0,
+    )
 
 
 # ---------------------------------------------------------------------------- pub/sub
 
 
 @pytest.mark.parametrize("num_params", [750_000, 12_500_000], ids=["3MB", "50MB"])
-def test_job_pubsub_delivers_theta_intact(sessions: tuple[zenoh.Session, zenoh.Session],
-                                          run: str, num_params: int) -> None:
+def test_job_pubsub_delivers_theta_intact(
+    sessions: tuple[zenoh.Session, zenoh.Session], run: str, num_params: int
+) -> None:
     master, worker = bus.MasterBus(sessions[0], run), bus.WorkerBus(sessions[1], run, "w1")
     jobs: queue.Queue[wire.Job] = queue.Queue()
     worker.on_job(jobs.put)
@@ -94,8 +113,8 @@ def test_job_pubsub_delivers_theta_intact(sessions: tuple[zenoh.Session, zenoh.S
 
 
 def test_results_reach_the_master_and_garbage_is_rejected(
-        sessions: tuple[zenoh.Session, zenoh.Session], run: str,
-        caplog: pytest.LogCaptureFixture) -> None:
+    sessions: tuple[zenoh.Session, zenoh.Session], run: str, caplog: pytest.LogCaptureFixture
+) -> None:
     master, worker = bus.MasterBus(sessions[0], run), bus.WorkerBus(sessions[1], run, "w.1")
     results: queue.Queue[wire.Result] = queue.Queue()
     master.on_result(results.put)
@@ -118,13 +137,22 @@ def test_results_reach_the_master_and_garbage_is_rejected(
     worker.close()
 
 
-def test_status_reaches_the_worker(sessions: tuple[zenoh.Session, zenoh.Session],
-                                   run: str) -> None:
+def test_status_reaches_the_worker(sessions: tuple[zenoh.Session, zenoh.Session], run: str) -> None:
     master, worker = bus.MasterBus(sessions[0], run), bus.WorkerBus(sessions[1], run, "w1")
     statuses: queue.Queue[wire.Status] = queue.Queue()
     worker.on_status(statuses.put)
-    status = wire.Status(run=run, generation=3, phase="done", done=0, total=0, workers=1,
-                         archive_size=4, last_returns=[1.0], best_return=2.0, elapsed_s=9.0)
+    status = wire.Status(
+        run=run,
+        generation=3,
+        phase="done",
+        done=0,
+        total=0,
+        workers=1,
+        archive_size=4,
+        last_returns=[1.0],
+        best_return=2.0,
+        elapsed_s=9.0,
+    )
     publisher = sessions[0].declare_publisher(wire.status_key(run))
     matched = threading.Event()  # wait until the worker's subscription is visible
     listener = publisher.declare_matching_listener(lambda s: s.matching and matched.set())
@@ -146,8 +174,9 @@ def test_claim_gets_a_grant(sessions: tuple[zenoh.Session, zenoh.Session], run: 
 
     def grant(claim: wire.Claim) -> wire.Grant:
         claims.append(claim)
-        return wire.Grant(run=run, job_id=claim.job_id, task_ids=range(claim.max_tasks),
-                          lease_s=30.0)
+        return wire.Grant(
+            run=run, job_id=claim.job_id, task_ids=range(claim.max_tasks), lease_s=30.0
+        )
 
     master.serve_claims(grant)
     assert worker.wait_for_master(WAIT)
@@ -159,7 +188,8 @@ def test_claim_gets_a_grant(sessions: tuple[zenoh.Session, zenoh.Session], run: 
 
 
 def test_novelty_add_and_info_queries_get_replies(
-        sessions: tuple[zenoh.Session, zenoh.Session], run: str) -> None:
+    sessions: tuple[zenoh.Session, zenoh.Session], run: str
+) -> None:
     archive = bus.ArchiveBus(sessions[0], run)
     master, worker = bus.MasterBus(sessions[1], run), bus.WorkerBus(sessions[1], run, "w1")
     stored: dict[int, np.ndarray] = {}
@@ -171,8 +201,7 @@ def test_novelty_add_and_info_queries_get_replies(
     def add(request: wire.ArchiveAdd) -> wire.ArchiveAck:
         duplicate = request.index in stored
         stored[request.index] = wire.unpack_bc(request.bc)
-        return wire.ArchiveAck(run=run, index=request.index, size=len(stored),
-                               duplicate=duplicate)
+        return wire.ArchiveAck(run=run, index=request.index, size=len(stored), duplicate=duplicate)
 
     archive.serve_novelty(novelty)
     archive.serve_add(add)
@@ -184,8 +213,9 @@ def test_novelty_add_and_info_queries_get_replies(
     np.testing.assert_array_equal(reply.knn, [512.0, 5.5])
     assert master.query_novelty(query, timeout=WAIT) == reply
     bc = np.arange(256, dtype=np.uint8).reshape(2, 128)
-    ack = master.add_to_archive(wire.ArchiveAdd(run=run, index=0, bc=bc, generation=1,
-                                                parent=0), timeout=WAIT)
+    ack = master.add_to_archive(
+        wire.ArchiveAdd(run=run, index=0, bc=bc, generation=1, parent=0), timeout=WAIT
+    )
     assert ack == wire.ArchiveAck(run=run, index=0, size=1, duplicate=False)
     np.testing.assert_array_equal(stored[0], bc)
     assert master.archive_info(WAIT) == wire.ArchiveInfo(run=run, size=1, k=3, path="/x")
@@ -194,7 +224,8 @@ def test_novelty_add_and_info_queries_get_replies(
 
 
 def test_bad_queries_are_answered_with_error_and_never_reach_the_handler(
-        sessions: tuple[zenoh.Session, zenoh.Session], run: str) -> None:
+    sessions: tuple[zenoh.Session, zenoh.Session], run: str
+) -> None:
     master, worker = bus.MasterBus(sessions[0], run), bus.WorkerBus(sessions[1], run, "w1")
     calls: list[wire.Claim] = []
     master.serve_claims(lambda c: calls.append(c) or wire.Error(run=run, reason="no job"))
@@ -217,15 +248,15 @@ def test_bad_queries_are_answered_with_error_and_never_reach_the_handler(
 
 
 def test_handler_exception_becomes_an_error_reply(
-        sessions: tuple[zenoh.Session, zenoh.Session], run: str) -> None:
+    sessions: tuple[zenoh.Session, zenoh.Session], run: str
+) -> None:
     archive, worker = bus.ArchiveBus(sessions[0], run), bus.WorkerBus(sessions[1], run, "w1")
 
     def broken(query: wire.NoveltyQuery) -> wire.NoveltyReply:
         raise KeyError("archive is on fire")
 
     archive.serve_novelty(broken)
-    query = wire.NoveltyQuery(run=run, version=0, k=1, bcs=[np.zeros(2, np.float32)],
-                              exclude=None)
+    query = wire.NoveltyQuery(run=run, version=0, k=1, bcs=[np.zeros(2, np.float32)], exclude=None)
     reply = worker.query_novelty(query, timeout=WAIT)
     assert isinstance(reply, wire.Error) and "internal error: 'archive is on fire'" in reply.reason
     assert archive.handler_errors == {"novelty": 1}
@@ -234,7 +265,8 @@ def test_handler_exception_becomes_an_error_reply(
 
 
 def test_query_waits_for_a_late_queryable_and_gives_none_when_nobody_answers(
-        sessions: tuple[zenoh.Session, zenoh.Session], run: str) -> None:
+    sessions: tuple[zenoh.Session, zenoh.Session], run: str
+) -> None:
     master, worker = bus.MasterBus(sessions[0], run), bus.WorkerBus(sessions[1], run, "w1")
     start = time.monotonic()
     assert worker.claim(1, 1, timeout=0.3) is None  # no master at all: None after the timeout
@@ -243,19 +275,20 @@ def test_query_waits_for_a_late_queryable_and_gives_none_when_nobody_answers(
     asking = threading.Thread(target=lambda: replies.put(worker.claim(1, 2, timeout=WAIT)))
     asking.start()
     master.serve_claims(lambda c: wire.Grant(run=run, job_id=1, task_ids=[7], lease_s=1.0))
-    assert replies.get(timeout=WAIT + 1) == wire.Grant(run=run, job_id=1, task_ids=[7],
-                                                       lease_s=1.0)
+    assert replies.get(timeout=WAIT + 1) == wire.Grant(run=run, job_id=1, task_ids=[7], lease_s=1.0)
     asking.join()
     master.close()
     worker.close()
 
 
-def test_current_job_spec_and_discovery(sessions: tuple[zenoh.Session, zenoh.Session],
-                                        run: str) -> None:
+def test_current_job_spec_and_discovery(
+    sessions: tuple[zenoh.Session, zenoh.Session], run: str
+) -> None:
     master, worker = bus.MasterBus(sessions[0], run), bus.WorkerBus(sessions[1], run, "w1")
     current: list[wire.Job] = []
-    spec = wire.Spec(run=run, config={"env": {"id": "CartPole-v1"}}, num_params=16,
-                     ref_batch=None, created=1.0)
+    spec = wire.Spec(
+        run=run, config={"env": {"id": "CartPole-v1"}}, num_params=16, ref_batch=None, created=1.0
+    )
     master.serve_current_job(lambda: current[-1] if current else None)
     master.serve_spec(lambda: spec)
     assert worker.wait_for_master(0) is False  # the claim queryable is not served here
@@ -275,8 +308,9 @@ def test_current_job_spec_and_discovery(sessions: tuple[zenoh.Session, zenoh.Ses
 # ---------------------------------------------------------------------------- liveliness
 
 
-def test_watch_workers_sees_joins_and_leaves(sessions: tuple[zenoh.Session, zenoh.Session],
-                                             run: str) -> None:
+def test_watch_workers_sees_joins_and_leaves(
+    sessions: tuple[zenoh.Session, zenoh.Session], run: str
+) -> None:
     master = bus.MasterBus(sessions[0], run)
     early, late = bus.WorkerBus(sessions[1], run, "early"), bus.WorkerBus(sessions[1], run, "late")
     early.declare_alive()  # alive before the master watches: reported from history
@@ -292,8 +326,9 @@ def test_watch_workers_sees_joins_and_leaves(sessions: tuple[zenoh.Session, zeno
     master.close()
 
 
-def test_set_run_only_before_declaring(sessions: tuple[zenoh.Session, zenoh.Session],
-                                       run: str) -> None:
+def test_set_run_only_before_declaring(
+    sessions: tuple[zenoh.Session, zenoh.Session], run: str
+) -> None:
     worker = bus.WorkerBus(sessions[1], "_", "w1")
     worker.set_run(run)
     assert worker.run == run
@@ -338,9 +373,9 @@ def test_open_session_logs_while_the_router_is_unreachable_then_connects(mode: s
     logger.addHandler(handler)
     opened: queue.Queue[zenoh.Session] = queue.Queue()
     conf = config("--mode", mode, "--connect", endpoint)
-    threading.Thread(target=lambda: opened.put(bus.open_session(conf, "w", logger,
-                                                                log_every=0.1)),
-                     daemon=True).start()
+    threading.Thread(
+        target=lambda: opened.put(bus.open_session(conf, "w", logger, log_every=0.1)), daemon=True
+    ).start()
     line = wait_for_line(handler.lines, "waiting for router")
     assert f"w: waiting for router at {endpoint}: unreachable, retrying" in line
     assert opened.empty()
@@ -353,8 +388,16 @@ def test_open_session_logs_while_the_router_is_unreachable_then_connects(mode: s
 
 
 def test_zenoh_config_from_flags_and_environment(monkeypatch: pytest.MonkeyPatch) -> None:
-    conf = config("--mode", "client", "--connect", "tcp/10.0.0.1:7447",
-                  "--connect", "tcp/[::1]:7448", "--cfg", "transport/unicast/max_links:2")
+    conf = config(
+        "--mode",
+        "client",
+        "--connect",
+        "tcp/10.0.0.1:7447",
+        "--connect",
+        "tcp/[::1]:7448",
+        "--cfg",
+        "transport/unicast/max_links:2",
+    )
     assert setting(conf, "mode") == "client"
     assert setting(conf, "connect/endpoints") == ["tcp/10.0.0.1:7447", "tcp/[::1]:7448"]
     assert setting(conf, "connect/timeout_ms") == -1
@@ -363,8 +406,9 @@ def test_zenoh_config_from_flags_and_environment(monkeypatch: pytest.MonkeyPatch
     assert setting(conf, "transport/shared_memory/enabled") is False
     assert setting(conf, "transport/unicast/max_links") == 2
     assert setting(conf, "transport/link/rx/max_message_size") >= wire.MAX_PAYLOAD
-    asked = config("--cfg", "transport/shared_memory/enabled:true",
-                   "--cfg", "scouting/multicast/enabled:true")
+    asked = config(
+        "--cfg", "transport/shared_memory/enabled:true", "--cfg", "scouting/multicast/enabled:true"
+    )
     assert setting(asked, "transport/shared_memory/enabled") is True  # on when asked
     assert setting(asked, "scouting/multicast/enabled") is False  # never
     assert setting(asked, "mode") == "peer"
@@ -397,22 +441,34 @@ def test_open_session_gives_up_after_the_router_timeout_naming_the_endpoint(mode
     assert time.monotonic() - start < 30
 
 
-@pytest.mark.parametrize(("argv", "env", "match"), [
-    (["--connect", "127.0.0.1:7447"], {}, r"--connect '127.0.0.1:7447': expected PROTO/ADDRESS"),
-    (["--connect", "tcp/127.0.0.1"], {}, r"--connect 'tcp/127.0.0.1': expected tcp/HOST:PORT"),
-    (["--connect", "tcp/host:0"], {}, r"--connect 'tcp/host:0': .*PORT in 1\.\.65535"),
-    (["--listen", "tcp/host:70000"], {}, r"--listen 'tcp/host:70000': .*PORT in 0\.\.65535"),
-    ([], {"NSRES_CONNECT": "tcp/ok:1,bogus"}, r"NSRES_CONNECT 'bogus': expected PROTO/ADDRESS"),
-    ([], {"NSRES_MODE": "boss"}, r"NSRES_MODE 'boss': expected peer, client or router"),
-    (["--cfg", "no-colon"], {}, r"--cfg 'no-colon': expected KEY:JSON5VALUE"),
-    (["--cfg", "no/such/key:1"], {}, r"--cfg 'no/such/key:1': zenoh rejected no/such/key=1"),
-    (["--zenoh-config", "/no/such.json5"], {}, r"--zenoh-config '/no/such.json5': No such file"),
-    (["--router-timeout", "0"], {}, r"--router-timeout '0': expected a number of seconds > 0"),
-    (["--router-timeout", "nan"], {}, r"--router-timeout 'nan': expected a number of seconds"),
-    ([], {"NSRES_ROUTER_TIMEOUT": "soon"}, r"NSRES_ROUTER_TIMEOUT 'soon': expected a number"),
-])
-def test_bad_zenoh_options_name_the_flag(argv: list[str], env: dict[str, str], match: str,
-                                         monkeypatch: pytest.MonkeyPatch) -> None:
+@pytest.mark.parametrize(
+    ("argv", "env", "match"),
+    [
+        (
+            ["--connect", "127.0.0.1:7447"],
+            {},
+            r"--connect '127.0.0.1:7447': expected PROTO/ADDRESS",
+        ),
+        (["--connect", "tcp/127.0.0.1"], {}, r"--connect 'tcp/127.0.0.1': expected tcp/HOST:PORT"),
+        (["--connect", "tcp/host:0"], {}, r"--connect 'tcp/host:0': .*PORT in 1\.\.65535"),
+        (["--listen", "tcp/host:70000"], {}, r"--listen 'tcp/host:70000': .*PORT in 0\.\.65535"),
+        ([], {"NSRES_CONNECT": "tcp/ok:1,bogus"}, r"NSRES_CONNECT 'bogus': expected PROTO/ADDRESS"),
+        ([], {"NSRES_MODE": "boss"}, r"NSRES_MODE 'boss': expected peer, client or router"),
+        (["--cfg", "no-colon"], {}, r"--cfg 'no-colon': expected KEY:JSON5VALUE"),
+        (["--cfg", "no/such/key:1"], {}, r"--cfg 'no/such/key:1': zenoh rejected no/such/key=1"),
+        (
+            ["--zenoh-config", "/no/such.json5"],
+            {},
+            r"--zenoh-config '/no/such.json5': No such file",
+        ),
+        (["--router-timeout", "0"], {}, r"--router-timeout '0': expected a number of seconds > 0"),
+        (["--router-timeout", "nan"], {}, r"--router-timeout 'nan': expected a number of seconds"),
+        ([], {"NSRES_ROUTER_TIMEOUT": "soon"}, r"NSRES_ROUTER_TIMEOUT 'soon': expected a number"),
+    ],
+)
+def test_bad_zenoh_options_name_the_flag(
+    argv: list[str], env: dict[str, str], match: str, monkeypatch: pytest.MonkeyPatch
+) -> None:
     for name, value in env.items():
         monkeypatch.setenv(name, value)
     with pytest.raises(bus.ZenohArgsError, match=match):
@@ -445,6 +501,11 @@ print("bye")
 @pytest.mark.parametrize("close", [True, False], ids=["closed", "forgot-close"])
 def test_a_process_exits_cleanly_with_or_without_close(close: bool) -> None:
     root = Path(__file__).resolve().parents[2]
-    done = subprocess.run([sys.executable, "-c", f"CLOSE = {close}\n{EXIT_SCRIPT}"],
-                          cwd=root, capture_output=True, text=True, timeout=30)
+    done = subprocess.run(
+        [sys.executable, "-c", f"CLOSE = {close}\n{EXIT_SCRIPT}"],
+        cwd=root,
+        capture_output=True,
+        text=True,
+        timeout=30,
+    )
     assert (done.returncode, done.stdout.strip()) == (0, "bye"), done.stderr

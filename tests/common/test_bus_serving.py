@@ -70,7 +70,8 @@ def ask_in_background(client: bus.WorkerBus, run: str, timeout: float) -> queue.
 
 
 def test_a_query_whose_caller_stopped_waiting_is_dropped_unanswered(
-        sessions: tuple[zenoh.Session, zenoh.Session], run: str) -> None:
+    sessions: tuple[zenoh.Session, zenoh.Session], run: str
+) -> None:
     archive, client = bus.ArchiveBus(sessions[0], run), bus.WorkerBus(sessions[1], run, "w1")
     entered, release, calls = threading.Event(), threading.Event(), []
 
@@ -96,7 +97,8 @@ def test_a_query_whose_caller_stopped_waiting_is_dropped_unanswered(
 
 
 def test_a_full_backlog_answers_busy_and_serving_threads_work_side_by_side(
-        sessions: tuple[zenoh.Session, zenoh.Session], run: str) -> None:
+    sessions: tuple[zenoh.Session, zenoh.Session], run: str
+) -> None:
     archive, client = bus.ArchiveBus(sessions[0], run), bus.WorkerBus(sessions[1], run, "w1")
     inside, release = threading.Semaphore(0), threading.Event()
 
@@ -128,7 +130,8 @@ def test_a_full_backlog_answers_busy_and_serving_threads_work_side_by_side(
 
 
 def test_a_claim_must_name_the_worker_of_its_key(
-        sessions: tuple[zenoh.Session, zenoh.Session], run: str) -> None:
+    sessions: tuple[zenoh.Session, zenoh.Session], run: str
+) -> None:
     master, worker = bus.MasterBus(sessions[0], run), bus.WorkerBus(sessions[1], run, "w1")
     claims: list[wire.Claim] = []
 
@@ -149,7 +152,8 @@ def test_a_claim_must_name_the_worker_of_its_key(
 
 
 def test_a_valid_answer_wins_over_an_error(
-        sessions: tuple[zenoh.Session, zenoh.Session], run: str) -> None:
+    sessions: tuple[zenoh.Session, zenoh.Session], run: str
+) -> None:
     spec = wire.Spec(run=run, config={}, num_params=4, ref_batch=None, created=1.0)
     liar, honest = bus.MasterBus(sessions[0], run), bus.MasterBus(sessions[0], run)
     liar.serve_spec(lambda: wire.Error(run=run, reason="go away"))
@@ -161,7 +165,8 @@ def test_a_valid_answer_wins_over_an_error(
 
 
 def test_results_too_large_or_on_another_workers_key_are_refused(
-        sessions: tuple[zenoh.Session, zenoh.Session], run: str) -> None:
+    sessions: tuple[zenoh.Session, zenoh.Session], run: str
+) -> None:
     master, worker = bus.MasterBus(sessions[0], run), bus.WorkerBus(sessions[1], run, "w1")
     results: queue.Queue[wire.Result] = queue.Queue()
     forged: queue.Queue[tuple[str, str]] = queue.Queue()
@@ -185,7 +190,8 @@ def test_results_too_large_or_on_another_workers_key_are_refused(
 
 
 def test_a_done_status_is_confirmed_with_the_master(
-        sessions: tuple[zenoh.Session, zenoh.Session], run: str) -> None:
+    sessions: tuple[zenoh.Session, zenoh.Session], run: str
+) -> None:
     worker = bus.WorkerBus(sessions[1], run, "w1")
     assert worker.master_says_done(0.5) is True  # nobody serves the run
     master = bus.MasterBus(sessions[0], run)
@@ -202,10 +208,17 @@ def test_a_done_status_is_confirmed_with_the_master(
     worker.close()
 
 
-@pytest.mark.parametrize(("attachment", "seconds"), [
-    (None, bus.DEFAULT_DEADLINE), (b"2.5", 2.5), (b"junk", bus.DEFAULT_DEADLINE),
-    (b"nan", bus.DEFAULT_DEADLINE), (b"-3", 0.0), (b"1e9", bus.MAX_DEADLINE),
-])
+@pytest.mark.parametrize(
+    ("attachment", "seconds"),
+    [
+        (None, bus.DEFAULT_DEADLINE),
+        (b"2.5", 2.5),
+        (b"junk", bus.DEFAULT_DEADLINE),
+        (b"nan", bus.DEFAULT_DEADLINE),
+        (b"-3", 0.0),
+        (b"1e9", bus.MAX_DEADLINE),
+    ],
+)
 def test_a_query_states_its_own_deadline(attachment: bytes | None, seconds: float) -> None:
     class FakeQuery:
         def __init__(self) -> None:

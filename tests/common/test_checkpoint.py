@@ -44,8 +44,14 @@ def assert_same_state(a: State, b: State) -> None:
 @pytest.fixture
 def trained(cartpole_config, tmp_path: Path):
     """(config, state after 2 generations, its archive path)."""
-    cfg = cartpole_config(**{"strategy.algorithm": "nsra-es", "novelty.kind": "hybrid",
-                             "strategy.patience": 1, "run.generations": 2})
+    cfg = cartpole_config(
+        **{
+            "strategy.algorithm": "nsra-es",
+            "novelty.kind": "hybrid",
+            "strategy.patience": 1,
+            "run.generations": 2,
+        }
+    )
     archive = Archive(tmp_path / "archive")
     state = run_local(cfg, archive=archive)
     archive.close()
@@ -88,17 +94,18 @@ def test_state_with_uint8_ram_bc_round_trips(cartpole_config, tmp_path: Path) ->
     state = init(cfg, [np.zeros(3, np.float32)], 0)
     bc = np.random.default_rng(0).integers(0, 256, (7, 128)).astype(np.uint8)
     state = dataclasses.replace(
-        state, parents=(dataclasses.replace(state.parents[0], bc=bc, bc_index=4),))
+        state, parents=(dataclasses.replace(state.parents[0], bc=bc, bc_index=4),)
+    )
     save_checkpoint(tmp_path / "s.pt", state)
     assert_same_state(load_checkpoint(tmp_path / "s.pt")[0], state)
 
 
 def test_resumed_run_matches_an_uninterrupted_one(cartpole_config, tmp_path: Path) -> None:
-    overrides = {"strategy.algorithm": "nsra-es", "novelty.kind": "hybrid",
-                 "strategy.patience": 1}
+    overrides = {"strategy.algorithm": "nsra-es", "novelty.kind": "hybrid", "strategy.patience": 1}
     straight_archive = Archive()
-    straight = run_local(cartpole_config(**overrides, **{"run.generations": 4}),
-                         archive=straight_archive)
+    straight = run_local(
+        cartpole_config(**overrides, **{"run.generations": 4}), archive=straight_archive
+    )
 
     # First half, saved to disk together with its archive.
     cfg = cartpole_config(**overrides, **{"run.generations": 2})
@@ -146,8 +153,10 @@ def test_missing_foreign_and_other_version_checkpoints_raise(tmp_path: Path) -> 
     torch.save({"weights": torch.zeros(3)}, tmp_path / "foreign.pt")
     with pytest.raises(CheckpointError, match="not an nsres checkpoint"):
         load_checkpoint(tmp_path / "foreign.pt")
-    torch.save({"format": "nsres-checkpoint", "version": 999, "meta": "{}", "tensors": {}},
-               tmp_path / "future.pt")
+    torch.save(
+        {"format": "nsres-checkpoint", "version": 999, "meta": "{}", "tensors": {}},
+        tmp_path / "future.pt",
+    )
     with pytest.raises(CheckpointError, match="version 999"):
         load_checkpoint(tmp_path / "future.pt")
 
@@ -177,9 +186,11 @@ def test_save_fsyncs_the_file_then_renames_then_fsyncs_the_folder(
     monkeypatch.setattr(os, "replace", replace)
     save_checkpoint(tmp_path / "latest.pt", state)
     # Without the last fsync a power loss after the rename could bring the old file back.
-    assert events == [("fsync", str(tmp_path / "latest.pt.tmp")),
-                      ("replace", str(tmp_path / "latest.pt")),
-                      ("fsync", str(tmp_path))]
+    assert events == [
+        ("fsync", str(tmp_path / "latest.pt.tmp")),
+        ("replace", str(tmp_path / "latest.pt")),
+        ("fsync", str(tmp_path)),
+    ]
 
 
 def test_a_crash_before_the_rename_keeps_the_previous_checkpoint(

@@ -17,16 +17,21 @@ def frostbite() -> AtariEnv:
 
 @pytest.mark.parametrize(
     ("env_id", "game"),
-    [("Frostbite", "frostbite"), ("ALE/Frostbite-v5", "frostbite"),
-     ("FrostbiteNoFrameskip-v4", "frostbite"), ("SpaceInvaders", "space_invaders"),
-     ("MontezumaRevenge", "montezuma_revenge"), ("CartPole-v1", None), ("NoSuchGame", None)],
+    [
+        ("Frostbite", "frostbite"),
+        ("ALE/Frostbite-v5", "frostbite"),
+        ("FrostbiteNoFrameskip-v4", "frostbite"),
+        ("SpaceInvaders", "space_invaders"),
+        ("MontezumaRevenge", "montezuma_revenge"),
+        ("CartPole-v1", None),
+        ("NoSuchGame", None),
+    ],
 )
 def test_atari_game_maps_env_ids_to_roms(env_id: str, game: str | None) -> None:
     assert atari_game(env_id) == game
 
 
-@pytest.mark.parametrize("env_id", ["NoSuchGame", "ALE/NoSuchGame-v5", "NoSuchEnv-v0",
-                                    "Frostbyte"])
+@pytest.mark.parametrize("env_id", ["NoSuchGame", "ALE/NoSuchGame-v5", "NoSuchEnv-v0", "Frostbyte"])
 def test_unknown_env_id_raises_value_error_naming_it(env_id: str) -> None:
     with pytest.raises(ValueError, match=f"unknown env id '{env_id}'"):
         make_env(env_id)

@@ -22,27 +22,36 @@ def test_initial_thetas_are_seeded_and_distinct(cartpole_config) -> None:
     for x, y in zip(a, b, strict=True):
         np.testing.assert_array_equal(x, y)
     assert len({t.tobytes() for t in a}) == 3
-    other = initial_thetas(cartpole_config(**{"strategy.meta_population": 3, "run.seed": 1}),
-                           policy)
+    other = initial_thetas(
+        cartpole_config(**{"strategy.meta_population": 3, "run.seed": 1}), policy
+    )
     assert not any(np.array_equal(x, y) for x, y in zip(a, other, strict=True))
 
 
-def test_reference_batch_only_for_atari(cartpole_config, frostbite_config,
-                                        frostbite_ref_batch) -> None:
+def test_reference_batch_only_for_atari(
+    cartpole_config, frostbite_config, frostbite_ref_batch
+) -> None:
     assert reference_batch(cartpole_config()) is None
     np.testing.assert_array_equal(reference_batch(frostbite_config), frostbite_ref_batch)
     assert frostbite_ref_batch.dtype == np.uint8
 
 
 def test_num_params_of_the_mlp(cartpole_config) -> None:
-    assert num_params(cartpole_config(**{"policy.hidden": [16, 4]})) == \
-        (4 * 16 + 16) + (16 * 4 + 4) + (4 * 2 + 2)
+    assert num_params(cartpole_config(**{"policy.hidden": [16, 4]})) == (4 * 16 + 16) + (
+        16 * 4 + 4
+    ) + (4 * 2 + 2)
 
 
 LEARNING = {
-    "env.id": "CartPole-v1", "strategy.population": 40, "strategy.noise_table_size": 100_000,
-    "strategy.meta_population": 1, "policy.hidden": [16], "strategy.sigma": 0.1,
-    "strategy.learning_rate": 0.05, "env.timestep_limit": 500, "run.generations": 10,
+    "env.id": "CartPole-v1",
+    "strategy.population": 40,
+    "strategy.noise_table_size": 100_000,
+    "strategy.meta_population": 1,
+    "policy.hidden": [16],
+    "strategy.sigma": 0.1,
+    "strategy.learning_rate": 0.05,
+    "env.timestep_limit": 500,
+    "run.generations": 10,
 }
 
 
@@ -104,17 +113,31 @@ class Recording(LocalBackend):
 
 
 MOUNTAINCAR = {
-    "env.id": "MountainCar-v0", "env.timestep_limit": 200, "strategy.population": 20,
-    "strategy.meta_population": 1, "policy.hidden": [16], "strategy.sigma": 0.3,
-    "strategy.learning_rate": 0.05, "strategy.l2": 0.0, "novelty.kind": "knn",
-    "strategy.noise_table_size": 100_000, "run.generations": 8,
+    "env.id": "MountainCar-v0",
+    "env.timestep_limit": 200,
+    "strategy.population": 20,
+    "strategy.meta_population": 1,
+    "policy.hidden": [16],
+    "strategy.sigma": 0.3,
+    "strategy.learning_rate": 0.05,
+    "strategy.l2": 0.0,
+    "novelty.kind": "knn",
+    "strategy.noise_table_size": 100_000,
+    "run.generations": 8,
 }
 """The README's MountainCar budget: population 20, 8 generations, KNN on the final (x, v)."""
 
 
 def mountaincar_run(algorithm: str, seed: int, scale: bool = True) -> dict:
-    cfg = load_config(None, {**MOUNTAINCAR, "strategy.algorithm": algorithm, "run.seed": seed,
-                             "env.scale_observations": scale})
+    cfg = load_config(
+        None,
+        {
+            **MOUNTAINCAR,
+            "strategy.algorithm": algorithm,
+            "run.seed": seed,
+            "env.scale_observations": scale,
+        },
+    )
     noise = NoiseTable(cfg.strategy.noise_seed, cfg.strategy.noise_table_size)
     evaluator = Evaluator(cfg, None, noise)
     evaluator.env = tracker = MaxPosition(evaluator.env)
@@ -126,9 +149,14 @@ def mountaincar_run(algorithm: str, seed: int, scale: bool = True) -> dict:
         metrics.append(m)
     finals = np.array([o.bc for o in backend.outcomes])
     returns = [m["eval_return"] for m in metrics] + [o.episode_return for o in backend.outcomes]
-    return {"metrics": metrics, "outcomes": backend.outcomes, "finals": finals,
-            "archive": np.array(backend.archive.bcs), "max_position": tracker.max_position,
-            "reached": max(returns) > -200.0}
+    return {
+        "metrics": metrics,
+        "outcomes": backend.outcomes,
+        "finals": finals,
+        "archive": np.array(backend.archive.bcs),
+        "max_position": tracker.max_position,
+        "reached": max(returns) > -200.0,
+    }
 
 
 def check_mountaincar_facts(algorithm: str, run: dict) -> None:

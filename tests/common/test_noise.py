@@ -57,10 +57,13 @@ def test_weighted_sum_is_float64_for_inexact_weights() -> None:
     # Weights like 1/3 are not float32 numbers: the sum must not round through float32.
     noise = NoiseTable(4, 1000)
     indices, weights = np.array([3, 40, 700]), np.array([1 / 3, 0.1, -2 / 7])
-    expected = sum(w * noise.table[i : i + 200].astype(np.float64)
-                   for i, w in zip(indices, weights, strict=True))
-    np.testing.assert_allclose(noise.weighted_sum(indices, weights, 200), expected, rtol=1e-12,
-                               atol=1e-15)
+    expected = sum(
+        w * noise.table[i : i + 200].astype(np.float64)
+        for i, w in zip(indices, weights, strict=True)
+    )
+    np.testing.assert_allclose(
+        noise.weighted_sum(indices, weights, 200), expected, rtol=1e-12, atol=1e-15
+    )
 
 
 def test_bad_size_raises() -> None:

@@ -83,8 +83,10 @@ def plain_sequence_distance(a: np.ndarray, b: np.ndarray) -> float:
 # --- KNN and LID on random data ------------------------------------------------------------
 
 
-@pytest.mark.parametrize(("n", "m", "d", "k"), [(5, 40, 3, 1), (7, 30, 8, 5), (3, 12, 2, 10),
-                                                (4, 6, 5, 10), (6, 200, 16, 15)])
+@pytest.mark.parametrize(
+    ("n", "m", "d", "k"),
+    [(5, 40, 3, 1), (7, 30, 8, 5), (3, 12, 2, 10), (4, 6, 5, 10), (6, 200, 16, 15)],
+)
 def test_knn_matches_brute_force_and_sklearn(n: int, m: int, d: int, k: int) -> None:
     rng = np.random.default_rng(n * 1000 + m)
     queries, archive = rng.standard_normal((n, d)), rng.standard_normal((m, d))
@@ -97,8 +99,10 @@ def test_knn_matches_brute_force_and_sklearn(n: int, m: int, d: int, k: int) -> 
     np.testing.assert_allclose(got, sk_dist.mean(axis=1), rtol=1e-10)
 
 
-@pytest.mark.parametrize(("n", "m", "d", "k"), [(5, 40, 3, 2), (7, 30, 8, 5), (3, 12, 2, 10),
-                                                (4, 6, 5, 10), (6, 200, 16, 15)])
+@pytest.mark.parametrize(
+    ("n", "m", "d", "k"),
+    [(5, 40, 3, 2), (7, 30, 8, 5), (3, 12, 2, 10), (4, 6, 5, 10), (6, 200, 16, 15)],
+)
 def test_lid_matches_plain_implementation(n: int, m: int, d: int, k: int) -> None:
     rng = np.random.default_rng(n * 1000 + m + 1)
     queries, archive = rng.standard_normal((n, d)), rng.standard_normal((m, d))
@@ -140,13 +144,19 @@ ORIGIN = np.array([[0.0, 0.0]])
         pytest.param([[1.0, 0.0], [0.0, 4.0]], 10, 2.5, 1.0 / math.log(2.0), id="archive<k"),
         # two duplicates of the query among the 4 nearest: KNN counts them; LID takes eq. 6's
         # limit as r_1 → 0, which is 0: a replayed BC is the least novel.
-        pytest.param([[0.0, 0.0], [0.0, 0.0], [1.0, 0.0], [0.0, 4.0]], 4, 1.25,
-                     0.0, id="duplicates"),
+        pytest.param(
+            [[0.0, 0.0], [0.0, 0.0], [1.0, 0.0], [0.0, 4.0]], 4, 1.25, 0.0, id="duplicates"
+        ),
         # every neighbour is a duplicate: KNN 0, LID 0 (the query sits on a point).
         pytest.param([[0.0, 0.0], [0.0, 0.0], [1.0, 0.0]], 2, 0.0, 0.0, id="all-duplicates"),
         # the 4 nearest are all at distance 1: the MLE diverges, LID takes dim = 2.
-        pytest.param([[1.0, 0.0], [0.0, 1.0], [-1.0, 0.0], [0.0, -1.0], [5.0, 5.0]], 4,
-                     1.0, 2.0, id="all-equal"),
+        pytest.param(
+            [[1.0, 0.0], [0.0, 1.0], [-1.0, 0.0], [0.0, -1.0], [5.0, 5.0]],
+            4,
+            1.0,
+            2.0,
+            id="all-equal",
+        ),
         # k = 1: a single distance is "all equal" too, so LID = dim; KNN the nearest distance.
         pytest.param([[3.0, 4.0], [6.0, 8.0]], 1, 5.0, 2.0, id="k=1"),
         # one duplicate and one positive distance: the limit r_1 → 0 again, LID 0.
@@ -241,9 +251,17 @@ def test_sequence_novelty_checks_k_and_nan() -> None:
 # --- the padded-sequence distance ----------------------------------------------------------
 
 
-@pytest.mark.parametrize(("len_a", "len_b", "dtype"), [(5, 9, np.float32), (9, 5, np.float64),
-                                                       (1, 7, np.float32), (6, 6, np.float64),
-                                                       (3, 40, np.uint8), (40, 1, np.uint8)])
+@pytest.mark.parametrize(
+    ("len_a", "len_b", "dtype"),
+    [
+        (5, 9, np.float32),
+        (9, 5, np.float64),
+        (1, 7, np.float32),
+        (6, 6, np.float64),
+        (3, 40, np.uint8),
+        (40, 1, np.uint8),
+    ],
+)
 def test_sequence_distance_pads_with_the_last_state(len_a: int, len_b: int, dtype) -> None:
     rng = np.random.default_rng(len_a * 100 + len_b)
     if dtype == np.uint8:
@@ -273,7 +291,8 @@ def test_sequence_distance_is_exact_on_uint8_ram() -> None:
     assert sequence_distance(zeros, full) == pytest.approx(255.0 * math.sqrt(128 * 3), rel=1e-15)
     # A 1-step and a 4-step sequence: the short one is padded with its only row.
     assert sequence_distance(zeros[:1], full[:1].repeat(4, 0)) == pytest.approx(
-        255.0 * math.sqrt(128 * 4), rel=1e-15)
+        255.0 * math.sqrt(128 * 4), rel=1e-15
+    )
     # Large sums stay exact (integer arithmetic): 5000 steps of 128 bytes.
     long_a = np.zeros((5000, 128), dtype=np.uint8)
     long_b = np.full((5000, 128), 255, dtype=np.uint8)
@@ -394,9 +413,13 @@ def two_density_structure(kind: str) -> tuple[np.ndarray, np.ndarray]:
         dense = np.stack([np.cos(angle), np.sin(angle)], axis=1)
         centre = np.array([1000.0, 0.0])
         sparse = centre + 100.0 * np.stack([np.cos(angle), np.sin(angle)], axis=1)
-        queries = np.array([1.05 * np.array([np.cos(0.25), np.sin(0.25)]),
-                            centre + 100.0 * np.array([np.cos(0.255), np.sin(0.255)]),
-                            [np.cos(0.255), np.sin(0.255)]])
+        queries = np.array(
+            [
+                1.05 * np.array([np.cos(0.25), np.sin(0.25)]),
+                centre + 100.0 * np.array([np.cos(0.255), np.sin(0.255)]),
+                [np.cos(0.255), np.sin(0.255)],
+            ]
+        )
     return np.concatenate([dense, sparse]), queries
 
 
@@ -444,8 +467,10 @@ def test_lid_of_a_duplicate_is_the_limit_of_a_vanishing_nearest_distance() -> No
     duplicate to 1e-6 gave ≈ 0.5: novelty jumped up as the neighbour got closer.
     """
     rest = [1.0, 1.3, 1.7, 2.0, 2.2, 2.5, 2.9, 3.1, 3.6]
-    values = [lid_from_distances(np.array([[r1, *rest]]), 10, 128)[0] for r1 in
-              (0.5, 1e-2, 1e-6, 1e-12, 1e-100, 0.0)]
+    values = [
+        lid_from_distances(np.array([[r1, *rest]]), 10, 128)[0]
+        for r1 in (0.5, 1e-2, 1e-6, 1e-12, 1e-100, 0.0)
+    ]
     assert all(a > b for a, b in itertools.pairwise(values)), values
     assert values[-2] < 0.1 and values[-1] == 0.0  # log-slow, but towards 0
     dropped = lid_from_distances(np.array([rest]), 10, 128)[0]

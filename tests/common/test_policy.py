@@ -20,16 +20,30 @@ FROSTBITE_ACTIONS = 18
 # code (tf.contrib.layers defaults): ceil(84/4) = 21, then ceil(21/2) = 11, so fc sees
 # 32·11·11 = 3872 inputs. Each VBN has γ and β per feature (batch_norm's scale and centre).
 CNN_LAYERS = [
-    ("conv1.weight", (16, 4, 8, 8)), ("conv1.bias", (16,)),
-    ("vbn1.gamma", (16,)), ("vbn1.beta", (16,)),
-    ("conv2.weight", (32, 16, 4, 4)), ("conv2.bias", (32,)),
-    ("vbn2.gamma", (32,)), ("vbn2.beta", (32,)),
-    ("fc.weight", (256, 3872)), ("fc.bias", (256,)),
-    ("vbn3.gamma", (256,)), ("vbn3.beta", (256,)),
-    ("out.weight", (FROSTBITE_ACTIONS, 256)), ("out.bias", (FROSTBITE_ACTIONS,)),
+    ("conv1.weight", (16, 4, 8, 8)),
+    ("conv1.bias", (16,)),
+    ("vbn1.gamma", (16,)),
+    ("vbn1.beta", (16,)),
+    ("conv2.weight", (32, 16, 4, 4)),
+    ("conv2.bias", (32,)),
+    ("vbn2.gamma", (32,)),
+    ("vbn2.beta", (32,)),
+    ("fc.weight", (256, 3872)),
+    ("fc.bias", (256,)),
+    ("vbn3.gamma", (256,)),
+    ("vbn3.beta", (256,)),
+    ("out.weight", (FROSTBITE_ACTIONS, 256)),
+    ("out.bias", (FROSTBITE_ACTIONS,)),
 ]
-CNN_PARAMS = (16 * 4 * 8 * 8 + 16) + 2 * 16 + (32 * 16 * 4 * 4 + 32) + 2 * 32 \
-    + (256 * 3872 + 256) + 2 * 256 + (18 * 256 + 18)
+CNN_PARAMS = (
+    (16 * 4 * 8 * 8 + 16)
+    + 2 * 16
+    + (32 * 16 * 4 * 4 + 32)
+    + 2 * 32
+    + (256 * 3872 + 256)
+    + 2 * 256
+    + (18 * 256 + 18)
+)
 
 
 def slice_theta(theta: np.ndarray) -> dict[str, torch.Tensor]:
@@ -56,13 +70,18 @@ def test_cnn_layer_shapes() -> None:
     shapes = {}
     for name in ("conv1", "conv2", "fc", "out"):
         getattr(net, name).register_forward_hook(
-            lambda _m, _i, out, name=name: shapes.__setitem__(name, tuple(out.shape)))
+            lambda _m, _i, out, name=name: shapes.__setitem__(name, tuple(out.shape))
+        )
     for vbn in (net.vbn1, net.vbn2, net.vbn3):
         vbn.calibrating = True
     with torch.no_grad():
         net(torch.zeros((2, 4, 84, 84), dtype=torch.uint8))
-    assert shapes == {"conv1": (2, 16, 21, 21), "conv2": (2, 32, 11, 11), "fc": (2, 256),
-                      "out": (2, FROSTBITE_ACTIONS)}
+    assert shapes == {
+        "conv1": (2, 16, 21, 21),
+        "conv2": (2, 32, 11, 11),
+        "fc": (2, 256),
+        "out": (2, FROSTBITE_ACTIONS),
+    }
 
 
 def test_num_params_matches_the_hand_count(cnn_policy: Policy, frostbite_config) -> None:
@@ -247,10 +266,12 @@ def test_vbn_module_normalises_like_batch_norm_on_its_reference() -> None:
     # afterwards the fixed statistics apply to any input, whatever else is in its batch
     y = torch.ones(1, 3, 4, 4)
     expected = (y - x.mean((0, 2, 3)).view(1, -1, 1, 1)) / torch.sqrt(
-        x.var((0, 2, 3), unbiased=False).view(1, -1, 1, 1) + 1e-3)
+        x.var((0, 2, 3), unbiased=False).view(1, -1, 1, 1) + 1e-3
+    )
     np.testing.assert_allclose(vbn(y).numpy(), expected.numpy(), rtol=1e-4, atol=1e-5)
-    np.testing.assert_allclose(vbn(torch.cat([y, 9 * y]))[:1].numpy(), expected.numpy(),
-                               rtol=1e-4, atol=1e-5)
+    np.testing.assert_allclose(
+        vbn(torch.cat([y, 9 * y]))[:1].numpy(), expected.numpy(), rtol=1e-4, atol=1e-5
+    )
 
 
 def test_mlp_policy() -> None:

@@ -23,8 +23,9 @@ from common.tasks import Task
 
 @pytest.fixture(scope="module")
 def frostbite_noise(frostbite_config: Config) -> NoiseTable:
-    return NoiseTable(frostbite_config.strategy.noise_seed,
-                      frostbite_config.strategy.noise_table_size)
+    return NoiseTable(
+        frostbite_config.strategy.noise_seed, frostbite_config.strategy.noise_table_size
+    )
 
 
 @pytest.fixture(scope="module")
@@ -33,8 +34,12 @@ def frostbite_evaluator(frostbite_config, frostbite_ref_batch, frostbite_noise) 
 
 
 def same_result(a: EpisodeResult, b: EpisodeResult) -> bool:
-    return (a.episode_return == b.episode_return and a.length == b.length
-            and a.bc.dtype == b.bc.dtype and np.array_equal(a.bc, b.bc))
+    return (
+        a.episode_return == b.episode_return
+        and a.length == b.length
+        and a.bc.dtype == b.bc.dtype
+        and np.array_equal(a.bc, b.bc)
+    )
 
 
 def test_frostbite_task_gives_the_same_result_every_time(
@@ -73,16 +78,16 @@ def test_perturbed_is_theta_plus_sign_sigma_eps(cartpole_config) -> None:
     eps = evaluator.noise.table[17 : 17 + n]
     for sign in (+1, -1):
         got = evaluator.perturbed(theta, Task(0, 17, sign, 0), 0.1).copy()
-        np.testing.assert_allclose(got, theta + sign * np.float32(0.1) * eps, rtol=1e-6,
-                                   atol=1e-7)
+        np.testing.assert_allclose(got, theta + sign * np.float32(0.1) * eps, rtol=1e-6, atol=1e-7)
     np.testing.assert_array_equal(evaluator.perturbed(theta, Task(0, 17, 0, 0), 0.1), theta)
     with pytest.raises(ValueError, match="sign"):
         evaluator.perturbed(theta, Task(0, 17, 2, 0), 0.1)
 
 
 @pytest.mark.parametrize("length_change", [-1, 1])
-def test_theta_of_the_wrong_length_raises(cartpole_config, frostbite_evaluator,
-                                          length_change: int) -> None:
+def test_theta_of_the_wrong_length_raises(
+    cartpole_config, frostbite_evaluator, length_change: int
+) -> None:
     for evaluator in (Evaluator(cartpole_config(), None), frostbite_evaluator):
         theta = np.zeros(evaluator.policy.num_params + length_change, np.float32)
         with pytest.raises(ValueError, match="θ has length"):
@@ -110,8 +115,9 @@ def test_rollout_with_a_zero_limit_takes_no_step(cartpole_config) -> None:
     np.testing.assert_array_equal(result.bc, env.reset(4))
 
 
-def test_policy_from_config_chooses_by_env(cartpole_config, frostbite_config,
-                                           frostbite_ref_batch) -> None:
+def test_policy_from_config_chooses_by_env(
+    cartpole_config, frostbite_config, frostbite_ref_batch
+) -> None:
     cart = cartpole_config()
     env = env_from_config(cart)
     assert policy_from_config(cart, env, None).num_params == (4 * 8 + 8) + (8 * 2 + 2)

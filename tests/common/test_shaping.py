@@ -82,9 +82,11 @@ RANK_F = np.array([-0.5, 0.5, 0.0, 0.0])
 RANK_N = np.array([1, 0, 3, 2]) / 3 - 0.5
 
 
-@pytest.mark.parametrize(("weight", "expected"), [(1.0, RANK_F), (0.0, RANK_N),
-                                                  (0.5, (RANK_F + RANK_N) / 2)],
-                         ids=["ES", "NS-ES", "NSR-ES"])
+@pytest.mark.parametrize(
+    ("weight", "expected"),
+    [(1.0, RANK_F), (0.0, RANK_N), (0.5, (RANK_F + RANK_N) / 2)],
+    ids=["ES", "NS-ES", "NSR-ES"],
+)
 def test_combine_scores(weight: float, expected: np.ndarray) -> None:
     np.testing.assert_allclose(combine_scores(FITNESS, NOVELTY, weight), expected, atol=1e-15)
 

@@ -42,8 +42,9 @@ def test_gradient_hand_computed_on_a_tiny_table() -> None:
     # Swap the pair's scores: the ε0 term flips sign and the ε2 term appears.
     scores = np.array([-0.5, 0.5, 0.5, -0.5])
     expected = (-1.0 * eps0 + 1.0 * eps2) / 4
-    np.testing.assert_allclose(strategy.gradient(tasks, scores, noise, factor, 3), expected,
-                               rtol=1e-12)
+    np.testing.assert_allclose(
+        strategy.gradient(tasks, scores, noise, factor, 3), expected, rtol=1e-12
+    )
 
 
 def test_gradient_matches_an_explicit_sum_on_random_tasks() -> None:
@@ -60,8 +61,9 @@ def test_gradient_matches_an_explicit_sum_on_random_tasks() -> None:
         expected += score * task.sign * noise.table[task.noise_index : task.noise_index + dim]
     expected /= len(tasks) * sigma
     factor = strategy.gradient_factor(GradientScale.EQ3, len(tasks), sigma)
-    np.testing.assert_allclose(strategy.gradient(tasks, scores, noise, factor, dim), expected,
-                               rtol=1e-10, atol=1e-12)
+    np.testing.assert_allclose(
+        strategy.gradient(tasks, scores, noise, factor, dim), expected, rtol=1e-10, atol=1e-12
+    )
 
 
 # --- Adam ----------------------------------------------------------------------------------
@@ -84,8 +86,9 @@ def textbook_adam(theta, grads, lr, b1, b2, eps):
 
 def test_adam_first_step_by_hand() -> None:
     cfg = config(**{"strategy.learning_rate": 0.1})
-    parent = strategy.Parent(np.array([1.0, -2.0], np.float32), np.zeros(2, np.float32),
-                             np.zeros(2, np.float32))
+    parent = strategy.Parent(
+        np.array([1.0, -2.0], np.float32), np.zeros(2, np.float32), np.zeros(2, np.float32)
+    )
     new = strategy.adam_step(cfg, parent, np.array([0.5, -1.0]))
     # t = 1: m̂ = g, v̂ = g², so the step is lr·g/|g| = ±0.1 (ε = 1e-8 is negligible).
     np.testing.assert_allclose(new.theta, [1.1, -2.1], rtol=1e-6)
@@ -97,14 +100,16 @@ def test_adam_first_step_by_hand() -> None:
 
 
 def test_adam_matches_textbook_adam_over_several_steps() -> None:
-    cfg = config(**{"strategy.learning_rate": 0.01, "strategy.adam_beta1": 0.8,
-                    "strategy.adam_beta2": 0.99})
+    cfg = config(
+        **{"strategy.learning_rate": 0.01, "strategy.adam_beta1": 0.8, "strategy.adam_beta2": 0.99}
+    )
     rng = np.random.default_rng(2)
     theta0 = rng.standard_normal(20)
     grads = [rng.standard_normal(20) for _ in range(6)]
     expected = textbook_adam(theta0, grads, 0.01, 0.8, 0.99, 1e-8)
-    parent = strategy.Parent(theta0.astype(np.float32), np.zeros(20, np.float32),
-                             np.zeros(20, np.float32))
+    parent = strategy.Parent(
+        theta0.astype(np.float32), np.zeros(20, np.float32), np.zeros(20, np.float32)
+    )
     for step, g in enumerate(grads):
         parent = strategy.adam_step(cfg, parent, g)
         np.testing.assert_allclose(parent.theta, expected[step], rtol=1e-5, atol=1e-6)
@@ -117,10 +122,17 @@ def test_adam_matches_textbook_adam_over_several_steps() -> None:
 @pytest.mark.parametrize("seed", [0, 1, 2])
 def test_es_climbs_a_1000_dimensional_quadratic(seed: int) -> None:
     dim, sigma = 1000, 0.1
-    cfg = config(**{"strategy.algorithm": "es", "strategy.population": 100,
-                    "strategy.meta_population": 1, "strategy.learning_rate": 0.05,
-                    "strategy.sigma": sigma, "strategy.l2": 0.0,
-                    "strategy.noise_table_size": 200_000})
+    cfg = config(
+        **{
+            "strategy.algorithm": "es",
+            "strategy.population": 100,
+            "strategy.meta_population": 1,
+            "strategy.learning_rate": 0.05,
+            "strategy.sigma": sigma,
+            "strategy.l2": 0.0,
+            "strategy.noise_table_size": 200_000,
+        }
+    )
     noise = NoiseTable(cfg.strategy.noise_seed + seed, cfg.strategy.noise_table_size)
     target = np.random.default_rng(100 + seed).standard_normal(dim)
     state = strategy.init(cfg, [np.zeros(dim, np.float32)], seed)
@@ -129,8 +141,12 @@ def test_es_climbs_a_1000_dimensional_quadratic(seed: int) -> None:
     for _ in range(100):
         tasks, state = strategy.ask(cfg, state, noise)
         theta = state.parents[0].theta.astype(np.float64)
-        fitness = np.array([-np.sum((theta + t.sign * sigma * noise.get(t.noise_index, dim)
-                                     - target) ** 2) for t in tasks])
+        fitness = np.array(
+            [
+                -np.sum((theta + t.sign * sigma * noise.get(t.noise_index, dim) - target) ** 2)
+                for t in tasks
+            ]
+        )
         state, metrics = strategy.tell(cfg, state, 0, tasks, fitness, zeros, zeros, noise)
         assert math.isfinite(metrics["grad_norm"])
     end = np.linalg.norm(state.parents[0].theta - target)
@@ -156,8 +172,14 @@ LID = np.array([2.0, 2.0, 4.0, 0.0])
     ],
 )
 def test_parent_probabilities_follow_eq_4(algorithm: str, kind: str, expected: list) -> None:
-    cfg = config(**{"strategy.algorithm": algorithm, "novelty.kind": kind,
-                    "novelty.hybrid_knn_weight": 0.3, "strategy.meta_population": 4})
+    cfg = config(
+        **{
+            "strategy.algorithm": algorithm,
+            "novelty.kind": kind,
+            "novelty.hybrid_knn_weight": 0.3,
+            "strategy.meta_population": 4,
+        }
+    )
     probs = strategy.parent_probabilities(cfg, fresh_state(cfg), KNN, LID)
     np.testing.assert_allclose(probs, expected, atol=1e-15)
     assert probs.sum() == pytest.approx(1.0)
@@ -165,33 +187,42 @@ def test_parent_probabilities_follow_eq_4(algorithm: str, kind: str, expected: l
 
 @pytest.mark.parametrize("kind", ["knn", "lid", "hybrid"])
 def test_all_zero_novelty_gives_uniform_parents(kind: str) -> None:
-    cfg = config(**{"strategy.algorithm": "nsr-es", "novelty.kind": kind,
-                    "strategy.meta_population": 3})
+    cfg = config(
+        **{"strategy.algorithm": "nsr-es", "novelty.kind": kind, "strategy.meta_population": 3}
+    )
     probs = strategy.parent_probabilities(cfg, fresh_state(cfg), np.zeros(3), np.zeros(3))
     np.testing.assert_allclose(probs, [1 / 3] * 3)
 
 
 def test_hybrid_with_one_zero_novelty_kind_stays_a_distribution() -> None:
-    cfg = config(**{"novelty.kind": "hybrid", "novelty.hybrid_knn_weight": 0.5,
-                    "strategy.meta_population": 2})
-    probs = strategy.parent_probabilities(cfg, fresh_state(cfg), np.array([1.0, 3.0]),
-                                          np.zeros(2))
+    cfg = config(
+        **{
+            "novelty.kind": "hybrid",
+            "novelty.hybrid_knn_weight": 0.5,
+            "strategy.meta_population": 2,
+        }
+    )
+    probs = strategy.parent_probabilities(cfg, fresh_state(cfg), np.array([1.0, 3.0]), np.zeros(2))
     # 0.5·[¼, ¾] + 0.5·uniform
     np.testing.assert_allclose(probs, [0.375, 0.625])
 
 
 def test_novelty_probabilities_normalise_and_fall_back_to_uniform() -> None:
-    np.testing.assert_array_equal(strategy.novelty_probabilities(np.array([1.0, 3.0, 0.0, 4.0])),
-                                  [1 / 8, 3 / 8, 0.0, 4 / 8])
+    np.testing.assert_array_equal(
+        strategy.novelty_probabilities(np.array([1.0, 3.0, 0.0, 4.0])), [1 / 8, 3 / 8, 0.0, 4 / 8]
+    )
     np.testing.assert_array_equal(strategy.novelty_probabilities(np.zeros(4)), [0.25] * 4)
     np.testing.assert_array_equal(strategy.novelty_probabilities(np.array([5.0])), [1.0])
 
 
-@pytest.mark.parametrize(("weight", "expected"), [
-    (1.0, [1 / 8, 3 / 8, 0.0, 4 / 8]),  # KNN's eq. 4 alone
-    (0.0, [2 / 8, 2 / 8, 4 / 8, 0.0]),  # LID's eq. 4 alone
-    (0.25, [0.25 / 8 + 1.5 / 8, 0.75 / 8 + 1.5 / 8, 3 / 8, 1 / 8]),
-])
+@pytest.mark.parametrize(
+    ("weight", "expected"),
+    [
+        (1.0, [1 / 8, 3 / 8, 0.0, 4 / 8]),  # KNN's eq. 4 alone
+        (0.0, [2 / 8, 2 / 8, 4 / 8, 0.0]),  # LID's eq. 4 alone
+        (0.25, [0.25 / 8 + 1.5 / 8, 0.75 / 8 + 1.5 / 8, 3 / 8, 1 / 8]),
+    ],
+)
 def test_hybrid_parent_probabilities_mix_the_two_eq_4_distributions(
     weight: float, expected: list[float]
 ) -> None:
@@ -206,8 +237,9 @@ def test_hybrid_parent_probabilities_exact_and_degenerate() -> None:
     # bit for bit the mix parent selection used before it had a name
     got = strategy.hybrid_parent_probabilities(KNN, LID, 0.3)
     assert got.tobytes() == (0.3 * (KNN / KNN.sum()) + 0.7 * (LID / LID.sum())).tobytes()
-    np.testing.assert_array_equal(strategy.hybrid_parent_probabilities(np.zeros(3), np.zeros(3),
-                                                                       0.6), [1 / 3] * 3)
+    np.testing.assert_array_equal(
+        strategy.hybrid_parent_probabilities(np.zeros(3), np.zeros(3), 0.6), [1 / 3] * 3
+    )
     for bad in (-0.1, 1.5):
         with pytest.raises(ValueError, match="knn_weight"):
             strategy.hybrid_parent_probabilities(KNN, LID, bad)
@@ -281,11 +313,18 @@ def test_eval_tasks_are_unperturbed_with_distinct_seeds() -> None:
     assert len({t.episode_seed for t in tasks}) == 4
 
 
-@pytest.mark.parametrize(("algorithm", "weight"),
-                         [("es", 1.0), ("ns-es", 0.0), ("nsr-es", 0.5), ("nsra-es", 0.8)])
+@pytest.mark.parametrize(
+    ("algorithm", "weight"), [("es", 1.0), ("ns-es", 0.0), ("nsr-es", 0.5), ("nsra-es", 0.8)]
+)
 def test_init_sets_the_reward_weight(algorithm: str, weight: float) -> None:
-    cfg = config(**{"strategy.algorithm": algorithm, "strategy.nsra_weight": 0.8,
-                    "novelty.hybrid_knn_weight": 0.3, "strategy.meta_population": 2})
+    cfg = config(
+        **{
+            "strategy.algorithm": algorithm,
+            "strategy.nsra_weight": 0.8,
+            "novelty.hybrid_knn_weight": 0.3,
+            "strategy.meta_population": 2,
+        }
+    )
     state = fresh_state(cfg)
     assert state.reward_weight == weight
     assert state.knn_weight == 0.3
@@ -310,8 +349,7 @@ def test_init_copies_theta() -> None:
 
 
 def test_tell_updates_only_the_chosen_parent() -> None:
-    cfg = config(**{"strategy.population": 6, "strategy.meta_population": 3,
-                    "strategy.sigma": 0.1})
+    cfg = config(**{"strategy.population": 6, "strategy.meta_population": 3, "strategy.sigma": 0.1})
     noise = NoiseTable(1, 10_000)
     state = fresh_state(cfg, dim=20)
     tasks, state = strategy.ask(cfg, state, noise)
@@ -327,7 +365,8 @@ def test_tell_updates_only_the_chosen_parent() -> None:
     assert metrics["knn_mean"] == pytest.approx(knn.mean())
     assert metrics["lid_mean"] == pytest.approx(lid.mean())
     assert metrics["update_norm"] == pytest.approx(
-        float(np.linalg.norm(new.parents[1].theta - state.parents[1].theta)))
+        float(np.linalg.norm(new.parents[1].theta - state.parents[1].theta))
+    )
     # The step follows the shaped-score gradient minus weight decay, through Adam's first step.
     scores = strategy.shaped_scores(cfg, state, returns, knn, lid)
     raw = strategy.gradient(tasks, scores, noise, 1.0 / len(tasks), 20)  # published: 1/n
@@ -369,8 +408,14 @@ RANK_L = np.array([2, 0, 1, 3]) / 3 - 0.5
     ],
 )
 def test_shaped_scores(algorithm: str, kind: str, expected) -> None:
-    cfg = config(**{"strategy.algorithm": algorithm, "novelty.kind": kind,
-                    "novelty.hybrid_knn_weight": 0.25, "strategy.meta_population": 1})
+    cfg = config(
+        **{
+            "strategy.algorithm": algorithm,
+            "novelty.kind": kind,
+            "novelty.hybrid_knn_weight": 0.25,
+            "strategy.meta_population": 1,
+        }
+    )
     got = strategy.shaped_scores(cfg, fresh_state(cfg), RETURNS, KNN4, LID4)
     if expected is None:
         mix = 0.25 * RANK_K + 0.75 * RANK_L  # [0.083, −0.125, 0, 0.167] → ranks [2, 0, 1, 3]
@@ -411,9 +456,15 @@ STALLS = [0, 0, 0, 1, 2, 0, 1, 2, 0, 0]
 
 
 def test_nsra_weight_rises_on_improvement_and_falls_after_patience() -> None:
-    cfg = config(**{"strategy.algorithm": "nsra-es", "strategy.nsra_weight": 0.5,
-                    "strategy.nsra_delta": 0.1, "strategy.patience": 3,
-                    "strategy.meta_population": 1})
+    cfg = config(
+        **{
+            "strategy.algorithm": "nsra-es",
+            "strategy.nsra_weight": 0.5,
+            "strategy.nsra_delta": 0.1,
+            "strategy.patience": 3,
+            "strategy.meta_population": 1,
+        }
+    )
     got = adapt_run(cfg, RETURNS_SEQ)
     expected_w = 0.5 + 0.1 * np.cumsum(STEPS)
     np.testing.assert_allclose([g[0] for g in got], expected_w, atol=1e-12)
@@ -422,19 +473,34 @@ def test_nsra_weight_rises_on_improvement_and_falls_after_patience() -> None:
 
 
 def test_hybrid_knn_weight_rises_on_improvement_and_falls_after_patience() -> None:
-    cfg = config(**{"strategy.algorithm": "nsr-es", "novelty.kind": "hybrid",
-                    "novelty.hybrid_knn_weight": 0.5, "novelty.hybrid_delta": 0.1,
-                    "strategy.patience": 3, "strategy.meta_population": 1})
+    cfg = config(
+        **{
+            "strategy.algorithm": "nsr-es",
+            "novelty.kind": "hybrid",
+            "novelty.hybrid_knn_weight": 0.5,
+            "novelty.hybrid_delta": 0.1,
+            "strategy.patience": 3,
+            "strategy.meta_population": 1,
+        }
+    )
     got = adapt_run(cfg, RETURNS_SEQ)
     np.testing.assert_allclose([g[1] for g in got], 0.5 + 0.1 * np.cumsum(STEPS), atol=1e-12)
     assert all(g[0] == 0.5 for g in got)  # NSR-ES keeps w = ½
 
 
 def test_adaptive_weights_stay_in_the_unit_interval() -> None:
-    cfg = config(**{"strategy.algorithm": "nsra-es", "novelty.kind": "hybrid",
-                    "strategy.nsra_weight": 0.95, "strategy.nsra_delta": 0.1,
-                    "novelty.hybrid_knn_weight": 0.05, "novelty.hybrid_delta": 0.1,
-                    "strategy.patience": 1, "strategy.meta_population": 1})
+    cfg = config(
+        **{
+            "strategy.algorithm": "nsra-es",
+            "novelty.kind": "hybrid",
+            "strategy.nsra_weight": 0.95,
+            "strategy.nsra_delta": 0.1,
+            "novelty.hybrid_knn_weight": 0.05,
+            "novelty.hybrid_delta": 0.1,
+            "strategy.patience": 1,
+            "strategy.meta_population": 1,
+        }
+    )
     up = adapt_run(cfg, [1.0, 2.0, 3.0])
     assert [g[0] for g in up] == [1.0, 1.0, 1.0]
     down = adapt_run(cfg, [1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0])
@@ -444,15 +510,17 @@ def test_adaptive_weights_stay_in_the_unit_interval() -> None:
 
 @pytest.mark.parametrize("algorithm", ["es", "ns-es", "nsr-es"])
 def test_fixed_algorithms_keep_their_weight(algorithm: str) -> None:
-    cfg = config(**{"strategy.algorithm": algorithm, "strategy.patience": 1,
-                    "strategy.meta_population": 1})
+    cfg = config(
+        **{"strategy.algorithm": algorithm, "strategy.patience": 1, "strategy.meta_population": 1}
+    )
     weights = {g[0] for g in adapt_run(cfg, RETURNS_SEQ)}
     assert weights == {strategy.FIXED_REWARD_WEIGHT[cfg.strategy.algorithm]}
 
 
 def test_record_eval_stores_the_bc_and_grows_the_archive_count() -> None:
-    cfg = config(**{"strategy.meta_population": 2, "strategy.algorithm": "nsra-es",
-                    "strategy.patience": 1})
+    cfg = config(
+        **{"strategy.meta_population": 2, "strategy.algorithm": "nsra-es", "strategy.patience": 1}
+    )
     state = fresh_state(cfg)
     bc = np.arange(4, dtype=np.float32)
     state = strategy.record_eval(cfg, state, 1, 7.5, bc, adapt=False)
@@ -473,10 +541,15 @@ def test_record_eval_stores_the_bc_and_grows_the_archive_count() -> None:
 
 def l2_share(scale: str) -> float:
     """|l2·θ| / |g| for Frostbite's published-init θ and one fixed generation of 200 scores."""
-    cfg = load_config("frostbite-lid", {
-        "strategy.population": 200, "strategy.gradient_scale": scale,
-        "strategy.noise_table_size": 2_000_000, "policy.ref_batch_size": 2,
-    })
+    cfg = load_config(
+        "frostbite-lid",
+        {
+            "strategy.population": 200,
+            "strategy.gradient_scale": scale,
+            "strategy.noise_table_size": 2_000_000,
+            "policy.ref_batch_size": 2,
+        },
+    )
     from common.experiment import initial_thetas
     from common.policy import AtariNet, Policy
 

@@ -70,8 +70,12 @@ def test_late_duplicate_stale_and_unknown_results_are_dropped_and_counted() -> N
     assert board.submit(4, 1, "a", "old") == "old-job"
     assert board.submit(6, 1, "a", "future") == "unknown-job"
     assert board.submit(5, 7, "a", "nope") == "unknown-task"
-    assert dict(board.dropped) == {"duplicate": 1, "old-job": 1, "unknown-job": 1,
-                                   "unknown-task": 1}
+    assert dict(board.dropped) == {
+        "duplicate": 1,
+        "old-job": 1,
+        "unknown-job": 1,
+        "unknown-task": 1,
+    }
     assert board.results == {0: "first"}
 
 
@@ -110,8 +114,9 @@ def test_a_lone_worker_gets_back_the_task_whose_lease_it_let_expire() -> None:
 
 def test_an_idle_worker_gets_a_backup_of_a_task_held_too_long() -> None:
     clock = FakeClock()
-    board: TaskBoard[str] = TaskBoard(job_id=0, num_tasks=2, lease_s=600.0, clock=clock,
-                                      backup_after_s=10.0)
+    board: TaskBoard[str] = TaskBoard(
+        job_id=0, num_tasks=2, lease_s=600.0, clock=clock, backup_after_s=10.0
+    )
     assert board.claim("ghost", 0, 1) == [0]
     assert board.claim("honest", 0, 1) == [1]
     assert board.submit(0, 1, "honest", "r1") == "accepted"
@@ -159,8 +164,7 @@ def test_disagreeing_results_are_a_conflict_settled_by_the_caller() -> None:
 
 def test_a_check_no_other_worker_can_take_is_an_orphan() -> None:
     clock = FakeClock()
-    board: TaskBoard[str] = TaskBoard(job_id=0, num_tasks=2, verify=frozenset({0, 1}),
-                                      clock=clock)
+    board: TaskBoard[str] = TaskBoard(job_id=0, num_tasks=2, verify=frozenset({0, 1}), clock=clock)
     assert board.claim("only", 0, 5) == [0, 1]
     board.submit(0, 0, "only", "r0")
     assert board.orphans({"only"}, after_s=5.0) == []  # another worker may yet come

@@ -32,19 +32,35 @@ def ram_sequence(steps: int) -> np.ndarray:
 def job(**overrides: Any) -> wire.Job:
     """A valid Job; keyword overrides replace fields."""
     fields: dict[str, Any] = {
-        "run": RUN, "job_id": 3, "generation": 1, "phase": "train", "parent": 2,
-        "theta": RNG.standard_normal(1000).astype(np.float32), "archive_version": 5,
+        "run": RUN,
+        "job_id": 3,
+        "generation": 1,
+        "phase": "train",
+        "parent": 2,
+        "theta": RNG.standard_normal(1000).astype(np.float32),
+        "archive_version": 5,
         "tasks": [Task(i, 17 * i, 1 - 2 * (i % 2), 2**63 - 1 - i) for i in range(4)],
-        "sigma": 0.02, "timestep_limit": 2000}
+        "sigma": 0.02,
+        "timestep_limit": 2000,
+    }
     return wire.Job(**{**fields, **overrides})
 
 
 def result(**overrides: Any) -> wire.Result:
     """A valid Result carrying a RAM-sequence BC."""
     fields: dict[str, Any] = {
-        "run": RUN, "worker": "host.lab-12-ab", "job_id": 3, "generation": 1, "task_id": 2,
-        "episode_return": -12.5, "length": 40, "bc": ram_sequence(40), "knn": 3.5, "lid": 0.25,
-        "steps_per_s": 900.0}
+        "run": RUN,
+        "worker": "host.lab-12-ab",
+        "job_id": 3,
+        "generation": 1,
+        "task_id": 2,
+        "episode_return": -12.5,
+        "length": 40,
+        "bc": ram_sequence(40),
+        "knn": 3.5,
+        "lid": 0.25,
+        "steps_per_s": 900.0,
+    }
     return wire.Result(**{**fields, **overrides})
 
 
@@ -53,14 +69,32 @@ def test_core_tasks_and_phases_travel_as_plain_ints_and_strings() -> None:
     # episode_seed] (numpy ints as plain ints), a phase its value, byte for byte.
     theta = np.zeros(3, np.float32)
     tasks = [Task(0, np.int64(7), 1, 2**63 - 1), Task(1, 7, np.int8(-1), 5)]
-    msg = wire.Job(run=RUN, job_id=1, generation=0, phase=Phase.TRAIN, parent=0, theta=theta,
-                   archive_version=0, tasks=tasks, sigma=0.5, timestep_limit=9)
+    msg = wire.Job(
+        run=RUN,
+        job_id=1,
+        generation=0,
+        phase=Phase.TRAIN,
+        parent=0,
+        theta=theta,
+        archive_version=0,
+        tasks=tasks,
+        sigma=0.5,
+        timestep_limit=9,
+    )
     expected = {
-        "v": wire.SCHEMA_VERSION, "type": "Job", "run": RUN, "job_id": 1, "generation": 0,
-        "phase": "train", "parent": 0,
+        "v": wire.SCHEMA_VERSION,
+        "type": "Job",
+        "run": RUN,
+        "job_id": 1,
+        "generation": 0,
+        "phase": "train",
+        "parent": 0,
         "theta": {"dtype": "float32", "shape": [3], "data": theta.tobytes()},
-        "archive_version": 0, "tasks": [[0, 7, 1, 2**63 - 1], [1, 7, -1, 5]], "sigma": 0.5,
-        "timestep_limit": 9}
+        "archive_version": 0,
+        "tasks": [[0, 7, 1, 2**63 - 1], [1, 7, -1, 5]],
+        "sigma": 0.5,
+        "timestep_limit": 9,
+    }
     assert msg.to_bytes() == msgpack.packb(expected, use_bin_type=True)
     back = wire.Job.from_bytes(msg.to_bytes())
     assert back.phase is Phase.TRAIN and back.tasks == (Task(0, 7, 1, 2**63 - 1), Task(1, 7, -1, 5))
@@ -72,10 +106,17 @@ def every_message() -> list[wire.Message]:
     """One valid instance of every message type."""
     bcs = [ram_sequence(30), RNG.standard_normal(4).astype(np.float32)]
     return [
-        wire.Spec(run=RUN, config={"env": {"id": "Frostbite", "frame_skip": 4},
-                                   "novelty": {"k": 10, "weights": [0.5, 1.0]}, "flag": True},
-                  num_params=1000, ref_batch=RNG.integers(0, 256, (2, 4, 8, 8), dtype=np.uint8),
-                  created=1.7e9),
+        wire.Spec(
+            run=RUN,
+            config={
+                "env": {"id": "Frostbite", "frame_skip": 4},
+                "novelty": {"k": 10, "weights": [0.5, 1.0]},
+                "flag": True,
+            },
+            num_params=1000,
+            ref_batch=RNG.integers(0, 256, (2, 4, 8, 8), dtype=np.uint8),
+            created=1.7e9,
+        ),
         wire.Spec(run=RUN, config={}, num_params=4, ref_batch=None, created=0.0),
         job(),
         wire.Claim(run=RUN, worker="w1", job_id=3, max_tasks=8),
@@ -89,9 +130,18 @@ def every_message() -> list[wire.Message]:
         wire.ArchiveAdd(run=RUN, index=12, bc=ram_sequence(5), generation=4, parent=1),
         wire.ArchiveAck(run=RUN, index=12, size=13, duplicate=False),
         wire.ArchiveInfo(run=RUN, size=13, k=10, path="/data/runs/run-1/archive"),
-        wire.Status(run=RUN, generation=4, phase="eval", done=3, total=10, workers=2,
-                    archive_size=13, last_returns=[1.0, -2.5, 3.25], best_return=80.0,
-                    elapsed_s=12.5),
+        wire.Status(
+            run=RUN,
+            generation=4,
+            phase="eval",
+            done=3,
+            total=10,
+            workers=2,
+            archive_size=13,
+            last_returns=[1.0, -2.5, 3.25],
+            best_return=80.0,
+            elapsed_s=12.5,
+        ),
         wire.Error(run=RUN, reason="archive version 99 does not exist (size 13)"),
     ]
 
@@ -130,15 +180,19 @@ def test_pack_bc_round_trips_random_ram_exactly(steps: int) -> None:
     np.testing.assert_array_equal(back, bc)
 
 
-@pytest.mark.parametrize("bc", [
-    np.zeros((0, 128), np.uint8),
-    RNG.integers(0, 256, 128, dtype=np.uint8),
-    RNG.integers(0, 256, (9, 3), dtype=np.uint8),
-    RNG.standard_normal(4).astype(np.float32),
-    RNG.standard_normal((6, 2)).astype(np.float32),
-    RNG.standard_normal(5),
-    RNG.standard_normal((3, 7)),
-], ids=lambda a: f"{a.dtype}{list(a.shape)}")
+@pytest.mark.parametrize(
+    "bc",
+    [
+        np.zeros((0, 128), np.uint8),
+        RNG.integers(0, 256, 128, dtype=np.uint8),
+        RNG.integers(0, 256, (9, 3), dtype=np.uint8),
+        RNG.standard_normal(4).astype(np.float32),
+        RNG.standard_normal((6, 2)).astype(np.float32),
+        RNG.standard_normal(5),
+        RNG.standard_normal((3, 7)),
+    ],
+    ids=lambda a: f"{a.dtype}{list(a.shape)}",
+)
 def test_pack_bc_round_trips_other_bcs_exactly(bc: np.ndarray) -> None:
     back = wire.unpack_bc(wire.pack_bc(bc))
     assert back.dtype == bc.dtype and back.shape == bc.shape
@@ -222,28 +276,33 @@ def test_version_and_type_are_checked() -> None:
 def test_missing_and_extra_fields_are_named() -> None:
     raises(tampered(job(), lambda b: b.pop("sigma")), r"^Job: missing field\(s\) sigma$")
     raises(tampered(job(), lambda b: b.update(bogus=1)), r"^Job: unexpected field\(s\) bogus$")
-    raises(tampered(job(), lambda b: (b.pop("tasks"), b.update(extra=0))),
-           r"missing field\(s\) tasks; unexpected field\(s\) extra")
+    raises(
+        tampered(job(), lambda b: (b.pop("tasks"), b.update(extra=0))),
+        r"missing field\(s\) tasks; unexpected field\(s\) extra",
+    )
 
 
-@pytest.mark.parametrize(("field", "value", "match"), [
-    ("job_id", "3", r"Job.job_id: expected an int, got str"),
-    ("job_id", True, r"Job.job_id: expected an int, got bool"),
-    ("job_id", -1, r"Job.job_id: -1 is outside \[0, "),
-    ("generation", 2**63, r"Job.generation: 9223372036854775808 is outside"),
-    ("phase", "dance", r"Job.phase: 'dance' is not one of init, train, eval, done"),
-    ("phase", "done", r"Job.phase: 'done' is a Status phase"),
-    ("sigma", 0.0, r"Job.sigma: 0.0 must be > 0"),
-    ("sigma", float("nan"), r"Job.sigma: nan is not a finite number"),
-    ("timestep_limit", 0, r"Job.timestep_limit: 0 is outside \[1, "),
-    ("tasks", [[0, 1, 2, 3]], r"Job.tasks\[0\]: Task.sign: 2 is outside \[-1, 1\]"),
-    ("tasks", [[0, 1, 1]], r"Job.tasks\[0\]: expected \[task_id, noise_index, sign"),
-    ("tasks", [[0, 1, 1, 5], [0, 2, -1, 5]], r"Job.tasks: task ids are not unique"),
-    ("tasks", {"0": 1}, r"Job.tasks: expected a list, got dict"),
-    ("run", "bad run!", r"Job.run: 'bad run!' is not a valid run id"),
-    ("run", "a/b", r"not a valid run id"),
-    ("theta", msgpack.ExtType(1, b"x"), r"Job.theta: expected an array map, got ExtType"),
-])
+@pytest.mark.parametrize(
+    ("field", "value", "match"),
+    [
+        ("job_id", "3", r"Job.job_id: expected an int, got str"),
+        ("job_id", True, r"Job.job_id: expected an int, got bool"),
+        ("job_id", -1, r"Job.job_id: -1 is outside \[0, "),
+        ("generation", 2**63, r"Job.generation: 9223372036854775808 is outside"),
+        ("phase", "dance", r"Job.phase: 'dance' is not one of init, train, eval, done"),
+        ("phase", "done", r"Job.phase: 'done' is a Status phase"),
+        ("sigma", 0.0, r"Job.sigma: 0.0 must be > 0"),
+        ("sigma", float("nan"), r"Job.sigma: nan is not a finite number"),
+        ("timestep_limit", 0, r"Job.timestep_limit: 0 is outside \[1, "),
+        ("tasks", [[0, 1, 2, 3]], r"Job.tasks\[0\]: Task.sign: 2 is outside \[-1, 1\]"),
+        ("tasks", [[0, 1, 1]], r"Job.tasks\[0\]: expected \[task_id, noise_index, sign"),
+        ("tasks", [[0, 1, 1, 5], [0, 2, -1, 5]], r"Job.tasks: task ids are not unique"),
+        ("tasks", {"0": 1}, r"Job.tasks: expected a list, got dict"),
+        ("run", "bad run!", r"Job.run: 'bad run!' is not a valid run id"),
+        ("run", "a/b", r"not a valid run id"),
+        ("theta", msgpack.ExtType(1, b"x"), r"Job.theta: expected an array map, got ExtType"),
+    ],
+)
 def test_bad_job_fields_are_named(field: str, value: object, match: str) -> None:
     raises(tampered(job(), lambda b: b.update({field: value})), match)
 
@@ -252,75 +311,144 @@ def _theta_map(**changes: Any) -> dict[str, Any]:
     return {**wire.pack_array(np.arange(10, dtype=np.float32)), **changes}
 
 
-@pytest.mark.parametrize(("theta", "match"), [
-    (wire.pack_array(np.arange(10, dtype=np.float64)),
-     r"Job.theta: dtype float64 not allowed here \(expected float32\)"),
-    (_theta_map(dtype="object"), r"Job.theta: dtype 'object' is not allowed"),
-    (_theta_map(data=b"\x00" * 36), r"Job.theta: data has 36 bytes but float32 shape \[10\] "
-                                     r"needs 40"),
-    (_theta_map(shape=[5, 2]), r"Job.theta: expected 1-D, got shape \[5, 2\]"),
-    (_theta_map(shape=[wire.MAX_THETA + 1]), r"Job.theta: 50000001 entries > cap 50000000"),
-    (_theta_map(shape=[2**40, 2**40]), r"needs \d+ bytes > MAX_PAYLOAD"),
-    (_theta_map(shape=[-10]), r"shape must hold non-negative ints"),
-    (_theta_map(data="text"), r"data must be bytes, got str"),
-    (_theta_map(pickle=True), r"array map has unexpected keys \['pickle'\]"),
-    (_theta_map(z=True), r"corrupt zlib data"),
-    (_theta_map(z=1), r"z must be a bool"),
-    (_theta_map(z=True, data=zlib.compress(bytes(4000))), r"does not inflate to exactly 40"),
-    (_theta_map(delta="sub"), r"delta 'sub' is only defined as 'sub' on uint8"),
-    (wire.pack_array(np.array([1.0, np.nan], np.float32)), r"Job.theta: contains NaN or inf"),
-])
+@pytest.mark.parametrize(
+    ("theta", "match"),
+    [
+        (
+            wire.pack_array(np.arange(10, dtype=np.float64)),
+            r"Job.theta: dtype float64 not allowed here \(expected float32\)",
+        ),
+        (_theta_map(dtype="object"), r"Job.theta: dtype 'object' is not allowed"),
+        (
+            _theta_map(data=b"\x00" * 36),
+            r"Job.theta: data has 36 bytes but float32 shape \[10\] "
+            r"needs 40",
+        ),
+        (_theta_map(shape=[5, 2]), r"Job.theta: expected 1-D, got shape \[5, 2\]"),
+        (_theta_map(shape=[wire.MAX_THETA + 1]), r"Job.theta: 50000001 entries > cap 50000000"),
+        (_theta_map(shape=[2**40, 2**40]), r"needs \d+ bytes > MAX_PAYLOAD"),
+        (_theta_map(shape=[-10]), r"shape must hold non-negative ints"),
+        (_theta_map(data="text"), r"data must be bytes, got str"),
+        (_theta_map(pickle=True), r"array map has unexpected keys \['pickle'\]"),
+        (_theta_map(z=True), r"corrupt zlib data"),
+        (_theta_map(z=1), r"z must be a bool"),
+        (_theta_map(z=True, data=zlib.compress(bytes(4000))), r"does not inflate to exactly 40"),
+        (_theta_map(delta="sub"), r"delta 'sub' is only defined as 'sub' on uint8"),
+        (wire.pack_array(np.array([1.0, np.nan], np.float32)), r"Job.theta: contains NaN or inf"),
+    ],
+)
 def test_bad_theta_arrays_are_named(theta: dict[str, Any], match: str) -> None:
     raises(tampered(job(), lambda b: b.update(theta=theta)), match)
 
 
-@pytest.mark.parametrize(("field", "value", "match"), [
-    ("episode_return", float("nan"), r"Result.episode_return: nan is not a finite number"),
-    ("episode_return", float("inf"), r"Result.episode_return: inf is not a finite number"),
-    ("knn", -0.5, r"Result.knn: -0.5 must be >= 0.0"),
-    ("worker", "w/1", r"Result.worker: 'w/1' is not a valid id"),
-    ("bc", {**wire.pack_bc(np.zeros((4, 128), np.uint8)), "shape": [wire.MAX_BC_STEPS + 1, 128]},
-     r"Result.bc: BC shape \[100001, 128\] exceeds MAX_BC_STEPS"),
-    ("bc", wire.pack_array(np.zeros((2, 2, 2), np.uint8)),
-     r"Result.bc: a BC is a 1-D or 2-D uint8/float32/float64 array, got uint8\[2, 2, 2\]"),
-    ("bc", wire.pack_array(np.zeros(3, np.int64)), r"Result.bc: a BC is a 1-D or 2-D"),
-    ("bc", wire.pack_array(np.array([np.inf], np.float32)), r"Result.bc: BC contains NaN or inf"),
-])
+@pytest.mark.parametrize(
+    ("field", "value", "match"),
+    [
+        ("episode_return", float("nan"), r"Result.episode_return: nan is not a finite number"),
+        ("episode_return", float("inf"), r"Result.episode_return: inf is not a finite number"),
+        ("knn", -0.5, r"Result.knn: -0.5 must be >= 0.0"),
+        ("worker", "w/1", r"Result.worker: 'w/1' is not a valid id"),
+        (
+            "bc",
+            {**wire.pack_bc(np.zeros((4, 128), np.uint8)), "shape": [wire.MAX_BC_STEPS + 1, 128]},
+            r"Result.bc: BC shape \[100001, 128\] exceeds MAX_BC_STEPS",
+        ),
+        (
+            "bc",
+            wire.pack_array(np.zeros((2, 2, 2), np.uint8)),
+            r"Result.bc: a BC is a 1-D or 2-D uint8/float32/float64 array, got uint8\[2, 2, 2\]",
+        ),
+        ("bc", wire.pack_array(np.zeros(3, np.int64)), r"Result.bc: a BC is a 1-D or 2-D"),
+        (
+            "bc",
+            wire.pack_array(np.array([np.inf], np.float32)),
+            r"Result.bc: BC contains NaN or inf",
+        ),
+    ],
+)
 def test_bad_result_fields_are_named(field: str, value: object, match: str) -> None:
     raises(tampered(result(), lambda b: b.update({field: value})), match)
 
 
-@pytest.mark.parametrize(("make", "match"), [
-    (lambda: result(episode_return=float("nan")),
-     r"Result.episode_return: nan is not a finite number"),
-    (lambda: wire.Claim(run=RUN, worker="w", job_id=0, max_tasks=0),
-     r"Claim.max_tasks: 0 is outside \[1, 1024\]"),
-    (lambda: wire.Claim(run=RUN, worker="w", job_id=0, max_tasks=1025), r"outside \[1, 1024\]"),
-    (lambda: wire.Grant(run=RUN, job_id=0, task_ids=[1, 1], lease_s=1), r"not unique"),
-    (lambda: wire.Grant(run=RUN, job_id=0, task_ids=[], lease_s=-1), r"Grant.lease_s: -1.0 must"),
-    (lambda: wire.NoveltyQuery(run=RUN, version=0, k=1, bcs=[], exclude=None),
-     r"NoveltyQuery.bcs: 0 items, expected 1..16"),
-    (lambda: wire.NoveltyQuery(run=RUN, version=0, k=1, bcs=[np.zeros(2, np.float32)],
-                               exclude=[1, 2]), r"NoveltyQuery.exclude: 2 entries for 1 BCs"),
-    (lambda: wire.NoveltyQuery(run=RUN, version=0, k=1, bcs=[np.zeros(2, np.float32)],
-                               exclude=[-2]), r"NoveltyQuery.exclude\[0\]: -2 is outside"),
-    (lambda: wire.NoveltyReply(run=RUN, version=0, knn=[1.0], lid=[1.0, 2.0]),
-     r"NoveltyReply: knn has 1 entries, lid 2"),
-    (lambda: wire.NoveltyReply(run=RUN, version=0, knn=[-1.0], lid=[1.0]),
-     r"NoveltyReply.knn: has entries < 0.0"),
-    (lambda: wire.Status(run=RUN, generation=0, phase="train", done=0, total=0, workers=0,
-                         archive_size=0, last_returns=[0.0] * 65, best_return=0.0,
-                         elapsed_s=0.0), r"Status.last_returns: 65 items, expected 0..64"),
-    (lambda: wire.Spec(run=RUN, config={"a": {1: 2}}, num_params=1, ref_batch=None, created=0),
-     r"Spec.config.a: map key 1 is not a string"),
-    (lambda: wire.Spec(run=RUN, config={"a": b"x"}, num_params=1, ref_batch=None, created=0),
-     r"Spec.config.a: bytes is not a plain config value"),
-    (lambda: wire.Spec(run=RUN, config={}, num_params=1, created=0,
-                       ref_batch=np.zeros(3, np.float64)),
-     r"Spec.ref_batch: dtype float64 not allowed here \(expected float32 or uint8\)"),
-    (lambda: wire.ArchiveAck(run=RUN, index=0, size=1, duplicate=1), r"expected a bool, got int"),
-    (lambda: wire.Error(run=RUN, reason="x" * 5000), r"Error.reason: expected a string of at"),
-])
+@pytest.mark.parametrize(
+    ("make", "match"),
+    [
+        (
+            lambda: result(episode_return=float("nan")),
+            r"Result.episode_return: nan is not a finite number",
+        ),
+        (
+            lambda: wire.Claim(run=RUN, worker="w", job_id=0, max_tasks=0),
+            r"Claim.max_tasks: 0 is outside \[1, 1024\]",
+        ),
+        (lambda: wire.Claim(run=RUN, worker="w", job_id=0, max_tasks=1025), r"outside \[1, 1024\]"),
+        (lambda: wire.Grant(run=RUN, job_id=0, task_ids=[1, 1], lease_s=1), r"not unique"),
+        (
+            lambda: wire.Grant(run=RUN, job_id=0, task_ids=[], lease_s=-1),
+            r"Grant.lease_s: -1.0 must",
+        ),
+        (
+            lambda: wire.NoveltyQuery(run=RUN, version=0, k=1, bcs=[], exclude=None),
+            r"NoveltyQuery.bcs: 0 items, expected 1..16",
+        ),
+        (
+            lambda: wire.NoveltyQuery(
+                run=RUN, version=0, k=1, bcs=[np.zeros(2, np.float32)], exclude=[1, 2]
+            ),
+            r"NoveltyQuery.exclude: 2 entries for 1 BCs",
+        ),
+        (
+            lambda: wire.NoveltyQuery(
+                run=RUN, version=0, k=1, bcs=[np.zeros(2, np.float32)], exclude=[-2]
+            ),
+            r"NoveltyQuery.exclude\[0\]: -2 is outside",
+        ),
+        (
+            lambda: wire.NoveltyReply(run=RUN, version=0, knn=[1.0], lid=[1.0, 2.0]),
+            r"NoveltyReply: knn has 1 entries, lid 2",
+        ),
+        (
+            lambda: wire.NoveltyReply(run=RUN, version=0, knn=[-1.0], lid=[1.0]),
+            r"NoveltyReply.knn: has entries < 0.0",
+        ),
+        (
+            lambda: wire.Status(
+                run=RUN,
+                generation=0,
+                phase="train",
+                done=0,
+                total=0,
+                workers=0,
+                archive_size=0,
+                last_returns=[0.0] * 65,
+                best_return=0.0,
+                elapsed_s=0.0,
+            ),
+            r"Status.last_returns: 65 items, expected 0..64",
+        ),
+        (
+            lambda: wire.Spec(
+                run=RUN, config={"a": {1: 2}}, num_params=1, ref_batch=None, created=0
+            ),
+            r"Spec.config.a: map key 1 is not a string",
+        ),
+        (
+            lambda: wire.Spec(run=RUN, config={"a": b"x"}, num_params=1, ref_batch=None, created=0),
+            r"Spec.config.a: bytes is not a plain config value",
+        ),
+        (
+            lambda: wire.Spec(
+                run=RUN, config={}, num_params=1, created=0, ref_batch=np.zeros(3, np.float64)
+            ),
+            r"Spec.ref_batch: dtype float64 not allowed here \(expected float32 or uint8\)",
+        ),
+        (
+            lambda: wire.ArchiveAck(run=RUN, index=0, size=1, duplicate=1),
+            r"expected a bool, got int",
+        ),
+        (lambda: wire.Error(run=RUN, reason="x" * 5000), r"Error.reason: expected a string of at"),
+    ],
+)
 def test_invalid_messages_cannot_be_built(make: Callable[[], object], match: str) -> None:
     with pytest.raises(wire.WireError, match=match):
         make()
@@ -332,8 +460,9 @@ def test_job_is_checked_against_its_spec() -> None:
     with pytest.raises(wire.WireError, match=r"Job\.theta: 10 parameters but the spec says 1000"):
         job(theta=np.zeros(10, np.float32)).validate_against(spec)
     with pytest.raises(wire.WireError, match="the spec is for run 'other'"):
-        job().validate_against(wire.Spec(run="other", config={}, num_params=1000,
-                                         ref_batch=None, created=0.0))
+        job().validate_against(
+            wire.Spec(run="other", config={}, num_params=1000, ref_batch=None, created=0.0)
+        )
 
 
 # ---------------------------------------------------------------------------- bounded decoding
@@ -353,15 +482,18 @@ def peak_bytes(action: Callable[[], object]) -> int:
 
 def query_with(bcs: list[dict[str, Any]]) -> bytes:
     """A NoveltyQuery's bytes with its BCs replaced by raw (unchecked) array maps."""
-    good = wire.NoveltyQuery(run=RUN, version=0, k=1, bcs=[np.zeros(2, np.float32)],
-                             exclude=None)
+    good = wire.NoveltyQuery(run=RUN, version=0, k=1, bcs=[np.zeros(2, np.float32)], exclude=None)
     return tampered(good, lambda b: b.update(bcs=bcs))
 
 
 def zero_bc(rows: int, width: int = 1024) -> dict[str, Any]:
     """A compressed uint8 BC of zeros: tiny on the wire, rows × width bytes inflated."""
-    return {"dtype": "uint8", "shape": [rows, width], "z": True,
-            "data": zlib.compress(bytes(rows * width), 9)}
+    return {
+        "dtype": "uint8",
+        "shape": [rows, width],
+        "z": True,
+        "data": zlib.compress(bytes(rows * width), 9),
+    }
 
 
 def test_one_bomb_bc_is_refused_before_anything_is_inflated() -> None:
@@ -381,8 +513,9 @@ def test_the_packed_arrays_of_one_message_share_one_inflate_budget() -> None:
 
 def test_a_query_keeps_the_bcs_it_inflated_and_a_result_only_the_packed_one() -> None:
     ram = ram_sequence(50)
-    query = wire.decode(wire.NoveltyQuery(run=RUN, version=0, k=1, bcs=[ram],
-                                          exclude=None).to_bytes())
+    query = wire.decode(
+        wire.NoveltyQuery(run=RUN, version=0, k=1, bcs=[ram], exclude=None).to_bytes()
+    )
     assert isinstance(query, wire.NoveltyQuery)
     kept = query.bcs[0]
     assert wire.unpack_bc(kept) is wire.unpack_bc(kept)  # inflated once, when decoded
@@ -392,12 +525,15 @@ def test_a_query_keeps_the_bcs_it_inflated_and_a_result_only_the_packed_one() ->
     np.testing.assert_array_equal(wire.unpack_bc(got.bc), ram)
 
 
-@pytest.mark.parametrize(("data", "match"), [
-    (zlib.compress(bytes(40 * 128 - 1)), r"does not inflate to exactly 5120 bytes"),
-    (zlib.compress(bytes(40 * 128 + 1)), r"does not inflate to exactly 5120 bytes"),
-    (zlib.compress(bytes(40 * 128)) + b"x", r"does not inflate to exactly 5120 bytes"),
-    (b"\x78\x9cnot zlib", r"corrupt zlib data"),
-])
+@pytest.mark.parametrize(
+    ("data", "match"),
+    [
+        (zlib.compress(bytes(40 * 128 - 1)), r"does not inflate to exactly 5120 bytes"),
+        (zlib.compress(bytes(40 * 128 + 1)), r"does not inflate to exactly 5120 bytes"),
+        (zlib.compress(bytes(40 * 128)) + b"x", r"does not inflate to exactly 5120 bytes"),
+        (b"\x78\x9cnot zlib", r"corrupt zlib data"),
+    ],
+)
 def test_a_result_bc_checked_by_streaming_still_refuses_bad_data(data: bytes, match: str) -> None:
     bc = {**wire.pack_bc(ram_sequence(40)), "data": data}
     raises(tampered(result(), lambda b: b.update(bc=bc)), rf"Result.bc: .*{match}")
@@ -408,12 +544,12 @@ def test_msgpack_is_bounded_by_the_schema_before_it_expands() -> None:
     assert len(nested) > 16 * 10**6  # 16 M empty arrays would take over 1 GB as lists
     peak = peak_bytes(lambda: raises(nested, r"more than MAX_CONTAINERS=\d+ arrays and maps"))
     assert peak < 64 * 2**20
-    raises(msgpack.packb({"v": 1, "type": "Job", "tasks": [0] * (wire.MAX_TASKS + 1)}),
-           r"exceeds max_array_len")
-    raises(msgpack.packb({"v": 1, "type": "Error", "reason": "x" * 20_000}),
-           r"exceeds max_str_len")
-    raises(msgpack.packb({str(i): i for i in range(wire.MAX_MAP_LEN + 1)}),
-           r"exceeds max_map_len")
+    raises(
+        msgpack.packb({"v": 1, "type": "Job", "tasks": [0] * (wire.MAX_TASKS + 1)}),
+        r"exceeds max_array_len",
+    )
+    raises(msgpack.packb({"v": 1, "type": "Error", "reason": "x" * 20_000}), r"exceeds max_str_len")
+    raises(msgpack.packb({str(i): i for i in range(wire.MAX_MAP_LEN + 1)}), r"exceeds max_map_len")
 
 
 def test_bc_form_checks_a_packed_bc_from_its_header() -> None:
@@ -468,16 +604,19 @@ def test_keys_are_built_and_parsed_back() -> None:
     assert wire.parse_key("nsres/run-1/spec") == (RUN, "spec", "")
 
 
-@pytest.mark.parametrize(("key", "match"), [
-    ("other/run-1/spec", "is not an nsres key"),
-    ("nsres/run-1", "is not an nsres key"),
-    ("nsres/bad.run/spec", "not a valid run id"),
-    ("nsres/run-1/bogus", "unknown kind 'bogus'"),
-    ("nsres/run-1/result", "bad suffix ''"),
-    ("nsres/run-1/spec/extra", "bad suffix 'extra'"),
-    ("nsres/run-1/alive/boss/x", "bad suffix 'boss/x'"),
-    ("nsres/run-1/archive/delete", "bad suffix 'delete'"),
-])
+@pytest.mark.parametrize(
+    ("key", "match"),
+    [
+        ("other/run-1/spec", "is not an nsres key"),
+        ("nsres/run-1", "is not an nsres key"),
+        ("nsres/bad.run/spec", "not a valid run id"),
+        ("nsres/run-1/bogus", "unknown kind 'bogus'"),
+        ("nsres/run-1/result", "bad suffix ''"),
+        ("nsres/run-1/spec/extra", "bad suffix 'extra'"),
+        ("nsres/run-1/alive/boss/x", "bad suffix 'boss/x'"),
+        ("nsres/run-1/archive/delete", "bad suffix 'delete'"),
+    ],
+)
 def test_foreign_keys_are_refused(key: str, match: str) -> None:
     with pytest.raises(wire.WireError, match=match):
         wire.parse_key(key)
@@ -511,11 +650,16 @@ def test_describe_gives_one_line_with_array_digests() -> None:
 def test_no_pickle_anywhere() -> None:
     for module in (wire, bus):
         tree = ast.parse(inspect.getsource(module))
-        imported = {alias.name.split(".")[0] for node in ast.walk(tree)
-                    if isinstance(node, ast.Import | ast.ImportFrom)
-                    for alias in node.names} | {
-            (node.module or "").split(".")[0] for node in ast.walk(tree)
-            if isinstance(node, ast.ImportFrom)}
+        imported = {
+            alias.name.split(".")[0]
+            for node in ast.walk(tree)
+            if isinstance(node, ast.Import | ast.ImportFrom)
+            for alias in node.names
+        } | {
+            (node.module or "").split(".")[0]
+            for node in ast.walk(tree)
+            if isinstance(node, ast.ImportFrom)
+        }
         assert not imported & {"pickle", "cPickle", "dill", "cloudpickle", "shelve", "marshal"}
         assert "allow_pickle" not in inspect.getsource(module)
     with pytest.raises(wire.WireError, match="dtype 'O' is not allowed"):

@@ -67,9 +67,7 @@ def test_repair_drops_a_second_copy_and_keeps_everything_else(
     assert same(Archive(tmp_path).bcs, bcs)
 
 
-def test_repair_dry_run_changes_nothing(
-    tmp_path: Path, capsys: pytest.CaptureFixture[str]
-) -> None:
+def test_repair_dry_run_changes_nothing(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     _, starts = filled(tmp_path, 6)
     damaged = flip(tmp_path, starts[2] + 5)
     code, out, _ = repair(capsys, str(tmp_path), "--dry-run")
@@ -162,8 +160,20 @@ console()
 def start_faulty_archive(cluster: Cluster, name: str, kind: str, at: int) -> None:
     """The archive service of the cluster's run, with one injected failure of os.<kind>."""
     run = cluster.config.run
-    argv = [sys.executable, "-c", FAULTY_ARCHIVE, "archive", "--run", run.run_id,
-            "--data-dir", run.out_dir, "--mode", "client", "--connect", cluster.endpoint]
+    argv = [
+        sys.executable,
+        "-c",
+        FAULTY_ARCHIVE,
+        "archive",
+        "--run",
+        run.run_id,
+        "--data-dir",
+        run.out_dir,
+        "--mode",
+        "client",
+        "--connect",
+        cluster.endpoint,
+    ]
     env = dict(os.environ, NSRES_TEST_FAIL=kind, NSRES_TEST_FAIL_AT=str(at))
     cluster.spawn(name, argv, env=env)
 
@@ -177,8 +187,9 @@ class Master:
 
     def add(self, index: int, bc: np.ndarray) -> wire.ArchiveAck | wire.Error:
         """Send one add, waiting for the archive to come up and answer."""
-        add = wire.ArchiveAdd(run=self.bus.run, index=index, bc=wire.pack_bc(bc),
-                              generation=index, parent=0)
+        add = wire.ArchiveAdd(
+            run=self.bus.run, index=index, bc=wire.pack_bc(bc), generation=index, parent=0
+        )
         return wait_for(lambda: self.bus.add_to_archive(add, 5.0), 120, f"an answer to add {index}")
 
     def size(self) -> int:
@@ -222,7 +233,9 @@ def test_the_service_refuses_a_damaged_archive_then_serves_the_repaired_one(
 
     repaired = subprocess.run(
         [sys.executable, "-m", "services.cli", "archive-repair", str(cluster.files.root)],
-        capture_output=True, text=True, timeout=120,
+        capture_output=True,
+        text=True,
+        timeout=120,
     )
     assert repaired.returncode == 0, repaired.stdout + repaired.stderr
     assert "3 good records (indices 0-2) are kept" in repaired.stdout
@@ -251,8 +264,9 @@ def test_a_failed_fsync_or_write_in_the_service_loses_no_acknowledged_bc(
     for i in range(4):
         assert isinstance(master.add(i, bcs[i]), wire.ArchiveAck)
         acked[i] = bcs[i]
-    add = wire.ArchiveAdd(run=master.bus.run, index=4, bc=wire.pack_bc(bcs[4]),
-                          generation=4, parent=0)
+    add = wire.ArchiveAdd(
+        run=master.bus.run, index=4, bc=wire.pack_bc(bcs[4]), generation=4, parent=0
+    )
     assert master.bus.add_to_archive(add, 5.0) is None  # never acknowledged, never refused
     # The service stops with exit code 1, so that a supervisor (nsres run, compose) restarts
     # it; the master only sees no answer, and keeps asking.
