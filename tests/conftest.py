@@ -1,5 +1,9 @@
 """Shared fixtures: small configs for CartPole and Frostbite, and one Frostbite reference batch.
 
+It also sorts the tests into tiers (``pytest_collection_modifyitems``): every test that
+starts processes, routers or Docker is marked ``process``, and those that need root also
+``root``.  ``pytest -m "not process"`` is then the fast loop; CI runs everything.
+
 tests/common/ has no ``__init__.py`` on purpose: with one, pytest would import it as the
 package ``common`` and shadow the library under test.
 """
@@ -14,6 +18,24 @@ import pytest
 
 from common.config import Config, load_config
 from common.experiment import reference_batch
+
+IN_PROCESS_MODULES = frozenset({"test_master.py", "test_tools.py"})
+"""tests/services/ modules that run the services in this process (every other one spawns)."""
+
+PROCESS_FIXTURES = frozenset({"runs", "cluster_factory", "reference_runs"})
+"""Fixtures that start real processes (a sweep, a cluster of services)."""
+
+
+def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
+    """Mark ``process`` (spawns processes) and ``root`` (makes network namespaces)."""
+    for item in items:
+        path = item.path
+        spawns = path.parent.name == "services" and path.name not in IN_PROCESS_MODULES
+        if spawns or PROCESS_FIXTURES & set(getattr(item, "fixturenames", ())):
+            item.add_marker(pytest.mark.process)
+        if "netns" in path.name:
+            item.add_marker(pytest.mark.root)
+
 
 CARTPOLE = {
     "env.id": "CartPole-v1",
