@@ -4,7 +4,7 @@
               [--listen tcp/0.0.0.0:7447]
     nsres master  --config FILE | --preset NAME  [--resume] [--connect/--listen ...]
     nsres archive [--run ID] [--data-dir runs]   [--connect/--listen ...]
-    nsres worker  [--run ID] [--batch 1]         [--connect/--listen ...]
+    nsres worker  [--run ID] [--batch 1] [--follow] [--connect/--listen ...]
     nsres router  [--listen tcp/127.0.0.1:7447]
 
 Every option can also come from an environment variable NSRES_<OPTION> (``--data-dir`` is
@@ -186,7 +186,7 @@ def cmd_worker(args: argparse.Namespace) -> int:
         run=args.run or "",
         worker_id=args.worker_id or "",
         batch=int(args.batch),
-        exit_when_done=not args.keep_alive,
+        follow=args.follow,
     )
     return main(zenoh_config_from_args(args), settings)
 
@@ -319,7 +319,14 @@ def build_parser(only: str | None = None) -> argparse.ArgumentParser:
             p.add_argument("--batch", default="1", help="tasks claimed at once")
             p.add_argument("--worker-id", help="id on the bus (default: host-pid-random)")
             p.add_argument(
-                "--keep-alive", action="store_true", help="keep running after the run ends"
+                "--follow",
+                "--keep-alive",
+                dest="follow",
+                action="store_true",
+                help="serve run after run: when a run ends or its master goes, join the "
+                "newest live run (a resumed master again; a finished run never); leave only "
+                "on SIGINT/SIGTERM. With --run, wait for that run's master to come back. "
+                "--keep-alive is its old name",
             )
         _env_defaults(p)
     for name, (module, help_text, zenoh_args) in PLUGINS.items():

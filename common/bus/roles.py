@@ -236,6 +236,13 @@ class WorkerBus(_NoveltyClient):
             return reply.reason.startswith(wire.RUN_OVER)
         return False if isinstance(reply, wire.Job) else None
 
+    def watch_master(self, on_join: Callable[[str], None], on_leave: Callable[[str], None]) -> None:
+        """Follow the liveliness of this run's master; one alive now is reported as a join.
+
+        A leave comes when the master's session ends or this worker loses its router.
+        """
+        self._watch_alive("master", on_join, on_leave)
+
     def publish_result(self, result: wire.Result) -> None:
         """Publish one finished episode (reliable; blocks rather than drops)."""
         if result.worker != self.ident:

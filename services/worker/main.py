@@ -1,10 +1,17 @@
 """Worker: learns the experiment from the bus, then claims and plays tasks until the run ends.
 
 Started with nothing but a router address it discovers the run (or takes ``--run``), fetches
-the spec (config, θ length, VBN reference batch) and builds an ``Evaluator`` once. It then
+the spec (config, θ length, VBN reference batch) and builds an ``Evaluator`` for it. It then
 loops: take the current job (pushed, or fetched when joining late), claim up to ``batch``
 tasks, play them, ask the archive for the novelty of train-phase BCs against the job's
 archive snapshot, publish each result. A result depends only on its task.
+
+Following (``--follow``). A following worker serves run after run: when its run is over, or
+its master's liveliness token goes (a crash, a restart, a lost router), it drops everything
+it held for that run (spec, reference batch, policy, its bus declarations) and goes back to
+discovery, which joins the newest run (by the spec's ``created``) whose master does not say
+it is over. A finished run is never joined again; a master that comes back (``--resume``)
+is. It leaves only on SIGINT/SIGTERM.
 
 Bad input. A Job, Grant or Status it cannot act on (a θ or timestep limit that does not
 fit the spec, task ids not in the job, a ``done`` status while the master still serves a
@@ -19,6 +26,7 @@ from __future__ import annotations
 import contextlib
 import ctypes
 import ctypes.util
+import enum
 import json
 import logging
 import os
@@ -27,6 +35,7 @@ import threading
 import time
 import uuid
 from collections import Counter
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import cv2
@@ -58,8 +67,22 @@ class WorkerSettings:
     """Seconds between claims while the current job has nothing pending."""
     query_timeout_s: float = 10.0
     """Timeout of one archive or master query (retried)."""
-    exit_when_done: bool = True
-    """Exit when the run's master announces it is done."""
+    follow: bool = False
+    """Serve run after run: when one ends, or its master goes, join the next (see above)."""
+
+
+FINISHED_CHECK_S = 2.0
+"""Seconds a discovered run's master has to say whether the run is over before joining."""
+
+
+class RunEnd(enum.StrEnum):
+    """Why a worker stopped serving a run."""
+
+    DONE = "the run is over"
+    MASTER_LEFT = "its master left"
+    """Only while following: its liveliness token went, or it stopped answering. A master
+    also leaves right after its last generation, often before its done status arrives."""
+    STOPPED = "told to stop"
 
 
 def default_worker_id() -> str:
@@ -86,7 +109,13 @@ def login_id(conf: zenoh.Config) -> str:
 class Worker:
     """One worker's loop; stop() makes it finish the current task and leave."""
 
-    def __init__(self, bus: WorkerBus, spec: wire.Spec, settings: WorkerSettings) -> None:
+    def __init__(
+        self,
+        bus: WorkerBus,
+        spec: wire.Spec,
+        settings: WorkerSettings,
+        stopping: threading.Event | None = None,
+    ) -> None:
         self.bus, self.spec, self.settings = bus, spec, settings
         self.config = Config.from_dict(spec.config)
         ref = None if spec.ref_batch is None else wire.unpack_array(spec.ref_batch)
@@ -100,8 +129,11 @@ class Worker:
         self.done = False
         self.done_said = False
         """A status said the run is over; believed once the master confirms it."""
-        self.stopping = threading.Event()
+        self.stopping = stopping or threading.Event()
         self.wake = threading.Event()
+        self.masters: set[str] = set()
+        self.master_left = False
+        """Following only: no master of the run is alive any more."""
         self.episodes = 0
         self.bad_input: Counter[str] = Counter()
         """Jobs, grants, statuses and tasks this worker could not act on, by kind."""
@@ -153,21 +185,43 @@ class Worker:
         else:
             self._bad("status", "a 'done' status while the master still serves a job")
 
+    def on_master(self, ident: str, alive: bool) -> None:
+        """A master of the run came or went; with none left, a following worker moves on."""
+        (self.masters.add if alive else self.masters.discard)(ident)
+        if not alive and not self.masters:
+            self.master_left = True
+            self.wake.set()
+
     def stop(self) -> None:
         """Finish the current task, then leave."""
         self.stopping.set()
         self.wake.set()
 
-    def run(self) -> None:
-        """Claim and play until stopped or the run is done."""
+    def _ended(self) -> RunEnd | None:
+        """Why this worker is done with its run, or None while it serves it."""
+        if self.stopping.is_set():
+            return RunEnd.STOPPED
+        if self.done or (self.master_left and self.done_said):  # said done, then left
+            return RunEnd.DONE
+        return RunEnd.MASTER_LEFT if self.master_left else None
+
+    def _unanswered(self) -> None:
+        """A claim got no answer: a following worker checks that the master is still there."""
+        if self.settings.follow and self.bus.master_says_done(FINISHED_CHECK_S):
+            self.master_left = True  # the liveliness leave may have come before we watched
+
+    def run(self) -> RunEnd:
+        """Claim and play until stopped, the run is done or (following) its master left."""
         self.on_job_fetched()
-        while not self.stopping.is_set() and not (self.done and self.settings.exit_when_done):
+        while (end := self._ended()) is None:
             if self.done_said:
                 self._check_done()
-                if self.done and self.settings.exit_when_done:
-                    break
+                if self.done:
+                    continue  # _ended says so
             job = self.job
             grant = self.bus.claim(job.job_id, self.settings.batch) if job else None
+            if grant is None and job is not None:
+                self._unanswered()
             if isinstance(grant, wire.Error):
                 log.warning("master refused a claim: %s", grant.reason)
                 grant = None
@@ -184,6 +238,7 @@ class Worker:
                 self._play_safely(job, task)
                 if self.stopping.is_set():
                     break
+        return end
 
     def _granted(self, job: wire.Job, grant: wire.Grant) -> list[Task]:
         """The tasks of job a grant names; ids the job does not have are bad input."""
@@ -269,24 +324,71 @@ class Worker:
         return None
 
 
-def discover_spec(
-    bus: WorkerBus, settings: WorkerSettings, stopping: threading.Event
-) -> wire.Spec | None:
-    """Wait until a master offers a spec (for settings.run, or any run)."""
+def _rss_mb() -> float:
+    """This process's resident memory in MB (0 where /proc is missing)."""
+    try:
+        with open("/proc/self/statm") as f:
+            pages = int(f.read().split()[1])
+    except (OSError, ValueError, IndexError):
+        return 0.0
+    return pages * os.sysconf("SC_PAGE_SIZE") / 2**20
+
+
+def _over(bus: WorkerBus) -> bool:
+    """Whether the run of bus is over (its master says so, or none serves it any more)."""
+    return bus.master_says_done(FINISHED_CHECK_S) is True
+
+
+def join_run(
+    session: zenoh.Session, settings: WorkerSettings, worker_id: str, stopping: threading.Event
+) -> tuple[WorkerBus, wire.Spec] | None:
+    """Wait until a master offers a run that is not over (settings.run, or the newest one);
+    its bus, on which nothing is declared yet but a querier, and its spec."""
     while not stopping.is_set():
-        specs = bus.discover_runs(settings.query_timeout_s, settings.run or None)
-        if specs:
-            spec = sorted(specs, key=lambda s: s.created)[-1]
-            log.info(
-                "joining run %s (%s, %d params)",
-                spec.run,
-                spec.config.get("env", {}).get("id"),
-                spec.num_params,
-            )
-            return spec
+        with WorkerBus(session, settings.run or "_", worker_id) as finder:
+            specs = finder.discover_runs(settings.query_timeout_s, settings.run or None)
+        for spec in sorted(specs, key=lambda s: s.created, reverse=True):
+            bus = WorkerBus(session, spec.run, worker_id)
+            if not _over(bus):
+                return bus, spec
+            log.debug("run %s is over: not joining it", spec.run)
+            bus.close()
         log.info("no run %s on the bus yet; waiting", settings.run or "(any)")
         stopping.wait(1.0)
     return None
+
+
+def serve_run(
+    bus: WorkerBus,
+    spec: wire.Spec,
+    settings: WorkerSettings,
+    stopping: threading.Event,
+    current: Callable[[Worker | None], None],
+) -> tuple[RunEnd, int]:
+    """Serve one run with state built for it alone; (why it ended, episodes played).
+
+    ``current`` is told the Worker while it runs (so a signal can wake it), then None.
+    """
+    log.info(
+        "joining run %s (%s, %d params; rss %.0f MB)",
+        spec.run,
+        spec.config.get("env", {}).get("id"),
+        spec.num_params,
+        _rss_mb(),
+    )
+    try:
+        worker = Worker(bus, spec, settings, stopping)
+        current(worker)
+        bus.on_job(worker.on_job)
+        bus.on_status(worker.on_status)
+        if settings.follow:
+            bus.watch_master(lambda m: worker.on_master(m, True),
+                             lambda m: worker.on_master(m, False))  # fmt: skip
+        bus.declare_alive()
+        return worker.run(), worker.episodes
+    finally:
+        current(None)
+        bus.close()
 
 
 def tame_malloc() -> None:
@@ -306,36 +408,32 @@ def tame_malloc() -> None:
 
 
 def main(conf: zenoh.Config, settings: WorkerSettings) -> int:
-    """Open a session, join a run and work until it ends or a signal arrives."""
+    """Open a session, join a run and work until it ends (following: until a signal)."""
     tame_malloc()
     torch.set_num_threads(1)
     cv2.setNumThreads(1)  # one core per worker: a resize split over threads only contends
     np.seterr(all="ignore")
-    worker: Worker | None = None
+    serving: list[Worker] = []
 
     def on_stop() -> None:
-        if worker is not None:
+        for worker in list(serving):
             worker.stop()  # finish the current task; the rest go back to the master
+
+    def current(worker: Worker | None) -> None:
+        serving[:] = [] if worker is None else [worker]
 
     shutdown = Shutdown("worker", on_stop).install()
     stopping = shutdown.event
     worker_id = settings.worker_id or login_id(conf) or default_worker_id()
+    episodes = 0
     with open_session(conf, f"worker {worker_id}") as session:
         shutdown.opened()
-        bus = WorkerBus(session, settings.run or "_", worker_id)
-        try:
-            spec = discover_spec(bus, settings, stopping)
-            if spec is None:
-                return 0
-            bus.set_run(spec.run)
-            worker = Worker(bus, spec, settings)
-            bus.on_job(worker.on_job)
-            bus.on_status(worker.on_status)
-            bus.declare_alive()
-            if stopping.is_set():
-                return 0
-            worker.run()
-            log.info("worker %s leaves after %d episodes", worker_id, worker.episodes)
-        finally:
-            bus.close()
+        while (joined := join_run(session, settings, worker_id, stopping)) is not None:
+            end, played = serve_run(*joined, settings, stopping, current)
+            episodes += played
+            if end == RunEnd.STOPPED or not settings.follow:
+                break
+            log.info("worker %s: run %s ended (%s) after %d episodes; looking for the next run",
+                     worker_id, joined[1].run, end, played)  # fmt: skip
+    log.info("worker %s leaves after %d episodes", worker_id, episodes)
     return 0
