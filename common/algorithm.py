@@ -76,8 +76,11 @@ def _evaluate_parent(
         phase, generation, m, state.parents[m].theta, tasks, state.archive_size
     )
     eval_return = float(np.mean([o.episode_return for o in outcomes]))
-    backend.add_to_archive(state.archive_size, outcomes[0].bc, generation, m)
-    return strategy.record_eval(config, state, m, eval_return, outcomes[0].bc, adapt), eval_return
+    bc = outcomes[0].bc
+    if bc is None:
+        raise ValueError(f"{phase.value} episode of parent {m} came back without its BC")
+    backend.add_to_archive(state.archive_size, bc, generation, m)
+    return strategy.record_eval(config, state, m, eval_return, bc, adapt), eval_return
 
 
 def initialise(config: Config, backend: Backend, thetas: list[np.ndarray]) -> State:
@@ -93,7 +96,9 @@ def run_generation(
 ) -> tuple[State, dict[str, float]]:
     """One generation of Algorithm 1; returns the new state and its metrics."""
     start, version = time.perf_counter(), state.archive_size
-    bcs = [p.bc for p in state.parents]
+    bcs = [p.bc for p in state.parents if p.bc is not None]
+    if len(bcs) < len(state.parents):
+        raise ValueError("run_generation needs every parent's BC: initialise the state first")
     knn, lid = backend.novelty(bcs, version, [p.bc_index for p in state.parents])
     probs = strategy.parent_probabilities(config, state, knn, lid)
     m, state = strategy.select_parent(state, probs)

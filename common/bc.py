@@ -12,7 +12,7 @@ vector, which the wire format and the archive take as they are.
 
 from __future__ import annotations
 
-from typing import Protocol
+from typing import Any, Protocol
 
 import numpy as np
 
@@ -32,10 +32,10 @@ __all__ = [
 class BCRecorder(Protocol):
     """Collects one episode's BC."""
 
-    def reset(self, env: object, obs: np.ndarray) -> None:
-        """Start a new episode."""
+    def reset(self, env: Any, obs: np.ndarray) -> None:
+        """Start a new episode (env is the kind make_recorder matched it to)."""
 
-    def step(self, env: object, obs: np.ndarray) -> None:
+    def step(self, env: Any, obs: np.ndarray) -> None:
         """Record the state after one agent step."""
 
     def result(self) -> np.ndarray:
@@ -118,7 +118,10 @@ class EnvBehaviour:
 
     def result(self) -> np.ndarray:
         """A float32 copy of env.behaviour(), flattened."""
-        return np.array(self.env.behaviour(), dtype=np.float32).reshape(-1)
+        behaviour = getattr(self.env, "behaviour", None)
+        if behaviour is None:
+            raise ValueError("EnvBehaviour.result() before reset() with an env that has one")
+        return np.array(behaviour(), dtype=np.float32).reshape(-1)
 
 
 def _has_behaviour(env: object) -> bool:
@@ -140,7 +143,7 @@ def make_recorder(kind: BCKind, env: object, timestep_limit: int) -> BCRecorder:
                 " (e.g. nsres/HardMaze-v0)"
             )
         return EnvBehaviour()
-    if kind == BCKind.RAM_SEQUENCE:
+    if kind == BCKind.RAM_SEQUENCE and isinstance(env, AtariEnv):
         return RamSequence(timestep_limit, env.ram.size)
     if kind == BCKind.RAM_FINAL:
         return RamFinal()

@@ -281,7 +281,7 @@ def _build(cls: type, data: Any, prefix: str) -> Any:
 
 def _convert(hint: Any, value: Any, name: str) -> Any:
     """Convert one TOML/CLI value to the field's type, or raise ConfigError naming the field."""
-    if dataclasses.is_dataclass(hint):
+    if isinstance(hint, type) and dataclasses.is_dataclass(hint):
         return _build(hint, value, f"{name}.")
     if isinstance(hint, type) and issubclass(hint, enum.Enum):
         try:

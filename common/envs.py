@@ -82,7 +82,7 @@ class AtariEnv:
         self.fire = (
             ale_py.Action.FIRE if fire_reset and ale_py.Action.FIRE in self.actions else None
         )
-        self.observation_shape = (STACK, OBS_SIZE, OBS_SIZE)
+        self.observation_shape: tuple[int, ...] = (STACK, OBS_SIZE, OBS_SIZE)
         height, width = self.ale.getScreenDims()
         self._screens = np.zeros((2, height, width), dtype=np.uint8)
         self._pooled = np.zeros((height, width), dtype=np.uint8)

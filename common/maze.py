@@ -44,7 +44,7 @@ import time
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, ClassVar
+from typing import Any
 
 import gymnasium as gym
 import numpy as np
@@ -148,7 +148,7 @@ def _distance(x: float, y: float) -> float:
 class HardMazeEnv(gym.Env):
     """The deceptive maze as a gymnasium env: a point agent, Box(2) velocity actions."""
 
-    metadata: ClassVar[dict[str, Any]] = {"render_modes": []}
+    metadata: dict[str, Any] = {"render_modes": []}  # noqa: RUF012  (as gym.Env declares it)
 
     def __init__(self) -> None:
         self.observation_space = gym.spaces.Box(-1.0, 1.0, (7,), np.float32)
@@ -202,7 +202,7 @@ class HardMazeEnv(gym.Env):
 def register() -> None:
     """Register ENV_ID with gymnasium (idempotent)."""
     if ENV_ID not in gym.registry:
-        gym.register(ENV_ID, entry_point=HardMazeEnv, max_episode_steps=HORIZON)
+        gym.register(ENV_ID, entry_point="common.maze:HardMazeEnv", max_episode_steps=HORIZON)
 
 
 register()

@@ -104,11 +104,13 @@ class CheckpointPlayer:
         task = Task(0, 0, 0, int(seed))
         if on_frame is None:
             return ev.evaluate(self.theta, task, self.config.strategy.sigma)
-        if not self.is_atari:
+        from common.envs import AtariEnv
+
+        env = ev.env
+        if not isinstance(env, AtariEnv):
             raise ValueError(
                 f"replay records ALE screens; env {self.config.env.id!r} is not an Atari game"
             )
-        env = ev.env
         ev.env = _FrameTap(env, on_frame)  # the very same evaluate(), watched from outside
         try:
             return ev.evaluate(self.theta, task, self.config.strategy.sigma)

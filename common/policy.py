@@ -95,7 +95,8 @@ class AtariNet(nn.Module):
         """Glorot/Xavier-uniform weights and zero biases (TensorFlow's layer defaults)."""
         for layer in (self.conv1, self.conv2, self.fc, self.out):
             nn.init.xavier_uniform_(layer.weight)
-            nn.init.zeros_(layer.bias)
+            if layer.bias is not None:
+                nn.init.zeros_(layer.bias)
 
     def forward(self, frames: torch.Tensor) -> torch.Tensor:
         """Action logits for a batch of uint8 (N, 4, 84, 84) frame stacks."""
@@ -142,7 +143,7 @@ class Policy:
         if self.vbn and self.ref_batch is None:
             raise ValueError("a policy with virtual batch norm needs a reference batch")
         self._reference_pass: ReferencePass | None = None
-        if isinstance(self.net, AtariNet):
+        if isinstance(self.net, AtariNet) and self.ref_batch is not None:
             from common.fast_policy import ReferencePass  # it builds on this module
 
             self._reference_pass = ReferencePass(self.ref_batch)
@@ -159,8 +160,9 @@ class Policy:
                 self.net.reset_parameters()
             else:
                 for module in self.net.modules():
-                    if hasattr(module, "reset_parameters"):
-                        module.reset_parameters()
+                    reset = getattr(module, "reset_parameters", None)
+                    if callable(reset):
+                        reset()
         for vbn in self.vbn:
             vbn.gamma.fill_(1.0)
             vbn.beta.zero_()
@@ -182,7 +184,7 @@ class Policy:
 
     def _calibrate(self) -> None:
         """One pass of the reference batch through the current parameters (VBN, §4.3.1)."""
-        if self._reference_pass is not None:
+        if self._reference_pass is not None and isinstance(self.net, AtariNet):
             with torch.inference_mode():
                 self._reference_pass(self.net)
             return

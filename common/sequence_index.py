@@ -188,7 +188,8 @@ class SequenceIndex:
         """
         gain = np.zeros(self.bcs[0].shape[1])
         count = len(self.bcs)
-        pairs = np.random.default_rng(0).integers(0, count, (GAIN_PAIRS, 2)) if count > 1 else []
+        shape = (GAIN_PAIRS, 2) if count > 1 else (0, 2)
+        pairs = np.random.default_rng(0).integers(0, count, shape)
         for i, j in pairs:
             blocks = self._blocks_for(max(self._lengths[i], self._lengths[j]))
             diff = _padded_block_sums(self.bcs[i], self.fine_block, blocks)
@@ -562,7 +563,7 @@ def _ieee_products() -> Iterator[None]:
     ``torch.set_float32_matmul_precision`` or ``torch.backends.mkldnn.matmul.fp32_precision``
     allows it; ``_inflation``'s error bound holds only for float32 arithmetic.
     """
-    matmul = torch.backends.mkldnn.matmul
+    matmul = torch.backends.mkldnn.matmul  # type: ignore[attr-defined]  # not in torch's stubs
     saved = matmul.fp32_precision
     matmul.fp32_precision = "ieee"
     try:

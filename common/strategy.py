@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
@@ -73,7 +74,7 @@ class State:
 
     generation: int
     parents: tuple[Parent, ...]
-    rng: dict = field(repr=False)
+    rng: dict[str, Any] = field(repr=False)
     reward_weight: float
     knn_weight: float
     best_return: float = -np.inf
@@ -102,7 +103,7 @@ def init(config: Config, thetas: list[np.ndarray], seed: int) -> State:
     )
     algorithm = config.strategy.algorithm
     weight = FIXED_REWARD_WEIGHT.get(algorithm, config.strategy.nsra_weight)
-    rng = np.random.Generator(np.random.PCG64(seed)).bit_generator.state
+    rng = dict(np.random.Generator(np.random.PCG64(seed)).bit_generator.state)
     return State(0, parents, rng, weight, config.novelty.hybrid_knn_weight)
 
 
@@ -147,7 +148,7 @@ def select_parent(state: State, probabilities: np.ndarray) -> tuple[int, State]:
     """Draw the parent index from probabilities with the state's RNG."""
     gen = _rng(state)
     index = int(gen.choice(len(probabilities), p=probabilities))
-    return index, dataclasses.replace(state, rng=gen.bit_generator.state)
+    return index, dataclasses.replace(state, rng=dict(gen.bit_generator.state))
 
 
 def ask(config: Config, state: State, noise: NoiseTable) -> tuple[list[Task], State]:
@@ -159,14 +160,14 @@ def ask(config: Config, state: State, noise: NoiseTable) -> tuple[list[Task], St
         index = noise.sample_index(gen, dim)
         seed = int(gen.integers(2**63))
         tasks += [Task(2 * pair, index, +1, seed), Task(2 * pair + 1, index, -1, seed)]
-    return tasks, dataclasses.replace(state, rng=gen.bit_generator.state)
+    return tasks, dataclasses.replace(state, rng=dict(gen.bit_generator.state))
 
 
 def eval_tasks(config: Config, state: State) -> tuple[list[Task], State]:
     """Episodes of the unperturbed θ (sign 0), each with its own seed."""
     gen = _rng(state)
     tasks = [Task(i, 0, 0, int(gen.integers(2**63))) for i in range(config.run.eval_episodes)]
-    return tasks, dataclasses.replace(state, rng=gen.bit_generator.state)
+    return tasks, dataclasses.replace(state, rng=dict(gen.bit_generator.state))
 
 
 def shaped_scores(

@@ -59,6 +59,13 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--dpi", type=int, default=100, help="PNG resolution (default: 100)")
 
 
+def _whole_generations(ax: Axes) -> None:
+    """Ticks on whole generations only (matplotlib's auto locator, integers only)."""
+    from matplotlib.ticker import MaxNLocator
+
+    ax.xaxis.set_major_locator(MaxNLocator(nbins="auto", steps=[1, 2, 2.5, 5, 10], integer=True))
+
+
 def _pyplot() -> ModuleType:
     """matplotlib.pyplot on the Agg backend (files only, never a window)."""
     import matplotlib
@@ -97,7 +104,7 @@ def _draw_scores(ax: Axes, cell: list[Group], column: str, colours: dict[str, st
         ax.fill_between(band.generation, band.low, band.high, color=colour, alpha=0.2, lw=0)
     ax.set_xlabel("generation")
     ax.set_ylabel(SCORE_LABELS[column])
-    ax.xaxis.get_major_locator().set_params(integer=True)
+    _whole_generations(ax)
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.02, 1.0), frameon=False)
 
@@ -146,7 +153,7 @@ def plot_novelty(groups: list[Group], dpi: int) -> Figure:
         ax.plot(generation, lid, color="C3", lw=1.4, label="LID (mean, min–max normalised)")
         ax.set_title(textwrap.fill(f"{group.label}: {_runs(group)}", width=50), fontsize=10)
         ax.set_xlabel("generation")
-        ax.xaxis.get_major_locator().set_params(integer=True)
+        _whole_generations(ax)
         ax.set_ylabel("normalised novelty")
         ax.set_ylim(-0.05, 1.05)
         ax.grid(alpha=0.3)

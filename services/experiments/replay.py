@@ -83,7 +83,7 @@ class Mp4Sink:
 
         if self.writer is None:
             height, width = frame.shape[:2]
-            fourcc = cv2.VideoWriter_fourcc(*"mp4v")
+            fourcc = cv2.VideoWriter.fourcc(*"mp4v")
             self.writer = cv2.VideoWriter(str(self.path), fourcc, self.fps, (width, height))
             if not self.writer.isOpened():
                 raise RuntimeError(f"OpenCV cannot write mp4v video to {self.path}")
