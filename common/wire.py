@@ -42,6 +42,7 @@ Key space (``R`` is a run id matching :data:`RUN_ID_PATTERN`)::
     nsres/R/archive/novelty      archive queryable: NoveltyQuery -> NoveltyReply
     nsres/R/archive/add          archive queryable: ArchiveAdd -> ArchiveAck
     nsres/R/archive/info         archive queryable -> ArchiveInfo
+    nsres/R/archive/records      archive queryable: ArchiveFetch -> ArchiveRecords (replicas)
     nsres/R/status               master publishes Status
     nsres/R/alive/<role>/<id>    liveliness tokens (role: master, archive, worker)
 
@@ -93,6 +94,9 @@ MAX_CLAIM: Final = 1024
 MAX_QUERY_BCS: Final = 16
 """Most BCs in one NoveltyQuery (and entries in its NoveltyReply): a worker sends one, the
 master its parents, in chunks of at most this many."""
+
+MAX_FETCH_BCS: Final = 64
+"""Most BCs in one ArchiveRecords reply (a replica catching up asks again for the rest)."""
 
 MAX_INFLATE: Final = 64 * 2**20
 """Most bytes the packed arrays (BCs, reference batch) of one message may take unpacked."""
@@ -236,6 +240,11 @@ def archive_info_key(run: str) -> str:
     return f"{_run_prefix(run)}/archive/info"
 
 
+def archive_records_key(run: str) -> str:
+    """Key of every archive replica's queryable: ArchiveFetch -> ArchiveRecords (catch-up)."""
+    return f"{_run_prefix(run)}/archive/records"
+
+
 def status_key(run: str) -> str:
     """Key the master publishes Status on."""
     return f"{_run_prefix(run)}/status"
@@ -296,7 +305,7 @@ def _rest_ok(kind: str, rest: str) -> bool:
     if kind == "result":
         return len(chunks) == 1 and bool(_ID_RE.fullmatch(chunks[0]))
     if kind == "archive":
-        return chunks in (["novelty"], ["add"], ["info"])
+        return chunks in (["novelty"], ["add"], ["info"], ["records"])
     if kind == "alive":
         return len(chunks) == 2 and chunks[0] in ROLES and bool(_ID_RE.fullmatch(chunks[1]))
     return False
@@ -1246,6 +1255,37 @@ class ArchiveInfo(Message):
     size: NonNegInt
     k: NonNegInt
     path: Text
+
+
+@dataclass(frozen=True, kw_only=True, eq=False)
+class ArchiveFetch(Message):
+    """A replica catching up asks its peers for records (query on ``nsres/R/archive/records``).
+
+    start: the first archive index wanted (≥ 0): the asker's own size.
+    """
+
+    start: NonNegInt
+
+
+@dataclass(frozen=True, kw_only=True, eq=False)
+class ArchiveRecords(Message):
+    """A replica's answer to ArchiveFetch: the BCs it holds from ``start`` on, in index order.
+
+    start: index of the first BC in ``bcs`` (the fetch's start).
+    size: how many BCs the answering replica holds (≥ start + len(bcs) when bcs is not
+        empty; below start when it holds fewer than the asker).
+    bcs: the packed BCs of indices start, start + 1, … (≤ MAX_FETCH_BCS; may be empty).
+    """
+
+    start: NonNegInt
+    size: NonNegInt
+    bcs: Annotated[tuple[dict[str, Any], ...], _Seq(_PACKED_BC, MAX_FETCH_BCS)]
+
+    def _check(self) -> None:
+        if self.bcs and self.start + len(self.bcs) > self.size:
+            raise WireError(
+                f"ArchiveRecords: {len(self.bcs)} BCs from {self.start} exceed size {self.size}"
+            )
 
 
 @dataclass(frozen=True, kw_only=True, eq=False)

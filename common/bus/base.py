@@ -90,17 +90,25 @@ def _wait_matched(entity: _Matchable, timeout: float) -> bool:
 
 
 def _get(
-    session: zenoh.Session, key: str, payload: bytes | None, timeout: float
+    session: zenoh.Session,
+    key: str,
+    payload: bytes | None,
+    timeout: float,
+    target: zenoh.QueryTarget = zenoh.QueryTarget.BEST_MATCHING,
+    remote_only: bool = False,
 ) -> list[zenoh.Reply]:
+    """Every reply to one query (consolidation NONE); ``remote_only`` skips our own session."""
     timeout = max(timeout, 0.001)
     return list(
         session.get(
             key,
             payload=payload,
+            target=target,
             timeout=timeout,
             consolidation=zenoh.ConsolidationMode.NONE,
             congestion_control=zenoh.CongestionControl.BLOCK,
             attachment=f"{timeout:.3f}".encode(),  # the queryable's deadline
+            allowed_destination=zenoh.Locality.REMOTE if remote_only else zenoh.Locality.ANY,
         )
     )
 
@@ -354,9 +362,16 @@ class _Bus:
         backlog: int = BACKLOG,
         max_bytes: int = wire.MAX_PAYLOAD,
         check_key: Callable[[str, M], str | None] | None = None,
+        complete: bool = False,
     ) -> None:
-        """Serve ``key``: one intake thread, a bounded backlog, ``workers`` serving threads."""
-        entity = self.session.declare_queryable(key, zenoh.handlers.FifoChannel(CHANNEL_CAPACITY))
+        """Serve ``key``: one intake thread, a bounded backlog, ``workers`` serving threads.
+
+        A ``complete`` queryable says it answers for the whole key: a BEST_MATCHING query
+        (the default) goes to one complete queryable only, instead of to every match.
+        """
+        entity = self.session.declare_queryable(
+            key, zenoh.handlers.FifoChannel(CHANNEL_CAPACITY), complete=complete
+        )
         pending = _Backlog(backlog, BACKLOG_BYTES)
         self._keep(pending)
         serve = _Served(kind, key, cls, handler, check_key)
@@ -497,6 +512,29 @@ class _Bus:
                 msg = self._remote_error(kind, key, reply.err.payload.to_bytes())
             if msg is not None:
                 out.append(msg)
+        return out
+
+    def _ask_every(
+        self,
+        kind: str,
+        key: str,
+        request: wire.Message,
+        cls: type[M],
+        timeout: float,
+        remote_only: bool = False,
+    ) -> list[tuple[str, M | wire.Error]]:
+        """Ask every matching queryable (target ALL); (replier's zenoh id, reply) pairs."""
+        payload = self._own(request)
+        out: list[tuple[str, M | wire.Error]] = []
+        target = zenoh.QueryTarget.ALL
+        for reply in _get(self.session, key, payload, timeout, target, remote_only):
+            if reply.ok is not None:
+                msg = self._decode(kind, str(reply.ok.key_expr), reply.ok.payload.to_bytes(), cls)
+            else:
+                msg = self._remote_error(kind, key, reply.err.payload.to_bytes())
+            if msg is not None:
+                replier = reply.replier_id
+                out.append((str(replier.zid) if replier is not None else "", msg))
         return out
 
     def _remote_error(self, kind: str, key: str, payload: bytes) -> wire.Error | None:

@@ -37,6 +37,11 @@ MAX_ARRAYS_PAYLOAD: Final = wire.MAX_INFLATE + wire.MAX_INFLATE // 1000 + 2**16
 """Largest valid NoveltyQuery or ArchiveAdd: packed BCs of MAX_INFLATE bytes, and a header."""
 
 
+def _busy_last(error: wire.Error) -> bool:
+    """Sort key that puts a refusal before a busy answer."""
+    return error.reason.startswith(wire.BUSY)
+
+
 def discover_runs(
     session: zenoh.Session, timeout: float = QUERY_TIMEOUT, run: str | None = None
 ) -> list[wire.Spec]:
@@ -161,10 +166,30 @@ class MasterBus(_NoveltyClient):
     def add_to_archive(
         self, add: wire.ArchiveAdd, timeout: float = ARCHIVE_TIMEOUT
     ) -> wire.ArchiveAck | wire.Error | None:
-        """Store a BC at ``add.index``; the ack comes once the archive has written it."""
-        return self._request(
-            "archive-add", wire.archive_add_key(self.run), add, wire.ArchiveAck, timeout
-        )
+        """Store a BC at ``add.index`` on every archive replica; an ack once each live one
+        (holding a liveliness token) has written it, else a refusal, or None (ask again)."""
+        key, start = wire.archive_add_key(self.run), time.monotonic()
+        if not _wait_matched(self._querier(key), timeout):
+            return None
+        replies = self._ask_every("archive-add", key, add, wire.ArchiveAck, timeout)
+        acks = {zid: r for zid, r in replies if isinstance(r, wire.ArchiveAck)}
+        missing = self.archive_replicas(timeout - (time.monotonic() - start)) - acks.keys()
+        if acks and not missing:
+            return acks[min(acks)]
+        errors = sorted((r for _, r in replies if isinstance(r, wire.Error)), key=_busy_last)
+        if missing:
+            log.info("%s: add %d not acknowledged yet by archive replica(s) %s",
+                     self.run, add.index, ", ".join(sorted(missing)))  # fmt: skip
+        return errors[0] if errors else None
+
+    def archive_replicas(self, timeout: float = QUERY_TIMEOUT) -> set[str]:
+        """Ids of the archive replicas alive now (their liveliness tokens)."""
+        found = set()
+        key = wire.alive_role_key(self.run, "archive")
+        for reply in self.session.liveliness().get(key, timeout=max(timeout, 0.001)):
+            if reply.ok is not None:
+                found.add(wire.parse_key(reply.ok.key_expr).rest.split("/")[1])
+        return found
 
     def archive_info(self, timeout: float = QUERY_TIMEOUT) -> wire.ArchiveInfo | wire.Error | None:
         """Ask the archive for its size, k and path."""
@@ -259,7 +284,13 @@ class WorkerBus(_NoveltyClient):
 
 
 class ArchiveBus(_Bus):
-    """The archive's side: novelty, add and info queryables."""
+    """One archive replica's side: novelty, add, info and records queryables, and fetches.
+
+    Every replica of a run serves the same keys.  The novelty queryable is declared
+    complete, so a novelty query (BEST_MATCHING) reaches one replica, the one zenoh picks;
+    adds reach all of them (the master asks with target ALL); a replica catching up fetches
+    records from all the others.
+    """
 
     role = "archive"
 
@@ -272,8 +303,24 @@ class ArchiveBus(_Bus):
         """Answer each NoveltyQuery with ``handler(query)``, on ``workers`` threads at once."""
         self._serve(
             "novelty", wire.novelty_key(self.run), wire.NoveltyQuery, handler,
-            workers=workers, backlog=backlog, max_bytes=MAX_ARRAYS_PAYLOAD,
+            workers=workers, backlog=backlog, max_bytes=MAX_ARRAYS_PAYLOAD, complete=True,
         )  # fmt: skip
+
+    def serve_records(self, handler: Callable[[wire.ArchiveFetch], wire.ArchiveRecords]) -> None:
+        """Answer each ArchiveFetch of a peer replica with ``handler(fetch)``."""
+        self._serve("archive-records", wire.archive_records_key(self.run), wire.ArchiveFetch,
+                    handler)  # fmt: skip
+
+    def fetch_records(
+        self, start: int, timeout: float = QUERY_TIMEOUT
+    ) -> list[wire.ArchiveRecords]:
+        """What every other replica holds from index ``start`` on (one answer each, maybe none)."""
+        fetch = wire.ArchiveFetch(run=self.run, start=start)
+        key = wire.archive_records_key(self.run)
+        replies = self._ask_every(
+            "archive-records", key, fetch, wire.ArchiveRecords, timeout, remote_only=True
+        )
+        return [r for _, r in replies if isinstance(r, wire.ArchiveRecords) and r.start == start]
 
     def serve_add(self, handler: Callable[[wire.ArchiveAdd], wire.ArchiveAck | wire.Error]) -> None:
         """Answer each ArchiveAdd with ``handler(add)``, which must write durably first."""

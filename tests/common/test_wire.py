@@ -130,6 +130,9 @@ def every_message() -> list[wire.Message]:
         wire.ArchiveAdd(run=RUN, index=12, bc=ram_sequence(5), generation=4, parent=1),
         wire.ArchiveAck(run=RUN, index=12, size=13, duplicate=False),
         wire.ArchiveInfo(run=RUN, size=13, k=10, path="/data/runs/run-1/archive"),
+        wire.ArchiveFetch(run=RUN, start=12),
+        wire.ArchiveRecords(run=RUN, start=12, size=14, bcs=[ram_sequence(5), ram_sequence(2)]),
+        wire.ArchiveRecords(run=RUN, start=20, size=14, bcs=[]),
         wire.Status(
             run=RUN,
             generation=4,
@@ -590,6 +593,7 @@ def test_keys_are_built_and_parsed_back() -> None:
     assert wire.novelty_key(RUN) == "nsres/run-1/archive/novelty"
     assert wire.archive_add_key(RUN) == "nsres/run-1/archive/add"
     assert wire.archive_info_key(RUN) == "nsres/run-1/archive/info"
+    assert wire.archive_records_key(RUN) == "nsres/run-1/archive/records"
     assert wire.status_key(RUN) == "nsres/run-1/status"
     assert wire.alive_key(RUN, "worker", "w1") == "nsres/run-1/alive/worker/w1"
     assert wire.alive_role_key(RUN, "archive") == "nsres/run-1/alive/archive/*"
