@@ -48,11 +48,13 @@ from common.sequence_index import SequenceIndex
 from common.wire import BC_DTYPES
 
 __all__ = [
+    "ARCHIVE_DIR",
     "Archive",
     "ArchiveError",
     "ArchiveFileError",
     "Salvage",
     "read_all",
+    "replica_dir",
     "salvage",
     "try_lock",
 ]
@@ -61,6 +63,15 @@ log = logging.getLogger("nsres.archive")
 _HEADER = struct.Struct("<II")  # payload length, crc32
 _MAGIC = b"\x84\xa5index"
 """How every payload begins (a msgpack map of four keys, "index" first): the resync mark."""
+
+
+ARCHIVE_DIR = "archive"
+"""Folder of a run that holds the archive (of the unnamed replica)."""
+
+
+def replica_dir(run_root: str | Path, replica: str = "") -> Path:
+    """Where one replica keeps archive.bin: ``archive/``, or ``archive-NAME/`` if named."""
+    return Path(run_root) / (f"{ARCHIVE_DIR}-{replica}" if replica else ARCHIVE_DIR)
 
 
 class ArchiveError(ValueError):

@@ -19,7 +19,7 @@ import pytest
 from common.config import Config, load_config
 from common.experiment import reference_batch
 
-IN_PROCESS_MODULES = frozenset({"test_master.py", "test_tools.py"})
+IN_PROCESS_MODULES = frozenset({"test_master.py", "test_tools.py", "test_archive_service.py"})
 """tests/services/ modules that run the services in this process (every other one spawns)."""
 
 PROCESS_FIXTURES = frozenset({"runs", "cluster_factory", "reference_runs"})

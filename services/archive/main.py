@@ -1,31 +1,44 @@
-"""Archive service: a Zenoh storage of BCs that answers novelty queries (eqs. 5 and 6).
+"""Archive service: one replica of a Zenoh storage of BCs that answers novelty queries
+(eqs. 5 and 6).
 
-It learns the run from the master's spec (or ``--run``), opens ``<data>/<run>/archive.bin``
-(reloading every BC recorded before a restart), and serves three queryables: novelty against
-a versioned snapshot, add (acknowledged only after the BC is on disk) and info. The maths and
-the storage are ``common.archive``.
+It learns the run from the master's spec (or ``--run``), opens its archive.bin
+(``<data>/<run>/archive/``, or ``archive-NAME/`` for ``--replica NAME``), reloading every BC
+recorded before a restart, and serves four queryables: novelty against a versioned snapshot,
+add (acknowledged only after the BC is on disk), info, and records (peer replicas catching up
+fetch from it). The maths and the storage are ``common.archive``.
 
-Novelty queries are answered on NOVELTY_THREADS threads at once, each with its own
-in-memory replica of the archive (the same BC arrays; its own search index), brought up to
-date before each query; adds go to the durable archive one at a time. At most
-NOVELTY_BACKLOG queries wait for a thread: beyond that a query is answered ``busy``, and a
-query whose caller has stopped waiting is dropped unanswered (``common.bus``).
+Replicas. Several replicas may serve one run; each holds the whole archive. The master sends
+every add to all of them and counts it done once every live replica (liveliness token) has
+acknowledged it, so each replica writes the same records in the same order. At start a
+replica fetches from its peers the records it lacks, and only then declares its token and its
+novelty queryable; an add that skips ahead of it, or a novelty query for a version it does
+not hold yet, makes it wait briefly for the master's adds and then fetch from its peers. A
+replica never answers from a smaller snapshot than the query's version: it refuses instead.
+
+Novelty queries are answered on NOVELTY_THREADS threads at once, each with its own in-memory
+reader of the archive (the same BC arrays; its own search index), brought up to date before
+each query; adds go to the durable archive one at a time. At most NOVELTY_BACKLOG queries wait
+for a thread: beyond that a query is answered ``busy``, and a query whose caller has stopped
+waiting is dropped unanswered (``common.bus``).
 """
 
 from __future__ import annotations
 
+import functools
 import logging
 import os
 import queue
 import threading
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
+import numpy as np
 import torch
 import zenoh
 
 from common import wire
-from common.archive import Archive, ArchiveError, ArchiveFileError
+from common.archive import Archive, ArchiveError, ArchiveFileError, replica_dir
 from common.bus import MAX_ARRAYS_PAYLOAD, ArchiveBus, ObserverBus, limit_rx, open_session
 from common.config import Config
 from services.signals import Shutdown
@@ -38,6 +51,21 @@ NOVELTY_THREADS = max(2, min(4, os.cpu_count() or 2))
 NOVELTY_BACKLOG = 32
 """Novelty queries that may wait for a thread before more are answered busy."""
 
+CATCH_UP_WAIT_S = 2.0
+"""How long a novelty query for a version this replica lacks waits for the master's adds
+before the replica fetches the missing records from its peers."""
+
+FETCH_BYTES = wire.MAX_INFLATE // 2
+"""Most unpacked BC bytes in one ArchiveRecords answer (at least one BC is always sent)."""
+
+Fetch = Callable[[int], list[wire.ArchiveRecords]]
+"""Asks every peer replica for its records from an index on (``ArchiveBus.fetch_records``)."""
+
+
+def no_peers(_start: int) -> list[wire.ArchiveRecords]:
+    """The fetch of a replica that has no peers to ask."""
+    return []
+
 
 @dataclass(frozen=True)
 class ArchiveSettings:
@@ -46,9 +74,11 @@ class ArchiveSettings:
     run: str = ""
     """Run id to serve; empty means the run of the first master spec found on the bus."""
     data_dir: str = "runs"
-    """Folder that holds ``<run>/archive/archive.bin``."""
+    """Folder that holds ``<run>/archive/archive.bin`` (``<run>/archive-NAME/`` if named)."""
+    replica: str = ""
+    """This replica's name; empty is the single (or first) replica, in ``<run>/archive/``."""
     query_timeout_s: float = 5.0
-    """Timeout of one spec query while discovering the run (retried)."""
+    """Timeout of one spec query while discovering the run (retried), and of one fetch."""
 
 
 class ArchiveService:
@@ -60,54 +90,95 @@ class ArchiveService:
         archive: Archive,
         readers: int = NOVELTY_THREADS,
         stopping: threading.Event | None = None,
+        fetch: Fetch = no_peers,
     ) -> None:
-        self.run, self.archive = run, archive
+        self.run, self.archive, self.fetch = run, archive, fetch
         self.stopping = stopping or threading.Event()
         self.failed = False
         """A write or fsync failed: the service stops, unanswered, to be restarted."""
-        self._lock = threading.Lock()  # one add at a time
-        self._replicas: queue.SimpleQueue[Archive] = queue.SimpleQueue()
+        self.answered = 0
+        """Novelty queries answered (with novelties, not refused)."""
+        self._lock = threading.Lock()  # one writer at a time: adds and catch-up
+        self._grown = threading.Condition(self._lock)
+        self._readers: queue.SimpleQueue[Archive] = queue.SimpleQueue()
         for _ in range(max(1, readers)):
-            self._replicas.put(Archive())
+            self._readers.put(Archive())
 
-    def on_novelty(self, query: wire.NoveltyQuery) -> wire.NoveltyReply | wire.Error:
+    def on_novelty(self, query: wire.NoveltyQuery) -> wire.NoveltyReply | wire.Error | None:
         """KNN and LID of the query BCs against snapshot ``query.version`` (thread-safe)."""
-        replica = self._replicas.get()  # one per serving thread: never shared by two queries
+        reader = self._readers.get()  # one per serving thread: never shared by two queries
         try:
             bcs = [wire.unpack_bc(b) for b in query.bcs]
-            self._catch_up(replica)
-            knn, lid = replica.novelty(bcs, query.k, query.version, query.exclude)
+            self.reach(query.version)
+            self._refresh(reader)
+            knn, lid = reader.novelty(bcs, query.k, query.version, query.exclude)
+        except ArchiveFileError as err:
+            return self.stop_after(err)
         except (ArchiveError, ValueError, wire.WireError) as err:
             log.warning("rejected novelty query: %s", err)
             return wire.Error(run=self.run, reason=str(err))
         finally:
-            self._replicas.put(replica)
+            self._readers.put(reader)
+        with self._lock:
+            self.answered += 1
         return wire.NoveltyReply(run=self.run, version=query.version, knn=knn, lid=lid)
 
-    def _catch_up(self, replica: Archive) -> None:
-        """Give a replica the BCs the durable archive has acknowledged since its last query."""
+    def reach(self, version: int) -> None:
+        """Return once this replica holds ``version`` BCs: wait for adds, then fetch from
+        peers; ArchiveError if neither brings it there (never answer from fewer BCs)."""
+        with self._grown:
+            if self._grown.wait_for(lambda: len(self.archive) >= version, CATCH_UP_WAIT_S):
+                return
+        self.catch_up()
+        if len(self.archive) < version:
+            raise ArchiveError(
+                f"archive version {version} does not exist (size {len(self.archive)}, and no"
+                " peer replica holds more)"
+            )
+
+    def _refresh(self, reader: Archive) -> None:
+        """Give a reader the BCs the durable archive has acknowledged since its last query."""
         bcs = self.archive.bcs  # only appended to: entries below its length are final
-        for index in range(len(replica), len(bcs)):
-            replica.add(index, bcs[index])
+        for index in range(len(reader), len(bcs)):
+            reader.add(index, bcs[index])
+
+    def catch_up(self) -> int:
+        """Fetch from the peer replicas every record they hold past ours; how many came."""
+        fetched = 0
+        with self._grown:
+            while (got := self._fetch_once()) > 0:
+                fetched += got
+        return fetched
+
+    def _fetch_once(self) -> int:
+        """Append the longest run of records one peer sends from our size on (lock held)."""
+        start = len(self.archive)
+        answers = [a for a in self.fetch(start) if a.bcs]
+        if not answers:
+            return 0
+        best = max(answers, key=lambda a: len(a.bcs))
+        for offset, packed in enumerate(best.bcs):
+            self.archive.add(start + offset, wire.unpack_bc(packed))
+        self._grown.notify_all()
+        return len(best.bcs)
 
     def on_add(self, add: wire.ArchiveAdd) -> wire.ArchiveAck | wire.Error | None:
         """Record a promoted BC durably, then acknowledge it.
 
-        A failed write or fsync is not answered at all: the service stops (exit 1), the
-        master keeps asking, and a restarted archive rereads the file and takes the add.
+        An add that skips ahead first fetches the records in between from the peers. A failed
+        write or fsync is not answered at all: the service stops (exit 1), the master keeps
+        asking, and a restarted archive rereads the file and takes the add.
         """
         try:
             bc = wire.unpack_bc(add.bc)
-            with self._lock:
+            with self._grown:
+                if add.index > len(self.archive):
+                    self._fill_to(add.index)
                 added = self.archive.add(add.index, bc)
                 size = len(self.archive)
+                self._grown.notify_all()
         except ArchiveFileError as err:
-            if self.archive.stopped is None:
-                raise
-            self.failed = True
-            self.stopping.set()
-            log.error("stopping, so that a restart rereads the file: %s", err)
-            return None
+            return self.stop_after(err)
         except (ArchiveError, ValueError, wire.WireError) as err:
             log.warning("rejected archive add at index %d: %s", add.index, err)
             return wire.Error(run=self.run, reason=str(err))
@@ -120,6 +191,36 @@ class ArchiveService:
                 "x".join(map(str, bc.shape)),
             )
         return wire.ArchiveAck(run=self.run, index=add.index, size=size, duplicate=not added)
+
+    def _fill_to(self, index: int) -> None:
+        """Fetch from peers the records below index that this replica lacks (lock held)."""
+        before = len(self.archive)
+        while len(self.archive) < index and self._fetch_once() > 0:
+            pass
+        log.info("add %d skipped ahead of %d BCs: fetched %d from peer replicas", index,
+                 before, len(self.archive) - before)  # fmt: skip
+
+    def stop_after(self, err: ArchiveFileError) -> None:
+        """A failed write or fsync: answer nothing and stop, so that a restart rereads the file."""
+        if self.archive.stopped is None:
+            raise err
+        self.failed = True
+        self.stopping.set()
+        log.error("stopping, so that a restart rereads the file: %s", err)
+        return None
+
+    def on_records(self, fetch: wire.ArchiveFetch) -> wire.ArchiveRecords:
+        """The records a peer replica asks for, from ``fetch.start`` on, within FETCH_BYTES."""
+        bcs = self.archive.bcs  # only appended to: entries below its length are final
+        size, end = len(bcs), fetch.start
+        budget = FETCH_BYTES
+        while end < min(size, fetch.start + wire.MAX_FETCH_BCS):
+            budget -= bcs[end].nbytes
+            if budget < 0 and end > fetch.start:
+                break
+            end += 1
+        packed = [wire.pack_bc(np.asarray(bc)) for bc in bcs[fetch.start : end]]
+        return wire.ArchiveRecords(run=self.run, start=fetch.start, size=size, bcs=packed)
 
     def on_info(self) -> wire.ArchiveInfo:
         """Archive size and where it lives."""
@@ -146,35 +247,58 @@ def _discover_run(
     return None
 
 
+def _open_archive(settings: ArchiveSettings, run: str) -> Archive | None:
+    """This replica's durable archive of run; None (logged) if its folder is unusable."""
+    try:
+        return Archive(replica_dir(Path(settings.data_dir) / run, settings.replica))
+    except OSError as err:
+        log.error("archive of run %s: cannot use --data-dir %s: %s", run, settings.data_dir, err)
+        return None
+
+
+def _serve(bus: ArchiveBus, service: ArchiveService, name: str, stopping: threading.Event) -> None:
+    """Catch up with the peer replicas, then serve novelty too, until stopping is set."""
+    bus.serve_records(service.on_records)
+    bus.serve_add(service.on_add)  # from now on no add is missed: a gap is fetched
+    bus.serve_info(service.on_info)
+    try:
+        fetched = service.catch_up()
+    except ArchiveFileError as err:
+        service.stop_after(err)
+        return
+    log.info("replica %s: %d BCs fetched from peer replicas; serving novelty with %d BCs",
+             name, fetched, len(service.archive))  # fmt: skip
+    bus.declare_alive()  # the master now waits for this replica's acks
+    bus.serve_novelty(service.on_novelty, NOVELTY_THREADS, NOVELTY_BACKLOG)
+    stopping.wait()
+
+
 def main(conf: zenoh.Config, settings: ArchiveSettings) -> int:
-    """Serve the archive of one run until SIGINT/SIGTERM."""
+    """Serve one archive replica of one run until SIGINT/SIGTERM."""
     torch.set_num_threads(1)  # queries run side by side, one thread each
     limit_rx(conf, MAX_ARRAYS_PAYLOAD + 2**20)  # a bigger message is dropped on arrival
     shutdown = Shutdown("archive").install()
     stopping = shutdown.event
+    if settings.replica:
+        wire.check_id(settings.replica, "--replica")
+    name = settings.replica or "(unnamed)"
     with open_session(conf, "archive") as session:
         shutdown.opened()
         run = _discover_run(session, settings, stopping)
         if run is None:
             return 0
-        try:
-            archive = Archive(Path(settings.data_dir) / run / "archive")
-        except OSError as err:
-            log.error(
-                "archive of run %s: cannot use --data-dir %s: %s", run, settings.data_dir, err
-            )
+        archive = _open_archive(settings, run)
+        if archive is None:
             return 1
         log.info("archive of run %s: %d BCs loaded from %s", run, len(archive), archive.path)
-        service = ArchiveService(run, archive, stopping=stopping)
         bus = ArchiveBus(session, run)
+        fetch = functools.partial(bus.fetch_records, timeout=settings.query_timeout_s)
+        service = ArchiveService(run, archive, stopping=stopping, fetch=fetch)
         try:
-            bus.serve_novelty(service.on_novelty, NOVELTY_THREADS, NOVELTY_BACKLOG)
-            bus.serve_add(service.on_add)
-            bus.serve_info(service.on_info)
-            bus.declare_alive()
-            stopping.wait()
+            _serve(bus, service, name, stopping)
         finally:
             bus.close()
             archive.close()
-    log.info("archive of run %s closed with %d BCs", run, len(archive))
+    log.info("archive of run %s closed with %d BCs; replica %s answered %d novelty queries",
+             run, len(archive), name, service.answered)  # fmt: skip
     return 1 if service.failed else 0

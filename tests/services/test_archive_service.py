@@ -1,0 +1,199 @@
+"""One archive replica's service in this process: the version check, catch-up from peers,
+adds that skip ahead, and the master's rule that an add is done only once every live
+replica has it (real zenoh sessions on an in-process loopback router)."""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections.abc import Iterator
+
+import numpy as np
+import pytest
+import zenoh
+
+from common import bus, wire
+from common.archive import Archive
+from services.archive import main as archive_main
+from services.archive.main import ArchiveService, no_peers
+from services.processes import router
+from tests.common.test_archive_durability import ram_bcs
+
+RUN = "replica-unit"
+K = 3
+
+
+def query(bcs: list[np.ndarray], version: int) -> wire.NoveltyQuery:
+    """A novelty query of bcs against snapshot version."""
+    return wire.NoveltyQuery(
+        run=RUN, version=version, k=K, bcs=[wire.pack_bc(b) for b in bcs], exclude=None
+    )
+
+
+def add(index: int, bc: np.ndarray) -> wire.ArchiveAdd:
+    """The master's add of bc at index."""
+    return wire.ArchiveAdd(run=RUN, index=index, bc=wire.pack_bc(bc), generation=0, parent=0)
+
+
+def holding(bcs: list[np.ndarray], fetch: archive_main.Fetch = no_peers) -> ArchiveService:
+    """A service whose in-memory archive holds bcs."""
+    archive = Archive()
+    for i, bc in enumerate(bcs):
+        archive.add(i, bc)
+    return ArchiveService(RUN, archive, readers=2, fetch=fetch)
+
+
+@pytest.fixture(autouse=True)
+def short_wait(monkeypatch: pytest.MonkeyPatch) -> None:
+    """A behind replica waits 0.5 s for adds (2 s in service) before it fetches."""
+    monkeypatch.setattr(archive_main, "CATCH_UP_WAIT_S", 0.5)
+
+
+def expected(bcs: list[np.ndarray], probes: list[np.ndarray], version: int) -> np.ndarray:
+    """KNN of the probes against the first version BCs, from a plain archive."""
+    full = Archive()
+    for i, bc in enumerate(bcs):
+        full.add(i, bc)
+    return full.novelty(probes, K, version)[0]
+
+
+def test_a_replica_behind_the_query_never_answers_from_its_older_snapshot() -> None:
+    bcs, probes = ram_bcs(8), ram_bcs(2, seed=1)
+    service = holding(bcs[:5])
+    start = time.monotonic()
+    reply = service.on_novelty(query(probes, 7))
+    assert isinstance(reply, wire.Error), reply
+    assert "archive version 7 does not exist (size 5" in reply.reason
+    assert time.monotonic() - start >= 0.5  # it waited for the adds first
+    assert service.answered == 0
+    reply = service.on_novelty(query(probes, 5))  # the version it holds: answered
+    assert isinstance(reply, wire.NoveltyReply) and reply.version == 5
+    np.testing.assert_array_equal(reply.knn, expected(bcs, probes, 5))
+
+
+def test_a_behind_replica_answers_once_the_adds_arrive() -> None:
+    bcs, probes = ram_bcs(8), ram_bcs(2, seed=1)
+    service = holding(bcs[:5])
+
+    def master() -> None:
+        time.sleep(0.1)
+        for i in (5, 6):
+            assert isinstance(service.on_add(add(i, bcs[i])), wire.ArchiveAck)
+
+    adding = threading.Thread(target=master)
+    adding.start()
+    reply = service.on_novelty(query(probes, 7))
+    adding.join()
+    assert isinstance(reply, wire.NoveltyReply) and reply.version == 7
+    np.testing.assert_array_equal(reply.knn, expected(bcs, probes, 7))
+    assert not np.array_equal(reply.knn, expected(bcs, probes, 5))  # the check can fail
+
+
+def test_a_behind_replica_fetches_from_a_peer_then_answers() -> None:
+    bcs, probes = ram_bcs(9), ram_bcs(2, seed=1)
+    peer = holding(bcs)
+    asked: list[int] = []
+
+    def fetch(start: int) -> list[wire.ArchiveRecords]:
+        asked.append(start)
+        return [peer.on_records(wire.ArchiveFetch(run=RUN, start=start))]
+
+    service = holding(bcs[:4], fetch)
+    reply = service.on_novelty(query(probes, 9))
+    assert isinstance(reply, wire.NoveltyReply)
+    np.testing.assert_array_equal(reply.knn, expected(bcs, probes, 9))
+    assert asked == [4, 9]  # all five in one answer, then nothing more
+    assert all(np.array_equal(a, b) for a, b in zip(service.archive.bcs, bcs, strict=True))
+
+
+def test_an_add_that_skips_ahead_fetches_the_gap_first() -> None:
+    bcs = ram_bcs(7)
+    peer = holding(bcs[:6])
+    service = holding(bcs[:2], lambda s: [peer.on_records(wire.ArchiveFetch(run=RUN, start=s))])
+    ack = service.on_add(add(6, bcs[6]))
+    assert isinstance(ack, wire.ArchiveAck) and ack.size == 7 and not ack.duplicate
+    assert all(np.array_equal(a, b) for a, b in zip(service.archive.bcs, bcs, strict=True))
+    lonely = holding(bcs[:2])  # no peer holds the gap: refused, nothing written
+    refusal = lonely.on_add(add(6, bcs[6]))
+    assert isinstance(refusal, wire.Error) and "skips ahead" in refusal.reason
+    assert len(lonely.archive) == 2
+
+
+def test_records_answers_stay_within_their_bounds() -> None:
+    bcs = ram_bcs(wire.MAX_FETCH_BCS + 5)
+    peer = holding(bcs)
+    first = peer.on_records(wire.ArchiveFetch(run=RUN, start=0))
+    assert first.size == len(bcs) and len(first.bcs) == wire.MAX_FETCH_BCS
+    rest = peer.on_records(wire.ArchiveFetch(run=RUN, start=wire.MAX_FETCH_BCS))
+    assert [wire.unpack_bc(b).tobytes() for b in rest.bcs] == [b.tobytes() for b in bcs[-5:]]
+    beyond = peer.on_records(wire.ArchiveFetch(run=RUN, start=len(bcs) + 3))
+    assert beyond.bcs == () and beyond.size == len(bcs)
+
+
+# -- an add is done once every live replica has it -----------------------------------------
+
+
+@pytest.fixture
+def endpoint() -> Iterator[str]:
+    """An in-process zenoh router on loopback."""
+    with router() as ep:
+        yield ep
+
+
+def session(endpoint: str) -> zenoh.Session:
+    """A client session of the router."""
+    return bus.open_session(bus.zenoh_config("client", [endpoint]), "test")
+
+
+class Replica:
+    """An archive replica in this process: its service, its session and its bus."""
+
+    def __init__(self, endpoint: str, answer: bool = True) -> None:
+        self.session = session(endpoint)
+        self.service = holding([])
+        self.answer = threading.Event()
+        if answer:
+            self.answer.set()
+        self.bus = bus.ArchiveBus(self.session, RUN)
+        self.bus.serve_add(self.on_add)
+        self.bus.declare_alive()
+
+    def on_add(self, request: wire.ArchiveAdd) -> wire.ArchiveAck | wire.Error | None:
+        """Acknowledge only while told to; busy otherwise."""
+        if not self.answer.is_set():
+            return wire.Error(run=RUN, reason=f"{wire.BUSY}: told to wait")
+        return self.service.on_add(request)
+
+    def close(self) -> None:
+        self.bus.close()
+        self.session.close()
+
+
+def test_the_master_waits_for_every_live_replica(endpoint: str) -> None:
+    bcs = ram_bcs(3)
+    master_session = session(endpoint)
+    master = bus.MasterBus(master_session, RUN)
+    fast, slow = Replica(endpoint), Replica(endpoint, answer=False)
+    try:
+        deadline = time.monotonic() + 10
+        while len(master.archive_replicas(2.0)) < 2 and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert master.archive_replicas(2.0) == {fast.bus.ident, slow.bus.ident}
+        busy = master.add_to_archive(add(0, bcs[0]), 5.0)
+        assert isinstance(busy, wire.Error) and busy.reason.startswith(wire.BUSY)
+        assert len(fast.service.archive) == 1 and len(slow.service.archive) == 0
+        slow.answer.set()
+        ack = master.add_to_archive(add(0, bcs[0]), 5.0)  # the retry: a duplicate for fast
+        assert isinstance(ack, wire.ArchiveAck) and ack.size == 1
+        assert len(slow.service.archive) == 1
+        slow.close()  # gone: its token goes too, and the master no longer waits for it
+        deadline = time.monotonic() + 10
+        while len(master.archive_replicas(2.0)) > 1 and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert isinstance(master.add_to_archive(add(1, bcs[1]), 5.0), wire.ArchiveAck)
+        assert len(fast.service.archive) == 2
+    finally:
+        fast.close()
+        slow.close()
+        master.close()
+        master_session.close()
