@@ -3,7 +3,7 @@
     nsres run [--preset quickstart] [--workers N] [--set section.field=value ...]
               [--listen tcp/0.0.0.0:7447]
     nsres master  --config FILE | --preset NAME  [--resume] [--connect/--listen ...]
-    nsres archive [--run ID] [--data-dir runs]   [--connect/--listen ...]
+    nsres archive [--run ID] [--data-dir runs] [--replica NAME] [--connect/--listen ...]
     nsres worker  [--run ID] [--batch 1] [--follow] [--connect/--listen ...]
     nsres router  [--listen tcp/127.0.0.1:7447]
 
@@ -170,9 +170,10 @@ def cmd_archive(args: argparse.Namespace) -> int:
     from common.bus import zenoh_config_from_args
     from services.archive.main import ArchiveSettings, main
 
-    return main(
-        zenoh_config_from_args(args), ArchiveSettings(run=args.run or "", data_dir=args.data_dir)
+    settings = ArchiveSettings(
+        run=args.run or "", data_dir=args.data_dir, replica=args.replica or ""
     )
+    return main(zenoh_config_from_args(args), settings)
 
 
 def cmd_worker(args: argparse.Namespace) -> int:
@@ -199,6 +200,8 @@ def cmd_run(args: argparse.Namespace) -> int:
     workers = int(args.workers) if args.workers else (os.cpu_count() or 1)
     if workers < 1:
         raise ConfigError(f"--workers must be >= 1, got {workers}")
+    if not str(args.archives).isdigit() or int(args.archives) < 1:
+        raise ConfigError(f"--archives must be >= 1, got {args.archives}")
     if args.tensorboard:
         from services.master.main import require_tensorboard
 
@@ -211,6 +214,7 @@ def cmd_run(args: argparse.Namespace) -> int:
         args.log_level,
         args.listen,
         tensorboard=args.tensorboard,
+        archives=int(args.archives),
     )
 
 
@@ -300,6 +304,9 @@ def build_parser(only: str | None = None) -> argparse.ArgumentParser:
         if name == "run":
             p.add_argument("--workers", help="worker processes (default: one per core)")
             p.add_argument(
+                "--archives", default="1", help="archive replicas (default 1; see docs/deploy.md)"
+            )
+            p.add_argument(
                 "--listen",
                 metavar="ENDPOINT",
                 action="append",
@@ -315,6 +322,13 @@ def build_parser(only: str | None = None) -> argparse.ArgumentParser:
             p.add_argument("--run", help="run id to serve (default: the newest run on the bus)")
         if name == "archive":
             p.add_argument("--data-dir", default="runs", help="folder of <run>/archive/")
+            p.add_argument(
+                "--replica",
+                metavar="NAME",
+                default="",
+                help="name of this archive replica, with its data in <run>/archive-NAME/ "
+                "(default: the unnamed replica, in <run>/archive/)",
+            )
         if name == "worker":
             p.add_argument("--batch", default="1", help="tasks claimed at once")
             p.add_argument("--worker-id", help="id on the bus (default: host-pid-random)")

@@ -236,6 +236,8 @@ class RunPlan:
     log_level: str
     tensorboard: bool = False
     """The master also writes TensorBoard scalars."""
+    archives: int = 1
+    """Archive replicas: the unnamed one (data in archive/), then replicas 2, 3, ..."""
 
     def resume_command(self) -> str:
         """The exact `nsres run --resume` line that continues this run."""
@@ -243,6 +245,8 @@ class RunPlan:
         if self.config.run.out_dir != "runs":
             words += ["--out-dir", self.config.run.out_dir]
         words += ["--workers", str(self.workers)]
+        if self.archives != 1:
+            words += ["--archives", str(self.archives)]
         for endpoint in self.listen:
             words += ["--listen", endpoint]
         if self.tensorboard:
@@ -250,17 +254,23 @@ class RunPlan:
         return shlex.join(words)
 
     def children(self, endpoint: str) -> list[Child]:
-        """The archive and the workers, each started as a client of endpoint."""
-        run = ["--run", self.config.run.run_id]
-        archive_log = self.files.logs / "archive.log"
-        archive_args = [*run, "--data-dir", self.config.run.out_dir]
-        archive = Child(
-            "archive",
-            lambda _n: spawn(self._argv("archive", endpoint, archive_args), archive_log),
+        """The archive replicas and the workers, each started as a client of endpoint."""
+        archives = [self._archive(i, endpoint) for i in range(1, self.archives + 1)]
+        return [*archives, *(self._worker(i, endpoint) for i in range(self.workers))]
+
+    def _archive(self, i: int, endpoint: str) -> Child:
+        """Archive replica i: the first is unnamed (archive/, archive.log), then i (archive-i/)."""
+        name = "" if i == 1 else str(i)
+        suffix = f"-{name}" if name else ""
+        log_file = self.files.logs / f"archive{suffix}.log"
+        args = ["--run", self.config.run.run_id, "--data-dir", self.config.run.out_dir]
+        args += ["--replica", name] if name else []
+        return Child(
+            f"archive{suffix}",
+            lambda _n: spawn(self._argv("archive", endpoint, args), log_file),
             restart_after_exit_0=True,
-            log_file=archive_log,
+            log_file=log_file,
         )
-        return [archive, *(self._worker(i, endpoint) for i in range(self.workers))]
 
     def _worker(self, i: int, endpoint: str) -> Child:
         """Worker i; a restarted one takes a fresh id (local-i-rN) on the bus."""
@@ -342,10 +352,12 @@ def launch(
     log_level: str = "info",
     listen: list[str] | None = None,
     tensorboard: bool = False,
+    archives: int = 1,
 ) -> int:
     """Run one experiment on this machine; returns the master's exit code (1 on give-up).
 
-    With ``tensorboard`` the master also writes TensorBoard scalars of every generation.
+    With ``tensorboard`` the master also writes TensorBoard scalars of every generation;
+    ``archives`` > 1 starts that many archive replicas (the first unnamed, then 2, 3, ...).
     """
     from services.master.main import check_run_folder
 
@@ -355,7 +367,7 @@ def launch(
         config = files.load_config()
     check_run_folder(config, resume)
     files.create(config)
-    plan = RunPlan(config, files, workers, endpoints, log_format, log_level, tensorboard)
+    plan = RunPlan(config, files, workers, endpoints, log_format, log_level, tensorboard, archives)
     with router(*plan.listen) as private:
         _announce(plan, private)
         code = _supervise(plan, private, resume)
