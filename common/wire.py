@@ -61,7 +61,6 @@ import zlib
 from collections.abc import Callable, Iterable, Iterator, Mapping
 from contextlib import contextmanager
 from dataclasses import dataclass
-from functools import cache
 from types import MappingProxyType
 from typing import Annotated, Any, ClassVar, Final, NamedTuple, Self, get_type_hints
 
@@ -147,7 +146,7 @@ _RUN_RE = re.compile(RUN_ID_PATTERN)
 _ID_RE = re.compile(ID_PATTERN)
 
 # Wire dtype names and the exact (little-endian) numpy dtype each one means.
-_DTYPES: Final = {
+_DTYPES: Final[dict[str, np.dtype]] = {
     "uint8": np.dtype("|u1"),
     "int32": np.dtype("<i4"),
     "int64": np.dtype("<i8"),
@@ -344,7 +343,7 @@ def _pack(
     if delta:
         flat = flat.copy()
         flat[1:] -= arr[:-1]  # uint8 arithmetic wraps: a_t - a_{t-1} mod 256
-    data: bytes | memoryview = memoryview(flat.reshape(-1).view(np.uint8))
+    data: bytes | memoryview = flat.reshape(-1).view(np.uint8).data
     obj: dict[str, Any] = {"dtype": name, "shape": list(arr.shape)}
     if compress:
         data = zlib.compress(data, 1)
@@ -576,7 +575,7 @@ def digest(arr: np.ndarray) -> str:
     """Short blake2b digest (8 hex digits) of an array's dtype, shape and bytes."""
     arr = np.ascontiguousarray(arr)
     h = hashlib.blake2b(f"{arr.dtype.str}{arr.shape}".encode(), digest_size=4)
-    h.update(memoryview(arr.reshape(-1).view(np.uint8)))
+    h.update(arr.reshape(-1).view(np.uint8).data)
     return h.hexdigest()
 
 
@@ -607,7 +606,7 @@ class _Int(_Codec):
     def check(self, value: Any, where: str) -> int:
         if not isinstance(value, numbers.Integral) or isinstance(value, bool | np.bool_):
             raise WireError(f"{where}: expected an int, got {type(value).__name__} {value!r:.40}")
-        if not self.lo <= value <= self.hi:
+        if not self.lo <= int(value) <= self.hi:
             raise WireError(f"{where}: {value} is outside [{self.lo}, {self.hi}]")
         return int(value)
 
@@ -898,7 +897,8 @@ class _TaskCodec(_Codec):
             raise WireError(
                 f"{where}: expected [task_id, noise_index, sign, episode_seed], got {raw!r:.80}"
             )
-        return _wire_task(*raw, f"{where}: ")
+        task_id, noise_index, sign, episode_seed = raw
+        return _wire_task(task_id, noise_index, sign, episode_seed, f"{where}: ")
 
     def encode(self, value: Task) -> list[int]:
         return [value.task_id, value.noise_index, value.sign, value.episode_seed]
@@ -985,8 +985,18 @@ class Message:
         return cls(**values)
 
 
-@cache
 def _codecs(cls: type) -> tuple[tuple[str, _Codec], ...]:
+    """Each field's name and codec, from its Annotated type hint (built once per class)."""
+    codecs = _CODECS.get(cls)
+    if codecs is None:
+        codecs = _CODECS[cls] = _field_codecs(cls)
+    return codecs
+
+
+_CODECS: dict[type, tuple[tuple[str, _Codec], ...]] = {}
+
+
+def _field_codecs(cls: type) -> tuple[tuple[str, _Codec], ...]:
     hints = get_type_hints(cls, include_extras=True)
     out = []
     for f in dataclasses.fields(cls):
