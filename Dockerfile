@@ -1,7 +1,9 @@
 # One nsres image for every service: `docker run nsres router|archive|master|worker ...`.
 #
-# Build context needs the CPU torch wheel (it is not on PyPI for these pins):
-#   pip download torch==2.13.0 --no-deps -d deploy/build/wheels
+# Build context needs the CPU torch wheel. The project pins torch==2.13.0; on Linux x86_64
+# PyPI's wheel of that version is the CUDA build, so take the CPU build from PyTorch's index:
+#   pip download torch==2.13.0 --no-deps -d deploy/build/wheels \
+#       --index-url https://download.pytorch.org/whl/cpu
 #   docker build -t nsres:latest .
 # (deploy/compose-test.sh does both.)  Ordered for the layer cache: torch and the pinned
 # dependencies are one venv layer, rebuilt only when the wheel or the dependency list
