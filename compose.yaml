@@ -59,6 +59,12 @@ services:
       start_period: 20s
     restart: unless-stopped
 
+  # Two archive replicas (docs/deploy.md, "Archive replicas"): copy this service as
+  # `archive-2`, with command ["archive", "--data-dir", "/data", "--replica", "2"] and a
+  # volume of its own (archive-2-data:/data, declared under volumes:); it keeps its copy in
+  # /data/<run-id>/archive-2/, fetches what it lacks from this one at start, and the master
+  # then waits for both to acknowledge every add. Its healthcheck cannot tell it from this
+  # one (both hold an archive token for the run).
   archive:
     <<: *nsres
     command: ["archive", "--data-dir", "/data"]
