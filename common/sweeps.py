@@ -1,8 +1,10 @@
-"""Sweeps of one preset over seeds and values of k: their configs and what a run folder holds.
+"""Sweeps of one preset over seeds, values of k and novelty kinds: their configs and what a
+run folder holds.
 
-``nsres sweep`` (``services/experiments/sweep.py``) names each run ``<name>-k<k>-s<seed>``,
-skips the finished ones, resumes the interrupted ones and refuses a folder whose config
-differs from the one asked for; these are the pieces it decides with.
+``nsres sweep`` (``services/experiments/sweep.py``) names each run ``<name>-k<k>-s<seed>``
+(``<name>-<kind>-k<k>-s<seed>`` when it sweeps novelty kinds too), skips the finished ones,
+resumes the interrupted ones and refuses a folder whose config differs from the one asked
+for; these are the pieces it decides with.
 """
 
 from __future__ import annotations
@@ -13,10 +15,17 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from common.analysis import flat_config, metric_value
-from common.config import Config
+from common.config import Config, NoveltyKind
 from common.runfiles import RunFiles
 
-__all__ = ["RunStatus", "config_difference", "parse_int_list", "run_status", "sweep_configs"]
+__all__ = [
+    "RunStatus",
+    "config_difference",
+    "parse_int_list",
+    "parse_kinds",
+    "run_status",
+    "sweep_configs",
+]
 
 
 def parse_int_list(text: str, what: str) -> list[int]:
@@ -33,13 +42,38 @@ def parse_int_list(text: str, what: str) -> list[int]:
     return list(dict.fromkeys(values))
 
 
-def sweep_configs(base: Config, name: str, seeds: Sequence[int], ks: Sequence[int]) -> list[Config]:
-    """One config per (k, seed), with run id '<name>-k<k>-s<seed>' (stable, so it can resume)."""
-    return [
-        base.replace(**{"novelty.k": k, "run.seed": seed, "run.run_id": f"{name}-k{k}-s{seed}"})
-        for k in ks
-        for seed in seeds
-    ]
+def parse_kinds(text: str, what: str) -> list[NoveltyKind]:
+    """'knn,lid' as a list of distinct novelty kinds, in order."""
+    words = [w.strip() for w in text.split(",") if w.strip()]
+    allowed = ", ".join(k.value for k in NoveltyKind)
+    for word in words:
+        if word not in set(NoveltyKind):
+            raise ValueError(f"{what}: expected novelty kinds among {allowed}, got {word!r}")
+    if not words:
+        raise ValueError(f"{what}: no novelty kinds in {text!r}")
+    return [NoveltyKind(w) for w in dict.fromkeys(words)]
+
+
+def sweep_configs(
+    base: Config,
+    name: str,
+    seeds: Sequence[int],
+    ks: Sequence[int],
+    kinds: Sequence[NoveltyKind] = (),
+) -> list[Config]:
+    """One config per (kind, k, seed), with run id '<name>-k<k>-s<seed>', or
+    '<name>-<kind>-k<k>-s<seed>' when kinds are given (stable, so it can resume)."""
+    axes = [(kind, k, seed) for kind in kinds or [None] for k in ks for seed in seeds]
+    return [_one(base, name, kind, k, seed) for kind, k, seed in axes]
+
+
+def _one(base: Config, name: str, kind: NoveltyKind | None, k: int, seed: int) -> Config:
+    """The config of one sweep run (the base's novelty kind when kind is None)."""
+    fields: dict[str, object] = {"novelty.k": k, "run.seed": seed}
+    if kind is None:
+        return base.replace(**fields, **{"run.run_id": f"{name}-k{k}-s{seed}"})
+    run_id = f"{name}-{kind.value}-k{k}-s{seed}"
+    return base.replace(**fields, **{"novelty.kind": kind.value, "run.run_id": run_id})
 
 
 class RunStatus(enum.StrEnum):

@@ -250,8 +250,9 @@ PLUGINS: dict[str, tuple[str, str, bool]] = {
     "report": ("services.experiments.report", "comparison table of runs (Markdown or CSV)", False),
     "sweep": (
         "services.experiments.sweep",
-        "run a preset over seeds and values of k, resumable",
-        False,
+        "run a preset over seeds, values of k and novelty kinds, resumable; on this machine,"
+        " or with --connect on a lab's router whose `nsres worker --follow` play the episodes",
+        True,
     ),
     "replay": (
         "services.experiments.replay",

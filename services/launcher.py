@@ -225,6 +225,26 @@ def sigterm_interrupts() -> Iterator[None]:
 
 
 @dataclass(frozen=True)
+class ExternalBus:
+    """A router elsewhere (a lab's) that a run's services join instead of a router of its own."""
+
+    connect: tuple[str, ...]
+    """The router's endpoints (``--connect``), e.g. ``("tcp/10.0.0.1:7447",)``."""
+    mode: str = "client"
+    """The services' zenoh mode."""
+    options: tuple[str, ...] = ()
+    """More zenoh options for every service, e.g. ``("--zenoh-config", "master.json5")``."""
+    archive_options: tuple[str, ...] = ()
+    """Options for the archive only, after the others (on a secured bus, its own login)."""
+
+    def argv(self, command: str) -> list[str]:
+        """The zenoh options of a service's command line (command: archive, master, ...)."""
+        connect = [word for endpoint in self.connect for word in ("--connect", endpoint)]
+        own = self.archive_options if command == "archive" else ()
+        return ["--mode", self.mode, *connect, *self.options, *own]
+
+
+@dataclass(frozen=True)
 class RunPlan:
     """What one `nsres run` starts, and how to say it again with --resume."""
 
@@ -238,9 +258,15 @@ class RunPlan:
     """The master also writes TensorBoard scalars."""
     archives: int = 1
     """Archive replicas: the unnamed one (data in archive/), then replicas 2, 3, ..."""
+    bus: ExternalBus | None = None
+    """A router elsewhere that every service joins; None: the run's own, on loopback."""
+    resume_hint: str = ""
+    """What to say instead of the `nsres run --resume` line (a sweep says to run it again)."""
 
     def resume_command(self) -> str:
-        """The exact `nsres run --resume` line that continues this run."""
+        """The exact `nsres run --resume` line that continues this run (or resume_hint)."""
+        if self.resume_hint:
+            return self.resume_hint
         words = ["nsres", "run", "--resume", "--run-id", self.config.run.run_id]
         if self.config.run.out_dir != "runs":
             words += ["--out-dir", self.config.run.out_dir]
@@ -291,6 +317,8 @@ class RunPlan:
 
     def _argv(self, command: str, endpoint: str, extra: list[str]) -> list[str]:
         logging_options = ["--log-format", self.log_format, "--log-level", self.log_level]
+        if self.bus is not None:  # endpoint is the external router's: its options say it all
+            return cli_argv(command, *self.bus.argv(command), *logging_options, *extra)
         return cli_argv(command, *logging_options, *extra, connect=endpoint)
 
 
@@ -305,6 +333,8 @@ def _announce(plan: RunPlan, private: str) -> None:
         private,
     )
     public = attach_endpoint(plan.listen[0]) if plan.listen else private
+    if plan.bus is not None:
+        public = plan.bus.connect[0]
     log.info("attach with: nsres status --mode client --connect %s", public)
     for endpoint in plan.listen:
         if not is_loopback(endpoint):
@@ -344,6 +374,16 @@ def _supervise(plan: RunPlan, endpoint: str, resume: bool) -> int:
     return shell_code(code)
 
 
+@contextlib.contextmanager
+def _bus_of(plan: RunPlan) -> Iterator[str]:
+    """A router of the run's own on loopback, or the external one; yields the endpoint."""
+    if plan.bus is not None:
+        yield plan.bus.connect[0]
+        return
+    with router(*plan.listen) as private:
+        yield private
+
+
 def launch(
     config: Config,
     workers: int,
@@ -353,11 +393,14 @@ def launch(
     listen: list[str] | None = None,
     tensorboard: bool = False,
     archives: int = 1,
+    bus: ExternalBus | None = None,
+    resume_hint: str = "",
 ) -> int:
     """Run one experiment on this machine; returns the master's exit code (1 on give-up).
 
     With ``tensorboard`` the master also writes TensorBoard scalars of every generation;
     ``archives`` > 1 starts that many archive replicas (the first unnamed, then 2, 3, ...).
+    With ``bus`` the services join that router, and the run starts no router of its own.
     """
     from services.master.main import check_run_folder
 
@@ -367,10 +410,11 @@ def launch(
         config = files.load_config()
     check_run_folder(config, resume)
     files.create(config)
-    plan = RunPlan(config, files, workers, endpoints, log_format, log_level, tensorboard, archives)
-    with router(*plan.listen) as private:
-        _announce(plan, private)
-        code = _supervise(plan, private, resume)
+    plan = RunPlan(config, files, workers, endpoints, log_format, log_level, tensorboard,
+                   archives, bus=bus, resume_hint=resume_hint)  # fmt: skip
+    with _bus_of(plan) as endpoint:
+        _announce(plan, endpoint)
+        code = _supervise(plan, endpoint, resume)
     if code == 0:
         log.info("run %s finished: %s", config.run.run_id, files.root)
     return code

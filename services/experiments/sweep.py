@@ -1,14 +1,22 @@
 """``nsres sweep``: one preset over seeds and values of k, resumable (thesis §5.3.1–5.3.2).
 
-    nsres sweep --preset frostbite-lid --seeds 0-4 [--k 10,20,30] [--workers N] [--out-dir runs]
-                [--name NAME] [--generations N] [--set section.field=value ...] [--tensorboard]
+    nsres sweep --preset frostbite-lid --seeds 0-4 [--k 10,20,30] [--novelty knn,lid]
+                [--workers N] [--out-dir runs] [--name NAME] [--generations N]
+                [--set section.field=value ...] [--tensorboard]
+                [--connect tcp/ROUTER:7447 [--mode client] [--zenoh-config FILE]]
 
-Each (k, seed) is one ``nsres run``-style launch (``services.launcher.launch``) with run id
-``<name>-k<k>-s<seed>`` (name: the preset's by default), so running the same sweep again
-skips the runs whose metrics cover every generation, resumes the interrupted ones from
-their last checkpoint, and starts the rest. A run folder whose config differs from the one
-asked for is refused rather than mixed in. The summary, one row per run, goes to
-``<out-dir>/<name>-sweep.csv``; ``nsres report <out-dir>`` and ``nsres plot <out-dir>`` compare.
+Each (kind, k, seed) is one ``nsres run``-style launch (``services.launcher.launch``) with
+run id ``<name>-k<k>-s<seed>``, or ``<name>-<kind>-k<k>-s<seed>`` with ``--novelty`` (name:
+the preset's by default), so running the same sweep again skips the runs whose metrics
+cover every generation, resumes the interrupted ones from their last checkpoint, and starts
+the rest. A run folder whose config differs from the one asked for is refused rather than
+mixed in. The summary, one row per run, goes to ``<out-dir>/<name>-sweep.csv``;
+``nsres report <out-dir>`` and ``nsres plot <out-dir>`` compare.
+
+On one machine each run has its own router on loopback and one worker per core. With
+``--connect`` the runs' archive and master (one run after the other, from this machine)
+join a lab's router instead, and the workers are other machines' ``nsres worker --follow``:
+no local worker unless ``--workers N`` asks for some.
 """
 
 from __future__ import annotations
@@ -23,15 +31,18 @@ from pathlib import Path
 import numpy as np
 
 from common.analysis import load_run
+from common.bus import ZenohArgsError, check_endpoint
 from common.config import Config, ConfigError, load_config, parse_overrides
 from common.runfiles import RunFiles
 from common.sweeps import (
     RunStatus,
     config_difference,
     parse_int_list,
+    parse_kinds,
     run_status,
     sweep_configs,
 )
+from services.launcher import ExternalBus
 
 log = logging.getLogger("nsres.sweep")
 
@@ -62,12 +73,33 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--k", help="values of novelty.k, e.g. 10,20,30 (default: the preset's own k)"
     )
-    parser.add_argument("--workers", help="workers per run (default: one per core)")
+    parser.add_argument(
+        "--novelty",
+        metavar="KINDS",
+        help="novelty kinds to sweep too, e.g. knn,lid; run ids <name>-<kind>-k<k>-s<seed>"
+        " (default: the preset's kind only, run ids <name>-k<k>-s<seed>)",
+    )
+    parser.add_argument(
+        "--workers",
+        help="local workers per run (default: one per core; 0 with --connect, where"
+        " other machines' `nsres worker --follow` play the episodes)",
+    )
     parser.add_argument("--out-dir", default="runs", help="folder of the runs (default: runs)")
     parser.add_argument("--name", help="run id prefix (default: the preset's name)")
     parser.add_argument("--generations", type=int, help="shortcut for --set run.generations=N")
     parser.add_argument(
         "--tensorboard", action="store_true", help="TensorBoard scalars in every run folder"
+    )
+    parser.add_argument(
+        "--archive-zenoh-config",
+        metavar="FILE",
+        help="with --connect: the archive's zenoh config (default: --zenoh-config, which the"
+        " master takes); on a secured bus each has its own login",
+    )
+    parser.epilog = (
+        "With --connect the runs' archive and master join that router as clients (--mode),"
+        " one run after the other; run `nsres worker --follow --mode client --connect ...`"
+        " on the worker machines. See docs/deploy.md, 'A sweep across lab machines'."
     )
     parser.add_argument(
         "--set",
@@ -128,8 +160,45 @@ def write_summary(path: Path, rows: list[dict[str, object]]) -> None:
     os.replace(tmp, path)
 
 
+def external_bus(args: argparse.Namespace) -> ExternalBus | None:
+    """The lab's router the runs join (--connect and the zenoh options), or None."""
+    if getattr(args, "listen", None):
+        raise ZenohArgsError(
+            "--listen: a sweep listens nowhere; start `nsres router --listen ...` and pass"
+            " its address as --connect"
+        )
+    if not getattr(args, "connect", None):
+        return None
+    connect = tuple(check_endpoint(e, "--connect") for e in args.connect)
+    mode = args.mode or "client"
+    if mode == "router":
+        raise ZenohArgsError("--mode router: the sweep's services are clients (or peers)")
+    options = [w for cfg in args.cfg for w in ("--cfg", cfg)]
+    if args.zenoh_config:
+        options += ["--zenoh-config", args.zenoh_config]
+    if args.router_timeout:
+        options += ["--router-timeout", str(args.router_timeout)]
+    archive = ("--zenoh-config", args.archive_zenoh_config) if args.archive_zenoh_config else ()
+    return ExternalBus(connect, mode, tuple(options), archive)
+
+
+def local_workers(args: argparse.Namespace, bus: ExternalBus | None) -> int:
+    """--workers, or its default: one per core, none when the runs join a lab's router."""
+    if args.workers is None:
+        return 0 if bus is not None else (os.cpu_count() or 1)
+    workers = int(args.workers)
+    if workers < (0 if bus is not None else 1):
+        raise ConfigError(f"--workers must be >= {0 if bus else 1}, got {workers}")
+    return workers
+
+
 def run_one(
-    config: Config, workers: int, log_format: str, log_level: str, tensorboard: bool = False
+    config: Config,
+    workers: int,
+    log_format: str,
+    log_level: str,
+    tensorboard: bool = False,
+    bus: ExternalBus | None = None,
 ) -> tuple[str, int]:
     """Skip, resume or start one run; returns (what happened, exit code)."""
     from services.launcher import launch
@@ -150,6 +219,7 @@ def run_one(
         files.truncate_metrics(0)  # rows from before any checkpoint are redone from scratch
     resume = status == RunStatus.PARTIAL
     log.info("sweep: %s %s", "resuming" if resume else "starting", config.run.run_id)
+    hint = "" if bus is None else "the same nsres sweep again (it resumes this run)"
     code = launch(
         config,
         workers,
@@ -157,6 +227,8 @@ def run_one(
         log_format=log_format,
         log_level=log_level,
         tensorboard=tensorboard,
+        bus=bus,
+        resume_hint=hint,
     )
     return ("resumed" if resume else "ran") if code == 0 else "failed", code
 
@@ -181,19 +253,24 @@ def _sweep(args: argparse.Namespace) -> int:
     try:
         seeds = parse_int_list(args.seeds, "--seeds")
         ks = sweep_ks(args, base)
+        kinds = parse_kinds(args.novelty, "--novelty") if args.novelty else []
     except ValueError as err:
         raise ConfigError(str(err)) from None
-    workers = int(args.workers) if args.workers else (os.cpu_count() or 1)
-    if workers < 1:
-        raise ConfigError(f"--workers must be >= 1, got {workers}")
+    bus = external_bus(args)
+    workers = local_workers(args, bus)
     name = args.name or base.preset or "sweep"
-    configs = sweep_configs(base, name, seeds, ks)
+    configs = sweep_configs(base, name, seeds, ks, kinds)
+    if bus is not None:
+        log.info("sweep %s: %d runs on the router at %s, %d local workers each",
+                 name, len(configs), ", ".join(bus.connect), workers)  # fmt: skip
     summary = Path(args.out_dir) / f"{name}-sweep.csv"
     rows: list[dict[str, object]] = []
     failed = 0
     for index, config in enumerate(configs, 1):
         log.info("sweep %s: run %d of %d: %s", name, index, len(configs), config.run.run_id)
-        status, code = run_one(config, workers, args.log_format, args.log_level, args.tensorboard)
+        status, code = run_one(
+            config, workers, args.log_format, args.log_level, args.tensorboard, bus
+        )
         failed += code != 0
         rows.append(summary_row(config, status, code))
         write_summary(summary, rows)

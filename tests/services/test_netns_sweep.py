@@ -1,0 +1,246 @@
+"""A sweep across lab machines: Linux network namespaces as the router, sweep and worker hosts.
+
+The router's namespace holds a bridge on the private subnet 10.207.<n>.0/24; a sweep host
+and two worker hosts are wired to it by veth pairs. Each worker host runs
+``nsres worker --follow --mode client --connect tcp/ROUTER:7447`` (two on one host, one on
+the other), started before the sweep and never restarted; the sweep host runs
+``nsres sweep --connect tcp/ROUTER:7447`` over 2 seeds × 2 novelty kinds (knn, lid) of a
+tiny CartPole config, so every run's archive and master come from the sweep host, one run
+after the other, and every episode is played on the worker hosts. The same sweep runs at
+the same time on one machine (``nsres sweep`` without ``--connect``, in this namespace).
+
+Checked: both sweeps run all four runs; every run's metrics, timing columns aside, are
+identical on the lab and on one machine; every worker served several runs, moving from one
+to the next by itself, and is still up when the sweep ends; a worker's resident memory
+does not grow from run to run (rough: at most RSS_GROWTH_MB between its second and last
+join). Then one lab run is rewound to an earlier checkpoint and the lab sweep is run
+again: it skips the finished runs, resumes that one with the same following workers, and
+ends with the same metrics. Needs root and iproute2 with ``ip netns``; skips without them.
+"""
+
+from __future__ import annotations
+
+import csv
+import os
+import re
+import shutil
+import subprocess
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+
+import pytest
+from _sec_helpers import Procs, nsres, wait_for
+
+from common.checkpoint import load_checkpoint
+from common.runfiles import RunFiles
+from tests.services.conftest import deterministic
+
+pytestmark = [pytest.mark.process, pytest.mark.root]
+
+PORT = 7447
+
+WORKERS = {"w1": 2, "w2": 1}
+"""Following worker processes per worker host."""
+
+SWEEP = [
+    "--preset", "quickstart",
+    "--set", "env.id=CartPole-v1",
+    "--set", "strategy.population=10",
+    "--set", "strategy.noise_table_size=100000",
+    "--generations", "3",
+    "--seeds", "0,1",
+    "--novelty", "knn,lid",
+    "--name", "lab",
+]  # fmt: skip
+"""The sweep of both runs: 2 seeds × 2 novelty kinds of a tiny CartPole config."""
+
+RUNS = [f"lab-{kind}-k10-s{seed}" for kind in ("knn", "lid") for seed in (0, 1)]
+"""The sweep's run ids, in order."""
+
+RSS_GROWTH_MB = 40.0
+"""Most a worker's resident memory may grow between its second and its last join."""
+
+
+@dataclass(frozen=True)
+class Lab:
+    """The namespaces of one test and their addresses."""
+
+    tag: str
+    subnet: str  # e.g. "10.207.42"
+
+    @property
+    def router_ns(self) -> str:
+        """Namespace of the router and of the bridge."""
+        return f"nsres-sw-{self.tag}-r"
+
+    @property
+    def router_addr(self) -> str:
+        """The router's address on the bridge."""
+        return f"{self.subnet}.1"
+
+    @property
+    def hosts(self) -> dict[str, str]:
+        """Host name (sweep, w1, w2) -> its namespace."""
+        return {name: f"nsres-sw-{self.tag}-{name}" for name in ["sweep", *WORKERS]}
+
+    def all_namespaces(self) -> list[str]:
+        """Every namespace this lab makes."""
+        return [self.router_ns, *self.hosts.values()]
+
+
+def ip(*args: str) -> None:
+    """Run one iproute2 command; fail naming it."""
+    done = subprocess.run(["ip", *args], capture_output=True, text=True, check=False)
+    assert done.returncode == 0, f"ip {' '.join(args)} failed: {done.stderr.strip()}"
+
+
+def build(lab: Lab) -> None:
+    """Namespaces, the bridge in the router's one, and a veth pair per host."""
+    for ns in lab.all_namespaces():
+        ip("netns", "add", ns)
+        ip("-n", ns, "link", "set", "lo", "up")
+    ip("-n", lab.router_ns, "link", "add", "br0", "type", "bridge")
+    ip("-n", lab.router_ns, "addr", "add", f"{lab.router_addr}/24", "dev", "br0")
+    ip("-n", lab.router_ns, "link", "set", "br0", "up")
+    for i, (name, ns) in enumerate(lab.hosts.items()):
+        port = f"sw-{name}"  # created directly inside the namespaces: nothing in ours
+        ip("link", "add", port, "netns", lab.router_ns, "type", "veth",
+           "peer", "name", "eth0", "netns", ns)  # fmt: skip
+        ip("-n", lab.router_ns, "link", "set", port, "master", "br0")
+        ip("-n", lab.router_ns, "link", "set", port, "up")
+        ip("-n", ns, "addr", "add", f"{lab.subnet}.{10 + i}/24", "dev", "eth0")
+        ip("-n", ns, "link", "set", "eth0", "up")
+
+
+def tear_down(lab: Lab) -> list[str]:
+    """Delete every namespace of the lab (their veths and bridge go with them)."""
+    problems = []
+    for ns in lab.all_namespaces():
+        if Path(f"/run/netns/{ns}").exists():
+            done = subprocess.run(["ip", "netns", "del", ns], capture_output=True, text=True)
+            if done.returncode != 0:
+                problems.append(f"ip netns del {ns}: {done.stderr.strip()}")
+    return problems
+
+
+def skip_without_namespaces() -> None:
+    """Skip, with the reason, where network namespaces cannot be made."""
+    if os.geteuid() != 0:
+        pytest.skip("needs root to create network namespaces and veth pairs")
+    if shutil.which("ip") is None:
+        pytest.skip("needs the `ip` command (apt-get install iproute2)")
+    done = subprocess.run(["ip", "netns", "list"], capture_output=True, text=True)
+    if done.returncode != 0:
+        pytest.skip(f"`ip netns` is unavailable here: {done.stderr.strip()}")
+
+
+@pytest.fixture
+def lab() -> Iterator[Lab]:
+    """Fresh namespaces on a private /24, removed at teardown even on failure."""
+    skip_without_namespaces()
+    pid = os.getpid()
+    lab = Lab(tag=f"{pid}", subnet=f"10.207.{1 + pid % 250}")
+    ours = subprocess.run(["ip", "-4", "addr"], capture_output=True, text=True).stdout
+    assert f" {lab.subnet}." not in ours, f"{lab.subnet}.0/24 already exists on this host"
+    try:
+        build(lab)
+        yield lab
+    finally:
+        problems = tear_down(lab)
+        assert not problems, problems
+        assert not any(Path(f"/run/netns/{ns}").exists() for ns in lab.all_namespaces())
+
+
+def in_namespace(pid: int, ns: str) -> bool:
+    """True once process ``pid`` lives in network namespace ``ns``."""
+    try:
+        return os.stat(f"/proc/{pid}/ns/net").st_ino == os.stat(f"/run/netns/{ns}").st_ino
+    except FileNotFoundError:
+        return False
+
+
+def metrics(out: Path, run: str) -> list[dict[str, str]]:
+    """A run's metrics.csv rows, read without nsres code."""
+    with open(out / run / "metrics.csv", newline="") as f:
+        return list(csv.DictReader(f))
+
+
+def statuses(out: Path) -> list[str]:
+    """The status column of the sweep's summary."""
+    with open(out / "lab-sweep.csv", newline="") as f:
+        return [row["status"] for row in csv.DictReader(f)]
+
+
+def joins(log: str) -> list[tuple[str, float]]:
+    """(run, resident MB) of every run a worker joined, in order."""
+    found = re.findall(r"joining run (\S+) \(.*; rss (\d+) MB\)", log)
+    return [(run, float(mb)) for run, mb in found]
+
+
+def rewind(run: Path) -> None:
+    """Make a finished run look interrupted: an earlier checkpoint and the rows before it."""
+    best, _ = load_checkpoint(run / "checkpoints" / "best.pt")
+    assert best.generation < 3, "this run's best checkpoint is its last: rewind another run"
+    shutil.copy(run / "checkpoints" / "best.pt", run / "checkpoints" / "latest.pt")
+    RunFiles(run).truncate_metrics(best.generation)
+
+
+def test_a_sweep_across_lab_machines_equals_the_sweep_on_one_machine(
+    lab: Lab, tmp_path: Path
+) -> None:
+    procs = Procs(tmp_path / "logs")
+    lab_out, local_out = tmp_path / "lab", tmp_path / "local"
+    endpoint = f"tcp/{lab.router_addr}:{PORT}"
+    client = ["--mode", "client", "--connect", endpoint]
+    workers = [f"{host}-{i}" for host, count in WORKERS.items() for i in range(count)]
+
+    def start(name: str, ns: str, argv: list[str]) -> None:
+        proc = procs.start(name, ["ip", "netns", "exec", ns, *argv])
+        wait_for(lambda: in_namespace(proc.pid, ns), 10, f"{name} to enter {ns}")
+
+    def lab_sweep(name: str) -> None:
+        argv = nsres("sweep", "--connect", endpoint, "--mode", "client", *SWEEP,
+                     "--out-dir", str(lab_out))  # fmt: skip
+        start(name, lab.hosts["sweep"], argv)
+
+    try:
+        start("router", lab.router_ns, nsres("router", "--listen", endpoint))
+        procs.wait_log("router", "router listening", 30)
+        for worker in workers:
+            host = worker.split("-")[0]
+            start(worker, lab.hosts[host], nsres("worker", "--follow", *client,
+                                                 "--worker-id", worker))  # fmt: skip
+        procs.start("local", nsres("sweep", *SWEEP, "--workers", "1", "--out-dir",
+                                   str(local_out)))  # fmt: skip
+        lab_sweep("sweep")
+        assert procs.wait_exit("sweep", 240) == 0, procs.tails()
+        assert procs.wait_exit("local", 240) == 0, procs.tails()
+        for worker in workers:
+            assert procs.procs[worker].poll() is None, procs.tails()  # following: still up
+        assert statuses(lab_out) == statuses(local_out) == ["ran"] * 4
+        for run in RUNS:
+            assert [int(r["generation"]) for r in metrics(lab_out, run)] == [0, 1, 2]
+            assert deterministic(metrics(lab_out, run)) == deterministic(metrics(local_out, run))
+        assert deterministic(metrics(lab_out, RUNS[0])) != deterministic(metrics(lab_out, RUNS[2]))
+        joined: set[str] = set()
+        for worker in workers:
+            seen = joins(procs.text(worker))
+            assert len(seen) >= 2 and len({r for r, _ in seen}) == len(seen), (worker, seen)
+            assert seen[-1][1] <= seen[1][1] + RSS_GROWTH_MB, (worker, seen)
+            joined |= {r for r, _ in seen}
+        assert joined == set(RUNS), joined
+
+        before = {run: deterministic(metrics(lab_out, run)) for run in RUNS}
+        rewind(lab_out / RUNS[1])
+        lab_sweep("sweep-again")
+        assert procs.wait_exit("sweep-again", 120) == 0, procs.tails()
+        assert statuses(lab_out) == ["done", "resumed", "done", "done"]
+        assert {run: deterministic(metrics(lab_out, run)) for run in RUNS} == before
+        wait_for(lambda: any(joins(procs.text(w))[-1][0] == RUNS[1] for w in workers), 10,
+                 "a following worker to have rejoined the resumed run")  # fmt: skip
+    finally:
+        procs.stop_all()
+    for worker in workers:
+        assert procs.procs[worker].returncode == 0, procs.tails()
+        assert "connected to router" in procs.text(worker), procs.tails()
