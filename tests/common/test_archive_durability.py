@@ -58,7 +58,7 @@ def assert_one_line_naming(err: BaseException, path: Path, offset: int) -> None:
     assert str(path / "archive.bin") in message and f"byte offset {offset} " in message
 
 
-# -- finding 10: a bad record in the middle is not a torn tail ------------------------------
+# -- a bad record in the middle is not a torn tail ------------------------------
 
 
 MIDDLE_DAMAGE = {
@@ -149,7 +149,7 @@ def test_a_zero_filled_tail_counts_as_torn(tmp_path: Path) -> None:
     assert same(Archive(tmp_path).bcs, bcs)
 
 
-# -- finding 11: a failed write or fsync is rolled back and stops the archive ------------------
+# -- a failed write or fsync is rolled back and stops the archive ------------------
 
 
 def reload_holds(path: Path, acked: dict[int, np.ndarray]) -> Archive:
@@ -254,7 +254,7 @@ def test_short_writes_are_completed(tmp_path: Path, monkeypatch: pytest.MonkeyPa
     assert same(Archive(tmp_path).bcs, bcs)
 
 
-# -- finding 12: the folder is fsynced once archive.bin exists --------------------------------
+# -- the folder is fsynced once archive.bin exists --------------------------------
 
 
 def test_opening_fsyncs_the_new_folders_and_the_file_name(

@@ -1,4 +1,4 @@
-"""Master, archive and workers as separate processes over a real router (issue 3 tests)."""
+"""Master, archive and workers as separate processes over a real router."""
 
 from __future__ import annotations
 

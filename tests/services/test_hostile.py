@@ -129,7 +129,7 @@ def start_module(cluster: Cluster, name: str, module: str, *args: str) -> subpro
     return cluster.spawn(name, argv)
 
 
-# ---------------------------------------------------------------------------- findings 1 and 4
+# -- forged results, and payloads refused before they are kept -------------------------------------
 
 
 def test_forged_results_of_a_client_that_claims_nothing_are_dropped(
@@ -166,7 +166,7 @@ def test_forged_results_of_a_client_that_claims_nothing_are_dropped(
 
 
 def bad_results(run: str, job: wire.Job, task_id: int) -> list[wire.Result]:
-    """Results valid on the wire that do not fit a CartPole run (finding 2)."""
+    """Results valid on the wire that do not fit a CartPole run (dtype, width, length)."""
     return [
         forged_result(run, "evil", job, task_id, bc=None),
         forged_result(run, "evil", job, task_id, bc=np.zeros(5, np.float32)),  # wrong width
@@ -233,7 +233,7 @@ def test_results_that_do_not_fit_the_run_and_huge_payloads_never_end_the_master(
     assert_like_reference(cluster, reference_runs)
 
 
-# ---------------------------------------------------------------------------- finding 3
+# -- ghost claims and duplicate liveliness tokens --------------------------------------------------
 
 
 def test_a_ghost_claim_neither_gets_tasks_without_a_token_nor_stalls_the_run(
@@ -283,7 +283,7 @@ def test_a_duplicate_token_does_not_hide_a_killed_worker(cluster_factory, refere
     assert_like_reference(cluster, reference_runs)
 
 
-# ---------------------------------------------------------------------------- finding 5
+# -- a stopping worker publishes nothing it did not finish -----------------------------------------
 
 
 def test_a_worker_stopped_while_the_archive_is_away_publishes_nothing_wrong(
@@ -324,7 +324,7 @@ def test_a_worker_stopped_while_the_archive_is_away_publishes_nothing_wrong(
     assert_like_reference(cluster, reference_runs)
 
 
-# ---------------------------------------------------------------------------- finding 6
+# -- forged statuses and grants --------------------------------------------------------------------
 
 
 def test_forged_done_statuses_and_grants_do_not_stop_or_crash_workers(
@@ -371,7 +371,7 @@ def test_forged_done_statuses_and_grants_do_not_stop_or_crash_workers(
     assert_like_reference(cluster, reference_runs)
 
 
-# ---------------------------------------------------------------------------- findings 7, 8, 9
+# -- decompression and msgpack bombs, abandoned queries, verification ------------------------------
 
 
 def zero_bc(rows: int, width: int = 1024) -> dict:
