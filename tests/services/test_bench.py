@@ -17,7 +17,7 @@ from pathlib import Path
 
 import pytest
 
-from services import bench
+from services.bench import archive, bus, main, master, report, scaling, worker
 
 TINY_MASTER = {
     "strategy.population": 8,
@@ -27,7 +27,7 @@ TINY_MASTER = {
 }
 
 
-def tiny(root: Path, **changes) -> bench.BenchSettings:
+def tiny(root: Path, **changes) -> report.BenchSettings:
     """Sizes that take seconds."""
     base = {
         "quick": True,
@@ -46,52 +46,54 @@ def tiny(root: Path, **changes) -> bench.BenchSettings:
         "plain_queries": 2,
         "broadcasts": 2,
     }
-    return bench.BenchSettings(**(base | changes))
+    return report.BenchSettings(**(base | changes))
 
 
-def check(figures: list[bench.Figure], names: tuple[str, ...]) -> None:
+def check(figures: list[report.Figure], names: tuple[str, ...], goals: bool = True) -> None:
     assert [f.name for f in figures] == list(names)
     for f in figures:
+        assert not f.unavailable, f
         assert math.isfinite(f.ours) and f.ours > 0, f
         assert math.isfinite(f.reference) and f.reference > 0, f
         assert f.ratio == pytest.approx(f.ours / f.reference)
-        assert isinstance(f.met, bool) and f.unit and f.goal and f.reference_is
+        assert f.unit and f.goal and f.reference_is
+        assert isinstance(f.met, bool) or (not goals and f.met is None and f.goal == "–"), f
 
 
-def fixed(name: str, ours: float = 2.0) -> bench.Figure:
-    return bench.Figure(name, ours, 4.0, "ms", "a reference", "≤ 1", True)
+def fixed(name: str, ours: float = 2.0) -> report.Figure:
+    return report.Figure(name, ours, 4.0, "ms", "a reference", "≤ 1", True)
 
 
 def test_json_has_every_figure_with_exactly_its_four_fields(monkeypatch, capsys, tmp_path):
     stubs = {
         group: (lambda _settings, names=names: [fixed(n) for n in names])
-        for group, names in bench.GROUPS.items()
+        for group, names in report.GROUPS.items()
     }
-    monkeypatch.setattr(bench, "MEASURES", stubs)
+    monkeypatch.setattr(main, "MEASURES", stubs)
     args = argparse.Namespace(quick=True, json=True, only=None, dir=str(tmp_path))
-    assert bench.run(args) == 0
+    assert main.run(args) == 0
     out = json.loads(capsys.readouterr().out)
-    assert list(out) == list(bench.FIGURES)
+    assert list(out) == list(report.FIGURES)
     for entry in out.values():
         assert entry == {"ours": 2.0, "reference": 4.0, "ratio": 0.5, "unit": "ms"}
 
 
 def test_the_table_names_the_machine_and_every_figure(monkeypatch, capsys, tmp_path):
-    monkeypatch.setattr(bench, "MEASURES", {"bus": lambda _s: [fixed("theta_broadcast_ms")]})
+    monkeypatch.setattr(main, "MEASURES", {"bus": lambda _s: [fixed("theta_broadcast_ms")]})
     args = argparse.Namespace(quick=False, json=False, only=None, dir=str(tmp_path))
-    assert bench.run(args) == 0
+    assert main.run(args) == 0
     out = capsys.readouterr().out
-    assert bench.machine() in out and "theta_broadcast_ms" in out and "| 0.5 |" in out
+    assert report.machine() in out and "theta_broadcast_ms" in out and "| 0.5 |" in out
 
 
 def test_the_groups_cover_the_figures_once() -> None:
-    assert sorted(n for names in bench.GROUPS.values() for n in names) == sorted(bench.FIGURES)
-    assert set(bench.GROUPS) == set(bench.MEASURES)
+    assert sorted(n for names in report.GROUPS.values() for n in names) == sorted(report.FIGURES)
+    assert set(report.GROUPS) == set(main.MEASURES)
 
 
 def test_worker_figures_and_the_parts_of_a_step(tmp_path) -> None:
-    figures = bench.measure_worker(tiny(tmp_path))
-    check(figures, bench.GROUPS["worker"])
+    figures = worker.measure_worker(tiny(tmp_path))
+    check(figures, report.GROUPS["worker"])
     parts = figures[0].details
     assert set(parts) == {
         "emulator_us",
@@ -103,44 +105,48 @@ def test_worker_figures_and_the_parts_of_a_step(tmp_path) -> None:
     }
     assert all(math.isfinite(v) and v > 0 for v in parts.values()), parts
     assert parts["emulator_us"] == pytest.approx(1e6 / figures[0].reference)
-    (line,) = [n for n in bench.notes(figures) if n.startswith("worker, µs a step")]
+    (line,) = [n for n in report.notes(figures) if n.startswith("worker, µs a step")]
     assert f"ALE alone {parts['emulator_us']:.0f};" in line
     assert f"0.6× ALE allows {parts['emulator_us'] / 0.6:.0f}" in line
 
 
 def test_archive_figure_checks_the_fast_path_against_the_plain_one(tmp_path) -> None:
-    (figure,) = bench.measure_archive(tiny(tmp_path))
-    check([figure], bench.GROUPS["archive"])
+    (figure,) = archive.measure_archive(tiny(tmp_path))
+    check([figure], report.GROUPS["archive"])
 
 
+@pytest.mark.process
 def test_broadcast_figure(tmp_path) -> None:
-    (figure,) = bench.measure_broadcast(tiny(tmp_path))
-    check([figure], bench.GROUPS["bus"])
+    (figure,) = bus.measure_broadcast(tiny(tmp_path))
+    check([figure], report.GROUPS["bus"])
     assert figure.details["arrival_ms"] > 0 and figure.details["decode_ms"] > 0
 
 
+@pytest.mark.process
 def test_master_figures_from_a_real_master_with_fake_workers(tmp_path) -> None:
-    figures = bench.measure_master(tiny(tmp_path))
-    check(figures, bench.GROUPS["master"])
+    figures = master.measure_master(tiny(tmp_path))
+    check(figures, report.GROUPS["master"])
     details = figures[0].details
     assert details["generations"] == 1
     assert 0 < details["overhead_s"] < details["generation_s"]
     parts = [details[key] for key in ("tell_s", "checkpoint_s", "archive_s")]
     assert all(part > 0 for part in parts) and sum(parts) < details["overhead_s"], details
-    assert bench.notes(figures)
+    assert report.notes(figures)
 
 
+@pytest.mark.process
 def test_scaling_figure_from_real_runs(tmp_path) -> None:
-    check(bench.measure_scaling(tiny(tmp_path)), bench.GROUPS["scaling"])
+    check(scaling.measure_scaling(tiny(tmp_path)), report.GROUPS["scaling"])
 
 
+@pytest.mark.process
 def test_peak_rss_of_an_exited_child_is_not_this_process(tmp_path) -> None:
     """An exited, not yet reaped child has no VmHWM: it reads 0, not the bench's own peak."""
     child = subprocess.Popen([sys.executable, "-c", "pass"])
     try:
         os.waitid(os.P_PID, child.pid, os.WEXITED | os.WNOWAIT)  # exited, left unreaped
         assert "zombie" in Path(f"/proc/{child.pid}/status").read_text()
-        assert bench.peak_rss_mb(child.pid) == 0.0
-        assert bench.peak_rss_mb() > 10.0
+        assert report.peak_rss_mb(child.pid) == 0.0
+        assert report.peak_rss_mb() > 10.0
     finally:
         child.wait()

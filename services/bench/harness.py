@@ -1,0 +1,212 @@
+"""The bench's side of the bus: client sessions, services as processes, fake workers.
+
+Sessions and keys come from ``common.bus`` and ``common.wire``, processes from
+``services.processes``, as everywhere else; a :class:`FakeWorker` speaks the worker's verbs
+(claim, query novelty, publish a result) without playing an episode.
+"""
+
+from __future__ import annotations
+
+import collections
+import logging
+import subprocess
+import threading
+import time
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from services.processes import cli_argv, spawn, stop
+
+if TYPE_CHECKING:
+    import zenoh
+
+    from common import wire
+
+log = logging.getLogger("nsres.bench")
+
+_QUIET = logging.getLogger("nsres.bench.session")
+_QUIET.setLevel(logging.WARNING)  # seventeen sessions would say "connected" seventeen times
+
+
+def client_config(endpoint: str) -> zenoh.Config:
+    """A zenoh client config on one loopback endpoint, as the services build it."""
+    from common.bus import zenoh_config
+
+    return zenoh_config("client", [endpoint])
+
+
+def session(endpoint: str) -> Any:
+    """A client session of the bench on endpoint (its connection lines are not logged)."""
+    from common.bus import open_session
+
+    return open_session(client_config(endpoint), "bench", _QUIET)
+
+
+def service(
+    command: str, endpoint: str, extra: list[str], log_file: Path, nice: int = 0
+) -> subprocess.Popen:
+    """``python -m services.cli COMMAND`` as a client of endpoint."""
+    argv = cli_argv(command, "--log-level", "info", *extra, connect=endpoint)
+    return spawn(argv, log_file, nice=nice)
+
+
+def stop_all(procs: list[subprocess.Popen]) -> None:
+    """Stop children that are still running."""
+    stop(procs, timeout=10.0)
+
+
+def wait_exit(proc: subprocess.Popen, timeout: float, what: str, log_file: Path) -> None:
+    """Wait for a child to finish; fail with its log tail if it fails or hangs."""
+    try:
+        code = proc.wait(timeout)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        raise RuntimeError(f"{what} did not finish in {timeout:.0f} s; see {log_file}") from None
+    if code != 0:
+        tail = log_file.read_text(errors="replace")[-2000:]
+        raise RuntimeError(f"{what} exited with {code}; log {log_file}:\n{tail}")
+
+
+def wait_alive(session: Any, run: str, alive: tuple[str, str], timeout: float, log: Path) -> None:
+    """Wait until a (role, ident) liveliness token of run is on the bus."""
+    from common.bus import Alive, ObserverBus
+
+    observer, deadline = ObserverBus(session), time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if Alive(run, *alive) in observer.alive(run, timeout=1.0):
+            return
+        time.sleep(0.1)
+    raise RuntimeError(f"{alive[0]} {alive[1]} did not join in {timeout:.0f} s; see {log}")
+
+
+def real_bc(limit: int) -> tuple[dict, int]:
+    """A packed RAM BC of real Frostbite play of at most limit steps, and its length."""
+    from common import wire
+    from common.envs import AtariEnv
+
+    env, rng = AtariEnv("frostbite"), np.random.default_rng(0)
+    env.reset(0)
+    rows, done = [], False
+    while not done and len(rows) < min(limit, 1000):
+        _, _, done = env.step(int(rng.integers(env.num_actions)) if len(rows) % 8 == 0 else 0)
+        rows.append(env.ram.copy())
+    return wire.pack_bc(np.array(rows, dtype=np.uint8)), len(rows)
+
+
+class FakeWorker:
+    """A worker that claims tasks and sleeps an episode's duration instead of playing it.
+
+    With ``query_novelty``, a train task's KNN and LID come from the archive, asked about
+    the worker's real RAM BC against the job's snapshot, as a real worker asks; otherwise
+    they are made up from the task id. ``counts`` tallies what it did per job phase.
+    """
+
+    def __init__(
+        self,
+        session: Any,
+        run: str,
+        ident: str,
+        bc: tuple[dict, int],
+        mean_s: float,
+        query_novelty: bool = False,
+        k: int = 10,
+    ) -> None:
+        from common.bus import WorkerBus
+
+        self.bus = WorkerBus(session, run, ident)
+        (self.bc, self.length), self.mean_s = bc, mean_s
+        self.query_novelty, self.k = query_novelty, k
+        self.counts: collections.Counter[str] = collections.Counter()
+        """``<phase>_claims`` (granted), ``<phase>_empty`` claims, ``<phase>_results``,
+        ``queries`` and ``query_failures``."""
+        self.job: wire.Job | None = None
+        self.done = threading.Event()
+        self.wake = threading.Event()
+        self.bus.on_job(self._on_job)
+        self.bus.on_status(lambda s: s.phase == "done" and (self.done.set(), self.wake.set()))
+        self.bus.declare_alive()
+        self.thread = threading.Thread(target=self._run, name=f"fake-{ident}", daemon=True)
+
+    def _on_job(self, job: wire.Job) -> None:
+        if self.job is None or job.job_id > self.job.job_id:
+            self.job = job
+            self.wake.set()
+
+    def _duration(self, job: wire.Job, task_id: int) -> float:
+        """A task's episode time, from 0.5 to 1.5 × the mean, fixed by the task."""
+        rng = np.random.default_rng([job.job_id, task_id])
+        return self.mean_s * float(rng.uniform(0.5, 1.5))
+
+    def _run(self) -> None:
+        while not self.done.is_set():
+            job, task_ids = self._claim()
+            if job is None or not task_ids:
+                self.wake.wait(0.05)
+                self.wake.clear()
+                continue
+            for task_id in task_ids:
+                self._finish(job, task_id)
+
+    def _claim(self) -> tuple[wire.Job | None, list[int]]:
+        """Claim one task of the current job; the job and the task ids granted."""
+        from common import wire
+
+        job = self.job or self.bus.fetch_current_job(1.0)
+        grant = self.bus.claim(job.job_id, 1) if job is not None else None
+        if job is None or not isinstance(grant, wire.Grant):
+            return job, []
+        self.counts[f"{job.phase}_{'claims' if grant.task_ids else 'empty'}"] += 1
+        return job, list(grant.task_ids)
+
+    def _finish(self, job: wire.Job, task_id: int) -> None:
+        """'Play' a task (sleep), score it, publish its result."""
+        from common import wire
+
+        if self.mean_s > 0:
+            time.sleep(self._duration(job, task_id))
+        knn, lid = self._scores(job, task_id)
+        self.bus.publish_result(
+            wire.Result(
+                run=self.bus.run,
+                worker=self.bus.worker_id,
+                job_id=job.job_id,
+                generation=job.generation,
+                task_id=task_id,
+                episode_return=float(task_id % 7),
+                length=self.length,
+                bc=self.bc,
+                knn=knn,
+                lid=lid,
+                steps_per_s=1000.0,
+            )
+        )
+        self.counts[f"{job.phase}_results"] += 1
+
+    def _scores(self, job: wire.Job, task_id: int) -> tuple[float, float]:
+        """KNN and LID: the archive's answer for a train task when asked to, else made up."""
+        from common import wire
+        from common.tasks import Phase
+
+        if self.query_novelty and job.phase == Phase.TRAIN:
+            query = wire.NoveltyQuery(
+                run=self.bus.run,
+                version=job.archive_version,
+                k=self.k,
+                bcs=[self.bc],
+                exclude=None,
+            )
+            reply = self.bus.query_novelty(query)
+            if isinstance(reply, wire.NoveltyReply):
+                self.counts["queries"] += 1
+                return float(reply.knn[0]), float(reply.lid[0])
+            self.counts["query_failures"] += 1
+        return float(task_id % 11), float(task_id % 5)
+
+    def close(self) -> None:
+        """Stop and undeclare."""
+        self.done.set()
+        self.wake.set()
+        self.thread.join(timeout=5.0)
+        self.bus.close()
