@@ -1,9 +1,11 @@
 """A sweep across lab machines: Linux network namespaces as the router, sweep and worker hosts.
 
 The router's namespace holds a bridge on the private subnet 10.207.<n>.0/24; a sweep host
-and two worker hosts are wired to it by veth pairs. Each worker host runs
-``nsres worker --follow --mode client --connect tcp/ROUTER:7447`` (two on one host, one on
-the other), started before the sweep and never restarted; the sweep host runs
+and two worker hosts are wired to it by veth pairs. Host w1 runs two
+``nsres worker --follow --mode client --connect tcp/ROUTER:7447``; host w2 runs a router of
+its own joined to the central one (``nsres router --connect tcp/ROUTER:7447 --listen
+tcp/127.0.0.1:7447``) and one following worker on it, on loopback. The workers start
+before the sweep and are never restarted; the sweep host runs
 ``nsres sweep --connect tcp/ROUTER:7447`` over 2 seeds × 2 novelty kinds (knn, lid) of a
 tiny CartPole config, so every run's archive and master come from the sweep host, one run
 after the other, and every episode is played on the worker hosts. The same sweep runs at
@@ -42,6 +44,12 @@ PORT = 7447
 
 WORKERS = {"w1": 2, "w2": 1}
 """Following worker processes per worker host."""
+
+HOST_ROUTER = "w2"
+"""The worker host whose workers reach the central router through a router of its own."""
+
+LOCAL = f"tcp/127.0.0.1:{PORT}"
+"""Where that host router listens for its workers."""
 
 SWEEP = [
     "--preset", "quickstart",
@@ -207,9 +215,13 @@ def test_a_sweep_across_lab_machines_equals_the_sweep_on_one_machine(
     try:
         start("router", lab.router_ns, nsres("router", "--listen", endpoint))
         procs.wait_log("router", "router listening", 30)
+        start("host-router", lab.hosts[HOST_ROUTER],
+              nsres("router", "--connect", endpoint, "--listen", LOCAL))  # fmt: skip
+        procs.wait_log("host-router", "connected to router", 30)
         for worker in workers:
             host = worker.split("-")[0]
-            start(worker, lab.hosts[host], nsres("worker", "--follow", *client,
+            via = ["--mode", "client", "--connect", LOCAL] if host == HOST_ROUTER else client
+            start(worker, lab.hosts[host], nsres("worker", "--follow", *via,
                                                  "--worker-id", worker))  # fmt: skip
         procs.start("local", nsres("sweep", *SWEEP, "--workers", "1", "--out-dir",
                                    str(local_out)))  # fmt: skip
