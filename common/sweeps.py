@@ -63,7 +63,8 @@ def sweep_configs(
 ) -> list[Config]:
     """One config per (kind, k, seed), with run id '<name>-k<k>-s<seed>', or
     '<name>-<kind>-k<k>-s<seed>' when kinds are given (stable, so it can resume)."""
-    axes = [(kind, k, seed) for kind in kinds or [None] for k in ks for seed in seeds]
+    each: Sequence[NoveltyKind | None] = kinds or [None]
+    axes = [(kind, k, seed) for kind in each for k in ks for seed in seeds]
     return [_one(base, name, kind, k, seed) for kind, k, seed in axes]
 
 

@@ -225,10 +225,10 @@ class Worker:
             if isinstance(grant, wire.Error):
                 log.warning("master refused a claim: %s", grant.reason)
                 grant = None
-            if grant is not None and grant.job_id != job.job_id:
+            if job is not None and grant is not None and grant.job_id != job.job_id:
                 self.on_job_fetched(adopt=True)  # the master works on another job
                 continue
-            if grant is None or not grant.task_ids:
+            if job is None or grant is None or not grant.task_ids:
                 self.wake.wait(self.settings.idle_poll_s)
                 self.wake.clear()
                 if grant is None and job is None:
