@@ -95,12 +95,63 @@ def real_bc(limit: int) -> tuple[dict, int]:
     return wire.pack_bc(np.array(rows, dtype=np.uint8)), len(rows)
 
 
+class JobFeed:
+    """A run's jobs and status, from one subscription, for the fake workers that share it.
+
+    A real worker decodes each job (θ, 4 MB) in its own process; a few hundred fake workers
+    in one process would otherwise decode every job a few hundred times over on the bench's
+    cores.
+    """
+
+    def __init__(self, session: Any, run: str, ident: str) -> None:
+        from common.bus import WorkerBus
+
+        self.bus = WorkerBus(session, run, ident)
+        self.job: wire.Job | None = None
+        self.done = threading.Event()
+        self._changed = threading.Condition()
+        self._fetching = threading.Lock()
+        self.bus.on_job(self._on_job)
+        self.bus.on_status(lambda s: s.phase == "done" and self.stop())
+
+    def _on_job(self, job: wire.Job) -> None:
+        with self._changed:
+            if self.job is None or job.job_id > self.job.job_id:
+                self.job = job
+                self._changed.notify_all()
+
+    def stop(self) -> None:
+        """The run is over (or the bench stops): every fake worker of this feed stops."""
+        with self._changed:
+            self.done.set()
+            self._changed.notify_all()
+
+    def current(self) -> wire.Job | None:
+        """The newest job, asked of the master (by one fake at a time) if none came yet."""
+        if self.job is None:
+            with self._fetching:
+                if self.job is None and (job := self.bus.fetch_current_job(1.0)) is not None:
+                    self._on_job(job)
+        return self.job
+
+    def wait(self, seconds: float, seen: wire.Job | None) -> None:
+        """Wait up to seconds for a newer job than ``seen``, or the end of the run."""
+        with self._changed:
+            self._changed.wait_for(lambda: self.job is not seen or self.done.is_set(), seconds)
+
+    def close(self) -> None:
+        """Undeclare the subscriptions."""
+        self.bus.close()
+
+
 class FakeWorker:
     """A worker that claims tasks and sleeps an episode's duration instead of playing it.
 
     With ``query_novelty``, a train task's KNN and LID come from the archive, asked about
-    the worker's real RAM BC against the job's snapshot, as a real worker asks; otherwise
-    they are made up from the task id. ``counts`` tallies what it did per job phase.
+    the worker's real RAM BC against the job's snapshot and retried as a real worker
+    retries; otherwise they are made up from the task id. It follows jobs through its own
+    :class:`JobFeed` unless given a shared one, and claims again after ``poll_s`` when a
+    claim got nothing. ``counts`` tallies what it did per job phase.
     """
 
     def __init__(
@@ -112,27 +163,21 @@ class FakeWorker:
         mean_s: float,
         query_novelty: bool = False,
         k: int = 10,
+        feed: JobFeed | None = None,
+        poll_s: float = 0.05,
     ) -> None:
         from common.bus import WorkerBus
 
         self.bus = WorkerBus(session, run, ident)
         (self.bc, self.length), self.mean_s = bc, mean_s
-        self.query_novelty, self.k = query_novelty, k
+        self.query_novelty, self.k, self.poll_s = query_novelty, k, poll_s
         self.counts: collections.Counter[str] = collections.Counter()
         """``<phase>_claims`` (granted), ``<phase>_empty`` claims, ``<phase>_results``,
-        ``queries`` and ``query_failures``."""
-        self.job: wire.Job | None = None
-        self.done = threading.Event()
-        self.wake = threading.Event()
-        self.bus.on_job(self._on_job)
-        self.bus.on_status(lambda s: s.phase == "done" and (self.done.set(), self.wake.set()))
+        ``queries`` and ``query_failures`` (retried)."""
+        self.feed = feed or JobFeed(session, run, ident)
+        self._own_feed = feed is None
         self.bus.declare_alive()
         self.thread = threading.Thread(target=self._run, name=f"fake-{ident}", daemon=True)
-
-    def _on_job(self, job: wire.Job) -> None:
-        if self.job is None or job.job_id > self.job.job_id:
-            self.job = job
-            self.wake.set()
 
     def _duration(self, job: wire.Job, task_id: int) -> float:
         """A task's episode time, from 0.5 to 1.5 × the mean, fixed by the task."""
@@ -140,11 +185,10 @@ class FakeWorker:
         return self.mean_s * float(rng.uniform(0.5, 1.5))
 
     def _run(self) -> None:
-        while not self.done.is_set():
+        while not self.feed.done.is_set():
             job, task_ids = self._claim()
             if job is None or not task_ids:
-                self.wake.wait(0.05)
-                self.wake.clear()
+                self.feed.wait(self.poll_s, job)
                 continue
             for task_id in task_ids:
                 self._finish(job, task_id)
@@ -153,7 +197,7 @@ class FakeWorker:
         """Claim one task of the current job; the job and the task ids granted."""
         from common import wire
 
-        job = self.job or self.bus.fetch_current_job(1.0)
+        job = self.feed.current()
         grant = self.bus.claim(job.job_id, 1) if job is not None else None
         if job is None or not isinstance(grant, wire.Grant):
             return job, []
@@ -186,27 +230,35 @@ class FakeWorker:
 
     def _scores(self, job: wire.Job, task_id: int) -> tuple[float, float]:
         """KNN and LID: the archive's answer for a train task when asked to, else made up."""
-        from common import wire
         from common.tasks import Phase
 
         if self.query_novelty and job.phase == Phase.TRAIN:
-            query = wire.NoveltyQuery(
-                run=self.bus.run,
-                version=job.archive_version,
-                k=self.k,
-                bcs=[self.bc],
-                exclude=None,
-            )
+            return self._novelty(job)
+        return float(task_id % 11), float(task_id % 5)
+
+    def _novelty(self, job: wire.Job) -> tuple[float, float]:
+        """The archive's KNN and LID of this worker's BC, retried (backing off) until answered
+        or the run ends, as a real worker does."""
+        from common import wire
+
+        query = wire.NoveltyQuery(
+            run=self.bus.run, version=job.archive_version, k=self.k, bcs=[self.bc], exclude=None
+        )
+        attempt = 0
+        while not self.feed.done.is_set():
             reply = self.bus.query_novelty(query)
             if isinstance(reply, wire.NoveltyReply):
                 self.counts["queries"] += 1
                 return float(reply.knn[0]), float(reply.lid[0])
             self.counts["query_failures"] += 1
-        return float(task_id % 11), float(task_id % 5)
+            attempt += 1
+            self.feed.done.wait(min(0.05 * 2**attempt, 2.0))
+        return 0.0, 0.0
 
     def close(self) -> None:
-        """Stop and undeclare."""
-        self.done.set()
-        self.wake.set()
+        """Stop (with every fake worker of its feed) and undeclare."""
+        self.feed.stop()
         self.thread.join(timeout=5.0)
         self.bus.close()
+        if self._own_feed:
+            self.feed.close()

@@ -13,7 +13,11 @@ one module of this package per group (``--only`` takes the group names):
 - ``archive`` (:mod:`services.bench.archive`): ``archive_query_ms_p50``, one novelty query
   against 1000 RAM BCs through the index against the plain loop (answers checked equal);
 - ``bus`` (:mod:`services.bench.bus`): ``theta_broadcast_ms``, a train job from
-  publication until 16 subscribers hold it decoded.
+  publication until 16 subscribers hold it decoded;
+- ``scale`` (:mod:`services.bench.scale`): the load rig, one master and one or two archive
+  replicas driven by many simulated workers: the master's claims and results per second,
+  its time per generation with 256 workers against 16, and the archive's novelty queries
+  per second with two replicas against one.
 
 ``--json`` prints one object keyed by figure name, each entry ``{ours, reference, ratio,
 unit}`` (:mod:`services.bench.report`).
@@ -33,6 +37,7 @@ from services.bench.archive import measure_archive
 from services.bench.bus import measure_broadcast
 from services.bench.master import measure_master
 from services.bench.report import FIGURES, BenchSettings, Figure, load_average, table
+from services.bench.scale import measure_scale
 from services.bench.scaling import measure_scaling
 from services.bench.worker import measure_worker
 
@@ -44,8 +49,12 @@ MEASURES: dict[str, Callable[[BenchSettings], list[Figure]]] = {
     "master": measure_master,
     "archive": measure_archive,
     "bus": measure_broadcast,
+    "scale": measure_scale,
 }
 """Each group's measurement (``--only`` takes these names)."""
+
+DEFAULT_GROUPS = ("worker", "scaling", "master", "archive", "bus")
+"""The groups measured without ``--only``: the load rig (``scale``) runs only when asked."""
 
 
 def measure(settings: BenchSettings, groups: list[str]) -> list[Figure]:
@@ -67,7 +76,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
         "--only",
         action="append",
         choices=sorted(MEASURES),
-        help="measure only these groups (repeatable; default: all)",
+        help="measure only these groups (repeatable; default: all but the load rig, scale)",
     )
     parser.add_argument("--dir", help="folder for run folders and logs (default: a temp dir)")
 
@@ -77,7 +86,8 @@ def run(args: argparse.Namespace) -> int:
     with tempfile.TemporaryDirectory(prefix="nsres-bench-") as scratch:
         settings = BenchSettings.for_mode(args.quick, Path(args.dir or scratch))
         start, load = time.monotonic(), load_average()
-        figures = measure(settings, args.only or list(MEASURES))
+        groups = args.only or [g for g in DEFAULT_GROUPS if g in MEASURES]
+        figures = measure(settings, groups)
         elapsed, load = time.monotonic() - start, f"{load} → {load_average()}"
     if args.json:
         print(json.dumps({f.name: f.as_json() for f in figures}))

@@ -224,16 +224,26 @@ def summary(probe: dict) -> dict[str, float]:
 
 
 def probe_master(config_path: str, endpoint: str, out_path: str) -> int:
-    """Run the master, taking the timings it reports after each generation; write them (and
-    the peak RSS) as JSON."""
+    """Run the master, taking the timings it reports after each generation; write them, the
+    process's CPU seconds at the end of each generation and its peak RSS as JSON."""
     from common.config import load_config
     from services.master.main import GenerationTimings, MasterSettings, main
 
     timings: list[GenerationTimings] = []
+    cpu: list[float] = []
+
+    def on_generation(generation: GenerationTimings) -> None:
+        timings.append(generation)
+        cpu.append(time.process_time())
+
     settings = MasterSettings(
-        config=load_config(config_path), progress=False, on_generation=timings.append
+        config=load_config(config_path), progress=False, on_generation=on_generation
     )
     main(client_config(endpoint), settings)
-    result = {"timings": [dataclasses.asdict(t) for t in timings], "rss_mb": peak_rss_mb()}
+    result = {
+        "timings": [dataclasses.asdict(t) for t in timings],
+        "cpu_s": cpu,
+        "rss_mb": peak_rss_mb(),
+    }
     Path(out_path).write_text(json.dumps(result))
     return 0

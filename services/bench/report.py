@@ -24,6 +24,13 @@ FIGURES = (
     "theta_broadcast_ms",
     "worker_rss_mb",
     "master_rss_mb",
+    "master_ops_per_s_256",
+    "master_claims_per_s_256",
+    "master_results_per_s_256",
+    "master_generation_256_vs_16",
+    "archive_queries_per_s_1",
+    "archive_queries_per_s_2",
+    "archive_replicas_speedup",
 )
 """Every figure, in table order; ``--json`` keys."""
 
@@ -33,6 +40,15 @@ GROUPS = {
     "master": ("master_overhead_fraction", "worker_rss_mb", "master_rss_mb"),
     "archive": ("archive_query_ms_p50",),
     "bus": ("theta_broadcast_ms",),
+    "scale": (
+        "master_ops_per_s_256",
+        "master_claims_per_s_256",
+        "master_results_per_s_256",
+        "master_generation_256_vs_16",
+        "archive_queries_per_s_1",
+        "archive_queries_per_s_2",
+        "archive_replicas_speedup",
+    ),
 }
 """Figures measured together (``--only`` takes these names)."""
 
@@ -89,6 +105,15 @@ def at_most(value: float, goal: float) -> tuple[str, bool]:
     return f"≤ {goal:g}", value <= goal
 
 
+def _scale_overrides() -> dict:
+    """Config overrides of the load rig's masters (on top of the paper's frostbite-lid).
+
+    A smaller noise table only shortens each master's start-up: the slices it reads are θ's
+    size whatever the table's.
+    """
+    return {"strategy.noise_table_size": 4_000_000}
+
+
 @dataclass(frozen=True)
 class BenchSettings:
     """How long and how big each measurement is (``for_mode`` gives the two standard sets)."""
@@ -130,6 +155,23 @@ class BenchSettings:
     """Queries timed on the plain reference (each takes seconds)."""
     broadcasts: int = 25
     """θ broadcasts timed."""
+    scale_workers: tuple[int, ...] = (16, 64, 256)
+    """Simulated worker counts of the load rig, one master run each; the first and the last
+    give master_generation_256_vs_16, the last the master's ops/s."""
+    scale_master: dict = field(default_factory=_scale_overrides)
+    """Config overrides of the load rig's masters (on top of the paper's frostbite-lid)."""
+    scale_generations: int = 3
+    """Generations of each load-rig master run."""
+    replica_entries: int = 1000
+    """BCs in the archive the replica figure queries."""
+    replica_steps: int = 5000
+    """Steps of a full-length BC of that archive."""
+    replica_clients: int = 16
+    """Client threads querying the archive(s) at once."""
+    replica_round_s: float = 8.0
+    """Seconds of queries per round."""
+    replica_order: tuple[int, ...] = (1, 2, 2, 1)
+    """Replica counts of the query rounds, in order (ABBA)."""
 
     @classmethod
     def for_mode(cls, quick: bool, root: Path) -> BenchSettings:
@@ -153,6 +195,10 @@ class BenchSettings:
             archive_queries=15,
             plain_queries=1,
             broadcasts=7,
+            scale_generations=2,
+            replica_entries=300,
+            replica_steps=2000,
+            replica_round_s=3.0,
         )
 
 
@@ -243,7 +289,7 @@ def notes(figures: list[Figure]) -> list[str]:
     if master is not None:
         lines.append(master_parts(master.details))
     lines += bus_notes(bus, master)
-    return lines
+    return lines + scale_notes(by_name)
 
 
 def worker_parts(d: dict[str, float]) -> str:
@@ -281,5 +327,37 @@ def bus_notes(bus: Figure | None, master: Figure | None) -> list[str]:
         lines.append(
             f"θ broadcast: {bus.details['arrival_ms']:.1f} ms until the last of 16 subscribers "
             f"has the bytes, + {bus.details['decode_ms']:.1f} ms to decode them"
+        )
+    return lines
+
+
+def scale_notes(by_name: dict[str, Figure]) -> list[str]:
+    """The load rig's per-worker-count generation times, and who had which cores."""
+    lines = []
+    generation = by_name.get("master_generation_256_vs_16")
+    if generation is not None and generation.details and "master_ops_per_s_256" in by_name:
+        times = ", ".join(
+            f"{key.removeprefix('generation_s_')} workers {value:.2f} s"
+            for key, value in generation.details.items()
+            if key.startswith("generation_s_")
+        )
+        population = by_name["master_ops_per_s_256"].details.get("population", 0)
+        lines.append(f"load rig, master time per generation at population {population:,}: {times}")
+    ops = by_name.get("master_ops_per_s_256")
+    if ops is not None and "master_cpu_s" in ops.details:
+        d = ops.details
+        lines.append(
+            f"load rig, master at the most workers: {d['master_cpu_s']:.2f} CPU-s a generation "
+            f"of {d['generation_s']:.2f} s, {d['ops_per_master_cpu_s']:,.0f} claims + results "
+            f"per CPU-second of the master; {d['query_failures']:.0f} novelty queries answered "
+            "busy or not at all (then retried)"
+        )
+    speedup = by_name.get("archive_replicas_speedup")
+    if speedup is not None and "cores" in speedup.details:
+        lines.append(
+            f"load rig, cores: {speedup.details['cores']:.0f} in all, shared by the router and "
+            "the simulated workers (threads of the bench process), the master process and "
+            "the archive process(es), each archive with "
+            f"{speedup.details['archive_threads']:.0f} query threads"
         )
     return lines

@@ -17,7 +17,7 @@ from pathlib import Path
 
 import pytest
 
-from services.bench import archive, bus, main, master, report, scaling, worker
+from services.bench import archive, bus, main, master, report, scale, scaling, worker
 
 TINY_MASTER = {
     "strategy.population": 8,
@@ -45,6 +45,14 @@ def tiny(root: Path, **changes) -> report.BenchSettings:
         "archive_queries": 3,
         "plain_queries": 2,
         "broadcasts": 2,
+        "scale_workers": (2, 8),
+        "scale_master": TINY_MASTER,
+        "scale_generations": 1,
+        "replica_entries": 20,
+        "replica_steps": 200,
+        "replica_clients": 4,
+        "replica_round_s": 0.3,
+        "replica_order": (1, 2),
     }
     return report.BenchSettings(**(base | changes))
 
@@ -70,7 +78,7 @@ def test_json_has_every_figure_with_exactly_its_four_fields(monkeypatch, capsys,
         for group, names in report.GROUPS.items()
     }
     monkeypatch.setattr(main, "MEASURES", stubs)
-    args = argparse.Namespace(quick=True, json=True, only=None, dir=str(tmp_path))
+    args = argparse.Namespace(quick=True, json=True, only=list(report.GROUPS), dir=str(tmp_path))
     assert main.run(args) == 0
     out = json.loads(capsys.readouterr().out)
     assert list(out) == list(report.FIGURES)
@@ -84,6 +92,35 @@ def test_the_table_names_the_machine_and_every_figure(monkeypatch, capsys, tmp_p
     assert main.run(args) == 0
     out = capsys.readouterr().out
     assert report.machine() in out and "theta_broadcast_ms" in out and "| 0.5 |" in out
+
+
+def test_the_load_rig_runs_only_when_asked(monkeypatch, capsys, tmp_path):
+    stubs = {
+        group: (lambda _settings, names=names: [fixed(n) for n in names])
+        for group, names in report.GROUPS.items()
+    }
+    monkeypatch.setattr(main, "MEASURES", stubs)
+    args = argparse.Namespace(quick=True, json=True, only=None, dir=str(tmp_path))
+    assert main.run(args) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert list(out) == [n for n in report.FIGURES if n not in report.GROUPS["scale"]]
+
+
+def test_an_unavailable_figure_says_why_instead_of_a_number() -> None:
+    figure = report.Figure(
+        "archive_replicas_speedup", math.nan, 50.0, "queries/s", "one archive", "≥ 1.8", None,
+        unavailable=scale.UNAVAILABLE,
+    )  # fmt: skip
+    entry = json.loads(json.dumps(figure.as_json(), allow_nan=False))
+    assert entry == {
+        "ours": None,
+        "reference": 50.0,
+        "ratio": None,
+        "unit": "queries/s",
+        "unavailable": scale.UNAVAILABLE,
+    }
+    row = report.table([figure], tiny(Path("/tmp")), 1.0, "0.1").splitlines()[-1]
+    assert "not measured: replicas not available" in row and "| – |" in row
 
 
 def test_the_groups_cover_the_figures_once() -> None:
@@ -137,6 +174,25 @@ def test_master_figures_from_a_real_master_with_fake_workers(tmp_path) -> None:
 @pytest.mark.process
 def test_scaling_figure_from_real_runs(tmp_path) -> None:
     check(scaling.measure_scaling(tiny(tmp_path)), report.GROUPS["scaling"])
+
+
+@pytest.mark.process
+def test_the_load_rig_from_a_real_master_and_archives_with_simulated_workers(tmp_path) -> None:
+    figures = scale.measure_scale(tiny(tmp_path))
+    replicas = scale.replicas_available()
+    names = report.GROUPS["scale"]
+    check([f for f in figures if not f.unavailable], names if replicas else names[:5], False)
+    top = figures[0].details
+    assert top["queries"] > 0 and top["query_failures"] == 0, top  # real novelty answers
+    assert figures[0].ours == pytest.approx(top["claims_per_s"] + top["results_per_s"])
+    times = figures[3].details
+    assert set(times) == {"generation_s_2", "generation_s_8"}
+    assert figures[3].ratio == pytest.approx(times["generation_s_8"] / times["generation_s_2"])
+    if not replicas:
+        assert [f.unavailable for f in figures[5:]] == [scale.UNAVAILABLE] * 2
+    notes = report.notes(figures)
+    assert any(n.startswith("load rig, master time per generation") for n in notes), notes
+    assert any(n.startswith("load rig, cores: ") for n in notes), notes
 
 
 @pytest.mark.process

@@ -1,0 +1,355 @@
+"""The load rig (``nsres bench --only scale``): how many workers one master and R archive
+replicas can feed.
+
+**Master.** One real master process at the paper's settings (Frostbite, population 1,000,
+M = 3, the published network; see ``BenchSettings.scale_master``), the probe of
+:mod:`services.bench.master`, on a real router with one real archive process, driven by
+16, 64 and 256 simulated workers: threads of this process (a few zenoh sessions) that
+claim one task at a time, ask the archive for the novelty of a real RAM BC against the
+job's snapshot, and publish the result at once, without playing. Each count is one master
+run of ``scale_generations`` generations. Figures:
+
+- ``master_ops_per_s_256``: granted claims + accepted results per second of the master's
+  waiting for workers, with 256 simulated workers (goal ≥ 2,000/s); also claims/s and
+  results/s on their own (``master_claims_per_s_256``, ``master_results_per_s_256``);
+- ``master_generation_256_vs_16``: the master's mean wall time per generation (dispatch,
+  collection, ES update, archive, checkpoints) with 256 workers against 16 (goal ≤ 2);
+  the notes give every count's time.
+
+**Archive replicas.** Two runs' archives hold the same lineage BCs (:mod:`services.bench.
+archive`): one served by one ``nsres archive`` process, the other by two replicas
+(``nsres archive --replica a`` and ``b``). Client threads query them in rounds of
+``replica_order`` (ABBA), with many queries in flight; the rates are pooled per count:
+
+- ``archive_queries_per_s_1``, ``archive_queries_per_s_2``: novelty queries/s with one
+  archive and with two replicas, against one query at a time to the single archive;
+- ``archive_replicas_speedup``: the two-replica rate over the one-archive rate (goal ≥ 1.8).
+
+Without ``--replica`` in ``nsres archive`` the last two say so instead of a number.
+Everything shares this machine's cores (the notes say how many).
+"""
+
+from __future__ import annotations
+
+import collections
+import contextlib
+import logging
+import math
+import os
+import shutil
+import subprocess
+import threading
+import time
+from collections.abc import Callable
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from services.bench.archive import build_archive
+from services.bench.harness import (
+    FakeWorker,
+    JobFeed,
+    real_bc,
+    service,
+    session,
+    stop_all,
+    wait_exit,
+)
+from services.bench.master import bench_config, read_probe, start_probe, write_preset
+from services.bench.report import BenchSettings, Figure, at_least, at_most
+from services.processes import router
+
+if TYPE_CHECKING:
+    from common.config import Config
+
+log = logging.getLogger("nsres.bench")
+
+WORKERS_PER_SESSION = 32
+"""Simulated workers sharing one zenoh session (a few sessions, as a few processes would)."""
+
+REPLICAS = ("a", "b")
+"""Replica names of the two-replica archive."""
+
+UNAVAILABLE = "replicas not available: `nsres archive --help` has no --replica"
+
+
+# --- the master under load ------------------------------------------------------------------
+
+
+def _sessions(stack: contextlib.ExitStack, endpoint: str, clients: int) -> list[Any]:
+    """Enough client sessions for ``clients`` simulated clients, closed with the stack."""
+    count = max(1, math.ceil(clients / WORKERS_PER_SESSION))
+    return [stack.enter_context(session(endpoint)) for _ in range(count)]
+
+
+def _simulated(
+    stack: contextlib.ExitStack, endpoint: str, config: Config, workers: int
+) -> list[FakeWorker]:
+    """Simulated workers of the run, started, a job feed per session; each stops when the
+    master says the run is done. They claim again after a real worker's idle poll."""
+    from services.worker.main import WorkerSettings
+
+    run, k, bc = config.run.run_id, config.novelty.k, real_bc(config.env.timestep_limit)
+    sessions = _sessions(stack, endpoint, workers)
+    feeds = [JobFeed(own, run, f"sim-feed-{i}") for i, own in enumerate(sessions)]
+    for feed in feeds:
+        stack.callback(feed.close)
+    fakes = [
+        FakeWorker(sessions[i % len(sessions)], run, f"sim-{i}", bc, 0.0, query_novelty=True,
+                   k=k, feed=feeds[i % len(feeds)], poll_s=WorkerSettings.idle_poll_s)
+        for i in range(workers)
+    ]  # fmt: skip
+    for fake in fakes:
+        fake.thread.start()
+    return fakes
+
+
+def _master_run(settings: BenchSettings, workers: int) -> dict:
+    """One master run with this many simulated workers: its timings and the workers' counts."""
+    run = f"bench-scale-{workers}-{os.getpid()}"
+    config = bench_config(settings, run, settings.scale_master, settings.scale_generations)
+    preset, probe_out = write_preset(settings, config)
+    logs, data = preset.parent, str(settings.root / "runs")
+    counts: collections.Counter[str] = collections.Counter()
+    with router() as endpoint, contextlib.ExitStack() as stack:
+        archive = service("archive", endpoint, ["--run", run, "--data-dir", data], logs / "a.log")
+        master = start_probe(endpoint, preset, probe_out, logs / "master.log")
+        stack.callback(stop_all, [master, archive])
+        fakes = _simulated(stack, endpoint, config, workers)
+        try:
+            what = f"the load rig's master ({workers} workers)"
+            wait_exit(master, 900, what, logs / "master.log")
+        finally:
+            for fake in fakes:
+                fake.close()
+                counts.update(fake.counts)
+    probe = read_probe(probe_out)
+    return probe | {"counts": counts, "population": config.strategy.population}
+
+
+def _rates(result: dict) -> dict[str, float]:
+    """Claims/s, results/s and generation time of one master run (init jobs left out), and
+    the master's CPU seconds per generation (from the second on) and ops per CPU second."""
+    counts, timings, cpu = result["counts"], result["timings"], result["cpu_s"]
+    waiting = sum(t["waiting_s"] for t in timings)
+    claims = counts["train_claims"] + counts["eval_claims"]
+    results = counts["train_results"] + counts["eval_results"]
+    rates = {
+        "claims_per_s": claims / waiting,
+        "results_per_s": results / waiting,
+        "generation_s": sum(t["wall_s"] for t in timings) / len(timings),
+        "waiting_s": waiting / len(timings),
+        "queries": counts["queries"],
+        "query_failures": counts["query_failures"],
+        "empty_claims": counts["train_empty"] + counts["eval_empty"],
+        "population": result["population"],
+    }
+    if len(cpu) >= 2:  # the first generation's CPU would include the master's start-up
+        per_generation = (cpu[-1] - cpu[0]) / (len(cpu) - 1)
+        rates["master_cpu_s"] = per_generation
+        rates["ops_per_master_cpu_s"] = (claims + results) / len(timings) / per_generation
+    return rates
+
+
+def _master_figures(rates: dict[int, dict[str, float]]) -> list[Figure]:
+    """Ops/s (and its parts) at the most workers; generation time at the most over the least."""
+    most, least = max(rates), min(rates)
+    top, bottom = rates[most], rates[least]
+    ops = top["claims_per_s"] + top["results_per_s"]
+    what = f"{most} simulated workers, population {top['population']:,}; per second of waiting"
+    ops_goal = at_least(ops / 2000.0, 1.0)
+    claims_goal = at_least(top["claims_per_s"] / 1000.0, 1.0)
+    results_goal = at_least(top["results_per_s"] / 1000.0, 1.0)
+    generation_goal = at_most(top["generation_s"] / bottom["generation_s"], 2.0)
+    times = {f"generation_s_{n}": rates[n]["generation_s"] for n in sorted(rates)}
+    return [
+        Figure("master_ops_per_s_256", ops, 2000.0, "ops/s",
+               f"goal: 2,000/s ({what})", *ops_goal, details=top),
+        Figure("master_claims_per_s_256", top["claims_per_s"], 1000.0, "claims/s",
+               f"half the ops goal (granted claims; {what})", *claims_goal),
+        Figure("master_results_per_s_256", top["results_per_s"], 1000.0, "results/s",
+               f"half the ops goal (accepted results; {what})", *results_goal),
+        Figure("master_generation_256_vs_16", top["generation_s"], bottom["generation_s"], "s",
+               f"the same master's time per generation with {least} simulated workers",
+               *generation_goal, details=times),
+    ]  # fmt: skip
+
+
+def measure_master_load(settings: BenchSettings) -> list[Figure]:
+    """One master run per simulated worker count; the master's figures of the load rig."""
+    rates = {}
+    for workers in settings.scale_workers:
+        rates[workers] = _rates(_master_run(settings, workers))
+        log.info("scale: %d simulated workers: %s", workers, rates[workers])
+    return _master_figures(rates)
+
+
+# --- archive replicas -----------------------------------------------------------------------
+
+
+def replicas_available() -> bool:
+    """Whether ``nsres archive`` takes ``--replica NAME`` (its parser, as ``--help`` shows)."""
+    from services.cli import build_parser
+
+    _, unknown = build_parser("archive").parse_known_args(["archive", "--replica", "a"])
+    return not unknown
+
+
+def _archive_folders(
+    settings: BenchSettings, runs: dict[int, str], replicas: bool
+) -> Callable[[], np.ndarray]:
+    """One archive of lineage BCs on disk, copied to each replica's folder; the maker of
+    more BCs like them (for queries)."""
+    data = settings.root / "runs"
+    archive, make = build_archive(
+        settings.replica_entries, settings.replica_steps, data / runs[1] / "archive"
+    )
+    source = archive.path
+    archive.close()
+    assert source is not None
+    for name in REPLICAS if replicas else ():
+        folder = data / runs[2] / f"archive-{name}"
+        folder.mkdir(parents=True, exist_ok=True)
+        shutil.copyfile(source, folder / source.name)
+    return make
+
+
+def _start_archives(
+    settings: BenchSettings, endpoint: str, runs: dict[int, str]
+) -> list[subprocess.Popen]:
+    """The single archive of runs[1] and, when there is runs[2], its two replicas."""
+    data, logs = str(settings.root / "runs"), settings.root / "logs"
+    logs.mkdir(parents=True, exist_ok=True)
+    single = ["--run", runs[1], "--data-dir", data]
+    procs = [service("archive", endpoint, single, logs / f"{runs[1]}.log")]
+    for name in REPLICAS if 2 in runs else ():
+        extra = ["--run", runs[2], "--data-dir", data, "--replica", name]
+        procs.append(service("archive", endpoint, extra, logs / f"{runs[2]}-{name}.log"))
+    return procs
+
+
+def _wait_archives(bench: Any, runs: dict[int, str], timeout: float) -> None:
+    """Wait until every archive process has loaded its BCs and serves (its token is up)."""
+    from common.bus import ObserverBus
+
+    observer, deadline = ObserverBus(bench), time.monotonic() + timeout
+    for count, run in runs.items():
+        while len([a for a in observer.alive(run, 1.0) if a.role == "archive"]) < count:
+            if time.monotonic() > deadline:
+                raise RuntimeError(f"{count} archive(s) of {run} not up in {timeout:.0f} s")
+            time.sleep(0.2)
+
+
+def _client(
+    bus: Any, queries: list[dict], version: int, stop: threading.Event, answered: list[int]
+) -> None:
+    """Ask the novelty of one query after another until stopped; count the answers."""
+    from common import wire
+
+    n = 0
+    while not stop.is_set():
+        bcs = [queries[n % len(queries)]]
+        query = wire.NoveltyQuery(run=bus.run, version=version, k=10, bcs=bcs, exclude=None)
+        if isinstance(bus.query_novelty(query), wire.NoveltyReply):
+            answered[0] += 1
+        n += 1
+
+
+def _query_round(
+    sessions: list[Any], target: tuple[str, int], queries: list[dict], clients: int, seconds: float
+) -> tuple[int, float]:
+    """``clients`` threads querying snapshot ``target`` (run, version) for ``seconds``, each
+    starting at its own query: answered queries and elapsed time."""
+    from common.bus import WorkerBus
+
+    run, version = target
+    stop = threading.Event()
+    buses = [WorkerBus(sessions[i % len(sessions)], run, f"query-{i}") for i in range(clients)]
+    answered = [[0] for _ in buses]
+    threads = [
+        threading.Thread(
+            target=_client,
+            args=(bus, queries[i:] + queries[:i], version, stop, answered[i]),
+            daemon=True,
+        )
+        for i, bus in enumerate(buses)
+    ]
+    start = time.perf_counter()
+    for thread in threads:
+        thread.start()
+    time.sleep(seconds)
+    stop.set()
+    for thread in threads:
+        thread.join(timeout=60.0)
+    elapsed = time.perf_counter() - start
+    for bus in buses:
+        bus.close()
+    return sum(a[0] for a in answered), elapsed
+
+
+def _query_rates(
+    settings: BenchSettings, sessions: list[Any], runs: dict[int, str], queries: list[dict]
+) -> dict[str, float]:
+    """Queries/s per replica count, rounds in ``replica_order`` after one warm-up round each
+    (each query thread of an archive builds its own index first), and one query at a time."""
+    clients, seconds = settings.replica_clients, settings.replica_round_s
+    targets = {count: (run, settings.replica_entries) for count, run in runs.items()}
+    for target in targets.values():
+        _query_round(sessions, target, queries, clients, seconds)
+    answered: collections.Counter[int] = collections.Counter()
+    elapsed: collections.Counter[int] = collections.Counter()
+    for count in settings.replica_order:
+        if count in targets:
+            done, spent = _query_round(sessions, targets[count], queries, clients, seconds)
+            answered[count] += done
+            elapsed[count] += spent
+            log.info("scale: %d archive(s): %.1f queries/s", count, done / spent)
+    done, spent = _query_round(sessions, targets[1], queries, 1, seconds)
+    rates = {f"queries_per_s_{count}": answered[count] / elapsed[count] for count in targets}
+    return rates | {"serial_per_s": done / spent}
+
+
+def _replica_figures(rates: dict[str, float], available: bool) -> list[Figure]:
+    """Queries/s with one archive and two replicas, and the speedup (or why it is missing)."""
+    from services.archive.main import NOVELTY_THREADS
+
+    one, serial = rates["queries_per_s_1"], rates["serial_per_s"]
+    two = rates.get("queries_per_s_2", math.nan)
+    cores = {"cores": float(os.cpu_count() or 1), "archive_threads": float(NOVELTY_THREADS)}
+    missing = "" if available else UNAVAILABLE
+    speedup_goal = at_least(two / one, 1.8) if available else ("≥ 1.8", None)
+    serial_is = "one query at a time to the single archive"
+    return [
+        Figure("archive_queries_per_s_1", one, serial, "queries/s",
+               f"{serial_is} (this: many in flight)", "–", None, details=rates),
+        Figure("archive_queries_per_s_2", two, serial, "queries/s",
+               f"{serial_is} (this: many in flight, 2 replicas)", "–", None,
+               unavailable=missing),
+        Figure("archive_replicas_speedup", two, one, "queries/s",
+               "the same queries to one archive, in the same rounds", *speedup_goal,
+               details=cores, unavailable=missing),
+    ]  # fmt: skip
+
+
+def measure_replicas(settings: BenchSettings) -> list[Figure]:
+    """Novelty queries/s of one archive against two replicas of it, side by side."""
+    from common import wire
+
+    available = replicas_available()
+    pid = os.getpid()
+    runs = {1: f"bench-replicas-1-{pid}"} | ({2: f"bench-replicas-2-{pid}"} if available else {})
+    make = _archive_folders(settings, runs, available)
+    queries = [wire.pack_bc(make()) for _ in range(32)]
+    with router() as endpoint, contextlib.ExitStack() as stack:
+        procs = _start_archives(settings, endpoint, runs)
+        stack.callback(stop_all, procs)
+        sessions = _sessions(stack, endpoint, settings.replica_clients)
+        _wait_archives(sessions[0], runs, 600.0)
+        rates = _query_rates(settings, sessions, runs, queries)
+    log.info("scale: archive queries/s %s (replicas %s)", rates, available or UNAVAILABLE)
+    return _replica_figures(rates, available)
+
+
+def measure_scale(settings: BenchSettings) -> list[Figure]:
+    """The load rig: the master under many simulated workers, then the archive replicas."""
+    return measure_master_load(settings) + measure_replicas(settings)
