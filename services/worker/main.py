@@ -300,7 +300,8 @@ class Worker:
         """KNN and LID of the episode's BC against the job's archive snapshot.
 
         Retried, backing off, while the archive is away, busy or refusing; None if the
-        worker is told to stop first.
+        worker is told to stop first, or its run ends (a following worker's master left: the
+        archive may be gone for good).
         """
         query = wire.NoveltyQuery(
             run=self.bus.run,
@@ -310,7 +311,7 @@ class Worker:
             exclude=None,
         )
         attempt = 0
-        while not self.stopping.is_set():
+        while self._ended() is None:
             reply = self.bus.query_novelty(query, self.settings.query_timeout_s)
             if isinstance(reply, wire.NoveltyReply):
                 return float(reply.knn[0]), float(reply.lid[0])

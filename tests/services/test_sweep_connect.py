@@ -3,6 +3,9 @@ without processes: what the sweep would start and when a worker is done with its
 
 from __future__ import annotations
 
+from types import SimpleNamespace
+
+import numpy as np
 import pytest
 
 from common.bus import ZenohArgsError
@@ -107,7 +110,7 @@ def test_keep_alive_is_the_old_name_of_follow() -> None:
     assert parser.parse_args(["worker"]).follow is False
 
 
-@pytest.fixture(scope="module")
+@pytest.fixture
 def worker() -> Worker:
     """A following worker of a tiny CartPole run, with no bus (only its bookkeeping runs)."""
     config = load_config("quickstart", {"env.id": "CartPole-v1", "run.run_id": "r"})
@@ -126,3 +129,27 @@ def test_a_following_worker_leaves_its_run_when_its_last_master_goes(worker: Wor
     assert worker._ended() == RunEnd.DONE
     worker.stop()
     assert worker._ended() == RunEnd.STOPPED
+
+
+class GoneArchive:
+    """A bus whose archive never answers; the run's last master leaves at the first query."""
+
+    run = "r"
+
+    def __init__(self, worker: Worker) -> None:
+        self.worker, self.queries = worker, 0
+
+    def query_novelty(self, _query: object, _timeout: float) -> None:
+        self.queries += 1
+        self.worker.on_master("m", False)
+        if self.queries >= 3:
+            self.worker.stop()  # the test's way out of a worker that would retry for ever
+
+
+def test_a_following_worker_gives_up_a_novelty_query_once_its_master_left(worker) -> None:
+    bus = worker.bus = GoneArchive(worker)
+    worker.on_master("m", True)
+    job = SimpleNamespace(archive_version=0)
+    result = SimpleNamespace(bc=np.zeros(4, dtype=np.float32))
+    assert worker._novelty(job, result) is None  # not retried for ever against no archive
+    assert bus.queries == 1
