@@ -17,8 +17,9 @@ Bad input. A Job, Grant or Status it cannot act on (a θ or timestep limit that 
 fit the spec, task ids not in the job, a ``done`` status while the master still serves a
 job) is logged once per kind, counted in ``Worker.bad_input`` and otherwise ignored; a
 ``done`` status is believed only once the master's job/current says the run is over, or no
-master serves the run any more. A task it could not finish honestly (it was told to stop
-while the archive did not answer) is not published: its lease hands it to another worker.
+master serves the run any more. A task it could not finish honestly (it was told to stop,
+or its run ended, while the archive did not answer) is not published: its lease hands it to
+another worker.
 """
 
 from __future__ import annotations
@@ -58,7 +59,7 @@ class WorkerSettings:
     """How this worker runs."""
 
     run: str = ""
-    """Run id to serve; empty means the first run found on the bus."""
+    """Run id to serve; empty means the newest run on the bus that is not over."""
     worker_id: str = ""
     """Id on the bus; empty means host-pid-random."""
     batch: int = 1
