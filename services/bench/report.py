@@ -228,6 +228,15 @@ def peak_rss_mb(pid: int | None = None) -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024 / 1e6
 
 
+def cpu_seconds(pid: int) -> float:
+    """User + system CPU seconds a running process has used so far (from /proc); 0 if gone."""
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    except OSError:
+        return 0.0
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
 def load_average() -> str:
     """The 1-minute load average (how busy the machine was)."""
     with contextlib.suppress(OSError):
@@ -344,13 +353,19 @@ def scale_notes(by_name: dict[str, Figure]) -> list[str]:
         population = by_name["master_ops_per_s_256"].details.get("population", 0)
         lines.append(f"load rig, master time per generation at population {population:,}: {times}")
     ops = by_name.get("master_ops_per_s_256")
-    if ops is not None and "master_cpu_s" in ops.details:
+    if ops is not None and "master_cpu_s" in ops.details and "run_s" in ops.details:
         d = ops.details
         lines.append(
             f"load rig, master at the most workers: {d['master_cpu_s']:.2f} CPU-s a generation "
             f"of {d['generation_s']:.2f} s, {d['ops_per_master_cpu_s']:,.0f} claims + results "
             f"per CPU-second of the master; {d['query_failures']:.0f} novelty queries answered "
             "busy or not at all (then retried)"
+        )
+        lines.append(
+            f"load rig, CPU-s over that run of {d['run_s']:.1f} s ({d['cores']:.0f} cores): "
+            f"master {d['master_run_cpu_s']:.1f}, archive {d['archive_cpu_s']:.1f}, the bench "
+            f"(router and simulated workers) {d['bench_cpu_s']:.1f}; "
+            f"{d['empty_claims']:.0f} claims got no task"
         )
     speedup = by_name.get("archive_replicas_speedup")
     if speedup is not None and "cores" in speedup.details:

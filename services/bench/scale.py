@@ -56,7 +56,7 @@ from services.bench.harness import (
     wait_exit,
 )
 from services.bench.master import bench_config, read_probe, start_probe, write_preset
-from services.bench.report import BenchSettings, Figure, at_least, at_most
+from services.bench.report import BenchSettings, Figure, at_least, at_most, cpu_seconds
 from services.processes import router
 
 if TYPE_CHECKING:
@@ -66,6 +66,13 @@ log = logging.getLogger("nsres.bench")
 
 WORKERS_PER_SESSION = 32
 """Simulated workers sharing one zenoh session (a few sessions, as a few processes would)."""
+
+RECLAIM_S = 0.5
+"""Seconds a simulated worker waits to claim again after an empty grant: a real worker's
+``WorkerSettings.idle_poll_s``. A claim sent right after a result can reach the master
+before the result does, while the worker still holds its task, and get nothing; the rig
+counts these (``empty_claims``). Re-claiming after 50 ms instead turned the idling into
+thousands of empty claims a generation at 256 workers, which slowed the master more."""
 
 REPLICAS = ("a", "b")
 """Replica names of the two-replica archive."""
@@ -86,9 +93,7 @@ def _simulated(
     stack: contextlib.ExitStack, endpoint: str, config: Config, workers: int
 ) -> list[FakeWorker]:
     """Simulated workers of the run, started, a job feed per session; each stops when the
-    master says the run is done. They claim again after a real worker's idle poll."""
-    from services.worker.main import WorkerSettings
-
+    master says the run is done."""
     run, k, bc = config.run.run_id, config.novelty.k, real_bc(config.env.timestep_limit)
     sessions = _sessions(stack, endpoint, workers)
     feeds = [JobFeed(own, run, f"sim-feed-{i}") for i, own in enumerate(sessions)]
@@ -96,7 +101,7 @@ def _simulated(
         stack.callback(feed.close)
     fakes = [
         FakeWorker(sessions[i % len(sessions)], run, f"sim-{i}", bc, 0.0, query_novelty=True,
-                   k=k, feed=feeds[i % len(feeds)], poll_s=WorkerSettings.idle_poll_s)
+                   k=k, feed=feeds[i % len(feeds)], poll_s=RECLAIM_S)
         for i in range(workers)
     ]  # fmt: skip
     for fake in fakes:
@@ -105,12 +110,14 @@ def _simulated(
 
 
 def _master_run(settings: BenchSettings, workers: int) -> dict:
-    """One master run with this many simulated workers: its timings and the workers' counts."""
+    """One master run with this many simulated workers: its timings, the workers' counts, and
+    the CPU seconds the master, the archive and this process used over the run."""
     run = f"bench-scale-{workers}-{os.getpid()}"
     config = bench_config(settings, run, settings.scale_master, settings.scale_generations)
     preset, probe_out = write_preset(settings, config)
     logs, data = preset.parent, str(settings.root / "runs")
     counts: collections.Counter[str] = collections.Counter()
+    start, bench_cpu = time.monotonic(), time.process_time()
     with router() as endpoint, contextlib.ExitStack() as stack:
         archive = service("archive", endpoint, ["--run", run, "--data-dir", data], logs / "a.log")
         master = start_probe(endpoint, preset, probe_out, logs / "master.log")
@@ -120,11 +127,14 @@ def _master_run(settings: BenchSettings, workers: int) -> dict:
             what = f"the load rig's master ({workers} workers)"
             wait_exit(master, 900, what, logs / "master.log")
         finally:
+            archive_cpu = cpu_seconds(archive.pid)
             for fake in fakes:
                 fake.close()
                 counts.update(fake.counts)
+    cpu = {"archive_cpu_s": archive_cpu, "bench_cpu_s": time.process_time() - bench_cpu}
+    cpu |= {"run_s": time.monotonic() - start, "cores": float(os.cpu_count() or 1)}
     probe = read_probe(probe_out)
-    return probe | {"counts": counts, "population": config.strategy.population}
+    return probe | {"counts": counts, "population": config.strategy.population, "cpu": cpu}
 
 
 def _rates(result: dict) -> dict[str, float]:
@@ -143,7 +153,8 @@ def _rates(result: dict) -> dict[str, float]:
         "query_failures": counts["query_failures"],
         "empty_claims": counts["train_empty"] + counts["eval_empty"],
         "population": result["population"],
-    }
+        "master_run_cpu_s": cpu[-1] if cpu else 0.0,
+    } | result["cpu"]
     if len(cpu) >= 2:  # the first generation's CPU would include the master's start-up
         per_generation = (cpu[-1] - cpu[0]) / (len(cpu) - 1)
         rates["master_cpu_s"] = per_generation
