@@ -9,7 +9,10 @@ Bad input.  A payload that fails to decode is never passed to a handler: it is l
 :class:`wire.Error`.  Handler exceptions are logged with a traceback, counted in
 ``bus.handler_errors[kind]`` and, for a query, answered with an Error.
 
-Queries.  Every query has an explicit timeout and uses consolidation NONE.  A query verb
+Queries.  Every query has an explicit timeout and uses consolidation NONE.  Its target is
+zenoh's default, BEST_MATCHING: one *complete* queryable if any matches (zenoh's nearest,
+on one router the first in its table), else every match; :meth:`_Bus._ask_every` asks
+every match (target ALL) and says who answered.  A query verb
 first waits (within its timeout) for a matching queryable to be reachable, then asks.  It
 returns the reply message (a valid answer before any Error, should several answer); the
 other side's :class:`wire.Error` if it refused; or None if nothing answered within the
@@ -528,9 +531,10 @@ class _Bus:
         out: list[tuple[str, M | wire.Error]] = []
         target = zenoh.QueryTarget.ALL
         for reply in _get(self.session, key, payload, timeout, target, remote_only):
+            msg: M | wire.Error | None = None
             if reply.ok is not None:
                 msg = self._decode(kind, str(reply.ok.key_expr), reply.ok.payload.to_bytes(), cls)
-            else:
+            elif reply.err is not None:
                 msg = self._remote_error(kind, key, reply.err.payload.to_bytes())
             if msg is not None:
                 replier = reply.replier_id

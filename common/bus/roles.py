@@ -296,7 +296,7 @@ class ArchiveBus(_Bus):
 
     def serve_novelty(
         self,
-        handler: Callable[[wire.NoveltyQuery], wire.NoveltyReply | wire.Error],
+        handler: Callable[[wire.NoveltyQuery], wire.NoveltyReply | wire.Error | None],
         workers: int = 1,
         backlog: int = BACKLOG,
     ) -> None:
@@ -322,8 +322,11 @@ class ArchiveBus(_Bus):
         )
         return [r for _, r in replies if isinstance(r, wire.ArchiveRecords) and r.start == start]
 
-    def serve_add(self, handler: Callable[[wire.ArchiveAdd], wire.ArchiveAck | wire.Error]) -> None:
-        """Answer each ArchiveAdd with ``handler(add)``, which must write durably first."""
+    def serve_add(
+        self, handler: Callable[[wire.ArchiveAdd], wire.ArchiveAck | wire.Error | None]
+    ) -> None:
+        """Answer each ArchiveAdd with ``handler(add)``, which must write durably first (None:
+        no answer at all)."""
         self._serve(
             "archive-add", wire.archive_add_key(self.run), wire.ArchiveAdd, handler,
             max_bytes=MAX_ARRAYS_PAYLOAD,

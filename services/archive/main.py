@@ -91,8 +91,10 @@ class ArchiveService:
         readers: int = NOVELTY_THREADS,
         stopping: threading.Event | None = None,
         fetch: Fetch = no_peers,
+        name: str = "",
     ) -> None:
         self.run, self.archive, self.fetch = run, archive, fetch
+        self.name = name or "(unnamed)"
         self.stopping = stopping or threading.Event()
         self.failed = False
         """A write or fsync failed: the service stops, unanswered, to be restarted."""
@@ -113,7 +115,8 @@ class ArchiveService:
             self._refresh(reader)
             knn, lid = reader.novelty(bcs, query.k, query.version, query.exclude)
         except ArchiveFileError as err:
-            return self.stop_after(err)
+            self.stop_after(err)
+            return None
         except (ArchiveError, ValueError, wire.WireError) as err:
             log.warning("rejected novelty query: %s", err)
             return wire.Error(run=self.run, reason=str(err))
@@ -121,6 +124,10 @@ class ArchiveService:
             self._readers.put(reader)
         with self._lock:
             self.answered += 1
+            first = self.answered == 1
+        if first:
+            log.info("replica %s answers novelty queries (the first for version %d)",
+                     self.name, query.version)  # fmt: skip
         return wire.NoveltyReply(run=self.run, version=query.version, knn=knn, lid=lid)
 
     def reach(self, version: int) -> None:
@@ -178,7 +185,8 @@ class ArchiveService:
                 size = len(self.archive)
                 self._grown.notify_all()
         except ArchiveFileError as err:
-            return self.stop_after(err)
+            self.stop_after(err)
+            return None
         except (ArchiveError, ValueError, wire.WireError) as err:
             log.warning("rejected archive add at index %d: %s", add.index, err)
             return wire.Error(run=self.run, reason=str(err))
@@ -207,7 +215,6 @@ class ArchiveService:
         self.failed = True
         self.stopping.set()
         log.error("stopping, so that a restart rereads the file: %s", err)
-        return None
 
     def on_records(self, fetch: wire.ArchiveFetch) -> wire.ArchiveRecords:
         """The records a peer replica asks for, from ``fetch.start`` on, within FETCH_BYTES."""
@@ -219,7 +226,7 @@ class ArchiveService:
             if budget < 0 and end > fetch.start:
                 break
             end += 1
-        packed = [wire.pack_bc(np.asarray(bc)) for bc in bcs[fetch.start : end]]
+        packed = tuple(wire.pack_bc(np.asarray(bc)) for bc in bcs[fetch.start : end])
         return wire.ArchiveRecords(run=self.run, start=fetch.start, size=size, bcs=packed)
 
     def on_info(self) -> wire.ArchiveInfo:
@@ -293,10 +300,16 @@ def main(conf: zenoh.Config, settings: ArchiveSettings) -> int:
         log.info("archive of run %s: %d BCs loaded from %s", run, len(archive), archive.path)
         bus = ArchiveBus(session, run)
         fetch = functools.partial(bus.fetch_records, timeout=settings.query_timeout_s)
-        service = ArchiveService(run, archive, stopping=stopping, fetch=fetch)
+        service = ArchiveService(run, archive, stopping=stopping, fetch=fetch, name=name)
         try:
             _serve(bus, service, name, stopping)
         finally:
+            # The session closes before the queryables are undeclared: with eclipse-zenoh
+            # 1.10.2 a queryable that has answered queries, then is undeclared, then loses
+            # its session leaves the router routing later queries to it, each waiting for
+            # its timeout (a complete one even takes every BEST_MATCHING query); a session
+            # that closes with its queryables declared leaves nothing behind (measured).
+            session.close()
             bus.close()
             archive.close()
     log.info("archive of run %s closed with %d BCs; replica %s answered %d novelty queries",

@@ -501,7 +501,7 @@ class BusBackend:
         return np.concatenate(knn), np.concatenate(lid)
 
     def add_to_archive(self, index: int, bc: np.ndarray, generation: int, parent: int) -> None:
-        """Promote a BC; returns once the archive has written it durably."""
+        """Promote a BC; returns once every live archive replica has written it durably."""
         start = time.perf_counter()
         add = wire.ArchiveAdd(
             run=self.bus.run, index=index, bc=wire.pack_bc(bc), generation=generation, parent=parent
@@ -523,8 +523,9 @@ class BusBackend:
             attempt += 1
             if reply is None:
                 log.warning(
-                    "%s: no answer from the archive of run %s; retrying", what, self.bus.run
-                )
+                    "%s: no answer from the archive of run %s (from every live replica, for"
+                    " an add); retrying", what, self.bus.run,
+                )  # fmt: skip
             elif reply.reason.startswith(wire.BUSY):
                 log.info("%s: the archive is busy; retrying", what)
             else:

@@ -1,9 +1,10 @@
 """Several archive replicas serve one run: real processes on a real router.
 
 Two replicas give the same metrics, θ and archive.bin as one archive; a replica started
-late, or killed with -9 and restarted, fetches what it missed from its peer and ends with
-the same archive.bin, byte for byte; every novelty query is answered by exactly one
-replica (which one zenoh picks is reported, not asserted: see docs/deploy.md).
+late, or the serving one stopped (kill -9 or SIGTERM) and restarted, fetches what it missed
+from its peer and ends with the same archive.bin, byte for byte; every novelty query is
+answered by exactly one replica (which one zenoh picks is reported, not asserted: see
+docs/deploy.md).
 """
 
 from __future__ import annotations
@@ -24,6 +25,9 @@ from tests.services.test_cluster import ResultWatch
 pytestmark = pytest.mark.process
 
 CARTPOLE = {"env.id": "CartPole-v1", "run.generations": 3}
+
+ANSWERS = "answers novelty queries"
+"""What a replica logs when it answers its first novelty query."""
 
 
 def replica(cluster: Cluster, name: str, process: str | None = None) -> subprocess.Popen:
@@ -135,16 +139,21 @@ def test_a_replica_started_late_catches_up(cluster_factory, reference_runs) -> N
     assert_reference(cluster, reference_runs)
 
 
-def test_a_replica_killed_and_restarted_catches_up(cluster_factory, reference_runs) -> None:
-    cluster = cluster_factory("killed-replica", **CARTPOLE)
-    killed = threading.Event()
+@pytest.mark.parametrize("sig", [signal.SIGKILL, signal.SIGTERM], ids=["kill-9", "sigterm"])
+def test_the_serving_replica_stopped_and_restarted_catches_up(
+    cluster_factory, reference_runs, sig: signal.Signals
+) -> None:
+    cluster = cluster_factory(f"stopped-replica-{sig.name.lower()}", **CARTPOLE)
+    stopped: list[str] = []
 
-    def kill(result: wire.Result) -> None:
-        if result.generation >= 1 and not killed.is_set():
-            cluster.kill("archive-b", signal.SIGKILL)
-            killed.set()
+    def stop(result: wire.Result) -> None:  # the replica zenoh sends novelty queries to
+        if result.generation >= 1 and not stopped:
+            serving_now = [p for p in ("archive", "archive-b") if ANSWERS in cluster.log(p)]
+            assert len(serving_now) == 1, serving_now
+            stopped.append(serving_now[0])
+            cluster.kill(serving_now[0], sig)
 
-    watch = ResultWatch(cluster, kill)
+    watch = ResultWatch(cluster, stop)
     try:
         replica(cluster, "")
         replica(cluster, "b")
@@ -152,18 +161,21 @@ def test_a_replica_killed_and_restarted_catches_up(cluster_factory, reference_ru
         serving(cluster, "archive-b")
         cluster.worker("w0")
         cluster.master()
-        wait_for(killed.is_set, 120, "a generation-1 result")
-        wait_for(lambda: len(cluster.metrics()) >= 2, 120, "generation 1 done without b")
-        replica(cluster, "b", process="archive-b-again")
-        kept = int(cluster.wait_log("archive-b-again", r"(\d+) BCs loaded").group(1))
-        fetched, size = serving(cluster, "archive-b-again")
+        wait_for(lambda: stopped, 120, "a generation-1 result")
+        gone = stopped[0]
+        name = gone.removeprefix("archive").removeprefix("-")
+        wait_for(lambda: len(cluster.metrics()) >= 2, 60, f"generation 1 done without {gone}")
+        replica(cluster, name, process=f"{gone}-again")
+        kept = int(cluster.wait_log(f"{gone}-again", r"(\d+) BCs loaded").group(1))
+        fetched, size = serving(cluster, f"{gone}-again")
         assert kept >= cluster.config.strategy.meta_population  # it reloaded its own file
         assert fetched >= 1 and kept + fetched == size  # and fetched what it missed
         assert cluster.wait_exit("master") == 0, cluster.log("master")
     finally:
         watch.close()
-    answered(cluster, "archive")
-    answered(cluster, "archive-b-again")
+    other = "archive-b" if gone == "archive" else "archive"
+    assert answered(cluster, other) > 0  # it took the novelty queries over
+    answered(cluster, f"{gone}-again")
     assert archive_file(cluster, "b") == archive_file(cluster, "")
     assert records(cluster, "") == expected_size(cluster)
     assert_reference(cluster, reference_runs)
