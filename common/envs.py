@@ -7,23 +7,17 @@ grayscale, 84×84, a stack of 4. Preprocessing writes into preallocated
 buffers straight from ALE, so a step costs the emulator plus one resize. An episode is fully
 determined by its seed: the seed draws the no-ops, and with sticky actions on it also seeds
 ALE (which then reloads the ROM).
-
-The resize is OpenCV's ``INTER_AREA`` (as gymnasium's ``AtariPreprocessing``), computed by
-``AreaResize``: the same float32 products and sums in the same order as OpenCV's
-``ResizeArea_Invoker`` (imgproc/src/resize.cpp), so the same bytes, in a handful of
-vectorised calls instead of OpenCV's scalar loop over its weight table.
 """
 
 from __future__ import annotations
 
-import math
 import re
 from typing import Protocol
 
 import cv2
 import numpy as np
 
-__all__ = ["AreaResize", "AtariEnv", "Env", "GymEnv", "area_weights", "atari_game", "make_env"]
+__all__ = ["AtariEnv", "Env", "GymEnv", "atari_game", "make_env"]
 
 OBS_SIZE = 84
 STACK = 4
@@ -54,116 +48,6 @@ def atari_game(env_id: str) -> str | None:
         if candidate in ids:
             return candidate
     return None
-
-
-def area_weights(source: int, target: int) -> tuple[np.ndarray, np.ndarray]:
-    """OpenCV's INTER_AREA table of one axis (``computeResizeAreaTab``), one row per output.
-
-    Row d holds the source indices and float32 weights of output d in OpenCV's order, padded
-    at the end with weight 0 (a product 0 that adds exactly nothing).
-    """
-    scale = source / target
-    rows: list[list[tuple[int, np.float32]]] = []
-    for d in range(target):
-        start, stop = d * scale, d * scale + scale
-        cell = min(scale, source - start)
-        first = min(math.ceil(start), min(math.floor(stop), source - 1))
-        last = min(math.floor(stop), source - 1)
-        row = []
-        if first - start > 1e-3:
-            row.append((first - 1, np.float32((first - start) / cell)))
-        row += [(s, np.float32(1.0 / cell)) for s in range(first, last)]
-        if stop - last > 1e-3:
-            row.append((last, np.float32(min(min(stop - last, 1.0), cell) / cell)))
-        rows.append(row)
-    width = max(len(row) for row in rows)
-    index = np.zeros((target, width), np.intp)
-    weight = np.zeros((target, width), np.float32)
-    for d, row in enumerate(rows):
-        for k, (s, w) in enumerate(row):
-            index[d, k], weight[d, k] = s, w
-        index[d, len(row) :] = row[-1][0]
-    return index, weight
-
-
-class AreaResize:
-    """``cv2.resize(frame, (size, size), interpolation=cv2.INTER_AREA)`` of uint8 frames, bit
-    for bit, into a buffer of the caller's.
-
-    OpenCV's non-integer area resize (``ResizeArea_Invoker``) sums each source row's weighted
-    pixels per output column in float32, term by term (``buf``), then each output row's
-    weighted ``buf`` rows, term by term, and rounds half to even. The same float32 products
-    and sums in the same order, for all pixels at once: the horizontal pass gathers rows of
-    the transposed frame (term-major), the vertical pass gathers rows of ``buf``. On
-    construction it checks itself against cv2.resize on random and few-valued frames; if
-    they ever differ (another OpenCV), ``exact`` is False and calls go to cv2.resize.
-    """
-
-    def __init__(self, height: int, width: int, size: int = OBS_SIZE) -> None:
-        self.shape, self.size = (height, width), size
-        x_index, x_weight = area_weights(width, size)
-        y_index, y_weight = area_weights(height, size)
-        self._x_index = np.ascontiguousarray(x_index.T).ravel()  # term-major
-        self._y_index = np.ascontiguousarray(y_index.T).ravel()
-        x_terms, y_terms = x_index.shape[1], y_index.shape[1]
-        self._x_weight = np.repeat(x_weight.T.reshape(-1, 1), height, axis=1)
-        self._y_weight = np.repeat(y_weight.T.reshape(-1, 1), size, axis=1)
-        self._transposed = np.empty((width, height), np.uint8)
-        self._columns = np.empty((x_terms * size, height), np.uint8)
-        self._products = np.empty((x_terms * size, height), np.float32)
-        self._row_sums_t = np.empty((size, height), np.float32)
-        self._row_sums = np.empty((height, size), np.float32)
-        self._rows = np.empty((y_terms * size, size), np.float32)
-        self._sums = np.empty((size, size), np.float32)
-        self.exact = self._agrees_with_opencv()
-
-    def _reference(self, frame: np.ndarray) -> np.ndarray:
-        """OpenCV's own INTER_AREA resize."""
-        return cv2.resize(frame, (self.size, self.size), interpolation=cv2.INTER_AREA)
-
-    def _agrees_with_opencv(self) -> bool:
-        """Whether this resize gives cv2.resize's bytes on random and few-valued frames."""
-        rng = np.random.default_rng(0)
-        out = np.empty((self.size, self.size), np.uint8)
-        for trial in range(8):
-            high = 256 if trial % 2 else 4
-            frame = (rng.integers(0, high, self.shape) * (255 // (high - 1))).astype(np.uint8)
-            if not np.array_equal(self._compute(frame, out), self._reference(frame)):
-                return False
-        return True
-
-    def _compute(self, frame: np.ndarray, out: np.ndarray) -> np.ndarray:
-        """OpenCV's float32 passes: weighted column terms, then weighted row terms, rounded."""
-        size = self.size
-        cv2.transpose(frame, self._transposed)
-        np.take(self._transposed, self._x_index, axis=0, out=self._columns)
-        np.copyto(self._products, self._columns, casting="unsafe")
-        cv2.multiply(self._products, self._x_weight, self._products)
-        _sum_terms(self._products.reshape(-1, size, frame.shape[0]), self._row_sums_t)
-        cv2.transpose(self._row_sums_t, self._row_sums)
-        np.take(self._row_sums, self._y_index, axis=0, out=self._rows)
-        cv2.multiply(self._rows, self._y_weight, self._rows)
-        _sum_terms(self._rows.reshape(-1, size, size), self._sums)
-        np.rint(self._sums, out=self._sums)
-        np.copyto(out, self._sums, casting="unsafe")
-        return out
-
-    def __call__(self, frame: np.ndarray, out: np.ndarray) -> np.ndarray:
-        """The INTER_AREA resize of a (height, width) uint8 frame, written into out."""
-        if not self.exact:
-            out[...] = self._reference(frame)
-            return out
-        return self._compute(frame, out)
-
-
-def _sum_terms(terms: np.ndarray, out: np.ndarray) -> None:
-    """out = ((terms[0] + terms[1]) + terms[2]) + …, in float32, in that order."""
-    if len(terms) == 1:
-        np.copyto(out, terms[0])
-        return
-    cv2.add(terms[0], terms[1], out)
-    for term in terms[2:]:
-        cv2.add(out, term, out)
 
 
 class AtariEnv:
@@ -202,7 +86,6 @@ class AtariEnv:
         height, width = self.ale.getScreenDims()
         self._screens = np.zeros((2, height, width), dtype=np.uint8)
         self._pooled = np.zeros((height, width), dtype=np.uint8)
-        self._area = AreaResize(height, width)
         self._stack = np.zeros(self.observation_shape, dtype=np.uint8)
         self.ram = np.zeros(self.ale.getRAMSize(), dtype=np.uint8)
 
@@ -230,8 +113,7 @@ class AtariEnv:
                 if self._skip(self.actions[action])[1]:
                     self._reset_after_game_over()
         np.maximum(self._screens[0], self._screens[1], out=self._pooled)
-        self._area(self._pooled, self._stack[0])
-        self._stack[1:] = self._stack[0]
+        self._stack[:] = self._resize(self._pooled)
         self.ale.getRAM(self.ram)
         return self._stack
 
@@ -246,6 +128,10 @@ class AtariEnv:
         self.ale.act(self.actions[action])
         if self.ale.game_over():
             self.ale.reset_game()
+
+    def _resize(self, frame: np.ndarray) -> np.ndarray:
+        """Area-interpolated 84×84 grayscale frame (as gymnasium's AtariPreprocessing)."""
+        return cv2.resize(frame, (OBS_SIZE, OBS_SIZE), interpolation=cv2.INTER_AREA)
 
     def _skip(self, ale_action: object) -> tuple[float, bool]:
         """frame_skip frames of one action, the last two screens kept; (reward, done)."""
@@ -268,7 +154,7 @@ class AtariEnv:
         reward, done = self._skip(self.actions[int(action)])
         np.maximum(self._screens[0], self._screens[1], out=self._pooled)
         self._stack[:-1] = self._stack[1:]
-        self._area(self._pooled, self._stack[-1])
+        self._stack[-1] = self._resize(self._pooled)
         self.ale.getRAM(self.ram)
         return self._stack, reward, done
 

@@ -3,12 +3,11 @@
 from __future__ import annotations
 
 import ale_py
-import cv2
 import gymnasium as gym
 import numpy as np
 import pytest
 
-from common.envs import AreaResize, AtariEnv, GymEnv, area_weights, atari_game, make_env
+from common.envs import AtariEnv, GymEnv, atari_game, make_env
 
 
 @pytest.fixture(scope="module")
@@ -186,69 +185,3 @@ def test_observations_with_finite_bounds_are_scaled_onto_the_unit_interval() -> 
     # Already in [-1, 1] (the maze): nothing is done at all.
     assert GymEnv("nsres/HardMaze-v0").centre is None
     assert GymEnv("MountainCar-v0", scale=False).centre is None
-
-
-# --- the INTER_AREA resize ------------------------------------------------------------------
-
-
-def opencv_area(frame: np.ndarray) -> np.ndarray:
-    """The reference: OpenCV's own INTER_AREA resize to 84×84."""
-    return cv2.resize(frame, (84, 84), interpolation=cv2.INTER_AREA)
-
-
-def test_area_weights_follow_opencvs_table_for_the_atari_screen() -> None:
-    index, weight = area_weights(210, 84)  # 2.5 rows an output: 0.4, 0.4, 0.2 / 0.2, 0.4, 0.4
-    assert index[:2].tolist() == [[0, 1, 2], [2, 3, 4]]
-    tenths = np.float32([[4, 4, 2], [2, 4, 4]]) / np.float32(10)
-    assert np.array_equal(weight[:2], tenths)
-    index, weight = area_weights(160, 84)  # 40/21 columns an output, 2 or 3 terms
-    assert index.shape == (84, 3) and index[-1, -1] == 159
-    np.testing.assert_allclose(weight.sum(axis=1), 1.0, rtol=1e-6)
-
-
-@pytest.mark.parametrize("shape", [(210, 160), (250, 160), (210, 200), (100, 90), (85, 300)])
-def test_area_resize_is_opencvs_inter_area_bit_for_bit(shape: tuple[int, int]) -> None:
-    resize = AreaResize(*shape)
-    assert resize.exact
-    rng = np.random.default_rng(shape[0])
-    out = np.empty((84, 84), np.uint8)
-    frames = [rng.integers(0, 256, shape, dtype=np.uint8) for _ in range(40)]
-    frames += [(rng.integers(0, 3, shape) * 85).astype(np.uint8) for _ in range(40)]  # ties
-    frames += [np.full(shape, value, np.uint8) for value in (0, 1, 127, 254, 255)]
-    frames.append(np.add.outer(np.arange(shape[0]), np.arange(shape[1])).astype(np.uint8))
-    for frame in frames:
-        assert np.array_equal(resize(frame, out), opencv_area(frame))
-
-
-def test_area_resize_hands_other_opencv_paths_to_opencv() -> None:
-    # An integer scale takes OpenCV's own fast path, with other roundings: the self-check
-    # sees it and every call goes to cv2.resize.
-    resize = AreaResize(168, 168)
-    assert not resize.exact
-    frame = np.random.default_rng(1).integers(0, 256, (168, 168), dtype=np.uint8)
-    assert np.array_equal(resize(frame, np.empty((84, 84), np.uint8)), opencv_area(frame))
-
-
-def test_observations_are_opencvs_resize_of_the_pooled_screens(frostbite: AtariEnv) -> None:
-    rng = np.random.default_rng(3)
-    for seed in (0, 1):
-        obs = frostbite.reset(seed)
-        assert all(np.array_equal(frame, opencv_area(frostbite._pooled)) for frame in obs)
-        for _ in range(300):
-            obs, _, done = frostbite.step(int(rng.integers(18)))
-            assert np.array_equal(obs[-1], opencv_area(frostbite._pooled))
-            if done:
-                break
-
-
-def test_episodes_are_those_of_the_opencv_resize(frostbite: AtariEnv) -> None:
-    reference = AtariEnv("frostbite")
-    reference._area.exact = False  # every resize through cv2.resize
-    actions = np.random.default_rng(4).integers(0, 18, 400)
-    for seed in (5, 6):
-        observed = [frostbite.reset(seed).copy()]
-        expected = [reference.reset(seed).copy()]
-        for action in actions:
-            observed.append(frostbite.step(int(action))[0].copy())
-            expected.append(reference.step(int(action))[0].copy())
-        np.testing.assert_array_equal(np.array(observed), np.array(expected))
