@@ -28,20 +28,21 @@ def _train_job(run: str) -> wire.Job:
     from common import wire
     from common.config import load_config
     from common.experiment import num_params
+    from common.tasks import Phase
 
     rng = np.random.default_rng(0)
     theta = rng.standard_normal(num_params(load_config("frostbite-lid")), dtype=np.float32)
-    tasks = [
+    tasks = tuple(
         wire.Task(
             i, int(rng.integers(2**25 - theta.size)), 1 - 2 * (i % 2), int(rng.integers(2**62))
         )
         for i in range(1000)
-    ]
+    )
     return wire.Job(
         run=run,
         job_id=1,
         generation=0,
-        phase="train",
+        phase=Phase.TRAIN,
         parent=0,
         theta=theta,
         archive_version=3,

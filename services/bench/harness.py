@@ -88,7 +88,8 @@ def real_bc(limit: int) -> tuple[dict, int]:
 
     env, rng = AtariEnv("frostbite"), np.random.default_rng(0)
     env.reset(0)
-    rows, done = [], False
+    rows: list[np.ndarray] = []
+    done = False
     while not done and len(rows) < min(limit, 1000):
         _, _, done = env.step(int(rng.integers(env.num_actions)) if len(rows) % 8 == 0 else 0)
         rows.append(env.ram.copy())
@@ -112,13 +113,17 @@ class JobFeed:
         self._changed = threading.Condition()
         self._fetching = threading.Lock()
         self.bus.on_job(self._on_job)
-        self.bus.on_status(lambda s: s.phase == "done" and self.stop())
+        self.bus.on_status(self._on_status)
 
     def _on_job(self, job: wire.Job) -> None:
         with self._changed:
             if self.job is None or job.job_id > self.job.job_id:
                 self.job = job
                 self._changed.notify_all()
+
+    def _on_status(self, status: wire.Status) -> None:
+        if status.phase == "done":
+            self.stop()
 
     def stop(self) -> None:
         """The run is over (or the bench stops): every fake worker of this feed stops."""
@@ -242,7 +247,7 @@ class FakeWorker:
         from common import wire
 
         query = wire.NoveltyQuery(
-            run=self.bus.run, version=job.archive_version, k=self.k, bcs=[self.bc], exclude=None
+            run=self.bus.run, version=job.archive_version, k=self.k, bcs=(self.bc,), exclude=None
         )
         attempt = 0
         while not self.feed.done.is_set():

@@ -259,7 +259,7 @@ def _client(
 
     n = 0
     while not stop.is_set():
-        bcs = [queries[n % len(queries)]]
+        bcs = (queries[n % len(queries)],)
         query = wire.NoveltyQuery(run=bus.run, version=version, k=10, bcs=bcs, exclude=None)
         if isinstance(bus.query_novelty(query), wire.NoveltyReply):
             answered[0] += 1
@@ -307,8 +307,8 @@ def _query_rates(
     targets = {count: (run, settings.replica_entries) for count, run in runs.items()}
     for target in targets.values():
         _query_round(sessions, target, queries, clients, seconds)
-    answered: collections.Counter[int] = collections.Counter()
-    elapsed: collections.Counter[int] = collections.Counter()
+    answered: dict[int, int] = collections.defaultdict(int)
+    elapsed: dict[int, float] = collections.defaultdict(float)
     for count in settings.replica_order:
         if count in targets:
             done, spent = _query_round(sessions, targets[count], queries, clients, seconds)
@@ -328,7 +328,7 @@ def _replica_figures(rates: dict[str, float], available: bool) -> list[Figure]:
     two = rates.get("queries_per_s_2", math.nan)
     cores = {"cores": float(os.cpu_count() or 1), "archive_threads": float(NOVELTY_THREADS)}
     missing = "" if available else UNAVAILABLE
-    speedup_goal = at_least(two / one, 1.8) if available else ("≥ 1.8", None)
+    goal, met = at_least(two / one, 1.8) if available else ("≥ 1.8", None)
     serial_is = "one query at a time to the single archive"
     return [
         Figure("archive_queries_per_s_1", one, serial, "queries/s",
@@ -337,7 +337,7 @@ def _replica_figures(rates: dict[str, float], available: bool) -> list[Figure]:
                f"{serial_is} (this: many in flight, 2 replicas)", "–", None,
                unavailable=missing),
         Figure("archive_replicas_speedup", two, one, "queries/s",
-               "the same queries to one archive, in the same rounds", *speedup_goal,
+               "the same queries to one archive, in the same rounds", goal, met,
                details=cores, unavailable=missing),
     ]  # fmt: skip
 

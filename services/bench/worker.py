@@ -26,7 +26,7 @@ Block = Callable[[float, dict], int]
 """A timed loop: runs for that many CPU seconds on its state, returns agent steps."""
 
 
-def _worker_setup() -> tuple[Any, np.ndarray, Any, np.ndarray, Iterator]:
+def _worker_setup() -> tuple[Any, Any, Any, np.ndarray, Iterator[Any]]:
     """Config, reference batch, evaluator, θ and a task stream of a paper-settings run."""
     import cv2
     import torch
@@ -166,11 +166,11 @@ def _blocks() -> tuple[dict[str, tuple[Block, dict]], dict]:
     ale = ale_py.ALEInterface()
     ale.setFloat("repeat_action_probability", 0.0)
     ale.setInt("frame_skip", 1)
-    ale.loadROM(ale_py.roms.get_rom_path("frostbite"))
+    ale.loadROM(ale_py.roms.get_rom_path("frostbite"))  # type: ignore[arg-type]
     gym.register_envs(ale_py)
     env = gym.make("ALE/Frostbite-v5", frameskip=1, repeat_action_probability=0.0)
     env = FrameStackObservation(AtariPreprocessing(env, noop_max=30, frame_skip=4), 4)
-    policy = Policy(AtariNet(env.action_space.n), True, ref)
+    policy = Policy(AtariNet(env.action_space.n), True, ref)  # type: ignore[attr-defined]
     policy.load(theta)
     obs, _ = env.reset(seed=0)
     ours = {"evaluator": evaluator, "theta": theta, "tasks": tasks, "sigma": config.strategy.sigma}
