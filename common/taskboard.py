@@ -24,6 +24,7 @@ worker can take is an orphan (:meth:`TaskBoard.orphans`) for the caller to play 
 from __future__ import annotations
 
 import bisect
+import heapq
 import math
 import threading
 import time
@@ -74,6 +75,8 @@ class TaskBoard(Generic[R]):
     _first_at: dict[int, float] = field(default_factory=dict, init=False)  # first result's time
     _fresh: list[int] = field(default_factory=list, init=False)  # no holder, no result: sorted
     _done: set[int] = field(default_factory=set, init=False)  # complete tasks
+    _held: Counter = field(default_factory=Counter, init=False)  # leases held, by worker
+    _deadlines: list[tuple[float, int, str]] = field(default_factory=list, init=False)  # heap
     _lock: threading.Condition = field(default_factory=threading.Condition, init=False)
 
     def __post_init__(self) -> None:
@@ -95,7 +98,7 @@ class TaskBoard(Generic[R]):
             self._expire()
             if job_id != self.job_id:
                 return []
-            held = sum(worker in holders for holders in self.leases.values())
+            held = self._held[worker]
             room = min(max_tasks, self._share(alive)) - held
             granted: list[int] = []
             for task in self._grantable(worker, alive):
@@ -107,10 +110,26 @@ class TaskBoard(Generic[R]):
 
     def _lease(self, task: int, worker: str) -> None:
         now = self.clock()
-        self.leases[task][worker] = _Lease(now, now + self.lease_s)
+        lease = _Lease(now, now + self.lease_s)
+        if self.leases[task].get(worker) is None:
+            self._held[worker] += 1
+        self.leases[task][worker] = lease
+        heapq.heappush(self._deadlines, (lease.deadline, task, worker))
         index = bisect.bisect_left(self._fresh, task)
         if index < len(self._fresh) and self._fresh[index] == task:
             del self._fresh[index]
+
+    def _unlease(self, task: int, worker: str) -> _Lease | None:
+        """Drop worker's lease on task, if it has one; the lease dropped."""
+        lease = self.leases[task].pop(worker, None)
+        if lease is not None:
+            self._held[worker] -= 1
+        return lease
+
+    def _unlease_all(self, task: int) -> None:
+        """Drop every lease on task (it needs no more copies)."""
+        for worker in list(self.leases[task]):
+            self._unlease(task, worker)
 
     def _refresh(self, task: int) -> None:
         """Put task back among the fresh ones if nobody holds it and it has no result."""
@@ -186,14 +205,15 @@ class TaskBoard(Generic[R]):
             if reason is not None:
                 self.dropped[reason] += 1
                 return reason
-            lease = self.leases[task_id].pop(worker)
-            self.durations.append(self.clock() - lease.granted)
+            lease = self._unlease(task_id, worker)
+            if lease is not None:  # _refusal checked that worker holds it
+                self.durations.append(self.clock() - lease.granted)
             self.outcomes[task_id][worker] = result
             self.results.setdefault(task_id, result)
             self._first_at.setdefault(task_id, self.clock())
             self._update(task_id)
             if self._complete(task_id):
-                self.leases[task_id].clear()  # other copies are no longer needed
+                self._unlease_all(task_id)  # other copies are no longer needed
                 if not self._agreeing(task_id):
                     self.conflicts.add(task_id)
             self._lock.notify_all()
@@ -248,7 +268,7 @@ class TaskBoard(Generic[R]):
         with self._lock:
             self.outcomes[task][ARBITER] = result
             self.results.setdefault(task, result)
-            self.leases[task].clear()
+            self._unlease_all(task)
             if task in self._fresh:
                 self._fresh.remove(task)
             self._update(task)
@@ -260,7 +280,7 @@ class TaskBoard(Generic[R]):
         with self._lock:
             count = 0
             for task in range(self.num_tasks):
-                self.leases[task].pop(worker, None)
+                self._unlease(task, worker)
                 if self.outcomes[task].pop(worker, None) is not None:
                     count += 1
                     self._keep_standing(task)
@@ -284,7 +304,7 @@ class TaskBoard(Generic[R]):
         with self._lock:
             tasks = [t for t, holders in self.leases.items() if worker in holders]
             for task in tasks:
-                del self.leases[task][worker]
+                self._unlease(task, worker)
                 self._refresh(task)
             self._requeued(len(tasks))
             return len(tasks)
@@ -292,7 +312,7 @@ class TaskBoard(Generic[R]):
     def revoke(self, task: int, worker: str) -> bool:
         """Take task back from worker (its result did not fit); whether worker held it."""
         with self._lock:
-            if not 0 <= task < self.num_tasks or self.leases[task].pop(worker, None) is None:
+            if not 0 <= task < self.num_tasks or self._unlease(task, worker) is None:
                 return False
             self._expired.setdefault(task, set()).add(worker)  # to others first, as on expiry
             self._refresh(task)
@@ -300,14 +320,21 @@ class TaskBoard(Generic[R]):
             return True
 
     def _expire(self) -> None:
-        """Revoke the leases that have run out (caller holds the lock)."""
+        """Revoke the leases that have run out (caller holds the lock).
+
+        The deadlines wait in a heap, so a claim costs O(log n) here, not a scan of every
+        lease; an entry whose lease was dropped or renewed since is skipped.
+        """
         now, count = self.clock(), 0
-        for task, holders in self.leases.items():
-            for worker in [w for w, lease in holders.items() if lease.deadline <= now]:
-                del holders[worker]
-                self._expired.setdefault(task, set()).add(worker)
-                self._refresh(task)
-                count += 1
+        while self._deadlines and self._deadlines[0][0] <= now:
+            deadline, task, worker = heapq.heappop(self._deadlines)
+            lease = self.leases[task].get(worker)
+            if lease is None or lease.deadline != deadline:
+                continue
+            self._unlease(task, worker)
+            self._expired.setdefault(task, set()).add(worker)
+            self._refresh(task)
+            count += 1
         self._requeued(count)
 
     def _requeued(self, count: int) -> None:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import random
 import threading
 
 from common.taskboard import ARBITER, TaskBoard
@@ -205,3 +206,36 @@ def test_accepted_results_are_a_copy_taken_under_the_lock() -> None:
         assert reader.is_alive() and not got  # the reader waits for the lock
     reader.join(30.0)
     assert got == [["r2", "r0", "r1"]]
+
+
+def test_held_counts_and_expiry_match_a_scan_of_every_lease_through_random_traffic() -> None:
+    """The per-worker counts and the deadline heap agree with scanning every lease."""
+    rng = random.Random(7)
+    now = [0.0]
+    board: TaskBoard[int] = TaskBoard(
+        job_id=1, num_tasks=60, lease_s=5.0, clock=lambda: now[0], verify=frozenset({3, 9})
+    )
+    workers = [f"w{i}" for i in range(6)]
+    for _ in range(3000):
+        worker, op = rng.choice(workers), rng.random()
+        if op < 0.45:
+            board.claim(worker, 1, rng.randint(1, 4), alive=workers)
+        elif op < 0.8:
+            held = [t for t in range(60) if worker in board.holders(t)]
+            if held:
+                board.submit(1, rng.choice(held), worker, 0)
+        elif op < 0.85:
+            board.release_worker(worker)
+        elif op < 0.9 and (held := [t for t in range(60) if worker in board.holders(t)]):
+            board.revoke(rng.choice(held), worker)
+        else:
+            now[0] += rng.uniform(0.0, 3.0)
+        board.claim("probe", 2, 0)  # a claim for another job: it only expires leases
+        for w in [*workers, "probe"]:
+            scanned = sum(w in holders for holders in board.leases.values())
+            assert board._held[w] == scanned, w
+        assert all(
+            lease.deadline > now[0]
+            for holders in board.leases.values()
+            for lease in holders.values()
+        )
