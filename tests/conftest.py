@@ -19,7 +19,9 @@ import pytest
 from common.config import Config, load_config
 from common.experiment import reference_batch
 
-IN_PROCESS_MODULES = frozenset({"test_master.py", "test_tools.py", "test_archive_service.py"})
+IN_PROCESS_MODULES = frozenset(
+    {"test_master.py", "test_tools.py", "test_archive_service.py", "test_worker_loop.py"}
+)
 """tests/services/ modules that run the services in this process (every other one spawns)."""
 
 PROCESS_FIXTURES = frozenset({"runs", "cluster_factory", "reference_runs"})

@@ -72,6 +72,24 @@ class WorkerSettings:
     """Serve run after run: when one ends, or its master goes, join the next (see above)."""
 
 
+RECLAIM_S = (0.02, 0.1)
+"""Waits before the first claims after an empty grant that followed a played task."""
+
+
+def idle_wait(empty_grants: int, idle_poll_s: float) -> float:
+    """Seconds to wait after the ``empty_grants``-th empty grant since the last task played.
+
+    A claim sent right after a result can reach the master before the result does (the
+    master serves its result subscriber and its claim queryable apart). It then finds the
+    worker still holding its batch and grants nothing, so the first retries come soon
+    (RECLAIM_S), and only then the idle poll: a worker whose job has nothing left pending
+    costs the master len(RECLAIM_S) extra claims, not a lost half second per task.
+    """
+    if empty_grants < len(RECLAIM_S):
+        return min(RECLAIM_S[empty_grants], idle_poll_s)
+    return idle_poll_s
+
+
 FINISHED_CHECK_S = 2.0
 """Seconds a discovered run's master has to say whether the run is over before joining."""
 
@@ -214,6 +232,7 @@ class Worker:
     def run(self) -> RunEnd:
         """Claim and play until stopped, the run is done or (following) its master left."""
         self.on_job_fetched()
+        empty_grants = 0  # since the last task played
         while (end := self._ended()) is None:
             if self.done_said:
                 self._check_done()
@@ -230,11 +249,13 @@ class Worker:
                 self.on_job_fetched(adopt=True)  # the master works on another job
                 continue
             if job is None or grant is None or not grant.task_ids:
-                self.wake.wait(self.settings.idle_poll_s)
+                self.wake.wait(idle_wait(empty_grants, self.settings.idle_poll_s))
                 self.wake.clear()
+                empty_grants += 1
                 if grant is None and job is None:
                     self.on_job_fetched()
                 continue
+            empty_grants = 0
             for task in self._granted(job, grant):
                 self._play_safely(job, task)
                 if self.stopping.is_set():
