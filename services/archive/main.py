@@ -273,10 +273,10 @@ def _serve(bus: ArchiveBus, service: ArchiveService, name: str, stopping: thread
     except ArchiveFileError as err:
         service.stop_after(err)
         return
-    log.info("replica %s: %d BCs fetched from peer replicas; serving novelty with %d BCs",
-             name, fetched, len(service.archive))  # fmt: skip
     bus.declare_alive()  # the master now waits for this replica's acks
     bus.serve_novelty(service.on_novelty, NOVELTY_THREADS, NOVELTY_BACKLOG)
+    log.info("replica %s: %d BCs fetched from peer replicas; serving novelty with %d BCs",
+             name, fetched, len(service.archive))  # fmt: skip
     stopping.wait()
 
 

@@ -197,3 +197,24 @@ def test_the_master_waits_for_every_live_replica(endpoint: str) -> None:
         slow.close()
         master.close()
         master_session.close()
+
+
+def test_nsres_run_with_two_archives_starts_the_unnamed_replica_and_replica_2(
+    tmp_path, cartpole_config, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from common.runfiles import RunFiles
+    from services import launcher
+
+    started: dict[str, list[str]] = {}
+    monkeypatch.setattr(launcher, "spawn", lambda argv, log: started.setdefault(log.name, argv))
+    config = cartpole_config(**{"run.run_id": "two", "run.out_dir": str(tmp_path)})
+    plan = launcher.RunPlan(config, RunFiles(tmp_path / "two"), 1, [], "plain", "info", archives=2)
+    children = plan.children("tcp/127.0.0.1:7447")
+    assert [c.name for c in children] == ["archive", "archive-2", "worker 0"]
+    for child in children:
+        child.launch()
+    assert "--replica" not in started["archive.log"]
+    assert started["archive-2.log"][-2:] == ["--replica", "2"]
+    assert "--archives 2" in plan.resume_command()
+    one = launcher.RunPlan(config, RunFiles(tmp_path / "two"), 1, [], "plain", "info")
+    assert [c.name for c in one.children("tcp/127.0.0.1:7447")] == ["archive", "worker 0"]
