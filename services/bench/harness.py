@@ -155,8 +155,9 @@ class FakeWorker:
     With ``query_novelty``, a train task's KNN and LID come from the archive, asked about
     the worker's real RAM BC against the job's snapshot and retried as a real worker
     retries; otherwise they are made up from the task id. It follows jobs through its own
-    :class:`JobFeed` unless given a shared one, and claims again after ``poll_s`` when a
-    claim got nothing. ``counts`` tallies what it did per job phase.
+    :class:`JobFeed` unless given a shared one. When a claim got nothing, it claims again as
+    a real worker does (``services.worker.main.idle_wait``: soon, then every ``poll_s``).
+    ``counts`` tallies what it did per job phase.
     """
 
     def __init__(
@@ -190,11 +191,16 @@ class FakeWorker:
         return self.mean_s * float(rng.uniform(0.5, 1.5))
 
     def _run(self) -> None:
+        from services.worker.main import idle_wait
+
+        empty_grants = 0  # paced as a real worker: soon after a played task, then poll_s
         while not self.feed.done.is_set():
             job, task_ids = self._claim()
             if job is None or not task_ids:
-                self.feed.wait(self.poll_s, job)
+                self.feed.wait(idle_wait(empty_grants, self.poll_s), job)
+                empty_grants += 1
                 continue
+            empty_grants = 0
             for task_id in task_ids:
                 self._finish(job, task_id)
 

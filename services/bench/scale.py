@@ -68,10 +68,11 @@ WORKERS_PER_SESSION = 32
 """Simulated workers sharing one zenoh session (a few sessions, as a few processes would)."""
 
 RECLAIM_S = 0.5
-"""Seconds a simulated worker waits to claim again after an empty grant: a real worker's
-``WorkerSettings.idle_poll_s``. A claim sent right after a result can reach the master
-before the result does, while the worker still holds its task, and get nothing; the rig
-counts these (``empty_claims``). Re-claiming after 50 ms instead turned the idling into
+"""A simulated worker's idle poll, a real worker's ``WorkerSettings.idle_poll_s``. It is
+paced as a real worker (``services.worker.main.idle_wait``): a claim sent right after a
+result can reach the master before the result does, while the worker still holds its
+task, and get nothing; two quick retries follow, then the idle poll. The rig counts the
+empty claims (``empty_claims``). Re-claiming every 50 ms instead turned the idling into
 thousands of empty claims a generation at 256 workers, which slowed the master more."""
 
 REPLICAS = ("a", "b")
