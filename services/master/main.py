@@ -24,6 +24,7 @@ import threading
 import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
+from functools import partial
 from pathlib import Path
 from typing import TYPE_CHECKING, TypeVar
 
@@ -205,7 +206,7 @@ class BusBackend:
 
     def _grant(self, job_id: int, tasks: list[int]) -> wire.Grant:
         return wire.Grant(
-            run=self.bus.run, job_id=job_id, task_ids=tasks, lease_s=self.settings.lease_s
+            run=self.bus.run, job_id=job_id, task_ids=tuple(tasks), lease_s=self.settings.lease_s
         )
 
     def on_result(self, result: wire.Result) -> None:
@@ -303,7 +304,7 @@ class BusBackend:
             parent=parent,
             theta=np.asarray(theta, np.float32),
             archive_version=archive_version,
-            tasks=tasks,
+            tasks=tuple(tasks),
             sigma=self.config.strategy.sigma,
             timestep_limit=self.config.env.timestep_limit,
         )
@@ -442,7 +443,7 @@ class BusBackend:
                 total=board.num_tasks,
                 workers=len(self.workers),
                 archive_size=job.archive_version if job is not None else 0,
-                last_returns=returns[-wire.MAX_LAST_RETURNS :],
+                last_returns=tuple(returns[-wire.MAX_LAST_RETURNS :]),
                 best_return=self._best_so_far(returns),
                 elapsed_s=time.monotonic() - getattr(self, "_run_start", time.monotonic()),
             )
@@ -461,7 +462,7 @@ class BusBackend:
                 total=0,
                 workers=len(self.workers),
                 archive_size=state.archive_size,
-                last_returns=[],
+                last_returns=(),
                 best_return=self._best_so_far([]),
                 elapsed_s=0.0,
             )
@@ -489,12 +490,11 @@ class BusBackend:
                 run=self.bus.run,
                 version=version,
                 k=self.config.novelty.k,
-                bcs=[wire.pack_bc(b) for b in bcs[part]],
-                exclude=list(exclude[part]),
+                bcs=tuple(wire.pack_bc(b) for b in bcs[part]),
+                exclude=tuple(exclude[part]),
             )
-            reply = self._retry(
-                "novelty query", lambda q=query: self.bus.query_novelty(q, self.settings.retry_s)
-            )
+            ask = partial(self.bus.query_novelty, query, self.settings.retry_s)
+            reply = self._retry("novelty query", ask)
             knn.append(np.asarray(reply.knn))
             lid.append(np.asarray(reply.lid))
         self.seconds["archive"] += time.perf_counter() - start
@@ -643,7 +643,7 @@ def run_master(bus: MasterBus, settings: MasterSettings) -> State:
         if settings.on_generation is not None:
             settings.on_generation(
                 GenerationTimings(
-                    generation=metrics["generation"],
+                    generation=int(metrics["generation"]),
                     wall_s=time.perf_counter() - start,
                     waiting_s=backend.seconds["waiting"] - spent.get("waiting", 0.0),
                     archive_s=backend.seconds["archive"] - spent.get("archive", 0.0),
@@ -705,4 +705,9 @@ def main(conf: zenoh.Config, settings: MasterSettings) -> State:
         try:
             return run_master(bus, settings)
         finally:
+            # Close the session before undeclaring, as the archive does (see there: with
+            # eclipse-zenoh 1.10.2 an undeclared queryable whose session then closed could
+            # keep the router routing queries to it), so that a sweep's next discovery
+            # (nsres/*/spec) cannot wait on this master's queryables.
+            session.close()
             bus.close()

@@ -329,7 +329,7 @@ class Worker:
             run=self.bus.run,
             version=job.archive_version,
             k=self.config.novelty.k,
-            bcs=[wire.pack_bc(result.bc)],
+            bcs=(wire.pack_bc(result.bc),),
             exclude=None,
         )
         attempt = 0
