@@ -309,6 +309,12 @@ class Archive:
     def __len__(self) -> int:
         return len(self.bcs)
 
+    def _file(self) -> tuple[Path, int]:
+        """archive.bin's path and open descriptor (only a file-backed archive writes)."""
+        if self.path is None or self._fd is None:
+            raise ArchiveFileError("this archive has no open file")
+        return self.path, self._fd
+
     def _open(self, path: Path) -> None:
         """Open (creating it if need be) and share-lock archive.bin, then load it."""
         make_dirs(path.parent)
@@ -348,9 +354,10 @@ class Archive:
 
     def _damaged(self, offset: int, size: int, why: str) -> ArchiveFileError:
         """The one-line error for a record that is bad but not a torn tail."""
+        path, _ = self._file()
         return ArchiveFileError(
-            f"archive {self.path} is damaged at byte offset {offset} of {size}: {why}; the file is"
-            f" left unchanged, and `nsres archive-repair {self.path.parent}` copies its good"
+            f"archive {path} is damaged at byte offset {offset} of {size}: {why}; the file is"
+            f" left unchanged, and `nsres archive-repair {path.parent}` copies its good"
             " records to a new file"
         )
 
@@ -358,10 +365,11 @@ class Archive:
         """Save aside and cut off a torn final record; raise if the damage is anything else."""
         if not _is_torn_tail(blob, offset):
             raise self._damaged(offset, len(blob), f"{_problem(blob, offset)} not at the end")
-        aside = free_path(self.path, f"torn-{offset}")
+        path, fd = self._file()
+        aside = free_path(path, f"torn-{offset}")
         _write_new(aside, blob[offset:])
-        os.ftruncate(self._fd, offset)
-        os.fsync(self._fd)
+        os.ftruncate(fd, offset)
+        os.fsync(fd)
         log.warning(
             "archive %s: dropped a torn or corrupt tail of %d bytes after %d BCs "
             "(an unacknowledged record cut short by a crash; its bytes are kept in %s)",
@@ -395,20 +403,22 @@ class Archive:
         """Append record and fsync it; on failure cut back to the acknowledged bytes and stop."""
         if self.stopped is not None:
             raise ArchiveFileError(self.stopped)
+        _, fd = self._file()
         step = "write"
         try:
-            _write_all(self._fd, record)
+            _write_all(fd, record)
             step = "fsync"
-            os.fsync(self._fd)
+            os.fsync(fd)
         except OSError as err:
             raise self._stop(index, step, err) from None
         self._size += len(record)
 
     def _stop(self, index: int, step: str, err: OSError) -> ArchiveFileError:
         """Cut the file back to its acknowledged records, refuse adds from now on, say why."""
+        _, fd = self._file()
         try:
-            os.ftruncate(self._fd, self._size)
-            os.fsync(self._fd)
+            os.ftruncate(fd, self._size)
+            os.fsync(fd)
             undo = f"was cut back to its {len(self.bcs)} acknowledged records"
         except OSError as again:
             undo = (

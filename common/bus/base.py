@@ -85,7 +85,12 @@ def _wait_matched(entity: _Matchable, timeout: float) -> bool:
     if entity.matching_status.matching:
         return True
     matched = threading.Event()
-    listener = entity.declare_matching_listener(lambda s: s.matching and matched.set())
+
+    def on_status(status: zenoh.MatchingStatus) -> None:
+        if status.matching:
+            matched.set()
+
+    listener = entity.declare_matching_listener(on_status)
     try:  # re-check: a match may have come between the first check and the declaration
         return entity.matching_status.matching or matched.wait(max(timeout, 0.0))
     finally:
@@ -477,7 +482,7 @@ class _Bus:
         except wire.WireError as exc:
             self._reject(kind, key, str(exc))
             return self._error(f"{kind}: {exc}")
-        problem = f"message is for run {request.run!r}, not {self.run!r}"
+        problem: str | None = f"message is for run {request.run!r}, not {self.run!r}"
         if request.run == self.run:
             problem = serve.check_key(key, request) if serve.check_key else None
         if problem is not None:
@@ -509,9 +514,10 @@ class _Bus:
             return []
         out: list[M | wire.Error] = []
         for reply in _get(self.session, key, payload, timeout - (time.monotonic() - start)):
+            msg: M | wire.Error | None = None
             if reply.ok is not None:
                 msg = self._decode(kind, str(reply.ok.key_expr), reply.ok.payload.to_bytes(), cls)
-            else:
+            elif reply.err is not None:
                 msg = self._remote_error(kind, key, reply.err.payload.to_bytes())
             if msg is not None:
                 out.append(msg)
