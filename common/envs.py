@@ -12,10 +12,13 @@ ALE (which then reloads the ROM).
 from __future__ import annotations
 
 import re
-from typing import Protocol
+from typing import TYPE_CHECKING, Protocol
 
 import cv2
 import numpy as np
+
+if TYPE_CHECKING:
+    import ale_py
 
 __all__ = ["AtariEnv", "Env", "GymEnv", "atari_game", "make_env"]
 
@@ -72,7 +75,10 @@ class AtariEnv:
         self.ale = ale_py.ALEInterface()
         self.ale.setFloat("repeat_action_probability", sticky_actions)
         self.ale.setInt("frame_skip", 1)
-        self.rom = roms.get_rom_path(game)
+        rom = roms.get_rom_path(game)
+        if rom is None:
+            raise ValueError(f"ale-py ships no ROM for {game!r}")
+        self.rom = rom
         self.ale.loadROM(self.rom)
         # reset_game alone leaves emulator state from earlier episodes behind (the reset RAM
         # differs), so every reset starts from this snapshot of the freshly loaded ROM.
@@ -133,7 +139,7 @@ class AtariEnv:
         """Area-interpolated 84×84 grayscale frame (as gymnasium's AtariPreprocessing)."""
         return cv2.resize(frame, (OBS_SIZE, OBS_SIZE), interpolation=cv2.INTER_AREA)
 
-    def _skip(self, ale_action: object) -> tuple[float, bool]:
+    def _skip(self, ale_action: ale_py.Action) -> tuple[float, bool]:
         """frame_skip frames of one action, the last two screens kept; (reward, done)."""
         reward = 0.0
         done = False
@@ -183,19 +189,26 @@ class GymEnv:
             ) from None
         space = self.env.action_space
         self.discrete = isinstance(space, gym.spaces.Discrete)
-        if not self.discrete and not isinstance(space, gym.spaces.Box):
+        self.low: np.ndarray = np.zeros(0, np.float32)
+        self.high: np.ndarray = np.zeros(0, np.float32)
+        """A Box action space's bounds (empty for a discrete one)."""
+        if isinstance(space, gym.spaces.Discrete):
+            self.num_actions = int(space.n)
+        elif isinstance(space, gym.spaces.Box):
+            self.num_actions = int(np.prod(space.shape))
+            self.low, self.high = space.low, space.high
+        else:
             raise ValueError(f"env {env_id!r}: unsupported action space {space}")
-        self.num_actions = int(space.n) if self.discrete else int(np.prod(space.shape))
         self.observation_shape = tuple(self.env.observation_space.shape or ())
-        self.low = None if self.discrete else space.low
-        self.high = None if self.discrete else space.high
         self.behaviour = getattr(self.env.unwrapped, "behaviour", None)
-        self.centre, self.half_range = observation_scaling(self.env.observation_space, scale)
+        scaling = observation_scaling(self.env.observation_space, scale)
+        self.centre: np.ndarray | None = scaling[0]
+        self.half_range: np.ndarray | None = scaling[1]
 
     def _observe(self, obs: object) -> np.ndarray:
         """The observation as float32, scaled onto [-1, 1] where its bounds are finite."""
         out = np.asarray(obs, dtype=np.float32)
-        if self.centre is None:
+        if self.centre is None or self.half_range is None:
             return out
         return (out - self.centre) / self.half_range
 

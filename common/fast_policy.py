@@ -37,6 +37,13 @@ REFERENCE_CHUNK = 32
 """Reference frames per conv2 product of the VBN pass: bounds its window copies."""
 
 
+def _bias(conv: torch.nn.Conv2d) -> torch.Tensor:
+    """A conv layer's bias (AtariNet's always have one)."""
+    if conv.bias is None:
+        raise ValueError("AtariNet's conv layers have biases")
+    return conv.bias
+
+
 class ReferencePass:
     """The CNN's VBN statistics pass over a fixed reference batch, on buffers kept per run.
 
@@ -84,7 +91,7 @@ class ReferencePass:
                 block.storage_offset(),
             )
             rows = self.act2[start * cells : stop * cells]
-            torch.addmm(net.conv2.bias, windows.reshape(-1, 256), weight2, out=rows)
+            torch.addmm(_bias(net.conv2), windows.reshape(-1, 256), weight2, out=rows)
         net.vbn2.set_statistics(*_statistics(self.act2, (0,), self._scratch(self.act2)))
         self.act2.mul_(net.vbn2.scale).add_(net.vbn2.shift).relu_()
         self.flat2.view(n, 32, CONV2_SIZE, CONV2_SIZE).copy_(
@@ -126,6 +133,7 @@ class AtariForward:
         if not isinstance(policy.net, AtariNet):
             raise ValueError("AtariForward needs a policy with an AtariNet")
         self.policy = policy
+        self.net: AtariNet = policy.net
         self.num_actions = policy.net.out.out_features
         self.fallbacks = 0
         """Steps whose action came from the reference module (a near tie of two logits)."""
@@ -166,7 +174,7 @@ class AtariForward:
 
     def load(self) -> None:
         """Fold the loaded policy's θ and VBN statistics into this episode's weights."""
-        net = self.policy.net
+        net = self.net
         s1, t1 = net.vbn1.scale.numpy(), net.vbn1.shift.numpy()
         s2, t2 = net.vbn2.scale.numpy(), net.vbn2.shift.numpy()
         s3, t3 = net.vbn3.scale.numpy(), net.vbn3.shift.numpy()
@@ -176,10 +184,10 @@ class AtariForward:
             torch.from_numpy(np.ascontiguousarray(np.roll(base, r, axis=2).reshape(256, 16)))
             for r in range(4)
         ]
-        self._b1 = torch.from_numpy(net.conv1.bias.numpy() * s1 + t1)
+        self._b1 = torch.from_numpy(_bias(net.conv1).numpy() * s1 + t1)
         w2 = net.conv2.weight.numpy().transpose(2, 3, 1, 0).reshape(256, 32) * s2
         self._w2 = torch.from_numpy(np.ascontiguousarray(w2))
-        self._b2 = torch.from_numpy(net.conv2.bias.numpy() * s2 + t2)
+        self._b2 = torch.from_numpy(_bias(net.conv2).numpy() * s2 + t2)
         cells = CONV2_SIZE * CONV2_SIZE
         fc = net.fc.weight.view(256, 32, cells).permute(2, 1, 0)  # rows (y, x, c)
         torch.mul(fc, net.vbn3.scale, out=self._fc.view(cells, 32, 256))
@@ -248,4 +256,6 @@ class AtariForward:
         if lead > CERTIFY_MARGIN * scale:
             return best
         self.fallbacks += 1
-        return self.policy.act(self._stack)
+        if self._stack is None:
+            raise RuntimeError("AtariForward.act() before reset()")
+        return int(self.policy.act(self._stack))

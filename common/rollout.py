@@ -174,7 +174,7 @@ class Evaluator:
             )
         with one_torch_thread():
             self.policy.load(self.perturbed(theta, task, sigma))
-            if self.forward is None:
+            if self.forward is None or not isinstance(self.env, AtariEnv):
                 return rollout(self.policy, self.env, self.recorder, limit, task.episode_seed)
             self.forward.load()
             return fast_rollout(self.forward, self.env, self.recorder, limit, task.episode_seed)

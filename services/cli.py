@@ -20,8 +20,9 @@ import logging
 import os
 import sys
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from pathlib import Path
+from typing import Any
 
 from common.bus import BusError, ZenohArgsError
 from common.config import Config, ConfigError, load_config, parse_overrides
@@ -58,7 +59,13 @@ def setup_logging(level: str, fmt: str) -> None:
 class _AppendOverEnv(argparse._AppendAction):
     """``append`` whose first flag replaces a default taken from the environment."""
 
-    def __call__(self, parser, namespace, values, option_string=None):  # type: ignore[no-untyped-def]
+    def __call__(
+        self,
+        parser: argparse.ArgumentParser,
+        namespace: argparse.Namespace,
+        values: str | Sequence[Any] | None,
+        option_string: str | None = None,
+    ) -> None:
         if getattr(namespace, self.dest, None) is self.default:
             setattr(namespace, self.dest, [])
         super().__call__(parser, namespace, values, option_string)
