@@ -53,8 +53,8 @@ MEASURES: dict[str, Callable[[BenchSettings], list[Figure]]] = {
 }
 """Each group's measurement (``--only`` takes these names)."""
 
-DEFAULT_GROUPS = ("worker", "scaling", "master", "archive", "bus")
-"""The groups measured without ``--only``: the load rig (``scale``) runs only when asked."""
+DEFAULT_GROUPS = ("worker", "scaling", "master", "archive", "bus", "scale")
+"""The groups measured without ``--only``: all of them, the load rig last."""
 
 
 def measure(settings: BenchSettings, groups: list[str]) -> list[Figure]:
@@ -76,7 +76,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
         "--only",
         action="append",
         choices=sorted(MEASURES),
-        help="measure only these groups (repeatable; default: all but the load rig, scale)",
+        help="measure only these groups (repeatable; default: all)",
     )
     parser.add_argument("--dir", help="folder for run folders and logs (default: a temp dir)")
 

@@ -94,7 +94,9 @@ def test_the_table_names_the_machine_and_every_figure(monkeypatch, capsys, tmp_p
     assert report.machine() in out and "theta_broadcast_ms" in out and "| 0.5 |" in out
 
 
-def test_the_load_rig_runs_only_when_asked(monkeypatch, capsys, tmp_path):
+def test_the_default_run_measures_every_group_and_prints_every_figure(
+    monkeypatch, capsys, tmp_path
+):
     stubs = {
         group: (lambda _settings, names=names: [fixed(n) for n in names])
         for group, names in report.GROUPS.items()
@@ -103,7 +105,8 @@ def test_the_load_rig_runs_only_when_asked(monkeypatch, capsys, tmp_path):
     args = argparse.Namespace(quick=True, json=True, only=None, dir=str(tmp_path))
     assert main.run(args) == 0
     out = json.loads(capsys.readouterr().out)
-    assert list(out) == [n for n in report.FIGURES if n not in report.GROUPS["scale"]]
+    assert list(out) == list(report.FIGURES)
+    assert {"archive_replicas_speedup", "master_ops_per_s_256", "worker_vs_emulator"} <= set(out)
 
 
 def test_an_unavailable_figure_says_why_instead_of_a_number() -> None:
