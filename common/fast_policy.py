@@ -7,9 +7,10 @@ batch (§4.3.1) on buffers kept per run; ``Policy.load`` runs it for every ``Ata
 ``AtariForward`` is the per-step path the workers use: the VBN affine (fixed for an episode)
 folded into the layer weights, the convolutions as three matrix products on preallocated
 buffers, a ring of frames instead of a re-stacked observation, and the ReLU sparsity of the
-fc input used. Its argmax is certified: when the two best logits are closer than a margin
-far above the float32 rounding difference between the two paths, the step is recomputed on
-the reference module, so the actions are those of the reference whatever the rounding.
+fc input used. Its argmax is checked: when the two best logits are closer than a margin
+far above the float32 difference measured between the two paths, the step is recomputed
+on the reference module. The margin is measured, not a proven bound (docs/performance.md),
+and tests compare the two paths' actions step by step.
 """
 
 from __future__ import annotations
