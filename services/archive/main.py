@@ -48,8 +48,12 @@ log = logging.getLogger("nsres.archive")
 NOVELTY_THREADS = max(2, min(4, os.cpu_count() or 2))
 """Novelty queries answered at once (the distance work runs in numpy and torch, GIL-free)."""
 
-NOVELTY_BACKLOG = 32
-"""Novelty queries that may wait for a thread before more are answered busy."""
+NOVELTY_BACKLOG = 1024
+"""Novelty queries that may wait for a thread before more are answered busy. A worker has
+one query out at a time, so this is about the workers one archive serves; the bus's byte
+cap (BACKLOG_BYTES) bounds the memory they hold, and a query whose caller stopped waiting
+is dropped. With 32, the load rig's 64 and 256 simulated workers got hundreds to thousands
+of busy answers a generation, and their back-off halved the master's throughput."""
 
 CATCH_UP_WAIT_S = 2.0
 """How long a novelty query for a version this replica lacks waits for the master's adds
