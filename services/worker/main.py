@@ -90,6 +90,10 @@ def idle_wait(empty_grants: int, idle_poll_s: float) -> float:
     return idle_poll_s
 
 
+JOB_WAIT_S = 1.0
+"""How long a worker whose claim named a newer job waits for its publication before it
+fetches the job from the master."""
+
 FINISHED_CHECK_S = 2.0
 """Seconds a discovered run's master has to say whether the run is over before joining."""
 
@@ -246,7 +250,8 @@ class Worker:
                 log.warning("master refused a claim: %s", grant.reason)
                 grant = None
             if job is not None and grant is not None and grant.job_id != job.job_id:
-                self.on_job_fetched(adopt=True)  # the master works on another job
+                if grant.job_id < job.job_id or not self._published(grant.job_id):
+                    self.on_job_fetched(adopt=True)  # the master works on another job
                 continue
             if job is None or grant is None or not grant.task_ids:
                 self.wake.wait(idle_wait(empty_grants, self.settings.idle_poll_s))
@@ -261,6 +266,21 @@ class Worker:
                 if self.stopping.is_set():
                     break
         return end
+
+    def _published(self, job_id: int) -> bool:
+        """Wait up to JOB_WAIT_S for job_id's publication; whether it came.
+
+        A grant that names a newer job than the worker holds usually came just ahead of that
+        job's publication; fetching the job instead would bring θ across the network again.
+        """
+        deadline = time.monotonic() + JOB_WAIT_S
+        while self.job is None or self.job.job_id < job_id:
+            left = deadline - time.monotonic()
+            if left <= 0 or self.stopping.is_set():
+                return False
+            self.wake.wait(left)
+            self.wake.clear()
+        return True
 
     def _granted(self, job: wire.Job, grant: wire.Grant) -> list[Task]:
         """The tasks of job a grant names; ids the job does not have are bad input."""
