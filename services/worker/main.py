@@ -36,7 +36,7 @@ import threading
 import time
 import uuid
 from collections import Counter
-from collections.abc import Callable
+from collections.abc import Callable, Collection
 from dataclasses import dataclass
 
 import cv2
@@ -89,6 +89,9 @@ def idle_wait(empty_grants: int, idle_poll_s: float) -> float:
         return min(RECLAIM_S[empty_grants], idle_poll_s)
     return idle_poll_s
 
+
+UNANSWERED_LIMIT = 3
+"""Claims in a row without an answer after which a following worker takes its master as gone."""
 
 JOB_WAIT_S = 1.0
 """How long a worker whose claim named a newer job waits for its publication before it
@@ -156,6 +159,8 @@ class Worker:
         self.wake = threading.Event()
         self.masters: set[str] = set()
         self.master_left = False
+        self.unanswered = 0
+        """Claims in a row that got no answer (following only)."""
         """Following only: no master of the run is alive any more."""
         self.episodes = 0
         self.bad_input: Counter[str] = Counter()
@@ -229,9 +234,19 @@ class Worker:
         return RunEnd.MASTER_LEFT if self.master_left else None
 
     def _unanswered(self) -> None:
-        """A claim got no answer: a following worker checks that the master is still there."""
-        if self.settings.follow and self.bus.master_says_done(FINISHED_CHECK_S):
-            self.master_left = True  # the liveliness leave may have come before we watched
+        """A claim got no answer: a following worker checks that the master is still there.
+
+        The master may have left before this worker watched its liveliness (a run joined in
+        its last second), and a router may still route queries to it for a while: after
+        UNANSWERED_LIMIT claims in a row with no answer and no verdict, it counts as gone (a
+        master that is alive after all is found again by discovery).
+        """
+        if not self.settings.follow:
+            return
+        self.unanswered += 1
+        verdict = self.bus.master_says_done(FINISHED_CHECK_S)
+        if verdict or (verdict is None and self.unanswered >= UNANSWERED_LIMIT):
+            self.master_left = True
 
     def run(self) -> RunEnd:
         """Claim and play until stopped, the run is done or (following) its master left."""
@@ -246,6 +261,8 @@ class Worker:
             grant = self.bus.claim(job.job_id, self.settings.batch) if job else None
             if grant is None and job is not None:
                 self._unanswered()
+            elif grant is not None:
+                self.unanswered = 0
             if isinstance(grant, wire.Error):
                 log.warning("master refused a claim: %s", grant.reason)
                 grant = None
@@ -383,14 +400,25 @@ def _over(bus: WorkerBus) -> bool:
 
 
 def join_run(
-    session: zenoh.Session, settings: WorkerSettings, worker_id: str, stopping: threading.Event
+    session: zenoh.Session,
+    settings: WorkerSettings,
+    worker_id: str,
+    stopping: threading.Event,
+    over: Collection[tuple[str, float]] = (),
 ) -> tuple[WorkerBus, wire.Spec] | None:
     """Wait until a master offers a run that is not over (settings.run, or the newest one);
-    its bus, on which nothing is declared yet but a querier, and its spec."""
+    its bus, on which nothing is declared yet but a querier, and its spec.
+
+    A run in ``over`` (run id and spec time: its master said it is over to this worker) is
+    not joined again while that master, finishing, still answers for its spec; a master
+    that resumes the run makes a new spec, and is joined.
+    """
     while not stopping.is_set():
         with WorkerBus(session, settings.run or "_", worker_id) as finder:
             specs = finder.discover_runs(settings.query_timeout_s, settings.run or None)
         for spec in sorted(specs, key=lambda s: s.created, reverse=True):
+            if (spec.run, spec.created) in over:
+                continue
             bus = WorkerBus(session, spec.run, worker_id)
             if not _over(bus):
                 return bus, spec
@@ -469,11 +497,14 @@ def main(conf: zenoh.Config, settings: WorkerSettings) -> int:
     stopping = shutdown.event
     worker_id = settings.worker_id or login_id(conf) or default_worker_id()
     episodes = 0
+    over: set[tuple[str, float]] = set()  # (run, spec time) whose master said: over
     with open_session(conf, f"worker {worker_id}") as session:
         shutdown.opened()
-        while (joined := join_run(session, settings, worker_id, stopping)) is not None:
+        while (joined := join_run(session, settings, worker_id, stopping, over)) is not None:
             end, played = serve_run(*joined, settings, stopping, current)
             episodes += played
+            if end == RunEnd.DONE:
+                over.add((joined[1].run, joined[1].created))
             if end == RunEnd.STOPPED or not settings.follow:
                 break
             log.info("worker %s: run %s ended (%s) after %d episodes; looking for the next run",
