@@ -86,6 +86,9 @@ def test_a_query_whose_caller_stopped_waiting_is_dropped_unanswered(
     assert entered.wait(WAIT)
     abandoned = ask_in_background(client, run, 0.3)  # waits behind the first, then gives up
     assert abandoned.get(timeout=WAIT) is None
+    # The archive's deadline runs from when the query reached it, a little after the client
+    # sent it: let that pass too before the thread is freed to take the query.
+    time.sleep(0.3)
     release.set()
     assert first.get(timeout=WAIT) == reply(run)
     wait_until = time.monotonic() + WAIT
