@@ -514,14 +514,20 @@ class _Bus:
             return []
         out: list[M | wire.Error] = []
         for reply in _get(self.session, key, payload, timeout - (time.monotonic() - start)):
-            msg: M | wire.Error | None = None
-            if reply.ok is not None:
-                msg = self._decode(kind, str(reply.ok.key_expr), reply.ok.payload.to_bytes(), cls)
-            elif reply.err is not None:
-                msg = self._remote_error(kind, key, reply.err.payload.to_bytes())
+            msg = self._reply_message(kind, key, reply, cls)
             if msg is not None:
                 out.append(msg)
         return out
+
+    def _reply_message(
+        self, kind: str, key: str, reply: zenoh.Reply, cls: type[M]
+    ) -> M | wire.Error | None:
+        """One reply decoded: the message, the other side's Error, or None if it was bad."""
+        if reply.ok is not None:
+            return self._decode(kind, str(reply.ok.key_expr), reply.ok.payload.to_bytes(), cls)
+        if reply.err is not None:
+            return self._remote_error(kind, key, reply.err.payload.to_bytes())
+        return None
 
     def _ask_every(
         self,
@@ -537,11 +543,7 @@ class _Bus:
         out: list[tuple[str, M | wire.Error]] = []
         target = zenoh.QueryTarget.ALL
         for reply in _get(self.session, key, payload, timeout, target, remote_only):
-            msg: M | wire.Error | None = None
-            if reply.ok is not None:
-                msg = self._decode(kind, str(reply.ok.key_expr), reply.ok.payload.to_bytes(), cls)
-            elif reply.err is not None:
-                msg = self._remote_error(kind, key, reply.err.payload.to_bytes())
+            msg = self._reply_message(kind, key, reply, cls)
             if msg is not None:
                 replier = reply.replier_id
                 out.append((str(replier.zid) if replier is not None else "", msg))
