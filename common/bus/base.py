@@ -16,7 +16,9 @@ every match (target ALL) and says who answered.  A query verb
 first waits (within its timeout) for a matching queryable to be reachable, then asks.  It
 returns the reply message (a valid answer before any Error, should several answer); the
 other side's :class:`wire.Error` if it refused; or None if nothing answered within the
-timeout.  It never raises for a missing peer, so callers retry in their own loop.
+timeout.  It never raises for a missing peer, so callers retry in their own loop.  A verb
+that takes a ``cancel`` token (zenoh's CancellationToken) returns None as soon as another
+thread cancels it: a worker stops waiting on a master that has left.
 
 Serving.  A query carries its timeout as its attachment (ASCII seconds).  One thread per
 queryable takes queries off zenoh's channel, refuses at once those too large for the kind
@@ -63,6 +65,9 @@ BACKLOG: Final = 1024
 BACKLOG_BYTES: Final = 256 * 2**20
 """Payload bytes one queryable holds waiting for a thread before it answers busy."""
 
+CANCEL_POLL_S: Final = 0.05
+"""How often a cancellable wait for a matching queryable looks at its token."""
+
 LOG_EVERY: Final = 10.0
 """Seconds between two log lines about the same recurring event (busy, expired queries)."""
 
@@ -80,8 +85,11 @@ class _Matchable(Protocol):
     def declare_matching_listener(self, handler: Any) -> Any: ...
 
 
-def _wait_matched(entity: _Matchable, timeout: float) -> bool:
-    """Wait until a publisher/querier has a match (subscriber/queryable); False on timeout."""
+def _wait_matched(
+    entity: _Matchable, timeout: float, cancel: zenoh.CancellationToken | None = None
+) -> bool:
+    """Wait until a publisher/querier has a match (subscriber/queryable); False on timeout,
+    or as soon as ``cancel`` is cancelled."""
     if entity.matching_status.matching:
         return True
     matched = threading.Event()
@@ -91,8 +99,15 @@ def _wait_matched(entity: _Matchable, timeout: float) -> bool:
             matched.set()
 
     listener = entity.declare_matching_listener(on_status)
+    deadline = time.monotonic() + max(timeout, 0.0)
     try:  # re-check: a match may have come between the first check and the declaration
-        return entity.matching_status.matching or matched.wait(max(timeout, 0.0))
+        while not entity.matching_status.matching:
+            left = deadline - time.monotonic()
+            if left <= 0 or (cancel is not None and cancel.is_cancelled):
+                return False
+            if matched.wait(left if cancel is None else min(left, CANCEL_POLL_S)):
+                return True
+        return True
     finally:
         listener.undeclare()  # an undeclared callback does not keep the process alive
 
@@ -104,11 +119,16 @@ def _get(
     timeout: float,
     target: zenoh.QueryTarget = zenoh.QueryTarget.BEST_MATCHING,
     remote_only: bool = False,
+    cancel: zenoh.CancellationToken | None = None,
 ) -> list[zenoh.Reply]:
-    """Every reply to one query (consolidation NONE); ``remote_only`` skips our own session."""
+    """Every reply to one query (consolidation NONE); ``remote_only`` skips our own session.
+
+    Cancelling ``cancel`` ends the wait at once, with the replies that came so far.
+    """
     timeout = max(timeout, 0.001)
-    return list(
-        session.get(
+    replies: list[zenoh.Reply] = []
+    try:
+        for reply in session.get(
             key,
             payload=payload,
             target=target,
@@ -117,8 +137,13 @@ def _get(
             congestion_control=zenoh.CongestionControl.BLOCK,
             attachment=f"{timeout:.3f}".encode(),  # the queryable's deadline
             allowed_destination=zenoh.Locality.REMOTE if remote_only else zenoh.Locality.ANY,
-        )
-    )
+            cancellation_token=cancel,
+        ):
+            replies.append(reply)
+    except zenoh.ZError:
+        if cancel is None or not cancel.is_cancelled:
+            raise
+    return replies
 
 
 def query_deadline(query: zenoh.Query, received: float) -> float:
@@ -506,14 +531,21 @@ class _Bus:
     # -- asking queries
 
     def _ask(
-        self, kind: str, key: str, request: wire.Message | None, cls: type[M], timeout: float
+        self,
+        kind: str,
+        key: str,
+        request: wire.Message | None,
+        cls: type[M],
+        timeout: float,
+        cancel: zenoh.CancellationToken | None = None,
     ) -> list[M | wire.Error]:
         payload = None if request is None else self._own(request)
         start = time.monotonic()
-        if not _wait_matched(self._querier(key), timeout):
+        if not _wait_matched(self._querier(key), timeout, cancel):
             return []
         out: list[M | wire.Error] = []
-        for reply in _get(self.session, key, payload, timeout - (time.monotonic() - start)):
+        left = timeout - (time.monotonic() - start)
+        for reply in _get(self.session, key, payload, left, cancel=cancel):
             msg = self._reply_message(kind, key, reply, cls)
             if msg is not None:
                 out.append(msg)
@@ -557,9 +589,15 @@ class _Bus:
             return None
 
     def _request(
-        self, kind: str, key: str, request: wire.Message | None, cls: type[M], timeout: float
+        self,
+        kind: str,
+        key: str,
+        request: wire.Message | None,
+        cls: type[M],
+        timeout: float,
+        cancel: zenoh.CancellationToken | None = None,
     ) -> M | wire.Error | None:
-        replies = self._ask(kind, key, request, cls, timeout)
+        replies = self._ask(kind, key, request, cls, timeout, cancel)
         if not replies:
             log.debug("%s: no %s reply on %s within %.3g s", self.run, kind, key, timeout)
             return None

@@ -72,11 +72,15 @@ def discover_runs(
 
 class _NoveltyClient(_Bus):
     def query_novelty(
-        self, query: wire.NoveltyQuery, timeout: float = ARCHIVE_TIMEOUT
+        self,
+        query: wire.NoveltyQuery,
+        timeout: float = ARCHIVE_TIMEOUT,
+        cancel: zenoh.CancellationToken | None = None,
     ) -> wire.NoveltyReply | wire.Error | None:
-        """Ask the archive for the novelty of ``query.bcs`` (one entry per BC)."""
+        """Ask the archive for the novelty of ``query.bcs`` (one entry per BC); cancelling
+        ``cancel`` ends the wait with None."""
         reply = self._request(
-            "novelty", wire.novelty_key(self.run), query, wire.NoveltyReply, timeout
+            "novelty", wire.novelty_key(self.run), query, wire.NoveltyReply, timeout, cancel
         )
         if isinstance(reply, wire.NoveltyReply) and reply.knn.size != len(query.bcs):
             raise BusError(
@@ -243,23 +247,35 @@ class WorkerBus(_NoveltyClient):
         )
 
     def claim(
-        self, job_id: int, max_tasks: int, timeout: float = QUERY_TIMEOUT
+        self,
+        job_id: int,
+        max_tasks: int,
+        timeout: float = QUERY_TIMEOUT,
+        cancel: zenoh.CancellationToken | None = None,
     ) -> wire.Grant | wire.Error | None:
-        """Ask the master for up to ``max_tasks`` tasks of ``job_id`` (on ``claim/<id>``)."""
+        """Ask the master for up to ``max_tasks`` tasks of ``job_id`` (on ``claim/<id>``);
+        cancelling ``cancel`` ends the wait with None."""
         request = wire.Claim(run=self.run, worker=self.ident, job_id=job_id, max_tasks=max_tasks)
         key = wire.claim_key(self.run, self.ident)
-        return self._request("claim", key, request, wire.Grant, timeout)
+        return self._request("claim", key, request, wire.Grant, timeout, cancel)
 
-    def master_says_done(self, timeout: float = QUERY_TIMEOUT) -> bool | None:
+    def master_says_done(
+        self, timeout: float = QUERY_TIMEOUT, cancel: zenoh.CancellationToken | None = None
+    ) -> bool | None:
         """Whether the run is over: True if no master serves it or the master says it ended,
-        False if the master serves a job, None if it did not say (no job yet, no answer)."""
-        key = wire.current_job_key(self.run)
-        if not _wait_matched(self._querier(key), min(1.0, timeout)):  # a fresh querier learns
+        False if the master serves a job, None if it did not say (no job yet, no answer, or
+        ``cancel`` was cancelled while it waited)."""
+        if not self.master_reachable(min(1.0, timeout)):  # a fresh querier learns within 1 s
             return True
-        reply = self._request("current-job", key, None, wire.Job, timeout)
+        key = wire.current_job_key(self.run)
+        reply = self._request("current-job", key, None, wire.Job, timeout, cancel)
         if isinstance(reply, wire.Error):
             return reply.reason.startswith(wire.RUN_OVER)
         return False if isinstance(reply, wire.Job) else None
+
+    def master_reachable(self, timeout: float) -> bool:
+        """Whether the master's current-job queryable matches (waiting up to ``timeout``)."""
+        return _wait_matched(self._querier(wire.current_job_key(self.run)), timeout)
 
     def watch_master(self, on_join: Callable[[str], None], on_leave: Callable[[str], None]) -> None:
         """Follow the liveliness of this run's master; one alive now is reported as a join.

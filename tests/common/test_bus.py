@@ -281,6 +281,36 @@ def test_query_waits_for_a_late_queryable_and_gives_none_when_nobody_answers(
     worker.close()
 
 
+@pytest.mark.parametrize("master_serves", [True, False])
+def test_a_cancelled_claim_stops_waiting_at_once(
+    sessions: tuple[zenoh.Session, zenoh.Session], run: str, master_serves: bool
+) -> None:
+    """Whether the master holds the claim unanswered or does not serve claims at all."""
+    master, worker = bus.MasterBus(sessions[0], run), bus.WorkerBus(sessions[1], run, "w1")
+    held: queue.Queue[wire.Claim] = queue.Queue()
+    release = threading.Event()
+
+    def never_answer(claim: wire.Claim) -> wire.Error:
+        held.put(claim)
+        release.wait(60)  # the master has gone quiet: its answer never comes in time
+        return wire.Error(run=run, reason="late")
+
+    if master_serves:
+        master.serve_claims(never_answer)
+        assert worker.wait_for_master(WAIT)
+    token = zenoh.CancellationToken()
+    threading.Thread(
+        target=lambda: (master_serves and held.get(timeout=WAIT), token.cancel())
+    ).start()
+    start = time.monotonic()
+    assert worker.claim(1, 1, timeout=60.0, cancel=token) is None
+    assert time.monotonic() - start < WAIT  # ended by the cancel, not by its 60 s timeout
+    assert worker.claim(1, 1, timeout=60.0, cancel=token) is None  # already cancelled: at once
+    release.set()
+    master.close()
+    worker.close()
+
+
 def test_current_job_spec_and_discovery(
     sessions: tuple[zenoh.Session, zenoh.Session], run: str
 ) -> None:
