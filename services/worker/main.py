@@ -163,6 +163,8 @@ class Worker:
         """Claims in a row that got no answer (following only)."""
         """Following only: no master of the run is alive any more."""
         self.episodes = 0
+        self._waiting: zenoh.CancellationToken | None = None
+        """The claim or novelty query in flight, which _interrupt() ends."""
         self.bad_input: Counter[str] = Counter()
         """Jobs, grants, statuses and tasks this worker could not act on, by kind."""
         self._tasks: tuple[int, dict[int, Task]] = (-1, {})
@@ -200,13 +202,14 @@ class Worker:
         """A status says the run is over: check with the master before leaving."""
         if status.phase == Phase.DONE:
             self.done_said = True
+            self._interrupt()  # a claim the master will not answer any more
             self.wake.set()
 
     def _check_done(self) -> None:
         """Believe a done status only if the master confirms it (or serves the run no more)."""
-        verdict = self.bus.master_says_done(self.settings.query_timeout_s)
+        verdict = self.bus.master_says_done(self.settings.query_timeout_s, self._token())
         if verdict is None:
-            return  # no answer: ask again next round
+            return  # no answer (or the master left as we asked): ask again next round
         self.done_said = False
         if verdict:
             self.done = True
@@ -218,12 +221,29 @@ class Worker:
         (self.masters.add if alive else self.masters.discard)(ident)
         if not alive and not self.masters:
             self.master_left = True
+            self._interrupt()
             self.wake.set()
 
     def stop(self) -> None:
         """Finish the current task, then leave."""
         self.stopping.set()
+        self._interrupt()
         self.wake.set()
+
+    def _interrupt(self) -> None:
+        """End the wait of the claim or novelty query in flight (it returns None)."""
+        token = self._waiting
+        if token is not None:
+            token.cancel()
+
+    def _token(self, claim: bool = False) -> zenoh.CancellationToken:
+        """A token for the next claim or novelty query, which _interrupt() cancels; one
+        already cancelled if the run is over for this worker by now (for a claim: or said to
+        be, the run loop checking that first), which came while no query was in flight."""
+        token = self._waiting = zenoh.CancellationToken()
+        if self._ended() is not None or (claim and self.done_said):
+            token.cancel()
+        return token
 
     def _ended(self) -> RunEnd | None:
         """Why this worker is done with its run, or None while it serves it."""
@@ -248,18 +268,35 @@ class Worker:
         if verdict or (verdict is None and self.unanswered >= UNANSWERED_LIMIT):
             self.master_left = True
 
+    def _fetch_job(self) -> None:
+        """Fetch the master's current job (see on_job_fetched); a following worker that
+        gets none checks that its master is still there.
+
+        A run joined in its master's last second is left at once: no master answers for it
+        any more, and its liveliness token may have gone before this worker watched it.
+        """
+        if self.settings.follow and not self.bus.master_reachable(FINISHED_CHECK_S / 2):
+            self.master_left = True
+            return
+        self.on_job_fetched()
+        if self.job is None and self.settings.follow and _over(self.bus):
+            self.master_left = True
+
     def run(self) -> RunEnd:
         """Claim and play until stopped, the run is done or (following) its master left."""
-        self.on_job_fetched()
+        self._fetch_job()
         empty_grants = 0  # since the last task played
         while (end := self._ended()) is None:
             if self.done_said:
                 self._check_done()
-                if self.done:
-                    continue  # _ended says so
+                if self.done_said:  # no verdict yet: the master did not answer
+                    self.wake.wait(self.settings.idle_poll_s)  # its leave ends the wait
+                    self.wake.clear()
+                continue  # _ended says whether the run is over now
             job = self.job
-            grant = self.bus.claim(job.job_id, self.settings.batch) if job else None
-            if grant is None and job is not None:
+            token = self._token(claim=True)
+            grant = self.bus.claim(job.job_id, self.settings.batch, cancel=token) if job else None
+            if grant is None and job is not None and not token.is_cancelled:
                 self._unanswered()
             elif grant is not None:
                 self.unanswered = 0
@@ -275,7 +312,7 @@ class Worker:
                 self.wake.clear()
                 empty_grants += 1
                 if grant is None and job is None:
-                    self.on_job_fetched()
+                    self._fetch_job()
                 continue
             empty_grants = 0
             for task in self._granted(job, grant):
@@ -371,7 +408,10 @@ class Worker:
         )
         attempt = 0
         while self._ended() is None:
-            reply = self.bus.query_novelty(query, self.settings.query_timeout_s)
+            token = self._token()
+            reply = self.bus.query_novelty(query, self.settings.query_timeout_s, token)
+            if token.is_cancelled:
+                continue  # _ended says why
             if isinstance(reply, wire.NoveltyReply):
                 return float(reply.knn[0]), float(reply.lid[0])
             attempt += 1

@@ -3,14 +3,18 @@ without processes: what the sweep would start and when a worker is done with its
 
 from __future__ import annotations
 
+import threading
+import time
 from types import SimpleNamespace
 
 import numpy as np
 import pytest
+import zenoh
 
 from common.bus import ZenohArgsError
 from common.config import ConfigError, NoveltyKind, load_config
 from common.sweeps import parse_kinds, sweep_configs
+from common.tasks import Phase
 from services import cli
 from services.experiments import sweep
 from services.launcher import ExternalBus, RunPlan
@@ -139,7 +143,7 @@ class GoneArchive:
     def __init__(self, worker: Worker) -> None:
         self.worker, self.queries = worker, 0
 
-    def query_novelty(self, _query: object, _timeout: float) -> None:
+    def query_novelty(self, _query: object, _timeout: float, _cancel: object = None) -> None:
         self.queries += 1
         self.worker.on_master("m", False)
         if self.queries >= 3:
@@ -153,3 +157,95 @@ def test_a_following_worker_gives_up_a_novelty_query_once_its_master_left(worker
     result = SimpleNamespace(bc=np.zeros(4, dtype=np.float32))
     assert worker._novelty(job, result) is None  # not retried for ever against no archive
     assert bus.queries == 1
+
+
+class LastSecond:
+    """A bus of a run joined in its master's last second: the master is gone, unreachable."""
+
+    run = "r"
+
+    def __init__(self) -> None:
+        self.asked: list[str] = []
+
+    def master_reachable(self, _timeout: float) -> bool:
+        self.asked.append("reachable")
+        return False
+
+    def fetch_current_job(self, _timeout: float) -> None:
+        self.asked.append("fetch")
+
+    def claim(self, *_args: object, **_kwargs: object) -> None:
+        self.asked.append("claim")
+
+
+def test_a_following_worker_leaves_a_run_whose_master_is_already_gone(worker: Worker) -> None:
+    bus = worker.bus = LastSecond()  # type: ignore[assignment]
+    assert worker.run() == RunEnd.MASTER_LEFT  # was: fetched the job again and again, for ever
+    assert bus.asked == ["reachable"]
+
+
+class QuietMaster:
+    """A bus whose master holds every claim unanswered until the claim is cancelled."""
+
+    run = "r"
+
+    def __init__(self, worker: Worker) -> None:
+        self.worker, self.cancelled = worker, threading.Event()
+
+    def claim(self, _job_id: int, _batch: int, cancel: zenoh.CancellationToken) -> None:
+        threading.Timer(0.05, self.worker.on_status, [DONE]).start()  # the master's last word
+        for _ in range(600):  # 60 s, as long as the master's run could have left to go
+            if cancel.is_cancelled:
+                self.cancelled.set()
+                return
+            time.sleep(0.1)
+
+    def master_reachable(self, _timeout: float) -> bool:
+        return True
+
+    def fetch_current_job(self, _timeout: float) -> None:
+        return None
+
+    def master_says_done(self, _timeout: float, _cancel: object = None) -> bool:
+        return True
+
+
+DONE = SimpleNamespace(phase=Phase.DONE)
+
+
+def test_a_done_status_ends_the_claim_in_flight(worker: Worker) -> None:
+    bus = worker.bus = QuietMaster(worker)  # type: ignore[assignment]
+    worker.job = SimpleNamespace(job_id=3)  # type: ignore[assignment]
+    assert worker.run() == RunEnd.DONE
+    assert bus.cancelled.is_set()  # the claim stopped waiting: no 5 s lost at each run's end
+
+
+class SilentEnd:
+    """A bus of a run whose master said done, then left without confirming it."""
+
+    run = "r"
+
+    def __init__(self, worker: Worker) -> None:
+        self.worker, self.claims = worker, 0
+
+    def master_reachable(self, _timeout: float) -> bool:
+        return True  # a route to a master that has gone can linger
+
+    def fetch_current_job(self, _timeout: float) -> None:
+        return None
+
+    def master_says_done(self, _timeout: float, _cancel: object = None) -> None:
+        self.worker.on_master("m", False)  # its liveliness token goes while we ask
+        return None  # and nobody answers
+
+    def claim(self, *_args: object, **_kwargs: object) -> None:
+        self.claims += 1
+
+
+def test_a_worker_told_done_sends_no_claim_to_a_master_that_does_not_answer(worker) -> None:
+    bus = worker.bus = SilentEnd(worker)
+    worker.on_master("m", True)
+    worker.job = SimpleNamespace(job_id=3)
+    worker.on_status(DONE)
+    assert worker.run() == RunEnd.DONE
+    assert bus.claims == 0  # was: one more claim, unanswered for its 5 s timeout
