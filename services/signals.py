@@ -3,11 +3,13 @@
 Before the zenoh session is open (still waiting for a router) there is nothing to finish or
 hand back, so a signal ends the process at once. Afterwards the first signal asks the
 service to stop cleanly (finish or hand back the current task, close the session); a second
-one ends the process at once.
+one ends the process at once. SIGUSR1 prints every thread's stack to stderr and goes on
+(``kill -USR1 PID``: where a service that seems stuck is waiting).
 """
 
 from __future__ import annotations
 
+import faulthandler
 import logging
 import os
 import signal
@@ -28,9 +30,10 @@ class Shutdown:
         self.session_open = False
 
     def install(self) -> Shutdown:
-        """Handle SIGINT and SIGTERM from now on."""
+        """Handle SIGINT and SIGTERM from now on; SIGUSR1 dumps the threads' stacks."""
         for sig in (signal.SIGINT, signal.SIGTERM):
             signal.signal(sig, self._on_signal)
+        faulthandler.register(signal.SIGUSR1, all_threads=True)
         return self
 
     def opened(self) -> None:
