@@ -32,9 +32,7 @@ import csv
 import json
 import os
 import re
-import shutil
 import signal
-import subprocess
 import sys
 import threading
 import time
@@ -45,7 +43,8 @@ from typing import Any
 
 import pytest
 import zenoh
-from _sec_helpers import CARTPOLE, REPO, Procs, nsres, wait_for
+from _netns import Lab, lab_of, start_in
+from _sec_helpers import CARTPOLE, REPO, Procs, nsres
 
 PORT = 7447
 LOCAL = f"tcp/127.0.0.1:{PORT}"
@@ -253,104 +252,15 @@ def count_jobs(timeline: Timeline, workers: int) -> Count:
 # ---------------------------------------------------------------------------- the lab
 
 
-@dataclass(frozen=True)
-class Lab:
-    """The namespaces of one test and their addresses."""
-
-    tag: str
-    subnet: str  # e.g. "10.211.42"
-
-    @property
-    def central(self) -> str:
-        """Namespace of the central router, the bridge and the probe."""
-        return f"nsres-hr-{self.tag}-c"
-
-    @property
-    def central_addr(self) -> str:
-        """The central router's address on the bridge."""
-        return f"{self.subnet}.1"
-
-    @property
-    def hosts(self) -> dict[str, str]:
-        """The other namespaces (master+archive, then the worker hosts) and their addresses."""
-        names = ["lab", *WORKERS]
-        return {self.ns(name): f"{self.subnet}.{10 + i}" for i, name in enumerate(names)}
-
-    def ns(self, name: str) -> str:
-        """Namespace of ``lab`` or of a worker host."""
-        return f"nsres-hr-{self.tag}-{name}"
-
-    @staticmethod
-    def link(name: str) -> str:
-        """The central side of the veth pair of ``lab`` or of a worker host."""
-        return f"hl-{name}"
-
-    def all_namespaces(self) -> list[str]:
-        """Every namespace this lab makes."""
-        return [self.central, *self.hosts]
-
-
-def ip(*args: str) -> None:
-    """Run one iproute2 command; fail naming it."""
-    done = subprocess.run(["ip", *args], capture_output=True, text=True, check=False)
-    assert done.returncode == 0, f"ip {' '.join(args)} failed: {done.stderr.strip()}"
-
-
-def build(lab: Lab) -> None:
-    """Namespaces, the bridge in the central one, and a veth pair per other namespace."""
-    for ns in lab.all_namespaces():
-        ip("netns", "add", ns)
-        ip("-n", ns, "link", "set", "lo", "up")
-    ip("-n", lab.central, "link", "add", "br0", "type", "bridge")
-    ip("-n", lab.central, "addr", "add", f"{lab.central_addr}/24", "dev", "br0")
-    ip("-n", lab.central, "link", "set", "br0", "up")
-    for name, (ns, addr) in zip(["lab", *WORKERS], lab.hosts.items(), strict=True):
-        port = lab.link(name)  # created directly inside the namespaces: nothing in ours
-        ip("link", "add", port, "netns", lab.central, "type", "veth",
-           "peer", "name", "eth0", "netns", ns)  # fmt: skip
-        ip("-n", lab.central, "link", "set", port, "master", "br0")
-        ip("-n", lab.central, "link", "set", port, "up")
-        ip("-n", ns, "addr", "add", f"{addr}/24", "dev", "eth0")
-        ip("-n", ns, "link", "set", "eth0", "up")
-
-
-def tear_down(lab: Lab) -> list[str]:
-    """Delete every namespace of the lab (their veths and bridge go with them)."""
-    problems = []
-    for ns in lab.all_namespaces():
-        if Path(f"/run/netns/{ns}").exists():
-            done = subprocess.run(["ip", "netns", "del", ns], capture_output=True, text=True)
-            if done.returncode != 0:
-                problems.append(f"ip netns del {ns}: {done.stderr.strip()}")
-    return problems
+HOSTS = ("lab", *WORKERS)
+"""The master and archive's host, then the worker hosts."""
 
 
 @pytest.fixture
 def lab() -> Iterator[Lab]:
     """Fresh namespaces on a private /24, removed at teardown even on failure."""
-    if os.geteuid() != 0:
-        pytest.skip("needs root to create network namespaces and veth pairs")
-    if shutil.which("ip") is None:
-        pytest.skip("needs the `ip` command (apt-get install iproute2)")
-    pid = os.getpid()
-    lab = Lab(tag=f"{pid}", subnet=f"10.211.{1 + pid % 250}")
-    ours = subprocess.run(["ip", "-4", "addr"], capture_output=True, text=True).stdout
-    assert f" {lab.subnet}." not in ours, f"{lab.subnet}.0/24 already exists on this host"
-    try:
-        build(lab)
-        yield lab
-    finally:
-        problems = tear_down(lab)
-        assert not problems, problems
-        assert not any(Path(f"/run/netns/{ns}").exists() for ns in lab.all_namespaces())
-
-
-def in_namespace(pid: int, ns: str) -> bool:
-    """True once process ``pid`` lives in network namespace ``ns``."""
-    try:
-        return os.stat(f"/proc/{pid}/ns/net").st_ino == os.stat(f"/run/netns/{ns}").st_ino
-    except FileNotFoundError:
-        return False
+    with lab_of("hr", 211, HOSTS) as made:
+        yield made
 
 
 # ---------------------------------------------------------------------------- one run
@@ -378,19 +288,18 @@ def run_once(lab: Lab, tmp: Path, run: str, host_routers: bool) -> Outcome:
     """One run of CONFIG on the lab, with a router per host or one router for all."""
     procs = Procs(tmp / run / "logs")
     out = tmp / run / "runs"
-    central = f"tcp/{lab.central_addr}:{PORT}"
-    links = [lab.link(name) for name in ["lab", *WORKERS]]
+    central = f"tcp/{lab.bridge_addr}:{PORT}"
+    links = [lab.link(name) for name in HOSTS]
 
     def start(name: str, ns: str, argv: list[str]) -> None:
-        proc = procs.start(name, ["ip", "netns", "exec", ns, *argv])
-        wait_for(lambda: in_namespace(proc.pid, ns), 10, f"{name} to enter {ns}")
+        start_in(procs, name, ns, argv)
 
     try:
-        start("router", lab.central, nsres("router", "--listen", central))
+        start("router", lab.bridge_ns, nsres("router", "--listen", central))
         central_zid = zid_of(procs, "router")
         probe_argv = ["env", f"PYTHONPATH={REPO}", sys.executable, __file__, "probe",
                       "--connect", central, "--run", run, "--links", *links]  # fmt: skip
-        start("probe", lab.central, probe_argv)
+        start("probe", lab.bridge_ns, probe_argv)
         procs.wait_log("probe", "probe ready", 30)
         expect: dict[str, str] = {}  # worker -> zid of the router it must use
         for host, count in WORKERS.items():

@@ -23,15 +23,13 @@ ends with the same metrics. Needs root and iproute2 with ``ip netns``; skips wit
 from __future__ import annotations
 
 import csv
-import os
 import re
 import shutil
-import subprocess
 from collections.abc import Iterator
-from dataclasses import dataclass
 from pathlib import Path
 
 import pytest
+from _netns import Lab, lab_of, start_in
 from _sec_helpers import Procs, nsres, wait_for
 
 from common.checkpoint import load_checkpoint
@@ -70,102 +68,15 @@ RSS_GROWTH_MB = 40.0
 """Most a worker's resident memory may grow between its second and its last join."""
 
 
-@dataclass(frozen=True)
-class Lab:
-    """The namespaces of one test and their addresses."""
-
-    tag: str
-    subnet: str  # e.g. "10.207.42"
-
-    @property
-    def router_ns(self) -> str:
-        """Namespace of the router and of the bridge."""
-        return f"nsres-sw-{self.tag}-r"
-
-    @property
-    def router_addr(self) -> str:
-        """The router's address on the bridge."""
-        return f"{self.subnet}.1"
-
-    @property
-    def hosts(self) -> dict[str, str]:
-        """Host name (sweep, w1, w2) -> its namespace."""
-        return {name: f"nsres-sw-{self.tag}-{name}" for name in ["sweep", *WORKERS]}
-
-    def all_namespaces(self) -> list[str]:
-        """Every namespace this lab makes."""
-        return [self.router_ns, *self.hosts.values()]
-
-
-def ip(*args: str) -> None:
-    """Run one iproute2 command; fail naming it."""
-    done = subprocess.run(["ip", *args], capture_output=True, text=True, check=False)
-    assert done.returncode == 0, f"ip {' '.join(args)} failed: {done.stderr.strip()}"
-
-
-def build(lab: Lab) -> None:
-    """Namespaces, the bridge in the router's one, and a veth pair per host."""
-    for ns in lab.all_namespaces():
-        ip("netns", "add", ns)
-        ip("-n", ns, "link", "set", "lo", "up")
-    ip("-n", lab.router_ns, "link", "add", "br0", "type", "bridge")
-    ip("-n", lab.router_ns, "addr", "add", f"{lab.router_addr}/24", "dev", "br0")
-    ip("-n", lab.router_ns, "link", "set", "br0", "up")
-    for i, (name, ns) in enumerate(lab.hosts.items()):
-        port = f"sw-{name}"  # created directly inside the namespaces: nothing in ours
-        ip("link", "add", port, "netns", lab.router_ns, "type", "veth",
-           "peer", "name", "eth0", "netns", ns)  # fmt: skip
-        ip("-n", lab.router_ns, "link", "set", port, "master", "br0")
-        ip("-n", lab.router_ns, "link", "set", port, "up")
-        ip("-n", ns, "addr", "add", f"{lab.subnet}.{10 + i}/24", "dev", "eth0")
-        ip("-n", ns, "link", "set", "eth0", "up")
-
-
-def tear_down(lab: Lab) -> list[str]:
-    """Delete every namespace of the lab (their veths and bridge go with them)."""
-    problems = []
-    for ns in lab.all_namespaces():
-        if Path(f"/run/netns/{ns}").exists():
-            done = subprocess.run(["ip", "netns", "del", ns], capture_output=True, text=True)
-            if done.returncode != 0:
-                problems.append(f"ip netns del {ns}: {done.stderr.strip()}")
-    return problems
-
-
-def skip_without_namespaces() -> None:
-    """Skip, with the reason, where network namespaces cannot be made."""
-    if os.geteuid() != 0:
-        pytest.skip("needs root to create network namespaces and veth pairs")
-    if shutil.which("ip") is None:
-        pytest.skip("needs the `ip` command (apt-get install iproute2)")
-    done = subprocess.run(["ip", "netns", "list"], capture_output=True, text=True)
-    if done.returncode != 0:
-        pytest.skip(f"`ip netns` is unavailable here: {done.stderr.strip()}")
+HOSTS = ("sweep", *WORKERS)
+"""The sweep host, then the worker hosts."""
 
 
 @pytest.fixture
 def lab() -> Iterator[Lab]:
     """Fresh namespaces on a private /24, removed at teardown even on failure."""
-    skip_without_namespaces()
-    pid = os.getpid()
-    lab = Lab(tag=f"{pid}", subnet=f"10.207.{1 + pid % 250}")
-    ours = subprocess.run(["ip", "-4", "addr"], capture_output=True, text=True).stdout
-    assert f" {lab.subnet}." not in ours, f"{lab.subnet}.0/24 already exists on this host"
-    try:
-        build(lab)
-        yield lab
-    finally:
-        problems = tear_down(lab)
-        assert not problems, problems
-        assert not any(Path(f"/run/netns/{ns}").exists() for ns in lab.all_namespaces())
-
-
-def in_namespace(pid: int, ns: str) -> bool:
-    """True once process ``pid`` lives in network namespace ``ns``."""
-    try:
-        return os.stat(f"/proc/{pid}/ns/net").st_ino == os.stat(f"/run/netns/{ns}").st_ino
-    except FileNotFoundError:
-        return False
+    with lab_of("sw", 207, HOSTS) as made:
+        yield made
 
 
 def metrics(out: Path, run: str) -> list[dict[str, str]]:
@@ -199,29 +110,28 @@ def test_a_sweep_across_lab_machines_equals_the_sweep_on_one_machine(
 ) -> None:
     procs = Procs(tmp_path / "logs")
     lab_out, local_out = tmp_path / "lab", tmp_path / "local"
-    endpoint = f"tcp/{lab.router_addr}:{PORT}"
+    endpoint = f"tcp/{lab.bridge_addr}:{PORT}"
     client = ["--mode", "client", "--connect", endpoint]
     workers = [f"{host}-{i}" for host, count in WORKERS.items() for i in range(count)]
 
     def start(name: str, ns: str, argv: list[str]) -> None:
-        proc = procs.start(name, ["ip", "netns", "exec", ns, *argv])
-        wait_for(lambda: in_namespace(proc.pid, ns), 10, f"{name} to enter {ns}")
+        start_in(procs, name, ns, argv)
 
     def lab_sweep(name: str) -> None:
         argv = nsres("sweep", "--connect", endpoint, "--mode", "client", *SWEEP,
                      "--out-dir", str(lab_out))  # fmt: skip
-        start(name, lab.hosts["sweep"], argv)
+        start(name, lab.ns("sweep"), argv)
 
     try:
-        start("router", lab.router_ns, nsres("router", "--listen", endpoint))
+        start("router", lab.bridge_ns, nsres("router", "--listen", endpoint))
         procs.wait_log("router", "router listening", 30)
-        start("host-router", lab.hosts[HOST_ROUTER],
+        start("host-router", lab.ns(HOST_ROUTER),
               nsres("router", "--connect", endpoint, "--listen", LOCAL))  # fmt: skip
         procs.wait_log("host-router", "connected to router", 30)
         for worker in workers:
             host = worker.split("-")[0]
             via = ["--mode", "client", "--connect", LOCAL] if host == HOST_ROUTER else client
-            start(worker, lab.hosts[host], nsres("worker", "--follow", *via,
+            start(worker, lab.ns(host), nsres("worker", "--follow", *via,
                                                  "--worker-id", worker))  # fmt: skip
         procs.start("local", nsres("sweep", *SWEEP, "--workers", "1", "--out-dir",
                                    str(local_out)))  # fmt: skip
