@@ -17,9 +17,10 @@ Bad input. A Job, Grant or Status it cannot act on (a θ or timestep limit that 
 fit the spec, task ids not in the job, a ``done`` status while the master still serves a
 job) is logged once per kind, counted in ``Worker.bad_input`` and otherwise ignored; a
 ``done`` status is believed only once the master's job/current says the run is over, or no
-master serves the run any more. A task it could not finish honestly (it was told to stop,
-or its run ended, while the archive did not answer) is not published: its lease hands it to
-another worker.
+master serves the run any more. A task it could not finish honestly (it was told to stop
+while the archive did not answer, or its run ended) is not published: its lease hands it to
+another worker. Told to stop during an episode, it finishes the episode, asks the archive
+once more and publishes the result if the archive answers.
 """
 
 from __future__ import annotations
@@ -395,9 +396,10 @@ class Worker:
     def _novelty(self, job: wire.Job, result: EpisodeResult) -> tuple[float, float] | None:
         """KNN and LID of the episode's BC against the job's archive snapshot.
 
-        Retried, backing off, while the archive is away, busy or refusing; None if the
-        worker is told to stop first, or its run ends (a following worker's master left: the
-        archive may be gone for good).
+        Retried, backing off, while the archive is away, busy or refusing; None once its run
+        ends (a following worker's master left: the archive may be gone for good) or, after
+        a first query that got no novelty, once the worker is told to stop. A worker told to
+        stop during its episode still asks once, so that the episode it finished counts.
         """
         query = wire.NoveltyQuery(
             run=self.bus.run,
@@ -407,11 +409,11 @@ class Worker:
             exclude=None,
         )
         attempt = 0
-        while self._ended() is None:
-            token = self._token()
+        while (end := self._ended()) is None or (end == RunEnd.STOPPED and attempt == 0):
+            token = self._token() if end is None else zenoh.CancellationToken()
             reply = self.bus.query_novelty(query, self.settings.query_timeout_s, token)
             if token.is_cancelled:
-                continue  # _ended says why
+                continue  # _ended says why (a stop: the one last query follows)
             if isinstance(reply, wire.NoveltyReply):
                 return float(reply.knn[0]), float(reply.lid[0])
             attempt += 1

@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 import zenoh
 
+from common import wire
 from common.bus import ZenohArgsError
 from common.config import ConfigError, NoveltyKind, load_config
 from common.sweeps import parse_kinds, sweep_configs
@@ -249,3 +250,28 @@ def test_a_worker_told_done_sends_no_claim_to_a_master_that_does_not_answer(work
     worker.on_status(DONE)
     assert worker.run() == RunEnd.DONE
     assert bus.claims == 0  # was: one more claim, unanswered for its 5 s timeout
+
+
+class Archive:
+    """A bus whose archive answers (or not) every novelty query; it counts them."""
+
+    run = "r"
+
+    def __init__(self, answers: bool) -> None:
+        self.answers, self.queries = answers, 0
+
+    def query_novelty(self, _query: object, _timeout: float, _cancel: object) -> object:
+        self.queries += 1
+        if not self.answers:
+            return None
+        return wire.NoveltyReply(run="r", version=0, knn=np.array([2.5]), lid=np.array([0.5]))
+
+
+@pytest.mark.parametrize("answers", [True, False])
+def test_a_worker_stopped_during_its_episode_asks_the_archive_once(worker, answers) -> None:
+    bus = worker.bus = Archive(answers)
+    job = SimpleNamespace(archive_version=0)
+    result = SimpleNamespace(bc=np.zeros(4, dtype=np.float32))
+    worker.stop()  # SIGTERM came while the episode was played
+    assert worker._novelty(job, result) == ((2.5, 0.5) if answers else None)
+    assert bus.queries == 1  # the finished episode counts if it can; no retries once stopped
