@@ -160,12 +160,12 @@ class Worker:
         self.wake = threading.Event()
         self.masters: set[str] = set()
         self.master_left = False
+        """Following only: no master of the run is alive any more."""
         self.unanswered = 0
         """Claims in a row that got no answer (following only)."""
-        """Following only: no master of the run is alive any more."""
         self.episodes = 0
         self._waiting: zenoh.CancellationToken | None = None
-        """The claim or novelty query in flight, which _interrupt() ends."""
+        """The claim, novelty or done-check query in flight, which _interrupt() ends."""
         self.bad_input: Counter[str] = Counter()
         """Jobs, grants, statuses and tasks this worker could not act on, by kind."""
         self._tasks: tuple[int, dict[int, Task]] = (-1, {})
@@ -232,13 +232,13 @@ class Worker:
         self.wake.set()
 
     def _interrupt(self) -> None:
-        """End the wait of the claim or novelty query in flight (it returns None)."""
+        """End the wait of the claim, novelty or done-check query in flight (it returns None)."""
         token = self._waiting
         if token is not None:
             token.cancel()
 
     def _token(self, claim: bool = False) -> zenoh.CancellationToken:
-        """A token for the next claim or novelty query, which _interrupt() cancels; one
+        """A token for the next query to wait on, which _interrupt() cancels; one
         already cancelled if the run is over for this worker by now (for a claim: or said to
         be, the run loop checking that first), which came while no query was in flight."""
         token = self._waiting = zenoh.CancellationToken()
