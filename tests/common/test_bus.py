@@ -6,7 +6,6 @@ to it.  Tests wait on queues and events with timeouts, never on sleeps.
 
 from __future__ import annotations
 
-import argparse
 import json
 import logging
 import queue
@@ -14,7 +13,6 @@ import subprocess
 import sys
 import threading
 import time
-from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -24,38 +22,15 @@ import zenoh
 
 from common import bus, wire
 from services.processes import free_port
+from tests.common.conftest import config
 
 WAIT = 5.0
 """Upper bound for anything that should happen promptly on loopback."""
 
 
-def config(*argv: str) -> zenoh.Config:
-    """A zenoh config built the way every nsres command builds it."""
-    parser = argparse.ArgumentParser()
-    bus.add_zenoh_args(parser)
-    return bus.zenoh_config_from_args(parser.parse_args(list(argv)))
-
-
 def setting(conf: zenoh.Config, key: str) -> Any:
     """One config value, decoded from JSON."""
     return json.loads(conf.get_json(key))
-
-
-@pytest.fixture
-def sessions() -> Iterator[tuple[zenoh.Session, zenoh.Session]]:
-    """(listener, connector) peer sessions linked over loopback TCP."""
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
-    a = bus.open_session(config("--listen", endpoint), "a")
-    b = bus.open_session(config("--connect", endpoint), "b")
-    yield a, b
-    b.close()
-    a.close()
-
-
-@pytest.fixture
-def run(request: pytest.FixtureRequest) -> str:
-    """A run id unique to the test."""
-    return wire.safe_id(request.node.name)[:64].replace(".", "-")
 
 
 def job(run: str, num_params: int) -> wire.Job:

@@ -8,44 +8,18 @@ a done status.  Waits are on events and queues with timeouts.
 
 from __future__ import annotations
 
-import argparse
 import queue
 import threading
 import time
-from collections.abc import Iterator
 
 import numpy as np
 import pytest
 import zenoh
 
 from common import bus, wire
-from services.processes import free_port
+from tests.common.conftest import config
 
 WAIT = 5.0
-
-
-def config(*argv: str) -> zenoh.Config:
-    """A zenoh config built the way every nsres command builds it."""
-    parser = argparse.ArgumentParser()
-    bus.add_zenoh_args(parser)
-    return bus.zenoh_config_from_args(parser.parse_args(list(argv)))
-
-
-@pytest.fixture
-def sessions() -> Iterator[tuple[zenoh.Session, zenoh.Session]]:
-    """(listener, connector) peer sessions linked over loopback TCP."""
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
-    a = bus.open_session(config("--listen", endpoint), "a")
-    b = bus.open_session(config("--connect", endpoint), "b")
-    yield a, b
-    b.close()
-    a.close()
-
-
-@pytest.fixture
-def run(request: pytest.FixtureRequest) -> str:
-    """A run id unique to the test."""
-    return wire.safe_id(request.node.name)[:64].replace(".", "-")
 
 
 def novelty_query(run: str) -> wire.NoveltyQuery:
