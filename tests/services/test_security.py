@@ -376,3 +376,54 @@ def test_a_worker_login_uses_only_its_own_result_claim_and_token_keys(secure: Se
     assert wait_for(lambda: (t := tokens()) and mine in t and t, 10, "worker-2's token") == {mine}
     own.undeclare()
     stolen.undeclare()
+
+
+# ---------------------------------------------------------------------------- a secured sweep
+
+
+SWEEP = [
+    "--preset", "quickstart",
+    "--set", "env.id=CartPole-v1",
+    "--set", "strategy.population=10",
+    "--set", "strategy.noise_table_size=100000",
+    "--generations", "3",
+    "--seeds", "0,1",
+    "--novelty", "knn",
+    "--name", "sec",
+]  # fmt: skip
+"""Two tiny CartPole runs, one after the other."""
+
+SWEEP_RUNS = ["sec-knn-k10-s0", "sec-knn-k10-s1"]
+
+
+def test_a_sweep_runs_on_the_secured_bus_with_following_workers(
+    secure: SecureBus, tmp_path: Path
+) -> None:
+    """``nsres sweep --connect`` with the master's and the archive's logins, served by two
+    ``nsres worker --follow`` on their own logins: the ACL lets them find each run, watch
+    its master's liveliness and move on to the next run by themselves."""
+    out, procs = tmp_path / "out", Procs(tmp_path / "logs")
+    followers = WORKERS[2:4]
+    try:
+        for login in followers:
+            procs.start(login, nsres("worker", *secure.service(login), "--follow"))
+        for login in followers:
+            procs.wait_log(login, "no run .* on the bus yet", 30)
+        procs.start("sweep", nsres("sweep", *secure.service("master"), "--archive-zenoh-config",
+                                   str(secure.config("archive")), *SWEEP, "--out-dir",
+                                   str(out)))  # fmt: skip
+        assert procs.wait_exit("sweep", 240) == 0, procs.tails()
+        with open(out / "sec-sweep.csv", newline="") as f:
+            assert [row["status"] for row in csv.DictReader(f)] == ["ran", "ran"]
+        for run in SWEEP_RUNS:
+            rows = list(csv.DictReader((out / run / "metrics.csv").open()))
+            assert [int(r["generation"]) for r in rows] == [0, 1, 2], run
+        joined = set()
+        for login in followers:
+            assert procs.procs[login].poll() is None, procs.tails()  # following: still up
+            joined |= set(re.findall(r"joining run (\S+) ", procs.text(login)))
+        assert joined == set(SWEEP_RUNS), (joined, procs.tails())
+    finally:
+        procs.stop_all()
+    for login in followers:
+        assert procs.procs[login].returncode == 0, procs.tails()
