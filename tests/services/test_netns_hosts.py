@@ -57,7 +57,7 @@ CONFIG = [
     *CARTPOLE,
     "--set", "policy.hidden=[512,512]",  # 266,242 parameters: θ is 1.07 MB
     "--set", "strategy.noise_table_size=400000",
-    "--set", "run.generations=8",
+    "--set", "run.generations=16",
     "--set", "run.seed=5",
 ]  # fmt: skip
 """The run of both topologies: tiny CartPole, with a θ large enough to dominate the links."""
@@ -377,7 +377,7 @@ def test_a_router_per_host_sends_theta_once_per_host(lab: Lab, tmp_path: Path) -
 
     hosts = run_once(lab, tmp_path, "hr-hosts", host_routers=True)
     direct = run_once(lab, tmp_path, "hr-direct", host_routers=False)
-    assert [int(r["generation"]) for r in hosts.rows] == list(range(8))
+    assert [int(r["generation"]) for r in hosts.rows] == list(range(16))
     assert deterministic(hosts.rows) == deterministic(direct.rows)
 
     workers = sum(WORKERS.values())
