@@ -201,9 +201,8 @@ class Worker:
 
     def on_status(self, status: wire.Status) -> None:
         """A status says the run is over: check with the master before leaving."""
-        if status.phase == Phase.DONE:
-            self.done_said = True
-            self._interrupt()  # a claim the master will not answer any more
+        if status.phase == Phase.DONE:  # not an _interrupt(): a forged one must not make
+            self.done_said = True  # this worker drop a grant in flight (the master's leave does)
             self.wake.set()
 
     def _check_done(self) -> None:

@@ -352,12 +352,16 @@ def test_forged_done_statuses_and_grants_do_not_stop_or_crash_workers(
         cluster.archive()
         for name in ("w0", "w1"):
             cluster.worker(name)
+        for name in ("w0", "w1"):  # both look for the run before it starts: both join it
+            cluster.wait_log(name, "no run .* on the bus yet")
         cluster.master()
         wait_for(lambda: attacker.results, 120, "the first result")
-        for _ in range(3):
+
+        def every_worker_ignored_one() -> bool:  # repeated: a worker may join a moment late
             attacker.put(wire.status_key(run), done.to_bytes())
-        for name in ("w0", "w1"):
-            cluster.wait_log(name, "ignoring a bad status", 60)
+            return all("ignoring a bad status" in cluster.log(name) for name in ("w0", "w1"))
+
+        wait_for(every_worker_ignored_one, 60, "both workers to ignore a forged done status")
         assert cluster.wait_exit("master") == 0, cluster.log("master")
         queryable.undeclare()
         for name in ("w0", "w1"):

@@ -186,20 +186,28 @@ def test_a_following_worker_leaves_a_run_whose_master_is_already_gone(worker: Wo
 
 
 class QuietMaster:
-    """A bus whose master holds every claim unanswered until the claim is cancelled."""
+    """A bus whose master holds every claim unanswered until the claim is cancelled; as it
+    holds the first one, the master says the run is done and then leaves."""
 
     run = "r"
 
-    def __init__(self, worker: Worker) -> None:
-        self.worker, self.cancelled = worker, threading.Event()
+    def __init__(self, worker: Worker, leaves: bool) -> None:
+        self.worker, self.leaves = worker, leaves
+        self.cancelled, self.claims = threading.Event(), 0
 
     def claim(self, _job_id: int, _batch: int, cancel: zenoh.CancellationToken) -> None:
-        threading.Timer(0.05, self.worker.on_status, [DONE]).start()  # the master's last word
-        for _ in range(600):  # 60 s, as long as the master's run could have left to go
+        self.claims += 1
+        threading.Timer(0.05, self.end).start()
+        for _ in range(10 if self.claims == 1 else 0):  # the first one waits 1 s
             if cancel.is_cancelled:
                 self.cancelled.set()
                 return
             time.sleep(0.1)
+
+    def end(self) -> None:
+        self.worker.on_status(DONE)  # the master's last word, or a forged one
+        if self.leaves:
+            self.worker.on_master("m", False)
 
     def master_reachable(self, _timeout: float) -> bool:
         return True
@@ -208,17 +216,29 @@ class QuietMaster:
         return None
 
     def master_says_done(self, _timeout: float, _cancel: object = None) -> bool:
-        return True
+        if not self.leaves:
+            self.worker.stop()  # the test's way out: the master still serves a job
+        return self.leaves
 
 
 DONE = SimpleNamespace(phase=Phase.DONE)
 
 
-def test_a_done_status_ends_the_claim_in_flight(worker: Worker) -> None:
-    bus = worker.bus = QuietMaster(worker)  # type: ignore[assignment]
+def test_the_masters_leave_ends_the_claim_in_flight(worker: Worker) -> None:
+    bus = worker.bus = QuietMaster(worker, leaves=True)  # type: ignore[assignment]
+    worker.on_master("m", True)
     worker.job = SimpleNamespace(job_id=3)  # type: ignore[assignment]
     assert worker.run() == RunEnd.DONE
     assert bus.cancelled.is_set()  # the claim stopped waiting: no 5 s lost at each run's end
+
+
+def test_a_done_status_alone_does_not_end_the_claim_in_flight(worker: Worker) -> None:
+    """A forged done status must not make a worker drop a grant the master may have sent."""
+    bus = worker.bus = QuietMaster(worker, leaves=False)  # type: ignore[assignment]
+    worker.on_master("m", True)
+    worker.job = SimpleNamespace(job_id=3)  # type: ignore[assignment]
+    assert worker.run() == RunEnd.STOPPED
+    assert not bus.cancelled.is_set() and bus.claims == 1
 
 
 class SilentEnd:
