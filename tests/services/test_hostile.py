@@ -330,7 +330,8 @@ def test_a_worker_stopped_while_the_archive_is_away_publishes_nothing_wrong(
 def test_forged_done_statuses_and_grants_do_not_stop_or_crash_workers(
     cluster_factory, reference_runs
 ) -> None:
-    cluster = cluster_factory("forged-control", **CARTPOLE)
+    # six generations: long enough for the worker that joins second to see a forged status
+    cluster = cluster_factory("forged-control", **CARTPOLE, **{"run.generations": 6})
     run, attacker = cluster.config.run.run_id, Attacker(cluster)
     answered: list[int] = []
 
