@@ -32,6 +32,23 @@ CARTPOLE = [
 ]  # fmt: skip
 """Master overrides of a run that takes a few seconds."""
 
+
+def tiny_sweep(name: str, novelty: str) -> list[str]:
+    """``nsres sweep`` options of 2 seeds × ``novelty`` (e.g. "knn,lid") of a tiny CartPole
+    config, 3 generations each: runs ``<name>-<kind>-k10-s<seed>``, summary
+    ``<name>-sweep.csv``."""
+    return [
+        "--preset", "quickstart",
+        "--set", "env.id=CartPole-v1",
+        "--set", "strategy.population=10",
+        "--set", "strategy.noise_table_size=100000",
+        "--generations", "3",
+        "--seeds", "0,1",
+        "--novelty", novelty,
+        "--name", name,
+    ]  # fmt: skip
+
+
 T = TypeVar("T")
 
 

@@ -30,7 +30,7 @@ from pathlib import Path
 
 import pytest
 from _netns import Lab, lab_of, start_in
-from _sec_helpers import Procs, nsres, wait_for
+from _sec_helpers import Procs, nsres, tiny_sweep, wait_for
 
 from common.checkpoint import load_checkpoint
 from common.runfiles import RunFiles
@@ -49,16 +49,7 @@ HOST_ROUTER = "w2"
 LOCAL = f"tcp/127.0.0.1:{PORT}"
 """Where that host router listens for its workers."""
 
-SWEEP = [
-    "--preset", "quickstart",
-    "--set", "env.id=CartPole-v1",
-    "--set", "strategy.population=10",
-    "--set", "strategy.noise_table_size=100000",
-    "--generations", "3",
-    "--seeds", "0,1",
-    "--novelty", "knn,lid",
-    "--name", "lab",
-]  # fmt: skip
+SWEEP = tiny_sweep("lab", "knn,lid")
 """The sweep of both runs: 2 seeds × 2 novelty kinds of a tiny CartPole config."""
 
 RUNS = [f"lab-{kind}-k10-s{seed}" for kind in ("knn", "lid") for seed in (0, 1)]

@@ -29,6 +29,7 @@ from _sec_helpers import (
     make_certs,
     nsres,
     open_client,
+    tiny_sweep,
     wait_for,
 )
 
@@ -381,16 +382,7 @@ def test_a_worker_login_uses_only_its_own_result_claim_and_token_keys(secure: Se
 # ---------------------------------------------------------------------------- a secured sweep
 
 
-SWEEP = [
-    "--preset", "quickstart",
-    "--set", "env.id=CartPole-v1",
-    "--set", "strategy.population=10",
-    "--set", "strategy.noise_table_size=100000",
-    "--generations", "3",
-    "--seeds", "0,1",
-    "--novelty", "knn",
-    "--name", "sec",
-]  # fmt: skip
+SWEEP = tiny_sweep("sec", "knn")
 """Two tiny CartPole runs, one after the other."""
 
 SWEEP_RUNS = ["sec-knn-k10-s0", "sec-knn-k10-s1"]
