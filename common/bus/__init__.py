@@ -53,6 +53,7 @@ from common.bus.roles import (
     ObserverBus,
     WorkerBus,
     discover_runs,
+    says_done,
 )
 from common.bus.session import (
     WAIT_LOG_PERIOD,
@@ -104,6 +105,7 @@ __all__ = [
     "open_router",
     "open_session",
     "query_deadline",
+    "says_done",
     "set_listen",
     "zenoh_config",
     "zenoh_config_from_args",

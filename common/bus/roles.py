@@ -70,6 +70,13 @@ def discover_runs(
     return specs
 
 
+def says_done(reply: wire.Job | wire.Error | None) -> bool | None:
+    """What a job/current answer says of the run: over (True), served (False), or nothing."""
+    if isinstance(reply, wire.Error):
+        return reply.reason.startswith(wire.RUN_OVER)
+    return False if isinstance(reply, wire.Job) else None
+
+
 class _NoveltyClient(_Bus):
     def query_novelty(
         self,
@@ -229,11 +236,17 @@ class WorkerBus(_NoveltyClient):
         """Ask the master for this run's Spec."""
         return self._request("spec", wire.spec_key(self.run), None, wire.Spec, timeout)
 
+    def current_job(
+        self, timeout: float = QUERY_TIMEOUT, cancel: zenoh.CancellationToken | None = None
+    ) -> wire.Job | wire.Error | None:
+        """The master's answer on job/current: its Job, an Error (once the run is over), or
+        None (no job yet, no answer, or ``cancel`` was cancelled while it waited)."""
+        key = wire.current_job_key(self.run)
+        return self._request("current-job", key, None, wire.Job, timeout, cancel)
+
     def fetch_current_job(self, timeout: float = QUERY_TIMEOUT) -> wire.Job | None:
         """Ask the master for its current Job; None if it has none or did not answer."""
-        reply = self._request(
-            "current-job", wire.current_job_key(self.run), None, wire.Job, timeout
-        )
+        reply = self.current_job(timeout)
         return reply if isinstance(reply, wire.Job) else None
 
     def on_job(self, handler: Callable[[wire.Job], None]) -> None:
@@ -267,11 +280,7 @@ class WorkerBus(_NoveltyClient):
         ``cancel`` was cancelled while it waited)."""
         if not self.master_reachable(min(1.0, timeout)):  # a fresh querier learns within 1 s
             return True
-        key = wire.current_job_key(self.run)
-        reply = self._request("current-job", key, None, wire.Job, timeout, cancel)
-        if isinstance(reply, wire.Error):
-            return reply.reason.startswith(wire.RUN_OVER)
-        return False if isinstance(reply, wire.Job) else None
+        return says_done(self.current_job(timeout, cancel))
 
     def master_reachable(self, timeout: float) -> bool:
         """Whether the master's current-job queryable matches (waiting up to ``timeout``)."""

@@ -46,7 +46,7 @@ import torch
 import zenoh
 
 from common import wire
-from common.bus import WorkerBus, open_session
+from common.bus import WorkerBus, open_session, says_done
 from common.config import Config
 from common.rollout import EpisodeResult, Evaluator
 from common.tasks import Phase, Task
@@ -278,8 +278,8 @@ class Worker:
         if self.settings.follow and not self.bus.master_reachable(FINISHED_CHECK_S / 2):
             self.master_left = True
             return
-        self.on_job_fetched()
-        if self.job is None and self.settings.follow and _over(self.bus):
+        reply = self.on_job_fetched()
+        if self.job is None and self.settings.follow and says_done(reply):
             self.master_left = True
 
     def run(self) -> RunEnd:
@@ -353,16 +353,18 @@ class Worker:
         except (ValueError, IndexError, wire.WireError) as exc:
             self._bad("task", f"job {job.job_id} task {task.task_id}: {exc}")
 
-    def on_job_fetched(self, adopt: bool = False) -> None:
-        """Ask the master for its current job (late join, a missed or a forged publication).
+    def on_job_fetched(self, adopt: bool = False) -> wire.Job | wire.Error | None:
+        """Ask the master for its current job (late join, a missed or a forged publication);
+        its answer.
 
         With adopt, the master's answer replaces the job held even if its id is lower.
         """
-        job = self.bus.fetch_current_job(self.settings.query_timeout_s)
+        job = self.bus.current_job(self.settings.query_timeout_s)
         if isinstance(job, wire.Job):
             if adopt and self._unfit(job) is None:
                 self.job = job
             self.on_job(job)
+        return job
 
     def _play(self, job: wire.Job, task: Task) -> None:
         """Play one task, score it, publish the result."""

@@ -172,7 +172,7 @@ class LastSecond:
         self.asked.append("reachable")
         return False
 
-    def fetch_current_job(self, _timeout: float) -> None:
+    def current_job(self, _timeout: float) -> None:
         self.asked.append("fetch")
 
     def claim(self, *_args: object, **_kwargs: object) -> None:
@@ -212,7 +212,7 @@ class QuietMaster:
     def master_reachable(self, _timeout: float) -> bool:
         return True
 
-    def fetch_current_job(self, _timeout: float) -> None:
+    def current_job(self, _timeout: float) -> None:
         return None
 
     def master_says_done(self, _timeout: float, _cancel: object = None) -> bool:
@@ -252,7 +252,7 @@ class SilentEnd:
     def master_reachable(self, _timeout: float) -> bool:
         return True  # a route to a master that has gone can linger
 
-    def fetch_current_job(self, _timeout: float) -> None:
+    def current_job(self, _timeout: float) -> None:
         return None
 
     def master_says_done(self, _timeout: float, _cancel: object = None) -> None:
