@@ -271,6 +271,8 @@ def test_a_duplicate_token_does_not_hide_a_killed_worker(cluster_factory, refere
         cluster.archive()
         cluster.worker("victim", "--batch", "4")
         cluster.worker("survivor")
+        for name in ("victim", "survivor"):  # both look for the run before it starts
+            cluster.wait_log(name, "no run .* on the bus yet")
         cluster.master()
         wait_for(lambda: any(r.worker == "victim" and r.generation == 1
                              for _, r in attacker.results), 120,
