@@ -205,8 +205,12 @@ def test_outputs_do_not_depend_on_the_rest_of_the_batch(
         together = cnn_policy.net(batch)
         alone = torch.cat([cnn_policy.net(batch[i : i + 1]) for i in range(6)])
         other = cnn_policy.net(torch.cat([batch[:1], torch.zeros_like(batch[1:])]))
-    np.testing.assert_allclose(together.numpy(), alone.numpy(), rtol=1e-5, atol=1e-5)
-    np.testing.assert_allclose(together[0].numpy(), other[0].numpy(), rtol=1e-5, atol=1e-5)
+    # Same batch shape, other rows changed: the same GEMM blocking, so bit-identical.
+    np.testing.assert_array_equal(together[0].numpy(), other[0].numpy())
+    # One row at a time takes another GEMM blocking over the fc's 3,872 inputs: float32
+    # rounding alone, measured 1.4e-5 (1 torch thread) and 2.6e-5 (2) on outputs up to 1.24.
+    # Batch statistics leaking into a row would move it by O(1).
+    np.testing.assert_allclose(together.numpy(), alone.numpy(), rtol=1e-4, atol=1e-4)
 
 
 def test_initial_theta_is_seeded_and_leaves_vbn_identity(cnn_policy: Policy) -> None:
