@@ -113,8 +113,24 @@ def _check_master(bus: ObserverBus, args: argparse.Namespace, t: float) -> tuple
     return True, f"master alive on run {', '.join(sorted(masters))}"
 
 
+def _run_ids(args: argparse.Namespace) -> str | None:
+    """Read --run and --run-id: empty means any run (compose passes ``NSRES_RUN=`` so);
+    the problem with a bad one, else None."""
+    for name in ("run", "run_id"):
+        value = getattr(args, name) or None
+        setattr(args, name, value)
+        if value is not None:
+            try:
+                wire.check_run(value, f"--{name.replace('_', '-')}")
+            except wire.WireError as err:
+                return str(err)
+    return None
+
+
 def check(args: argparse.Namespace) -> tuple[bool, str]:
     """(healthy, reason) for ``args.role``."""
+    if (problem := _run_ids(args)) is not None:
+        return False, problem
     timeout = float(args.timeout)
     try:
         session = open_bounded(_config(args), "health", timeout, _QUIET)

@@ -82,3 +82,25 @@ def test_archive_follows_the_runs_of_live_masters(router: tuple[str, zenoh.Sessi
         master.undeclare()
         if archive is not None:
             archive.undeclare()
+
+
+def test_an_empty_run_id_means_any_run_as_compose_passes_it(
+    router: tuple[str, zenoh.Session],
+) -> None:
+    endpoint, session = router
+    # compose.yaml passes NSRES_RUN= and NSRES_RUN_ID= when no run id is set
+    assert health(endpoint, "--role", "worker", "--run", "")[0]
+    assert health(endpoint, "--role", "archive", "--run", "")[0]
+    assert not health(endpoint, "--role", "master", "--run-id", "")[0]
+    master = session.liveliness().declare_token(wire.alive_key("r3", "master", "m"))
+    try:
+        assert health(endpoint, "--role", "master", "--run-id", "")[0]
+        healthy, reason = health(endpoint, "--role", "worker", "--run", "")
+        assert not healthy and "r3" in reason
+    finally:
+        master.undeclare()
+
+
+def test_a_bad_run_id_is_one_line_not_a_traceback(router: tuple[str, zenoh.Session]) -> None:
+    healthy, reason = health(router[0], "--role", "worker", "--run", "no/such")
+    assert not healthy and reason.startswith("--run: 'no/such' is not a valid run id")
