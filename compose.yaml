@@ -109,7 +109,10 @@ services:
     command: ["worker"]
     environment:
       <<: *client-env
-      NSRES_RUN: ${NSRES_RUN_ID:-} # empty: the newest run on the bus
+      # empty: the newest run on the bus. Following workers serve run after run: start them
+      # with NSRES_WORKER_FOLLOW=true and no NSRES_WORKER_RUN (docs/deploy.md, "Run ids").
+      NSRES_RUN: ${NSRES_WORKER_RUN:-}
+      NSRES_FOLLOW: ${NSRES_WORKER_FOLLOW:-false}
       NSRES_BATCH: ${NSRES_WORKER_BATCH:-1}
     healthcheck:
       # This container's worker token is on the bus, or no master is there to join yet.
@@ -118,7 +121,8 @@ services:
       timeout: 15s
       retries: 3
       start_period: 120s
-    # Workers leave (exit 0) when the master announces the run is done; a crash restarts.
+    # Workers leave (exit 0) when the master announces the run is done (following ones stay
+    # for the next run); a crash restarts.
     restart: on-failure
     stop_grace_period: 30s # SIGTERM: finish the current episode, then leave
 

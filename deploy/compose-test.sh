@@ -1,7 +1,10 @@
 #!/usr/bin/env bash
 # The compose test: build the image, validate compose.yaml, run router + archive + master +
-# 16 workers (`--scale worker=16`) on the tiny preset for 2 generations, check the run folder
-# in the master's volume and that 16 distinct workers contributed results, then `down -v`.
+# 16 following workers (`--scale worker=16`, NSRES_WORKER_FOLLOW=true) on the tiny preset for
+# 2 generations, then a second run on the same workers (archive and master recreated, as
+# docs/deploy.md shows); check both run folders in the master's volume, that each of the 16
+# workers played episodes in both runs without a restart, and that SIGTERM ends them with
+# exit code 0; then `down -v`.
 #
 # Run as root on a machine that may have no Docker engine yet: it calls
 # deploy/docker/setup-engine.sh (docker.io + docker-compose 1.29, starts dockerd) and
@@ -29,6 +32,7 @@ KEEP=${COMPOSE_TEST_KEEP:-0}
 PYTHON=${PYTHON:-python3}
 export NSRES_IMAGE=${NSRES_IMAGE:-nsres:latest}
 RUN_ID=compose-test
+RUN_ID_2=compose-test-2 # the second run, on the same following workers
 PRESET=compose-tiny
 GENERATIONS=2 # of configs/compose-tiny.toml
 WHEEL_DIR=deploy/build/wheels
@@ -100,6 +104,7 @@ log "compose.yaml validates: $services"
 # --- 3. the run ----------------------------------------------------------------------------
 free_port() { "$PYTHON" -c 'import socket; s = socket.socket(); s.bind(("127.0.0.1", 0)); print(s.getsockname()[1])'; }
 export NSRES_PRESET=$PRESET NSRES_RUN_ID=$RUN_ID NSRES_OVERRIDES='' NSRES_RESUME=false
+export NSRES_WORKER_FOLLOW=true NSRES_WORKER_RUN='' NSRES_WORKER_BATCH=1
 export NSRES_ROUTER_BIND=127.0.0.1 NSRES_ROUTER_PORT=${NSRES_ROUTER_PORT:-$(free_port)}
 
 dump_logs() {
@@ -131,52 +136,57 @@ log "up took $((SECONDS - start))s"
 UP=$SECONDS
 
 cid() { "${COMPOSE[@]}" ps -q "$1"; }
-master=$(cid master)
-[ -n "$master" ] || die "no master container"
 mapfile -t worker_ids < <(cid worker)
-mapfile -t all_ids < <("${COMPOSE[@]}" ps -q)
 ((${#worker_ids[@]} == WORKERS)) || die "${#worker_ids[@]} worker containers, want $WORKERS"
 
 # Wait for the master to finish its generations, noting which services report healthy.
 # (docker, not docker-compose, in the loop: each docker-compose call costs a second of CPU.)
 declare -A seen_healthy=()
-gens=0
-while :; do
-  read -r status code <<<"$("$DOCKER" inspect -f '{{.State.Status}} {{.State.ExitCode}}' "$master")"
-  while read -r name health; do
-    if [ "$health" = healthy ]; then seen_healthy[$name]=1; fi
-  done < <("$DOCKER" inspect -f \
-    '{{index .Config.Labels "com.docker.compose.service"}}-{{index .Config.Labels "com.docker.compose.container-number"}} {{if .State.Health}}{{.State.Health.Status}}{{end}}' \
-    "${all_ids[@]}" 2>/dev/null || true)
-  lines=$("$DOCKER" logs "$master" 2>&1 | grep 'nsres.master INFO gen ' || true)
-  now=$(printf '%s' "$lines" | grep -c . || true)
-  if ((now > gens)); then
-    printf '%s\n' "$lines" | tail -n $((now - gens)) | sed 's/^/  /'
-    gens=$now
-  fi
-  if [ "$status" = exited ]; then
-    [ "$code" = 0 ] || die "the master exited with code $code"
-    break
-  fi
-  ((SECONDS - UP < TIMEOUT)) ||
-    die "timeout: the run did not finish within ${TIMEOUT}s (COMPOSE_TEST_TIMEOUT); $gens of $GENERATIONS generations done"
-  sleep 2
-done
-log "the master finished $gens generations in $((SECONDS - UP))s after up"
+all_ids=()
+await_master() { # await_master RUN: the master container of RUN runs to exit code 0
+  local run=$1 master status code lines now gens=0 up=$SECONDS
+  master=$(cid master)
+  [ -n "$master" ] || die "no master container for run $run"
+  mapfile -t -O "${#all_ids[@]}" all_ids < <("${COMPOSE[@]}" ps -q)
+  while :; do
+    read -r status code <<<"$("$DOCKER" inspect -f '{{.State.Status}} {{.State.ExitCode}}' "$master")"
+    while read -r name health; do
+      if [ "$health" = healthy ]; then seen_healthy[$name]=1; fi
+    done < <("$DOCKER" inspect -f \
+      '{{index .Config.Labels "com.docker.compose.service"}}-{{index .Config.Labels "com.docker.compose.container-number"}} {{if .State.Health}}{{.State.Health.Status}}{{end}}' \
+      "${all_ids[@]}" 2>/dev/null || true)
+    lines=$("$DOCKER" logs "$master" 2>&1 | grep 'nsres.master INFO gen ' || true)
+    now=$(printf '%s' "$lines" | grep -c . || true)
+    if ((now > gens)); then
+      printf '%s\n' "$lines" | tail -n $((now - gens)) | sed 's/^/  /'
+      gens=$now
+    fi
+    if [ "$status" = exited ]; then
+      [ "$code" = 0 ] || die "the master of run $run exited with code $code"
+      break
+    fi
+    ((SECONDS - up < TIMEOUT)) ||
+      die "timeout: run $run did not finish within ${TIMEOUT}s (COMPOSE_TEST_TIMEOUT); $gens of $GENERATIONS generations done"
+    sleep 2
+  done
+  log "the master of run $run finished $gens generations in $((SECONDS - up))s"
+}
+await_master "$RUN_ID"
 
-# Workers leave by themselves when the master publishes its 'done' status; give them a while.
-deadline=$((SECONDS + 60))
-while :; do
-  running=$("$DOCKER" inspect -f '{{.State.Running}}' "${worker_ids[@]}" | grep -c true || true)
-  ((running == 0 || SECONDS >= deadline)) && break
-  sleep 2
-done
-if ((running > 0)); then
-  log "WARNING: $running workers still running 60s after the run; stopping them (SIGTERM)"
-  "${COMPOSE[@]}" stop -t 30 worker >/dev/null 2>&1 || die "compose stop worker failed"
-else
-  log "all $WORKERS workers left by themselves"
-fi
+# Following workers stay when the run ends: none may exit (or restart) before the next run.
+sleep 5
+running=$("$DOCKER" inspect -f '{{.State.Running}} {{.RestartCount}}' "${worker_ids[@]}" | grep -c '^true 0$' || true)
+((running == WORKERS)) || die "$((WORKERS - running)) of $WORKERS following workers left or restarted after run $RUN_ID"
+log "all $WORKERS following workers stayed after run $RUN_ID"
+
+log "up: archive and master of run $RUN_ID_2 (the workers are left as they are)"
+NSRES_RUN_ID=$RUN_ID_2 "${COMPOSE[@]}" up -d --no-build --no-deps --force-recreate archive master ||
+  die "compose up of the second run failed"
+await_master "$RUN_ID_2"
+
+# A following worker leaves only on a signal: SIGTERM, within the grace period, exit code 0.
+"${COMPOSE[@]}" stop -t 30 worker >/dev/null 2>&1 || die "compose stop worker failed"
+log "the $WORKERS workers stopped (SIGTERM)"
 
 # --- 4. checks -----------------------------------------------------------------------------
 runs_volume=$("$DOCKER" volume ls -q --filter "label=com.docker.compose.project=$PROJECT" \
@@ -190,53 +200,65 @@ import csv, sys, tomllib
 from pathlib import Path
 from common.checkpoint import load_checkpoint
 
-run, gens = '$RUN_ID', $GENERATIONS
-root = Path('/app/runs') / run
-def fail(why):
-    sys.exit(f'run folder {root}: {why}')
-for path in (root / 'config.toml', root / 'metrics.csv', root / 'checkpoints' / 'latest.pt'):
-    if not path.is_file():
-        fail(f'{path.name} is missing')
-config = tomllib.loads((root / 'config.toml').read_text())
-if (config['preset'], config['run']['run_id']) != ('$PRESET', run):
-    fail(f'config.toml is for preset {config[\"preset\"]} run {config[\"run\"][\"run_id\"]}')
-rows = list(csv.DictReader(open(root / 'metrics.csv', newline='')))
-if [int(r['generation']) for r in rows] != list(range(gens)):
-    fail(f'metrics.csv has generations {[r[\"generation\"] for r in rows]}, want 0..{gens - 1}')
-state, _ = load_checkpoint(root / 'checkpoints' / 'latest.pt')
-if state.generation != gens:
-    fail(f'latest.pt is at generation {state.generation}, want {gens}')
-archive = Path('/data') / run / 'archive'
-if not archive.is_dir() or not any(archive.iterdir()):
-    sys.exit(f'archive volume: {archive} is empty')
-print(f'run folder ok: config.toml, metrics.csv with {len(rows)} rows, latest.pt at generation'
-      f' {state.generation}; archive of {rows[-1][\"archive_size\"]} BCs in {archive}')
+gens = $GENERATIONS
+def check(run):
+    root = Path('/app/runs') / run
+    def fail(why):
+        sys.exit(f'run folder {root}: {why}')
+    for path in (root / 'config.toml', root / 'metrics.csv', root / 'checkpoints' / 'latest.pt'):
+        if not path.is_file():
+            fail(f'{path.name} is missing')
+    config = tomllib.loads((root / 'config.toml').read_text())
+    if (config['preset'], config['run']['run_id']) != ('$PRESET', run):
+        fail(f'config.toml is for preset {config[\"preset\"]} run {config[\"run\"][\"run_id\"]}')
+    rows = list(csv.DictReader(open(root / 'metrics.csv', newline='')))
+    if [int(r['generation']) for r in rows] != list(range(gens)):
+        fail(f'metrics.csv has generations {[r[\"generation\"] for r in rows]}, want 0..{gens - 1}')
+    state, _ = load_checkpoint(root / 'checkpoints' / 'latest.pt')
+    if state.generation != gens:
+        fail(f'latest.pt is at generation {state.generation}, want {gens}')
+    archive = Path('/data') / run / 'archive'
+    if not archive.is_dir() or not any(archive.iterdir()):
+        sys.exit(f'archive volume: {archive} is empty')
+    print(f'run folder {run} ok: config.toml, metrics.csv with {len(rows)} rows, latest.pt at'
+          f' generation {state.generation}; archive of {rows[-1][\"archive_size\"]} BCs in {archive}')
+    return rows
+# One preset and seed: the same results, whichever workers played which task.
+timing = {'wall_s', 'dropped_results', 'reassigned_tasks', 'verify_mismatches'}
+first, second = ([{k: v for k, v in r.items() if k not in timing} for r in check(run)]
+                 for run in ('$RUN_ID', '$RUN_ID_2'))
+if first != second:
+    sys.exit(f'runs $RUN_ID and $RUN_ID_2 (one preset and seed) differ: {first} != {second}')
+print('the two runs have identical metrics, timings aside')
 " || die "the run folder check failed"
 
 codes=$("$DOCKER" inspect -f '{{.State.ExitCode}} {{.RestartCount}}' "${worker_ids[@]}" | sort | uniq -c)
 [ "$(echo "$codes" | awk '$2 != 0 || $3 != 0' | wc -l)" = 0 ] ||
   die "workers exited with non-zero codes or restarted (count exit restarts): $codes"
 
-contributed=$("${COMPOSE[@]}" logs --no-color worker |
-  sed -nE 's/.*nsres\.worker INFO worker ([^ ]+) leaves after ([0-9]+) episodes.*/\1 \2/p' |
-  awk '$2 > 0 { print $1 }' | sort -u | wc -l)
-"${COMPOSE[@]}" logs --no-color worker | grep -oE 'leaves after [0-9]+ episodes' |
-  awk '{ n[NR] = $3; s += $3 } END { printf "compose-test: episodes per worker: "; \
-    for (i = 1; i <= NR; i++) printf "%s ", n[i]; printf "(total %d)\n", s }'
-((contributed == WORKERS)) ||
-  die "$contributed distinct workers contributed results, want $WORKERS"
-log "$contributed distinct workers contributed results"
+# "worker W: run R ended (...) after N episodes; looking for the next run", once per run.
+played=$("${COMPOSE[@]}" logs --no-color worker |
+  sed -nE 's/.*nsres\.worker INFO worker ([^ ]+): run ([^ ]+) ended \(.*\) after ([0-9]+) episodes.*/\1 \2 \3/p')
+for run in "$RUN_ID" "$RUN_ID_2"; do
+  printf '%s\n' "$played" | awk -v run="$run" '$2 == run { n = n $3 " "; s += $3 } END {
+    printf "compose-test: run %s, episodes per worker: %s(total %d)\n", run, n, s }'
+  contributed=$(printf '%s\n' "$played" | awk -v run="$run" '$2 == run && $3 > 0 { print $1 }' | sort -u | wc -l)
+  ((contributed == WORKERS)) ||
+    die "$contributed distinct workers played episodes in run $run, want $WORKERS"
+done
+log "each of the $WORKERS following workers played episodes in both runs"
 
 # Containers that exited keep their last probes: count a passed one there too.
 while read -r name probes; do
   if [[ " $probes " == *" 0 "* ]]; then seen_healthy[$name]=1; fi
 done < <("$DOCKER" inspect -f \
   '{{index .Config.Labels "com.docker.compose.service"}}-{{index .Config.Labels "com.docker.compose.container-number"}} {{if .State.Health}}{{range .State.Health.Log}}{{.ExitCode}} {{end}}{{end}}' \
-  "${all_ids[@]}")
+  $("${COMPOSE[@]}" ps -q))
 unhealthy=()
 for name in router-1 archive-1 master-1; do
   [ -n "${seen_healthy[$name]:-}" ] || unhealthy+=("$name")
 done
 ((${#unhealthy[@]} == 0)) || die "never saw these healthy: ${unhealthy[*]}"
 workers_healthy=$(printf '%s\n' "${!seen_healthy[@]}" | grep -c '^worker-' || true)
-log "healthchecks: router, archive, master seen healthy; $workers_healthy of $WORKERS workers"
+((workers_healthy == WORKERS)) || die "only $workers_healthy of $WORKERS workers were ever seen healthy"
+log "healthchecks: router, archive, master and all $WORKERS workers seen healthy"

@@ -73,3 +73,16 @@ def test_the_compose_test_preset_gives_16_workers_work() -> None:
     assert config.run.generations == 2
     assert config.strategy.population >= 2 * 16
     assert config.env.timestep_limit <= 200
+
+
+def test_workers_follow_only_when_asked_and_are_not_pinned_to_the_masters_run_id() -> None:
+    block = service_block("worker")
+    assert "NSRES_FOLLOW: ${NSRES_WORKER_FOLLOW:-false}" in block
+    assert "NSRES_RUN: ${NSRES_WORKER_RUN:-}" in block  # a new NSRES_RUN_ID per run: still followed
+
+
+def test_every_variable_of_the_example_env_file_is_read_by_compose_yaml() -> None:
+    env_file = (ROOT / "deploy" / "compose.env").read_text()
+    names = re.findall(r"^([A-Z_]+)=", env_file, re.M)
+    assert "NSRES_WORKER_FOLLOW" in names
+    assert [n for n in names if "${" + n + ":" not in COMPOSE] == []
