@@ -71,6 +71,25 @@ class _AppendOverEnv(argparse._AppendAction):
         super().__call__(parser, namespace, values, option_string)
 
 
+def whole_number(value: object, flag: str, least: int) -> int:
+    """A flag's (or its NSRES_* variable's) value as an integer >= least, else ConfigError."""
+    text = str(value).strip()
+    if not text.isdigit() or int(text) < least:
+        raise ConfigError(f"{flag} must be an integer >= {least}, got {value!r}")
+    return int(text)
+
+
+def positive_seconds(value: object, flag: str) -> float:
+    """A flag's value as a finite number of seconds > 0, else ConfigError."""
+    try:
+        seconds = float(str(value))
+    except ValueError:
+        seconds = float("nan")
+    if not 0 < seconds < float("inf"):
+        raise ConfigError(f"{flag} must be a number of seconds > 0, got {value!r}")
+    return seconds
+
+
 def _env_defaults(parser: argparse.ArgumentParser) -> None:
     """Let NSRES_<DEST> environment variables provide every option's default."""
     for action in parser._actions:
@@ -160,7 +179,7 @@ def cmd_master(args: argparse.Namespace) -> int:
     settings = MasterSettings(
         config=config,
         resume=args.resume,
-        lease_s=float(args.lease),
+        lease_s=positive_seconds(args.lease, "--lease"),
         progress=not args.no_progress,
         tensorboard=args.tensorboard,
     )
@@ -188,12 +207,10 @@ def cmd_worker(args: argparse.Namespace) -> int:
     from common.bus import zenoh_config_from_args
     from services.worker.main import WorkerSettings, main
 
-    if int(args.batch) < 1:
-        raise ConfigError(f"--batch must be >= 1, got {args.batch}")
     settings = WorkerSettings(
         run=args.run or "",
         worker_id=args.worker_id or "",
-        batch=int(args.batch),
+        batch=whole_number(args.batch, "--batch", 1),
         follow=args.follow,
     )
     return main(zenoh_config_from_args(args), settings)
@@ -204,11 +221,8 @@ def cmd_run(args: argparse.Namespace) -> int:
     from services.launcher import launch
 
     config = resolve_config(args)
-    workers = int(args.workers) if args.workers else (os.cpu_count() or 1)
-    if workers < 1:
-        raise ConfigError(f"--workers must be >= 1, got {workers}")
-    if not str(args.archives).isdigit() or int(args.archives) < 1:
-        raise ConfigError(f"--archives must be >= 1, got {args.archives}")
+    workers = whole_number(args.workers, "--workers", 1) if args.workers else (os.cpu_count() or 1)
+    archives = whole_number(args.archives, "--archives", 1)
     if args.tensorboard:
         from services.master.main import require_tensorboard
 
@@ -221,7 +235,7 @@ def cmd_run(args: argparse.Namespace) -> int:
         args.log_level,
         args.listen,
         tensorboard=args.tensorboard,
-        archives=int(args.archives),
+        archives=archives,
     )
 
 

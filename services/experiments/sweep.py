@@ -42,6 +42,7 @@ from common.sweeps import (
     run_status,
     sweep_configs,
 )
+from services.cli import whole_number
 from services.launcher import ExternalBus
 
 log = logging.getLogger("nsres.sweep")
@@ -186,10 +187,7 @@ def local_workers(args: argparse.Namespace, bus: ExternalBus | None) -> int:
     """--workers, or its default: one per core, none when the runs join a lab's router."""
     if args.workers is None:
         return 0 if bus is not None else (os.cpu_count() or 1)
-    workers = int(args.workers)
-    if workers < (0 if bus is not None else 1):
-        raise ConfigError(f"--workers must be >= {0 if bus else 1}, got {workers}")
-    return workers
+    return whole_number(args.workers, "--workers", 0 if bus is not None else 1)
 
 
 def run_one(

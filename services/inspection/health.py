@@ -56,7 +56,10 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--run-id", help="run id of the master (env NSRES_RUN_ID)")
     parser.add_argument("--worker-id", help="id of this worker (default: host name prefix)")
     parser.add_argument(
-        "--timeout", default="5", help="seconds to reach the router and to ask (default 5)"
+        "--timeout",
+        type=float,
+        default="5",
+        help="seconds to reach the router and to ask (default 5)",
     )
 
 

@@ -92,8 +92,12 @@ def test_a_run_on_an_external_bus_starts_its_services_as_its_clients(tmp_path) -
         (["--connect", ROUTER, "--listen", "tcp/0.0.0.0:7447"], ZenohArgsError, "--listen"),
         (["--connect", ROUTER, "--mode", "router"], ZenohArgsError, "--mode router"),
         (["--connect", "not an endpoint"], ZenohArgsError, "--connect"),
-        (["--workers", "0"], ConfigError, "--workers must be >= 1"),
-        (["--connect", ROUTER, "--workers", "-1"], ConfigError, "--workers must be >= 0"),
+        (["--workers", "0"], ConfigError, "--workers must be an integer >= 1"),
+        (
+            ["--connect", ROUTER, "--workers", "-1"],
+            ConfigError,
+            "--workers must be an integer >= 0",
+        ),
     ],
 )
 def test_sweep_refuses_what_it_cannot_do(extra, error, message) -> None:
