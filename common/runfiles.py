@@ -143,12 +143,16 @@ class RunFiles:
             ) from None
 
     def load_config(self) -> Config:
-        """The resolved config written by create()."""
+        """The resolved config written by create(); ConfigError naming the file if it is not
+        one (unreadable TOML, or another program's config.toml)."""
         import tomllib
 
-        data = tomllib.loads(self.config_path.read_text())
-        data.pop(PROVENANCE, None)
-        return Config.from_dict(data)
+        try:
+            data = tomllib.loads(self.config_path.read_text())
+            data.pop(PROVENANCE, None)
+            return Config.from_dict(data)
+        except (tomllib.TOMLDecodeError, ConfigError) as err:
+            raise ConfigError(f"{self.config_path}: {err}") from None
 
     def append_metrics(self, row: dict[str, Any]) -> None:
         """Append one generation's row (header on first write), flushed to disk."""

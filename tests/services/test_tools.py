@@ -600,6 +600,19 @@ def test_plot_and_report_refuse_folders_without_runs_or_metrics(
     assert code == 2 and f"nsres {tool}: none of these runs has a metrics row yet" in err
 
 
+@pytest.mark.parametrize("tool", ["plot", "report"])
+def test_a_config_toml_that_is_not_a_runs_is_named_in_one_line(tool, capsys, tmp_path) -> None:
+    other = tmp_path / "folders" / "containerd"
+    other.mkdir(parents=True)
+    (other / "config.toml").write_text("version = 2\n[plugins]\n")  # another program's
+    code, _, err = nsres(capsys, tool, str(tmp_path / "folders"))
+    assert code == 2 and f"nsres {tool}: {other / 'config.toml'}: unknown config field" in err
+    (other / "config.toml").write_text("not = [toml")
+    code, _, err = nsres(capsys, tool, str(other))
+    assert code == 2 and f"nsres {tool}: {other / 'config.toml'}: " in err
+    assert "Traceback" not in err
+
+
 def test_sweep_takes_the_presets_own_k_unless_told() -> None:
     from services.experiments import sweep
 
