@@ -258,6 +258,19 @@ def _discover_run(
     return None
 
 
+def _unusable_data_dir(data_dir: str) -> str | None:
+    """Why --data-dir cannot hold archives, or None: checked at start, not only once a
+    master has made the run known (which may be hours later)."""
+    path = Path(data_dir)
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+    except OSError as err:
+        return str(err)
+    if not os.access(path, os.W_OK | os.X_OK):
+        return f"{path} is not writable"
+    return None
+
+
 def _open_archive(settings: ArchiveSettings, run: str) -> Archive | None:
     """This replica's durable archive of run; None (logged) if its folder is unusable."""
     try:
@@ -293,6 +306,9 @@ def main(conf: zenoh.Config, settings: ArchiveSettings) -> int:
     if settings.replica:
         wire.check_id(settings.replica, "--replica")
     name = settings.replica or "(unnamed)"
+    if (problem := _unusable_data_dir(settings.data_dir)) is not None:
+        log.error("archive: cannot use --data-dir %s: %s", settings.data_dir, problem)
+        return 1
     with open_session(conf, "archive") as session:
         shutdown.opened()
         run = _discover_run(session, settings, stopping)

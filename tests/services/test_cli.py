@@ -163,6 +163,11 @@ def test_an_archive_that_cannot_use_its_data_dir_says_so_and_exits_1(caplog) -> 
     settings = ArchiveSettings(run="r", data_dir="/proc/nsres-no-such-dir")
     assert main(conf, settings) == 1
     assert "cannot use --data-dir /proc/nsres-no-such-dir" in caplog.text
+    caplog.clear()
+    # Without a run id it says so at once too, not once a master has made the run known.
+    assert main(conf, ArchiveSettings(data_dir="/proc/nsres-no-such-dir")) == 1
+    assert "cannot use --data-dir /proc/nsres-no-such-dir" in caplog.text
+    assert "no master on the bus yet" not in caplog.text
 
 
 def test_nsres_run_runs_everything_with_one_command(tmp_path) -> None:
