@@ -79,6 +79,19 @@ def whole_number(value: object, flag: str, least: int) -> int:
     return int(text)
 
 
+def checked_id(value: str | None, flag: str, run: bool = False) -> str:
+    """A --worker-id or --replica (a --run with run=True) as the bus takes it, "" when not
+    given; else ConfigError."""
+    from common import wire
+
+    if not value:
+        return ""
+    try:
+        return wire.check_run(value, flag) if run else wire.check_id(value, flag)
+    except wire.WireError as err:
+        raise ConfigError(str(err)) from None
+
+
 def positive_seconds(value: object, flag: str) -> float:
     """A flag's value as a finite number of seconds > 0, else ConfigError."""
     try:
@@ -197,7 +210,9 @@ def cmd_archive(args: argparse.Namespace) -> int:
     from services.archive.main import ArchiveSettings, main
 
     settings = ArchiveSettings(
-        run=args.run or "", data_dir=args.data_dir, replica=args.replica or ""
+        run=checked_id(args.run, "--run", run=True),
+        data_dir=args.data_dir,
+        replica=checked_id(args.replica, "--replica"),
     )
     return main(zenoh_config_from_args(args), settings)
 
@@ -208,8 +223,8 @@ def cmd_worker(args: argparse.Namespace) -> int:
     from services.worker.main import WorkerSettings, main
 
     settings = WorkerSettings(
-        run=args.run or "",
-        worker_id=args.worker_id or "",
+        run=checked_id(args.run, "--run", run=True),
+        worker_id=checked_id(args.worker_id, "--worker-id"),
         batch=whole_number(args.batch, "--batch", 1),
         follow=args.follow,
     )

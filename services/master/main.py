@@ -562,6 +562,9 @@ def _start_state(
         files.truncate_metrics(state.generation)
         log.info("resumed run %s at generation %d", config.run.run_id, state.generation)
         return state
+    if settings.resume:  # a sweep or compose resumes a run that never checkpointed so
+        log.warning("--resume: no checkpoint at %s; starting run %s at generation 0",
+                    files.latest, config.run.run_id)  # fmt: skip
     return initialise(config, backend, initial_thetas(config, policy))
 
 
