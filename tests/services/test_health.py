@@ -48,19 +48,23 @@ def test_module_entry_point_exit_status(
     assert capsys.readouterr().out.splitlines()[-1].startswith("unhealthy: master:")
 
 
-def test_idle_worker_is_healthy_until_a_master_appears(router: tuple[str, zenoh.Session]) -> None:
+@pytest.mark.parametrize("asked", ["r1", ""])  # "": compose's NSRES_RUN= for any run
+def test_idle_worker_is_healthy_until_a_master_appears(
+    router: tuple[str, zenoh.Session], asked: str
+) -> None:
     endpoint, session = router
-    assert health(endpoint, "--role", "worker")[0]
-    assert not health(endpoint, "--role", "master", "--run-id", "r1")[0]
+    assert health(endpoint, "--role", "worker", "--run", asked)[0]
+    assert health(endpoint, "--role", "archive", "--run", "")[0]
+    assert not health(endpoint, "--role", "master", "--run-id", asked)[0]
     master = session.liveliness().declare_token(wire.alive_key("r1", "master", "m"))
     try:
-        assert health(endpoint, "--role", "master", "--run-id", "r1")[0]
-        healthy, reason = health(endpoint, "--role", "worker", "--run", "r1")
+        assert health(endpoint, "--role", "master", "--run-id", asked)[0]
+        healthy, reason = health(endpoint, "--role", "worker", "--run", asked)
         assert not healthy and "r1" in reason
         worker = session.liveliness().declare_token(
             wire.alive_key("r1", "worker", f"{socket.gethostname()}-1-abcd")
         )
-        assert health(endpoint, "--role", "worker", "--run", "r1")[0]
+        assert health(endpoint, "--role", "worker", "--run", asked)[0]
         assert not health(endpoint, "--role", "worker", "--worker-id", "someone-else")[0]
         worker.undeclare()
     finally:
@@ -82,23 +86,6 @@ def test_archive_follows_the_runs_of_live_masters(router: tuple[str, zenoh.Sessi
         master.undeclare()
         if archive is not None:
             archive.undeclare()
-
-
-def test_an_empty_run_id_means_any_run_as_compose_passes_it(
-    router: tuple[str, zenoh.Session],
-) -> None:
-    endpoint, session = router
-    # compose.yaml passes NSRES_RUN= and NSRES_RUN_ID= when no run id is set
-    assert health(endpoint, "--role", "worker", "--run", "")[0]
-    assert health(endpoint, "--role", "archive", "--run", "")[0]
-    assert not health(endpoint, "--role", "master", "--run-id", "")[0]
-    master = session.liveliness().declare_token(wire.alive_key("r3", "master", "m"))
-    try:
-        assert health(endpoint, "--role", "master", "--run-id", "")[0]
-        healthy, reason = health(endpoint, "--role", "worker", "--run", "")
-        assert not healthy and "r3" in reason
-    finally:
-        master.undeclare()
 
 
 def test_a_bad_run_id_is_one_line_not_a_traceback(router: tuple[str, zenoh.Session]) -> None:
