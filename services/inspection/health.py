@@ -117,8 +117,8 @@ def _check_master(bus: ObserverBus, args: argparse.Namespace, t: float) -> tuple
 
 
 def _run_ids(args: argparse.Namespace) -> str | None:
-    """Read --run and --run-id: empty means any run (compose passes ``NSRES_RUN=`` so);
-    the problem with a bad one, else None."""
+    """Normalise --run and --run-id, where empty means any run (compose passes
+    ``NSRES_RUN=`` when no id is set); what is wrong with a bad one, else None."""
     for name in ("run", "run_id"):
         value = getattr(args, name) or None
         setattr(args, name, value)
