@@ -215,6 +215,17 @@ def adam_step(config: Config, parent: Parent, ascent: np.ndarray) -> Parent:
     )
 
 
+def step_norm(old: np.ndarray, new: np.ndarray) -> float:
+    """‖θ_new − θ_old‖₂, summed in float64.
+
+    A float32 norm of a million-entry step is off by ~1e-4 relative, by an amount that
+    depends on the BLAS kernel and its threads, so the logged update_norm would differ
+    between machines whose θ are bit-identical. The difference of two float32 values is
+    exact in float64.
+    """
+    return float(np.linalg.norm(new.astype(np.float64) - old.astype(np.float64)))
+
+
 def tell(
     config: Config,
     state: State,
@@ -247,7 +258,7 @@ def tell(
         "knn_mean": float(knn.mean()),
         "lid_mean": float(lid.mean()),
         "grad_norm": float(np.linalg.norm(g)),
-        "update_norm": float(np.linalg.norm(new.theta - old.theta)),
+        "update_norm": step_norm(old.theta, new.theta),
         "reward_weight": state.reward_weight,
         "knn_weight": state.knn_weight,
     }

@@ -348,6 +348,15 @@ def test_init_copies_theta() -> None:
     assert state.parents[0].theta[0] == 0.0
 
 
+def test_step_norm_is_exact_for_a_published_size_step() -> None:
+    # Adam's first step on the published Frostbite net: ±lr on each of ~1e6 float32 entries.
+    rng = np.random.default_rng(0)
+    old = rng.standard_normal(1_009_058).astype(np.float32) * np.float32(0.05)
+    new = old + np.where(rng.random(old.size) < 0.5, 0.01, -0.01).astype(np.float32)
+    exact = math.sqrt(math.fsum(float(d) ** 2 for d in new.astype(np.float64) - old))
+    assert strategy.step_norm(old, new) == pytest.approx(exact, rel=1e-12)
+
+
 def test_tell_updates_only_the_chosen_parent() -> None:
     cfg = config(**{"strategy.population": 6, "strategy.meta_population": 3, "strategy.sigma": 0.1})
     noise = NoiseTable(1, 10_000)
@@ -364,8 +373,8 @@ def test_tell_updates_only_the_chosen_parent() -> None:
     assert metrics["return_max"] == 5.0 and metrics["return_min"] == 0.0
     assert metrics["knn_mean"] == pytest.approx(knn.mean())
     assert metrics["lid_mean"] == pytest.approx(lid.mean())
-    assert metrics["update_norm"] == pytest.approx(
-        float(np.linalg.norm(new.parents[1].theta - state.parents[1].theta))
+    assert metrics["update_norm"] == strategy.step_norm(
+        state.parents[1].theta, new.parents[1].theta
     )
     # The step follows the shaped-score gradient minus weight decay, through Adam's first step.
     scores = strategy.shaped_scores(cfg, state, returns, knn, lid)
