@@ -373,9 +373,8 @@ def test_tell_updates_only_the_chosen_parent() -> None:
     assert metrics["return_max"] == 5.0 and metrics["return_min"] == 0.0
     assert metrics["knn_mean"] == pytest.approx(knn.mean())
     assert metrics["lid_mean"] == pytest.approx(lid.mean())
-    assert metrics["update_norm"] == strategy.step_norm(
-        state.parents[1].theta, new.parents[1].theta
-    )
+    step = new.parents[1].theta.astype(np.float64) - state.parents[1].theta
+    assert metrics["update_norm"] == pytest.approx(math.sqrt(math.fsum(step * step)), rel=1e-12)
     # The step follows the shaped-score gradient minus weight decay, through Adam's first step.
     scores = strategy.shaped_scores(cfg, state, returns, knn, lid)
     raw = strategy.gradient(tasks, scores, noise, 1.0 / len(tasks), 20)  # published: 1/n
