@@ -16,7 +16,15 @@ from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any, get_type_hints
 
-from common.wire import RUN_ID_PATTERN
+from common.limits import (
+    MAX_BC_STEPS,
+    MAX_INT,
+    MAX_K,
+    MAX_NOISE_TABLE,
+    MAX_REF_BATCH,
+    MAX_TASKS,
+    RUN_ID_PATTERN,
+)
 
 __all__ = [
     "PROVENANCE",
@@ -52,6 +60,51 @@ CONFIG_DIR = _config_dir()
 
 class ConfigError(ValueError):
     """A config value is missing, of the wrong type or out of range; the message names it."""
+
+
+@dataclass(frozen=True)
+class Bounds:
+    """The range a numeric field must lie in, kept as the field's metadata."""
+
+    ge: float | None = None
+    gt: float | None = None
+    le: float | None = None
+    lt: float | None = None
+    even: bool = False
+
+    def holds(self, value: float) -> bool:
+        """Whether value lies in the range (and is even, if it must be)."""
+        return not (
+            (self.ge is not None and value < self.ge)
+            or (self.gt is not None and value <= self.gt)
+            or (self.le is not None and value > self.le)
+            or (self.lt is not None and value >= self.lt)
+            or (self.even and value % 2 != 0)
+        )
+
+    def __str__(self) -> str:
+        """The range as the error states it, e.g. ``an even integer in [2, 100000]``."""
+        low = self.ge if self.ge is not None else self.gt
+        high = self.le if self.le is not None else self.lt
+        kind = "an even integer " if self.even else ""
+        if low is not None and high is not None:
+            left, right = "[" if self.gt is None else "(", "]" if self.lt is None else ")"
+            return f"{kind}in {left}{_num(low)}, {_num(high)}{right}"
+        if low is not None:
+            return f"{kind}{'>=' if self.gt is None else '>'} {_num(low)}"
+        return f"{kind}{'<=' if self.lt is None else '<'} {_num(high)}"
+
+
+def _num(value: float | None) -> str:
+    """A bound as written: 1 for 1.0, 0.5 for 0.5, integers in full."""
+    if isinstance(value, float) and value.is_integer():
+        return str(int(value))
+    return str(value)
+
+
+def bounded(default: Any, **bounds: Any) -> Any:
+    """A dataclass field with its range: ``k: int = bounded(10, ge=1, le=MAX_K)``."""
+    return field(default=default, metadata={"bounds": Bounds(**bounds)})
 
 
 class Algorithm(enum.StrEnum):
@@ -111,15 +164,15 @@ class EnvConfig:
 
     id: str = "Frostbite"
     """An ALE game name (``Frostbite``, ``SpaceInvaders``) or any gymnasium env id."""
-    frame_skip: int = 4
+    frame_skip: int = bounded(4, ge=1)
     """Atari: emulator frames per agent step (the last two are max-pooled)."""
-    noop_max: int = 30
+    noop_max: int = bounded(30, ge=0)
     """Atari: 1 to this many random no-op frames at reset, drawn from the episode seed (0: none)."""
-    sticky_actions: float = 0.0
+    sticky_actions: float = bounded(0.0, ge=0.0, le=1.0)
     """Atari: probability of repeating the previous action (0 = off, the thesis setting)."""
     fire_reset: bool = True
     """Atari: FIRE, then action 2, each for a frame skip, at reset where the game has FIRE."""
-    timestep_limit: int = 5000
+    timestep_limit: int = bounded(5000, ge=1, le=MAX_BC_STEPS)
     """Maximum agent steps per episode."""
     scale_observations: bool = True
     """Non-Atari: map each observation dimension with finite bounds onto [-1, 1]."""
@@ -133,7 +186,7 @@ class PolicyConfig:
     """``auto`` takes the CNN for Atari and the MLP otherwise."""
     hidden: tuple[int, ...] = (64, 64)
     """MLP hidden layer sizes."""
-    ref_batch_size: int = 128
+    ref_batch_size: int = bounded(128, ge=1, le=MAX_REF_BATCH)
     """Virtual batch normalisation: observations in the reference batch (§4.3.1)."""
 
 
@@ -143,14 +196,14 @@ class NoveltyConfig:
 
     kind: NoveltyKind = NoveltyKind.LID
     """The estimator that drives the search; both KNN and LID are always logged."""
-    k: int = 10
+    k: int = bounded(10, ge=1, le=MAX_K)
     """Neighbourhood size for KNN and LID."""
     bc: BCKind = BCKind.AUTO
     """``auto``: RAM sequence for Atari, the env's behaviour vector if it has one, else the
     final observation."""
-    hybrid_knn_weight: float = 0.5
+    hybrid_knn_weight: float = bounded(0.5, ge=0.0, le=1.0)
     """Hybrid: initial weight of rank(KNN); 1 − weight goes to rank(LID)."""
-    hybrid_delta: float = 0.05
+    hybrid_delta: float = bounded(0.05, ge=0.0, le=1.0)
     """Hybrid: step of the KNN weight (up on improvement, down on stall)."""
 
 
@@ -160,33 +213,33 @@ class StrategyConfig:
 
     algorithm: Algorithm = Algorithm.NSR_ES
     """ES, NS-ES, NSR-ES or NSRA-ES."""
-    population: int = 1000
+    population: int = bounded(1000, ge=2, le=MAX_TASKS, even=True)
     """Perturbed episodes per generation (mirrored pairs, so even)."""
-    meta_population: int = 3
+    meta_population: int = bounded(3, ge=1)
     """M, the number of parents θ_m (thesis Table 1)."""
-    learning_rate: float = 0.01
+    learning_rate: float = bounded(0.01, gt=0.0)
     """Adam step size η."""
-    sigma: float = 0.02
+    sigma: float = bounded(0.02, gt=0.0)
     """Noise standard deviation σ."""
-    l2: float = 0.005
+    l2: float = bounded(0.005, ge=0.0)
     """L2 coefficient (weight decay) in the ascent direction."""
     gradient_scale: GradientScale = GradientScale.PUBLISHED
     """``published`` (the reference code: 1/episodes) or ``eq3`` (1/(nσ))."""
-    adam_beta1: float = 0.9
+    adam_beta1: float = bounded(0.9, ge=0.0, lt=1.0)
     """Adam β1."""
-    adam_beta2: float = 0.999
+    adam_beta2: float = bounded(0.999, ge=0.0, lt=1.0)
     """Adam β2."""
-    adam_epsilon: float = 1e-8
+    adam_epsilon: float = bounded(1e-8, gt=0.0)
     """Adam ε."""
-    nsra_weight: float = 1.0
+    nsra_weight: float = bounded(1.0, ge=0.0, le=1.0)
     """NSRA-ES: initial reward weight w (Conti et al. 2018 start at 1)."""
-    nsra_delta: float = 0.05
+    nsra_delta: float = bounded(0.05, ge=0.0, le=1.0)
     """NSRA-ES: step of w."""
-    patience: int = 10
+    patience: int = bounded(10, ge=1)
     """NSRA-ES and hybrid: generations without a new best eval return before a stall step."""
-    noise_table_size: int = 2**25
+    noise_table_size: int = bounded(2**25, ge=1024, le=MAX_NOISE_TABLE)
     """Floats in the shared noise table every ε is sliced from (33.5 M = 128 MiB)."""
-    noise_seed: int = 123
+    noise_seed: int = bounded(123, ge=0, le=MAX_INT)
     """Seed of the shared noise table."""
 
 
@@ -196,15 +249,15 @@ class RunConfig:
 
     run_id: str = ""
     """Run id used in bus keys and the run folder; empty means derived from preset and time."""
-    seed: int = 0
+    seed: int = bounded(0, ge=0, le=MAX_INT)
     """Seed of everything that is random in the run."""
-    generations: int = 100
+    generations: int = bounded(100, ge=0)
     """Generations of Algorithm 1."""
-    eval_episodes: int = 1
+    eval_episodes: int = bounded(1, ge=1, le=MAX_TASKS)
     """Episodes of the unperturbed θ after each update; the first one's BC joins the archive."""
     out_dir: str = "runs"
     """Folder that holds ``<run_id>/``."""
-    verify_fraction: float = 0.0
+    verify_fraction: float = bounded(0.0, ge=0.0, le=1.0)
     """Fraction of each job's tasks the master has a second, different worker play again and
     compares bit for bit (0: none, 1: every task, at twice the episodes)."""
 
@@ -325,67 +378,13 @@ def _scalar(kind: type, value: Any, name: str) -> Any:
         raise ConfigError(f"{name} must be a finite {kind.__name__}, got {value!r}") from None
 
 
-_RULES: dict[str, tuple[str, Any]] = {
-    "env.frame_skip": ("int>=1", 1),
-    "env.noop_max": ("int>=0", 0),
-    "env.timestep_limit": ("int>=1", 1),
-    "policy.ref_batch_size": ("int>=1", 1),
-    "novelty.k": ("int>=1", 1),
-    "novelty.hybrid_knn_weight": ("in[0,1]", (0.0, 1.0)),
-    "novelty.hybrid_delta": ("in[0,1]", (0.0, 1.0)),
-    "env.sticky_actions": ("in[0,1]", (0.0, 1.0)),
-    "strategy.population": ("even>=2", 2),
-    "strategy.meta_population": ("int>=1", 1),
-    "strategy.learning_rate": (">0", 0.0),
-    "strategy.sigma": (">0", 0.0),
-    "strategy.l2": (">=0", 0.0),
-    "strategy.adam_beta1": ("in[0,1)", (0.0, 1.0)),
-    "strategy.adam_beta2": ("in[0,1)", (0.0, 1.0)),
-    "strategy.adam_epsilon": (">0", 0.0),
-    "strategy.nsra_weight": ("in[0,1]", (0.0, 1.0)),
-    "strategy.nsra_delta": ("in[0,1]", (0.0, 1.0)),
-    "strategy.patience": ("int>=1", 1),
-    "strategy.noise_table_size": ("int>=1", 1024),
-    "run.generations": ("int>=0", 0),
-    "run.eval_episodes": ("int>=1", 1),
-    "run.verify_fraction": ("in[0,1]", (0.0, 1.0)),
-}
-
-
-def _rule_holds(rule: str, bound: Any, value: Any) -> bool:
-    """Whether value satisfies one range rule of _RULES."""
-    if rule == "even>=2":
-        return value >= bound and value % 2 == 0
-    if rule == ">0":
-        return value > bound
-    if rule == "in[0,1]":
-        return bound[0] <= value <= bound[1]
-    if rule == "in[0,1)":
-        return bound[0] <= value < bound[1]
-    return value >= bound  # "int>=1", "int>=0", ">=0"
-
-
-_WANT = {
-    "even>=2": "an even integer >= {}",
-    "in[0,1]": "in [0, 1]",
-    "in[0,1)": "in [0, 1)",
-    ">0": "> {}",
-    ">=0": ">= {}",
-    "int>=1": ">= {}",
-    "int>=0": ">= {}",
-}
-
-
 def _validate(obj: Any, prefix: str) -> None:
     """Check the range rules of every field of obj; the error names the field."""
     for f in fields(obj):
-        name = f"{prefix}{f.name}"
-        if name not in _RULES:
-            continue
-        rule, bound = _RULES[name]
+        bounds = f.metadata.get("bounds")
         value = getattr(obj, f.name)
-        if not _rule_holds(rule, bound, value):
-            raise ConfigError(f"{name} must be {_WANT[rule].format(bound)}, got {value!r}")
+        if bounds is not None and not bounds.holds(value):
+            raise ConfigError(f"{prefix}{f.name} must be {bounds}, got {value!r}")
     if prefix == "run." and obj.run_id and not re.fullmatch(RUN_ID_PATTERN, obj.run_id):
         raise ConfigError(f"run.run_id must match {RUN_ID_PATTERN}, got {obj.run_id!r}")
     if prefix == "policy." and any(h < 1 for h in obj.hidden):

@@ -12,11 +12,11 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from common.runfiles import RunFiles
+from common.storage.runfiles import RunFiles
 
 if TYPE_CHECKING:  # torch, ALE and OpenCV load only when a checkpoint is played
-    from common.envs import AtariEnv
-    from common.rollout import EpisodeResult
+    from common.episodes.envs import AtariEnv
+    from common.episodes.rollout import EpisodeResult
 
 __all__ = ["CheckpointPlayer"]
 
@@ -51,10 +51,10 @@ class CheckpointPlayer:
     def __init__(
         self, run: str | Path, checkpoint: str = "best", parent: int | None = None
     ) -> None:
-        from common.checkpoint import load_checkpoint
-        from common.experiment import reference_batch
-        from common.noise import NoiseTable
-        from common.rollout import Evaluator, env_from_config
+        from common.algorithm.noise import NoiseTable
+        from common.episodes.rollout import Evaluator, env_from_config
+        from common.episodes.setup import reference_batch
+        from common.storage.checkpoint import load_checkpoint
 
         if not (Path(run) / "config.toml").is_file():
             raise ValueError(f"{run}: not a run folder (no config.toml in it)")
@@ -87,7 +87,7 @@ class CheckpointPlayer:
     @property
     def is_atari(self) -> bool:
         """Whether the env has an ALE screen to record."""
-        from common.envs import AtariEnv
+        from common.episodes.envs import AtariEnv
 
         return isinstance(self.evaluator.env, AtariEnv)
 
@@ -98,13 +98,13 @@ class CheckpointPlayer:
 
         The episode is exactly an evaluation episode (sign 0) of Evaluator.evaluate.
         """
-        from common.tasks import Task
+        from common.algorithm.tasks import Task
 
         ev = self.evaluator
         task = Task(0, 0, 0, int(seed))
         if on_frame is None:
             return ev.evaluate(self.theta, task, self.config.strategy.sigma)
-        from common.envs import AtariEnv
+        from common.episodes.envs import AtariEnv
 
         env = ev.env
         if not isinstance(env, AtariEnv):

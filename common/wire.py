@@ -67,25 +67,24 @@ from typing import Annotated, Any, ClassVar, Final, NamedTuple, Self, get_type_h
 import msgpack
 import numpy as np
 
-from common.tasks import Phase, Task
+from common.algorithm.tasks import Phase, Task
+from common.limits import (
+    BC_DTYPES,
+    ID_PATTERN,
+    MAX_BC_DIM,
+    MAX_BC_STEPS,
+    MAX_INT,
+    MAX_K,
+    MAX_TASKS,
+    MAX_THETA,
+    RUN_ID_PATTERN,
+)
 
 SCHEMA_VERSION: Final = 1
 """Version written in every message as ``v``; a decoder accepts only this version."""
 
 MAX_PAYLOAD: Final = 256 * 2**20
 """Largest encoded message in bytes (zenoh's default max_message_size is 1 GiB)."""
-
-MAX_THETA: Final = 50_000_000
-"""Largest parameter vector θ (float32 entries) a Job may carry."""
-
-MAX_BC_STEPS: Final = 100_000
-"""Most rows (time steps) of a 2-D BC, or entries of a 1-D BC."""
-
-MAX_BC_DIM: Final = 1024
-"""Most columns of a 2-D BC (Atari RAM has 128)."""
-
-MAX_TASKS: Final = 100_000
-"""Most tasks in one Job."""
 
 MAX_CLAIM: Final = 1024
 """Most tasks one Claim may ask for and one Grant may hand out."""
@@ -112,9 +111,6 @@ BUSY: Final = "busy"
 RUN_OVER: Final = "run over"
 """First words of the master's Error answer on job/current once the run has ended."""
 
-MAX_K: Final = 10_000
-"""Largest k for k-nearest-neighbour novelty."""
-
 MAX_LAST_RETURNS: Final = 64
 """Most recent returns one Status may list."""
 
@@ -124,17 +120,8 @@ MAX_TEXT: Final = 4096
 MAX_NDIM: Final = 8
 """Most dimensions of any array on the wire."""
 
-MAX_INT: Final = 2**63 - 1
-"""Largest integer on the wire: ids, counters and seeds fit an int64."""
-
 MAX_CONFIG_DEPTH: Final = 16
 """Deepest nesting allowed inside Spec.config."""
-
-RUN_ID_PATTERN: Final = r"[A-Za-z0-9_-]{1,64}"
-"""Run ids: one key-expression chunk, no wildcards, no dots."""
-
-ID_PATTERN: Final = r"[A-Za-z0-9_.-]{1,128}"
-"""Worker ids and liveliness ids (dots allowed, for host names)."""
 
 ROLES: Final = ("master", "archive", "worker")
 """Roles that declare liveliness tokens."""
@@ -153,8 +140,6 @@ _DTYPES: Final[dict[str, np.dtype]] = {
     "float32": np.dtype("<f4"),
     "float64": np.dtype("<f8"),
 }
-BC_DTYPES: Final = frozenset({"uint8", "float32", "float64"})
-"""Wire dtypes a BC may have (also the archive file's allow-list)."""
 _ARRAY_KEYS: Final = frozenset({"dtype", "shape", "data", "z", "delta"})
 
 

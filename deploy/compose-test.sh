@@ -198,7 +198,7 @@ archive_volume=$("$DOCKER" volume ls -q --filter "label=com.docker.compose.proje
   --entrypoint python "$NSRES_IMAGE" -c "
 import csv, sys, tomllib
 from pathlib import Path
-from common.checkpoint import load_checkpoint
+from common.storage.checkpoint import load_checkpoint
 
 gens = $GENERATIONS
 def check(run):

@@ -33,7 +33,7 @@ from typing import Final
 
 from common.bus import ZenohArgsError, check_endpoint
 from common.config import Config
-from common.runfiles import RunFiles
+from common.storage.runfiles import RunFiles
 from services.processes import cli_argv, router, spawn, stop
 
 log = logging.getLogger("nsres.run")

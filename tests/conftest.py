@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 
 from common.config import Config, load_config
-from common.experiment import reference_batch
+from common.episodes.setup import reference_batch
 
 IN_PROCESS_MODULES = frozenset(
     {"test_master.py", "test_tools.py", "test_archive_service.py", "test_worker_loop.py"}

@@ -5,7 +5,7 @@ It learns the run from the master's spec (or ``--run``), opens its archive.bin
 (``<data>/<run>/archive/``, or ``archive-NAME/`` for ``--replica NAME``), reloading every BC
 recorded before a restart, and serves four queryables: novelty against a versioned snapshot,
 add (acknowledged only after the BC is on disk), info, and records (peer replicas catching up
-fetch from it). The maths and the storage are ``common.archive``.
+fetch from it). The maths and the storage are ``common.storage.archive``.
 
 Replicas. Several replicas may serve one run; each holds the whole archive. The master sends
 every add to all of them and counts it done once every live replica (liveliness token) has
@@ -38,9 +38,9 @@ import torch
 import zenoh
 
 from common import wire
-from common.archive import Archive, ArchiveError, ArchiveFileError, replica_dir
 from common.bus import MAX_ARRAYS_PAYLOAD, ArchiveBus, ObserverBus, limit_rx, open_session
 from common.config import Config
+from common.storage.archive import Archive, ArchiveError, ArchiveFileError, replica_dir
 from services.signals import Shutdown
 
 log = logging.getLogger("nsres.archive")

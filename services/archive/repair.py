@@ -21,8 +21,8 @@ import sys
 import time
 from pathlib import Path
 
-from common.archive import Salvage, read_all, salvage, try_lock
-from common.runfiles import free_path, fsync_dir, replace_durably
+from common.storage.archive_file import Salvage, read_all, salvage, try_lock
+from common.storage.runfiles import free_path, fsync_dir, replace_durably
 
 PROG = "nsres archive-repair"
 
@@ -80,7 +80,7 @@ def checkpoint_note(path: Path, kept: int) -> str | None:
     latest = path.parent.parent / "checkpoints" / "latest.pt"
     if path.name != "archive.bin" or not latest.is_file():
         return None
-    from common.checkpoint import CheckpointError, load_checkpoint
+    from common.storage.checkpoint import CheckpointError, load_checkpoint
 
     try:
         state, _ = load_checkpoint(latest)

@@ -19,12 +19,12 @@ import numpy as np
 from services.bench.report import BenchSettings, Figure, at_most
 
 if TYPE_CHECKING:
-    from common.archive import Archive
+    from common.storage.archive import Archive
 
 
 def ram_trajectories(count: int, steps: int) -> list[np.ndarray]:
     """Real Frostbite RAM, one row per agent step, from biased random play (games chained)."""
-    from common.envs import AtariEnv
+    from common.episodes.envs import AtariEnv
 
     env = AtariEnv("frostbite")
     out = []
@@ -71,7 +71,7 @@ def build_archive(
 ) -> tuple[Archive, Callable[[], np.ndarray]]:
     """An archive of ``entries`` lineage BCs of up to ``steps`` steps (on disk under path if
     given), and the maker of more BCs like them (queries)."""
-    from common.archive import Archive
+    from common.storage.archive import Archive
 
     pool = ram_trajectories(3, steps + 500)
     make = lineage_archive(pool, steps, seed=1)
@@ -94,7 +94,7 @@ def _fast_ms(archive: Archive, queries: list[np.ndarray]) -> list[float]:
 
 def _plain_ms(archive: Archive, queries: list[np.ndarray]) -> list[float]:
     """Milliseconds of each query on the plain loop, whose answers must be the index's."""
-    from common.novelty import sequence_novelty
+    from common.algorithm.novelty import sequence_novelty
 
     plain = []
     for query in queries:

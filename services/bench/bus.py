@@ -26,9 +26,9 @@ if TYPE_CHECKING:
 def _train_job(run: str) -> wire.Job:
     """A paper-size train job: θ of the Frostbite network, 1000 mirrored tasks."""
     from common import wire
+    from common.algorithm.tasks import Phase
     from common.config import load_config
-    from common.experiment import num_params
-    from common.tasks import Phase
+    from common.episodes.setup import num_params
 
     rng = np.random.default_rng(0)
     theta = rng.standard_normal(num_params(load_config("frostbite-lid")), dtype=np.float32)

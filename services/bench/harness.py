@@ -84,7 +84,7 @@ def wait_alive(session: Any, run: str, alive: tuple[str, str], timeout: float, l
 def real_bc(limit: int) -> tuple[dict, int]:
     """A packed RAM BC of real Frostbite play of at most limit steps, and its length."""
     from common import wire
-    from common.envs import AtariEnv
+    from common.episodes.envs import AtariEnv
 
     env, rng = AtariEnv("frostbite"), np.random.default_rng(0)
     env.reset(0)
@@ -241,7 +241,7 @@ class FakeWorker:
 
     def _scores(self, job: wire.Job, task_id: int) -> tuple[float, float]:
         """KNN and LID: the archive's answer for a train task when asked to, else made up."""
-        from common.tasks import Phase
+        from common.algorithm.tasks import Phase
 
         if self.query_novelty and job.phase == Phase.TRAIN:
             return self._novelty(job)

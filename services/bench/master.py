@@ -63,7 +63,7 @@ def bench_config(settings: BenchSettings, run: str, overrides: dict, generations
 
 def write_preset(settings: BenchSettings, config: Config) -> tuple[Path, Path]:
     """The run's log folder with its config.toml; the config's and the probe output's paths."""
-    from common.runfiles import to_toml
+    from common.storage.runfiles import to_toml
 
     logs = settings.root / "logs" / config.run.run_id
     logs.mkdir(parents=True, exist_ok=True)
@@ -80,8 +80,8 @@ def start_probe(endpoint: str, preset: Path, out: Path, log_file: Path) -> subpr
 
 def serve_archive(session: Any, run: str, path: Path) -> ArchiveBus:
     """The archive service, in this process."""
-    from common.archive import Archive
     from common.bus import ArchiveBus
+    from common.storage.archive import Archive
     from services.archive.main import ArchiveService
 
     archive = ArchiveService(run, Archive(path))

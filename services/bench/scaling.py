@@ -39,7 +39,7 @@ def _scaling_config(settings: BenchSettings, workers: int, repeat: int) -> Confi
 
 def run_cluster(config: Config, workers: int, root: Path) -> list[dict]:
     """Router, archive, master and workers as real processes; the master's metrics rows."""
-    from common.runfiles import RunFiles, to_toml
+    from common.storage.runfiles import RunFiles, to_toml
 
     files = RunFiles(Path(config.run.out_dir) / config.run.run_id)
     logs = root / "logs" / config.run.run_id

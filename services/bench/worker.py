@@ -31,10 +31,10 @@ def _worker_setup() -> tuple[Any, Any, Any, np.ndarray, Iterator[Any]]:
     import cv2
     import torch
 
+    from common.algorithm.noise import NoiseTable
     from common.config import load_config
-    from common.experiment import initial_thetas, reference_batch
-    from common.noise import NoiseTable
-    from common.rollout import Evaluator, Task
+    from common.episodes.rollout import Evaluator, Task
+    from common.episodes.setup import initial_thetas, reference_batch
 
     torch.set_num_threads(1)
     cv2.setNumThreads(1)
@@ -123,8 +123,8 @@ def _network_state(config: Any, ref: np.ndarray, theta: np.ndarray, rng: Any) ->
     """A forward pass of its own with θ loaded, and 500 observations of random play."""
     from numpy.lib.stride_tricks import sliding_window_view
 
-    from common.fast_policy import AtariForward
-    from common.rollout import env_from_config, policy_from_config
+    from common.episodes.fast_policy import AtariForward
+    from common.episodes.rollout import env_from_config, policy_from_config
 
     env = env_from_config(config)
     policy = policy_from_config(config, env, ref)
@@ -158,8 +158,8 @@ def _blocks() -> tuple[dict[str, tuple[Block, dict]], dict]:
     import gymnasium as gym
     from gymnasium.wrappers import AtariPreprocessing, FrameStackObservation
 
-    from common.policy import AtariNet, Policy
-    from common.rollout import env_from_config
+    from common.episodes.policy import AtariNet, Policy
+    from common.episodes.rollout import env_from_config
 
     config, ref, evaluator, theta, tasks = _worker_setup()
     ale_py.ALEInterface.setLoggerMode(ale_py.LoggerMode.Error)

@@ -7,7 +7,7 @@
   min–max normalised to [0, 1], one panel per group (Fig. 8, §5.3.3).
 
 Legends sit outside the axes, so they never hide a curve. The numbers come from
-``common.analysis``; this module only draws (Agg backend, no display).
+``common.analysis.runs``; this module only draws (Agg backend, no display).
 """
 
 from __future__ import annotations
@@ -20,7 +20,7 @@ from pathlib import Path
 from types import ModuleType
 from typing import TYPE_CHECKING
 
-from common.analysis import SCORE_COLUMNS, Group, load_groups, novelty_curves, score_band
+from common.analysis.runs import SCORE_COLUMNS, Group, load_groups, novelty_curves, score_band
 
 if TYPE_CHECKING:
     from matplotlib.axes import Axes

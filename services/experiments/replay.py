@@ -130,8 +130,8 @@ def annotate(rgb: np.ndarray, scale: int, text: str) -> np.ndarray:
 
 def _player(args: argparse.Namespace) -> CheckpointPlayer:
     """The checkpoint player the arguments name (errors become SystemExit messages)."""
-    from common.checkpoint import CheckpointError
     from common.playback import CheckpointPlayer
+    from common.storage.checkpoint import CheckpointError
 
     try:
         return CheckpointPlayer(args.run, args.checkpoint, args.parent)

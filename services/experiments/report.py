@@ -14,7 +14,7 @@ import argparse
 import csv
 import sys
 
-from common.analysis import (
+from common.analysis.runs import (
     SCORE_COLUMNS,
     default_threshold,
     load_groups,

@@ -30,11 +30,8 @@ from pathlib import Path
 
 import numpy as np
 
-from common.analysis import load_run
-from common.bus import ZenohArgsError, check_endpoint
-from common.config import Config, ConfigError, load_config, parse_overrides
-from common.runfiles import RunFiles
-from common.sweeps import (
+from common.analysis.runs import load_run
+from common.analysis.sweeps import (
     RunStatus,
     config_difference,
     parse_int_list,
@@ -42,6 +39,9 @@ from common.sweeps import (
     run_status,
     sweep_configs,
 )
+from common.bus import ZenohArgsError, check_endpoint
+from common.config import Config, ConfigError, load_config, parse_overrides
+from common.storage.runfiles import RunFiles
 from services.cli import whole_number
 from services.launcher import ExternalBus
 

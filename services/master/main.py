@@ -1,8 +1,9 @@
 """Master: Algorithm 1 over the bus (parent selection, dispatch, collection, update, archive).
 
-The algorithm itself is ``common.algorithm``; this module only supplies a backend that
-publishes jobs, leases tasks to the workers that claim them (``common.taskboard``), collects
-results, queries the archive service, and writes metrics and a checkpoint every generation.
+The algorithm itself is ``common.algorithm.loop``; this module only supplies a backend that
+publishes jobs, leases tasks to the workers that claim them
+(``common.protocols.taskboard``), collects results, queries the archive service, and writes
+metrics and a checkpoint every generation.
 
 Who is believed.  Tasks go only to workers that hold a liveliness token and have not been
 caught lying; a result counts only from the worker that holds the task's lease, on its own
@@ -32,20 +33,20 @@ import numpy as np
 import zenoh
 
 from common import wire
-from common.algorithm import Outcome, initialise, run_generation
-from common.bc import make_recorder
+from common.algorithm.loop import Outcome, initialise, run_generation
+from common.algorithm.noise import NoiseTable
+from common.algorithm.strategy import State
+from common.algorithm.tasks import Phase, Task
 from common.bus import MasterBus, limit_rx, open_session
-from common.checkpoint import load_checkpoint, save_checkpoint
 from common.config import Config, ConfigError
-from common.envs import Env
-from common.experiment import initial_thetas, reference_batch
-from common.noise import NoiseTable
-from common.policy import Policy
-from common.rollout import Evaluator, env_from_config, policy_from_config
-from common.runfiles import RunFiles
-from common.strategy import State
-from common.taskboard import ARBITER, TaskBoard
-from common.tasks import Phase, Task
+from common.episodes.bc import make_recorder
+from common.episodes.envs import Env
+from common.episodes.policy import Policy
+from common.episodes.rollout import Evaluator, env_from_config, policy_from_config
+from common.episodes.setup import initial_thetas, reference_batch
+from common.protocols.taskboard import ARBITER, TaskBoard
+from common.storage.checkpoint import load_checkpoint, save_checkpoint
+from common.storage.runfiles import RunFiles
 from services.master.tensorboard import tensorboard_scalars
 from services.signals import Shutdown
 

@@ -46,10 +46,10 @@ import torch
 import zenoh
 
 from common import wire
+from common.algorithm.tasks import Phase, Task
 from common.bus import WorkerBus, open_session, says_done
 from common.config import Config
-from common.rollout import EpisodeResult, Evaluator
-from common.tasks import Phase, Task
+from common.episodes.rollout import EpisodeResult, Evaluator
 from services.signals import Shutdown
 
 log = logging.getLogger("nsres.worker")

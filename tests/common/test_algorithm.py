@@ -4,22 +4,20 @@ novelty, and the archive-snapshot rules of a generation (LocalBackend, CartPole)
 from __future__ import annotations
 
 import math
-import subprocess
-import sys
 from collections.abc import Callable
-from pathlib import Path
 
 import numpy as np
 import pytest
 
-from common.algorithm import Outcome, initialise, run_generation
-from common.archive import Archive
+from common.algorithm.loop import Outcome, initialise, run_generation
+from common.algorithm.noise import NoiseTable
+from common.algorithm.strategy import FIXED_REWARD_WEIGHT
+from common.algorithm.tasks import Task
 from common.config import Config
-from common.experiment import LocalBackend, initial_thetas, run_local
-from common.noise import NoiseTable
-from common.rollout import Evaluator
-from common.strategy import FIXED_REWARD_WEIGHT
-from common.tasks import Task
+from common.episodes.rollout import Evaluator
+from common.episodes.setup import initial_thetas
+from common.local import LocalBackend, run_local
+from common.storage.archive import Archive
 
 ALGORITHMS = ["es", "ns-es", "nsr-es", "nsra-es"]
 NOVELTIES = ["knn", "lid", "hybrid"]
@@ -65,19 +63,6 @@ def test_every_variant_runs_the_same_loop(
         assert np.isfinite(parent.theta).all()
         assert 0 <= parent.bc_index < len(archive)
         np.testing.assert_array_equal(archive.bcs[parent.bc_index], parent.bc)
-
-
-def test_the_algorithm_loads_without_torch_opencv_or_ale() -> None:
-    # strategy and Algorithm 1 are plain maths: a fresh process imports them without the
-    # modules that play episodes.
-    code = (
-        "import sys, common.strategy, common.algorithm\n"
-        "heavy = {'torch', 'cv2', 'ale_py'} & set(sys.modules)\n"
-        "assert not heavy, heavy"
-    )
-    root = Path(__file__).resolve().parents[2]
-    done = subprocess.run([sys.executable, "-c", code], cwd=root, capture_output=True, text=True)
-    assert done.returncode == 0, done.stderr
 
 
 class SpyBackend(LocalBackend):

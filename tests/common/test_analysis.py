@@ -1,4 +1,4 @@
-"""Grouping, labels and the comparison rows of common.analysis, on hand-made run folders.
+"""Grouping, labels and the comparison rows of common.analysis.runs, on hand-made run folders.
 
 Each run folder holds a config.toml written as a real run writes it and a small metrics.csv
 written here with the csv module, holding only the columns the analysis reads.
@@ -12,9 +12,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from common import analysis
+from common.analysis import runs as analysis
 from common.config import load_config
-from common.runfiles import RunFiles
+from common.storage.runfiles import RunFiles
 
 
 def fake_run(

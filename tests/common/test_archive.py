@@ -9,8 +9,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from common.archive import Archive, ArchiveError
-from common.novelty import sequence_novelty
+from common.algorithm.novelty import sequence_novelty
+from common.storage.archive import Archive, ArchiveError
 
 
 def ram_bcs(n: int, seed: int = 0) -> list[np.ndarray]:

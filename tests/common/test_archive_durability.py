@@ -12,7 +12,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from common.archive import Archive, ArchiveError, ArchiveFileError, _encode
+from common.storage.archive import Archive, ArchiveError, ArchiveFileError
+from common.storage.archive_file import encode_record
 
 
 def ram_bcs(n: int, seed: int = 0) -> list[np.ndarray]:
@@ -104,7 +105,7 @@ def test_a_valid_record_of_a_dtype_no_bc_has_stops_the_open(tmp_path: Path) -> N
     filled(tmp_path, 2)
     file = tmp_path / "archive.bin"
     end = file.stat().st_size
-    file.write_bytes(file.read_bytes() + _encode(2, np.zeros((3, 128), np.int64)))
+    file.write_bytes(file.read_bytes() + encode_record(2, np.zeros((3, 128), np.int64)))
     blob = file.read_bytes()
     with pytest.raises(ArchiveFileError, match="does not decode") as raised:
         Archive(tmp_path)

@@ -9,12 +9,12 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from common.bc import EnvBehaviour, FinalObservation, RamFinal, RamSequence, make_recorder
+from common.algorithm.tasks import Task
 from common.config import BCKind, load_config
-from common.envs import AtariEnv, GymEnv
-from common.experiment import initial_thetas
-from common.rollout import Evaluator
-from common.tasks import Task
+from common.episodes.bc import EnvBehaviour, FinalObservation, RamFinal, RamSequence, make_recorder
+from common.episodes.envs import AtariEnv, GymEnv
+from common.episodes.rollout import Evaluator
+from common.episodes.setup import initial_thetas
 
 TASK = Task(0, 321, -1, 2024)
 SIGMA = 0.02

@@ -9,13 +9,14 @@ import numpy as np
 import pytest
 import torch
 
-from common.algorithm import run_generation
-from common.archive import Archive
-from common.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
-from common.experiment import LocalBackend, reference_batch, run_local
-from common.noise import NoiseTable
-from common.rollout import Evaluator
-from common.strategy import State, init
+from common.algorithm.loop import run_generation
+from common.algorithm.noise import NoiseTable
+from common.algorithm.strategy import State, init
+from common.episodes.rollout import Evaluator
+from common.episodes.setup import reference_batch
+from common.local import LocalBackend, run_local
+from common.storage.archive import Archive
+from common.storage.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 
 
 def assert_same_value(a, b, where: str) -> None:

@@ -7,7 +7,7 @@ import gymnasium as gym
 import numpy as np
 import pytest
 
-from common.envs import AtariEnv, GymEnv, atari_game, make_env
+from common.episodes.envs import AtariEnv, GymEnv, atari_game, make_env
 
 
 @pytest.fixture(scope="module")

@@ -13,16 +13,16 @@ import numpy as np
 import pytest
 import torch
 
-from common.archive import Archive
+from common.algorithm.noise import NoiseTable
+from common.algorithm.novelty import sequence_novelty
+from common.algorithm.tasks import Task
 from common.config import Config
-from common.experiment import initial_thetas
-from common.fast_policy import AtariForward
-from common.noise import NoiseTable
-from common.novelty import sequence_novelty
-from common.policy import AtariNet, Policy
-from common.rollout import EpisodeResult, Evaluator
-from common.sequence_index import SequenceIndex
-from common.tasks import Task
+from common.episodes.fast_policy import AtariForward
+from common.episodes.policy import AtariNet, Policy
+from common.episodes.rollout import EpisodeResult, Evaluator
+from common.episodes.setup import initial_thetas
+from common.storage.archive import Archive
+from common.storage.sequence_index import SequenceIndex
 from common.threads import one_torch_thread
 
 # --- the worker's forward pass ------------------------------------------------------------

@@ -1,4 +1,4 @@
-"""The deceptive maze (common/maze.py): geometry, the trap, determinism, registration, the
+"""The deceptive maze (common/episodes/maze.py): geometry, the trap, determinism, registration, the
 env-behaviour BC, the exploration measures, the presets, and one tiny run end to end.
 """
 
@@ -13,16 +13,20 @@ import gymnasium as gym
 import numpy as np
 import pytest
 
-from common import maze
-from common.archive import Archive
-from common.bc import EnvBehaviour, make_recorder
+from common.algorithm.tasks import Task
+from common.analysis import maze as maze_analysis
 from common.config import BCKind, load_config
-from common.envs import GymEnv, make_env
-from common.experiment import initial_thetas, run_local
-from common.rollout import Evaluator, env_from_config
-from common.runfiles import RunFiles
-from common.tasks import Task
+from common.episodes import maze
+from common.episodes.bc import EnvBehaviour, make_recorder
+from common.episodes.envs import GymEnv, make_env
+from common.episodes.rollout import Evaluator, env_from_config
+from common.episodes.setup import initial_thetas
+from common.local import run_local
+from common.storage.archive import Archive
+from common.storage.runfiles import RunFiles
 from common.wire import pack_bc, unpack_bc
+from services.bench.maze import benchmark
+from services.experiments.maze_figure import draw
 
 ARMS = {
     "maze-es": ("es", "knn"),
@@ -143,7 +147,10 @@ def test_registered_id_works_through_gym_make_env_and_a_config() -> None:
 
 
 def test_a_fresh_process_can_make_the_env_without_importing_the_maze() -> None:
-    code = "from common.envs import make_env; print(make_env('nsres/HardMaze-v0').num_actions)"
+    code = (
+        "from common.episodes.envs import make_env; "
+        "print(make_env('nsres/HardMaze-v0').num_actions)"
+    )
     root = Path(__file__).resolve().parents[2]
     out = subprocess.run(
         [sys.executable, "-c", code], cwd=root, capture_output=True, text=True, check=True
@@ -171,16 +178,16 @@ def test_env_behaviour_needs_an_env_that_has_one() -> None:
 
 def test_coverage_counts_distinct_grid_cells() -> None:
     points = np.array([[0.1, 0.1], [0.9, 0.9], [5.5, 5.5], [10.0, 10.0], [9.99, 9.99]])
-    assert maze.coverage(points, cells=10) == pytest.approx(3 / 100)
-    assert maze.coverage(points, cells=2) == pytest.approx(2 / 4)
-    assert maze.coverage(np.zeros((0, 2))) == 0.0
+    assert maze_analysis.coverage(points, cells=10) == pytest.approx(3 / 100)
+    assert maze_analysis.coverage(points, cells=2) == pytest.approx(2 / 4)
+    assert maze_analysis.coverage(np.zeros((0, 2))) == 0.0
 
 
 def test_spread_is_the_mean_pairwise_distance() -> None:
-    assert maze.spread(np.array([[0.0, 0.0], [3.0, 4.0]])) == pytest.approx(5.0)
+    assert maze_analysis.spread(np.array([[0.0, 0.0], [3.0, 4.0]])) == pytest.approx(5.0)
     square = np.array([[0.0, 0.0], [1.0, 0.0], [0.0, 1.0], [1.0, 1.0]])
-    assert maze.spread(square) == pytest.approx((4 * 1.0 + 2 * math.sqrt(2)) / 6)
-    assert maze.spread(np.array([[2.0, 2.0]])) == 0.0
+    assert maze_analysis.spread(square) == pytest.approx((4 * 1.0 + 2 * math.sqrt(2)) / 6)
+    assert maze_analysis.spread(np.array([[2.0, 2.0]])) == 0.0
 
 
 def test_presets_differ_only_in_algorithm_and_novelty() -> None:
@@ -209,30 +216,34 @@ def test_a_tiny_run_end_to_end(tmp_path) -> None:
     state = run_local(config, lambda _, row: files.append_metrics(row), archive)
     archive.close()
     assert state.generation == 3
-    points = maze.archive_points(files.root)
+    points = maze_analysis.archive_points(files.root)
     assert points.shape == (config.strategy.meta_population + 3, 2)
-    summary = maze.summarise_run(files.root)
+    summary = maze_analysis.summarise_run(files.root)
     assert summary.generations == 3 and summary.seed == 1
     assert 0.0 < summary.coverage <= 1.0 and summary.spread >= 0.0
     assert summary.success == (summary.first_success is not None)
-    maze.draw({"NSR-ES (KNN)": [points], "again": [points, points[:2]]}, tmp_path / "m.png")
+    draw({"NSR-ES (KNN)": [points], "again": [points, points[:2]]}, tmp_path / "m.png")
     assert (tmp_path / "m.png").stat().st_size > 1000
 
 
 def test_benchmark_reports_steps_per_second() -> None:
-    raw = maze.benchmark(20_000)
-    wrapped = maze.benchmark(20_000, wrapped=True)
+    raw = benchmark(20_000)
+    wrapped = benchmark(20_000, wrapped=True)
     print(f"maze env: {raw:,.0f} steps/s alone, {wrapped:,.0f} through gym.make and GymEnv")
     assert raw > 0 and wrapped > 0
 
 
 def test_summarise_arm_on_hand_made_runs() -> None:
-    def run(seed: int, first: int | None, cover: float, spread: float) -> maze.RunSummary:
-        return maze.RunSummary(f"r{seed}", seed, 60, first is not None, first, 1.0, cover, spread)
+    def run(seed: int, first: int | None, cover: float, spread: float) -> maze_analysis.RunSummary:
+        return maze_analysis.RunSummary(
+            f"r{seed}", seed, 60, first is not None, first, 1.0, cover, spread
+        )
 
-    row = maze.summarise_arm([run(2, 30, 0.2, 5.0), run(0, None, 0.1, 3.0), run(1, 10, 0.3, 4.0)])
+    row = maze_analysis.summarise_arm(
+        [run(2, 30, 0.2, 5.0), run(0, None, 0.1, 3.0), run(1, 10, 0.3, 4.0)]
+    )
     assert row["successes"] == 2 and row["success_rate"] == pytest.approx(2 / 3)
     assert row["median_generations"] == 20.0 and row["generations_to_goal"] == [10, 30]
     assert row["coverage_mean"] == pytest.approx(0.2) and row["coverage_sd"] == pytest.approx(0.1)
     assert row["spread_mean"] == pytest.approx(4.0) and row["seeds"] == [0, 1, 2]
-    assert math.isnan(maze.summarise_arm([run(0, None, 0.1, 3.0)])["median_generations"])
+    assert math.isnan(maze_analysis.summarise_arm([run(0, None, 0.1, 3.0)])["median_generations"])

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from common.noise import NoiseTable
+from common.algorithm.noise import NoiseTable
 
 
 def test_same_seed_same_table_other_seed_other_table() -> None:

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 from sklearn.neighbors import NearestNeighbors
 
-from common.novelty import (
+from common.algorithm.novelty import (
     euclidean_distances,
     hybrid_novelty,
     knn_novelty,
@@ -23,7 +23,7 @@ from common.novelty import (
     sequence_distance_matrix,
     sequence_novelty,
 )
-from common.shaping import centered_ranks
+from common.algorithm.shaping import centered_ranks
 
 # --- plain reference implementations -------------------------------------------------------
 

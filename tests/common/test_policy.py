@@ -10,9 +10,9 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from common.envs import AtariEnv
-from common.experiment import num_params
-from common.policy import AtariNet, MlpNet, Policy, VirtualBatchNorm
+from common.episodes.envs import AtariEnv
+from common.episodes.policy import AtariNet, MlpNet, Policy, VirtualBatchNorm
+from common.episodes.setup import num_params
 
 FROSTBITE_ACTIONS = 18
 

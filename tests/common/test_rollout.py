@@ -5,12 +5,12 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from common.bc import make_recorder
+from common.algorithm.noise import NoiseTable
+from common.algorithm.tasks import Task
 from common.config import Config
-from common.experiment import initial_thetas
-from common.noise import NoiseTable
-from common.policy import Policy
-from common.rollout import (
+from common.episodes.bc import make_recorder
+from common.episodes.policy import Policy
+from common.episodes.rollout import (
     EpisodeResult,
     Evaluator,
     collect_reference_batch,
@@ -18,7 +18,7 @@ from common.rollout import (
     policy_from_config,
     rollout,
 )
-from common.tasks import Task
+from common.episodes.setup import initial_thetas
 
 
 @pytest.fixture(scope="module")

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 
-from common.runfiles import RunFiles, fsync_dir, make_dirs, replace_durably
+from common.storage.runfiles import RunFiles, fsync_dir, make_dirs, replace_durably
 
 
 class Crash(Exception):

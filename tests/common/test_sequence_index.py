@@ -14,8 +14,8 @@ import numpy as np
 import pytest
 import torch
 
-from common.novelty import sequence_novelty
-from common.sequence_index import SequenceIndex, _inflation, _Search, _upper
+from common.algorithm.novelty import sequence_novelty
+from common.storage.sequence_index import SequenceIndex, _inflation, _Search, _upper
 
 # --- plain references and data --------------------------------------------------------------
 

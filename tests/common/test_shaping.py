@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from common.shaping import centered_ranks, combine_scores, weight_decay
+from common.algorithm.shaping import centered_ranks, combine_scores, weight_decay
 
 
 @pytest.mark.parametrize(

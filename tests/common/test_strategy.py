@@ -8,11 +8,11 @@ import math
 import numpy as np
 import pytest
 
-from common import strategy
+from common.algorithm import strategy
+from common.algorithm.noise import NoiseTable
+from common.algorithm.novelty import hybrid_novelty
+from common.algorithm.tasks import Task
 from common.config import Config, GradientScale, load_config
-from common.noise import NoiseTable
-from common.novelty import hybrid_novelty
-from common.tasks import Task
 
 
 def config(**overrides) -> Config:
@@ -558,8 +558,8 @@ def l2_share(scale: str) -> float:
             "policy.ref_batch_size": 2,
         },
     )
-    from common.experiment import initial_thetas
-    from common.policy import AtariNet, Policy
+    from common.episodes.policy import AtariNet, Policy
+    from common.episodes.setup import initial_thetas
 
     policy = Policy(AtariNet(18), True, np.zeros((2, 4, 84, 84), np.uint8))
     theta = initial_thetas(cfg, policy)[0]

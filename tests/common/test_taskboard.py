@@ -5,7 +5,7 @@ from __future__ import annotations
 import random
 import threading
 
-from common.taskboard import ARBITER, TaskBoard
+from common.protocols.taskboard import ARBITER, TaskBoard
 
 
 class FakeClock:

@@ -36,7 +36,7 @@ def test_every_run_folder_records_the_version_and_commit(tmp_path) -> None:
     import tomllib
 
     from common.config import load_config
-    from common.runfiles import RunFiles
+    from common.storage.runfiles import RunFiles
 
     files, config = RunFiles(tmp_path / "r1"), load_config("quickstart")
     files.create(config)

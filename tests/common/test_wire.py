@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from common import bus, wire
-from common.tasks import Phase, Task
+from common.algorithm.tasks import Phase, Task
 
 RUN = "run-1"
 RNG = np.random.default_rng(1234)
@@ -65,7 +65,7 @@ def result(**overrides: Any) -> wire.Result:
 
 
 def test_core_tasks_and_phases_travel_as_plain_ints_and_strings() -> None:
-    # common.tasks' Task and Phase are the wire's: a task is [task_id, noise_index, sign,
+    # common.algorithm.tasks' Task and Phase are the wire's: a task is [task_id, noise_index, sign,
     # episode_seed] (numpy ints as plain ints), a phase its value, byte for byte.
     theta = np.zeros(3, np.float32)
     tasks = [Task(0, np.int64(7), 1, 2**63 - 1), Task(1, 7, np.int8(-1), 5)]

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import sys
 
-from common.rollout import EpisodeResult, Evaluator
+from common.episodes.rollout import EpisodeResult, Evaluator
 
 LIE = 1000.0
 """What the liar adds to every return."""

@@ -20,9 +20,9 @@ import pytest
 import zenoh
 
 from common import bus
-from common.checkpoint import load_checkpoint
 from common.config import Config, load_config
-from common.runfiles import METRIC_FIELDS, RunFiles
+from common.storage.checkpoint import load_checkpoint
+from common.storage.runfiles import METRIC_FIELDS, RunFiles
 from services.processes import cli_argv, loopback_endpoint, spawn, stop
 
 TIMING_FIELDS = {"wall_s", "dropped_results", "reassigned_tasks", "verify_mismatches"}
@@ -58,7 +58,7 @@ class Cluster:
         self.logs = root / "logs"
         self.logs.mkdir(parents=True, exist_ok=True)
         self.preset = root / "preset.toml"
-        from common.runfiles import to_toml
+        from common.storage.runfiles import to_toml
 
         self.preset.write_text(to_toml(config.to_dict()))
         self.procs: dict[str, subprocess.Popen] = {}
@@ -175,12 +175,12 @@ def cluster_factory(tmp_path: Path) -> Iterator[Callable[..., Cluster]]:
 
 @pytest.fixture(scope="session")
 def reference_runs() -> Callable[[Config], tuple[list[dict[str, str]], list[np.ndarray]]]:
-    """In-process runs (common.experiment.run_local), memoised per config: the ground truth."""
+    """In-process runs (common.local.run_local), memoised per config: the ground truth."""
     cache: dict[str, tuple[list[dict[str, str]], list[np.ndarray]]] = {}
 
     def run(config: Config) -> tuple[list[dict[str, str]], list[np.ndarray]]:
-        from common.experiment import run_local
-        from common.runfiles import _cell
+        from common.local import run_local
+        from common.storage.runfiles import _cell
 
         key = repr(
             {k: v for k, v in config.to_dict().items() if k != "run"}

@@ -20,8 +20,9 @@ import numpy as np
 import pytest
 
 from common import wire
-from common.archive import Archive, ArchiveFileError, try_lock
 from common.bus import MasterBus
+from common.storage.archive import Archive, ArchiveFileError
+from common.storage.archive_file import try_lock
 from services.cli import main as nsres
 from tests.common.test_archive_durability import filled, flip, ram_bcs, same
 from tests.services.conftest import Cluster, wait_for
@@ -108,8 +109,8 @@ def test_repair_warns_when_the_checkpoint_needs_lost_bcs(
 ) -> None:
     import dataclasses
 
-    from common.checkpoint import save_checkpoint
-    from common.strategy import init
+    from common.algorithm.strategy import init
+    from common.storage.checkpoint import save_checkpoint
 
     run = tmp_path / "run"
     _, starts = filled(run / "archive", 6)

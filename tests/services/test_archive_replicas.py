@@ -18,7 +18,7 @@ import numpy as np
 import pytest
 
 from common import wire
-from common.archive import Archive, replica_dir
+from common.storage.archive import Archive, replica_dir
 from tests.services.conftest import Cluster, deterministic, wait_for
 from tests.services.test_cluster import ResultWatch
 

@@ -13,7 +13,7 @@ import pytest
 import zenoh
 
 from common import bus, wire
-from common.archive import Archive
+from common.storage.archive import Archive
 from services.archive import main as archive_main
 from services.archive.main import ArchiveService, no_peers
 from services.processes import router
@@ -202,7 +202,7 @@ def test_the_master_waits_for_every_live_replica(endpoint: str) -> None:
 def test_nsres_run_with_two_archives_starts_the_unnamed_replica_and_replica_2(
     tmp_path, cartpole_config, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    from common.runfiles import RunFiles
+    from common.storage.runfiles import RunFiles
     from services import launcher
 
     started: dict[str, list[str]] = {}

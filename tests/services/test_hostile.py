@@ -25,7 +25,7 @@ import numpy as np
 import zenoh
 
 from common import wire
-from common.archive import Archive
+from common.storage.archive import Archive
 from tests.services.conftest import Cluster, deterministic, wait_for
 
 CARTPOLE = {"env.id": "CartPole-v1"}

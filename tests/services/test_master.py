@@ -9,8 +9,8 @@ from __future__ import annotations
 import numpy as np
 
 from common import wire
+from common.algorithm.tasks import Phase, Task
 from common.config import load_config
-from common.tasks import Phase, Task
 from services.master.main import BusBackend, MasterSettings
 
 RUN = "master-status"

@@ -32,8 +32,8 @@ import pytest
 from _netns import Lab, lab_of, start_in
 from _sec_helpers import Procs, nsres, tiny_sweep, wait_for
 
-from common.checkpoint import load_checkpoint
-from common.runfiles import RunFiles
+from common.storage.checkpoint import load_checkpoint
+from common.storage.runfiles import RunFiles
 from tests.services.conftest import deterministic
 
 pytestmark = [pytest.mark.process, pytest.mark.root]

@@ -26,7 +26,7 @@ import pytest
 from common import bus
 from common.bus import ZenohArgsError
 from common.config import load_config
-from common.runfiles import RunFiles
+from common.storage.runfiles import RunFiles
 from services import launcher
 from services.processes import cli_argv, free_port, spawn
 from services.router import main as router

@@ -12,10 +12,10 @@ import pytest
 import zenoh
 
 from common import wire
+from common.algorithm.tasks import Phase
+from common.analysis.sweeps import parse_kinds, sweep_configs
 from common.bus import ZenohArgsError
 from common.config import ConfigError, NoveltyKind, load_config
-from common.sweeps import parse_kinds, sweep_configs
-from common.tasks import Phase
 from services import cli
 from services.experiments import sweep
 from services.launcher import ExternalBus, RunPlan
@@ -73,7 +73,7 @@ def test_connect_gives_the_archive_and_master_the_lab_router_and_no_local_worker
 
 
 def test_a_run_on_an_external_bus_starts_its_services_as_its_clients(tmp_path) -> None:
-    from common.runfiles import RunFiles
+    from common.storage.runfiles import RunFiles
 
     config = load_config("quickstart", {"run.run_id": "r", "run.out_dir": str(tmp_path)})
     plan = RunPlan(config, RunFiles(tmp_path / "r"), 0, [], "plain", "info",

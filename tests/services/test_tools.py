@@ -1,7 +1,7 @@
 """Experiment tools on tiny real runs: sweep, plot, report, eval, replay, TensorBoard.
 
 Once per module: a real 2-seed KNN sweep on CartPole (``nsres sweep``, real processes on a
-real router), two in-process LID runs of the same config (``common.experiment.run_local``,
+real router), two in-process LID runs of the same config (``common.local.run_local``,
 written like the master writes), and a one-generation Frostbite run for the video. Every
 number a command prints is checked against one computed here independently, from the CSV
 (via the csv module) or by running the Evaluator.
@@ -24,14 +24,16 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from common import analysis, sweeps
-from common.checkpoint import load_checkpoint, save_checkpoint
+from common.algorithm.noise import NoiseTable
+from common.algorithm.tasks import Task
+from common.analysis import runs as analysis
+from common.analysis import sweeps
 from common.config import Config, load_config
-from common.experiment import reference_batch, run_local
-from common.noise import NoiseTable
-from common.rollout import Evaluator
-from common.runfiles import RunFiles
-from common.tasks import Task
+from common.episodes.rollout import Evaluator
+from common.episodes.setup import reference_batch
+from common.local import run_local
+from common.storage.checkpoint import load_checkpoint, save_checkpoint
+from common.storage.runfiles import RunFiles
 from services import cli
 
 CARTPOLE = [

@@ -4,7 +4,7 @@
                                            [--out docs/results/maze] [--copy]
 
 For every arm (a maze-* preset), it reads each run's metrics.csv, config.toml and archive
-(common.maze.summarise_run) and writes ``table.md`` (per arm: success rate, median
+(common.analysis.maze.summarise_run) and writes ``table.md`` (per arm: success rate, median
 generations to the goal, coverage and spread with their spread over seeds) and
 ``final-positions.png`` (walls and every archived final position, one panel per arm).
 ``--copy`` also copies each run's metrics.csv and config.toml and the sweep CSVs into
@@ -20,7 +20,8 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[3]))
 
-from common import maze
+from common.analysis import maze
+from services.experiments.maze_figure import draw
 
 ARMS = {
     "maze-es": "ES",
@@ -84,7 +85,7 @@ def main() -> None:
     table = "\n".join(lines) + "\n\n" + "\n".join(per_run) + "\n"
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "table.md").write_text(table)
-    maze.draw(points, args.out / "final-positions.png")
+    draw(points, args.out / "final-positions.png")
     print(table)
     if args.copy:
         for arm in ARMS:

@@ -3,7 +3,7 @@ the observation scaling (env.scale_observations), over 10 seeds.
 
     python docs/results/mountaincar/compare.py > docs/results/mountaincar/compare.csv
 
-Each row is one in-process run (common.experiment.run_local's loop): population 20, 8
+Each row is one in-process run (common.local.run_local's loop): population 20, 8
 generations, an MLP with one hidden layer of 16, KNN novelty on the final (x, v), η 0.05,
 l2 0. "reached" means some episode of the run (training or evaluation) got to the flag.
 """
@@ -15,7 +15,7 @@ import itertools
 import sys
 
 from common.config import load_config
-from common.experiment import run_local
+from common.local import run_local
 
 BUDGET = {
     "env.id": "MountainCar-v0",

@@ -30,12 +30,12 @@ import argparse
 import numpy as np
 import torch
 
+from common.algorithm.noise import NoiseTable
+from common.algorithm.tasks import Task
 from common.config import load_config
-from common.experiment import initial_thetas, reference_batch
-from common.fast_policy import CERTIFY_MARGIN, AtariForward
-from common.noise import NoiseTable
-from common.rollout import Evaluator
-from common.tasks import Task
+from common.episodes.fast_policy import CERTIFY_MARGIN, AtariForward
+from common.episodes.rollout import Evaluator
+from common.episodes.setup import initial_thetas, reference_batch
 
 U16, U32, N_FC = 2.0**-11, 2.0**-24, 3872
 

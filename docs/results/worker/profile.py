@@ -28,13 +28,13 @@ import cv2
 import numpy as np
 import torch
 
+from common.algorithm.noise import NoiseTable
+from common.algorithm.tasks import Task
 from common.config import load_config
-from common.envs import AtariEnv
-from common.experiment import initial_thetas, reference_batch
-from common.fast_policy import AtariForward
-from common.noise import NoiseTable
-from common.rollout import Evaluator, env_from_config
-from common.tasks import Task
+from common.episodes.envs import AtariEnv
+from common.episodes.fast_policy import AtariForward
+from common.episodes.rollout import Evaluator, env_from_config
+from common.episodes.setup import initial_thetas, reference_batch
 
 
 def area_weights(source: int, target: int) -> tuple[np.ndarray, np.ndarray]:
@@ -78,7 +78,7 @@ class AreaResize:
     the transposed frame (term-major), the vertical pass gathers rows of ``buf``. On
     construction it checks itself against cv2.resize on random and few-valued frames; if
     they ever differ (another OpenCV), ``exact`` is False and calls go to cv2.resize.
-    (Tried in common/envs.py and reverted: not faster in the worker loop; kept here so the
+    (Tried in common/episodes/envs.py and reverted: not faster in the worker loop; kept here so the
     comparison can be re-run.)
     """
 

@@ -23,27 +23,22 @@ right, as in Lehman & Stanley's hard maze (whose walls are more numerous and dia
   as ``novelty.bc = "env-behaviour"`` (``auto`` chooses it for any env that offers one).
 
 ``register()`` makes ``gym.make("nsres/HardMaze-v0")`` work; importing this module calls it,
-and ``common.envs.GymEnv`` imports this module before every ``gym.make``, so the id works in
-every process that builds an env (master, workers, ``run_local``).
+and ``common.episodes.envs.GymEnv`` imports this module before every ``gym.make``, so the id
+works in every process that builds an env (master, workers, ``run_local``).
 
 Speed (``benchmark``, random actions, one core of the 2-vCPU Xeon KVM guest while a 2-worker
 Atari run and other tests shared the machine, load average 3–7): the env alone ≈ 270,000
 steps/s; through ``gym.make`` and ``GymEnv`` ≈ 145,000 steps/s. A whole rollout step costs
 ≈ 45–65 µs, ~32 of them the torch MLP's forward pass.
 
-The helpers at the end read a run's archive and score exploration: ``coverage`` (share of a
-grid's cells holding an archived final position) and ``spread`` (mean pairwise distance),
-``summarise_run`` for one run folder, and ``draw`` for a figure of walls and final positions.
+Reading a maze run's archive and scoring its exploration is ``common.analysis.maze``; its
+figure is ``services.experiments.maze_figure``; the speed above is ``services.bench.maze``.
 """
 
 from __future__ import annotations
 
-import csv
 import math
-import time
 from collections.abc import Iterable, Sequence
-from dataclasses import dataclass
-from pathlib import Path
 from typing import Any
 
 import gymnasium as gym
@@ -60,16 +55,8 @@ __all__ = [
     "TRAP",
     "WALLS",
     "HardMazeEnv",
-    "RunSummary",
-    "archive_points",
-    "benchmark",
-    "coverage",
     "crosses_wall",
-    "draw",
     "register",
-    "spread",
-    "summarise_arm",
-    "summarise_run",
 ]
 
 ENV_ID = "nsres/HardMaze-v0"
@@ -202,29 +189,12 @@ class HardMazeEnv(gym.Env):
 def register() -> None:
     """Register ENV_ID with gymnasium (idempotent)."""
     if ENV_ID not in gym.registry:
-        gym.register(ENV_ID, entry_point="common.maze:HardMazeEnv", max_episode_steps=HORIZON)
+        gym.register(
+            ENV_ID, entry_point="common.episodes.maze:HardMazeEnv", max_episode_steps=HORIZON
+        )
 
 
 register()
-
-
-def benchmark(steps: int = 200_000, seed: int = 0, wrapped: bool = False) -> float:
-    """Steps per second of the env under random actions (``wrapped``: via gym.make/GymEnv)."""
-    actions = np.random.default_rng(seed).uniform(-1, 1, (steps, 2)).astype(np.float32)
-    if wrapped:
-        from common.envs import GymEnv
-
-        env: Any = GymEnv(ENV_ID)
-        reset, step = (lambda: env.reset(seed)), env.step
-    else:
-        env = HardMazeEnv()
-        reset, step = (lambda: env.reset(seed=seed)), env.step
-    reset()
-    start = time.perf_counter()
-    for action in actions:
-        if step(action)[2]:
-            reset()
-    return steps / (time.perf_counter() - start)
 
 
 def _cross(o: Sequence[float], a: Sequence[float], b: Sequence[float]) -> float:
@@ -246,118 +216,5 @@ def crosses_wall(p: Sequence[float], q: Sequence[float], walls: Iterable[Segment
     return False
 
 
-def coverage(points: np.ndarray, cells: int = 10) -> float:
-    """Share of a cells × cells grid over the maze holding at least one point."""
-    pts = np.asarray(points, np.float64).reshape(-1, 2)
-    if pts.size == 0:
-        return 0.0
-    index = np.clip((pts / SIZE * cells).astype(np.int64), 0, cells - 1)
-    return len({(int(i), int(j)) for i, j in index}) / cells**2
-
-
-def spread(points: np.ndarray) -> float:
-    """Mean pairwise Euclidean distance of the points (0 for fewer than two)."""
-    pts = np.asarray(points, np.float64).reshape(-1, 2)
-    n = len(pts)
-    if n < 2:
-        return 0.0
-    dist = np.sqrt(((pts[:, None, :] - pts[None, :, :]) ** 2).sum(-1))
-    return float(dist.sum() / (n * (n - 1)))
-
-
-def archive_points(run_dir: str | Path) -> np.ndarray:
-    """Every archived BC of a maze run (runs/<id>/archive/) as an (n, 2) array, in order."""
-    from common.archive import Archive
-
-    archive = Archive(Path(run_dir) / "archive")
-    try:
-        return np.array([np.asarray(bc, np.float64).reshape(-1) for bc in archive.bcs])
-    finally:
-        archive.close()
-
-
-@dataclass(frozen=True)
-class RunSummary:
-    """One maze run: did an evaluation reach the goal, when, and how far it explored."""
-
-    run_id: str
-    seed: int
-    generations: int
-    success: bool
-    first_success: int | None
-    final_distance: float
-    coverage: float
-    spread: float
-
-
 SUCCESS_RETURN = _distance(*START) - GOAL_RADIUS
 """An evaluation return ≥ this means the episode ended at the goal (return = d0 − d_final)."""
-
-
-def summarise_run(run_dir: str | Path, cells: int = 10) -> RunSummary:
-    """Success, generation of the first evaluation at the goal, coverage and spread of a run."""
-    from common.runfiles import RunFiles
-
-    run_dir = Path(run_dir)
-    config = RunFiles(run_dir).load_config()
-    with open(run_dir / "metrics.csv", newline="") as f:
-        returns = [float(row["eval_return"]) for row in csv.DictReader(f)]
-    hits = [g for g, r in enumerate(returns, 1) if r >= SUCCESS_RETURN - 1e-4]
-    points = archive_points(run_dir)
-    return RunSummary(
-        run_id=run_dir.name,
-        seed=config.run.seed,
-        generations=len(returns),
-        success=bool(hits),
-        first_success=hits[0] if hits else None,
-        final_distance=float(_distance(*points[-1])) if len(points) else math.nan,
-        coverage=coverage(points, cells),
-        spread=spread(points),
-    )
-
-
-def summarise_arm(runs: Sequence[RunSummary]) -> dict[str, Any]:
-    """One arm's row: success rate, median generations to the goal, coverage and spread."""
-    firsts = sorted(r.first_success for r in runs if r.first_success is not None)
-    cover = np.array([r.coverage for r in runs])
-    spreads = np.array([r.spread for r in runs])
-    return {
-        "runs": len(runs),
-        "successes": len(firsts),
-        "success_rate": len(firsts) / len(runs) if runs else math.nan,
-        "median_generations": float(np.median(firsts)) if firsts else math.nan,
-        "generations_to_goal": firsts,
-        "coverage_mean": float(cover.mean()) if runs else math.nan,
-        "coverage_sd": float(cover.std(ddof=1)) if len(runs) > 1 else math.nan,
-        "spread_mean": float(spreads.mean()) if runs else math.nan,
-        "spread_sd": float(spreads.std(ddof=1)) if len(runs) > 1 else math.nan,
-        "seeds": sorted(r.seed for r in runs),
-    }
-
-
-def draw(arms: dict[str, Sequence[np.ndarray]], path: str | Path, columns: int = 3) -> None:
-    """One panel per arm: walls, start (square), goal (disc), trap (cross), archived finals."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    rows = max(1, math.ceil(len(arms) / columns))
-    fig, axes = plt.subplots(rows, columns, figsize=(3.2 * columns, 3.3 * rows), squeeze=False)
-    for ax in axes.flat[len(arms) :]:
-        ax.set_visible(False)
-    for ax, (name, runs) in zip(axes.flat, arms.items(), strict=False):
-        for (x0, y0), (x1, y1) in WALLS:
-            ax.plot((x0, x1), (y0, y1), color="black", linewidth=2)
-        for seed, pts in enumerate(runs):
-            pts = np.asarray(pts).reshape(-1, 2)
-            ax.scatter(pts[:, 0], pts[:, 1], s=6, alpha=0.6, label=f"run {seed}")
-        ax.add_patch(plt.Circle(GOAL, GOAL_RADIUS, color="green", alpha=0.4))
-        ax.plot(*START, marker="s", color="blue")
-        ax.plot(*TRAP, marker="x", color="red", markersize=8)
-        ax.set(title=name, xlim=(-0.3, SIZE + 0.3), ylim=(-0.3, SIZE + 0.3), aspect="equal")
-        ax.set_xticks([])
-        ax.set_yticks([])
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)

@@ -29,11 +29,11 @@ from typing import Any
 
 import numpy as np
 
+from common.algorithm.noise import NoiseTable
+from common.algorithm.novelty import hybrid_novelty
+from common.algorithm.shaping import combine_scores, weight_decay
+from common.algorithm.tasks import Task
 from common.config import Algorithm, Config, GradientScale, NoveltyKind
-from common.noise import NoiseTable
-from common.novelty import hybrid_novelty
-from common.shaping import combine_scores, weight_decay
-from common.tasks import Task
 
 __all__ = [
     "Parent",

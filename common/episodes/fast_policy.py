@@ -1,8 +1,8 @@
 """The fast paths of the Atari CNN (thesis §5.2.2): its VBN statistics pass and its
-per-step forward pass, each giving what ``common.policy``'s reference module gives.
+per-step forward pass, each giving what ``common.episodes.policy``'s reference module gives.
 
-``ReferencePass`` fixes the three VBN statistics of a freshly loaded θ from the reference
-batch (§4.3.1) on buffers kept per run; ``Policy.load`` runs it for every ``AtariNet``.
+(``ReferencePass``, the VBN statistics pass that ``Policy.load`` runs for every
+``AtariNet``, sits beside ``Policy`` in ``common.episodes.policy``.)
 
 ``AtariForward`` is the per-step path the workers use: the VBN affine (fixed for an episode)
 folded into the layer weights, the convolutions as three matrix products on preallocated
@@ -17,89 +17,19 @@ from __future__ import annotations
 
 import numpy as np
 import torch
-import torch.nn.functional as F
 from numpy.lib.stride_tricks import as_strided
 
-from common.policy import CONV1_PAD, CONV1_SIZE, CONV2_PAD, CONV2_SIZE, AtariNet, Policy
+from common.episodes.policy import (
+    CONV1_PAD,
+    CONV1_SIZE,
+    CONV2_PAD,
+    CONV2_SIZE,
+    AtariNet,
+    Policy,
+    conv_bias,
+)
 
-__all__ = ["AtariForward", "ReferencePass"]
-
-
-def _statistics(
-    x: torch.Tensor, dims: tuple[int, ...], scratch: torch.Tensor
-) -> tuple[torch.Tensor, torch.Tensor]:
-    """Mean and biased variance of x over dims (float32, cascaded sums), centred in scratch."""
-    mean = x.mean(dims, keepdim=True)
-    centred = torch.sub(x, mean, out=scratch)
-    return mean.flatten(), centred.mul_(centred).mean(dims)
-
-
-REFERENCE_CHUNK = 32
-"""Reference frames per conv2 product of the VBN pass: bounds its window copies."""
-
-
-def _bias(conv: torch.nn.Conv2d) -> torch.Tensor:
-    """A conv layer's bias (AtariNet's always have one)."""
-    if conv.bias is None:
-        raise ValueError("AtariNet's conv layers have biases")
-    return conv.bias
-
-
-class ReferencePass:
-    """The CNN's VBN statistics pass over a fixed reference batch, on buffers kept per run.
-
-    The same pass as a calibrating forward (§4.3.1) with the statistics taken where their
-    reductions are cheapest: conv1's in its NCHW output, the others as column means of a
-    channels-last layout in which conv2 is a matrix product over 4×4 windows of conv1's
-    output, zero-padded as SAME asks (its border is written once and stays zero).
-    """
-
-    def __init__(self, ref_batch: torch.Tensor) -> None:
-        self.frames = ref_batch.float() * (1.0 / 255.0)  # the CNN's input scaling, once
-        n = self.frames.shape[0]
-        side = CONV1_SIZE + sum(CONV2_PAD)
-        self.act1 = torch.zeros(n, side, side, 16)
-        self.interior = self.act1[
-            :, CONV2_PAD[0] : CONV2_PAD[0] + CONV1_SIZE, CONV2_PAD[0] : CONV2_PAD[0] + CONV1_SIZE
-        ]
-        self.act2 = torch.empty(n * CONV2_SIZE**2, 32)
-        self.flat2 = torch.empty(n, 32 * CONV2_SIZE**2)
-        self.act3 = torch.empty(n, 256)
-        self.scratch = torch.empty(n * CONV1_SIZE**2 * 16)
-
-    def _scratch(self, x: torch.Tensor) -> torch.Tensor:
-        """The scratch buffer's first x.numel() floats, shaped like x."""
-        return self.scratch[: x.numel()].view(x.shape)
-
-    def __call__(self, net: AtariNet) -> None:
-        """Fix net's three VBN statistics from the reference batch."""
-        n, cells = self.frames.shape[0], CONV2_SIZE**2
-        conv1 = F.conv2d(
-            self.frames, net.conv1.weight, net.conv1.bias, stride=4, padding=CONV1_PAD[0]
-        )
-        channels = conv1.view(n, 16, CONV1_SIZE**2)
-        net.vbn1.set_statistics(*_statistics(channels, (0, 2), self._scratch(channels)))
-        channels.mul_(net.vbn1.scale.view(1, 16, 1)).add_(net.vbn1.shift.view(1, 16, 1)).relu_()
-        self.interior.copy_(conv1.permute(0, 2, 3, 1))
-        weight2 = net.conv2.weight.permute(0, 2, 3, 1).reshape(32, 256).t()  # (ky, kx, in)
-        side = self.act1.shape[1]
-        for start in range(0, n, REFERENCE_CHUNK):
-            stop = min(n, start + REFERENCE_CHUNK)
-            block = self.act1[start:stop]
-            windows = block.as_strided(
-                (stop - start, CONV2_SIZE, CONV2_SIZE, 4, 4, 16),
-                (side * side * 16, 2 * side * 16, 32, side * 16, 16, 1),
-                block.storage_offset(),
-            )
-            rows = self.act2[start * cells : stop * cells]
-            torch.addmm(_bias(net.conv2), windows.reshape(-1, 256), weight2, out=rows)
-        net.vbn2.set_statistics(*_statistics(self.act2, (0,), self._scratch(self.act2)))
-        self.act2.mul_(net.vbn2.scale).add_(net.vbn2.shift).relu_()
-        self.flat2.view(n, 32, CONV2_SIZE, CONV2_SIZE).copy_(
-            self.act2.view(n, CONV2_SIZE, CONV2_SIZE, 32).permute(0, 3, 1, 2)
-        )
-        torch.addmm(net.fc.bias, self.flat2, net.fc.weight.t(), out=self.act3)
-        net.vbn3.set_statistics(*_statistics(self.act3, (0,), self._scratch(self.act3)))
+__all__ = ["AtariForward"]
 
 
 CERTIFY_MARGIN = 1e-3
@@ -185,10 +115,10 @@ class AtariForward:
             torch.from_numpy(np.ascontiguousarray(np.roll(base, r, axis=2).reshape(256, 16)))
             for r in range(4)
         ]
-        self._b1 = torch.from_numpy(_bias(net.conv1).numpy() * s1 + t1)
+        self._b1 = torch.from_numpy(conv_bias(net.conv1).numpy() * s1 + t1)
         w2 = net.conv2.weight.numpy().transpose(2, 3, 1, 0).reshape(256, 32) * s2
         self._w2 = torch.from_numpy(np.ascontiguousarray(w2))
-        self._b2 = torch.from_numpy(_bias(net.conv2).numpy() * s2 + t2)
+        self._b2 = torch.from_numpy(conv_bias(net.conv2).numpy() * s2 + t2)
         cells = CONV2_SIZE * CONV2_SIZE
         fc = net.fc.weight.view(256, 32, cells).permute(2, 1, 0)  # rows (y, x, c)
         torch.mul(fc, net.vbn3.scale, out=self._fc.view(cells, 32, 256))

@@ -5,24 +5,19 @@ moves a θ into the module once per episode (no copy per step) and, for the CNN,
 reference batch through the new parameters so that every later forward pass of the episode
 is normalised by those fixed statistics (VBN, §4.3.1; Salimans et al. 2016).
 
-The module's forward pass is the reference. The CNN's fast paths, the per-step
-``AtariForward`` and the VBN statistics pass ``ReferencePass`` (which ``Policy.load`` runs),
-are in ``common.fast_policy``.
+The module's forward pass is the reference. ``ReferencePass`` is the CNN's VBN statistics
+pass on buffers kept per run, which ``Policy.load`` runs; the per-step fast path
+``AtariForward`` is in ``common.episodes.fast_policy``.
 """
 
 from __future__ import annotations
-
-from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import nn
 
-if TYPE_CHECKING:
-    from common.fast_policy import ReferencePass
-
-__all__ = ["AtariNet", "MlpNet", "Policy", "VirtualBatchNorm"]
+__all__ = ["AtariNet", "MlpNet", "Policy", "ReferencePass", "VirtualBatchNorm"]
 
 
 VBN_EPSILON = 1e-3
@@ -126,6 +121,83 @@ class MlpNet(nn.Module):
         return self.body(obs.float())
 
 
+def _statistics(
+    x: torch.Tensor, dims: tuple[int, ...], scratch: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Mean and biased variance of x over dims (float32, cascaded sums), centred in scratch."""
+    mean = x.mean(dims, keepdim=True)
+    centred = torch.sub(x, mean, out=scratch)
+    return mean.flatten(), centred.mul_(centred).mean(dims)
+
+
+REFERENCE_CHUNK = 32
+"""Reference frames per conv2 product of the VBN pass: bounds its window copies."""
+
+
+def conv_bias(conv: torch.nn.Conv2d) -> torch.Tensor:
+    """A conv layer's bias (AtariNet's always have one)."""
+    if conv.bias is None:
+        raise ValueError("AtariNet's conv layers have biases")
+    return conv.bias
+
+
+class ReferencePass:
+    """The CNN's VBN statistics pass over a fixed reference batch, on buffers kept per run.
+
+    The same pass as a calibrating forward (§4.3.1) with the statistics taken where their
+    reductions are cheapest: conv1's in its NCHW output, the others as column means of a
+    channels-last layout in which conv2 is a matrix product over 4×4 windows of conv1's
+    output, zero-padded as SAME asks (its border is written once and stays zero).
+    """
+
+    def __init__(self, ref_batch: torch.Tensor) -> None:
+        self.frames = ref_batch.float() * (1.0 / 255.0)  # the CNN's input scaling, once
+        n = self.frames.shape[0]
+        side = CONV1_SIZE + sum(CONV2_PAD)
+        self.act1 = torch.zeros(n, side, side, 16)
+        self.interior = self.act1[
+            :, CONV2_PAD[0] : CONV2_PAD[0] + CONV1_SIZE, CONV2_PAD[0] : CONV2_PAD[0] + CONV1_SIZE
+        ]
+        self.act2 = torch.empty(n * CONV2_SIZE**2, 32)
+        self.flat2 = torch.empty(n, 32 * CONV2_SIZE**2)
+        self.act3 = torch.empty(n, 256)
+        self.scratch = torch.empty(n * CONV1_SIZE**2 * 16)
+
+    def _scratch(self, x: torch.Tensor) -> torch.Tensor:
+        """The scratch buffer's first x.numel() floats, shaped like x."""
+        return self.scratch[: x.numel()].view(x.shape)
+
+    def __call__(self, net: AtariNet) -> None:
+        """Fix net's three VBN statistics from the reference batch."""
+        n, cells = self.frames.shape[0], CONV2_SIZE**2
+        conv1 = F.conv2d(
+            self.frames, net.conv1.weight, net.conv1.bias, stride=4, padding=CONV1_PAD[0]
+        )
+        channels = conv1.view(n, 16, CONV1_SIZE**2)
+        net.vbn1.set_statistics(*_statistics(channels, (0, 2), self._scratch(channels)))
+        channels.mul_(net.vbn1.scale.view(1, 16, 1)).add_(net.vbn1.shift.view(1, 16, 1)).relu_()
+        self.interior.copy_(conv1.permute(0, 2, 3, 1))
+        weight2 = net.conv2.weight.permute(0, 2, 3, 1).reshape(32, 256).t()  # (ky, kx, in)
+        side = self.act1.shape[1]
+        for start in range(0, n, REFERENCE_CHUNK):
+            stop = min(n, start + REFERENCE_CHUNK)
+            block = self.act1[start:stop]
+            windows = block.as_strided(
+                (stop - start, CONV2_SIZE, CONV2_SIZE, 4, 4, 16),
+                (side * side * 16, 2 * side * 16, 32, side * 16, 16, 1),
+                block.storage_offset(),
+            )
+            rows = self.act2[start * cells : stop * cells]
+            torch.addmm(conv_bias(net.conv2), windows.reshape(-1, 256), weight2, out=rows)
+        net.vbn2.set_statistics(*_statistics(self.act2, (0,), self._scratch(self.act2)))
+        self.act2.mul_(net.vbn2.scale).add_(net.vbn2.shift).relu_()
+        self.flat2.view(n, 32, CONV2_SIZE, CONV2_SIZE).copy_(
+            self.act2.view(n, CONV2_SIZE, CONV2_SIZE, 32).permute(0, 3, 1, 2)
+        )
+        torch.addmm(net.fc.bias, self.flat2, net.fc.weight.t(), out=self.act3)
+        net.vbn3.set_statistics(*_statistics(self.act3, (0,), self._scratch(self.act3)))
+
+
 class Policy:
     """A network and its flat θ: load θ once per episode, then one forward pass per step."""
 
@@ -144,8 +216,6 @@ class Policy:
             raise ValueError("a policy with virtual batch norm needs a reference batch")
         self._reference_pass: ReferencePass | None = None
         if isinstance(self.net, AtariNet) and self.ref_batch is not None:
-            from common.fast_policy import ReferencePass  # it builds on this module
-
             self._reference_pass = ReferencePass(self.ref_batch)
 
     def initial_theta(self, seed: int) -> np.ndarray:

@@ -179,7 +179,7 @@ class GymEnv:
     def __init__(self, env_id: str, scale: bool = True) -> None:
         import gymnasium as gym
 
-        import common.maze  # noqa: F401 - registers nsres/HardMaze-v0 before gym.make
+        import common.episodes.maze  # noqa: F401 - registers nsres/HardMaze-v0 before gym.make
 
         try:
             self.env = gym.make(env_id)

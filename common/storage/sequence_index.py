@@ -17,7 +17,7 @@ from collections.abc import Callable, Iterator, Sequence
 import numpy as np
 import torch
 
-from common.novelty import as_sequence, check_k, sequence_novelty_from_distances
+from common.algorithm.novelty import as_sequence, check_k, sequence_novelty_from_distances
 from common.threads import one_torch_thread
 
 __all__ = ["SequenceIndex"]

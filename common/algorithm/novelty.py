@@ -27,7 +27,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from common.shaping import centered_ranks
+from common.algorithm.shaping import centered_ranks
 
 __all__ = [
     "as_sequence",

@@ -4,7 +4,7 @@ A recorder is its own small interface, apart from env and policy: ``reset`` at t
 an episode, ``step`` after every agent step, ``result`` at the end. For Atari the thesis' BC
 is the sequence of 128-byte RAM states, one per agent step, in a preallocated buffer.
 An env may also define its own BC: ``env-behaviour`` reads ``env.behaviour()`` when the
-episode ends (the maze of ``common.maze`` gives its final (x, y), Lehman & Stanley 2011).
+episode ends (the maze of ``common.episodes.maze`` gives its final (x, y), Lehman & Stanley 2011).
 Defaults: ``ram-sequence`` for Atari, ``env-behaviour`` for an env that offers one,
 ``final-obs`` (the last observation, float32) otherwise. Every float BC is a 1-D float32
 vector, which the wire format and the archive take as they are.
@@ -17,7 +17,7 @@ from typing import Any, Protocol
 import numpy as np
 
 from common.config import BCKind
-from common.envs import AtariEnv
+from common.episodes.envs import AtariEnv
 
 __all__ = [
     "BCRecorder",

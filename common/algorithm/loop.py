@@ -1,7 +1,7 @@
 """Algorithm 1 (NSR-ES) as a loop over a backend that evaluates tasks and keeps the archive.
 
 The loop is transport-free: the master plugs in a backend that dispatches tasks to workers
-over the bus and queries the archive service, ``common.experiment.LocalBackend`` runs
+over the bus and queries the archive service, ``common.local.LocalBackend`` runs
 everything in-process. Both run exactly the same code here, so a distributed run reproduces
 a local one; and this module needs neither torch nor an environment.
 
@@ -18,11 +18,11 @@ from typing import Protocol
 
 import numpy as np
 
-from common import strategy
+from common.algorithm import strategy
+from common.algorithm.noise import NoiseTable
+from common.algorithm.strategy import State
+from common.algorithm.tasks import Phase, Task
 from common.config import Config
-from common.noise import NoiseTable
-from common.strategy import State
-from common.tasks import Phase, Task
 
 __all__ = ["Backend", "Outcome", "initialise", "run_generation"]
 

@@ -17,8 +17,8 @@ from typing import Any
 import numpy as np
 import torch
 
-from common.runfiles import replace_durably
-from common.strategy import Parent, State
+from common.algorithm.strategy import Parent, State
+from common.storage.runfiles import replace_durably
 
 __all__ = ["CheckpointError", "load_checkpoint", "save_checkpoint"]
 

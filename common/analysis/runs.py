@@ -5,8 +5,8 @@ per-generation minimum and maximum over the repeats as a band (Figs. 5–7); the
 LID novelty per generation, each min–max normalised to [0, 1] (Fig. 8, §5.3.3); maximum and
 average scores, and how many generations a method needs to reach a score (§5.3.2).
 
-Everything here reads run folders (``common.runfiles``); nothing draws, prints or touches the
-bus. ``services/experiments/plot.py`` and ``report.py`` are the thin commands on top.
+Everything here reads run folders (``common.storage.runfiles``); nothing draws, prints or
+touches the bus. ``services/experiments/plot.py`` and ``report.py`` are the thin commands on top.
 """
 
 from __future__ import annotations
@@ -21,7 +21,7 @@ from typing import Any
 import numpy as np
 
 from common.config import Config
-from common.runfiles import METRIC_FIELDS, RunFiles
+from common.storage.runfiles import METRIC_FIELDS, RunFiles
 
 __all__ = [
     "GROUP_IGNORED",

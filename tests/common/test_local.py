@@ -6,12 +6,13 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from common.algorithm import initialise, run_generation
+from common.algorithm.loop import initialise, run_generation
+from common.algorithm.noise import NoiseTable
 from common.config import load_config
-from common.envs import GymEnv
-from common.experiment import LocalBackend, initial_thetas, num_params, reference_batch, run_local
-from common.noise import NoiseTable
-from common.rollout import Evaluator
+from common.episodes.envs import GymEnv
+from common.episodes.rollout import Evaluator
+from common.episodes.setup import initial_thetas, num_params, reference_batch
+from common.local import LocalBackend, run_local
 
 
 def test_initial_thetas_are_seeded_and_distinct(cartpole_config) -> None:

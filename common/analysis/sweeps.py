@@ -14,9 +14,9 @@ import re
 from collections.abc import Sequence
 from pathlib import Path
 
-from common.analysis import flat_config, metric_value
+from common.analysis.runs import flat_config, metric_value
 from common.config import Config, NoveltyKind
-from common.runfiles import RunFiles
+from common.storage.runfiles import RunFiles
 
 __all__ = [
     "RunStatus",

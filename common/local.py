@@ -1,6 +1,6 @@
-"""Everything an experiment derives from its config and seed: reference batch, initial θ,
-and an in-process run of Algorithm 1 (the reference the distributed services reproduce):
-``LocalBackend`` is ``common.algorithm.Backend`` with every task played in this process.
+"""Algorithm 1 with every episode played in this process: the reference the distributed
+services reproduce. ``LocalBackend`` is :class:`common.algorithm.loop.Backend` with every
+task played here and an in-memory (or on-disk) archive.
 """
 
 from __future__ import annotations
@@ -9,50 +9,16 @@ from collections.abc import Callable
 
 import numpy as np
 
-from common.algorithm import Outcome, initialise, run_generation
-from common.archive import Archive
+from common.algorithm.loop import Outcome, initialise, run_generation
+from common.algorithm.noise import NoiseTable
+from common.algorithm.strategy import State
+from common.algorithm.tasks import Phase, Task
 from common.config import Config
-from common.envs import AtariEnv, Env
-from common.noise import NoiseTable
-from common.policy import Policy
-from common.rollout import Evaluator, collect_reference_batch, env_from_config, policy_from_config
-from common.strategy import State
-from common.tasks import Phase, Task
+from common.episodes.rollout import Evaluator, env_from_config
+from common.episodes.setup import initial_thetas, reference_batch
+from common.storage.archive import Archive
 
-__all__ = ["LocalBackend", "initial_thetas", "num_params", "reference_batch", "run_local"]
-
-REF_BATCH_STREAM, THETA_STREAM = 1, 2
-
-
-def _seed(config: Config, stream: int, index: int = 0) -> int:
-    """An independent 63-bit seed for (run seed, stream, index)."""
-    seq = np.random.SeedSequence([config.run.seed, stream, index])
-    return int(seq.generate_state(2, np.uint32).view(np.uint64)[0] >> np.uint64(1))
-
-
-def reference_batch(config: Config, env: Env | None = None) -> np.ndarray | None:
-    """The run's VBN reference batch (Atari only), collected once with random actions."""
-    env = env if env is not None else env_from_config(config)
-    if not isinstance(env, AtariEnv):
-        return None
-    return collect_reference_batch(
-        env, config.policy.ref_batch_size, _seed(config, REF_BATCH_STREAM)
-    )
-
-
-def initial_thetas(config: Config, policy: Policy) -> list[np.ndarray]:
-    """θ_1^0 … θ_M^0, each from the network's default initialisation under its own seed."""
-    return [
-        policy.initial_theta(_seed(config, THETA_STREAM, m))
-        for m in range(config.strategy.meta_population)
-    ]
-
-
-def num_params(config: Config) -> int:
-    """Length of θ for this config's policy."""
-    env = env_from_config(config)
-    ref = np.zeros((1, *env.observation_shape), np.uint8) if isinstance(env, AtariEnv) else None
-    return policy_from_config(config, env, ref).num_params
+__all__ = ["LocalBackend", "run_local"]
 
 
 class LocalBackend:

@@ -29,41 +29,35 @@ to the list: exact pruned search, the same answers as the plain ``sequence_novel
 
 from __future__ import annotations
 
-import errno
-import fcntl
 import logging
 import os
-import struct
-import zlib
 from collections.abc import Sequence
-from dataclasses import dataclass, field
 from pathlib import Path
 
-import msgpack
 import numpy as np
 
-from common.novelty import as_sequence, sequence_novelty
-from common.runfiles import free_path, fsync_dir, make_dirs
-from common.sequence_index import SequenceIndex
-from common.wire import BC_DTYPES
+from common.algorithm.novelty import as_sequence, sequence_novelty
+from common.storage.archive_file import (
+    ArchiveError,
+    ArchiveFileError,
+    checked_dtype,
+    encode_record,
+    is_torn_tail,
+    problem,
+    read_all,
+    read_record,
+    record_at,
+    try_lock,
+    why,
+    write_all,
+    write_new,
+)
+from common.storage.runfiles import free_path, fsync_dir, make_dirs
+from common.storage.sequence_index import SequenceIndex
 
-__all__ = [
-    "ARCHIVE_DIR",
-    "Archive",
-    "ArchiveError",
-    "ArchiveFileError",
-    "Salvage",
-    "read_all",
-    "replica_dir",
-    "salvage",
-    "try_lock",
-]
+__all__ = ["ARCHIVE_DIR", "Archive", "ArchiveError", "ArchiveFileError", "replica_dir"]
 
 log = logging.getLogger("nsres.archive")
-_HEADER = struct.Struct("<II")  # payload length, crc32
-_MAGIC = b"\x84\xa5index"
-"""How every payload begins (a msgpack map of four keys, "index" first): the resync mark."""
-
 
 ARCHIVE_DIR = "archive"
 """Folder of a run that holds the archive (of the unnamed replica)."""
@@ -72,221 +66,6 @@ ARCHIVE_DIR = "archive"
 def replica_dir(run_root: str | Path, replica: str = "") -> Path:
     """Where one replica keeps archive.bin: ``archive/``, or ``archive-NAME/`` if named."""
     return Path(run_root) / (f"{ARCHIVE_DIR}-{replica}" if replica else ARCHIVE_DIR)
-
-
-class ArchiveError(ValueError):
-    """An add or a query the archive cannot honour; the message says why."""
-
-
-class ArchiveFileError(ArchiveError, OSError):
-    """archive.bin is damaged or locked, or a write to it failed; the message says which."""
-
-
-def _checked_dtype(dtype: np.dtype) -> np.dtype:
-    """dtype if a BC may have it (the wire's allow-list, ``common.wire.BC_DTYPES``)."""
-    if dtype.name not in BC_DTYPES:
-        allowed = ", ".join(sorted(BC_DTYPES))
-        raise ArchiveError(f"BC dtype {dtype} not allowed (use one of {allowed})")
-    return dtype
-
-
-def _encode(index: int, bc: np.ndarray) -> bytes:
-    """One framed record: the BC's numpy dtype string, shape and zlib-compressed bytes.
-
-    Not ``wire.pack_array``: the file keeps its own record layout (numpy dtype strings, the
-    "index" key first for ``_MAGIC``) so that every archive.bin written so far reads back.
-    """
-    payload = msgpack.packb(
-        {
-            "index": index,
-            "dtype": bc.dtype.str,
-            "shape": list(bc.shape),
-            "data": zlib.compress(np.ascontiguousarray(bc).tobytes(), 1),
-        }
-    )
-    return _HEADER.pack(len(payload), zlib.crc32(payload)) + payload
-
-
-def _decode(payload: bytes) -> tuple[int, np.ndarray]:
-    """(index, BC) of one record payload; a dtype a BC may not have is an ArchiveError."""
-    rec = msgpack.unpackb(payload)
-    dtype = _checked_dtype(np.dtype(rec["dtype"]))
-    data = zlib.decompress(rec["data"])
-    return int(rec["index"]), np.frombuffer(data, dtype=dtype).reshape(rec["shape"])
-
-
-def _why(err: OSError) -> str:
-    """An OSError in a few words."""
-    return err.strerror or str(err) or type(err).__name__
-
-
-def read_all(fd: int) -> bytes:
-    """Every byte of the open file fd."""
-    size, chunks, offset = os.fstat(fd).st_size, [], 0
-    while offset < size:
-        chunk = os.pread(fd, min(size - offset, 1 << 26), offset)
-        if not chunk:
-            break
-        chunks.append(chunk)
-        offset += len(chunk)
-    return b"".join(chunks)
-
-
-def _write_all(fd: int, data: bytes) -> None:
-    """os.write until every byte is written (a file may take fewer bytes at once)."""
-    view = memoryview(data)
-    while view:
-        written = os.write(fd, view)
-        if written <= 0:
-            raise OSError(errno.EIO, "the write took no bytes")
-        view = view[written:]
-
-
-def _write_new(path: Path, data: bytes) -> None:
-    """Create path holding data, fsynced, its name fsynced too."""
-    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_CLOEXEC, 0o644)
-    try:
-        _write_all(fd, data)
-        os.fsync(fd)
-    finally:
-        os.close(fd)
-    fsync_dir(path.parent)
-
-
-def try_lock(fd: int, exclusive: bool) -> bool:
-    """flock fd without waiting; False if another open file holds a conflicting lock."""
-    try:
-        fcntl.flock(fd, (fcntl.LOCK_EX if exclusive else fcntl.LOCK_SH) | fcntl.LOCK_NB)
-    except BlockingIOError:
-        return False
-    except OSError as err:  # a filesystem without locks: nothing to guard against there
-        if err.errno not in (errno.ENOLCK, errno.EOPNOTSUPP, errno.ENOSYS, errno.EINVAL):
-            raise
-    return True
-
-
-def _record_at(blob: bytes, offset: int) -> int | None:
-    """End offset of the CRC-valid record that starts at offset, or None."""
-    if offset + _HEADER.size > len(blob):
-        return None
-    length, crc = _HEADER.unpack_from(blob, offset)
-    end = offset + _HEADER.size + length
-    if length == 0 or end > len(blob):
-        return None
-    return end if zlib.crc32(memoryview(blob)[offset + _HEADER.size : end]) == crc else None
-
-
-def _next_record(blob: bytes, offset: int) -> int | None:
-    """Offset of the first CRC-valid record that starts after offset, or None."""
-    mark = blob.find(_MAGIC, offset + 1 + _HEADER.size)
-    while mark != -1:
-        if _record_at(blob, mark - _HEADER.size) is not None:
-            return mark - _HEADER.size
-        mark = blob.find(_MAGIC, mark + 1)
-    return None
-
-
-def _problem(blob: bytes, offset: int) -> str:
-    """Why the bytes at offset are not a valid record, in a few words."""
-    rest = len(blob) - offset
-    if rest < _HEADER.size:
-        return f"{rest} bytes, too short for a record header"
-    length, _ = _HEADER.unpack_from(blob, offset)
-    if length == 0:
-        return "a record of length 0"
-    if length > rest - _HEADER.size:
-        return f"a record length of {length} bytes that runs past the end of the file"
-    return "a CRC mismatch"
-
-
-def _is_torn_tail(blob: bytes, offset: int) -> bool:
-    """Whether the bytes from offset on can be one record cut short by a crash mid-append."""
-    if _next_record(blob, offset) is not None:
-        return False
-    rest = len(blob) - offset
-    if rest < _HEADER.size or blob.count(0, offset) == rest:
-        return True
-    length, _ = _HEADER.unpack_from(blob, offset)
-    return length > 0 and rest <= _HEADER.size + length
-
-
-def _read_record(blob: bytes, offset: int, end: int) -> tuple[int, np.ndarray]:
-    """(index, BC) of the CRC-valid record blob[offset:end]; ValueError if it does not decode."""
-    try:
-        return _decode(blob[offset + _HEADER.size : end])
-    except Exception as err:  # msgpack, zlib and numpy raise many types
-        raise ValueError(f"a payload that does not decode ({type(err).__name__})") from None
-
-
-@dataclass
-class Salvage:
-    """What a repair of one archive file keeps and drops."""
-
-    records: list[bytes] = field(default_factory=list)
-    """The framed records kept, holding indices 0, 1, 2, … in order."""
-    dropped: list[str] = field(default_factory=list)
-    """One line per dropped stretch of bytes or record, naming its byte offsets."""
-    bcs: list[np.ndarray] = field(default_factory=list)
-    """The BCs of the kept records."""
-
-
-def salvage(blob: bytes) -> Salvage:
-    """The records of an archive file that can be kept in index order, and what is dropped."""
-    out, offset = Salvage(), 0
-    while offset < len(blob):
-        end = _record_at(blob, offset)
-        if end is None:
-            found = _next_record(blob, offset)
-            stop = len(blob) if found is None else found
-            out.dropped.append(
-                f"bytes {offset}-{stop - 1} ({stop - offset} bytes): {_problem(blob, offset)}"
-            )
-            offset = stop
-        elif _salvage_one(out, blob, offset, end):
-            offset = end
-        else:
-            break
-    return out
-
-
-def _salvage_one(out: Salvage, blob: bytes, offset: int, end: int) -> bool:
-    """Keep or drop the CRC-valid record blob[offset:end]; False when nothing more can be kept."""
-    where = f"record at bytes {offset}-{end - 1}"
-    try:
-        index, bc = _read_record(blob, offset, end)
-    except ValueError as err:
-        out.dropped.append(f"{where}: {err}")
-        return True
-    n = len(out.records)
-    if index == n:
-        out.records.append(blob[offset:end])
-        out.bcs.append(bc)
-    elif index < n and out.bcs[index].dtype == bc.dtype and np.array_equal(out.bcs[index], bc):
-        out.dropped.append(f"{where}: a second copy of record {index}")
-    elif index < n:
-        out.dropped.append(f"{where}: index {index} again, with another BC (the first is kept)")
-    else:
-        count = _count_records(blob, offset)
-        out.dropped.append(
-            f"bytes {offset}-{len(blob) - 1}: {count} records from index {index} on, which "
-            f"follow the lost record {n} and cannot change their indices"
-        )
-        return False
-    return True
-
-
-def _count_records(blob: bytes, offset: int) -> int:
-    """How many CRC-valid records start at or after offset."""
-    count, at = 0, offset
-    while True:
-        end = _record_at(blob, at)
-        if end is not None:
-            count, at = count + 1, end
-            continue
-        found = _next_record(blob, at)
-        if found is None:
-            return count
-        at = found
 
 
 class Archive:
@@ -334,7 +113,7 @@ class Archive:
         """Keep every record; cut off a torn final record; refuse a file damaged elsewhere."""
         offset = 0
         while offset < len(blob):
-            end = _record_at(blob, offset)
+            end = record_at(blob, offset)
             if end is None:
                 self._drop_torn_tail(blob, offset)
                 break
@@ -345,7 +124,7 @@ class Archive:
     def _checked(self, blob: bytes, offset: int, end: int) -> np.ndarray:
         """The BC of the CRC-valid record blob[offset:end], if it is the next one."""
         try:
-            index, bc = _read_record(blob, offset, end)
+            index, bc = read_record(blob, offset, end)
         except ValueError as err:
             raise self._damaged(offset, len(blob), str(err)) from None
         if index != len(self.bcs):
@@ -363,11 +142,11 @@ class Archive:
 
     def _drop_torn_tail(self, blob: bytes, offset: int) -> None:
         """Save aside and cut off a torn final record; raise if the damage is anything else."""
-        if not _is_torn_tail(blob, offset):
-            raise self._damaged(offset, len(blob), f"{_problem(blob, offset)} not at the end")
+        if not is_torn_tail(blob, offset):
+            raise self._damaged(offset, len(blob), f"{problem(blob, offset)} not at the end")
         path, fd = self._file()
         aside = free_path(path, f"torn-{offset}")
-        _write_new(aside, blob[offset:])
+        write_new(aside, blob[offset:])
         os.ftruncate(fd, offset)
         os.fsync(fd)
         log.warning(
@@ -382,7 +161,7 @@ class Archive:
     def add(self, index: int, bc: np.ndarray) -> bool:
         """Append bc as entry index, durably; returns False if index already holds this BC."""
         bc = np.ascontiguousarray(bc)
-        _checked_dtype(bc.dtype)
+        checked_dtype(bc.dtype)
         width = as_sequence(bc).shape[1]
         if self.bcs and width != as_sequence(self.bcs[0]).shape[1]:
             raise ArchiveError(
@@ -395,7 +174,7 @@ class Archive:
         if index > len(self.bcs):
             raise ArchiveError(f"archive index {index} skips ahead of size {len(self.bcs)}")
         if self._fd is not None:
-            self._write(index, _encode(index, bc))
+            self._write(index, encode_record(index, bc))
         self._append(bc)
         return True
 
@@ -406,7 +185,7 @@ class Archive:
         _, fd = self._file()
         step = "write"
         try:
-            _write_all(fd, record)
+            write_all(fd, record)
             step = "fsync"
             os.fsync(fd)
         except OSError as err:
@@ -422,11 +201,11 @@ class Archive:
             undo = f"was cut back to its {len(self.bcs)} acknowledged records"
         except OSError as again:
             undo = (
-                f"could not be cut back ({_why(again)}), so reopening keeps record {index}"
+                f"could not be cut back ({why(again)}), so reopening keeps record {index}"
                 " whole or drops it as a torn tail"
             )
         self.stopped = (
-            f"archive {self.path}: the {step} of record {index} failed ({_why(err)}); the record"
+            f"archive {self.path}: the {step} of record {index} failed ({why(err)}); the record"
             f" is not acknowledged, the file {undo}, and no more adds are taken until the"
             " archive is restarted"
         )

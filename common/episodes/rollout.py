@@ -15,13 +15,13 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from common.bc import BCRecorder, make_recorder
+from common.algorithm.noise import NoiseTable
+from common.algorithm.tasks import Task
 from common.config import Config, PolicyKind
-from common.envs import AtariEnv, Env, make_env
-from common.fast_policy import AtariForward
-from common.noise import NoiseTable
-from common.policy import AtariNet, MlpNet, Policy
-from common.tasks import Task
+from common.episodes.bc import BCRecorder, make_recorder
+from common.episodes.envs import AtariEnv, Env, make_env
+from common.episodes.fast_policy import AtariForward
+from common.episodes.policy import AtariNet, MlpNet, Policy
 from common.threads import one_torch_thread
 
 __all__ = [

@@ -1,0 +1,41 @@
+"""The maze figure: walls, start, goal, trap and each arm's archived final positions."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+
+from common.episodes.maze import GOAL, GOAL_RADIUS, SIZE, START, TRAP, WALLS
+
+__all__ = ["draw"]
+
+
+def draw(arms: dict[str, Sequence[np.ndarray]], path: str | Path, columns: int = 3) -> None:
+    """One panel per arm: walls, start (square), goal (disc), trap (cross), archived finals."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows = max(1, math.ceil(len(arms) / columns))
+    fig, axes = plt.subplots(rows, columns, figsize=(3.2 * columns, 3.3 * rows), squeeze=False)
+    for ax in axes.flat[len(arms) :]:
+        ax.set_visible(False)
+    for ax, (name, runs) in zip(axes.flat, arms.items(), strict=False):
+        for (x0, y0), (x1, y1) in WALLS:
+            ax.plot((x0, x1), (y0, y1), color="black", linewidth=2)
+        for seed, pts in enumerate(runs):
+            pts = np.asarray(pts).reshape(-1, 2)
+            ax.scatter(pts[:, 0], pts[:, 1], s=6, alpha=0.6, label=f"run {seed}")
+        ax.add_patch(plt.Circle(GOAL, GOAL_RADIUS, color="green", alpha=0.4))
+        ax.plot(*START, marker="s", color="blue")
+        ax.plot(*TRAP, marker="x", color="red", markersize=8)
+        ax.set(title=name, xlim=(-0.3, SIZE + 0.3), ylim=(-0.3, SIZE + 0.3), aspect="equal")
+        ax.set_xticks([])
+        ax.set_yticks([])
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
