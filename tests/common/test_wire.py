@@ -261,7 +261,7 @@ def test_garbage_truncated_empty_and_trailing_bytes_are_refused() -> None:
 
 def test_payload_above_max_payload_is_refused(monkeypatch: pytest.MonkeyPatch) -> None:
     payload = job().to_bytes()
-    monkeypatch.setattr(wire, "MAX_PAYLOAD", 1000)
+    monkeypatch.setattr(wire.messages, "MAX_PAYLOAD", 1000)
     raises(payload, r"payload of \d+ bytes > MAX_PAYLOAD=1000")
     with pytest.raises(wire.WireError, match=r"encoded size \d+ bytes > MAX_PAYLOAD"):
         job().to_bytes()
