@@ -14,12 +14,13 @@ from __future__ import annotations
 import json
 import math
 from collections.abc import Iterable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from common.analysis import stats
 from common.config import Config
 from common.storage.runfiles import METRIC_FIELDS, RunFiles
 
@@ -325,6 +326,11 @@ class GroupSummary:
     """Highest score of any run in any generation."""
     mean_score: float
     """Average score over runs and generations."""
+    mean_score_sd: float
+    """Standard deviation over runs of each run's mean score (NaN for one run)."""
+    mean_score_low: float
+    mean_score_high: float
+    """95 % percentile bootstrap interval of the mean score over runs."""
     final_score: float
     """Average over runs of the last common generation's score."""
     threshold: float
@@ -332,6 +338,9 @@ class GroupSummary:
     """Runs that reached threshold at all."""
     success_rate: float
     """runs_reaching / runs."""
+    success_low: float
+    success_high: float
+    """Exact (Clopper–Pearson) 95 % interval of the success rate; NaN without SciPy."""
     median_reach: float | None
     """Median over the runs that reached threshold of the generations each needed."""
     first_reach: int | None
@@ -344,6 +353,20 @@ class GroupSummary:
     """Mean absolute change per generation of the normalised KNN curve (Fig. 8)."""
     lid_fluctuation: float
     """The same for LID."""
+    against: str | None = None
+    """The reference group of ``fisher_p``."""
+    fisher_p: float | None = None
+    """Two-sided Fisher exact p of runs_reaching against the reference group's."""
+
+    @property
+    def mean_score_ci(self) -> tuple[float, float]:
+        """The bootstrap interval of the mean score."""
+        return self.mean_score_low, self.mean_score_high
+
+    @property
+    def success_ci(self) -> tuple[float, float]:
+        """The exact interval of the success rate."""
+        return self.success_low, self.success_high
 
 
 def _corr(a: np.ndarray, b: np.ndarray) -> float:
@@ -365,6 +388,9 @@ def summarise(group: Group, column: str, threshold: float) -> GroupSummary:
     reached = [r for r in reach if r is not None]
     knn, lid = series(group, "knn_mean").mean(axis=0), series(group, "lid_mean").mean(axis=0)
     _, knn_norm, lid_norm = novelty_curves(group)
+    run_means = np.nanmean(scores, axis=1)
+    low, high = stats.bootstrap_mean(run_means)
+    rate = stats.clopper_pearson(len(reached), len(reach)) if stats.available() else (math.nan,) * 2
     return GroupSummary(
         group=group.label,
         env=group.env_id,
@@ -375,10 +401,15 @@ def summarise(group: Group, column: str, threshold: float) -> GroupSummary:
         generations=group.generations,
         max_score=float(np.nanmax(scores)),
         mean_score=float(np.nanmean(scores)),
+        mean_score_sd=float(np.std(run_means, ddof=1)) if len(run_means) > 1 else math.nan,
+        mean_score_low=low,
+        mean_score_high=high,
         final_score=float(np.nanmean(scores[:, -1])),
         threshold=float(threshold),
         runs_reaching=len(reached),
         success_rate=len(reached) / len(reach),
+        success_low=rate[0],
+        success_high=rate[1],
         median_reach=float(np.median(reached)) if reached else None,
         first_reach=min(reached) if reached else None,
         knn_mean=float(np.nanmean(knn)),
@@ -389,15 +420,48 @@ def summarise(group: Group, column: str, threshold: float) -> GroupSummary:
     )
 
 
+def compare(summaries: Sequence[GroupSummary], against: str) -> list[GroupSummary]:
+    """The summaries with Fisher's exact p of each group's successes against group against.
+
+    against is a group's label or its method ('ES', 'NSR-ES (KNN)'); it must name one group.
+    """
+    matches = [s for s in summaries if against in (s.group, _method(s))]
+    if len(matches) != 1:
+        names = "; ".join(s.group for s in summaries)
+        how = "names no group" if not matches else "names several groups"
+        raise ValueError(f"--against {against!r} {how} (groups: {names})")
+    ref = matches[0]
+    return [
+        s
+        if s is ref
+        else replace(
+            s,
+            against=ref.group,
+            fisher_p=stats.fisher_p(s.runs_reaching, s.runs, ref.runs_reaching, ref.runs),
+        )
+        for s in summaries
+    ]
+
+
+def _method(summary: GroupSummary) -> str:
+    """'ES' or 'NSR-ES (KNN)': the label of a summary without its game and k."""
+    if summary.novelty is None:
+        return summary.algorithm.upper()
+    return f"{summary.algorithm.upper()} ({NOVELTY_NAMES.get(summary.novelty, summary.novelty)})"
+
+
 SUMMARY_HEADERS = (
     ("group", "group"),
     ("runs", "runs"),
     ("generations", "generations"),
     ("max_score", "max score"),
     ("mean_score", "mean score"),
+    ("mean_score_sd", "sd over runs"),
+    ("mean_score_ci", "95 % CI"),
     ("final_score", "final score"),
     ("runs_reaching", "runs reaching {threshold}"),
     ("success_rate", "success rate"),
+    ("success_ci", "95 % CI (exact)"),
     ("median_reach", "median generations to {threshold}"),
     ("first_reach", "fewest generations to {threshold}"),
     ("knn_mean", "mean KNN"),
@@ -411,6 +475,12 @@ SUMMARY_HEADERS = (
 
 def _fmt(value: Any, field: str = "") -> str:
     """A table cell: 4 significant digits for floats, rates in %, '–' for missing values."""
+    if isinstance(value, tuple):
+        if any(v is None or math.isnan(v) for v in value):
+            return "–"
+        inner = "success_rate" if field == "success_ci" else ""
+        low, high = (_fmt(v, inner) for v in value)
+        return f"[{low}, {high}]"
     if value is None or (isinstance(value, float) and math.isnan(value)):
         return "–"
     if field == "success_rate":
@@ -420,7 +490,7 @@ def _fmt(value: Any, field: str = "") -> str:
     return str(value)
 
 
-MACHINE_EXTRA = ("env", "algorithm", "novelty", "k", "threshold")
+MACHINE_EXTRA = ("env", "algorithm", "novelty", "k", "threshold", "against", "fisher_p")
 """Fields the CSV table adds after SUMMARY_HEADERS' columns."""
 
 
@@ -431,13 +501,29 @@ def _machine_cell(value: Any) -> str:
     return repr(value) if isinstance(value, float) else str(value)
 
 
+MACHINE_SPLIT = {
+    "mean_score_ci": ("mean_score_low", "mean_score_high"),
+    "success_ci": ("success_low", "success_high"),
+}
+"""Interval columns, which the CSV table gives as two numbers each."""
+
+
 def summary_table(summaries: Sequence[GroupSummary], machine: bool = False) -> list[list[str]]:
-    """Header row plus one row per group; machine=True gives field names and full floats."""
+    """Header row plus one row per group; machine=True gives field names and full floats.
+
+    A Fisher p column follows when the summaries were compared against a group.
+    """
     if not summaries:
         return []
     if machine:
-        fields = [f for f, _ in SUMMARY_HEADERS] + list(MACHINE_EXTRA)
+        fields = [n for f, _ in SUMMARY_HEADERS for n in MACHINE_SPLIT.get(f, (f,))]
+        fields += list(MACHINE_EXTRA)
         return [fields] + [[_machine_cell(getattr(s, f)) for f in fields] for s in summaries]
     threshold = _fmt(summaries[0].threshold)
-    head = [h.format(threshold=threshold) for _, h in SUMMARY_HEADERS]
-    return [head] + [[_fmt(getattr(s, f), f) for f, _ in SUMMARY_HEADERS] for s in summaries]
+    headers = list(SUMMARY_HEADERS)
+    against = next((s.against for s in summaries if s.against), None)
+    if against:
+        at = [f for f, _ in headers].index("success_ci") + 1
+        headers.insert(at, ("fisher_p", f"Fisher p vs {against}"))
+    head = [h.format(threshold=threshold) for _, h in headers]
+    return [head] + [[_fmt(getattr(s, f), f) for f, _ in headers] for s in summaries]

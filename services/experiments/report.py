@@ -6,6 +6,10 @@ default the median of the runs' maxima) and what share of the group that is, the
 the fewest generations the runs that got there needed, and KNN against LID: their means, the
 correlation of their curves and how much each normalised curve moves per generation (Fig. 8
 says: same trend, KNN fluctuates more).
+
+With SciPy (``pip install 'nsres[stats]'``) each success rate has its exact 95 % interval, and
+``--against ARM`` adds Fisher's exact p of every group's successes against that group's. The
+mean score carries its standard deviation over runs and a 95 % bootstrap interval.
 """
 
 from __future__ import annotations
@@ -14,8 +18,10 @@ import argparse
 import csv
 import sys
 
+from common.analysis import stats
 from common.analysis.runs import (
     SCORE_COLUMNS,
+    compare,
     default_threshold,
     load_groups,
     summarise,
@@ -44,6 +50,12 @@ def configure(parser: argparse.ArgumentParser) -> None:
         choices=SCORE_COLUMNS,
         help="metrics column that is the score (default: %(default)s)",
     )
+    parser.add_argument(
+        "--against",
+        metavar="ARM",
+        help="add Fisher's exact p of each group's runs reaching the threshold against this"
+        " group's: a group label or its method, e.g. ES or 'NSR-ES (KNN)' (needs SciPy)",
+    )
 
 
 def markdown(rows: list[list[str]]) -> str:
@@ -60,8 +72,11 @@ def footer(column: str, threshold: float, given: bool) -> str:
     return (
         f"Score: `{column}`. Threshold {threshold:.4g} ({origin}). A run reaches it in the"
         " generations it ran until its score first reached it (metrics row g counts g + 1);"
-        " success rate is runs reaching / runs, and 'median' and 'fewest generations to' are"
-        " over the runs that reached it ('–' when none did)."
+        " success rate is runs reaching / runs, with its exact (Clopper–Pearson) 95 % interval,"
+        " and 'median' and 'fewest generations to' are over the runs that reached it ('–' when"
+        " none did). The mean score's sd is over runs (each run's mean over its generations),"
+        " and its 95 % interval a percentile bootstrap of those means (10,000 resamples)."
+        " Fisher p is two-sided."
     )
 
 
@@ -72,9 +87,18 @@ def run(args: argparse.Namespace) -> int:
     except (FileNotFoundError, ValueError) as err:
         print(f"nsres report: {err}", file=sys.stderr)
         return 2
+    if args.against and not stats.available():
+        print("nsres report: --against needs SciPy: pip install 'nsres[stats]'", file=sys.stderr)
+        return 2
     given = args.threshold is not None
     threshold = args.threshold if given else default_threshold(groups, args.column)
     summaries = [summarise(g, args.column, threshold) for g in groups]
+    if args.against:
+        try:
+            summaries = compare(summaries, args.against)
+        except ValueError as err:
+            print(f"nsres report: {err}", file=sys.stderr)
+            return 2
     if args.format == "csv":
         csv.writer(sys.stdout, lineterminator="\n").writerows(summary_table(summaries, True))
         return 0
