@@ -14,6 +14,7 @@ replica fetches from its peers the records it lacks, and only then declares its 
 novelty queryable; an add that skips ahead of it, or a novelty query for a version it does
 not hold yet, makes it wait briefly for the master's adds and then fetch from its peers. A
 replica never answers from a smaller snapshot than the query's version: it refuses instead.
+That protocol is ``common.protocols.catchup``; this service feeds it the decoded messages.
 
 Novelty queries are answered on NOVELTY_THREADS threads at once, each with its own in-memory
 reader of the archive (the same BC arrays; its own search index), brought up to date before
@@ -40,6 +41,7 @@ import zenoh
 from common import wire
 from common.bus import MAX_ARRAYS_PAYLOAD, ArchiveBus, ObserverBus, limit_rx, open_session
 from common.config import Config
+from common.protocols.catchup import CatchUp, PeerFetch, records_end
 from common.storage.archive import Archive, ArchiveError, ArchiveFileError, replica_dir
 from services.signals import Shutdown
 
@@ -71,6 +73,11 @@ def no_peers(_start: int) -> list[wire.ArchiveRecords]:
     return []
 
 
+def unpacked(fetch: Fetch) -> PeerFetch:
+    """The catch-up's fetch: the peers' answers to ``fetch``, their BCs decoded."""
+    return lambda start: [[wire.unpack_bc(b) for b in r.bcs] for r in fetch(start)]
+
+
 @dataclass(frozen=True)
 class ArchiveSettings:
     """How the archive service runs."""
@@ -97,15 +104,15 @@ class ArchiveService:
         fetch: Fetch = no_peers,
         name: str = "",
     ) -> None:
-        self.run, self.archive, self.fetch = run, archive, fetch
+        self.run, self.archive = run, archive
+        self.replica = CatchUp(archive, unpacked(fetch), CATCH_UP_WAIT_S)
         self.name = name or "(unnamed)"
         self.stopping = stopping or threading.Event()
         self.failed = False
         """A write or fsync failed: the service stops, unanswered, to be restarted."""
         self.answered = 0
         """Novelty queries answered (with novelties, not refused)."""
-        self._lock = threading.Lock()  # one writer at a time: adds and catch-up
-        self._grown = threading.Condition(self._lock)
+        self._lock = threading.Lock()  # guards answered
         self._readers: queue.SimpleQueue[Archive] = queue.SimpleQueue()
         for _ in range(max(1, readers)):
             self._readers.put(Archive())
@@ -137,11 +144,7 @@ class ArchiveService:
     def reach(self, version: int) -> None:
         """Return once this replica holds ``version`` BCs: wait for adds, then fetch from
         peers; ArchiveError if neither brings it there (never answer from fewer BCs)."""
-        with self._grown:
-            if self._grown.wait_for(lambda: len(self.archive) >= version, CATCH_UP_WAIT_S):
-                return
-        self.catch_up()
-        if len(self.archive) < version:
+        if not self.replica.reach(version):
             raise ArchiveError(
                 f"archive version {version} does not exist (size {len(self.archive)}, and no"
                 " peer replica holds more)"
@@ -153,26 +156,6 @@ class ArchiveService:
         for index in range(len(reader), len(bcs)):
             reader.add(index, bcs[index])
 
-    def catch_up(self) -> int:
-        """Fetch from the peer replicas every record they hold past ours; how many came."""
-        fetched = 0
-        with self._grown:
-            while (got := self._fetch_once()) > 0:
-                fetched += got
-        return fetched
-
-    def _fetch_once(self) -> int:
-        """Append the longest run of records one peer sends from our size on (lock held)."""
-        start = len(self.archive)
-        answers = [a for a in self.fetch(start) if a.bcs]
-        if not answers:
-            return 0
-        best = max(answers, key=lambda a: len(a.bcs))
-        for offset, packed in enumerate(best.bcs):
-            self.archive.add(start + offset, wire.unpack_bc(packed))
-        self._grown.notify_all()
-        return len(best.bcs)
-
     def on_add(self, add: wire.ArchiveAdd) -> wire.ArchiveAck | wire.Error | None:
         """Record a promoted BC durably, then acknowledge it.
 
@@ -182,12 +165,7 @@ class ArchiveService:
         """
         try:
             bc = wire.unpack_bc(add.bc)
-            with self._grown:
-                if add.index > len(self.archive):
-                    self._fill_to(add.index)
-                added = self.archive.add(add.index, bc)
-                size = len(self.archive)
-                self._grown.notify_all()
+            added, size = self.replica.add(add.index, bc)
         except ArchiveFileError as err:
             self.stop_after(err)
             return None
@@ -204,14 +182,6 @@ class ArchiveService:
             )
         return wire.ArchiveAck(run=self.run, index=add.index, size=size, duplicate=not added)
 
-    def _fill_to(self, index: int) -> None:
-        """Fetch from peers the records below index that this replica lacks (lock held)."""
-        before = len(self.archive)
-        while len(self.archive) < index and self._fetch_once() > 0:
-            pass
-        log.info("add %d skipped ahead of %d BCs: fetched %d from peer replicas", index,
-                 before, len(self.archive) - before)  # fmt: skip
-
     def stop_after(self, err: ArchiveFileError) -> None:
         """A failed write or fsync: answer nothing and stop, so that a restart rereads the file."""
         if self.archive.stopped is None:
@@ -223,13 +193,10 @@ class ArchiveService:
     def on_records(self, fetch: wire.ArchiveFetch) -> wire.ArchiveRecords:
         """The records a peer replica asks for, from ``fetch.start`` on, within FETCH_BYTES."""
         bcs = self.archive.bcs  # only appended to: entries below its length are final
-        size, end = len(bcs), fetch.start
-        budget = FETCH_BYTES
-        while end < min(size, fetch.start + wire.MAX_FETCH_BCS):
-            budget -= bcs[end].nbytes
-            if budget < 0 and end > fetch.start:
-                break
-            end += 1
+        size = len(bcs)
+        end = records_end(
+            bcs, fetch.start, min(size, fetch.start + wire.MAX_FETCH_BCS), FETCH_BYTES
+        )
         packed = tuple(wire.pack_bc(np.asarray(bc)) for bc in bcs[fetch.start : end])
         return wire.ArchiveRecords(run=self.run, start=fetch.start, size=size, bcs=packed)
 
@@ -286,7 +253,7 @@ def _serve(bus: ArchiveBus, service: ArchiveService, name: str, stopping: thread
     bus.serve_add(service.on_add)  # from now on no add is missed: a gap is fetched
     bus.serve_info(service.on_info)
     try:
-        fetched = service.catch_up()
+        fetched = service.replica.catch_up()
     except ArchiveFileError as err:
         service.stop_after(err)
         return
