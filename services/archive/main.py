@@ -93,7 +93,7 @@ class ArchiveSettings:
 
 
 class ArchiveService:
-    """Decodes queries, calls ``common.archive.Archive`` and encodes answers."""
+    """Decodes queries, calls the ``Archive`` and its ``CatchUp``, and encodes answers."""
 
     def __init__(
         self,
