@@ -125,9 +125,11 @@ class NoveltyKind(enum.StrEnum):
 
 
 class BCKind(enum.StrEnum):
-    """Behaviour characterisation: RAM sequence (§4.1), final RAM, final observation, or the
+    """Behaviour characterisation: RAM sequence (§4.1), final RAM, final observation, the
     env's own behaviour vector (``env-behaviour``: e.g. the maze's final (x, y), as in
-    Lehman & Stanley 2011; float32, read from the env when the episode ends).
+    Lehman & Stanley 2011; float32, read from the env when the episode ends), or that vector
+    along the episode (``env-trajectory``: read after ``novelty.trajectory_points`` evenly
+    spaced steps and concatenated).
     """
 
     AUTO = "auto"
@@ -135,6 +137,7 @@ class BCKind(enum.StrEnum):
     RAM_FINAL = "ram-final"
     FINAL_OBS = "final-obs"
     ENV_BEHAVIOUR = "env-behaviour"
+    ENV_TRAJECTORY = "env-trajectory"
 
 
 class GradientScale(enum.StrEnum):
@@ -205,6 +208,12 @@ class NoveltyConfig:
     """Hybrid: initial weight of rank(KNN); 1 − weight goes to rank(LID)."""
     hybrid_delta: float = bounded(0.05, ge=0.0, le=1.0)
     """Hybrid: step of the KNN weight (up on improvement, down on stall)."""
+    lid_clip: bool = True
+    """LID: clip each estimate to [0, d], d the BC's dimension. The thesis states eq. 6 with
+    no clip; ``false`` keeps its value, except where it diverges (all k distances equal),
+    where it still takes d."""
+    trajectory_points: int = bounded(10, ge=1, le=MAX_BC_STEPS)
+    """``env-trajectory``: how many times along the episode the env's behaviour is read."""
 
 
 @dataclass(frozen=True)

@@ -54,7 +54,8 @@ class LocalBackend:
         self, bcs: list[np.ndarray], version: int, exclude: list[int]
     ) -> tuple[np.ndarray, np.ndarray]:
         """Novelty against the first version archive entries."""
-        return self.archive.novelty(bcs, self.config.novelty.k, version, exclude)
+        novelty = self.config.novelty
+        return self.archive.novelty(bcs, novelty.k, version, exclude, novelty.lid_clip)
 
     def add_to_archive(self, index: int, bc: np.ndarray, generation: int, parent: int) -> None:
         """Append to the archive (idempotent by index)."""

@@ -14,7 +14,9 @@ Degenerate cases, chosen so that no NaN or inf ever escapes:
   mean log-ratio → −∞ and LID → 0. A BC that replays an archived one is the least novel,
   whatever its other neighbours (also when every neighbour is a duplicate);
 * all k positive distances equal (including k' = 1): the MLE diverges, so LID takes its
-  upper bound, the dimension d of the BC space; every LID is clipped to [0, d].
+  upper bound, the dimension d of the BC space; every LID is clipped to [0, d] unless
+  ``clip=False`` (``novelty.lid_clip``), which keeps eq. 6's value above d: the thesis has
+  no clip, and on a low-dimensional BC such as the maze's final (x, y) the clip binds.
 
 ``sequence_distance`` is the plain reference. The archive's fast path for integer (RAM)
 sequences, ``common.sequence_index.SequenceIndex``, finds the same k smallest distances and
@@ -95,10 +97,11 @@ def knn_from_distances(distances: np.ndarray, k: int) -> np.ndarray:
     return np.divide(total, count, out=np.zeros(near.shape[0]), where=count > 0)
 
 
-def lid_from_distances(distances: np.ndarray, k: int, dim: int) -> np.ndarray:
+def lid_from_distances(distances: np.ndarray, k: int, dim: int, clip: bool = True) -> np.ndarray:
     """MLE local intrinsic dimensionality over the k nearest (eq. 6), clipped to [0, dim].
 
-    A zero distance among the k gives eq. 6's limit as r_1 → 0, which is 0.
+    A zero distance among the k gives eq. 6's limit as r_1 → 0, which is 0; all k distances
+    equal diverge and give dim. ``clip=False`` keeps finite estimates above dim.
     """
     near = _nearest(distances, k)
     out = np.zeros(near.shape[0])
@@ -107,7 +110,8 @@ def lid_from_distances(distances: np.ndarray, k: int, dim: int) -> np.ndarray:
         if r.size == 0 or r[0] == 0.0:
             continue
         mean_log = np.mean(np.log(r / r[-1]))
-        out[row] = float(dim) if mean_log >= 0.0 else min(-1.0 / mean_log, float(dim))
+        lid = float(dim) if mean_log >= 0.0 else -1.0 / mean_log
+        out[row] = min(lid, float(dim)) if clip else lid
     return out
 
 
@@ -116,10 +120,10 @@ def knn_novelty(queries: np.ndarray, archive: np.ndarray, k: int) -> np.ndarray:
     return knn_from_distances(euclidean_distances(queries, archive), k)
 
 
-def lid_novelty(queries: np.ndarray, archive: np.ndarray, k: int) -> np.ndarray:
+def lid_novelty(queries: np.ndarray, archive: np.ndarray, k: int, clip: bool = True) -> np.ndarray:
     """LID novelty (eq. 6) of each query row against the archive rows."""
     dim = np.asarray(queries).shape[-1] if np.asarray(queries).ndim == 2 else 1
-    return lid_from_distances(euclidean_distances(queries, archive), k, dim)
+    return lid_from_distances(euclidean_distances(queries, archive), k, dim, clip)
 
 
 def as_sequence(bc: np.ndarray) -> np.ndarray:
@@ -169,6 +173,7 @@ def sequence_novelty(
     archive: Sequence[np.ndarray],
     k: int,
     exclude: Sequence[int] | None = None,
+    clip: bool = True,
 ) -> tuple[np.ndarray, np.ndarray]:
     """KNN and LID novelty of variable-length BC sequences; exclude[i] drops one archive entry."""
     check_k(k)
@@ -176,17 +181,17 @@ def sequence_novelty(
     for row, index in enumerate(exclude or ()):
         if 0 <= index < dist.shape[1]:
             dist[row, index] = np.inf
-    return sequence_novelty_from_distances(queries, dist, k)
+    return sequence_novelty_from_distances(queries, dist, k, clip)
 
 
 def sequence_novelty_from_distances(
-    queries: Sequence[np.ndarray], dist: np.ndarray, k: int
+    queries: Sequence[np.ndarray], dist: np.ndarray, k: int, clip: bool = True
 ) -> tuple[np.ndarray, np.ndarray]:
     """KNN and LID from the query × archive distances (+inf: excluded or out of the k)."""
     # Each query's own size bounds its LID, so a BC's novelty does not depend on the batch.
     lid = np.array(
         [
-            lid_from_distances(dist[i : i + 1], k, as_sequence(q).size)[0]
+            lid_from_distances(dist[i : i + 1], k, as_sequence(q).size, clip)[0]
             for i, q in enumerate(queries)
         ],
         dtype=np.float64,

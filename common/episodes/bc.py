@@ -4,7 +4,9 @@ A recorder is its own small interface, apart from env and policy: ``reset`` at t
 an episode, ``step`` after every agent step, ``result`` at the end. For Atari the thesis' BC
 is the sequence of 128-byte RAM states, one per agent step, in a preallocated buffer.
 An env may also define its own BC: ``env-behaviour`` reads ``env.behaviour()`` when the
-episode ends (the maze of ``common.episodes.maze`` gives its final (x, y), Lehman & Stanley 2011).
+episode ends (the maze of ``common.episodes.maze`` gives its final (x, y), Lehman & Stanley
+2011), and ``env-trajectory`` reads it after n evenly spaced steps of the timestep limit
+(after steps 6, 12, …, 60 for n = 10 of 60), an episode that ends first holding its last.
 Defaults: ``ram-sequence`` for Atari, ``env-behaviour`` for an env that offers one,
 ``final-obs`` (the last observation, float32) otherwise. Every float BC is a 1-D float32
 vector, which the wire format and the archive take as they are.
@@ -22,6 +24,7 @@ from common.episodes.envs import AtariEnv
 __all__ = [
     "BCRecorder",
     "EnvBehaviour",
+    "EnvTrajectory",
     "FinalObservation",
     "RamFinal",
     "RamSequence",
@@ -124,24 +127,61 @@ class EnvBehaviour:
         return np.array(behaviour(), dtype=np.float32).reshape(-1)
 
 
+class EnvTrajectory:
+    """The env's behaviour vector after steps T/n, 2T/n, …, T of limit T, concatenated."""
+
+    def __init__(self, points: int, limit: int) -> None:
+        if not 1 <= points <= limit:
+            raise ValueError(
+                f"novelty.trajectory_points = {points} must lie in [1, {limit}]"
+                " (env.timestep_limit): each point is read after a step"
+            )
+        self.at = [i * limit // points for i in range(1, points + 1)]
+        """The steps after which the behaviour is read, increasing."""
+        self.env: Any = None
+        self.steps = 0
+        self.samples: list[np.ndarray] = []
+
+    def reset(self, env: Any, obs: np.ndarray) -> None:
+        """Start a new episode in env."""
+        self.env, self.steps, self.samples = env, 0, []
+
+    def step(self, env: Any, obs: np.ndarray) -> None:
+        """Read the behaviour when this step is one of the sampled ones."""
+        self.steps += 1
+        if len(self.samples) < len(self.at) and self.steps == self.at[len(self.samples)]:
+            self.samples.append(np.array(env.behaviour(), dtype=np.float32).reshape(-1))
+
+    def result(self) -> np.ndarray:
+        """The samples, the last behaviour standing in for those the episode did not reach."""
+        if self.env is None:
+            raise ValueError("EnvTrajectory.result() before reset()")
+        last = np.array(self.env.behaviour(), dtype=np.float32).reshape(-1)
+        held = [last] * (len(self.at) - len(self.samples))
+        return np.concatenate([*self.samples, *held])
+
+
 def _has_behaviour(env: object) -> bool:
     """Whether env offers its own BC (a callable ``behaviour``, as GymEnv exposes)."""
     return callable(getattr(env, "behaviour", None))
 
 
-def make_recorder(kind: BCKind, env: object, timestep_limit: int) -> BCRecorder:
-    """The recorder for kind; RAM kinds need an Atari env, env-behaviour an env that has one."""
+def make_recorder(kind: BCKind, env: object, timestep_limit: int, points: int = 10) -> BCRecorder:
+    """The recorder for kind; RAM kinds need an Atari env, env-behaviour and env-trajectory
+    (``points`` samples) an env that has a behaviour."""
     if kind == BCKind.AUTO:
         kind = BCKind.RAM_SEQUENCE if isinstance(env, AtariEnv) else BCKind.FINAL_OBS
         kind = BCKind.ENV_BEHAVIOUR if _has_behaviour(env) else kind
     if kind in (BCKind.RAM_SEQUENCE, BCKind.RAM_FINAL) and not isinstance(env, AtariEnv):
         raise ValueError(f"novelty.bc = {kind.value!r} needs an Atari env (it reads the RAM)")
-    if kind == BCKind.ENV_BEHAVIOUR:
+    if kind in (BCKind.ENV_BEHAVIOUR, BCKind.ENV_TRAJECTORY):
         if not _has_behaviour(env):
             raise ValueError(
-                "novelty.bc = 'env-behaviour' needs an env with a behaviour() method"
+                f"novelty.bc = {kind.value!r} needs an env with a behaviour() method"
                 " (e.g. nsres/HardMaze-v0)"
             )
+        if kind == BCKind.ENV_TRAJECTORY:
+            return EnvTrajectory(points, timestep_limit)
         return EnvBehaviour()
     if kind == BCKind.RAM_SEQUENCE and isinstance(env, AtariEnv):
         return RamSequence(timestep_limit, env.ram.size)

@@ -141,7 +141,8 @@ class Evaluator:
         self.forward = (
             AtariForward(self.policy) if fast and isinstance(self.policy.net, AtariNet) else None
         )
-        self.recorder = make_recorder(config.novelty.bc, self.env, config.env.timestep_limit)
+        novelty, limit = config.novelty, config.env.timestep_limit
+        self.recorder = make_recorder(novelty.bc, self.env, limit, novelty.trajectory_points)
         strategy = config.strategy
         self.noise = noise or NoiseTable(strategy.noise_seed, strategy.noise_table_size)
         self._theta = np.empty(self.policy.num_params, dtype=np.float32)

@@ -227,15 +227,17 @@ class Archive:
         k: int,
         version: int | None = None,
         exclude: Sequence[int] | None = None,
+        clip: bool = True,
     ) -> tuple[np.ndarray, np.ndarray]:
-        """(KNN, LID) of each query against snapshot ``version`` (the first version BCs)."""
+        """(KNN, LID) of each query against snapshot ``version`` (the first version BCs);
+        ``clip`` as in ``lid_from_distances``."""
         version = len(self.bcs) if version is None else version
         if not 0 <= version <= len(self.bcs):
             raise ArchiveError(f"archive version {version} does not exist (size {len(self.bcs)})")
         fast = self._indexed and all(SequenceIndex.supports(q) for q in queries)
         if fast and version > 0:
-            return self.index.novelty(queries, k, version, exclude)
-        return sequence_novelty(queries, self.bcs[:version], k, exclude)
+            return self.index.novelty(queries, k, version, exclude, clip)
+        return sequence_novelty(queries, self.bcs[:version], k, exclude, clip)
 
     def close(self) -> None:
         """Close the backing file (and release its lock)."""

@@ -283,6 +283,7 @@ class SequenceIndex:
         k: int,
         size: int | None = None,
         exclude: Sequence[int] | None = None,
+        clip: bool = True,
     ) -> tuple[np.ndarray, np.ndarray]:
         """KNN and LID of each query against the first size entries: ``sequence_novelty``."""
         check_k(k)
@@ -292,7 +293,7 @@ class SequenceIndex:
         for row, query in enumerate(queries):
             left_out = skip[row] if row < len(skip) and 0 <= skip[row] < size else None
             dist[row] = self.nearest(query, k, size, left_out)
-        return sequence_novelty_from_distances(queries, dist, k)
+        return sequence_novelty_from_distances(queries, dist, k, clip)
 
 
 class _Search:

@@ -130,7 +130,8 @@ def pick_verified(count: int, fraction: float) -> frozenset[int]:
 
 def bc_form(config: Config, env: Env) -> wire.BcForm:
     """What every BC of this run looks like (dtype, width, most rows), from a reset env."""
-    recorder = make_recorder(config.novelty.bc, env, config.env.timestep_limit)
+    novelty = config.novelty
+    recorder = make_recorder(novelty.bc, env, config.env.timestep_limit, novelty.trajectory_points)
     recorder.reset(env, env.reset(0))
     return wire.BcForm.of(recorder.result(), config.env.timestep_limit)
 

@@ -171,6 +171,46 @@ def test_auto_bc_is_the_final_position_and_it_travels_over_the_wire() -> None:
     assert archive.add(0, result.bc) and archive.add(1, result.bc + 1)
 
 
+def test_the_trajectory_bc_reads_the_position_after_evenly_spaced_steps() -> None:
+    env = make_env("nsres/HardMaze-v0")
+    recorder = make_recorder(BCKind.ENV_TRAJECTORY, env, maze.HORIZON, 10)
+    obs = env.reset(0)
+    recorder.reset(env, obs)
+    np.testing.assert_array_equal(recorder.result(), np.tile(maze.START, 10).astype(np.float32))
+    seen = []
+    for step in range(1, maze.HORIZON + 1):
+        env.step(np.array([1.0, 0.25], np.float32))
+        recorder.step(env, obs)
+        if step % 6 == 0:
+            seen.append(env.behaviour())
+    bc = recorder.result()
+    assert bc.dtype == np.float32 and bc.shape == (20,)
+    np.testing.assert_array_equal(bc, np.concatenate(seen))
+
+
+def test_a_trajectory_that_ends_early_holds_its_last_position() -> None:
+    env = make_env("nsres/HardMaze-v0")
+    recorder = make_recorder(BCKind.ENV_TRAJECTORY, env, 60, 4)  # after steps 15, 30, 45, 60
+    recorder.reset(env, env.reset(0))
+    for _ in range(20):
+        env.step(np.array([0.5, 0.5], np.float32))
+        recorder.step(env, None)
+    at_15 = recorder.samples[0].copy()
+    bc = recorder.result().reshape(4, 2)
+    np.testing.assert_array_equal(bc[0], at_15)
+    np.testing.assert_array_equal(bc[1:], np.tile(env.behaviour(), (3, 1)))
+    with pytest.raises(ValueError, match="trajectory_points = 61 must lie in"):
+        make_recorder(BCKind.ENV_TRAJECTORY, env, 60, 61)
+
+
+def test_a_trajectory_run_plays_end_to_end_with_a_20_dimensional_bc() -> None:
+    config = load_config("maze-ns-es-lid", {"novelty.bc": "env-trajectory", "run.generations": 2})
+    archive = Archive()
+    run_local(config, archive=archive)
+    assert {bc.shape for bc in archive.bcs} == {(20,)}
+    assert len(archive) == config.strategy.meta_population + 2
+
+
 def test_env_behaviour_needs_an_env_that_has_one() -> None:
     with pytest.raises(ValueError, match="behaviour"):
         make_recorder(BCKind.ENV_BEHAVIOUR, make_env("CartPole-v1"), 10)

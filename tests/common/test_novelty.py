@@ -24,6 +24,7 @@ from common.algorithm.novelty import (
     sequence_novelty,
 )
 from common.algorithm.shaping import centered_ranks
+from common.storage.archive import Archive
 
 # --- plain reference implementations -------------------------------------------------------
 
@@ -195,6 +196,35 @@ def test_lid_is_clipped_to_the_dimension() -> None:
     # far above d = 2; the estimate must be clipped to 2.
     archive = np.array([[1.0, 0.0], [0.0, 1.001]])
     assert lid_novelty(ORIGIN, archive, 2)[0] == 2.0
+
+
+def test_without_the_clip_lid_keeps_eq6s_value_above_the_dimension() -> None:
+    archive = np.array([[1.0, 0.0], [0.0, 1.001]])
+    raw = -1.0 / np.mean(np.log(np.array([1.0, 1.001]) / 1.001))
+    assert lid_novelty(ORIGIN, archive, 2, clip=False)[0] == pytest.approx(raw)
+    assert raw > 2000.0
+    # Where eq. 6 diverges (every distance equal) it still takes d, clip or not.
+    square = np.array([[1.0, 0.0], [0.0, 1.0], [-1.0, 0.0]])
+    assert lid_novelty(ORIGIN, square, 3, clip=False)[0] == 2.0
+    # Below d the two agree.
+    near = np.array([[0.1, 0.0], [0.0, 0.5], [2.0, 2.0]])
+    assert lid_novelty(ORIGIN, near, 3, clip=False)[0] == lid_novelty(ORIGIN, near, 3)[0] < 2.0
+
+
+def test_the_archive_and_its_fast_path_both_honour_the_clip_setting() -> None:
+    rng = np.random.default_rng(5)
+    for bcs in (
+        rng.normal(size=(12, 2)).astype(np.float32),
+        rng.integers(0, 3, (12, 4, 8)).astype(np.uint8),
+    ):
+        archive = Archive()
+        for i, bc in enumerate(bcs[:10]):
+            archive.add(i, np.asarray(bc, dtype=bcs.dtype))
+        queries = [np.asarray(q, dtype=bcs.dtype) for q in bcs[10:]]
+        for clip in (True, False):
+            _, lid = archive.novelty(queries, 3, clip=clip)
+            _, plain = sequence_novelty(queries, archive.bcs, 3, clip=clip)
+            np.testing.assert_array_equal(lid, plain)
 
 
 def test_random_degenerate_mixtures_are_always_finite() -> None:
