@@ -156,7 +156,7 @@ class FakeWorker:
     the worker's real RAM BC against the job's snapshot and retried as a real worker
     retries; otherwise they are made up from the task id. It follows jobs through its own
     :class:`JobFeed` unless given a shared one. When a claim got nothing, it claims again as
-    a real worker does (``services.worker.main.idle_wait``: soon, then every ``poll_s``).
+    a real worker does (``common.protocols.pacing.idle_wait``: soon, then every ``poll_s``).
     ``counts`` tallies what it did per job phase.
     """
 
@@ -191,7 +191,7 @@ class FakeWorker:
         return self.mean_s * float(rng.uniform(0.5, 1.5))
 
     def _run(self) -> None:
-        from services.worker.main import idle_wait
+        from common.protocols.pacing import idle_wait
 
         empty_grants = 0  # paced as a real worker: soon after a played task, then poll_s
         while not self.feed.done.is_set():

@@ -69,7 +69,7 @@ WORKERS_PER_SESSION = 32
 
 RECLAIM_S = 0.5
 """A simulated worker's idle poll, a real worker's ``WorkerSettings.idle_poll_s``. It is
-paced as a real worker (``services.worker.main.idle_wait``): a claim sent right after a
+paced as a real worker (``common.protocols.pacing.idle_wait``): a claim sent right after a
 result can reach the master before the result does, while the worker still holds its
 task, and get nothing; two quick retries follow, then the idle poll. The rig counts the
 empty claims (``empty_claims``). Re-claiming every 50 ms instead turned the idling into

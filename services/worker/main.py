@@ -6,43 +6,29 @@ loops: take the current job (pushed, or fetched when joining late), claim up to 
 tasks, play them, ask the archive for the novelty of train-phase BCs against the job's
 archive snapshot, publish each result. A result depends only on its task.
 
-Following (``--follow``). A following worker serves run after run: when its run is over, or
-its master's liveliness token goes (a crash, a restart, a lost router), it drops everything
-it held for that run (spec, reference batch, policy, its bus declarations) and goes back to
-discovery, which joins the newest run (by the spec's ``created``) whose master does not say
-it is over. A finished run is never joined again; a master that comes back (``--resume``)
-is. It leaves only on SIGINT/SIGTERM.
+Following (``--follow``). A following worker serves run after run: when its run ends (or
+its master goes) it drops everything it held for that run (spec, reference batch, policy,
+its bus declarations) and goes back to discovery; when a run ends, and which run is next,
+is :mod:`common.protocols.following`. It leaves only on SIGINT/SIGTERM.
 
 Bad input. A Job, Grant or Status it cannot act on (a θ or timestep limit that does not
 fit the spec, task ids not in the job, a ``done`` status while the master still serves a
-job) is logged once per kind, counted in ``Worker.bad_input`` and otherwise ignored; a
-``done`` status is believed only once the master's job/current says the run is over, or no
-master serves the run any more. A task it could not finish honestly (it was told to stop
-while the archive did not answer, or its run ended) is not published: its lease hands it to
-another worker. Told to stop during an episode, it finishes the episode, asks the archive
-once more and publishes the result if the archive answers.
+job) is logged once per kind, counted in ``Worker.bad_input`` and otherwise ignored. A task
+it could not finish honestly (it was told to stop while the archive did not answer, or its
+run ended) is not published: its lease hands it to another worker. Told to stop during an
+episode, it finishes the episode, asks the archive once more and publishes the result if
+the archive answers.
 """
 
 from __future__ import annotations
 
-import contextlib
-import ctypes
-import ctypes.util
-import enum
-import json
 import logging
-import os
-import socket
 import threading
 import time
-import uuid
 from collections import Counter
-from collections.abc import Callable, Collection
+from collections.abc import Callable
 from dataclasses import dataclass
 
-import cv2
-import numpy as np
-import torch
 import zenoh
 
 from common import wire
@@ -50,7 +36,11 @@ from common.algorithm.tasks import Phase, Task
 from common.bus import WorkerBus, open_session, says_done
 from common.config import Config
 from common.episodes.rollout import EpisodeResult, Evaluator
+from common.protocols.following import Itinerary, RunEnd, RunWatch
+from common.protocols.jobs import HeldJob
+from common.protocols.pacing import idle_wait
 from services.signals import Shutdown
+from services.worker.process import one_core, rss_mb, worker_id
 
 log = logging.getLogger("nsres.worker")
 
@@ -73,64 +63,12 @@ class WorkerSettings:
     """Serve run after run: when one ends, or its master goes, join the next (see above)."""
 
 
-RECLAIM_S = (0.02, 0.1)
-"""Waits before the first claims after an empty grant that followed a played task."""
-
-
-def idle_wait(empty_grants: int, idle_poll_s: float) -> float:
-    """Seconds to wait after the ``empty_grants``-th empty grant since the last task played.
-
-    A claim sent right after a result can reach the master before the result does (the
-    master serves its result subscriber and its claim queryable apart). It then finds the
-    worker still holding its batch and grants nothing, so the first retries come soon
-    (RECLAIM_S), and only then the idle poll: a worker whose job has nothing left pending
-    costs the master len(RECLAIM_S) extra claims, not a lost half second per task.
-    """
-    if empty_grants < len(RECLAIM_S):
-        return min(RECLAIM_S[empty_grants], idle_poll_s)
-    return idle_poll_s
-
-
-UNANSWERED_LIMIT = 3
-"""Claims in a row without an answer after which a following worker takes its master as gone."""
-
 JOB_WAIT_S = 1.0
 """How long a worker whose claim named a newer job waits for its publication before it
 fetches the job from the master."""
 
 FINISHED_CHECK_S = 2.0
 """Seconds a discovered run's master has to say whether the run is over before joining."""
-
-
-class RunEnd(enum.StrEnum):
-    """Why a worker stopped serving a run."""
-
-    DONE = "the run is over"
-    MASTER_LEFT = "its master left"
-    """Only while following: its liveliness token went, or it stopped answering. A master
-    also leaves right after its last generation, often before its done status arrives."""
-    STOPPED = "told to stop"
-
-
-def default_worker_id() -> str:
-    """host-pid-xxxx: unique and readable in the spy and in status."""
-    return f"{socket.gethostname()}-{os.getpid()}-{uuid.uuid4().hex[:4]}"
-
-
-def login_id(conf: zenoh.Config) -> str:
-    """The user name the session logs in with, if it is a valid id (else empty).
-
-    On a secured bus each worker has its own login and the ACL lets it use only its own
-    result, claim and liveliness keys, so its id must be that login.
-    """
-    try:
-        user = json.loads(conf.get_json("transport/auth/usrpwd/user"))
-    except (zenoh.ZError, ValueError):
-        return ""
-    try:
-        return wire.check_id(user) if user else ""
-    except wire.WireError:
-        return ""
 
 
 class Worker:
@@ -152,23 +90,17 @@ class Worker:
                 f"spec says θ has {spec.num_params} params, the policy has "
                 f"{self.evaluator.policy.num_params}: version mismatch?"
             )
-        self.job: wire.Job | None = None
-        self.done = False
-        self.done_said = False
-        """A status said the run is over; believed once the master confirms it."""
+        self.held: HeldJob[wire.Job] = HeldJob(spec.num_params, self.config.env.timestep_limit)
+        """The job this worker plays."""
         self.stopping = stopping or threading.Event()
+        self.watch = RunWatch(settings.follow, self.stopping.is_set)
+        """Whether the run goes on for this worker."""
         self.wake = threading.Event()
-        self.masters: set[str] = set()
-        self.master_left = False
-        """Following only: no master of the run is alive any more."""
-        self.unanswered = 0
-        """Claims in a row that got no answer (following only)."""
         self.episodes = 0
         self._waiting: zenoh.CancellationToken | None = None
         """The claim, novelty or done-check query in flight, which _interrupt() ends."""
         self.bad_input: Counter[str] = Counter()
         """Jobs, grants, statuses and tasks this worker could not act on, by kind."""
-        self._tasks: tuple[int, dict[int, Task]] = (-1, {})
 
     def _bad(self, kind: str, detail: str) -> None:
         """Count input this worker cannot act on; log the first of each kind."""
@@ -178,138 +110,81 @@ class Worker:
         else:
             log.debug("ignoring a bad %s: %s", kind, detail)
 
-    def _unfit(self, job: wire.Job) -> str | None:
-        """Why this worker cannot play a job of its run, or None."""
-        if job.theta.size != self.spec.num_params:
-            return (
-                f"job {job.job_id}: θ has {job.theta.size} params, expected {self.spec.num_params}"
-            )
-        limit = self.config.env.timestep_limit
-        if job.timestep_limit > limit:
-            return f"job {job.job_id}: timestep limit {job.timestep_limit} > the run's {limit}"
-        return None
-
-    def on_job(self, job: wire.Job) -> None:
-        """A new job was published."""
-        problem = self._unfit(job)
+    def on_job(self, job: wire.Job, adopt: bool = False) -> None:
+        """A job was published (adopt: the master's answer on job/current, see HeldJob)."""
+        problem = self.held.unfit(job)
         if problem is not None:
             self._bad("job", problem)
-            return
-        if self.job is None or job.job_id > self.job.job_id:
-            self.job = job
+        elif self.held.offer(job, adopt):
             self.wake.set()
 
     def on_status(self, status: wire.Status) -> None:
         """A status says the run is over: check with the master before leaving."""
         if status.phase == Phase.DONE:  # not an _interrupt(): a forged one must not make
-            self.done_said = True  # this worker drop a grant in flight (the master's leave does)
+            self.watch.status_done()  # this worker drop a grant in flight (the master's leave does)
             self.wake.set()
 
     def _check_done(self) -> None:
         """Believe a done status only if the master confirms it (or serves the run no more)."""
-        verdict = self.bus.master_says_done(self.settings.query_timeout_s, self._token())
-        if verdict is None:
-            return  # no answer (or the master left as we asked): ask again next round
-        self.done_said = False
-        if verdict:
-            self.done = True
-        else:
+        over = self.bus.master_says_done(self.settings.query_timeout_s, self._token())
+        if self.watch.done_checked(over):
             self._bad("status", "a 'done' status while the master still serves a job")
 
     def on_master(self, ident: str, alive: bool) -> None:
         """A master of the run came or went; with none left, a following worker moves on."""
-        (self.masters.add if alive else self.masters.discard)(ident)
-        if not alive and not self.masters:
-            self.master_left = True
+        if self.watch.master_seen(ident, alive):
             self._interrupt()
-            self.wake.set()
 
     def stop(self) -> None:
         """Finish the current task, then leave."""
         self.stopping.set()
         self._interrupt()
-        self.wake.set()
 
     def _interrupt(self) -> None:
-        """End the wait of the claim, novelty or done-check query in flight (it returns None)."""
+        """End the wait of the claim, novelty or done-check query in flight (it returns None),
+        and the loop's."""
         token = self._waiting
         if token is not None:
             token.cancel()
+        self.wake.set()
 
     def _token(self, claim: bool = False) -> zenoh.CancellationToken:
-        """A token for the next query to wait on, which _interrupt() cancels; one
-        already cancelled if the run is over for this worker by now (for a claim: or said to
-        be, the run loop checking that first), which came while no query was in flight."""
+        """A token for the next query to wait on, which _interrupt() cancels; one already
+        cancelled if the watch says the query should not wait (see RunWatch.cancels)."""
         token = self._waiting = zenoh.CancellationToken()
-        if self._ended() is not None or (claim and self.done_said):
+        if self.watch.cancels(claim):
             token.cancel()
         return token
 
-    def _ended(self) -> RunEnd | None:
-        """Why this worker is done with its run, or None while it serves it."""
-        if self.stopping.is_set():
-            return RunEnd.STOPPED
-        if self.done or (self.master_left and self.done_said):  # said done, then left
-            return RunEnd.DONE
-        return RunEnd.MASTER_LEFT if self.master_left else None
-
-    def _unanswered(self) -> None:
-        """A claim got no answer: a following worker checks that the master is still there.
-
-        The master may have left before this worker watched its liveliness (a run joined in
-        its last second), and a router may still route queries to it for a while: after
-        UNANSWERED_LIMIT claims in a row with no answer and no verdict, it counts as gone (a
-        master that is alive after all is found again by discovery).
-        """
-        if not self.settings.follow:
-            return
-        self.unanswered += 1
-        verdict = self.bus.master_says_done(FINISHED_CHECK_S)
-        if verdict or (verdict is None and self.unanswered >= UNANSWERED_LIMIT):
-            self.master_left = True
-
     def _fetch_job(self) -> None:
-        """Fetch the master's current job (see on_job_fetched); a following worker that
-        gets none checks that its master is still there.
+        """Fetch the master's current job (see on_job_fetched) and tell the watch its answer.
 
-        A run joined in its master's last second is left at once: no master answers for it
-        any more, and its liveliness token may have gone before this worker watched it.
+        A following worker first checks that a master answers for the run: one joined in its
+        master's last second is left at once (the token may have gone before it was watched).
         """
-        if self.settings.follow and not self.bus.master_reachable(FINISHED_CHECK_S / 2):
-            self.master_left = True
+        if self.watch.fetching() and not self.bus.master_reachable(FINISHED_CHECK_S / 2):
+            self.watch.unreachable()
             return
         reply = self.on_job_fetched()
-        if self.job is None and self.settings.follow and says_done(reply):
-            self.master_left = True
+        self.watch.fetched(self.held.job is not None, says_done(reply))
 
     def run(self) -> RunEnd:
         """Claim and play until stopped, the run is done or (following) its master left."""
         self._fetch_job()
         empty_grants = 0  # since the last task played
-        while (end := self._ended()) is None:
-            if self.done_said:
+        while (end := self.watch.end()) is None:
+            if self.watch.done_unchecked():
                 self._check_done()
-                if self.done_said:  # no verdict yet: the master did not answer
-                    self.wake.wait(self.settings.idle_poll_s)  # its leave ends the wait
-                    self.wake.clear()
-                continue  # _ended says whether the run is over now
-            job = self.job
-            token = self._token(claim=True)
-            grant = self.bus.claim(job.job_id, self.settings.batch, cancel=token) if job else None
-            if grant is None and job is not None and not token.is_cancelled:
-                self._unanswered()
-            elif grant is not None:
-                self.unanswered = 0
-            if isinstance(grant, wire.Error):
-                log.warning("master refused a claim: %s", grant.reason)
-                grant = None
+                if self.watch.done_unchecked():  # no verdict yet: the master did not answer
+                    self._idle(self.settings.idle_poll_s)  # its leave ends the wait
+                continue  # the watch says whether the run is over now
+            job, grant = self._claim()
             if job is not None and grant is not None and grant.job_id != job.job_id:
                 if grant.job_id < job.job_id or not self._published(grant.job_id):
                     self.on_job_fetched(adopt=True)  # the master works on another job
                 continue
             if job is None or grant is None or not grant.task_ids:
-                self.wake.wait(idle_wait(empty_grants, self.settings.idle_poll_s))
-                self.wake.clear()
+                self._idle(idle_wait(empty_grants, self.settings.idle_poll_s))
                 empty_grants += 1
                 if grant is None and job is None:
                     self._fetch_job()
@@ -321,6 +196,26 @@ class Worker:
                     break
         return end
 
+    def _claim(self) -> tuple[wire.Job | None, wire.Grant | None]:
+        """Claim tasks of the job held; that job and the grant (None: no job, no answer or a
+        refusal). A following worker whose claim got no answer asks if the run is over."""
+        job = self.held.job
+        token = self._token(claim=True)
+        grant = self.bus.claim(job.job_id, self.settings.batch, cancel=token) if job else None
+        if grant is not None:
+            self.watch.claim_answered()
+        elif job is not None and not token.is_cancelled and self.watch.claim_unanswered():
+            self.watch.master_checked(self.bus.master_says_done(FINISHED_CHECK_S))
+        if isinstance(grant, wire.Error):
+            log.warning("master refused a claim: %s", grant.reason)
+            return job, None
+        return job, grant
+
+    def _idle(self, seconds: float) -> None:
+        """Wait up to seconds, or until woken (a job, a status, a leave or a stop came)."""
+        self.wake.wait(seconds)
+        self.wake.clear()
+
     def _published(self, job_id: int) -> bool:
         """Wait up to JOB_WAIT_S for job_id's publication; whether it came.
 
@@ -328,23 +223,19 @@ class Worker:
         job's publication; fetching the job instead would bring θ across the network again.
         """
         deadline = time.monotonic() + JOB_WAIT_S
-        while self.job is None or self.job.job_id < job_id:
+        while not self.held.holds(job_id):
             left = deadline - time.monotonic()
             if left <= 0 or self.stopping.is_set():
                 return False
-            self.wake.wait(left)
-            self.wake.clear()
+            self._idle(left)
         return True
 
     def _granted(self, job: wire.Job, grant: wire.Grant) -> list[Task]:
         """The tasks of job a grant names; ids the job does not have are bad input."""
-        if self._tasks[0] != job.job_id:
-            self._tasks = (job.job_id, {t.task_id: t for t in job.tasks})
-        tasks = self._tasks[1]
-        unknown = [i for i in grant.task_ids if i not in tasks]
+        tasks, unknown = self.held.tasks(job, grant.task_ids)
         if unknown:
             self._bad("grant", f"task ids {unknown[:8]} are not in job {job.job_id}")
-        return [tasks[i] for i in grant.task_ids if i in tasks]
+        return tasks
 
     def _play_safely(self, job: wire.Job, task: Task) -> None:
         """Play a task; one this worker cannot play is bad input, not the end of the worker."""
@@ -361,9 +252,7 @@ class Worker:
         """
         job = self.bus.current_job(self.settings.query_timeout_s)
         if isinstance(job, wire.Job):
-            if adopt and self._unfit(job) is None:
-                self.job = job
-            self.on_job(job)
+            self.on_job(job, adopt)
         return job
 
     def _play(self, job: wire.Job, task: Task) -> None:
@@ -410,11 +299,11 @@ class Worker:
             exclude=None,
         )
         attempt = 0
-        while (end := self._ended()) is None or (end == RunEnd.STOPPED and attempt == 0):
+        while (end := self.watch.end()) is None or (end == RunEnd.STOPPED and attempt == 0):
             token = self._token() if end is None else zenoh.CancellationToken()
             reply = self.bus.query_novelty(query, self.settings.query_timeout_s, token)
             if token.is_cancelled:
-                continue  # _ended says why (a stop: the one last query follows)
+                continue  # the watch says why (a stop: the one last query follows)
             if isinstance(reply, wire.NoveltyReply):
                 return float(reply.knn[0]), float(reply.lid[0])
             attempt += 1
@@ -427,16 +316,6 @@ class Worker:
         return None
 
 
-def _rss_mb() -> float:
-    """This process's resident memory in MB (0 where /proc is missing)."""
-    try:
-        with open("/proc/self/statm") as f:
-            pages = int(f.read().split()[1])
-    except (OSError, ValueError, IndexError):
-        return 0.0
-    return pages * os.sysconf("SC_PAGE_SIZE") / 2**20
-
-
 def _over(bus: WorkerBus) -> bool:
     """Whether the run of bus is over (its master says so, or none serves it any more)."""
     return bus.master_says_done(FINISHED_CHECK_S) is True
@@ -447,21 +326,15 @@ def join_run(
     settings: WorkerSettings,
     worker_id: str,
     stopping: threading.Event,
-    over: Collection[tuple[str, float]] = (),
+    itinerary: Itinerary,
 ) -> tuple[WorkerBus, wire.Spec] | None:
-    """Wait until a master offers a run that is not over (settings.run, or the newest one);
-    its bus, on which nothing is declared yet but a querier, and its spec.
-
-    A run in ``over`` (run id and spec time: its master said it is over to this worker) is
-    not joined again while that master, finishing, still answers for its spec; a master
-    that resumes the run makes a new spec, and is joined.
-    """
+    """Wait until a master offers a run that is not over (settings.run, or the newest one
+    the itinerary tries); its bus, on which nothing is declared yet but a querier, and its
+    spec."""
     while not stopping.is_set():
         with WorkerBus(session, settings.run or "_", worker_id) as finder:
             specs = finder.discover_runs(settings.query_timeout_s, settings.run or None)
-        for spec in sorted(specs, key=lambda s: s.created, reverse=True):
-            if (spec.run, spec.created) in over:
-                continue
+        for spec in itinerary.candidates(specs):
             bus = WorkerBus(session, spec.run, worker_id)
             if not _over(bus):
                 return bus, spec
@@ -488,7 +361,7 @@ def serve_run(
         spec.run,
         spec.config.get("env", {}).get("id"),
         spec.num_params,
-        _rss_mb(),
+        rss_mb(),
     )
     try:
         worker = Worker(bus, spec, settings, stopping)
@@ -505,28 +378,9 @@ def serve_run(
         bus.close()
 
 
-def tame_malloc() -> None:
-    """Fixed glibc malloc thresholds: freed episode buffers go back to the system.
-
-    With the default dynamic mmap threshold, the large per-episode buffers (VBN pass, fc
-    weights) end up on the heap once one is freed, and the heap only grows: about 25 MB of
-    resident memory per worker that no one uses. Two arenas are enough for one worker.
-    """
-    name = ctypes.util.find_library("c")
-    if not name:
-        return
-    with contextlib.suppress(OSError, AttributeError):
-        libc = ctypes.CDLL(name)
-        for option, value in ((-3, 256 * 1024), (-1, 1024 * 1024), (-8, 2)):
-            libc.mallopt(option, value)  # M_MMAP_THRESHOLD, M_TRIM_THRESHOLD, M_ARENA_MAX
-
-
 def main(conf: zenoh.Config, settings: WorkerSettings) -> int:
     """Open a session, join a run and work until it ends (following: until a signal)."""
-    tame_malloc()
-    torch.set_num_threads(1)
-    cv2.setNumThreads(1)  # one core per worker: a resize split over threads only contends
-    np.seterr(all="ignore")
+    one_core()
     serving: list[Worker] = []
 
     def on_stop() -> None:
@@ -538,19 +392,17 @@ def main(conf: zenoh.Config, settings: WorkerSettings) -> int:
 
     shutdown = Shutdown("worker", on_stop).install()
     stopping = shutdown.event
-    worker_id = settings.worker_id or login_id(conf) or default_worker_id()
+    ident = worker_id(settings.worker_id, conf)
     episodes = 0
-    over: set[tuple[str, float]] = set()  # (run, spec time) whose master said: over
-    with open_session(conf, f"worker {worker_id}") as session:
+    itinerary = Itinerary(settings.follow)
+    with open_session(conf, f"worker {ident}") as session:
         shutdown.opened()
-        while (joined := join_run(session, settings, worker_id, stopping, over)) is not None:
+        while (joined := join_run(session, settings, ident, stopping, itinerary)) is not None:
             end, played = serve_run(*joined, settings, stopping, current)
             episodes += played
-            if end == RunEnd.DONE:
-                over.add((joined[1].run, joined[1].created))
-            if end == RunEnd.STOPPED or not settings.follow:
+            if not itinerary.ended(joined[1], end):
                 break
             log.info("worker %s: run %s ended (%s) after %d episodes; looking for the next run",
-                     worker_id, joined[1].run, end, played)  # fmt: skip
-    log.info("worker %s leaves after %d episodes", worker_id, episodes)
+                     ident, joined[1].run, end, played)  # fmt: skip
+    log.info("worker %s leaves after %d episodes", ident, episodes)
     return 0

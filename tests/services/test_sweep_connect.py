@@ -16,11 +16,12 @@ from common.algorithm.tasks import Phase
 from common.analysis.sweeps import parse_kinds, sweep_configs
 from common.bus import ZenohArgsError
 from common.config import ConfigError, NoveltyKind, load_config
+from common.protocols.following import RunEnd
 from services import cli
 from services.experiments import sweep
 from services.launcher import ExternalBus, RunPlan
 from services.master.main import make_spec
-from services.worker.main import RunEnd, Worker, WorkerSettings
+from services.worker.main import Worker, WorkerSettings
 
 ROUTER = "tcp/10.0.0.1:7447"
 
@@ -131,13 +132,13 @@ def test_a_following_worker_leaves_its_run_when_its_last_master_goes(worker: Wor
     worker.on_master("m1", True)
     worker.on_master("m2", True)  # a restarted master may come before the old one goes
     worker.on_master("m1", False)
-    assert worker._ended() is None
+    assert worker.watch.end() is None
     worker.on_master("m2", False)
-    assert worker._ended() == RunEnd.MASTER_LEFT
-    worker.done_said = True  # a done status, then the master left: the run is over
-    assert worker._ended() == RunEnd.DONE
+    assert worker.watch.end() == RunEnd.MASTER_LEFT
+    worker.on_status(DONE)  # a done status, then the master left: the run is over
+    assert worker.watch.end() == RunEnd.DONE
     worker.stop()
-    assert worker._ended() == RunEnd.STOPPED
+    assert worker.watch.end() == RunEnd.STOPPED
 
 
 class GoneArchive:
@@ -231,7 +232,7 @@ DONE = SimpleNamespace(phase=Phase.DONE)
 def test_the_masters_leave_ends_the_claim_in_flight(worker: Worker) -> None:
     bus = worker.bus = QuietMaster(worker, leaves=True)  # type: ignore[assignment]
     worker.on_master("m", True)
-    worker.job = SimpleNamespace(job_id=3)  # type: ignore[assignment]
+    worker.held.job = SimpleNamespace(job_id=3)  # type: ignore[assignment]
     assert worker.run() == RunEnd.DONE
     assert bus.cancelled.is_set()  # the claim stopped waiting: no 5 s lost at each run's end
 
@@ -240,7 +241,7 @@ def test_a_done_status_alone_does_not_end_the_claim_in_flight(worker: Worker) ->
     """A forged done status must not make a worker drop a grant the master may have sent."""
     bus = worker.bus = QuietMaster(worker, leaves=False)  # type: ignore[assignment]
     worker.on_master("m", True)
-    worker.job = SimpleNamespace(job_id=3)  # type: ignore[assignment]
+    worker.held.job = SimpleNamespace(job_id=3)  # type: ignore[assignment]
     assert worker.run() == RunEnd.STOPPED
     assert not bus.cancelled.is_set() and bus.claims == 1
 
@@ -270,7 +271,7 @@ class SilentEnd:
 def test_a_worker_told_done_sends_no_claim_to_a_master_that_does_not_answer(worker) -> None:
     bus = worker.bus = SilentEnd(worker)
     worker.on_master("m", True)
-    worker.job = SimpleNamespace(job_id=3)
+    worker.held.job = SimpleNamespace(job_id=3)
     worker.on_status(DONE)
     assert worker.run() == RunEnd.DONE
     assert bus.claims == 0  # was: one more claim, unanswered for its 5 s timeout

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from services.worker.main import RECLAIM_S, idle_wait
+from common.protocols.pacing import RECLAIM_S, idle_wait
 
 
 def test_the_first_claims_after_an_empty_grant_come_soon_then_the_idle_poll() -> None:
