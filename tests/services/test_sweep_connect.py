@@ -21,7 +21,7 @@ from services import cli
 from services.experiments import sweep
 from services.launcher import ExternalBus, RunPlan
 from services.master.main import make_spec
-from services.worker.main import Worker, WorkerSettings
+from services.worker.loop import Worker, WorkerSettings
 
 ROUTER = "tcp/10.0.0.1:7447"
 

@@ -1,0 +1,308 @@
+"""One worker's loop in one run: take the job, claim its tasks, play them, publish results.
+
+The job comes pushed, or fetched when joining late (which job a worker holds is
+:mod:`common.protocols.jobs`). The worker claims up to ``batch`` tasks (paced by
+:mod:`common.protocols.pacing`), plays them, asks the archive for the novelty of train-phase
+BCs against the job's archive snapshot, and publishes each result. A result depends only on
+its task. When its run is over for it is :mod:`common.protocols.following`.
+
+Bad input. A Job, Grant or Status it cannot act on (a θ or timestep limit that does not
+fit the spec, task ids not in the job, a ``done`` status while the master still serves a
+job) is logged once per kind, counted in ``Worker.bad_input`` and otherwise ignored. A task
+it could not finish honestly (it was told to stop while the archive did not answer, or its
+run ended) is not published: its lease hands it to another worker. Told to stop during an
+episode, it finishes the episode, asks the archive once more and publishes the result if
+the archive answers.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from collections import Counter
+from dataclasses import dataclass
+
+import zenoh
+
+from common import wire
+from common.algorithm.tasks import Phase, Task
+from common.bus import WorkerBus, says_done
+from common.config import Config
+from common.episodes.rollout import EpisodeResult, Evaluator
+from common.protocols.following import RunEnd, RunWatch
+from common.protocols.jobs import HeldJob
+from common.protocols.pacing import idle_wait
+
+log = logging.getLogger("nsres.worker")
+
+
+@dataclass(frozen=True)
+class WorkerSettings:
+    """How this worker runs."""
+
+    run: str = ""
+    """Run id to serve; empty means the newest run on the bus that is not over."""
+    worker_id: str = ""
+    """Id on the bus; empty means host-pid-random."""
+    batch: int = 1
+    """Tasks claimed at once."""
+    idle_poll_s: float = 0.5
+    """Seconds between claims while the current job has nothing pending."""
+    query_timeout_s: float = 10.0
+    """Timeout of one archive or master query (retried)."""
+    follow: bool = False
+    """Serve run after run: when one ends, or its master goes, join the next (see main)."""
+
+
+JOB_WAIT_S = 1.0
+"""How long a worker whose claim named a newer job waits for its publication before it
+fetches the job from the master."""
+
+FINISHED_CHECK_S = 2.0
+"""Seconds a discovered run's master has to say whether the run is over before joining."""
+
+
+class Worker:
+    """One worker's loop; stop() makes it finish the current task and leave."""
+
+    def __init__(
+        self,
+        bus: WorkerBus,
+        spec: wire.Spec,
+        settings: WorkerSettings,
+        stopping: threading.Event | None = None,
+    ) -> None:
+        self.bus, self.spec, self.settings = bus, spec, settings
+        self.config = Config.from_dict(spec.config)
+        ref = None if spec.ref_batch is None else wire.unpack_array(spec.ref_batch)
+        self.evaluator = Evaluator(self.config, ref)
+        if self.evaluator.policy.num_params != spec.num_params:
+            raise RuntimeError(
+                f"spec says θ has {spec.num_params} params, the policy has "
+                f"{self.evaluator.policy.num_params}: version mismatch?"
+            )
+        self.held: HeldJob[wire.Job] = HeldJob(spec.num_params, self.config.env.timestep_limit)
+        """The job this worker plays."""
+        self.stopping = stopping or threading.Event()
+        self.watch = RunWatch(settings.follow, self.stopping.is_set)
+        """Whether the run goes on for this worker."""
+        self.wake = threading.Event()
+        self.episodes = 0
+        self._waiting: zenoh.CancellationToken | None = None
+        """The claim, novelty or done-check query in flight, which _interrupt() ends."""
+        self.bad_input: Counter[str] = Counter()
+        """Jobs, grants, statuses and tasks this worker could not act on, by kind."""
+
+    def _bad(self, kind: str, detail: str) -> None:
+        """Count input this worker cannot act on; log the first of each kind."""
+        self.bad_input[kind] += 1
+        if self.bad_input[kind] == 1:
+            log.warning("ignoring a bad %s: %s (further ones are only counted)", kind, detail)
+        else:
+            log.debug("ignoring a bad %s: %s", kind, detail)
+
+    def on_job(self, job: wire.Job, adopt: bool = False) -> None:
+        """A job was published (adopt: the master's answer on job/current, see HeldJob)."""
+        problem = self.held.unfit(job)
+        if problem is not None:
+            self._bad("job", problem)
+        elif self.held.offer(job, adopt):
+            self.wake.set()
+
+    def on_status(self, status: wire.Status) -> None:
+        """A status says the run is over: check with the master before leaving."""
+        if status.phase == Phase.DONE:  # not an _interrupt(): a forged one must not make
+            self.watch.status_done()  # this worker drop a grant in flight (the master's leave does)
+            self.wake.set()
+
+    def _check_done(self) -> None:
+        """Believe a done status only if the master confirms it (or serves the run no more)."""
+        over = self.bus.master_says_done(self.settings.query_timeout_s, self._token())
+        if self.watch.done_checked(over):
+            self._bad("status", "a 'done' status while the master still serves a job")
+
+    def on_master(self, ident: str, alive: bool) -> None:
+        """A master of the run came or went; with none left, a following worker moves on."""
+        if self.watch.master_seen(ident, alive):
+            self._interrupt()
+
+    def stop(self) -> None:
+        """Finish the current task, then leave."""
+        self.stopping.set()
+        self._interrupt()
+
+    def _interrupt(self) -> None:
+        """End the wait of the claim, novelty or done-check query in flight (it returns None),
+        and the loop's."""
+        token = self._waiting
+        if token is not None:
+            token.cancel()
+        self.wake.set()
+
+    def _token(self, claim: bool = False) -> zenoh.CancellationToken:
+        """A token for the next query to wait on, which _interrupt() cancels; one already
+        cancelled if the watch says the query should not wait (see RunWatch.cancels)."""
+        token = self._waiting = zenoh.CancellationToken()
+        if self.watch.cancels(claim):
+            token.cancel()
+        return token
+
+    def _fetch_job(self) -> None:
+        """Fetch the master's current job (see on_job_fetched) and tell the watch its answer.
+
+        A following worker first checks that a master answers for the run: one joined in its
+        master's last second is left at once (the token may have gone before it was watched).
+        """
+        if self.watch.fetching() and not self.bus.master_reachable(FINISHED_CHECK_S / 2):
+            self.watch.unreachable()
+            return
+        reply = self.on_job_fetched()
+        self.watch.fetched(self.held.job is not None, says_done(reply))
+
+    def run(self) -> RunEnd:
+        """Claim and play until stopped, the run is done or (following) its master left."""
+        self._fetch_job()
+        empty_grants = 0  # since the last task played
+        while (end := self.watch.end()) is None:
+            if self.watch.done_unchecked():
+                self._check_done()
+                if self.watch.done_unchecked():  # no verdict yet: the master did not answer
+                    self._idle(self.settings.idle_poll_s)  # its leave ends the wait
+                continue  # the watch says whether the run is over now
+            job, grant = self._claim()
+            if job is not None and grant is not None and grant.job_id != job.job_id:
+                if grant.job_id < job.job_id or not self._published(grant.job_id):
+                    self.on_job_fetched(adopt=True)  # the master works on another job
+                continue
+            if job is None or grant is None or not grant.task_ids:
+                self._idle(idle_wait(empty_grants, self.settings.idle_poll_s))
+                empty_grants += 1
+                if grant is None and job is None:
+                    self._fetch_job()
+                continue
+            empty_grants = 0
+            for task in self._granted(job, grant):
+                self._play_safely(job, task)
+                if self.stopping.is_set():
+                    break
+        return end
+
+    def _claim(self) -> tuple[wire.Job | None, wire.Grant | None]:
+        """Claim tasks of the job held; that job and the grant (None: no job, no answer or a
+        refusal). A following worker whose claim got no answer asks if the run is over."""
+        job = self.held.job
+        token = self._token(claim=True)
+        grant = self.bus.claim(job.job_id, self.settings.batch, cancel=token) if job else None
+        if grant is not None:
+            self.watch.claim_answered()
+        elif job is not None and not token.is_cancelled and self.watch.claim_unanswered():
+            self.watch.master_checked(self.bus.master_says_done(FINISHED_CHECK_S))
+        if isinstance(grant, wire.Error):
+            log.warning("master refused a claim: %s", grant.reason)
+            return job, None
+        return job, grant
+
+    def _idle(self, seconds: float) -> None:
+        """Wait up to seconds, or until woken (a job, a status, a leave or a stop came)."""
+        self.wake.wait(seconds)
+        self.wake.clear()
+
+    def _published(self, job_id: int) -> bool:
+        """Wait up to JOB_WAIT_S for job_id's publication; whether it came.
+
+        A grant that names a newer job than the worker holds usually came just ahead of that
+        job's publication; fetching the job instead would bring θ across the network again.
+        """
+        deadline = time.monotonic() + JOB_WAIT_S
+        while not self.held.holds(job_id):
+            left = deadline - time.monotonic()
+            if left <= 0 or self.stopping.is_set():
+                return False
+            self._idle(left)
+        return True
+
+    def _granted(self, job: wire.Job, grant: wire.Grant) -> list[Task]:
+        """The tasks of job a grant names; ids the job does not have are bad input."""
+        tasks, unknown = self.held.tasks(job, grant.task_ids)
+        if unknown:
+            self._bad("grant", f"task ids {unknown[:8]} are not in job {job.job_id}")
+        return tasks
+
+    def _play_safely(self, job: wire.Job, task: Task) -> None:
+        """Play a task; one this worker cannot play is bad input, not the end of the worker."""
+        try:
+            self._play(job, task)
+        except (ValueError, IndexError, wire.WireError) as exc:
+            self._bad("task", f"job {job.job_id} task {task.task_id}: {exc}")
+
+    def on_job_fetched(self, adopt: bool = False) -> wire.Job | wire.Error | None:
+        """Ask the master for its current job (late join, a missed or a forged publication);
+        its answer.
+
+        With adopt, the master's answer replaces the job held even if its id is lower.
+        """
+        job = self.bus.current_job(self.settings.query_timeout_s)
+        if isinstance(job, wire.Job):
+            self.on_job(job, adopt)
+        return job
+
+    def _play(self, job: wire.Job, task: Task) -> None:
+        """Play one task, score it, publish the result."""
+        start = time.perf_counter()
+        result = self.evaluator.evaluate(job.theta, task, job.sigma, job.timestep_limit)
+        scores = self._novelty(job, result) if job.phase == Phase.TRAIN else (0.0, 0.0)
+        if scores is None:  # stopped before the archive answered: not an honest result
+            log.info("task %d of job %d not published: its lease returns it", task.task_id,
+                     job.job_id)  # fmt: skip
+            return
+        knn, lid = scores
+        elapsed = time.perf_counter() - start
+        self.bus.publish_result(
+            wire.Result(
+                run=self.bus.run,
+                worker=self.bus.worker_id,
+                job_id=job.job_id,
+                generation=job.generation,
+                task_id=task.task_id,
+                episode_return=result.episode_return,
+                length=result.length,
+                bc=wire.pack_bc(result.bc),
+                knn=knn,
+                lid=lid,
+                steps_per_s=result.length / elapsed if elapsed > 0 else 0.0,
+            )
+        )
+        self.episodes += 1
+
+    def _novelty(self, job: wire.Job, result: EpisodeResult) -> tuple[float, float] | None:
+        """KNN and LID of the episode's BC against the job's archive snapshot.
+
+        Retried, backing off, while the archive is away, busy or refusing; None once its run
+        ends (a following worker's master left: the archive may be gone for good) or, after
+        a first query that got no novelty, once the worker is told to stop. A worker told to
+        stop during its episode still asks once, so that the episode it finished counts.
+        """
+        query = wire.NoveltyQuery(
+            run=self.bus.run,
+            version=job.archive_version,
+            k=self.config.novelty.k,
+            bcs=(wire.pack_bc(result.bc),),
+            exclude=None,
+        )
+        attempt = 0
+        while (end := self.watch.end()) is None or (end == RunEnd.STOPPED and attempt == 0):
+            token = self._token() if end is None else zenoh.CancellationToken()
+            reply = self.bus.query_novelty(query, self.settings.query_timeout_s, token)
+            if token.is_cancelled:
+                continue  # the watch says why (a stop: the one last query follows)
+            if isinstance(reply, wire.NoveltyReply):
+                return float(reply.knn[0]), float(reply.lid[0])
+            attempt += 1
+            if isinstance(reply, wire.Error):
+                level = logging.INFO if reply.reason.startswith(wire.BUSY) else logging.WARNING
+                log.log(level, "archive refused a novelty query (%s); retrying", reply.reason)
+            else:
+                log.warning("no answer from the archive of run %s; retrying", self.bus.run)
+            self.stopping.wait(min(0.05 * 2**attempt, 2.0))
+        return None
