@@ -1,14 +1,28 @@
 """The master's TensorBoard scalars: one tag per metrics column, grouped as the dashboards show
-them (``nsres run --tensorboard``)."""
+them (``nsres run --tensorboard``), written to runs/<id>/tensorboard/."""
 
 from __future__ import annotations
 
 import math
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-__all__ = ["tensorboard_scalars"]
+from common.config import ConfigError
+from common.storage.runfiles import RunFiles
+
+if TYPE_CHECKING:
+    from torch.utils.tensorboard import SummaryWriter
+
+__all__ = [
+    "TENSORBOARD_FIX",
+    "open_writer",
+    "require_tensorboard",
+    "tensorboard_scalars",
+    "write_scalars",
+]
+
+TENSORBOARD_FIX = "pip install 'nsres[tensorboard]' (or: pip install tensorboard==2.21.0)"
 
 _TB_GROUPS = {
     "return_mean": "return/mean",
@@ -43,3 +57,32 @@ def tensorboard_scalars(metrics: dict[str, Any]) -> dict[str, float]:
         if isinstance(value, (int, float, np.number)) and math.isfinite(float(value)):
             out[tag] = float(value)
     return out
+
+
+def require_tensorboard() -> None:
+    """Fail at start, naming the fix, when TensorBoard output is asked for but not installed."""
+    try:
+        from torch.utils.tensorboard import SummaryWriter  # noqa: F401
+    except ImportError:
+        raise ConfigError(
+            f"--tensorboard needs the tensorboard package: {TENSORBOARD_FIX}"
+        ) from None
+
+
+def open_writer(wanted: bool, files: RunFiles, generation: int) -> SummaryWriter | None:
+    """A SummaryWriter on runs/<id>/tensorboard/, or None; redone generations are purged."""
+    if not wanted:
+        return None
+    require_tensorboard()
+    from torch.utils.tensorboard import SummaryWriter
+
+    return SummaryWriter(str(files.root / "tensorboard"), purge_step=generation or None)
+
+
+def write_scalars(writer: SummaryWriter | None, metrics: dict[str, Any]) -> None:
+    """Write one generation's metrics as scalars (nothing without a writer)."""
+    if writer is None:
+        return
+    for tag, value in tensorboard_scalars(metrics).items():
+        writer.add_scalar(tag, value, metrics["generation"])
+    writer.flush()

@@ -516,14 +516,14 @@ def test_run_status(tmp_path, runs) -> None:
 
 
 def test_summary_line_has_returns_eval_novelty_and_archive() -> None:
-    from services.master.main import _summary
+    from services.master.reporter import summary
 
     metrics = {
         "generation": 4, "parent": 1, "return_max": 30.0, "return_mean": 12.5,
         "eval_return": 20.0, "best_eval_return": 25.0, "knn_mean": 3.5, "lid_mean": 1.25,
         "archive_size": 8, "episodes": 10, "timesteps": 200, "wall_s": 2.0,
     }  # fmt: skip
-    line = _summary(metrics)
+    line = summary(metrics)
     for part in ("gen   4", "return max 30.0 mean 12.5", "eval 20.0 (best 25.0)", "knn 3.5",
                  "lid 1.25", "archive 8", "100 steps/s"):  # fmt: skip
         assert part in line

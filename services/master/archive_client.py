@@ -1,0 +1,100 @@
+"""The master's side of the archive service: novelty queries in chunks the archive accepts,
+and archive adds, each retried until the archive answers."""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Callable, Iterator
+from functools import partial
+from typing import TypeVar
+
+import numpy as np
+
+from common import wire
+from common.bus import MasterBus
+from services.master.reporter import Stopwatch
+
+__all__ = ["ARCHIVE_REFUSALS", "ArchiveClient", "chunked"]
+
+log = logging.getLogger("nsres.master")
+
+T = TypeVar("T")
+
+ARCHIVE_REFUSALS = 5
+"""Refusals in a row (other than busy) after which an archive query is a fatal error."""
+
+
+def chunked(items: list[T], nbytes: list[int]) -> Iterator[slice]:
+    """Slices of items, each at most MAX_QUERY_BCS long and MAX_INFLATE bytes in all."""
+    start, size = 0, 0
+    for i, n in enumerate(nbytes):
+        if i > start and (i - start >= wire.MAX_QUERY_BCS or size + n > wire.MAX_INFLATE):
+            yield slice(start, i)
+            start, size = i, 0
+        size += n
+    if start < len(items):
+        yield slice(start, len(items))
+
+
+class ArchiveClient:
+    """Novelty queries and archive adds of one run; their seconds go to clock["archive"]."""
+
+    def __init__(self, bus: MasterBus, k: int, retry_s: float, clock: Stopwatch) -> None:
+        self.bus, self.k, self.retry_s, self.clock = bus, k, retry_s, clock
+
+    def novelty(
+        self, bcs: list[np.ndarray], version: int, exclude: list[int]
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Ask the archive service in queries of at most MAX_QUERY_BCS, retrying each."""
+        knn: list[np.ndarray] = []
+        lid: list[np.ndarray] = []
+        with self.clock.timing("archive"):
+            for part in chunked(bcs, [np.asarray(b).nbytes for b in bcs]):
+                query = wire.NoveltyQuery(
+                    run=self.bus.run,
+                    version=version,
+                    k=self.k,
+                    bcs=tuple(wire.pack_bc(b) for b in bcs[part]),
+                    exclude=tuple(exclude[part]),
+                )
+                reply = self._retry(
+                    "novelty query", partial(self.bus.query_novelty, query, self.retry_s)
+                )
+                knn.append(np.asarray(reply.knn))
+                lid.append(np.asarray(reply.lid))
+        return np.concatenate(knn), np.concatenate(lid)
+
+    def add(self, index: int, bc: np.ndarray, generation: int, parent: int) -> None:
+        """Promote a BC; returns once every live archive replica has written it durably."""
+        add = wire.ArchiveAdd(
+            run=self.bus.run, index=index, bc=wire.pack_bc(bc), generation=generation, parent=parent
+        )
+        with self.clock.timing("archive"):
+            self._retry("archive add", lambda: self.bus.add_to_archive(add, self.retry_s))
+
+    def _retry(self, what: str, call: Callable[[], T | wire.Error | None]) -> T:
+        """Call until it returns a reply, backing off while the archive is away or busy.
+
+        A refusal other than busy is retried too (one message cannot end the run), but
+        ARCHIVE_REFUSALS of them in a row mean the archive cannot serve this run.
+        """
+        refusals, attempt = 0, 0
+        while True:
+            reply = call()
+            if reply is not None and not isinstance(reply, wire.Error):
+                return reply
+            attempt += 1
+            if reply is None:
+                log.warning(
+                    "%s: no answer from the archive of run %s (from every live replica, for"
+                    " an add); retrying", what, self.bus.run,
+                )  # fmt: skip
+            elif reply.reason.startswith(wire.BUSY):
+                log.info("%s: the archive is busy; retrying", what)
+            else:
+                refusals += 1
+                if refusals >= ARCHIVE_REFUSALS:
+                    raise RuntimeError(f"archive refused {what} {refusals} times: {reply.reason}")
+                log.warning("archive refused %s (%s); retrying", what, reply.reason)
+            time.sleep(min(0.05 * 2**attempt, 2.0))

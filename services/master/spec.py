@@ -1,0 +1,58 @@
+"""What the master derives from the config for the workers and the wire: the spec workers
+need, the form every BC of the run takes, the largest valid result, and whether a result
+fits the run."""
+
+from __future__ import annotations
+
+import time
+
+from common import wire
+from common.config import Config
+from common.episodes.bc import make_recorder
+from common.episodes.envs import Env
+from common.episodes.policy import Policy
+from common.episodes.rollout import env_from_config, policy_from_config
+from common.episodes.setup import reference_batch
+
+__all__ = ["bc_form", "make_spec", "misfit", "result_bytes"]
+
+
+def make_spec(config: Config, env: Env | None = None) -> tuple[wire.Spec, Policy]:
+    """The experiment spec workers need (config, θ length, reference batch)."""
+    env = env or env_from_config(config)
+    ref = reference_batch(config, env)
+    policy = policy_from_config(config, env, ref)
+    spec = wire.Spec(
+        run=config.run.run_id,
+        config=config.to_dict(),
+        num_params=policy.num_params,
+        ref_batch=None if ref is None else wire.pack_array(ref, compress=True),
+        created=time.time(),
+    )
+    return spec, policy
+
+
+def bc_form(config: Config, env: Env) -> wire.BcForm:
+    """What every BC of this run looks like (dtype, width, most rows), from a reset env."""
+    recorder = make_recorder(config.novelty.bc, env, config.env.timestep_limit)
+    recorder.reset(env, env.reset(0))
+    return wire.BcForm.of(recorder.result(), config.env.timestep_limit)
+
+
+def result_bytes(form: wire.BcForm) -> int:
+    """The most bytes a valid Result of a run with this BC form can take."""
+    return form.max_packed_bytes() + 4096
+
+
+def misfit(result: wire.Result, job: wire.Job, form: wire.BcForm | None) -> str | None:
+    """Why a result of job does not fit the run (its BC checked against form, if any), or None."""
+    if result.generation != job.generation:
+        return f"generation {result.generation}, the job's is {job.generation}"
+    if result.length > job.timestep_limit:
+        return f"length {result.length} > the timestep limit {job.timestep_limit}"
+    if form is not None:
+        try:
+            form.check(result.bc, "bc")
+        except wire.WireError as exc:
+            return str(exc)
+    return None
