@@ -42,7 +42,7 @@ from common.analysis.sweeps import (
 from common.bus import ZenohArgsError, check_endpoint
 from common.config import Config, ConfigError, load_config, parse_overrides
 from common.storage.runfiles import RunFiles
-from services.cli import whole_number
+from services.args import whole_number
 from services.launcher import ExternalBus
 
 log = logging.getLogger("nsres.sweep")

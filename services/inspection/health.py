@@ -161,14 +161,14 @@ def run(args: argparse.Namespace) -> int:
 
 def main(argv: list[str] | None = None) -> int:
     """``python -m services.inspection.health``: this command's options (and NSRES_* vars) only."""
-    from services.cli import _common, _env_defaults
+    from services.args import common_options, env_defaults
 
     parser = argparse.ArgumentParser(
         prog="python -m services.inspection.health", description=__doc__
     )
-    _common(parser)
+    common_options(parser)
     configure(parser)
-    _env_defaults(parser)
+    env_defaults(parser)
     return run(parser.parse_args(argv))
 
 

@@ -18,6 +18,7 @@ import argparse
 import logging
 import threading
 import time
+from dataclasses import dataclass
 from typing import Final
 
 import zenoh
@@ -80,9 +81,17 @@ def wait_upstream(
     return True
 
 
-def main(args: argparse.Namespace) -> int:
+@dataclass(frozen=True)
+class RouterSettings:
+    """What the router says it listens on (the zenoh config holds the endpoints)."""
+
+    endpoints: list[str]
+    """Its listen endpoints, as ``router_config`` resolved them."""
+
+
+def main(conf: zenoh.Config, settings: RouterSettings) -> int:
     """Route until SIGINT or SIGTERM."""
-    conf, endpoints = router_config(args)
+    endpoints = settings.endpoints
     upstream = connect_endpoints(conf)
     shutdown = Shutdown("router").install()
     # no waiting in open_session: a host router serves its local clients meanwhile

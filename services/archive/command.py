@@ -1,0 +1,35 @@
+"""``nsres archive``: its options, and the settings they give ``services.archive.main.main``."""
+
+from __future__ import annotations
+
+import argparse
+
+from services.args import checked_id
+
+__all__ = ["configure", "run"]
+
+
+def configure(parser: argparse.ArgumentParser) -> None:
+    """Arguments of nsres archive."""
+    parser.add_argument("--run", help="run id to serve (default: the newest run on the bus)")
+    parser.add_argument("--data-dir", default="runs", help="folder of <run>/archive/")
+    parser.add_argument(
+        "--replica",
+        metavar="NAME",
+        default="",
+        help="name of this archive replica, with its data in <run>/archive-NAME/ "
+        "(default: the unnamed replica, in <run>/archive/)",
+    )
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run the archive service."""
+    from common.bus import zenoh_config_from_args
+    from services.archive.main import ArchiveSettings, main
+
+    settings = ArchiveSettings(
+        run=checked_id(args.run, "--run", run=True),
+        data_dir=args.data_dir,
+        replica=checked_id(args.replica, "--replica"),
+    )
+    return main(zenoh_config_from_args(args), settings)

@@ -1,0 +1,198 @@
+"""The arguments every nsres command shares, declared once.
+
+Logging options, the zenoh options (``common.bus.add_zenoh_args``), the experiment options
+of ``run`` and ``master``, and the checks that turn a flag's text into a value with a
+one-line error. ``env_defaults`` lets an ``NSRES_<OPTION>`` variable give any option's
+default, so start-up lines under systemd, slurm or compose stay short.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import os
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+from common.config import Config, ConfigError, load_config, parse_overrides
+
+__all__ = [
+    "AppendOverEnv",
+    "JsonFormatter",
+    "add_resume_options",
+    "checked_id",
+    "common_options",
+    "env_defaults",
+    "experiment_options",
+    "positive_seconds",
+    "resolve_config",
+    "setup_logging",
+    "whole_number",
+]
+
+
+class JsonFormatter(logging.Formatter):
+    """One JSON object per line, for machines."""
+
+    def format(self, record: logging.LogRecord) -> str:
+        return json.dumps(
+            {
+                "t": round(record.created, 3),
+                "level": record.levelname,
+                "logger": record.name,
+                "msg": record.getMessage(),
+            }
+        )
+
+
+def setup_logging(level: str, fmt: str) -> None:
+    """Plain lines (default) or JSON lines on stderr."""
+    handler = logging.StreamHandler()
+    handler.setFormatter(
+        JsonFormatter()
+        if fmt == "json"
+        else logging.Formatter("%(asctime)s %(name)s %(levelname)s %(message)s", "%H:%M:%S")
+    )
+    logging.basicConfig(level=getattr(logging, level.upper()), handlers=[handler], force=True)
+
+
+class AppendOverEnv(argparse._AppendAction):
+    """``append`` whose first flag replaces a default taken from the environment."""
+
+    def __call__(
+        self,
+        parser: argparse.ArgumentParser,
+        namespace: argparse.Namespace,
+        values: str | Sequence[Any] | None,
+        option_string: str | None = None,
+    ) -> None:
+        if getattr(namespace, self.dest, None) is self.default:
+            setattr(namespace, self.dest, [])
+        super().__call__(parser, namespace, values, option_string)
+
+
+def whole_number(value: object, flag: str, least: int) -> int:
+    """A flag's (or its NSRES_* variable's) value as an integer >= least, else ConfigError."""
+    text = str(value).strip()
+    if not text.isdigit() or int(text) < least:
+        raise ConfigError(f"{flag} must be an integer >= {least}, got {value!r}")
+    return int(text)
+
+
+def checked_id(value: str | None, flag: str, run: bool = False) -> str:
+    """A --worker-id or --replica (a --run with run=True) as the bus takes it, "" when not
+    given; else ConfigError."""
+    from common import wire
+
+    if not value:
+        return ""
+    try:
+        return wire.check_run(value, flag) if run else wire.check_id(value, flag)
+    except wire.WireError as err:
+        raise ConfigError(str(err)) from None
+
+
+def positive_seconds(value: object, flag: str) -> float:
+    """A flag's value as a finite number of seconds > 0, else ConfigError."""
+    try:
+        seconds = float(str(value))
+    except ValueError:
+        seconds = float("nan")
+    if not 0 < seconds < float("inf"):
+        raise ConfigError(f"{flag} must be a number of seconds > 0, got {value!r}")
+    return seconds
+
+
+def env_defaults(parser: argparse.ArgumentParser) -> None:
+    """Let NSRES_<DEST> environment variables provide every option's default."""
+    for action in parser._actions:
+        if action.dest in ("help", argparse.SUPPRESS) or not action.option_strings:
+            continue
+        value = os.environ.get(f"NSRES_{action.dest.upper()}")
+        if value is None:
+            continue
+        if isinstance(action, argparse._StoreTrueAction):
+            action.default = value.lower() in ("1", "true", "yes", "on")
+        elif isinstance(action, argparse._AppendAction):
+            action.default = [v for v in value.split(",") if v]
+            action.__class__ = AppendOverEnv  # a flag wins over the variable, not adds to it
+        else:
+            action.default = value
+
+
+def common_options(parser: argparse.ArgumentParser, zenoh_args: bool = True) -> None:
+    """Options every command shares: logging, and the zenoh --connect/--listen helpers."""
+    parser.add_argument(
+        "--log-level", default="info", choices=["debug", "info", "warning", "error"]
+    )
+    parser.add_argument(
+        "--log-format",
+        default="plain",
+        choices=["plain", "json"],
+        help="plain lines, or one JSON object per line",
+    )
+    if zenoh_args:
+        from common.bus import add_zenoh_args
+
+        add_zenoh_args(parser)
+
+
+def experiment_options(parser: argparse.ArgumentParser, default_preset: str | None) -> None:
+    """Preset, config file and overrides."""
+    parser.add_argument(
+        "--preset",
+        default=default_preset,
+        help="a preset name from configs/ or a TOML file (default: %(default)s)",
+    )
+    parser.add_argument("--config", help="a resolved config.toml (e.g. runs/<id>/config.toml)")
+    parser.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        metavar="SECTION.FIELD=VALUE",
+        help="override one config field",
+    )
+    parser.add_argument("--run-id", help="run id (default: <preset>-<time>)")
+    parser.add_argument("--generations", type=int, help="shortcut for --set run.generations=N")
+    parser.add_argument("--seed", type=int, help="shortcut for --set run.seed=N")
+    parser.add_argument("--out-dir", help="shortcut for --set run.out_dir=DIR")
+
+
+def resolve_config(args: argparse.Namespace) -> Config:
+    """Preset or config file, then overrides; the run id is filled in."""
+    overrides: dict[str, object] = dict(parse_overrides(args.overrides))
+    for flag, key in (
+        ("generations", "run.generations"),
+        ("seed", "run.seed"),
+        ("out_dir", "run.out_dir"),
+        ("run_id", "run.run_id"),
+    ):
+        if getattr(args, flag, None) is not None:
+            overrides[key] = getattr(args, flag)
+    if args.config:
+        path = Path(args.config)
+        if not path.exists():
+            raise ConfigError(f"--config {path}: no such file")
+        config = load_config(str(path), overrides)
+    else:
+        config = load_config(args.preset, overrides)
+    if not config.run.run_id:
+        stamp = time.strftime("%Y%m%d-%H%M%S")
+        config = config.replace(**{"run.run_id": f"{config.preset or 'run'}-{stamp}"})
+    return config
+
+
+def add_resume_options(parser: argparse.ArgumentParser) -> None:
+    """--resume and --tensorboard, which run and master share."""
+    parser.add_argument(
+        "--resume", action="store_true", help="continue runs/<run-id>/ from its last checkpoint"
+    )
+    parser.add_argument(
+        "--tensorboard",
+        action="store_true",
+        help="also write TensorBoard scalars to runs/<run-id>/tensorboard/",
+    )

@@ -1,0 +1,39 @@
+"""``nsres master``: its options, and the settings they give ``services.master.main.main``."""
+
+from __future__ import annotations
+
+import argparse
+
+from services.args import add_resume_options, experiment_options, positive_seconds, resolve_config
+
+__all__ = ["configure", "run"]
+
+
+def configure(parser: argparse.ArgumentParser) -> None:
+    """Arguments of nsres master."""
+    experiment_options(parser, "quickstart")
+    add_resume_options(parser)
+    parser.add_argument(
+        "--lease",
+        default="600",
+        help="seconds a worker may hold a task before it goes to another (default: %(default)s)",
+    )
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run the master service."""
+    from common.bus import zenoh_config_from_args
+    from services.master.main import MasterSettings, main, require_tensorboard
+
+    settings = MasterSettings(
+        config=resolve_config(args),
+        resume=args.resume,
+        lease_s=positive_seconds(args.lease, "--lease"),
+        progress=not args.no_progress,
+        tensorboard=args.tensorboard,
+    )
+    if settings.tensorboard:
+        require_tensorboard()
+    main(zenoh_config_from_args(args), settings)
+    return 0

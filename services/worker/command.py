@@ -1,0 +1,39 @@
+"""``nsres worker``: its options, and the settings they give ``services.worker.main.main``."""
+
+from __future__ import annotations
+
+import argparse
+
+from services.args import checked_id, whole_number
+
+__all__ = ["configure", "run"]
+
+
+def configure(parser: argparse.ArgumentParser) -> None:
+    """Arguments of nsres worker."""
+    parser.add_argument("--run", help="run id to serve (default: the newest run on the bus)")
+    parser.add_argument("--batch", default="1", help="tasks claimed at once")
+    parser.add_argument("--worker-id", help="id on the bus (default: host-pid-random)")
+    parser.add_argument(
+        "--follow",
+        "--keep-alive",
+        dest="follow",
+        action="store_true",
+        help="serve run after run: when a run ends or its master goes, join the newest live"
+        " run (a resumed master again; a finished run never); leave only on SIGINT/SIGTERM."
+        " With --run, wait for that run's master to come back. --keep-alive is its old name",
+    )
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run one worker."""
+    from common.bus import zenoh_config_from_args
+    from services.worker.main import WorkerSettings, main
+
+    settings = WorkerSettings(
+        run=checked_id(args.run, "--run", run=True),
+        worker_id=checked_id(args.worker_id, "--worker-id"),
+        batch=whole_number(args.batch, "--batch", 1),
+        follow=args.follow,
+    )
+    return main(zenoh_config_from_args(args), settings)
