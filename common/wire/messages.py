@@ -315,8 +315,6 @@ class Result(Message):
     bc: the behaviour characterisation, packed by :func:`pack_bc`, or None.
     knn: kNN novelty N(θ, A) of the BC: mean distance to its k nearest archive BCs (≥ 0).
     lid: local-intrinsic-dimensionality novelty of the BC (finite, ≥ 0).
-    steps_per_s: environment throughput of this episode (finite, ≥ 0); informational, nsres
-        reads it nowhere (kept: a v1 decoder needs every field, see :meth:`Message._from_body`).
     """
 
     worker: Ident
@@ -328,7 +326,6 @@ class Result(Message):
     bc: Annotated[dict[str, Any] | None, _Optional(_LEAN_BC)]
     knn: NonNegFinite
     lid: NonNegFinite
-    steps_per_s: NonNegFinite
 
 
 @dataclass(frozen=True, kw_only=True, eq=False)
@@ -341,12 +338,14 @@ class NoveltyQuery(Message):
     bcs: the packed BCs to score (1..MAX_QUERY_BCS).
     exclude: None, or one archive index per BC to leave out (-1 = none), for the
         leave-one-out novelty of a parent already in the archive.
+    lid_clip: clip each LID to [0, d] (the run's ``novelty.lid_clip``).
     """
 
     version: NonNegInt
     k: Annotated[int, _Int(1, MAX_K)]
     bcs: Annotated[tuple[dict[str, Any], ...], _Seq(_PACKED_BC, MAX_QUERY_BCS, min_len=1)]
     exclude: Annotated[tuple[int, ...] | None, _Optional(_Seq(_Int(-1), MAX_QUERY_BCS))]
+    lid_clip: Annotated[bool, _Bool()]
 
     def _check(self) -> None:
         if self.exclude is not None and len(self.exclude) != len(self.bcs):
@@ -408,13 +407,10 @@ class ArchiveInfo(Message):
     """The archive's description (reply on ``nsres/R/archive/info``).
 
     size: number of BCs stored.
-    k: default k used for novelty, or 0 if none; the archive has none (each NoveltyQuery
-        names its k), so it is always 0, kept only because a v1 decoder needs every field.
     path: where the archive lives on disk (informational, ≤ MAX_TEXT).
     """
 
     size: NonNegInt
-    k: NonNegInt
     path: Text
 
 
@@ -461,8 +457,6 @@ class Status(Message):
     archive_size: BCs in the archive.
     last_returns: most recent episode returns (≤ MAX_LAST_RETURNS, finite).
     best_return: best episode return of the run so far, any phase (finite; 0 before any).
-    elapsed_s: seconds since the run started (finite, ≥ 0); informational, nsres reads it
-        nowhere (kept: a v1 decoder needs every field).
     """
 
     generation: NonNegInt
@@ -473,7 +467,6 @@ class Status(Message):
     archive_size: NonNegInt
     last_returns: Annotated[tuple[float, ...], _Seq(_Float(), MAX_LAST_RETURNS)]
     best_return: Finite
-    elapsed_s: NonNegFinite
 
 
 @dataclass(frozen=True, kw_only=True, eq=False)

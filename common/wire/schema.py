@@ -9,7 +9,7 @@ from common.limits import (
     MAX_TASKS,
 )
 
-SCHEMA_VERSION: Final = 1
+SCHEMA_VERSION: Final = 2
 """Version written in every message as ``v``; a decoder accepts only this version."""
 
 MAX_PAYLOAD: Final = 256 * 2**20

@@ -124,7 +124,7 @@ class ArchiveService:
             bcs = [wire.unpack_bc(b) for b in query.bcs]
             self.reach(query.version)
             self._refresh(reader)
-            knn, lid = reader.novelty(bcs, query.k, query.version, query.exclude)
+            knn, lid = reader.novelty(bcs, query.k, query.version, query.exclude, query.lid_clip)
         except ArchiveFileError as err:
             self.stop_after(err)
             return None
@@ -203,7 +203,7 @@ class ArchiveService:
     def on_info(self) -> wire.ArchiveInfo:
         """Archive size and where it lives."""
         return wire.ArchiveInfo(
-            run=self.run, size=len(self.archive), k=0, path=str(self.archive.path or "")
+            run=self.run, size=len(self.archive), path=str(self.archive.path or "")
         )
 
 

@@ -234,7 +234,6 @@ class FakeWorker:
                 bc=self.bc,
                 knn=knn,
                 lid=lid,
-                steps_per_s=1000.0,
             )
         )
         self.counts[f"{job.phase}_results"] += 1
@@ -253,7 +252,12 @@ class FakeWorker:
         from common import wire
 
         query = wire.NoveltyQuery(
-            run=self.bus.run, version=job.archive_version, k=self.k, bcs=(self.bc,), exclude=None
+            run=self.bus.run,
+            version=job.archive_version,
+            k=self.k,
+            bcs=(self.bc,),
+            exclude=None,
+            lid_clip=True,
         )
         attempt = 0
         while not self.feed.done.is_set():

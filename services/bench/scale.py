@@ -261,7 +261,9 @@ def _client(
     n = 0
     while not stop.is_set():
         bcs = (queries[n % len(queries)],)
-        query = wire.NoveltyQuery(run=bus.run, version=version, k=10, bcs=bcs, exclude=None)
+        query = wire.NoveltyQuery(
+            run=bus.run, version=version, k=10, bcs=bcs, exclude=None, lid_clip=True
+        )
         if isinstance(bus.query_novelty(query), wire.NoveltyReply):
             answered[0] += 1
         n += 1

@@ -13,6 +13,7 @@ import numpy as np
 
 from common import wire
 from common.bus import MasterBus
+from common.config import NoveltyConfig
 from services.master.reporter import Stopwatch
 
 __all__ = ["ARCHIVE_REFUSALS", "ArchiveClient", "chunked"]
@@ -40,8 +41,11 @@ def chunked(items: list[T], nbytes: list[int]) -> Iterator[slice]:
 class ArchiveClient:
     """Novelty queries and archive adds of one run; their seconds go to clock["archive"]."""
 
-    def __init__(self, bus: MasterBus, k: int, retry_s: float, clock: Stopwatch) -> None:
-        self.bus, self.k, self.retry_s, self.clock = bus, k, retry_s, clock
+    def __init__(
+        self, bus: MasterBus, novelty: NoveltyConfig, retry_s: float, clock: Stopwatch
+    ) -> None:
+        self.bus, self.retry_s, self.clock = bus, retry_s, clock
+        self.k, self.lid_clip = novelty.k, novelty.lid_clip
 
     def novelty(
         self, bcs: list[np.ndarray], version: int, exclude: list[int]
@@ -57,6 +61,7 @@ class ArchiveClient:
                     k=self.k,
                     bcs=tuple(wire.pack_bc(b) for b in bcs[part]),
                     exclude=tuple(exclude[part]),
+                    lid_clip=self.lid_clip,
                 )
                 reply = self._retry(
                     "novelty query", partial(self.bus.query_novelty, query, self.retry_s)

@@ -97,7 +97,7 @@ class BusBackend:
         """The best episode return of the run's finished jobs (since this master started,
         and at least the checkpoint's best evaluation return when it resumed)."""
         self.clock = Stopwatch()
-        self.archive = ArchiveClient(bus, self.config.novelty.k, settings.retry_s, self.clock)
+        self.archive = ArchiveClient(bus, self.config.novelty, settings.retry_s, self.clock)
         self.verification = Verification(
             self.arbiter, bus, self.archive, self.drops, replay, settings.backup_after_s
         )
@@ -244,14 +244,13 @@ class BusBackend:
         done, _, _ = board.progress()
         returns = [float(r.episode_return) for r in board.accepted()]
         archive_size = self.job.archive_version if self.job is not None else 0
-        elapsed_s = self.clock.elapsed()
-        self._publish(generation, phase, (done, board.num_tasks), archive_size, returns, elapsed_s)
+        self._publish(generation, phase, (done, board.num_tasks), archive_size, returns)
 
     def finish(self, state: State) -> None:
         """Tell workers and watchers that the run is over."""
         self.finished = True  # job/current now says so: workers believe a done status
         self.board, self.job = None, None
-        self._publish(state.generation, Phase.DONE, (0, 0), state.archive_size, [], 0.0)
+        self._publish(state.generation, Phase.DONE, (0, 0), state.archive_size, [])
 
     def _publish(
         self,
@@ -260,7 +259,6 @@ class BusBackend:
         done_of: tuple[int, int],
         archive_size: int,
         returns: list[float],
-        elapsed_s: float,
     ) -> None:
         """Publish a Status: (done, total) tasks, the job's returns so far, the run's best."""
         self.bus.publish_status(
@@ -274,7 +272,6 @@ class BusBackend:
                 archive_size=archive_size,
                 last_returns=tuple(returns[-wire.MAX_LAST_RETURNS :]),
                 best_return=best_so_far(self.best_return, returns),
-                elapsed_s=elapsed_s,
             )
         )
 

@@ -72,7 +72,6 @@ class Stopwatch:
         self.clock = clock
         self.seconds: collections.defaultdict[str, float] = collections.defaultdict(float)
         self._train_end: float | None = None
-        self._run_start: float | None = None
 
     @contextmanager
     def timing(self, what: str) -> Iterator[None]:
@@ -85,8 +84,6 @@ class Stopwatch:
 
     def job_starts(self, phase: Phase) -> None:
         """A job is published: an eval job after a train job ends the ES update."""
-        if self._run_start is None:
-            self._run_start = self.clock()
         if phase == Phase.EVAL and self._train_end is not None:  # the ES update ran since
             self.seconds["update"] += self.clock() - self._train_end
             self._train_end = None
@@ -95,10 +92,6 @@ class Stopwatch:
         """A job has all its results: after a train job the ES update starts."""
         if phase == Phase.TRAIN:
             self._train_end = self.clock()
-
-    def elapsed(self) -> float:
-        """Seconds since the run's first job was published (0 before)."""
-        return 0.0 if self._run_start is None else self.clock() - self._run_start
 
     def mark(self) -> Mark:
         """The stopwatch now, to measure a generation from."""

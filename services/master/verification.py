@@ -96,5 +96,5 @@ class Verification:
             run=self.bus.run, worker=self.bus.ident, job_id=job.job_id,
             generation=job.generation, task_id=task.task_id,
             episode_return=played.episode_return, length=played.length,
-            bc=wire.pack_bc(played.bc), knn=knn, lid=lid, steps_per_s=0.0,
+            bc=wire.pack_bc(played.bc), knn=knn, lid=lid,
         )  # fmt: skip

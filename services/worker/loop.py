@@ -249,7 +249,6 @@ class Worker:
 
     def _play(self, job: wire.Job, task: Task) -> None:
         """Play one task, score it, publish the result."""
-        start = time.perf_counter()
         result = self.evaluator.evaluate(job.theta, task, job.sigma, job.timestep_limit)
         scores = self._novelty(job, result) if job.phase == Phase.TRAIN else (0.0, 0.0)
         if scores is None:  # stopped before the archive answered: not an honest result
@@ -257,7 +256,6 @@ class Worker:
                      job.job_id)  # fmt: skip
             return
         knn, lid = scores
-        elapsed = time.perf_counter() - start
         self.bus.publish_result(
             wire.Result(
                 run=self.bus.run,
@@ -270,7 +268,6 @@ class Worker:
                 bc=wire.pack_bc(result.bc),
                 knn=knn,
                 lid=lid,
-                steps_per_s=result.length / elapsed if elapsed > 0 else 0.0,
             )
         )
         self.episodes += 1
@@ -289,6 +286,7 @@ class Worker:
             k=self.config.novelty.k,
             bcs=(wire.pack_bc(result.bc),),
             exclude=None,
+            lid_clip=self.config.novelty.lid_clip,
         )
         attempt = 0
         while (end := self.watch.end()) is None or (end == RunEnd.STOPPED and attempt == 0):

@@ -63,7 +63,6 @@ def result(run: str, worker: str, task_id: int) -> wire.Result:
         bc=np.zeros((10, 128), np.uint8),
         knn=0.5,
         lid=0.25,
-        steps_per_s=100.0,
     )
 
 
@@ -126,7 +125,6 @@ def test_status_reaches_the_worker(sessions: tuple[zenoh.Session, zenoh.Session]
         archive_size=4,
         last_returns=[1.0],
         best_return=2.0,
-        elapsed_s=9.0,
     )
     publisher = sessions[0].declare_publisher(wire.status_key(run))
     matched = threading.Event()  # wait until the worker's subscription is visible
@@ -180,9 +178,9 @@ def test_novelty_add_and_info_queries_get_replies(
 
     archive.serve_novelty(novelty)
     archive.serve_add(add)
-    archive.serve_info(lambda: wire.ArchiveInfo(run=run, size=len(stored), k=3, path="/x"))
+    archive.serve_info(lambda: wire.ArchiveInfo(run=run, size=len(stored), path="/x"))
     bcs = [np.full((4, 128), 1, np.uint8), np.array([2.0, 3.5], np.float32)]
-    query = wire.NoveltyQuery(run=run, version=0, k=3, bcs=bcs, exclude=None)
+    query = wire.NoveltyQuery(run=run, version=0, k=3, bcs=bcs, exclude=None, lid_clip=True)
     reply = worker.query_novelty(query, timeout=WAIT)
     assert isinstance(reply, wire.NoveltyReply)
     np.testing.assert_array_equal(reply.knn, [512.0, 5.5])
@@ -193,7 +191,7 @@ def test_novelty_add_and_info_queries_get_replies(
     )
     assert ack == wire.ArchiveAck(run=run, index=0, size=1, duplicate=False)
     np.testing.assert_array_equal(stored[0], bc)
-    assert master.archive_info(WAIT) == wire.ArchiveInfo(run=run, size=1, k=3, path="/x")
+    assert master.archive_info(WAIT) == wire.ArchiveInfo(run=run, size=1, path="/x")
     for client in (archive, master, worker):
         client.close()
 
@@ -231,7 +229,9 @@ def test_handler_exception_becomes_an_error_reply(
         raise KeyError("archive is on fire")
 
     archive.serve_novelty(broken)
-    query = wire.NoveltyQuery(run=run, version=0, k=1, bcs=[np.zeros(2, np.float32)], exclude=None)
+    query = wire.NoveltyQuery(
+        run=run, version=0, k=1, bcs=[np.zeros(2, np.float32)], exclude=None, lid_clip=True
+    )
     reply = worker.query_novelty(query, timeout=WAIT)
     assert isinstance(reply, wire.Error) and "internal error: 'archive is on fire'" in reply.reason
     assert archive.handler_errors == {"novelty": 1}

@@ -25,7 +25,7 @@ WAIT = 5.0
 def novelty_query(run: str) -> wire.NoveltyQuery:
     """A valid one-BC query."""
     return wire.NoveltyQuery(run=run, version=0, k=1, bcs=[np.zeros(2, np.float32)],
-                             exclude=None)  # fmt: skip
+                             exclude=None, lid_clip=True)  # fmt: skip
 
 
 def reply(run: str) -> wire.NoveltyReply:
@@ -152,8 +152,8 @@ def test_results_too_large_or_on_another_workers_key_are_refused(
 
     def result(worker_id: str, bc: np.ndarray) -> bytes:
         return wire.Result(run=run, worker=worker_id, job_id=0, generation=0, task_id=0,
-                           episode_return=1.0, length=1, bc=bc, knn=0.0, lid=0.0,
-                           steps_per_s=0.0).to_bytes()  # fmt: skip
+                           episode_return=1.0, length=1, bc=bc, knn=0.0,
+                           lid=0.0).to_bytes()  # fmt: skip
 
     key = wire.result_key(run, "w1")
     sessions[1].put(key, result("w1", np.zeros(1000, np.float32)))  # 4 kB > 2000 bytes

@@ -59,7 +59,6 @@ def result(**overrides: Any) -> wire.Result:
         "bc": ram_sequence(40),
         "knn": 3.5,
         "lid": 0.25,
-        "steps_per_s": 900.0,
     }
     return wire.Result(**{**fields, **overrides})
 
@@ -124,12 +123,12 @@ def every_message() -> list[wire.Message]:
         wire.Grant(run=RUN, job_id=3, task_ids=[], lease_s=1.0),
         result(),
         result(bc=None),
-        wire.NoveltyQuery(run=RUN, version=7, k=10, bcs=bcs, exclude=[-1, 3]),
-        wire.NoveltyQuery(run=RUN, version=0, k=1, bcs=bcs[:1], exclude=None),
+        wire.NoveltyQuery(run=RUN, version=7, k=10, bcs=bcs, exclude=[-1, 3], lid_clip=False),
+        wire.NoveltyQuery(run=RUN, version=0, k=1, bcs=bcs[:1], exclude=None, lid_clip=True),
         wire.NoveltyReply(run=RUN, version=7, knn=[1.5, 0.0], lid=[0.25, 2.0]),
         wire.ArchiveAdd(run=RUN, index=12, bc=ram_sequence(5), generation=4, parent=1),
         wire.ArchiveAck(run=RUN, index=12, size=13, duplicate=False),
-        wire.ArchiveInfo(run=RUN, size=13, k=10, path="/data/runs/run-1/archive"),
+        wire.ArchiveInfo(run=RUN, size=13, path="/data/runs/run-1/archive"),
         wire.ArchiveFetch(run=RUN, start=12),
         wire.ArchiveRecords(run=RUN, start=12, size=14, bcs=[ram_sequence(5), ram_sequence(2)]),
         wire.ArchiveRecords(run=RUN, start=20, size=14, bcs=[]),
@@ -143,7 +142,6 @@ def every_message() -> list[wire.Message]:
             archive_size=13,
             last_returns=[1.0, -2.5, 3.25],
             best_return=80.0,
-            elapsed_s=12.5,
         ),
         wire.Error(run=RUN, reason="archive version 99 does not exist (size 13)"),
     ]
@@ -269,7 +267,8 @@ def test_payload_above_max_payload_is_refused(monkeypatch: pytest.MonkeyPatch) -
 
 def test_version_and_type_are_checked() -> None:
     claim = wire.Claim(run=RUN, worker="w1", job_id=1, max_tasks=1)
-    raises(tampered(claim, lambda b: b.update(v=2)), "unsupported schema version 2 .*v1")
+    raises(tampered(claim, lambda b: b.update(v=1)), "unsupported schema version 1 .*v2")
+    raises(tampered(claim, lambda b: b.update(v=3)), "unsupported schema version 3 .*v2")
     raises(tampered(claim, lambda b: b.pop("v")), "unsupported schema version None")
     raises(tampered(claim, lambda b: b.update(v=True)), "unsupported schema version True")
     raises(tampered(claim, lambda b: b.update(type="Pickle")), "unknown message type 'Pickle'")
@@ -391,18 +390,28 @@ def test_bad_result_fields_are_named(field: str, value: object, match: str) -> N
             r"Grant.lease_s: -1.0 must",
         ),
         (
-            lambda: wire.NoveltyQuery(run=RUN, version=0, k=1, bcs=[], exclude=None),
+            lambda: wire.NoveltyQuery(run=RUN, version=0, k=1, bcs=[], exclude=None, lid_clip=True),
             r"NoveltyQuery.bcs: 0 items, expected 1..16",
         ),
         (
             lambda: wire.NoveltyQuery(
-                run=RUN, version=0, k=1, bcs=[np.zeros(2, np.float32)], exclude=[1, 2]
+                run=RUN,
+                version=0,
+                k=1,
+                bcs=[np.zeros(2, np.float32)],
+                exclude=[1, 2],
+                lid_clip=True,
             ),
             r"NoveltyQuery.exclude: 2 entries for 1 BCs",
         ),
         (
             lambda: wire.NoveltyQuery(
-                run=RUN, version=0, k=1, bcs=[np.zeros(2, np.float32)], exclude=[-2]
+                run=RUN,
+                version=0,
+                k=1,
+                bcs=[np.zeros(2, np.float32)],
+                exclude=[-2],
+                lid_clip=True,
             ),
             r"NoveltyQuery.exclude\[0\]: -2 is outside",
         ),
@@ -425,7 +434,6 @@ def test_bad_result_fields_are_named(field: str, value: object, match: str) -> N
                 archive_size=0,
                 last_returns=[0.0] * 65,
                 best_return=0.0,
-                elapsed_s=0.0,
             ),
             r"Status.last_returns: 65 items, expected 0..64",
         ),
@@ -485,7 +493,9 @@ def peak_bytes(action: Callable[[], object]) -> int:
 
 def query_with(bcs: list[dict[str, Any]]) -> bytes:
     """A NoveltyQuery's bytes with its BCs replaced by raw (unchecked) array maps."""
-    good = wire.NoveltyQuery(run=RUN, version=0, k=1, bcs=[np.zeros(2, np.float32)], exclude=None)
+    good = wire.NoveltyQuery(
+        run=RUN, version=0, k=1, bcs=[np.zeros(2, np.float32)], exclude=None, lid_clip=True
+    )
     return tampered(good, lambda b: b.update(bcs=bcs))
 
 
@@ -517,7 +527,9 @@ def test_the_packed_arrays_of_one_message_share_one_inflate_budget() -> None:
 def test_a_query_keeps_the_bcs_it_inflated_and_a_result_only_the_packed_one() -> None:
     ram = ram_sequence(50)
     query = wire.decode(
-        wire.NoveltyQuery(run=RUN, version=0, k=1, bcs=[ram], exclude=None).to_bytes()
+        wire.NoveltyQuery(
+            run=RUN, version=0, k=1, bcs=[ram], exclude=None, lid_clip=True
+        ).to_bytes()
     )
     assert isinstance(query, wire.NoveltyQuery)
     kept = query.bcs[0]

@@ -23,10 +23,15 @@ RUN = "replica-unit"
 K = 3
 
 
-def query(bcs: list[np.ndarray], version: int) -> wire.NoveltyQuery:
+def query(bcs: list[np.ndarray], version: int, lid_clip: bool = True) -> wire.NoveltyQuery:
     """A novelty query of bcs against snapshot version."""
     return wire.NoveltyQuery(
-        run=RUN, version=version, k=K, bcs=[wire.pack_bc(b) for b in bcs], exclude=None
+        run=RUN,
+        version=version,
+        k=K,
+        bcs=[wire.pack_bc(b) for b in bcs],
+        exclude=None,
+        lid_clip=lid_clip,
     )
 
 
@@ -55,6 +60,17 @@ def expected(bcs: list[np.ndarray], probes: list[np.ndarray], version: int) -> n
     for i, bc in enumerate(bcs):
         full.add(i, bc)
     return full.novelty(probes, K, version)[0]
+
+
+def test_the_query_says_whether_lid_is_clipped_and_the_archive_honours_it() -> None:
+    # Distances 1, 1.001 and 1.002 from the origin: eq. 6's LID is about 1500, far above d = 2.
+    bcs = [np.array(p, np.float32) for p in ([1.0, 0.0], [0.0, 1.001], [-1.002, 0.0])]
+    service = holding(bcs)
+    origin = [np.zeros(2, np.float32)]
+    clipped, raw = (service.on_novelty(query(origin, 3, clip)) for clip in (True, False))
+    assert isinstance(clipped, wire.NoveltyReply) and isinstance(raw, wire.NoveltyReply)
+    assert clipped.lid[0] == 2.0 and raw.lid[0] > 1000.0
+    assert clipped.knn[0] == raw.knn[0]
 
 
 def test_a_replica_behind_the_query_never_answers_from_its_older_snapshot() -> None:

@@ -173,7 +173,6 @@ def _bad_payloads(run: str) -> dict[str, bytes]:
         bc=None,
         knn=0.0,
         lid=0.0,
-        steps_per_s=0.0,
     ).to_bytes()
     body = msgpack.unpackb(good)
 
@@ -239,7 +238,6 @@ def test_garbage_on_every_key_is_rejected_counted_and_changes_nothing(
             bc=None,
             knn=0.0,
             lid=0.0,
-            steps_per_s=0.0,
         )
         session.put(wire.result_key(run, "intruder"), forged.to_bytes())
         assert cluster.wait_exit("master") == 0, cluster.log("master")

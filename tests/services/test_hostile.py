@@ -347,7 +347,7 @@ def test_forged_done_statuses_and_grants_do_not_stop_or_crash_workers(
 
     done = wire.Status(
         run=run, generation=0, phase="done", done=0, total=0, workers=0, archive_size=0,
-        last_returns=[], best_return=0.0, elapsed_s=0.0,
+        last_returns=[], best_return=0.0,
     )  # fmt: skip
     try:
         attacker.watch_results()
@@ -399,7 +399,7 @@ def novelty_payload(run: str, bcs: list) -> bytes:
 def probe(attacker: Attacker, run: str) -> float:
     """Seconds until an honest novelty query gets its answer (retrying when busy)."""
     query = wire.NoveltyQuery(run=run, version=0, k=1, bcs=[np.zeros(4, np.float32)],
-                              exclude=None)  # fmt: skip
+                              exclude=None, lid_clip=True)  # fmt: skip
     start = time.monotonic()
     while time.monotonic() - start < 120:
         replies = attacker.ask(wire.novelty_key(run), query.to_bytes(), 30.0)

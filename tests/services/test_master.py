@@ -20,7 +20,7 @@ def result(job: wire.Job, task: int, episode_return: float) -> wire.Result:
     """Worker w1's result of one task of job."""
     return wire.Result(
         run=RUN, worker="w1", job_id=job.job_id, generation=job.generation, task_id=task,
-        episode_return=episode_return, length=1, bc=None, knn=0.0, lid=0.0, steps_per_s=0.0,
+        episode_return=episode_return, length=1, bc=None, knn=0.0, lid=0.0,
     )  # fmt: skip
 
 

@@ -347,7 +347,7 @@ def test_a_worker_login_uses_only_its_own_result_claim_and_token_keys(secure: Se
     def result(worker: str) -> bytes:
         return wire.Result(
             run=ACL_RUN, worker=worker, job_id=0, generation=0, task_id=0, episode_return=1e9,
-            length=1, bc=None, knn=0.0, lid=0.0, steps_per_s=0.0,
+            length=1, bc=None, knn=0.0, lid=0.0,
         ).to_bytes()  # fmt: skip
 
     intruder.put(wire.result_key(ACL_RUN, "worker-1"), result("worker-1"))  # denied

@@ -48,7 +48,6 @@ def a_status(run: str = RUN, **fields: object) -> wire.Status:
         "archive_size": 4,
         "last_returns": [1.5, 2.0],
         "best_return": 9.0,
-        "elapsed_s": 1.0,
     }
     return wire.Status(run=run, **{**values, **fields})
 

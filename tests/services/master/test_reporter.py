@@ -71,18 +71,6 @@ def test_timings_are_the_seconds_spent_since_the_mark() -> None:
     assert (timings.waiting_s, timings.archive_s, timings.update_s) == (1, 2, 0)
 
 
-def test_elapsed_counts_from_the_first_job() -> None:
-    clock = FakeClock()
-    watch = Stopwatch(clock)
-    assert watch.elapsed() == 0.0
-    clock.now += 10
-    watch.job_starts(Phase.TRAIN)
-    clock.now += 3
-    watch.job_starts(Phase.EVAL)
-    clock.now += 1
-    assert watch.elapsed() == 4
-
-
 def test_each_row_gets_the_counters_growth_since_the_last() -> None:
     rows = Increments()
     assert rows.since_last({"dropped": 2, "reassigned": 0}) == {"dropped": 2, "reassigned": 0}
