@@ -260,7 +260,7 @@ class RunConfig:
     """Run id used in bus keys and the run folder; empty means derived from preset and time."""
     seed: int = bounded(0, ge=0, le=MAX_INT)
     """Seed of everything that is random in the run."""
-    generations: int = bounded(100, ge=0)
+    generations: int = bounded(100, ge=1)
     """Generations of Algorithm 1."""
     eval_episodes: int = bounded(1, ge=1, le=MAX_TASKS)
     """Episodes of the unperturbed θ after each update; the first one's BC joins the archive."""

@@ -17,7 +17,9 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+from common.analysis.sweeps import config_difference
 from common.config import Config, ConfigError, load_config, parse_overrides
+from common.storage.runfiles import RunFiles
 
 __all__ = [
     "AppendOverEnv",
@@ -29,6 +31,7 @@ __all__ = [
     "experiment_options",
     "positive_seconds",
     "resolve_config",
+    "resumed_config",
     "setup_logging",
     "whole_number",
 ]
@@ -144,9 +147,9 @@ def experiment_options(parser: argparse.ArgumentParser, default_preset: str | No
     """Preset, config file and overrides."""
     parser.add_argument(
         "--preset",
-        default=default_preset,
-        help="a preset name from configs/ or a TOML file (default: %(default)s)",
+        help=f"a preset name from configs/ or a TOML file (default: {default_preset})",
     )
+    parser.set_defaults(default_preset=default_preset)
     parser.add_argument("--config", help="a resolved config.toml (e.g. runs/<id>/config.toml)")
     parser.add_argument(
         "--set",
@@ -162,8 +165,8 @@ def experiment_options(parser: argparse.ArgumentParser, default_preset: str | No
     parser.add_argument("--out-dir", help="shortcut for --set run.out_dir=DIR")
 
 
-def resolve_config(args: argparse.Namespace) -> Config:
-    """Preset or config file, then overrides; the run id is filled in."""
+def _overrides(args: argparse.Namespace) -> dict[str, object]:
+    """The config fields the command line sets: --set, then its shortcuts."""
     overrides: dict[str, object] = dict(parse_overrides(args.overrides))
     for flag, key in (
         ("generations", "run.generations"),
@@ -173,17 +176,64 @@ def resolve_config(args: argparse.Namespace) -> Config:
     ):
         if getattr(args, flag, None) is not None:
             overrides[key] = getattr(args, flag)
+    return overrides
+
+
+def resolve_config(args: argparse.Namespace) -> Config:
+    """Preset or config file, then overrides; the run id is filled in. With --resume, the
+    run's own config.toml with the changes a resumed run may take (``resumed_config``)."""
+    if getattr(args, "resume", False):
+        return resumed_config(args)
+    overrides = _overrides(args)
     if args.config:
         path = Path(args.config)
         if not path.exists():
             raise ConfigError(f"--config {path}: no such file")
         config = load_config(str(path), overrides)
     else:
-        config = load_config(args.preset, overrides)
+        config = load_config(args.preset or args.default_preset, overrides)
     if not config.run.run_id:
         stamp = time.strftime("%Y%m%d-%H%M%S")
         config = config.replace(**{"run.run_id": f"{config.preset or 'run'}-{stamp}"})
     return config
+
+
+RESUMABLE = ("preset", "run.generations", "run.out_dir", "run.run_id")
+"""What --resume may set: how long the run goes on, and where its folder is."""
+
+
+def resumed_config(args: argparse.Namespace) -> Config:
+    """The config.toml of the run that --resume continues, with more generations if asked.
+
+    Any other change is refused in one line: a resumed run keeps the config it started with.
+    """
+    if args.config:
+        path = Path(args.config)
+    elif args.run_id:
+        path = Path(args.out_dir or "runs") / args.run_id / "config.toml"
+    else:
+        raise ConfigError(
+            "--resume needs --run-id (the run to continue) or --config runs/<id>/config.toml"
+        )
+    if not path.is_file():
+        raise ConfigError(
+            f"--resume: no run at {path.parent} (no config.toml); check --run-id and --out-dir,"
+            " or start a new run without --resume"
+        )
+    if args.preset:
+        raise ConfigError(f"--resume continues {path}; --preset cannot change it")
+
+    stored = RunFiles(path.parent).load_config()
+    changed = stored.replace(**_overrides(args))
+    difference = config_difference(stored, changed, RESUMABLE, (f"in {path}", "asked"))
+    if difference is not None:
+        raise ConfigError(
+            f"--resume: a resumed run keeps its config ({difference}); only run.generations"
+            " may change"
+        )
+    return changed.replace(
+        **{"run.out_dir": str(path.parent.parent), "run.run_id": path.parent.name}
+    )
 
 
 def add_resume_options(parser: argparse.ArgumentParser) -> None:

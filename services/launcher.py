@@ -264,12 +264,16 @@ class RunPlan:
     """What to say instead of the `nsres run --resume` line (a sweep says to run it again)."""
 
     def resume_command(self) -> str:
-        """The exact `nsres run --resume` line that continues this run (or resume_hint)."""
+        """The exact `nsres run --resume` line that continues this run (or resume_hint);
+        before its first checkpoint, the line that starts it again from its config.toml."""
         if self.resume_hint:
             return self.resume_hint
-        words = ["nsres", "run", "--resume", "--run-id", self.config.run.run_id]
-        if self.config.run.out_dir != "runs":
-            words += ["--out-dir", self.config.run.out_dir]
+        if self.files.latest.exists():
+            words = ["nsres", "run", "--resume", "--run-id", self.config.run.run_id]
+            if self.config.run.out_dir != "runs":
+                words += ["--out-dir", self.config.run.out_dir]
+        else:
+            words = ["nsres", "run", "--config", str(self.files.config_path)]
         words += ["--workers", str(self.workers)]
         if self.archives != 1:
             words += ["--archives", str(self.archives)]
@@ -406,8 +410,6 @@ def launch(
 
     endpoints = check_listen(listen or [])
     files = RunFiles(Path(config.run.out_dir) / config.run.run_id)
-    if resume and files.config_path.exists():
-        config = files.load_config()
     check_run_folder(config, resume)
     files.create(config)
     plan = RunPlan(config, files, workers, endpoints, log_format, log_level, tensorboard,

@@ -97,10 +97,16 @@ def run_status(path: str | Path, generations: int) -> RunStatus:
     return RunStatus.PARTIAL if files.latest.exists() else RunStatus.NEW
 
 
-def config_difference(a: Config, b: Config) -> str | None:
-    """The first field (besides the preset name) where two configs differ, as text, or None."""
+def config_difference(
+    a: Config,
+    b: Config,
+    ignore: tuple[str, ...] = ("preset",),
+    names: tuple[str, str] = ("on disk", "requested"),
+) -> str | None:
+    """The first field (besides those in ignore) where two configs differ, as text, or None:
+    ``key: <a's value> on disk, <b's value> requested`` (``names`` words the two sides)."""
     fa, fb = flat_config(a.to_dict()), flat_config(b.to_dict())
     for key in sorted(set(fa) | set(fb)):
-        if key != "preset" and fa.get(key) != fb.get(key):
-            return f"{key}: {fa.get(key)!r} on disk, {fb.get(key)!r} requested"
+        if key not in ignore and fa.get(key) != fb.get(key):
+            return f"{key}: {fa.get(key)!r} {names[0]}, {fb.get(key)!r} {names[1]}"
     return None

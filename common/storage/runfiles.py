@@ -131,6 +131,12 @@ class RunFiles:
         """Whether a run already wrote generations or checkpoints here."""
         return self.latest.exists() or bool(self.read_metrics())
 
+    def archive_files(self) -> list[Path]:
+        """The archive.bin of every replica folder (archive/, archive-NAME/) that holds records."""
+        folders = [self.archive_dir, *sorted(self.root.glob(f"{self.archive_dir.name}-*"))]
+        found = [folder / "archive.bin" for folder in folders]
+        return [path for path in found if path.is_file() and path.stat().st_size > 0]
+
     def create(self, config: Config) -> None:
         """Make the folders and write the resolved config (ConfigError if it cannot)."""
         try:

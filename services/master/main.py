@@ -338,7 +338,7 @@ def run_master(bus: MasterBus, settings: MasterSettings) -> State:
         state, metrics = run_generation(config, state, backend, noise)
         metrics |= increments.since_last(backend.counters())
         files.append_metrics(metrics)
-        checkpoint_s = save_checkpoints(files, state, metrics, backend.job_id, config.run.run_id)
+        checkpoint_s = save_checkpoints(files, state, metrics, backend.job_id, config)
         log.info("%s", summary(metrics))
         write_scalars(writer, metrics)
         if settings.on_generation is not None:

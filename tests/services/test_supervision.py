@@ -112,7 +112,14 @@ def test_exit_codes_are_described_and_reported_as_a_shell_does() -> None:
 def test_the_resume_command_names_everything_needed(tmp_path: Path) -> None:
     out = tmp_path / "my runs"
     config = load_config("quickstart", {"run.run_id": "r1", "run.out_dir": str(out)})
-    plan = launcher.RunPlan(config, RunFiles(out / "r1"), 3, ["tcp/0.0.0.0:7447"], "plain", "info")
+    files = RunFiles(out / "r1")
+    plan = launcher.RunPlan(config, files, 3, ["tcp/0.0.0.0:7447"], "plain", "info")
+    # Before the first checkpoint there is nothing to resume: the run starts again.
+    assert plan.resume_command() == (
+        f"nsres run --config '{files.config_path}' --workers 3 --listen tcp/0.0.0.0:7447"
+    )
+    files.checkpoints.mkdir(parents=True)
+    files.latest.write_bytes(b"")
     assert plan.resume_command() == (
         f"nsres run --resume --run-id r1 --out-dir '{out}' --workers 3 --listen tcp/0.0.0.0:7447"
     )
@@ -346,7 +353,10 @@ def test_an_archive_that_keeps_dying_ends_the_run_with_one_error_line(
         errors[0],
     ), errors[0]
     assert _log(run, "archive").count("cannot use --data-dir") == 3
-    assert "continue with: nsres run --resume --run-id doomed" in run.output()
+    # It died before its first checkpoint: the line starts it again from its config.
+    assert (
+        f"continue with: nsres run --config {tmp_path / 'doomed' / 'config.toml'}" in run.output()
+    )
     assert "Traceback" not in run.output()
 
 

@@ -539,7 +539,7 @@ def test_tensorboard_asked_but_missing_fails_at_start_naming_the_fix(
         if name == "tensorboard" or name.startswith(("tensorboard.", "torch.utils.tensorboard")):
             monkeypatch.delitem(sys.modules, name)
     monkeypatch.setitem(sys.modules, "tensorboard", None)  # import raises ImportError
-    argv = ["run", "--tensorboard", "--generations", "0", "--out-dir", str(tmp_path)]
+    argv = ["run", "--tensorboard", "--generations", "1", "--out-dir", str(tmp_path)]
     code, _, stderr = nsres(capsys, *argv)
     assert code == 2 and "pip install 'nsres[tensorboard]'" in stderr
 

@@ -1,0 +1,111 @@
+"""What --resume may do, and a run folder that holds another run: every refusal is one line
+with exit code 2, before any service starts (the run folders are made here, by hand, in
+this process); one real resume that takes more generations."""
+
+from __future__ import annotations
+
+import csv
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from common.config import Config, load_config
+from common.local import run_local
+from common.storage.archive import Archive
+from common.storage.runfiles import RunFiles
+from services import cli
+from services.master.runfolder import save_checkpoints
+from tests.conftest import CARTPOLE
+
+RUN = "resume-me"
+
+
+def nsres(capsys: pytest.CaptureFixture[str], *argv: str) -> tuple[int, str]:
+    """An nsres command in this process: (exit code, stderr)."""
+    capsys.readouterr()
+    code = cli.main(list(argv))
+    return code, capsys.readouterr().err
+
+
+def checkpointed(root: Path, **overrides: object) -> tuple[Config, RunFiles]:
+    """A run folder as a run leaves it after one generation: config, metrics, checkpoint."""
+    config = load_config(None, {**CARTPOLE, "run.run_id": RUN, "run.out_dir": str(root),
+                                "run.generations": 1, **overrides})  # fmt: skip
+    files = RunFiles(root / RUN)
+    files.create(config)
+    rows: list[dict] = []
+    archive = Archive(files.archive_dir)
+    state = run_local(config, lambda _, m: rows.append(m), archive)
+    archive.close()
+    for row in rows:
+        files.append_metrics(row)
+    save_checkpoints(files, state, rows[-1], 1, config)
+    return config, files
+
+
+def test_resume_needs_a_run_and_a_checkpoint(capsys, tmp_path) -> None:
+    out = ["--out-dir", str(tmp_path)]
+    code, err = nsres(capsys, "run", "--resume", *out)
+    assert code == 2 and "--resume needs --run-id" in err
+    code, err = nsres(capsys, "run", "--resume", "--run-id", "typo", *out)
+    assert code == 2 and f"no run at {tmp_path / 'typo'} (no config.toml)" in err
+    RunFiles(tmp_path / "early").create(load_config(None, {**CARTPOLE, "run.run_id": "early"}))
+    code, err = nsres(capsys, "run", "--resume", "--run-id", "early", *out)
+    assert code == 2 and "no checkpoint at" in err and "starts afresh without --resume" in err
+    assert not (tmp_path / "quickstart").exists() and len(list(tmp_path.iterdir())) == 1
+
+
+def test_resume_refuses_every_change_but_more_generations(capsys, tmp_path) -> None:
+    checkpointed(tmp_path)
+    base = ["run", "--resume", "--run-id", RUN, "--out-dir", str(tmp_path)]
+    for extra, field in [
+        (["--seed", "5"], "run.seed: 0 in"),
+        (["--set", "strategy.sigma=0.5"], "strategy.sigma: 0.02 in"),
+        (["--preset", "frostbite-lid"], "--preset cannot change it"),
+    ]:
+        code, err = nsres(capsys, *base, *extra)
+        assert code == 2 and field in err, (extra, err)
+        assert err.count("\n") == 1  # one line, no traceback
+
+
+def test_a_config_edited_since_the_checkpoint_is_refused_naming_the_field(capsys, tmp_path) -> None:
+    _, files = checkpointed(tmp_path)
+    text = files.config_path.read_text().replace("hidden = [8]", "hidden = [9]")
+    files.config_path.write_text(text)
+    code, err = nsres(capsys, "run", "--resume", "--run-id", RUN, "--out-dir", str(tmp_path))
+    assert code == 2 and "is not the config run 'resume-me' started with" in err
+    assert "policy.hidden: [9] now, [8] at start" in err
+
+
+def test_a_checkpoint_holding_a_pickle_is_one_line(capsys, tmp_path) -> None:
+    _, files = checkpointed(tmp_path)
+    import torch
+
+    torch.save({"evil": object()}, files.latest)  # a pickled object: weights_only refuses it
+    code, err = nsres(capsys, "run", "--resume", "--run-id", RUN, "--out-dir", str(tmp_path))
+    assert code == 2 and "--resume:" in err and "Traceback" not in err
+
+
+def test_a_stale_archive_of_another_run_is_refused_and_left_alone(capsys, tmp_path) -> None:
+    files = RunFiles(tmp_path / RUN)
+    files.create(load_config(None, {**CARTPOLE, "run.run_id": RUN, "run.seed": 1}))
+    archive = Archive(files.archive_dir)
+    archive.add(0, np.zeros(4, np.float32))
+    archive.close()
+    before = (files.archive_dir / "archive.bin").read_bytes()
+    files.config_path.unlink()  # no metrics, no checkpoint, no config: only the archive
+    code, err = nsres(capsys, "run", "--run-id", RUN, "--out-dir", str(tmp_path))
+    assert code == 2 and "holds the archive of another run" in err
+    assert (files.archive_dir / "archive.bin").read_bytes() == before
+
+
+@pytest.mark.process
+def test_a_resumed_run_takes_more_generations(capsys, tmp_path) -> None:
+    checkpointed(tmp_path)
+    code, err = nsres(capsys, "run", "--resume", "--run-id", RUN, "--out-dir", str(tmp_path),
+                      "--generations", "2", "--workers", "1")  # fmt: skip
+    assert code == 0, err
+    with open(tmp_path / RUN / "metrics.csv", newline="") as f:
+        assert [row["generation"] for row in csv.DictReader(f)] == ["0", "1"]
+    assert RunFiles(tmp_path / RUN).load_config().run.generations == 2
