@@ -26,6 +26,7 @@ from common.bus import BusError, ZenohArgsError
 from common.config import ConfigError
 from common.version import describe
 from services.args import common_options, env_defaults, setup_logging
+from services.signals import watch_lifeline
 
 log = logging.getLogger("nsres")
 
@@ -115,6 +116,7 @@ def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
     args = build_parser(_command(argv)).parse_args(argv)
     setup_logging(args.log_level, args.log_format)
+    watch_lifeline()
     try:
         return int(args.func(args) or 0)
     except ConfigError as err:

@@ -3,7 +3,8 @@
 A service runs in a fresh interpreter, ``python -m services.cli COMMAND`` (a forked child
 hangs in ``zenoh.open``), as a client of a router on a free loopback port.  Its output is
 appended to a log file, or stays on the terminal.  It is stopped with SIGTERM, then SIGKILL
-if it does not leave in time.
+if it does not leave in time, and it stops by itself if this process dies (its lifeline,
+``services.signals.watch_lifeline``).
 """
 
 from __future__ import annotations
@@ -19,6 +20,7 @@ from collections.abc import Iterator, Mapping, Sequence
 from pathlib import Path
 
 from common.bus import open_router
+from services.signals import LIFELINE_ENV
 
 
 def free_port() -> int:
@@ -48,6 +50,19 @@ def cli_argv(command: str, *args: str, connect: str | None = None) -> list[str]:
     return [sys.executable, "-m", "services.cli", command, *client, *args]
 
 
+_LIFELINE: tuple[int, int] | None = None
+"""This process's lifeline pipe (read end, write end): children hold the read end only."""
+
+
+def lifeline() -> int:
+    """The read end of this process's lifeline, made once; the write end is never written
+    and never inherited, so it closes only when this process ends."""
+    global _LIFELINE
+    if _LIFELINE is None:
+        _LIFELINE = os.pipe()
+    return _LIFELINE[0]
+
+
 def spawn(
     argv: Sequence[str],
     log_file: Path | None = None,
@@ -63,14 +78,16 @@ def spawn(
     always shows what it has done so far.
     """
     argv = [*(["nice", "-n", str(nice)] if nice else []), *argv]
+    fd = lifeline()
+    child_env = dict(os.environ if env is None else env, **{LIFELINE_ENV: str(fd)})
     if log_file is None:
-        return subprocess.Popen(argv, env=env)
-    child_env = dict(os.environ if env is None else env, PYTHONUNBUFFERED="1")
+        return subprocess.Popen(argv, env=child_env, pass_fds=(fd,))
+    child_env["PYTHONUNBUFFERED"] = "1"
     with contextlib.ExitStack() as files:  # the child keeps its own copies of the descriptors
         out = files.enter_context(open(log_file, "ab"))
         err = files.enter_context(open(err_file, "ab")) if err_file else subprocess.STDOUT
         return subprocess.Popen(
-            argv, stdout=out, stderr=err, stdin=subprocess.DEVNULL, env=child_env
+            argv, stdout=out, stderr=err, stdin=subprocess.DEVNULL, env=child_env, pass_fds=(fd,)
         )
 
 

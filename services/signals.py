@@ -5,6 +5,10 @@ hand back, so a signal ends the process at once. Afterwards the first signal ask
 service to stop cleanly (finish or hand back the current task, close the session); a second
 one ends the process at once. SIGUSR1 prints every thread's stack to stderr and goes on
 (``kill -USR1 PID``: where a service that seems stuck is waiting).
+
+A child that ``services.processes.spawn`` started also watches its *lifeline*: the read end
+of a pipe whose write end only its parent holds. When the parent dies, even by ``kill -9``,
+the pipe reads end-of-file and the child stops as on SIGTERM (``watch_lifeline``).
 """
 
 from __future__ import annotations
@@ -18,6 +22,27 @@ from collections.abc import Callable
 from types import FrameType
 
 log = logging.getLogger("nsres")
+
+LIFELINE_ENV = "NSRES_LIFELINE"
+"""The environment variable that names the lifeline's file descriptor."""
+
+
+def watch_lifeline() -> None:
+    """If this process has a lifeline, stop it (SIGTERM to itself) once its parent is gone."""
+    fd = os.environ.pop(LIFELINE_ENV, "")
+    if not fd.isdigit():
+        return
+
+    def watch() -> None:
+        try:
+            while os.read(int(fd), 64):
+                pass
+        except OSError:
+            return  # not a descriptor of ours: no lifeline
+        log.warning("the process that started this one is gone; stopping")
+        os.kill(os.getpid(), signal.SIGTERM)
+
+    threading.Thread(target=watch, name="lifeline", daemon=True).start()
 
 
 class Shutdown:
