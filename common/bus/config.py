@@ -153,6 +153,10 @@ def _mode(args: argparse.Namespace, conf: zenoh.Config) -> str:
     return mode
 
 
+PEER_LISTEN = "tcp/127.0.0.1:0"
+"""Where a peer listens unless told otherwise: loopback, on a port the system picks."""
+
+
 def _apply_defaults(conf: zenoh.Config, mode: str) -> None:
     _insert(conf, "transport/shared_memory/enabled", False, "defaults")
     _insert(
@@ -213,13 +217,19 @@ def _apply_cfg(conf: zenoh.Config, items: Iterable[str]) -> None:
 def _configure(
     conf: zenoh.Config, mode: str, connect: list[str] | None, listen: list[str] | None
 ) -> None:
-    """Mode, the nsres defaults for it, then the endpoints (None keeps the config's own)."""
+    """Mode, the nsres defaults for it, then the endpoints (None keeps the config's own).
+
+    A peer that is told nowhere to listen listens on loopback only (zenoh's own default
+    is every interface), as the router does: reaching beyond this machine takes --listen.
+    """
     _insert(conf, "mode", mode, "--mode")
     _apply_defaults(conf, mode)
     if connect is not None:
         _insert(conf, "connect/endpoints", connect, "--connect")
     if listen is not None:
         _insert(conf, "listen/endpoints", listen, "--listen")
+    elif mode == "peer" and listen_endpoints(conf) is None:
+        _insert(conf, "listen/endpoints", [PEER_LISTEN], "defaults")
 
 
 def _no_multicast(conf: zenoh.Config) -> zenoh.Config:
