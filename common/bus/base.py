@@ -353,6 +353,11 @@ class _Bus:
     ) -> None:
         def on_sample(sample: zenoh.Sample) -> None:
             sample_key = str(sample.key_expr)
+            try:  # a wildcard put (nsres/*/result/w) reaches every subscriber it intersects
+                wire.parse_key(sample_key)
+            except wire.WireError as exc:
+                self._reject(kind, sample_key, str(exc))
+                return
             if len(sample.payload) > max_bytes:  # refused before it is decoded
                 self._reject(kind, sample_key, self._too_large(cls, len(sample.payload), max_bytes))
                 return
@@ -367,7 +372,11 @@ class _Bus:
         self, role: str, on_join: Callable[[str], None], on_leave: Callable[[str], None]
     ) -> None:
         def on_sample(sample: zenoh.Sample) -> None:
-            ident = wire.parse_key(sample.key_expr).rest.split("/")[1]
+            try:
+                ident = wire.parse_key(sample.key_expr).rest.split("/")[1]
+            except wire.WireError as exc:
+                self._reject(f"alive-{role}", str(sample.key_expr), str(exc))
+                return
             (on_join if sample.kind == zenoh.SampleKind.PUT else on_leave)(ident)
 
         entity = self.session.liveliness().declare_subscriber(

@@ -168,6 +168,8 @@ def _rest_ok(kind: str, rest: str) -> bool:
 
 def parse_key(key: object) -> KeyParts:
     """Split a concrete nsres key into (run, kind, rest); raise WireError on foreign keys."""
+    if "*" in str(key):
+        raise WireError(f"key {key!s:.120} is a wildcard expression, not a key")
     parts = str(key).split("/", 3)
     if len(parts) < 3 or parts[0] != PREFIX:
         raise WireError(f"key {key!s:.120} is not an nsres key ({PREFIX}/<run>/<kind>...)")
