@@ -175,12 +175,20 @@ class Itinerary:
     follow: bool
     """Serve run after run (else: leave once the first one ends)."""
     over: set[tuple[str, float]] = field(default_factory=set)
-    """Runs (id, spec time) whose master said, to this worker, that they are over."""
+    """Runs (id, spec time) whose master said, to this worker, that they are over, and runs
+    this worker refused."""
 
     def candidates(self, offers: Iterable[OfferT]) -> list[OfferT]:
         """The runs on offer worth asking about, newest first (none said to be over)."""
         newest = sorted(offers, key=lambda offer: offer.created, reverse=True)
         return [offer for offer in newest if (offer.run, offer.created) not in self.over]
+
+    def refuse(self, offer: Offer) -> bool:
+        """This worker will not serve the run of offer (its spec asks too much): never ask
+        about it again. True the first time, so the reason is said once."""
+        seen = (offer.run, offer.created) in self.over
+        self.over.add((offer.run, offer.created))
+        return not seen
 
     def ended(self, offer: Offer, end: RunEnd) -> bool:
         """The worker's run ended: whether to look for the next run."""

@@ -23,6 +23,18 @@ def configure(parser: argparse.ArgumentParser) -> None:
         " run (a resumed master again; a finished run never); leave only on SIGINT/SIGTERM."
         " With --run, wait for that run's master to come back. --keep-alive is its old name",
     )
+    parser.add_argument(
+        "--max-noise-table",
+        default=str(2**28),
+        help="largest noise table, in floats, this worker builds for a run; a run that asks"
+        " for more is refused (default: %(default)s, 1 GiB)",
+    )
+    parser.add_argument(
+        "--allow-entry-points",
+        action="store_true",
+        help="serve runs whose env.id names a module to import (module:Env); without it a"
+        " worker plays only ALE games and registered gymnasium ids",
+    )
 
 
 def run(args: argparse.Namespace) -> int:
@@ -35,5 +47,7 @@ def run(args: argparse.Namespace) -> int:
         worker_id=checked_id(args.worker_id, "--worker-id"),
         batch=whole_number(args.batch, "--batch", 1),
         follow=args.follow,
+        max_noise_table=whole_number(args.max_noise_table, "--max-noise-table", 1024),
+        allow_entry_points=args.allow_entry_points,
     )
     return main(zenoh_config_from_args(args), settings)

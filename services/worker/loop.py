@@ -53,6 +53,11 @@ class WorkerSettings:
     """Timeout of one archive or master query (retried)."""
     follow: bool = False
     """Serve run after run: when one ends, or its master goes, join the next (see main)."""
+    max_noise_table: int = 2**28
+    """Largest noise table (floats) this worker builds for a run (1 GiB); a bigger one is
+    refused (``services.worker.fit``)."""
+    allow_entry_points: bool = False
+    """Serve runs whose env.id names a module to import (``module:Env``)."""
 
 
 JOB_WAIT_S = 1.0

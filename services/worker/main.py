@@ -22,6 +22,7 @@ from common import wire
 from common.bus import WorkerBus, open_session
 from common.protocols.following import Itinerary, RunEnd
 from services.signals import Shutdown
+from services.worker.fit import refusal
 from services.worker.loop import FINISHED_CHECK_S, Worker, WorkerSettings
 from services.worker.process import one_core, rss_mb, worker_id
 
@@ -49,6 +50,11 @@ def join_run(
         with WorkerBus(session, settings.run or "_", worker_id) as finder:
             specs = finder.discover_runs(settings.query_timeout_s, settings.run or None)
         for spec in itinerary.candidates(specs):
+            why = refusal(spec, settings.max_noise_table, settings.allow_entry_points)
+            if why is not None:
+                if itinerary.refuse(spec):
+                    log.warning("worker %s: not serving run %s: %s", worker_id, spec.run, why)
+                continue
             bus = WorkerBus(session, spec.run, worker_id)
             if not _over(bus):
                 return bus, spec
@@ -112,7 +118,14 @@ def main(conf: zenoh.Config, settings: WorkerSettings) -> int:
     with open_session(conf, f"worker {ident}") as session:
         shutdown.opened()
         while (joined := join_run(session, settings, ident, stopping, itinerary)) is not None:
-            end, played = serve_run(*joined, settings, stopping, current)
+            try:
+                end, played = serve_run(*joined, settings, stopping, current)
+            except (ValueError, MemoryError) as err:  # the spec promised what cannot be built
+                log.warning("worker %s: cannot serve run %s: %s", ident, joined[1].run, err)
+                itinerary.refuse(joined[1])
+                if not settings.follow:
+                    return 1
+                continue
             episodes += played
             if not itinerary.ended(joined[1], end):
                 break

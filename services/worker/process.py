@@ -68,6 +68,18 @@ def tame_malloc() -> None:
             libc.mallopt(option, value)  # M_MMAP_THRESHOLD, M_TRIM_THRESHOLD, M_ARENA_MAX
 
 
+def available_mb() -> float | None:
+    """The memory this machine has free for new work, in MB (MemAvailable), or None."""
+    try:
+        with open("/proc/meminfo") as f:
+            for line in f:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) / 1024
+    except (OSError, ValueError, IndexError):
+        pass
+    return None
+
+
 def rss_mb() -> float:
     """This process's resident memory in MB (0 where /proc is missing)."""
     try:
