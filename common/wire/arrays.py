@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import hashlib
 import math
+import re
 import threading
 import zlib
 from collections.abc import Iterator
@@ -235,6 +236,9 @@ def unpack_bc(obj: object) -> np.ndarray:
     return _check_bc(_unpack(obj, "bc"), "bc")
 
 
+_FORM_RE = re.compile(r"(?P<dtype>[a-z0-9]+)\[(?:1\.\.(?P<rows>\d{1,9}), )?(?P<width>\d{1,9})\]")
+
+
 @dataclass(frozen=True)
 class BcForm:
     """What every BC of one run looks like; a packed BC is checked from its header alone.
@@ -253,6 +257,18 @@ class BcForm:
         name = _dtype_name(bc.dtype, "bc")
         _check_bc_form(name, bc.shape, "bc")
         return cls(name, int(bc.shape[-1]), max_rows if bc.ndim == 2 else None)
+
+    @classmethod
+    def parse(cls, text: str) -> BcForm:
+        """The form ``describe`` wrote as text; WireError if text is not one."""
+        match = _FORM_RE.fullmatch(text)
+        if match is None:
+            raise WireError(f"BC form {text!r:.80} is not dtype[width] or dtype[1..rows, width]")
+        rows = None if match["rows"] is None else int(match["rows"])
+        form = cls(match["dtype"], int(match["width"]), rows)
+        shape = (form.width,) if rows is None else (rows, form.width)
+        _check_bc_form(form.dtype, shape, f"BC form {text!r}")
+        return form
 
     def describe(self) -> str:
         """E.g. ``uint8[1..60, 128]`` or ``float32[4]``."""

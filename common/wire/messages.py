@@ -18,7 +18,7 @@ from common.limits import (
     MAX_TASKS,
     MAX_THETA,
 )
-from common.wire.arrays import _inflate_budget
+from common.wire.arrays import BcForm, _inflate_budget
 from common.wire.codecs import (
     _LEAN_BC,
     _PACKED_BC,
@@ -222,12 +222,20 @@ class Spec(Message):
     num_params: length of θ (1..MAX_THETA); every Job's θ has this length.
     ref_batch: packed VBN reference batch (uint8 or float32, zlib), or None (non-Atari).
     created: unix time the run was created (seconds, ≥ 0).
+    bc_form: what every BC of the run looks like, as :meth:`BcForm.describe` writes it
+        (``uint8[1..5000, 128]``, ``float32[2]``), or empty if not stated; the archive
+        checks each novelty query's BCs against it before it computes anything.
     """
 
     config: Annotated[dict[str, Any], _ConfigCodec()]
     num_params: Annotated[int, _Int(1, MAX_THETA)]
     ref_batch: PackedRefBatch
     created: NonNegFinite
+    bc_form: Text = ""
+
+    def _check(self) -> None:
+        if self.bc_form:
+            BcForm.parse(self.bc_form)
 
 
 @dataclass(frozen=True, kw_only=True, eq=False)

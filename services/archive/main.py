@@ -103,8 +103,11 @@ class ArchiveService:
         stopping: threading.Event | None = None,
         fetch: Fetch = no_peers,
         name: str = "",
+        form: wire.BcForm | None = None,
     ) -> None:
         self.run, self.archive = run, archive
+        self.form = form
+        """What the run's BCs look like (its spec says); a query's BCs must fit it."""
         self.replica = CatchUp(archive, unpacked(fetch), CATCH_UP_WAIT_S)
         self.name = name or "(unnamed)"
         self.stopping = stopping or threading.Event()
@@ -121,6 +124,9 @@ class ArchiveService:
         """KNN and LID of the query BCs against snapshot ``query.version`` (thread-safe)."""
         reader = self._readers.get()  # one per serving thread: never shared by two queries
         try:
+            if self.form is not None:  # before anything is computed
+                for packed in query.bcs:
+                    self.form.check(packed, "novelty query")
             bcs = [wire.unpack_bc(b) for b in query.bcs]
             self.reach(query.version)
             self._refresh(reader)
@@ -225,6 +231,26 @@ def _discover_run(
     return None
 
 
+def _run_form(bus: ArchiveBus, stopping: threading.Event) -> wire.BcForm | None:
+    """The BC form the run's spec states, waiting for its master; None if it states none."""
+    finder = ObserverBus(bus.session)
+    while not stopping.is_set():
+        specs = finder.discover_runs(SPEC_WAIT_S, bus.run)
+        if specs:
+            if not specs[0].bc_form:
+                log.warning("run %s states no BC form: novelty queries are not checked", bus.run)
+                return None
+            form = wire.BcForm.parse(specs[0].bc_form)
+            log.info("run %s: novelty queries must carry BCs of %s", bus.run, form.describe())
+            return form
+        log.info("archive of run %s: waiting for its master's spec to serve novelty", bus.run)
+    return None
+
+
+SPEC_WAIT_S = 2.0
+"""How long one look for the run's spec waits for its master."""
+
+
 def _unusable_data_dir(data_dir: str) -> str | None:
     """Why --data-dir cannot hold archives, or None: checked at start, not only once a
     master has made the run known (which may be hours later)."""
@@ -258,6 +284,7 @@ def _serve(bus: ArchiveBus, service: ArchiveService, name: str, stopping: thread
         service.stop_after(err)
         return
     bus.declare_alive()  # the master now waits for this replica's acks
+    service.form = _run_form(bus, stopping)
     bus.serve_novelty(service.on_novelty, NOVELTY_THREADS, NOVELTY_BACKLOG)
     log.info("replica %s: %d BCs fetched from peer replicas; serving novelty with %d BCs",
              name, fetched, len(service.archive))  # fmt: skip

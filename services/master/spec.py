@@ -28,6 +28,7 @@ def make_spec(config: Config, env: Env | None = None) -> tuple[wire.Spec, Policy
         num_params=policy.num_params,
         ref_batch=None if ref is None else wire.pack_array(ref, compress=True),
         created=time.time(),
+        bc_form=bc_form(config, env).describe(),
     )
     return spec, policy
 
