@@ -462,6 +462,7 @@ class Status(Message):
     done: tasks finished in the current job.
     total: tasks in the current job.
     workers: workers currently alive.
+    eligible: of those, the workers the master has not banned for lying.
     archive_size: BCs in the archive.
     last_returns: most recent episode returns (≤ MAX_LAST_RETURNS, finite).
     best_return: best episode return of the run so far, any phase (finite; 0 before any).
@@ -472,6 +473,7 @@ class Status(Message):
     done: NonNegInt
     total: NonNegInt
     workers: NonNegInt
+    eligible: NonNegInt
     archive_size: NonNegInt
     last_returns: Annotated[tuple[float, ...], _Seq(_Float(), MAX_LAST_RETURNS)]
     best_return: Finite

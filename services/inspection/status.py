@@ -88,6 +88,7 @@ def status_dict(status: wire.Status) -> dict[str, Any]:
         "done": status.done,
         "total": status.total,
         "workers": status.workers,
+        "eligible": status.eligible,
         "last_returns": list(status.last_returns),
         "best_return": status.best_return,
     }
@@ -148,6 +149,13 @@ def render(snap: Snapshot) -> str:
     workers = sorted(snap.alive.get("worker", []))
     names = f": {', '.join(workers[:8])}{', ...' if len(workers) > 8 else ''}" if workers else ""
     lines.append(f"workers      {len(workers)} alive{names}")
+    banned = status["workers"] - status["eligible"] if status is not None else 0
+    if banned > 0:
+        eligible = status["eligible"] if status is not None else 0
+        note = (
+            "NO ELIGIBLE WORKER: the run cannot go on" if not eligible else f"{eligible} eligible"
+        )
+        lines.append(f"             {banned} banned for lying; {note}")
     for role in ("master", "archive"):
         ids = snap.alive.get(role, [])
         lines.append(f"{role:<12} {'alive (' + ', '.join(ids) + ')' if ids else 'not alive'}")

@@ -15,6 +15,7 @@ from common import wire
 from common.bus import MasterBus
 from common.config import NoveltyConfig
 from services.master.reporter import Stopwatch
+from services.master.settings import RunFailure
 
 __all__ = ["ARCHIVE_REFUSALS", "ArchiveClient", "chunked"]
 
@@ -100,6 +101,6 @@ class ArchiveClient:
             else:
                 refusals += 1
                 if refusals >= ARCHIVE_REFUSALS:
-                    raise RuntimeError(f"archive refused {what} {refusals} times: {reply.reason}")
+                    raise RunFailure(f"archive refused {what} {refusals} times: {reply.reason}")
                 log.warning("archive refused %s (%s); retrying", what, reply.reason)
             time.sleep(min(0.05 * 2**attempt, 2.0))

@@ -3,10 +3,13 @@
 from __future__ import annotations
 
 import argparse
+import logging
 
 from services.args import add_resume_options, experiment_options, positive_seconds, resolve_config
 
 __all__ = ["configure", "run"]
+
+log = logging.getLogger("nsres.master")
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
@@ -25,6 +28,7 @@ def run(args: argparse.Namespace) -> int:
     """Run the master service."""
     from common.bus import zenoh_config_from_args
     from services.master.main import MasterSettings, main, require_tensorboard
+    from services.master.settings import RunFailure
 
     settings = MasterSettings(
         config=resolve_config(args),
@@ -35,5 +39,9 @@ def run(args: argparse.Namespace) -> int:
     )
     if settings.tensorboard:
         require_tensorboard()
-    main(zenoh_config_from_args(args), settings)
+    try:
+        main(zenoh_config_from_args(args), settings)
+    except RunFailure as err:
+        log.error("%s", err)
+        return 1
     return 0

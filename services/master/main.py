@@ -47,7 +47,7 @@ from services.master.reporter import (
     summary,
 )
 from services.master.runfolder import check_run_folder, resumed_state, save_checkpoints
-from services.master.settings import BACKUP_FACTOR, MasterSettings
+from services.master.settings import BACKUP_FACTOR, MasterSettings, RunFailure
 from services.master.spec import bc_form, make_spec, misfit, result_bytes
 from services.master.tensorboard import open_writer, require_tensorboard, write_scalars
 from services.master.verification import Verification, same_result
@@ -89,6 +89,8 @@ class BusBackend:
         self.board: TaskBoard[wire.Result] | None = None
         self.job: wire.Job | None = None
         self.finished = False
+        self._banned_since: float | None = None
+        """When every live worker was first seen banned (None: some worker is eligible)."""
         self.drops = Drops()
         self.reassigned = 0
         self.arbiter: Arbiter[wire.Result] = Arbiter(same_result, self.config.run.verify_fraction)
@@ -233,10 +235,37 @@ class BusBackend:
             steps = sum(r.length for r in board.accepted())
             bar.show(board.progress()[0], steps, workers)
             self._status(board, phase, generation)
-            if not workers and time.monotonic() - last_note > WAITING_NOTE_S:
-                log.info("waiting for workers (none alive) on run %s", self.bus.run)
+            if time.monotonic() - last_note > WAITING_NOTE_S:
+                self._note_workers()
                 last_note = time.monotonic()
         bar.close()
+
+    def _note_workers(self) -> None:
+        """Say loudly when no worker, or no honest one, can take tasks; end the run once
+        every live worker has been banned for ``no_eligible_s``."""
+        alive, eligible = self.arbiter.alive(), self.arbiter.eligible()
+        if not alive:
+            log.info("waiting for workers (none alive) on run %s", self.bus.run)
+        if eligible or not alive:
+            self._banned_since = None
+            if len(eligible) == 1 and self.config.run.verify_fraction > 0 and len(alive) > 1:
+                log.warning("run %s: one eligible worker left (%s banned for lying): every"
+                            " checked task waits, then the master replays it itself",
+                            self.bus.run, len(alive) - 1)  # fmt: skip
+            return
+        now = time.monotonic()
+        self._banned_since = self._banned_since or now
+        left = self.settings.no_eligible_s - (now - self._banned_since)
+        names = ", ".join(sorted(alive))
+        if left <= 0:
+            raise RunFailure(
+                f"run {self.bus.run}: no eligible worker for {self.settings.no_eligible_s:g} s:"
+                f" every live worker ({names}) was banned for lying; start honest workers"
+                " and continue the run with --resume"
+            )
+        log.error("run %s: no eligible worker: every live worker (%s) was banned for lying;"
+                  " the run ends in %.0f s unless an honest worker joins",
+                  self.bus.run, names, left)  # fmt: skip
 
     # --- status -------------------------------------------------------------------------
     def _status(self, board: TaskBoard[wire.Result], phase: Phase, generation: int) -> None:
@@ -269,6 +298,7 @@ class BusBackend:
                 done=done_of[0],
                 total=done_of[1],
                 workers=len(self.arbiter.alive()),
+                eligible=len(self.arbiter.eligible()),
                 archive_size=archive_size,
                 last_returns=tuple(returns[-wire.MAX_LAST_RETURNS :]),
                 best_return=best_so_far(self.best_return, returns),

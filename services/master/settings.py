@@ -8,7 +8,12 @@ from dataclasses import dataclass
 from common.config import Config
 from services.master.reporter import GenerationTimings
 
-__all__ = ["BACKUP_FACTOR", "MasterSettings"]
+__all__ = ["BACKUP_FACTOR", "MasterSettings", "RunFailure"]
+
+
+class RunFailure(RuntimeError):
+    """The run cannot go on; the message says why and what to do (one line, exit code 1)."""
+
 
 BACKUP_FACTOR = 4.0
 """A task held this many times the median task time may be copied to an idle worker."""
@@ -33,5 +38,8 @@ class MasterSettings:
     backup_after_s: float = 10.0
     """Least seconds a task is held before an idle worker may get a second copy of it (the
     bound is also BACKUP_FACTOR × the median task time)."""
+    no_eligible_s: float = 300.0
+    """How long the run waits, once every live worker has been banned for lying, for an
+    honest one to join before it ends with an error (``RunFailure``)."""
     on_generation: Callable[[GenerationTimings], None] | None = None
     """Called after every generation with where its time went (``nsres bench`` uses it)."""

@@ -21,9 +21,7 @@ MEMORY_FACTOR = 6
 its portable twin), for the memory a run needs."""
 
 
-def refusal(
-    spec: wire.Spec, max_noise_table: int, allow_entry_points: bool = False
-) -> str | None:
+def refusal(spec: wire.Spec, max_noise_table: int, allow_entry_points: bool = False) -> str | None:
     """Why this worker will not serve the run of spec, or None if it will."""
     try:
         config = Config.from_dict(spec.config)

@@ -122,6 +122,7 @@ def test_status_reaches_the_worker(sessions: tuple[zenoh.Session, zenoh.Session]
         done=0,
         total=0,
         workers=1,
+        eligible=1,
         archive_size=4,
         last_returns=[1.0],
         best_return=2.0,

@@ -346,7 +346,7 @@ def test_forged_done_statuses_and_grants_do_not_stop_or_crash_workers(
         answered.append(claim.job_id)
 
     done = wire.Status(
-        run=run, generation=0, phase="done", done=0, total=0, workers=0, archive_size=0,
+        run=run, generation=0, phase="done", done=0, total=0, workers=0, eligible=0, archive_size=0,
         last_returns=[], best_return=0.0,
     )  # fmt: skip
     try:

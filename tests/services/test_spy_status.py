@@ -45,6 +45,7 @@ def a_status(run: str = RUN, **fields: object) -> wire.Status:
         "done": 2,
         "total": 10,
         "workers": 1,
+        "eligible": 1,
         "archive_size": 4,
         "last_returns": [1.5, 2.0],
         "best_return": 9.0,
@@ -88,7 +89,7 @@ def test_describe_sample_decodes_and_summarises_arrays() -> None:
         (b"", "payload is empty"),
         (b"\xc1", "not valid msgpack"),
         (b"\x93\x01\x02\x03", "expected a msgpack map"),
-        (b"\x82\xa1v\x01\xa4type\xa3Foo", "unknown message type"),
+        (b"\x82\xa1v\x02\xa4type\xa3Foo", "unknown message type"),
     ],
 )
 def test_describe_sample_says_why_a_payload_is_undecodable(payload: bytes, reason: str) -> None:
@@ -313,7 +314,7 @@ def test_spy_prints_one_readable_line_per_message(live: Live) -> None:
     assert by_key[wire.status_key(RUN)][0].endswith("(foreign: message is for run other)")
     spec = by_key[wire.spec_key(RUN)][0]
     assert re.fullmatch(rf"Spec run={RUN} config=\{{\d+ keys\}}#[0-9a-f]{{8}} num_params=\d+ "
-                        r"ref_batch=None created=\S+", spec), spec  # fmt: skip
+                        r"ref_batch=None created=\S+ bc_form='float32\[4\]'", spec), spec  # fmt: skip
     num_params = int(re.search(r"num_params=(\d+)", spec)[1])
     jobs = by_key[wire.job_key(RUN)]
     assert all(re.search(rf" theta=float32\[{num_params}\]#[0-9a-f]{{8}} ", j) for j in jobs)
