@@ -269,6 +269,9 @@ class RunConfig:
     verify_fraction: float = bounded(0.0, ge=0.0, le=1.0)
     """Fraction of each job's tasks the master has a second, different worker play again and
     compares bit for bit (0: none, 1: every task, at twice the episodes)."""
+    verify_trusted: float = bounded(0.0, ge=0.0, le=1.0)
+    """Fraction of each job's tasks the master replays itself and compares with the worker's
+    result: it catches each lie with this chance however many worker logins collude."""
 
 
 @dataclass(frozen=True)

@@ -86,11 +86,14 @@ class Arbiter(Generic[R]):
         agree: Callable[[R, R], bool] = operator.eq,
         fraction: float = 0.0,
         rng: random.Random | None = None,
+        trusted: float = 0.0,
     ) -> None:
         self.agree = agree
         """Whether two results of one task are the same (bit for bit)."""
         self.fraction = fraction
         """The share of each job's tasks played by a second worker."""
+        self.trusted = trusted
+        """The share of each job's tasks the caller replays itself, whoever played them."""
         self.mismatches = 0
         """Workers caught so far with a result that differs from the caller's replay."""
         self._rng = rng
@@ -137,18 +140,22 @@ class Arbiter(Generic[R]):
             num_tasks,
             lease_s,
             verify=pick_verified(num_tasks, self.fraction, self._rng),
+            trusted=pick_verified(num_tasks, self.trusted, self._rng),
             agree=self.agree,
             backup_after_s=backup_after_s,
         )
 
     def replays(self, board: TaskBoard[R], after_s: float) -> Iterator[Replay[R]]:
-        """The tasks the caller must replay: first the conflicts, then the orphans.
+        """The tasks the caller must replay: the conflicts, the trusted checks that have a
+        worker's result, then the orphans.
 
         Lazy on purpose: the orphans (checks no eligible worker can take, with a result
         for at least after_s) are looked for only once every conflict yielded has been
         settled, since a verdict may distrust a worker and drop its results.
         """
         for task, results in board.take_conflicts().items():
+            yield Replay(task, results)
+        for task, results in board.unreplayed().items():
             yield Replay(task, results)
         orphans = board.orphans(self.eligible(), after_s)
         for task in orphans:

@@ -57,6 +57,9 @@ class TaskBoard(Generic[R]):
     clock: Callable[[], float] = time.monotonic
     verify: frozenset[int] = frozenset()
     """Tasks that need two agreeing results from two different workers."""
+    trusted: frozenset[int] = frozenset()
+    """Tasks the caller also plays itself (``settle``) once a worker's result is in: they
+    are complete only then."""
     agree: Callable[[R, R], bool] = field(default=lambda a, b: a == b)
     """Whether two results of one task are the same (bit for bit)."""
     backup_after_s: float = math.inf
@@ -81,6 +84,7 @@ class TaskBoard(Generic[R]):
 
     def __post_init__(self) -> None:
         self.verify = frozenset(t for t in self.verify if 0 <= t < self.num_tasks)
+        self.trusted = frozenset(t for t in self.trusted if 0 <= t < self.num_tasks)
         for task in range(self.num_tasks):
             self.leases[task], self.outcomes[task] = {}, {}
         self._fresh = list(range(self.num_tasks))
@@ -191,7 +195,8 @@ class TaskBoard(Generic[R]):
     def _update(self, task: int) -> None:
         """Recompute whether task is complete (after its results changed)."""
         outcomes = self.outcomes[task]
-        if ARBITER in outcomes or len(outcomes) >= self._needs(task):
+        enough = task not in self.trusted and len(outcomes) >= self._needs(task)
+        if ARBITER in outcomes or enough:
             self._done.add(task)
         else:
             self._done.discard(task)
@@ -257,6 +262,16 @@ class TaskBoard(Generic[R]):
                 and not self.leases[t]
                 and not set(alive) - set(self.outcomes[t])
             ]
+
+    def unreplayed(self) -> dict[int, dict[str, R]]:
+        """Trusted tasks with a worker's result that the caller has not played yet, with
+        their results by worker."""
+        with self._lock:
+            return {
+                t: dict(self.outcomes[t])
+                for t in sorted(self.trusted)
+                if self.outcomes[t] and ARBITER not in self.outcomes[t]
+            }
 
     def outcome_of(self, task: int) -> dict[str, R]:
         """The accepted results of task, by worker."""

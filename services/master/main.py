@@ -93,7 +93,10 @@ class BusBackend:
         """When every live worker was first seen banned (None: some worker is eligible)."""
         self.drops = Drops()
         self.reassigned = 0
-        self.arbiter: Arbiter[wire.Result] = Arbiter(same_result, self.config.run.verify_fraction)
+        run = self.config.run
+        self.arbiter: Arbiter[wire.Result] = Arbiter(
+            same_result, run.verify_fraction, trusted=run.verify_trusted
+        )
         """Who may take tasks, which tasks are checked, and who was caught lying."""
         self.best_return = -np.inf
         """The best episode return of the run's finished jobs (since this master started,

@@ -314,7 +314,8 @@ def test_spy_prints_one_readable_line_per_message(live: Live) -> None:
     assert by_key[wire.status_key(RUN)][0].endswith("(foreign: message is for run other)")
     spec = by_key[wire.spec_key(RUN)][0]
     assert re.fullmatch(rf"Spec run={RUN} config=\{{\d+ keys\}}#[0-9a-f]{{8}} num_params=\d+ "
-                        r"ref_batch=None created=\S+ bc_form='float32\[4\]'", spec), spec  # fmt: skip
+                        r"ref_batch=None created=\S+ bc_form='float32\[4\]'",
+                        spec), spec  # fmt: skip
     num_params = int(re.search(r"num_params=(\d+)", spec)[1])
     jobs = by_key[wire.job_key(RUN)]
     assert all(re.search(rf" theta=float32\[{num_params}\]#[0-9a-f]{{8}} ", j) for j in jobs)
