@@ -22,6 +22,7 @@ from common.bus.base import (
     DEFAULT_DEADLINE,
     LOG_EVERY,
     MAX_DEADLINE,
+    PER_SENDER,
     query_deadline,
 )
 from common.bus.config import (
@@ -46,6 +47,7 @@ from common.bus.config import (
 from common.bus.roles import (
     ARCHIVE_TIMEOUT,
     MAX_ARRAYS_PAYLOAD,
+    NOVELTY_DEADLINE,
     QUERY_TIMEOUT,
     Alive,
     ArchiveBus,
@@ -81,6 +83,8 @@ __all__ = [
     "MAX_ARRAYS_PAYLOAD",
     "MAX_DEADLINE",
     "MODES",
+    "NOVELTY_DEADLINE",
+    "PER_SENDER",
     "QUERY_TIMEOUT",
     "WAIT_LOG_PERIOD",
     "Alive",

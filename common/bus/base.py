@@ -20,12 +20,15 @@ timeout.  It never raises for a missing peer, so callers retry in their own loop
 that takes a ``cancel`` token (zenoh's CancellationToken) returns None as soon as another
 thread cancels it: a worker stops waiting on a master that has left.
 
-Serving.  A query carries its timeout as its attachment (ASCII seconds).  One thread per
-queryable takes queries off zenoh's channel, refuses at once those too large for the kind
-and, when its bounded backlog is full, answers ``Error("busy: ...")``; ``workers`` threads
-answer the rest in order, dropping unanswered (and counting in ``bus.expired``) each query
-whose caller has stopped waiting.  A query without a timeout is worth
-:data:`DEFAULT_DEADLINE` seconds.
+Serving.  A query carries its timeout and its sender's id as its attachment (ASCII
+``seconds;id``).  One thread per queryable takes queries off zenoh's channel, refuses at
+once those too large for the kind and, when its bounded backlog is full or the sender
+already has :data:`PER_SENDER` queries waiting, answers ``Error("busy: ...")``; ``workers``
+threads answer the rest earliest deadline first, dropping unanswered (and counting in
+``bus.expired``) each query whose caller has stopped waiting.  A query without a timeout is
+worth :data:`DEFAULT_DEADLINE` seconds, and none more than the queryable's ``max_deadline``.
+So queries that state long deadlines and are then abandoned wait behind every shorter one
+and expire, and one sender cannot hold up another's query by more than its own few.
 
 Measured with eclipse-zenoh 1.10.2: under CongestionControl.DROP fragments wait at most
 50 ms before being dropped, so jobs and results use BLOCK; a link blocked 5 s closes.  A
@@ -34,8 +37,9 @@ querier's matching status sees remote queryables on a concrete key, not on a wil
 
 from __future__ import annotations
 
-import collections
 import contextlib
+import heapq
+import itertools
 import logging
 import threading
 import time
@@ -64,6 +68,10 @@ BACKLOG: Final = 1024
 
 BACKLOG_BYTES: Final = 256 * 2**20
 """Payload bytes one queryable holds waiting for a thread before it answers busy."""
+
+PER_SENDER: Final = 32
+"""Queries of one sender (by its stated id; all anonymous ones together) one queryable holds
+waiting before it answers that sender busy."""
 
 CANCEL_POLL_S: Final = 0.05
 """How often a cancellable wait for a matching queryable looks at its token."""
@@ -120,8 +128,10 @@ def _get(
     target: zenoh.QueryTarget = zenoh.QueryTarget.BEST_MATCHING,
     remote_only: bool = False,
     cancel: zenoh.CancellationToken | None = None,
+    sender: str = "",
 ) -> list[zenoh.Reply]:
-    """Every reply to one query (consolidation NONE); ``remote_only`` skips our own session.
+    """Every reply to one query (consolidation NONE); ``remote_only`` skips our own session;
+    ``sender`` is the id the queryable queues it under.
 
     Cancelling ``cancel`` ends the wait at once, with the replies that came so far.
     """
@@ -135,7 +145,7 @@ def _get(
             timeout=timeout,
             consolidation=zenoh.ConsolidationMode.NONE,
             congestion_control=zenoh.CongestionControl.BLOCK,
-            attachment=f"{timeout:.3f}".encode(),  # the queryable's deadline
+            attachment=f"{timeout:.3f};{sender}".encode(),  # the deadline, and who asks
             allowed_destination=zenoh.Locality.REMOTE if remote_only else zenoh.Locality.ANY,
             cancellation_token=cancel,
         ):
@@ -146,15 +156,25 @@ def _get(
     return replies
 
 
-def query_deadline(query: zenoh.Query, received: float) -> float:
-    """When the caller of a query received at ``received`` (monotonic) stops waiting."""
-    seconds = DEFAULT_DEADLINE
+def query_deadline(
+    query: zenoh.Query, received: float, longest: float = MAX_DEADLINE
+) -> tuple[float, str]:
+    """When the caller of a query received at ``received`` (monotonic) stops waiting (at
+    most ``longest`` seconds on), and the sender id it states ("" if none)."""
+    seconds, sender = DEFAULT_DEADLINE, ""
     if query.attachment is not None:
         with contextlib.suppress(ValueError, UnicodeDecodeError):
-            seconds = float(query.attachment.to_bytes()[:32].decode("ascii"))
+            text, _, sender = query.attachment.to_bytes()[:160].decode("ascii").partition(";")
+            seconds = float(text)
     if seconds != seconds:  # nan
         seconds = DEFAULT_DEADLINE
-    return received + min(max(seconds, 0.0), MAX_DEADLINE)
+    return received + min(max(seconds, 0.0), longest, MAX_DEADLINE), sender[:128]
+
+
+def _pending(query: zenoh.Query, received: float, size: int, longest: float) -> _Pending:
+    """A query as the backlog keeps it: its deadline and sender from ``query_deadline``."""
+    deadline, sender = query_deadline(query, received, longest)
+    return _Pending(query, deadline, size, sender)
 
 
 class _Pending(NamedTuple):
@@ -163,37 +183,44 @@ class _Pending(NamedTuple):
     query: zenoh.Query
     deadline: float
     size: int
+    sender: str = ""
 
 
 class _Backlog:
-    """The bounded queue between a queryable's intake thread and its serving threads."""
+    """The bounded queue between a queryable's intake thread and its serving threads: the
+    earliest deadline is taken first (ties in arrival order), at most ``per_sender`` items
+    of one sender wait at once."""
 
-    def __init__(self, items: int, nbytes: int) -> None:
-        self._items, self._nbytes = items, nbytes
-        self._queue: collections.deque[_Pending] = collections.deque()
+    def __init__(self, items: int, nbytes: int, per_sender: int = PER_SENDER) -> None:
+        self._items, self._nbytes, self._per_sender = items, nbytes, per_sender
+        self._queue: list[tuple[float, int, _Pending]] = []
+        self._arrivals = itertools.count()
+        self._senders: Counter[str] = Counter()
         self._bytes = 0
         self._closed = False
         self._ready = threading.Condition()
 
     def offer(self, item: _Pending) -> bool:
-        """Queue item; False (nothing queued) when full."""
+        """Queue item; False (nothing queued) when full, or its sender has enough waiting."""
         with self._ready:
             full = len(self._queue) >= self._items or self._bytes + item.size > self._nbytes
-            if full or self._closed:
+            if full or self._closed or self._senders[item.sender] >= self._per_sender:
                 return False
-            self._queue.append(item)
+            heapq.heappush(self._queue, (item.deadline, next(self._arrivals), item))
+            self._senders[item.sender] += 1
             self._bytes += item.size
             self._ready.notify()
             return True
 
     def take(self) -> _Pending | None:
-        """The oldest item, waiting for one; None once closed."""
+        """The item with the earliest deadline, waiting for one; None once closed."""
         with self._ready:
             while not self._queue and not self._closed:
                 self._ready.wait()
             if self._closed:
                 return None
-            item = self._queue.popleft()
+            _, _, item = heapq.heappop(self._queue)
+            self._senders[item.sender] -= 1
             self._bytes -= item.size
             return item
 
@@ -405,11 +432,13 @@ class _Bus:
         max_bytes: int = wire.MAX_PAYLOAD,
         check_key: Callable[[str, M], str | None] | None = None,
         complete: bool = False,
+        max_deadline: float = MAX_DEADLINE,
     ) -> None:
         """Serve ``key``: one intake thread, a bounded backlog, ``workers`` serving threads.
 
         A ``complete`` queryable says it answers for the whole key: a BEST_MATCHING query
-        (the default) goes to one complete queryable only, instead of to every match.
+        (the default) goes to one complete queryable only, instead of to every match. No
+        query is kept waiting longer than ``max_deadline``, whatever timeout it states.
         """
         entity = self.session.declare_queryable(
             key, zenoh.handlers.FifoChannel(CHANNEL_CAPACITY), complete=complete
@@ -419,7 +448,9 @@ class _Bus:
         serve = _Served(kind, key, cls, handler, check_key)
         for i in range(workers):
             self._start(f"{kind}-{i}", lambda: self._serve_backlog(serve, pending))
-        self._spawn(kind, entity, lambda query: self._intake(serve, query, pending, max_bytes))
+        self._spawn(
+            kind, entity, lambda query: self._intake(serve, query, pending, max_bytes, max_deadline)
+        )
 
     def _start(self, name: str, target: Callable[[], None]) -> None:
         thread = threading.Thread(target=target, name=f"nsres-{self.role}-{name}", daemon=True)
@@ -428,7 +459,12 @@ class _Bus:
         thread.start()
 
     def _intake(
-        self, serve: _Served, query: zenoh.Query, pending: _Backlog, max_bytes: int
+        self,
+        serve: _Served,
+        query: zenoh.Query,
+        pending: _Backlog,
+        max_bytes: int,
+        max_deadline: float = MAX_DEADLINE,
     ) -> None:
         """Queue a query for a serving thread, or refuse it at once (too large, or busy)."""
         received = time.monotonic()
@@ -437,7 +473,7 @@ class _Bus:
             reason = self._too_large(serve.cls, size, max_bytes)
             self._reject(serve.kind, str(query.key_expr), reason)
             self._refuse(query, f"{serve.kind}: {reason}")
-        elif not pending.offer(_Pending(query, query_deadline(query, received), size)):
+        elif not pending.offer(_pending(query, received, size, max_deadline)):
             self.busy[serve.kind] += 1
             count = self.busy[serve.kind]
             self._now_and_then(
@@ -554,7 +590,7 @@ class _Bus:
             return []
         out: list[M | wire.Error] = []
         left = timeout - (time.monotonic() - start)
-        for reply in _get(self.session, key, payload, left, cancel=cancel):
+        for reply in _get(self.session, key, payload, left, cancel=cancel, sender=self.ident):
             msg = self._reply_message(kind, key, reply, cls)
             if msg is not None:
                 out.append(msg)
@@ -583,7 +619,8 @@ class _Bus:
         payload = self._own(request)
         out: list[tuple[str, M | wire.Error]] = []
         target = zenoh.QueryTarget.ALL
-        for reply in _get(self.session, key, payload, timeout, target, remote_only):
+        for reply in _get(self.session, key, payload, timeout, target, remote_only,
+                          sender=self.ident):  # fmt: skip
             msg = self._reply_message(kind, key, reply, cls)
             if msg is not None:
                 replier = reply.replier_id

@@ -36,6 +36,10 @@ ARCHIVE_TIMEOUT: Final = 30.0
 MAX_ARRAYS_PAYLOAD: Final = wire.MAX_INFLATE + wire.MAX_INFLATE // 1000 + 2**16
 """Largest valid NoveltyQuery or ArchiveAdd: packed BCs of MAX_INFLATE bytes, and a header."""
 
+NOVELTY_DEADLINE: Final = 30.0
+"""Longest a novelty query waits for the archive, whatever timeout it states (workers and
+the master ask with 10 s and 5 s, and retry)."""
+
 
 def _busy_last(error: wire.Error) -> bool:
     """Sort key that puts a refusal before a busy answer."""
@@ -324,11 +328,14 @@ class ArchiveBus(_Bus):
         handler: Callable[[wire.NoveltyQuery], wire.NoveltyReply | wire.Error | None],
         workers: int = 1,
         backlog: int = BACKLOG,
+        max_deadline: float = NOVELTY_DEADLINE,
     ) -> None:
-        """Answer each NoveltyQuery with ``handler(query)``, on ``workers`` threads at once."""
+        """Answer each NoveltyQuery with ``handler(query)``, on ``workers`` threads at once;
+        none is kept waiting longer than ``max_deadline``."""
         self._serve(
             "novelty", wire.novelty_key(self.run), wire.NoveltyQuery, handler,
             workers=workers, backlog=backlog, max_bytes=MAX_ARRAYS_PAYLOAD, complete=True,
+            max_deadline=max_deadline,
         )  # fmt: skip
 
     def serve_records(self, handler: Callable[[wire.ArchiveFetch], wire.ArchiveRecords]) -> None:

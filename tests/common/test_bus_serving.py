@@ -194,6 +194,7 @@ def test_a_done_status_is_confirmed_with_the_master(
         (b"nan", bus.DEFAULT_DEADLINE),
         (b"-3", 0.0),
         (b"1e9", bus.MAX_DEADLINE),
+        (b"2.5;worker-7", 2.5),
     ],
 )
 def test_a_query_states_its_own_deadline(attachment: bytes | None, seconds: float) -> None:
@@ -201,7 +202,11 @@ def test_a_query_states_its_own_deadline(attachment: bytes | None, seconds: floa
         def __init__(self) -> None:
             self.attachment = None if attachment is None else zenoh.ZBytes(attachment)
 
-    assert bus.query_deadline(FakeQuery(), 100.0) == 100.0 + seconds  # type: ignore[arg-type]
+    deadline, sender = bus.query_deadline(FakeQuery(), 100.0)  # type: ignore[arg-type]
+    assert deadline == 100.0 + seconds
+    assert sender == ("worker-7" if attachment and b";" in attachment else "")
+    capped, _ = bus.query_deadline(FakeQuery(), 100.0, longest=1.0)  # type: ignore[arg-type]
+    assert capped == 100.0 + min(seconds, 1.0)
 
 
 def test_limit_rx_only_lowers_the_message_limit() -> None:
