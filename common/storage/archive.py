@@ -129,6 +129,8 @@ class Archive:
             raise self._damaged(offset, len(blob), str(err)) from None
         if index != len(self.bcs):
             raise self._damaged(offset, len(blob), f"index {index} where {len(self.bcs)} belongs")
+        if self.bcs and (why := _misfit(bc, self.bcs[0])):
+            raise self._damaged(offset, len(blob), why)
         return bc
 
     def _damaged(self, offset: int, size: int, why: str) -> ArchiveFileError:
@@ -162,11 +164,8 @@ class Archive:
         """Append bc as entry index, durably; returns False if index already holds this BC."""
         bc = np.ascontiguousarray(bc)
         checked_dtype(bc.dtype)
-        width = as_sequence(bc).shape[1]
-        if self.bcs and width != as_sequence(self.bcs[0]).shape[1]:
-            raise ArchiveError(
-                f"BC width {width} differs from the archive's {as_sequence(self.bcs[0]).shape[1]}"
-            )
+        if self.bcs and (why := _misfit(bc, self.bcs[0])):
+            raise ArchiveError(why)
         if index < len(self.bcs):
             if np.array_equal(self.bcs[index], bc):
                 return False
@@ -244,3 +243,13 @@ class Archive:
         if self._fd is not None:
             os.close(self._fd)
             self._fd = None
+
+
+def _misfit(bc: np.ndarray, first: np.ndarray) -> str | None:
+    """Why bc cannot join an archive whose first BC is first: another width or dtype."""
+    width, theirs = as_sequence(bc).shape[1], as_sequence(first).shape[1]
+    if width != theirs:
+        return f"BC width {width} differs from the archive's {theirs}"
+    if bc.dtype != first.dtype:
+        return f"BC dtype {bc.dtype} differs from the archive's {first.dtype}"
+    return None

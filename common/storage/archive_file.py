@@ -12,6 +12,7 @@ from __future__ import annotations
 import errno
 import fcntl
 import logging
+import math
 import os
 import struct
 import zlib
@@ -21,7 +22,7 @@ from pathlib import Path
 import msgpack
 import numpy as np
 
-from common.limits import BC_DTYPES
+from common.limits import BC_DTYPES, MAX_BC_DIM, MAX_BC_STEPS
 from common.storage.runfiles import fsync_dir
 
 __all__ = [
@@ -83,11 +84,20 @@ def encode_record(index: int, bc: np.ndarray) -> bytes:
 
 
 def decode_record(payload: bytes) -> tuple[int, np.ndarray]:
-    """(index, BC) of one record payload; a dtype a BC may not have is an ArchiveError."""
+    """(index, BC) of one record payload; ValueError for a dtype or shape a BC may not have,
+    or data that inflates to other than its shape's bytes (never more than that is inflated).
+    """
     rec = msgpack.unpackb(payload)
     dtype = checked_dtype(np.dtype(rec["dtype"]))
-    data = zlib.decompress(rec["data"])
-    return int(rec["index"]), np.frombuffer(data, dtype=dtype).reshape(rec["shape"])
+    shape = tuple(int(n) for n in rec["shape"])
+    if not 1 <= len(shape) <= 2 or shape[0] > MAX_BC_STEPS or shape[-1] > MAX_BC_DIM:
+        raise ValueError(f"a BC of shape {list(shape)}, beyond the BC limits")
+    nbytes = math.prod(shape) * dtype.itemsize
+    inflater = zlib.decompressobj()
+    data = inflater.decompress(rec["data"], nbytes + 1)
+    if len(data) != nbytes or inflater.unconsumed_tail:
+        raise ValueError(f"data that does not inflate to the {nbytes} bytes of its shape")
+    return int(rec["index"]), np.frombuffer(data, dtype=dtype).reshape(shape)
 
 
 def why(err: OSError) -> str:
@@ -174,15 +184,27 @@ def problem(blob: bytes, offset: int) -> str:
     return "a CRC mismatch"
 
 
+TORN_ZEROS = 8
+"""A complete final record whose CRC fails is torn only if it ends in this many zero bytes
+(blocks a crash left unwritten read as zeros); a record's last bytes are zlib's checksum."""
+
+
 def is_torn_tail(blob: bytes, offset: int) -> bool:
-    """Whether the bytes from offset on can be one record cut short by a crash mid-append."""
+    """Whether the bytes from offset on can be one record cut short by a crash mid-append.
+
+    That is: too short for its header, all zeros, a record that runs past the end of the
+    file, or one that ends in unwritten (zero) blocks. A complete final record with a flipped
+    byte was written whole, so acknowledged: it is damage, not a torn tail.
+    """
     if _next_record(blob, offset) is not None:
         return False
     rest = len(blob) - offset
     if rest < _HEADER.size or blob.count(0, offset) == rest:
         return True
     length, _ = _HEADER.unpack_from(blob, offset)
-    return length > 0 and rest <= _HEADER.size + length
+    if length == 0 or rest > _HEADER.size + length:
+        return False
+    return rest < _HEADER.size + length or blob.endswith(bytes(TORN_ZEROS))
 
 
 def read_record(blob: bytes, offset: int, end: int) -> tuple[int, np.ndarray]:
@@ -190,7 +212,8 @@ def read_record(blob: bytes, offset: int, end: int) -> tuple[int, np.ndarray]:
     try:
         return decode_record(blob[offset + _HEADER.size : end])
     except Exception as err:  # msgpack, zlib and numpy raise many types
-        raise ValueError(f"a payload that does not decode ({type(err).__name__})") from None
+        detail = str(err) if type(err) is ValueError else type(err).__name__
+        raise ValueError(f"a payload that does not decode ({detail})") from None
 
 
 @dataclass

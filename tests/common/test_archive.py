@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from common.algorithm.novelty import sequence_novelty
-from common.storage.archive import Archive, ArchiveError
+from common.storage.archive import Archive, ArchiveError, ArchiveFileError
 
 
 def ram_bcs(n: int, seed: int = 0) -> list[np.ndarray]:
@@ -123,7 +123,7 @@ def test_torn_tail_is_dropped_and_later_appends_are_readable(
 
 
 @pytest.mark.parametrize(
-    "garbage", [b"\x00", b"garbage!", b"\xff" * 64, b"\x10\x00\x00\x00\x00\x00\x00\x00" + b"x" * 16]
+    "garbage", [b"\x00", b"garbage!", b"\xff" * 64, b"\x10\x00\x00\x00" + b"\x00" * 20]
 )
 def test_appended_garbage_is_dropped(tmp_path: Path, garbage: bytes) -> None:
     bcs = filled(tmp_path, 3)
@@ -137,13 +137,24 @@ def test_appended_garbage_is_dropped(tmp_path: Path, garbage: bytes) -> None:
     assert same(Archive(tmp_path).bcs, [*bcs, new])
 
 
-def test_corrupt_final_record_is_dropped_as_a_torn_one(tmp_path: Path) -> None:
-    # A bad record anywhere else stops the open: tests/common/test_archive_durability.py
-    bcs = filled(tmp_path, 3)
+def test_a_complete_final_record_that_fails_its_crc_is_damage_not_a_torn_tail(
+    tmp_path: Path,
+) -> None:
+    # It was written whole, so it was acknowledged: refused like damage anywhere else.
+    filled(tmp_path, 3)
     blob = bytearray((tmp_path / "archive.bin").read_bytes())
     blob[-5] ^= 0xFF  # flip a byte inside the last record's payload: its CRC fails
     (tmp_path / "archive.bin").write_bytes(bytes(blob))
-    assert same(Archive(tmp_path).bcs, bcs[:2])
+    with pytest.raises(ArchiveFileError, match="damaged at byte offset"):
+        Archive(tmp_path)
+    assert (tmp_path / "archive.bin").read_bytes() == bytes(blob)  # left unchanged
+    # A complete record of length 16 and 16 garbage bytes is refused the same way.
+    bcs = filled(tmp_path / "other", 2)
+    with open(tmp_path / "other" / "archive.bin", "ab") as f:
+        f.write(b"\x10\x00\x00\x00\x00\x00\x00\x00" + b"x" * 16)
+    with pytest.raises(ArchiveFileError, match="CRC mismatch"):
+        Archive(tmp_path / "other")
+    assert len(bcs) == 2
 
 
 def test_novelty_at_a_version_ignores_later_entries() -> None:

@@ -136,11 +136,24 @@ def test_a_torn_final_record_is_dropped_and_its_bytes_kept_aside(
     reopened.close()
 
 
-def test_a_bad_crc_in_the_final_record_counts_as_torn(tmp_path: Path) -> None:
-    bcs, starts = filled(tmp_path, 5)
+def test_a_bad_crc_in_the_complete_final_record_is_damage(tmp_path: Path) -> None:
+    _, starts = filled(tmp_path, 5)
     blob = flip(tmp_path, starts[4] + 30)
+    with pytest.raises(ArchiveFileError, match=f"damaged at byte offset {starts[4]}"):
+        Archive(tmp_path)
+    assert (tmp_path / "archive.bin").read_bytes() == blob
+
+
+def test_a_final_record_cut_short_or_ending_in_unwritten_blocks_counts_as_torn(
+    tmp_path: Path,
+) -> None:
+    bcs, _ = filled(tmp_path, 5)
+    blob = (tmp_path / "archive.bin").read_bytes()
+    (tmp_path / "archive.bin").write_bytes(blob[:-3])  # cut short: never acknowledged
     assert same(Archive(tmp_path).bcs, bcs[:4])
-    assert (tmp_path / f"archive.bin.torn-{starts[4]}").read_bytes() == blob[starts[4] :]
+    zeroed = blob[: len(blob) - 40] + bytes(40)  # its last bytes never reached the disk
+    (tmp_path / "archive.bin").write_bytes(zeroed)
+    assert same(Archive(tmp_path).bcs, bcs[:4])
 
 
 def test_a_zero_filled_tail_counts_as_torn(tmp_path: Path) -> None:
