@@ -33,15 +33,25 @@ def _git(*args: str) -> str:
 
 @cache
 def git_commit() -> str | None:
-    """The source tree's commit, with ``-dirty`` when it has changes; None outside git."""
+    """The commit of the code that runs, with ``-dirty`` when it had changes: the checkout's
+    own (an editable install or a clone), else the one the build recorded; None if neither."""
     if not (SOURCE / ".git").exists():
-        return None
+        return _built_commit()
     try:
         head = _git("rev-parse", "HEAD")
         changes = _git("status", "--porcelain", "--untracked-files=no")
     except (OSError, subprocess.SubprocessError):
         return None
     return f"{head}-dirty" if changes else head
+
+
+def _built_commit() -> str | None:
+    """The commit ``setup.py`` wrote into the package when it was built, if any."""
+    try:
+        from common import _build  # type: ignore[attr-defined]
+    except ImportError:
+        return None
+    return str(_build.COMMIT) or None
 
 
 def describe() -> str:

@@ -45,9 +45,11 @@ def router(*more: str) -> Iterator[str]:
 
 
 def cli_argv(command: str, *args: str, connect: str | None = None) -> list[str]:
-    """``python -m services.cli COMMAND ARGS``; with ``connect``, as a client of that endpoint."""
+    """``python -P -m services.cli COMMAND ARGS``; with ``connect``, as a client of that
+    endpoint. ``-P`` keeps the working directory off ``sys.path``: a service started inside
+    a clone runs the installed nsres, not the clone's files."""
     client = ["--mode", "client", "--connect", connect] if connect else []
-    return [sys.executable, "-m", "services.cli", command, *client, *args]
+    return [sys.executable, "-P", "-m", "services.cli", command, *client, *args]
 
 
 _LIFELINE: tuple[int, int] | None = None
