@@ -130,6 +130,15 @@ def main(argv: list[str] | None = None) -> int:
         return 1
     except KeyboardInterrupt:
         return 130
+    except BrokenPipeError:  # `nsres report runs | head -1`: the reader has gone, quietly
+        _mute_stdout()
+        return 0
+
+
+def _mute_stdout() -> None:
+    """Point stdout at /dev/null, so that nothing more is written to a closed pipe."""
+    devnull = os.open(os.devnull, os.O_WRONLY)
+    os.dup2(devnull, sys.stdout.fileno())
 
 
 def console() -> None:
@@ -140,7 +149,10 @@ def console() -> None:
     """
     code = main()
     logging.shutdown()
-    sys.stdout.flush()
+    try:
+        sys.stdout.flush()
+    except BrokenPipeError:
+        _mute_stdout()
     sys.stderr.flush()
     os._exit(code)
 

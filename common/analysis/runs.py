@@ -183,6 +183,19 @@ class Group:
         """Generations every run of the group has reached."""
         return min(r.generations for r in self.runs)
 
+    def uneven(self) -> str | None:
+        """A warning naming the runs that cut the group short, or None when all reached the
+        same generation (a group's curves and table stop where its shortest run stops)."""
+        most = max(r.generations for r in self.runs)
+        short = [r for r in self.runs if r.generations < most]
+        if not short:
+            return None
+        names = ", ".join(f"{r.run_id} ({r.generations})" for r in short)
+        return (
+            f"{self.label}: cut to the {self.generations} generations every run reached;"
+            f" {names} of {most} stopped early (a stray or unfinished run?)"
+        )
+
 
 def method_label(config: Config) -> str:
     """The algorithm and the novelty that drives it: 'ES', 'NS-ES (KNN)', 'NSR-ES (LID)'."""

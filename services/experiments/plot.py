@@ -182,6 +182,9 @@ def run(args: argparse.Namespace) -> int:
     except (FileNotFoundError, ValueError) as err:
         print(f"nsres plot: {err}", file=sys.stderr)
         return 2
+    for group in groups:
+        if (warning := group.uneven()) is not None:
+            print(f"nsres plot: warning: {warning}", file=sys.stderr)
     out = Path(args.out)
     try:
         paths = write_figure(plot_scores(groups, args.column, args.dpi), out, "scores")

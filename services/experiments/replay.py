@@ -136,7 +136,8 @@ def _player(args: argparse.Namespace) -> CheckpointPlayer:
     try:
         return CheckpointPlayer(args.run, args.checkpoint, args.parent)
     except (CheckpointError, FileNotFoundError, ValueError) as err:
-        raise SystemExit(f"nsres {args.command}: {err}") from None
+        print(f"nsres {args.command}: {err}", file=sys.stderr)
+        raise SystemExit(2) from None
 
 
 def _describe(player: CheckpointPlayer) -> str:
@@ -150,7 +151,8 @@ def _describe(player: CheckpointPlayer) -> str:
 def run_replay(args: argparse.Namespace) -> int:
     """Play one episode and write it as MP4 or GIF."""
     if args.scale < 1 or args.every < 1:
-        raise SystemExit("nsres replay: --scale and --every must be >= 1")
+        print("nsres replay: --scale and --every must be >= 1", file=sys.stderr)
+        return 2
     player = _player(args)
     if not player.is_atari:
         print(
@@ -201,7 +203,8 @@ def episode_stats(returns: list[float]) -> dict[str, float]:
 def run_eval(args: argparse.Namespace) -> int:
     """Play --episodes episodes with seeds S..S+N-1 and report the return's statistics."""
     if args.episodes < 1:
-        raise SystemExit("nsres eval: --episodes must be >= 1")
+        print("nsres eval: --episodes must be >= 1", file=sys.stderr)
+        return 2
     player = _player(args)
     seeds = list(range(args.seed, args.seed + args.episodes))
     results = [player.play(seed) for seed in seeds]

@@ -87,6 +87,9 @@ def run(args: argparse.Namespace) -> int:
     except (FileNotFoundError, ValueError) as err:
         print(f"nsres report: {err}", file=sys.stderr)
         return 2
+    for group in groups:
+        if (warning := group.uneven()) is not None:
+            print(f"nsres report: warning: {warning}", file=sys.stderr)
     if args.against and not stats.available():
         print("nsres report: --against needs SciPy: pip install 'nsres[stats]'", file=sys.stderr)
         return 2

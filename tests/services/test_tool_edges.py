@@ -1,0 +1,63 @@
+"""The experiment tools at their edges: the same exit code for the same mistake in every
+command, a quiet end on a closed pipe, and a warning when a group's runs stopped unevenly."""
+
+from __future__ import annotations
+
+import csv
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from common.config import load_config
+from common.storage.runfiles import RunFiles
+from services import cli
+
+EXIT_BAD_INPUT = 2
+
+
+def fake_run(root: Path, name: str, seed: int, rows: int, k: int = 10) -> None:
+    """A run folder with a config and rows metrics rows of made-up scores."""
+    files = RunFiles(root / name)
+    files.create(load_config("quickstart", {"run.run_id": name, "run.seed": seed,
+                                            "novelty.k": k}))  # fmt: skip
+    with open(files.metrics_path, "w", newline="") as f:
+        writer = csv.writer(f)
+        writer.writerow(["generation", "eval_return", "knn_mean", "lid_mean"])
+        writer.writerows([g, 10.0 * g, 1.0, 1.0] for g in range(rows))
+
+
+@pytest.mark.parametrize("command", ["plot", "report", "replay", "eval"])
+def test_a_missing_run_folder_is_exit_code_2_for_every_tool(
+    command: str, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    argv = [command, str(tmp_path / "nothing-here")]
+    try:
+        code = cli.main(argv)
+    except SystemExit as stop:
+        code = int(stop.code or 0)
+    assert code == EXIT_BAD_INPUT
+    err = capsys.readouterr().err
+    assert err.startswith(f"nsres {command}: ") and err.count("\n") == 1
+
+
+def test_a_group_cut_short_by_one_run_is_named(tmp_path: Path, capsys) -> None:
+    for seed in range(3):
+        fake_run(tmp_path, f"full-{seed}", seed, rows=10)
+    fake_run(tmp_path, "stray", 7, rows=2)
+    assert cli.main(["report", str(tmp_path)]) == 0
+    err = capsys.readouterr().err
+    assert "warning:" in err and "stray (2) of 10 stopped early" in err
+    assert "cut to the 2 generations" in err
+
+
+@pytest.mark.process
+def test_a_closed_pipe_ends_the_report_quietly(tmp_path: Path) -> None:
+    for k in range(1, 400):  # 399 groups: far more than a pipe holds before head reads
+        fake_run(tmp_path, f"r{k}", 0, rows=3, k=k)
+    cmd = f"{sys.executable} -m services.cli report {tmp_path} --format csv | head -1"
+    done = subprocess.run(["bash", "-o", "pipefail", "-c", cmd], capture_output=True,
+                          text=True, timeout=120)  # fmt: skip
+    assert done.stdout.startswith("group,") and "Traceback" not in done.stderr, done.stderr
+    assert "BrokenPipe" not in done.stderr
