@@ -293,7 +293,8 @@ class RunPlan:
         name = "" if i == 1 else str(i)
         suffix = f"-{name}" if name else ""
         log_file = self.files.logs / f"archive{suffix}.log"
-        args = ["--run", self.config.run.run_id, "--data-dir", self.config.run.out_dir]
+        args = ["--run", self.config.run.run_id, "--data-dir", self.config.run.out_dir,
+                "--keep-alive"]  # this launcher ends it  # fmt: skip
         args += ["--replica", name] if name else []
         return Child(
             f"archive{suffix}",

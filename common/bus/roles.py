@@ -456,6 +456,17 @@ class ObserverBus:
         )
         self._keep(subscriber)
 
+    def run_over(self, run: str, timeout: float = QUERY_TIMEOUT) -> bool:
+        """Whether the master of run says, on job/current, that the run has ended (a master
+        that does not answer says nothing: the run may be resumed)."""
+        for reply in _get(self.session, wire.current_job_key(run), None, timeout):
+            if reply.err is not None:
+                with contextlib.suppress(wire.WireError):
+                    error = wire.Error.from_bytes(reply.err.payload.to_bytes())
+                    if error.run == run and says_done(error):
+                        return True
+        return False
+
     def next_status(self, timeout: float) -> wire.Status | None:
         """The next valid Status of the followed run within ``timeout`` seconds, or None."""
         deadline = time.monotonic() + timeout

@@ -20,6 +20,12 @@ def configure(parser: argparse.ArgumentParser) -> None:
         help="name of this archive replica, with its data in <run>/archive-NAME/ "
         "(default: the unnamed replica, in <run>/archive/)",
     )
+    parser.add_argument(
+        "--keep-alive",
+        action="store_true",
+        help="stay when the run ends (for a resume, or readers); by default the archive"
+        " closes and exits 0 once the run's master says the run is over",
+    )
 
 
 def run(args: argparse.Namespace) -> int:
@@ -31,5 +37,6 @@ def run(args: argparse.Namespace) -> int:
         run=checked_id(args.run, "--run", run=True),
         data_dir=args.data_dir,
         replica=checked_id(args.replica, "--replica"),
+        keep_alive=args.keep_alive,
     )
     return main(zenoh_config_from_args(args), settings)

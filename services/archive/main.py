@@ -39,6 +39,7 @@ import torch
 import zenoh
 
 from common import wire
+from common.algorithm.tasks import Phase
 from common.bus import MAX_ARRAYS_PAYLOAD, ArchiveBus, ObserverBus, limit_rx, open_session
 from common.config import Config
 from common.protocols.catchup import CatchUp, PeerFetch, records_end
@@ -90,6 +91,8 @@ class ArchiveSettings:
     """This replica's name; empty is the single (or first) replica, in ``<run>/archive/``."""
     query_timeout_s: float = 5.0
     """Timeout of one spec query while discovering the run (retried), and of one fetch."""
+    keep_alive: bool = False
+    """Stay when the run ends (its master says so); else close the archive and exit 0."""
 
 
 class ArchiveService:
@@ -273,7 +276,30 @@ def _open_archive(settings: ArchiveSettings, run: str) -> Archive | None:
         return None
 
 
-def _serve(bus: ArchiveBus, service: ArchiveService, name: str, stopping: threading.Event) -> None:
+def _watch_end(bus: ArchiveBus, stopping: threading.Event) -> None:
+    """Set stopping once the run's master publishes a done status and confirms it."""
+    observer = ObserverBus(bus.session)
+    observer.follow_status(bus.run)
+
+    def watch() -> None:
+        while not stopping.is_set():
+            status = observer.next_status(1.0)
+            if status is not None and status.phase == Phase.DONE and observer.run_over(bus.run):
+                log.info("run %s has ended (its master says so): closing the archive; "
+                         "--keep-alive keeps it for a resume", bus.run)  # fmt: skip
+                stopping.set()
+        observer.close()
+
+    threading.Thread(target=watch, name="nsres-archive-end", daemon=True).start()
+
+
+def _serve(
+    bus: ArchiveBus,
+    service: ArchiveService,
+    name: str,
+    stopping: threading.Event,
+    keep_alive: bool = False,
+) -> None:
     """Catch up with the peer replicas, then serve novelty too, until stopping is set."""
     bus.serve_records(service.on_records)
     bus.serve_add(service.on_add)  # from now on no add is missed: a gap is fetched
@@ -285,6 +311,8 @@ def _serve(bus: ArchiveBus, service: ArchiveService, name: str, stopping: thread
         return
     bus.declare_alive()  # the master now waits for this replica's acks
     service.form = _run_form(bus, stopping)
+    if not keep_alive:
+        _watch_end(bus, stopping)
     bus.serve_novelty(service.on_novelty, NOVELTY_THREADS, NOVELTY_BACKLOG)
     log.info("replica %s: %d BCs fetched from peer replicas; serving novelty with %d BCs",
              name, fetched, len(service.archive))  # fmt: skip
@@ -316,7 +344,7 @@ def main(conf: zenoh.Config, settings: ArchiveSettings) -> int:
         fetch = functools.partial(bus.fetch_records, timeout=settings.query_timeout_s)
         service = ArchiveService(run, archive, stopping=stopping, fetch=fetch, name=name)
         try:
-            _serve(bus, service, name, stopping)
+            _serve(bus, service, name, stopping, settings.keep_alive)
         finally:
             # The session closes before the queryables are undeclared: with eclipse-zenoh
             # 1.10.2 a queryable that has answered queries, then is undeclared, then loses

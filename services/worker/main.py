@@ -46,6 +46,7 @@ def join_run(
     """Wait until a master offers a run that is not over (settings.run, or the newest one
     the itinerary tries); its bus, on which nothing is declared yet but a querier, and its
     spec."""
+    said = False
     while not stopping.is_set():
         with WorkerBus(session, settings.run or "_", worker_id) as finder:
             specs = finder.discover_runs(settings.query_timeout_s, settings.run or None)
@@ -60,7 +61,9 @@ def join_run(
                 return bus, spec
             log.debug("run %s is over: not joining it", spec.run)
             bus.close()
-        log.info("no run %s on the bus yet; waiting", settings.run or "(any)")
+        if not said:  # once: an idle follower would say it every second
+            log.info("no run %s on the bus yet; waiting", settings.run or "(any)")
+            said = True
         stopping.wait(1.0)
     return None
 
