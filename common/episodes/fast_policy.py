@@ -8,9 +8,9 @@ per-step forward pass, each giving what ``common.episodes.policy``'s reference m
 folded into the layer weights, the convolutions as three matrix products on preallocated
 buffers, a ring of frames instead of a re-stacked observation, and the ReLU sparsity of the
 fc input used. Its argmax is checked: when the two best logits are closer than a margin
-far above the float32 difference measured between the two paths, the step is recomputed
-on the reference module. The margin is measured, not a proven bound (docs/performance.md),
-and tests compare the two paths' actions step by step.
+far above the float32 difference measured between the paths, the step is decided by
+``Policy.exact_action``, whose answer is the same on every CPU. The margin is measured, not a
+proven bound (docs/performance.md), and tests compare the paths' actions step by step.
 """
 
 from __future__ import annotations
@@ -20,21 +20,19 @@ import torch
 from numpy.lib.stride_tricks import as_strided
 
 from common.episodes.policy import (
+    CERTIFY_MARGIN,
     CONV1_PAD,
     CONV1_SIZE,
     CONV2_PAD,
     CONV2_SIZE,
     AtariNet,
     Policy,
+    certified,
     conv_bias,
 )
 
 __all__ = ["AtariForward"]
 
-
-CERTIFY_MARGIN = 1e-3
-"""A fast argmax stands when its lead is ≥ this × the logits' magnitude scale. The float32
-difference between the two paths measures ≤ 1e-5 of that scale (docs/performance.md)."""
 
 SPARSE_FC_FILL = 0.7
 """Below this fraction of non-zero fc inputs, the fc layer sums only the rows it needs."""
@@ -177,16 +175,14 @@ class AtariForward:
         return self._logits
 
     def act(self) -> int:
-        """The greedy action, certified against the reference module (module docstring)."""
+        """The greedy action: the fast argmax where its lead is certified, else the one
+        ``Policy.exact_action`` decides the same on every CPU (module docstring)."""
         logits = self.logits()
-        best = int(logits.argmax())
-        lead = logits[best]
-        logits[best] = -np.inf
-        lead -= logits.max()
         scale = float(np.dot(self._out_abs, self._hidden).max()) + self._b4_abs
-        if lead > CERTIFY_MARGIN * scale:
+        best = certified(logits, scale, CERTIFY_MARGIN)
+        if best is not None:
             return best
         self.fallbacks += 1
         if self._stack is None:
             raise RuntimeError("AtariForward.act() before reset()")
-        return int(self.policy.act(self._stack))
+        return self.policy.exact_action(self._stack)

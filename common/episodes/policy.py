@@ -17,25 +17,37 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-__all__ = ["AtariNet", "MlpNet", "Policy", "ReferencePass", "VirtualBatchNorm"]
+from common.episodes.layout import CONV1_PAD, CONV1_SIZE, CONV2_PAD, CONV2_SIZE, VBN_EPSILON
+from common.episodes.portable_policy import PortableAtari, PortableMlp, Statistics
+
+__all__ = [
+    "CERTIFY_MARGIN",
+    "EXACT_MARGIN",
+    "AtariNet",
+    "MlpNet",
+    "Policy",
+    "ReferencePass",
+    "VirtualBatchNorm",
+    "certified",
+]
+
+CERTIFY_MARGIN = 1e-3
+"""A float32 argmax stands when its lead is ≥ this × the logits' magnitude scale. The float32
+difference between the fast path, the module and the portable network measures ≤ 1e-5 of
+that scale (docs/performance.md)."""
+
+EXACT_MARGIN = 1e-5
+"""A float64 argmax under the float32-measured VBN statistics stands when its lead is ≥ this
+× the scale. Those statistics differ from the portable ones by a kernel's rounding, which
+moves the logits by ≤ 1e-7 of the scale (measured, docs/architecture.md); below the margin,
+the portable statistics decide."""
 
 
-VBN_EPSILON = 1e-3
-"""ε of the published code's ``tf.contrib.layers.batch_norm(..., epsilon=1e-3)``."""
-
-
-def same_padding(size: int, kernel: int, stride: int) -> tuple[int, int]:
-    """TensorFlow's SAME padding (before, after) of one spatial axis; the odd pixel goes after."""
-    out = -(-size // stride)
-    total = max((out - 1) * stride + kernel - size, 0)
-    return total // 2, total - total // 2
-
-
-CONV1_PAD = same_padding(84, 8, 4)
-"""(2, 2): 84 → 21."""
-CONV2_PAD = same_padding(21, 4, 2)
-"""(1, 2): 21 → 11."""
-CONV1_SIZE, CONV2_SIZE = 21, 11
+def certified(logits: np.ndarray, scale: float, margin: float) -> int | None:
+    """The argmax of logits if it leads the runner-up by more than margin × scale, else None."""
+    best = int(np.argmax(logits))
+    runner_up = np.max(np.delete(logits, best)) if logits.size > 1 else -np.inf
+    return best if logits[best] - runner_up > margin * scale else None
 
 
 class VirtualBatchNorm(nn.Module):
@@ -93,14 +105,17 @@ class AtariNet(nn.Module):
             if layer.bias is not None:
                 nn.init.zeros_(layer.bias)
 
-    def forward(self, frames: torch.Tensor) -> torch.Tensor:
-        """Action logits for a batch of uint8 (N, 4, 84, 84) frame stacks."""
+    def hidden(self, frames: torch.Tensor) -> torch.Tensor:
+        """The output layer's input (after fc, VBN and ReLU) for uint8 (N, 4, 84, 84) stacks."""
         x = frames.float() * (1.0 / 255.0)
         x = torch.relu(self.vbn1(self.conv1(x)))
         x = F.pad(x, (*CONV2_PAD, *CONV2_PAD))  # SAME: one row/column before, two after
         x = torch.relu(self.vbn2(self.conv2(x)))
-        x = torch.relu(self.vbn3(self.fc(x.flatten(1))))
-        return self.out(x)
+        return torch.relu(self.vbn3(self.fc(x.flatten(1))))
+
+    def forward(self, frames: torch.Tensor) -> torch.Tensor:
+        """Action logits for a batch of uint8 (N, 4, 84, 84) frame stacks."""
+        return self.out(self.hidden(frames))
 
 
 class MlpNet(nn.Module):
@@ -217,26 +232,28 @@ class Policy:
         self._reference_pass: ReferencePass | None = None
         if isinstance(self.net, AtariNet) and self.ref_batch is not None:
             self._reference_pass = ReferencePass(self.ref_batch)
+        self._portable_mlp: PortableMlp | None = None
+        self._portable_cnn: PortableAtari | None = None
+        self.exact_steps = 0
+        """Steps ``exact_action`` decided (the float32 lead was too small to certify)."""
+        self.portable_steps = 0
+        """Of those, the steps the portable statistics decided."""
 
     def initial_theta(self, seed: int) -> np.ndarray:
-        """A fresh θ from the network's initialisation under a fixed torch seed.
+        """A fresh θ drawn from seed by numpy's PCG64, the same on every CPU.
 
-        The CNN has its own (the published code's Glorot-uniform); other networks take each
-        layer's torch default.
+        The CNN's weights are Glorot-uniform with zero biases (the published code's); an
+        MLP's weights and biases are U(−1/√fan_in, 1/√fan_in), torch's default for a linear
+        layer. VBN's γ starts at 1 and β at 0.
         """
-        with torch.random.fork_rng(devices=[]):
-            torch.manual_seed(int(seed) % 2**63)
-            if isinstance(self.net, AtariNet):
-                self.net.reset_parameters()
-            else:
-                for module in self.net.modules():
-                    reset = getattr(module, "reset_parameters", None)
-                    if callable(reset):
-                        reset()
-        for vbn in self.vbn:
-            vbn.gamma.fill_(1.0)
-            vbn.beta.zero_()
-        return nn.utils.parameters_to_vector(self.params).numpy().astype(np.float32)
+        rng = np.random.default_rng(int(seed))
+        glorot = isinstance(self.net, AtariNet)
+        parts = [
+            _initial(module, name, param.shape, rng, glorot)
+            for module in self.net.modules()
+            for name, param in module.named_parameters(recurse=False)
+        ]
+        return np.concatenate([p.reshape(-1) for p in parts]).astype(np.float32)
 
     def load(self, theta: np.ndarray) -> None:
         """Point the network at θ and recompute the VBN statistics on the reference batch.
@@ -249,6 +266,9 @@ class Policy:
         if theta.dtype != np.float32:
             theta = theta.astype(np.float32)
         nn.utils.vector_to_parameters(torch.from_numpy(theta), self.params)
+        self._portable_cnn = None
+        if isinstance(self.net, MlpNet):
+            self._portable_mlp = PortableMlp(_dense_layers(self.net), self.discrete)
         if self.vbn:
             self._calibrate()
 
@@ -268,7 +288,81 @@ class Policy:
                 vbn.calibrating = False
 
     def act(self, obs: np.ndarray) -> int | np.ndarray:
-        """Greedy action: argmax of the logits, or tanh of the outputs for box actions."""
+        """Greedy action, the same on every CPU: the MLP's portable forward pass; for the CNN
+        the module's certified argmax, else ``exact_action``."""
+        if self._portable_mlp is not None:
+            return self._portable_mlp.act(obs)
+        if not isinstance(self.net, AtariNet):
+            raise TypeError(f"no portable forward pass for {type(self.net).__name__}")
         with torch.inference_mode():
-            out = self.net(torch.from_numpy(obs).unsqueeze(0))[0]
-        return int(out.argmax()) if self.discrete else torch.tanh(out).numpy()
+            hidden = self.net.hidden(torch.from_numpy(obs).unsqueeze(0))
+            logits = self.net.out(hidden)[0].numpy()
+        out = self.net.out
+        scale = float((out.weight.abs() @ hidden[0]).max() + out.bias.abs().max())
+        best = certified(logits, scale, CERTIFY_MARGIN)
+        return best if best is not None else self.exact_action(obs)
+
+    def exact_action(self, stack: np.ndarray) -> int:
+        """The CNN's action where float32 cannot certify it, decided the same on every CPU.
+
+        First the float64 logits under the float32-measured VBN statistics, certified with
+        ``EXACT_MARGIN``; else the argmax of the portable network, statistics and logits
+        both computed with exact products (``PortableAtari``).
+        """
+        net = self._portable()
+        measured: Statistics = [
+            (v.mean.numpy().astype(np.float64), v.var.numpy().astype(np.float64)) for v in self.vbn
+        ]
+        logits, scale = net.logits(stack, measured, exact=False)
+        best = certified(logits, scale, EXACT_MARGIN)
+        self.exact_steps += 1
+        if best is not None:
+            return best
+        self.portable_steps += 1
+        logits, _ = net.logits(stack, net.statistics(), exact=True)
+        return int(np.argmax(logits))
+
+    def _portable(self) -> PortableAtari:
+        """The portable twin of the loaded CNN, built once per θ."""
+        if self._portable_cnn is None:
+            if self.ref_batch is None:
+                raise ValueError("the CNN's portable network needs the reference batch")
+            weights = {n: p.detach().numpy() for n, p in self.net.named_parameters()}
+            self._portable_cnn = PortableAtari(weights, self.ref_batch.numpy())
+        return self._portable_cnn
+
+
+def _initial(
+    module: nn.Module, name: str, shape: torch.Size, rng: np.random.Generator, glorot: bool
+) -> np.ndarray:
+    """One parameter's initial values (``Policy.initial_theta``), as float64: Glorot-uniform
+    weights and zero biases for the CNN, U(±1/√fan_in) for the MLP."""
+    if isinstance(module, VirtualBatchNorm):
+        return np.ones(shape) if name == "gamma" else np.zeros(shape)
+    if name == "bias":
+        if glorot:
+            return np.zeros(shape)
+        return _uniform(rng, shape, 1.0 / np.sqrt(shape_of(module, "weight")[1]))
+    receptive = int(np.prod(shape[2:])) if len(shape) > 2 else 1
+    fan_in, fan_out = shape[1] * receptive, shape[0] * receptive
+    bound = np.sqrt(6.0 / (fan_in + fan_out)) if glorot else 1.0 / np.sqrt(fan_in)
+    return _uniform(rng, shape, bound)
+
+
+def shape_of(module: nn.Module, name: str) -> torch.Size:
+    """The shape of one of module's own parameters."""
+    return dict(module.named_parameters(recurse=False))[name].shape
+
+
+def _uniform(rng: np.random.Generator, shape: torch.Size, bound: float) -> np.ndarray:
+    """U(−bound, bound) from 53-bit draws, each scaled by exact float64 operations."""
+    return (rng.random(tuple(shape)) * 2.0 - 1.0) * bound
+
+
+def _dense_layers(net: MlpNet) -> list[tuple[np.ndarray, np.ndarray]]:
+    """The MLP's (weight, bias) pairs in order, as float32 arrays."""
+    return [
+        (layer.weight.detach().numpy(), layer.bias.detach().numpy())
+        for layer in net.body
+        if isinstance(layer, nn.Linear)
+    ]
