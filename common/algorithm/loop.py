@@ -18,6 +18,7 @@ from typing import Protocol
 
 import numpy as np
 
+from common import portable
 from common.algorithm import strategy
 from common.algorithm.noise import NoiseTable
 from common.algorithm.strategy import State
@@ -75,7 +76,7 @@ def _evaluate_parent(
     outcomes = backend.evaluate(
         phase, generation, m, state.parents[m].theta, tasks, state.archive_size
     )
-    eval_return = float(np.mean([o.episode_return for o in outcomes]))
+    eval_return = float(portable.mean(np.array([o.episode_return for o in outcomes])))
     bc = outcomes[0].bc
     if bc is None:
         raise ValueError(f"{phase.value} episode of parent {m} came back without its BC")

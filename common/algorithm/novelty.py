@@ -29,6 +29,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
+from common import portable
 from common.algorithm.shaping import centered_ranks
 
 __all__ = [
@@ -72,7 +73,7 @@ def euclidean_distances(queries: np.ndarray, archive: np.ndarray) -> np.ndarray:
     if a.shape[0] and q.shape[1] != a.shape[1]:
         raise ValueError(f"BC widths differ: queries have {q.shape[1]}, archive has {a.shape[1]}")
     diff = q[:, None, :] - a[None, :, :]
-    return np.sqrt(np.einsum("nmd,nmd->nm", diff, diff))
+    return np.sqrt(portable.fixed_sum(diff * diff))
 
 
 def _nearest(distances: np.ndarray, k: int) -> np.ndarray:
@@ -93,7 +94,7 @@ def knn_from_distances(distances: np.ndarray, k: int) -> np.ndarray:
     near = _nearest(distances, k)
     finite = np.isfinite(near)
     count = finite.sum(axis=1)
-    total = np.where(finite, near, 0.0).sum(axis=1)
+    total = portable.fixed_sum(np.where(finite, near, 0.0))
     return np.divide(total, count, out=np.zeros(near.shape[0]), where=count > 0)
 
 
@@ -109,7 +110,7 @@ def lid_from_distances(distances: np.ndarray, k: int, dim: int, clip: bool = Tru
         r = r[np.isfinite(r)]
         if r.size == 0 or r[0] == 0.0:
             continue
-        mean_log = np.mean(np.log(r / r[-1]))
+        mean_log = float(portable.mean(portable.log(r / r[-1])))
         lid = float(dim) if mean_log >= 0.0 else -1.0 / mean_log
         out[row] = min(lid, float(dim)) if clip else lid
     return out
@@ -154,7 +155,12 @@ def sequence_distance(a: np.ndarray, b: np.ndarray) -> float:
         a, b = b, a
     common = a[: b.shape[0]] - b
     tail = a[b.shape[0] :] - b[-1]
-    return float(np.sqrt(np.sum(common * common) + np.sum(tail * tail)))
+    if common.dtype.kind == "i":  # RAM bytes: exact integer sums
+        return float(np.sqrt(np.sum(common * common) + np.sum(tail * tail)))
+    squares = portable.fixed_sum((common * common).ravel()) + portable.fixed_sum(
+        (tail * tail).ravel()
+    )
+    return float(np.sqrt(squares))
 
 
 def sequence_distance_matrix(

@@ -29,6 +29,7 @@ from typing import Any
 
 import numpy as np
 
+from common import portable
 from common.algorithm.noise import NoiseTable
 from common.algorithm.novelty import hybrid_novelty
 from common.algorithm.shaping import combine_scores, weight_decay
@@ -109,7 +110,7 @@ def init(config: Config, thetas: list[np.ndarray], seed: int) -> State:
 
 def novelty_probabilities(novelty: np.ndarray) -> np.ndarray:
     """P(θ_m) = N(θ_m, A) / Σ_i N(θ_i, A) (eq. 4); uniform when every novelty is 0."""
-    total = float(np.sum(novelty))
+    total = float(portable.fixed_sum(np.asarray(novelty, dtype=np.float64)))
     return novelty / total if total > 0 else np.full(novelty.size, 1.0 / novelty.size)
 
 
@@ -204,7 +205,8 @@ def adam_step(config: Config, parent: Parent, ascent: np.ndarray) -> Parent:
     t = parent.adam_t + 1
     m = s.adam_beta1 * parent.adam_m + (1.0 - s.adam_beta1) * ascent
     v = s.adam_beta2 * parent.adam_v + (1.0 - s.adam_beta2) * ascent * ascent
-    step = s.learning_rate * np.sqrt(1.0 - s.adam_beta2**t) / (1.0 - s.adam_beta1**t)
+    bias2, bias1 = 1.0 - portable.power(s.adam_beta2, t), 1.0 - portable.power(s.adam_beta1, t)
+    step = s.learning_rate * np.sqrt(bias2) / bias1
     theta = parent.theta + step * m / (np.sqrt(v) + s.adam_epsilon)
     return dataclasses.replace(
         parent,
@@ -216,14 +218,13 @@ def adam_step(config: Config, parent: Parent, ascent: np.ndarray) -> Parent:
 
 
 def step_norm(old: np.ndarray, new: np.ndarray) -> float:
-    """‖θ_new − θ_old‖₂, summed in float64.
+    """‖θ_new − θ_old‖₂ in float64, summed in a fixed order (``portable.norm``).
 
-    A float32 norm of a million-entry step is off by ~1e-4 relative, by an amount that
-    depends on the BLAS kernel and its threads, so the logged update_norm would differ
-    between machines whose θ are bit-identical. The difference of two float32 values is
-    exact in float64.
+    A BLAS norm rounds in an order that depends on its kernel and threads, so the logged
+    update_norm would differ between machines whose θ are bit-identical. The difference of
+    two float32 values is exact in float64.
     """
-    return float(np.linalg.norm(new.astype(np.float64) - old.astype(np.float64)))
+    return portable.norm(new.astype(np.float64) - old.astype(np.float64))
 
 
 def tell(
@@ -251,13 +252,13 @@ def tell(
     parents = (*state.parents[:parent], new, *state.parents[parent + 1 :])
     metrics = {
         "parent": parent,
-        "return_mean": float(returns.mean()),
-        "return_std": float(returns.std()),
+        "return_mean": float(portable.mean(returns)),
+        "return_std": portable.std(returns),
         "return_min": float(returns.min()),
         "return_max": float(returns.max()),
-        "knn_mean": float(knn.mean()),
-        "lid_mean": float(lid.mean()),
-        "grad_norm": float(np.linalg.norm(g)),
+        "knn_mean": float(portable.mean(knn)),
+        "lid_mean": float(portable.mean(lid)),
+        "grad_norm": portable.norm(g),
         "update_norm": step_norm(old.theta, new.theta),
         "reward_weight": state.reward_weight,
         "knn_weight": state.knn_weight,

@@ -19,7 +19,7 @@ from typing import Any
 import numpy as np
 from numpy.lib.stride_tricks import sliding_window_view
 
-from common.episodes import portable
+from common import portable
 from common.episodes.layout import CONV1_PAD, CONV1_SIZE, CONV2_PAD, CONV2_SIZE, VBN_EPSILON
 
 __all__ = ["PortableAtari", "PortableMlp", "Statistics"]

@@ -1,4 +1,4 @@
-"""common.episodes.portable: sums in a fixed order, exact matrix products, tanh without libm;
+"""common.portable: sums in a fixed order, exact matrix products, tanh without libm;
 and the portable policies built on them (their results are the same on every CPU, which
 tests/common/test_cross_kernel.py checks under every kernel this machine offers)."""
 
@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 import torch
 
-from common.episodes import portable
+from common import portable
 from common.episodes.policy import AtariNet, MlpNet, Policy, certified
 
 
@@ -150,3 +150,22 @@ def test_the_portable_cnn_agrees_with_the_module_and_measures_the_same_statistic
             module = policy.net(torch.from_numpy(frame)[None])[0].numpy()
         assert np.abs(logits - module).max() <= 1e-5 * scale
         assert policy.exact_action(frame) == int(np.argmax(logits))
+
+
+def test_log_is_within_a_few_ulp_of_libm_and_exact_at_powers_of_two() -> None:
+    xs = np.concatenate([np.geomspace(1e-300, 1e300, 5001), np.linspace(0.5, 2.0, 5001)])
+    ref = np.array([math.log(v) for v in xs])
+    assert (np.abs(portable.log(xs) - ref) <= 4 * np.spacing(np.abs(ref).clip(1e-300))).all()
+    assert portable.log(np.array([1.0]))[0] == 0.0
+    assert portable.log(np.array([2.0**-10]))[0] == -10 * portable.LN2_HI + -10 * portable.LN2_LO
+
+
+def test_mean_std_norm_and_power_in_a_fixed_order() -> None:
+    x = np.array([1e16, 1.0, -1e16, 1.0])
+    assert portable.mean(x) == 0.5  # the tree gives 2; left to right would give 1
+    assert portable.std(np.array([2.0, 4.0, 4.0, 4.0, 5.0, 5.0, 7.0, 9.0])) == 2.0
+    assert portable.norm(np.array([3.0, 4.0])) == 5.0
+    assert portable.power(0.5, 10) == 2.0**-10 and portable.power(0.9, 0) == 1.0
+    assert portable.power(0.999, 1000) == pytest.approx(0.999**1000, rel=1e-13)
+    with pytest.raises(ValueError, match="exponent >= 0"):
+        portable.power(2.0, -1)

@@ -14,7 +14,9 @@ fixed order comes out the same everywhere. Everything here is built that way:
   of a slice product is an integer below 2⁵³. Such a product is exact whatever order the BLAS
   adds in, so BLAS does the work at its own speed; the slice products are then scaled and
   added in a fixed order (the Ozaki scheme: Ozaki, Ogita, Oishi & Rump 2012).
-- ``tanh``, from a range-reduced Taylor series of exp − 1: no libm call.
+- ``tanh``, from a range-reduced Taylor series of exp − 1, and ``log``, from an atanh
+  series after splitting off the exponent: no libm call.
+- ``mean``, ``std`` and ``norm`` on ``fixed_sum``; ``power`` by repeated squaring.
 
 They are float64 throughout and accurate to a few units in the last place, which is far
 below what a policy needs; what they guarantee is that the rounding is the same on every CPU.
@@ -33,8 +35,13 @@ __all__ = [
     "exact_matmul",
     "expm1",
     "fixed_sum",
+    "log",
+    "mean",
+    "norm",
+    "power",
     "slice_columns",
     "split",
+    "std",
     "tanh",
     "tanh_scalar",
 ]
@@ -58,6 +65,15 @@ INVERSE_FACTORIALS = tuple(1.0 / math.factorial(n) for n in range(1, TAYLOR_TERM
 
 INV_LN2 = 1.0 / math.log(2.0)
 """1 / ln 2 (the quotient of two constants, the same everywhere)."""
+
+LOG_TERMS = 11
+"""Terms of log's series in s² ≤ 0.0295: the first one left out is below 2⁻⁶⁰."""
+
+ATANH_RECIPROCALS = tuple(1.0 / (2 * n + 1) for n in range(LOG_TERMS + 1))
+"""1/(2n + 1), the series of atanh(s)/s in s²."""
+
+SQRT_HALF = math.sqrt(0.5)
+"""√½ (correctly rounded, as every √)."""
 
 TANH_ONE = 19.1
 """tanh(x) rounds to ±1 in float64 for |x| above this."""
@@ -209,3 +225,51 @@ def tanh_scalar(v: float) -> float:
     e = em1 if k == 0.0 else math.ldexp(em1 + 1.0, int(k)) - 1.0
     t = 1.0 if a >= TANH_ONE else e / (e + 2.0)
     return math.copysign(t, v)
+
+
+def log(x: np.ndarray) -> np.ndarray:
+    """Natural log of positive float64 values: x = m·2^e with m in [√½, √2), then
+    log m = 2·atanh((m − 1)/(m + 1)) by its series, plus e·ln 2."""
+    m, e = np.frexp(np.asarray(x, dtype=np.float64))
+    low = m < SQRT_HALF
+    m = np.where(low, m * 2.0, m)
+    e = np.where(low, e - 1, e).astype(np.float64)
+    s = (m - 1.0) / (m + 1.0)
+    s2 = s * s
+    acc = np.full_like(s, ATANH_RECIPROCALS[-1])
+    for c in ATANH_RECIPROCALS[-2::-1]:
+        acc *= s2
+        acc += c
+    return e * LN2_HI + (e * LN2_LO + 2.0 * s * acc)
+
+
+def mean(x: np.ndarray, axis: int = -1) -> np.ndarray:
+    """The mean along axis, from a ``fixed_sum``."""
+    a = np.asarray(x, dtype=np.float64)
+    return fixed_sum(a, axis) / a.shape[axis]
+
+
+def std(x: np.ndarray) -> float:
+    """The population standard deviation of a 1-D array, from fixed sums."""
+    a = np.asarray(x, dtype=np.float64)
+    centred = a - mean(a)
+    return float(np.sqrt(mean(centred * centred)))
+
+
+def norm(x: np.ndarray) -> float:
+    """‖x‖₂ of a 1-D array: the root of a ``fixed_sum`` of squares."""
+    a = np.asarray(x, dtype=np.float64)
+    return float(np.sqrt(fixed_sum(a * a)))
+
+
+def power(base: float, exponent: int) -> float:
+    """base ** exponent for an integer exponent ≥ 0, by repeated squaring (no libm pow)."""
+    if exponent < 0:
+        raise ValueError(f"power needs an exponent >= 0, got {exponent}")
+    result, square = 1.0, float(base)
+    while exponent:
+        if exponent & 1:
+            result *= square
+        square *= square
+        exponent >>= 1
+    return result
