@@ -214,6 +214,9 @@ class NoveltyConfig:
     where it still takes d."""
     trajectory_points: int = bounded(10, ge=1, le=MAX_BC_STEPS)
     """``env-trajectory``: how many times along the episode the env's behaviour is read."""
+    bc_custom: str = ""
+    """The name of a BC registered in this process (``nsres.register_bc``); when set it
+    replaces ``bc``. Every process that plays the run's episodes must register it."""
 
 
 @dataclass(frozen=True)

@@ -14,6 +14,7 @@ vector, which the wire format and the archive take as they are.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import Any, Protocol
 
 import numpy as np
@@ -29,6 +30,7 @@ __all__ = [
     "RamFinal",
     "RamSequence",
     "make_recorder",
+    "register_bc",
 ]
 
 
@@ -166,9 +168,27 @@ def _has_behaviour(env: object) -> bool:
     return callable(getattr(env, "behaviour", None))
 
 
-def make_recorder(kind: BCKind, env: object, timestep_limit: int, points: int = 10) -> BCRecorder:
-    """The recorder for kind; RAM kinds need an Atari env, env-behaviour and env-trajectory
-    (``points`` samples) an env that has a behaviour."""
+_CUSTOM: dict[str, Callable[[], BCRecorder]] = {}
+"""BC recorders registered by name in this process (``register_bc``)."""
+
+
+def register_bc(name: str, factory: Callable[[], BCRecorder]) -> None:
+    """Make ``novelty.bc_custom = name`` build its recorder with ``factory()``."""
+    if not name or not name.replace("-", "").replace("_", "").isalnum():
+        raise ValueError(f"a BC name is letters, digits, - and _, got {name!r}")
+    _CUSTOM[name] = factory
+
+
+def make_recorder(
+    kind: BCKind, env: object, timestep_limit: int, points: int = 10, custom: str = ""
+) -> BCRecorder:
+    """The recorder for kind (or the registered BC named custom); RAM kinds need an Atari
+    env, env-behaviour and env-trajectory (``points`` samples) an env that has a behaviour."""
+    if custom:
+        if custom not in _CUSTOM:
+            known = ", ".join(sorted(_CUSTOM)) or "none"
+            raise ValueError(f"novelty.bc_custom {custom!r} is not registered here ({known})")
+        return _CUSTOM[custom]()
     if kind == BCKind.AUTO:
         kind = BCKind.RAM_SEQUENCE if isinstance(env, AtariEnv) else BCKind.FINAL_OBS
         kind = BCKind.ENV_BEHAVIOUR if _has_behaviour(env) else kind

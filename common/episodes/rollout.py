@@ -142,7 +142,9 @@ class Evaluator:
             AtariForward(self.policy) if fast and isinstance(self.policy.net, AtariNet) else None
         )
         novelty, limit = config.novelty, config.env.timestep_limit
-        self.recorder = make_recorder(novelty.bc, self.env, limit, novelty.trajectory_points)
+        self.recorder = make_recorder(
+            novelty.bc, self.env, limit, novelty.trajectory_points, novelty.bc_custom
+        )
         strategy = config.strategy
         self.noise = noise or NoiseTable(strategy.noise_seed, strategy.noise_table_size)
         self._theta = np.empty(self.policy.num_params, dtype=np.float32)

@@ -36,7 +36,9 @@ def make_spec(config: Config, env: Env | None = None) -> tuple[wire.Spec, Policy
 def bc_form(config: Config, env: Env) -> wire.BcForm:
     """What every BC of this run looks like (dtype, width, most rows), from a reset env."""
     novelty = config.novelty
-    recorder = make_recorder(novelty.bc, env, config.env.timestep_limit, novelty.trajectory_points)
+    recorder = make_recorder(
+        novelty.bc, env, config.env.timestep_limit, novelty.trajectory_points, novelty.bc_custom
+    )
     recorder.reset(env, env.reset(0))
     return wire.BcForm.of(recorder.result(), config.env.timestep_limit)
 
