@@ -70,13 +70,34 @@ def check_listen(endpoints: list[str], source: str = "--listen") -> list[str]:
 
 
 def this_host() -> str:
-    """This machine's address as others would reach it (the host name if there is no route)."""
+    """This machine's address as others would reach it: the outgoing interface's, else the
+    first non-loopback address of an interface, else the host name (which may resolve to
+    127.0.0.1 elsewhere, as Debian's /etc/hosts makes it)."""
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
         try:
             s.connect(("10.255.255.255", 1))  # UDP: picks the outgoing interface, sends nothing
             return s.getsockname()[0]
         except OSError:
-            return socket.gethostname()
+            pass
+    return next(iter(interface_addresses()), socket.gethostname())
+
+
+def interface_addresses() -> list[str]:
+    """The IPv4 addresses of this machine's interfaces, loopback left out (Linux)."""
+    import fcntl
+    import struct
+
+    found = []
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        for _, name in socket.if_nameindex():
+            try:
+                packed = fcntl.ioctl(s.fileno(), 0x8915, struct.pack("256s", name.encode()[:15]))
+            except OSError:  # no IPv4 address on this interface (SIOCGIFADDR failed)
+                continue
+            address = socket.inet_ntoa(packed[20:24])
+            if not address.startswith("127."):
+                found.append(address)
+    return found
 
 
 def _host(endpoint: str) -> str:
@@ -262,6 +283,8 @@ class RunPlan:
     """A router elsewhere that every service joins; None: the run's own, on loopback."""
     resume_hint: str = ""
     """What to say instead of the `nsres run --resume` line (a sweep says to run it again)."""
+    progress: bool = True
+    """The master shows its progress bar on the terminal."""
 
     def resume_command(self) -> str:
         """The exact `nsres run --resume` line that continues this run (or resume_hint);
@@ -318,6 +341,7 @@ class RunPlan:
         """The master, on the terminal."""
         extra = ["--config", str(self.files.config_path)] + (["--resume"] if resume else [])
         extra += ["--tensorboard"] if self.tensorboard else []
+        extra += [] if self.progress else ["--no-progress"]
         return spawn(self._argv("master", endpoint, extra), None)
 
     def _argv(self, command: str, endpoint: str, extra: list[str]) -> list[str]:
@@ -400,6 +424,7 @@ def launch(
     archives: int = 1,
     bus: ExternalBus | None = None,
     resume_hint: str = "",
+    progress: bool = True,
 ) -> int:
     """Run one experiment on this machine; returns the master's exit code (1 on give-up).
 
@@ -414,7 +439,7 @@ def launch(
     check_run_folder(config, resume)
     files.create(config)
     plan = RunPlan(config, files, workers, endpoints, log_format, log_level, tensorboard,
-                   archives, bus=bus, resume_hint=resume_hint)  # fmt: skip
+                   archives, bus=bus, resume_hint=resume_hint, progress=progress)  # fmt: skip
     with _bus_of(plan) as endpoint:
         _announce(plan, endpoint)
         code = _supervise(plan, endpoint, resume)

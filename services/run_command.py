@@ -15,6 +15,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
     experiment_options(parser, "quickstart")
     add_resume_options(parser)
     parser.add_argument("--workers", help="worker processes (default: one per core)")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     parser.add_argument(
         "--archives", default="1", help="archive replicas (default 1; see docs/deploy.md)"
     )
@@ -48,4 +49,5 @@ def run(args: argparse.Namespace) -> int:
         args.listen,
         tensorboard=args.tensorboard,
         archives=archives,
+        progress=not args.no_progress,
     )
