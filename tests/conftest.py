@@ -1,8 +1,13 @@
-"""Shared fixtures: small configs for CartPole and Frostbite, and one Frostbite reference batch.
+"""Shared fixtures (small configs for CartPole and Frostbite, one Frostbite reference batch,
+and those of :mod:`tests.support.fixtures`), the tiers, and the guard that keeps them honest.
 
-It also sorts the tests into tiers (``pytest_collection_modifyitems``): every test that
-starts processes, routers or Docker is marked ``process``, and those that need root also
-``root``.  ``pytest -m "not process"`` is then the fast loop; CI runs everything.
+Tiers (``pytest_collection_modifyitems``): a test is ``process`` when a fixture it uses
+starts processes (:func:`tests.support.tiers.starts_processes`) or its module or itself is
+marked so (``pytestmark = pytest.mark.process``), never because of its folder; ``root``
+when it needs root (network namespaces); ``learning`` when it is a whole experiment that
+checks learning.  ``pytest -m "not process and not learning"`` is then the fast loop; CI
+runs everything.  Outside the ``process`` tier, starting a process fails the test
+(:class:`tests.support.tiers.ProcessGuard`).
 
 tests/common/ has no ``__init__.py`` on purpose: with one, pytest would import it as the
 package ``common`` and shadow the library under test.
@@ -10,33 +15,63 @@ package ``common`` and shadow the library under test.
 
 from __future__ import annotations
 
+import contextlib
 from collections.abc import Callable
 from typing import Any
 
 import numpy as np
 import pytest
 
-from common.config import Config, load_config
-from common.episodes.setup import reference_batch
+pytest.register_assert_rewrite("tests.support")
 
-IN_PROCESS_MODULES = frozenset(
-    {"test_master.py", "test_tools.py", "test_archive_service.py", "test_worker_loop.py"}
-)
-"""tests/services/ modules that run the services in this process (every other one spawns)."""
+from common.config import Config, load_config  # noqa: E402
+from common.episodes.setup import reference_batch  # noqa: E402
+from common.version import git_commit  # noqa: E402
+from tests.support.tiers import ProcessGuard, fixture_marks  # noqa: E402
 
-PROCESS_FIXTURES = frozenset({"runs", "cluster_factory", "reference_runs"})
-"""Fixtures that start real processes (a sweep, a cluster of services)."""
+pytest_plugins = ["tests.support.fixtures"]
+
+GUARD = ProcessGuard()
+"""Starting a process fails a test outside the process tier (see :class:`ProcessGuard`)."""
+
+
+def pytest_configure(config: pytest.Config) -> None:
+    """Ask once, before the guard, what libraries ask a subprocess and then cache; then
+    install the guard.
+
+    Every run folder records the git commit (``git_commit`` is cached), and scikit-learn's
+    joblib counts the physical cores with ``lscpu`` once: an in-process run or a KNN
+    compared with scikit-learn must not count as starting a process.
+    """
+    git_commit()
+    with contextlib.suppress(ImportError):
+        from joblib import cpu_count
+
+        cpu_count(only_physical_cores=True)
+    GUARD.install()
+
+
+def pytest_unconfigure(config: pytest.Config) -> None:
+    """Put the real process functions back."""
+    GUARD.uninstall()
 
 
 def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
-    """Mark ``process`` (spawns processes) and ``root`` (makes network namespaces)."""
+    """Give every test the marks of the fixtures it uses (``process``, ``root``)."""
     for item in items:
-        path = item.path
-        spawns = path.parent.name == "services" and path.name not in IN_PROCESS_MODULES
-        if spawns or PROCESS_FIXTURES & set(getattr(item, "fixturenames", ())):
-            item.add_marker(pytest.mark.process)
-        if "netns" in path.name:
-            item.add_marker(pytest.mark.root)
+        for mark in sorted(fixture_marks(item)):
+            item.add_marker(mark)
+
+
+@pytest.hookimpl(wrapper=True)
+def pytest_runtest_protocol(item: pytest.Item, nextitem: pytest.Item | None) -> Any:
+    """While a test outside the process tier runs (setup and teardown included), starting
+    a process fails it: the guard names the test and the mark it lacks."""
+    GUARD.running(None if item.get_closest_marker("process") else item.nodeid)
+    try:
+        return (yield)
+    finally:
+        GUARD.running(None)
 
 
 CARTPOLE = {

@@ -6,39 +6,13 @@ written here with the csv module, holding only the columns the analysis reads.
 
 from __future__ import annotations
 
-import csv
 from pathlib import Path
 
 import numpy as np
 import pytest
 
 from common.analysis import runs as analysis
-from common.config import load_config
-from common.storage.runfiles import RunFiles
-
-
-def fake_run(
-    root: Path, env: str, algorithm: str, kind: str, seed: int, scores: list[float], k: int = 10
-) -> Path:
-    """A run folder: the quickstart config with these fields, one metrics row per score."""
-    run_id = f"{env}-{algorithm}-{kind}-k{k}-s{seed}"
-    overrides = {
-        "env.id": env,
-        "strategy.algorithm": algorithm,
-        "novelty.kind": kind,
-        "novelty.k": k,
-        "run.seed": seed,
-        "run.run_id": run_id,
-        "run.out_dir": str(root),
-    }
-    files = RunFiles(root / run_id)
-    files.create(load_config("quickstart", overrides))
-    with open(files.metrics_path, "w", newline="") as f:
-        writer = csv.writer(f)
-        writer.writerow(["generation", "eval_return", "knn_mean", "lid_mean"])
-        for g, score in enumerate(scores):
-            writer.writerow([g, score, 10.0 - g, 2.0 + (g % 2)])
-    return files.root
+from tests.support.runs import fake_run
 
 
 def groups_of(root: Path) -> list[analysis.Group]:

@@ -22,7 +22,8 @@ import zenoh
 
 from common import bus, wire
 from services.processes import free_port
-from tests.common.conftest import config
+from tests.support import messages
+from tests.support.bus import config
 
 WAIT = 5.0
 """Upper bound for anything that should happen promptly on loopback."""
@@ -51,19 +52,9 @@ def job(run: str, num_params: int) -> wire.Job:
 
 
 def result(run: str, worker: str, task_id: int) -> wire.Result:
-    """A valid Result."""
-    return wire.Result(
-        run=run,
-        worker=worker,
-        job_id=4,
-        generation=2,
-        task_id=task_id,
-        episode_return=1.5,
-        length=10,
-        bc=np.zeros((10, 128), np.uint8),
-        knn=0.5,
-        lid=0.25,
-    )
+    """A valid Result of 10 steps with a RAM-sequence BC, as an Atari worker sends."""
+    bc = np.zeros((10, 128), np.uint8)
+    return messages.result(run=run, worker=worker, task_id=task_id, length=10, bc=bc, knn=0.5)
 
 
 # ---------------------------------------------------------------------------- pub/sub
@@ -503,6 +494,7 @@ print("bye")
 """
 
 
+@pytest.mark.process  # a fresh interpreter
 @pytest.mark.parametrize("close", [True, False], ids=["closed", "forgot-close"])
 def test_a_process_exits_cleanly_with_or_without_close(close: bool) -> None:
     root = Path(__file__).resolve().parents[2]

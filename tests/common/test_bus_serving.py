@@ -17,7 +17,9 @@ import pytest
 import zenoh
 
 from common import bus, wire
-from tests.common.conftest import config
+from tests.support.bus import config
+from tests.support.messages import job as a_job
+from tests.support.messages import result as a_result
 
 WAIT = 5.0
 
@@ -151,9 +153,7 @@ def test_results_too_large_or_on_another_workers_key_are_refused(
     assert worker.wait_result_listener(WAIT)
 
     def result(worker_id: str, bc: np.ndarray) -> bytes:
-        return wire.Result(run=run, worker=worker_id, job_id=0, generation=0, task_id=0,
-                           episode_return=1.0, length=1, bc=bc, knn=0.0,
-                           lid=0.0).to_bytes()  # fmt: skip
+        return a_result(run=run, worker=worker_id, bc=bc).to_bytes()
 
     key = wire.result_key(run, "w1")
     sessions[1].put(key, result("w1", np.zeros(1000, np.float32)))  # 4 kB > 2000 bytes
@@ -175,9 +175,7 @@ def test_a_done_status_is_confirmed_with_the_master(
     answer: list[wire.Job | wire.Error | None] = [None]
     master.serve_current_job(lambda: answer[0])
     assert worker.master_says_done(WAIT) is None  # served, but no job yet
-    answer[0] = wire.Job(run=run, job_id=1, generation=0, phase="train", parent=0,
-                         theta=np.zeros(4, np.float32), archive_version=0,
-                         tasks=[wire.Task(0, 0, 1, 0)], sigma=0.1, timestep_limit=5)  # fmt: skip
+    answer[0] = a_job(run=run, job_id=1)
     assert worker.master_says_done(WAIT) is False
     answer[0] = wire.Error(run=run, reason=f"{wire.RUN_OVER}: no more jobs")
     assert worker.master_says_done(WAIT) is True

@@ -11,7 +11,7 @@ import pytest
 
 from common.protocols.catchup import CatchUp, records_end
 from common.storage.archive import Archive, ArchiveError
-from tests.common.test_archive_durability import ram_bcs, same
+from tests.support.archives import ram_bcs, same
 
 
 def holding(bcs: list[np.ndarray]) -> Archive:

@@ -56,6 +56,7 @@ LEARNING = {
 }
 
 
+@pytest.mark.learning
 @pytest.mark.parametrize("algorithm", ["nsr-es", "es"])
 def test_cartpole_returns_rise_within_ten_generations(algorithm: str) -> None:
     """Mean training return of the last 3 generations > 2× the first generation's, pooled
@@ -182,6 +183,7 @@ def check_mountaincar_facts(algorithm: str, run: dict) -> None:
         assert (m["grad_norm"] > 0.0) == pairs_differ, (algorithm, generation)
 
 
+@pytest.mark.learning
 def test_mountaincar_with_scaled_inputs_every_algorithm_reaches_the_flag() -> None:
     """Sparse reward: −1 per step until the flag at x ≥ 0.5, 200 steps at most.
 

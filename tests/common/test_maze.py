@@ -146,6 +146,7 @@ def test_registered_id_works_through_gym_make_env_and_a_config() -> None:
     np.testing.assert_array_equal(from_config.reset(0), env.reset(0))
 
 
+@pytest.mark.process  # a fresh interpreter
 def test_a_fresh_process_can_make_the_env_without_importing_the_maze() -> None:
     code = (
         "from common.episodes.envs import make_env; "

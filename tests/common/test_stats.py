@@ -9,6 +9,7 @@ import pytest
 
 from common.analysis import runs as analysis
 from common.analysis.stats import bootstrap_mean, clopper_pearson, fisher_p
+from tests.support.runs import fake_run
 
 
 def test_clopper_pearson_at_the_edges_has_a_closed_form() -> None:
@@ -46,8 +47,6 @@ def test_bootstrap_mean_of_two_values_spans_both_and_of_equal_values_is_a_point(
 
 
 def _run(root: Path, algorithm: str, kind: str, seed: int, scores: list[float]) -> None:
-    from test_analysis import fake_run
-
     fake_run(root, "Frostbite", algorithm, kind, seed, scores)
 
 

@@ -14,6 +14,7 @@ def test_version_is_the_installed_package_version() -> None:
     assert re.fullmatch(r"\d+\.\d+\.\d+.*", version.version())
 
 
+@pytest.mark.process  # asks git
 def test_git_commit_in_a_checkout_names_head() -> None:
     commit = version.git_commit()
     if not (version.SOURCE / ".git").exists():

@@ -14,6 +14,7 @@ import pytest
 
 from common import bus, wire
 from common.algorithm.tasks import Phase, Task
+from tests.support import messages
 
 RUN = "run-1"
 RNG = np.random.default_rng(1234)
@@ -47,20 +48,13 @@ def job(**overrides: Any) -> wire.Job:
 
 
 def result(**overrides: Any) -> wire.Result:
-    """A valid Result carrying a RAM-sequence BC."""
+    """A valid Result carrying a RAM-sequence BC, every field off the factory's default so
+    that a round trip which lost one would show; keyword overrides replace fields."""
     fields: dict[str, Any] = {
-        "run": RUN,
-        "worker": "host.lab-12-ab",
-        "job_id": 3,
-        "generation": 1,
-        "task_id": 2,
-        "episode_return": -12.5,
-        "length": 40,
-        "bc": ram_sequence(40),
-        "knn": 3.5,
-        "lid": 0.25,
-    }
-    return wire.Result(**{**fields, **overrides})
+        "run": RUN, "worker": "host.lab-12-ab", "job_id": 3, "generation": 1, "task_id": 2,
+        "episode_return": -12.5, "length": 40, "bc": ram_sequence(40), "knn": 3.5, "lid": 0.25,
+    }  # fmt: skip
+    return messages.result(**(fields | overrides))
 
 
 def test_core_tasks_and_phases_travel_as_plain_ints_and_strings() -> None:

@@ -24,8 +24,9 @@ from common.bus import MasterBus
 from common.storage.archive import Archive, ArchiveFileError
 from common.storage.archive_file import try_lock
 from services.cli import main as nsres
-from tests.common.test_archive_durability import filled, flip, ram_bcs, same
-from tests.services.conftest import Cluster, wait_for
+from tests.support.archives import filled, flip, ram_bcs, same
+from tests.support.cluster import Cluster
+from tests.support.waiting import wait_for
 
 
 def repair(capsys: pytest.CaptureFixture[str], *args: str) -> tuple[int, str, str]:
@@ -176,7 +177,7 @@ def start_faulty_archive(cluster: Cluster, name: str, kind: str, at: int) -> Non
         cluster.endpoint,
     ]
     env = dict(os.environ, NSRES_TEST_FAIL=kind, NSRES_TEST_FAIL_AT=str(at))
-    cluster.spawn(name, argv, env=env)
+    cluster.start(name, argv, env=env)
 
 
 class Master:

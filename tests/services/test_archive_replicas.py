@@ -14,13 +14,12 @@ import signal
 import subprocess
 import threading
 
-import numpy as np
 import pytest
 
 from common import wire
 from common.storage.archive import Archive, replica_dir
-from tests.services.conftest import Cluster, deterministic, wait_for
-from tests.services.test_cluster import ResultWatch
+from tests.support.cluster import Cluster, ResultWatch, assert_matches_reference, deterministic
+from tests.support.waiting import wait_for
 
 pytestmark = pytest.mark.process
 
@@ -34,7 +33,7 @@ def replica(cluster: Cluster, name: str, process: str | None = None) -> subproce
     """Start archive replica name ("" is the unnamed one) as process (default: its name)."""
     run = cluster.config.run
     args = ["--run", run.run_id, "--data-dir", run.out_dir]
-    return cluster.start(
+    return cluster.service(
         process or f"archive{'-' + name if name else ''}",
         "archive",
         *args,
@@ -74,14 +73,6 @@ def expected_size(cluster: Cluster) -> int:
     return cluster.config.strategy.meta_population + cluster.config.run.generations
 
 
-def assert_reference(cluster: Cluster, reference_runs) -> None:
-    """Same metrics (timings aside) and final θ as the in-process run of the config."""
-    rows, thetas = reference_runs(cluster.config)
-    assert deterministic(cluster.metrics()) == rows
-    for ours, theirs in zip(cluster.final_thetas(), thetas, strict=True):
-        np.testing.assert_array_equal(ours, theirs)
-
-
 def test_two_replicas_give_the_run_of_one_archive(cluster_factory, reference_runs) -> None:
     one = cluster_factory("one-archive", **CARTPOLE)
     replica(one, "")
@@ -102,7 +93,7 @@ def test_two_replicas_give_the_run_of_one_archive(cluster_factory, reference_run
     print(f"novelty queries answered: one archive {queries}, two replicas {spread}")
 
     assert deterministic(two.metrics()) == deterministic(one.metrics())
-    assert_reference(two, reference_runs)
+    assert_matches_reference(two, reference_runs)
     assert queries > 0 and sum(spread.values()) == queries  # each answered by one replica
     reference = archive_file(one, "")
     assert archive_file(two, "") == reference and archive_file(two, "b") == reference
@@ -136,7 +127,7 @@ def test_a_replica_started_late_catches_up(cluster_factory, reference_runs) -> N
     answered(cluster, "archive-late")
     assert archive_file(cluster, "late") == archive_file(cluster, "")
     assert records(cluster, "") == expected_size(cluster)
-    assert_reference(cluster, reference_runs)
+    assert_matches_reference(cluster, reference_runs)
 
 
 @pytest.mark.parametrize("sig", [signal.SIGKILL, signal.SIGTERM], ids=["kill-9", "sigterm"])
@@ -178,4 +169,4 @@ def test_the_serving_replica_stopped_and_restarted_catches_up(
     answered(cluster, f"{gone}-again")
     assert archive_file(cluster, "b") == archive_file(cluster, "")
     assert records(cluster, "") == expected_size(cluster)
-    assert_reference(cluster, reference_runs)
+    assert_matches_reference(cluster, reference_runs)

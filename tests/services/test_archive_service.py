@@ -6,18 +6,16 @@ from __future__ import annotations
 
 import threading
 import time
-from collections.abc import Iterator
 
 import numpy as np
 import pytest
-import zenoh
 
 from common import bus, wire
 from common.storage.archive import Archive
 from services.archive import main as archive_main
 from services.archive.main import ArchiveService, no_peers
-from services.processes import router
-from tests.common.test_archive_durability import ram_bcs
+from tests.support.archives import ram_bcs
+from tests.support.bus import client_session
 
 RUN = "replica-unit"
 K = 3
@@ -149,23 +147,11 @@ def test_records_answers_stay_within_their_bounds() -> None:
 # -- an add is done once every live replica has it -----------------------------------------
 
 
-@pytest.fixture
-def endpoint() -> Iterator[str]:
-    """An in-process zenoh router on loopback."""
-    with router() as ep:
-        yield ep
-
-
-def session(endpoint: str) -> zenoh.Session:
-    """A client session of the router."""
-    return bus.open_session(bus.zenoh_config("client", [endpoint]), "test")
-
-
 class Replica:
     """An archive replica in this process: its service, its session and its bus."""
 
     def __init__(self, endpoint: str, answer: bool = True) -> None:
-        self.session = session(endpoint)
+        self.session = client_session(endpoint)
         self.service = holding([])
         self.answer = threading.Event()
         if answer:
@@ -185,9 +171,10 @@ class Replica:
         self.session.close()
 
 
-def test_the_master_waits_for_every_live_replica(endpoint: str) -> None:
+def test_the_master_waits_for_every_live_replica(router_endpoint: str) -> None:
+    endpoint = router_endpoint
     bcs = ram_bcs(3)
-    master_session = session(endpoint)
+    master_session = client_session(endpoint)
     master = bus.MasterBus(master_session, RUN)
     fast, slow = Replica(endpoint), Replica(endpoint, answer=False)
     try:

@@ -9,7 +9,7 @@ import pytest
 
 from services import cli
 from services.processes import free_port
-from tests.services.conftest import wait_for
+from tests.support.waiting import wait_for
 
 
 def nsres(*args: str, timeout: float = 60) -> subprocess.CompletedProcess:
@@ -22,6 +22,7 @@ def nsres(*args: str, timeout: float = 60) -> subprocess.CompletedProcess:
     )
 
 
+@pytest.mark.process
 @pytest.mark.parametrize(
     ("args", "named"),
     [
@@ -58,6 +59,7 @@ def test_bad_values_fail_at_start_naming_the_field(args: list[str], named: str) 
     assert "Traceback" not in result.stderr
 
 
+@pytest.mark.process
 def test_environment_variables_set_options(tmp_path) -> None:
     env_result = subprocess.run(
         [sys.executable, "-m", "services.cli", "run"],
@@ -77,6 +79,7 @@ def test_environment_variables_set_options(tmp_path) -> None:
     assert listen_result.returncode == 2 and "--listen 'tcp/0.0.0.0:0'" in listen_result.stderr
 
 
+@pytest.mark.process
 def test_nsres_run_on_a_listen_port_in_use_says_so_in_one_line(tmp_path) -> None:
     import socket
 
@@ -91,6 +94,7 @@ def test_nsres_run_on_a_listen_port_in_use_says_so_in_one_line(tmp_path) -> None
     assert "Traceback" not in result.stderr and ".rs:" not in result.stderr
 
 
+@pytest.mark.process
 def test_worker_with_unreachable_router_says_so_and_joins_when_it_comes_up(tmp_path) -> None:
     port = free_port()
     log = tmp_path / "worker.log"
@@ -127,6 +131,7 @@ def test_worker_with_unreachable_router_says_so_and_joins_when_it_comes_up(tmp_p
     assert worker.returncode == 0, log.read_text()
 
 
+@pytest.mark.process
 def test_worker_gives_up_after_the_router_timeout_with_one_line(tmp_path) -> None:
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     result = nsres("worker", "--mode", "client", "--connect", endpoint, "--router-timeout", "1")
@@ -135,6 +140,7 @@ def test_worker_gives_up_after_the_router_timeout_with_one_line(tmp_path) -> Non
     assert "Traceback" not in result.stderr
 
 
+@pytest.mark.process
 def test_a_port_in_use_is_said_in_one_line(tmp_path) -> None:
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     router = subprocess.Popen(
@@ -174,6 +180,7 @@ def test_an_archive_that_cannot_use_its_data_dir_says_so_and_exits_1(caplog) -> 
     assert "no master on the bus yet" not in caplog.text
 
 
+@pytest.mark.process
 def test_nsres_run_runs_everything_with_one_command(tmp_path) -> None:
     result = nsres(
         "run",
@@ -206,6 +213,7 @@ def test_nsres_run_runs_everything_with_one_command(tmp_path) -> None:
     ]
 
 
+@pytest.mark.process
 def test_a_fresh_run_refuses_a_folder_that_holds_a_run(tmp_path) -> None:
     args = [
         "run",

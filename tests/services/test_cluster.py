@@ -5,12 +5,11 @@ from __future__ import annotations
 import signal
 import threading
 
-import numpy as np
-import zenoh
-
 from common import wire
 from common.storage.archive import Archive
-from tests.services.conftest import Cluster, deterministic, wait_for
+from tests.support import messages
+from tests.support.cluster import Cluster, ResultWatch, assert_matches_reference, deterministic
+from tests.support.waiting import wait_for
 
 
 def _run(cluster: Cluster, workers: int, *worker_args: str) -> None:
@@ -20,14 +19,6 @@ def _run(cluster: Cluster, workers: int, *worker_args: str) -> None:
         cluster.worker(f"w{i}", *worker_args)
     cluster.master()
     assert cluster.wait_exit("master") == 0, cluster.log("master")
-
-
-def _assert_matches_reference(cluster: Cluster, reference_runs) -> None:
-    """Same metrics (timings aside) and the same final θ as the in-process run."""
-    rows, thetas = reference_runs(cluster.config)
-    assert deterministic(cluster.metrics()) == rows
-    for ours, theirs in zip(cluster.final_thetas(), thetas, strict=True):
-        np.testing.assert_array_equal(ours, theirs)
 
 
 def test_end_to_end_two_workers_write_metrics_checkpoint_and_archive(cluster_factory) -> None:
@@ -53,28 +44,8 @@ def test_one_worker_and_three_workers_reproduce_the_in_process_run(
     three = cluster_factory("det3")
     _run(three, workers=3)
     assert deterministic(one.metrics()) == deterministic(three.metrics())
-    _assert_matches_reference(one, reference_runs)
-    _assert_matches_reference(three, reference_runs)
-
-
-class ResultWatch:
-    """Calls back on every Result a worker publishes (the test's own zenoh session)."""
-
-    def __init__(self, cluster: Cluster, on_result) -> None:
-        self.session = cluster.session()
-        key = wire.results_key(cluster.config.run.run_id)
-
-        def handler(sample: zenoh.Sample) -> None:
-            try:
-                result = wire.Result.from_bytes(sample.payload.to_bytes())
-            except wire.WireError:
-                return  # the garbage test's own bad payloads
-            on_result(result)
-
-        self.sub = self.session.declare_subscriber(key, handler)
-
-    def close(self) -> None:
-        self.session.close()
+    assert_matches_reference(one, reference_runs)
+    assert_matches_reference(three, reference_runs)
 
 
 def test_kill_9_of_a_worker_mid_generation_loses_and_doubles_nothing(
@@ -106,7 +77,7 @@ def test_kill_9_of_a_worker_mid_generation_loses_and_doubles_nothing(
     assert sum(int(r["reassigned_tasks"]) for r in rows) >= 1  # the victim held 3 more
     assert "left holding" in cluster.log("master")
     assert "latecomer" in workers_seen, cluster.log("latecomer")
-    _assert_matches_reference(cluster, reference_runs)
+    assert_matches_reference(cluster, reference_runs)
 
 
 def test_archive_killed_and_restarted_mid_run_keeps_every_bc(
@@ -134,7 +105,7 @@ def test_archive_killed_and_restarted_mid_run_keeps_every_bc(
     added = 3 + cluster.config.strategy.meta_population - size_before
     assert len(after) == size_before + added
     after.close()
-    _assert_matches_reference(cluster, reference_runs)
+    assert_matches_reference(cluster, reference_runs)
 
 
 def test_master_killed_and_resumed_ends_with_the_uninterrupted_theta(
@@ -155,25 +126,14 @@ def test_master_killed_and_resumed_ends_with_the_uninterrupted_theta(
     cluster.master("--resume", name="master-resumed")
     assert cluster.wait_exit("master-resumed") == 0, cluster.log("master-resumed")
     assert "resumed run" in cluster.log("master-resumed")
-    _assert_matches_reference(cluster, reference_runs)
+    assert_matches_reference(cluster, reference_runs)
 
 
 def _bad_payloads(run: str) -> dict[str, bytes]:
     """One payload per kind of bad input: garbage, truncation, schema, version, values, run."""
     import msgpack
 
-    good = wire.Result(
-        run=run,
-        worker="intruder",
-        job_id=0,
-        generation=0,
-        task_id=0,
-        episode_return=1.0,
-        length=1,
-        bc=None,
-        knn=0.0,
-        lid=0.0,
-    ).to_bytes()
+    good = messages.result(run=run, worker="intruder").to_bytes()
     body = msgpack.unpackb(good)
 
     def variant(**changes: object) -> bytes:
@@ -227,18 +187,7 @@ def test_garbage_on_every_key_is_rejected_counted_and_changes_nothing(
                 for reply in replies:
                     body = reply.ok.payload.to_bytes() if reply.ok else reply.err.payload.to_bytes()
                     assert isinstance(wire.decode(body), wire.Error), key
-        forged = wire.Result(
-            run=run,
-            worker="intruder",
-            job_id=10**6,
-            generation=10**6,
-            task_id=0,
-            episode_return=1.0,
-            length=1,
-            bc=None,
-            knn=0.0,
-            lid=0.0,
-        )
+        forged = messages.result(run=run, worker="intruder", job_id=10**6, generation=10**6)
         session.put(wire.result_key(run, "intruder"), forged.to_bytes())
         assert cluster.wait_exit("master") == 0, cluster.log("master")
     finally:
@@ -250,7 +199,7 @@ def test_garbage_on_every_key_is_rejected_counted_and_changes_nothing(
         )
         assert cluster.log(service).count("rejected") == expected, cluster.log(service)[-4000:]
     assert sum(int(r["dropped_results"]) for r in cluster.metrics()) == 1
-    _assert_matches_reference(cluster, reference_runs)
+    assert_matches_reference(cluster, reference_runs)
 
 
 def test_two_runs_share_one_bus_without_mixing(cluster_factory, reference_runs) -> None:
@@ -264,5 +213,5 @@ def test_two_runs_share_one_bus_without_mixing(cluster_factory, reference_runs) 
         cluster.master()
     for cluster in (first, second):
         assert cluster.wait_exit("master") == 0, cluster.log("master")
-        _assert_matches_reference(cluster, reference_runs)
+        assert_matches_reference(cluster, reference_runs)
     assert deterministic(first.metrics()) != deterministic(second.metrics())

@@ -8,21 +8,18 @@ from collections.abc import Iterator
 import pytest
 import zenoh
 
-from common import bus, wire
+from common import wire
 from services.cli import build_parser
 from services.inspection.health import check, main
 from services.processes import free_port
+from tests.support.bus import client_session
 
 
 @pytest.fixture
-def router() -> Iterator[tuple[str, zenoh.Session]]:
-    """(endpoint, a client session) with a router session listening on loopback."""
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
-    with (
-        bus.open_router([endpoint]),
-        bus.open_session(bus.zenoh_config("client", [endpoint]), "test") as session,
-    ):
-        yield endpoint, session
+def router(router_endpoint: str) -> Iterator[tuple[str, zenoh.Session]]:
+    """(endpoint, a client session) of a router in this process, listening on loopback."""
+    with client_session(router_endpoint) as session:
+        yield router_endpoint, session
 
 
 def health(endpoint: str, *argv: str) -> tuple[bool, str]:

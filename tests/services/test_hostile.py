@@ -26,7 +26,9 @@ import zenoh
 
 from common import wire
 from common.storage.archive import Archive
-from tests.services.conftest import Cluster, deterministic, wait_for
+from tests.support import messages
+from tests.support.cluster import Cluster, assert_matches_reference
+from tests.support.waiting import wait_for
 
 CARTPOLE = {"env.id": "CartPole-v1"}
 
@@ -37,14 +39,6 @@ def peak_mb(proc: subprocess.Popen) -> float:
         if line.startswith("VmHWM:"):
             return int(line.split()[1]) / 1024
     raise AssertionError(f"no VmHWM for pid {proc.pid}")
-
-
-def assert_like_reference(cluster: Cluster, reference_runs) -> None:
-    """The run's metrics (timings aside) and final θ are those of the in-process run."""
-    rows, thetas = reference_runs(cluster.config)
-    assert deterministic(cluster.metrics()) == rows
-    for ours, theirs in zip(cluster.final_thetas(), thetas, strict=True):
-        np.testing.assert_array_equal(ours, theirs)
 
 
 class Attacker:
@@ -114,19 +108,15 @@ class Attacker:
 
 
 def forged_result(run: str, worker: str, job: wire.Job, task_id: int, **changes) -> wire.Result:
-    """A result claiming a huge return, with a BC far from any real one."""
-    fields = {
-        "run": run, "worker": worker, "job_id": job.job_id, "generation": job.generation,
-        "task_id": task_id, "episode_return": 1e9, "length": 1,
-        "bc": np.full(4, 1e6, np.float32), "knn": 1e9, "lid": 1e9, "steps_per_s": 1.0,
-    }  # fmt: skip
-    return wire.Result(**{**fields, **changes})
+    """A result of ``run`` claiming a huge return, with a BC far from any real one."""
+    fields = {"episode_return": 1e9, "bc": np.full(4, 1e6, np.float32), "knn": 1e9, "lid": 1e9}
+    return messages.result_of(job, task_id, **(fields | {"run": run, "worker": worker} | changes))
 
 
 def start_module(cluster: Cluster, name: str, module: str, *args: str) -> subprocess.Popen:
     """Start ``python -m module args`` connected to the cluster, stopped at teardown."""
     argv = [sys.executable, "-m", module, *args, "--mode", "client", "--connect", cluster.endpoint]
-    return cluster.spawn(name, argv)
+    return cluster.start(name, argv)
 
 
 # -- forged results, and payloads refused before they are kept -------------------------------------
@@ -162,7 +152,7 @@ def test_forged_results_of_a_client_that_claims_nothing_are_dropped(
     assert len(archive) == cluster.config.strategy.meta_population + 2
     assert all(np.abs(bc).max() < 1e5 for bc in archive.bcs), "a forged BC reached the archive"
     archive.close()
-    assert_like_reference(cluster, reference_runs)
+    assert_matches_reference(cluster, reference_runs)
 
 
 def bad_results(run: str, job: wire.Job, task_id: int) -> list[wire.Result]:
@@ -196,10 +186,7 @@ def test_results_that_do_not_fit_the_run_and_huge_payloads_never_end_the_master(
                 attacker.put(wire.result_key(run, "evil"), bad.to_bytes())
                 sent.append(bad)
 
-    nowhere = wire.Job(
-        run=run, job_id=0, generation=0, phase="init", parent=0, theta=np.zeros(1, np.float32),
-        archive_version=0, tasks=[], sigma=1.0, timestep_limit=1,
-    )  # fmt: skip
+    nowhere = messages.job(run=run, phase="init", tasks=[])  # a job no worker plays
     huge = wire.pack_array(np.zeros((100_000, 500), np.uint8))  # 50 MB, valid on the wire
     big = forged_result(run, "evil", nowhere, 0, bc=huge).to_bytes()
     large = np.zeros(100_000, np.float32)  # 400 kB: far more than a CartPole BC
@@ -230,7 +217,7 @@ def test_results_that_do_not_fit_the_run_and_huge_payloads_never_end_the_master(
     log = cluster.log("master")
     assert "invalid: bc: no BC, expected float32[4]" in log
     assert "goes to another worker" in log
-    assert_like_reference(cluster, reference_runs)
+    assert_matches_reference(cluster, reference_runs)
 
 
 # -- ghost claims and duplicate liveliness tokens --------------------------------------------------
@@ -259,7 +246,7 @@ def test_a_ghost_claim_neither_gets_tasks_without_a_token_nor_stalls_the_run(
         assert time.monotonic() - start < 180
     finally:
         attacker.close()
-    assert_like_reference(cluster, reference_runs)
+    assert_matches_reference(cluster, reference_runs)
 
 
 def test_a_duplicate_token_does_not_hide_a_killed_worker(cluster_factory, reference_runs) -> None:
@@ -282,7 +269,7 @@ def test_a_duplicate_token_does_not_hide_a_killed_worker(cluster_factory, refere
     finally:
         attacker.close()
     assert "left holding" not in cluster.log("master")  # its token never went away
-    assert_like_reference(cluster, reference_runs)
+    assert_matches_reference(cluster, reference_runs)
 
 
 # -- a stopping worker publishes nothing it did not finish -----------------------------------------
@@ -323,7 +310,7 @@ def test_a_worker_stopped_while_the_archive_is_away_publishes_nothing_wrong(
     train = [r for _, r in attacker.results if phases.get(r.job_id) == "train"]
     assert train and all(r.knn > 0 for r in train), "a train result without its novelty"
     assert "not published: its lease returns it" in cluster.log("victim")
-    assert_like_reference(cluster, reference_runs)
+    assert_matches_reference(cluster, reference_runs)
 
 
 # -- forged statuses and grants --------------------------------------------------------------------
@@ -375,7 +362,7 @@ def test_forged_done_statuses_and_grants_do_not_stop_or_crash_workers(
     logs = cluster.log("w0") + cluster.log("w1")
     assert "ignoring a bad grant: task ids [1000000]" in logs
     assert "Traceback" not in logs
-    assert_like_reference(cluster, reference_runs)
+    assert_matches_reference(cluster, reference_runs)
 
 
 # -- decompression and msgpack bombs, abandoned queries, verification ------------------------------
@@ -443,7 +430,7 @@ def test_bombs_expanding_msgpack_and_abandoned_queries_leave_the_archive_serving
     assert latency < 20, f"an honest probe waited {latency:.1f} s behind abandoned queries"
     log = cluster.log("archive")
     assert "dropped a query its caller no longer waits for" in log or "busy" in log, log[-3000:]
-    assert_like_reference(cluster, reference_runs)
+    assert_matches_reference(cluster, reference_runs)
 
 
 # ---------------------------------------------------------------------------- verification
@@ -454,7 +441,7 @@ def test_verification_catches_a_lying_worker_and_drops_its_results(
 ) -> None:
     cluster = cluster_factory("liar", **CARTPOLE, **{"run.verify_fraction": 1.0})
     cluster.archive()
-    start_module(cluster, "liar", "tests.services._liar", "--worker-id", "liar", "--batch", "2")
+    start_module(cluster, "liar", "tests.support.liar", "--worker-id", "liar", "--batch", "2")
     for name in ("w0", "w1"):
         cluster.worker(name)
     cluster.master()
@@ -463,7 +450,7 @@ def test_verification_catches_a_lying_worker_and_drops_its_results(
     assert "worker liar gave a wrong result" in log, log[-3000:]
     assert re.search(r"workers liar and w[01] disagree; the master's replay .* sides with w", log)
     assert sum(int(r["verify_mismatches"]) for r in cluster.metrics()) >= 1
-    assert_like_reference(cluster, reference_runs)
+    assert_matches_reference(cluster, reference_runs)
 
 
 def test_verification_of_every_task_by_honest_workers_changes_nothing(
@@ -478,4 +465,4 @@ def test_verification_of_every_task_by_honest_workers_changes_nothing(
     rows = cluster.metrics()
     assert all(int(r["verify_mismatches"]) == 0 for r in rows)
     assert "wrong result" not in cluster.log("master")
-    assert_like_reference(cluster, reference_runs)
+    assert_matches_reference(cluster, reference_runs)

@@ -12,16 +12,14 @@ from common import wire
 from common.algorithm.tasks import Phase, Task
 from common.config import load_config
 from services.master.main import BusBackend, MasterSettings
+from tests.support import messages
 
 RUN = "master-status"
 
 
 def result(job: wire.Job, task: int, episode_return: float) -> wire.Result:
     """Worker w1's result of one task of job."""
-    return wire.Result(
-        run=RUN, worker="w1", job_id=job.job_id, generation=job.generation, task_id=task,
-        episode_return=episode_return, length=1, bc=None, knn=0.0, lid=0.0,
-    )  # fmt: skip
+    return messages.result_of(job, task, run=RUN, worker="w1", episode_return=episode_return)
 
 
 class StandInBus:

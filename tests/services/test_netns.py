@@ -1,13 +1,13 @@
 """A run across separate network stacks: Linux network namespaces as lab machines.
 
-The test makes four namespaces (``ip netns``, see ``_netns.py``): the router's, which holds
-the bridge on the private subnet 10.203.<n>.0/24, one for the master and the archive, and
-one per worker, each wired to the bridge by a veth pair.  Nothing of that subnet exists
-outside these namespaces, so the traffic stays inside them.  Each service runs with
-``ip netns exec NS nsres ... --mode client --connect tcp/<router>:7447``, exactly the
-lab-machine start-up lines.  The namespaces are deleted at teardown, whatever happened.
-It needs root and iproute2 (CI runs as root) and skips, naming which is missing, without
-them.
+The test makes four namespaces (``ip netns``, see ``tests/support/netns.py``): the
+router's, which holds the bridge on the private subnet 10.203.<n>.0/24, one for the master
+and the archive, and one per worker, each wired to the bridge by a veth pair.  Nothing of
+that subnet exists outside these namespaces, so the traffic stays inside them.  Each
+service runs with ``ip netns exec NS nsres ... --mode client --connect tcp/<router>:7447``,
+exactly the lab-machine start-up lines.  The namespaces are deleted at teardown, whatever
+happened.  It needs root and iproute2 (CI runs as root) and skips, naming which is
+missing, without them.
 """
 
 from __future__ import annotations
@@ -17,8 +17,11 @@ from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
-from _netns import Lab, lab_of, start_in
-from _sec_helpers import CARTPOLE, Procs, nsres
+
+from tests.support.budgets import CARTPOLE
+from tests.support.netns import Lab, lab_of, start_in
+from tests.support.processes import ProcessGroup, nsres
+from tests.support.tiers import needs_root
 
 RUN = "netnsrun"
 ROUTER_PORT = 7447
@@ -29,6 +32,7 @@ HOSTS = ("lab", "w1", "w2")
 
 
 @pytest.fixture
+@needs_root
 def lab() -> Iterator[Lab]:
     """Four fresh namespaces on a private /24, removed at teardown even on failure."""
     with lab_of("ns", 203, HOSTS) as made:
@@ -36,7 +40,7 @@ def lab() -> Iterator[Lab]:
 
 
 def test_a_run_completes_across_network_namespaces(lab: Lab, tmp_path: Path) -> None:
-    procs = Procs(tmp_path / "logs")
+    procs = ProcessGroup(tmp_path / "logs")
     runs = tmp_path / "runs"
     endpoint = f"tcp/{lab.bridge_addr}:{ROUTER_PORT}"
     client = ["--mode", "client", "--connect", endpoint]
@@ -55,7 +59,7 @@ def test_a_run_completes_across_network_namespaces(lab: Lab, tmp_path: Path) -> 
               "--no-progress", *CARTPOLE)  # fmt: skip
         assert procs.wait_exit("master", 60) == 0, procs.tails()
         for name in ("archive", "w1", "w2", "master"):
-            assert "connected to router" in procs.text(name), procs.tails()
+            assert "connected to router" in procs.log(name), procs.tails()
         for name in ("w1", "w2"):
             procs.wait_log(name, f"joining run {RUN}", 10)
     finally:

@@ -43,8 +43,11 @@ from typing import Any
 
 import pytest
 import zenoh
-from _netns import Lab, lab_of, start_in
-from _sec_helpers import CARTPOLE, REPO, Procs, nsres
+
+from tests.support.budgets import CARTPOLE
+from tests.support.netns import Lab, lab_of, start_in
+from tests.support.processes import REPO, ProcessGroup, nsres
+from tests.support.tiers import needs_root
 
 PORT = 7447
 LOCAL = f"tcp/127.0.0.1:{PORT}"
@@ -257,6 +260,7 @@ HOSTS = ("lab", *WORKERS)
 
 
 @pytest.fixture
+@needs_root
 def lab() -> Iterator[Lab]:
     """Fresh namespaces on a private /24, removed at teardown even on failure."""
     with lab_of("hr", 211, HOSTS) as made:
@@ -278,15 +282,14 @@ ZID = re.compile(r"zenoh session ([0-9a-f]+) open")
 CONNECTED = re.compile(r"connected to router ([0-9a-f]+)")
 
 
-def zid_of(procs: Procs, name: str) -> str:
+def zid_of(procs: ProcessGroup, name: str) -> str:
     """The zenoh id of a process's session, from its log."""
-    line = procs.wait_log(name, ZID.pattern, 30)
-    return line.split()[2]
+    return procs.wait_log(name, ZID.pattern, 30).group(1)
 
 
 def run_once(lab: Lab, tmp: Path, run: str, host_routers: bool) -> Outcome:
     """One run of CONFIG on the lab, with a router per host or one router for all."""
-    procs = Procs(tmp / run / "logs")
+    procs = ProcessGroup(tmp / run / "logs")
     out = tmp / run / "runs"
     central = f"tcp/{lab.bridge_addr}:{PORT}"
     links = [lab.link(name) for name in HOSTS]
@@ -325,11 +328,11 @@ def run_once(lab: Lab, tmp: Path, run: str, host_routers: bool) -> Outcome:
         assert procs.wait_exit("master", 240) == 0, procs.tails()
         for worker, zid in expect.items():
             assert procs.wait_exit(worker, 60) == 0, procs.tails()
-            assert CONNECTED.findall(procs.text(worker)) == [zid], (worker, procs.tails())
+            assert CONNECTED.findall(procs.log(worker)) == [zid], (worker, procs.tails())
     finally:
         procs.stop_all()
     rows = list(csv.DictReader((out / run / "metrics.csv").open()))
-    return Outcome(rows, Timeline.parse(procs.text("probe")))
+    return Outcome(rows, Timeline.parse(procs.log("probe")))
 
 
 def report(title: str, count: Count, lab: Lab) -> None:
@@ -373,7 +376,7 @@ def test_a_host_router_listens_on_loopback_for_its_workers(
 
 
 def test_a_router_per_host_sends_theta_once_per_host(lab: Lab, tmp_path: Path) -> None:
-    from tests.services.conftest import deterministic
+    from tests.support.cluster import deterministic
 
     hosts = run_once(lab, tmp_path, "hr-hosts", host_routers=True)
     direct = run_once(lab, tmp_path, "hr-direct", host_routers=False)

@@ -29,14 +29,15 @@ from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
-from _netns import Lab, lab_of, start_in
-from _sec_helpers import Procs, nsres, tiny_sweep, wait_for
 
 from common.storage.checkpoint import load_checkpoint
 from common.storage.runfiles import RunFiles
-from tests.services.conftest import deterministic
-
-pytestmark = [pytest.mark.process, pytest.mark.root]
+from tests.support.budgets import tiny_sweep
+from tests.support.cluster import deterministic
+from tests.support.netns import Lab, lab_of, start_in
+from tests.support.processes import ProcessGroup, nsres
+from tests.support.tiers import needs_root
+from tests.support.waiting import wait_for
 
 PORT = 7447
 
@@ -64,6 +65,7 @@ HOSTS = ("sweep", *WORKERS)
 
 
 @pytest.fixture
+@needs_root
 def lab() -> Iterator[Lab]:
     """Fresh namespaces on a private /24, removed at teardown even on failure."""
     with lab_of("sw", 207, HOSTS) as made:
@@ -99,7 +101,7 @@ def rewind(run: Path) -> None:
 def test_a_sweep_across_lab_machines_equals_the_sweep_on_one_machine(
     lab: Lab, tmp_path: Path
 ) -> None:
-    procs = Procs(tmp_path / "logs")
+    procs = ProcessGroup(tmp_path / "logs")
     lab_out, local_out = tmp_path / "lab", tmp_path / "local"
     endpoint = f"tcp/{lab.bridge_addr}:{PORT}"
     client = ["--mode", "client", "--connect", endpoint]
@@ -138,7 +140,7 @@ def test_a_sweep_across_lab_machines_equals_the_sweep_on_one_machine(
         assert deterministic(metrics(lab_out, RUNS[0])) != deterministic(metrics(lab_out, RUNS[2]))
         joined: set[str] = set()
         for worker in workers:
-            seen = joins(procs.text(worker))
+            seen = joins(procs.log(worker))
             assert len(seen) >= 2 and len({r for r, _ in seen}) == len(seen), (worker, seen)
             assert seen[-1][1] <= seen[1][1] + RSS_GROWTH_MB, (worker, seen)
             joined |= {r for r, _ in seen}
@@ -150,10 +152,10 @@ def test_a_sweep_across_lab_machines_equals_the_sweep_on_one_machine(
         assert procs.wait_exit("sweep-again", 120) == 0, procs.tails()
         assert statuses(lab_out) == ["done", "resumed", "done", "done"]
         assert {run: deterministic(metrics(lab_out, run)) for run in RUNS} == before
-        wait_for(lambda: any(joins(procs.text(w))[-1][0] == RUNS[1] for w in workers), 10,
+        wait_for(lambda: any(joins(procs.log(w))[-1][0] == RUNS[1] for w in workers), 10,
                  "a following worker to have rejoined the resumed run")  # fmt: skip
     finally:
         procs.stop_all()
     for worker in workers:
         assert procs.procs[worker].returncode == 0, procs.tails()
-        assert "connected to router" in procs.text(worker), procs.tails()
+        assert "connected to router" in procs.log(worker), procs.tails()

@@ -22,19 +22,16 @@ from pathlib import Path
 import numpy as np
 import pytest
 import zenoh
-from _sec_helpers import (
-    CARTPOLE,
-    WORKER_LOGINS,
-    Procs,
-    make_certs,
-    nsres,
-    open_client,
-    tiny_sweep,
-    wait_for,
-)
 
 from common import bus, wire
 from services.processes import free_port
+from tests.support import messages
+from tests.support.budgets import CARTPOLE, tiny_sweep
+from tests.support.processes import ProcessGroup, nsres
+from tests.support.security import WORKER_LOGINS, make_certs, open_client
+from tests.support.waiting import wait_for
+
+pytestmark = pytest.mark.process  # a router process for the module, and processes in tests
 
 RUN = "secrun"
 ACL_RUN = "aclrun"
@@ -47,7 +44,7 @@ class SecureBus:
     certs: Path
     other_ca: Path
     endpoint: str
-    procs: Procs
+    procs: ProcessGroup
     sessions: list[zenoh.Session] = field(default_factory=list)
 
     def config(self, role: str) -> Path:
@@ -71,7 +68,7 @@ def secure(tmp_path_factory: pytest.TempPathFactory) -> Iterator[SecureBus]:
     root = tmp_path_factory.mktemp("secure")
     certs = make_certs(root / "certs")
     other = make_certs(root / "other")
-    procs = Procs(root / "logs")
+    procs = ProcessGroup(root / "logs")
     endpoint = f"tls/127.0.0.1:{free_port()}"
     bus = SecureBus(certs, other / "ca.pem", endpoint, procs)
     try:
@@ -187,7 +184,7 @@ def test_plain_tcp_to_the_tls_endpoint_is_refused(secure: SecureBus) -> None:
 def test_a_run_with_every_role_on_its_own_credentials_completes(
     secure: SecureBus, tmp_path: Path
 ) -> None:
-    runs, procs = tmp_path / "runs", Procs(tmp_path / "logs")
+    runs, procs = tmp_path / "runs", ProcessGroup(tmp_path / "logs")
     try:
         spy_argv = nsres("spy", *secure.service("observer"), wire.run_keys(RUN),
                          "--count", "20", "--duration", "50")  # fmt: skip
@@ -204,14 +201,14 @@ def test_a_run_with_every_role_on_its_own_credentials_completes(
         assert [int(r["generation"]) for r in rows] == [0, 1]
         assert (runs / RUN / "checkpoints" / "latest.pt").stat().st_size > 0
         episodes = procs.wait_log("worker", r"leaves after (\d+) episodes", 30)
-        assert int(episodes.split()[2]) > 0
+        assert int(episodes.group(1)) > 0
 
         # the observer's credentials serve nsres status and nsres spy
         done = run_cli("status", *secure.service("observer"), "--run", RUN, "--json")
         assert done.returncode == 0, done
         assert json.loads(done.stdout)["archive_size"] == int(rows[-1]["archive_size"])
         assert procs.wait_exit("spy", 30) == 0, procs.tails()
-        spied = procs.text("spy")
+        spied = procs.log("spy")
         assert re.search(rf"nsres/{RUN}/job \S+ Job run={RUN} ", spied), spied[-2000:]
         assert re.search(rf"nsres/{RUN}/result/worker-1 \S+ Result run={RUN} ", spied)
     finally:
@@ -223,11 +220,8 @@ def test_a_run_with_every_role_on_its_own_credentials_completes(
 
 def a_job(job_id: int) -> wire.Job:
     """A valid Job of the ACL run."""
-    return wire.Job(
-        run=ACL_RUN, job_id=job_id, generation=0, phase="train", parent=0,
-        theta=np.zeros(8, np.float32), archive_version=0, tasks=[wire.Task(0, 1, 1, 2)],
-        sigma=0.02, timestep_limit=10,
-    )  # fmt: skip
+    return messages.job(run=ACL_RUN, job_id=job_id, theta=np.zeros(8, np.float32),
+                        tasks=[wire.Task(0, 1, 1, 2)])  # fmt: skip
 
 
 def test_a_worker_cannot_publish_a_job(secure: SecureBus) -> None:
@@ -285,7 +279,7 @@ def add(session: zenoh.Session, index: int) -> list[wire.ArchiveAck]:
 
 
 def test_a_worker_cannot_add_to_the_archive(secure: SecureBus, tmp_path: Path) -> None:
-    procs = Procs(tmp_path / "logs")
+    procs = ProcessGroup(tmp_path / "logs")
     try:
         procs.start("archive", nsres("archive", *secure.service("archive"), "--run", ACL_RUN,
                                      "--data-dir", str(tmp_path / "runs")))  # fmt: skip
@@ -300,8 +294,8 @@ def test_a_worker_cannot_add_to_the_archive(secure: SecureBus, tmp_path: Path) -
         procs.stop_all()
     assert intruder_adds == []
     assert [(a.index, a.size, a.duplicate) for a in master_adds] == [(0, 1, False)]
-    assert "recorded BC 0 " in procs.text("archive")
-    assert "recorded BC 1 " not in procs.text("archive")
+    assert "recorded BC 0 " in procs.log("archive")
+    assert "recorded BC 1 " not in procs.log("archive")
 
 
 def test_a_worker_cannot_pose_as_the_master(secure: SecureBus) -> None:
@@ -345,10 +339,7 @@ def test_a_worker_login_uses_only_its_own_result_claim_and_token_keys(secure: Se
     wait_for(lambda: publisher.matching_status.matching, 10, "the master's result subscriber")
 
     def result(worker: str) -> bytes:
-        return wire.Result(
-            run=ACL_RUN, worker=worker, job_id=0, generation=0, task_id=0, episode_return=1e9,
-            length=1, bc=None, knn=0.0, lid=0.0,
-        ).to_bytes()  # fmt: skip
+        return messages.result(run=ACL_RUN, worker=worker, episode_return=1e9).to_bytes()
 
     intruder.put(wire.result_key(ACL_RUN, "worker-1"), result("worker-1"))  # denied
     publisher.put(result("worker-2"))  # its own: allowed, and comes after the denied one
@@ -394,7 +385,7 @@ def test_a_sweep_runs_on_the_secured_bus_with_following_workers(
     """``nsres sweep --connect`` with the master's and the archive's logins, served by two
     ``nsres worker --follow`` on their own logins: the ACL lets them find each run, watch
     its master's liveliness and move on to the next run by themselves."""
-    out, procs = tmp_path / "out", Procs(tmp_path / "logs")
+    out, procs = tmp_path / "out", ProcessGroup(tmp_path / "logs")
     followers = WORKERS[2:4]
     try:
         for login in followers:
@@ -413,7 +404,7 @@ def test_a_sweep_runs_on_the_secured_bus_with_following_workers(
         joined = set()
         for login in followers:
             assert procs.procs[login].poll() is None, procs.tails()  # following: still up
-            joined |= set(re.findall(r"joining run (\S+) ", procs.text(login)))
+            joined |= set(re.findall(r"joining run (\S+) ", procs.log(login)))
         assert joined == set(SWEEP_RUNS), (joined, procs.tails())
     finally:
         procs.stop_all()

@@ -22,11 +22,15 @@ from pathlib import Path
 import numpy as np
 import pytest
 import zenoh
-from _sec_helpers import Procs, nsres, wait_for
 
-from common import bus, wire
+from common import wire
 from services.inspection import spy, status
 from services.processes import free_port
+from tests.support import messages
+from tests.support.bus import client_session
+from tests.support.processes import ProcessGroup, nsres
+from tests.support.tiers import starts_processes
+from tests.support.waiting import wait_for
 
 RUN = "spyrun"
 SPY_COUNT = 60
@@ -52,11 +56,6 @@ def a_status(run: str = RUN, **fields: object) -> wire.Status:
     return wire.Status(run=run, **{**values, **fields})
 
 
-def client_session(endpoint: str) -> zenoh.Session:
-    """An in-test client session (multicast scouting off)."""
-    return bus.open_session(bus.zenoh_config("client", [endpoint]), "test")
-
-
 def put_when_heard(session: zenoh.Session, key: str, payloads: list[bytes]) -> None:
     """Wait until a remote subscriber matches ``key``, then put each payload there."""
     publisher = session.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK)
@@ -71,10 +70,7 @@ def put_when_heard(session: zenoh.Session, key: str, payloads: list[bytes]) -> N
 
 def test_describe_sample_decodes_and_summarises_arrays() -> None:
     theta = np.arange(6, dtype=np.float32)
-    job = wire.Job(
-        run=RUN, job_id=1, generation=0, phase="train", parent=0, theta=theta,
-        archive_version=0, tasks=[wire.Task(0, 5, 1, 9)], sigma=0.02, timestep_limit=10,
-    )  # fmt: skip
+    job = messages.job(run=RUN, job_id=1, theta=theta, tasks=[wire.Task(0, 5, 1, 9)])
     payload = job.to_bytes()
     text = spy.describe_sample(wire.job_key(RUN), payload)
     assert text.startswith(f"{len(payload)}B Job run={RUN} job_id=1 ")
@@ -88,7 +84,7 @@ def test_describe_sample_decodes_and_summarises_arrays() -> None:
         (b"", "payload is empty"),
         (b"\xc1", "not valid msgpack"),
         (b"\x93\x01\x02\x03", "expected a msgpack map"),
-        (b"\x82\xa1v\x01\xa4type\xa3Foo", "unknown message type"),
+        (b"\x82\xa1v\x02\xa4type\xa3Foo", "unknown message type"),  # schema v2
     ],
 )
 def test_describe_sample_says_why_a_payload_is_undecodable(payload: bytes, reason: str) -> None:
@@ -150,9 +146,10 @@ def test_msgpack_decoder_is_registered_for_zenoh_cli() -> None:
 
 
 @pytest.fixture
-def empty_router(tmp_path: Path) -> Iterator[tuple[Procs, str]]:
-    """A router with nothing else on it."""
-    procs = Procs(tmp_path / "logs")
+@starts_processes
+def empty_router(tmp_path: Path) -> Iterator[tuple[ProcessGroup, str]]:
+    """A router process with nothing else on it."""
+    procs = ProcessGroup(tmp_path / "logs")
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     try:
         procs.start("router", nsres("router", "--listen", endpoint))
@@ -169,6 +166,7 @@ def run_cli(*args: str, timeout: float = 30) -> subprocess.CompletedProcess[str]
     )
 
 
+@pytest.mark.process
 def test_status_and_spy_say_clearly_that_no_router_answers() -> None:
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     done = run_cli("status", "--mode", "client", "--connect", endpoint, "--timeout", "1")
@@ -180,7 +178,9 @@ def test_status_and_spy_say_clearly_that_no_router_answers() -> None:
     assert done.stdout == ""
 
 
-def test_status_says_clearly_that_no_run_is_on_the_bus(empty_router: tuple[Procs, str]) -> None:
+def test_status_says_clearly_that_no_run_is_on_the_bus(
+    empty_router: tuple[ProcessGroup, str],
+) -> None:
     _, endpoint = empty_router
     done = run_cli("status", "--mode", "client", "--connect", endpoint, "--timeout", "1")
     assert done.returncode == 1, done
@@ -192,7 +192,9 @@ def test_status_says_clearly_that_no_run_is_on_the_bus(empty_router: tuple[Procs
     assert "nothing on the bus answered for run nope" in done.stderr
 
 
-def test_spy_stops_after_its_duration_on_a_quiet_bus(empty_router: tuple[Procs, str]) -> None:
+def test_spy_stops_after_its_duration_on_a_quiet_bus(
+    empty_router: tuple[ProcessGroup, str],
+) -> None:
     _, endpoint = empty_router
     done = run_cli("spy", "--mode", "client", "--connect", endpoint, "--duration", "1", "--rates")
     assert done.returncode == 0, done
@@ -213,7 +215,7 @@ def zenoh_cli() -> str:
     return path
 
 
-def test_zenoh_cli_prints_decoded_messages(empty_router: tuple[Procs, str]) -> None:
+def test_zenoh_cli_prints_decoded_messages(empty_router: tuple[ProcessGroup, str]) -> None:
     procs, endpoint = empty_router
     argv = [
         zenoh_cli(), "--mode", "client", "--connect", endpoint,
@@ -226,7 +228,7 @@ def test_zenoh_cli_prints_decoded_messages(empty_router: tuple[Procs, str]) -> N
         put_when_heard(session, wire.status_key(RUN), [a_status().to_bytes()])
         put_when_heard(session, wire.job_key(RUN), [GARBAGE])
         lines = wait_for(
-            lambda: (t := procs.text("zenoh-cli")).count("\n") >= 2 and t.splitlines(),
+            lambda: (t := procs.log("zenoh-cli")).count("\n") >= 2 and t.splitlines(),
             20,
             lambda: f"two lines from zenoh-cli\n{procs.tails()}",
         )
@@ -244,7 +246,7 @@ def test_zenoh_cli_prints_decoded_messages(empty_router: tuple[Procs, str]) -> N
 class Live:
     """A run in progress and the spy that watched it start."""
 
-    procs: Procs
+    procs: ProcessGroup
     endpoint: str
     root: Path
 
@@ -255,10 +257,11 @@ class Live:
 
 
 @pytest.fixture(scope="module")
+@starts_processes
 def live(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Live]:
     """Router, spy, archive, master and worker spy-w1 of a run that outlasts the tests."""
     root = tmp_path_factory.mktemp("live")
-    procs = Procs(root / "logs")
+    procs = ProcessGroup(root / "logs")
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     live = Live(procs, endpoint, root)
     runs = str(root / "runs")
@@ -293,7 +296,7 @@ def spy_lines(live: Live) -> list[str]:
     """The spy's output once it has stopped by itself."""
     code = live.procs.wait_exit("spy", 55)
     assert code == 0, live.procs.tails()
-    return live.procs.text("spy").splitlines()
+    return live.procs.log("spy").splitlines()
 
 
 def test_spy_prints_one_readable_line_per_message(live: Live) -> None:

@@ -30,7 +30,9 @@ from common.storage.runfiles import RunFiles
 from services import launcher
 from services.processes import cli_argv, free_port, spawn
 from services.router import main as router
-from tests.services.conftest import deterministic, wait_for
+from tests.support.cluster import deterministic
+from tests.support.tiers import starts_processes
+from tests.support.waiting import wait_for
 
 GENERATIONS = 20
 BUDGET = [
@@ -70,6 +72,7 @@ def _check_until_give_up(supervisor: launcher.Supervisor, child: launcher.Child)
     raise AssertionError("the supervisor never gave up")
 
 
+@pytest.mark.process  # throwaway children
 def test_a_child_that_keeps_dying_is_given_up_on_the_third_death() -> None:
     child = _exits_at_once(3)
     reason = _check_until_give_up(launcher.Supervisor([child]), child)
@@ -77,6 +80,7 @@ def test_a_child_that_keeps_dying_is_given_up_on_the_third_death() -> None:
     assert child.restarts == 2
 
 
+@pytest.mark.process  # throwaway children
 def test_deaths_outside_the_window_are_forgotten() -> None:
     now = [0.0]
     child = _exits_at_once(1)
@@ -91,6 +95,7 @@ def test_deaths_outside_the_window_are_forgotten() -> None:
     child.proc.wait(30)
 
 
+@pytest.mark.process  # throwaway children
 def test_a_worker_that_leaves_with_0_is_not_restarted() -> None:
     argv = [sys.executable, "-I", "-S", "-c", "pass"]
     child = launcher.Child("worker 0", lambda _n: subprocess.Popen(argv), False)
@@ -256,8 +261,9 @@ class Run:
 
 
 @pytest.fixture
+@starts_processes
 def runs(tmp_path: Path) -> Iterator[list[Run]]:
-    """The runs a test starts (stopped afterwards)."""
+    """The `nsres run` processes a test starts (stopped afterwards)."""
     started: list[Run] = []
     yield started
     for run in started:
@@ -265,6 +271,7 @@ def runs(tmp_path: Path) -> Iterator[list[Run]]:
 
 
 @pytest.fixture(scope="module")
+@starts_processes
 def undisturbed(tmp_path_factory: pytest.TempPathFactory) -> list[dict[str, str]]:
     """The deterministic metrics of an undisturbed `nsres run` of the same budget."""
     run = Run(tmp_path_factory.mktemp("undisturbed"), "calm", "--generations", str(GENERATIONS))

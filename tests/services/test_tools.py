@@ -28,13 +28,14 @@ from common.algorithm.noise import NoiseTable
 from common.algorithm.tasks import Task
 from common.analysis import runs as analysis
 from common.analysis import sweeps
-from common.config import Config, load_config
+from common.config import load_config
 from common.episodes.rollout import Evaluator
 from common.episodes.setup import reference_batch
-from common.local import run_local
-from common.storage.checkpoint import load_checkpoint, save_checkpoint
+from common.storage.checkpoint import load_checkpoint
 from common.storage.runfiles import RunFiles
 from services import cli
+from tests.support.runs import fake_run, local_run
+from tests.support.tiers import starts_processes
 
 CARTPOLE = [
     "env.id=CartPole-v1",
@@ -78,22 +79,6 @@ def sweep_argv(out: Path, *extra: str) -> list[str]:
     ]
 
 
-def local_run(config: Config) -> Path:
-    """Run config in-process and write its run folder as the master does."""
-    files = RunFiles(Path(config.run.out_dir) / config.run.run_id)
-    files.create(config)
-
-    def record(state, metrics: dict) -> None:
-        files.append_metrics(metrics)
-        save_checkpoint(files.latest, state, {"run": config.run.run_id})
-        if metrics["eval_return"] >= state.best_return or not files.best.exists():
-            extra = {"parent": metrics["parent"], "eval_return": metrics["eval_return"]}
-            save_checkpoint(files.best, state, extra)
-
-    run_local(config, record)
-    return files.root
-
-
 def read_csv(path: Path) -> list[dict[str, str]]:
     """Rows of a CSV file, read without nsres code."""
     with open(path, newline="") as f:
@@ -105,20 +90,6 @@ def column(path: Path, name: str) -> list[float]:
     return [float(r[name]) for r in read_csv(path / "metrics.csv")]
 
 
-def fake_run(
-    root: Path, env: str, algorithm: str, kind: str, seed: int, scores: list[float]
-) -> None:
-    """A hand-made run folder: a real config.toml and a metrics.csv of these eval returns."""
-    run_id = f"{env}-{algorithm}-{kind}-s{seed}"
-    fields = {"env.id": env, "strategy.algorithm": algorithm, "novelty.kind": kind}
-    fields |= {"run.seed": seed, "run.run_id": run_id, "run.out_dir": str(root)}
-    files = RunFiles(root / run_id)
-    files.create(load_config("quickstart", fields))
-    with open(files.metrics_path, "w", newline="") as f:
-        rows = [[g, v, 5.0 - g, 1.0 + g % 2] for g, v in enumerate(scores)]
-        csv.writer(f).writerows([["generation", "eval_return", "knn_mean", "lid_mean"], *rows])
-
-
 def nsres(capsys: pytest.CaptureFixture[str], *argv: str) -> tuple[int, str, str]:
     """Run an nsres command in this process: (exit code, stdout, stderr)."""
     capsys.readouterr()
@@ -128,6 +99,7 @@ def nsres(capsys: pytest.CaptureFixture[str], *argv: str) -> tuple[int, str, str
 
 
 @pytest.fixture(scope="module")
+@starts_processes
 def runs(tmp_path_factory: pytest.TempPathFactory) -> dict[str, object]:
     """The module's tiny real runs: KNN sweep (real processes), LID local, Frostbite local."""
     root = tmp_path_factory.mktemp("tools")

@@ -13,12 +13,12 @@ import re
 import signal
 import time
 
-import numpy as np
 import pytest
 
 from common import wire
 from common.bus import MasterBus
-from tests.services.conftest import Cluster, deterministic, wait_for
+from tests.support.cluster import Cluster, assert_matches_reference, deterministic
+from tests.support.waiting import wait_for
 
 pytestmark = [pytest.mark.process]
 
@@ -46,14 +46,6 @@ def run_to_the_end(cluster: Cluster) -> None:
     cluster.archive()
     cluster.master()
     assert cluster.wait_exit("master") == 0, cluster.log("master")
-
-
-def assert_matches_reference(cluster: Cluster, reference_runs) -> None:
-    """Same metrics (timings aside) and the same final θ as the in-process run."""
-    rows, thetas = reference_runs(cluster.config)
-    assert deterministic(cluster.metrics()) == rows
-    for ours, theirs in zip(cluster.final_thetas(), thetas, strict=True):
-        np.testing.assert_array_equal(ours, theirs)
 
 
 def test_a_following_worker_serves_run_after_run_and_skips_a_finished_one(

@@ -1,4 +1,4 @@
-"""A worker that lies, for the verification tests: ``python -m tests.services._liar ARGS``.
+"""A worker that lies, for the verification tests: ``python -m tests.support.liar ARGS``.
 
 It is the real ``nsres worker`` (ARGS are its options) with one change: every episode it
 plays reports a return 1000 higher than the one it played, with the true length and BC, as

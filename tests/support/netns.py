@@ -20,7 +20,9 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import pytest
-from _sec_helpers import Procs, wait_for
+
+from tests.support.processes import ProcessGroup
+from tests.support.waiting import wait_for
 
 
 @dataclass(frozen=True)
@@ -133,7 +135,7 @@ def in_namespace(pid: int, ns: str) -> bool:
         return False
 
 
-def start_in(procs: Procs, name: str, ns: str, argv: Sequence[str]) -> None:
+def start_in(procs: ProcessGroup, name: str, ns: str, argv: Sequence[str]) -> None:
     """Start ``argv`` as ``name`` inside namespace ``ns``; return once it lives there."""
     proc = procs.start(name, ["ip", "netns", "exec", ns, *argv])
     wait_for(lambda: in_namespace(proc.pid, ns), 10, f"{name} to enter {ns}")
