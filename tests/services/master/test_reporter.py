@@ -15,6 +15,7 @@ from services.master.reporter import (
     Progress,
     Stopwatch,
     best_so_far,
+    summary,
 )
 
 
@@ -108,3 +109,15 @@ def test_a_disabled_bar_refreshes_at_most_twice_a_second() -> None:
     assert bar.due() and not bar.due()
     bar.show(done=2, steps=100, workers=3)
     bar.close()  # a disabled bar takes updates and closes without a terminal
+
+
+def test_summary_line_has_returns_eval_novelty_and_archive() -> None:
+    metrics = {
+        "generation": 4, "parent": 1, "return_max": 30.0, "return_mean": 12.5,
+        "eval_return": 20.0, "best_eval_return": 25.0, "knn_mean": 3.5, "lid_mean": 1.25,
+        "archive_size": 8, "episodes": 10, "timesteps": 200, "wall_s": 2.0,
+    }  # fmt: skip
+    line = summary(metrics)
+    for part in ("gen   4", "return max 30.0 mean 12.5", "eval 20.0 (best 25.0)", "knn 3.5",
+                 "lid 1.25", "archive 8", "100 steps/s"):  # fmt: skip
+        assert part in line

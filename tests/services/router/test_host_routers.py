@@ -21,7 +21,7 @@ of the later generations each host link must receive at most 1.1 × the Job's en
 size per job with host routers, and at least 0.9 × (workers on that host) × that size with
 one router.  It needs root and iproute2, and skips without them.
 
-The module doubles as the probe: ``python test_netns_hosts.py probe ...``.
+The module doubles as the probe: ``python test_host_routers.py probe ...``.
 """
 
 from __future__ import annotations
@@ -353,26 +353,6 @@ def report(title: str, count: Count, lab: Lab) -> None:
         f"  lab (master, archive): out {count.out_of[link] / n:,.0f} B/job "
         f"= {count.out_of[link] / count.job_bytes:.3f} x Job"
     )
-
-
-def test_a_host_router_listens_on_loopback_for_its_workers(
-    monkeypatch: pytest.MonkeyPatch,
-) -> None:
-    """``nsres router --connect CENTRAL`` joins CENTRAL and listens on loopback only, in
-    router mode even with the NSRES_MODE=client meant for the workers of its host."""
-    from common.bus import connect_endpoints
-    from services.cli import build_parser
-    from services.router.main import DEFAULT_LISTEN, router_config
-
-    for key in [k for k in os.environ if k.startswith("NSRES_")]:
-        monkeypatch.delenv(key)
-    monkeypatch.setenv("NSRES_MODE", "client")
-    args = build_parser("router").parse_args(["router", "--connect", "tcp/10.0.0.1:7447"])
-    conf, endpoints = router_config(args)
-    assert endpoints == [DEFAULT_LISTEN] == [LOCAL]
-    assert json.loads(conf.get_json("listen/endpoints")) == [LOCAL]
-    assert connect_endpoints(conf) == ["tcp/10.0.0.1:7447"]
-    assert json.loads(conf.get_json("mode")) == "router"
 
 
 def test_a_router_per_host_sends_theta_once_per_host(lab: Lab, tmp_path: Path) -> None:

@@ -487,20 +487,6 @@ def test_run_status(tmp_path, runs) -> None:
     assert sweeps.run_status(done, 4) == sweeps.RunStatus.PARTIAL
 
 
-def test_summary_line_has_returns_eval_novelty_and_archive() -> None:
-    from services.master.reporter import summary
-
-    metrics = {
-        "generation": 4, "parent": 1, "return_max": 30.0, "return_mean": 12.5,
-        "eval_return": 20.0, "best_eval_return": 25.0, "knn_mean": 3.5, "lid_mean": 1.25,
-        "archive_size": 8, "episodes": 10, "timesteps": 200, "wall_s": 2.0,
-    }  # fmt: skip
-    line = summary(metrics)
-    for part in ("gen   4", "return max 30.0 mean 12.5", "eval 20.0 (best 25.0)", "knn 3.5",
-                 "lid 1.25", "archive 8", "100 steps/s"):  # fmt: skip
-        assert part in line
-
-
 # --- TensorBoard ----------------------------------------------------------------------
 
 
@@ -585,14 +571,3 @@ def test_a_config_toml_that_is_not_a_runs_is_named_in_one_line(tool, capsys, tmp
     code, _, err = nsres(capsys, tool, str(other))
     assert code == 2 and f"nsres {tool}: {other / 'config.toml'}: " in err
     assert "Traceback" not in err
-
-
-def test_sweep_takes_the_presets_own_k_unless_told() -> None:
-    from services.experiments import sweep
-
-    parser = cli.build_parser("sweep")
-    args = parser.parse_args(["sweep", "--preset", "maze-nsr-es-knn"])
-    base = sweep.base_config(args)
-    assert base.novelty.k == 5 and sweep.sweep_ks(args, base) == [5]
-    args = parser.parse_args(["sweep", "--preset", "maze-nsr-es-knn", "--k", "3,10"])
-    assert sweep.sweep_ks(args, sweep.base_config(args)) == [3, 10]

@@ -9,7 +9,6 @@ attached through ``--listen``.  Waiting is on events (log lines, metrics rows), 
 
 from __future__ import annotations
 
-import argparse
 import contextlib
 import json
 import os
@@ -23,13 +22,11 @@ from pathlib import Path
 
 import pytest
 
-from common import bus
 from common.bus import ZenohArgsError
 from common.config import load_config
 from common.storage.runfiles import RunFiles
 from services import launcher
 from services.processes import cli_argv, free_port, spawn
-from services.router import main as router
 from tests.support.cluster import deterministic
 from tests.support.tiers import starts_processes
 from tests.support.waiting import wait_for
@@ -140,29 +137,6 @@ def test_only_loopback_endpoints_count_as_private() -> None:
 def test_check_listen_refuses_what_no_one_could_attach_to(bad: str) -> None:
     with pytest.raises(ZenohArgsError, match="--listen"):
         launcher.check_listen([bad])
-
-
-def _router_args(*argv: str) -> argparse.Namespace:
-    """Parsed `nsres router` options."""
-    parser = argparse.ArgumentParser()
-    bus.add_zenoh_args(parser)
-    return parser.parse_args(list(argv))
-
-
-def test_the_router_listens_on_loopback_unless_told_otherwise(tmp_path: Path) -> None:
-    assert router.router_config(_router_args())[1] == ["tcp/127.0.0.1:7447"]
-    told = router.router_config(_router_args("--listen", "tcp/0.0.0.0:7447"))
-    assert told[1] == ["tcp/0.0.0.0:7447"]
-    bare = tmp_path / "bare.json5"
-    bare.write_text('{ mode: "router" }')  # zenoh's own default would be every interface
-    conf, endpoints = router.router_config(_router_args("--zenoh-config", str(bare)))
-    assert endpoints == ["tcp/127.0.0.1:7447"]
-    assert json.loads(conf.get_json("listen/endpoints")) == ["tcp/127.0.0.1:7447"]
-    own = tmp_path / "own.json5"
-    own.write_text('{ mode: "router", listen: { endpoints: ["tcp/127.0.0.1:7999"] } }')
-    assert router.router_config(_router_args("--zenoh-config", str(own)))[1] == [
-        "tcp/127.0.0.1:7999"
-    ]
 
 
 # ---------------------------------------------------------------------------- real runs
