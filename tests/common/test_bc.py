@@ -15,6 +15,7 @@ from common.episodes.bc import EnvBehaviour, FinalObservation, RamFinal, RamSequ
 from common.episodes.envs import AtariEnv, GymEnv
 from common.episodes.rollout import Evaluator
 from common.episodes.setup import initial_thetas
+from common.threads import one_torch_thread
 
 TASK = Task(0, 321, -1, 2024)
 SIGMA = 0.02
@@ -33,15 +34,20 @@ def frostbite_runs(frostbite_config, frostbite_ref_batch):
 
 
 def replay(evaluator: Evaluator, theta: np.ndarray, task: Task, limit: int, sigma: float = SIGMA):
-    """The episode again by hand: every RAM (Atari) and observation after each agent step."""
+    """The episode again by hand: every RAM (Atari) and observation after each agent step.
+
+    On one torch thread, as the Evaluator plays: split over threads, the per-step forward
+    pass of the plain module only waits on itself (common/threads.py).
+    """
     evaluator.policy.load(evaluator.perturbed(theta, task, sigma))
     env = evaluator.env
     obs = env.reset(task.episode_seed)
     rams, observations, done = [], [], False
-    while not done and len(observations) < limit:
-        obs, _, done = env.step(evaluator.policy.act(obs))
-        rams.append(env.ram.copy() if isinstance(env, AtariEnv) else None)
-        observations.append(obs.copy())
+    with one_torch_thread():
+        while not done and len(observations) < limit:
+            obs, _, done = env.step(evaluator.policy.act(obs))
+            rams.append(env.ram.copy() if isinstance(env, AtariEnv) else None)
+            observations.append(obs.copy())
     return np.array(rams), np.array(observations)
 
 

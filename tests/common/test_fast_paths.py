@@ -100,7 +100,7 @@ def test_fast_logits_are_the_module_logits_up_to_rounding(fast, frostbite_config
     obs = env.reset(8)
     forward.reset(obs)
     for step in range(40):
-        with torch.inference_mode():
+        with torch.inference_mode(), one_torch_thread():  # as an episode runs the module
             reference = fast.policy.net(torch.from_numpy(obs).unsqueeze(0))[0].numpy()
         scale = np.abs(reference).max() + 1.0
         np.testing.assert_allclose(forward.logits(), reference, rtol=0, atol=1e-4 * scale)

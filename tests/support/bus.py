@@ -20,6 +20,22 @@ def config(*argv: str) -> zenoh.Config:
     return bus.zenoh_config_from_args(parser.parse_args(list(argv)))
 
 
+@contextlib.contextmanager
+def loopback_router() -> Iterator[str]:
+    """A zenoh router in this process (threads, no process) on a free loopback port; yields
+    its endpoint.
+
+    It is the router :func:`services.processes.router` opens (``bus.zenoh_config`` in router
+    mode, multicast scouting off), but it does not wait zenoh's scouting delay (500 ms)
+    before it serves: on loopback there is nothing to scout for, and the fast tier opens one
+    for many tests.
+    """
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    conf = bus.zenoh_config("router", listen=[endpoint], settings={"scouting/delay": 0})
+    with zenoh.open(conf):
+        yield endpoint
+
+
 def client_session(endpoint: str) -> zenoh.Session:
     """A client session of this test on the router at ``endpoint``."""
     return bus.open_session(bus.zenoh_config("client", [endpoint]), "test")

@@ -19,9 +19,8 @@ import zenoh
 
 from common import wire
 from common.config import Config
-from services.processes import router
 from tests.support.budgets import tiny_config
-from tests.support.bus import linked_sessions
+from tests.support.bus import linked_sessions, loopback_router
 from tests.support.cluster import Cluster, Reference, reference_run
 from tests.support.tiers import starts_processes
 
@@ -35,8 +34,8 @@ def sessions() -> Iterator[tuple[zenoh.Session, zenoh.Session]]:
 
 @pytest.fixture
 def router_endpoint() -> Iterator[str]:
-    """The loopback endpoint of a zenoh router in this process."""
-    with router() as endpoint:
+    """The loopback endpoint of a zenoh router in this process (threads, no process)."""
+    with loopback_router() as endpoint:
         yield endpoint
 
 

@@ -193,7 +193,8 @@ def test_the_master_waits_for_every_live_replica(router_endpoint: str) -> None:
         deadline = time.monotonic() + 10
         while len(master.archive_replicas(2.0)) > 1 and time.monotonic() < deadline:
             time.sleep(0.05)
-        assert isinstance(master.add_to_archive(add(1, bcs[1]), 5.0), wire.ArchiveAck)
+        # 2 s, not 5: a query to every replica waits its whole timeout once one has left
+        assert isinstance(master.add_to_archive(add(1, bcs[1]), 2.0), wire.ArchiveAck)
         assert len(fast.service.archive) == 2
     finally:
         fast.close()

@@ -29,7 +29,8 @@ def health(endpoint: str, *argv: str) -> tuple[bool, str]:
 
 
 def test_router_unreachable_is_unhealthy() -> None:
-    healthy, reason = health(f"tcp/127.0.0.1:{free_port()}", "--role", "router")
+    nowhere = f"tcp/127.0.0.1:{free_port()}"
+    healthy, reason = health(nowhere, "--role", "router", "--timeout", "0.5")  # the last wins
     assert not healthy and "unreachable" in reason
 
 
