@@ -379,7 +379,7 @@ def zero_bc(rows: int, width: int = 1024) -> dict:
 def novelty_payload(run: str, bcs: list) -> bytes:
     """A NoveltyQuery's bytes carrying the given (raw, unchecked) BC maps."""
     body = {"v": wire.SCHEMA_VERSION, "type": "NoveltyQuery", "run": run, "version": 0,
-            "k": 1, "bcs": bcs, "exclude": None}  # fmt: skip
+            "k": 1, "bcs": bcs, "exclude": None, "lid_clip": True}  # fmt: skip
     return msgpack.packb(body, use_bin_type=True)
 
 
@@ -413,7 +413,9 @@ def test_bombs_expanding_msgpack_and_abandoned_queries_leave_the_archive_serving
         for payload in (novelty_payload(run, [zero_bc(100_000)]), bomb):
             (reply,) = attacker.ask(wire.novelty_key(run), payload, 30.0)
             assert isinstance(reply, wire.Error) and "MAX_INFLATE" in reply.reason, reply
-        nested = msgpack.packb({"v": 1, "type": "NoveltyQuery", "bcs": [[[]] * 100_000] * 160})
+        nested = msgpack.packb(
+            {"v": wire.SCHEMA_VERSION, "type": "NoveltyQuery", "bcs": [[[]] * 100_000] * 160}
+        )
         (reply,) = attacker.ask(wire.novelty_key(run), nested, 30.0)
         assert isinstance(reply, wire.Error) and "MAX_CONTAINERS" in reply.reason, reply
         grown = peak_mb(archive) - before
