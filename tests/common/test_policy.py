@@ -13,6 +13,7 @@ from torch import nn
 from common.episodes.envs import AtariEnv
 from common.episodes.policy import AtariNet, MlpNet, Policy, VirtualBatchNorm
 from common.episodes.setup import num_params
+from common.threads import one_torch_thread
 
 FROSTBITE_ACTIONS = 18
 
@@ -184,12 +185,13 @@ def test_vbn_statistics_do_not_change_during_an_episode(cnn_policy: Policy) -> N
     env = AtariEnv("frostbite")
     obs = env.reset(0)
     actions = []
-    for _ in range(60):
-        action = cnn_policy.act(obs)
-        actions.append(action)
-        obs, _, done = env.step(action)
-        if done:
-            break
+    with one_torch_thread():  # as an episode runs the module (common/threads.py)
+        for _ in range(60):
+            action = cnn_policy.act(obs)
+            actions.append(action)
+            obs, _, done = env.step(action)
+            if done:
+                break
     assert all(isinstance(a, int) and 0 <= a < FROSTBITE_ACTIONS for a in actions)
     for (m0, v0), (m1, v1) in zip(before, vbn_buffers(cnn_policy), strict=True):
         np.testing.assert_array_equal(m0, m1)
