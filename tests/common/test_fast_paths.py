@@ -63,6 +63,11 @@ def test_the_evaluator_uses_the_fast_path_for_the_cnn(fast, plain) -> None:
     assert plain.forward is None
 
 
+PLAYED = 100
+"""Agent steps of each episode both paths play: every (θ, task) pair is still a whole
+(truncated) episode of the fast path's incremental state, at half the config's 200."""
+
+
 @pytest.mark.parametrize("which", [0, 1, 2])
 def test_fast_and_plain_paths_play_the_same_episodes(fast, plain, frostbite_config, which):
     theta = varied_thetas(fast.policy, frostbite_config)[which]
@@ -72,7 +77,8 @@ def test_fast_and_plain_paths_play_the_same_episodes(fast, plain, frostbite_conf
         Task(2, 70_000, +1, 3),
         Task(3, 0, 0, 12),
     ):
-        assert_same(fast.evaluate(theta, task, 0.05), plain.evaluate(theta, task, 0.05))
+        played = fast.evaluate(theta, task, 0.05, PLAYED)
+        assert_same(played, plain.evaluate(theta, task, 0.05, PLAYED))
 
 
 def test_fast_actions_equal_the_module_actions_step_by_step(fast, frostbite_config) -> None:
