@@ -20,15 +20,18 @@ def config(*argv: str) -> zenoh.Config:
     return bus.zenoh_config_from_args(parser.parse_args(list(argv)))
 
 
+NO_SCOUTING_WAIT = ("--cfg", "scouting/delay:0")
+"""Zenoh waits its scouting delay (500 ms) in some session opens, for peers to scout; on
+loopback with multicast off there are none, and the fast tier opens many sessions."""
+
+
 @contextlib.contextmanager
 def loopback_router() -> Iterator[str]:
     """A zenoh router in this process (threads, no process) on a free loopback port; yields
     its endpoint.
 
     It is the router :func:`services.processes.router` opens (``bus.zenoh_config`` in router
-    mode, multicast scouting off), but it does not wait zenoh's scouting delay (500 ms)
-    before it serves: on loopback there is nothing to scout for, and the fast tier opens one
-    for many tests.
+    mode, multicast scouting off) without zenoh's scouting wait (:data:`NO_SCOUTING_WAIT`).
     """
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     conf = bus.zenoh_config("router", listen=[endpoint], settings={"scouting/delay": 0})
@@ -43,10 +46,12 @@ def client_session(endpoint: str) -> zenoh.Session:
 
 @contextlib.contextmanager
 def linked_sessions() -> Iterator[tuple[zenoh.Session, zenoh.Session]]:
-    """(listener, connector): two peer sessions linked over loopback TCP, both closed on
-    the way out whatever happened."""
+    """(listener, connector): two peer sessions linked over loopback TCP, as the commands
+    build them (without the scouting wait), both closed on the way out whatever happened."""
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     with contextlib.ExitStack() as opened:
-        a = opened.enter_context(bus.open_session(config("--listen", endpoint), "a"))
-        b = opened.enter_context(bus.open_session(config("--connect", endpoint), "b"))
+        listen = config("--listen", endpoint, *NO_SCOUTING_WAIT)
+        connect = config("--connect", endpoint, *NO_SCOUTING_WAIT)
+        a = opened.enter_context(bus.open_session(listen, "a"))
+        b = opened.enter_context(bus.open_session(connect, "b"))
         yield a, b
