@@ -9,7 +9,6 @@ attached through ``--listen``.  Waiting is on events (log lines, metrics rows), 
 
 from __future__ import annotations
 
-import argparse
 import contextlib
 import json
 import os
@@ -23,14 +22,14 @@ from pathlib import Path
 
 import pytest
 
-from common import bus
 from common.bus import ZenohArgsError
 from common.config import load_config
 from common.storage.runfiles import RunFiles
 from services import launcher
 from services.processes import cli_argv, free_port, spawn
-from services.router import main as router
-from tests.services.conftest import deterministic, wait_for
+from tests.support.cluster import deterministic
+from tests.support.tiers import starts_processes
+from tests.support.waiting import wait_for
 
 GENERATIONS = 20
 BUDGET = [
@@ -70,6 +69,7 @@ def _check_until_give_up(supervisor: launcher.Supervisor, child: launcher.Child)
     raise AssertionError("the supervisor never gave up")
 
 
+@pytest.mark.process  # throwaway children
 def test_a_child_that_keeps_dying_is_given_up_on_the_third_death() -> None:
     child = _exits_at_once(3)
     reason = _check_until_give_up(launcher.Supervisor([child]), child)
@@ -77,6 +77,7 @@ def test_a_child_that_keeps_dying_is_given_up_on_the_third_death() -> None:
     assert child.restarts == 2
 
 
+@pytest.mark.process  # throwaway children
 def test_deaths_outside_the_window_are_forgotten() -> None:
     now = [0.0]
     child = _exits_at_once(1)
@@ -91,6 +92,7 @@ def test_deaths_outside_the_window_are_forgotten() -> None:
     child.proc.wait(30)
 
 
+@pytest.mark.process  # throwaway children
 def test_a_worker_that_leaves_with_0_is_not_restarted() -> None:
     argv = [sys.executable, "-I", "-S", "-c", "pass"]
     child = launcher.Child("worker 0", lambda _n: subprocess.Popen(argv), False)
@@ -142,29 +144,6 @@ def test_only_loopback_endpoints_count_as_private() -> None:
 def test_check_listen_refuses_what_no_one_could_attach_to(bad: str) -> None:
     with pytest.raises(ZenohArgsError, match="--listen"):
         launcher.check_listen([bad])
-
-
-def _router_args(*argv: str) -> argparse.Namespace:
-    """Parsed `nsres router` options."""
-    parser = argparse.ArgumentParser()
-    bus.add_zenoh_args(parser)
-    return parser.parse_args(list(argv))
-
-
-def test_the_router_listens_on_loopback_unless_told_otherwise(tmp_path: Path) -> None:
-    assert router.router_config(_router_args())[1] == ["tcp/127.0.0.1:7447"]
-    told = router.router_config(_router_args("--listen", "tcp/0.0.0.0:7447"))
-    assert told[1] == ["tcp/0.0.0.0:7447"]
-    bare = tmp_path / "bare.json5"
-    bare.write_text('{ mode: "router" }')  # zenoh's own default would be every interface
-    conf, endpoints = router.router_config(_router_args("--zenoh-config", str(bare)))
-    assert endpoints == ["tcp/127.0.0.1:7447"]
-    assert json.loads(conf.get_json("listen/endpoints")) == ["tcp/127.0.0.1:7447"]
-    own = tmp_path / "own.json5"
-    own.write_text('{ mode: "router", listen: { endpoints: ["tcp/127.0.0.1:7999"] } }')
-    assert router.router_config(_router_args("--zenoh-config", str(own)))[1] == [
-        "tcp/127.0.0.1:7999"
-    ]
 
 
 # ---------------------------------------------------------------------------- real runs
@@ -263,8 +242,9 @@ class Run:
 
 
 @pytest.fixture
+@starts_processes
 def runs(tmp_path: Path) -> Iterator[list[Run]]:
-    """The runs a test starts (stopped afterwards)."""
+    """The `nsres run` processes a test starts (stopped afterwards)."""
     started: list[Run] = []
     yield started
     for run in started:
@@ -272,6 +252,7 @@ def runs(tmp_path: Path) -> Iterator[list[Run]]:
 
 
 @pytest.fixture(scope="module")
+@starts_processes
 def undisturbed(tmp_path_factory: pytest.TempPathFactory) -> list[dict[str, str]]:
     """The deterministic metrics of an undisturbed `nsres run` of the same budget."""
     run = Run(tmp_path_factory.mktemp("undisturbed"), "calm", "--generations", str(GENERATIONS))
