@@ -22,6 +22,12 @@ def configure(parser: argparse.ArgumentParser) -> None:
         help="seconds a worker may hold a task before it goes to another (default: %(default)s)",
     )
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    parser.add_argument(
+        "--banned-wait",
+        default="300",
+        help="seconds the run waits for an honest worker once every live worker has been"
+        " banned for lying, before it ends with an error (default: %(default)s)",
+    )
 
 
 def run(args: argparse.Namespace) -> int:
@@ -36,6 +42,7 @@ def run(args: argparse.Namespace) -> int:
         lease_s=positive_seconds(args.lease, "--lease"),
         progress=not args.no_progress,
         tensorboard=args.tensorboard,
+        no_eligible_s=positive_seconds(args.banned_wait, "--banned-wait"),
     )
     if settings.tensorboard:
         require_tensorboard()

@@ -468,3 +468,40 @@ def test_verification_of_every_task_by_honest_workers_changes_nothing(
     assert all(int(r["verify_mismatches"]) == 0 for r in rows)
     assert "wrong result" not in cluster.log("master")
     assert_matches_reference(cluster, reference_runs)
+
+
+def test_colluding_liars_pass_a_second_worker_but_not_the_masters_replays(
+    cluster_factory,
+) -> None:
+    # Two logins telling the same lie check each other's tasks and agree: with only
+    # verify_fraction they passed f = 1 with 0 mismatches. The master's own replays
+    # (verify_trusted) catch them; with no honest worker left the run ends, saying why.
+    cluster = cluster_factory(
+        "colluders", **CARTPOLE, **{"run.verify_fraction": 1.0, "run.verify_trusted": 0.5}
+    )
+    cluster.archive()
+    for name in ("liar-1", "liar-2"):
+        start_module(cluster, name, "tests.support.liar", "--worker-id", name)
+    cluster.master("--banned-wait", "3")
+    assert cluster.wait_exit("master") == 1, cluster.log("master")[-3000:]
+    log = cluster.log("master")
+    assert "worker liar-1 gave a wrong result" in log and "worker liar-2 gave a wrong result" in log
+    assert "no eligible worker: every live worker (liar-1, liar-2) was banned for lying" in log
+    assert "continue the run with --resume" in log and "Traceback" not in log
+
+
+def test_colluding_liars_beside_an_honest_worker_leave_the_results_honest(
+    cluster_factory, reference_runs
+) -> None:
+    cluster = cluster_factory(
+        "colluders-honest", **CARTPOLE, **{"run.verify_fraction": 1.0, "run.verify_trusted": 1.0}
+    )
+    cluster.archive()
+    for name in ("liar-1", "liar-2"):
+        start_module(cluster, name, "tests.support.liar", "--worker-id", name)
+    cluster.worker("honest")
+    cluster.master()
+    assert cluster.wait_exit("master") == 0, cluster.log("master")[-3000:]
+    assert "gave a wrong result" in cluster.log("master")
+    assert sum(int(r["verify_mismatches"]) for r in cluster.metrics()) >= 2
+    assert_matches_reference(cluster, reference_runs)
