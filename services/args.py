@@ -205,35 +205,48 @@ RESUMABLE = ("preset", "run.generations", "run.out_dir", "run.run_id")
 def resumed_config(args: argparse.Namespace) -> Config:
     """The config.toml of the run that --resume continues, with more generations if asked.
 
-    Any other change is refused in one line: a resumed run keeps the config it started with.
+    The run is --config's, or --run-id's under --out-dir, or the one the --preset line names
+    (the same command again with --resume). Any other change is refused in one line: a
+    resumed run keeps the config it started with.
     """
-    if args.config:
-        path = Path(args.config)
-    elif args.run_id:
-        path = Path(args.out_dir or "runs") / args.run_id / "config.toml"
-    else:
-        raise ConfigError(
-            "--resume needs --run-id (the run to continue) or --config runs/<id>/config.toml"
-        )
+    fresh = load_config(args.preset, _overrides(args)) if args.preset else None
+    path = _resumed_path(args, fresh)
     if not path.is_file():
         raise ConfigError(
             f"--resume: no run at {path.parent} (no config.toml); check --run-id and --out-dir,"
             " or start a new run without --resume"
         )
-    if args.preset:
-        raise ConfigError(f"--resume continues {path}; --preset cannot change it")
-
     stored = RunFiles(path.parent).load_config()
-    changed = stored.replace(**_overrides(args))
-    difference = config_difference(stored, changed, RESUMABLE, (f"in {path}", "asked"))
+    asked = stored.replace(**_overrides(args)) if fresh is None else fresh
+    asked = asked.replace(**{"run.out_dir": stored.run.out_dir, "run.run_id": stored.run.run_id})
+    difference = config_difference(stored, asked, RESUMABLE, (f"in {path}", "asked"))
     if difference is not None:
         raise ConfigError(
             f"--resume: a resumed run keeps its config ({difference}); only run.generations"
             " may change"
         )
-    return changed.replace(
-        **{"run.out_dir": str(path.parent.parent), "run.run_id": path.parent.name}
+    return stored.replace(
+        **{
+            "run.generations": asked.run.generations,
+            "run.out_dir": str(path.parent.parent),
+            "run.run_id": path.parent.name,
+        }
     )
+
+
+def _resumed_path(args: argparse.Namespace, fresh: Config | None) -> Path:
+    """runs/<id>/config.toml of the run --resume names (see ``resumed_config``)."""
+    if args.config:
+        if fresh is not None:
+            raise ConfigError("--resume: give --config runs/<id>/config.toml or --preset, not both")
+        return Path(args.config)
+    run_id = args.run_id or (fresh.run.run_id if fresh is not None else "")
+    if not run_id:
+        raise ConfigError(
+            "--resume needs --run-id (the run to continue) or --config runs/<id>/config.toml"
+        )
+    out_dir = args.out_dir or (fresh.run.out_dir if fresh is not None else "runs")
+    return Path(out_dir) / run_id / "config.toml"
 
 
 def add_resume_options(parser: argparse.ArgumentParser) -> None:

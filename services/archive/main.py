@@ -237,6 +237,7 @@ def _discover_run(
 def _run_form(bus: ArchiveBus, stopping: threading.Event) -> wire.BcForm | None:
     """The BC form the run's spec states, waiting for its master; None if it states none."""
     finder = ObserverBus(bus.session)
+    looks = 0
     while not stopping.is_set():
         specs = finder.discover_runs(SPEC_WAIT_S, bus.run)
         if specs:
@@ -246,12 +247,17 @@ def _run_form(bus: ArchiveBus, stopping: threading.Event) -> wire.BcForm | None:
             form = wire.BcForm.parse(specs[0].bc_form)
             log.info("run %s: novelty queries must carry BCs of %s", bus.run, form.describe())
             return form
-        log.info("archive of run %s: waiting for its master's spec to serve novelty", bus.run)
+        if looks % SPEC_LOG_EVERY == 0:  # once, then once a minute: an idle wait is quiet
+            log.info("archive of run %s: waiting for its master's spec to serve novelty", bus.run)
+        looks += 1
     return None
 
 
 SPEC_WAIT_S = 2.0
 """How long one look for the run's spec waits for its master."""
+
+SPEC_LOG_EVERY = 30
+"""Looks for the spec between two "waiting" lines (30 × SPEC_WAIT_S: a minute)."""
 
 
 def _unusable_data_dir(data_dir: str) -> str | None:

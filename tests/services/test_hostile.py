@@ -403,7 +403,7 @@ def test_bombs_expanding_msgpack_and_abandoned_queries_leave_the_archive_serving
     run, attacker = cluster.config.run.run_id, Attacker(cluster)
     try:
         attacker.watch_results()
-        archive = cluster.archive()
+        archive = cluster.archive("--keep-alive")  # serving still if the run ends first
         cluster.worker("w0")
         cluster.master()
         wait_for(lambda: attacker.results, 120, "the first result")

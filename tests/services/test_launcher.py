@@ -213,7 +213,8 @@ class Run:
         def find() -> int | None:
             for pid in _descendants(self.proc.pid):
                 argv = _cmdline(pid)
-                if argv[3:4] == [command] and (not marker or marker in argv):
+                at = argv.index("services.cli") + 1 if "services.cli" in argv else len(argv)
+                if argv[at : at + 1] == [command] and (not marker or marker in argv):
                     return pid
             return None
 

@@ -4,13 +4,14 @@ this process); one real resume that takes more generations."""
 
 from __future__ import annotations
 
+import argparse
 import csv
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-from common.config import Config, load_config
+from common.config import Config, ConfigError, load_config
 from common.local import run_local
 from common.storage.archive import Archive
 from common.storage.runfiles import RunFiles
@@ -62,11 +63,35 @@ def test_resume_refuses_every_change_but_more_generations(capsys, tmp_path) -> N
     for extra, field in [
         (["--seed", "5"], "run.seed: 0 in"),
         (["--set", "strategy.sigma=0.5"], "strategy.sigma: 0.02 in"),
-        (["--preset", "frostbite-lid"], "--preset cannot change it"),
+        (["--preset", "frostbite-lid"], "a resumed run keeps its config (env.id: "),
     ]:
         code, err = nsres(capsys, *base, *extra)
         assert code == 2 and field in err, (extra, err)
         assert err.count("\n") == 1  # one line, no traceback
+
+
+def test_the_same_preset_line_again_with_resume_names_the_run(tmp_path) -> None:
+    from services.args import resolve_config
+
+    config, files = checkpointed(tmp_path)
+    preset = tmp_path / "my.toml"  # a preset file that names the run and its folder
+    preset.write_text(files.config_path.read_text())
+    args = argparse.Namespace(
+        preset=str(preset),
+        config=None,
+        overrides=[],
+        run_id=None,
+        generations=9,
+        seed=None,
+        out_dir=None,
+        resume=True,
+    )
+    resumed = resolve_config(args)
+    assert resumed.run.run_id == RUN and resumed.run.generations == 9
+    assert resumed.replace(**{"run.generations": config.run.generations}) == config
+    args.overrides = ["strategy.sigma=0.5"]
+    with pytest.raises(ConfigError, match="a resumed run keeps its config"):
+        resolve_config(args)
 
 
 def test_a_config_edited_since_the_checkpoint_is_refused_naming_the_field(capsys, tmp_path) -> None:

@@ -51,10 +51,11 @@ class Cluster(ProcessGroup):
         """The master of this cluster's config."""
         return self.service(name, "master", "--preset", str(self.preset), "--no-progress", *extra)
 
-    def archive(self, name: str = "archive") -> subprocess.Popen:
+    def archive(self, *extra: str, name: str = "archive") -> subprocess.Popen:
         """The archive service, storing under the run's out_dir."""
         run = self.config.run
-        return self.service(name, "archive", "--run", run.run_id, "--data-dir", run.out_dir)
+        args = ("--run", run.run_id, "--data-dir", run.out_dir, *extra)
+        return self.service(name, "archive", *args)
 
     def worker(self, name: str, *extra: str) -> subprocess.Popen:
         """One worker with a fixed id (its name)."""

@@ -84,10 +84,10 @@ def test_two_replicas_give_the_run_of_one_archive(cluster_factory, reference_run
     two = cluster_factory("two-replicas", **CARTPOLE)
     replica(two, "")
     replica(two, "b")
+    two.worker("two-w0")
+    two.master()  # a replica serves novelty once it has its master's spec (the run's BC form)
     serving(two, "archive")
     serving(two, "archive-b")
-    two.worker("two-w0")
-    two.master()
     assert two.wait_exit("master") == 0, two.log("master")
     spread = {name: answered(two, name) for name in ("archive", "archive-b")}
     print(f"novelty queries answered: one archive {queries}, two replicas {spread}")
@@ -136,6 +136,7 @@ def test_the_serving_replica_stopped_and_restarted_catches_up(
 ) -> None:
     cluster = cluster_factory(f"stopped-replica-{sig.name.lower()}", **CARTPOLE)
     stopped: list[str] = []
+    stalled = threading.Event()
 
     def stop(result: wire.Result) -> None:  # the replica zenoh sends novelty queries to
         if result.generation >= 1 and not stopped:
@@ -143,24 +144,28 @@ def test_the_serving_replica_stopped_and_restarted_catches_up(
             assert len(serving_now) == 1, serving_now
             stopped.append(serving_now[0])
             cluster.kill(serving_now[0], sig)
+        elif result.generation >= 2 and not stalled.is_set():  # generation 1 done without it
+            cluster.kill("w0", signal.SIGKILL)  # the only worker goes: the run waits, live
+            stalled.set()
 
     watch = ResultWatch(cluster, stop)
     try:
         replica(cluster, "")
         replica(cluster, "b")
-        serving(cluster, "archive")
-        serving(cluster, "archive-b")
         cluster.worker("w0")
         cluster.master()
+        serving(cluster, "archive")
+        serving(cluster, "archive-b")
         wait_for(lambda: stopped, 120, "a generation-1 result")
         gone = stopped[0]
         name = gone.removeprefix("archive").removeprefix("-")
-        wait_for(lambda: len(cluster.metrics()) >= 2, 60, f"generation 1 done without {gone}")
+        wait_for(stalled.is_set, 120, f"generation 1 done without {gone}, then a stall")
         replica(cluster, name, process=f"{gone}-again")
         kept = int(cluster.wait_log(f"{gone}-again", r"(\d+) BCs loaded").group(1))
         fetched, size = serving(cluster, f"{gone}-again")
         assert kept >= cluster.config.strategy.meta_population  # it reloaded its own file
         assert fetched >= 1 and kept + fetched == size  # and fetched what it missed
+        cluster.worker("w1")
         assert cluster.wait_exit("master") == 0, cluster.log("master")
     finally:
         watch.close()

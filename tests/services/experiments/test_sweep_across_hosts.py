@@ -90,12 +90,17 @@ def joins(log: str) -> list[tuple[str, float]]:
     return [(run, float(mb)) for run, mb in found]
 
 
-def rewind(run: Path) -> None:
-    """Make a finished run look interrupted: an earlier checkpoint and the rows before it."""
-    best, _ = load_checkpoint(run / "checkpoints" / "best.pt")
-    assert best.generation < 3, "this run's best checkpoint is its last: rewind another run"
-    shutil.copy(run / "checkpoints" / "best.pt", run / "checkpoints" / "latest.pt")
-    RunFiles(run).truncate_metrics(best.generation)
+def rewind(out: Path) -> str:
+    """Make a finished run look interrupted: an earlier checkpoint and the rows before it.
+    The run is the first whose best checkpoint came before its last generation; its id."""
+    for run in RUNS:
+        folder = out / run
+        best, _ = load_checkpoint(folder / "checkpoints" / "best.pt")
+        if best.generation < 3:
+            shutil.copy(folder / "checkpoints" / "best.pt", folder / "checkpoints" / "latest.pt")
+            RunFiles(folder).truncate_metrics(best.generation)
+            return run
+    raise AssertionError("every run's best checkpoint is its last: nothing to rewind")
 
 
 def test_a_sweep_across_lab_machines_equals_the_sweep_on_one_machine(
@@ -147,12 +152,12 @@ def test_a_sweep_across_lab_machines_equals_the_sweep_on_one_machine(
         assert joined == set(RUNS), joined
 
         before = {run: deterministic(metrics(lab_out, run)) for run in RUNS}
-        rewind(lab_out / RUNS[1])
+        rewound = rewind(lab_out)
         lab_sweep("sweep-again")
         assert procs.wait_exit("sweep-again", 120) == 0, procs.tails()
-        assert statuses(lab_out) == ["done", "resumed", "done", "done"]
+        assert statuses(lab_out) == ["resumed" if r == rewound else "done" for r in RUNS]
         assert {run: deterministic(metrics(lab_out, run)) for run in RUNS} == before
-        wait_for(lambda: any(joins(procs.log(w))[-1][0] == RUNS[1] for w in workers), 10,
+        wait_for(lambda: any(joins(procs.log(w))[-1][0] == rewound for w in workers), 10,
                  "a following worker to have rejoined the resumed run")  # fmt: skip
     finally:
         procs.stop_all()

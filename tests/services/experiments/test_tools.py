@@ -13,6 +13,7 @@ import csv
 import io
 import json
 import math
+import re
 import shutil
 import statistics
 import sys
@@ -440,17 +441,20 @@ def test_replay_refuses_runs_without_a_screen(runs, capsys) -> None:
     assert code == 2 and "not an Atari game" in stderr
 
 
-def test_replay_and_eval_refuse_what_is_not_a_run_or_a_checkpoint(runs, tmp_path) -> None:
+def test_replay_and_eval_refuse_what_is_not_a_run_or_a_checkpoint(runs, tmp_path, capsys) -> None:
     garbage = tmp_path / "ckpt.bin"
     garbage.write_text("garbage")
     for tool in ("replay", "eval"):
-        with pytest.raises(SystemExit, match=rf"^nsres {tool}: .*ckpt.bin: not a run folder"):
+        with pytest.raises(SystemExit) as refused:
             cli.main([tool, str(garbage)])
+        assert refused.value.code == 2  # a usage error, as for plot and report
+        assert re.match(rf"^nsres {tool}: .*ckpt.bin: not a run folder", capsys.readouterr().err)
     with pytest.raises(SystemExit) as refused:
         cli.main(["eval", str(runs["knn"][0]), "--checkpoint", str(garbage)])
-    message = str(refused.value)
+    assert refused.value.code == 2
+    message = capsys.readouterr().err
     assert "is damaged or not a checkpoint: torch.load (weights_only) refused" in message
-    assert "\n" not in message
+    assert message.count("\n") == 1  # one line
 
 
 # --- analysis details -----------------------------------------------------------------
@@ -519,18 +523,24 @@ def test_tensorboard_scalars_equal_the_metrics(runs) -> None:
 
 
 def test_sweep_again_skips_finished_runs_and_resumes_an_interrupted_one(runs, capsys) -> None:
-    finished, rewound = runs["knn"]
+    # An interrupted run: the checkpoint of an earlier generation and only the rows before it.
+    # Its best.pt is that checkpoint, so the rewound seed is one whose best came before the end.
+    bests = {p: load_checkpoint(p / "checkpoints" / "best.pt")[0] for p in runs["knn"]}
+    early = [p for p in runs["knn"] if bests[p].generation < 3]
+    assert early, "both seeds' best checkpoints are their last: pick other seeds"
+    rewound = early[-1]
+    (finished,) = [p for p in runs["knn"] if p != rewound]
+    best = bests[rewound]
     before = {p: (p / "metrics.csv").read_bytes() for p in runs["knn"]}
     mtime = (finished / "metrics.csv").stat().st_mtime_ns
-    # An interrupted run: the checkpoint of an earlier generation and only the rows before it.
-    best, _ = load_checkpoint(rewound / "checkpoints" / "best.pt")
-    assert best.generation < 3, "this seed's best checkpoint is its last: pick another seed"
     shutil.copy(rewound / "checkpoints" / "best.pt", rewound / "checkpoints" / "latest.pt")
     RunFiles(rewound).truncate_metrics(best.generation)
     code, _, _ = nsres(capsys, *sweep_argv(runs["sweep"]))
     assert code == 0
     summary = read_csv(runs["sweep"] / "cp-knn-sweep.csv")
-    assert [r["status"] for r in summary] == ["done", "resumed"]
+    assert [r["status"] for r in summary] == [
+        "done" if p == finished else "resumed" for p in runs["knn"]
+    ]
     assert (finished / "metrics.csv").read_bytes() == before[finished]
     assert (finished / "metrics.csv").stat().st_mtime_ns == mtime
 
