@@ -11,6 +11,7 @@ import pytest
 from services.cli import COMMANDS, build_parser
 
 ROOT = Path(__file__).resolve().parents[1]
+README = ROOT / "README.md"
 DOCS = sorted(
     [ROOT / "README.md", ROOT / "CONTRIBUTING.md", *(ROOT / "docs").rglob("*.md"),
      *(ROOT / "deploy").rglob("*.md")]
@@ -122,3 +123,16 @@ def test_every_relative_link_and_anchor_resolves(where: str, target: str) -> Non
     assert path.exists(), f"{where}: {target} points at a missing file"
     if anchor and path.suffix == ".md":
         assert anchor in _anchors(path), f"{where}: {target}: no heading makes #{anchor}"
+
+
+def test_the_samples_in_the_docs_are_what_docs_samples_py_wrote() -> None:
+    # A sample is drawn from a real run by docs/samples.py, never edited by hand.
+    import runpy
+
+    samples = runpy.run_path(str(ROOT / "docs" / "samples.py"))
+    pages = {README: {"run", "status", "spy"}, ROOT / "docs" / "experiments.md": {"report"}}
+    for page, names in pages.items():
+        found = {m["name"]: m["body"] for m in samples["MARK"].finditer(page.read_text())}
+        assert set(found) == names, page
+        for name, body in found.items():
+            assert body == (ROOT / "docs" / "samples" / f"{name}.txt").read_text(), name

@@ -126,7 +126,7 @@ def _returns(values: list[float], best: float) -> str:
     shown = " ".join(f"{v:.4g}" for v in values[-8:])
     more = f" (last 8 of {len(values)})" if len(values) > 8 else ""
     mean = sum(values) / len(values)
-    return f"{shown}{more}; mean {mean:.4g}, best so far {best:.4g}"
+    return f"{shown}{more}; mean {mean:.4g}, best episode so far {best:.4g}"
 
 
 def render(snap: Snapshot) -> str:

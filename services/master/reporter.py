@@ -205,7 +205,7 @@ def summary(metrics: dict[str, Any]) -> str:
     steps_per_s = metrics["timesteps"] / max(metrics["wall_s"], 1e-9)
     return (
         "gen {generation:>3} parent {parent} | return max {return_max:.1f} mean {return_mean:.1f}"
-        " | eval {eval_return:.1f} (best {best_eval_return:.1f}) | knn {knn_mean:.3g}"
+        " | eval {eval_return:.1f} (best eval {best_eval_return:.1f}) | knn {knn_mean:.3g}"
         " lid {lid_mean:.3g} | archive {archive_size} | {episodes} ep {timesteps} steps"
         " {steps_per_s:,.0f} steps/s | {wall_s:.1f}s"
     ).format(**metrics, steps_per_s=steps_per_s)

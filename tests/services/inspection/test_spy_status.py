@@ -132,7 +132,7 @@ def test_render_shows_every_part() -> None:
     assert "episodes     2 / 10 done" in text
     assert "workers      2 alive: w1, w2" in text
     assert "archive size 7 BCs" in text
-    assert "last returns 1 3; mean 2, best so far 9" in text
+    assert "last returns 1 3; mean 2, best episode so far 9" in text
 
 
 def test_msgpack_decoder_is_registered_for_zenoh_cli() -> None:

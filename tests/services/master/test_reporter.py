@@ -118,6 +118,6 @@ def test_summary_line_has_returns_eval_novelty_and_archive() -> None:
         "archive_size": 8, "episodes": 10, "timesteps": 200, "wall_s": 2.0,
     }  # fmt: skip
     line = summary(metrics)
-    for part in ("gen   4", "return max 30.0 mean 12.5", "eval 20.0 (best 25.0)", "knn 3.5",
+    for part in ("gen   4", "return max 30.0 mean 12.5", "eval 20.0 (best eval 25.0)", "knn 3.5",
                  "lid 1.25", "archive 8", "100 steps/s"):  # fmt: skip
         assert part in line
