@@ -36,8 +36,8 @@ def tiny_config(tmp_path: Path, run_id: str, **overrides: object) -> Config:
     return load_config("quickstart", values)
 
 
-def tiny_sweep(name: str, novelty: str) -> list[str]:
-    """``nsres sweep`` options of 2 seeds × ``novelty`` (e.g. "knn,lid") of a tiny CartPole
+def tiny_sweep(name: str, novelty: str, seeds: str = "0,1") -> list[str]:
+    """``nsres sweep`` options of ``seeds`` × ``novelty`` (e.g. "knn,lid") of a tiny CartPole
     config, 3 generations each: runs ``<name>-<kind>-k10-s<seed>``, summary
     ``<name>-sweep.csv``."""
     return [
@@ -46,7 +46,7 @@ def tiny_sweep(name: str, novelty: str) -> list[str]:
         "--set", "strategy.population=10",
         "--set", "strategy.noise_table_size=100000",
         "--generations", "3",
-        "--seeds", "0,1",
+        "--seeds", seeds,
         "--novelty", novelty,
         "--name", name,
     ]  # fmt: skip

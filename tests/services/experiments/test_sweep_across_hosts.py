@@ -50,10 +50,14 @@ HOST_ROUTER = "w2"
 LOCAL = f"tcp/127.0.0.1:{PORT}"
 """Where that host router listens for its workers."""
 
-SWEEP = tiny_sweep("lab", "knn,lid")
+SEEDS = (2, 3)
+"""Seeds whose runs' best checkpoints come before and at the end (KNN seed 2's is generation
+1, so the test has a run to rewind; in-process runs of this config)."""
+
+SWEEP = tiny_sweep("lab", "knn,lid", ",".join(map(str, SEEDS)))
 """The sweep of both runs: 2 seeds × 2 novelty kinds of a tiny CartPole config."""
 
-RUNS = [f"lab-{kind}-k10-s{seed}" for kind in ("knn", "lid") for seed in (0, 1)]
+RUNS = [f"lab-{kind}-k10-s{seed}" for kind in ("knn", "lid") for seed in SEEDS]
 """The sweep's run ids, in order."""
 
 RSS_GROWTH_MB = 40.0

@@ -45,6 +45,9 @@ CARTPOLE = [
     "run.generations=3",
 ]
 TIMING = {"wall_s", "dropped_results", "reassigned_tasks"}
+SEEDS = (2, 3)
+"""The KNN sweep's seeds: seed 2's best checkpoint is generation 1 (one to rewind to), seed
+3's its last (in-process runs of this config, at the commit that chose them)."""
 
 
 def has_tensorboard() -> bool:
@@ -57,7 +60,7 @@ def has_tensorboard() -> bool:
 
 
 def sweep_argv(out: Path, *extra: str) -> list[str]:
-    """nsres sweep of CARTPOLE with KNN over seeds 0 and 1, k = 10."""
+    """nsres sweep of CARTPOLE with KNN over SEEDS, k = 10."""
     sets = [a for s in CARTPOLE for a in ("--set", s)]
     return [
         "sweep",
@@ -67,7 +70,7 @@ def sweep_argv(out: Path, *extra: str) -> list[str]:
         "--set",
         "novelty.kind=knn",
         "--seeds",
-        "0,1",
+        ",".join(map(str, SEEDS)),
         "--k",
         "10",
         "--workers",
@@ -147,7 +150,7 @@ def runs(tmp_path_factory: pytest.TempPathFactory) -> dict[str, object]:
         "code": code,
         "stdout": stdout.getvalue(),
         "sweep": out,
-        "knn": [out / "cp-knn-k10-s0", out / "cp-knn-k10-s1"],
+        "knn": [out / f"cp-knn-k10-s{seed}" for seed in SEEDS],
         "lid": lid,
         "frostbite": frostbite,
         "root": root,
@@ -159,13 +162,13 @@ def runs(tmp_path_factory: pytest.TempPathFactory) -> dict[str, object]:
 
 def test_sweep_runs_every_seed_and_summarises_them(runs) -> None:
     assert runs["code"] == 0
-    for seed, path in enumerate(runs["knn"]):
+    for seed, path in zip(SEEDS, runs["knn"], strict=True):
         config = RunFiles(path).load_config()
         assert (config.run.seed, config.novelty.k, config.novelty.kind.value) == (seed, 10, "knn")
         assert [r["generation"] for r in read_csv(path / "metrics.csv")] == ["0", "1", "2"]
         assert (path / "checkpoints" / "best.pt").exists()
     summary = read_csv(runs["sweep"] / "cp-knn-sweep.csv")
-    assert [r["run_id"] for r in summary] == ["cp-knn-k10-s0", "cp-knn-k10-s1"]
+    assert [r["run_id"] for r in summary] == [f"cp-knn-k10-s{seed}" for seed in SEEDS]
     assert [r["status"] for r in summary] == ["ran", "ran"]
     for row, path in zip(summary, runs["knn"], strict=True):
         assert float(row["max_eval_return"]) == max(column(path, "eval_return"))
