@@ -21,11 +21,13 @@ import logging
 import threading
 import time
 from collections import Counter
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import zenoh
 
 from common import wire
+from common.algorithm.noise import NoiseTable
 from common.algorithm.tasks import Phase, Task
 from common.bus import WorkerBus, says_done
 from common.config import Config
@@ -33,6 +35,7 @@ from common.episodes.rollout import EpisodeResult, Evaluator
 from common.protocols.following import RunEnd, RunWatch
 from common.protocols.jobs import HeldJob
 from common.protocols.pacing import idle_wait
+from services.worker.process import rss_mb
 
 log = logging.getLogger("nsres.worker")
 
@@ -58,6 +61,9 @@ class WorkerSettings:
     refused (``services.worker.fit``)."""
     allow_entry_points: bool = False
     """Serve runs whose env.id names a module to import (``module:Env``)."""
+    max_runs: int = 4
+    """Most runs a following worker without ``run`` serves at once (``services.worker.pool``):
+    each holds its spec, θ and evaluator; the noise tables are shared."""
 
 
 JOB_WAIT_S = 1.0
@@ -68,8 +74,25 @@ FINISHED_CHECK_S = 2.0
 """Seconds a discovered run's master has to say whether the run is over before joining."""
 
 
+def run_over(bus: WorkerBus) -> bool:
+    """Whether the run of bus is over (its master says so, or none serves it any more)."""
+    return bus.master_says_done(FINISHED_CHECK_S) is True
+
+
+def log_join(spec: wire.Spec) -> None:
+    """The line a worker logs as it joins a run (with its resident memory)."""
+    env = spec.config.get("env", {}).get("id")
+    log.info("joining run %s (%s, %d params; rss %.0f MB)", spec.run, env, spec.num_params,
+             rss_mb())  # fmt: skip
+
+
 class Worker:
-    """One worker's loop; stop() makes it finish the current task and leave."""
+    """One worker's loop in one run; stop() makes it finish the current task and leave.
+
+    :meth:`run` serves the run alone, turn after turn; a pool of runs calls :meth:`step`
+    for one turn at a time instead (``services.worker.pool``), with its own ``wake`` event
+    and an ``on_wake`` hook told when something came for this run.
+    """
 
     def __init__(
         self,
@@ -77,13 +100,16 @@ class Worker:
         spec: wire.Spec,
         settings: WorkerSettings,
         stopping: threading.Event | None = None,
+        wake: threading.Event | None = None,
+        on_wake: Callable[[], None] | None = None,
+        noise: NoiseTable | None = None,
     ) -> None:
         self.bus, self.spec, self.settings = bus, spec, settings
         self.config = Config.from_dict(spec.config)
         ref = None if spec.ref_batch is None else wire.unpack_array(spec.ref_batch)
-        self.evaluator = Evaluator(self.config, ref)
+        self.evaluator = Evaluator(self.config, ref, noise)
         if self.evaluator.policy.num_params != spec.num_params:
-            raise RuntimeError(
+            raise ValueError(
                 f"spec says θ has {spec.num_params} params, the policy has "
                 f"{self.evaluator.policy.num_params}: version mismatch?"
             )
@@ -92,12 +118,34 @@ class Worker:
         self.stopping = stopping or threading.Event()
         self.watch = RunWatch(settings.follow, self.stopping.is_set)
         """Whether the run goes on for this worker."""
-        self.wake = threading.Event()
+        self.wake = wake or threading.Event()
+        self.on_wake = on_wake
         self.episodes = 0
+        self.empty_grants = 0
+        """Claims in a row that brought nothing since the last task played (for pacing)."""
+        self._fetch_next = True
+        """The next turn fetches the master's job (on joining, and after a claim without a
+        job held)."""
         self._waiting: zenoh.CancellationToken | None = None
         """The claim, novelty or done-check query in flight, which _interrupt() ends."""
         self.bad_input: Counter[str] = Counter()
         """Jobs, grants, statuses and tasks this worker could not act on, by kind."""
+
+    def listen(self) -> None:
+        """Subscribe to the run's jobs and statuses (following: its master's liveliness),
+        then declare this worker on the run."""
+        self.bus.on_job(self.on_job)
+        self.bus.on_status(self.on_status)
+        if self.settings.follow:
+            self.bus.watch_master(lambda m: self.on_master(m, True),
+                                  lambda m: self.on_master(m, False))  # fmt: skip
+        self.bus.declare_alive()
+
+    def _ring(self) -> None:
+        """Wake the loop (and tell the pool, if any, that something came for this run)."""
+        self.wake.set()
+        if self.on_wake is not None:
+            self.on_wake()
 
     def _bad(self, kind: str, detail: str) -> None:
         """Count input this worker cannot act on; log the first of each kind."""
@@ -113,13 +161,13 @@ class Worker:
         if problem is not None:
             self._bad("job", problem)
         elif self.held.offer(job, adopt):
-            self.wake.set()
+            self._ring()
 
     def on_status(self, status: wire.Status) -> None:
         """A status says the run is over: check with the master before leaving."""
         if status.phase == Phase.DONE:  # not an _interrupt(): a forged one must not make
             self.watch.status_done()  # this worker drop a grant in flight (the master's leave does)
-            self.wake.set()
+            self._ring()
 
     def _check_done(self) -> None:
         """Believe a done status only if the master confirms it (or serves the run no more)."""
@@ -143,7 +191,7 @@ class Worker:
         token = self._waiting
         if token is not None:
             token.cancel()
-        self.wake.set()
+        self._ring()
 
     def _token(self, claim: bool = False) -> zenoh.CancellationToken:
         """A token for the next query to wait on, which _interrupt() cancels; one already
@@ -167,31 +215,38 @@ class Worker:
 
     def run(self) -> RunEnd:
         """Claim and play until stopped, the run is done or (following) its master left."""
-        self._fetch_job()
-        empty_grants = 0  # since the last task played
         while (end := self.watch.end()) is None:
-            if self.watch.done_unchecked():
-                self._check_done()
-                if self.watch.done_unchecked():  # no verdict yet: the master did not answer
-                    self._idle(self.settings.idle_poll_s)  # its leave ends the wait
-                continue  # the watch says whether the run is over now
-            job, grant = self._claim()
-            if job is not None and grant is not None and grant.job_id != job.job_id:
-                if grant.job_id < job.job_id or not self._published(grant.job_id):
-                    self.on_job_fetched(adopt=True)  # the master works on another job
-                continue
-            if job is None or grant is None or not grant.task_ids:
-                self._idle(idle_wait(empty_grants, self.settings.idle_poll_s))
-                empty_grants += 1
-                if grant is None and job is None:
-                    self._fetch_job()
-                continue
-            empty_grants = 0
-            for task in self._granted(job, grant):
-                self._play_safely(job, task)
-                if self.stopping.is_set():
-                    break
+            wait = self.step()
+            if wait > 0:
+                self._idle(wait)
         return end
+
+    def step(self) -> float:
+        """One turn: fetch the job, check a done status, or claim and play what is granted;
+        the seconds to wait before the next turn (0: at once; the caller checks
+        ``watch.end()`` first)."""
+        if self._fetch_next:
+            self._fetch_next = False
+            self._fetch_job()
+            return 0.0
+        if self.watch.done_unchecked():
+            self._check_done()  # no verdict yet: the master did not answer; its leave ends
+            return self.settings.idle_poll_s if self.watch.done_unchecked() else 0.0  # the wait
+        job, grant = self._claim()
+        if job is not None and grant is not None and grant.job_id != job.job_id:
+            if grant.job_id < job.job_id or not self._published(grant.job_id):
+                self.on_job_fetched(adopt=True)  # the master works on another job
+            return 0.0
+        if job is None or grant is None or not grant.task_ids:
+            self._fetch_next = grant is None and job is None
+            self.empty_grants += 1
+            return idle_wait(self.empty_grants - 1, self.settings.idle_poll_s)
+        self.empty_grants = 0
+        for task in self._granted(job, grant):
+            self._play_safely(job, task)
+            if self.stopping.is_set():
+                break
+        return 0.0
 
     def _claim(self) -> tuple[wire.Job | None, wire.Grant | None]:
         """Claim tasks of the job held; that job and the grant (None: no job, no answer or a
