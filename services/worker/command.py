@@ -19,9 +19,16 @@ def configure(parser: argparse.ArgumentParser) -> None:
         "--keep-alive",
         dest="follow",
         action="store_true",
-        help="serve run after run: when a run ends or its master goes, join the newest live"
-        " run (a resumed master again; a finished run never); leave only on SIGINT/SIGTERM."
-        " With --run, wait for that run's master to come back. --keep-alive is its old name",
+        help="serve every live run at once (up to --max-runs), each run with pending tasks"
+        " an equal share of this worker's time, and the next runs as they come (a resumed"
+        " master again; a finished run never); leave only on SIGINT/SIGTERM. With --run,"
+        " serve that run and wait for its master to come back. --keep-alive is its old name",
+    )
+    parser.add_argument(
+        "--max-runs",
+        default="4",
+        help="with --follow and no --run: most runs served at once, each holding its own"
+        " policy and θ (default: %(default)s); more runs are left to other workers",
     )
     parser.add_argument(
         "--max-noise-table",
@@ -49,5 +56,6 @@ def run(args: argparse.Namespace) -> int:
         follow=args.follow,
         max_noise_table=whole_number(args.max_noise_table, "--max-noise-table", 1024),
         allow_entry_points=args.allow_entry_points,
+        max_runs=whole_number(args.max_runs, "--max-runs", 1),
     )
     return main(zenoh_config_from_args(args), settings)

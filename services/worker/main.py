@@ -4,9 +4,12 @@ Started with nothing but a router address it discovers the run (or takes ``--run
 the spec (config, θ length, VBN reference batch) and builds a :class:`Worker` for it, which
 claims and plays the run's tasks (:mod:`services.worker.loop`) until the run ends for it.
 
-Following (``--follow``). A following worker serves run after run: when its run ends (or
-its master goes) it drops everything it held for that run (spec, reference batch, policy,
-its bus declarations) and goes back to discovery; when a run ends, and which run is next,
+Following (``--follow``). Without ``--run``, a following worker serves every live run it
+can at once, up to ``--max-runs``, each with state of its own, sharing its time fairly
+between the runs with pending tasks (:mod:`services.worker.pool`,
+:mod:`common.protocols.sharing`); with ``--run`` it serves that run each time its master
+comes back. When a run ends for it (its master says so, or goes) it drops everything it
+held for that run (spec, reference batch, policy, its bus declarations); when a run ends
 is :mod:`common.protocols.following`. It leaves only on SIGINT/SIGTERM.
 """
 
@@ -23,17 +26,14 @@ from common.bus import WorkerBus, open_session
 from common.protocols.following import Itinerary, RunEnd
 from services.signals import Shutdown
 from services.worker.fit import refusal
-from services.worker.loop import FINISHED_CHECK_S, Worker, WorkerSettings
-from services.worker.process import one_core, rss_mb, worker_id
+from services.worker.loop import Worker, WorkerSettings, log_join, run_over
+from services.worker.pool import Pool
+from services.worker.process import one_core, worker_id
 
-__all__ = ["WorkerSettings", "join_run", "main", "serve_run"]  # cli.py takes the settings here
+# cli.py takes the settings here
+__all__ = ["WorkerSettings", "join_run", "main", "one_at_a_time", "serve_run"]
 
 log = logging.getLogger("nsres.worker")
-
-
-def _over(bus: WorkerBus) -> bool:
-    """Whether the run of bus is over (its master says so, or none serves it any more)."""
-    return bus.master_says_done(FINISHED_CHECK_S) is True
 
 
 def join_run(
@@ -57,7 +57,7 @@ def join_run(
                     log.warning("worker %s: not serving run %s: %s", worker_id, spec.run, why)
                 continue
             bus = WorkerBus(session, spec.run, worker_id)
-            if not _over(bus):
+            if not run_over(bus):
                 return bus, spec
             log.debug("run %s is over: not joining it", spec.run)
             bus.close()
@@ -79,60 +79,67 @@ def serve_run(
 
     ``current`` is told the Worker while it runs (so a signal can wake it), then None.
     """
-    log.info(
-        "joining run %s (%s, %d params; rss %.0f MB)",
-        spec.run,
-        spec.config.get("env", {}).get("id"),
-        spec.num_params,
-        rss_mb(),
-    )
+    log_join(spec)
     try:
         worker = Worker(bus, spec, settings, stopping)
         current(worker)
-        bus.on_job(worker.on_job)
-        bus.on_status(worker.on_status)
-        if settings.follow:
-            bus.watch_master(lambda m: worker.on_master(m, True),
-                             lambda m: worker.on_master(m, False))  # fmt: skip
-        bus.declare_alive()
+        worker.listen()
         return worker.run(), worker.episodes
     finally:
         current(None)
         bus.close()
 
 
+def one_at_a_time(
+    session: zenoh.Session,
+    settings: WorkerSettings,
+    ident: str,
+    stopping: threading.Event,
+    current: Callable[[Worker | None], None],
+) -> tuple[int, int]:
+    """Serve one run, or (following a pinned run) that run each time it comes back; the exit
+    code and the episodes played."""
+    episodes, itinerary = 0, Itinerary(settings.follow)
+    while (joined := join_run(session, settings, ident, stopping, itinerary)) is not None:
+        try:
+            end, played = serve_run(*joined, settings, stopping, current)
+        except (ValueError, MemoryError) as err:  # the spec promised what cannot be built
+            log.warning("worker %s: cannot serve run %s: %s", ident, joined[1].run, err)
+            itinerary.refuse(joined[1])
+            if not settings.follow:
+                return 1, episodes
+            continue
+        episodes += played
+        if not itinerary.ended(joined[1], end):
+            break
+        log.info("worker %s: run %s ended (%s) after %d episodes; looking for the next run",
+                 ident, joined[1].run, end, played)  # fmt: skip
+    return 0, episodes
+
+
 def main(conf: zenoh.Config, settings: WorkerSettings) -> int:
-    """Open a session, join a run and work until it ends (following: until a signal)."""
+    """Open a session and work: one run, or (following) every live run until a signal."""
     one_core()
-    serving: list[Worker] = []
+    serving: list[Worker | Pool] = []
 
     def on_stop() -> None:
-        for worker in list(serving):
-            worker.stop()  # finish the current task; the rest go back to the master
+        for served in list(serving):
+            served.stop()  # finish the current task; the rest go back to the master
 
-    def current(worker: Worker | None) -> None:
+    def current(worker: Worker | Pool | None) -> None:
         serving[:] = [] if worker is None else [worker]
 
     shutdown = Shutdown("worker", on_stop).install()
-    stopping = shutdown.event
     ident = worker_id(settings.worker_id, conf)
-    episodes = 0
-    itinerary = Itinerary(settings.follow)
     with open_session(conf, f"worker {ident}") as session:
         shutdown.opened()
-        while (joined := join_run(session, settings, ident, stopping, itinerary)) is not None:
-            try:
-                end, played = serve_run(*joined, settings, stopping, current)
-            except (ValueError, MemoryError) as err:  # the spec promised what cannot be built
-                log.warning("worker %s: cannot serve run %s: %s", ident, joined[1].run, err)
-                itinerary.refuse(joined[1])
-                if not settings.follow:
-                    return 1
-                continue
-            episodes += played
-            if not itinerary.ended(joined[1], end):
-                break
-            log.info("worker %s: run %s ended (%s) after %d episodes; looking for the next run",
-                     ident, joined[1].run, end, played)  # fmt: skip
+        if settings.follow and not settings.run:
+            pool = Pool(session, settings, ident, shutdown.event)
+            current(pool)
+            code, episodes = 0, pool.serve()
+        else:
+            code, episodes = one_at_a_time(session, settings, ident, shutdown.event, current)
+        if code:
+            return code
     log.info("worker %s leaves after %d episodes", ident, episodes)
     return 0
