@@ -211,9 +211,12 @@ class Supervisor:
         )
         child.launch()
 
-    def watch(self, main: subprocess.Popen) -> int:
-        """Supervise until main exits; return its exit code (GiveUp if a child must stop)."""
+    def watch(self, main: subprocess.Popen, cancel: threading.Event | None = None) -> int:
+        """Supervise until main exits; return its exit code (GiveUp if a child must stop;
+        KeyboardInterrupt once ``cancel`` is set, as Ctrl-C would)."""
         while main.poll() is None:
+            if cancel is not None and cancel.is_set():
+                raise KeyboardInterrupt
             self.check()
             with contextlib.suppress(subprocess.TimeoutExpired):
                 main.wait(POLL_S)
@@ -285,6 +288,10 @@ class RunPlan:
     """What to say instead of the `nsres run --resume` line (a sweep says to run it again)."""
     progress: bool = True
     """The master shows its progress bar on the terminal."""
+    master_log: bool = False
+    """The master logs to ``logs/master.log`` instead of the terminal (runs side by side)."""
+    cancel: threading.Event | None = None
+    """Set from another thread to stop the run as Ctrl-C would (a parallel sweep's)."""
 
     def resume_command(self) -> str:
         """The exact `nsres run --resume` line that continues this run (or resume_hint);
@@ -342,7 +349,8 @@ class RunPlan:
         extra = ["--config", str(self.files.config_path)] + (["--resume"] if resume else [])
         extra += ["--tensorboard"] if self.tensorboard else []
         extra += [] if self.progress else ["--no-progress"]
-        return spawn(self._argv("master", endpoint, extra), None)
+        log_file = self.files.logs / "master.log" if self.master_log else None
+        return spawn(self._argv("master", endpoint, extra), log_file)
 
     def _argv(self, command: str, endpoint: str, extra: list[str]) -> list[str]:
         logging_options = ["--log-format", self.log_format, "--log-level", self.log_level]
@@ -382,7 +390,7 @@ def _supervise(plan: RunPlan, endpoint: str, resume: bool) -> int:
     run_id = plan.config.run.run_id
     try:
         with sigterm_interrupts():
-            code = supervisor.watch(master)
+            code = supervisor.watch(master, plan.cancel)
     except KeyboardInterrupt:
         log.info("interrupted: stopping the run; continue with: %s", plan.resume_command())
         return 130
@@ -425,12 +433,15 @@ def launch(
     bus: ExternalBus | None = None,
     resume_hint: str = "",
     progress: bool = True,
+    cancel: threading.Event | None = None,
 ) -> int:
     """Run one experiment on this machine; returns the master's exit code (1 on give-up).
 
     With ``tensorboard`` the master also writes TensorBoard scalars of every generation;
     ``archives`` > 1 starts that many archive replicas (the first unnamed, then 2, 3, ...).
     With ``bus`` the services join that router, and the run starts no router of its own.
+    With ``cancel`` (a run among others, in a thread of its own) the master logs to
+    ``logs/master.log`` and setting it stops the run as Ctrl-C would (exit code 130).
     """
     from services.master.main import check_run_folder
 
@@ -439,7 +450,8 @@ def launch(
     check_run_folder(config, resume)
     files.create(config)
     plan = RunPlan(config, files, workers, endpoints, log_format, log_level, tensorboard,
-                   archives, bus=bus, resume_hint=resume_hint, progress=progress)  # fmt: skip
+                   archives, bus=bus, resume_hint=resume_hint, progress=progress,
+                   master_log=cancel is not None, cancel=cancel)  # fmt: skip
     with _bus_of(plan) as endpoint:
         _announce(plan, endpoint)
         code = _supervise(plan, endpoint, resume)

@@ -2,7 +2,7 @@
 
     nsres sweep --preset frostbite-lid --seeds 0-4 [--k 10,20,30] [--novelty knn,lid]
                 [--workers N] [--out-dir runs] [--name NAME] [--generations N]
-                [--set section.field=value ...] [--tensorboard]
+                [--set section.field=value ...] [--tensorboard] [--parallel K]
                 [--connect tcp/ROUTER:7447 [--mode client] [--zenoh-config FILE]]
 
 Each (kind, k, seed) is one ``nsres run``-style launch (``services.launcher.launch``) with
@@ -14,9 +14,19 @@ mixed in. The summary, one row per run, goes to ``<out-dir>/<name>-sweep.csv``;
 ``nsres report <out-dir>`` and ``nsres plot <out-dir>`` compare.
 
 On one machine each run has its own router on loopback and one worker per core. With
-``--connect`` the runs' archive and master (one run after the other, from this machine)
-join a lab's router instead, and the workers are other machines' ``nsres worker --follow``:
-no local worker unless ``--workers N`` asks for some.
+``--connect`` the runs' archive and master (from this machine) join a lab's router
+instead, and the workers are other machines' ``nsres worker --follow``: no local worker
+unless ``--workers N`` asks for some.
+
+``--parallel K`` keeps up to K runs going at once, in the sweep's order, each a launch of
+its own in a thread of its own: its own master and its own archive (one archive per run,
+``<out-dir>/<run-id>/archive/``, as with one run at a time), the master logging to
+``<run-id>/logs/master.log``. On a lab's router one pool of following workers serves them
+all, each run with pending tasks an equal share of every worker
+(``common.protocols.sharing``); on one machine each run has its own router and cores / K
+workers. Skipping, resuming and refusing are those of one run at a time: the runs are
+decided one by one, and a sweep interrupted (Ctrl-C, SIGTERM: every run going is stopped
+as it would be alone) resumes the runs it had going when run again.
 """
 
 from __future__ import annotations
@@ -26,6 +36,10 @@ import csv
 import logging
 import os
 import sys
+import threading
+from collections.abc import Callable
+from concurrent.futures import FIRST_COMPLETED, Future, ThreadPoolExecutor, wait
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -43,7 +57,7 @@ from common.bus import ZenohArgsError, check_endpoint
 from common.config import Config, ConfigError, load_config, parse_overrides
 from common.storage.runfiles import RunFiles
 from services.args import whole_number
-from services.launcher import ExternalBus
+from services.launcher import ExternalBus, sigterm_interrupts
 
 log = logging.getLogger("nsres.sweep")
 
@@ -92,6 +106,13 @@ def configure(parser: argparse.ArgumentParser) -> None:
         "--tensorboard", action="store_true", help="TensorBoard scalars in every run folder"
     )
     parser.add_argument(
+        "--parallel",
+        default="1",
+        metavar="K",
+        help="runs going at once (default: 1, one after the other); each has its own master"
+        " and archive, and with --connect one pool of following workers serves them all",
+    )
+    parser.add_argument(
         "--archive-zenoh-config",
         metavar="FILE",
         help="with --connect: the archive's zenoh config (default: --zenoh-config, which the"
@@ -99,8 +120,9 @@ def configure(parser: argparse.ArgumentParser) -> None:
     )
     parser.epilog = (
         "With --connect the runs' archive and master join that router as clients (--mode),"
-        " one run after the other; run `nsres worker --follow --mode client --connect ...`"
-        " on the worker machines. See docs/deploy.md, 'A sweep across lab machines'."
+        " one run after the other or --parallel K at once; run `nsres worker --follow --mode"
+        " client --connect ...` on the worker machines. See docs/deploy.md, 'A sweep across"
+        " lab machines'."
     )
     parser.add_argument(
         "--set",
@@ -183,10 +205,16 @@ def external_bus(args: argparse.Namespace) -> ExternalBus | None:
     return ExternalBus(connect, mode, tuple(options), archive)
 
 
-def local_workers(args: argparse.Namespace, bus: ExternalBus | None) -> int:
-    """--workers, or its default: one per core, none when the runs join a lab's router."""
+def parallel_runs(args: argparse.Namespace) -> int:
+    """--parallel: how many runs go at once (an integer >= 1, else one ConfigError line)."""
+    return whole_number(args.parallel, "--parallel", 1)
+
+
+def local_workers(args: argparse.Namespace, bus: ExternalBus | None, parallel: int = 1) -> int:
+    """--workers, or its default: one per core (shared by the runs going at once), none when
+    the runs join a lab's router."""
     if args.workers is None:
-        return 0 if bus is not None else (os.cpu_count() or 1)
+        return 0 if bus is not None else max(1, (os.cpu_count() or 1) // parallel)
     return whole_number(args.workers, "--workers", 0 if bus is not None else 1)
 
 
@@ -197,19 +225,15 @@ def run_one(
     log_level: str,
     tensorboard: bool = False,
     bus: ExternalBus | None = None,
+    cancel: threading.Event | None = None,
 ) -> tuple[str, int]:
-    """Skip, resume or start one run; returns (what happened, exit code)."""
+    """Skip, resume or start one run; returns (what happened, exit code). With ``cancel``
+    it is one of several runs going at once (see ``services.launcher.launch``)."""
     from services.launcher import launch
 
     files = RunFiles(Path(config.run.out_dir) / config.run.run_id)
     status = run_status(files.root, config.run.generations)
-    if files.config_path.exists():
-        difference = config_difference(files.load_config(), config)
-        if difference is not None:
-            raise ConfigError(
-                f"{files.root} holds another experiment ({difference}); use another --out-dir"
-                " or --name"
-            )
+    check_folder(config)
     if status == RunStatus.DONE:
         log.info("sweep: %s is complete; skipped", config.run.run_id)
         return "done", 0
@@ -227,8 +251,22 @@ def run_one(
         tensorboard=tensorboard,
         bus=bus,
         resume_hint=hint,
+        progress=cancel is None,
+        cancel=cancel,
     )
     return ("resumed" if resume else "ran") if code == 0 else "failed", code
+
+
+def check_folder(config: Config) -> None:
+    """Refuse a run folder that holds another experiment than the one asked for."""
+    files = RunFiles(Path(config.run.out_dir) / config.run.run_id)
+    if files.config_path.exists():
+        difference = config_difference(files.load_config(), config)
+        if difference is not None:
+            raise ConfigError(
+                f"{files.root} holds another experiment ({difference}); use another --out-dir"
+                " or --name"
+            )
 
 
 def run(args: argparse.Namespace) -> int:
@@ -245,8 +283,32 @@ def sweep_ks(args: argparse.Namespace, base: Config) -> list[int]:
     return parse_int_list(args.k, "--k") if args.k else [base.novelty.k]
 
 
-def _sweep(args: argparse.Namespace) -> int:
-    """The sweep itself."""
+Outcome = tuple[str, int]
+"""What happened to one run of the sweep (ran, resumed, done, failed) and its exit code."""
+
+
+@dataclass(frozen=True)
+class SweepPlan:
+    """The runs of a sweep and how they go."""
+
+    name: str
+    configs: list[Config]
+    bus: ExternalBus | None
+    """The lab's router, or None: each run on a router of its own."""
+    workers: int
+    """Local workers per run."""
+    parallel: int
+    """Runs going at once."""
+
+    @property
+    def summary(self) -> Path:
+        """The summary CSV, one row per run."""
+        return Path(self.configs[0].run.out_dir) / f"{self.name}-sweep.csv"
+
+
+def plan_sweep(args: argparse.Namespace) -> SweepPlan:
+    """The sweep's runs from its options; every bad option is one ConfigError line, and a
+    run folder holding another experiment is refused before any run starts."""
     base = base_config(args)
     try:
         seeds = parse_int_list(args.seeds, "--seeds")
@@ -255,30 +317,139 @@ def _sweep(args: argparse.Namespace) -> int:
     except ValueError as err:
         raise ConfigError(str(err)) from None
     bus = external_bus(args)
-    workers = local_workers(args, bus)
+    parallel = parallel_runs(args)
     name = args.name or base.preset or "sweep"
     configs = sweep_configs(base, name, seeds, ks, kinds)
-    if bus is not None:
-        log.info("sweep %s: %d runs on the router at %s, %d local workers each",
-                 name, len(configs), ", ".join(bus.connect), workers)  # fmt: skip
-    summary = Path(args.out_dir) / f"{name}-sweep.csv"
-    rows: list[dict[str, object]] = []
-    failed = 0
-    for index, config in enumerate(configs, 1):
-        log.info("sweep %s: run %d of %d: %s", name, index, len(configs), config.run.run_id)
-        status, code = run_one(
-            config, workers, args.log_format, args.log_level, args.tensorboard, bus
-        )
-        failed += code != 0
-        rows.append(summary_row(config, status, code))
-        write_summary(summary, rows)
-        if code == 130:  # Ctrl-C: stop the sweep; running it again resumes here
-            print(f"nsres sweep: interrupted; run it again to resume ({summary})", file=sys.stderr)
-            return 130
-    for row in rows:
+    for config in configs:
+        check_folder(config)
+    return SweepPlan(name, configs, bus, local_workers(args, bus, parallel), parallel)
+
+
+def _sweep(args: argparse.Namespace) -> int:
+    """The sweep itself."""
+    plan = plan_sweep(args)
+    if plan.bus is not None:
+        log.info("sweep %s: %d runs on the router at %s, %d local workers each%s",
+                 plan.name, len(plan.configs), ", ".join(plan.bus.connect), plan.workers,
+                 f", up to {plan.parallel} at once" if plan.parallel > 1 else "")  # fmt: skip
+
+    def one(index: int, cancel: threading.Event | None) -> Outcome:
+        config, count = plan.configs[index], len(plan.configs)
+        log.info("sweep %s: run %d of %d: %s", plan.name, index + 1, count, config.run.run_id)
+        return run_one(config, plan.workers, args.log_format, args.log_level, args.tensorboard,
+                       plan.bus, cancel)  # fmt: skip
+
+    def done(outcomes: dict[int, Outcome]) -> None:
+        rows = [summary_row(plan.configs[i], *outcomes[i]) for i in sorted(outcomes)]
+        write_summary(plan.summary, rows)
+
+    if plan.parallel == 1:
+        outcomes, interrupted = one_by_one(len(plan.configs), one, done)
+    else:
+        outcomes, interrupted = in_parallel(len(plan.configs), one, done, plan.parallel)
+    if interrupted:
+        print(f"nsres sweep: interrupted; run it again to resume ({plan.summary})",
+              file=sys.stderr)  # fmt: skip
+        return 130
+    return _report(plan, outcomes)
+
+
+def _report(plan: SweepPlan, outcomes: dict[int, Outcome]) -> int:
+    """One line per run and the summary's path; the sweep's exit code (1 if a run failed)."""
+    for index in sorted(outcomes):
+        row = summary_row(plan.configs[index], *outcomes[index])
         print(
             f"{row['run_id']}: {row['status']}, {row['generations']} generations,"
             f" max eval return {row.get('max_eval_return', '–')}"
         )
-    print(f"summary: {summary}")
-    return 1 if failed else 0
+    print(f"summary: {plan.summary}")
+    return 1 if any(code != 0 for _, code in outcomes.values()) else 0
+
+
+Runner = Callable[[int, threading.Event | None], Outcome]
+"""Skip, resume or start the sweep's run of an index (a cancel event if others go too)."""
+
+
+def one_by_one(
+    count: int, one: Runner, done: Callable[[dict[int, Outcome]], None]
+) -> tuple[dict[int, Outcome], bool]:
+    """Run the sweep's runs in order, one at a time, until one is interrupted (130); the
+    outcomes and whether the sweep was interrupted."""
+    outcomes: dict[int, Outcome] = {}
+    for index in range(count):
+        outcomes[index] = one(index, None)
+        done(outcomes)
+        if outcomes[index][1] == 130:  # Ctrl-C: stop the sweep; running it again resumes here
+            return outcomes, True
+    return outcomes, False
+
+
+def in_parallel(
+    count: int, one: Runner, done: Callable[[dict[int, Outcome]], None], parallel: int
+) -> tuple[dict[int, Outcome], bool]:
+    """Run the sweep's runs up to ``parallel`` at once, started in order; Ctrl-C or SIGTERM
+    (or a run interrupted) stops every run going and starts no more. The outcomes of the
+    runs started, and whether the sweep was interrupted."""
+    from services.processes import lifeline
+
+    lifeline()  # made once, before threads start children side by side
+    cancel, outcomes = threading.Event(), dict[int, Outcome]()
+
+    def start(index: int) -> Outcome | None:
+        if cancel.is_set():
+            return None  # the sweep stops: no new run
+        outcome = one(index, cancel)
+        if outcome[1] == 130:
+            cancel.set()  # here, so that this thread starts no next run meanwhile
+        return outcome
+
+    with ThreadPoolExecutor(parallel, thread_name_prefix="sweep-run") as pool:
+        going = {pool.submit(start, i): i for i in range(count)}
+        try:
+            with sigterm_interrupts():
+                _collect(going, outcomes, done)
+        except KeyboardInterrupt:
+            _stop_all(going, cancel, outcomes)
+            done(outcomes)
+            return outcomes, True
+        except BaseException:
+            _stop_all(going, cancel, outcomes)
+            raise
+    return outcomes, False
+
+
+def _collect(
+    going: dict[Future[Outcome | None], int],
+    outcomes: dict[int, Outcome],
+    done: Callable[[dict[int, Outcome]], None],
+) -> None:
+    """Take each run's outcome as it ends (KeyboardInterrupt once one was interrupted)."""
+    while going:
+        finished, _ = wait(going, return_when=FIRST_COMPLETED)
+        for future in finished:
+            index, outcome = going.pop(future), future.result()
+            if outcome is not None:
+                outcomes[index] = outcome
+        done(outcomes)
+        if any(code == 130 for _, code in outcomes.values()):
+            raise KeyboardInterrupt
+
+
+def _stop_all(
+    going: dict[Future[Outcome | None], int],
+    cancel: threading.Event,
+    outcomes: dict[int, Outcome],
+) -> None:
+    """Stop every run going, as Ctrl-C would, and start no other; the outcomes of the
+    stopped ones join ``outcomes``."""
+    cancel.set()
+    for future, index in going.items():
+        if future.cancel():
+            continue
+        try:
+            outcome = future.result()
+        except Exception as err:  # it failed as it stopped: the summary says so
+            log.error("sweep: %s", err)
+            outcome = ("failed", 1)
+        if outcome is not None:
+            outcomes[index] = outcome

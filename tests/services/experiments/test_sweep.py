@@ -1,5 +1,6 @@
-"""``nsres sweep --connect`` and ``--novelty``, without processes: the runs a sweep makes
-and what it would start, on an external bus or its own."""
+"""``nsres sweep --connect``, ``--novelty`` and ``--parallel``, without processes: the runs a
+sweep makes and what it would start, on an external bus or its own, one at a time or K at
+once (with a stand-in launch: K going, resumable, stopped as a whole)."""
 
 from __future__ import annotations
 
@@ -102,3 +103,114 @@ def test_sweep_takes_the_presets_own_k_unless_told() -> None:
     assert base.novelty.k == 5 and sweep.sweep_ks(args, base) == [5]
     args = parser.parse_args(["sweep", "--preset", "maze-nsr-es-knn", "--k", "3,10"])
     assert sweep.sweep_ks(args, sweep.base_config(args)) == [3, 10]
+
+
+# --- --parallel K, with a stand-in launch (no processes) ------------------------------
+
+
+@pytest.mark.parametrize("value", ["0", "-1", "two", "1.5", ""])
+def test_a_bad_parallel_is_one_line_and_starts_nothing(value, capsys, monkeypatch) -> None:
+    monkeypatch.setattr("services.launcher.launch", lambda *a, **k: pytest.fail("launched"))
+    code = cli.main(["sweep", "--connect", ROUTER, "--parallel", value])
+    err = capsys.readouterr().err
+    assert code == 2
+    assert err == f"nsres sweep: config error: --parallel must be an integer >= 1, got {value!r}\n"
+
+
+def test_on_one_machine_the_runs_at_once_share_the_cores(monkeypatch) -> None:
+    monkeypatch.setattr("os.cpu_count", lambda: 8)
+    assert sweep.local_workers(sweep_args(), None, 1) == 8
+    assert sweep.local_workers(sweep_args(), None, 3) == 2
+    assert sweep.local_workers(sweep_args(), None, 16) == 1
+    assert sweep.local_workers(sweep_args("--workers", "5"), None, 3) == 5
+
+
+class Launches:
+    """A stand-in for services.launcher.launch: each run takes ``seconds`` (or ends with
+    ``codes[run]``), and the most runs going at once is counted."""
+
+    def __init__(self, seconds: float = 0.2, codes: dict[str, int] | None = None) -> None:
+        import threading
+
+        self.seconds, self.codes = seconds, codes or {}
+        self.calls: list[dict[str, object]] = []
+        self.going = self.most = 0
+        self.lock = threading.Lock()
+
+    def __call__(self, config, workers, resume=False, cancel=None, progress=True, **_k) -> int:
+        with self.lock:
+            self.calls.append({"run": config.run.run_id, "resume": resume, "progress": progress,
+                               "cancel": cancel is not None})  # fmt: skip
+            self.going += 1
+            self.most = max(self.most, self.going)
+        code = self.codes.get(config.run.run_id, 0)
+        if cancel is not None and code == 0:
+            code = 130 if cancel.wait(self.seconds) else 0  # stopped as Ctrl-C would
+        with self.lock:
+            self.going -= 1
+        return code
+
+
+SEEDS = ["--seeds", "0-4", "--generations", "2", "--name", "par"]
+
+ROW = {k: 1.0 for k in ("eval_return", "best_eval_return", "return_max", "knn_mean", "lid_mean",
+                        "wall_s")}  # fmt: skip
+
+
+def folders(out, generations: dict[int, list[int]]) -> None:
+    """Run folders of the sweep: seed -> the generations its metrics hold (with a checkpoint)."""
+    from common.storage.runfiles import RunFiles
+
+    args = sweep_args("--out-dir", str(out), *SEEDS)
+    for config in sweep.plan_sweep(args).configs:
+        rows = generations.get(config.run.seed)
+        if rows is None:
+            continue
+        files = RunFiles(out / config.run.run_id)
+        files.create(config)
+        for g in rows:
+            files.append_metrics({"generation": g, **ROW})
+        files.latest.parent.mkdir(parents=True, exist_ok=True)
+        files.latest.write_bytes(b"a checkpoint")
+
+
+def statuses(out) -> list[str]:
+    import csv
+
+    with open(out / "par-sweep.csv", newline="") as f:
+        return [row["status"] for row in csv.DictReader(f)]
+
+
+def test_parallel_keeps_k_runs_going_and_skips_resumes_and_starts_as_one_at_a_time(
+    tmp_path, monkeypatch, capsys
+) -> None:
+    launches = Launches()
+    monkeypatch.setattr("services.launcher.launch", launches)
+    folders(tmp_path, {0: [0, 1], 2: [0]})  # s0 finished, s2 interrupted after generation 0
+    code = cli.main(["sweep", "--connect", ROUTER, "--out-dir", str(tmp_path), *SEEDS,
+                     "--parallel", "2"])  # fmt: skip
+    assert code == 0, capsys.readouterr().err
+    assert statuses(tmp_path) == ["done", "ran", "resumed", "ran", "ran"]
+    assert launches.most == 2  # two at once, never more
+    assert sorted((c["run"], c["resume"]) for c in launches.calls) == [
+        ("par-k10-s1", False), ("par-k10-s2", True), ("par-k10-s3", False), ("par-k10-s4", False),
+    ]  # fmt: skip
+    assert all(c["cancel"] and not c["progress"] for c in launches.calls)  # masters to logs
+
+
+def test_an_interrupted_run_stops_the_others_and_starts_no_more(
+    tmp_path, monkeypatch, capsys
+) -> None:
+    launches = Launches(seconds=30.0, codes={"par-k10-s1": 130})  # s1's master got Ctrl-C
+    monkeypatch.setattr("services.launcher.launch", launches)
+    code = cli.main(["sweep", "--connect", ROUTER, "--out-dir", str(tmp_path), *SEEDS,
+                     "--parallel", "2"])  # fmt: skip
+    assert code == 130
+    assert "nsres sweep: interrupted; run it again to resume" in capsys.readouterr().err
+    assert [c["run"] for c in launches.calls] == ["par-k10-s0", "par-k10-s1"]  # no s2, s3, s4
+    assert statuses(tmp_path) == ["failed", "failed"]  # s0 stopped too, each resumable
+    launches = Launches(seconds=0.0)
+    monkeypatch.setattr("services.launcher.launch", launches)
+    again = cli.main(["sweep", "--connect", ROUTER, "--out-dir", str(tmp_path), *SEEDS,
+                      "--parallel", "3"])  # fmt: skip
+    assert again == 0 and statuses(tmp_path) == ["ran"] * 5
