@@ -9,9 +9,11 @@ from __future__ import annotations
 
 import collections
 import logging
+import math
 import subprocess
 import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -101,7 +103,7 @@ class JobFeed:
 
     A real worker decodes each job (θ, 4 MB) in its own process; a few hundred fake workers
     in one process would otherwise decode every job a few hundred times over on the bench's
-    cores.
+    cores. :meth:`listen` adds a call made on every newer job and at the end of the run.
     """
 
     def __init__(self, session: Any, run: str, ident: str) -> None:
@@ -112,14 +114,22 @@ class JobFeed:
         self.done = threading.Event()
         self._changed = threading.Condition()
         self._fetching = threading.Lock()
+        self._listeners: list[Callable[[], None]] = []
         self.bus.on_job(self._on_job)
         self.bus.on_status(self._on_status)
 
+    def listen(self, call: Callable[[], None]) -> None:
+        """Call ``call()`` on every newer job and when the run ends (it must not block)."""
+        self._listeners.append(call)
+
     def _on_job(self, job: wire.Job) -> None:
         with self._changed:
-            if self.job is None or job.job_id > self.job.job_id:
+            newer = self.job is None or job.job_id > self.job.job_id
+            if newer:
                 self.job = job
                 self._changed.notify_all()
+        for call in self._listeners if newer else ():
+            call()
 
     def _on_status(self, status: wire.Status) -> None:
         if status.phase == "done":
@@ -130,6 +140,8 @@ class JobFeed:
         with self._changed:
             self.done.set()
             self._changed.notify_all()
+        for call in self._listeners:
+            call()
 
     def current(self) -> wire.Job | None:
         """The newest job, asked of the master (by one fake at a time) if none came yet."""
@@ -180,6 +192,8 @@ class FakeWorker:
         self.counts: collections.Counter[str] = collections.Counter()
         """``<phase>_claims`` (granted), ``<phase>_empty`` claims, ``<phase>_results``,
         ``queries`` and ``query_failures`` (retried)."""
+        self.first, self.last = math.inf, -math.inf
+        """When (time.monotonic()) its first and its last result were published."""
         self.feed = feed or JobFeed(session, run, ident)
         self._own_feed = feed is None
         self.bus.declare_alive()
@@ -203,6 +217,14 @@ class FakeWorker:
             empty_grants = 0
             for task_id in task_ids:
                 self._finish(job, task_id)
+
+    def turn(self) -> bool:
+        """One claim and the tasks it brought, played (as a pool's turn); whether any were."""
+        job, task_ids = self._claim()
+        for task_id in task_ids:
+            assert job is not None
+            self._finish(job, task_id)
+        return bool(task_ids)
 
     def _claim(self) -> tuple[wire.Job | None, list[int]]:
         """Claim one task of the current job; the job and the task ids granted."""
@@ -237,6 +259,8 @@ class FakeWorker:
             )
         )
         self.counts[f"{job.phase}_results"] += 1
+        self.last = time.monotonic()
+        self.first = min(self.first, self.last)
 
     def _scores(self, job: wire.Job, task_id: int) -> tuple[float, float]:
         """KNN and LID: the archive's answer for a train task when asked to, else made up."""
@@ -273,7 +297,8 @@ class FakeWorker:
     def close(self) -> None:
         """Stop (with every fake worker of its feed) and undeclare."""
         self.feed.stop()
-        self.thread.join(timeout=5.0)
+        if self.thread.ident is not None:  # a pool's fakes play in the pool's thread
+            self.thread.join(timeout=5.0)
         self.bus.close()
         if self._own_feed:
             self.feed.close()

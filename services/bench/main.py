@@ -17,7 +17,9 @@ one module of this package per group (``--only`` takes the group names):
 - ``scale`` (:mod:`services.bench.scale`): the load rig, one master and one or two archive
   replicas driven by many simulated workers: the master's claims and results per second,
   its time per generation with 256 workers against 16, and the archive's novelty queries
-  per second with two replicas against one.
+  per second with two replicas against one; and (:mod:`services.bench.pool`) the episodes
+  per second of two runs sharing one pool of 256 simulated following workers against one
+  run on it.
 
 ``--json`` prints one object keyed by figure name, each entry ``{ours, reference, ratio,
 unit}`` (:mod:`services.bench.report`).

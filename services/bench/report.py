@@ -31,6 +31,7 @@ FIGURES = (
     "archive_queries_per_s_1",
     "archive_queries_per_s_2",
     "archive_replicas_speedup",
+    "pool_two_runs_vs_one",
 )
 """Every figure, in table order; ``--json`` keys."""
 
@@ -48,6 +49,7 @@ GROUPS = {
         "archive_queries_per_s_1",
         "archive_queries_per_s_2",
         "archive_replicas_speedup",
+        "pool_two_runs_vs_one",
     ),
 }
 """Figures measured together (``--only`` takes these names)."""
@@ -172,6 +174,10 @@ class BenchSettings:
     """Seconds of queries per round."""
     replica_order: tuple[int, ...] = (1, 2, 2, 1)
     """Replica counts of the query rounds, in order (ABBA)."""
+    pool_workers: int = 256
+    """Simulated following workers of the pool figure (``services.bench.pool``)."""
+    pool_generations: int = 2
+    """Generations of each master run of the pool figure."""
 
     @classmethod
     def for_mode(cls, quick: bool, root: Path) -> BenchSettings:
@@ -199,6 +205,7 @@ class BenchSettings:
             replica_entries=300,
             replica_steps=2000,
             replica_round_s=3.0,
+            pool_generations=1,
         )
 
 
@@ -298,7 +305,7 @@ def notes(figures: list[Figure]) -> list[str]:
     if master is not None:
         lines.append(master_parts(master.details))
     lines += bus_notes(bus, master)
-    return lines + scale_notes(by_name)
+    return lines + scale_notes(by_name) + pool_notes(by_name.get("pool_two_runs_vs_one"))
 
 
 def worker_parts(d: dict[str, float]) -> str:
@@ -376,3 +383,16 @@ def scale_notes(by_name: dict[str, Figure]) -> list[str]:
             f"{speedup.details['archive_threads']:.0f} query threads"
         )
     return lines
+
+
+def pool_notes(pool: Figure | None) -> list[str]:
+    """Episodes, and the seconds they took, of one run and of two runs on the pool."""
+    if pool is None or "episodes_1" not in pool.details:
+        return []
+    d = pool.details
+    return [
+        f"load rig, pool of {d['workers']:.0f} simulated following workers: one run "
+        f"{d['episodes_1']:.0f} episodes in {d['span_s_1']:.1f} s, two runs "
+        f"{d['episodes_2']:.0f} in {d['span_s_2']:.1f} s ({d['cores']:.0f} cores shared by "
+        "both masters, both archives and the pool)"
+    ]

@@ -26,6 +26,10 @@ archive`): one served by one ``nsres archive`` process, the other by two replica
 - ``archive_replicas_speedup``: the two-replica rate over the one-archive rate (goal ≥ 1.8).
 
 Without ``--replica`` in ``nsres archive`` the last two say so instead of a number.
+
+**Two runs on one pool.** ``pool_two_runs_vs_one``, episodes/s of two runs sharing one
+pool of simulated following workers against one run on it, is :mod:`services.bench.pool`.
+
 Everything shares this machine's cores (the notes say how many).
 """
 
@@ -365,5 +369,8 @@ def measure_replicas(settings: BenchSettings) -> list[Figure]:
 
 
 def measure_scale(settings: BenchSettings) -> list[Figure]:
-    """The load rig: the master under many simulated workers, then the archive replicas."""
-    return measure_master_load(settings) + measure_replicas(settings)
+    """The load rig: the master under many simulated workers, the archive replicas, then
+    two runs on one pool (``services.bench.pool``)."""
+    from services.bench.pool import measure_pool
+
+    return measure_master_load(settings) + measure_replicas(settings) + measure_pool(settings)

@@ -17,7 +17,7 @@ from pathlib import Path
 
 import pytest
 
-from services.bench import archive, bus, main, master, report, scale, scaling, worker
+from services.bench import archive, bus, main, master, pool, report, scale, scaling, worker
 
 TINY_MASTER = {
     "strategy.population": 8,
@@ -53,6 +53,8 @@ def tiny(root: Path, **changes) -> report.BenchSettings:
         "replica_clients": 4,
         "replica_round_s": 0.3,
         "replica_order": (1, 2),
+        "pool_workers": 4,
+        "pool_generations": 1,
     }
     return report.BenchSettings(**(base | changes))
 
@@ -180,11 +182,17 @@ def test_scaling_figure_from_real_runs(tmp_path) -> None:
 
 
 @pytest.mark.process
-def test_the_load_rig_from_a_real_master_and_archives_with_simulated_workers(tmp_path) -> None:
+def test_the_load_rig_from_a_real_master_and_archives_with_simulated_workers(
+    monkeypatch, tmp_path
+) -> None:
+    stub = report.Figure("pool_two_runs_vs_one", 2.0, 1.0, "episodes/s", "one run", "≥ 1.5", True)
+    monkeypatch.setattr(pool, "measure_pool", lambda _settings: [stub])  # its own test below
     figures = scale.measure_scale(tiny(tmp_path))
     replicas = scale.replicas_available()
     names = report.GROUPS["scale"]
-    check([f for f in figures if not f.unavailable], names if replicas else names[:5], False)
+    measured = names if replicas else names[:5] + names[-1:]  # the pool needs no replicas
+    check([f for f in figures if not f.unavailable], measured, False)
+    assert figures[-1] is stub
     top = figures[0].details
     assert top["queries"] > 0 and top["query_failures"] == 0, top  # real novelty answers
     assert figures[0].ours == pytest.approx(top["claims_per_s"] + top["results_per_s"])
@@ -192,10 +200,24 @@ def test_the_load_rig_from_a_real_master_and_archives_with_simulated_workers(tmp
     assert set(times) == {"generation_s_2", "generation_s_8"}
     assert figures[3].ratio == pytest.approx(times["generation_s_8"] / times["generation_s_2"])
     if not replicas:
-        assert [f.unavailable for f in figures[5:]] == [scale.UNAVAILABLE] * 2
+        assert [f.unavailable for f in figures[5:7]] == [scale.UNAVAILABLE] * 2
     notes = report.notes(figures)
     assert any(n.startswith("load rig, master time per generation") for n in notes), notes
     assert any(n.startswith("load rig, cores: ") for n in notes), notes
+
+
+@pytest.mark.process
+def test_the_pool_figure_from_real_masters_on_one_simulated_pool(tmp_path) -> None:
+    figures = pool.measure_pool(tiny(tmp_path))
+    check(figures, ("pool_two_runs_vs_one",))
+    details = figures[0].details
+    episodes = TINY_MASTER["strategy.population"]  # a generation's train episodes at least
+    assert details["episodes_1"] >= episodes, details
+    assert details["episodes_2"] >= details["episodes_1"] + episodes, details
+    assert figures[0].ours == pytest.approx(details["episodes_per_s_2"])
+    assert figures[0].reference == pytest.approx(details["episodes_per_s_1"])
+    notes = report.notes(figures)
+    assert any(n.startswith("load rig, pool of 4 simulated following workers") for n in notes)
 
 
 @pytest.mark.process
