@@ -109,10 +109,12 @@ services:
     command: ["worker"]
     environment:
       <<: *client-env
-      # empty: the newest run on the bus. Following workers serve run after run: start them
-      # with NSRES_WORKER_FOLLOW=true and no NSRES_WORKER_RUN (docs/deploy.md, "Run ids").
+      # empty: the newest run on the bus. Following workers serve every live run, up to
+      # NSRES_WORKER_MAX_RUNS at once, and the next ones as they come: start them with
+      # NSRES_WORKER_FOLLOW=true and no NSRES_WORKER_RUN (docs/deploy.md, "Run ids").
       NSRES_RUN: ${NSRES_WORKER_RUN:-}
       NSRES_FOLLOW: ${NSRES_WORKER_FOLLOW:-false}
+      NSRES_MAX_RUNS: ${NSRES_WORKER_MAX_RUNS:-4}
       NSRES_BATCH: ${NSRES_WORKER_BATCH:-1}
     healthcheck:
       # This container's worker token is on the bus, or no master is there to join yet.
@@ -123,6 +125,13 @@ services:
       start_period: 120s
     # Workers leave (exit 0) when the master announces the run is done (following ones stay
     # for the next run); a crash restarts.
+    #
+    # A sweep on one pool: with NSRES_WORKER_FOLLOW=true every worker serves every live run
+    # at once (docs/deploy.md, "A sweep on one pool"). deploy/compose.sweep.yaml adds a
+    # `sweep` service that runs NSRES_SWEEP_PARALLEL runs at once, each with its own master
+    # and archive, on these workers:
+    #   NSRES_WORKER_FOLLOW=true docker-compose -f compose.yaml -f deploy/compose.sweep.yaml \
+    #     up -d --scale worker=16 router worker sweep
     restart: on-failure
     stop_grace_period: 30s # SIGTERM: finish the current episode, then leave
 

@@ -100,6 +100,9 @@ services=$("${COMPOSE[@]}" config --services | sort | tr '\n' ' ')
 [ "$services" = "archive master router worker " ] ||
   die "compose.yaml services are '$services', want archive master router worker"
 log "compose.yaml validates: $services"
+"${COMPOSE[@]}" -f compose.yaml -f deploy/compose.sweep.yaml config -q ||
+  die "compose.yaml with deploy/compose.sweep.yaml does not validate"
+log "compose.yaml with deploy/compose.sweep.yaml (a sweep on one pool) validates"
 
 # --- 3. the run ----------------------------------------------------------------------------
 free_port() { "$PYTHON" -c 'import socket; s = socket.socket(); s.bind(("127.0.0.1", 0)); print(s.getsockname()[1])'; }

@@ -84,5 +84,20 @@ def test_workers_follow_only_when_asked_and_are_not_pinned_to_the_masters_run_id
 def test_every_variable_of_the_example_env_file_is_read_by_compose_yaml() -> None:
     env_file = (ROOT / "deploy" / "compose.env").read_text()
     names = re.findall(r"^([A-Z_]+)=", env_file, re.M)
-    assert "NSRES_WORKER_FOLLOW" in names
-    assert [n for n in names if "${" + n + ":" not in COMPOSE] == []
+    assert "NSRES_WORKER_FOLLOW" in names and "NSRES_SWEEP_PARALLEL" in names
+    assert [n for n in names if "${" + n + ":" not in COMPOSE + SWEEP] == []
+
+
+SWEEP = (ROOT / "deploy" / "compose.sweep.yaml").read_text()
+
+
+def test_the_sweep_override_runs_a_parallel_sweep_as_a_client_on_the_pool() -> None:
+    assert re.search(r'^version: "2\.[1-4]"$', SWEEP, re.M)
+    block = SWEEP.split("\n  sweep:\n", 1)[1]
+    assert 'command: ["sweep"]' in block
+    assert "NSRES_MODE: client" in block and "NSRES_CONNECT: tcp/router:7447" in block
+    assert "NSRES_PARALLEL: ${NSRES_SWEEP_PARALLEL:-2}" in block
+    assert "runs:/app/runs" in block and "NSRES_OUT_DIR: /app/runs" in block
+    assert "condition: service_healthy" in block and "init: true" in block
+    assert "NSRES_MAX_RUNS: ${NSRES_WORKER_MAX_RUNS:-4}" in service_block("worker")
+    assert "--scale worker=16" in SWEEP and "router worker sweep" in SWEEP
