@@ -12,11 +12,13 @@ router may route queries to a master that has gone for a while). A master also l
 right after its last generation, often before its done status arrives: a done status, then
 the leave, is the end of the run.
 
-Run after run (:class:`Itinerary`). A following worker drops everything it held for a run
-that ended and joins the newest run on offer (by its spec's ``created``) whose master does
-not say it is over. A run whose master said, to this worker, that it is over is never
-joined again; a master that comes back (``--resume``) makes a new spec, and is joined. It
-leaves only when told to stop. A worker pinned to one run leaves when that run ends.
+Run after run (:class:`Itinerary`). A worker drops everything it held for a run that
+ended. A run whose master said, to this worker, that it is over is never joined again, nor
+a run this worker refused; a master that comes back (``--resume``) makes a new spec, and is
+joined. The runs on offer come newest first (by their spec's ``created``): a worker without
+``--follow`` joins the newest one; a following worker serves all of them at once, ranked
+and shared by :mod:`common.protocols.sharing`, and leaves only when told to stop. A worker
+pinned to one run leaves when that run ends (following: it waits for its master to return).
 """
 
 from __future__ import annotations
