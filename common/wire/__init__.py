@@ -40,9 +40,11 @@ Key space (``R`` is a run id matching :data:`RUN_ID_PATTERN`)::
     nsres/R/claim/<worker>       master queryable: Claim -> Grant (also bare nsres/R/claim)
     nsres/R/result/<worker>      worker publishes Result
     nsres/R/archive/novelty      archive queryable: NoveltyQuery -> NoveltyReply
+    nsres/R/archive/novelty/<id> one replica's own novelty queryable (<id>: its zenoh id)
     nsres/R/archive/add          archive queryable: ArchiveAdd -> ArchiveAck
     nsres/R/archive/info         archive queryable -> ArchiveInfo
     nsres/R/archive/records      archive queryable: ArchiveFetch -> ArchiveRecords (replicas)
+    nsres/R/archive/head         master queryable -> ArchiveHead (its archive chain's head)
     nsres/R/status               master publishes Status
     nsres/R/alive/<role>/<id>    liveliness tokens (role: master, archive, worker)
 
@@ -66,6 +68,7 @@ from common.limits import (
 from common.wire import arrays, codecs, describing, keys, messages, schema
 from common.wire.arrays import BcForm, digest, pack_array, pack_bc, unpack_array, unpack_bc
 from common.wire.codecs import (
+    Digest,
     Finite,
     Ident,
     NonNegFinite,
@@ -91,6 +94,7 @@ from common.wire.keys import (
     all_keys,
     all_specs_key,
     archive_add_key,
+    archive_head_key,
     archive_info_key,
     archive_records_key,
     check_id,
@@ -101,6 +105,7 @@ from common.wire.keys import (
     job_key,
     novelty_key,
     parse_key,
+    replica_novelty_key,
     result_key,
     results_key,
     run_keys,
@@ -113,6 +118,7 @@ from common.wire.messages import (
     ArchiveAck,
     ArchiveAdd,
     ArchiveFetch,
+    ArchiveHead,
     ArchiveInfo,
     ArchiveRecords,
     Claim,
@@ -175,10 +181,12 @@ __all__ = [
     "ArchiveAck",
     "ArchiveAdd",
     "ArchiveFetch",
+    "ArchiveHead",
     "ArchiveInfo",
     "ArchiveRecords",
     "BcForm",
     "Claim",
+    "Digest",
     "Error",
     "Finite",
     "Grant",
@@ -211,6 +219,7 @@ __all__ = [
     "all_keys",
     "all_specs_key",
     "archive_add_key",
+    "archive_head_key",
     "archive_info_key",
     "archive_records_key",
     "arrays",
@@ -232,6 +241,7 @@ __all__ = [
     "pack_array",
     "pack_bc",
     "parse_key",
+    "replica_novelty_key",
     "result_key",
     "results_key",
     "run_keys",

@@ -16,6 +16,7 @@ from common.limits import (
     MAX_INT,
     MAX_THETA,
 )
+from common.protocols.chain import DIGEST_BYTES
 from common.wire.arrays import (
     _DTYPES,
     _array_header,
@@ -99,6 +100,19 @@ class _Text(_Codec):
                 f"{where}: expected a string of at most {MAX_TEXT} characters, "
                 f"got {type(value).__name__} {value!r:.40}"
             )
+        return value
+
+
+@dataclass(frozen=True)
+class _Digest(_Codec):
+    """Exactly ``length`` bytes: a hash chain value (``common.protocols.chain``)."""
+
+    length: int = DIGEST_BYTES
+
+    def check(self, value: Any, where: str) -> bytes:
+        if not isinstance(value, bytes) or len(value) != self.length:
+            got = f"{len(value)} bytes" if isinstance(value, bytes) else type(value).__name__
+            raise WireError(f"{where}: expected {self.length} bytes, got {got}")
         return value
 
 
@@ -298,6 +312,7 @@ PositiveFinite = Annotated[float, _Float(0.0, strict=True)]
 RunId = Annotated[str, _Text("run")]
 Ident = Annotated[str, _Text("id")]
 Text = Annotated[str, _Text()]
+Digest = Annotated[bytes, _Digest()]
 PhaseField = Annotated[Phase, _PhaseCodec()]
 _PACKED_BC = _Packed(_check_bc_form, _check_bc, _pack_bc)
 _LEAN_BC = _Packed(_check_bc_form, _check_bc, _pack_bc, keep=False)

@@ -85,6 +85,17 @@ def novelty_key(run: str) -> str:
     return f"{_run_prefix(run)}/archive/novelty"
 
 
+def replica_novelty_key(run: str, replica: str) -> str:
+    """Key of one replica's own novelty queryable (its zenoh id), where a client sends the
+    queries it shares out to that replica."""
+    return f"{novelty_key(run)}/{check_id(replica, 'replica')}"
+
+
+def archive_head_key(run: str) -> str:
+    """Key of the master's queryable returning its ArchiveHead (the archive's chain head)."""
+    return f"{_run_prefix(run)}/archive/head"
+
+
 def archive_add_key(run: str) -> str:
     """Key of the archive's queryable: ArchiveAdd -> ArchiveAck."""
     return f"{_run_prefix(run)}/archive/add"
@@ -160,7 +171,10 @@ def _rest_ok(kind: str, rest: str) -> bool:
     if kind == "result":
         return len(chunks) == 1 and bool(_ID_RE.fullmatch(chunks[0]))
     if kind == "archive":
-        return chunks in (["novelty"], ["add"], ["info"], ["records"])
+        own_novelty = len(chunks) == 2 and chunks[0] == "novelty" and _ID_RE.fullmatch(chunks[1])
+        return chunks in (["novelty"], ["add"], ["info"], ["records"], ["head"]) or bool(
+            own_novelty
+        )
     if kind == "alive":
         return len(chunks) == 2 and chunks[0] in ROLES and bool(_ID_RE.fullmatch(chunks[1]))
     return False

@@ -22,6 +22,7 @@ from common.wire.arrays import BcForm, _inflate_budget
 from common.wire.codecs import (
     _LEAN_BC,
     _PACKED_BC,
+    Digest,
     Finite,
     Ident,
     NonNegFinite,
@@ -388,12 +389,16 @@ class ArchiveAdd(Message):
     bc: the packed BC to store.
     generation: generation that produced it (≥ 0).
     parent: meta-population member that produced it (≥ 0).
+    chain: the master's chain head h_index over the archive's first ``index`` BCs (32
+        bytes, ``common.protocols.chain``): a replica takes the BC only if its own first
+        ``index`` records have this head.
     """
 
     index: NonNegInt
     bc: PackedBc
     generation: NonNegInt
     parent: NonNegInt
+    chain: Digest
 
 
 @dataclass(frozen=True, kw_only=True, eq=False)
@@ -416,10 +421,22 @@ class ArchiveInfo(Message):
 
     size: number of BCs stored.
     path: where the archive lives on disk (informational, ≤ MAX_TEXT).
+    answered: novelty queries this replica has answered since it started.
     """
 
     size: NonNegInt
     path: Text
+    answered: NonNegInt = 0
+
+
+@dataclass(frozen=True, kw_only=True, eq=False)
+class ArchiveHead(Message):
+    """The master's chain head (reply on ``nsres/R/archive/head``): the archive it has built
+    holds ``size`` BCs whose chain head is ``chain`` (``common.protocols.chain``).
+    """
+
+    size: NonNegInt
+    chain: Digest
 
 
 @dataclass(frozen=True, kw_only=True, eq=False)
@@ -427,9 +444,11 @@ class ArchiveFetch(Message):
     """A replica catching up asks its peers for records (query on ``nsres/R/archive/records``).
 
     start: the first archive index wanted (≥ 0): the asker's own size.
+    stop: the index to stop before (what the master says exists), or None for no bound.
     """
 
     start: NonNegInt
+    stop: Annotated[int | None, _Optional(_Int(0))] = None
 
 
 @dataclass(frozen=True, kw_only=True, eq=False)

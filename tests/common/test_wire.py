@@ -120,10 +120,15 @@ def every_message() -> list[wire.Message]:
         wire.NoveltyQuery(run=RUN, version=7, k=10, bcs=bcs, exclude=[-1, 3], lid_clip=False),
         wire.NoveltyQuery(run=RUN, version=0, k=1, bcs=bcs[:1], exclude=None, lid_clip=True),
         wire.NoveltyReply(run=RUN, version=7, knn=[1.5, 0.0], lid=[0.25, 2.0]),
-        wire.ArchiveAdd(run=RUN, index=12, bc=ram_sequence(5), generation=4, parent=1),
+        wire.ArchiveAdd(
+            run=RUN, index=12, bc=ram_sequence(5), generation=4, parent=1, chain=bytes(32)
+        ),
         wire.ArchiveAck(run=RUN, index=12, size=13, duplicate=False),
         wire.ArchiveInfo(run=RUN, size=13, path="/data/runs/run-1/archive"),
+        wire.ArchiveInfo(run=RUN, size=13, path="", answered=7),
+        wire.ArchiveHead(run=RUN, size=13, chain=bytes(range(32))),
         wire.ArchiveFetch(run=RUN, start=12),
+        wire.ArchiveFetch(run=RUN, start=12, stop=20),
         wire.ArchiveRecords(run=RUN, start=12, size=14, bcs=[ram_sequence(5), ram_sequence(2)]),
         wire.ArchiveRecords(run=RUN, start=20, size=14, bcs=[]),
         wire.Status(
