@@ -38,13 +38,14 @@ querier's matching status sees remote queryables on a concrete key, not on a wil
 from __future__ import annotations
 
 import contextlib
+import functools
 import heapq
 import itertools
 import logging
 import threading
 import time
 from collections import Counter
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Iterator
 from typing import Any, ClassVar, Final, NamedTuple, Protocol, Self, TypeVar
 
 import zenoh
@@ -93,6 +94,11 @@ class _Matchable(Protocol):
     def declare_matching_listener(self, handler: Any) -> Any: ...
 
 
+def _matched(entity: _Matchable) -> bool:
+    """Whether a publisher/querier has a match now (no wait)."""
+    return bool(entity.matching_status.matching)
+
+
 def _wait_matched(
     entity: _Matchable, timeout: float, cancel: zenoh.CancellationToken | None = None
 ) -> bool:
@@ -135,10 +141,24 @@ def _get(
 
     Cancelling ``cancel`` ends the wait at once, with the replies that came so far.
     """
+    return list(_replies(session, key, payload, timeout, target, remote_only, cancel, sender))
+
+
+def _replies(
+    session: zenoh.Session,
+    key: str,
+    payload: bytes | None,
+    timeout: float,
+    target: zenoh.QueryTarget = zenoh.QueryTarget.BEST_MATCHING,
+    remote_only: bool = False,
+    cancel: zenoh.CancellationToken | None = None,
+    sender: str = "",
+) -> Iterator[zenoh.Reply]:
+    """The replies to one query as they come (see :func:`_get`); a caller that has what it
+    needs may stop early instead of waiting for every replier or the timeout."""
     timeout = max(timeout, 0.001)
-    replies: list[zenoh.Reply] = []
     try:
-        for reply in session.get(
+        yield from session.get(
             key,
             payload=payload,
             target=target,
@@ -148,12 +168,10 @@ def _get(
             attachment=f"{timeout:.3f};{sender}".encode(),  # the deadline, and who asks
             allowed_destination=zenoh.Locality.REMOTE if remote_only else zenoh.Locality.ANY,
             cancellation_token=cancel,
-        ):
-            replies.append(reply)
+        )
     except zenoh.ZError:
         if cancel is None or not cancel.is_cancelled:
             raise
-    return replies
 
 
 def query_deadline(
@@ -171,19 +189,23 @@ def query_deadline(
     return received + min(max(seconds, 0.0), longest, MAX_DEADLINE), sender[:128]
 
 
-def _pending(query: zenoh.Query, received: float, size: int, longest: float) -> _Pending:
+def _pending(
+    query: zenoh.Query, received: float, size: int, longest: float, served: _Served | None = None
+) -> _Pending:
     """A query as the backlog keeps it: its deadline and sender from ``query_deadline``."""
     deadline, sender = query_deadline(query, received, longest)
-    return _Pending(query, deadline, size, sender)
+    return _Pending(query, deadline, size, sender, served)
 
 
 class _Pending(NamedTuple):
-    """A query waiting for a serving thread."""
+    """A query waiting for a serving thread (``served``: which key it came on, if not the
+    backlog's own)."""
 
     query: zenoh.Query
     deadline: float
     size: int
     sender: str = ""
+    served: _Served | None = None
 
 
 class _Backlog:
@@ -433,24 +455,29 @@ class _Bus:
         check_key: Callable[[str, M], str | None] | None = None,
         complete: bool = False,
         max_deadline: float = MAX_DEADLINE,
+        also: str | None = None,
     ) -> None:
         """Serve ``key``: one intake thread, a bounded backlog, ``workers`` serving threads.
 
         A ``complete`` queryable says it answers for the whole key: a BEST_MATCHING query
         (the default) goes to one complete queryable only, instead of to every match. No
         query is kept waiting longer than ``max_deadline``, whatever timeout it states.
+        ``also``: a second key (not complete) whose queries share the backlog and threads.
         """
-        entity = self.session.declare_queryable(
-            key, zenoh.handlers.FifoChannel(CHANNEL_CAPACITY), complete=complete
-        )
         pending = _Backlog(backlog, BACKLOG_BYTES)
         self._keep(pending)
         serve = _Served(kind, key, cls, handler, check_key)
         for i in range(workers):
             self._start(f"{kind}-{i}", lambda: self._serve_backlog(serve, pending))
-        self._spawn(
-            kind, entity, lambda query: self._intake(serve, query, pending, max_bytes, max_deadline)
-        )
+        for where, whole in [(key, complete)] + ([(also, False)] if also else []):
+            entity = self.session.declare_queryable(
+                where, zenoh.handlers.FifoChannel(CHANNEL_CAPACITY), complete=whole
+            )
+            intake = functools.partial(
+                self._intake, serve._replace(key=where), pending=pending, max_bytes=max_bytes,
+                max_deadline=max_deadline,
+            )  # fmt: skip
+            self._spawn(kind, entity, intake)
 
     def _start(self, name: str, target: Callable[[], None]) -> None:
         thread = threading.Thread(target=target, name=f"nsres-{self.role}-{name}", daemon=True)
@@ -462,6 +489,7 @@ class _Bus:
         self,
         serve: _Served,
         query: zenoh.Query,
+        *,
         pending: _Backlog,
         max_bytes: int,
         max_deadline: float = MAX_DEADLINE,
@@ -473,7 +501,7 @@ class _Bus:
             reason = self._too_large(serve.cls, size, max_bytes)
             self._reject(serve.kind, str(query.key_expr), reason)
             self._refuse(query, f"{serve.kind}: {reason}")
-        elif not pending.offer(_pending(query, received, size, max_deadline)):
+        elif not pending.offer(_pending(query, received, size, max_deadline, serve)):
             self.busy[serve.kind] += 1
             count = self.busy[serve.kind]
             self._now_and_then(
@@ -510,7 +538,7 @@ class _Bus:
                 with item.query:
                     continue
             try:
-                self._answer(serve, item.query)
+                self._answer(item.served or serve, item.query)
             except Exception:  # never let one query end the serving thread
                 self.handler_errors[serve.kind] += 1
                 log.exception("%s: %s: answering a query failed", self.run, serve.kind)
@@ -614,17 +642,24 @@ class _Bus:
         cls: type[M],
         timeout: float,
         remote_only: bool = False,
+        enough: Callable[[list[tuple[str, M | wire.Error]]], bool] | None = None,
     ) -> list[tuple[str, M | wire.Error]]:
-        """Ask every matching queryable (target ALL); (replier's zenoh id, reply) pairs."""
+        """Ask every matching queryable (target ALL); (replier's zenoh id, reply) pairs.
+
+        ``enough(replies so far)``: stop waiting as soon as it is true (else every replier
+        or the timeout ends the wait: a queryable gone without a trace makes it the timeout).
+        """
         payload = self._own(request)
         out: list[tuple[str, M | wire.Error]] = []
         target = zenoh.QueryTarget.ALL
-        for reply in _get(self.session, key, payload, timeout, target, remote_only,
-                          sender=self.ident):  # fmt: skip
+        for reply in _replies(self.session, key, payload, timeout, target, remote_only,
+                              sender=self.ident):  # fmt: skip
             msg = self._reply_message(kind, key, reply, cls)
             if msg is not None:
                 replier = reply.replier_id
                 out.append((str(replier.zid) if replier is not None else "", msg))
+                if enough is not None and enough(out):
+                    break
         return out
 
     def _remote_error(self, kind: str, key: str, payload: bytes) -> wire.Error | None:

@@ -12,17 +12,19 @@ threads, decoding and serving the run's clients share are :mod:`common.bus.base`
 from __future__ import annotations
 
 import contextlib
+import itertools
 import logging
 import queue
 import threading
 import time
-from collections.abc import Callable
+import zlib
+from collections.abc import Callable, Iterable
 from typing import Final, NamedTuple, Self
 
 import zenoh
 
 from common import wire
-from common.bus.base import BACKLOG, _Bus, _get, _Undeclarable, _wait_matched
+from common.bus.base import BACKLOG, _Bus, _get, _matched, _Undeclarable, _wait_matched
 from common.bus.session import _LIVE, BusError
 
 log = logging.getLogger("nsres.bus")
@@ -82,6 +84,21 @@ def says_done(reply: wire.Job | wire.Error | None) -> bool | None:
 
 
 class _NoveltyClient(_Bus):
+    """Novelty queries shared out over the run's live archive replicas.
+
+    Each query goes to one replica's own key (``archive/novelty/<id>``), the live replicas
+    taken in turn from a starting point of this client's own (so that many clients spread
+    evenly); the replicas are those holding a liveliness token whose own queryable this
+    client's querier sees. Should that replica not answer with novelties (gone, refusing,
+    busy), the query goes to the shared key, which zenoh gives to one replica.
+    """
+
+    def __init__(self, session: zenoh.Session, run: str, ident: str | None = None) -> None:
+        super().__init__(session, run, ident)
+        self._replicas: set[str] | None = None
+        """The run's live archive replicas (watched from the first query on)."""
+        self._turns = itertools.count(zlib.crc32(self.ident.encode()))
+
     def query_novelty(
         self,
         query: wire.NoveltyQuery,
@@ -90,20 +107,63 @@ class _NoveltyClient(_Bus):
     ) -> wire.NoveltyReply | wire.Error | None:
         """Ask the archive for the novelty of ``query.bcs`` (one entry per BC); cancelling
         ``cancel`` ends the wait with None."""
-        reply = self._request(
-            "novelty", wire.novelty_key(self.run), query, wire.NoveltyReply, timeout, cancel
-        )
+        deadline, reply = time.monotonic() + timeout, None
+        for key in self._novelty_keys():
+            left = deadline - time.monotonic()
+            if left <= 0 or (cancel is not None and cancel.is_cancelled):
+                break
+            answer = self._request("novelty", key, query, wire.NoveltyReply, left, cancel)
+            reply = answer if answer is not None or reply is None else reply
+            if isinstance(answer, wire.NoveltyReply):
+                break
         if isinstance(reply, wire.NoveltyReply) and reply.knn.size != len(query.bcs):
             raise BusError(
                 f"{self.run}: archive answered {reply.knn.size} novelties for {len(query.bcs)} BCs"
             )
         return reply
 
+    def novelty_replicas(self) -> list[str]:
+        """The replicas a query may be shared out to now: live, their own key matched."""
+        with self._lock:
+            watch = self._replicas is None
+            if self._replicas is None:
+                self._replicas = set()
+            live = sorted(self._replicas)
+        if watch:
+            self._watch_alive("archive", self._replica_joins, self._replica_leaves)
+        keys = {r: wire.replica_novelty_key(self.run, r) for r in live}
+        return [r for r in live if _matched(self._querier(keys[r]))]
+
+    def _novelty_keys(self) -> list[str]:
+        """The keys one query tries in order: a live replica's own, then the shared one."""
+        shared = wire.novelty_key(self.run)
+        replicas = self.novelty_replicas()
+        if not replicas:
+            return [shared]
+        return [wire.replica_novelty_key(self.run, replicas[next(self._turns) % len(replicas)]),
+                shared]  # fmt: skip
+
+    def _replica_joins(self, replica: str) -> None:
+        with self._lock:
+            if self._replicas is not None:
+                self._replicas.add(replica)
+
+    def _replica_leaves(self, replica: str) -> None:
+        with self._lock:
+            if self._replicas is not None:
+                self._replicas.discard(replica)
+
 
 class MasterBus(_NoveltyClient):
     """The master's side: spec and jobs out, claims and results in, archive queries."""
 
     role = "master"
+
+    def __init__(self, session: zenoh.Session, run: str, ident: str | None = None) -> None:
+        super().__init__(session, run, ident)
+        self.refusing_replicas: dict[str, str] = {}
+        """Archive replicas whose last answer to an add was a refusal (not busy), and why:
+        adds do not wait for them."""
 
     def serve_spec(self, spec: Callable[[], wire.Spec]) -> None:
         """Answer queries on ``nsres/R/spec`` (and ``nsres/*/spec``) with ``spec()``."""
@@ -182,13 +242,24 @@ class MasterBus(_NoveltyClient):
         self, add: wire.ArchiveAdd, timeout: float = ARCHIVE_TIMEOUT
     ) -> wire.ArchiveAck | wire.Error | None:
         """Store a BC at ``add.index`` on every archive replica; an ack once each live one
-        (holding a liveliness token) has written it, else a refusal, or None (ask again)."""
+        (holding a liveliness token) has written it, else a refusal, or None (ask again).
+
+        A replica that refuses an add (not busy) is dropped from the replicas waited for,
+        and taken back once it acknowledges one: the run goes on while one replica writes.
+        """
         key, start = wire.archive_add_key(self.run), time.monotonic()
         if not _wait_matched(self._querier(key), timeout):
             return None
-        replies = self._ask_every("archive-add", key, add, wire.ArchiveAck, timeout)
+        live = self.archive_replicas(timeout - (time.monotonic() - start))
+
+        def everyone(replies: list[tuple[str, wire.ArchiveAck | wire.Error]]) -> bool:
+            return bool(live) and live <= {zid for zid, _ in replies}
+
+        left = timeout - (time.monotonic() - start)
+        replies = self._ask_every("archive-add", key, add, wire.ArchiveAck, left, enough=everyone)
         acks = {zid: r for zid, r in replies if isinstance(r, wire.ArchiveAck)}
-        missing = self.archive_replicas(timeout - (time.monotonic() - start)) - acks.keys()
+        self._judge_replicas(add.index, acks.keys(), replies)
+        missing = live - acks.keys() - self.refusing_replicas.keys()
         if acks and not missing:
             return acks[min(acks)]
         errors = sorted((r for _, r in replies if isinstance(r, wire.Error)), key=_busy_last)
@@ -196,6 +267,24 @@ class MasterBus(_NoveltyClient):
             log.info("%s: add %d not acknowledged yet by archive replica(s) %s",
                      self.run, add.index, ", ".join(sorted(missing)))  # fmt: skip
         return errors[0] if errors else None
+
+    def _judge_replicas(
+        self,
+        index: int,
+        acked: Iterable[str],
+        replies: list[tuple[str, wire.ArchiveAck | wire.Error]],
+    ) -> None:
+        """Drop the replicas that refused the add from those waited for; take back those
+        that acknowledged it."""
+        refusing = self.refusing_replicas
+        for zid in acked:
+            if refusing.pop(zid, None) is not None:
+                log.info("%s: archive replica %s acknowledges adds again", self.run, zid)
+        for zid, reply in replies:
+            if isinstance(reply, wire.Error) and not _busy_last(reply) and zid not in refusing:
+                refusing[zid] = reply.reason
+                log.warning("%s: archive replica %s refused add %d (%s); the master no longer"
+                            " waits for it", self.run, zid, index, reply.reason)  # fmt: skip
 
     def archive_replicas(self, timeout: float = QUERY_TIMEOUT) -> set[str]:
         """Ids of the archive replicas alive now (their liveliness tokens)."""
@@ -205,6 +294,11 @@ class MasterBus(_NoveltyClient):
             if reply.ok is not None:
                 found.add(wire.parse_key(reply.ok.key_expr).rest.split("/")[1])
         return found
+
+    def serve_archive_head(self, head: Callable[[], wire.ArchiveHead | None]) -> None:
+        """Answer ``nsres/R/archive/head`` with ``head()``: the archive chain's head as this
+        master has built it (None sends no reply: not known yet)."""
+        self._serve("archive-head", wire.archive_head_key(self.run), None, head)
 
     def archive_info(self, timeout: float = QUERY_TIMEOUT) -> wire.ArchiveInfo | wire.Error | None:
         """Ask the archive for its size, k and path."""
@@ -315,10 +409,11 @@ class WorkerBus(_NoveltyClient):
 class ArchiveBus(_Bus):
     """One archive replica's side: novelty, add, info and records queryables, and fetches.
 
-    Every replica of a run serves the same keys.  The novelty queryable is declared
-    complete, so a novelty query (BEST_MATCHING) reaches one replica, the one zenoh picks;
-    adds reach all of them (the master asks with target ALL); a replica catching up fetches
-    records from all the others.
+    Every replica of a run serves the same keys, and novelty on a key of its own too.  The
+    shared novelty queryable is declared complete, so a novelty query (BEST_MATCHING) on
+    it reaches one replica, the one zenoh picks; clients share their queries out over the
+    replicas' own keys (:class:`_NoveltyClient`); adds reach all of them (the master asks
+    with target ALL); a replica catching up fetches records from all the others.
     """
 
     role = "archive"
@@ -330,12 +425,13 @@ class ArchiveBus(_Bus):
         backlog: int = BACKLOG,
         max_deadline: float = NOVELTY_DEADLINE,
     ) -> None:
-        """Answer each NoveltyQuery with ``handler(query)``, on ``workers`` threads at once;
-        none is kept waiting longer than ``max_deadline``."""
+        """Answer each NoveltyQuery with ``handler(query)``, on ``workers`` threads at once,
+        on the shared key and on this replica's own; none is kept waiting longer than
+        ``max_deadline``."""
         self._serve(
             "novelty", wire.novelty_key(self.run), wire.NoveltyQuery, handler,
             workers=workers, backlog=backlog, max_bytes=MAX_ARRAYS_PAYLOAD, complete=True,
-            max_deadline=max_deadline,
+            max_deadline=max_deadline, also=wire.replica_novelty_key(self.run, self.ident),
         )  # fmt: skip
 
     def serve_records(self, handler: Callable[[wire.ArchiveFetch], wire.ArchiveRecords]) -> None:
@@ -344,15 +440,27 @@ class ArchiveBus(_Bus):
                     handler)  # fmt: skip
 
     def fetch_records(
-        self, start: int, timeout: float = QUERY_TIMEOUT
-    ) -> list[wire.ArchiveRecords]:
-        """What every other replica holds from index ``start`` on (one answer each, maybe none)."""
-        fetch = wire.ArchiveFetch(run=self.run, start=start)
+        self, start: int, stop: int | None = None, timeout: float = QUERY_TIMEOUT
+    ) -> list[tuple[str, wire.ArchiveRecords]]:
+        """What every other replica holds from index ``start`` on (before ``stop``): one
+        (replica, answer) pair per replica that answered, maybe none."""
+        fetch = wire.ArchiveFetch(run=self.run, start=start, stop=stop)
         key = wire.archive_records_key(self.run)
         replies = self._ask_every(
             "archive-records", key, fetch, wire.ArchiveRecords, timeout, remote_only=True
         )
-        return [r for _, r in replies if isinstance(r, wire.ArchiveRecords) and r.start == start]
+        return [
+            (zid, r)
+            for zid, r in replies
+            if isinstance(r, wire.ArchiveRecords) and r.start == start
+        ]
+
+    def master_head(self, timeout: float = QUERY_TIMEOUT) -> wire.ArchiveHead | None:
+        """The archive chain's head as the run's master states it; None if it did not."""
+        reply = self._request(
+            "archive-head", wire.archive_head_key(self.run), None, wire.ArchiveHead, timeout
+        )
+        return reply if isinstance(reply, wire.ArchiveHead) else None
 
     def serve_add(
         self, handler: Callable[[wire.ArchiveAdd], wire.ArchiveAck | wire.Error | None]
@@ -433,6 +541,21 @@ class ObserverBus:
                 continue
             role, ident = parts.rest.split("/", 1)
             out.append(Alive(parts.run, role, ident))
+        return out
+
+    def archive_replica_infos(
+        self, run: str, timeout: float = QUERY_TIMEOUT
+    ) -> dict[str, wire.ArchiveInfo]:
+        """Every archive replica of ``run`` that answers: its ArchiveInfo, by zenoh id."""
+        out = {}
+        target = zenoh.QueryTarget.ALL
+        for reply in _get(self.session, wire.archive_info_key(run), None, timeout, target):
+            if reply.ok is None or reply.replier_id is None:
+                continue
+            with contextlib.suppress(wire.WireError):
+                info = wire.ArchiveInfo.from_bytes(reply.ok.payload.to_bytes())
+                if info.run == run:
+                    out[str(reply.replier_id.zid)] = info
         return out
 
     def archive_info(self, run: str, timeout: float = QUERY_TIMEOUT) -> wire.ArchiveInfo | None:

@@ -179,7 +179,8 @@ def test_novelty_add_and_info_queries_get_replies(
     assert master.query_novelty(query, timeout=WAIT) == reply
     bc = np.arange(256, dtype=np.uint8).reshape(2, 128)
     ack = master.add_to_archive(
-        wire.ArchiveAdd(run=run, index=0, bc=bc, generation=1, parent=0), timeout=WAIT
+        wire.ArchiveAdd(run=run, index=0, bc=bc, generation=1, parent=0, chain=bytes(32)),
+        timeout=WAIT,
     )
     assert ack == wire.ArchiveAck(run=run, index=0, size=1, duplicate=False)
     np.testing.assert_array_equal(stored[0], bc)
