@@ -33,6 +33,7 @@ __all__ = [
     "decode_record",
     "encode_record",
     "is_torn_tail",
+    "leading_bcs",
     "problem",
     "read_all",
     "read_record",
@@ -205,6 +206,27 @@ def is_torn_tail(blob: bytes, offset: int) -> bool:
     if length == 0 or rest > _HEADER.size + length:
         return False
     return rest < _HEADER.size + length or blob.endswith(bytes(TORN_ZEROS))
+
+
+def leading_bcs(path: Path, count: int) -> list[np.ndarray]:
+    """The first ``count`` BCs of an archive.bin, read only (never changed, nor locked): those
+    up to the first record that is torn, damaged or out of order."""
+    try:
+        blob = path.read_bytes()
+    except FileNotFoundError:
+        return []
+    bcs: list[np.ndarray] = []
+    offset = 0
+    while len(bcs) < count and (end := record_at(blob, offset)) is not None:
+        try:
+            index, bc = read_record(blob, offset, end)
+        except ValueError:
+            break
+        if index != len(bcs):
+            break
+        bcs.append(bc)
+        offset = end
+    return bcs
 
 
 def read_record(blob: bytes, offset: int, end: int) -> tuple[int, np.ndarray]:

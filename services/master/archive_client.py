@@ -1,5 +1,7 @@
 """The master's side of the archive service: novelty queries in chunks the archive accepts,
-and archive adds, each retried until the archive answers."""
+and archive adds, each retried until the archive answers; and the archive's hash chain
+(``common.protocols.chain``), whose head this master keeps, states on every add and
+answers on ``archive/head``, so that replicas can check their records against it."""
 
 from __future__ import annotations
 
@@ -14,6 +16,7 @@ import numpy as np
 from common import wire
 from common.bus import MasterBus
 from common.config import NoveltyConfig
+from common.protocols.chain import Head, genesis, link
 from services.master.reporter import Stopwatch
 from services.master.settings import RunFailure
 
@@ -47,6 +50,21 @@ class ArchiveClient:
     ) -> None:
         self.bus, self.retry_s, self.clock = bus, retry_s, clock
         self.k, self.lid_clip = novelty.k, novelty.lid_clip
+        self.head: Head | None = None
+        """The archive chain's head over every BC added so far; None until :meth:`begin`."""
+
+    def begin(self, head: Head | None) -> None:
+        """Start the chain at a resumed head, or (None) at the fresh run's h_0, and answer
+        ``archive/head`` with it from now on."""
+        self.head = head if head is not None else Head(0, genesis(self.bus.run))
+        self.bus.serve_archive_head(self.stated_head)
+
+    def stated_head(self) -> wire.ArchiveHead | None:
+        """The chain's head as the master states it to the replicas."""
+        head = self.head
+        if head is None:
+            return None
+        return wire.ArchiveHead(run=self.bus.run, size=head.size, chain=head.value)
 
     def novelty(
         self, bcs: list[np.ndarray], version: int, exclude: list[int]
@@ -72,12 +90,19 @@ class ArchiveClient:
         return np.concatenate(knn), np.concatenate(lid)
 
     def add(self, index: int, bc: np.ndarray, generation: int, parent: int) -> None:
-        """Promote a BC; returns once every live archive replica has written it durably."""
+        """Promote a BC; returns once every live archive replica (that has not refused adds)
+        has written it durably. It states the chain's head before it, then extends it."""
+        head = self.head
+        if head is None or index != head.size:
+            raise RunFailure(f"archive add {index}: the master's archive chain is at {head}")
+        packed = wire.pack_bc(bc)
         add = wire.ArchiveAdd(
-            run=self.bus.run, index=index, bc=wire.pack_bc(bc), generation=generation, parent=parent
-        )
+            run=self.bus.run, index=index, bc=packed, generation=generation, parent=parent,
+            chain=head.value,
+        )  # fmt: skip
         with self.clock.timing("archive"):
             self._retry("archive add", lambda: self.bus.add_to_archive(add, self.retry_s))
+        self.head = Head(index + 1, link(head.value, index, wire.unpack_bc(packed)))
 
     def _retry(self, what: str, call: Callable[[], T | wire.Error | None]) -> T:
         """Call until it returns a reply, backing off while the archive is away or busy.

@@ -344,9 +344,10 @@ def _start_state(
 ) -> State:
     """The checkpoint's state when resuming from one, else a fresh initialised state."""
     resumed = resumed_state(settings.config, files, settings.resume)
+    backend.archive.begin(None if resumed is None else resumed.chain)
     if resumed is None:
         return initialise(settings.config, backend, thetas())
-    state, backend.job_id = resumed
+    state, backend.job_id, _ = resumed
     return state
 
 
@@ -371,7 +372,9 @@ def run_master(bus: MasterBus, settings: MasterSettings) -> State:
         state, metrics = run_generation(config, state, backend, noise)
         metrics |= increments.since_last(backend.counters())
         files.append_metrics(metrics)
-        checkpoint_s = save_checkpoints(files, state, metrics, backend.job_id, config)
+        checkpoint_s = save_checkpoints(
+            files, state, metrics, backend.job_id, config, backend.archive.head
+        )
         log.info("%s", summary(metrics))
         write_scalars(writer, metrics)
         if settings.on_generation is not None:

@@ -1,20 +1,26 @@
 """The master's run folder: refuse to start over another run, resume from its latest
-checkpoint, and write the latest and best checkpoints every generation."""
+checkpoint (with the archive chain's head), and write the latest and best checkpoints every
+generation."""
 
 from __future__ import annotations
 
 import logging
 import time
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 from common.algorithm.strategy import State
 from common.analysis.sweeps import config_difference
 from common.config import Config, ConfigError
+from common.protocols.chain import DIGEST_BYTES, Chain, Head
+from common.storage.archive_file import leading_bcs
 from common.storage.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from common.storage.runfiles import RunFiles
 
-__all__ = ["check_run_folder", "resumed_state", "save_checkpoints"]
+__all__ = ["Resumed", "check_run_folder", "resumed_state", "save_checkpoints"]
+
+CHAIN_KEY = "archive_chain"
+"""The checkpoint's extra entry that holds the archive chain's head: {"size", "head"}."""
 
 log = logging.getLogger("nsres.master")
 
@@ -55,8 +61,17 @@ def _another_run(files: RunFiles, config: Config) -> str | None:
         return str(err)
 
 
-def resumed_state(config: Config, files: RunFiles, resume: bool) -> tuple[State, int] | None:
-    """The latest checkpoint's state and last job id when resuming; else None.
+class Resumed(NamedTuple):
+    """Where a resumed run goes on from: the state, the last job id, the archive chain."""
+
+    state: State
+    job_id: int
+    chain: Head
+
+
+def resumed_state(config: Config, files: RunFiles, resume: bool) -> Resumed | None:
+    """The latest checkpoint's state, last job id and archive chain head when resuming;
+    else None.
 
     The checkpoint records the config its run started with: a config.toml edited since
     (any field but the generations) is refused, naming the field.
@@ -65,9 +80,34 @@ def resumed_state(config: Config, files: RunFiles, resume: bool) -> tuple[State,
         return None
     state, extra = _load(files)
     _check_resumed(config, files, extra.get("config"))
+    chain = _resumed_chain(config, files, state, extra.get(CHAIN_KEY))
     files.truncate_metrics(state.generation)
     log.info("resumed run %s at generation %d", config.run.run_id, state.generation)
-    return state, int(extra.get("job_id", -1))
+    return Resumed(state, int(extra.get("job_id", -1)), chain)
+
+
+def _resumed_chain(config: Config, files: RunFiles, state: State, stated: Any) -> Head:
+    """The checkpoint's archive chain head; one written before the chain existed: the head
+    of the first archive_size BCs of this folder's archive (a one-line error if it lacks
+    them)."""
+    where = f"--resume: {files.latest}"
+    if stated is None:
+        bcs = leading_bcs(files.archive_dir / "archive.bin", state.archive_size)
+        if len(bcs) < state.archive_size:
+            raise ConfigError(
+                f"{where} states no archive chain (an older nsres wrote it) and"
+                f" {files.archive_dir} holds {len(bcs)} of its {state.archive_size} BCs"
+            )
+        log.info("%s states no archive chain: it is that of %s", where, files.archive_dir)
+        return Chain(config.run.run_id, bcs).head
+    try:
+        head = Head(int(stated["size"]), bytes.fromhex(stated["head"]))
+    except (TypeError, KeyError, ValueError):
+        raise ConfigError(f"{where} holds a damaged archive chain: {stated!r:.80}") from None
+    if head.size != state.archive_size or len(head.value) != DIGEST_BYTES:
+        raise ConfigError(f"{where}: its archive chain covers {head.size} BCs, its state"
+                          f" {state.archive_size}")  # fmt: skip
+    return head
 
 
 def _load(files: RunFiles) -> tuple[State, dict[str, Any]]:
@@ -100,12 +140,20 @@ def _check_resumed(config: Config, files: RunFiles, started: dict[str, Any] | No
 
 
 def save_checkpoints(
-    files: RunFiles, state: State, metrics: dict[str, Any], job_id: int, config: Config
+    files: RunFiles,
+    state: State,
+    metrics: dict[str, Any],
+    job_id: int,
+    config: Config,
+    chain: Head | None = None,
 ) -> float:
     """Write the latest checkpoint (with the run's config, which a resume is checked
-    against), and the best when this evaluation is the best; seconds."""
+    against, and the archive chain's head), and the best when this evaluation is the best;
+    seconds."""
     start = time.perf_counter()
-    extra = {"job_id": job_id, "run": config.run.run_id, "config": config.to_dict()}
+    extra: dict[str, Any] = {"job_id": job_id, "run": config.run.run_id, "config": config.to_dict()}
+    if chain is not None:
+        extra[CHAIN_KEY] = {"size": chain.size, "head": chain.value.hex()}
     save_checkpoint(files.latest, state, extra)
     if metrics["eval_return"] >= state.best_return or not files.best.exists():
         extra = {

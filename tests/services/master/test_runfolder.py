@@ -1,0 +1,84 @@
+"""The archive chain's head in the master's checkpoints: written every generation, resumed
+as written, and, for a checkpoint an older nsres wrote without it, recomputed from the run
+folder's archive (a one-line error when that archive lacks BCs the checkpoint counts)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+from common.algorithm.strategy import State
+from common.config import Config, ConfigError, load_config
+from common.local import run_local
+from common.protocols.chain import Chain, Head
+from common.storage.archive import Archive
+from common.storage.checkpoint import load_checkpoint, save_checkpoint
+from common.storage.runfiles import RunFiles
+from services.master.runfolder import CHAIN_KEY, resumed_state, save_checkpoints
+from tests.conftest import CARTPOLE
+
+RUN = "chain-resume"
+
+
+def run_folder(root: Path) -> tuple[Config, RunFiles, State, Chain]:
+    """A run folder after one generation (no checkpoint yet), and its archive's chain."""
+    config = load_config(None, {**CARTPOLE, "run.run_id": RUN, "run.out_dir": str(root),
+                                "run.generations": 1})  # fmt: skip
+    files = RunFiles(root / RUN)
+    files.create(config)
+    rows: list[dict] = []
+    archive = Archive(files.archive_dir)
+    state = run_local(config, lambda _, m: rows.append(m), archive)
+    chain = Chain(RUN, list(archive.bcs))
+    archive.close()
+    for row in rows:
+        files.append_metrics(row)
+    save_checkpoints(files, state, rows[-1], 1, config, chain.head)
+    return config, files, state, chain
+
+
+def drop_chain(files: RunFiles, stated: object = None) -> None:
+    """Rewrite the latest checkpoint as an older nsres wrote it (no chain), or with
+    ``stated`` as its chain entry."""
+    state, extra = load_checkpoint(files.latest)
+    extra.pop(CHAIN_KEY)
+    save_checkpoint(files.latest, state, extra | ({} if stated is None else {CHAIN_KEY: stated}))
+
+
+def test_a_resume_states_the_chain_the_checkpoint_holds(tmp_path) -> None:
+    config, files, state, chain = run_folder(tmp_path)
+    resumed = resumed_state(config, files, resume=True)
+    assert resumed is not None and resumed.chain == chain.head
+    assert resumed.chain.size == state.archive_size > 0
+
+
+def test_an_older_checkpoint_takes_the_chain_of_its_folder(tmp_path) -> None:
+    config, files, _, chain = run_folder(tmp_path)
+    drop_chain(files)
+    resumed = resumed_state(config, files, resume=True)
+    assert resumed is not None and resumed.chain == chain.head
+
+
+def test_an_older_checkpoint_without_its_archive_is_one_line(tmp_path) -> None:
+    config, files, state, _ = run_folder(tmp_path)
+    drop_chain(files)
+    (files.archive_dir / "archive.bin").unlink()
+    with pytest.raises(ConfigError, match=f"holds 0 of its {state.archive_size} BCs") as err:
+        resumed_state(config, files, resume=True)
+    assert "\n" not in str(err.value)
+
+
+@pytest.mark.parametrize("stated", [{"size": 1}, {"size": "x", "head": "00"}, "garbage"])
+def test_a_damaged_chain_entry_is_refused(tmp_path, stated) -> None:
+    config, files, _, _ = run_folder(tmp_path)
+    drop_chain(files, stated)
+    with pytest.raises(ConfigError, match="damaged archive chain"):
+        resumed_state(config, files, resume=True)
+
+
+def test_a_chain_of_another_length_is_refused(tmp_path) -> None:
+    config, files, state, chain = run_folder(tmp_path)
+    short = Head(state.archive_size - 1, chain.heads[-2])
+    drop_chain(files, {"size": short.size, "head": short.value.hex()})
+    with pytest.raises(ConfigError, match=f"covers {short.size} BCs"):
+        resumed_state(config, files, resume=True)
