@@ -8,13 +8,22 @@ add (acknowledged only after the BC is on disk), info, and records (peer replica
 fetch from it). The maths and the storage are ``common.storage.archive``.
 
 Replicas. Several replicas may serve one run; each holds the whole archive. The master sends
-every add to all of them and counts it done once every live replica (liveliness token) has
-acknowledged it, so each replica writes the same records in the same order. At start a
-replica fetches from its peers the records it lacks, and only then declares its token and its
-novelty queryable; an add that skips ahead of it, or a novelty query for a version it does
-not hold yet, makes it wait briefly for the master's adds and then fetch from its peers. A
-replica never answers from a smaller snapshot than the query's version: it refuses instead.
-That protocol is ``common.protocols.catchup``; this service feeds it the decoded messages.
+every add to all of them and counts it done once every live replica (liveliness token) that
+has not refused it has acknowledged it, so each replica writes the same records in the same
+order. Every record must extend the master's hash chain (``common.protocols.chain``): each
+add states the chain's head before it, and the master answers ``archive/head`` with its
+head. At start a replica checks its folder against that head (a folder that holds other
+records is refused, naming it, exit code 1), fetches from its peers the records it lacks
+(kept only once they reach the master's head), and only then declares its novelty
+queryables and its token; an add that skips ahead of it, or a novelty query for a version
+it does not hold yet, makes it wait briefly for the master's adds and then fetch from its
+peers. A replica never answers from a smaller snapshot than the query's version: it refuses
+instead. That protocol is ``common.protocols.catchup``; this service feeds it the decoded
+messages.
+
+Sharing. Each replica also serves novelty on its own key (``archive/novelty/<zenoh id>``);
+clients spread their queries over the live replicas' own keys (``common.bus``), and the
+shared key, which zenoh gives to one replica, is their fallback.
 
 Novelty queries are answered on NOVELTY_THREADS threads at once, each with its own in-memory
 reader of the archive (the same BC arrays; its own search index), brought up to date before
@@ -42,7 +51,8 @@ from common import wire
 from common.algorithm.tasks import Phase
 from common.bus import MAX_ARRAYS_PAYLOAD, ArchiveBus, ObserverBus, limit_rx, open_session
 from common.config import Config
-from common.protocols.catchup import CatchUp, PeerFetch, records_end
+from common.protocols.catchup import CatchUp, ChainMismatch, MasterHead, records_end
+from common.protocols.chain import Head
 from common.storage.archive import Archive, ArchiveError, ArchiveFileError, replica_dir
 from services.signals import Shutdown
 
@@ -65,18 +75,68 @@ before the replica fetches the missing records from its peers."""
 FETCH_BYTES = wire.MAX_INFLATE // 2
 """Most unpacked BC bytes in one ArchiveRecords answer (at least one BC is always sent)."""
 
-Fetch = Callable[[int], list[wire.ArchiveRecords]]
-"""Asks every peer replica for its records from an index on (``ArchiveBus.fetch_records``)."""
+HEAD_WAIT_S = 1.0
+"""How long one question to the master for its chain head waits (asked again while a
+replica with records waits to check them)."""
+
+Fetch = Callable[[int, int], list[tuple[str, wire.ArchiveRecords]]]
+"""Asks every peer replica for its records from start before stop: (peer, answer) pairs
+(``ArchiveBus.fetch_records``)."""
 
 
-def no_peers(_start: int) -> list[wire.ArchiveRecords]:
+def no_peers(_start: int, _stop: int) -> list[tuple[str, wire.ArchiveRecords]]:
     """The fetch of a replica that has no peers to ask."""
     return []
 
 
-def unpacked(fetch: Fetch) -> PeerFetch:
-    """The catch-up's fetch: the peers' answers to ``fetch``, their BCs decoded."""
-    return lambda start: [[wire.unpack_bc(b) for b in r.bcs] for r in fetch(start)]
+def no_master() -> wire.ArchiveHead | None:
+    """The master of a replica that has none to ask."""
+    return None
+
+
+class Unpacked:
+    """The catch-up's fetch: each peer's answer, its BCs decoded once they fit the run's BC
+    form (an answer with one that does not is dropped whole, before anything is inflated),
+    so that what a catch-up holds before it checks the chain is bounded by that form. Until
+    the form is known nothing is fetched."""
+
+    def __init__(self, fetch: Fetch) -> None:
+        self.fetch = fetch
+        self.form: wire.BcForm | None = None
+        """The run's BC form (None: its spec states none)."""
+        self.known = threading.Event()
+        """Set once the run's spec has said what its BCs look like (or that it does not)."""
+
+    def __call__(self, start: int, stop: int) -> dict[str, list[np.ndarray]]:
+        out: dict[str, list[np.ndarray]] = {}
+        if not self.known.is_set():
+            log.info("records %d-%d not fetched yet: the run's BC form is not known", start,
+                     stop - 1)  # fmt: skip
+            return out
+        for peer, records in self.fetch(start, stop):
+            try:
+                self._fits(records, peer)
+                out[peer] = [wire.unpack_bc(b) for b in records.bcs]
+            except (wire.WireError, ValueError) as err:
+                log.warning("peer replica %s sent records that are not the run's: %s", peer, err)
+        return out
+
+    def _fits(self, records: wire.ArchiveRecords, peer: str) -> None:
+        """WireError unless every BC of the answer fits the run's form (once known)."""
+        form = self.form
+        if form is not None:
+            for packed in records.bcs:
+                form.check(packed, f"records from peer {peer}")
+
+
+def stated_head(ask: Callable[[], wire.ArchiveHead | None]) -> MasterHead:
+    """The catch-up's view of the master: its ArchiveHead answer as a chain Head."""
+
+    def head() -> Head | None:
+        answer = ask()
+        return None if answer is None else Head(answer.size, answer.chain)
+
+    return head
 
 
 @dataclass(frozen=True)
@@ -107,11 +167,14 @@ class ArchiveService:
         fetch: Fetch = no_peers,
         name: str = "",
         form: wire.BcForm | None = None,
+        master: Callable[[], wire.ArchiveHead | None] = no_master,
     ) -> None:
         self.run, self.archive = run, archive
-        self.form = form
-        """What the run's BCs look like (its spec says); a query's BCs must fit it."""
-        self.replica = CatchUp(archive, unpacked(fetch), CATCH_UP_WAIT_S)
+        self.peers = Unpacked(fetch)
+        self.form_known = self.peers.known
+        """Set once the run's spec has said what its BCs look like (or that it does not)."""
+        self.set_form(form, known=form is not None)
+        self.replica = CatchUp(archive, self.peers, CATCH_UP_WAIT_S, run, stated_head(master))
         self.name = name or "(unnamed)"
         self.stopping = stopping or threading.Event()
         self.failed = False
@@ -123,8 +186,18 @@ class ArchiveService:
         for _ in range(max(1, readers)):
             self._readers.put(Archive())
 
+    def set_form(self, form: wire.BcForm | None, known: bool = True) -> None:
+        """What the run's BCs look like (its spec says); a query's BCs, and the records
+        fetched from peers, must fit it. None with ``known``: the spec states none."""
+        self.form = self.peers.form = form
+        if known:
+            self.form_known.set()
+
     def on_novelty(self, query: wire.NoveltyQuery) -> wire.NoveltyReply | wire.Error | None:
         """KNN and LID of the query BCs against snapshot ``query.version`` (thread-safe)."""
+        if not self.form_known.is_set():
+            reason = f"{wire.BUSY}: the archive waits for the master's spec of run {self.run}"
+            return wire.Error(run=self.run, reason=reason)
         reader = self._readers.get()  # one per serving thread: never shared by two queries
         try:
             if self.form is not None:  # before anything is computed
@@ -137,6 +210,8 @@ class ArchiveService:
         except ArchiveFileError as err:
             self.stop_after(err)
             return None
+        except ChainMismatch as err:
+            return self.refuse_folder(err)
         except (ArchiveError, ValueError, wire.WireError) as err:
             log.warning("rejected novelty query: %s", err)
             return wire.Error(run=self.run, reason=str(err))
@@ -151,12 +226,19 @@ class ArchiveService:
         return wire.NoveltyReply(run=self.run, version=query.version, knn=knn, lid=lid)
 
     def reach(self, version: int) -> None:
-        """Return once this replica holds ``version`` BCs: wait for adds, then fetch from
-        peers; ArchiveError if neither brings it there (never answer from fewer BCs)."""
+        """Return once this replica holds ``version`` BCs proven the master's: wait for adds,
+        then fetch from peers; ArchiveError if neither brings it there (never answer from
+        fewer BCs, nor from records the master's chain does not vouch for)."""
         if not self.replica.reach(version):
+            held = len(self.archive)
+            if held >= version:
+                raise ArchiveError(
+                    f"archive version {version}: the master has not vouched for this replica's"
+                    f" records beyond {self.replica.verified} (size {held})"
+                )
             raise ArchiveError(
-                f"archive version {version} does not exist (size {len(self.archive)}, and no"
-                " peer replica holds more)"
+                f"archive version {version} does not exist (size {held}, and no peer replica"
+                " holds more of the master's chain)"
             )
 
     def _refresh(self, reader: Archive) -> None:
@@ -174,10 +256,12 @@ class ArchiveService:
         """
         try:
             bc = wire.unpack_bc(add.bc)
-            added, size = self.replica.add(add.index, bc)
+            added, size = self.replica.add(add.index, bc, add.chain)
         except ArchiveFileError as err:
             self.stop_after(err)
             return None
+        except ChainMismatch as err:
+            return self.refuse_folder(err)
         except (ArchiveError, ValueError, wire.WireError) as err:
             log.warning("rejected archive add at index %d: %s", add.index, err)
             return wire.Error(run=self.run, reason=str(err))
@@ -199,21 +283,59 @@ class ArchiveService:
         self.stopping.set()
         log.error("stopping, so that a restart rereads the file: %s", err)
 
+    def refuse_folder(self, err: ChainMismatch) -> wire.Error:
+        """This replica's records are not the master's: say so in one line, naming the
+        folder, and stop (exit code 1); the refusal is the add's or query's answer."""
+        where = self.archive.path.parent if self.archive.path is not None else "(in memory)"
+        reason = (
+            f"archive folder {where} does not hold run {self.run}'s archive: {err}; move it"
+            " away (a replica started without it fetches every record from its peers)"
+        )
+        if not self.failed:
+            log.error("%s", reason)
+        self.failed = True
+        self.stopping.set()
+        return wire.Error(run=self.run, reason=reason)
+
+    def start(self, stopping: threading.Event) -> int:
+        """Check the records loaded against the master's chain and fetch what the peers hold
+        past them (waiting for the master while there are records to check); how many came.
+
+        ChainMismatch if the folder holds records that are not the master's.
+        """
+        noted = False
+        while True:
+            fetched = self.replica.catch_up(from_scratch=True)
+            unchecked = len(self.archive) > self.replica.verified
+            if fetched is not None or not unchecked or stopping.is_set():
+                return fetched or 0
+            if not noted:
+                log.info("replica %s: waiting for the master of run %s to state its archive"
+                         " chain, to check the %d BCs of %s", self.name, self.run,
+                         len(self.archive), self.archive.path)  # fmt: skip
+                noted = True
+            stopping.wait(HEAD_WAIT_S)
+
     def on_records(self, fetch: wire.ArchiveFetch) -> wire.ArchiveRecords:
-        """The records a peer replica asks for, from ``fetch.start`` on, within FETCH_BYTES."""
+        """The records a peer replica asks for, from ``fetch.start`` on (before ``fetch.stop``),
+        within FETCH_BYTES."""
         bcs = self.archive.bcs  # only appended to: entries below its length are final
         size = len(bcs)
-        end = records_end(
-            bcs, fetch.start, min(size, fetch.start + wire.MAX_FETCH_BCS), FETCH_BYTES
-        )
+        stop = min(size, fetch.start + wire.MAX_FETCH_BCS)
+        if fetch.stop is not None:
+            stop = min(stop, fetch.stop)
+        end = records_end(bcs, fetch.start, stop, FETCH_BYTES)
         packed = tuple(wire.pack_bc(np.asarray(bc)) for bc in bcs[fetch.start : end])
         return wire.ArchiveRecords(run=self.run, start=fetch.start, size=size, bcs=packed)
 
     def on_info(self) -> wire.ArchiveInfo:
         """Archive size and where it lives."""
+        with self._lock:
+            answered = self.answered
         return wire.ArchiveInfo(
-            run=self.run, size=len(self.archive), path=str(self.archive.path or "")
-        )
+            run=self.run, size=len(self.archive), path=str(self.archive.path or ""),
+            answered=answered,
+        )  # fmt: skip
 
 
 def _discover_run(
@@ -234,19 +356,31 @@ def _discover_run(
     return None
 
 
+def _spec_form(bus: ArchiveBus) -> tuple[bool, wire.BcForm | None]:
+    """One look for the run's spec (SPEC_WAIT_S): whether its master answered, and the BC
+    form it states (None if it states none)."""
+    specs = ObserverBus(bus.session).discover_runs(SPEC_WAIT_S, bus.run)
+    if not specs:
+        return False, None
+    if not specs[0].bc_form:
+        log.warning("run %s states no BC form: novelty queries are not checked", bus.run)
+        return True, None
+    form = wire.BcForm.parse(specs[0].bc_form)
+    log.info("run %s: novelty queries must carry BCs of %s", bus.run, form.describe())
+    return True, form
+
+
 def _run_form(bus: ArchiveBus, stopping: threading.Event) -> wire.BcForm | None:
     """The BC form the run's spec states, waiting for its master; None if it states none."""
-    finder = ObserverBus(bus.session)
+    noted = False
     while not stopping.is_set():
-        specs = finder.discover_runs(SPEC_WAIT_S, bus.run)
-        if specs:
-            if not specs[0].bc_form:
-                log.warning("run %s states no BC form: novelty queries are not checked", bus.run)
-                return None
-            form = wire.BcForm.parse(specs[0].bc_form)
-            log.info("run %s: novelty queries must carry BCs of %s", bus.run, form.describe())
+        found, form = _spec_form(bus)
+        if found:
             return form
-        log.info("archive of run %s: waiting for its master's spec to serve novelty", bus.run)
+        if not noted:
+            log.info("archive of run %s: waiting for its master's spec to serve novelty "
+                     "(novelty queries are answered busy until then)", bus.run)  # fmt: skip
+            noted = True
     return None
 
 
@@ -293,6 +427,29 @@ def _watch_end(bus: ArchiveBus, stopping: threading.Event) -> None:
     threading.Thread(target=watch, name="nsres-archive-end", daemon=True).start()
 
 
+def _learn_form(bus: ArchiveBus, service: ArchiveService, stopping: threading.Event) -> None:
+    """Learn the run's BC form from its master's spec, on a thread of its own (until then
+    novelty queries are answered busy)."""
+
+    def learn() -> None:
+        form = _run_form(bus, stopping)
+        if not stopping.is_set():
+            service.set_form(form)
+
+    threading.Thread(target=learn, name="nsres-archive-form", daemon=True).start()
+
+
+def _start(service: ArchiveService, stopping: threading.Event) -> int | None:
+    """The replica's start (service.start); None when it must stop instead."""
+    try:
+        return service.start(stopping)
+    except ArchiveFileError as err:
+        service.stop_after(err)
+    except ChainMismatch as err:
+        service.refuse_folder(err)
+    return None
+
+
 def _serve(
     bus: ArchiveBus,
     service: ArchiveService,
@@ -300,20 +457,24 @@ def _serve(
     stopping: threading.Event,
     keep_alive: bool = False,
 ) -> None:
-    """Catch up with the peer replicas, then serve novelty too, until stopping is set."""
+    """Check the folder against the master's chain and catch up with the peer replicas, then
+    serve novelty too, until stopping is set."""
     bus.serve_records(service.on_records)
     bus.serve_add(service.on_add)  # from now on no add is missed: a gap is fetched
     bus.serve_info(service.on_info)
-    try:
-        fetched = service.replica.catch_up()
-    except ArchiveFileError as err:
-        service.stop_after(err)
+    if not service.form_known.is_set():
+        found, form = _spec_form(bus)  # a master that is up says it at once
+        if found:
+            service.set_form(form)
+        else:
+            _learn_form(bus, service, stopping)
+    fetched = _start(service, stopping)
+    if fetched is None or stopping.is_set():
         return
-    bus.declare_alive()  # the master now waits for this replica's acks
-    service.form = _run_form(bus, stopping)
     if not keep_alive:
         _watch_end(bus, stopping)
     bus.serve_novelty(service.on_novelty, NOVELTY_THREADS, NOVELTY_BACKLOG)
+    bus.declare_alive()  # the master now waits for this replica's acks, clients share to it
     log.info("replica %s: %d BCs fetched from peer replicas; serving novelty with %d BCs",
              name, fetched, len(service.archive))  # fmt: skip
     stopping.wait()
@@ -342,7 +503,10 @@ def main(conf: zenoh.Config, settings: ArchiveSettings) -> int:
         log.info("archive of run %s: %d BCs loaded from %s", run, len(archive), archive.path)
         bus = ArchiveBus(session, run)
         fetch = functools.partial(bus.fetch_records, timeout=settings.query_timeout_s)
-        service = ArchiveService(run, archive, stopping=stopping, fetch=fetch, name=name)
+        master = functools.partial(bus.master_head, HEAD_WAIT_S)
+        service = ArchiveService(
+            run, archive, stopping=stopping, fetch=fetch, name=name, master=master
+        )
         try:
             _serve(bus, service, name, stopping, settings.keep_alive)
         finally:

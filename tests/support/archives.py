@@ -1,11 +1,15 @@
-"""archive.bin files for the archive tests: RAM-sequence BCs, filled archives, damage."""
+"""archive.bin files for the archive tests: RAM-sequence BCs, filled archives, damage, and
+replicas served in this process."""
 
 from __future__ import annotations
 
+import threading
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
 
+from common import bus, wire
 from common.storage.archive import Archive
 
 
@@ -45,3 +49,46 @@ def flip(path: Path, offset: int) -> bytes:
     """Flip every bit of one byte of archive.bin."""
     byte = (path / "archive.bin").read_bytes()[offset]
     return damage(path, offset, bytes([byte ^ 0xFF]))
+
+
+class LiveReplica:
+    """An archive replica served in this process on a real router: an ArchiveService over
+    an in-memory archive holding ``bcs``, its records, adds and info served on its own
+    client session (novelty and its token once started); its master states ``master()``."""
+
+    def __init__(
+        self,
+        endpoint: str,
+        run: str,
+        bcs: list[np.ndarray],
+        master: Callable[[], wire.ArchiveHead | None],
+    ) -> None:
+        from services.archive.main import ArchiveService
+        from tests.support.bus import client_session
+
+        self.session = client_session(endpoint)
+        self.bus = bus.ArchiveBus(self.session, run)
+        archive = Archive()
+        for index, bc in enumerate(bcs):
+            archive.add(index, bc)
+        self.service = ArchiveService(
+            run, archive, readers=2, fetch=self.bus.fetch_records, master=master
+        )
+        self.service.set_form(None)
+        self.bus.serve_records(self.service.on_records)
+        self.bus.serve_add(self.service.on_add)
+        self.bus.serve_info(self.service.on_info)
+
+    def start(self, novelty: bool = True) -> int:
+        """Check and catch up (ArchiveService.start), then serve novelty and declare the
+        token; how many records it fetched."""
+        fetched = self.service.start(threading.Event())
+        if novelty:
+            self.bus.serve_novelty(self.service.on_novelty, workers=2)
+        self.bus.declare_alive()
+        return fetched
+
+    def close(self) -> None:
+        """Leave as the archive service does: the session first, then the bus."""
+        self.session.close()
+        self.bus.close()

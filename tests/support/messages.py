@@ -8,6 +8,7 @@ from typing import Any
 import numpy as np
 
 from common import wire
+from common.protocols.chain import Chain
 
 
 def result(**fields: Any) -> wire.Result:
@@ -52,3 +53,19 @@ def job(**fields: Any) -> wire.Job:
         "timestep_limit": 10,
     }
     return wire.Job(**(defaults | fields))
+
+
+def archive_add(run: str, bcs: list[np.ndarray], index: int, **fields: Any) -> wire.ArchiveAdd:
+    """The master's add of ``bcs[index]``, stating the archive chain's head over
+    ``bcs[:index]``, as the master would (generation and parent 0 unless given)."""
+    defaults: dict[str, Any] = {"generation": 0, "parent": 0}
+    head = Chain(run, bcs[:index]).head.value
+    return wire.ArchiveAdd(
+        run=run, index=index, bc=wire.pack_bc(bcs[index]), chain=head, **(defaults | fields)
+    )
+
+
+def archive_head(run: str, bcs: list[np.ndarray]) -> wire.ArchiveHead:
+    """The master's ArchiveHead of an archive that holds ``bcs``."""
+    head = Chain(run, bcs).head
+    return wire.ArchiveHead(run=run, size=head.size, chain=head.value)

@@ -23,6 +23,7 @@ from common.bus import MasterBus
 from common.storage.archive import Archive
 from tests.support.archives import filled, flip, ram_bcs, same
 from tests.support.cluster import Cluster
+from tests.support.messages import archive_add
 from tests.support.waiting import wait_for
 
 FAULTY_ARCHIVE = """
@@ -86,11 +87,10 @@ class Master:
         self.session = cluster.session()
         self.bus = MasterBus(self.session, cluster.config.run.run_id)
 
-    def add(self, index: int, bc: np.ndarray) -> wire.ArchiveAck | wire.Error:
-        """Send one add, waiting for the archive to come up and answer."""
-        add = wire.ArchiveAdd(
-            run=self.bus.run, index=index, bc=wire.pack_bc(bc), generation=index, parent=0
-        )
+    def add(self, bcs: list[np.ndarray], index: int) -> wire.ArchiveAck | wire.Error:
+        """Send the add of bcs[index] (stating the chain of those before it), waiting for the
+        archive to come up and answer."""
+        add = archive_add(self.bus.run, bcs, index, generation=index)
         return wait_for(lambda: self.bus.add_to_archive(add, 5.0), 120, f"an answer to add {index}")
 
     def size(self) -> int:
@@ -147,7 +147,7 @@ def test_the_service_refuses_a_damaged_archive_then_serves_the_repaired_one(
     cluster.wait_log("archive-again", r"3 BCs loaded", 120)
     master = master_of(cluster)
     assert master.size() == 3
-    assert isinstance(master.add(3, bcs[3]), wire.ArchiveAck)
+    assert isinstance(master.add(bcs, 3), wire.ArchiveAck)
     cluster.kill("archive-again", signal.SIGTERM)
     reopened = Archive(where)
     assert same(reopened.bcs, bcs[:4])
@@ -163,11 +163,9 @@ def test_a_failed_fsync_or_write_in_the_service_loses_no_acknowledged_bc(
     start_faulty_archive(cluster, "archive", kind, at=5)  # the add of index 4 fails
     master = master_of(cluster)
     for i in range(4):
-        assert isinstance(master.add(i, bcs[i]), wire.ArchiveAck)
+        assert isinstance(master.add(bcs, i), wire.ArchiveAck)
         acked[i] = bcs[i]
-    add = wire.ArchiveAdd(
-        run=master.bus.run, index=4, bc=wire.pack_bc(bcs[4]), generation=4, parent=0
-    )
+    add = archive_add(master.bus.run, bcs, 4, generation=4)
     assert master.bus.add_to_archive(add, 5.0) is None  # never acknowledged, never refused
     # The service stops with exit code 1, so that a supervisor (nsres run, compose) restarts
     # it; the master only sees no answer, and keeps asking.
@@ -180,10 +178,10 @@ def test_a_failed_fsync_or_write_in_the_service_loses_no_acknowledged_bc(
     cluster.archive(name="archive-again")
     cluster.wait_log("archive-again", r"4 BCs loaded", 120)
     for i in range(4, 8):
-        ack = master.add(i, bcs[i])
+        ack = master.add(bcs, i)
         assert isinstance(ack, wire.ArchiveAck) and not ack.duplicate, ack
         acked[i] = bcs[i]
-    assert isinstance(master.add(2, bcs[2]), wire.ArchiveAck)  # an old one: a duplicate ack
+    assert isinstance(master.add(bcs, 2), wire.ArchiveAck)  # an old one: a duplicate ack
     cluster.kill("archive-again", signal.SIGTERM)
     reopened = Archive(cluster.files.archive_dir)
     assert same(reopened.bcs, [acked[i] for i in range(8)])

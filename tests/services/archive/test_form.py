@@ -4,6 +4,8 @@ the run's step limit, or of another dtype) costs it a header check, not seconds 
 
 from __future__ import annotations
 
+import threading
+
 import numpy as np
 import pytest
 
@@ -13,6 +15,7 @@ from common.storage.archive import Archive
 from services.archive.main import ArchiveService
 from services.master.spec import make_spec
 from tests.conftest import CARTPOLE
+from tests.support.messages import archive_head
 
 RUN = "form"
 FORM = wire.BcForm("uint8", 128, 10)
@@ -24,11 +27,15 @@ def ram(rows: int, seed: int = 0) -> np.ndarray:
 
 
 def service() -> ArchiveService:
-    """A service whose archive holds three RAM BCs of a run with a 10-step limit."""
-    archive = Archive()
-    for i in range(3):
-        archive.add(i, ram(5, i))
-    return ArchiveService(RUN, archive, readers=1, form=FORM)
+    """A started service whose archive holds three RAM BCs of a run with a 10-step limit
+    (its master states their chain)."""
+    archive, bcs = Archive(), [ram(5, i) for i in range(3)]
+    for i, bc in enumerate(bcs):
+        archive.add(i, bc)
+    master = lambda: archive_head(RUN, bcs)  # noqa: E731
+    started = ArchiveService(RUN, archive, readers=1, form=FORM, master=master)
+    started.start(threading.Event())
+    return started
 
 
 def query(bc: np.ndarray) -> wire.NoveltyQuery:

@@ -1,6 +1,7 @@
 """One archive replica's service in this process: the version check, catch-up from peers,
-adds that skip ahead, and the master's rule that an add is done only once every live
-replica has it (real zenoh sessions on an in-process loopback router)."""
+adds that skip ahead, the master's chain, and the master's rule that an add is done only
+once every live replica that has not refused it has it (real zenoh sessions on an
+in-process loopback router)."""
 
 from __future__ import annotations
 
@@ -16,6 +17,7 @@ from services.archive import main as archive_main
 from services.archive.main import ArchiveService, no_peers
 from tests.support.archives import ram_bcs
 from tests.support.bus import client_session
+from tests.support.messages import archive_add, archive_head
 
 RUN = "replica-unit"
 K = 3
@@ -33,17 +35,45 @@ def query(bcs: list[np.ndarray], version: int, lid_clip: bool = True) -> wire.No
     )
 
 
-def add(index: int, bc: np.ndarray) -> wire.ArchiveAdd:
-    """The master's add of bc at index."""
-    return wire.ArchiveAdd(run=RUN, index=index, bc=wire.pack_bc(bc), generation=0, parent=0)
+def add(bcs: list[np.ndarray], index: int) -> wire.ArchiveAdd:
+    """The master's add of bcs[index] (stating the chain head of the BCs before it)."""
+    return archive_add(RUN, bcs, index)
 
 
-def holding(bcs: list[np.ndarray], fetch: archive_main.Fetch = no_peers) -> ArchiveService:
-    """A service whose in-memory archive holds bcs."""
+class Master:
+    """A master that states the chain head of the BCs it has added (``bcs``)."""
+
+    def __init__(self, bcs: list[np.ndarray]) -> None:
+        self.bcs = bcs
+
+    def head(self) -> wire.ArchiveHead:
+        return archive_head(RUN, self.bcs)
+
+
+def holding(
+    bcs: list[np.ndarray], fetch: archive_main.Fetch = no_peers, master: Master | None = None
+) -> ArchiveService:
+    """A started service whose in-memory archive holds bcs, its master stating them (or
+    ``master``'s)."""
     archive = Archive()
     for i, bc in enumerate(bcs):
         archive.add(i, bc)
-    return ArchiveService(RUN, archive, readers=2, fetch=fetch)
+    master = master or Master(bcs)
+    service = ArchiveService(RUN, archive, readers=2, fetch=fetch, master=master.head)
+    service.set_form(None)  # no spec: queries are not checked against a BC form
+    service.start(threading.Event())
+    return service
+
+
+def peer_fetch(peer: ArchiveService, asked: list[int] | None = None) -> archive_main.Fetch:
+    """A fetch that asks one peer service (and notes where each fetch starts)."""
+
+    def fetch(start: int, stop: int) -> list[tuple[str, wire.ArchiveRecords]]:
+        if asked is not None:
+            asked.append(start)
+        return [("peer", peer.on_records(wire.ArchiveFetch(run=RUN, start=start, stop=stop)))]
+
+    return fetch
 
 
 @pytest.fixture(autouse=True)
@@ -92,7 +122,7 @@ def test_a_behind_replica_answers_once_the_adds_arrive() -> None:
     def master() -> None:
         time.sleep(0.1)
         for i in (5, 6):
-            assert isinstance(service.on_add(add(i, bcs[i])), wire.ArchiveAck)
+            assert isinstance(service.on_add(add(bcs, i)), wire.ArchiveAck)
 
     adding = threading.Thread(target=master)
     adding.start()
@@ -107,28 +137,25 @@ def test_a_behind_replica_fetches_from_a_peer_then_answers() -> None:
     bcs, probes = ram_bcs(9), ram_bcs(2, seed=1)
     peer = holding(bcs)
     asked: list[int] = []
-
-    def fetch(start: int) -> list[wire.ArchiveRecords]:
-        asked.append(start)
-        return [peer.on_records(wire.ArchiveFetch(run=RUN, start=start))]
-
-    service = holding(bcs[:4], fetch)
+    master = Master(bcs[:4])
+    service = holding(bcs[:4], peer_fetch(peer, asked), master)
+    master.bcs = bcs  # the master has added five more; this replica missed them
     reply = service.on_novelty(query(probes, 9))
     assert isinstance(reply, wire.NoveltyReply)
     np.testing.assert_array_equal(reply.knn, expected(bcs, probes, 9))
-    assert asked == [4, 9]  # all five in one answer, then nothing more
+    assert asked == [4]  # all five in one answer, and no question past the master's head
     assert all(np.array_equal(a, b) for a, b in zip(service.archive.bcs, bcs, strict=True))
 
 
 def test_an_add_that_skips_ahead_fetches_the_gap_first() -> None:
     bcs = ram_bcs(7)
     peer = holding(bcs[:6])
-    service = holding(bcs[:2], lambda s: [peer.on_records(wire.ArchiveFetch(run=RUN, start=s))])
-    ack = service.on_add(add(6, bcs[6]))
+    service = holding(bcs[:2], peer_fetch(peer))
+    ack = service.on_add(add(bcs, 6))
     assert isinstance(ack, wire.ArchiveAck) and ack.size == 7 and not ack.duplicate
     assert all(np.array_equal(a, b) for a, b in zip(service.archive.bcs, bcs, strict=True))
     lonely = holding(bcs[:2])  # no peer holds the gap: refused, nothing written
-    refusal = lonely.on_add(add(6, bcs[6]))
+    refusal = lonely.on_add(add(bcs, 6))
     assert isinstance(refusal, wire.Error) and "skips ahead" in refusal.reason
     assert len(lonely.archive) == 2
 
@@ -142,6 +169,8 @@ def test_records_answers_stay_within_their_bounds() -> None:
     assert [wire.unpack_bc(b).tobytes() for b in rest.bcs] == [b.tobytes() for b in bcs[-5:]]
     beyond = peer.on_records(wire.ArchiveFetch(run=RUN, start=len(bcs) + 3))
     assert beyond.bcs == () and beyond.size == len(bcs)
+    bounded = peer.on_records(wire.ArchiveFetch(run=RUN, start=2, stop=5))
+    assert len(bounded.bcs) == 3  # never past what the asker says the master has
 
 
 # -- an add is done once every live replica has it -----------------------------------------
@@ -182,11 +211,11 @@ def test_the_master_waits_for_every_live_replica(router_endpoint: str) -> None:
         while len(master.archive_replicas(2.0)) < 2 and time.monotonic() < deadline:
             time.sleep(0.05)
         assert master.archive_replicas(2.0) == {fast.bus.ident, slow.bus.ident}
-        busy = master.add_to_archive(add(0, bcs[0]), 5.0)
+        busy = master.add_to_archive(add(bcs, 0), 5.0)
         assert isinstance(busy, wire.Error) and busy.reason.startswith(wire.BUSY)
         assert len(fast.service.archive) == 1 and len(slow.service.archive) == 0
         slow.answer.set()
-        ack = master.add_to_archive(add(0, bcs[0]), 5.0)  # the retry: a duplicate for fast
+        ack = master.add_to_archive(add(bcs, 0), 5.0)  # the retry: a duplicate for fast
         assert isinstance(ack, wire.ArchiveAck) and ack.size == 1
         assert len(slow.service.archive) == 1
         slow.close()  # gone: its token goes too, and the master no longer waits for it
@@ -194,7 +223,7 @@ def test_the_master_waits_for_every_live_replica(router_endpoint: str) -> None:
         while len(master.archive_replicas(2.0)) > 1 and time.monotonic() < deadline:
             time.sleep(0.05)
         # 2 s, not 5: a query to every replica waits its whole timeout once one has left
-        assert isinstance(master.add_to_archive(add(1, bcs[1]), 2.0), wire.ArchiveAck)
+        assert isinstance(master.add_to_archive(add(bcs, 1), 2.0), wire.ArchiveAck)
         assert len(fast.service.archive) == 2
     finally:
         fast.close()
