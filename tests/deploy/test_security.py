@@ -267,8 +267,8 @@ def archive_size(session: zenoh.Session) -> int | None:
 
 def add(session: zenoh.Session, index: int) -> list[wire.ArchiveAck]:
     """Ask the archive to store a BC at ``index``; the acks that came back."""
-    bc = wire.pack_bc(np.full(4, index, np.float32))
-    request = wire.ArchiveAdd(run=ACL_RUN, index=index, bc=bc, generation=0, parent=0)
+    bcs = [np.full(4, i, np.float32) for i in range(index + 1)]
+    request = messages.archive_add(ACL_RUN, bcs, index)  # stating the chain before it
     key = wire.archive_add_key(ACL_RUN)
     session.put(key, request.to_bytes())  # a put does not add either: the archive only answers
     return [
