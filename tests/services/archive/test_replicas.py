@@ -1,10 +1,9 @@
 """Several archive replicas serve one run: real processes on a real router.
 
 Two replicas give the same metrics, θ and archive.bin as one archive; a replica started
-late, or the serving one stopped (kill -9 or SIGTERM) and restarted, fetches what it missed
-from its peer and ends with the same archive.bin, byte for byte; every novelty query is
-answered by exactly one replica (which one zenoh picks is reported, not asserted: see
-docs/deploy.md).
+late, or one serving novelty stopped (kill -9 or SIGTERM) and restarted, fetches what it
+missed from its peer and ends with the same archive.bin, byte for byte; every novelty query
+is answered by exactly one replica, and the two share them (docs/deploy.md).
 """
 
 from __future__ import annotations
@@ -95,6 +94,7 @@ def test_two_replicas_give_the_run_of_one_archive(cluster_factory, reference_run
     assert deterministic(two.metrics()) == deterministic(one.metrics())
     assert_matches_reference(two, reference_runs)
     assert queries > 0 and sum(spread.values()) == queries  # each answered by one replica
+    assert min(spread.values()) >= queries // 4  # shared, not all to one
     reference = archive_file(one, "")
     assert archive_file(two, "") == reference and archive_file(two, "b") == reference
     assert records(two, "b") == expected_size(two)
@@ -136,13 +136,19 @@ def test_the_serving_replica_stopped_and_restarted_catches_up(
 ) -> None:
     cluster = cluster_factory(f"stopped-replica-{sig.name.lower()}", **CARTPOLE)
     stopped: list[str] = []
+    stalled = threading.Event()
 
-    def stop(result: wire.Result) -> None:  # the replica zenoh sends novelty queries to
+    def stop(result: wire.Result) -> None:  # a replica that answers novelty queries, then w0
         if result.generation >= 1 and not stopped:
             serving_now = [p for p in ("archive", "archive-b") if ANSWERS in cluster.log(p)]
-            assert len(serving_now) == 1, serving_now
+            assert serving_now, "no replica has answered a novelty query"
             stopped.append(serving_now[0])
             cluster.kill(serving_now[0], sig)
+        elif result.generation >= 2 and not stalled.is_set():
+            # generation 1 was done without the stopped replica; the run now waits for a
+            # worker, so that its master is there to state the chain the restart checks
+            cluster.kill("w0", signal.SIGKILL)
+            stalled.set()
 
     watch = ResultWatch(cluster, stop)
     try:
@@ -152,15 +158,15 @@ def test_the_serving_replica_stopped_and_restarted_catches_up(
         serving(cluster, "archive-b")
         cluster.worker("w0")
         cluster.master()
-        wait_for(lambda: stopped, 120, "a generation-1 result")
+        wait_for(stalled.is_set, 120, "a generation-2 result")
         gone = stopped[0]
         name = gone.removeprefix("archive").removeprefix("-")
-        wait_for(lambda: len(cluster.metrics()) >= 2, 60, f"generation 1 done without {gone}")
         replica(cluster, name, process=f"{gone}-again")
         kept = int(cluster.wait_log(f"{gone}-again", r"(\d+) BCs loaded").group(1))
         fetched, size = serving(cluster, f"{gone}-again")
         assert kept >= cluster.config.strategy.meta_population  # it reloaded its own file
         assert fetched >= 1 and kept + fetched == size  # and fetched what it missed
+        cluster.worker("w1")
         assert cluster.wait_exit("master") == 0, cluster.log("master")
     finally:
         watch.close()
