@@ -7,6 +7,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import pytest
+
 from common.algorithm.strategy import State
 from common.config import Config, ConfigError, load_config
 from common.local import run_local
