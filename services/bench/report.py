@@ -14,6 +14,7 @@ import resource
 import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 FIGURES = (
     "worker_vs_emulator",
@@ -31,6 +32,7 @@ FIGURES = (
     "archive_queries_per_s_1",
     "archive_queries_per_s_2",
     "archive_replicas_speedup",
+    "archive_replica_share_min",
 )
 """Every figure, in table order; ``--json`` keys."""
 
@@ -48,6 +50,7 @@ GROUPS = {
         "archive_queries_per_s_1",
         "archive_queries_per_s_2",
         "archive_replicas_speedup",
+        "archive_replica_share_min",
     ),
 }
 """Figures measured together (``--only`` takes these names)."""
@@ -71,13 +74,16 @@ class Figure:
     """Side measurements, for the notes under the table."""
     unavailable: str = ""
     """Why ours could not be measured (then ``ours`` is NaN and means nothing)."""
+    published: tuple[str, ...] = ()
+    """The keys of ``details`` that ``--json`` gives too (under "details"), so that a figure
+    can be judged where the machine limits it."""
 
     @property
     def ratio(self) -> float:
         """ours / reference."""
         return self.ours / self.reference if self.reference else float("inf")
 
-    def as_json(self) -> dict[str, float | str | None]:
+    def as_json(self) -> dict[str, Any]:
         """The JSON entry other tools read (ours and ratio null when unavailable)."""
         if self.unavailable:
             return {
@@ -87,12 +93,14 @@ class Figure:
                 "unit": self.unit,
                 "unavailable": self.unavailable,
             }
-        return {
+        entry: dict[str, Any] = {
             "ours": self.ours,
             "reference": self.reference,
             "ratio": self.ratio,
             "unit": self.unit,
         }
+        shown = {k: self.details[k] for k in self.published if k in self.details}
+        return entry | ({"details": shown} if shown else {})
 
 
 def at_least(value: float, goal: float) -> tuple[str, bool]:
@@ -375,4 +383,19 @@ def scale_notes(by_name: dict[str, Figure]) -> list[str]:
             "the archive process(es), each archive with "
             f"{speedup.details['archive_threads']:.0f} query threads"
         )
+        lines += _replica_notes(speedup.details)
     return lines
+
+
+def _replica_notes(details: dict[str, float]) -> list[str]:
+    """The replica rounds' pinning, each archive's CPU per query and the replicas' shares."""
+    per_query = {k.removeprefix("cpu_s_per_query_"): v for k, v in details.items()
+                 if k.startswith("cpu_s_per_query_")}  # fmt: skip
+    if not per_query:
+        return []
+    pinned = "each archive process pinned to one core" if details.get("pinned") else "unpinned"
+    cpu = ", ".join(f"{name} {1e3 * v:.1f} ms" for name, v in per_query.items())
+    shares = ", ".join(f"{k.removeprefix('share_')} {v:.0%}" for k, v in details.items()
+                       if k.startswith("share_"))  # fmt: skip
+    return [f"archive replicas ({pinned}): CPU per query answered: {cpu}; shares of the "
+            f"two-replica rounds: {shares or 'none'}"]  # fmt: skip

@@ -18,15 +18,23 @@ run of ``scale_generations`` generations. Figures:
 
 **Archive replicas.** Two runs' archives hold the same lineage BCs (:mod:`services.bench.
 archive`): one served by one ``nsres archive`` process, the other by two replicas
-(``nsres archive --replica a`` and ``b``). Client threads query them in rounds of
-``replica_order`` (ABBA), with many queries in flight; the rates are pooled per count:
+(``nsres archive --replica a`` and ``b``), each archive process pinned to a core of its own
+(``os.sched_setaffinity``: the single archive and replica a on core 0, replica b on core 1).
+A stand-in master per run serves the spec and states the archive chain's head, so that the
+replicas check their folders and serve. Client threads query them in rounds of
+``replica_order`` (ABBA), with many queries in flight, each query encoded once beforehand
+(the load generator stays light); the rates are pooled per count:
 
 - ``archive_queries_per_s_1``, ``archive_queries_per_s_2``: novelty queries/s with one
   archive and with two replicas, against one query at a time to the single archive;
-- ``archive_replicas_speedup``: the two-replica rate over the one-archive rate (goal ≥ 1.8).
+- ``archive_replicas_speedup``: the two-replica rate over the one-archive rate (goal ≥ 1.8);
+  its notes and its ``--json`` details give each archive process's CPU seconds per query
+  answered, the shares and whether the processes were pinned;
+- ``archive_replica_share_min``: the share of the two-replica rounds' queries that the
+  replica answering fewer answered (goal ≥ 0.4; 0.5 is an even split).
 
-Without ``--replica`` in ``nsres archive`` the last two say so instead of a number.
-Everything shares this machine's cores (the notes say how many).
+Without ``--replica`` in ``nsres archive`` the replica figures say so instead of a number.
+The router and the client threads share this machine's cores (the notes say how many).
 """
 
 from __future__ import annotations
@@ -41,6 +49,7 @@ import subprocess
 import threading
 import time
 from collections.abc import Callable
+from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -209,35 +218,82 @@ def replicas_available() -> bool:
 
 def _archive_folders(
     settings: BenchSettings, runs: dict[int, str], replicas: bool
-) -> Callable[[], np.ndarray]:
-    """One archive of lineage BCs on disk, copied to each replica's folder; the maker of
-    more BCs like them (for queries)."""
+) -> tuple[list[np.ndarray], Callable[[], np.ndarray]]:
+    """One archive of lineage BCs on disk, copied to each replica's folder: its BCs, and
+    the maker of more BCs like them (for queries)."""
     data = settings.root / "runs"
     archive, make = build_archive(
         settings.replica_entries, settings.replica_steps, data / runs[1] / "archive"
     )
-    source = archive.path
+    source, bcs = archive.path, list(archive.bcs)
     archive.close()
     assert source is not None
     for name in REPLICAS if replicas else ():
         folder = data / runs[2] / f"archive-{name}"
         folder.mkdir(parents=True, exist_ok=True)
         shutil.copyfile(source, folder / source.name)
-    return make
+    return bcs, make
+
+
+def pin(pid: int, core: int) -> bool:
+    """Keep every thread of process pid (and those it starts later) on one core; False if
+    this machine cannot (one core, or no affinity calls)."""
+    cores = os.cpu_count() or 1
+    if cores < 2 or not hasattr(os, "sched_setaffinity"):
+        return False
+    tasks = (
+        [int(t) for t in os.listdir(f"/proc/{pid}/task")]
+        if os.path.isdir(f"/proc/{pid}/task")
+        else [pid]
+    )
+    for task in tasks:
+        with contextlib.suppress(OSError):  # a thread that has just ended
+            os.sched_setaffinity(task, {core % cores})
+    return True
 
 
 def _start_archives(
     settings: BenchSettings, endpoint: str, runs: dict[int, str]
-) -> list[subprocess.Popen]:
-    """The single archive of runs[1] and, when there is runs[2], its two replicas."""
+) -> dict[str, subprocess.Popen]:
+    """The single archive of runs[1] and, when there is runs[2], its two replicas, by name
+    ("single", "a", "b"), each pinned to its core."""
     data, logs = str(settings.root / "runs"), settings.root / "logs"
     logs.mkdir(parents=True, exist_ok=True)
     single = ["--run", runs[1], "--data-dir", data]
-    procs = [service("archive", endpoint, single, logs / f"{runs[1]}.log")]
+    procs = {"single": service("archive", endpoint, single, logs / f"{runs[1]}.log")}
     for name in REPLICAS if 2 in runs else ():
         extra = ["--run", runs[2], "--data-dir", data, "--replica", name]
-        procs.append(service("archive", endpoint, extra, logs / f"{runs[2]}-{name}.log"))
+        procs[name] = service("archive", endpoint, extra, logs / f"{runs[2]}-{name}.log")
+    for name, proc in procs.items():
+        pin(proc.pid, CORES[name])
     return procs
+
+
+CORES = {"single": 0, "a": 0, "b": 1}
+"""The core each archive process is pinned to: each replica of the pair has its own, and the
+single archive one core, as the first replica."""
+
+
+class StandIn:
+    """The master of a bench run of archives, as far as they need one: it serves the spec
+    (the run's BC form) and states the head of the archive chain over ``bcs``."""
+
+    def __init__(self, session: Any, run: str, bcs: list[np.ndarray], steps: int) -> None:
+        from common import wire
+        from common.bus import MasterBus
+        from common.protocols.chain import Chain
+
+        head = Chain(run, bcs).head
+        spec = wire.Spec(run=run, config={}, num_params=1, ref_batch=None, created=time.time(),
+                         bc_form=wire.BcForm("uint8", 128, steps).describe())  # fmt: skip
+        stated = wire.ArchiveHead(run=run, size=head.size, chain=head.value)
+        self.bus = MasterBus(session, run)
+        self.bus.serve_spec(lambda: spec)
+        self.bus.serve_archive_head(lambda: stated)
+
+    def close(self) -> None:
+        """Stop serving."""
+        self.bus.close()
 
 
 def _wait_archives(bench: Any, runs: dict[int, str], timeout: float) -> None:
@@ -252,21 +308,39 @@ def _wait_archives(bench: Any, runs: dict[int, str], timeout: float) -> None:
             time.sleep(0.2)
 
 
-def _client(
-    bus: Any, queries: list[dict], version: int, stop: threading.Event, answered: list[int]
-) -> None:
+class Encoded:
+    """A NoveltyQuery encoded once: the bus sends the same bytes every time it is asked, so
+    that the client threads cost the bench's cores little (they stand in for many workers)."""
+
+    def __init__(self, query: Any) -> None:
+        self.run, self.bcs, self.TYPE = query.run, query.bcs, query.TYPE
+        self._bytes = query.to_bytes()
+
+    def to_bytes(self) -> bytes:
+        """The query's bytes, as encoded at first."""
+        return self._bytes
+
+
+def _client(bus: Any, queries: list[Encoded], stop: threading.Event, answered: list[int]) -> None:
     """Ask the novelty of one query after another until stopped; count the answers."""
     from common import wire
 
     n = 0
     while not stop.is_set():
-        bcs = (queries[n % len(queries)],)
-        query = wire.NoveltyQuery(
-            run=bus.run, version=version, k=10, bcs=bcs, exclude=None, lid_clip=True
-        )
-        if isinstance(bus.query_novelty(query), wire.NoveltyReply):
+        if isinstance(bus.query_novelty(queries[n % len(queries)]), wire.NoveltyReply):
             answered[0] += 1
         n += 1
+
+
+def _encoded(run: str, version: int, queries: list[dict]) -> list[Encoded]:
+    """Each packed BC as a NoveltyQuery of run against snapshot version, encoded once."""
+    from common import wire
+
+    return [
+        Encoded(wire.NoveltyQuery(run=run, version=version, k=10, bcs=(bc,), exclude=None,
+                                  lid_clip=True))
+        for bc in queries
+    ]  # fmt: skip
 
 
 def _query_round(
@@ -277,14 +351,12 @@ def _query_round(
     from common.bus import WorkerBus
 
     run, version = target
-    stop = threading.Event()
+    stop, encoded = threading.Event(), _encoded(run, version, queries)
     buses = [WorkerBus(sessions[i % len(sessions)], run, f"query-{i}") for i in range(clients)]
     answered = [[0] for _ in buses]
     threads = [
         threading.Thread(
-            target=_client,
-            args=(bus, queries[i:] + queries[:i], version, stop, answered[i]),
-            daemon=True,
+            target=_client, args=(bus, encoded[i:] + encoded[:i], stop, answered[i]), daemon=True
         )
         for i, bus in enumerate(buses)
     ]
@@ -301,15 +373,60 @@ def _query_round(
     return sum(a[0] for a in answered), elapsed
 
 
+class Tally:
+    """Each archive process's CPU seconds and answered queries, between two readings."""
+
+    def __init__(
+        self, observer: Any, procs: dict[str, subprocess.Popen], runs: dict[int, str]
+    ) -> None:
+        self.observer, self.procs, self.runs = observer, procs, runs
+        self.cpu: dict[str, float] = collections.defaultdict(float)
+        self.answered: dict[str, float] = collections.defaultdict(float)
+        self._last = self._reading()
+
+    def _reading(self) -> dict[str, tuple[float, int]]:
+        """(CPU seconds, queries answered) of every archive process now."""
+        answered = {}
+        for run in self.runs.values():
+            for info in self.observer.archive_replica_infos(run, 5.0).values():
+                folder = Path(info.path).parent.name  # archive/, archive-a/, archive-b/
+                name = "single" if info.run == self.runs[1] else folder.removeprefix("archive-")
+                answered[name] = info.answered
+        return {n: (cpu_seconds(p.pid), answered.get(n, 0)) for n, p in self.procs.items()}
+
+    def add(self) -> None:
+        """Count what each process did since the last reading."""
+        now = self._reading()
+        for name, (cpu, answered) in now.items():
+            self.cpu[name] += cpu - self._last[name][0]
+            self.answered[name] += answered - self._last[name][1]
+        self._last = now
+
+    def skip(self) -> None:
+        """Leave out what each process did since the last reading."""
+        self._last = self._reading()
+
+    def details(self) -> dict[str, float]:
+        """CPU seconds per query of each archive process, and each replica's share."""
+        out = {f"cpu_s_per_query_{n}": self.cpu[n] / max(self.answered[n], 1.0)
+               for n in self.procs}  # fmt: skip
+        pair = sum(self.answered[n] for n in REPLICAS)
+        for name in REPLICAS if pair else ():
+            out[f"share_{name}"] = self.answered[name] / pair
+        return out
+
+
 def _query_rates(
-    settings: BenchSettings, sessions: list[Any], runs: dict[int, str], queries: list[dict]
-) -> dict[str, float]:
+    settings: BenchSettings, sessions: list[Any], runs: dict[int, str], queries: list[dict],
+    tally: Tally,
+) -> dict[str, float]:  # fmt: skip
     """Queries/s per replica count, rounds in ``replica_order`` after one warm-up round each
     (each query thread of an archive builds its own index first), and one query at a time."""
     clients, seconds = settings.replica_clients, settings.replica_round_s
     targets = {count: (run, settings.replica_entries) for count, run in runs.items()}
     for target in targets.values():
         _query_round(sessions, target, queries, clients, seconds)
+    tally.skip()
     answered: dict[int, int] = collections.defaultdict(int)
     elapsed: dict[int, float] = collections.defaultdict(float)
     for count in settings.replica_order:
@@ -317,21 +434,27 @@ def _query_rates(
             done, spent = _query_round(sessions, targets[count], queries, clients, seconds)
             answered[count] += done
             elapsed[count] += spent
+            tally.add()
             log.info("scale: %d archive(s): %.1f queries/s", count, done / spent)
     done, spent = _query_round(sessions, targets[1], queries, 1, seconds)
     rates = {f"queries_per_s_{count}": answered[count] / elapsed[count] for count in targets}
-    return rates | {"serial_per_s": done / spent}
+    return rates | {"serial_per_s": done / spent} | tally.details()
 
 
-def _replica_figures(rates: dict[str, float], available: bool) -> list[Figure]:
-    """Queries/s with one archive and two replicas, and the speedup (or why it is missing)."""
+def _replica_figures(rates: dict[str, float], available: bool, pinned: bool) -> list[Figure]:
+    """Queries/s with one archive and two replicas, the speedup and the smaller replica's
+    share of the queries (or why they are missing)."""
     from services.archive.main import NOVELTY_THREADS
 
     one, serial = rates["queries_per_s_1"], rates["serial_per_s"]
     two = rates.get("queries_per_s_2", math.nan)
-    cores = {"cores": float(os.cpu_count() or 1), "archive_threads": float(NOVELTY_THREADS)}
+    share = min((rates[f"share_{n}"] for n in REPLICAS if f"share_{n}" in rates), default=0.0)
+    cores = {"cores": float(os.cpu_count() or 1), "archive_threads": float(NOVELTY_THREADS),
+             "pinned": float(pinned)}  # fmt: skip
+    cores |= {k: v for k, v in rates.items() if k.startswith(("cpu_s_per_query", "share_"))}
     missing = "" if available else UNAVAILABLE
     goal, met = at_least(two / one, 1.8) if available else ("≥ 1.8", None)
+    share_goal, share_met = at_least(share, 0.4) if available else ("≥ 0.4", None)
     serial_is = "one query at a time to the single archive"
     return [
         Figure("archive_queries_per_s_1", one, serial, "queries/s",
@@ -341,27 +464,35 @@ def _replica_figures(rates: dict[str, float], available: bool) -> list[Figure]:
                unavailable=missing),
         Figure("archive_replicas_speedup", two, one, "queries/s",
                "the same queries to one archive, in the same rounds", goal, met,
-               details=cores, unavailable=missing),
+               details=cores, unavailable=missing, published=tuple(sorted(cores))),
+        Figure("archive_replica_share_min", share if available else math.nan, 1.0, "share",
+               "every query of the two-replica rounds (an even split is 0.5)",
+               share_goal, share_met, unavailable=missing),
     ]  # fmt: skip
 
 
 def measure_replicas(settings: BenchSettings) -> list[Figure]:
     """Novelty queries/s of one archive against two replicas of it, side by side."""
     from common import wire
+    from common.bus import ObserverBus
 
     available = replicas_available()
     pid = os.getpid()
     runs = {1: f"bench-replicas-1-{pid}"} | ({2: f"bench-replicas-2-{pid}"} if available else {})
-    make = _archive_folders(settings, runs, available)
+    bcs, make = _archive_folders(settings, runs, available)
     queries = [wire.pack_bc(make()) for _ in range(32)]
     with router() as endpoint, contextlib.ExitStack() as stack:
-        procs = _start_archives(settings, endpoint, runs)
-        stack.callback(stop_all, procs)
         sessions = _sessions(stack, endpoint, settings.replica_clients)
+        for run in runs.values():
+            stack.callback(StandIn(sessions[0], run, bcs, settings.replica_steps).close)
+        procs = _start_archives(settings, endpoint, runs)
+        stack.callback(stop_all, list(procs.values()))
         _wait_archives(sessions[0], runs, 600.0)
-        rates = _query_rates(settings, sessions, runs, queries)
+        pinned = all(pin(proc.pid, CORES[name]) for name, proc in procs.items())
+        tally = Tally(ObserverBus(sessions[0]), procs, runs)
+        rates = _query_rates(settings, sessions, runs, queries, tally)
     log.info("scale: archive queries/s %s (replicas %s)", rates, available or UNAVAILABLE)
-    return _replica_figures(rates, available)
+    return _replica_figures(rates, available, pinned)
 
 
 def measure_scale(settings: BenchSettings) -> list[Figure]:

@@ -126,6 +126,15 @@ def test_an_unavailable_figure_says_why_instead_of_a_number() -> None:
     assert "not measured: replicas not available" in row and "| – |" in row
 
 
+def test_json_gives_the_published_details_only() -> None:
+    figure = report.Figure(
+        "archive_replicas_speedup", 90.0, 50.0, "queries/s", "one archive", "≥ 1.8", True,
+        details={"cores": 2.0, "cpu_s_per_query_a": 0.01}, published=("cpu_s_per_query_a",),
+    )  # fmt: skip
+    assert figure.as_json()["details"] == {"cpu_s_per_query_a": 0.01}
+    assert "details" not in report.Figure("x", 1.0, 2.0, "s", "y", "–", None).as_json()
+
+
 def test_the_groups_cover_the_figures_once() -> None:
     assert sorted(n for names in report.GROUPS.values() for n in names) == sorted(report.FIGURES)
     assert set(report.GROUPS) == set(main.MEASURES)
@@ -192,10 +201,17 @@ def test_the_load_rig_from_a_real_master_and_archives_with_simulated_workers(tmp
     assert set(times) == {"generation_s_2", "generation_s_8"}
     assert figures[3].ratio == pytest.approx(times["generation_s_8"] / times["generation_s_2"])
     if not replicas:
-        assert [f.unavailable for f in figures[5:]] == [scale.UNAVAILABLE] * 2
+        assert [f.unavailable for f in figures[5:]] == [scale.UNAVAILABLE] * 3
     notes = report.notes(figures)
     assert any(n.startswith("load rig, master time per generation") for n in notes), notes
     assert any(n.startswith("load rig, cores: ") for n in notes), notes
+    if replicas:
+        assert any(n.startswith("archive replicas (") for n in notes), notes
+        assert figures[-1].name == "archive_replica_share_min" and figures[-1].ours <= 0.5
+        shown = figures[-2].as_json()["details"]  # the speedup's, in --json
+        for name in ("single", "a", "b"):
+            assert isinstance(shown[f"cpu_s_per_query_{name}"], float), shown
+        assert shown["share_a"] + shown["share_b"] == pytest.approx(1.0)
 
 
 @pytest.mark.process
