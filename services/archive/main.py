@@ -372,20 +372,23 @@ def _spec_form(bus: ArchiveBus) -> tuple[bool, wire.BcForm | None]:
 
 def _run_form(bus: ArchiveBus, stopping: threading.Event) -> wire.BcForm | None:
     """The BC form the run's spec states, waiting for its master; None if it states none."""
-    noted = False
+    looks = 0
     while not stopping.is_set():
         found, form = _spec_form(bus)
         if found:
             return form
-        if not noted:
+        if looks % SPEC_LOG_EVERY == 0:  # once, then once a minute: an idle wait is quiet
             log.info("archive of run %s: waiting for its master's spec to serve novelty "
                      "(novelty queries are answered busy until then)", bus.run)  # fmt: skip
-            noted = True
+        looks += 1
     return None
 
 
 SPEC_WAIT_S = 2.0
 """How long one look for the run's spec waits for its master."""
+
+SPEC_LOG_EVERY = 30
+"""Looks for the spec between two "waiting" lines (30 × SPEC_WAIT_S: a minute)."""
 
 
 def _unusable_data_dir(data_dir: str) -> str | None:

@@ -83,10 +83,10 @@ def test_two_replicas_give_the_run_of_one_archive(cluster_factory, reference_run
     two = cluster_factory("two-replicas", **CARTPOLE)
     replica(two, "")
     replica(two, "b")
+    two.worker("two-w0")
+    two.master()  # replicas serve before their master too (busy until its spec is known)
     serving(two, "archive")
     serving(two, "archive-b")
-    two.worker("two-w0")
-    two.master()
     assert two.wait_exit("master") == 0, two.log("master")
     spread = {name: answered(two, name) for name in ("archive", "archive-b")}
     print(f"novelty queries answered: one archive {queries}, two replicas {spread}")
@@ -144,23 +144,22 @@ def test_the_serving_replica_stopped_and_restarted_catches_up(
             assert serving_now, "no replica has answered a novelty query"
             stopped.append(serving_now[0])
             cluster.kill(serving_now[0], sig)
-        elif result.generation >= 2 and not stalled.is_set():
-            # generation 1 was done without the stopped replica; the run now waits for a
-            # worker, so that its master is there to state the chain the restart checks
-            cluster.kill("w0", signal.SIGKILL)
+        elif result.generation >= 2 and not stalled.is_set():  # generation 1 done without it
+            cluster.kill("w0", signal.SIGKILL)  # the only worker goes: the run waits, live
             stalled.set()
 
     watch = ResultWatch(cluster, stop)
     try:
         replica(cluster, "")
         replica(cluster, "b")
-        serving(cluster, "archive")
-        serving(cluster, "archive-b")
         cluster.worker("w0")
         cluster.master()
-        wait_for(stalled.is_set, 120, "a generation-2 result")
+        serving(cluster, "archive")
+        serving(cluster, "archive-b")
+        wait_for(lambda: stopped, 120, "a generation-1 result")
         gone = stopped[0]
         name = gone.removeprefix("archive").removeprefix("-")
+        wait_for(stalled.is_set, 120, f"generation 1 done without {gone}, then a stall")
         replica(cluster, name, process=f"{gone}-again")
         kept = int(cluster.wait_log(f"{gone}-again", r"(\d+) BCs loaded").group(1))
         fetched, size = serving(cluster, f"{gone}-again")
