@@ -85,6 +85,7 @@ def serve_archive(session: Any, run: str, path: Path) -> ArchiveBus:
     from services.archive.main import ArchiveService
 
     archive = ArchiveService(run, Archive(path))
+    archive.set_form(None)  # known to be none: its queries are not checked (else: busy)
     bus = ArchiveBus(session, run)
     bus.serve_novelty(archive.on_novelty)
     bus.serve_add(archive.on_add)
