@@ -128,6 +128,15 @@ def test_an_unavailable_figure_says_why_instead_of_a_number() -> None:
     assert "not measured: replicas not available" in row and "| – |" in row
 
 
+def test_json_gives_the_published_details_only() -> None:
+    figure = report.Figure(
+        "archive_replicas_speedup", 90.0, 50.0, "queries/s", "one archive", "≥ 1.8", True,
+        details={"cores": 2.0, "cpu_s_per_query_a": 0.01}, published=("cpu_s_per_query_a",),
+    )  # fmt: skip
+    assert figure.as_json()["details"] == {"cpu_s_per_query_a": 0.01}
+    assert "details" not in report.Figure("x", 1.0, 2.0, "s", "y", "–", None).as_json()
+
+
 def test_the_groups_cover_the_figures_once() -> None:
     assert sorted(n for names in report.GROUPS.values() for n in names) == sorted(report.FIGURES)
     assert set(report.GROUPS) == set(main.MEASURES)
@@ -188,22 +197,34 @@ def test_the_load_rig_from_a_real_master_and_archives_with_simulated_workers(
     stub = report.Figure("pool_two_runs_vs_one", 2.0, 1.0, "episodes/s", "one run", "≥ 1.5", True)
     monkeypatch.setattr(pool, "measure_pool", lambda _settings: [stub])  # its own test below
     figures = scale.measure_scale(tiny(tmp_path))
+    by_name = {f.name: f for f in figures}
     replicas = scale.replicas_available()
     names = report.GROUPS["scale"]
-    measured = names if replicas else names[:5] + names[-1:]  # the pool needs no replicas
+    two = ("archive_queries_per_s_2", "archive_replicas_speedup", "archive_replica_share_min")
+    measured = names if replicas else tuple(n for n in names if n not in two)
     check([f for f in figures if not f.unavailable], measured, False)
     assert figures[-1] is stub
-    top = figures[0].details
+    top = by_name["master_ops_per_s_256"].details
     assert top["queries"] > 0 and top["query_failures"] == 0, top  # real novelty answers
-    assert figures[0].ours == pytest.approx(top["claims_per_s"] + top["results_per_s"])
-    times = figures[3].details
-    assert set(times) == {"generation_s_2", "generation_s_8"}
-    assert figures[3].ratio == pytest.approx(times["generation_s_8"] / times["generation_s_2"])
+    assert by_name["master_ops_per_s_256"].ours == pytest.approx(
+        top["claims_per_s"] + top["results_per_s"]
+    )
+    growth = by_name["master_generation_256_vs_16"]
+    assert set(growth.details) == {"generation_s_2", "generation_s_8"}
+    times = growth.details
+    assert growth.ratio == pytest.approx(times["generation_s_8"] / times["generation_s_2"])
     if not replicas:
-        assert [f.unavailable for f in figures[5:7]] == [scale.UNAVAILABLE] * 2
+        assert [by_name[n].unavailable for n in two] == [scale.UNAVAILABLE] * 3
     notes = report.notes(figures)
     assert any(n.startswith("load rig, master time per generation") for n in notes), notes
     assert any(n.startswith("load rig, cores: ") for n in notes), notes
+    if replicas:
+        assert any(n.startswith("archive replicas (") for n in notes), notes
+        assert by_name["archive_replica_share_min"].ours <= 0.5
+        shown = by_name["archive_replicas_speedup"].as_json()["details"]  # in --json
+        for name in ("single", "a", "b"):
+            assert isinstance(shown[f"cpu_s_per_query_{name}"], float), shown
+        assert shown["share_a"] + shown["share_b"] == pytest.approx(1.0)
 
 
 @pytest.mark.process
