@@ -590,6 +590,12 @@ class ObserverBus:
                         return True
         return False
 
+    def master_alive(self, run: str, timeout: float = QUERY_TIMEOUT) -> bool:
+        """Whether a master of run holds its liveliness token now."""
+        key = wire.alive_role_key(run, "master")
+        replies = self.session.liveliness().get(key, timeout=max(timeout, 0.001))
+        return any(reply.ok is not None for reply in replies)
+
     def next_status(self, timeout: float) -> wire.Status | None:
         """The next valid Status of the followed run within ``timeout`` seconds, or None."""
         deadline = time.monotonic() + timeout

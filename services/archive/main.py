@@ -419,9 +419,13 @@ def _watch_end(bus: ArchiveBus, stopping: threading.Event) -> None:
     observer.follow_status(bus.run)
 
     def watch() -> None:
+        said_done = False
         while not stopping.is_set():
             status = observer.next_status(1.0)
-            if status is not None and status.phase == Phase.DONE and observer.run_over(bus.run):
+            said_done |= status is not None and status.phase == Phase.DONE
+            # A done status counts once the master confirms it on job/current, or has left
+            # after it (a master that exits at once cannot answer the question).
+            if said_done and (observer.run_over(bus.run) or not observer.master_alive(bus.run)):
                 log.info("run %s has ended (its master says so): closing the archive; "
                          "--keep-alive keeps it for a resume", bus.run)  # fmt: skip
                 stopping.set()

@@ -191,7 +191,7 @@ def test_a_run_with_every_role_on_its_own_credentials_completes(
         procs.start("spy", spy_argv, stderr_apart=True)
         procs.wait_log("spy", "spying on", 30, suffix="err")
         procs.start("archive", nsres("archive", *secure.service("archive"), "--run", RUN,
-                                     "--data-dir", str(runs)))  # fmt: skip
+                                     "--data-dir", str(runs), "--keep-alive"))  # fmt: skip
         # no --worker-id: a worker takes its login as its id
         procs.start("worker", nsres("worker", *secure.service("worker-1"), "--run", RUN))
         master = ["--run-id", RUN, "--out-dir", str(runs), "--no-progress", *CARTPOLE]
@@ -211,6 +211,23 @@ def test_a_run_with_every_role_on_its_own_credentials_completes(
         spied = procs.log("spy")
         assert re.search(rf"nsres/{RUN}/job \S+ Job run={RUN} ", spied), spied[-2000:]
         assert re.search(rf"nsres/{RUN}/result/worker-1 \S+ Result run={RUN} ", spied)
+    finally:
+        procs.stop_all()
+
+
+def test_the_archive_login_hears_its_run_end_and_the_archive_exits(
+    secure: SecureBus, tmp_path: Path
+) -> None:
+    runs, procs = tmp_path / "runs", ProcessGroup(tmp_path / "logs")
+    try:
+        procs.start("archive", nsres("archive", *secure.service("archive"), "--run", RUN,
+                                     "--data-dir", str(runs)))  # fmt: skip
+        procs.start("worker", nsres("worker", *secure.service("worker-1"), "--run", RUN))
+        master = ["--run-id", RUN, "--out-dir", str(runs), "--no-progress", *CARTPOLE]
+        procs.start("master", nsres("master", *secure.service("master"), *master))
+        assert procs.wait_exit("master", 60) == 0, procs.tails()
+        assert procs.wait_exit("archive", 30) == 0, procs.tails()
+        assert "has ended (its master says so)" in procs.log("archive")
     finally:
         procs.stop_all()
 
