@@ -78,7 +78,6 @@ def _check_shape(shape: object, where: str) -> tuple[int, ...]:
 
 
 _BUDGET = threading.local()  # .left: bytes the packed arrays of the message being decoded may use
-_STREAM_CHUNK: Final = 2**20  # bytes inflated at a time when only the length is checked
 
 
 @contextmanager
@@ -104,20 +103,9 @@ def _charge(nbytes: int, where: str) -> None:
     _BUDGET.left = left - nbytes
 
 
-def _stream_length(data: bytes, nbytes: int, where: str) -> None:
-    """Check that zlib data inflates to exactly nbytes, holding one chunk at a time."""
-    inflater, total, tail = zlib.decompressobj(), 0, data
-    try:
-        while not inflater.eof and total <= nbytes:
-            out = inflater.decompress(tail, _STREAM_CHUNK)
-            tail = inflater.unconsumed_tail
-            if not out and not tail:
-                break
-            total += len(out)
-    except zlib.error as exc:
-        raise WireError(f"{where}: corrupt zlib data ({exc})") from None
-    if total != nbytes or not inflater.eof or inflater.unused_data:
-        raise WireError(f"{where}: compressed data does not inflate to exactly {nbytes} bytes")
+def packed_bound(nbytes: int) -> int:
+    """Most bytes zlib data of an array of nbytes may take (zlib grows data a little)."""
+    return nbytes + nbytes // 1000 + 64
 
 
 def _inflate(data: bytes, nbytes: int, where: str) -> bytes:
@@ -290,8 +278,7 @@ class BcForm:
 
     def max_packed_bytes(self) -> int:
         """Most bytes a packed BC of this form can take (zlib may grow data a little)."""
-        nbytes = self.width * (self.max_rows or 1) * _DTYPES[self.dtype].itemsize
-        return nbytes + nbytes // 1000 + 64
+        return packed_bound(self.width * (self.max_rows or 1) * _DTYPES[self.dtype].itemsize)
 
 
 def digest(arr: np.ndarray) -> str:

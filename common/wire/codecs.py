@@ -26,8 +26,8 @@ from common.wire.arrays import (
     _pack,
     _pack_bc,
     _PackedArray,
-    _stream_length,
     _unpack,
+    packed_bound,
 )
 from common.wire.keys import check_id, check_run
 from common.wire.schema import MAX_CONFIG_DEPTH, MAX_QUERY_BCS, MAX_TEXT, WireError
@@ -55,6 +55,8 @@ class _Int(_Codec):
     hi: int = MAX_INT
 
     def check(self, value: Any, where: str) -> int:
+        if type(value) is int and self.lo <= value <= self.hi:  # the common case, fast
+            return value
         if not isinstance(value, numbers.Integral) or isinstance(value, bool | np.bool_):
             raise WireError(f"{where}: expected an int, got {type(value).__name__} {value!r:.40}")
         if not self.lo <= int(value) <= self.hi:
@@ -68,6 +70,8 @@ class _Float(_Codec):
     strict: bool = False  # exclude lo itself
 
     def check(self, value: Any, where: str) -> float:
+        if type(value) is float and math.isfinite(value) and value > self.lo:  # fast
+            return value
         if not isinstance(value, numbers.Real) or isinstance(value, bool | np.bool_):
             raise WireError(f"{where}: expected a number, got {type(value).__name__} {value!r:.40}")
         value = float(value)
@@ -180,8 +184,12 @@ class _Array(_Codec):
 class _Packed(_Codec):
     """A field holding an array in packed wire form; an ndarray given is packed.
 
-    keep: a decoded message keeps the array its check unpacked (see :func:`unpack_bc`);
-    without it a uint8 array is checked by streaming and only the packed form is kept.
+    keep: a decoded message keeps the array its check unpacked (see :func:`unpack_bc`).
+    Without it a uint8 array is checked from its header and its data's size, and only the
+    packed form is kept: nothing is inflated, so whoever unpacks it later
+    (:func:`unpack_bc`, bounded by the header's size) learns whether it inflates to its
+    shape. A Result's BC is such a field: the master uses a train result's BC only to
+    compare two copies of it.
     """
 
     check_form: Callable[[str, tuple[int, ...], str], None]  # wire dtype and shape
@@ -198,22 +206,23 @@ class _Packed(_Codec):
         self.check_form(name, shape, where)
         _charge(nbytes, where)
         if not self.keep and name == "uint8":  # every byte is valid: only the length counts
-            _check_length(value, nbytes, where)
+            _check_packed(value, nbytes, where)
             return value
         array = self.validate(_unpack(value, where), where)  # checks length and values
         return _PackedArray(value, array) if self.keep else value
 
 
-def _check_length(obj: dict[str, Any], nbytes: int, where: str) -> None:
-    """The checks of :func:`_unpack` that do not need the data kept (uint8 arrays)."""
+def _check_packed(obj: dict[str, Any], nbytes: int, where: str) -> None:
+    """The checks of :func:`_unpack` that need no inflating (uint8 arrays): compressed data
+    within zlib's bound of the shape's bytes, raw data of exactly those bytes."""
     data, compressed = obj["data"], obj.get("z", False)
     if not isinstance(data, bytes):
         raise WireError(f"{where}: data must be bytes, got {type(data).__name__}")
     if not isinstance(compressed, bool):
         raise WireError(f"{where}: z must be a bool, got {compressed!r:.40}")
-    if compressed:
-        _stream_length(data, nbytes, where)
-    elif len(data) != nbytes:
+    if compressed and len(data) > packed_bound(nbytes):
+        raise WireError(f"{where}: {len(data)} bytes of zlib data cannot inflate to {nbytes}")
+    if not compressed and len(data) != nbytes:
         raise WireError(f"{where}: data has {len(data)} bytes but the shape needs {nbytes}")
     delta = obj.get("delta")
     if delta is not None and (delta != "sub" or not obj["shape"]):

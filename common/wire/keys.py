@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import re
 from typing import Final, NamedTuple
 
@@ -21,16 +22,22 @@ _RUN_RE = re.compile(RUN_ID_PATTERN)
 _ID_RE = re.compile(ID_PATTERN)
 
 
+@functools.lru_cache(maxsize=4096)
+def _matches(pattern: re.Pattern[str], text: str) -> bool:
+    """Whether text matches pattern whole (the ids of a run recur in every message)."""
+    return pattern.fullmatch(text) is not None
+
+
 def check_run(value: object, what: str = "run") -> str:
     """Return ``value`` if it is a valid run id (:data:`RUN_ID_PATTERN`), else raise."""
-    if not isinstance(value, str) or not _RUN_RE.fullmatch(value):
+    if not isinstance(value, str) or not _matches(_RUN_RE, value):
         raise WireError(f"{what}: {value!r:.80} is not a valid run id ({RUN_ID_PATTERN})")
     return value
 
 
 def check_id(value: object, what: str = "id") -> str:
     """Return ``value`` if it is a valid worker/liveliness id (:data:`ID_PATTERN`)."""
-    if not isinstance(value, str) or not _ID_RE.fullmatch(value):
+    if not isinstance(value, str) or not _matches(_ID_RE, value):
         raise WireError(f"{what}: {value!r:.80} is not a valid id ({ID_PATTERN})")
     return value
 
@@ -168,7 +175,13 @@ def _rest_ok(kind: str, rest: str) -> bool:
 
 def parse_key(key: object) -> KeyParts:
     """Split a concrete nsres key into (run, kind, rest); raise WireError on foreign keys."""
-    if "*" in str(key):
+    return _parse_key(str(key))
+
+
+@functools.lru_cache(maxsize=4096)
+def _parse_key(key: str) -> KeyParts:
+    """:func:`parse_key` of a string, remembered: a run's few hundred keys recur."""
+    if "*" in key:
         raise WireError(f"key {key!s:.120} is a wildcard expression, not a key")
     parts = str(key).split("/", 3)
     if len(parts) < 3 or parts[0] != PREFIX:

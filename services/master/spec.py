@@ -1,12 +1,20 @@
 """What the master derives from the config for the workers and the wire: the spec workers
 need, the form every BC of the run takes, the largest valid result, and whether a result
-fits the run."""
+fits the run.
+
+A result's BC is checked against the run's form from its header alone. Only an init or
+eval result's BC, which joins the archive, is inflated here (bounded by its shape, and it
+must give exactly that shape): the master never uses a train result's BC but to compare
+two copies of it (``services.master.verification``), and the archive inflates and checks
+every BC it scores (docs/security.md).
+"""
 
 from __future__ import annotations
 
 import time
 
 from common import wire
+from common.algorithm.tasks import Phase
 from common.config import Config
 from common.episodes.bc import make_recorder
 from common.episodes.envs import Env
@@ -54,9 +62,11 @@ def misfit(result: wire.Result, job: wire.Job, form: wire.BcForm | None) -> str 
         return f"generation {result.generation}, the job's is {job.generation}"
     if result.length > job.timestep_limit:
         return f"length {result.length} > the timestep limit {job.timestep_limit}"
-    if form is not None:
-        try:
+    try:
+        if form is not None:
             form.check(result.bc, "bc")
-        except wire.WireError as exc:
-            return str(exc)
+        if job.phase != Phase.TRAIN and result.bc is not None:
+            wire.unpack_bc(result.bc)  # it joins the archive: it must inflate to its shape
+    except wire.WireError as exc:
+        return str(exc)
     return None

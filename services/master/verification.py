@@ -28,7 +28,10 @@ def same_result(a: wire.Result, b: wire.Result) -> bool:
         return False
     if a.bc is None or b.bc is None:
         return a.bc is None and b.bc is None
-    x, y = wire.unpack_bc(a.bc), wire.unpack_bc(b.bc)
+    try:  # a train result's BC was checked from its header only: it may not inflate
+        x, y = wire.unpack_bc(a.bc), wire.unpack_bc(b.bc)
+    except wire.WireError:
+        return False  # a BC that does not inflate to its shape agrees with nothing
     return x.dtype == y.dtype and x.shape == y.shape and x.tobytes() == y.tobytes()
 
 

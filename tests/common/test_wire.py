@@ -545,9 +545,26 @@ def test_a_query_keeps_the_bcs_it_inflated_and_a_result_only_the_packed_one() ->
         (b"\x78\x9cnot zlib", r"corrupt zlib data"),
     ],
 )
-def test_a_result_bc_checked_by_streaming_still_refuses_bad_data(data: bytes, match: str) -> None:
+def test_a_result_bc_is_not_inflated_on_decoding_but_refused_when_unpacked(
+    data: bytes, match: str
+) -> None:
     bc = {**wire.pack_bc(ram_sequence(40)), "data": data}
-    raises(tampered(result(), lambda b: b.update(bc=bc)), rf"Result.bc: .*{match}")
+    got = wire.Result.from_bytes(tampered(result(), lambda b: b.update(bc=bc)))
+    assert got.bc == bc  # its header fits: decoding inflates nothing
+    with pytest.raises(wire.WireError, match=rf"^bc: .*{match}"):
+        wire.unpack_bc(got.bc)
+
+
+def test_a_result_bc_whose_data_cannot_be_its_shape_is_refused_on_decoding() -> None:
+    packed = wire.pack_bc(ram_sequence(40))
+    too_much = {**packed, "data": bytes(40 * 128 + 40 * 128 // 1000 + 65)}
+    raises(tampered(result(), lambda b: b.update(bc=too_much)), r"Result.bc: .* cannot inflate")
+    raw = {"dtype": "uint8", "shape": [40, 128], "data": bytes(40 * 128 - 1)}
+    raises(tampered(result(), lambda b: b.update(bc=raw)), r"Result.bc: data has 5119 bytes")
+    bad_z = {**packed, "z": 1}
+    raises(tampered(result(), lambda b: b.update(bc=bad_z)), r"Result.bc: z must be a bool")
+    bad_delta = {**packed, "delta": "xor"}
+    raises(tampered(result(), lambda b: b.update(bc=bad_delta)), r"Result.bc: delta 'xor'")
 
 
 def test_msgpack_is_bounded_by_the_schema_before_it_expands() -> None:
