@@ -99,6 +99,7 @@ class Arbiter(Generic[R]):
         self._rng = rng
         self._alive: set[str] = set()
         self._banned: set[str] = set()
+        self._eligible: frozenset[str] = frozenset()  # _alive - _banned, kept up to date
         self._orphans_seen = False
         self._lock = threading.Lock()
 
@@ -108,11 +109,13 @@ class Arbiter(Generic[R]):
         """A worker came alive (its liveliness token appeared)."""
         with self._lock:
             self._alive.add(worker)
+            self._eligible = frozenset(self._alive - self._banned)
 
     def left(self, worker: str) -> None:
         """A worker went away (its liveliness token disappeared)."""
         with self._lock:
             self._alive.discard(worker)
+            self._eligible = frozenset(self._alive - self._banned)
 
     def alive(self) -> frozenset[str]:
         """The workers alive now, distrusted ones included."""
@@ -120,9 +123,9 @@ class Arbiter(Generic[R]):
             return frozenset(self._alive)
 
     def eligible(self) -> frozenset[str]:
-        """Workers that may take tasks now: alive and not distrusted."""
-        with self._lock:
-            return frozenset(self._alive - self._banned)
+        """Workers that may take tasks now: alive and not distrusted (asked on every claim:
+        kept as a set that changes only when a worker comes, goes or is banned)."""
+        return self._eligible
 
     def banned(self) -> frozenset[str]:
         """Workers caught with a wrong result: they get no more tasks this run."""
@@ -174,6 +177,7 @@ class Arbiter(Generic[R]):
         """Give worker no more tasks and drop its results of this job; how many it had."""
         with self._lock:
             self._banned.add(worker)  # first: no new grant between the two steps
+            self._eligible = frozenset(self._alive - self._banned)
         count = board.discard_worker(worker)
         with self._lock:
             self.mismatches += 1

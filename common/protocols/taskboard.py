@@ -160,14 +160,28 @@ class TaskBoard(Generic[R]):
             if self._wants(task, worker, alive, spare=0):
                 found = True
                 yield task
-        if found or math.isinf(self.backup_after_s):
-            return
         now = self.clock()
+        if found or now - self._oldest_grant(now) < self.backup_after_s:
+            return  # no lease is old enough for a backup: no need to look at each one
         for task, holders in list(self.leases.items()):
             held = [lease.granted for lease in holders.values()]
             late = bool(held) and now - min(held) >= self.backup_after_s
             if late and self._wants(task, worker, alive, spare=1):
                 yield task
+
+    def _oldest_grant(self, now: float) -> float:
+        """When the oldest lease held now was granted (``now`` if none is held).
+
+        Every lease lasts lease_s, so the earliest deadline is the oldest grant; entries of
+        the heap whose lease was dropped or renewed since are dropped from its top here.
+        """
+        while self._deadlines:
+            deadline, task, worker = self._deadlines[0]
+            lease = self.leases[task].get(worker)
+            if lease is not None and lease.deadline == deadline:
+                return lease.granted
+            heapq.heappop(self._deadlines)
+        return now
 
     def _wants(self, task: int, worker: str, alive: Collection[str] | None, spare: int) -> bool:
         """Whether task needs another holder (``spare`` more than it needs) and worker may be it."""

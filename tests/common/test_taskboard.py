@@ -209,7 +209,8 @@ def test_accepted_results_are_a_copy_taken_under_the_lock() -> None:
 
 
 def test_held_counts_and_expiry_match_a_scan_of_every_lease_through_random_traffic() -> None:
-    """The per-worker counts and the deadline heap agree with scanning every lease."""
+    """The per-worker counts, the deadline heap and the oldest grant (which decides whether
+    any backup is due) agree with scanning every lease."""
     rng = random.Random(7)
     now = [0.0]
     board: TaskBoard[int] = TaskBoard(
@@ -239,3 +240,5 @@ def test_held_counts_and_expiry_match_a_scan_of_every_lease_through_random_traff
             for holders in board.leases.values()
             for lease in holders.values()
         )
+        grants = [lease.granted for holders in board.leases.values() for lease in holders.values()]
+        assert board._oldest_grant(now[0]) == min(grants, default=now[0])
