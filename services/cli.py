@@ -7,7 +7,7 @@ options they share are ``services.args``.
               [--listen tcp/0.0.0.0:7447]
     nsres master  --config FILE | --preset NAME  [--resume] [--connect/--listen ...]
     nsres archive [--run ID] [--data-dir runs] [--replica NAME] [--connect/--listen ...]
-    nsres worker  [--run ID] [--batch 1] [--follow] [--connect/--listen ...]
+    nsres worker  [--run ID] [--batch 8] [--follow] [--connect/--listen ...]
     nsres router  [--listen tcp/127.0.0.1:7447]
 
 Every option can also come from an environment variable NSRES_<OPTION> (``--data-dir`` is

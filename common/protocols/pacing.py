@@ -9,7 +9,13 @@ len(RECLAIM_S) extra claims, not a lost half second per task.
 
 from __future__ import annotations
 
-__all__ = ["RECLAIM_S", "idle_wait"]
+__all__ = ["DEFAULT_BATCH", "RECLAIM_S", "idle_wait"]
+
+DEFAULT_BATCH = 8
+"""Most tasks a worker claims at once unless told otherwise (``nsres worker --batch``). The
+master grants fewer as the job's untouched tasks run out (``common.protocols.taskboard``,
+guided grants), so a claim brings several tasks early in a job and one at its end; which
+worker plays a task never changes its result."""
 
 RECLAIM_S = (0.02, 0.1)
 """Waits before the first claims after an empty grant that followed a played task."""

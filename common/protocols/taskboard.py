@@ -11,6 +11,12 @@ a worker that was not given the task, a result for another job) is dropped and c
 Because a task's result depends only on the task, it does not matter which worker's copy
 is kept.
 
+Guided grants. A claim gets at most its part of the untouched tasks left, 1/GUIDED_PARTS
+of an even split among the alive workers (at least one): big grants while much is left,
+single tasks at the job's end, so a worker may claim many at once (few claims per episode)
+without holding the tail of the job while others idle. Which worker plays a task never
+changes its result.
+
 Backups. Once nothing is left to hand out, a worker that asks may get a second copy of a
 task someone has held for ``backup_after_s``: a holder that died unseen (its token kept
 alive by someone else) or that never plays delays the job by that long, not by the lease.
@@ -36,6 +42,10 @@ from typing import Generic, TypeVar
 __all__ = ["ARBITER", "TaskBoard"]
 
 R = TypeVar("R")
+
+GUIDED_PARTS = 2
+"""A grant is at most the untouched tasks left over GUIDED_PARTS × the alive workers
+(guided self-scheduling with factoring: Polychronopoulos and Kuck 1987, Hummel et al. 1992)."""
 
 ARBITER = "(master)"
 """Name under which :meth:`TaskBoard.settle` records the caller's own result of a task."""
@@ -80,6 +90,8 @@ class TaskBoard(Generic[R]):
     _done: set[int] = field(default_factory=set, init=False)  # complete tasks
     _held: Counter = field(default_factory=Counter, init=False)  # leases held, by worker
     _deadlines: list[tuple[float, int, str]] = field(default_factory=list, init=False)  # heap
+    _created: float = field(default=0.0, init=False)
+    _drained_at: float | None = field(default=None, init=False)  # when _fresh last emptied
     _lock: threading.Condition = field(default_factory=threading.Condition, init=False)
 
     def __post_init__(self) -> None:
@@ -88,6 +100,8 @@ class TaskBoard(Generic[R]):
         for task in range(self.num_tasks):
             self.leases[task], self.outcomes[task] = {}, {}
         self._fresh = list(range(self.num_tasks))
+        self._created = self.clock()
+        self._drained_at = None if self._fresh else self._created
 
     # -- granting
 
@@ -103,7 +117,7 @@ class TaskBoard(Generic[R]):
             if job_id != self.job_id:
                 return []
             held = self._held[worker]
-            room = min(max_tasks, self._share(alive)) - held
+            room = min(min(max_tasks, self._share(alive)) - held, self._guided(alive))
             granted: list[int] = []
             for task in self._grantable(worker, alive):
                 if len(granted) >= room:
@@ -122,6 +136,8 @@ class TaskBoard(Generic[R]):
         index = bisect.bisect_left(self._fresh, task)
         if index < len(self._fresh) and self._fresh[index] == task:
             del self._fresh[index]
+            if not self._fresh:
+                self._drained_at = now
 
     def _unlease(self, task: int, worker: str) -> _Lease | None:
         """Drop worker's lease on task, if it has one; the lease dropped."""
@@ -141,6 +157,7 @@ class TaskBoard(Generic[R]):
             index = bisect.bisect_left(self._fresh, task)
             if index == len(self._fresh) or self._fresh[index] != task:
                 self._fresh.insert(index, task)
+                self._drained_at = None
 
     def _share(self, alive: Collection[str] | None) -> int | float:
         """The most unfinished tasks one worker may hold when alive workers share the job."""
@@ -148,6 +165,13 @@ class TaskBoard(Generic[R]):
             return math.inf
         copies = self.num_tasks + len(self.verify)
         return max(1, math.ceil(copies / max(1, len(alive))))
+
+    def _guided(self, alive: Collection[str] | None) -> int | float:
+        """The most tasks one grant may hold: its part of the untouched tasks left (see
+        GUIDED_PARTS; None alive: no limit)."""
+        if alive is None:
+            return math.inf
+        return max(1, math.ceil(len(self._fresh) / (GUIDED_PARTS * max(1, len(alive)))))
 
     def _grantable(self, worker: str, alive: Collection[str] | None) -> Iterator[int]:
         """Tasks worker may take, first untouched ones, then second copies, then backups."""
@@ -300,6 +324,8 @@ class TaskBoard(Generic[R]):
             self._unlease_all(task)
             if task in self._fresh:
                 self._fresh.remove(task)
+                if not self._fresh:
+                    self._drained_at = self.clock()
             self._update(task)
             self.conflicts.discard(task)
             self._lock.notify_all()
@@ -408,6 +434,13 @@ class TaskBoard(Generic[R]):
             done = len(self._done)
             leased = sum(bool(h) for t, h in self.leases.items() if t not in self._done)
             return done, leased, self.num_tasks - done - leased
+
+    def pending_s(self) -> float:
+        """Seconds from the board's creation until its last untouched task was granted (until
+        now while some are left, or one came back): how long a worker that asks got work."""
+        with self._lock:
+            end = self.clock() if self._drained_at is None else self._drained_at
+            return end - self._created
 
     def holders(self, task: int) -> list[str]:
         """Workers holding a lease on task now."""

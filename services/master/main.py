@@ -213,6 +213,8 @@ class BusBackend:
     def _collect(self, board: TaskBoard[wire.Result], phase: Phase) -> list[Outcome]:
         """The finished job's outcomes in task order; its counts join the run's."""
         self.reassigned += board.reassigned
+        if phase == Phase.TRAIN:
+            self.clock.add("train_pending", board.pending_s())
         self._durations.extend(board.durations)
         results = board.ordered_results()
         self.best_return = max([self.best_return, *(r.episode_return for r in results)])

@@ -54,6 +54,13 @@ class GenerationTimings:
     """From the end of the train job to the start of the eval job: the ES update (eq. 3)."""
     checkpoint_s: float
     """Writing the latest (and best) checkpoint."""
+    waiting_cpu_s: float = 0.0
+    """CPU seconds of the master process (every thread, zenoh's included) while it waited:
+    what serving the workers' claims and results cost it."""
+    train_pending_s: float = 0.0
+    """From the train job's publication until its last untouched task was granted: the time
+    during which a worker that asks gets work (after it, the workers that finish idle until
+    the next generation's train job, but for the evaluation episodes and any reassigned task)."""
 
 
 @dataclass(frozen=True)
@@ -62,25 +69,37 @@ class Mark:
 
     start: float
     seconds: dict[str, float]
+    cpu: dict[str, float]
 
 
 class Stopwatch:
-    """Seconds spent so far waiting for workers ("waiting"), on the archive ("archive") and
-    between a train job and the next eval job ("update")."""
+    """Seconds spent so far waiting for workers ("waiting"), on the archive ("archive"),
+    between a train job and the next eval job ("update"), and with the train job's tasks
+    pending ("train_pending"); and the process's CPU seconds in each timed block."""
 
-    def __init__(self, clock: Callable[[], float] = time.perf_counter) -> None:
-        self.clock = clock
+    def __init__(
+        self,
+        clock: Callable[[], float] = time.perf_counter,
+        cpu_clock: Callable[[], float] = time.process_time,
+    ) -> None:
+        self.clock, self.cpu_clock = clock, cpu_clock
         self.seconds: collections.defaultdict[str, float] = collections.defaultdict(float)
+        self.cpu: collections.defaultdict[str, float] = collections.defaultdict(float)
         self._train_end: float | None = None
 
     @contextmanager
     def timing(self, what: str) -> Iterator[None]:
-        """Add the seconds spent in the block to ``what``."""
-        start = self.clock()
+        """Add the seconds (and the process's CPU seconds) spent in the block to ``what``."""
+        start, cpu = self.clock(), self.cpu_clock()
         try:
             yield
         finally:
             self.seconds[what] += self.clock() - start
+            self.cpu[what] += self.cpu_clock() - cpu
+
+    def add(self, what: str, seconds: float) -> None:
+        """Add seconds measured elsewhere to ``what`` (a train job's pending time)."""
+        self.seconds[what] += seconds
 
     def job_starts(self, phase: Phase) -> None:
         """A job is published: an eval job after a train job ends the ES update."""
@@ -95,7 +114,7 @@ class Stopwatch:
 
     def mark(self) -> Mark:
         """The stopwatch now, to measure a generation from."""
-        return Mark(self.clock(), dict(self.seconds))
+        return Mark(self.clock(), dict(self.seconds), dict(self.cpu))
 
     def timings(self, mark: Mark, generation: int, checkpoint_s: float) -> GenerationTimings:
         """Where the time since mark went."""
@@ -106,6 +125,8 @@ class Stopwatch:
             archive_s=self._since(mark, "archive"),
             update_s=self._since(mark, "update"),
             checkpoint_s=checkpoint_s,
+            waiting_cpu_s=self.cpu["waiting"] - mark.cpu.get("waiting", 0.0),
+            train_pending_s=self._since(mark, "train_pending"),
         )
 
     def _since(self, mark: Mark, what: str) -> float:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 
+from common.protocols.pacing import DEFAULT_BATCH
 from services.args import checked_id, whole_number
 
 __all__ = ["configure", "run"]
@@ -12,7 +13,12 @@ __all__ = ["configure", "run"]
 def configure(parser: argparse.ArgumentParser) -> None:
     """Arguments of nsres worker."""
     parser.add_argument("--run", help="run id to serve (default: the newest run on the bus)")
-    parser.add_argument("--batch", default="1", help="tasks claimed at once")
+    parser.add_argument(
+        "--batch",
+        default=str(DEFAULT_BATCH),
+        help="most tasks claimed at once; the master grants fewer as the job's untouched tasks"
+        " run out (default: %(default)s)",
+    )
     parser.add_argument("--worker-id", help="id on the bus (default: host-pid-random)")
     parser.add_argument(
         "--follow",

@@ -32,7 +32,7 @@ from common.config import Config
 from common.episodes.rollout import EpisodeResult, Evaluator
 from common.protocols.following import RunEnd, RunWatch
 from common.protocols.jobs import HeldJob
-from common.protocols.pacing import idle_wait
+from common.protocols.pacing import DEFAULT_BATCH, idle_wait
 
 log = logging.getLogger("nsres.worker")
 
@@ -45,8 +45,8 @@ class WorkerSettings:
     """Run id to serve; empty means the newest run on the bus that is not over."""
     worker_id: str = ""
     """Id on the bus; empty means host-pid-random."""
-    batch: int = 1
-    """Tasks claimed at once."""
+    batch: int = DEFAULT_BATCH
+    """Most tasks claimed at once (the master's guided grants give fewer at a job's end)."""
     idle_poll_s: float = 0.5
     """Seconds between claims while the current job has nothing pending."""
     query_timeout_s: float = 10.0

@@ -34,8 +34,48 @@ def test_a_worker_holds_at_most_its_batch_and_its_share() -> None:
     assert board.submit(0, 0, "a", "r0") == "accepted"
     assert board.claim("a", 0, 3) == [3]  # back to three unfinished
     alive = {"a", "b", "c", "d", "e"}  # ten tasks among five: two each
-    assert board.claim("b", 0, 1000, alive) == [4, 5]
+    assert board.claim("b", 0, 1000, alive) == [4]  # six left among five: one a grant
+    assert board.claim("b", 0, 1000, alive) == [5]
     assert board.claim("b", 0, 1000, alive) == []
+
+
+def test_a_grant_is_its_part_of_what_is_left_and_single_tasks_at_the_end() -> None:
+    """Guided grants: a claim for many gets the untouched tasks left over twice the alive
+    workers, so the job's tail goes out one task at a time; every task goes out once."""
+    clock = FakeClock()
+    board: TaskBoard[str] = TaskBoard(job_id=0, num_tasks=100, clock=clock)
+    alive = ["a", "b", "c", "d", "e"]
+    sizes, granted = [], []
+    while len(granted) < 100:
+        for worker in alive:
+            tasks = board.claim(worker, 0, 64, alive)
+            sizes.append(len(tasks))
+            granted += tasks
+            for task in tasks:
+                board.submit(0, task, worker, f"r{task}")
+        clock.now += 1.0
+    assert sorted(granted) == list(range(100))
+    assert sizes[:3] == [10, 9, 9]  # ceil(100 / 10), ceil(90 / 10), ceil(81 / 10)
+    grants = [size for size in sizes if size]
+    assert grants[-5:] == [1, 1, 1, 1, 1]
+    assert len(grants) < 40  # far fewer claims than tasks
+    assert board.pending_s() == clock.now - 1.0  # the last untouched task went in the last round
+    assert board.claim("a", 0, 64, None) == []
+
+
+def test_pending_time_ends_with_the_last_untouched_grant_and_resumes_on_a_return() -> None:
+    clock = FakeClock()
+    board: TaskBoard[str] = TaskBoard(job_id=0, num_tasks=2, clock=clock)
+    clock.now = 2.0
+    assert board.claim("a", 0, 2) == [0, 1]
+    clock.now = 5.0
+    assert board.pending_s() == 2.0
+    assert board.release_worker("a") == 2  # both back among the untouched
+    clock.now = 7.0
+    assert board.pending_s() == 7.0
+    assert board.claim("b", 0, 2) == [0, 1]
+    clock.now = 9.0
+    assert board.pending_s() == 7.0
 
 
 def test_only_the_worker_holding_the_lease_is_believed() -> None:

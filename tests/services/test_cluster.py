@@ -48,6 +48,20 @@ def test_one_worker_and_three_workers_reproduce_the_in_process_run(
     assert_matches_reference(three, reference_runs)
 
 
+def test_claims_of_one_task_and_of_many_reproduce_the_in_process_run(
+    cluster_factory, reference_runs
+) -> None:
+    """Guided grants hand a claim for many a part of what is left (two of a job's eight
+    tasks to each of two workers at first): the run is the same as one task a claim."""
+    single = cluster_factory("batch1")
+    _run(single, 3, "--batch", "1")
+    many = cluster_factory("batch64")
+    _run(many, 2, "--batch", "64")
+    assert deterministic(single.metrics()) == deterministic(many.metrics())
+    assert_matches_reference(single, reference_runs)
+    assert_matches_reference(many, reference_runs)
+
+
 def test_kill_9_of_a_worker_mid_generation_loses_and_doubles_nothing(
     cluster_factory, reference_runs
 ) -> None:

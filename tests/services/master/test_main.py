@@ -34,13 +34,15 @@ class StandInBus:
         self.held: list[wire.Result] = []
 
     def publish_job(self, job: wire.Job) -> None:
-        """Claim the whole job as worker w1 and submit all but its last result."""
+        """Claim the whole job as worker w1 (grant after grant: a grant is a part of what is
+        left) and submit all but its last result."""
         assert self.backend is not None
         returns = self.returns[job.job_id]
-        grant = self.backend.on_claim(
-            wire.Claim(run=RUN, worker="w1", job_id=job.job_id, max_tasks=len(job.tasks))
-        )
-        results = [result(job, t, returns[t]) for t in grant.task_ids]
+        claim = wire.Claim(run=RUN, worker="w1", job_id=job.job_id, max_tasks=len(job.tasks))
+        task_ids: list[int] = []
+        while granted := self.backend.on_claim(claim).task_ids:
+            task_ids += granted
+        results = [result(job, t, returns[t]) for t in task_ids]
         for early in results[:-1]:
             self.backend.on_result(early)
         self.held = results[-1:]

@@ -72,6 +72,23 @@ def test_timings_are_the_seconds_spent_since_the_mark() -> None:
     assert (timings.waiting_s, timings.archive_s, timings.update_s) == (1, 2, 0)
 
 
+def test_timings_give_the_cpu_of_the_waiting_and_the_train_jobs_pending_time() -> None:
+    clock, cpu = FakeClock(), FakeClock()
+    watch = Stopwatch(clock, cpu)
+    with watch.timing("waiting"):
+        cpu.now += 9  # before the mark: not this generation's
+    watch.add("train_pending", 4)
+    mark = watch.mark()
+    with watch.timing("waiting"):
+        clock.now += 2
+        cpu.now += 0.5
+    with watch.timing("archive"):
+        cpu.now += 3  # not waiting
+    watch.add("train_pending", 1.5)
+    timings = watch.timings(mark, generation=1, checkpoint_s=0.0)
+    assert (timings.waiting_s, timings.waiting_cpu_s, timings.train_pending_s) == (2, 0.5, 1.5)
+
+
 def test_each_row_gets_the_counters_growth_since_the_last() -> None:
     rows = Increments()
     assert rows.since_last({"dropped": 2, "reassigned": 0}) == {"dropped": 2, "reassigned": 0}
