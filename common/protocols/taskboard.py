@@ -259,7 +259,8 @@ class TaskBoard(Generic[R]):
                 self._unlease_all(task_id)  # other copies are no longer needed
                 if not self._agreeing(task_id):
                     self.conflicts.add(task_id)
-            self._lock.notify_all()
+            if self._all_done() or task_id in self.conflicts or task_id in self.trusted:
+                self._lock.notify_all()  # else a waiter has nothing new to do: it times out
             return "accepted"
 
     def _refusal(self, job_id: int, task_id: int, worker: str) -> str | None:
@@ -408,7 +409,9 @@ class TaskBoard(Generic[R]):
         return not self.conflicts and len(self._done) == self.num_tasks
 
     def wait(self, timeout: float) -> bool:
-        """Block until the job is done or timeout passes (or something changes)."""
+        """Block until the job is done or timeout passes, or a result needs the caller (a
+        conflict, a trusted task's result), or tasks were settled, discarded or requeued;
+        not on every accepted result (one wake-up a result cost the master's main thread)."""
         with self._lock:
             self._expire()
             if not self._all_done():

@@ -235,7 +235,7 @@ class BusBackend:
         while not board.wait(0.5):
             self.verification.settle(board, job)
             if not bar.due():
-                continue  # wait() returns on every result; refresh twice a second at most
+                continue  # wait() may return early (a conflict...); refresh twice a second
             workers = len(self.arbiter.alive())
             steps = sum(r.length for r in board.accepted())
             bar.show(board.progress()[0], steps, workers)
