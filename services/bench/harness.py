@@ -154,7 +154,8 @@ class FakeWorker:
 
     With ``query_novelty``, a train task's KNN and LID come from the archive, asked about
     the worker's real RAM BC against the job's snapshot and retried as a real worker
-    retries; otherwise they are made up from the task id. It follows jobs through its own
+    retries; otherwise they are made up from the task id. It claims up to ``batch`` tasks
+    at once. It follows jobs through its own
     :class:`JobFeed` unless given a shared one. When a claim got nothing, it claims again as
     a real worker does (``common.protocols.pacing.idle_wait``: soon, then every ``poll_s``).
     ``counts`` tallies what it did per job phase.
@@ -171,12 +172,13 @@ class FakeWorker:
         k: int = 10,
         feed: JobFeed | None = None,
         poll_s: float = 0.05,
+        batch: int = 1,
     ) -> None:
         from common.bus import WorkerBus
 
         self.bus = WorkerBus(session, run, ident)
         (self.bc, self.length), self.mean_s = bc, mean_s
-        self.query_novelty, self.k, self.poll_s = query_novelty, k, poll_s
+        self.query_novelty, self.k, self.poll_s, self.batch = query_novelty, k, poll_s, batch
         self.counts: collections.Counter[str] = collections.Counter()
         """``<phase>_claims`` (granted), ``<phase>_empty`` claims, ``<phase>_results``,
         ``queries`` and ``query_failures`` (retried)."""
@@ -205,11 +207,11 @@ class FakeWorker:
                 self._finish(job, task_id)
 
     def _claim(self) -> tuple[wire.Job | None, list[int]]:
-        """Claim one task of the current job; the job and the task ids granted."""
+        """Claim up to ``batch`` tasks of the current job; the job and the task ids granted."""
         from common import wire
 
         job = self.feed.current()
-        grant = self.bus.claim(job.job_id, 1) if job is not None else None
+        grant = self.bus.claim(job.job_id, self.batch) if job is not None else None
         if job is None or not isinstance(grant, wire.Grant):
             return job, []
         self.counts[f"{job.phase}_{'claims' if grant.task_ids else 'empty'}"] += 1

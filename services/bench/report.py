@@ -15,6 +15,8 @@ import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from common.protocols.pacing import DEFAULT_BATCH
+
 FIGURES = (
     "worker_vs_emulator",
     "worker_vs_naive",
@@ -27,6 +29,9 @@ FIGURES = (
     "master_ops_per_s_256",
     "master_claims_per_s_256",
     "master_results_per_s_256",
+    "master_ops_per_cpu_s_256",
+    "master_ops_per_episode_256",
+    "master_idle_fraction_256",
     "master_generation_256_vs_16",
     "archive_queries_per_s_1",
     "archive_queries_per_s_2",
@@ -44,6 +49,9 @@ GROUPS = {
         "master_ops_per_s_256",
         "master_claims_per_s_256",
         "master_results_per_s_256",
+        "master_ops_per_cpu_s_256",
+        "master_ops_per_episode_256",
+        "master_idle_fraction_256",
         "master_generation_256_vs_16",
         "archive_queries_per_s_1",
         "archive_queries_per_s_2",
@@ -162,6 +170,8 @@ class BenchSettings:
     """Config overrides of the load rig's masters (on top of the paper's frostbite-lid)."""
     scale_generations: int = 3
     """Generations of each load-rig master run."""
+    scale_batch: int = DEFAULT_BATCH
+    """Most tasks a simulated worker claims at once: the real worker's default ``--batch``."""
     replica_entries: int = 1000
     """BCs in the archive the replica figure queries."""
     replica_steps: int = 5000
@@ -365,7 +375,17 @@ def scale_notes(by_name: dict[str, Figure]) -> list[str]:
             f"load rig, CPU-s over that run of {d['run_s']:.1f} s ({d['cores']:.0f} cores): "
             f"master {d['master_run_cpu_s']:.1f}, archive {d['archive_cpu_s']:.1f}, the bench "
             f"(router and simulated workers) {d['bench_cpu_s']:.1f}; "
-            f"{d['empty_claims']:.0f} claims got no task"
+            f"{d['empty_claims']:.0f} claims got no task "
+            f"({d.get('empty_claims_eval', 0):.0f} of them in eval jobs)"
+        )
+    idle = by_name.get("master_idle_fraction_256")
+    if idle is not None and "generation_s" in idle.details:
+        d = idle.details
+        lines.append(
+            f"load rig, idle at the most workers: {100 * idle.ours:.0f}% of a generation of "
+            f"{d['generation_s']:.2f} s had no task for a worker that asked (ES update "
+            f"{d['update_s']:.2f} s, checkpoints {d['checkpoint_s']:.2f} s, archive "
+            f"{d['archive_s']:.2f} s, the eval job and the train job's end)"
         )
     speedup = by_name.get("archive_replicas_speedup")
     if speedup is not None and "cores" in speedup.details:

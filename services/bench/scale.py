@@ -12,6 +12,16 @@ run of ``scale_generations`` generations. Figures:
 - ``master_ops_per_s_256``: granted claims + accepted results per second of the master's
   waiting for workers, with 256 simulated workers (goal ≥ 2,000/s); also claims/s and
   results/s on their own (``master_claims_per_s_256``, ``master_results_per_s_256``);
+- ``master_ops_per_cpu_s_256``: the same ops per CPU-second the master process used while
+  it waited (every thread, zenoh's included): what serving them costs it, whatever share of
+  the machine's cores it got (goal ≥ 2,000);
+- ``master_ops_per_episode_256``: claims (granted or empty) + results per accepted result:
+  what one episode costs the master; the simulated workers claim up to
+  ``BenchSettings.scale_batch`` tasks at once, the real worker's default ``--batch``;
+- ``master_idle_fraction_256``: the fraction of a generation during which a worker that asks
+  gets no task: all of it but the train job's time from its publication until its last
+  untouched task is granted (the ES update, the evaluation episodes, the archive adds and
+  checkpoints, and the end of the train job);
 - ``master_generation_256_vs_16``: the master's mean wall time per generation (dispatch,
   collection, ES update, archive, checkpoints) with 256 workers against 16 (goal ≤ 2);
   the notes give every count's time.
@@ -91,10 +101,10 @@ def _sessions(stack: contextlib.ExitStack, endpoint: str, clients: int) -> list[
 
 
 def _simulated(
-    stack: contextlib.ExitStack, endpoint: str, config: Config, workers: int
+    stack: contextlib.ExitStack, endpoint: str, config: Config, workers: int, batch: int
 ) -> list[FakeWorker]:
-    """Simulated workers of the run, started, a job feed per session; each stops when the
-    master says the run is done."""
+    """Simulated workers of the run, started, a job feed per session, each claiming up to
+    batch tasks at once; each stops when the master says the run is done."""
     run, k, bc = config.run.run_id, config.novelty.k, real_bc(config.env.timestep_limit)
     sessions = _sessions(stack, endpoint, workers)
     feeds = [JobFeed(own, run, f"sim-feed-{i}") for i, own in enumerate(sessions)]
@@ -102,7 +112,7 @@ def _simulated(
         stack.callback(feed.close)
     fakes = [
         FakeWorker(sessions[i % len(sessions)], run, f"sim-{i}", bc, 0.0, query_novelty=True,
-                   k=k, feed=feeds[i % len(feeds)], poll_s=RECLAIM_S)
+                   k=k, feed=feeds[i % len(feeds)], poll_s=RECLAIM_S, batch=batch)
         for i in range(workers)
     ]  # fmt: skip
     for fake in fakes:
@@ -123,7 +133,7 @@ def _master_run(settings: BenchSettings, workers: int) -> dict:
         archive = service("archive", endpoint, ["--run", run, "--data-dir", data], logs / "a.log")
         master = start_probe(endpoint, preset, probe_out, logs / "master.log")
         stack.callback(stop_all, [master, archive])
-        fakes = _simulated(stack, endpoint, config, workers)
+        fakes = _simulated(stack, endpoint, config, workers, settings.scale_batch)
         try:
             what = f"the load rig's master ({workers} workers)"
             wait_exit(master, 900, what, logs / "master.log")
@@ -135,24 +145,39 @@ def _master_run(settings: BenchSettings, workers: int) -> dict:
     cpu = {"archive_cpu_s": archive_cpu, "bench_cpu_s": time.process_time() - bench_cpu}
     cpu |= {"run_s": time.monotonic() - start, "cores": float(os.cpu_count() or 1)}
     probe = read_probe(probe_out)
-    return probe | {"counts": counts, "population": config.strategy.population, "cpu": cpu}
+    population, batch = config.strategy.population, settings.scale_batch
+    return probe | {"counts": counts, "population": population, "batch": batch, "cpu": cpu}
 
 
 def _rates(result: dict) -> dict[str, float]:
-    """Claims/s, results/s and generation time of one master run (init jobs left out), and
+    """Claims/s, results/s and generation time of one master run (init jobs left out), the
+    same ops per CPU-second of the master's waiting, ops per episode, the idle fraction, and
     the master's CPU seconds per generation (from the second on) and ops per CPU second."""
     counts, timings, cpu = result["counts"], result["timings"], result["cpu_s"]
     waiting = sum(t["waiting_s"] for t in timings)
+    waiting_cpu = sum(t["waiting_cpu_s"] for t in timings)
+    wall = sum(t["wall_s"] for t in timings)
     claims = counts["train_claims"] + counts["eval_claims"]
     results = counts["train_results"] + counts["eval_results"]
+    empty = counts["train_empty"] + counts["eval_empty"]
     rates = {
         "claims_per_s": claims / waiting,
         "results_per_s": results / waiting,
-        "generation_s": sum(t["wall_s"] for t in timings) / len(timings),
+        "ops_per_waiting_cpu_s": (claims + results) / waiting_cpu if waiting_cpu else math.nan,
+        "episodes_per_waiting_cpu_s": results / waiting_cpu if waiting_cpu else math.nan,
+        "ops_per_episode": (claims + empty + results) / results if results else math.nan,
+        "idle_fraction": 1.0 - sum(t["train_pending_s"] for t in timings) / wall,
+        "generation_s": wall / len(timings),
         "waiting_s": waiting / len(timings),
+        "waiting_cpu_s": waiting_cpu / len(timings),
+        "update_s": sum(t["update_s"] for t in timings) / len(timings),
+        "checkpoint_s": sum(t["checkpoint_s"] for t in timings) / len(timings),
+        "archive_s": sum(t["archive_s"] for t in timings) / len(timings),
+        "batch": float(result["batch"]),
         "queries": counts["queries"],
         "query_failures": counts["query_failures"],
-        "empty_claims": counts["train_empty"] + counts["eval_empty"],
+        "empty_claims": empty,
+        "empty_claims_eval": counts["eval_empty"],
         "population": result["population"],
         "master_run_cpu_s": cpu[-1] if cpu else 0.0,
     } | result["cpu"]
@@ -172,7 +197,10 @@ def _master_figures(rates: dict[int, dict[str, float]]) -> list[Figure]:
     ops_goal = at_least(ops / 2000.0, 1.0)
     claims_goal = at_least(top["claims_per_s"] / 1000.0, 1.0)
     results_goal = at_least(top["results_per_s"] / 1000.0, 1.0)
+    cpu_goal = at_least(top["ops_per_waiting_cpu_s"] / 2000.0, 1.0)
     generation_goal = at_most(top["generation_s"] / bottom["generation_s"], 2.0)
+    idle = {key: top[key] for key in ("generation_s", "update_s", "checkpoint_s", "archive_s")}
+    per_episode = f"claims (granted or empty) + results an episode, up to {top['batch']:g} a claim"
     times = {f"generation_s_{n}": rates[n]["generation_s"] for n in sorted(rates)}
     return [
         Figure("master_ops_per_s_256", ops, 2000.0, "ops/s",
@@ -181,6 +209,14 @@ def _master_figures(rates: dict[int, dict[str, float]]) -> list[Figure]:
                f"half the ops goal (granted claims; {what})", *claims_goal),
         Figure("master_results_per_s_256", top["results_per_s"], 1000.0, "results/s",
                f"half the ops goal (accepted results; {what})", *results_goal),
+        Figure("master_ops_per_cpu_s_256", top["ops_per_waiting_cpu_s"], 2000.0, "ops/CPU-s",
+               f"goal: 2,000 per CPU-second of the master while it waits ({most} workers)",
+               *cpu_goal),
+        Figure("master_ops_per_episode_256", top["ops_per_episode"], 2.0, "ops/episode",
+               f"1 claim + 1 result ({per_episode})", "–", None),
+        Figure("master_idle_fraction_256", top["idle_fraction"], 1.0, "fraction",
+               f"a generation with no task for a worker that asks ({most} workers)", "–", None,
+               details=idle),
         Figure("master_generation_256_vs_16", top["generation_s"], bottom["generation_s"], "s",
                f"the same master's time per generation with {least} simulated workers",
                *generation_goal, details=times),

@@ -184,18 +184,28 @@ def test_the_load_rig_from_a_real_master_and_archives_with_simulated_workers(tmp
     figures = scale.measure_scale(tiny(tmp_path))
     replicas = scale.replicas_available()
     names = report.GROUPS["scale"]
-    check([f for f in figures if not f.unavailable], names if replicas else names[:5], False)
-    top = figures[0].details
+    master_names = names.index("archive_queries_per_s_1") + 1
+    check([f for f in figures if not f.unavailable], names if replicas else names[:master_names],
+          False)  # fmt: skip
+    by_name = {f.name: f for f in figures}
+    top = by_name["master_ops_per_s_256"].details
     assert top["queries"] > 0 and top["query_failures"] == 0, top  # real novelty answers
-    assert figures[0].ours == pytest.approx(top["claims_per_s"] + top["results_per_s"])
-    times = figures[3].details
+    assert by_name["master_ops_per_s_256"].ours == pytest.approx(
+        top["claims_per_s"] + top["results_per_s"]
+    )
+    assert by_name["master_ops_per_cpu_s_256"].ours > 0
+    assert by_name["master_ops_per_episode_256"].ours >= 1.0  # at least the result itself
+    assert 0.0 <= by_name["master_idle_fraction_256"].ours <= 1.0
+    generation = by_name["master_generation_256_vs_16"]
+    times = generation.details
     assert set(times) == {"generation_s_2", "generation_s_8"}
-    assert figures[3].ratio == pytest.approx(times["generation_s_8"] / times["generation_s_2"])
+    assert generation.ratio == pytest.approx(times["generation_s_8"] / times["generation_s_2"])
     if not replicas:
-        assert [f.unavailable for f in figures[5:]] == [scale.UNAVAILABLE] * 2
+        assert [f.unavailable for f in figures[master_names:]] == [scale.UNAVAILABLE] * 2
     notes = report.notes(figures)
     assert any(n.startswith("load rig, master time per generation") for n in notes), notes
     assert any(n.startswith("load rig, cores: ") for n in notes), notes
+    assert any(n.startswith("load rig, idle at the most workers: ") for n in notes), notes
 
 
 @pytest.mark.process
