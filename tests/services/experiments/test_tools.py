@@ -13,6 +13,7 @@ import csv
 import io
 import json
 import math
+import re
 import shutil
 import statistics
 import sys
@@ -44,6 +45,9 @@ CARTPOLE = [
     "run.generations=3",
 ]
 TIMING = {"wall_s", "dropped_results", "reassigned_tasks"}
+SEEDS = (2, 3)
+"""The KNN sweep's seeds: seed 2's best checkpoint is generation 1 (one to rewind to), seed
+3's its last (in-process runs of this config, at the commit that chose them)."""
 
 
 def has_tensorboard() -> bool:
@@ -56,7 +60,7 @@ def has_tensorboard() -> bool:
 
 
 def sweep_argv(out: Path, *extra: str) -> list[str]:
-    """nsres sweep of CARTPOLE with KNN over seeds 0 and 1, k = 10."""
+    """nsres sweep of CARTPOLE with KNN over SEEDS, k = 10."""
     sets = [a for s in CARTPOLE for a in ("--set", s)]
     return [
         "sweep",
@@ -66,7 +70,7 @@ def sweep_argv(out: Path, *extra: str) -> list[str]:
         "--set",
         "novelty.kind=knn",
         "--seeds",
-        "0,1",
+        ",".join(map(str, SEEDS)),
         "--k",
         "10",
         "--workers",
@@ -146,7 +150,7 @@ def runs(tmp_path_factory: pytest.TempPathFactory) -> dict[str, object]:
         "code": code,
         "stdout": stdout.getvalue(),
         "sweep": out,
-        "knn": [out / "cp-knn-k10-s0", out / "cp-knn-k10-s1"],
+        "knn": [out / f"cp-knn-k10-s{seed}" for seed in SEEDS],
         "lid": lid,
         "frostbite": frostbite,
         "root": root,
@@ -158,13 +162,13 @@ def runs(tmp_path_factory: pytest.TempPathFactory) -> dict[str, object]:
 
 def test_sweep_runs_every_seed_and_summarises_them(runs) -> None:
     assert runs["code"] == 0
-    for seed, path in enumerate(runs["knn"]):
+    for seed, path in zip(SEEDS, runs["knn"], strict=True):
         config = RunFiles(path).load_config()
         assert (config.run.seed, config.novelty.k, config.novelty.kind.value) == (seed, 10, "knn")
         assert [r["generation"] for r in read_csv(path / "metrics.csv")] == ["0", "1", "2"]
         assert (path / "checkpoints" / "best.pt").exists()
     summary = read_csv(runs["sweep"] / "cp-knn-sweep.csv")
-    assert [r["run_id"] for r in summary] == ["cp-knn-k10-s0", "cp-knn-k10-s1"]
+    assert [r["run_id"] for r in summary] == [f"cp-knn-k10-s{seed}" for seed in SEEDS]
     assert [r["status"] for r in summary] == ["ran", "ran"]
     for row, path in zip(summary, runs["knn"], strict=True):
         assert float(row["max_eval_return"]) == max(column(path, "eval_return"))
@@ -440,17 +444,20 @@ def test_replay_refuses_runs_without_a_screen(runs, capsys) -> None:
     assert code == 2 and "not an Atari game" in stderr
 
 
-def test_replay_and_eval_refuse_what_is_not_a_run_or_a_checkpoint(runs, tmp_path) -> None:
+def test_replay_and_eval_refuse_what_is_not_a_run_or_a_checkpoint(runs, tmp_path, capsys) -> None:
     garbage = tmp_path / "ckpt.bin"
     garbage.write_text("garbage")
     for tool in ("replay", "eval"):
-        with pytest.raises(SystemExit, match=rf"^nsres {tool}: .*ckpt.bin: not a run folder"):
+        with pytest.raises(SystemExit) as refused:
             cli.main([tool, str(garbage)])
+        assert refused.value.code == 2  # a usage error, as for plot and report
+        assert re.match(rf"^nsres {tool}: .*ckpt.bin: not a run folder", capsys.readouterr().err)
     with pytest.raises(SystemExit) as refused:
         cli.main(["eval", str(runs["knn"][0]), "--checkpoint", str(garbage)])
-    message = str(refused.value)
+    assert refused.value.code == 2
+    message = capsys.readouterr().err
     assert "is damaged or not a checkpoint: torch.load (weights_only) refused" in message
-    assert "\n" not in message
+    assert message.count("\n") == 1  # one line
 
 
 # --- analysis details -----------------------------------------------------------------
@@ -519,18 +526,24 @@ def test_tensorboard_scalars_equal_the_metrics(runs) -> None:
 
 
 def test_sweep_again_skips_finished_runs_and_resumes_an_interrupted_one(runs, capsys) -> None:
-    finished, rewound = runs["knn"]
+    # An interrupted run: the checkpoint of an earlier generation and only the rows before it.
+    # Its best.pt is that checkpoint, so the rewound seed is one whose best came before the end.
+    bests = {p: load_checkpoint(p / "checkpoints" / "best.pt")[0] for p in runs["knn"]}
+    early = [p for p in runs["knn"] if bests[p].generation < 3]
+    assert early, "both seeds' best checkpoints are their last: pick other seeds"
+    rewound = early[-1]
+    (finished,) = [p for p in runs["knn"] if p != rewound]
+    best = bests[rewound]
     before = {p: (p / "metrics.csv").read_bytes() for p in runs["knn"]}
     mtime = (finished / "metrics.csv").stat().st_mtime_ns
-    # An interrupted run: the checkpoint of an earlier generation and only the rows before it.
-    best, _ = load_checkpoint(rewound / "checkpoints" / "best.pt")
-    assert best.generation < 3, "this seed's best checkpoint is its last: pick another seed"
     shutil.copy(rewound / "checkpoints" / "best.pt", rewound / "checkpoints" / "latest.pt")
     RunFiles(rewound).truncate_metrics(best.generation)
     code, _, _ = nsres(capsys, *sweep_argv(runs["sweep"]))
     assert code == 0
     summary = read_csv(runs["sweep"] / "cp-knn-sweep.csv")
-    assert [r["status"] for r in summary] == ["done", "resumed"]
+    assert [r["status"] for r in summary] == [
+        "done" if p == finished else "resumed" for p in runs["knn"]
+    ]
     assert (finished / "metrics.csv").read_bytes() == before[finished]
     assert (finished / "metrics.csv").stat().st_mtime_ns == mtime
 
