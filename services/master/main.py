@@ -213,6 +213,8 @@ class BusBackend:
     def _collect(self, board: TaskBoard[wire.Result], phase: Phase) -> list[Outcome]:
         """The finished job's outcomes in task order; its counts join the run's."""
         self.reassigned += board.reassigned
+        if phase == Phase.TRAIN:
+            self.clock.add("train_pending", board.pending_s())
         self._durations.extend(board.durations)
         results = board.ordered_results()
         self.best_return = max([self.best_return, *(r.episode_return for r in results)])
@@ -233,7 +235,7 @@ class BusBackend:
         while not board.wait(0.5):
             self.verification.settle(board, job)
             if not bar.due():
-                continue  # wait() returns on every result; refresh twice a second at most
+                continue  # wait() may return early (a conflict...); refresh twice a second
             workers = len(self.arbiter.alive())
             steps = sum(r.length for r in board.accepted())
             bar.show(board.progress()[0], steps, workers)

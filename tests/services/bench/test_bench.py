@@ -209,6 +209,9 @@ def test_the_load_rig_from_a_real_master_and_archives_with_simulated_workers(
     assert by_name["master_ops_per_s_256"].ours == pytest.approx(
         top["claims_per_s"] + top["results_per_s"]
     )
+    assert by_name["master_ops_per_cpu_s_256"].ours > 0
+    assert by_name["master_ops_per_episode_256"].ours >= 1.0  # at least the result itself
+    assert 0.0 <= by_name["master_idle_fraction_256"].ours <= 1.0
     growth = by_name["master_generation_256_vs_16"]
     assert set(growth.details) == {"generation_s_2", "generation_s_8"}
     times = growth.details
@@ -218,6 +221,7 @@ def test_the_load_rig_from_a_real_master_and_archives_with_simulated_workers(
     notes = report.notes(figures)
     assert any(n.startswith("load rig, master time per generation") for n in notes), notes
     assert any(n.startswith("load rig, cores: ") for n in notes), notes
+    assert any(n.startswith("load rig, idle at the most workers: ") for n in notes), notes
     if replicas:
         assert any(n.startswith("archive replicas (") for n in notes), notes
         assert by_name["archive_replica_share_min"].ours <= 0.5
