@@ -261,9 +261,9 @@ def test_a_duplicate_token_does_not_hide_a_killed_worker(cluster_factory, refere
         for name in ("victim", "survivor"):  # both look for the run before it starts
             cluster.wait_log(name, "no run .* on the bus yet")
         cluster.master()
-        wait_for(lambda: any(r.worker == "victim" and r.generation == 1
-                             for _, r in attacker.results), 120,
-                 "a generation-1 result from the victim")  # fmt: skip
+        # its first result, whichever generation (a faster partner may take a whole job)
+        wait_for(lambda: any(r.worker == "victim" for _, r in attacker.results), 120,
+                 "a result from the victim")  # fmt: skip
         cluster.kill("victim", signal.SIGKILL)
         assert cluster.wait_exit("master") == 0, cluster.log("master")
     finally:
