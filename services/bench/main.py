@@ -72,7 +72,7 @@ def measure(settings: BenchSettings, groups: list[str]) -> list[Figure]:
 
 def configure(parser: argparse.ArgumentParser) -> None:
     """Options of ``nsres bench``."""
-    parser.add_argument("--quick", action="store_true", help="smaller sizes: under 2 minutes")
+    parser.add_argument("--quick", action="store_true", help="smaller sizes: a few minutes")
     parser.add_argument("--json", action="store_true", help="one JSON object, keyed by figure")
     parser.add_argument(
         "--only",
