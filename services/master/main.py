@@ -243,6 +243,7 @@ class BusBackend:
             if time.monotonic() - last_note > WAITING_NOTE_S:
                 self._note_workers()
                 last_note = time.monotonic()
+        self._status(board, phase, generation)  # at least one a job, however short it was
         bar.close()
 
     def _note_workers(self) -> None:
