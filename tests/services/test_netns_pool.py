@@ -41,7 +41,10 @@ PORT = 7447
 WORKERS = {"h1": 2, "h2": 3, "h3": 2}
 """Following workers per worker host."""
 
-GENERATIONS = 5
+GENERATIONS = 15
+"""Long enough that the two runs overlap whatever the order the pool finds them in (at 5,
+the second run found could finish before the first had a row), and seed 0's best
+checkpoint is generation 9, so a run can be rewound (in-process runs of this config)."""
 
 SWEEP = [
     "--preset", "quickstart",
