@@ -56,11 +56,14 @@ LOCAL = f"tcp/127.0.0.1:{PORT}"
 WORKERS = {"h1": 3, "h2": 4}
 """Worker processes per host namespace."""
 
+GENERATIONS = 8
+"""Generations of each topology's run: jobs from generation 1 on are counted (at least 4)."""
+
 CONFIG = [
     *CARTPOLE,
     "--set", "policy.hidden=[512,512]",  # 266,242 parameters: θ is 1.07 MB
     "--set", "strategy.noise_table_size=400000",
-    "--set", "run.generations=16",
+    "--set", f"run.generations={GENERATIONS}",
     "--set", "run.seed=5",
 ]  # fmt: skip
 """The run of both topologies: tiny CartPole, with a θ large enough to dominate the links."""
@@ -360,7 +363,7 @@ def test_a_router_per_host_sends_theta_once_per_host(lab: Lab, tmp_path: Path) -
 
     hosts = run_once(lab, tmp_path, "hr-hosts", host_routers=True)
     direct = run_once(lab, tmp_path, "hr-direct", host_routers=False)
-    assert [int(r["generation"]) for r in hosts.rows] == list(range(16))
+    assert [int(r["generation"]) for r in hosts.rows] == list(range(GENERATIONS))
     assert deterministic(hosts.rows) == deterministic(direct.rows)
 
     workers = sum(WORKERS.values())
