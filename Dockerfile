@@ -37,7 +37,8 @@ RUN cd /opt/nsres/lib/python3.11/site-packages/torch \
 FROM ${PYTHON_IMAGE} AS wheel
 ENV PIP_NO_CACHE_DIR=1 PIP_DISABLE_PIP_VERSION_CHECK=1 PIP_ROOT_USER_ACTION=ignore
 RUN python -m venv /opt/buildtools && /opt/buildtools/bin/pip install -q "setuptools>=68" wheel
-COPY pyproject.toml README.m[d] /src/
+COPY pyproject.toml setup.py README.m[d] /src/
+COPY nsres/ /src/nsres/
 COPY common/ /src/common/
 COPY services/ /src/services/
 COPY configs/ /src/configs/

@@ -8,6 +8,7 @@ PyYAML is not a dependency, so services are found by indentation.
 from __future__ import annotations
 
 import re
+import tomllib
 from pathlib import Path
 
 import pytest
@@ -101,3 +102,18 @@ def test_the_sweep_override_runs_a_parallel_sweep_as_a_client_on_the_pool() -> N
     assert "condition: service_healthy" in block and "init: true" in block
     assert "NSRES_MAX_RUNS: ${NSRES_WORKER_MAX_RUNS:-4}" in service_block("worker")
     assert "--scale worker=16" in SWEEP and "router worker sweep" in SWEEP
+
+
+def test_the_image_builds_from_every_top_level_package_the_wheel_has() -> None:
+    """The wheel stage copies, and .dockerignore lets through, each package folder of
+    pyproject.toml and setup.py (a missing nsres/ broke the image's build once)."""
+    dockerfile = (ROOT / "Dockerfile").read_text()
+    allowed = (ROOT / ".dockerignore").read_text().split()
+    project = tomllib.loads((ROOT / "pyproject.toml").read_text())
+    setuptools = project["tool"]["setuptools"]
+    folders = setuptools.get("package-dir", {})  # a package whose folder has another name
+    for package in sorted({p.split(".")[0] for p in setuptools["packages"]}):
+        top = folders.get(package, package)
+        assert f"COPY {top}/ /src/{top}/" in dockerfile, top
+        assert f"!{top}/" in allowed, top
+    assert "setup.py" in dockerfile and "!setup.py" in allowed
