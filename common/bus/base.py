@@ -169,8 +169,10 @@ def _replies(
             allowed_destination=zenoh.Locality.REMOTE if remote_only else zenoh.Locality.ANY,
             cancellation_token=cancel,
         )
-    except zenoh.ZError:
-        if cancel is None or not cancel.is_cancelled:
+    except zenoh.ZError as err:
+        # A token being cancelled in another thread can refuse the query before it says
+        # is_cancelled (zenoh 1.10): its "Query was cancelled" is the same cancellation.
+        if cancel is None or not (cancel.is_cancelled or "cancelled" in str(err)):
             raise
 
 

@@ -73,9 +73,11 @@ def test_status_best_return_is_the_best_of_the_run_so_far() -> None:
     assert backend.best_return == 9.0
     second = backend.evaluate(Phase.EVAL, 1, 0, theta, tasks(3), 1)
     assert [o.episode_return for o in second] == [2.0, 3.0, 4.0]
-    during = bus.statuses[-1]
+    during, ended = bus.statuses[-2:]  # one while the job runs, one as it ends
     assert during.phase is Phase.EVAL and during.last_returns == (2.0, 3.0)
     assert during.best_return == 9.0  # the first job's best, not this job's last returns'
+    assert ended.phase is Phase.EVAL and ended.last_returns == (2.0, 3.0, 4.0)
+    assert ended.best_return == 9.0
 
     state = type("Done", (), {"generation": 2, "archive_size": 3, "best_return": 4.0})()
     backend.finish(state)  # type: ignore[arg-type]
