@@ -43,6 +43,7 @@ from services.bench.harness import (
 )
 from services.bench.master import bench_config, write_preset
 from services.bench.report import BenchSettings, Figure, at_least
+from services.bench.scale import WORKERS_PER_SESSION
 from services.processes import router
 
 if TYPE_CHECKING:
@@ -50,8 +51,6 @@ if TYPE_CHECKING:
 
 log = logging.getLogger("nsres.bench")
 
-WORKERS_PER_SESSION = 32
-"""Simulated workers sharing one zenoh session (as in the load rig)."""
 
 POLL_S = 0.5
 """A simulated worker's idle poll, a real worker's ``WorkerSettings.idle_poll_s``."""

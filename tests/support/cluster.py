@@ -8,7 +8,9 @@ free loopback port, exactly as on lab machines.  The ground truth of a run is
 
 from __future__ import annotations
 
+import signal
 import subprocess
+import threading
 from collections.abc import Callable
 from pathlib import Path
 
@@ -130,3 +132,18 @@ class ResultWatch:
     def close(self) -> None:
         """Close the test's session (and its subscription)."""
         self.session.close()
+
+
+def stall_at(
+    cluster: Cluster, generation: int = 1, worker: str = "w0"
+) -> tuple[threading.Event, Callable[[wire.Result], None]]:
+    """A ResultWatch callback that kills the run's only worker (kill -9) at its first result
+    of ``generation``, so the run waits, its master still there; and the event it sets."""
+    stalled = threading.Event()
+
+    def stall(result: wire.Result) -> None:
+        if result.generation >= generation and not stalled.is_set():
+            cluster.kill(worker, signal.SIGKILL)
+            stalled.set()
+
+    return stalled, stall

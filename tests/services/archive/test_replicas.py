@@ -17,7 +17,13 @@ import pytest
 
 from common import wire
 from common.storage.archive import Archive, replica_dir
-from tests.support.cluster import Cluster, ResultWatch, assert_matches_reference, deterministic
+from tests.support.cluster import (
+    Cluster,
+    ResultWatch,
+    assert_matches_reference,
+    deterministic,
+    stall_at,
+)
 from tests.support.waiting import wait_for
 
 pytestmark = pytest.mark.process
@@ -102,13 +108,7 @@ def test_two_replicas_give_the_run_of_one_archive(cluster_factory, reference_run
 
 def test_a_replica_started_late_catches_up(cluster_factory, reference_runs) -> None:
     cluster = cluster_factory("late-replica", **CARTPOLE)
-    stalled = threading.Event()
-
-    def stall(result: wire.Result) -> None:  # the only worker goes: the run waits
-        if result.generation >= 1 and not stalled.is_set():
-            cluster.kill("w0", signal.SIGKILL)
-            stalled.set()
-
+    stalled, stall = stall_at(cluster)  # the only worker goes: the run waits
     watch = ResultWatch(cluster, stall)
     try:
         replica(cluster, "")

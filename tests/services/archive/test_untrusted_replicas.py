@@ -28,7 +28,7 @@ from common.episodes.rollout import env_from_config
 from common.local import run_local
 from common.storage.archive import Archive, replica_dir
 from services.master.spec import bc_form
-from tests.support.cluster import Cluster, ResultWatch, assert_matches_reference
+from tests.support.cluster import Cluster, ResultWatch, assert_matches_reference, stall_at
 from tests.support.rogue import Rogue
 from tests.support.waiting import wait_for
 
@@ -84,13 +84,7 @@ def test_a_forging_replica_cannot_trap_a_late_replica(cluster_factory, reference
     cluster = cluster_factory("forged-catch-up", **CARTPOLE)
     session = cluster.session()
     rogue = Rogue(session, cluster.config.run.run_id, "forge", like(cluster))
-    stalled = threading.Event()
-
-    def stall(result: wire.Result) -> None:  # the only worker goes: the run waits
-        if result.generation >= 1 and not stalled.is_set():
-            cluster.kill("w0", signal.SIGKILL)
-            stalled.set()
-
+    stalled, stall = stall_at(cluster)  # the only worker goes: the run waits
     watch = ResultWatch(cluster, stall)
     try:
         replica(cluster, "")
