@@ -127,15 +127,18 @@ def test_on_one_machine_the_runs_at_once_share_the_cores(monkeypatch) -> None:
 
 class Launches:
     """A stand-in for services.launcher.launch: each run takes ``seconds`` (or ends with
-    ``codes[run]``), and the most runs going at once is counted."""
+    ``codes[run]`` once ``together`` runs have started), and the most runs going at once is
+    counted."""
 
-    def __init__(self, seconds: float = 0.2, codes: dict[str, int] | None = None) -> None:
+    def __init__(
+        self, seconds: float = 0.2, codes: dict[str, int] | None = None, together: int = 1
+    ) -> None:
         import threading
 
-        self.seconds, self.codes = seconds, codes or {}
+        self.seconds, self.codes, self.together = seconds, codes or {}, together
         self.calls: list[dict[str, object]] = []
         self.going = self.most = 0
-        self.lock = threading.Lock()
+        self.lock, self.started = threading.Lock(), threading.Event()
 
     def __call__(self, config, workers, resume=False, cancel=None, progress=True, **_k) -> int:
         with self.lock:
@@ -143,7 +146,11 @@ class Launches:
                                "cancel": cancel is not None})  # fmt: skip
             self.going += 1
             self.most = max(self.most, self.going)
+            if len(self.calls) >= self.together:
+                self.started.set()
         code = self.codes.get(config.run.run_id, 0)
+        if code != 0:
+            self.started.wait(10.0)  # the others have started before this one ends
         if cancel is not None and code == 0:
             code = 130 if cancel.wait(self.seconds) else 0  # stopped as Ctrl-C would
         with self.lock:
@@ -201,13 +208,13 @@ def test_parallel_keeps_k_runs_going_and_skips_resumes_and_starts_as_one_at_a_ti
 def test_an_interrupted_run_stops_the_others_and_starts_no_more(
     tmp_path, monkeypatch, capsys
 ) -> None:
-    launches = Launches(seconds=30.0, codes={"par-k10-s1": 130})  # s1's master got Ctrl-C
+    launches = Launches(seconds=30.0, codes={"par-k10-s1": 130}, together=2)  # s1 got Ctrl-C
     monkeypatch.setattr("services.launcher.launch", launches)
     code = cli.main(["sweep", "--connect", ROUTER, "--out-dir", str(tmp_path), *SEEDS,
                      "--parallel", "2"])  # fmt: skip
     assert code == 130
     assert "nsres sweep: interrupted; run it again to resume" in capsys.readouterr().err
-    assert [c["run"] for c in launches.calls] == ["par-k10-s0", "par-k10-s1"]  # no s2, s3, s4
+    assert sorted(c["run"] for c in launches.calls) == ["par-k10-s0", "par-k10-s1"]  # no s2-s4
     assert statuses(tmp_path) == ["failed", "failed"]  # s0 stopped too, each resumable
     launches = Launches(seconds=0.0)
     monkeypatch.setattr("services.launcher.launch", launches)
