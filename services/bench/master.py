@@ -82,7 +82,7 @@ def serve_archive(session: Any, run: str, path: Path) -> ArchiveBus:
     """The archive service, in this process."""
     from common.bus import ArchiveBus
     from common.storage.archive import Archive
-    from services.archive.main import ArchiveService
+    from services.archive.service import ArchiveService
 
     archive = ArchiveService(run, Archive(path))
     archive.set_form(None)  # known to be none: its queries are not checked (else: busy)

@@ -484,7 +484,7 @@ def _query_rates(
 def _replica_figures(rates: dict[str, float], available: bool, pinned: bool) -> list[Figure]:
     """Queries/s with one archive and two replicas, the speedup and the smaller replica's
     share of the queries (or why they are missing)."""
-    from services.archive.main import NOVELTY_THREADS
+    from services.archive.service import NOVELTY_THREADS
 
     one, serial = rates["queries_per_s_1"], rates["serial_per_s"]
     two = rates.get("queries_per_s_2", math.nan)

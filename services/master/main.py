@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import collections
 import logging
-import time
 from collections.abc import Callable
 from pathlib import Path
 
@@ -47,10 +46,11 @@ from services.master.reporter import (
     summary,
 )
 from services.master.runfolder import check_run_folder, resumed_state, save_checkpoints
-from services.master.settings import BACKUP_FACTOR, MasterSettings, RunFailure
+from services.master.settings import BACKUP_FACTOR, MasterSettings
 from services.master.spec import bc_form, make_spec, misfit, result_bytes
 from services.master.tensorboard import open_writer, require_tensorboard, write_scalars
 from services.master.verification import Verification, same_result
+from services.master.workers import WorkerWatch
 from services.signals import Shutdown
 
 __all__ = [
@@ -66,9 +66,6 @@ __all__ = [
 ]
 
 log = logging.getLogger("nsres.master")
-
-WAITING_NOTE_S = 10.0
-"""Seconds between two notes that no worker is alive."""
 
 
 class BusBackend:
@@ -89,8 +86,6 @@ class BusBackend:
         self.board: TaskBoard[wire.Result] | None = None
         self.job: wire.Job | None = None
         self.finished = False
-        self._banned_since: float | None = None
-        """When every live worker was first seen banned (None: some worker is eligible)."""
         self.drops = Drops()
         self.reassigned = 0
         run = self.config.run
@@ -98,6 +93,8 @@ class BusBackend:
             same_result, run.verify_fraction, trusted=run.verify_trusted
         )
         """Who may take tasks, which tasks are checked, and who was caught lying."""
+        self.watch = WorkerWatch(bus.run, self.arbiter, settings.no_eligible_s,
+                                 run.verify_fraction > 0)  # fmt: skip
         self.best_return = -np.inf
         """The best episode return of the run's finished jobs (since this master started,
         and at least the checkpoint's best evaluation return when it resumed)."""
@@ -231,7 +228,7 @@ class BusBackend:
         """Wait for the job, showing progress (episodes, steps/s, workers, ETA) and status."""
         phase, generation = job.phase, job.generation
         bar = Progress(board.num_tasks, f"gen {generation} {phase}", self.settings.progress)
-        last_note = time.monotonic()
+        self.watch.job_starts()
         while not board.wait(0.5):
             self.verification.settle(board, job)
             if not bar.due():
@@ -239,77 +236,34 @@ class BusBackend:
             workers = len(self.arbiter.alive())
             steps = sum(r.length for r in board.accepted())
             bar.show(board.progress()[0], steps, workers)
-            self._status(board, phase, generation)
-            if time.monotonic() - last_note > WAITING_NOTE_S:
-                self._note_workers()
-                last_note = time.monotonic()
-        self._status(board, phase, generation)  # at least one a job, however short it was
+            self._status(generation, phase, job.archive_version, board)
+            self.watch.tick()
+        self._status(generation, phase, job.archive_version, board)  # one a job, at least
         bar.close()
 
-    def _note_workers(self) -> None:
-        """Say loudly when no worker, or no honest one, can take tasks; end the run once
-        every live worker has been banned for ``no_eligible_s``."""
-        alive, eligible = self.arbiter.alive(), self.arbiter.eligible()
-        if not alive:
-            log.info("waiting for workers (none alive) on run %s", self.bus.run)
-        if eligible or not alive:
-            self._banned_since = None
-            if len(eligible) == 1 and self.config.run.verify_fraction > 0 and len(alive) > 1:
-                log.warning("run %s: one eligible worker left (%s banned for lying): every"
-                            " checked task waits, then the master replays it itself",
-                            self.bus.run, len(alive) - 1)  # fmt: skip
-            return
-        now = time.monotonic()
-        self._banned_since = self._banned_since or now
-        left = self.settings.no_eligible_s - (now - self._banned_since)
-        names = ", ".join(sorted(alive))
-        if left <= 0:
-            raise RunFailure(
-                f"run {self.bus.run}: no eligible worker for {self.settings.no_eligible_s:g} s:"
-                f" every live worker ({names}) was banned for lying; start honest workers"
-                " and continue the run with --resume"
-            )
-        log.error("run %s: no eligible worker: every live worker (%s) was banned for lying;"
-                  " the run ends in %.0f s unless an honest worker joins",
-                  self.bus.run, names, left)  # fmt: skip
-
     # --- status -------------------------------------------------------------------------
-    def _status(self, board: TaskBoard[wire.Result], phase: Phase, generation: int) -> None:
-        """Publish progress for ``nsres status`` and the spy."""
-        done, _, _ = board.progress()
-        returns = [float(r.episode_return) for r in board.accepted()]
-        archive_size = self.job.archive_version if self.job is not None else 0
-        self._publish(generation, phase, (done, board.num_tasks), archive_size, returns)
+    def _status(
+        self, generation: int, phase: Phase, archive_size: int,
+        board: TaskBoard[wire.Result] | None = None,
+    ) -> None:  # fmt: skip
+        """Publish a Status for ``nsres status`` and the spy: the job's (done, total) tasks
+        and returns so far (none once the run is done), and the run's best."""
+        returns = [] if board is None else [float(r.episode_return) for r in board.accepted()]
+        done, total = (0, 0) if board is None else (board.progress()[0], board.num_tasks)
+        self.bus.publish_status(
+            wire.Status(
+                run=self.bus.run, generation=generation, phase=phase, done=done, total=total,
+                workers=len(self.arbiter.alive()), eligible=len(self.arbiter.eligible()),
+                archive_size=archive_size, last_returns=tuple(returns[-wire.MAX_LAST_RETURNS :]),
+                best_return=best_so_far(self.best_return, returns),
+            )
+        )  # fmt: skip
 
     def finish(self, state: State) -> None:
         """Tell workers and watchers that the run is over."""
         self.finished = True  # job/current now says so: workers believe a done status
         self.board, self.job = None, None
-        self._publish(state.generation, Phase.DONE, (0, 0), state.archive_size, [])
-
-    def _publish(
-        self,
-        generation: int,
-        phase: Phase,
-        done_of: tuple[int, int],
-        archive_size: int,
-        returns: list[float],
-    ) -> None:
-        """Publish a Status: (done, total) tasks, the job's returns so far, the run's best."""
-        self.bus.publish_status(
-            wire.Status(
-                run=self.bus.run,
-                generation=generation,
-                phase=phase,
-                done=done_of[0],
-                total=done_of[1],
-                workers=len(self.arbiter.alive()),
-                eligible=len(self.arbiter.eligible()),
-                archive_size=archive_size,
-                last_returns=tuple(returns[-wire.MAX_LAST_RETURNS :]),
-                best_return=best_so_far(self.best_return, returns),
-            )
-        )
+        self._status(state.generation, Phase.DONE, state.archive_size)
 
     # --- the archive --------------------------------------------------------------------
     def _outcome(self, result: wire.Result, phase: Phase) -> Outcome:

@@ -63,7 +63,7 @@ class LiveReplica:
         bcs: list[np.ndarray],
         master: Callable[[], wire.ArchiveHead | None],
     ) -> None:
-        from services.archive.main import ArchiveService
+        from services.archive.service import ArchiveService
         from tests.support.bus import client_session
 
         self.session = client_session(endpoint)

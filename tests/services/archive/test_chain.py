@@ -16,8 +16,8 @@ import pytest
 
 from common import bus, wire
 from common.storage.archive import Archive
-from services.archive import main as archive_main
-from services.archive.main import ArchiveService
+from services.archive import service as archive_service
+from services.archive.service import ArchiveService
 from tests.support.archives import LiveReplica, ram_bcs, same
 from tests.support.bus import client_session
 from tests.support.messages import archive_add, archive_head
@@ -30,7 +30,7 @@ RUN = "chain-unit"
 @pytest.fixture(autouse=True)
 def short_wait(monkeypatch: pytest.MonkeyPatch) -> None:
     """A behind replica waits 0.5 s for adds (2 s in service) before it fetches."""
-    monkeypatch.setattr(archive_main, "CATCH_UP_WAIT_S", 0.5)
+    monkeypatch.setattr(archive_service, "CATCH_UP_WAIT_S", 0.5)
 
 
 def on_disk(folder: Path, bcs: list[np.ndarray]) -> Archive:
@@ -44,7 +44,7 @@ def on_disk(folder: Path, bcs: list[np.ndarray]) -> Archive:
 def started(archive: Archive, master: list[np.ndarray]) -> int | None:
     """What a replica's start gives (None: it refused), its master stating ``master``'s head."""
     service = ArchiveService(RUN, archive, readers=1, master=lambda: archive_head(RUN, master))
-    return archive_main._start(service, threading.Event())
+    return archive_service.start(service, threading.Event())
 
 
 def test_a_stale_folder_is_refused_at_start_in_one_line_naming_it(tmp_path, caplog) -> None:
@@ -75,7 +75,7 @@ def test_a_folder_waits_for_the_master_then_is_checked(tmp_path) -> None:
     service = ArchiveService(RUN, archive, master=lambda: stated[0] if stated else None)
     threading.Timer(0.3, lambda: stated.append(archive_head(RUN, bcs))).start()
     start = time.monotonic()
-    assert archive_main._start(service, threading.Event()) == 0
+    assert archive_service.start(service, threading.Event()) == 0
     assert time.monotonic() - start >= 0.3 and service.replica.verified == 3
     archive.close()
 

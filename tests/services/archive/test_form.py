@@ -12,7 +12,7 @@ import pytest
 from common import wire
 from common.config import load_config
 from common.storage.archive import Archive
-from services.archive.main import ArchiveService
+from services.archive.service import ArchiveService
 from services.master.spec import make_spec
 from tests.conftest import CARTPOLE
 from tests.support.messages import archive_head

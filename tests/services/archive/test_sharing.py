@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from common import bus, wire
-from services.archive import main as archive_main
+from services.archive import service as archive_service
 from tests.support.archives import LiveReplica, ram_bcs
 from tests.support.bus import client_session
 from tests.support.messages import archive_head
@@ -26,7 +26,7 @@ def query(bcs: list[np.ndarray], version: int) -> wire.NoveltyQuery:
 @pytest.fixture(autouse=True)
 def short_wait(monkeypatch: pytest.MonkeyPatch) -> None:
     """A behind replica waits 0.2 s for adds (2 s in service) before it fetches."""
-    monkeypatch.setattr(archive_main, "CATCH_UP_WAIT_S", 0.2)
+    monkeypatch.setattr(archive_service, "CATCH_UP_WAIT_S", 0.2)
 
 
 @pytest.fixture

@@ -13,8 +13,8 @@ import pytest
 
 from common import bus, wire
 from common.storage.archive import Archive
-from services.archive import main as archive_main
-from services.archive.main import ArchiveService, no_peers
+from services.archive import service as archive_service
+from services.archive.service import ArchiveService, no_peers
 from tests.support.archives import ram_bcs
 from tests.support.bus import client_session
 from tests.support.messages import archive_add, archive_head
@@ -51,7 +51,7 @@ class Master:
 
 
 def holding(
-    bcs: list[np.ndarray], fetch: archive_main.Fetch = no_peers, master: Master | None = None
+    bcs: list[np.ndarray], fetch: archive_service.Fetch = no_peers, master: Master | None = None
 ) -> ArchiveService:
     """A started service whose in-memory archive holds bcs, its master stating them (or
     ``master``'s)."""
@@ -65,7 +65,7 @@ def holding(
     return service
 
 
-def peer_fetch(peer: ArchiveService, asked: list[int] | None = None) -> archive_main.Fetch:
+def peer_fetch(peer: ArchiveService, asked: list[int] | None = None) -> archive_service.Fetch:
     """A fetch that asks one peer service (and notes where each fetch starts)."""
 
     def fetch(start: int, stop: int) -> list[tuple[str, wire.ArchiveRecords]]:
@@ -79,7 +79,7 @@ def peer_fetch(peer: ArchiveService, asked: list[int] | None = None) -> archive_
 @pytest.fixture(autouse=True)
 def short_wait(monkeypatch: pytest.MonkeyPatch) -> None:
     """A behind replica waits 0.5 s for adds (2 s in service) before it fetches."""
-    monkeypatch.setattr(archive_main, "CATCH_UP_WAIT_S", 0.5)
+    monkeypatch.setattr(archive_service, "CATCH_UP_WAIT_S", 0.5)
 
 
 def expected(bcs: list[np.ndarray], probes: list[np.ndarray], version: int) -> np.ndarray:
