@@ -29,3 +29,14 @@ def test_a_broken_contract_is_caught(monkeypatch: pytest.MonkeyPatch, tmp_path: 
     )
     monkeypatch.chdir(ROOT)
     assert lint_imports(config_filename=os.fspath(config), no_cache=True) == 1
+
+
+SHELL_LINES = 400
+"""Most lines in a service's main.py: a shell that decodes, calls ``common`` and encodes."""
+
+
+@pytest.mark.parametrize("service", ["master", "worker", "archive", "router"])
+def test_each_service_main_is_a_thin_shell(service: str) -> None:
+    source = ROOT / "services" / service / "main.py"
+    lines = len(source.read_text().splitlines())
+    assert lines < SHELL_LINES, f"{source.relative_to(ROOT)} has {lines} lines: move a protocol out"
