@@ -46,7 +46,7 @@ the portable statistics decide."""
 def certified(logits: np.ndarray, scale: float, margin: float) -> int | None:
     """The argmax of logits if it leads the runner-up by more than margin × scale, else None."""
     best = int(np.argmax(logits))
-    runner_up = np.max(np.delete(logits, best)) if logits.size > 1 else -np.inf
+    runner_up = np.partition(logits, -2)[-2] if logits.size > 1 else -np.inf  # a tie: the max
     return best if logits[best] - runner_up > margin * scale else None
 
 

@@ -74,6 +74,12 @@ def _windows2(act1: np.ndarray) -> np.ndarray:
     return win.transpose(0, 1, 2, 4, 5, 3).reshape(-1, 256)  # (ky, kx, c)
 
 
+def _blocks(layer: Callable[[int, int], np.ndarray], n: int) -> np.ndarray:
+    """A layer's outputs for frames [0, n), computed REFERENCE_CHUNK frames at a time."""
+    chunk = REFERENCE_CHUNK
+    return np.concatenate([layer(i, min(n, i + chunk)) for i in range(0, n, chunk)])
+
+
 def _moments(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Mean and biased variance of each column of x, with fixed-order sums."""
     mean = portable.fixed_sum(x, axis=0) / x.shape[0]
@@ -128,36 +134,45 @@ class PortableAtari:
         return raw / 255.0 + self.bias[0]
 
     def statistics(self) -> Statistics:
-        """The VBN statistics of the reference batch, computed once per θ (§4.3.1)."""
+        """The VBN statistics of the reference batch, computed once per θ (§4.3.1).
+
+        Each layer's products go REFERENCE_CHUNK frames at a time: an exact product splits its
+        rows on a grid of their own, so a block's rows come out as they would in one product,
+        and the windows and slices held at once stay a few MB instead of hundreds."""
         if self._statistics is None:
-            frames, chunk = self.ref_batch, REFERENCE_CHUNK
-            blocks = [self._conv1(frames[i : i + chunk], exact=True) for i in
-                      range(0, len(frames), chunk)]  # fmt: skip
-            y1 = np.concatenate(blocks)
+            frames, n = self.ref_batch, len(self.ref_batch)
+            _, (_, w2, wfc, _) = self._products(True)
+            y1 = _blocks(lambda i, j: self._conv1(frames[i:j], exact=True), n)
             stats: Statistics = [_moments(y1)]
-            self._after_conv1(y1, len(frames), stats, exact=True, measure=True)
+            act1 = self._act(y1, 0, stats).reshape(n, CONV1_SIZE, CONV1_SIZE, 16)
+            y2 = _blocks(lambda i, j: self._conv2(act1[i:j], portable.exact_matmul, w2), n)
+            stats.append(_moments(y2))
+            flat = self._flat(self._act(y2, 1, stats), n)
+            y3 = _blocks(lambda i, j: portable.exact_matmul(flat[i:j], wfc), n) + self.bias[2]
+            stats.append(_moments(y3))
             self._statistics = stats
         return self._statistics
 
-    def _after_conv1(
-        self, y1: np.ndarray, n: int, stats: Statistics, exact: bool, measure: bool = False
-    ) -> np.ndarray:
-        """From conv1's outputs to the fc layer's activations under stats; ``measure``: the
-        statistics pass, which appends VBN 2's and 3's moments to stats as it goes."""
+    def _act(self, y: np.ndarray, layer: int, stats: Statistics) -> np.ndarray:
+        """ReLU of VBN ``layer``'s affine map of y under stats."""
+        scale, shift = self._affine(layer, stats)
+        return np.maximum(y * scale + shift, 0.0)
+
+    def _conv2(self, act1: np.ndarray, matmul: Matmul, w2: Any) -> np.ndarray:
+        """conv2's outputs (n·11·11, 32) for (n, 21, 21, 16) activations."""
+        return matmul(_windows2(act1), w2) + self.bias[1]
+
+    @staticmethod
+    def _flat(act2: np.ndarray, n: int) -> np.ndarray:
+        """(n·11·11, 32) activations as the module's NCHW flatten, (n, 3872)."""
+        return act2.reshape(n, CONV2_SIZE, CONV2_SIZE, 32).transpose(0, 3, 1, 2).reshape(n, -1)
+
+    def _after_conv1(self, y1: np.ndarray, n: int, stats: Statistics, exact: bool) -> np.ndarray:
+        """From conv1's outputs to the fc layer's activations under stats."""
         matmul, (_, w2, wfc, _) = self._products(exact)
-        scale, shift = self._affine(0, stats)
-        act1 = np.maximum(y1 * scale + shift, 0.0).reshape(n, CONV1_SIZE, CONV1_SIZE, 16)
-        y2 = matmul(_windows2(act1), w2) + self.bias[1]
-        if measure:
-            stats.append(_moments(y2))
-        scale, shift = self._affine(1, stats)
-        act2 = np.maximum(y2 * scale + shift, 0.0).reshape(n, CONV2_SIZE, CONV2_SIZE, 32)
-        flat = act2.transpose(0, 3, 1, 2).reshape(n, -1)  # the module's NCHW flatten
-        y3 = matmul(flat, wfc) + self.bias[2]
-        if measure:
-            stats.append(_moments(y3))
-        scale, shift = self._affine(2, stats)
-        return np.maximum(y3 * scale + shift, 0.0)
+        act1 = self._act(y1, 0, stats).reshape(n, CONV1_SIZE, CONV1_SIZE, 16)
+        flat = self._flat(self._act(self._conv2(act1, matmul, w2), 1, stats), n)
+        return self._act(matmul(flat, wfc) + self.bias[2], 2, stats)
 
     def logits(
         self, stack: np.ndarray, stats: Statistics, exact: bool = True

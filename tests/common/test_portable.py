@@ -12,6 +12,7 @@ import pytest
 import torch
 
 from common import portable
+from common.episodes import portable_policy
 from common.episodes.policy import AtariNet, MlpNet, Policy, certified
 
 
@@ -169,3 +170,21 @@ def test_mean_std_norm_and_power_in_a_fixed_order() -> None:
     assert portable.power(0.999, 1000) == pytest.approx(0.999**1000, rel=1e-13)
     with pytest.raises(ValueError, match="exponent >= 0"):
         portable.power(2.0, -1)
+
+
+@pytest.mark.parametrize("chunk", [1, 5, 16])
+def test_the_statistics_in_blocks_are_those_of_one_pass_bit_for_bit(
+    frostbite_ref_batch: np.ndarray, monkeypatch: pytest.MonkeyPatch, chunk: int
+) -> None:
+    # An exact product splits each row on its own grid, so a block of frames comes out as
+    # it would in one product: the blocks bound the memory (docs/performance.md), not the bits.
+    ref = frostbite_ref_batch[:32].copy()
+    policy = Policy(AtariNet(18), ref_batch=ref)
+    policy.load(policy.initial_theta(5))
+
+    def statistics(rows: int) -> list[bytes]:
+        monkeypatch.setattr(portable_policy, "REFERENCE_CHUNK", rows)
+        policy._portable_cnn = None
+        return [a.tobytes() for pair in policy._portable().statistics() for a in pair]
+
+    assert statistics(chunk) == statistics(len(ref))
