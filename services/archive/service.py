@@ -40,6 +40,9 @@ HEAD_WAIT_S = 1.0
 """How long one question to the master for its chain head waits (asked again while a
 replica with records waits to check them)."""
 
+REFUSED = (ArchiveFileError, ChainMismatch, ArchiveError, ValueError, wire.WireError)
+"""What a query or an add may fail with (``ArchiveService._refused`` answers each)."""
+
 Fetch = Callable[[int, int], list[tuple[str, wire.ArchiveRecords]]]
 """Asks every peer replica for its records from start before stop: (peer, answer) pairs
 (``ArchiveBus.fetch_records``)."""
@@ -152,14 +155,8 @@ class ArchiveService:
             self.reach(query.version)
             self._refresh(reader)
             knn, lid = reader.novelty(bcs, query.k, query.version, query.exclude, query.lid_clip)
-        except ArchiveFileError as err:
-            self.stop_after(err)
-            return None
-        except ChainMismatch as err:
-            return self.refuse_folder(err)
-        except (ArchiveError, ValueError, wire.WireError) as err:
-            log.warning("rejected novelty query: %s", err)
-            return wire.Error(run=self.run, reason=str(err))
+        except REFUSED as err:
+            return self._refused(err, "novelty query")
         finally:
             self._readers.put(reader)
         with self._lock:
@@ -202,14 +199,8 @@ class ArchiveService:
         try:
             bc = wire.unpack_bc(add.bc)
             added, size = self.replica.add(add.index, bc, add.chain)
-        except ArchiveFileError as err:
-            self.stop_after(err)
-            return None
-        except ChainMismatch as err:
-            return self.refuse_folder(err)
-        except (ArchiveError, ValueError, wire.WireError) as err:
-            log.warning("rejected archive add at index %d: %s", add.index, err)
-            return wire.Error(run=self.run, reason=str(err))
+        except REFUSED as err:
+            return self._refused(err, f"archive add at index {add.index}")
         if added:
             log.info(
                 "recorded BC %d (generation %d, parent %d, %s)",
@@ -219,6 +210,18 @@ class ArchiveService:
                 "x".join(map(str, bc.shape)),
             )
         return wire.ArchiveAck(run=self.run, index=add.index, size=size, duplicate=not added)
+
+    def _refused(self, err: Exception, what: str) -> wire.Error | None:
+        """The answer to a query or add that failed with err: none after a failed write
+        (the service stops), a refusal naming the folder for records that are not the
+        master's, else a one-line refusal of what was asked."""
+        if isinstance(err, ArchiveFileError):
+            self.stop_after(err)
+            return None
+        if isinstance(err, ChainMismatch):
+            return self.refuse_folder(err)
+        log.warning("rejected %s: %s", what, err)
+        return wire.Error(run=self.run, reason=str(err))
 
     def stop_after(self, err: ArchiveFileError) -> None:
         """A failed write or fsync: answer nothing and stop, so that a restart rereads the file."""
