@@ -57,10 +57,14 @@ def pytest_unconfigure(config: pytest.Config) -> None:
 
 
 def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
-    """Give every test the marks of the fixtures it uses (``process``, ``root``)."""
+    """Give every test the marks of the fixtures it uses (``process``, ``root``); the
+    ``process`` tier is one xdist group, so its tests run one after another on one worker
+    while the rest share the others (``-n 2 --dist loadgroup``, pyproject.toml)."""
     for item in items:
         for mark in sorted(fixture_marks(item)):
             item.add_marker(mark)
+        if item.get_closest_marker("process"):
+            item.add_marker(pytest.mark.xdist_group("process"))
 
 
 @pytest.hookimpl(wrapper=True)
