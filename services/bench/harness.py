@@ -146,10 +146,16 @@ class JobFeed:
     def current(self) -> wire.Job | None:
         """The newest job, asked of the master (by one fake at a time) if none came yet."""
         if self.job is None:
-            with self._fetching:
-                if self.job is None and (job := self.bus.fetch_current_job(1.0)) is not None:
-                    self._on_job(job)
+            self.catch_up(None)
         return self.job
+
+    def catch_up(self, seen: wire.Job | None) -> None:
+        """Ask the master for its current job if the feed still holds ``seen``: a grant
+        named a newer job, whose publication this feed missed (a router that was away
+        for a moment), as a real worker asks (``services.worker.loop``)."""
+        with self._fetching:
+            if self.job is seen and (job := self.bus.fetch_current_job(1.0)) is not None:
+                self._on_job(job)
 
     def wait(self, seconds: float, seen: wire.Job | None) -> None:
         """Wait up to seconds for a newer job than ``seen``, or the end of the run."""
@@ -235,6 +241,9 @@ class FakeWorker:
         job = self.feed.current()
         grant = self.bus.claim(job.job_id, self.batch) if job is not None else None
         if job is None or not isinstance(grant, wire.Grant):
+            return job, []
+        if grant.job_id > job.job_id:  # the master works on a job this feed missed
+            self.feed.catch_up(job)
             return job, []
         self.counts[f"{job.phase}_{'claims' if grant.task_ids else 'empty'}"] += 1
         return job, list(grant.task_ids)
