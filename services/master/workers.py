@@ -33,34 +33,49 @@ class WorkerWatch:
         self.last_note = time.monotonic()
 
     def tick(self) -> None:
-        """Note the workers if WAITING_NOTE_S have passed since the last note."""
-        if time.monotonic() - self.last_note > WAITING_NOTE_S:
-            self.note()
-            self.last_note = time.monotonic()
+        """Check the banned-worker deadline (at every tick: ``--banned-wait`` is kept to the
+        tick, not to the note), and note the workers every WAITING_NOTE_S."""
+        now = time.monotonic()
+        self._deadline(now)
+        if now - self.last_note > WAITING_NOTE_S:
+            self.note(now)
+            self.last_note = now
 
-    def note(self) -> None:
-        """Say loudly when no worker, or no honest one, can take tasks; RunFailure once every
-        live worker has been banned for ``no_eligible_s``."""
+    def _deadline(self, now: float) -> None:
+        """Start the clock when every live worker is banned (saying so at once), stop it
+        when one is eligible again; RunFailure once it has run ``no_eligible_s``."""
         alive, eligible = self.arbiter.alive(), self.arbiter.eligible()
-        if not alive:
-            log.info("waiting for workers (none alive) on run %s", self.run)
         if eligible or not alive:
             self.banned_since = None
-            if len(eligible) == 1 and self.verifying and len(alive) > 1:
-                log.warning("run %s: one eligible worker left (%s banned for lying): every"
-                            " checked task waits, then the master replays it itself",
-                            self.run, len(alive) - 1)  # fmt: skip
             return
-        now = time.monotonic()
-        self.banned_since = self.banned_since or now
-        left = self.no_eligible_s - (now - self.banned_since)
-        names = ", ".join(sorted(alive))
-        if left <= 0:
+        if self.banned_since is None:
+            self.banned_since = now
+            self._say_banned(alive, self.no_eligible_s)
+        if now - self.banned_since >= self.no_eligible_s:
+            names = ", ".join(sorted(alive))
             raise RunFailure(
                 f"run {self.run}: no eligible worker for {self.no_eligible_s:g} s: every live"
                 f" worker ({names}) was banned for lying; start honest workers and continue"
                 " the run with --resume"
             )
+
+    def note(self, now: float | None = None) -> None:
+        """Say loudly when no worker, or no honest one, can take tasks; RunFailure once every
+        live worker has been banned for ``no_eligible_s``."""
+        now = time.monotonic() if now is None else now
+        was_banned = self.banned_since is not None
+        self._deadline(now)
+        alive, eligible = self.arbiter.alive(), self.arbiter.eligible()
+        if not alive:
+            log.info("waiting for workers (none alive) on run %s", self.run)
+        elif not eligible and was_banned and self.banned_since is not None:
+            self._say_banned(alive, self.no_eligible_s - (now - self.banned_since))
+        elif len(eligible) == 1 and self.verifying and len(alive) > 1:
+            log.warning("run %s: one eligible worker left (%s banned for lying): every"
+                        " checked task waits, then the master replays it itself",
+                        self.run, len(alive) - 1)  # fmt: skip
+
+    def _say_banned(self, alive: frozenset[str], left: float) -> None:
         log.error("run %s: no eligible worker: every live worker (%s) was banned for lying;"
                   " the run ends in %.0f s unless an honest worker joins",
-                  self.run, names, left)  # fmt: skip
+                  self.run, ", ".join(sorted(alive)), left)  # fmt: skip

@@ -60,10 +60,29 @@ def test_tick_notes_only_every_waiting_note_s(monkeypatch) -> None:
     monkeypatch.setattr(workers.time, "monotonic", lambda: now[0])
     notes: list[int] = []
     watch = WorkerWatch("r", Arbiter(), no_eligible_s=1.0, verifying=False)
-    monkeypatch.setattr(watch, "note", lambda: notes.append(1))
+    monkeypatch.setattr(watch, "note", lambda *_: notes.append(1))
     watch.job_starts()
     watch.tick()
     now[0] += workers.WAITING_NOTE_S + 0.1
     watch.tick()
     watch.tick()
     assert notes == [1]
+
+
+def test_the_banned_wait_is_kept_to_the_tick_not_to_the_note(monkeypatch, caplog) -> None:
+    # --banned-wait 3 ended the run 10-20 s after the last ban: the deadline was checked only
+    # when the workers were noted (every WAITING_NOTE_S). It is checked at every tick.
+    now = [100.0]
+    monkeypatch.setattr(workers.time, "monotonic", lambda: now[0])
+    arbiter: Arbiter[int] = Arbiter()
+    banned_all(arbiter, "w1", "w2")
+    watch = WorkerWatch("r", arbiter, no_eligible_s=1.0, verifying=True)
+    watch.job_starts()
+    with caplog.at_level(logging.ERROR, "nsres.master"):
+        watch.tick()  # every worker banned: said at once, and the clock starts
+    assert "every live worker (w1, w2) was banned for lying" in caplog.text
+    now[0] += 0.5
+    watch.tick()
+    now[0] += 0.6
+    with pytest.raises(RunFailure):
+        watch.tick()  # 1.1 s after the ban, long before the next note is due
