@@ -27,7 +27,7 @@ import zenoh
 from common import wire
 from common.storage.archive import Archive
 from tests.support import messages
-from tests.support.cluster import Cluster, assert_matches_reference
+from tests.support.cluster import Cluster, ResultWatch, assert_matches_reference
 from tests.support.waiting import wait_for
 
 CARTPOLE = {"env.id": "CartPole-v1"}
@@ -250,23 +250,31 @@ def test_a_ghost_claim_neither_gets_tasks_without_a_token_nor_stalls_the_run(
 
 
 def test_a_duplicate_token_does_not_hide_a_killed_worker(cluster_factory, reference_runs) -> None:
+    # The victim joins the run alone and is killed (kill -9) at its first result, holding the
+    # rest of its batch; the attacker's token of its name keeps it "alive". Only then does the
+    # survivor come: the run cannot end before it (started together, the survivor once played
+    # the whole two-generation run before the victim's poll found it), and must not stall on
+    # the hidden leases.
     cluster = cluster_factory("dup-token", **CARTPOLE, **{"strategy.population": 16})
     attacker = Attacker(cluster)
+    killed = threading.Event()
+
+    def kill_the_victim(result: wire.Result) -> None:
+        if result.worker == "victim" and not killed.is_set():
+            killed.set()
+            cluster.kill("victim", signal.SIGKILL)
+
+    watch = ResultWatch(cluster, kill_the_victim)
     try:
-        attacker.watch_results()
         attacker.token("victim")  # keeps the victim "alive" after it dies
         cluster.archive()
-        cluster.worker("victim", "--batch", "4")
-        cluster.worker("survivor")
-        for name in ("victim", "survivor"):  # both look for the run before it starts
-            cluster.wait_log(name, "no run .* on the bus yet")
         cluster.master()
-        # its first result, whichever generation (a faster partner may take a whole job)
-        wait_for(lambda: any(r.worker == "victim" for _, r in attacker.results), 120,
-                 "a result from the victim")  # fmt: skip
-        cluster.kill("victim", signal.SIGKILL)
+        cluster.worker("victim", "--batch", "4")
+        wait_for(killed.is_set, 120, "a result from the victim")
+        cluster.worker("survivor")
         assert cluster.wait_exit("master") == 0, cluster.log("master")
     finally:
+        watch.close()
         attacker.close()
     assert "left holding" not in cluster.log("master")  # its token never went away
     assert_matches_reference(cluster, reference_runs)
