@@ -27,7 +27,7 @@ import zenoh
 from common import wire
 from common.storage.archive import Archive
 from tests.support import messages
-from tests.support.cluster import Cluster, ResultWatch, assert_matches_reference
+from tests.support.cluster import Cluster, ResultWatch, assert_matches_reference, stall_at
 from tests.support.waiting import wait_for
 
 CARTPOLE = {"env.id": "CartPole-v1"}
@@ -257,13 +257,7 @@ def test_a_duplicate_token_does_not_hide_a_killed_worker(cluster_factory, refere
     # the hidden leases.
     cluster = cluster_factory("dup-token", **CARTPOLE, **{"strategy.population": 16})
     attacker = Attacker(cluster)
-    killed = threading.Event()
-
-    def kill_the_victim(result: wire.Result) -> None:
-        if result.worker == "victim" and not killed.is_set():
-            killed.set()
-            cluster.kill("victim", signal.SIGKILL)
-
+    killed, kill_the_victim = stall_at(cluster, generation=0, worker="victim")  # it is alone
     watch = ResultWatch(cluster, kill_the_victim)
     try:
         attacker.token("victim")  # keeps the victim "alive" after it dies
