@@ -12,12 +12,16 @@ after the other, and every episode is played on the worker hosts. The same sweep
 the same time on one machine (``nsres sweep`` without ``--connect``, in this namespace).
 
 Checked: both sweeps run all four runs; every run's metrics, timing columns aside, are
-identical on the lab and on one machine; every worker served several runs, moving from one
-to the next by itself, and is still up when the sweep ends; a worker's resident memory
-does not grow from run to run (rough: at most RSS_GROWTH_MB between its second and last
-join). Then one lab run is rewound to an earlier checkpoint and the lab sweep is run
-again: it skips the finished runs, resumes that one with the same following workers, and
-ends with the same metrics. Needs root and iproute2 with ``ip netns``; skips without them.
+identical on the lab and on one machine; every worker served a run, none joined one run
+twice, one served several, moving from one to the next by itself, and every run had a
+worker; all are still up when the sweep ends; a worker's resident memory does not grow from
+run to run (rough: at most RSS_GROWTH_MB between its second and last join). Not every worker
+joins every run: a run plays in about a second, and a worker looks for runs once a second,
+so the other two can finish one before the third sees it (as CI once showed).
+
+Then one lab run is rewound to an earlier checkpoint and the lab sweep is run again: it
+skips the finished runs, resumes that one with the same following workers, and ends with
+the same metrics. Needs root and iproute2 with ``ip netns``; skips without them.
 """
 
 from __future__ import annotations
@@ -147,13 +151,12 @@ def test_a_sweep_across_lab_machines_equals_the_sweep_on_one_machine(
             assert [int(r["generation"]) for r in metrics(lab_out, run)] == [0, 1, 2]
             assert deterministic(metrics(lab_out, run)) == deterministic(metrics(local_out, run))
         assert deterministic(metrics(lab_out, RUNS[0])) != deterministic(metrics(lab_out, RUNS[2]))
-        joined: set[str] = set()
-        for worker in workers:
-            seen = joins(procs.log(worker))
-            assert len(seen) >= 2 and len({r for r, _ in seen}) == len(seen), (worker, seen)
-            assert seen[-1][1] <= seen[1][1] + RSS_GROWTH_MB, (worker, seen)
-            joined |= {r for r, _ in seen}
-        assert joined == set(RUNS), joined
+        seen = {worker: joins(procs.log(worker)) for worker in workers}
+        for worker, its in seen.items():
+            assert its and len({r for r, _ in its}) == len(its), (worker, its)
+            assert len(its) < 2 or its[-1][1] <= its[1][1] + RSS_GROWTH_MB, (worker, its)
+        assert max(len(its) for its in seen.values()) >= 2, seen  # moved on by itself
+        assert {r for its in seen.values() for r, _ in its} == set(RUNS), seen
 
         before = {run: deterministic(metrics(lab_out, run)) for run in RUNS}
         rewound = rewind(lab_out)
