@@ -17,7 +17,10 @@ FakeWorker`). Each run is a real master process at the load rig's settings
 
 Both runs and the run alone are the same config under other run ids. Everything shares
 this machine's cores: on two cores the masters, archives and the simulated pool contend,
-so the figure is only meaningful on a machine with cores to spare for them.
+so the figure is only meaningful on a machine with cores to spare for them. The details
+say how busy the machine's cores were from the first result to the last (``cpu_busy_1``,
+``cpu_busy_2``, from ``/proc/stat``): a run alone that keeps them near 100 % busy leaves a
+second run no time to fill, and the figure then measures the machine, not the pool.
 """
 
 from __future__ import annotations
@@ -30,6 +33,7 @@ import math
 import os
 import threading
 import time
+from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from services.bench.harness import (
@@ -105,6 +109,46 @@ class PoolWorker:
         self.share.turn(run, end - start, wait, end)
 
 
+class CpuBusy:
+    """The fraction of the machine's CPU time that was busy, sampled from ``/proc/stat``
+    every ``every_s`` in a thread (NaN where there is no ``/proc/stat``)."""
+
+    def __init__(self, every_s: float = 0.1) -> None:
+        self.samples: list[tuple[float, int, int]] = []
+        """(time.monotonic(), busy jiffies, all jiffies) of every sample."""
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._sample, args=(every_s,), daemon=True)
+
+    def __enter__(self) -> CpuBusy:
+        self._thread.start()
+        return self
+
+    def __exit__(self, *_: object) -> None:
+        self._stop.set()
+        self._thread.join(timeout=5.0)
+
+    def _sample(self, every_s: float) -> None:
+        """Sample until stopped."""
+        while True:
+            with contextlib.suppress(OSError, ValueError):
+                line = Path("/proc/stat").read_text().split("\n", 1)[0]
+                times = [int(v) for v in line.split()[1:]]
+                idle = times[3] + (times[4] if len(times) > 4 else 0)  # idle + iowait
+                self.samples.append((time.monotonic(), sum(times) - idle, sum(times)))
+            if self._stop.wait(every_s):
+                return
+
+    def between(self, first: float, last: float) -> float:
+        """Busy fraction from the last sample at or before first to the first at or after
+        last (NaN with fewer than two samples there)."""
+        before = [s for s in self.samples if s[0] <= first] or self.samples[:1]
+        after = [s for s in self.samples if s[0] >= last] or self.samples[-1:]
+        if not before or not after or after[0][2] <= before[-1][2]:
+            return math.nan
+        (_, busy0, all0), (_, busy1, all1) = before[-1], after[0]
+        return (busy1 - busy0) / (all1 - all0)
+
+
 def _pool(
     stack: contextlib.ExitStack, endpoint: str, configs: list[Config], settings: BenchSettings
 ) -> list[PoolWorker]:
@@ -140,7 +184,7 @@ def _pool_run(settings: BenchSettings, runs: int) -> dict[str, float]:
                      settings.pool_generations)
         for i in range(runs)
     ]  # fmt: skip
-    with router() as endpoint, contextlib.ExitStack() as stack:
+    with router() as endpoint, contextlib.ExitStack() as stack, CpuBusy() as cpu:
         masters, procs = [], []
         for config in configs:
             preset, _ = write_preset(settings, config)
@@ -153,15 +197,17 @@ def _pool_run(settings: BenchSettings, runs: int) -> dict[str, float]:
         workers = _pool(stack, endpoint, configs, settings)
         for master, log_file in masters:
             wait_exit(master, 900, f"the pool rig's master ({runs} run(s))", log_file)
-    return _span([f for w in workers for f in w.fakes.values()])
+    return _span([f for w in workers for f in w.fakes.values()], cpu)
 
 
-def _span(fakes: list[FakeWorker]) -> dict[str, float]:
-    """Episodes, the seconds from the first result to the last, and episodes/s."""
+def _span(fakes: list[FakeWorker], cpu: CpuBusy) -> dict[str, float]:
+    """Episodes, the seconds from the first result to the last, episodes/s, and the busy
+    fraction of the machine's cores over those seconds."""
     episodes = sum(f.counts["train_results"] + f.counts["eval_results"] for f in fakes)
     first, last = min(f.first for f in fakes), max(f.last for f in fakes)
     span = last - first if last > first else math.nan
-    return {"episodes": float(episodes), "span_s": span, "episodes_per_s": episodes / span}
+    return {"episodes": float(episodes), "span_s": span, "episodes_per_s": episodes / span,
+            "cpu_busy": cpu.between(first, last)}  # fmt: skip
 
 
 def measure_pool(settings: BenchSettings) -> list[Figure]:

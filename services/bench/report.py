@@ -423,8 +423,15 @@ def pool_notes(pool: Figure | None) -> list[str]:
         f"load rig, pool of {d['workers']:.0f} simulated following workers: one run "
         f"{d['episodes_1']:.0f} episodes in {d['span_s_1']:.1f} s, two runs "
         f"{d['episodes_2']:.0f} in {d['span_s_2']:.1f} s ({d['cores']:.0f} cores shared by "
-        "both masters, both archives and the pool)"
+        "both masters, both archives and the pool); the cores were "
+        f"{_percent(d.get('cpu_busy_1'))} busy with one run, {_percent(d.get('cpu_busy_2'))} "
+        "with two (near 100 % with one run: the machine, not the pool, sets the figure)"
     ]
+
+
+def _percent(fraction: float | None) -> str:
+    """A fraction as a whole percentage, or 'n/a' where it was not measured."""
+    return "n/a" if fraction is None or math.isnan(fraction) else f"{100 * fraction:.0f} %"
 
 
 def _replica_notes(details: dict[str, float]) -> list[str]:

@@ -11,6 +11,7 @@ import argparse
 import json
 import math
 import os
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -241,8 +242,21 @@ def test_the_pool_figure_from_real_masters_on_one_simulated_pool(tmp_path) -> No
     assert details["episodes_2"] >= details["episodes_1"] + episodes, details
     assert figures[0].ours == pytest.approx(details["episodes_per_s_2"])
     assert figures[0].reference == pytest.approx(details["episodes_per_s_1"])
+    for runs in (1, 2):
+        assert 0.0 < details[f"cpu_busy_{runs}"] <= 1.0, details
     notes = report.notes(figures)
     assert any(n.startswith("load rig, pool of 4 simulated following workers") for n in notes)
+    assert any(re.search(r"cores were \d+ % busy with one run, \d+ % with two", n)
+               for n in notes), notes  # fmt: skip
+
+
+def test_the_busy_fraction_is_taken_between_the_samples_around_the_span() -> None:
+    cpu = pool.CpuBusy()
+    cpu.samples = [(0.0, 0, 0), (1.0, 50, 100), (2.0, 150, 200), (3.0, 160, 300)]
+    assert cpu.between(1.0, 2.0) == pytest.approx(1.0)
+    assert cpu.between(1.5, 2.5) == pytest.approx(110 / 200)  # samples at 1.0 and 3.0
+    assert cpu.between(0.0, 3.0) == pytest.approx(160 / 300)
+    assert math.isnan(pool.CpuBusy().between(0.0, 1.0))  # no samples
 
 
 @pytest.mark.process
