@@ -221,5 +221,6 @@ def measure_pool(settings: BenchSettings) -> list[Figure]:
     return [
         Figure("pool_two_runs_vs_one", two, one, "episodes/s",
                f"one run alone on the same {settings.pool_workers} simulated following workers",
-               *at_least(two / one, 1.5), details=details),
+               *at_least(two / one, 1.5), details=details,
+               published=("cpu_busy_1", "cpu_busy_2", "cores")),
     ]  # fmt: skip

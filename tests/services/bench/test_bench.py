@@ -244,6 +244,7 @@ def test_the_pool_figure_from_real_masters_on_one_simulated_pool(tmp_path) -> No
     assert figures[0].reference == pytest.approx(details["episodes_per_s_1"])
     for runs in (1, 2):
         assert 0.0 < details[f"cpu_busy_{runs}"] <= 1.0, details
+    assert set(figures[0].as_json()["details"]) == {"cpu_busy_1", "cpu_busy_2", "cores"}
     notes = report.notes(figures)
     assert any(n.startswith("load rig, pool of 4 simulated following workers") for n in notes)
     assert any(re.search(r"cores were \d+ % busy with one run, \d+ % with two", n)
