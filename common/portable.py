@@ -83,19 +83,18 @@ def fixed_sum(x: np.ndarray, axis: int = -1) -> np.ndarray:
     """Σ along axis as a fixed binary tree of elementwise float64 additions.
 
     The axis is zero-padded to a power of two (x + 0 = x exactly), then halved: the first
-    half plus the second, until one entry is left.
+    half plus the second, until one entry is left. The halving adds in place in one padded
+    copy of x, so the sum takes one copy's memory, not two.
     """
     a = np.moveaxis(np.asarray(x, dtype=np.float64), axis, -1)
     n = a.shape[-1]
     width = 1 << max(0, (n - 1).bit_length())
-    if width != n:
-        padded = np.zeros((*a.shape[:-1], width))
-        padded[..., :n] = a
-        a = padded
+    padded = np.zeros((*a.shape[:-1], width))
+    padded[..., :n] = a
     while width > 1:
         width //= 2
-        a = a[..., :width] + a[..., width:]
-    return a[..., 0]
+        padded[..., :width] += padded[..., width : 2 * width]
+    return padded[..., 0].copy()
 
 
 def dot(x: np.ndarray, w: np.ndarray) -> np.ndarray:
@@ -108,14 +107,33 @@ Slices = list[tuple[np.ndarray, np.ndarray]]
 """A matrix as Σ_s q_s · 2^(−shift_s): integer-valued float64 q_s, one power of two per row."""
 
 
+SPLIT_ELEMENTS = 2**16
+"""Entries ``split`` works on at a time (whole rows, at least one): its temporaries stay
+near 2 MB for a matrix of any size."""
+
+
 def split(m: np.ndarray, bits: int, count: int = SLICES) -> Slices:
     """m (rows, k) as slices whose entries are integers below 2^bits on a per-row grid.
 
     Each q_s holds the next ``bits`` bits of every row below its largest entry; the scale
     of a row is a power of two, so every step is exact. What falls below the last slice is
-    dropped, the same way on every CPU.
+    dropped, the same way on every CPU. Each row is split on its own, a block of rows of
+    about SPLIT_ELEMENTS entries at a time, into the slices' arrays.
     """
-    rest = np.asarray(m, dtype=np.float64)
+    m = np.asarray(m, dtype=np.float64)
+    out = [(np.empty_like(m), np.empty((m.shape[0], 1))) for _ in range(count)]
+    block = max(1, SPLIT_ELEMENTS // max(1, m.shape[1]))
+    for start in range(0, m.shape[0], block):
+        rows = slice(start, start + block)
+        for (q, down), (q_rows, down_rows) in zip(out, _split_rows(m[rows], bits, count),
+                                                  strict=True):  # fmt: skip
+            q[rows], down[rows] = q_rows, down_rows
+    return out
+
+
+def _split_rows(m: np.ndarray, bits: int, count: int) -> Slices:
+    """``split`` of a few rows at once."""
+    rest = m
     _, top = np.frexp(np.abs(rest).max(axis=1, initial=0.0))  # |row| < 2**top
     out = []
     for s in range(1, count + 1):

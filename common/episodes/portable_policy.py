@@ -32,8 +32,9 @@ Statistics = list[tuple[np.ndarray, np.ndarray]]
 
 Matmul = Callable[[np.ndarray, Any], np.ndarray]
 
-REFERENCE_CHUNK = 16
-"""Reference frames per block of the portable statistics pass: bounds its window copies."""
+REFERENCE_CHUNK = 4
+"""Reference frames per block of the portable statistics pass: bounds its window copies
+(conv1's are 3.6 MB for 4 frames)."""
 
 
 class PortableMlp:
@@ -75,16 +76,36 @@ def _windows2(act1: np.ndarray) -> np.ndarray:
 
 
 def _blocks(layer: Callable[[int, int], np.ndarray], n: int) -> np.ndarray:
-    """A layer's outputs for frames [0, n), computed REFERENCE_CHUNK frames at a time."""
-    chunk = REFERENCE_CHUNK
-    return np.concatenate([layer(i, min(n, i + chunk)) for i in range(0, n, chunk)])
+    """A layer's outputs for frames [0, n), computed REFERENCE_CHUNK frames at a time into
+    one array (the same rows a list of blocks and a concatenation would give)."""
+    chunk = min(n, REFERENCE_CHUNK)
+    first = layer(0, chunk)
+    per_frame = first.shape[0] // chunk
+    out = np.empty((n * per_frame, *first.shape[1:]), first.dtype)
+    out[: len(first)] = first
+    for i in range(chunk, n, chunk):
+        j = min(n, i + chunk)
+        out[i * per_frame : j * per_frame] = layer(i, j)
+    return out
+
+
+MOMENT_ENTRIES = 2**18
+"""Entries of x whose moments ``_moments`` takes at a time (whole columns, at least one)."""
 
 
 def _moments(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Mean and biased variance of each column of x, with fixed-order sums."""
-    mean = portable.fixed_sum(x, axis=0) / x.shape[0]
-    centred = x - mean
-    return mean, portable.fixed_sum(centred * centred, axis=0) / x.shape[0]
+    """Mean and biased variance of each column of x, with fixed-order sums; a few columns
+    at a time (each column's sums are its own), so the copies stay near 2 MB."""
+    n, columns = x.shape
+    step = max(1, MOMENT_ENTRIES // max(1, n))
+    mean, var = np.empty(columns), np.empty(columns)
+    for start in range(0, columns, step):
+        cols = slice(start, start + step)
+        mean[cols] = portable.fixed_sum(x[:, cols], axis=0) / n
+        centred = x[:, cols] - mean[cols]
+        centred *= centred
+        var[cols] = portable.fixed_sum(centred, axis=0) / n
+    return mean, var
 
 
 class PortableAtari:
@@ -144,11 +165,20 @@ class PortableAtari:
             _, (_, w2, wfc, _) = self._products(True)
             y1 = _blocks(lambda i, j: self._conv1(frames[i:j], exact=True), n)
             stats: Statistics = [_moments(y1)]
-            act1 = self._act(y1, 0, stats).reshape(n, CONV1_SIZE, CONV1_SIZE, 16)
-            y2 = _blocks(lambda i, j: self._conv2(act1[i:j], portable.exact_matmul, w2), n)
+            rows = CONV1_SIZE * CONV1_SIZE  # conv1's rows per frame
+
+            def conv2(i: int, j: int) -> np.ndarray:
+                act1 = self._act(y1[i * rows : j * rows], 0, stats)
+                return self._conv2(act1.reshape(j - i, CONV1_SIZE, CONV1_SIZE, 16),
+                                   portable.exact_matmul, w2)  # fmt: skip
+
+            y2 = _blocks(conv2, n)
+            del y1  # each layer's arrays go once the next one's are made: the pass's peak
             stats.append(_moments(y2))
             flat = self._flat(self._act(y2, 1, stats), n)
+            del y2
             y3 = _blocks(lambda i, j: portable.exact_matmul(flat[i:j], wfc), n) + self.bias[2]
+            del flat
             stats.append(_moments(y3))
             self._statistics = stats
         return self._statistics

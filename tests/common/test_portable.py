@@ -37,6 +37,25 @@ def test_split_slices_are_small_integers_that_rebuild_each_row() -> None:
     assert (np.abs(rebuilt - m) <= np.abs(m).max(axis=1, keepdims=True) * 2.0**-39).all()
 
 
+def test_split_and_moments_in_blocks_are_those_of_one_pass_bit_for_bit(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    # Both bound their copies' memory by working on a few rows or columns at a time; each
+    # row's split and each column's sums are its own, so the blocks change no bit.
+    rng = np.random.default_rng(1)
+    m = rng.normal(size=(37, 300)) * np.logspace(-8, 8, 37)[:, None]
+    whole = portable.split(m, bits=20)
+    monkeypatch.setattr(portable, "SPLIT_ELEMENTS", 700)  # 2 rows a block, the last alone
+    for (q, down), (q_whole, down_whole) in zip(portable.split(m, bits=20), whole, strict=True):
+        assert q.tobytes() == q_whole.tobytes() and down.tobytes() == down_whole.tobytes()
+    x = rng.normal(size=(1000, 13)) * 1e6
+    mean, var = portable_policy._moments(x)
+    monkeypatch.setattr(portable_policy, "MOMENT_ENTRIES", 3000)  # 3 columns a block
+    blocked = portable_policy._moments(x)
+    assert blocked[0].tobytes() == mean.tobytes() and blocked[1].tobytes() == var.tobytes()
+    assert np.allclose(mean, x.mean(axis=0)) and np.allclose(var, x.var(axis=0))
+
+
 def test_exact_matmul_of_small_integers_is_the_exact_product() -> None:
     rng = np.random.default_rng(1)
     a = rng.integers(-(2**20), 2**20, (7, 300)).astype(np.float64)
