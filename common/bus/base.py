@@ -75,7 +75,8 @@ PER_SENDER: Final = 32
 waiting before it answers that sender busy."""
 
 CANCEL_POLL_S: Final = 0.05
-"""How often a cancellable wait for a matching queryable looks at its token."""
+"""How often a wait for a matching queryable looks at its token and its querier (which a
+close in another thread undeclares)."""
 
 LOG_EVERY: Final = 10.0
 """Seconds between two log lines about the same recurring event (busy, expired queries)."""
@@ -103,7 +104,18 @@ def _wait_matched(
     entity: _Matchable, timeout: float, cancel: zenoh.CancellationToken | None = None
 ) -> bool:
     """Wait until a publisher/querier has a match (subscriber/queryable); False on timeout,
-    or as soon as ``cancel`` is cancelled."""
+    as soon as ``cancel`` is cancelled, or once the entity is undeclared (its client closed
+    in another thread)."""
+    try:
+        return _matched_within(entity, timeout, cancel)
+    except zenoh.ZError:  # "Undeclared querier": closed while it waited, so no match
+        return False
+
+
+def _matched_within(
+    entity: _Matchable, timeout: float, cancel: zenoh.CancellationToken | None
+) -> bool:
+    """``_wait_matched``, raising ZError if the entity is undeclared meanwhile."""
     if entity.matching_status.matching:
         return True
     matched = threading.Event()
@@ -119,11 +131,12 @@ def _wait_matched(
             left = deadline - time.monotonic()
             if left <= 0 or (cancel is not None and cancel.is_cancelled):
                 return False
-            if matched.wait(left if cancel is None else min(left, CANCEL_POLL_S)):
-                return True
+            if matched.wait(min(left, CANCEL_POLL_S)):  # polled: a cancel, or the entity
+                return True  # undeclared, ends the wait within CANCEL_POLL_S
         return True
     finally:
-        listener.undeclare()  # an undeclared callback does not keep the process alive
+        with contextlib.suppress(zenoh.ZError):  # gone already with its undeclared entity
+            listener.undeclare()  # an undeclared callback does not keep the process alive
 
 
 def _get(
@@ -289,6 +302,8 @@ class _Bus:
         self._publishers: dict[str, zenoh.Publisher] = {}
         self._queriers: dict[str, zenoh.Querier] = {}
         self._lock = threading.Lock()
+        self._closed = False
+        """close() was called: a query asked from now on gets no reply (see _ask)."""
         _LIVE.add(self)
 
     # -- lifecycle
@@ -303,6 +318,7 @@ class _Bus:
         """Undeclare everything this client declared (the session stays open)."""
         _LIVE.discard(self)
         with self._lock:
+            self._closed = True
             entities, self._entities = self._entities, []
             threads, self._threads = self._threads, []
             self._publishers.clear()
@@ -616,8 +632,8 @@ class _Bus:
     ) -> list[M | wire.Error]:
         payload = None if request is None else self._own(request)
         start = time.monotonic()
-        if not _wait_matched(self._querier(key), timeout, cancel):
-            return []
+        if self._closed or not _wait_matched(self._querier(key), timeout, cancel):
+            return []  # closed (in another thread, say), or no queryable in time
         out: list[M | wire.Error] = []
         left = timeout - (time.monotonic() - start)
         for reply in _get(self.session, key, payload, left, cancel=cancel, sender=self.ident):

@@ -279,6 +279,26 @@ def test_a_cancelled_claim_stops_waiting_at_once(
     worker.close()
 
 
+def test_a_claim_waiting_for_a_master_gets_none_when_its_bus_closes(
+    sessions: tuple[zenoh.Session, zenoh.Session], run: str, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    # A pool that leaves a run closes that run's bus while a turn may still wait on it:
+    # the wait ends with no reply, not a zenoh error in the waiting thread.
+    worker = bus.WorkerBus(sessions[1], run, "w1")  # no master: the claim waits for a match
+    errors: list[BaseException] = []
+    monkeypatch.setattr(threading, "excepthook", lambda hook: errors.append(hook.exc_value))
+    answers: list[object] = []
+    waiting = threading.Thread(target=lambda: answers.append(worker.claim(1, 1, timeout=60.0)))
+    start = time.monotonic()
+    waiting.start()
+    time.sleep(0.3)  # it is in its wait for a master
+    worker.close()
+    waiting.join(WAIT)
+    assert not waiting.is_alive() and answers == [None] and not errors, (answers, errors)
+    assert time.monotonic() - start < WAIT  # ended by the close, not by its 60 s timeout
+    assert worker.claim(1, 1, timeout=60.0) is None  # closed: no reply, at once, nothing new
+
+
 def test_current_job_spec_and_discovery(
     sessions: tuple[zenoh.Session, zenoh.Session], run: str
 ) -> None:
