@@ -30,6 +30,9 @@ def sessions():
     yield a, b
     b.close()
     a.close()
+    for thread in threading.enumerate():  # their "lost peer" lines are logged in the test,
+        if thread.name in ("nsres-links-a", "nsres-links-b"):  # not after its log is closed
+            thread.join(timeout=5.0)
 
 
 def spec(run: str = "ok", **overrides: object):
