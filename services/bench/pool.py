@@ -128,15 +128,21 @@ class CpuBusy:
         self._thread.join(timeout=5.0)
 
     def _sample(self, every_s: float) -> None:
-        """Sample until stopped."""
+        """Sample until stopped, and once more as it stops (so a span that ends just before
+        has a sample after it)."""
         while True:
-            with contextlib.suppress(OSError, ValueError):
-                line = Path("/proc/stat").read_text().split("\n", 1)[0]
-                times = [int(v) for v in line.split()[1:]]
-                idle = times[3] + (times[4] if len(times) > 4 else 0)  # idle + iowait
-                self.samples.append((time.monotonic(), sum(times) - idle, sum(times)))
+            self._take()
             if self._stop.wait(every_s):
+                self._take()
                 return
+
+    def _take(self) -> None:
+        """One sample of the machine's busy and total jiffies (none without /proc/stat)."""
+        with contextlib.suppress(OSError, ValueError, IndexError):
+            line = Path("/proc/stat").read_text().split("\n", 1)[0]
+            times = [int(v) for v in line.split()[1:9]]  # up to steal: guest is in user
+            idle = times[3] + times[4]  # idle + iowait
+            self.samples.append((time.monotonic(), sum(times) - idle, sum(times)))
 
     def between(self, first: float, last: float) -> float:
         """Busy fraction from the last sample at or before first to the first at or after
