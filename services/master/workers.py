@@ -36,10 +36,11 @@ class WorkerWatch:
         """Check the banned-worker deadline (at every tick: ``--banned-wait`` is kept to the
         tick, not to the note), and note the workers every WAITING_NOTE_S."""
         now = time.monotonic()
-        self._deadline(now)
         if now - self.last_note > WAITING_NOTE_S:
-            self.note(now)
+            self.note(now)  # checks the deadline too
             self.last_note = now
+        else:
+            self._deadline(now)
 
     def _deadline(self, now: float) -> None:
         """Start the clock when every live worker is banned (saying so at once), stop it
