@@ -8,18 +8,19 @@ Sessions and keys come from ``common.bus`` and ``common.wire``, processes from
 from __future__ import annotations
 
 import collections
+import contextlib
 import logging
 import math
 import subprocess
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from services.processes import cli_argv, spawn, stop
+from services.processes import cli_argv, loopback_endpoint, spawn, stop
 
 if TYPE_CHECKING:
     import zenoh
@@ -52,6 +53,24 @@ def service(
     """``python -m services.cli COMMAND`` as a client of endpoint."""
     argv = cli_argv(command, "--log-level", "info", *extra, connect=endpoint)
     return spawn(argv, log_file, nice=nice)
+
+
+@contextlib.contextmanager
+def router_process(log_file: Path) -> Iterator[str]:
+    """A router as its own process (``nsres router``) on a free loopback port, as every
+    deployment runs one; yields its endpoint (clients wait for it as they connect).
+
+    A router in the rig's own process shares zenoh's runtime threads with the rig's client
+    sessions. Under the pool's load its pushes to them blocked for zenoh's
+    ``wait_before_close`` (5 s) and then closed their transports, and nothing moved
+    meanwhile (``docs/performance.md``, the pool rig's stalls).
+    """
+    endpoint = loopback_endpoint()
+    proc = spawn(cli_argv("router", "--listen", endpoint), log_file)
+    try:
+        yield endpoint
+    finally:
+        stop([proc])
 
 
 def stop_all(procs: list[subprocess.Popen]) -> None:

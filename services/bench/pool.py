@@ -8,7 +8,8 @@ claim; a claim that brings nothing makes that run wait, paced as a real worker's
 of about ``fake_episode_s`` (0.5–1.5 ×, fixed by the task), and a train task asks its
 run's archive for the novelty of a real RAM BC (:class:`~services.bench.harness.
 FakeWorker`). Each run is a real master process at the load rig's settings
-(``BenchSettings.scale_master``) with a real archive process, all on one router.
+(``BenchSettings.scale_master``) with a real archive process, all on one router, which runs
+as its own process (``harness.router_process``).
 
 - ``pool_two_runs_vs_one``: episodes per second, from the first result to the last, of two
   runs started together on the pool, against one run alone on the same pool (goal ≥ 1.5).
@@ -40,6 +41,7 @@ from services.bench.harness import (
     FakeWorker,
     JobFeed,
     real_bc,
+    router_process,
     service,
     session,
     stop_all,
@@ -48,7 +50,6 @@ from services.bench.harness import (
 from services.bench.master import bench_config, write_preset
 from services.bench.report import BenchSettings, Figure, at_least
 from services.bench.scale import WORKERS_PER_SESSION
-from services.processes import router
 
 if TYPE_CHECKING:
     from common.config import Config
@@ -190,7 +191,9 @@ def _pool_run(settings: BenchSettings, runs: int) -> dict[str, float]:
                      settings.pool_generations)
         for i in range(runs)
     ]  # fmt: skip
-    with router() as endpoint, contextlib.ExitStack() as stack, CpuBusy() as cpu:
+    settings.root.mkdir(parents=True, exist_ok=True)
+    router_log = settings.root / f"pool-router-{runs}-{pid}.log"
+    with router_process(router_log) as endpoint, contextlib.ExitStack() as stack, CpuBusy() as cpu:
         masters, procs = [], []
         for config in configs:
             preset, _ = write_preset(settings, config)
