@@ -12,6 +12,7 @@ import argparse
 import json
 import logging
 import os
+import sys
 import time
 from collections.abc import Sequence
 from pathlib import Path
@@ -52,7 +53,16 @@ class JsonFormatter(logging.Formatter):
 
 
 def setup_logging(level: str, fmt: str) -> None:
-    """Plain lines (default) or JSON lines on stderr."""
+    """Plain lines (default) or JSON lines on stderr; with ``RUST_LOG`` set (``error``,
+    ``zenoh=debug``, ...), zenoh's own log too, in its format and on stdout (where zenoh
+    writes it): what its transport did, such as a session it closed because pushes to it
+    were blocked."""
+    if os.environ.get("RUST_LOG"):
+        import zenoh
+
+        if not sys.stdout.isatty():
+            os.environ.setdefault("NO_COLOR", "1")  # plain lines in a log file, not ANSI codes
+        zenoh.try_init_log_from_env()
     handler = logging.StreamHandler()
     handler.setFormatter(
         JsonFormatter()

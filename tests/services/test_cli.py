@@ -141,6 +141,22 @@ def test_worker_gives_up_after_the_router_timeout_with_one_line(tmp_path) -> Non
 
 
 @pytest.mark.process
+def test_rust_log_turns_on_zenohs_own_log_and_nothing_else_does(monkeypatch) -> None:
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    args = ("worker", "--mode", "client", "--connect", endpoint, "--router-timeout", "1")
+    monkeypatch.delenv("RUST_LOG", raising=False)
+    quiet = nsres(*args)
+    monkeypatch.setenv("RUST_LOG", "zenoh=debug")
+    loud = nsres(*args)
+    assert quiet.returncode == loud.returncode == 1, (quiet.stderr, loud.stderr)
+    zenoh_lines = [line for line in loud.stdout.splitlines() if " zenoh::" in line]
+    assert zenoh_lines, loud.stdout  # e.g. "DEBUG ... zenoh::net::runtime: ..." (on stdout)
+    assert "\x1b[" not in loud.stdout  # plain lines in a pipe or a log file, no ANSI colours
+    assert " zenoh::" not in quiet.stdout + quiet.stderr, (quiet.stdout, quiet.stderr)
+    assert f"no router answered at {endpoint} within 1 s" in loud.stderr
+
+
+@pytest.mark.process
 def test_a_port_in_use_is_said_in_one_line(tmp_path) -> None:
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     router = subprocess.Popen(
