@@ -33,6 +33,7 @@ x-client-env: &client-env
   NSRES_CONNECT: tcp/router:7447
   NSRES_LOG_LEVEL: ${NSRES_LOG_LEVEL:-info}
   NSRES_LOG_FORMAT: ${NSRES_LOG_FORMAT:-plain}
+  RUST_LOG: ${RUST_LOG:-}  # zenoh's own log when set, e.g. error (docs/deploy.md)
 
 services:
   router:
@@ -46,6 +47,7 @@ services:
     environment:
       NSRES_LOG_LEVEL: ${NSRES_LOG_LEVEL:-info}
       NSRES_LOG_FORMAT: ${NSRES_LOG_FORMAT:-plain}
+      RUST_LOG: ${RUST_LOG:-}  # zenoh's own log when set, e.g. error (docs/deploy.md)
     ports:
       # Published on loopback by default; NSRES_ROUTER_BIND=0.0.0.0 lets lab machines join
       # (secure the bus first: deploy/security/).

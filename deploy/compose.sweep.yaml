@@ -27,6 +27,7 @@ services:
       NSRES_CONNECT: tcp/router:7447
       NSRES_LOG_LEVEL: ${NSRES_LOG_LEVEL:-info}
       NSRES_LOG_FORMAT: ${NSRES_LOG_FORMAT:-plain}
+      RUST_LOG: ${RUST_LOG:-}  # zenoh's own log when set, e.g. error (docs/deploy.md)
       NSRES_PRESET: ${NSRES_PRESET:-quickstart}
       NSRES_OVERRIDES: ${NSRES_OVERRIDES:-}
       NSRES_SEEDS: ${NSRES_SWEEP_SEEDS:-0-4}
