@@ -191,8 +191,9 @@ def _pool_run(settings: BenchSettings, runs: int) -> dict[str, float]:
                      settings.pool_generations)
         for i in range(runs)
     ]  # fmt: skip
-    settings.root.mkdir(parents=True, exist_ok=True)
-    router_log = settings.root / f"pool-router-{runs}-{pid}.log"
+    log_dir = settings.root / "logs"  # beside every other log of the bench
+    log_dir.mkdir(parents=True, exist_ok=True)
+    router_log = log_dir / f"pool-router-{runs}-{pid}.log"
     with router_process(router_log) as endpoint, contextlib.ExitStack() as stack, CpuBusy() as cpu:
         masters, procs = [], []
         for config in configs:

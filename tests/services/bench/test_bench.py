@@ -249,7 +249,7 @@ def test_the_pool_figure_from_real_masters_on_one_simulated_pool(tmp_path) -> No
     assert any(n.startswith("load rig, pool of 4 simulated following workers") for n in notes)
     assert any(re.search(r"cores were \d+ % busy with one run, \d+ % with two", n)
                for n in notes), notes  # fmt: skip
-    routers = sorted(tmp_path.glob("pool-router-*.log"))  # its own process, as deployed
+    routers = sorted((tmp_path / "logs").glob("pool-router-*.log"))  # its own process, as deployed
     assert [p.name.split("-")[2] for p in routers] == ["1", "2"], routers
     assert all("zenoh router listening on tcp/127.0.0.1:" in p.read_text() for p in routers)
 
