@@ -166,9 +166,11 @@ class Arbiter(Generic[R]):
             yield Replay(task, board.outcome_of(task), first)
 
     def settle(self, board: TaskBoard[R], task: int, results: dict[str, R], truth: R) -> Verdict[R]:
-        """Record the caller's replay as the truth of task; distrust every worker it refutes."""
-        board.settle(task, truth)
-        checked = {w: results[w] for w in sorted(results) if w != ARBITER}
+        """Record the caller's replay as the truth of task; distrust every worker it refutes:
+        of ``results`` (what the replay was asked for) and of the results that came while the
+        caller played it."""
+        everyone = results | board.settle(task, truth)
+        checked = {w: everyone[w] for w in sorted(everyone) if w != ARBITER}
         liars = tuple(w for w, result in checked.items() if not self.agree(result, truth))
         dropped = {w: self._distrust(board, w) for w in liars}
         return Verdict(task, truth, checked, liars, dropped)

@@ -317,11 +317,13 @@ class TaskBoard(Generic[R]):
         with self._lock:
             return dict(self.outcomes[task])
 
-    def settle(self, task: int, result: R) -> None:
-        """Record the caller's own result of task: it completes the task and ends a conflict."""
+    def settle(self, task: int, result: R) -> dict[str, R]:
+        """Record the caller's own result of task: it completes the task, ends a conflict and
+        is the task's result. Returns the workers' results of task as it was settled: those
+        that came while the caller played it, too, for the caller to judge."""
         with self._lock:
             self.outcomes[task][ARBITER] = result
-            self.results.setdefault(task, result)
+            self.results[task] = result
             self._unlease_all(task)
             if task in self._fresh:
                 self._fresh.remove(task)
@@ -330,6 +332,7 @@ class TaskBoard(Generic[R]):
             self._update(task)
             self.conflicts.discard(task)
             self._lock.notify_all()
+            return {w: r for w, r in self.outcomes[task].items() if w != ARBITER}
 
     def discard_worker(self, worker: str) -> int:
         """Forget every result and lease of worker in this job; how many results it had."""

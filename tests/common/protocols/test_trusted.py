@@ -45,3 +45,33 @@ def test_a_trusted_task_that_agrees_completes_on_the_masters_replay() -> None:
 def test_no_task_is_trusted_by_default() -> None:
     board = Arbiter[str]().board(1, 50, lease_s=60.0, backup_after_s=60.0)
     assert board.trusted == frozenset()
+
+
+def test_a_lie_that_arrives_while_the_master_replays_is_judged_too() -> None:
+    # The replay was asked for with liar-1's result alone; liar-2's copy of the same lie came
+    # while the master played the task. Judging only the results the replay was asked for
+    # banned liar-1 and left liar-2's lie standing as the task's result.
+    arbiter: Arbiter[str] = Arbiter(fraction=1.0, rng=random.Random(0), trusted=1.0)
+    for worker in ("liar-1", "liar-2", "honest"):
+        arbiter.joined(worker)
+    board = arbiter.board(1, 1, lease_s=60.0, backup_after_s=60.0)
+    assert board.claim("liar-1", 1, 1) == [0] and board.claim("liar-2", 1, 1) == [0]
+    assert board.submit(1, 0, "liar-1", "lie") == "accepted"
+    (replay,) = arbiter.replays(board, after_s=0.0)
+    assert replay.results == {"liar-1": "lie"}
+    assert board.submit(1, 0, "liar-2", "lie") == "accepted"  # during the replay
+    verdict = arbiter.settle(board, replay.task, replay.results, "truth")
+    assert verdict.liars == ("liar-1", "liar-2") and arbiter.mismatches == 2
+    assert board.done() and board.ordered_results() == ["truth"]
+    assert arbiter.eligible() == {"honest"}
+
+
+def test_the_masters_replay_is_the_result_of_a_task_it_settles() -> None:
+    arbiter: Arbiter[str] = Arbiter(rng=random.Random(1), trusted=1.0)
+    arbiter.joined("w")
+    board = arbiter.board(3, 1, lease_s=60.0, backup_after_s=60.0)
+    assert board.claim("w", 3, 1) == [0]
+    assert board.submit(3, 0, "w", "r") == "accepted"
+    (replay,) = arbiter.replays(board, after_s=0.0)
+    arbiter.settle(board, replay.task, replay.results, "r'")  # "r" differs: w is banned
+    assert board.ordered_results() == ["r'"] and arbiter.banned() == {"w"}
