@@ -9,6 +9,7 @@ and the attacked service still alive; memory is read from /proc (VmHWM, the peak
 
 from __future__ import annotations
 
+import contextlib
 import os
 import queue
 import re
@@ -17,7 +18,7 @@ import subprocess
 import sys
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import msgpack
@@ -440,15 +441,36 @@ def test_bombs_expanding_msgpack_and_abandoned_queries_leave_the_archive_serving
 # ---------------------------------------------------------------------------- verification
 
 
+@contextlib.contextmanager
+def results_from(cluster: Cluster, workers: set[str]) -> Iterator[threading.Event]:
+    """An event set once each of ``workers`` has published a result in the cluster's run."""
+    heard: set[str] = set()
+    every = threading.Event()
+
+    def on_result(result: wire.Result) -> None:
+        heard.add(result.worker)
+        if workers <= heard:
+            every.set()
+
+    watch = ResultWatch(cluster, on_result)
+    try:
+        yield every
+    finally:
+        watch.close()
+
+
 def test_verification_catches_a_lying_worker_and_drops_its_results(
     cluster_factory, reference_runs
 ) -> None:
     cluster = cluster_factory("liar", **CARTPOLE, **{"run.verify_fraction": 1.0})
     cluster.archive()
     start_module(cluster, "liar", "tests.support.liar", "--worker-id", "liar", "--batch", "2")
+    cluster.master()
+    # The run takes a second: the honest workers come only once the liar has played in it.
+    with results_from(cluster, {"liar"}) as played:
+        wait_for(played.is_set, 120, "a result from the liar")
     for name in ("w0", "w1"):
         cluster.worker(name)
-    cluster.master()
     assert cluster.wait_exit("master") == 0, cluster.log("master")
     log = cluster.log("master")
     assert "worker liar gave a wrong result" in log, log[-3000:]
@@ -484,11 +506,16 @@ def test_colluding_liars_pass_a_second_worker_but_not_the_masters_replays(
     cluster.archive()
     for name in ("liar-1", "liar-2"):
         start_module(cluster, name, "tests.support.liar", "--worker-id", name)
+    for name in ("liar-1", "liar-2"):  # both look for the run before its 3 s can run out
+        cluster.wait_log(name, "no run .* on the bus yet")
     cluster.master("--banned-wait", "3")
     assert cluster.wait_exit("master") == 1, cluster.log("master")[-3000:]
     log = cluster.log("master")
     assert "worker liar-1 gave a wrong result" in log and "worker liar-2 gave a wrong result" in log
-    assert "no eligible worker: every live worker (liar-1, liar-2) was banned for lying" in log
+    # Said once every live worker is banned (a liar that joins late is not in it yet), then
+    # again as the run ends, naming both.
+    assert re.search(r"no eligible worker: every live worker \(liar-[12].*the run ends in", log)
+    assert "no eligible worker for 3 s: every live worker (liar-1, liar-2) was banned" in log
     assert "continue the run with --resume" in log and "Traceback" not in log
 
 
@@ -501,8 +528,10 @@ def test_colluding_liars_beside_an_honest_worker_leave_the_results_honest(
     cluster.archive()
     for name in ("liar-1", "liar-2"):
         start_module(cluster, name, "tests.support.liar", "--worker-id", name)
-    cluster.worker("honest")
     cluster.master()
+    with results_from(cluster, {"liar-1", "liar-2"}) as played:  # both in the run first
+        wait_for(played.is_set, 120, "a result from each liar")
+    cluster.worker("honest")
     assert cluster.wait_exit("master") == 0, cluster.log("master")[-3000:]
     assert "gave a wrong result" in cluster.log("master")
     assert sum(int(r["verify_mismatches"]) for r in cluster.metrics()) >= 2
