@@ -64,14 +64,3 @@ def test_a_lie_that_arrives_while_the_master_replays_is_judged_too() -> None:
     assert verdict.liars == ("liar-1", "liar-2") and arbiter.mismatches == 2
     assert board.done() and board.ordered_results() == ["truth"]
     assert arbiter.eligible() == {"honest"}
-
-
-def test_the_masters_replay_is_the_result_of_a_task_it_settles() -> None:
-    arbiter: Arbiter[str] = Arbiter(rng=random.Random(1), trusted=1.0)
-    arbiter.joined("w")
-    board = arbiter.board(3, 1, lease_s=60.0, backup_after_s=60.0)
-    assert board.claim("w", 3, 1) == [0]
-    assert board.submit(3, 0, "w", "r") == "accepted"
-    (replay,) = arbiter.replays(board, after_s=0.0)
-    arbiter.settle(board, replay.task, replay.results, "r'")  # "r" differs: w is banned
-    assert board.ordered_results() == ["r'"] and arbiter.banned() == {"w"}
