@@ -26,6 +26,7 @@ __all__ = [
     "AppendOverEnv",
     "JsonFormatter",
     "add_resume_options",
+    "check_env",
     "checked_id",
     "common_options",
     "env_defaults",
@@ -193,7 +194,7 @@ def resolve_config(args: argparse.Namespace) -> Config:
     """Preset or config file, then overrides; the run id is filled in. With --resume, the
     run's own config.toml with the changes a resumed run may take (``resumed_config``)."""
     if getattr(args, "resume", False):
-        return resumed_config(args)
+        return check_env(resumed_config(args))
     overrides = _overrides(args)
     if args.config:
         path = Path(args.config)
@@ -205,6 +206,18 @@ def resolve_config(args: argparse.Namespace) -> Config:
     if not config.run.run_id:
         stamp = time.strftime("%Y%m%d-%H%M%S")
         config = config.replace(**{"run.run_id": f"{config.preset or 'run'}-{stamp}"})
+    return check_env(config)
+
+
+def check_env(config: Config) -> Config:
+    """The config, once this machine can build the env it names: else a ConfigError line,
+    before any service starts or any run folder is made (the master would die on it)."""
+    from common.episodes.envs import env_of
+
+    try:
+        env_of(config.env)
+    except ValueError as err:
+        raise ConfigError(f"env.id: {err}") from None
     return config
 
 

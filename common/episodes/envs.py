@@ -20,7 +20,9 @@ import numpy as np
 if TYPE_CHECKING:
     import ale_py
 
-__all__ = ["AtariEnv", "Env", "GymEnv", "atari_game", "make_env"]
+    from common.config import EnvConfig
+
+__all__ = ["AtariEnv", "Env", "GymEnv", "atari_game", "env_of", "make_env"]
 
 OBS_SIZE = 84
 STACK = 4
@@ -183,7 +185,7 @@ class GymEnv:
 
         try:
             self.env = gym.make(env_id)
-        except gym.error.Error as err:
+        except (gym.error.Error, ModuleNotFoundError) as err:  # or a "module:Id" with no module
             raise ValueError(
                 f"unknown env id {env_id!r}: not an ALE game nor a gymnasium id ({err})"
             ) from None
@@ -261,3 +263,11 @@ def make_env(
     if game is not None:
         return AtariEnv(game, frame_skip, noop_max, sticky_actions, fire_reset)
     return GymEnv(env_id, scale_observations)
+
+
+def env_of(env: EnvConfig) -> AtariEnv | GymEnv:
+    """The environment of a config's [env] section; unknown ids raise ValueError."""
+    return make_env(
+        env.id, env.frame_skip, env.noop_max, env.sticky_actions, env.fire_reset,
+        env.scale_observations,
+    )  # fmt: skip

@@ -19,7 +19,7 @@ from common.algorithm.noise import NoiseTable
 from common.algorithm.tasks import Task
 from common.config import Config, PolicyKind
 from common.episodes.bc import BCRecorder, make_recorder
-from common.episodes.envs import AtariEnv, Env, make_env
+from common.episodes.envs import AtariEnv, Env, env_of
 from common.episodes.fast_policy import AtariForward
 from common.episodes.policy import AtariNet, MlpNet, Policy
 from common.threads import one_torch_thread
@@ -46,15 +46,7 @@ class EpisodeResult:
 
 def env_from_config(config: Config) -> AtariEnv | Env:
     """The environment a config names."""
-    env = config.env
-    return make_env(
-        env.id,
-        env.frame_skip,
-        env.noop_max,
-        env.sticky_actions,
-        env.fire_reset,
-        env.scale_observations,
-    )
+    return env_of(config.env)
 
 
 def policy_from_config(config: Config, env: Env, ref_batch: np.ndarray | None) -> Policy:

@@ -56,7 +56,7 @@ from common.analysis.sweeps import (
 from common.bus import ZenohArgsError, check_endpoint
 from common.config import Config, ConfigError, load_config, parse_overrides
 from common.storage.runfiles import RunFiles
-from services.args import whole_number
+from services.args import check_env, whole_number
 from services.launcher import ExternalBus, sigterm_interrupts
 
 log = logging.getLogger("nsres.sweep")
@@ -309,7 +309,7 @@ class SweepPlan:
 def plan_sweep(args: argparse.Namespace) -> SweepPlan:
     """The sweep's runs from its options; every bad option is one ConfigError line, and a
     run folder holding another experiment is refused before any run starts."""
-    base = base_config(args)
+    base = check_env(base_config(args))
     try:
         seeds = parse_int_list(args.seeds, "--seeds")
         ks = sweep_ks(args, base)

@@ -50,6 +50,9 @@ def nsres(*args: str, timeout: float = 60) -> subprocess.CompletedProcess:
         (["run", "--out-dir", "/proc/nsres-no-such-dir", "--generations", "1"], "run.out_dir"),
         (["run", "--listen", "not an endpoint"], "--listen"),
         (["run", "--listen", "tcp/0.0.0.0:0"], "--listen"),
+        (["run", "--set", "env.id=Frostbyte"], "Did you mean: `Frostbite`?"),
+        (["master", "--set", "env.id=no_such_module:Env-v0"], "env.id"),
+        (["sweep", "--set", "env.id=NoSuchEnv-v0", "--seeds", "0"], "env.id"),
     ],
 )
 def test_bad_values_fail_at_start_naming_the_field(args: list[str], named: str) -> None:
@@ -227,6 +230,19 @@ def test_nsres_run_runs_everything_with_one_command(tmp_path) -> None:
         "worker-0.log",
         "worker-1.log",
     ]
+
+
+@pytest.mark.process
+def test_an_env_this_machine_cannot_build_is_refused_before_any_service_or_folder(
+    tmp_path,
+) -> None:
+    result = nsres("run", "--set", "env.id=NoSuchEnv-v0", "--out-dir", str(tmp_path / "runs"))
+    assert result.returncode == 2, result.stderr
+    assert result.stderr == (
+        "nsres run: config error: env.id: unknown env id 'NoSuchEnv-v0': not an ALE game nor"
+        " a gymnasium id (Environment `NoSuchEnv` doesn't exist.)\n"
+    )
+    assert not (tmp_path / "runs").exists()
 
 
 @pytest.mark.process
