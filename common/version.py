@@ -55,6 +55,6 @@ def _built_commit() -> str | None:
 
 
 def describe() -> str:
-    """``nsres 0.2.0`` plus ``(commit …)`` when known: what ``nsres --version`` prints."""
+    """``nsres 0.3.0`` plus ``(commit …)`` when known: what ``nsres --version`` prints."""
     commit = git_commit()
     return f"nsres {version()}" + (f" (commit {commit})" if commit else "")

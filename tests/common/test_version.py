@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import re
+import tomllib
 
 import pytest
 
@@ -48,3 +49,12 @@ def test_every_run_folder_records_the_version_and_commit(tmp_path) -> None:
     }
     assert files.load_config() == config  # the table is not part of the config
     assert load_config(str(files.config_path)).to_dict() == config.to_dict()
+
+
+def test_the_version_is_the_same_in_pyproject_citation_and_changelog() -> None:
+    root = version.SOURCE
+    declared = tomllib.loads((root / "pyproject.toml").read_text())["project"]["version"]
+    cited = re.search(r"^version: (\S+)$", (root / "CITATION.cff").read_text(), re.M)
+    newest = re.search(r"^## (\S+)", (root / "CHANGELOG.md").read_text(), re.M)
+    assert cited is not None and newest is not None
+    assert declared == cited[1] == newest[1]
