@@ -448,7 +448,7 @@ def launch(
     endpoints = check_listen(listen or [])
     files = RunFiles(Path(config.run.out_dir) / config.run.run_id)
     check_run_folder(config, resume)
-    files.create(config)
+    files.create(config, resume)  # the master says when the code differs
     plan = RunPlan(config, files, workers, endpoints, log_format, log_level, tensorboard,
                    archives, bus=bus, resume_hint=resume_hint, progress=progress,
                    master_log=cancel is not None, cancel=cancel)  # fmt: skip

@@ -66,6 +66,11 @@ def provenance() -> dict[str, dict[str, str]]:
     return {PROVENANCE: {"nsres_version": version(), "git_commit": git_commit() or "unknown"}}
 
 
+def describe_code(table: dict[str, Any]) -> str:
+    """``nsres 0.3.0 (commit abc…)`` for a provenance table."""
+    return f"nsres {table.get('nsres_version')} (commit {table.get('git_commit')})"
+
+
 def to_toml(data: dict[str, Any]) -> str:
     """A TOML document for a config dict: top-level scalars first, then one table per section."""
     lines = [f"{k} = {json.dumps(v)}" for k, v in data.items() if not isinstance(v, dict)]
@@ -137,16 +142,41 @@ class RunFiles:
         found = [folder / "archive.bin" for folder in folders]
         return [path for path in found if path.is_file() and path.stat().st_size > 0]
 
-    def create(self, config: Config) -> None:
-        """Make the folders and write the resolved config (ConfigError if it cannot)."""
+    def create(self, config: Config, resume: bool = False) -> str | None:
+        """Make the folders and write the resolved config (ConfigError if it cannot).
+
+        A resumed run keeps the provenance it started with; when the code that resumes it is
+        other code, that code is added to ``resumed_with``, and the return value says so
+        (None when the code is the same, or the run is fresh)."""
+        here = provenance()[PROVENANCE]
+        table, changed = self._resumed_provenance(here) if resume else (here, None)
         try:
             for folder in (self.root, self.checkpoints, self.archive_dir, self.logs):
                 make_dirs(folder)
-            self.config_path.write_text(to_toml({**config.to_dict(), **provenance()}))
+            self.config_path.write_text(to_toml({**config.to_dict(), PROVENANCE: table}))
         except OSError as err:
             raise ConfigError(
                 f"run.out_dir: cannot write the run folder {self.root}: {err.strerror or err}"
             ) from None
+        return changed
+
+    def _resumed_provenance(self, here: dict[str, str]) -> tuple[dict[str, Any], str | None]:
+        """The run's provenance table with ``here`` (this code) recorded if it differs from
+        the code the run started with, and a line saying so (None if it does not)."""
+        import tomllib
+
+        try:
+            table = dict(tomllib.loads(self.config_path.read_text()).get(PROVENANCE, {}))
+        except (OSError, tomllib.TOMLDecodeError):
+            return here, None  # no readable start: this code is all that is known
+        start = {k: table.get(k) for k in here}
+        if not table or start == here:
+            return table or here, None
+        seen = list(table.get("resumed_with", []))
+        entry = describe_code(here)
+        if entry not in seen:
+            table["resumed_with"] = [*seen, entry]
+        return table, f"the run started with {describe_code(start)} and resumes with {entry}"
 
     def load_config(self) -> Config:
         """The resolved config written by create(); ConfigError naming the file if it is not

@@ -51,6 +51,30 @@ def test_every_run_folder_records_the_version_and_commit(tmp_path) -> None:
     assert load_config(str(files.config_path)).to_dict() == config.to_dict()
 
 
+def test_a_resumed_run_keeps_the_code_it_started_with_and_records_other_code(tmp_path) -> None:
+    import tomllib
+
+    from common.config import load_config
+    from common.storage.runfiles import RunFiles
+
+    files, config = RunFiles(tmp_path / "r1"), load_config("quickstart")
+    files.create(config)
+    assert files.create(config, resume=True) is None  # the same code: nothing to say
+    text = files.config_path.read_text().replace(
+        f'git_commit = "{version.git_commit() or "unknown"}"', 'git_commit = "0ld"'
+    )
+    files.config_path.write_text(text.replace(version.version(), "0.1.0"))
+    said = files.create(config, resume=True)
+    here = f"nsres {version.version()} (commit {version.git_commit() or 'unknown'})"
+    assert said == f"the run started with nsres 0.1.0 (commit 0ld) and resumes with {here}"
+    files.create(config, resume=True)  # again with that code: recorded once
+    written = tomllib.loads(files.config_path.read_text())["provenance"]
+    assert written == {"nsres_version": "0.1.0", "git_commit": "0ld", "resumed_with": [here]}
+    assert files.load_config() == config
+    files.create(config)  # a fresh run records only its own code
+    assert "resumed_with" not in tomllib.loads(files.config_path.read_text())["provenance"]
+
+
 def test_the_version_is_the_same_in_pyproject_citation_and_changelog() -> None:
     root = version.SOURCE
     declared = tomllib.loads((root / "pyproject.toml").read_text())["project"]["version"]

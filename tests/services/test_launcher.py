@@ -315,9 +315,15 @@ def test_a_killed_master_ends_the_run_with_its_code_and_the_resume_command_finis
     resume = run.wait_output(r"continue with: (nsres run --resume .*)").group(1)
     argv = shlex.split(resume)
     assert argv[:2] == ["nsres", "run"] and "--out-dir" in argv and "--workers" in argv
+    # As if the run had started at another commit: the resume says so and records this one.
+    started = re.sub(r'git_commit = ".*"', 'git_commit = "0ld"', run.files.config_path.read_text())
+    run.files.config_path.write_text(started)
     again = subprocess.run([*CLI, *argv[1:]], capture_output=True, text=True, timeout=240)
     assert again.returncode == 0, again.stderr[-3000:]
     assert "resumed run master-kill at generation" in again.stderr
+    said = r"run master-kill: the run started with nsres \S+ \(commit 0ld\) and resumes with"
+    assert re.search(said, again.stderr), again.stderr[-3000:]
+    assert 'git_commit = "0ld"' in run.files.config_path.read_text()
     assert deterministic(run.rows()) == undisturbed
 
 
