@@ -1,0 +1,76 @@
+"""The results pages say what the committed runs give: every report and table they quote is
+recomputed here from the runs' own ``metrics.csv``, ``config.toml`` and ``archive.bin``."""
+
+from __future__ import annotations
+
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from services import cli
+
+ROOT = Path(__file__).resolve().parents[1]
+RESULTS = " ".join((ROOT / "docs" / "results.md").read_text().split())
+"""docs/results.md with its line breaks as spaces: a quoted figure may wrap."""
+REDUCED = ROOT / "docs" / "results" / "frostbite-reduced"
+THESIS = ROOT / "docs" / "results" / "thesis-test"
+
+
+def script(*args: str | Path) -> str:
+    """The stdout of ``python ARGS`` (a results script), which must succeed."""
+    done = subprocess.run(
+        [sys.executable, *map(str, args)], capture_output=True, text=True, timeout=300
+    )
+    assert done.returncode == 0, done.stderr[-3000:]
+    return done.stdout
+
+
+@pytest.mark.parametrize(
+    ("name", "args"),
+    [
+        ("report.md", []),
+        ("report-3000.md", ["--threshold", "3000"]),
+        ("report.csv", ["--format", "csv"]),
+        ("report-return-max.md", ["--column", "return_max", "--threshold", "1000"]),
+    ],
+)
+def test_the_reduced_frostbite_reports_are_what_nsres_report_gives_now(
+    name: str, args: list[str], capsys: pytest.CaptureFixture[str]
+) -> None:
+    assert cli.main(["report", str(REDUCED / "runs"), *args]) == 0
+    assert capsys.readouterr().out == (REDUCED / name).read_text(), f"re-run collect.sh: {name}"
+
+
+@pytest.mark.process
+def test_the_maze_tables_in_results_md_recompute_from_the_committed_runs() -> None:
+    out = script(THESIS / "maze.py", "table", THESIS / "maze" / "runs")
+    rows = [line for line in out.splitlines() if line.startswith("| ")]
+    assert len(rows) == 13  # the header and the 12 arms
+    for row in rows:
+        assert " ".join(row.split()) in RESULTS, row
+    family = re.findall(
+        r"^- \d+ .+? (\d+/30) against \d+ .+? (\d+/30): p = (\S+); (\w+)", out, re.M
+    )
+    assert len(family) == 4  # the lines with a verdict
+    for knn, lid, p, verdict in family:  # the primary family, in its table's form
+        assert f"| {knn} | {lid} | {float(p):.2g} | {verdict} |" in RESULTS, (knn, lid, p)
+
+
+@pytest.mark.process
+def test_the_thesis_tests_verdict_so_far_is_what_its_analysis_gives() -> None:
+    out = script(THESIS / "analyse.py", "table", THESIS / "runs")
+    found = re.search(
+        r"(\d+)/(\d+) breakouts, exact one-sided binomial p = (\S+), 95 % upper bound on the"
+        r" rate (\S+):",
+        out,
+    )
+    assert found is not None, out
+    breakouts, runs, p, bound = found.groups()
+    said = f"gives {breakouts}/{runs} breakouts: exact one-sided binomial p = {float(p):g}"
+    assert said in RESULTS
+    assert f"rate {float(bound):.2f}" in RESULTS
+    assert f"({breakouts}/{runs} so far" in RESULTS  # the contents line
+    assert len(list((THESIS / "runs").iterdir())) == int(runs)
