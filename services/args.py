@@ -210,14 +210,23 @@ def resolve_config(args: argparse.Namespace) -> Config:
 
 
 def check_env(config: Config) -> Config:
-    """The config, once this machine can build the env it names: else a ConfigError line,
-    before any service starts or any run folder is made (the master would die on it)."""
-    from common.episodes.envs import env_of
+    """The config, once this machine can build the env it names, and that env can feed its
+    policy and BC: else a ConfigError line, before any service starts or any run folder is
+    made (the master would die on it)."""
+    from common.episodes.bc import make_recorder
+    from common.episodes.envs import env_of, policy_kind
 
     try:
-        env_of(config.env)
+        env = env_of(config.env)
     except ValueError as err:
         raise ConfigError(f"env.id: {err}") from None
+    novelty = config.novelty
+    try:
+        policy_kind(config.policy.kind, env)
+        make_recorder(novelty.bc, env, config.env.timestep_limit, novelty.trajectory_points,
+                      novelty.bc_custom)  # fmt: skip
+    except ValueError as err:
+        raise ConfigError(f"env.id = {config.env.id!r}: {err}") from None
     return config
 
 

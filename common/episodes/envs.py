@@ -17,12 +17,12 @@ from typing import TYPE_CHECKING, Protocol
 import cv2
 import numpy as np
 
+from common.config import EnvConfig, PolicyKind
+
 if TYPE_CHECKING:
     import ale_py
 
-    from common.config import EnvConfig
-
-__all__ = ["AtariEnv", "Env", "GymEnv", "atari_game", "env_of", "make_env"]
+__all__ = ["AtariEnv", "Env", "GymEnv", "atari_game", "env_of", "make_env", "policy_kind"]
 
 OBS_SIZE = 84
 STACK = 4
@@ -271,3 +271,17 @@ def env_of(env: EnvConfig) -> AtariEnv | GymEnv:
         env.id, env.frame_skip, env.noop_max, env.sticky_actions, env.fire_reset,
         env.scale_observations,
     )  # fmt: skip
+
+
+def policy_kind(kind: PolicyKind, env: Env) -> PolicyKind:
+    """The network ``policy.kind`` means for env (auto: the CNN for Atari, else the MLP);
+    ValueError when env cannot feed it."""
+    if kind == PolicyKind.AUTO:
+        kind = PolicyKind.ATARI_CNN if isinstance(env, AtariEnv) else PolicyKind.MLP
+    if kind == PolicyKind.ATARI_CNN and not isinstance(env, AtariEnv):
+        raise ValueError("policy.kind = 'atari-cnn' needs an Atari env")
+    if kind == PolicyKind.MLP and len(env.observation_shape) != 1:
+        raise ValueError(
+            f"policy.kind = 'mlp' needs vector observations, got {env.observation_shape}"
+        )
+    return kind

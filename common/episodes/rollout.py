@@ -19,7 +19,7 @@ from common.algorithm.noise import NoiseTable
 from common.algorithm.tasks import Task
 from common.config import Config, PolicyKind
 from common.episodes.bc import BCRecorder, make_recorder
-from common.episodes.envs import AtariEnv, Env, env_of
+from common.episodes.envs import AtariEnv, Env, env_of, policy_kind
 from common.episodes.fast_policy import AtariForward
 from common.episodes.policy import AtariNet, MlpNet, Policy
 from common.threads import one_torch_thread
@@ -51,17 +51,8 @@ def env_from_config(config: Config) -> AtariEnv | Env:
 
 def policy_from_config(config: Config, env: Env, ref_batch: np.ndarray | None) -> Policy:
     """The policy a config names, for env's observation and action spaces."""
-    kind = config.policy.kind
-    if kind == PolicyKind.AUTO:
-        kind = PolicyKind.ATARI_CNN if isinstance(env, AtariEnv) else PolicyKind.MLP
-    if kind == PolicyKind.ATARI_CNN:
-        if not isinstance(env, AtariEnv):
-            raise ValueError("policy.kind = 'atari-cnn' needs an Atari env")
+    if policy_kind(config.policy.kind, env) == PolicyKind.ATARI_CNN:
         return Policy(AtariNet(env.num_actions), True, ref_batch)
-    if len(env.observation_shape) != 1:
-        raise ValueError(
-            f"policy.kind = 'mlp' needs vector observations, got {env.observation_shape}"
-        )
     net = MlpNet(env.observation_shape[0], env.num_actions, config.policy.hidden)
     return Policy(net, env.discrete)
 

@@ -53,6 +53,10 @@ def nsres(*args: str, timeout: float = 60) -> subprocess.CompletedProcess:
         (["run", "--set", "env.id=Frostbyte"], "Did you mean: `Frostbite`?"),
         (["master", "--set", "env.id=no_such_module:Env-v0"], "env.id"),
         (["sweep", "--set", "env.id=NoSuchEnv-v0", "--seeds", "0"], "env.id"),
+        (["run", "--set", "env.id=CartPole-v1", "--set", "policy.kind=atari-cnn"], "Atari env"),
+        (["master", "--set", "env.id=CartPole-v1", "--set", "novelty.bc=ram-sequence"], "RAM"),
+        (["sweep", "--set", "env.id=CartPole-v1", "--set", "novelty.bc=env-trajectory"], "behav"),
+        (["run", "--set", "policy.kind=mlp"], "policy.kind = 'mlp' needs vector observations"),
     ],
 )
 def test_bad_values_fail_at_start_naming_the_field(args: list[str], named: str) -> None:
