@@ -61,16 +61,25 @@ def test_the_maze_tables_in_results_md_recompute_from_the_committed_runs() -> No
 
 @pytest.mark.process
 def test_the_thesis_tests_verdict_so_far_is_what_its_analysis_gives() -> None:
+    """Each game's H1 line of ``analyse.py table``, as results.md quotes it: "so far" while
+    a stage is short of its five runs, and in the page's opening once it has them."""
     out = script(THESIS / "analyse.py", "table", THESIS / "runs")
-    found = re.search(
-        r"(\d+)/(\d+) breakouts, exact one-sided binomial p = (\S+), 95 % upper bound on the"
-        r" rate (\S+):",
+    found = re.findall(
+        r"^- (\w+), H1 .*?: (\d+)/(\d+) breakouts, exact one-sided binomial p = (\S+), 95 %"
+        r" upper bound on the rate (\S+):",
         out,
+        re.M,
     )
-    assert found is not None, out
-    breakouts, runs, p, bound = found.groups()
-    said = f"gives {breakouts}/{runs} breakouts: exact one-sided binomial p = {float(p):g}"
-    assert said in RESULTS
-    assert f"rate {float(bound):.2f}" in RESULTS
-    assert f"({breakouts}/{runs} so far" in RESULTS  # the contents line
-    assert len(list((THESIS / "runs").iterdir())) == int(runs)
+    assert found, out
+    opening = RESULTS[: RESULTS.index(" ## ")]
+    for game, breakouts, runs, p, bound in found:
+        said = f"gives {breakouts}/{runs} breakouts: exact one-sided binomial p = {float(p):g}"
+        assert said in RESULTS, game
+        assert f"rate {float(bound):.2f}" in RESULTS, game
+        folders = list((THESIS / "runs").glob(f"thesis-{game.lower()}-lid-k10-s*"))
+        assert len(folders) == int(runs), game
+        if int(runs) < 5:
+            assert f"({breakouts}/{runs} so far" in opening, game  # the contents line
+        else:
+            assert f"({breakouts}/{runs} breakouts" in opening, game
+            assert f"p = {float(p):.2g}" in opening, game
