@@ -443,7 +443,7 @@ def launch(
     With ``cancel`` (a run among others, in a thread of its own) the master logs to
     ``logs/master.log`` and setting it stops the run as Ctrl-C would (exit code 130).
     """
-    from services.master.main import check_run_folder
+    from services.master.runfolder import check_run_folder
 
     endpoints = check_listen(listen or [])
     files = RunFiles(Path(config.run.out_dir) / config.run.run_id)

@@ -33,7 +33,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     """Start router, archive, master and N workers on this machine."""
     from services.launcher import launch
-    from services.master.main import require_tensorboard
+    from services.master.tensorboard import require_tensorboard
 
     config = resolve_config(args)
     workers = whole_number(args.workers, "--workers", 1) if args.workers else (os.cpu_count() or 1)

@@ -5,6 +5,9 @@ A checkpoint holds only tensors and a JSON string, so ``torch.load(path, weights
 opens it (never pickle of arbitrary objects). It is written to a temporary file, fsynced and
 renamed, and the folder is fsynced after the rename, so a crash at any point leaves either the
 previous checkpoint or the new one, and a completed save survives a power loss.
+
+torch is imported by the functions that write and read, not with the module: a command
+that only checks a run folder (``nsres run`` before its services start) never loads it.
 """
 
 from __future__ import annotations
@@ -12,13 +15,15 @@ from __future__ import annotations
 import json
 import os
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
-import torch
 
 from common.algorithm.strategy import Parent, State
 from common.storage.runfiles import replace_durably
+
+if TYPE_CHECKING:
+    import torch
 
 __all__ = ["CheckpointError", "load_checkpoint", "save_checkpoint"]
 
@@ -31,11 +36,15 @@ class CheckpointError(ValueError):
 
 def _tensor(a: np.ndarray) -> torch.Tensor:
     """A tensor that owns a copy of a (torch cannot wrap read-only arrays)."""
+    import torch  # at first use (module docstring)
+
     return torch.from_numpy(np.array(a, copy=True))
 
 
 def save_checkpoint(path: str | Path, state: State, extra: dict[str, Any] | None = None) -> None:
     """Atomically write state (and JSON-able extra info) to path."""
+    import torch  # at first use (module docstring)
+
     path = Path(path)
     meta = {
         "generation": state.generation,
@@ -84,6 +93,8 @@ def _load_failure(err: Exception) -> str:
 
 def load_checkpoint(path: str | Path) -> tuple[State, dict[str, Any]]:
     """Read a checkpoint written by save_checkpoint: (state, extra)."""
+    import torch  # at first use (module docstring)
+
     try:
         blob = torch.load(Path(path), weights_only=True)
     except FileNotFoundError:

@@ -31,12 +31,12 @@ def configure(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     """Run the archive service."""
     from common.bus import zenoh_config_from_args
-    from services.archive.main import ArchiveSettings, main
+
+    run_id, replica = checked_id(args.run, "--run", run=True), checked_id(args.replica, "--replica")
+    conf = zenoh_config_from_args(args)
+    from services.archive.main import ArchiveSettings, main  # torch too, once the options hold
 
     settings = ArchiveSettings(
-        run=checked_id(args.run, "--run", run=True),
-        data_dir=args.data_dir,
-        replica=checked_id(args.replica, "--replica"),
-        keep_alive=args.keep_alive,
+        run=run_id, data_dir=args.data_dir, replica=replica, keep_alive=args.keep_alive
     )
-    return main(zenoh_config_from_args(args), settings)
+    return main(conf, settings)

@@ -272,7 +272,7 @@ def check_folder(config: Config) -> None:
 def run(args: argparse.Namespace) -> int:
     """Run every (k, seed) of the sweep, writing the summary as it goes."""
     if args.tensorboard:
-        from services.master.main import require_tensorboard
+        from services.master.tensorboard import require_tensorboard
 
         require_tensorboard()
     return _sweep(args)

@@ -33,8 +33,8 @@ def configure(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     """Run the master service."""
     from common.bus import zenoh_config_from_args
-    from services.master.main import MasterSettings, main, require_tensorboard
-    from services.master.settings import RunFailure
+    from services.master.settings import MasterSettings, RunFailure
+    from services.master.tensorboard import require_tensorboard
 
     settings = MasterSettings(
         config=resolve_config(args),
@@ -46,8 +46,11 @@ def run(args: argparse.Namespace) -> int:
     )
     if settings.tensorboard:
         require_tensorboard()
+    conf = zenoh_config_from_args(args)
+    from services.master.main import main  # torch and the rest, once every option holds
+
     try:
-        main(zenoh_config_from_args(args), settings)
+        main(conf, settings)
     except RunFailure as err:
         log.error("%s", err)
         return 1

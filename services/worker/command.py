@@ -51,17 +51,24 @@ def configure(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    """Run one worker."""
+    """Run one worker; a bad option is said before the worker's code (torch's too) loads."""
     from common.bus import zenoh_config_from_args
+
+    run_id = checked_id(args.run, "--run", run=True)
+    worker_id = checked_id(args.worker_id, "--worker-id")
+    batch = whole_number(args.batch, "--batch", 1)
+    max_noise_table = whole_number(args.max_noise_table, "--max-noise-table", 1024)
+    max_runs = whole_number(args.max_runs, "--max-runs", 1)
+    conf = zenoh_config_from_args(args)
     from services.worker.main import WorkerSettings, main
 
     settings = WorkerSettings(
-        run=checked_id(args.run, "--run", run=True),
-        worker_id=checked_id(args.worker_id, "--worker-id"),
-        batch=whole_number(args.batch, "--batch", 1),
+        run=run_id,
+        worker_id=worker_id,
+        batch=batch,
         follow=args.follow,
-        max_noise_table=whole_number(args.max_noise_table, "--max-noise-table", 1024),
+        max_noise_table=max_noise_table,
         allow_entry_points=args.allow_entry_points,
-        max_runs=whole_number(args.max_runs, "--max-runs", 1),
+        max_runs=max_runs,
     )
-    return main(zenoh_config_from_args(args), settings)
+    return main(conf, settings)

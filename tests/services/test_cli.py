@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import re
 import subprocess
 import sys
 
@@ -12,14 +13,26 @@ from services.processes import free_port
 from tests.support.waiting import wait_for
 
 
-def nsres(*args: str, timeout: float = 60) -> subprocess.CompletedProcess:
-    """Run `python -m services.cli ARGS` to completion."""
+def nsres(*args: str, timeout: float = 60, imports: bool = False) -> subprocess.CompletedProcess:
+    """Run `python -m services.cli ARGS` to completion; with ``imports``, under ``-X
+    importtime``, whose lines in stderr name every module the command imported."""
+    profile = ["-X", "importtime"] if imports else []
     return subprocess.run(
-        [sys.executable, "-m", "services.cli", *args],
+        [sys.executable, *profile, "-m", "services.cli", *args],
         capture_output=True,
         text=True,
         timeout=timeout,
     )
+
+
+def imported_torch(stderr: str) -> bool:
+    """Whether ``-X importtime`` lines in stderr show an import of torch."""
+    return re.search(r"^import time:.*\| +torch$", stderr, re.M) is not None
+
+
+def said(stderr: str) -> str:
+    """stderr without the ``-X importtime`` lines."""
+    return "".join(line for line in stderr.splitlines(True) if not line.startswith("import time:"))
 
 
 @pytest.mark.process
@@ -60,10 +73,24 @@ def nsres(*args: str, timeout: float = 60) -> subprocess.CompletedProcess:
     ],
 )
 def test_bad_values_fail_at_start_naming_the_field(args: list[str], named: str) -> None:
-    result = nsres(*args)
-    assert result.returncode == 2, result.stderr
-    assert named in result.stderr
-    assert "Traceback" not in result.stderr
+    """At once, too: before torch (a second and a half, 200 MB) is loaded."""
+    result = nsres(*args, imports=True)
+    stderr = said(result.stderr)
+    assert result.returncode == 2, stderr
+    assert named in stderr
+    assert "Traceback" not in stderr
+    assert not imported_torch(result.stderr)
+
+
+@pytest.mark.process
+def test_the_import_check_sees_torch_when_it_is_imported() -> None:
+    found = subprocess.run(
+        [sys.executable, "-X", "importtime", "-c", "import torch"],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert imported_torch(found.stderr), found.stderr[-2000:]
 
 
 @pytest.mark.process
@@ -205,6 +232,7 @@ def test_an_archive_that_cannot_use_its_data_dir_says_so_and_exits_1(caplog) -> 
 
 @pytest.mark.process
 def test_nsres_run_runs_everything_with_one_command(tmp_path) -> None:
+    """The command itself only starts and watches the services: it never loads torch."""
     result = nsres(
         "run",
         "--workers",
@@ -222,8 +250,10 @@ def test_nsres_run_runs_everything_with_one_command(tmp_path) -> None:
         "--generations",
         "2",
         timeout=300,
+        imports=True,
     )
-    assert result.returncode == 0, result.stderr[-3000:]
+    assert result.returncode == 0, said(result.stderr)[-3000:]
+    assert not imported_torch(result.stderr)
     folder = tmp_path / "cli"
     rows = (folder / "metrics.csv").read_text().splitlines()
     assert len(rows) == 3
