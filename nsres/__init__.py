@@ -22,6 +22,7 @@ register them too (and a worker imports an env's module only with ``--allow-entr
 
 from __future__ import annotations
 
+import contextlib
 import math
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
@@ -92,34 +93,34 @@ def run_local(
     from common.local import run_local as _run_local
     from common.storage.archive import Archive
     from common.storage.runfiles import RunFiles
+    from common.storage.runlock import run_lock
 
     metrics: list[dict[str, float]] = []
     files = archive = None
-    if out_dir is not None:
-        if not config.run.run_id:
-            raise ConfigError("run_local(out_dir=...) needs run.run_id: the folder's name")
-        config = config.replace(**{"run.out_dir": str(out_dir)})
-        files = RunFiles(Path(out_dir) / config.run.run_id)
-        if files.holds_run():
-            raise ConfigError(f"{files.root} already holds a run; choose another run.run_id")
-        files.create(config)
-        archive = Archive(files.archive_dir)
+    with contextlib.ExitStack() as held:
+        if out_dir is not None:
+            if not config.run.run_id:
+                raise ConfigError("run_local(out_dir=...) needs run.run_id: the folder's name")
+            config = config.replace(**{"run.out_dir": str(out_dir)})
+            files = RunFiles(Path(out_dir) / config.run.run_id)
+            held.enter_context(run_lock(files.root, config.run.run_id))  # as nsres run does
+            if files.holds_run():
+                raise ConfigError(f"{files.root} already holds a run; choose another run.run_id")
+            files.create(config)
+            archive = Archive(files.archive_dir)
+            held.callback(archive.close)
 
-    def on_generation(_state: Any, row: dict[str, float]) -> None:
-        metrics.append(dict(row))
-        if files is not None:
-            files.append_metrics(row)
-        if callable(progress):
-            progress(dict(row))
-        elif progress:
-            print(f"generation {int(row['generation'])}: eval {row['eval_return']:.4g}, "
-                  f"best {row['best_eval_return']:.4g}", flush=True)  # fmt: skip
+        def on_generation(_state: Any, row: dict[str, float]) -> None:
+            metrics.append(dict(row))
+            if files is not None:
+                files.append_metrics(row)
+            if callable(progress):
+                progress(dict(row))
+            elif progress:
+                print(f"generation {int(row['generation'])}: eval {row['eval_return']:.4g}, "
+                      f"best {row['best_eval_return']:.4g}", flush=True)  # fmt: skip
 
-    try:
         state = _run_local(config, on_generation, archive)
-    finally:
-        if archive is not None:
-            archive.close()
     return Result(config, metrics, state)
 
 

@@ -34,6 +34,7 @@ from typing import Final
 from common.bus import ZenohArgsError, check_endpoint
 from common.config import Config
 from common.storage.runfiles import RunFiles
+from common.storage.runlock import RUN_LOCK_ENV, run_lock
 from services.processes import cli_argv, router, spawn, stop
 
 log = logging.getLogger("nsres.run")
@@ -292,6 +293,8 @@ class RunPlan:
     """The master logs to ``logs/master.log`` instead of the terminal (runs side by side)."""
     cancel: threading.Event | None = None
     """Set from another thread to stop the run as Ctrl-C would (a parallel sweep's)."""
+    run_lock: int | None = None
+    """The run folder's lock this launcher holds, handed on to its master."""
 
     def resume_command(self) -> str:
         """The exact `nsres run --resume` line that continues this run (or resume_hint);
@@ -350,7 +353,8 @@ class RunPlan:
         extra += ["--tensorboard"] if self.tensorboard else []
         extra += [] if self.progress else ["--no-progress"]
         log_file = self.files.logs / "master.log" if self.master_log else None
-        return spawn(self._argv("master", endpoint, extra), log_file)
+        lock = {} if self.run_lock is None else {RUN_LOCK_ENV: self.run_lock}
+        return spawn(self._argv("master", endpoint, extra), log_file, keep_fds=lock)
 
     def _argv(self, command: str, endpoint: str, extra: list[str]) -> list[str]:
         logging_options = ["--log-format", self.log_format, "--log-level", self.log_level]
@@ -447,14 +451,15 @@ def launch(
 
     endpoints = check_listen(listen or [])
     files = RunFiles(Path(config.run.out_dir) / config.run.run_id)
-    check_run_folder(config, resume)
-    files.create(config, resume)  # the master says when the code differs
-    plan = RunPlan(config, files, workers, endpoints, log_format, log_level, tensorboard,
-                   archives, bus=bus, resume_hint=resume_hint, progress=progress,
-                   master_log=cancel is not None, cancel=cancel)  # fmt: skip
-    with _bus_of(plan) as endpoint:
-        _announce(plan, endpoint)
-        code = _supervise(plan, endpoint, resume)
+    with run_lock(files.root, config.run.run_id) as lock:
+        check_run_folder(config, resume)
+        files.create(config, resume)  # the master says when the code differs
+        plan = RunPlan(config, files, workers, endpoints, log_format, log_level, tensorboard,
+                       archives, bus=bus, resume_hint=resume_hint, progress=progress,
+                       master_log=cancel is not None, cancel=cancel, run_lock=lock)  # fmt: skip
+        with _bus_of(plan) as endpoint:
+            _announce(plan, endpoint)
+            code = _supervise(plan, endpoint, resume)
     if code == 0:
         log.info("run %s finished: %s", config.run.run_id, files.root)
     return code

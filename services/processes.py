@@ -72,24 +72,28 @@ def spawn(
     err_file: Path | None = None,
     env: Mapping[str, str] | None = None,
     nice: int = 0,
+    keep_fds: Mapping[str, int] | None = None,
 ) -> subprocess.Popen:
     """Start ``argv`` with its output appended to ``log_file`` (stderr to ``err_file`` if
-    given), or on the terminal without a log file; ``nice`` lowers its priority.
+    given), or on the terminal without a log file; ``nice`` lowers its priority;
+    ``keep_fds`` hands descriptors on, each named by an environment variable of the child.
 
     A logged child reads nothing (stdin is /dev/null) and writes unbuffered, so its log
     always shows what it has done so far.
     """
     argv = [*(["nice", "-n", str(nice)] if nice else []), *argv]
     fd = lifeline()
-    child_env = dict(os.environ if env is None else env, **{LIFELINE_ENV: str(fd)})
+    handed = {LIFELINE_ENV: fd, **(keep_fds or {})}
+    child_env = dict(os.environ if env is None else env, **{k: str(v) for k, v in handed.items()})
+    fds = tuple(handed.values())
     if log_file is None:
-        return subprocess.Popen(argv, env=child_env, pass_fds=(fd,))
+        return subprocess.Popen(argv, env=child_env, pass_fds=fds)
     child_env["PYTHONUNBUFFERED"] = "1"
     with contextlib.ExitStack() as files:  # the child keeps its own copies of the descriptors
         out = files.enter_context(open(log_file, "ab"))
         err = files.enter_context(open(err_file, "ab")) if err_file else subprocess.STDOUT
         return subprocess.Popen(
-            argv, stdout=out, stderr=err, stdin=subprocess.DEVNULL, env=child_env, pass_fds=(fd,)
+            argv, stdout=out, stderr=err, stdin=subprocess.DEVNULL, env=child_env, pass_fds=fds
         )
 
 

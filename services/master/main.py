@@ -35,6 +35,7 @@ from common.episodes.setup import initial_thetas
 from common.protocols.arbiter import Arbiter
 from common.protocols.taskboard import TaskBoard
 from common.storage.runfiles import RunFiles
+from common.storage.runlock import held_lock, run_lock
 from services.master.archive_client import ArchiveClient
 from services.master.reporter import (
     Drops,
@@ -347,8 +348,17 @@ def run_master(bus: MasterBus, settings: MasterSettings) -> State:
 
 
 def main(conf: zenoh.Config, settings: MasterSettings) -> State:
+    """Open a session and run the master until the last generation, holding the run
+    folder's lock (``common.storage.runlock``: the one ``nsres run`` hands on, if any)."""
+    config = settings.config
+    root = Path(config.run.out_dir) / config.run.run_id
+    with run_lock(root, config.run.run_id, held_lock(root)):
+        check_run_folder(config, settings.resume)
+        return _serve_run(conf, settings)
+
+
+def _serve_run(conf: zenoh.Config, settings: MasterSettings) -> State:
     """Open a session and run the master until the last generation."""
-    check_run_folder(settings.config, settings.resume)
     config = settings.config
     # The master receives results, claims and archive replies only: zenoh drops anything
     # bigger before reassembling it, so a forged huge payload never takes its memory.

@@ -28,7 +28,7 @@ def test_without_a_route_the_attach_address_is_an_interfaces_not_the_host_name(
 @pytest.mark.parametrize("progress", [True, False])
 def test_no_progress_reaches_the_master(tmp_path, monkeypatch, progress: bool) -> None:
     started: list[list[str]] = []
-    monkeypatch.setattr(launcher, "spawn", lambda argv, log_file: started.append(argv))
+    monkeypatch.setattr(launcher, "spawn", lambda argv, log_file, **_: started.append(argv))
     config = load_config("quickstart", {"run.run_id": "r", "run.out_dir": str(tmp_path)})
     plan = launcher.RunPlan(config, RunFiles(tmp_path / "r"), 1, [], "plain", "info",
                             progress=progress)  # fmt: skip

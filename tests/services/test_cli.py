@@ -267,6 +267,39 @@ def test_nsres_run_runs_everything_with_one_command(tmp_path) -> None:
 
 
 @pytest.mark.process
+def test_a_second_nsres_run_of_a_live_run_is_refused_at_once_and_harms_nothing(
+    tmp_path,
+) -> None:
+    """The same command in a second terminal, then with --resume as the refusal of a
+    finished run would suggest: each is one line naming the live run's pid, exit 2."""
+    args = ["run", "--workers", "1", "--out-dir", str(tmp_path), "--run-id", "twice",
+            "--set", "env.id=CartPole-v1", "--set", "strategy.population=10",
+            "--set", "strategy.noise_table_size=100000", "--generations", "30"]  # fmt: skip
+    first = subprocess.Popen(
+        [sys.executable, "-m", "services.cli", *args],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        wait_for(lambda: (tmp_path / "twice" / "config.toml").exists(), 60, "the first run")
+        for again in (args, [*args, "--resume"]):
+            second = nsres(*again)
+            assert second.returncode == 2, second.stderr
+            assert second.stderr == (
+                f"nsres run: config error: run.run_id 'twice': {tmp_path / 'twice'} is in use"
+                f" by another nsres (pid {first.pid}); wait for that run to end, or choose"
+                " another --run-id or --out-dir\n"
+            )
+        _, stderr = first.communicate(timeout=300)
+    finally:
+        first.kill()
+    assert first.returncode == 0, stderr[-3000:]
+    rows = (tmp_path / "twice" / "metrics.csv").read_text().splitlines()
+    assert [row.split(",")[0] for row in rows[1:]] == [str(g) for g in range(30)]
+
+
+@pytest.mark.process
 def test_an_env_this_machine_cannot_build_is_refused_before_any_service_or_folder(
     tmp_path,
 ) -> None:
