@@ -12,6 +12,7 @@ that only checks a run folder (``nsres run`` before its services start) never lo
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 from pathlib import Path
@@ -76,11 +77,26 @@ def save_checkpoint(path: str | Path, state: State, extra: dict[str, Any] | None
             tensors[f"bc_{i}"] = _tensor(p.bc)
     blob = {"format": FORMAT, "version": VERSION, "meta": json.dumps(meta), "tensors": tensors}
     tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "wb") as f:
-        torch.save(blob, f)
-        f.flush()
-        os.fsync(f.fileno())
-    replace_durably(tmp, path)
+    try:
+        with open(tmp, "wb") as f:
+            torch.save(blob, f)
+            f.flush()
+            os.fsync(f.fileno())
+        replace_durably(tmp, path)
+    except (OSError, RuntimeError) as err:  # torch re-raises a full disk as RuntimeError
+        with contextlib.suppress(OSError):
+            tmp.unlink()
+        raise CheckpointError(f"cannot write checkpoint {path}: {_write_failure(err)}") from None
+
+
+def _write_failure(err: BaseException) -> str:
+    """The OS's reason for a failed write (torch's zip writer hides it in the context)."""
+    cause: BaseException | None = err
+    while cause is not None and not isinstance(cause, OSError):
+        cause = cause.__context__
+    if isinstance(cause, OSError) and cause.strerror:
+        return cause.strerror
+    return str(err).strip().splitlines()[0][:200] if str(err).strip() else type(err).__name__
 
 
 def _load_failure(err: Exception) -> str:

@@ -7,8 +7,10 @@ Every file that must survive a crash is fsynced, and so is the folder that holds
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import errno
+import io
 import json
 import math
 import os
@@ -119,6 +121,20 @@ def free_path(path: str | Path, suffix: str) -> Path:
     return candidate
 
 
+def _write_all(fd: int, data: bytes, size: int) -> None:
+    """Append data to fd and fsync it; on a failure (a full disk) cut the file back to
+    size, so that no torn line stays, and raise."""
+    try:
+        view = memoryview(data)
+        while view:
+            view = view[os.write(fd, view) :]
+        os.fsync(fd)
+    except OSError:
+        with contextlib.suppress(OSError):
+            os.ftruncate(fd, size)
+        raise
+
+
 class RunFiles:
     """Paths and writers of one run folder."""
 
@@ -191,16 +207,22 @@ class RunFiles:
             raise ConfigError(f"{self.config_path}: {err}") from None
 
     def append_metrics(self, row: dict[str, Any]) -> None:
-        """Append one generation's row (header on first write), flushed to disk."""
+        """Append one generation's row (header on first write), flushed to disk; a write
+        that fails (a full disk) leaves the file as it was, and raises OSError."""
         created = not self.metrics_path.exists()
-        new = created or self.metrics_path.stat().st_size == 0
-        with open(self.metrics_path, "a", newline="") as f:
-            writer = csv.DictWriter(f, fieldnames=METRIC_FIELDS, extrasaction="ignore")
-            if new:
+        text = io.StringIO(newline="")
+        writer = csv.DictWriter(text, fieldnames=METRIC_FIELDS, extrasaction="ignore")
+        fd = os.open(
+            self.metrics_path, os.O_WRONLY | os.O_APPEND | os.O_CREAT | os.O_CLOEXEC, 0o644
+        )
+        try:
+            size = os.fstat(fd).st_size
+            if size == 0:
                 writer.writeheader()
             writer.writerow({k: _cell(row.get(k, "")) for k in METRIC_FIELDS})
-            f.flush()
-            os.fsync(f.fileno())
+            _write_all(fd, text.getvalue().encode(), size)
+        finally:
+            os.close(fd)
         if created:
             fsync_dir(self.root)
 

@@ -16,8 +16,9 @@ from common.protocols.chain import DIGEST_BYTES, Chain, Head
 from common.storage.archive_file import leading_bcs
 from common.storage.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from common.storage.runfiles import RunFiles
+from services.master.settings import RunFailure
 
-__all__ = ["Resumed", "check_run_folder", "resumed_state", "save_checkpoints"]
+__all__ = ["Resumed", "check_run_folder", "resumed_state", "save_checkpoints", "save_generation"]
 
 CHAIN_KEY = "archive_chain"
 """The checkpoint's extra entry that holds the archive chain's head: {"size", "head"}."""
@@ -137,6 +138,30 @@ def _check_resumed(config: Config, files: RunFiles, started: dict[str, Any] | No
             f"--resume: {files.config_path} is not the config run {config.run.run_id!r} started"
             f" with ({difference}); restore it: a resumed run may change only its generations"
         )
+
+
+def save_generation(
+    files: RunFiles,
+    state: State,
+    metrics: dict[str, Any],
+    job_id: int,
+    config: Config,
+    chain: Head | None = None,
+) -> float:
+    """Append the generation's metrics row and write its checkpoints (``save_checkpoints``);
+    seconds. A write that fails (a full disk) ends the run with one line (RunFailure): the
+    folder keeps the rows and the checkpoint of the generations before, and a resume plays
+    this generation again."""
+    try:
+        files.append_metrics(metrics)
+        return save_checkpoints(files, state, metrics, job_id, config, chain)
+    except (OSError, CheckpointError) as err:
+        why = err.strerror if isinstance(err, OSError) and err.strerror else str(err)
+        raise RunFailure(
+            f"run {config.run.run_id}: generation {int(metrics['generation'])} could not be"
+            f" saved in {files.root} ({why}); the run stops with the generations before it"
+            " saved, and a resume plays this one again once the folder can be written"
+        ) from None
 
 
 def save_checkpoints(

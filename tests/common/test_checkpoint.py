@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import errno
 from pathlib import Path
 
 import numpy as np
@@ -211,3 +212,28 @@ def test_a_crash_before_the_rename_keeps_the_previous_checkpoint(
         save_checkpoint(tmp_path / "latest.pt", second)
     monkeypatch.undo()
     assert_same_state(load_checkpoint(tmp_path / "latest.pt")[0], first)
+
+
+def _no_space(*_args: object, **_kwargs: object) -> None:
+    raise OSError(errno.ENOSPC, "No space left on device")
+
+
+def _no_space_in_the_zip(*_args: object, **_kwargs: object) -> None:
+    try:
+        _no_space()
+    except OSError:  # as torch's zip writer does: the OSError is only the context
+        raise RuntimeError("[enforce fail at inline_container.cc:672] . unexpected pos") from None
+
+
+@pytest.mark.parametrize("fail", [_no_space, _no_space_in_the_zip])
+def test_a_full_disk_is_one_error_naming_it_and_the_last_checkpoint_stays(
+    trained, tmp_path: Path, monkeypatch: pytest.MonkeyPatch, fail
+) -> None:
+    _, state, _ = trained
+    path = tmp_path / "latest.pt"
+    save_checkpoint(path, state, {"generation": "before"})
+    monkeypatch.setattr(torch, "save", fail)
+    with pytest.raises(CheckpointError, match=rf"cannot write checkpoint {path}: No space left"):
+        save_checkpoint(path, state, {"generation": "after"})
+    assert not list(tmp_path.glob("*.tmp"))
+    assert load_checkpoint(path)[1] == {"generation": "before"}

@@ -83,3 +83,29 @@ def test_a_chain_of_another_length_is_refused(tmp_path) -> None:
     drop_chain(files, {"size": short.size, "head": short.value.hex()})
     with pytest.raises(ConfigError, match=f"covers {short.size} BCs"):
         resumed_state(config, files, resume=True)
+
+
+def test_a_generation_that_cannot_be_saved_ends_the_run_in_one_line_with_no_torn_row(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import errno
+    import os
+
+    from services.master.runfolder import save_generation
+    from services.master.settings import RunFailure
+
+    config, files, state, chain = run_folder(tmp_path)
+    before = files.metrics_path.read_bytes()
+    written = os.write
+
+    def half_then_full(fd: int, data: bytes) -> int:
+        written(fd, bytes(data[: len(data) // 2]))
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(os, "write", half_then_full)
+    row = {**files.read_metrics()[-1], "generation": 1}
+    with pytest.raises(RunFailure, match="run chain-resume: generation 1 could not be saved in"):
+        save_generation(files, state, row, 1, config, chain.head)
+    monkeypatch.undo()
+    assert files.metrics_path.read_bytes() == before  # the half row was cut off again
+    assert load_checkpoint(files.latest)[0].generation == state.generation
