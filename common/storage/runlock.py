@@ -14,6 +14,7 @@ import contextlib
 import fcntl
 import logging
 import os
+import socket
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -36,10 +37,11 @@ class RunInUse(ConfigError):
 
 
 def _holder(fd: int) -> str:
-    """The pid the lock file names (its holder wrote it), or "?"."""
-    with contextlib.suppress(OSError, ValueError):
-        return str(int(os.pread(fd, 32, 0).split()[0]))
-    return "?"
+    """Who the lock file names ("pid N on HOST", as its holder wrote it), or "pid ?"."""
+    with contextlib.suppress(OSError, ValueError, IndexError):
+        pid, host = os.pread(fd, 300, 0).decode().split()[:2]
+        return f"pid {int(pid)} on {host}"
+    return "pid ?"
 
 
 def _same_file(fd: int, path: Path) -> bool:
@@ -68,29 +70,12 @@ def run_lock(root: str | Path, run_id: str, inherited: int | None = None) -> Ite
     this call had to make is removed again if the block fails while it holds only the lock.
     """
     root = Path(root)
-    created = not root.exists()
-    try:
-        make_dirs(root)
-    except OSError as err:
-        raise ConfigError(
-            f"run.out_dir: cannot write the run folder {root}: {err.strerror or err}"
-        ) from None
+    created = _make(root)
     fd = inherited if inherited is not None else _open(root / LOCK_NAME)
-    try:
-        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)  # a no-op on an inherited, held lock
-    except BlockingIOError:
-        holder = _holder(fd)
-        os.close(fd)
-        raise RunInUse(
-            f"run.run_id {run_id!r}: {root} is in use by another nsres (pid {holder}); wait"
-            " for that run to end, or choose another --run-id or --out-dir"
-        ) from None
-    except OSError as err:  # a filesystem without locks (some network mounts)
-        log.warning("run %s: %s cannot be locked (%s); nothing stops a second start of this"
-                    " run", run_id, root / LOCK_NAME, err.strerror or err)  # fmt: skip
+    _take(fd, root, run_id)
     if inherited is None:
         os.ftruncate(fd, 0)
-        os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
+        os.pwrite(fd, f"{os.getpid()} {socket.gethostname()}\n".encode(), 0)
     try:
         yield fd
     except BaseException:
@@ -101,6 +86,35 @@ def run_lock(root: str | Path, run_id: str, inherited: int | None = None) -> Ite
     finally:
         with contextlib.suppress(OSError):
             os.close(fd)
+
+
+def _make(root: Path) -> bool:
+    """Make the run folder if it is missing; whether it was."""
+    created = not root.exists()
+    try:
+        make_dirs(root)
+    except OSError as err:
+        raise ConfigError(
+            f"run.out_dir: cannot write the run folder {root}: {err.strerror or err}"
+        ) from None
+    return created
+
+
+def _take(fd: int, root: Path, run_id: str) -> None:
+    """flock fd exclusively, at once (a no-op on an inherited, held lock), or raise RunInUse
+    naming the holder; on a filesystem without locks, warn and go on."""
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        holder = _holder(fd)
+        os.close(fd)
+        raise RunInUse(
+            f"run.run_id {run_id!r}: {root} is in use by another nsres ({holder}); wait for"
+            " that run to end, or choose another --run-id or --out-dir"
+        ) from None
+    except OSError as err:  # some network mounts
+        log.warning("run %s: %s cannot be locked (%s); nothing stops a second start of this"
+                    " run", run_id, root / LOCK_NAME, err.strerror or err)  # fmt: skip
 
 
 def _open(path: Path) -> int:

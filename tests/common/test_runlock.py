@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import socket
 from pathlib import Path
 
 import pytest
@@ -17,7 +18,9 @@ def test_a_second_holder_is_refused_naming_the_first_and_the_lock_ends_with_the_
     with (
         run_lock(root, "r"),
         pytest.raises(
-            RunInUse, match=rf"'r': {root} is in use by another nsres \(pid {os.getpid()}\)"
+            RunInUse,
+            match=rf"'r': {root} is in use by another nsres"
+            rf" \(pid {os.getpid()} on {socket.gethostname()}\)",
         ),
         run_lock(root, "r"),
     ):

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import re
+import socket
 import subprocess
 import sys
 
@@ -115,8 +116,6 @@ def test_environment_variables_set_options(tmp_path) -> None:
 
 @pytest.mark.process
 def test_nsres_run_on_a_listen_port_in_use_says_so_in_one_line(tmp_path) -> None:
-    import socket
-
     with socket.socket() as taken:
         taken.bind(("127.0.0.1", 0))
         taken.listen()
@@ -288,8 +287,8 @@ def test_a_second_nsres_run_of_a_live_run_is_refused_at_once_and_harms_nothing(
             assert second.returncode == 2, second.stderr
             assert second.stderr == (
                 f"nsres run: config error: run.run_id 'twice': {tmp_path / 'twice'} is in use"
-                f" by another nsres (pid {first.pid}); wait for that run to end, or choose"
-                " another --run-id or --out-dir\n"
+                f" by another nsres (pid {first.pid} on {socket.gethostname()}); wait for that"
+                " run to end, or choose another --run-id or --out-dir\n"
             )
         _, stderr = first.communicate(timeout=300)
     finally:
