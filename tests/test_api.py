@@ -38,6 +38,18 @@ def test_a_local_run_writes_a_folder_that_reads_back_the_same(tmp_path: Path) ->
         nsres.load_config("maze-es", {"run.generations": 0})
 
 
+def test_a_local_run_refuses_a_folder_a_live_run_holds(tmp_path: Path) -> None:
+    from common.storage.runlock import run_lock
+
+    config = nsres.load_config("maze-es", {"run.generations": 1, "run.run_id": "live"})
+    with (
+        run_lock(tmp_path / "live", "live"),
+        pytest.raises(nsres.ConfigError, match="is in use by another nsres"),
+    ):
+        nsres.run_local(config, out_dir=tmp_path)
+    assert len(nsres.run_local(config, out_dir=tmp_path).metrics) == 1  # free once it ends
+
+
 def test_an_unregistered_custom_bc_is_named() -> None:
     config = nsres.load_config("maze-es", {"novelty.bc_custom": "nobody-registered-this"})
     with pytest.raises(ValueError, match="'nobody-registered-this' is not registered"):
