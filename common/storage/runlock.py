@@ -91,6 +91,8 @@ def run_lock(root: str | Path, run_id: str, inherited: int | None = None) -> Ite
 def _make(root: Path) -> bool:
     """Make the run folder if it is missing; whether it was."""
     created = not root.exists()
+    if blocker := next((p for p in (root, *root.parents) if p.exists() and not p.is_dir()), None):
+        raise ConfigError(f"run.out_dir: cannot make the run folder {root}: {blocker} is a file")
     try:
         make_dirs(root)
     except OSError as err:

@@ -92,3 +92,16 @@ def test_a_filesystem_without_locks_is_warned_of_and_the_run_goes_on(
     with run_lock(tmp_path / "r", "r"):
         pass
     assert "cannot be locked (No locks available)" in caplog.text
+
+
+def test_an_out_dir_that_is_a_file_is_named(tmp_path: Path) -> None:
+    from common.config import ConfigError
+
+    (tmp_path / "afile").write_text("")
+    with (
+        pytest.raises(
+            ConfigError, match=rf"cannot make the run folder .*: {tmp_path}/afile is a file"
+        ),
+        run_lock(tmp_path / "afile" / "sub" / "r", "r"),
+    ):
+        pass
