@@ -12,6 +12,7 @@ import csv
 import errno
 import io
 import json
+import logging
 import math
 import os
 from pathlib import Path
@@ -28,6 +29,8 @@ __all__ = [
     "replace_durably",
     "to_toml",
 ]
+
+log = logging.getLogger("nsres.run")
 
 METRIC_FIELDS = [
     "generation",
@@ -243,11 +246,19 @@ class RunFiles:
         replace_durably(tmp, self.metrics_path)
 
     def read_metrics(self) -> list[dict[str, str]]:
-        """Every row of the metrics CSV, as strings."""
+        """Every row of the metrics CSV, as strings. Every written row ends its line, so a
+        last line that does not was cut by a crash mid-write: it is left out, with a warning
+        (a resume rewrites the file without it)."""
         if not self.metrics_path.exists():
             return []
         with open(self.metrics_path, newline="") as f:
-            return list(csv.DictReader(f))
+            text = f.read()
+        if text and not text.endswith("\n"):
+            text, _, torn = text.rpartition("\n")
+            log.warning("%s: its last line is cut short (%r), a crash mid-write: left out",
+                        self.metrics_path, torn[:40])  # fmt: skip
+            text = text + "\n" if text else ""
+        return list(csv.DictReader(io.StringIO(text, newline="")))
 
 
 def _cell(value: Any) -> Any:

@@ -124,3 +124,19 @@ def test_replace_durably_and_fsync_dir(tmp_path: Path, monkeypatch: pytest.Monke
     assert events == [("replace", str(tmp_path / "old")), ("fsync", str(tmp_path))]
     assert (tmp_path / "old").read_text() == "new"
     fsync_dir(tmp_path)  # a plain folder fsyncs fine
+
+
+@pytest.mark.parametrize("torn", ["5,", "1", "5,5.5,0.1,1"])
+def test_a_last_line_a_crash_cut_short_is_left_out_and_a_resume_drops_it(
+    run_with_five_generations: RunFiles, torn: str, caplog: pytest.LogCaptureFixture
+) -> None:
+    """Every written row ends its line; "1" is generation 12's row cut after one digit,
+    which would otherwise be read as a second generation 1."""
+    files = run_with_five_generations
+    with open(files.metrics_path, "a", newline="") as f:
+        f.write(torn)
+    assert [r["generation"] for r in files.read_metrics()] == ["0", "1", "2", "3", "4"]
+    assert "its last line is cut short" in caplog.text
+    files.truncate_metrics(5)
+    assert files.metrics_path.read_text().endswith("\n")
+    assert len(files.read_metrics()) == 5
