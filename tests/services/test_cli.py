@@ -270,7 +270,8 @@ def test_a_second_nsres_run_of_a_live_run_is_refused_at_once_and_harms_nothing(
     tmp_path,
 ) -> None:
     """The same command in a second terminal, then with --resume as the refusal of a
-    finished run would suggest: each is one line naming the live run's pid, exit 2."""
+    finished run would suggest: each is one line naming the live run's pid, exit 2. Once the
+    run has finished, the same command is refused as a folder that holds a run."""
     args = ["run", "--workers", "1", "--out-dir", str(tmp_path), "--run-id", "twice",
             "--set", "env.id=CartPole-v1", "--set", "strategy.population=10",
             "--set", "strategy.noise_table_size=100000", "--generations", "30"]  # fmt: skip
@@ -294,8 +295,11 @@ def test_a_second_nsres_run_of_a_live_run_is_refused_at_once_and_harms_nothing(
     finally:
         first.kill()
     assert first.returncode == 0, stderr[-3000:]
-    rows = (tmp_path / "twice" / "metrics.csv").read_text().splitlines()
-    assert [row.split(",")[0] for row in rows[1:]] == [str(g) for g in range(30)]
+    metrics = (tmp_path / "twice" / "metrics.csv").read_text()
+    assert [row.split(",")[0] for row in metrics.splitlines()[1:]] == [str(g) for g in range(30)]
+    finished = nsres(*args)  # a fresh start on the finished run
+    assert finished.returncode == 2 and "already holds a run" in finished.stderr
+    assert (tmp_path / "twice" / "metrics.csv").read_text() == metrics
 
 
 @pytest.mark.process
@@ -309,32 +313,6 @@ def test_an_env_this_machine_cannot_build_is_refused_before_any_service_or_folde
         " a gymnasium id (Environment `NoSuchEnv` doesn't exist.)\n"
     )
     assert not (tmp_path / "runs").exists()
-
-
-@pytest.mark.process
-def test_a_fresh_run_refuses_a_folder_that_holds_a_run(tmp_path) -> None:
-    args = [
-        "run",
-        "--workers",
-        "1",
-        "--out-dir",
-        str(tmp_path),
-        "--run-id",
-        "taken",
-        "--set",
-        "env.id=CartPole-v1",
-        "--set",
-        "strategy.population=4",
-        "--set",
-        "strategy.noise_table_size=100000",
-        "--generations",
-        "1",
-    ]
-    assert nsres(*args, timeout=300).returncode == 0
-    before = (tmp_path / "taken" / "metrics.csv").read_text()
-    again = nsres(*args)
-    assert again.returncode == 2 and "already holds a run" in again.stderr
-    assert (tmp_path / "taken" / "metrics.csv").read_text() == before
 
 
 def test_a_repeatable_flag_replaces_its_environment_default(monkeypatch) -> None:
