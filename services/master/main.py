@@ -46,7 +46,7 @@ from services.master.reporter import (
     best_so_far,
     summary,
 )
-from services.master.runfolder import check_run_folder, resumed_state, save_generation
+from services.master.runfolder import check_run_folder, resumed_state, save_checkpoints, saving
 from services.master.settings import BACKUP_FACTOR, MasterSettings
 from services.master.spec import bc_form, make_spec, misfit, result_bytes
 from services.master.tensorboard import open_writer, require_tensorboard, write_scalars
@@ -332,8 +332,10 @@ def run_master(bus: MasterBus, settings: MasterSettings) -> State:
         mark = backend.clock.mark()
         state, metrics = run_generation(config, state, backend, noise)
         metrics |= increments.since_last(backend.counters())
-        head = backend.archive.head
-        checkpoint_s = save_generation(files, state, metrics, backend.job_id, config, head)
+        with saving(files, config, int(metrics["generation"])):
+            files.append_metrics(metrics)
+            head = backend.archive.head
+            checkpoint_s = save_checkpoints(files, state, metrics, backend.job_id, config, head)
         log.info("%s", summary(metrics))
         write_scalars(writer, metrics)
         if settings.on_generation is not None:

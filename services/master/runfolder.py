@@ -4,8 +4,10 @@ generation."""
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import time
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any, NamedTuple
 
@@ -18,7 +20,7 @@ from common.storage.checkpoint import CheckpointError, load_checkpoint, save_che
 from common.storage.runfiles import RunFiles
 from services.master.settings import RunFailure
 
-__all__ = ["Resumed", "check_run_folder", "resumed_state", "save_checkpoints", "save_generation"]
+__all__ = ["Resumed", "check_run_folder", "resumed_state", "save_checkpoints", "saving"]
 
 CHAIN_KEY = "archive_chain"
 """The checkpoint's extra entry that holds the archive chain's head: {"size", "head"}."""
@@ -140,27 +142,19 @@ def _check_resumed(config: Config, files: RunFiles, started: dict[str, Any] | No
         )
 
 
-def save_generation(
-    files: RunFiles,
-    state: State,
-    metrics: dict[str, Any],
-    job_id: int,
-    config: Config,
-    chain: Head | None = None,
-) -> float:
-    """Append the generation's metrics row and write its checkpoints (``save_checkpoints``);
-    seconds. A write that fails (a full disk) ends the run with one line (RunFailure): the
-    folder keeps the rows and the checkpoint of the generations before, and a resume plays
-    this generation again."""
+@contextlib.contextmanager
+def saving(files: RunFiles, config: Config, generation: int) -> Iterator[None]:
+    """Around the writes of one generation (its metrics row, then its checkpoints): a write
+    that fails (a full disk) ends the run with one line (RunFailure). The folder keeps the
+    rows and the checkpoint of the generations before, and a resume plays this one again."""
     try:
-        files.append_metrics(metrics)
-        return save_checkpoints(files, state, metrics, job_id, config, chain)
+        yield
     except (OSError, CheckpointError) as err:
         why = err.strerror if isinstance(err, OSError) and err.strerror else str(err)
         raise RunFailure(
-            f"run {config.run.run_id}: generation {int(metrics['generation'])} could not be"
-            f" saved in {files.root} ({why}); the run stops with the generations before it"
-            " saved, and a resume plays this one again once the folder can be written"
+            f"run {config.run.run_id}: generation {generation} could not be saved in"
+            f" {files.root} ({why}); the run stops with the generations before it saved, and"
+            " a resume plays this one again once the folder can be written"
         ) from None
 
 

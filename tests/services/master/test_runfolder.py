@@ -91,7 +91,7 @@ def test_a_generation_that_cannot_be_saved_ends_the_run_in_one_line_with_no_torn
     import errno
     import os
 
-    from services.master.runfolder import save_generation
+    from services.master.runfolder import saving
     from services.master.settings import RunFailure
 
     config, files, state, chain = run_folder(tmp_path)
@@ -104,8 +104,12 @@ def test_a_generation_that_cannot_be_saved_ends_the_run_in_one_line_with_no_torn
 
     monkeypatch.setattr(os, "write", half_then_full)
     row = {**files.read_metrics()[-1], "generation": 1}
-    with pytest.raises(RunFailure, match="run chain-resume: generation 1 could not be saved in"):
-        save_generation(files, state, row, 1, config, chain.head)
+    with (
+        pytest.raises(RunFailure, match="run chain-resume: generation 1 could not be saved in"),
+        saving(files, config, 1),
+    ):
+        files.append_metrics(row)
+        save_checkpoints(files, state, row, 1, config, chain.head)
     monkeypatch.undo()
     assert files.metrics_path.read_bytes() == before  # the half row was cut off again
     assert load_checkpoint(files.latest)[0].generation == state.generation
