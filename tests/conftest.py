@@ -16,6 +16,9 @@ package ``common`` and shadow the library under test.
 from __future__ import annotations
 
 import contextlib
+import os
+import shutil
+import tempfile
 from collections.abc import Callable
 from typing import Any
 
@@ -34,26 +37,35 @@ pytest_plugins = ["tests.support.fixtures"]
 GUARD = ProcessGuard()
 """Starting a process fails a test outside the process tier (see :class:`ProcessGuard`)."""
 
+NOISE_CACHE = tempfile.mkdtemp(prefix="nsres-test-noise-")
+"""The noise table files of this test process and the services it starts (set before any
+test, so nothing goes into the user's ~/.cache/nsres); removed at the end."""
+os.environ["NSRES_NOISE_CACHE"] = NOISE_CACHE
+
 
 def pytest_configure(config: pytest.Config) -> None:
     """Ask once, before the guard, what libraries ask a subprocess and then cache; then
     install the guard.
 
-    Every run folder records the git commit (``git_commit`` is cached), and scikit-learn's
-    joblib counts the physical cores with ``lscpu`` once: an in-process run or a KNN
-    compared with scikit-learn must not count as starting a process.
+    Every run folder records the git commit (``git_commit`` is cached), scikit-learn's
+    joblib counts the physical cores with ``lscpu`` once, and matplotlib lists the fonts
+    with ``fc-list`` the first time it loads on a machine (then caches them): an in-process
+    run, a KNN compared with scikit-learn or a figure must not count as starting a process.
     """
     git_commit()
     with contextlib.suppress(ImportError):
         from joblib import cpu_count
 
         cpu_count(only_physical_cores=True)
+    with contextlib.suppress(ImportError):  # its first import on a machine runs fc-list
+        import matplotlib.font_manager  # noqa: F401
     GUARD.install()
 
 
 def pytest_unconfigure(config: pytest.Config) -> None:
-    """Put the real process functions back."""
+    """Put the real process functions back; remove the noise tables' folder."""
     GUARD.uninstall()
+    shutil.rmtree(NOISE_CACHE, ignore_errors=True)
 
 
 def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
