@@ -49,8 +49,8 @@ FROM ${PYTHON_IMAGE}
 LABEL org.opencontainers.image.title="nsres" \
       org.opencontainers.image.description="Distributed NSR-ES for Atari over Eclipse Zenoh"
 RUN useradd --system --uid 10001 --user-group --create-home --home-dir /home/nsres nsres \
- && mkdir -p /app/runs /data \
- && chown nsres:nsres /app /app/runs /data
+ && mkdir -p /app/runs /data /noise \
+ && chown nsres:nsres /app /app/runs /data /noise
 COPY --from=deps /opt/nsres /opt/nsres
 COPY --from=wheel /dist/ /tmp/dist/
 # The project is byte-compiled at install (the nsres user cannot write __pycache__ under
@@ -66,8 +66,9 @@ ENV PATH=/opt/nsres/bin:$PATH \
 WORKDIR /app
 USER nsres
 # 7447: zenoh (only the router listens).  /app/runs holds the master's run folders, /data
-# the archive's; named volumes mounted there start out owned by nsres.
+# the archive's, /noise the noise table file the host's workers and master share
+# (NSRES_NOISE_CACHE); named volumes mounted there start out owned by nsres.
 EXPOSE 7447/tcp
-VOLUME ["/app/runs", "/data"]
+VOLUME ["/app/runs", "/data", "/noise"]
 ENTRYPOINT ["nsres"]
 CMD ["--help"]

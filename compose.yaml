@@ -93,8 +93,10 @@ services:
       NSRES_RUN_ID: ${NSRES_RUN_ID:-} # empty: <preset>-<time>
       NSRES_OVERRIDES: ${NSRES_OVERRIDES:-}
       NSRES_RESUME: ${NSRES_RESUME:-false}
+      NSRES_NOISE_CACHE: /noise
     volumes:
       - runs:/app/runs # runs/<run-id>/: config.toml, metrics.csv, checkpoints/
+      - noise:/noise # the noise table, one file mapped by the master and every worker
     healthcheck:
       # Its liveliness token for NSRES_RUN_ID (or any run) is on the bus.
       test: ["CMD", "python", "-m", "services.inspection.health", "--role", "master"]
@@ -118,6 +120,11 @@ services:
       NSRES_FOLLOW: ${NSRES_WORKER_FOLLOW:-false}
       NSRES_MAX_RUNS: ${NSRES_WORKER_MAX_RUNS:-4}
       NSRES_BATCH: ${NSRES_WORKER_BATCH:-1}
+      # The noise table (128 MB at the default size) is one file in this volume, which the
+      # master and every worker on the host map: one copy in memory, not one per worker.
+      NSRES_NOISE_CACHE: /noise
+    volumes:
+      - noise:/noise
     healthcheck:
       # This container's worker token is on the bus, or no master is there to join yet.
       test: ["CMD", "python", "-m", "services.inspection.health", "--role", "worker"]
@@ -140,3 +147,4 @@ services:
 volumes:
   runs:
   archive-data:
+  noise:

@@ -35,7 +35,9 @@ services:
       NSRES_NAME: ${NSRES_SWEEP_NAME:-} # empty: the preset's name
       NSRES_PARALLEL: ${NSRES_SWEEP_PARALLEL:-2}
       NSRES_OUT_DIR: /app/runs
+      NSRES_NOISE_CACHE: /noise # the masters map the workers' noise table file
     volumes:
       - runs:/app/runs # runs/<run-id>/ of every run, with its archive/, and the summary
+      - noise:/noise
     restart: "no"
     stop_grace_period: 60s # SIGTERM: every run going stops cleanly, resumable

@@ -11,21 +11,42 @@ from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 
-__all__ = ["NoiseTable"]
+__all__ = ["NoiseTable", "noise_values"]
 
 SUM_BLOCK = 65_536
 """Elements of Σ w_i ε_i summed at a time: the running block stays in the core's cache."""
 
 
+def noise_values(seed: int, size: int) -> np.ndarray:
+    """The table's values: size float32 standard normals drawn from numpy's PCG64 at seed.
+
+    The draws are sequential, so the same generator drawn in pieces gives the same bits
+    (``common.storage.noisefile`` writes and checks a table's file so).
+    """
+    if size < 1:
+        raise ValueError(f"noise table size must be >= 1, got {size}")
+    return np.random.default_rng(int(seed)).standard_normal(int(size), dtype=np.float32)
+
+
 class NoiseTable:
     """A seeded float32 vector of standard normals; ε for n parameters is table[i : i + n]."""
 
-    def __init__(self, seed: int, size: int) -> None:
+    def __init__(self, seed: int, size: int, values: np.ndarray | None = None) -> None:
+        """The table of (seed, size): drawn here, or ``values`` already drawn (a shared file's
+        mapping), which must be float32 of that size; whoever passes them vouches that they
+        are ``noise_values(seed, size)``."""
         if size < 1:
             raise ValueError(f"noise table size must be >= 1, got {size}")
         self.seed = int(seed)
         self.size = int(size)
-        self.table = np.random.default_rng(self.seed).standard_normal(self.size, dtype=np.float32)
+        if values is None:
+            values = noise_values(self.seed, self.size)
+        elif values.dtype != np.float32 or values.shape != (self.size,):
+            raise ValueError(
+                f"noise values are {values.dtype}{values.shape}, the table needs float32"
+                f" ({self.size},)"
+            )
+        self.table = values
         self.table.setflags(write=False)
 
     def get(self, index: int, dim: int) -> np.ndarray:

@@ -28,11 +28,19 @@ def configure(parser: argparse.ArgumentParser) -> None:
         help="seconds the run waits for an honest worker once every live worker has been"
         " banned for lying, before it ends with an error (default: %(default)s)",
     )
+    parser.add_argument(
+        "--noise-cache",
+        default="",
+        help="folder of the noise table files this machine's master and workers map and"
+        " share; 'off' draws the table in the master's memory (default: $XDG_CACHE_HOME/nsres"
+        " or ~/.cache/nsres)",
+    )
 
 
 def run(args: argparse.Namespace) -> int:
     """Run the master service."""
     from common.bus import zenoh_config_from_args
+    from common.storage.noisefile import cache_folder
     from services.master.settings import MasterSettings, RunFailure
     from services.master.tensorboard import require_tensorboard
 
@@ -43,6 +51,7 @@ def run(args: argparse.Namespace) -> int:
         progress=not args.no_progress,
         tensorboard=args.tensorboard,
         no_eligible_s=positive_seconds(args.banned_wait, "--banned-wait"),
+        noise_cache=cache_folder(args.noise_cache),
     )
     if settings.tensorboard:
         require_tensorboard()

@@ -26,7 +26,6 @@ import zenoh
 
 from common import wire
 from common.algorithm.loop import Outcome, initialise, run_generation
-from common.algorithm.noise import NoiseTable
 from common.algorithm.strategy import State
 from common.algorithm.tasks import Phase, Task
 from common.bus import MasterBus, limit_rx, open_session
@@ -34,6 +33,7 @@ from common.episodes.rollout import Evaluator, env_from_config
 from common.episodes.setup import initial_thetas
 from common.protocols.arbiter import Arbiter
 from common.protocols.taskboard import TaskBoard
+from common.storage.noisefile import noise_table
 from common.storage.runfiles import RunFiles
 from common.storage.runlock import held_lock, run_lock
 from services.master.archive_client import ArchiveClient
@@ -320,7 +320,8 @@ def run_master(bus: MasterBus, settings: MasterSettings) -> State:
     env = env_from_config(config)
     spec, policy = make_spec(config, env)
     form = bc_form(config, env)
-    noise = NoiseTable(config.strategy.noise_seed, config.strategy.noise_table_size)
+    noise = noise_table(config.strategy.noise_seed, config.strategy.noise_table_size,
+                        settings.noise_cache)  # fmt: skip
     ref = None if spec.ref_batch is None else wire.unpack_array(spec.ref_batch)
     backend = BusBackend(bus, settings, -1, form, lambda: Evaluator(config, ref, noise))
     _serve(bus, backend, spec, form)

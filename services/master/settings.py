@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
+from pathlib import Path
 
 from common.config import Config
 from services.master.reporter import GenerationTimings
@@ -41,5 +42,8 @@ class MasterSettings:
     no_eligible_s: float = 300.0
     """How long the run waits, once every live worker has been banned for lying, for an
     honest one to join before it ends with an error (``RunFailure``)."""
+    noise_cache: Path | None = None
+    """Folder of the noise tables this machine's processes share (``common.storage.noisefile``);
+    None draws the table in this process's memory."""
     on_generation: Callable[[GenerationTimings], None] | None = None
     """Called after every generation with where its time went (``nsres bench`` uses it)."""

@@ -43,6 +43,13 @@ def configure(parser: argparse.ArgumentParser) -> None:
         " for more is refused (default: %(default)s, 1 GiB)",
     )
     parser.add_argument(
+        "--noise-cache",
+        default="",
+        help="folder of the noise table files this machine's workers and master map and"
+        " share, one copy in memory instead of one each; 'off' draws the table in this"
+        " worker's memory (default: $XDG_CACHE_HOME/nsres or ~/.cache/nsres)",
+    )
+    parser.add_argument(
         "--allow-entry-points",
         action="store_true",
         help="serve runs whose env.id names a module to import (module:Env); without it a"
@@ -53,12 +60,14 @@ def configure(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     """Run one worker; a bad option is said before the worker's code (torch's too) loads."""
     from common.bus import zenoh_config_from_args
+    from common.storage.noisefile import cache_folder
 
     run_id = checked_id(args.run, "--run", run=True)
     worker_id = checked_id(args.worker_id, "--worker-id")
     batch = whole_number(args.batch, "--batch", 1)
     max_noise_table = whole_number(args.max_noise_table, "--max-noise-table", 1024)
     max_runs = whole_number(args.max_runs, "--max-runs", 1)
+    noise_cache = cache_folder(args.noise_cache)
     conf = zenoh_config_from_args(args)
     from services.worker.main import WorkerSettings, main
 
@@ -70,5 +79,6 @@ def run(args: argparse.Namespace) -> int:
         max_noise_table=max_noise_table,
         allow_entry_points=args.allow_entry_points,
         max_runs=max_runs,
+        noise_cache=noise_cache,
     )
     return main(conf, settings)

@@ -23,6 +23,7 @@ import time
 from collections import Counter
 from collections.abc import Callable
 from dataclasses import dataclass
+from pathlib import Path
 
 import zenoh
 
@@ -35,6 +36,7 @@ from common.episodes.rollout import EpisodeResult, Evaluator
 from common.protocols.following import RunEnd, RunWatch
 from common.protocols.jobs import HeldJob
 from common.protocols.pacing import DEFAULT_BATCH, idle_wait
+from common.storage.noisefile import noise_table
 from services.worker.process import rss_mb
 
 log = logging.getLogger("nsres.worker")
@@ -64,6 +66,9 @@ class WorkerSettings:
     max_runs: int = 4
     """Most runs a following worker without ``run`` serves at once (``services.worker.pool``):
     each holds its spec, θ and evaluator; the noise tables are shared."""
+    noise_cache: Path | None = None
+    """Folder of the noise tables this machine's processes share (``common.storage.noisefile``);
+    None draws each table in this process's memory."""
 
 
 JOB_WAIT_S = 1.0
@@ -107,6 +112,10 @@ class Worker:
         self.bus, self.spec, self.settings = bus, spec, settings
         self.config = Config.from_dict(spec.config)
         ref = None if spec.ref_batch is None else wire.unpack_array(spec.ref_batch)
+        strategy = self.config.strategy
+        if noise is None:
+            noise = noise_table(strategy.noise_seed, strategy.noise_table_size,
+                                settings.noise_cache)  # fmt: skip
         self.evaluator = Evaluator(self.config, ref, noise)
         if self.evaluator.policy.num_params != spec.num_params:
             raise ValueError(

@@ -35,6 +35,7 @@ import threading
 import time
 import weakref
 from collections.abc import Callable
+from pathlib import Path
 
 import zenoh
 
@@ -44,6 +45,7 @@ from common.bus import WorkerBus, discover_runs
 from common.config import Config
 from common.protocols.following import Itinerary, RunEnd
 from common.protocols.sharing import FairShare, ranked
+from common.storage.noisefile import noise_table
 from services.worker.fit import refusal
 from services.worker.loop import Worker, WorkerSettings, log_join, run_over
 
@@ -57,9 +59,11 @@ LOOK_S = 1.0
 
 class NoiseTables:
     """The noise tables of the runs served, one per (seed, size), shared by the runs that
-    use it; a table is freed with the last run holding it."""
+    use it; a table is freed with the last run holding it. With a cache folder they are
+    mapped from its files (``common.storage.noisefile``), shared with the machine too."""
 
-    def __init__(self) -> None:
+    def __init__(self, cache: Path | None = None) -> None:
+        self.cache = cache
         self._tables: weakref.WeakValueDictionary[tuple[int, int], NoiseTable] = (
             weakref.WeakValueDictionary()
         )
@@ -69,7 +73,7 @@ class NoiseTables:
         key = (config.strategy.noise_seed, config.strategy.noise_table_size)
         table = self._tables.get(key)
         if table is None:
-            table = self._tables[key] = NoiseTable(*key)
+            table = self._tables[key] = noise_table(*key, self.cache)
         return table
 
 
@@ -94,7 +98,7 @@ class Pool:
         self.itinerary = Itinerary(follow=True)
         self._reserved: set[str] = set()  # runs the scout is checking or has offered
         self._offers: queue.SimpleQueue[tuple[WorkerBus, wire.Spec]] = queue.SimpleQueue()
-        self._noise = NoiseTables()
+        self._noise = NoiseTables(settings.noise_cache)
         self._lock = threading.Lock()  # workers, _reserved and the itinerary, with the scout
 
     # -- the loop

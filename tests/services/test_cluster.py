@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import signal
 import threading
 
@@ -34,6 +35,10 @@ def test_end_to_end_two_workers_write_metrics_checkpoint_and_archive(cluster_fac
     for name in ("w0", "w1"):
         assert cluster.wait_exit(name, 60) == 0
         assert "leaves after" in cluster.log(name)
+    table = f"noise-{cluster.config.strategy.noise_seed}-{cluster.config.strategy.noise_table_size}"
+    cache = os.environ["NSRES_NOISE_CACHE"]  # the session's (tests/conftest.py)
+    for name in ("master", "w0", "w1"):  # one file mapped by all three
+        assert f"mapped from {cache}/{table}.f32" in cluster.log(name), cluster.log(name)
 
 
 def test_one_worker_and_three_workers_reproduce_the_in_process_run(

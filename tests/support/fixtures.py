@@ -47,8 +47,9 @@ def run(request: pytest.FixtureRequest) -> str:
 
 @pytest.fixture
 def no_nsres_environment(monkeypatch: pytest.MonkeyPatch) -> None:
-    """A developer's NSRES_* variables (NSRES_CONNECT above all) must not reach the parser."""
-    for key in [k for k in os.environ if k.startswith("NSRES_")]:
+    """A developer's NSRES_* variables (NSRES_CONNECT above all) must not reach the parser
+    (the test session's noise table folder stays: tests/conftest.py)."""
+    for key in [k for k in os.environ if k.startswith("NSRES_") and k != "NSRES_NOISE_CACHE"]:
         monkeypatch.delenv(key)
 
 

@@ -28,8 +28,13 @@ def nsres(command: str, *args: str) -> list[str]:
 
 
 def env_without_nsres() -> dict[str, str]:
-    """This environment minus NSRES_* variables, so a developer's settings do not leak in."""
-    return {k: v for k, v in os.environ.items() if not k.startswith("NSRES_")}
+    """This environment minus NSRES_* variables, so a developer's settings do not leak in,
+    but for the test session's noise table folder (tests/conftest.py sets it)."""
+    return {
+        k: v
+        for k, v in os.environ.items()
+        if not k.startswith("NSRES_") or k == "NSRES_NOISE_CACHE"
+    }
 
 
 class ProcessGroup:
