@@ -10,6 +10,7 @@
 #   cp docs/results/thesis-test/stage2.sh /var/tmp/nsres-thesis-test/
 #   cp -r docs/results/thesis-test/runs/thesis-frostbite-lid-k10-s[0-4] /var/tmp/nsres-thesis-test/runs/
 #   cd /var/tmp/nsres-thesis-test && nohup nice -n 10 bash stage2.sh >> run.log 2>&1 &
+# (resume.sh, beside this file, does all of these that are not done yet.)
 # Resumable like run.sh: finished runs are skipped, an interrupted one resumes from its
 # checkpoint.
 set -euo pipefail
