@@ -83,3 +83,16 @@ def test_the_thesis_tests_verdict_so_far_is_what_its_analysis_gives() -> None:
         else:
             assert f"({breakouts}/{runs} breakouts" in opening, game
             assert f"p = {float(p):.2g}" in opening, game
+
+
+@pytest.mark.process
+def test_the_thesis_tests_quoted_analysis_is_what_analyse_py_prints_now() -> None:
+    """results.md quotes ``analyse.py table`` of the committed runs whole, so a run that lands
+    (a KNN seed of stage 2) fails this until its rows, its arm and its lines are quoted."""
+    out = script(THESIS / "analyse.py", "table", THESIS / "runs")
+    page = (ROOT / "docs" / "results.md").read_text()
+    command = "`python docs/results/thesis-test/analyse.py table docs/results/thesis-test/runs`:"
+    assert page.count(command) == 1
+    quoted = page[page.index(command) + len(command) :].lstrip("\n")
+    block = out.strip("\n")
+    assert quoted.startswith(block + "\n"), (block, quoted[: len(block) + 200])
