@@ -76,6 +76,8 @@ def cache_folder(value: str | None = None) -> Path | None:
 
 def noise_table(seed: int, size: int, cache: Path | None) -> NoiseTable:
     """The table of (seed, size), mapped from its file in ``cache`` (None: drawn in memory)."""
+    if size < 1:
+        raise ValueError(f"noise table size must be >= 1, got {size}")
     if cache is None:
         return NoiseTable(seed, size)
     try:

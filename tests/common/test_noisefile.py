@@ -269,3 +269,11 @@ def test_values_of_another_shape_are_refused() -> None:
         NoiseTable(7, 10, np.zeros(10, dtype=np.float64))
     with pytest.raises(ValueError, match=r"\(11,\)"):
         NoiseTable(7, 11, np.zeros(10, dtype=np.float32))
+
+
+@pytest.mark.parametrize("cache", [None, "folder"])
+def test_an_empty_table_is_refused_and_writes_nothing(tmp_path: Path, cache: str | None) -> None:
+    folder = None if cache is None else tmp_path / cache
+    with pytest.raises(ValueError, match="noise table size must be >= 1, got 0"):
+        noise_table(3, 0, folder)
+    assert list(tmp_path.iterdir()) == []
