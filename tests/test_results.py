@@ -3,6 +3,7 @@ recomputed here from the runs' own ``metrics.csv``, ``config.toml`` and ``archiv
 
 from __future__ import annotations
 
+import csv
 import re
 import subprocess
 import sys
@@ -91,8 +92,26 @@ def test_the_thesis_tests_quoted_analysis_is_what_analyse_py_prints_now() -> Non
     (a KNN seed of stage 2) fails this until its rows, its arm and its lines are quoted."""
     out = script(THESIS / "analyse.py", "table", THESIS / "runs")
     page = (ROOT / "docs" / "results.md").read_text()
-    command = "`python docs/results/thesis-test/analyse.py table docs/results/thesis-test/runs`:"
-    assert page.count(command) == 1
-    quoted = page[page.index(command) + len(command) :].lstrip("\n")
+    command = "`python docs/results/thesis-test/analyse.py table docs/results/thesis-test/runs`"
+    assert command in page
+    assert page.count("| run | first breakout |") == 1  # one quote, not a stale one beside it
     block = out.strip("\n")
-    assert quoted.startswith(block + "\n"), (block, quoted[: len(block) + 200])
+    assert f"\n\n{block}\n" in page, block
+
+
+def test_knn_seed_0s_paragraph_is_what_its_metrics_give() -> None:
+    """The figures results.md gives for stage 2's first run, from its metrics.csv."""
+    path = THESIS / "runs" / "thesis-frostbite-knn-k10-s0" / "metrics.csv"
+    rows = list(csv.DictReader(path.open()))
+    scores = [float(r["eval_return"]) for r in rows]
+    walls = [float(r["wall_s"]) for r in rows]
+    said = (
+        f"Its evaluation score was {min(scores):.0f}–{max(scores):.0f} in all {len(rows)}"
+        f" generations (mean {sum(scores) / len(scores):.1f}, best {max(scores):.0f} at"
+        f" generation {scores.index(max(scores))}), and single training episodes reached"
+        f" {max(float(r['return_max']) for r in rows):,.0f}."
+    )
+    assert said in RESULTS, said
+    steps = sum(int(r["timesteps"]) for r in rows) / 1e6
+    cost = f"{steps:.1f} million steps took {sum(walls):,.0f} s of generation time,"
+    assert f"{cost} {min(walls):.0f}–{max(walls):.0f} s a generation" in RESULTS
