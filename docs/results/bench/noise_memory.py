@@ -4,9 +4,10 @@
     python docs/results/bench/noise_memory.py on 16    # one file, mapped by all of them
 
 Starts ``nsres run --workers N`` of the quickstart preset with the frostbite presets' noise
-table (2**25 floats), samples every service's /proc/<pid>/smaps_rollup every 3 s from 60 s
-to 150 s, and prints the highest summed PSS of the master and workers (a page shared by n
-processes counts 1/n in each), with its anonymous and file parts, then each process's.
+table (2**25 floats) and 1,000 generations, so that it is still going when sampled: every
+service's /proc/<pid>/smaps_rollup every 3 s from 60 s to 150 s, when the run is stopped.
+Prints the highest summed PSS of the master and workers (a page shared by n processes
+counts 1/n in each), with its anonymous and file parts, then each process's.
 Memory only: the run's speed does not matter, so it may run beside other work.
 """
 
@@ -55,7 +56,7 @@ def main(mode: str, workers: int) -> None:
     run_id = f"noise-memory-{mode}"
     env = dict(os.environ, NSRES_NOISE_CACHE="off" if mode == "off" else f"{out}/cache")
     argv = ["nsres", "run", "--preset", "quickstart", "--run-id", run_id, "--out-dir", out,
-            "--workers", str(workers), "--set", "run.generations=2",
+            "--workers", str(workers), "--set", "run.generations=1000",
             "--set", "strategy.noise_table_size=33554432"]  # fmt: skip
     run = subprocess.Popen(argv, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     best: tuple[dict[str, int], list[tuple[str, dict[str, int]]]] | None = None
