@@ -29,6 +29,7 @@ pytest.register_assert_rewrite("tests.support")
 
 from common.config import Config, load_config  # noqa: E402
 from common.episodes.setup import reference_batch  # noqa: E402
+from common.storage.noisefile import CACHE_ENV  # noqa: E402
 from common.version import git_commit  # noqa: E402
 from tests.support.tiers import ProcessGuard, fixture_marks  # noqa: E402
 
@@ -40,7 +41,7 @@ GUARD = ProcessGuard()
 NOISE_CACHE = tempfile.mkdtemp(prefix="nsres-test-noise-")
 """The noise table files of this test process and the services it starts (set before any
 test, so nothing goes into the user's ~/.cache/nsres); removed at the end."""
-os.environ["NSRES_NOISE_CACHE"] = NOISE_CACHE
+os.environ[CACHE_ENV] = NOISE_CACHE
 
 
 def pytest_configure(config: pytest.Config) -> None:

@@ -8,9 +8,10 @@ temporary name, then renamed, while it holds the folder's lock, so the others wa
 instead of drawing it too). Every process then maps that file, and the kernel keeps one copy
 in its page cache.
 
-A file is used only if it holds exactly the seed's table: its size, and every value compared
-with a fresh draw, ``CHUNK`` values at a time (the same numpy draws as ``noise_values``, in
-pieces: about 0.5 s for 2**25, and a few MB of memory). Otherwise it is drawn and written
+A file found in the folder (not the one a process has just written) is used only if it holds
+exactly the seed's table: its size, and every value compared with a fresh draw, ``CHUNK``
+values at a time (the same numpy draws as ``noise_values``, in pieces: about 0.5 s for
+2**25, and a few MB of memory). Otherwise it is drawn and written
 again, so a file cut short, spoiled on disk or written by other code changes no result.
 The folder keeps the tables used last, at most ``KEEP_FILES`` of them and ``KEEP_BYTES``
 besides the newest. Whatever goes wrong with the folder (unwritable, full, gone), the table
@@ -109,7 +110,7 @@ def _shared(seed: int, size: int, cache: Path) -> tuple[np.ndarray, bool]:
                                 " shared", path, _why(err))  # fmt: skip
                     return noise_values(seed, size), False
                 _evict(cache, path)
-                values = _mapped(path, seed, size, say=True)
+                values = _map(path, size)  # drawn just now: no second draw to check it
     if values is None:
         raise OSError(errno.EIO, f"{path} does not hold the table just written to it")
     with contextlib.suppress(OSError):
@@ -122,9 +123,9 @@ def _path(cache: Path, seed: int, size: int) -> Path:
     return cache / f"noise-{seed}-{size}.f32"
 
 
-def _mapped(path: Path, seed: int, size: int, say: bool = False) -> np.ndarray | None:
-    """path's values mapped read-only, if it is the table of (seed, size); else None (and,
-    with say, a warning when the file is there but wrong)."""
+def _map(path: Path, size: int, say: bool = False) -> np.ndarray | None:
+    """path's values mapped read-only, if it holds size float32; else None (and, with say, a
+    warning when the file is there but of another size)."""
     try:
         fd = os.open(path, os.O_RDONLY)
     except FileNotFoundError:
@@ -136,9 +137,17 @@ def _mapped(path: Path, seed: int, size: int, say: bool = False) -> np.ndarray |
                 log.warning("noise table: %s has %d bytes, not %d; writing it again", path,
                             found, 4 * size)  # fmt: skip
             return None
-        values = np.frombuffer(mmap.mmap(fd, 4 * size, prot=mmap.PROT_READ), dtype=np.float32)
+        return np.frombuffer(mmap.mmap(fd, 4 * size, prot=mmap.PROT_READ), dtype=np.float32)
     finally:
         os.close(fd)
+
+
+def _mapped(path: Path, seed: int, size: int, say: bool = False) -> np.ndarray | None:
+    """path's values mapped read-only, if it is the table of (seed, size), every value
+    compared with a fresh draw; else None (and, with say, a warning when it is wrong)."""
+    values = _map(path, size, say)
+    if values is None:
+        return None
     start = 0
     for chunk in drawn(seed, size):
         stop = start + chunk.size

@@ -19,6 +19,7 @@ import zenoh
 
 from common import wire
 from common.config import Config
+from common.storage.noisefile import CACHE_ENV
 from tests.support.budgets import tiny_config
 from tests.support.bus import linked_sessions, loopback_router
 from tests.support.cluster import Cluster, Reference, reference_run
@@ -49,7 +50,7 @@ def run(request: pytest.FixtureRequest) -> str:
 def no_nsres_environment(monkeypatch: pytest.MonkeyPatch) -> None:
     """A developer's NSRES_* variables (NSRES_CONNECT above all) must not reach the parser
     (the test session's noise table folder stays: tests/conftest.py)."""
-    for key in [k for k in os.environ if k.startswith("NSRES_") and k != "NSRES_NOISE_CACHE"]:
+    for key in [k for k in os.environ if k.startswith("NSRES_") and k != CACHE_ENV]:
         monkeypatch.delenv(key)
 
 

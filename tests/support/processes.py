@@ -15,6 +15,7 @@ import subprocess
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 
+from common.storage.noisefile import CACHE_ENV
 from services.processes import cli_argv, spawn, stop
 from tests.support.waiting import wait_for
 
@@ -30,11 +31,7 @@ def nsres(command: str, *args: str) -> list[str]:
 def env_without_nsres() -> dict[str, str]:
     """This environment minus NSRES_* variables, so a developer's settings do not leak in,
     but for the test session's noise table folder (tests/conftest.py sets it)."""
-    return {
-        k: v
-        for k, v in os.environ.items()
-        if not k.startswith("NSRES_") or k == "NSRES_NOISE_CACHE"
-    }
+    return {k: v for k, v in os.environ.items() if not k.startswith("NSRES_") or k == CACHE_ENV}
 
 
 class ProcessGroup:
