@@ -36,8 +36,10 @@ if pgrep -f "bash stage2.sh" > /dev/null; then
   echo "resume.sh: stage2.sh is running already; its log is $base/run.log"
 else
   cp "$here/stage2.sh" "$base/stage2.sh"
-  (cd "$base" && PATH="$base/venv/bin:$PATH" setsid nohup nice -n 10 bash stage2.sh \
-    >> run.log 2>&1 < /dev/null &)
+  # exec: no shell is left between this script and the sweep holding the caller's stdout, so
+  # `bash resume.sh | tail` returns at once instead of when the sweep ends.
+  (cd "$base" && PATH="$base/venv/bin:$PATH" exec setsid nohup nice -n 10 bash stage2.sh \
+    >> run.log 2>&1 < /dev/null) &
   echo "resume.sh: stage2.sh started; its log is $base/run.log"
 fi
 for run in "$base"/runs/thesis-frostbite-knn-*/ "$base"/runs/thesis-frostbite-lid-*/; do
