@@ -99,10 +99,18 @@ def test_the_thesis_tests_quoted_analysis_is_what_analyse_py_prints_now() -> Non
     assert f"\n\n{block}\n" in page, block
 
 
-def test_knn_seed_0s_paragraph_is_what_its_metrics_give() -> None:
-    """The figures results.md gives for stage 2's first run, from its metrics.csv."""
-    path = THESIS / "runs" / "thesis-frostbite-knn-k10-s0" / "metrics.csv"
-    rows = list(csv.DictReader(path.open()))
+STAGE_2 = sorted((THESIS / "runs").glob("thesis-frostbite-knn-k10-s*"), key=lambda d: d.name)
+
+
+@pytest.mark.parametrize("run", STAGE_2, ids=[d.name for d in STAGE_2])
+def test_each_stage_2_runs_paragraph_is_what_its_metrics_give(run: Path) -> None:
+    """Each KNN run of stage 2 that has landed has its own paragraph in results.md, whose
+    figures are its metrics.csv's: a run committed without one fails here."""
+    seed = run.name.rsplit("-s", 1)[1]
+    head = f"**KNN seed {seed}**"
+    assert head in RESULTS, head
+    paragraph = RESULTS[RESULTS.index(head) :].split(" **KNN seed ")[0].split(" Next: ")[0]
+    rows = list(csv.DictReader((run / "metrics.csv").open()))
     scores = [float(r["eval_return"]) for r in rows]
     walls = [float(r["wall_s"]) for r in rows]
     said = (
@@ -111,7 +119,9 @@ def test_knn_seed_0s_paragraph_is_what_its_metrics_give() -> None:
         f" generation {scores.index(max(scores))}), and single training episodes reached"
         f" {max(float(r['return_max']) for r in rows):,.0f}."
     )
-    assert said in RESULTS, said
+    assert said in paragraph, said
     steps = sum(int(r["timesteps"]) for r in rows) / 1e6
     cost = f"{steps:.1f} million steps took {sum(walls):,.0f} s of generation time,"
-    assert f"{cost} {min(walls):.0f}–{max(walls):.0f} s a generation" in RESULTS
+    assert f"{cost} {min(walls):.0f}–{max(walls):.0f} s a generation" in paragraph
+    broke = max(scores) >= 1000
+    assert ("no breakout" in paragraph) is not broke, paragraph
