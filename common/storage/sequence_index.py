@@ -161,7 +161,7 @@ class SequenceIndex:
         coarse = -(-seq.shape[0] // self.coarse_block)
         mids = coarse * (self.coarse_block // self.mid_block)
         sums = _padded_block_sums(seq[:, self._columns], self.mid_block, mids)
-        rows = sums.reshape(coarse, -1)
+        rows = sums.reshape(coarse, mids // coarse * sums.shape[1])  # no -1: 0 columns
         return rows.astype(_float_type(rows.shape[1])), np.einsum("ij,ij->i", rows, rows)
 
     def split(self, seq: np.ndarray, blocks: int) -> tuple[np.ndarray, np.ndarray]:
@@ -402,7 +402,7 @@ class _Search:
         index = self.index
         scale, blocks = index.coarse_block, self.block_starts.size
         other = index._coarse[entries] - self.own_coarse
-        other = other.reshape(len(entries), blocks, -1)
+        other = other.reshape(len(entries), blocks, other.shape[1] // blocks)
         longest = self.longest[entries]
         past = np.maximum(self.block_ends - np.maximum(self.block_starts, longest[:, None]), 0)
         per_block = (scale // index.mid_block) * self.mid_terms(entries)
@@ -453,10 +453,11 @@ class _Search:
             return self.mid_rows
         index = self.index
         sums = self.block_sums(index.mid_block)[:, index._columns]
-        rows = sums.reshape(self.block_starts.size, -1)
+        coarse, per_coarse = self.block_starts.size, sums.shape[0] // self.block_starts.size
+        rows = sums.reshape(coarse, per_coarse * sums.shape[1])  # no -1: there may be 0 columns
         self.mid_rows = rows.astype(_float_type(rows.shape[1]))
         self.mid_squares = np.einsum("ij,ij->i", rows, rows)
-        self.mid_block_sums = sums.reshape(self.block_starts.size, -1, sums.shape[1]).sum(1)
+        self.mid_block_sums = sums.reshape(coarse, per_coarse, sums.shape[1]).sum(1)
         return self.mid_rows
 
     def measure(self, j: int, tau: float, shares: np.ndarray) -> float | None:

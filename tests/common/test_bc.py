@@ -9,12 +9,14 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from common.algorithm.novelty import sequence_novelty
 from common.algorithm.tasks import Task
 from common.config import BCKind, load_config
 from common.episodes.bc import EnvBehaviour, FinalObservation, RamFinal, RamSequence, make_recorder
 from common.episodes.envs import AtariEnv, GymEnv
 from common.episodes.rollout import Evaluator
 from common.episodes.setup import initial_thetas
+from common.storage.archive import Archive
 from common.threads import one_torch_thread
 
 TASK = Task(0, 321, -1, 2024)
@@ -66,6 +68,20 @@ def test_ram_final_is_the_last_row_of_the_sequence(frostbite_runs) -> None:
     assert final.bc.shape == (128,) and final.bc.dtype == np.uint8
     np.testing.assert_array_equal(final.bc, sequence.bc[-1])
     assert (final.episode_return, final.length) == (sequence.episode_return, sequence.length)
+
+
+def test_ram_final_bcs_have_a_novelty(frostbite_runs) -> None:
+    """The archive scores ``ram-final`` BCs (one RAM state, no column that changes in
+    time) as the plain reference does; its fast index once failed on them."""
+    evaluator, theta, final = frostbite_runs["ram-final"]
+    bcs = [final.bc] + [evaluator.evaluate(theta, Task(i, 50 + i, 1, 7), SIGMA).bc for i in (1, 2)]
+    archive = Archive()
+    for i, bc in enumerate(bcs):
+        archive.add(i, bc)
+    got = archive.novelty(bcs, 2, None, [0, 1, 2])
+    want = sequence_novelty(bcs, bcs, 2, [0, 1, 2])
+    for a, b in zip(got, want, strict=True):
+        np.testing.assert_array_equal(a, b)
 
 
 def test_bc_is_a_copy_not_a_view_of_env_buffers(frostbite_runs) -> None:

@@ -239,6 +239,32 @@ def test_bytes_that_carry_little_get_coarse_blocks_and_answers_stay_exact() -> N
     assert_identical(sequence_novelty(queries, archive, 4), got)
 
 
+@pytest.mark.parametrize("form", ["final vector", "one row", "constant rows", "all changing"])
+def test_bcs_with_no_or_only_changing_columns_answer_like_the_plain_reference(form: str) -> None:
+    """``ram-final`` BCs (a (d,) vector) and sequences constant in time have no column that
+    changes, so no fine columns; two changing bytes wide, every column is a fine one."""
+    rng = np.random.default_rng(8)
+
+    def draw() -> np.ndarray:
+        if form == "final vector":
+            return rng.integers(0, 256, 128, dtype=np.uint8)
+        if form == "one row":
+            return rng.integers(0, 256, (1, 128), dtype=np.uint8)
+        if form == "constant rows":
+            return np.repeat(rng.integers(0, 256, (1, 16), dtype=np.uint8), 300, axis=0)
+        return rng.integers(0, 256, (int(rng.integers(100, 400)), 2), dtype=np.uint8)
+
+    archive, queries = [draw() for _ in range(20)], [draw() for _ in range(3)]
+    index = index_of(archive)
+    got = index.novelty(queries, 5)
+    assert index._columns.all() if form == "all changing" else not index._columns.any()
+    assert_identical(sequence_novelty(queries, archive, 5), got)
+    exclude = [2, -1, 19]
+    assert_identical(
+        sequence_novelty(queries, archive, 5, exclude), index.novelty(queries, 5, None, exclude)
+    )
+
+
 def test_long_rows_fall_back_to_exact_float64_products() -> None:
     rng = np.random.default_rng(5)
     archive = [rng.integers(0, 256, (3000, 128), dtype=np.uint8) for _ in range(4)]
