@@ -12,6 +12,7 @@ import dataclasses
 import enum
 import re
 import tomllib
+from collections.abc import Mapping
 from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any, get_type_hints
@@ -318,7 +319,12 @@ def _plain(value: Any) -> Any:
 
 
 def _set_dotted(data: dict[str, Any], dotted: str, value: Any) -> None:
-    """Set data['a']['b'] for 'a.b', naming the key if a section does not exist."""
+    """Set data['a']['b'] for 'a.b', naming the key if a section does not exist. A table
+    given for a section ({"strategy": {"sigma": 0.1}}) sets those of its fields only."""
+    if not isinstance(dotted, str):
+        raise ConfigError(
+            f"a config override's key must be a 'section.field' string, got {dotted!r}"
+        )
     *sections, leaf = dotted.split(".")
     node = data
     for section in sections:
@@ -327,6 +333,13 @@ def _set_dotted(data: dict[str, Any], dotted: str, value: Any) -> None:
         node = node[section]
     if leaf not in node:
         raise ConfigError(f"unknown config field {dotted!r}")
+    if isinstance(node[leaf], dict):
+        if not isinstance(value, Mapping):
+            example = f"{dotted}.{next(iter(node[leaf]))}"
+            raise ConfigError(f"{dotted!r} is a section: set its fields, e.g. {example!r}")
+        for key, item in value.items():
+            _set_dotted(data, f"{dotted}.{key}" if isinstance(key, str) else key, item)
+        return
     node[leaf] = value
 
 
@@ -388,9 +401,12 @@ def _scalar(kind: type, value: Any, name: str) -> Any:
             if out != out or out in (float("inf"), float("-inf")):
                 raise ValueError
             return out
-        return str(value)
+        if not isinstance(value, str):
+            raise TypeError
+        return value
     except (TypeError, ValueError):
-        raise ConfigError(f"{name} must be a finite {kind.__name__}, got {value!r}") from None
+        what = "a string" if kind is str else f"a finite {kind.__name__}"
+        raise ConfigError(f"{name} must be {what}, got {value!r}") from None
 
 
 def _validate(obj: Any, prefix: str) -> None:
@@ -444,12 +460,11 @@ def load_config(preset: str | None = None, overrides: dict[str, Any] | None = No
         except tomllib.TOMLDecodeError as err:
             raise ConfigError(f"preset {path}: {err}") from None
         loaded.pop(PROVENANCE, None)
-        for section, values in loaded.items():
-            if isinstance(values, dict):
-                for key, value in values.items():
-                    _set_dotted(data, f"{section}.{key}", value)
-            else:
+        try:
+            for section, values in loaded.items():
                 _set_dotted(data, section, values)
+        except ConfigError as err:
+            raise ConfigError(f"preset {path}: {err}") from None
         data["preset"] = loaded.get("preset") or path.stem  # a resolved config keeps its own
     for dotted, value in (overrides or {}).items():
         _set_dotted(data, dotted, value)

@@ -122,8 +122,39 @@ def test_broken_toml_raises_config_error(tmp_path: Path) -> None:
 def test_preset_with_an_unknown_field_raises(tmp_path: Path) -> None:
     bad = tmp_path / "typo.toml"
     bad.write_text("[strategy]\nsigmaa = 0.1\n")
-    with pytest.raises(ConfigError, match=r"strategy\.sigmaa"):
+    with pytest.raises(ConfigError, match=r"typo\.toml: unknown config field .strategy\.sigmaa"):
         load_config(str(bad))
+
+
+def test_a_table_for_a_section_sets_only_its_fields() -> None:
+    """{"strategy": {"population": 4}} changes the population and keeps the preset's
+    sigma and algorithm (it once replaced the section with the code's defaults)."""
+    preset = load_config("maze-es")
+    for nested in ({"strategy": {"population": 4}}, {"strategy": {"population": "4"}}):
+        config = load_config("maze-es", nested)
+        assert config.strategy.population == 4
+        assert config.strategy.sigma == preset.strategy.sigma != Config().strategy.sigma
+        assert config.strategy.algorithm == preset.strategy.algorithm == Algorithm.ES
+        assert config.strategy.noise_table_size == preset.strategy.noise_table_size
+    again = preset.replace(strategy={"population": 4}, **{"run.generations": 3})
+    assert (again.strategy.population, again.run.generations) == (4, 3)
+    assert again.strategy.sigma == preset.strategy.sigma
+
+
+@pytest.mark.parametrize(
+    ("overrides", "message"),
+    [
+        ({"strategy": 4}, "'strategy' is a section: set its fields, e.g. 'strategy."),
+        ({"strategy": {"populaton": 3}}, "unknown config field 'strategy.populaton'"),
+        ({5: 1}, "key must be a 'section.field' string, got 5"),
+        ({"env.id": 5}, "env.id must be a string, got 5"),
+        ({"novelty.bc_custom": None}, "novelty.bc_custom must be a string, got None"),
+    ],
+)
+def test_an_override_of_the_wrong_form_is_named(overrides: dict, message: str) -> None:
+    with pytest.raises(ConfigError) as err:
+        load_config("maze-es", overrides)
+    assert message in str(err.value)
 
 
 def test_overrides_apply_on_top_of_a_preset() -> None:
