@@ -66,15 +66,22 @@ def run_local(
     config: Config,
     on_generation: Callable[[State, dict], None] | None = None,
     archive: Archive | None = None,
+    start: State | None = None,
 ) -> State:
-    """Run the whole experiment in this process and return the final state."""
+    """Run the whole experiment in this process and return the final state; from start (a
+    checkpoint's state, with the archive it was taken with) when given, as a resumed master
+    does, else from a fresh initialised state."""
     env = env_from_config(config)
     ref = reference_batch(config, env)
     noise = NoiseTable(config.strategy.noise_seed, config.strategy.noise_table_size)
     evaluator = Evaluator(config, ref, noise)
     backend = LocalBackend(config, evaluator, archive)
-    state = initialise(config, backend, initial_thetas(config, evaluator.policy))
-    for _ in range(config.run.generations):
+    thetas = initial_thetas(config, evaluator.policy)
+    if thetas[0].size > noise.size:  # before any episode, not at the first generation's ask
+        raise ValueError(f"strategy.noise_table_size ({noise.size}) is smaller than θ"
+                         f" ({thetas[0].size} parameters)")  # fmt: skip
+    state = start or initialise(config, backend, thetas)
+    while state.generation < config.run.generations:
         state, metrics = run_generation(config, state, backend, noise)
         if on_generation is not None:
             on_generation(state, metrics)

@@ -2,8 +2,9 @@
 
     python examples/custom_env.py [GENERATIONS]
 
-The env is a corridor: the agent steers a point along [-10, 10] and the reward is the
-distance it ends from the start, so following the reward leads one way and novelty both.
+The env is a corridor: the agent steers a point along [-10, 10] and each step is rewarded
+with its distance from the start (/ 100), so the return is largest for an agent that runs
+to either end and stays there; following the reward leads one way, and novelty both.
 The BC is the final position; the run's metrics come back as rows.
 """
 
@@ -18,7 +19,7 @@ import nsres
 
 
 class Corridor(gym.Env):
-    """A point on [-10, 10] moved by up to 1 a step; reward: the distance from the start."""
+    """A point on [-10, 10] moved by up to 1 a step; each step's reward: |x| / 100."""
 
     observation_space = gym.spaces.Box(-1.0, 1.0, (1,), np.float32)
     action_space = gym.spaces.Box(-1.0, 1.0, (1,), np.float32)

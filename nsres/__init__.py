@@ -24,25 +24,36 @@ from __future__ import annotations
 
 import contextlib
 import math
+import os
+import re
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from common.algorithm.strategy import Parent, State
 from common.config import Config, ConfigError
 from common.config import load_config as _load_config
 from common.episodes.bc import BCRecorder, register_bc
+from common.playback import CheckpointPlayer as Player
+from common.storage.runfiles import FAULT_FIELDS, METRIC_FIELDS, RESUMABLE, RunFiles
 from common.version import describe
+
+if TYPE_CHECKING:
+    from common.storage.archive import Archive
 
 __all__ = [
     "BCRecorder",
     "Config",
     "ConfigError",
     "FinalBC",
+    "Parent",
+    "Player",
     "Result",
     "RunData",
+    "State",
     "describe",
     "load_config",
     "read_run",
@@ -55,11 +66,22 @@ Progress = bool | Callable[[dict[str, float]], None] | None
 
 
 def load_config(
-    preset: str | None = "quickstart", overrides: Mapping[str, Any] | None = None
+    preset: str | os.PathLike[str] | None = "quickstart",
+    overrides: Mapping[str, Any] | None = None,
 ) -> Config:
-    """A preset (a name in configs/, a TOML file, or None for the defaults) with dotted
-    overrides, e.g. ``{"run.generations": 5}``; ConfigError names a bad field."""
-    return _load_config(preset, dict(overrides or {}))
+    """A preset (a name in configs/, a TOML file, or None for the code's defaults, which
+    are the thesis' Table 1; with no argument, ``quickstart``) with overrides: dotted keys,
+    e.g. ``{"run.generations": 5}``, or a table for a section, ``{"strategy":
+    {"population": 8}}``, which sets only the fields it names. ConfigError names a bad
+    field."""
+    if preset is not None and not isinstance(preset, (str, os.PathLike)):
+        raise ConfigError(f"load_config: a preset is a name or a path, got {preset!r}")
+    if overrides is not None and not isinstance(overrides, Mapping):
+        raise ConfigError(
+            "load_config: overrides are a dict of 'section.field' keys, e.g."
+            f" {{'run.generations': 5}}; got {overrides!r}"
+        )
+    return _load_config(None if preset is None else os.fspath(preset), dict(overrides or {}))
 
 
 @dataclass(frozen=True)
@@ -68,13 +90,15 @@ class Result:
 
     config: Config
     metrics: list[dict[str, float]]
-    """One dict per generation, with the columns of metrics.csv."""
-    state: Any
-    """The final ``common.algorithm.strategy.State`` (parents, Adam moments, RNG)."""
+    """One dict per generation, with the columns of metrics.csv (a resumed run's earlier
+    generations included)."""
+    state: State
+    """The final state: every parent's θ (``state.parents[m].theta``), Adam moments and
+    BC, the RNG, the generation; ``Player`` plays a parent of a run folder's checkpoint."""
 
     def column(self, name: str) -> np.ndarray:
-        """One metrics column over the generations."""
-        return np.array([row[name] for row in self.metrics], dtype=np.float64)
+        """One metrics column over the generations (KeyError naming the columns if unknown)."""
+        return _column(self.metrics, name)
 
     def to_frame(self) -> Any:
         """The metrics as a pandas DataFrame (pandas is not a dependency of nsres)."""
@@ -82,46 +106,122 @@ class Result:
 
 
 def run_local(
-    config: Config, progress: Progress = None, out_dir: str | Path | None = None
+    config: Config,
+    progress: Progress = None,
+    out_dir: str | os.PathLike[str] | None = None,
+    resume: bool = False,
 ) -> Result:
     """Run the experiment in this process and return its metrics.
 
     ``progress``: True prints one line per generation, a callable gets each generation's
-    metrics. ``out_dir``: also write the run folder there (config.toml, metrics.csv, the
-    archive), as ``nsres run`` does, so ``nsres report`` and ``read_run`` can read it.
+    metrics. ``out_dir``: also write the run folder ``out_dir/<run.run_id>`` (config.toml,
+    metrics.csv, the archive and the latest and best checkpoints), as ``nsres run`` does, so
+    ``nsres report``, ``nsres replay``, ``read_run`` and ``Player`` can read it. ``resume``:
+    go on with the run in that folder from its latest checkpoint (one stopped by an error or
+    Ctrl-C), up to ``run.generations``; the config must be the one it started with but for
+    ``run.generations``. A resumed run gives the same metrics and θ as one never stopped.
     """
     from common.local import run_local as _run_local
-    from common.storage.archive import Archive
-    from common.storage.runfiles import RunFiles
-    from common.storage.runlock import run_lock
 
+    config = _checked(config, progress, out_dir, resume)
     metrics: list[dict[str, float]] = []
-    files = archive = None
     with contextlib.ExitStack() as held:
+        files, archive, start = None, None, None
         if out_dir is not None:
-            if not config.run.run_id:
-                raise ConfigError("run_local(out_dir=...) needs run.run_id: the folder's name")
-            config = config.replace(**{"run.out_dir": str(out_dir)})
-            files = RunFiles(Path(out_dir) / config.run.run_id)
-            held.enter_context(run_lock(files.root, config.run.run_id))  # as nsres run does
-            if files.holds_run():
-                raise ConfigError(f"{files.root} already holds a run; choose another run.run_id")
-            files.create(config)
-            archive = Archive(files.archive_dir)
-            held.callback(archive.close)
+            config, files, archive, start = _open_run_folder(config, Path(out_dir), resume, held)
+            metrics = [_row(row) for row in files.read_metrics()]
+        extra = {"run": config.run.run_id, "config": config.to_dict()}
 
-        def on_generation(_state: Any, row: dict[str, float]) -> None:
-            metrics.append(dict(row))
+        def on_generation(state: State, row: dict[str, float]) -> None:
+            row = dict.fromkeys(FAULT_FIELDS, 0) | row  # no faults in one process
+            row = {key: row[key] for key in METRIC_FIELDS if key in row} | row  # csv's order
+            metrics.append(row)
             if files is not None:
+                from common.storage.checkpoint import save_generation
+
                 files.append_metrics(row)
+                save_generation(files, state, row, extra)
             if callable(progress):
                 progress(dict(row))
             elif progress:
                 print(f"generation {int(row['generation'])}: eval {row['eval_return']:.4g}, "
                       f"best {row['best_eval_return']:.4g}", flush=True)  # fmt: skip
 
-        state = _run_local(config, on_generation, archive)
+        state = _run_local(config, on_generation, archive, start)
     return Result(config, metrics, state)
+
+
+def _checked(config: Any, progress: Any, out_dir: Any, resume: bool) -> Config:
+    """run_local's arguments, each checked up front; the config validated again (one built
+    with ``dataclasses.replace`` skipped the checks ``load_config`` makes)."""
+    if not isinstance(config, Config):
+        raise ConfigError(
+            f"run_local takes a Config (nsres.load_config(...)), got {type(config).__name__}"
+        )
+    if progress is not None and not isinstance(progress, bool) and not callable(progress):
+        raise ConfigError(f"run_local: progress is True, False or a callable, got {progress!r}")
+    if out_dir is not None and not isinstance(out_dir, (str, os.PathLike)):
+        raise ConfigError(f"run_local: out_dir is a folder path, got {out_dir!r}")
+    if resume and out_dir is None:
+        raise ConfigError("run_local(resume=True) needs out_dir: the folder the run is in")
+    return Config.from_dict(config.to_dict())
+
+
+def _open_run_folder(
+    config: Config, out_dir: Path, resume: bool, held: contextlib.ExitStack
+) -> tuple[Config, RunFiles, Archive, State | None]:
+    """The run folder, locked for this run as ``nsres run`` locks it, its archive and, when
+    resuming, the latest checkpoint's state (its metrics cut back to that generation)."""
+    from common.storage.archive import Archive
+    from common.storage.runlock import run_lock
+
+    if not config.run.run_id:
+        raise ConfigError("run_local(out_dir=...) needs run.run_id: the folder's name")
+    config = config.replace(**{"run.out_dir": str(out_dir)})
+    files = RunFiles(out_dir / config.run.run_id)
+    held.enter_context(run_lock(files.root, config.run.run_id))
+    start = _resumed(config, files) if resume else None
+    if not resume and files.holds_run():
+        raise ConfigError(
+            f"{files.root} already holds a run: choose another run.run_id, or go on with it"
+            " with run_local(..., resume=True)"
+        )
+    files.create(config, resume)
+    archive = Archive(files.archive_dir)
+    held.callback(archive.close)
+    return config, files, archive, start
+
+
+def _resumed(config: Config, files: RunFiles) -> State:
+    """The latest checkpoint's state, once its config is known to be this one."""
+    from common.analysis.sweeps import config_difference
+    from common.storage.checkpoint import CheckpointError, load_checkpoint
+
+    if not files.latest.exists():
+        raise ConfigError(f"resume: {files.root} has no checkpoint to go on from")
+    try:
+        state, extra = load_checkpoint(files.latest)
+    except CheckpointError as err:
+        raise ConfigError(f"resume: {err}") from None
+    started = Config.from_dict(extra["config"]) if "config" in extra else config
+    difference = config_difference(config, started, RESUMABLE, ("now", "at start"))
+    if difference is not None:
+        raise ConfigError(f"resume: not the config run {config.run.run_id!r} started with:"
+                          f" {difference}")  # fmt: skip
+    files.truncate_metrics(state.generation)
+    return state
+
+
+def _row(row: dict[str, str]) -> dict[str, float]:
+    """A metrics.csv row as numbers (NaN where a cell is empty)."""
+    return {key: float(value) if value != "" else math.nan for key, value in row.items()}
+
+
+def _column(rows: list[dict[str, float]], name: str) -> np.ndarray:
+    """One column of metrics rows, or KeyError naming the columns there are."""
+    if rows and name not in rows[0]:
+        raise KeyError(f"no metrics column {name!r}; the columns: {', '.join(rows[0])}")
+    return np.array([row.get(name, math.nan) for row in rows], dtype=np.float64)
 
 
 @dataclass(frozen=True)
@@ -134,8 +234,8 @@ class RunData:
     """One dict per generation, every cell a float (NaN where a cell was empty)."""
 
     def column(self, name: str) -> np.ndarray:
-        """One metrics column over the generations."""
-        return np.array([row.get(name, math.nan) for row in self.rows], dtype=np.float64)
+        """One metrics column over the generations (KeyError naming the columns if unknown)."""
+        return _column(self.rows, name)
 
     def to_frame(self) -> Any:
         """The metrics as a pandas DataFrame (pandas is not a dependency of nsres)."""
@@ -143,9 +243,13 @@ class RunData:
 
 
 def read_run(path: str | Path) -> RunData:
-    """The config and metrics of one run folder (FileNotFoundError if it is not one)."""
+    """The config and metrics of one run folder (``nsres run``'s or ``run_local``'s):
+    FileNotFoundError if it is not one, ValueError if its metrics.csv is not one nsres
+    wrote, ConfigError if its config.toml is bad."""
     from common.analysis.runs import load_run
 
+    if not isinstance(path, (str, os.PathLike)):
+        raise TypeError(f"read_run takes a run folder's path, got {path!r}")
     run = load_run(path)
     names = list(run.metrics)
     rows = [{n: float(run.metrics[n][i]) for n in names} for i in range(run.generations)]
@@ -153,15 +257,40 @@ def read_run(path: str | Path) -> RunData:
 
 
 def register_env(env_id: str, entry_point: str | Callable[..., Any], **kwargs: Any) -> str:
-    """Register a gymnasium env (``gymnasium.register``) so ``env.id = env_id`` plays it."""
+    """Register a gymnasium env (``gymnasium.register``) so ``env.id = env_id`` plays it.
+
+    ``entry_point`` is the env's class (or a function that makes it) or a ``"module:Name"``
+    string; ``kwargs`` are gymnasium's (``max_episode_steps=...``). An id that names an ALE
+    game (``Pong-v1``) is refused: ``env.id`` would play the game. Give it a namespace.
+    """
     import gymnasium as gym
 
+    from common.episodes.envs import atari_game
+
+    if not isinstance(env_id, str) or not re.fullmatch(r"([\w:-]+/)?[\w:.-]+?(-v\d+)?", env_id):
+        raise ConfigError(f"register_env: an env id is like 'my/Corridor-v0', got {env_id!r}")
+    if not callable(entry_point) and not (
+        isinstance(entry_point, str) and re.fullmatch(r"[\w.]+:[\w.]+", entry_point)
+    ):
+        raise ConfigError(
+            "register_env: entry_point is the env's class, a function that makes it, or"
+            f" 'module:Name'; got {entry_point!r:.60}"
+        )
+    if (game := atari_game(env_id)) is not None:
+        raise ConfigError(
+            f"register_env: {env_id!r} names the ALE game {game!r}, which env.id would play;"
+            f" register it under a namespace, e.g. 'my/{env_id}'"
+        )
     gym.register(env_id, entry_point=entry_point, **kwargs)
     return env_id
 
 
 class FinalBC:
-    """A BC recorder from a function of the env and the final observation (a 1-D array)."""
+    """A BC recorder from ``summary(env, obs)`` at the episode's end: ``env`` is nsres's
+    wrapper of your env (your env itself is ``env.unwrapped``), ``obs`` the last
+    observation as the policy saw it (float32, scaled onto [-1, 1] where the observation
+    space is bounded). The summary is the BC: a 1-D array of finite numbers, as wide in
+    every episode; it is kept as float32."""
 
     def __init__(self, summary: Callable[[Any, np.ndarray], np.ndarray]) -> None:
         self.summary = summary
@@ -180,7 +309,8 @@ class FinalBC:
         """The summary of the final observation, as a float32 vector."""
         if self.obs is None:
             raise ValueError("FinalBC.result() before reset()")
-        return np.asarray(self.summary(self.env, self.obs), dtype=np.float32).reshape(-1)
+        with np.errstate(over="ignore"):  # beyond float32: inf, which the BC check names
+            return np.asarray(self.summary(self.env, self.obs), dtype=np.float32).reshape(-1)
 
 
 def _frame(rows: list[dict[str, float]]) -> Any:

@@ -3,10 +3,15 @@ every Python block of docs/api.md and examples/custom_env.py, run as they are wr
 
 from __future__ import annotations
 
+import dataclasses
+import math
 import re
 import runpy
 from pathlib import Path
+from typing import Any
 
+import gymnasium as gym
+import numpy as np
 import pytest
 
 import nsres
@@ -50,6 +55,92 @@ def test_a_local_run_refuses_a_folder_a_live_run_holds(tmp_path: Path) -> None:
     assert len(nsres.run_local(config, out_dir=tmp_path).metrics) == 1  # free once it ends
 
 
+def test_a_stopped_local_run_resumes_to_the_same_metrics_and_theta(tmp_path: Path) -> None:
+    """Stopped by an error in its progress callback after 2 generations, then resumed to 4:
+    the same rows and final θ as a run of 4 never stopped; its best checkpoint plays."""
+    config = nsres.load_config("maze-nsr-es-lid", {"run.generations": 4, "run.run_id": "r"})
+    whole = nsres.run_local(config)
+
+    def stop_after_two(row: dict[str, float]) -> None:
+        if row["generation"] == 1:
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        nsres.run_local(config, progress=stop_after_two, out_dir=tmp_path)
+    folder = tmp_path / "r"
+    assert (folder / "checkpoints" / "latest.pt").exists()
+    assert (folder / "checkpoints" / "best.pt").exists()
+    with pytest.raises(nsres.ConfigError, match="resume=True"):
+        nsres.run_local(config, out_dir=tmp_path)
+    other = config.replace(**{"strategy.sigma": 0.5})
+    with pytest.raises(nsres.ConfigError, match=r"strategy\.sigma: 0\.5 now, 0\.25 at start"):
+        nsres.run_local(other, out_dir=tmp_path, resume=True)
+    resumed = nsres.run_local(config, out_dir=tmp_path, resume=True)
+    assert [r["generation"] for r in resumed.metrics] == [0, 1, 2, 3]
+    for name in set(whole.metrics[0]) - {"wall_s"}:
+        assert resumed.column(name).tolist() == whole.column(name).tolist(), name
+    for a, b in zip(resumed.state.parents, whole.state.parents, strict=True):
+        assert np.array_equal(a.theta, b.theta)
+    run = nsres.read_run(folder)
+    assert run.column("eval_return").tolist() == whole.column("eval_return").tolist()
+    player = nsres.Player(folder)
+    best = int(np.argmax([p.eval_return for p in player.state.parents]))
+    assert player.parent == best
+    assert isinstance(player.play(seed=3).episode_return, float)
+
+
+def test_metrics_have_every_column_of_metrics_csv_and_a_typo_is_named() -> None:
+    from common.storage.runfiles import METRIC_FIELDS
+
+    result = nsres.run_local(nsres.load_config("maze-es", {"run.generations": 1}))
+    assert set(result.metrics[0]) == set(METRIC_FIELDS)
+    assert result.column("dropped_results").tolist() == [0.0]
+    with pytest.raises(KeyError, match="no metrics column 'eval_retrun'; the columns: gen"):
+        result.column("eval_retrun")
+
+
+@pytest.mark.parametrize(
+    ("call", "message"),
+    [
+        (lambda: nsres.run_local("maze-es"), "run_local takes a Config"),
+        (lambda: nsres.load_config("maze-es", "run.generations=2"), "overrides are a dict"),
+        (lambda: nsres.load_config(123), "a preset is a name or a path, got 123"),
+        (lambda: nsres.run_local(MAZE, progress=3), "progress is True, False or a callable"),
+        (lambda: nsres.run_local(MAZE, out_dir=5), "out_dir is a folder path, got 5"),
+        (lambda: nsres.run_local(MAZE, resume=True), r"resume=True\) needs out_dir"),
+        (
+            lambda: nsres.run_local(dataclasses.replace(MAZE, strategy=_bad_sigma())),
+            "strategy.sigma must be",
+        ),
+    ],
+)
+def test_bad_arguments_are_named_before_any_episode(call, message: str) -> None:
+    with pytest.raises(nsres.ConfigError, match=message):
+        call()
+
+
+def test_a_noise_table_smaller_than_theta_is_named_before_any_episode(monkeypatch) -> None:
+    from common.episodes import rollout
+
+    config = MAZE.replace(**{"strategy.noise_table_size": 1024, "policy.hidden": [64, 64]})
+    monkeypatch.setattr(rollout.Evaluator, "evaluate", lambda *a: pytest.fail("an episode"))
+    with pytest.raises(ValueError, match=r"noise_table_size \(1024\) is smaller than θ \(4802"):
+        nsres.run_local(config)
+
+
+MAZE = nsres.load_config("maze-es", {"run.generations": 1})
+
+
+def _bad_sigma() -> Any:
+    return dataclasses.replace(MAZE.strategy, sigma=-1.0)
+
+
+def test_a_preset_can_be_given_as_a_path() -> None:
+    from common.config import preset_path
+
+    assert nsres.load_config(preset_path("maze-es")) == nsres.load_config("maze-es")
+
+
 def test_an_unregistered_custom_bc_is_named() -> None:
     config = nsres.load_config("maze-es", {"novelty.bc_custom": "nobody-registered-this"})
     with pytest.raises(ValueError, match="'nobody-registered-this' is not registered"):
@@ -74,3 +165,119 @@ def test_the_example_runs(capsys) -> None:
     namespace = runpy.run_path(str(ROOT / "examples" / "custom_env.py"))
     rows = namespace["main"](2)
     assert len(rows) == 2 and rows[-1]["archive_size"] >= 2
+
+
+# --- your own env and BC: mistakes named where they are made ---------------------------------
+
+
+class Line(gym.Env):
+    """A 1-D walk whose every output a test can spoil: reset's, step's, the reward."""
+
+    observation_space = gym.spaces.Box(-1.0, 1.0, (1,), np.float32)
+    action_space = gym.spaces.Box(-1.0, 1.0, (1,), np.float32)
+    spoil = ""
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        self.x = 0.0
+        obs = np.array([0.0], np.float32)
+        return obs if self.spoil == "reset without info" else (obs, {})
+
+    def step(self, action):
+        self.x = float(np.clip(self.x + float(action[0]), -1.0, 1.0))
+        obs = np.array([self.x, 0.0] if self.spoil == "wide obs" else [self.x], np.float32)
+        obs = obs * np.nan if self.spoil == "nan obs" else obs
+        reward = {"nan reward": math.nan, "none reward": None}.get(self.spoil, self.x)
+        done = (obs, reward, False, False)
+        return done if self.spoil == "old step" else (*done, {})
+
+
+nsres.register_env("tests/Line-v0", Line, disable_env_checker=True)
+LINE = {"env.id": "tests/Line-v0", "env.timestep_limit": 5, "policy.hidden": [],
+        "strategy.population": 4, "strategy.noise_table_size": 10_000,
+        "run.generations": 1}  # fmt: skip
+
+
+@pytest.mark.parametrize(
+    ("spoil", "message"),
+    [
+        ("reset without info", r"reset\(\) must return \(observation, info\)"),
+        ("old step", r"step\(\) must return \(observation, reward, terminated, truncated"),
+        ("wide obs", r"an observation of shape \(2,\), where its observation_space says \(1,\)"),
+        ("nan obs", "an observation with NaN or inf"),
+        ("nan reward", "a reward of nan"),
+        ("none reward", "a reward that is not a number: None"),
+    ],
+)
+def test_an_env_that_breaks_gymnasiums_api_is_named(spoil: str, message: str, monkeypatch) -> None:
+    monkeypatch.setattr(Line, "spoil", spoil)
+    with pytest.raises(ValueError, match=f"env 'tests/Line-v0': {message}"):
+        nsres.run_local(nsres.load_config(None, LINE))
+
+
+def test_a_bc_recorder_reads_your_env_as_env_unwrapped() -> None:
+    nsres.register_bc("line-x", lambda: nsres.FinalBC(lambda env, obs: [env.unwrapped.x]))
+    config = nsres.load_config(None, LINE | {"novelty.bc_custom": "line-x"})
+    assert nsres.run_local(config).metrics[-1]["archive_size"] >= 1
+
+
+@pytest.mark.parametrize(
+    ("summary", "message"),
+    [
+        (lambda env, obs: [math.nan], "has NaN or inf"),
+        (lambda env, obs: [1e39], "has NaN or inf"),
+        (lambda env, obs: "x", "is not an array of numbers"),
+        (lambda env, obs: [], r"has shape \(0,\)"),
+        (
+            lambda env, obs: np.zeros(int(env.unwrapped.np_random.integers(1, 9))),
+            r"is \d wide, its first was \d",
+        ),
+    ],
+)
+def test_a_bad_bc_is_named_with_its_name(summary, message: str) -> None:
+    nsres.register_bc("bad", lambda: nsres.FinalBC(summary))
+    config = nsres.load_config(None, LINE | {"novelty.bc_custom": "bad", "run.generations": 3})
+    with pytest.raises(ValueError, match=f"novelty.bc_custom 'bad': result\\(\\) {message}"):
+        nsres.run_local(config)
+
+
+@pytest.mark.parametrize(
+    ("call", "message"),
+    [
+        (lambda: nsres.register_env("Tetris-v0", Line), "names the ALE game 'tetris'"),
+        (lambda: nsres.register_env("tests/L-v0", 42), "entry_point is the env's class"),
+        (lambda: nsres.register_env("tests/L-v0", "no path"), "entry_point is the env's class"),
+        (lambda: nsres.register_env(5, Line), "an env id is like 'my/Corridor-v0', got 5"),
+        (lambda: nsres.register_bc("x", 42), "factory is a callable"),
+        (lambda: nsres.register_bc(5, nsres.FinalBC), "a BC name is letters"),
+    ],
+)
+def test_a_bad_registration_is_named_when_it_is_made(call, message: str) -> None:
+    with pytest.raises(ValueError, match=message):
+        call()
+
+
+def test_a_recorder_without_its_methods_is_named() -> None:
+    nsres.register_bc("no-result", lambda: object())
+    config = nsres.load_config(None, LINE | {"novelty.bc_custom": "no-result"})
+    with pytest.raises(ValueError, match=r"'no-result': its recorder has no reset, step, result"):
+        nsres.run_local(config)
+
+
+@pytest.mark.parametrize(
+    ("metrics", "error", "message"),
+    [
+        (b"\xff\xfe\x00garbage", ValueError, "is not text: not a metrics.csv"),
+        (b"a,b\n1,2\n", ValueError, "has no generation column"),
+    ],
+)
+def test_read_run_names_a_metrics_csv_nsres_did_not_write(
+    tmp_path: Path, metrics: bytes, error: type, message: str
+) -> None:
+    config = nsres.load_config("maze-es", {"run.generations": 1, "run.run_id": "r"})
+    nsres.run_local(config, out_dir=tmp_path)
+    (tmp_path / "r" / "metrics.csv").write_bytes(metrics)
+    with pytest.raises(error, match=message):
+        nsres.read_run(tmp_path / "r")
+    with pytest.raises(TypeError, match="read_run takes a run folder's path, got 5"):
+        nsres.read_run(5)

@@ -58,7 +58,7 @@ class NoiseTable:
     def sample_index(self, rng: np.random.Generator, dim: int) -> int:
         """A uniformly random valid start index for a noise vector of length dim."""
         if dim > self.size:
-            raise ValueError(f"noise table ({self.size}) is smaller than θ ({dim})")
+            raise ValueError(f"strategy.noise_table_size ({self.size}) is smaller than θ ({dim})")
         return int(rng.integers(0, self.size - dim + 1))
 
     def weighted_sum(self, indices: np.ndarray, weights: np.ndarray, dim: int) -> np.ndarray:

@@ -95,11 +95,20 @@ def metric_value(cell: str) -> float:
 
 
 def load_run(path: str | Path) -> Run:
-    """Read config.toml and metrics.csv of one run folder (rows ordered by generation)."""
+    """Read config.toml and metrics.csv of one run folder (rows ordered by generation; the
+    columns of ``METRIC_FIELDS``). FileNotFoundError if it is not a run folder, ValueError
+    if its metrics.csv is not one nsres wrote, ConfigError if its config.toml is bad."""
     files = RunFiles(path)
     if not files.config_path.exists():
         raise FileNotFoundError(f"{path} is not a run folder (no config.toml)")
-    rows = sorted(files.read_metrics(), key=lambda r: metric_value(r["generation"]))
+    try:
+        raw = files.read_metrics()
+    except UnicodeDecodeError:
+        raise ValueError(f"{files.metrics_path} is not text: not a metrics.csv of nsres") from None
+    if raw and "generation" not in raw[0]:
+        raise ValueError(f"{files.metrics_path} has no generation column: not a metrics.csv"
+                         " of nsres")  # fmt: skip
+    rows = sorted(raw, key=lambda r: metric_value(r["generation"]))
     metrics = {c: np.array([metric_value(r.get(c, "")) for r in rows]) for c in METRIC_FIELDS}
     return Run(Path(path), files.load_config(), metrics)
 

@@ -21,6 +21,7 @@ import numpy as np
 
 from common.config import BCKind
 from common.episodes.envs import AtariEnv
+from common.limits import BC_DTYPES
 
 __all__ = [
     "BCRecorder",
@@ -174,9 +175,55 @@ _CUSTOM: dict[str, Callable[[], BCRecorder]] = {}
 
 def register_bc(name: str, factory: Callable[[], BCRecorder]) -> None:
     """Make ``novelty.bc_custom = name`` build its recorder with ``factory()``."""
-    if not name or not name.replace("-", "").replace("_", "").isalnum():
+    if not isinstance(name, str) or not name.replace("-", "").replace("_", "").isalnum():
         raise ValueError(f"a BC name is letters, digits, - and _, got {name!r}")
+    if not callable(factory):
+        raise ValueError(
+            f"register_bc({name!r}, factory): factory is a callable that returns a new"
+            f" recorder, e.g. a class or a lambda; got {factory!r:.60}"
+        )
     _CUSTOM[name] = factory
+
+
+class _CheckedBC:
+    """A registered recorder whose every result is checked: a 1-D vector or a (T, d)
+    sequence of a BC dtype, finite, as wide as its first one; ValueError naming the BC."""
+
+    def __init__(self, name: str, recorder: BCRecorder) -> None:
+        missing = [m for m in ("reset", "step", "result") if not hasattr(recorder, m)]
+        if missing:
+            raise ValueError(
+                f"novelty.bc_custom {name!r}: its recorder has no {', '.join(missing)}()"
+                " (a BCRecorder has reset, step and result)"
+            )
+        self.name, self.recorder, self.width = name, recorder, -1
+
+    def reset(self, env: Any, obs: np.ndarray) -> None:
+        """The recorder's reset."""
+        self.recorder.reset(env, obs)
+
+    def step(self, env: Any, obs: np.ndarray) -> None:
+        """The recorder's step."""
+        self.recorder.step(env, obs)
+
+    def result(self) -> np.ndarray:
+        """The recorder's result, once it is known to be a BC."""
+        where = f"novelty.bc_custom {self.name!r}: result()"
+        try:
+            bc = np.asarray(self.recorder.result())
+        except (TypeError, ValueError) as err:
+            raise ValueError(f"{where} is not an array of numbers ({err})") from None
+        if bc.dtype.name not in BC_DTYPES:
+            allowed = ", ".join(sorted(BC_DTYPES))
+            raise ValueError(f"{where} has dtype {bc.dtype}; a BC is one of {allowed}")
+        if bc.ndim not in (1, 2) or bc.size == 0:
+            raise ValueError(f"{where} has shape {bc.shape}; a BC is (d,) or (T, d), not empty")
+        if bc.dtype != np.uint8 and not np.isfinite(bc).all():
+            raise ValueError(f"{where} has NaN or inf (a float32 BC holds up to 3.4e38)")
+        if self.width not in (-1, bc.shape[-1]):
+            raise ValueError(f"{where} is {bc.shape[-1]} wide, its first was {self.width}")
+        self.width = bc.shape[-1]
+        return bc
 
 
 def make_recorder(
@@ -188,7 +235,7 @@ def make_recorder(
         if custom not in _CUSTOM:
             known = ", ".join(sorted(_CUSTOM)) or "none"
             raise ValueError(f"novelty.bc_custom {custom!r} is not registered here ({known})")
-        return _CUSTOM[custom]()
+        return _CheckedBC(custom, _CUSTOM[custom]())
     if kind == BCKind.AUTO:
         kind = BCKind.RAM_SEQUENCE if isinstance(env, AtariEnv) else BCKind.FINAL_OBS
         kind = BCKind.ENV_BEHAVIOUR if _has_behaviour(env) else kind

@@ -11,8 +11,9 @@ ALE (which then reloads the ROM).
 
 from __future__ import annotations
 
+import math
 import re
-from typing import TYPE_CHECKING, Protocol
+from typing import TYPE_CHECKING, Any, Protocol
 
 import cv2
 import numpy as np
@@ -183,6 +184,7 @@ class GymEnv:
 
         import common.episodes.maze  # noqa: F401 - registers nsres/HardMaze-v0 before gym.make
 
+        self.env_id = env_id
         try:
             self.env = gym.make(env_id)
         except (gym.error.Error, ModuleNotFoundError) as err:  # or a "module:Id" with no module
@@ -207,25 +209,66 @@ class GymEnv:
         self.centre: np.ndarray | None = scaling[0]
         self.half_range: np.ndarray | None = scaling[1]
 
+    @property
+    def unwrapped(self) -> Any:
+        """The gymnasium env itself, under its wrappers (a BC recorder reads it)."""
+        return self.env.unwrapped
+
     def _observe(self, obs: object) -> np.ndarray:
-        """The observation as float32, scaled onto [-1, 1] where its bounds are finite."""
-        out = np.asarray(obs, dtype=np.float32)
+        """The observation as float32, scaled onto [-1, 1] where its bounds are finite;
+        ValueError naming the env if it is not of its space's shape or not finite."""
+        try:
+            out = np.asarray(obs, dtype=np.float32)
+        except (TypeError, ValueError):
+            raise ValueError(f"env {self.env_id!r}: an observation that is not an array of"
+                             f" numbers: {obs!r:.80}") from None  # fmt: skip
+        if out.shape != self.observation_shape:
+            raise ValueError(
+                f"env {self.env_id!r}: an observation of shape {out.shape}, where its"
+                f" observation_space says {self.observation_shape}"
+            )
+        if not np.isfinite(out).all():
+            raise ValueError(f"env {self.env_id!r}: an observation with NaN or inf: {out!r:.80}")
         if self.centre is None or self.half_range is None:
             return out
         return (out - self.centre) / self.half_range
 
     def reset(self, seed: int) -> np.ndarray:
         """Reset with the episode seed (gymnasium seeds its own RNG from it)."""
-        obs, _ = self.env.reset(seed=int(seed % 2**32))
+        reset = self.env.reset(seed=int(seed % 2**32))
+        if not (isinstance(reset, tuple) and len(reset) == 2):
+            raise ValueError(f"env {self.env_id!r}: reset() must return (observation, info),"
+                             f" as gymnasium's API says; it returned {reset!r:.80}")  # fmt: skip
         self.env.action_space.seed(int(seed % 2**32))
-        return self._observe(obs)
+        return self._observe(reset[0])
 
     def step(self, action: np.ndarray | int) -> tuple[np.ndarray, float, bool]:
         """One env step; terminated or truncated ends the episode."""
         if not self.discrete:
             action = self.low + (np.asarray(action) + 1.0) * 0.5 * (self.high - self.low)
-        obs, reward, terminated, truncated, _ = self.env.step(action)
-        return self._observe(obs), float(reward), bool(terminated or truncated)
+        step = self.env.step(action)
+        if not (isinstance(step, tuple) and len(step) == 5):
+            raise ValueError(
+                f"env {self.env_id!r}: step() must return (observation, reward, terminated,"
+                f" truncated, info), as gymnasium's API says; it returned {step!r:.80}"
+            )
+        obs, reward, terminated, truncated, _ = step
+        return self._observe(obs), self._reward(reward), bool(terminated or truncated)
+
+    def _reward(self, reward: Any) -> float:
+        """The step's reward as a float; ValueError naming the env if it is not a finite
+        number (a NaN would reach the ranks of eq. 3 as an error far from its cause)."""
+        try:
+            if reward is None or isinstance(reward, (str, bytes)):
+                raise TypeError
+            value = float(reward)
+        except (TypeError, ValueError):
+            raise ValueError(
+                f"env {self.env_id!r}: a reward that is not a number: {reward!r:.80}"
+            ) from None
+        if not math.isfinite(value):
+            raise ValueError(f"env {self.env_id!r}: a reward of {value}")
+        return value
 
 
 def observation_scaling(

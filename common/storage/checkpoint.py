@@ -21,12 +21,12 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from common.algorithm.strategy import Parent, State
-from common.storage.runfiles import replace_durably
+from common.storage.runfiles import RunFiles, replace_durably
 
 if TYPE_CHECKING:
     import torch
 
-__all__ = ["CheckpointError", "load_checkpoint", "save_checkpoint"]
+__all__ = ["CheckpointError", "load_checkpoint", "save_checkpoint", "save_generation"]
 
 FORMAT, VERSION = "nsres-checkpoint", 1
 
@@ -87,6 +87,19 @@ def save_checkpoint(path: str | Path, state: State, extra: dict[str, Any] | None
         with contextlib.suppress(OSError):
             tmp.unlink()
         raise CheckpointError(f"cannot write checkpoint {path}: {_write_failure(err)}") from None
+
+
+def save_generation(
+    files: RunFiles, state: State, metrics: dict[str, Any], extra: dict[str, Any]
+) -> None:
+    """A generation's checkpoints: ``latest.pt`` (state and extra) every generation, and
+    ``best.pt`` (with its parent and evaluation return) when this generation's evaluation
+    return is the best of the run so far, or no best was written yet."""
+    save_checkpoint(files.latest, state, extra)
+    if metrics["eval_return"] >= state.best_return or not files.best.exists():
+        best = {key: extra[key] for key in ("job_id",) if key in extra}
+        best |= {"parent": metrics["parent"], "eval_return": metrics["eval_return"]}
+        save_checkpoint(files.best, state, best)
 
 
 def _write_failure(err: BaseException) -> str:

@@ -21,7 +21,9 @@ from typing import Any
 from common.config import PROVENANCE, Config, ConfigError
 
 __all__ = [
+    "FAULT_FIELDS",
     "METRIC_FIELDS",
+    "RESUMABLE",
     "RunFiles",
     "free_path",
     "fsync_dir",
@@ -58,6 +60,12 @@ METRIC_FIELDS = [
 ]
 """CSV columns; every one but wall_s and the fault counters (dropped_results,
 reassigned_tasks, verify_mismatches) is deterministic for a given config and seed."""
+
+FAULT_FIELDS = ("dropped_results", "reassigned_tasks", "verify_mismatches")
+"""The fault counters: what the services dropped, reassigned or caught; 0 in one process."""
+
+RESUMABLE = ("preset", "run.generations", "run.out_dir")
+"""Fields a resumed run may change: its label, how long it runs and where its folder is."""
 
 
 def provenance() -> dict[str, dict[str, str]]:

@@ -16,8 +16,8 @@ from common.analysis.sweeps import config_difference
 from common.config import Config, ConfigError
 from common.protocols.chain import DIGEST_BYTES, Chain, Head
 from common.storage.archive_file import leading_bcs
-from common.storage.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
-from common.storage.runfiles import RunFiles
+from common.storage.checkpoint import CheckpointError, load_checkpoint, save_generation
+from common.storage.runfiles import RESUMABLE, RunFiles
 from services.master.settings import RunFailure
 
 __all__ = ["Resumed", "check_run_folder", "resumed_state", "save_checkpoints", "saving"]
@@ -121,10 +121,6 @@ def _load(files: RunFiles) -> tuple[State, dict[str, Any]]:
         raise ConfigError(f"--resume: {err}") from None
 
 
-RESUMABLE = ("preset", "run.generations", "run.out_dir")
-"""Fields a resumed run may change: its label, how long it runs and where its folder is."""
-
-
 def _check_resumed(config: Config, files: RunFiles, started: dict[str, Any] | None) -> None:
     """Refuse a config that is not the one in the checkpoint (older checkpoints: skip)."""
     if started is None:
@@ -173,12 +169,5 @@ def save_checkpoints(
     extra: dict[str, Any] = {"job_id": job_id, "run": config.run.run_id, "config": config.to_dict()}
     if chain is not None:
         extra[CHAIN_KEY] = {"size": chain.size, "head": chain.value.hex()}
-    save_checkpoint(files.latest, state, extra)
-    if metrics["eval_return"] >= state.best_return or not files.best.exists():
-        extra = {
-            "job_id": job_id,
-            "parent": metrics["parent"],
-            "eval_return": metrics["eval_return"],
-        }
-        save_checkpoint(files.best, state, extra)
+    save_generation(files, state, metrics, extra)
     return time.perf_counter() - start

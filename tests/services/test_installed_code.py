@@ -39,6 +39,8 @@ def test_a_built_package_records_its_commit_wherever_it_runs(tmp_path: Path) -> 
     (wheel,) = (tmp_path / "wheel").glob("nsres-*.whl")
     installed = tmp_path / "site"
     zipfile.ZipFile(wheel).extractall(installed)
+    assert (installed / "nsres" / "py.typed").is_file()  # PEP 561: the API's types reach mypy
+    assert (installed / "common" / "py.typed").is_file()
     elsewhere = tmp_path / "elsewhere"
     elsewhere.mkdir()
     code = f"import sys; sys.path.insert(0, {str(installed)!r}); import common.version as v; "
