@@ -39,7 +39,9 @@ from common.config import load_config as _load_config
 from common.episodes.bc import BCRecorder, register_bc
 from common.playback import CheckpointPlayer as Player
 from common.storage.runfiles import FAULT_FIELDS, METRIC_FIELDS, RESUMABLE, RunFiles
-from common.version import describe
+from common.version import describe, version
+
+__version__ = version()
 
 if TYPE_CHECKING:
     from common.storage.archive import Archive
@@ -57,6 +59,7 @@ __all__ = [
     "describe",
     "load_config",
     "read_run",
+    "read_runs",
     "register_bc",
     "register_env",
     "run_local",
@@ -242,6 +245,14 @@ class RunData:
         return _frame(self.rows)
 
 
+def read_runs(*paths: str | Path) -> list[RunData]:
+    """Every run under paths, each a run folder or a folder of run folders (as ``nsres
+    report`` takes them); FileNotFoundError naming a path that holds none."""
+    from common.analysis.runs import find_runs
+
+    return [_run_data(run) for run in find_runs(paths)]
+
+
 def read_run(path: str | Path) -> RunData:
     """The config and metrics of one run folder (``nsres run``'s or ``run_local``'s):
     FileNotFoundError if it is not one, ValueError if its metrics.csv is not one nsres
@@ -250,10 +261,14 @@ def read_run(path: str | Path) -> RunData:
 
     if not isinstance(path, (str, os.PathLike)):
         raise TypeError(f"read_run takes a run folder's path, got {path!r}")
-    run = load_run(path)
+    return _run_data(load_run(path))
+
+
+def _run_data(run: Any) -> RunData:
+    """A ``common.analysis.runs.Run`` as the API's RunData."""
     names = list(run.metrics)
     rows = [{n: float(run.metrics[n][i]) for n in names} for i in range(run.generations)]
-    return RunData(Path(path), run.config, rows)
+    return RunData(run.path, run.config, rows)
 
 
 def register_env(env_id: str, entry_point: str | Callable[..., Any], **kwargs: Any) -> str:

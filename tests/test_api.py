@@ -43,6 +43,19 @@ def test_a_local_run_writes_a_folder_that_reads_back_the_same(tmp_path: Path) ->
         nsres.load_config("maze-es", {"run.generations": 0})
 
 
+def test_read_runs_reads_a_folder_of_runs_and_names_an_empty_one(tmp_path: Path) -> None:
+    for seed in (0, 1):
+        overrides = {"run.generations": 1, "run.run_id": f"s{seed}", "run.seed": seed}
+        nsres.run_local(nsres.load_config("maze-es", overrides), out_dir=tmp_path / "runs")
+    runs = nsres.read_runs(tmp_path / "runs")
+    assert [r.config.run.seed for r in runs] == [0, 1]
+    assert runs[1].rows == nsres.read_run(tmp_path / "runs" / "s1").rows
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(FileNotFoundError, match="empty: not a run folder nor a folder of run"):
+        nsres.read_runs(tmp_path / "empty")
+    assert nsres.__version__ and nsres.__version__ in nsres.describe()
+
+
 def test_a_local_run_refuses_a_folder_a_live_run_holds(tmp_path: Path) -> None:
     from common.storage.runlock import run_lock
 
