@@ -28,6 +28,11 @@ __all__ = [
 ]
 
 
+MAX_SWEEP_VALUES = 10_000
+"""The most values a sweep's list may hold (each is a run): a typo such as 0-40000000 is
+named at once instead of planned for minutes in gigabytes of memory."""
+
+
 def parse_int_list(text: str, what: str) -> list[int]:
     """'0,1,2' or '0-4' (inclusive) as a list of distinct non-negative ints, in order."""
     values: list[int] = []
@@ -36,6 +41,11 @@ def parse_int_list(text: str, what: str) -> list[int]:
         if match is None:
             raise ValueError(f"{what}: expected integers like 0,1,2 or 0-4, got {text!r}")
         start, end = int(match[1]), int(match[2] or match[1])
+        if end < start:
+            raise ValueError(f"{what}: the range {part!r} runs backwards; write {end}-{start}")
+        if len(values) + end - start + 1 > MAX_SWEEP_VALUES:
+            raise ValueError(f"{what}: {text!r} holds more than {MAX_SWEEP_VALUES:,} values"
+                             " (each is a run)")  # fmt: skip
         values += range(start, end + 1)
     if not values:
         raise ValueError(f"{what}: no values in {text!r}")

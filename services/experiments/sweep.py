@@ -134,9 +134,19 @@ def configure(parser: argparse.ArgumentParser) -> None:
     )
 
 
+SWEPT = {"run.seed": "--seeds", "run.run_id": "--name", "run.out_dir": "--out-dir",
+         "novelty.k": "--k", "novelty.kind": "--novelty"}  # fmt: skip
+"""Fields the sweep sets for each run, and the option that sets them (not --set)."""
+
+
 def base_config(args: argparse.Namespace) -> Config:
-    """The preset with --set, --generations and --out-dir applied."""
+    """The preset with --set, --generations and --out-dir applied; a --set of a field the
+    sweep sets itself is refused (it would be overridden without a word)."""
     overrides: dict[str, object] = dict(parse_overrides(args.overrides))
+    for key, option in SWEPT.items():
+        given = {"novelty.k": args.k, "novelty.kind": args.novelty}.get(key, True)
+        if key in overrides and given:
+            raise ConfigError(f"--set {key}: the sweep sets it for each run; use {option}")
     if args.generations is not None:
         overrides["run.generations"] = args.generations
     overrides["run.out_dir"] = args.out_dir
@@ -261,7 +271,8 @@ def check_folder(config: Config) -> None:
     """Refuse a run folder that holds another experiment than the one asked for."""
     files = RunFiles(Path(config.run.out_dir) / config.run.run_id)
     if files.config_path.exists():
-        difference = config_difference(files.load_config(), config)
+        # Where the folder lives is not the experiment: swpA/, ./swpA or a moved folder.
+        difference = config_difference(files.load_config(), config, ("preset", "run.out_dir"))
         if difference is not None:
             raise ConfigError(
                 f"{files.root} holds another experiment ({difference}); use another --out-dir"

@@ -4,11 +4,14 @@ once (with a stand-in launch: K going, resumable, stopped as a whole)."""
 
 from __future__ import annotations
 
+import re
+
 import pytest
 
 from common.analysis.sweeps import parse_kinds, sweep_configs
 from common.bus import ZenohArgsError
 from common.config import ConfigError, NoveltyKind, load_config
+from common.storage.runfiles import RunFiles
 from services import cli
 from services.experiments import sweep
 from services.launcher import ExternalBus, RunPlan
@@ -103,6 +106,44 @@ def test_sweep_takes_the_presets_own_k_unless_told() -> None:
     assert base.novelty.k == 5 and sweep.sweep_ks(args, base) == [5]
     args = parser.parse_args(["sweep", "--preset", "maze-nsr-es-knn", "--k", "3,10"])
     assert sweep.sweep_ks(args, sweep.base_config(args)) == [3, 10]
+
+
+@pytest.mark.parametrize(
+    ("extra", "message"),
+    [
+        (["--seeds", "0-40000000"], "'0-40000000' holds more than 10,000 values"),
+        (["--seeds", "0-9999,10000"], "holds more than 10,000 values"),
+        (["--k", "4-1"], "the range '4-1' runs backwards; write 1-4"),
+        (["--set", "run.seed=3"], "--set run.seed: the sweep sets it for each run; use --seeds"),
+        (["--set", "run.run_id=x"], "--set run.run_id: the sweep sets it .*; use --name"),
+        (["--set", "run.out_dir=x"], "--set run.out_dir: .*; use --out-dir"),
+        (["--k", "3", "--set", "novelty.k=5"], "--set novelty.k: .*; use --k"),
+        (["--novelty", "knn", "--set", "novelty.kind=lid"], "--set novelty.kind: .*--novelty"),
+    ],
+)
+def test_a_sweep_option_that_cannot_be_meant_is_one_line_at_once(extra, message, capsys) -> None:
+    code = cli.main(["sweep", "--preset", "maze-es", "--out-dir", "/nonexistent/o", *extra])
+    err = capsys.readouterr().err
+    assert code == 2 and err.count("\n") == 1
+    assert re.search(message, err), err
+
+
+def test_a_sweep_resumes_whatever_its_out_dir_is_spelled(tmp_path, monkeypatch) -> None:
+    """swpA, swpA/, ./swpA, the absolute path and a moved folder are all the same sweep."""
+    monkeypatch.chdir(tmp_path)
+    args = sweep_args("--preset", "maze-es", "--seeds", "0", "--out-dir", "swpA")
+    (config,) = sweep.plan_sweep(args).configs
+    RunFiles(tmp_path / "swpA" / config.run.run_id).create(config)
+    for spelled in ("swpA/", "./swpA", str(tmp_path / "swpA")):
+        args = sweep_args("--preset", "maze-es", "--seeds", "0", "--out-dir", spelled)
+        assert len(sweep.plan_sweep(args).configs) == 1
+    (tmp_path / "swpA").rename(tmp_path / "moved")
+    args = sweep_args("--preset", "maze-es", "--seeds", "0", "--out-dir", "moved")
+    assert len(sweep.plan_sweep(args).configs) == 1
+    other = sweep_args("--preset", "maze-es", "--seeds", "0", "--out-dir", "moved",
+                       "--set", "strategy.sigma=0.5")  # fmt: skip
+    with pytest.raises(ConfigError, match=r"holds another experiment .strategy\.sigma"):
+        sweep.plan_sweep(other)
 
 
 # --- --parallel K, with a stand-in launch (no processes) ------------------------------
