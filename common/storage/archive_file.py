@@ -30,6 +30,7 @@ __all__ = [
     "ArchiveFileError",
     "Salvage",
     "checked_dtype",
+    "count_records",
     "decode_record",
     "encode_record",
     "is_torn_tail",
@@ -286,7 +287,7 @@ def _salvage_one(out: Salvage, blob: bytes, offset: int, end: int) -> bool:
     elif index < n:
         out.dropped.append(f"{where}: index {index} again, with another BC (the first is kept)")
     else:
-        count = _count_records(blob, offset)
+        count = count_records(blob, offset)
         out.dropped.append(
             f"bytes {offset}-{len(blob) - 1}: {count} records from index {index} on, which "
             f"follow the lost record {n} and cannot change their indices"
@@ -295,8 +296,8 @@ def _salvage_one(out: Salvage, blob: bytes, offset: int, end: int) -> bool:
     return True
 
 
-def _count_records(blob: bytes, offset: int) -> int:
-    """How many CRC-valid records start at or after offset."""
+def count_records(blob: bytes, offset: int = 0) -> int:
+    """How many CRC-valid records start at or after offset (0: not an archive file)."""
     count, at = 0, offset
     while True:
         end = record_at(blob, at)

@@ -21,7 +21,7 @@ import sys
 import time
 from pathlib import Path
 
-from common.storage.archive_file import Salvage, read_all, salvage, try_lock
+from common.storage.archive_file import Salvage, count_records, read_all, salvage, try_lock
 from common.storage.runfiles import free_path, fsync_dir, replace_durably
 
 PROG = "nsres archive-repair"
@@ -90,7 +90,7 @@ def checkpoint_note(path: Path, kept: int) -> str | None:
         return None
     return (
         f"warning: {latest} was taken with {state.archive_size} BCs in the archive and only"
-        f" {kept} are left, so the run cannot resume from it against this archive"
+        f" {kept} are in it, so the run cannot resume from it against this archive"
     )
 
 
@@ -110,10 +110,14 @@ def repair(path: Path, dry_run: bool) -> int:
         if not try_lock(fd, exclusive=True):
             raise RepairError(f"{path} is open in a running archive service; stop it first")
         blob = read_all(fd)
+        if blob and not count_records(blob):
+            raise RepairError(f"{path}: not one archive record in its {len(blob)} bytes, so it"
+                              " is not an nsres archive file; nothing was changed")  # fmt: skip
         result = salvage(blob)
         report(path, len(blob), result)
         if not result.dropped:
             print(f"{path} is intact: nothing to repair")
+            _note(path, len(result.records))
             return 0
         if dry_run:
             print("dry run: nothing was changed")
@@ -123,10 +127,15 @@ def repair(path: Path, dry_run: bool) -> int:
     finally:
         os.close(fd)
     print(f"wrote {path} with {len(result.records)} records; the damaged file is kept as {aside}")
-    note = checkpoint_note(path, len(result.records))
+    _note(path, len(result.records))
+    return 0
+
+
+def _note(path: Path, kept: int) -> None:
+    """Print the checkpoint's warning, if the archive holds fewer BCs than it needs."""
+    note = checkpoint_note(path, kept)
     if note:
         print(note)
-    return 0
 
 
 def run(args: argparse.Namespace) -> int:

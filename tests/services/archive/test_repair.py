@@ -108,4 +108,35 @@ def test_repair_warns_when_the_checkpoint_needs_lost_bcs(
     flip(run / "archive", starts[4] + 30)
     code, out, _ = repair(capsys, str(run))
     assert code == 0
-    assert "taken with 6 BCs in the archive and only 4 are left" in out
+    assert "taken with 6 BCs in the archive and only 4 are in it" in out
+
+
+@pytest.mark.parametrize("dry_run", [[], ["--dry-run"]])
+def test_repair_refuses_a_file_that_is_no_archive_and_changes_nothing(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], dry_run: list[str]
+) -> None:
+    notes = tmp_path / "notes.txt"
+    notes.write_text("lab notes\n")
+    code, out, err = repair(capsys, str(notes), *dry_run)
+    assert code == 2 and out == "" and err.count("\n") == 1
+    assert "not one archive record in its 10 bytes" in err
+    assert notes.read_text() == "lab notes\n" and sorted(tmp_path.iterdir()) == [notes]
+
+
+def test_an_empty_archive_that_the_checkpoint_needs_bcs_from_is_not_just_intact(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], cartpole_config
+) -> None:
+    import dataclasses
+
+    from common.algorithm.strategy import init
+    from common.storage.checkpoint import save_checkpoint
+
+    run = tmp_path / "run"
+    (run / "archive").mkdir(parents=True)
+    (run / "archive" / "archive.bin").write_bytes(b"")
+    state = init(cartpole_config(), [np.zeros(3, np.float32)] * 2, 3)
+    (run / "checkpoints").mkdir()
+    save_checkpoint(run / "checkpoints" / "latest.pt", dataclasses.replace(state, archive_size=4))
+    code, out, _ = repair(capsys, str(run))
+    assert code == 0 and "is intact: nothing to repair" in out
+    assert "taken with 4 BCs in the archive and only 0 are in it" in out
