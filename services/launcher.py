@@ -386,6 +386,10 @@ def _announce(plan: RunPlan, private: str) -> None:
             )
 
 
+CONFIG_ERROR = 2
+"""A service's exit code for a config it refuses (services.cli.main's for a ConfigError)."""
+
+
 def _supervise(plan: RunPlan, endpoint: str, resume: bool) -> int:
     """Start the services, supervise them until the master exits; return the run's code."""
     supervisor = Supervisor(plan.children(endpoint))
@@ -404,7 +408,10 @@ def _supervise(plan: RunPlan, endpoint: str, resume: bool) -> int:
         return 1
     finally:
         stop([master, *supervisor.procs()])
-    if code != 0:
+    if code == CONFIG_ERROR:  # it said why in one line; a resume would say it again
+        where = f"its log: {plan.files.logs / 'master.log'}" if plan.master_log else "above"
+        log.error("run %s: the master refused the config (%s)", run_id, where)
+    elif code != 0:
         log.error(
             "run %s: the master died (%s); the run ends with exit code %d",
             run_id,

@@ -312,13 +312,13 @@ def _start_state(
 def run_master(bus: MasterBus, settings: MasterSettings) -> State:
     """Serve the spec, then run every generation of Algorithm 1; returns the final state."""
     config = settings.config
+    env = env_from_config(config)
+    spec, policy = make_spec(config, env)  # a config no run can have fails before the folder
     files = RunFiles(Path(config.run.out_dir) / config.run.run_id)
     if (changed := files.create(config, settings.resume)) is not None:
         log.warning("run %s: %s; its generations from here on come from other code "
                     "(config.toml records it under [provenance] resumed_with)",
                     config.run.run_id, changed)  # fmt: skip
-    env = env_from_config(config)
-    spec, policy = make_spec(config, env)
     form = bc_form(config, env)
     noise = noise_table(config.strategy.noise_seed, config.strategy.noise_table_size,
                         settings.noise_cache)  # fmt: skip
