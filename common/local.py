@@ -15,7 +15,7 @@ from common.algorithm.strategy import State
 from common.algorithm.tasks import Phase, Task
 from common.config import Config
 from common.episodes.rollout import Evaluator, env_from_config
-from common.episodes.setup import initial_thetas, reference_batch
+from common.episodes.setup import check_theta_size, initial_thetas, reference_batch
 from common.storage.archive import Archive
 
 __all__ = ["LocalBackend", "run_local"]
@@ -77,9 +77,7 @@ def run_local(
     evaluator = Evaluator(config, ref, noise)
     backend = LocalBackend(config, evaluator, archive)
     thetas = initial_thetas(config, evaluator.policy)
-    if thetas[0].size > noise.size:  # before any episode, not at the first generation's ask
-        raise ValueError(f"strategy.noise_table_size ({noise.size}) is smaller than θ"
-                         f" ({thetas[0].size} parameters)")  # fmt: skip
+    check_theta_size(config, thetas[0].size)  # before any episode
     state = start or initialise(config, backend, thetas)
     while state.generation < config.run.generations:
         state, metrics = run_generation(config, state, backend, noise)

@@ -137,7 +137,9 @@ def test_a_noise_table_smaller_than_theta_is_named_before_any_episode(monkeypatc
 
     config = MAZE.replace(**{"strategy.noise_table_size": 1024, "policy.hidden": [64, 64]})
     monkeypatch.setattr(rollout.Evaluator, "evaluate", lambda *a: pytest.fail("an episode"))
-    with pytest.raises(ValueError, match=r"noise_table_size \(1024\) is smaller than θ \(4802"):
+    with pytest.raises(
+        ValueError, match=r"noise_table_size \(1,024\) is smaller than θ \(4,802 parameters"
+    ):
         nsres.run_local(config)
 
 

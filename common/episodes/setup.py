@@ -7,12 +7,13 @@ from __future__ import annotations
 
 import numpy as np
 
-from common.config import Config
+from common.config import Config, ConfigError
 from common.episodes.envs import AtariEnv, Env
 from common.episodes.policy import Policy
 from common.episodes.rollout import collect_reference_batch, env_from_config, policy_from_config
+from common.limits import MAX_THETA
 
-__all__ = ["initial_thetas", "num_params", "reference_batch"]
+__all__ = ["check_theta_size", "initial_thetas", "num_params", "reference_batch"]
 REF_BATCH_STREAM, THETA_STREAM = 1, 2
 
 
@@ -45,3 +46,17 @@ def num_params(config: Config) -> int:
     env = env_from_config(config)
     ref = np.zeros((1, *env.observation_shape), np.uint8) if isinstance(env, AtariEnv) else None
     return policy_from_config(config, env, ref).num_params
+
+
+def check_theta_size(config: Config, params: int) -> None:
+    """A ConfigError, before any episode or run folder, for a θ no run can have: longer than
+    the wire carries (``MAX_THETA``) or than the noise table its perturbations are cut from."""
+    hidden = f"policy.hidden = {list(config.policy.hidden)}"
+    if params > MAX_THETA:
+        raise ConfigError(f"the policy has {params:,} parameters ({hidden}); a run may have"
+                          f" at most {MAX_THETA:,}")  # fmt: skip
+    if params > config.strategy.noise_table_size:
+        raise ConfigError(
+            f"strategy.noise_table_size ({config.strategy.noise_table_size:,}) is smaller than"
+            f" θ ({params:,} parameters, {hidden})"
+        )

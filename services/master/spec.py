@@ -15,13 +15,12 @@ import time
 
 from common import wire
 from common.algorithm.tasks import Phase
-from common.config import Config, ConfigError
+from common.config import Config
 from common.episodes.bc import make_recorder
 from common.episodes.envs import Env
 from common.episodes.policy import Policy
 from common.episodes.rollout import env_from_config, policy_from_config
-from common.episodes.setup import reference_batch
-from common.limits import MAX_THETA
+from common.episodes.setup import check_theta_size, reference_batch
 
 __all__ = ["bc_form", "make_spec", "misfit", "result_bytes"]
 
@@ -31,7 +30,7 @@ def make_spec(config: Config, env: Env | None = None) -> tuple[wire.Spec, Policy
     env = env or env_from_config(config)
     ref = reference_batch(config, env)
     policy = policy_from_config(config, env, ref)
-    _check_size(config, policy.num_params)
+    check_theta_size(config, policy.num_params)
     spec = wire.Spec(
         run=config.run.run_id,
         config=config.to_dict(),
@@ -41,20 +40,6 @@ def make_spec(config: Config, env: Env | None = None) -> tuple[wire.Spec, Policy
         bc_form=bc_form(config, env).describe(),
     )
     return spec, policy
-
-
-def _check_size(config: Config, params: int) -> None:
-    """A ConfigError, before the run folder is made, for a θ no run can have: longer than
-    the wire carries (``MAX_THETA``) or than the noise table its perturbations are cut from."""
-    hidden = f"policy.hidden = {list(config.policy.hidden)}"
-    if params > MAX_THETA:
-        raise ConfigError(f"the policy has {params:,} parameters ({hidden}); a run may have"
-                          f" at most {MAX_THETA:,}")  # fmt: skip
-    if params > config.strategy.noise_table_size:
-        raise ConfigError(
-            f"strategy.noise_table_size ({config.strategy.noise_table_size:,}) is smaller than"
-            f" θ ({params:,} parameters, {hidden})"
-        )
 
 
 def bc_form(config: Config, env: Env) -> wire.BcForm:
