@@ -167,13 +167,19 @@ def python_blocks(path: Path) -> list[str]:
     return re.findall(r"```python\n(.*?)```", path.read_text(), flags=re.S)
 
 
-def test_every_python_block_of_the_api_page_runs(tmp_path: Path, monkeypatch, capsys) -> None:
+@pytest.mark.parametrize(
+    ("page", "count", "folders"),
+    [("docs/api.md", 3, {"api-demo", "api-more"}), ("README.md", 1, {"nb"})],
+)
+def test_every_python_block_of_the_api_page_and_readme_runs(
+    page: str, count: int, folders: set[str], tmp_path: Path, monkeypatch, capsys
+) -> None:
     monkeypatch.chdir(tmp_path)
-    blocks = python_blocks(ROOT / "docs" / "api.md")
-    assert len(blocks) >= 2
+    blocks = python_blocks(ROOT / page)
+    assert len(blocks) == count
     for block in blocks:
-        exec(compile(block, "docs/api.md", "exec"), {"__name__": "__docs__"})
-    assert (tmp_path / "runs" / "api-demo" / "metrics.csv").exists()
+        exec(compile(block, page, "exec"), {"__name__": "__docs__"})
+    assert {p.parent.name for p in (tmp_path / "runs").glob("*/metrics.csv")} == folders
 
 
 def test_the_example_runs(capsys) -> None:
