@@ -453,6 +453,8 @@ def launch(
     files = RunFiles(Path(config.run.out_dir) / config.run.run_id)
     with run_lock(files.root, config.run.run_id) as lock:
         check_run_folder(config, resume)
+        if resume:  # a damaged metrics.csv is named now, not by the master once all is up
+            files.read_metrics()
         files.create(config, resume)  # the master says when the code differs
         plan = RunPlan(config, files, workers, endpoints, log_format, log_level, tensorboard,
                        archives, bus=bus, resume_hint=resume_hint, progress=progress,

@@ -95,20 +95,18 @@ def metric_value(cell: str) -> float:
 
 
 def load_run(path: str | Path) -> Run:
-    """Read config.toml and metrics.csv of one run folder (rows ordered by generation; the
-    columns of ``METRIC_FIELDS``). FileNotFoundError if it is not a run folder, ValueError
-    if its metrics.csv is not one nsres wrote, ConfigError if its config.toml is bad."""
+    """Read config.toml and metrics.csv of one run folder (rows of generations 0, 1, …; the
+    columns of ``METRIC_FIELDS``). FileNotFoundError if it is not a run folder, ConfigError
+    (a ValueError) naming the file, and the line if there is one, if its metrics.csv or its
+    config.toml is not one nsres wrote (``RunFiles.read_metrics``, ``load_config``)."""
     files = RunFiles(path)
     if not files.config_path.exists():
         raise FileNotFoundError(f"{path} is not a run folder (no config.toml)")
-    try:
-        raw = files.read_metrics()
-    except UnicodeDecodeError:
-        raise ValueError(f"{files.metrics_path} is not text: not a metrics.csv of nsres") from None
-    if raw and "generation" not in raw[0]:
-        raise ValueError(f"{files.metrics_path} has no generation column: not a metrics.csv"
-                         " of nsres")  # fmt: skip
-    rows = sorted(raw, key=lambda r: metric_value(r["generation"]))
+    rows = files.read_metrics()
+    if rows and (first := int(rows[0]["generation"])) > 0:
+        missing = "0" if first == 1 else f"0–{first - 1}"
+        raise ValueError(f"{files.metrics_path}: its first row is generation {first}: the"
+                         f" rows of generation {missing} are missing")  # fmt: skip
     metrics = {c: np.array([metric_value(r.get(c, "")) for r in rows]) for c in METRIC_FIELDS}
     return Run(Path(path), files.load_config(), metrics)
 

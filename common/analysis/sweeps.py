@@ -14,7 +14,7 @@ import re
 from collections.abc import Sequence
 from pathlib import Path
 
-from common.analysis.runs import flat_config, metric_value
+from common.analysis.runs import flat_config
 from common.config import Config, NoveltyKind
 from common.storage.runfiles import RunFiles
 
@@ -89,9 +89,10 @@ class RunStatus(enum.StrEnum):
 
 
 def run_status(path: str | Path, generations: int) -> RunStatus:
-    """NEW, PARTIAL or DONE for the run folder at path with this generation budget."""
+    """NEW, PARTIAL or DONE for the run folder at path with this generation budget; a
+    damaged metrics.csv is a ConfigError naming its line (``RunFiles.read_metrics``)."""
     files = RunFiles(path)
-    rows = {int(metric_value(r["generation"])) for r in files.read_metrics()}
+    rows = {int(r["generation"]) for r in files.read_metrics()}  # checked integers
     if rows >= set(range(generations)) and files.latest.exists():
         return RunStatus.DONE
     return RunStatus.PARTIAL if files.latest.exists() else RunStatus.NEW

@@ -25,6 +25,7 @@ __all__ = [
     "METRIC_FIELDS",
     "RESUMABLE",
     "RunFiles",
+    "RunFolderError",
     "free_path",
     "fsync_dir",
     "make_dirs",
@@ -66,6 +67,11 @@ FAULT_FIELDS = ("dropped_results", "reassigned_tasks", "verify_mismatches")
 
 RESUMABLE = ("preset", "run.generations", "run.out_dir")
 """Fields a resumed run may change: its label, how long it runs and where its folder is."""
+
+
+class RunFolderError(ConfigError):
+    """A file of a run folder is not as nsres writes it (damaged, edited, or another
+    program's): the message names the file, and the line and column where there is one."""
 
 
 def provenance() -> dict[str, dict[str, str]]:
@@ -207,14 +213,19 @@ class RunFiles:
 
     def load_config(self) -> Config:
         """The resolved config written by create(); ConfigError naming the file if it is not
-        one (unreadable TOML, or another program's config.toml)."""
+        one (unreadable, not text, not TOML, empty, or another program's config.toml)."""
         import tomllib
 
         try:
-            data = tomllib.loads(self.config_path.read_text())
-            data.pop(PROVENANCE, None)
+            data = tomllib.loads(_read_text(self.config_path))
+        except tomllib.TOMLDecodeError as err:
+            raise RunFolderError(f"{self.config_path}: {err}") from None
+        data.pop(PROVENANCE, None)
+        if not data:  # create() writes every section: an empty config.toml is damage
+            raise RunFolderError(f"{self.config_path} is empty: not a config nsres wrote")
+        try:
             return Config.from_dict(data)
-        except (tomllib.TOMLDecodeError, ConfigError) as err:
+        except ConfigError as err:
             raise ConfigError(f"{self.config_path}: {err}") from None
 
     def append_metrics(self, row: dict[str, Any]) -> None:
@@ -256,17 +267,89 @@ class RunFiles:
     def read_metrics(self) -> list[dict[str, str]]:
         """Every row of the metrics CSV, as strings. Every written row ends its line, so a
         last line that does not was cut by a crash mid-write: it is left out, with a warning
-        (a resume rewrites the file without it)."""
+        (a resume rewrites the file without it). Any other damage is a RunFolderError naming
+        the line: a row of another width than the header, a cell that is not a number, a
+        generation that is not the one after the row before's (repeated, missing, garbled)."""
         if not self.metrics_path.exists():
             return []
-        with open(self.metrics_path, newline="") as f:
-            text = f.read()
+        text = _read_text(self.metrics_path)
         if text and not text.endswith("\n"):
             text, _, torn = text.rpartition("\n")
             log.warning("%s: its last line is cut short (%r), a crash mid-write: left out",
                         self.metrics_path, torn[:40])  # fmt: skip
             text = text + "\n" if text else ""
-        return list(csv.DictReader(io.StringIO(text, newline="")))
+        return _metrics_rows(self.metrics_path, text)
+
+
+def _read_text(path: Path) -> str:
+    """A run folder file's text; RunFolderError if it is not a readable text file (a folder,
+    no permission, binary). A missing file stays a FileNotFoundError."""
+    try:
+        with open(path, newline="") as f:
+            return f.read()
+    except FileNotFoundError:
+        raise
+    except OSError as err:
+        raise RunFolderError(f"{path}: cannot read it: {err.strerror or err}") from None
+    except UnicodeDecodeError:
+        raise RunFolderError(f"{path} is not text: not a {path.name} nsres wrote") from None
+
+
+def _metrics_rows(path: Path, text: str) -> list[dict[str, str]]:
+    """The rows of a metrics CSV's text, each checked (see ``RunFiles.read_metrics``)."""
+    reader = csv.reader(io.StringIO(text, newline=""))
+    header = next(reader, [])
+    if header and "generation" not in header:
+        raise RunFolderError(f"{path} has no generation column: not a metrics.csv of nsres")
+    at = header.index("generation") if header else 0
+    rows: list[dict[str, str]] = []
+    lines: dict[int, int] = {}  # generation: the line that holds it
+    for cells in reader:
+        if not cells:
+            continue  # a blank line holds no row
+        where = f"{path} line {reader.line_num}"
+        cell = cells[at] if at < len(cells) else ""
+        lines[_generation(where, cell, lines)] = reader.line_num
+        rows.append(_checked_cells(where, header, cells))
+    return rows
+
+
+def _checked_cells(where: str, header: list[str], cells: list[str]) -> dict[str, str]:
+    """One metrics row as {column: cell}; RunFolderError if it is not as wide as the header
+    or a cell is neither empty nor a number."""
+    if len(cells) != len(header):
+        raise RunFolderError(f"{where}: {len(cells)} cells where the header names"
+                             f" {len(header)} columns: not a row nsres wrote")  # fmt: skip
+    for column, cell in zip(header, cells, strict=True):
+        try:
+            float(cell or "nan")
+        except ValueError:
+            raise RunFolderError(f"{where}, column {column}: {cell[:40]!r} is not a"
+                                 " number") from None  # fmt: skip
+    return dict(zip(header, cells, strict=True))
+
+
+def _generation(where: str, cell: str, lines: dict[int, int]) -> int:
+    """A row's generation cell as a number; RunFolderError unless it is a non-negative
+    integer one more than the last of lines (the generations before it and their lines).
+    nsres appends the generations in order, and a resume truncates before it plays one
+    again: none is ever written twice, none skipped."""
+    if not (cell.isascii() and cell.isdigit()):
+        raise RunFolderError(f"{where}: generation {cell[:40]!r} is not a non-negative"
+                             " integer: not a row nsres wrote")  # fmt: skip
+    generation, last = int(cell), next(reversed(lines), None)
+    if generation in lines:
+        raise RunFolderError(f"{where}: generation {generation} again (line"
+                             f" {lines[generation]} holds it): a metrics.csv nsres wrote has"
+                             " one row per generation")  # fmt: skip
+    if last is not None and generation < last:
+        raise RunFolderError(f"{where}: generation {generation} after generation {last}:"
+                             " nsres writes the generations in order")  # fmt: skip
+    if last is not None and generation > last + 1:
+        gap = f"{last + 1}" if generation == last + 2 else f"{last + 1}–{generation - 1}"
+        raise RunFolderError(f"{where}: generation {generation} follows generation {last}:"
+                             f" the rows of generation {gap} are missing")  # fmt: skip
+    return generation
 
 
 def _cell(value: Any) -> Any:

@@ -115,3 +115,15 @@ def test_a_folder_without_metrics_rows_is_refused(tmp_path) -> None:
     fake_run(tmp_path, "Alien", "es", "lid", 0, [])
     with pytest.raises(ValueError, match="none of these runs has a metrics row yet"):
         groups_of(tmp_path)
+
+
+def test_rows_that_do_not_start_at_generation_0_are_refused(tmp_path) -> None:
+    """generations-to-threshold counts rows from generation 0: later rows alone would
+    give every run a head start."""
+    run = fake_run(tmp_path, "Alien", "es", "lid", 0, [1.0, 2.0, 3.0])
+    metrics = run / "metrics.csv"
+    header, _, _, *rest = metrics.read_text().splitlines(keepends=True)
+    metrics.write_text("".join([header, *rest]))
+    with pytest.raises(ValueError, match="its first row is generation 2: the rows of generation"
+                       " 0–1 are missing"):  # fmt: skip
+        analysis.load_run(run)

@@ -221,3 +221,21 @@ def test_an_interrupted_run_stops_the_others_and_starts_no_more(
     again = cli.main(["sweep", "--connect", ROUTER, "--out-dir", str(tmp_path), *SEEDS,
                       "--parallel", "3"])  # fmt: skip
     assert again == 0 and statuses(tmp_path) == ["ran"] * 5
+
+
+def test_a_damaged_metrics_csv_is_one_line_naming_it_and_starts_no_run(
+    tmp_path, monkeypatch, capsys
+) -> None:
+    launches = Launches()
+    monkeypatch.setattr("services.launcher.launch", launches)
+    folders(tmp_path, {0: [0, 1]})
+    metrics = tmp_path / "par-k10-s0" / "metrics.csv"
+    header, rest = metrics.read_text().split("\n", 1)
+    metrics.write_text(f"{header}\ngarbage,not,a,row\n{rest}")  # it crashed in int(NaN)
+    before = metrics.read_bytes()
+    code = cli.main(["sweep", "--connect", ROUTER, "--out-dir", str(tmp_path), *SEEDS])
+    err = capsys.readouterr().err
+    assert code == 2 and "Traceback" not in err, err
+    said = f"{metrics} line 2: generation 'garbage' is not a non-negative integer"
+    assert err.splitlines()[-1].startswith(f"nsres sweep: config error: {said}")
+    assert launches.calls == [] and metrics.read_bytes() == before

@@ -1,5 +1,7 @@
 """The experiment tools at their edges: the same exit code for the same mistake in every
-command, a quiet end on a closed pipe, and a warning when a group's runs stopped unevenly."""
+command, a quiet end on a closed pipe, and a warning when a group's runs stopped unevenly.
+Damaged run folders (a garbage or repeated row, a folder where a file belongs, an empty
+config.toml) are one line and exit code 2, never a traceback or a wrong number."""
 
 from __future__ import annotations
 
@@ -61,3 +63,64 @@ def test_a_closed_pipe_ends_the_report_quietly(tmp_path: Path) -> None:
                           text=True, timeout=120)  # fmt: skip
     assert done.stdout.startswith("group,") and "Traceback" not in done.stderr, done.stderr
     assert "BrokenPipe" not in done.stderr
+
+
+def tool(command: str, root: Path, *argv: str) -> int:
+    """Run report or plot (figures to root/plots) in this process; its exit code."""
+    out = ["--out", str(root / "plots")] if command == "plot" else []
+    try:
+        return cli.main([command, *argv, *out])
+    except SystemExit as stop:  # a bad option, refused by argparse
+        return int(stop.code or 0)
+
+
+def one_error(command: str, runs: Path, capsys: pytest.CaptureFixture[str]) -> str:
+    """The one error line of report or plot of runs, which must end with exit code 2."""
+    capsys.readouterr()
+    assert tool(command, runs, str(runs)) == EXIT_BAD_INPUT
+    err = capsys.readouterr().err
+    assert err.startswith(f"nsres {command}: ") and err.count("\n") == 1, err
+    return err
+
+
+def three_runs(root: Path) -> Path:
+    """Three repeats of one experiment, 10 rows each, under root/runs; their folder."""
+    for seed in range(3):
+        fake_run(root / "runs", f"s{seed}", seed, rows=10)
+    return root / "runs"
+
+
+@pytest.mark.parametrize("command", ["plot", "report"])
+def test_a_garbage_or_repeated_metrics_row_is_one_line_naming_its_line(
+    command: str, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    runs = three_runs(tmp_path)
+    metrics = runs / "s1" / "metrics.csv"
+    rows = metrics.read_text().splitlines(keepends=True)
+    metrics.write_text("".join([*rows[:4], "oops,not,a,row\r\n", *rows[4:]]))
+    err = one_error(command, runs, capsys)
+    assert f"{metrics} line 5: generation 'oops' is not a non-negative integer" in err
+    metrics.write_text("".join([*rows, rows[4]]))  # generation 3 again, after 9
+    err = one_error(command, runs, capsys)
+    assert f"{metrics} line 12: generation 3 again (line 5 holds it)" in err
+
+
+@pytest.mark.parametrize("command", ["plot", "report"])
+@pytest.mark.parametrize("name", ["metrics.csv", "config.toml"])
+def test_a_folder_where_a_run_file_belongs_is_one_line(
+    command: str, name: str, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    runs = three_runs(tmp_path)
+    (runs / "s2" / name).unlink()
+    (runs / "s2" / name).mkdir()
+    err = one_error(command, runs, capsys)
+    assert f"{runs / 's2' / name}: cannot read it: Is a directory" in err
+
+
+def test_an_empty_config_toml_is_one_line_not_the_default_config(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    runs = three_runs(tmp_path)
+    (runs / "s0" / "config.toml").write_text("")
+    err = one_error("report", runs, capsys)
+    assert f"{runs / 's0' / 'config.toml'} is empty: not a config nsres wrote" in err

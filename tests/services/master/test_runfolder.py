@@ -1,9 +1,12 @@
 """The archive chain's head in the master's checkpoints: written every generation, resumed
 as written, and, for a checkpoint an older nsres wrote without it, recomputed from the run
-folder's archive (a one-line error when that archive lacks BCs the checkpoint counts)."""
+folder's archive (a one-line error when that archive lacks BCs the checkpoint counts). A
+resume of a folder whose metrics.csv was damaged is one error naming the line, from the
+master and from ``nsres run`` (before it starts any service), and the file is left alone."""
 
 from __future__ import annotations
 
+import re
 from pathlib import Path
 
 import pytest
@@ -113,3 +116,33 @@ def test_a_generation_that_cannot_be_saved_ends_the_run_in_one_line_with_no_torn
     monkeypatch.undo()
     assert files.metrics_path.read_bytes() == before  # the half row was cut off again
     assert load_checkpoint(files.latest)[0].generation == state.generation
+
+
+def garble_metrics(files: RunFiles) -> bytes:
+    """Put a row that is no row nsres writes before metrics.csv's first; the new bytes."""
+    header, rest = files.metrics_path.read_text().split("\n", 1)
+    files.metrics_path.write_text(f"{header}\ngarbage,not,a,row\n{rest}")
+    return files.metrics_path.read_bytes()
+
+
+def test_a_resume_of_a_damaged_metrics_csv_names_its_line(tmp_path) -> None:
+    config, files, _, _ = run_folder(tmp_path)
+    before = garble_metrics(files)
+    said = f"{files.metrics_path} line 2: generation 'garbage' is not a non-negative integer"
+    with pytest.raises(ConfigError, match=re.escape(said)) as err:
+        resumed_state(config, files, resume=True)  # the master's; it crashed in int()
+    assert "\n" not in str(err.value)
+    assert files.metrics_path.read_bytes() == before
+
+
+def test_nsres_run_resume_names_a_damaged_metrics_csv_before_starting_services(
+    tmp_path, monkeypatch
+) -> None:
+    from services import launcher
+
+    config, files, _, _ = run_folder(tmp_path)
+    before = garble_metrics(files)
+    monkeypatch.setattr(launcher, "_bus_of", None)  # a service started would fail otherwise
+    with pytest.raises(ConfigError, match=re.escape(f"{files.metrics_path} line 2: generation")):
+        launcher.launch(config, 1, resume=True)
+    assert files.metrics_path.read_bytes() == before
