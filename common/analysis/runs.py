@@ -12,6 +12,7 @@ touches the bus. ``services/experiments/plot.py`` and ``report.py`` are the thin
 from __future__ import annotations
 
 import json
+import logging
 import math
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, replace
@@ -31,6 +32,7 @@ __all__ = [
     "Group",
     "GroupSummary",
     "Run",
+    "check_columns",
     "default_threshold",
     "find_runs",
     "first_reach",
@@ -63,6 +65,8 @@ ALGORITHM_ORDER = ("es", "ns-es", "nsr-es", "nsra-es")
 NOVELTY_ORDER = ("knn", "lid", "hybrid")
 NOVELTY_NAMES = {"knn": "KNN", "lid": "LID", "hybrid": "hybrid"}
 
+log = logging.getLogger("nsres.analysis")
+
 
 # --- runs and groups ------------------------------------------------------------------
 
@@ -74,6 +78,8 @@ class Run:
     path: Path
     config: Config
     metrics: dict[str, np.ndarray]
+    columns: tuple[str, ...] = tuple(METRIC_FIELDS)
+    """The columns its metrics.csv has (the others in ``metrics`` are all NaN)."""
 
     @property
     def run_id(self) -> str:
@@ -108,22 +114,35 @@ def load_run(path: str | Path) -> Run:
         raise ValueError(f"{files.metrics_path}: its first row is generation {first}: the"
                          f" rows of generation {missing} are missing")  # fmt: skip
     metrics = {c: np.array([metric_value(r.get(c, "")) for r in rows]) for c in METRIC_FIELDS}
-    return Run(Path(path), files.load_config(), metrics)
+    columns = tuple(rows[0]) if rows else ()
+    return Run(Path(path), files.load_config(), metrics, columns)
 
 
 def find_runs(paths: Iterable[str | Path]) -> list[Run]:
-    """Runs named by paths: each a run folder, or a folder whose subfolders are run folders."""
-    runs: list[Run] = []
+    """Runs named by paths: each a run folder, or a folder whose subfolders are run folders.
+    A run folder named twice (``runs runs/r1``) is read once, with a warning."""
+    folders: list[Path] = []
     for raw in paths:
         path = Path(raw)
         if (path / "config.toml").exists():
-            runs.append(load_run(path))
+            folders.append(path)
             continue
         children = sorted(p for p in path.glob("*/config.toml")) if path.is_dir() else []
         if not children:
             raise FileNotFoundError(f"{path}: not a run folder nor a folder of run folders")
-        runs += [load_run(c.parent) for c in children]
-    return runs
+        folders += [c.parent for c in children]
+    return [load_run(folder) for folder in _once_each(folders)]
+
+
+def _once_each(folders: list[Path]) -> list[Path]:
+    """folders without the repeats of one folder (by its resolved path), with a warning."""
+    seen: dict[Path, Path] = {}
+    for folder in folders:
+        first = seen.setdefault(folder.resolve(), folder)
+        if first is not folder:
+            spelt = "" if folder == first else f" (as {folder} too)"
+            log.warning("run folder %s is named twice%s: counted once", first, spelt)
+    return list(seen.values())
 
 
 def flat_config(data: dict[str, Any], prefix: str = "") -> dict[str, Any]:
@@ -257,11 +276,22 @@ def group_runs(runs: Sequence[Run]) -> list[Group]:
     return sorted(groups, key=order)
 
 
-def load_groups(paths: Iterable[str | Path]) -> list[Group]:
-    """``group_runs(find_runs(paths))``; ValueError if no run has a metrics row yet."""
+def check_columns(groups: Sequence[Group], columns: Sequence[str]) -> None:
+    """ValueError naming the first run whose metrics.csv lacks one of columns (its cells
+    would all read as missing)."""
+    for run in (r for g in groups for r in g.runs):
+        if missing := [c for c in columns if c not in run.columns]:
+            raise ValueError(f"{run.path / 'metrics.csv'} has no {missing[0]} column: not a"
+                             " metrics.csv nsres wrote, or a column was cut from it")  # fmt: skip
+
+
+def load_groups(paths: Iterable[str | Path], columns: Sequence[str] = ()) -> list[Group]:
+    """``group_runs(find_runs(paths))``; ValueError if no run has a metrics row yet, or a
+    run lacks one of columns (``check_columns``)."""
     groups = group_runs(find_runs(paths))
     if not groups:
         raise ValueError("none of these runs has a metrics row yet")
+    check_columns(groups, columns)
     return groups
 
 
@@ -323,10 +353,12 @@ def first_reach(scores: np.ndarray, threshold: float) -> int | None:
 
 
 def default_threshold(groups: Sequence[Group], column: str = "eval_return") -> float:
-    """The median over all runs of each run's maximum score: half the runs reach it."""
-    maxima = [float(np.nanmax(series(g, column)[i])) for g in groups for i in range(len(g.runs))]
+    """The median over all runs of each run's maximum score: half the runs reach it.
+    Runs without any score in column are left out; ValueError if no run has one."""
+    scores = [s[np.isfinite(s)] for g in groups for s in series(g, column)]
+    maxima = [float(s.max()) for s in scores if s.size]
     if not maxima:
-        raise ValueError("no runs with metrics")
+        raise ValueError(f"no run has a score in {column}: its cells are all empty")
     return float(np.median(maxima))
 
 

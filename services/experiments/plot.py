@@ -36,6 +36,8 @@ SCORE_LABELS = {
 }
 PANEL_WIDTH, PANEL_HEIGHT = 8.0, 4.2
 """Inches per score panel, its legend (on the right) included."""
+NEEDED = ("knn_mean", "lid_mean")
+"""Columns the novelty figure draws, besides the score column."""
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
@@ -178,7 +180,7 @@ def write_figure(fig: Figure, out: Path, name: str) -> list[Path]:
 def run(args: argparse.Namespace) -> int:
     """Draw the figures of the given runs into --out."""
     try:
-        groups = load_groups(args.runs)
+        groups = load_groups(args.runs, (args.column, *NEEDED))
     except (FileNotFoundError, ValueError) as err:
         print(f"nsres plot: {err}", file=sys.stderr)
         return 2

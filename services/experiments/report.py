@@ -28,6 +28,9 @@ from common.analysis.runs import (
     summary_table,
 )
 
+NEEDED = ("knn_mean", "lid_mean")
+"""Columns every row of the table reads, besides the score column."""
+
 
 def configure(parser: argparse.ArgumentParser) -> None:
     """Arguments of nsres report."""
@@ -82,8 +85,10 @@ def footer(column: str, threshold: float, given: bool) -> str:
 
 def run(args: argparse.Namespace) -> int:
     """Print the comparison table of the given runs."""
+    given = args.threshold is not None
     try:
-        groups = load_groups(args.runs)
+        groups = load_groups(args.runs, (args.column, *NEEDED))
+        threshold = args.threshold if given else default_threshold(groups, args.column)
     except (FileNotFoundError, ValueError) as err:
         print(f"nsres report: {err}", file=sys.stderr)
         return 2
@@ -93,8 +98,6 @@ def run(args: argparse.Namespace) -> int:
     if args.against and not stats.available():
         print("nsres report: --against needs SciPy: pip install 'nsres[stats]'", file=sys.stderr)
         return 2
-    given = args.threshold is not None
-    threshold = args.threshold if given else default_threshold(groups, args.column)
     summaries = [summarise(g, args.column, threshold) for g in groups]
     if args.against:
         try:

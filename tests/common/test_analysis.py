@@ -117,6 +117,18 @@ def test_a_folder_without_metrics_rows_is_refused(tmp_path) -> None:
         groups_of(tmp_path)
 
 
+def test_a_run_folder_named_twice_is_one_run_of_its_group(tmp_path, caplog) -> None:
+    first = fake_run(tmp_path, "Alien", "es", "lid", 0, [1.0, 2.0])
+    fake_run(tmp_path, "Alien", "es", "lid", 1, [3.0, 4.0])
+    again = tmp_path / ".." / tmp_path.name / first.name  # the same folder, spelt otherwise
+    runs = analysis.find_runs([tmp_path, first, again])
+    assert sorted(r.config.run.seed for r in runs) == [0, 1]
+    (group,) = analysis.group_runs(runs)
+    assert analysis.summarise(group, "eval_return", 3.0).mean_score == 2.5  # not 2.2
+    assert f"run folder {first} is named twice: counted once" in caplog.text
+    assert f"run folder {first} is named twice (as {again} too)" in caplog.text
+
+
 def test_rows_that_do_not_start_at_generation_0_are_refused(tmp_path) -> None:
     """generations-to-threshold counts rows from generation 0: later rows alone would
     give every run a head start."""
@@ -127,3 +139,22 @@ def test_rows_that_do_not_start_at_generation_0_are_refused(tmp_path) -> None:
     with pytest.raises(ValueError, match="its first row is generation 2: the rows of generation"
                        " 0–1 are missing"):  # fmt: skip
         analysis.load_run(run)
+
+
+def test_a_run_without_a_column_the_caller_needs_is_named(tmp_path) -> None:
+    fake_run(tmp_path, "Alien", "es", "lid", 0, [1.0, 2.0])
+    run = fake_run(tmp_path, "Alien", "es", "lid", 1, [3.0, 4.0])
+    (run / "metrics.csv").write_text("generation,knn_mean,lid_mean\n0,1.0,1.0\n1,1.0,1.0\n")
+    assert len(analysis.load_groups([tmp_path])[0].runs) == 2  # no column asked for
+    with pytest.raises(ValueError, match=f"^{run / 'metrics.csv'} has no eval_return column"):
+        analysis.load_groups([tmp_path], ("eval_return", "knn_mean"))
+
+
+def test_the_default_threshold_leaves_out_runs_without_a_score(tmp_path) -> None:
+    fake_run(tmp_path, "Alien", "es", "lid", 0, [1.0, 5.0])
+    fake_run(tmp_path, "Alien", "es", "lid", 1, [3.0, 2.0])
+    fake_run(tmp_path, "Alien", "es", "lid", 2, [float("nan")] * 2)
+    assert analysis.default_threshold(groups_of(tmp_path)) == 4.0  # median of 5 and 3, not NaN
+    fake_run(tmp_path, "Alien", "nsr-es", "lid", 0, [float("nan")] * 2)
+    with pytest.raises(ValueError, match="no run has a score in eval_return: its cells are all"):
+        analysis.default_threshold(groups_of(tmp_path)[1:])

@@ -1,7 +1,8 @@
 """The experiment tools at their edges: the same exit code for the same mistake in every
 command, a quiet end on a closed pipe, and a warning when a group's runs stopped unevenly.
-Damaged run folders (a garbage or repeated row, a folder where a file belongs, an empty
-config.toml) are one line and exit code 2, never a traceback or a wrong number."""
+Damaged run folders (a garbage or repeated row, a folder where a file belongs, a missing
+score column, an empty config.toml) are one line and exit code 2, never a traceback or a
+wrong number, and a run named twice counts once."""
 
 from __future__ import annotations
 
@@ -124,3 +125,25 @@ def test_an_empty_config_toml_is_one_line_not_the_default_config(
     (runs / "s0" / "config.toml").write_text("")
     err = one_error("report", runs, capsys)
     assert f"{runs / 's0' / 'config.toml'} is empty: not a config nsres wrote" in err
+
+
+@pytest.mark.parametrize("command", ["plot", "report"])
+def test_a_run_without_the_score_column_is_one_line_naming_it(
+    command: str, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    runs = three_runs(tmp_path)
+    metrics = runs / "s0" / "metrics.csv"
+    with open(metrics, "w", newline="") as f:
+        csv.writer(f).writerows([["generation", "knn_mean", "lid_mean"], [0, 1.0, 1.0]])
+    err = one_error(command, runs, capsys)
+    assert f"{metrics} has no eval_return column" in err
+    assert tool(command, runs, str(runs / "s1"), str(runs / "s2")) == 0  # the others read
+
+
+def test_a_run_named_twice_is_counted_once(tmp_path: Path, capsys) -> None:
+    runs = three_runs(tmp_path)
+    assert cli.main(["report", str(runs), str(runs / "s1"), "--format", "csv"]) == 0
+    out, err = capsys.readouterr()
+    (row,) = csv.DictReader(out.splitlines())
+    assert row["runs"] == "3"
+    assert f"run folder {runs / 's1'} is named twice" in err
