@@ -36,8 +36,21 @@ SCORE_LABELS = {
 }
 PANEL_WIDTH, PANEL_HEIGHT = 8.0, 4.2
 """Inches per score panel, its legend (on the right) included."""
+DPI_RANGE = (10, 1200)
+"""The PNG resolutions plot takes: below, text is unreadable; above, a figure of a few
+panels takes gigabytes."""
 NEEDED = ("knn_mean", "lid_mean")
 """Columns the novelty figure draws, besides the score column."""
+
+
+def dpi(text: str) -> int:
+    """An argparse type: a whole number of dots per inch in DPI_RANGE."""
+    low, high = DPI_RANGE
+    text = text.strip()
+    if not (text.isascii() and text.isdigit() and low <= int(text) <= high):
+        raise argparse.ArgumentTypeError(f"must be a whole number from {low} to {high},"
+                                         f" got {text!r}")  # fmt: skip
+    return int(text)
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
@@ -58,7 +71,12 @@ def configure(parser: argparse.ArgumentParser) -> None:
         default=argparse.SUPPRESS,
         help=argparse.SUPPRESS,
     )
-    parser.add_argument("--dpi", type=int, default=100, help="PNG resolution (default: 100)")
+    parser.add_argument(
+        "--dpi",
+        type=dpi,
+        default=100,
+        help=f"PNG resolution, {DPI_RANGE[0]} to {DPI_RANGE[1]} (default: %(default)s)",
+    )
 
 
 def _whole_generations(ax: Axes) -> None:

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import math
 import sys
 
 from common.analysis import stats
@@ -32,20 +33,35 @@ NEEDED = ("knn_mean", "lid_mean")
 """Columns every row of the table reads, besides the score column."""
 
 
+def finite_number(text: str) -> float:
+    """An argparse type: a finite number (a NaN or infinite threshold is reached by none)."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be a number, got {text!r}") from None
+    if not math.isfinite(value):
+        raise argparse.ArgumentTypeError(f"must be a finite number, got {text!r}")
+    return value
+
+
 def configure(parser: argparse.ArgumentParser) -> None:
     """Arguments of nsres report."""
     parser.add_argument("runs", nargs="+", metavar="RUN", help="run folders, or folders of runs")
     parser.add_argument("--format", default="markdown", choices=["markdown", "csv"])
     parser.add_argument(
         "--threshold",
-        type=float,
+        type=finite_number,
         metavar="X",
         help="score to reach for 'runs reaching X' and 'generations to X'"
         " (default: median of the runs' maxima)",
     )
     # Deprecated name of --threshold: plot's --score was a column, so report's became --threshold.
     parser.add_argument(
-        "--score", dest="threshold", type=float, default=argparse.SUPPRESS, help=argparse.SUPPRESS
+        "--score",
+        dest="threshold",
+        type=finite_number,
+        default=argparse.SUPPRESS,
+        help=argparse.SUPPRESS,
     )
     parser.add_argument(
         "--column",

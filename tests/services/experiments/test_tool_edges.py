@@ -1,8 +1,9 @@
 """The experiment tools at their edges: the same exit code for the same mistake in every
 command, a quiet end on a closed pipe, and a warning when a group's runs stopped unevenly.
 Damaged run folders (a garbage or repeated row, a folder where a file belongs, a missing
-score column, an empty config.toml) are one line and exit code 2, never a traceback or a
-wrong number, and a run named twice counts once."""
+score column, an empty config.toml) and options no figure or table can honour (a NaN
+threshold, a dpi of 0) are one line and exit code 2, never a traceback or a wrong number,
+and a run named twice counts once."""
 
 from __future__ import annotations
 
@@ -147,3 +148,25 @@ def test_a_run_named_twice_is_counted_once(tmp_path: Path, capsys) -> None:
     (row,) = csv.DictReader(out.splitlines())
     assert row["runs"] == "3"
     assert f"run folder {runs / 's1'} is named twice" in err
+
+
+@pytest.mark.parametrize("value", ["nan", "inf", "-inf", "ten"])
+@pytest.mark.parametrize("flag", ["--threshold", "--score"])
+def test_a_threshold_that_is_not_a_finite_number_is_refused(
+    flag: str, value: str, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    runs = three_runs(tmp_path)
+    assert tool("report", runs, str(runs), f"{flag}={value}") == EXIT_BAD_INPUT
+    err = capsys.readouterr().err
+    assert f"argument {flag}: must be a" in err and f"number, got '{value}'" in err
+
+
+@pytest.mark.parametrize("value", ["0", "-5", "9", "1201", "100000", "1e3", "high"])
+def test_a_dpi_out_of_bounds_is_refused_before_drawing(
+    value: str, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    runs = three_runs(tmp_path)
+    assert tool("plot", runs, str(runs), f"--dpi={value}") == EXIT_BAD_INPUT
+    err = capsys.readouterr().err
+    assert f"argument --dpi: must be a whole number from 10 to 1200, got '{value}'" in err
+    assert not (runs / "plots").exists()
