@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import math
 import sys
 
 from common.analysis import stats
@@ -28,6 +29,20 @@ from common.analysis.runs import (
     summary_table,
 )
 
+NEEDED = ("knn_mean", "lid_mean")
+"""Columns every row of the table reads, besides the score column."""
+
+
+def finite_number(text: str) -> float:
+    """An argparse type: a finite number (a NaN or infinite threshold is reached by none)."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be a number, got {text!r}") from None
+    if not math.isfinite(value):
+        raise argparse.ArgumentTypeError(f"must be a finite number, got {text!r}")
+    return value
+
 
 def configure(parser: argparse.ArgumentParser) -> None:
     """Arguments of nsres report."""
@@ -35,14 +50,18 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--format", default="markdown", choices=["markdown", "csv"])
     parser.add_argument(
         "--threshold",
-        type=float,
+        type=finite_number,
         metavar="X",
         help="score to reach for 'runs reaching X' and 'generations to X'"
         " (default: median of the runs' maxima)",
     )
     # Deprecated name of --threshold: plot's --score was a column, so report's became --threshold.
     parser.add_argument(
-        "--score", dest="threshold", type=float, default=argparse.SUPPRESS, help=argparse.SUPPRESS
+        "--score",
+        dest="threshold",
+        type=finite_number,
+        default=argparse.SUPPRESS,
+        help=argparse.SUPPRESS,
     )
     parser.add_argument(
         "--column",
@@ -82,8 +101,10 @@ def footer(column: str, threshold: float, given: bool) -> str:
 
 def run(args: argparse.Namespace) -> int:
     """Print the comparison table of the given runs."""
+    given = args.threshold is not None
     try:
-        groups = load_groups(args.runs)
+        groups = load_groups(args.runs, (args.column, *NEEDED))
+        threshold = args.threshold if given else default_threshold(groups, args.column)
     except (FileNotFoundError, ValueError) as err:
         print(f"nsres report: {err}", file=sys.stderr)
         return 2
@@ -93,8 +114,6 @@ def run(args: argparse.Namespace) -> int:
     if args.against and not stats.available():
         print("nsres report: --against needs SciPy: pip install 'nsres[stats]'", file=sys.stderr)
         return 2
-    given = args.threshold is not None
-    threshold = args.threshold if given else default_threshold(groups, args.column)
     summaries = [summarise(g, args.column, threshold) for g in groups]
     if args.against:
         try:
