@@ -268,8 +268,10 @@ def run_one(
 
 
 def check_folder(config: Config) -> None:
-    """Refuse a run folder that holds another experiment than the one asked for."""
+    """Refuse a run folder that holds another experiment than the one asked for, or a
+    damaged metrics.csv (before any run of the sweep starts, not when its turn comes)."""
     files = RunFiles(Path(config.run.out_dir) / config.run.run_id)
+    files.read_metrics()  # RunFolderError (a ConfigError) naming a damaged line
     if files.config_path.exists():
         # Where the folder lives is not the experiment: swpA/, ./swpA or a moved folder.
         difference = config_difference(files.load_config(), config, ("preset", "run.out_dir"))

@@ -264,13 +264,15 @@ def test_an_interrupted_run_stops_the_others_and_starts_no_more(
     assert again == 0 and statuses(tmp_path) == ["ran"] * 5
 
 
+@pytest.mark.parametrize("seed", [0, 3])
 def test_a_damaged_metrics_csv_is_one_line_naming_it_and_starts_no_run(
-    tmp_path, monkeypatch, capsys
+    seed: int, tmp_path, monkeypatch, capsys
 ) -> None:
+    """Seed 3's folder damaged: named before seeds 0-2 run, not when its turn comes."""
     launches = Launches()
     monkeypatch.setattr("services.launcher.launch", launches)
-    folders(tmp_path, {0: [0, 1]})
-    metrics = tmp_path / "par-k10-s0" / "metrics.csv"
+    folders(tmp_path, {seed: [0, 1]})
+    metrics = tmp_path / f"par-k10-s{seed}" / "metrics.csv"
     header, rest = metrics.read_text().split("\n", 1)
     metrics.write_text(f"{header}\ngarbage,not,a,row\n{rest}")  # it crashed in int(NaN)
     before = metrics.read_bytes()
