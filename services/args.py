@@ -14,7 +14,7 @@ import logging
 import os
 import sys
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -29,8 +29,10 @@ __all__ = [
     "check_env",
     "checked_id",
     "common_options",
+    "duration",
     "env_defaults",
     "experiment_options",
+    "integer",
     "positive_seconds",
     "resolve_config",
     "resumed_config",
@@ -118,6 +120,33 @@ def positive_seconds(value: object, flag: str) -> float:
     if not 0 < seconds < float("inf"):
         raise ConfigError(f"{flag} must be a number of seconds > 0, got {value!r}")
     return seconds
+
+
+def duration(text: str) -> float:
+    """An argparse type: a finite number of seconds > 0 (not nan, not inf)."""
+    try:
+        return positive_seconds(text, "it")
+    except ConfigError:
+        raise argparse.ArgumentTypeError(
+            f"must be a finite number of seconds > 0, got {text!r}"
+        ) from None
+
+
+def integer(least: int, most: int | None = None) -> Callable[[str], int]:
+    """An argparse type: an integer >= least (and <= most, if given)."""
+
+    def parse(text: str) -> int:
+        try:
+            value = int(text.strip())
+        except ValueError:
+            value = least - 1
+        if value < least or (most is not None and value > most):
+            span = f">= {least}" if most is None else f"in {least}..{most}"
+            raise argparse.ArgumentTypeError(f"must be an integer {span}, got {text!r}")
+        return value
+
+    parse.__name__ = "integer"
+    return parse
 
 
 def env_defaults(parser: argparse.ArgumentParser) -> None:

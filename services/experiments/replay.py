@@ -26,6 +26,8 @@ from typing import TYPE_CHECKING, Protocol
 
 import numpy as np
 
+from common.limits import MAX_INT, MAX_TASKS
+
 if TYPE_CHECKING:  # the nsres parser imports this module: torch and OpenCV load on use
     import cv2
     from PIL import Image
@@ -36,8 +38,14 @@ STRIP = 24
 """Height in pixels of the text strip above the (scaled) game screen."""
 
 
+MAX_SCALE = 16
+"""Largest --scale: a 16× frame is 3384 × 2560 pixels, already a large video."""
+
+
 def configure(parser: argparse.ArgumentParser) -> None:
     """Arguments of nsres replay or nsres eval (one module serves both commands)."""
+    from services.args import integer
+
     command = parser.prog.split()[-1]
     parser.add_argument("run", metavar="RUN", help="a run folder, e.g. runs/<run-id>")
     parser.add_argument(
@@ -46,17 +54,29 @@ def configure(parser: argparse.ArgumentParser) -> None:
         help="best, latest, or a checkpoint file (default: %(default)s)",
     )
     parser.add_argument("--parent", type=int, help="parent index (default: best eval return)")
-    parser.add_argument("--seed", type=int, default=0, help="episode seed (default: 0)")
+    parser.add_argument(
+        "--seed", type=integer(0, MAX_INT), default=0, help="episode seed (default: 0)"
+    )
     if command == "eval":
-        parser.add_argument("--episodes", type=int, default=10, help="episodes (default: 10)")
+        parser.add_argument(
+            "--episodes",
+            type=integer(1, MAX_TASKS),
+            default=10,
+            help=f"episodes, 1 to {MAX_TASKS} (default: 10)",
+        )
         parser.add_argument("--json", action="store_true", help="one JSON object on stdout")
     else:
         parser.add_argument(
             "--out", help="FILE.mp4 or FILE.gif (default: RUN/replays/<checkpoint>-…-return<R>.mp4)"
         )
-        parser.add_argument("--scale", type=int, default=2, help="pixel scale (default: 2)")
         parser.add_argument(
-            "--every", type=int, default=1, help="keep every Nth frame (default: 1, all)"
+            "--scale",
+            type=integer(1, MAX_SCALE),
+            default=2,
+            help=f"pixel scale, 1 to {MAX_SCALE} (default: 2)",
+        )
+        parser.add_argument(
+            "--every", type=integer(1), default=1, help="keep every Nth frame (default: 1, all)"
         )
 
 
@@ -150,9 +170,6 @@ def _describe(player: CheckpointPlayer) -> str:
 
 def run_replay(args: argparse.Namespace) -> int:
     """Play one episode and write it as MP4 or GIF."""
-    if args.scale < 1 or args.every < 1:
-        print("nsres replay: --scale and --every must be >= 1", file=sys.stderr)
-        return 2
     player = _player(args)
     if not player.is_atari:
         print(
@@ -202,8 +219,9 @@ def episode_stats(returns: list[float]) -> dict[str, float]:
 
 def run_eval(args: argparse.Namespace) -> int:
     """Play --episodes episodes with seeds S..S+N-1 and report the return's statistics."""
-    if args.episodes < 1:
-        print("nsres eval: --episodes must be >= 1", file=sys.stderr)
+    if args.seed + args.episodes - 1 > MAX_INT:
+        print(f"nsres eval: the seeds --seed S .. S + --episodes - 1 must be <= {MAX_INT}",
+              file=sys.stderr)  # fmt: skip
         return 2
     player = _player(args)
     seeds = list(range(args.seed, args.seed + args.episodes))

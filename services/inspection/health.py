@@ -49,6 +49,8 @@ _QUIET.setLevel(logging.ERROR)  # the one line a healthcheck prints is its verdi
 
 def configure(parser: argparse.ArgumentParser) -> None:
     """Add the health options."""
+    from services.args import duration  # here: importing this module stays light
+
     parser.add_argument(
         "--role", required=True, choices=["router", *wire.ROLES], help="what this container runs"
     )
@@ -57,8 +59,8 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--worker-id", help="id of this worker (default: host name prefix)")
     parser.add_argument(
         "--timeout",
-        type=float,
-        default="5",
+        type=duration,
+        default=5.0,
         help="seconds to reach the router and to ask (default 5)",
     )
 

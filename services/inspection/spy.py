@@ -20,13 +20,13 @@ import signal
 import sys
 import time
 from collections import Counter
-from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Final, TextIO
 
 import zenoh
 
 from common import bus, wire
+from services.args import duration, integer
 
 log = logging.getLogger("nsres.spy")
 
@@ -231,19 +231,6 @@ def main(conf: zenoh.Config, settings: SpySettings) -> int:
 # ---------------------------------------------------------------------------- command line
 
 
-def _positive(kind: Callable[[str], float]) -> Callable[[str], float]:
-    """An argparse type: ``kind(text)``, which must be > 0."""
-
-    def parse(text: str) -> float:
-        value = kind(text)
-        if value <= 0:
-            raise argparse.ArgumentTypeError(f"must be > 0, got {text}")
-        return value
-
-    parse.__name__ = getattr(kind, "__name__", "number")  # argparse names the type in errors
-    return parse
-
-
 def configure(parser: argparse.ArgumentParser) -> None:
     """Add the spy's options (the zenoh options come from the CLI)."""
     parser.add_argument(
@@ -254,7 +241,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--rates", action="store_true", help="print per-key msg/s and bytes/s")
     parser.add_argument(
-        "--interval", type=_positive(float), default=5.0, help="seconds between rate tables"
+        "--interval", type=duration, default=5.0, help="seconds between rate tables"
     )
     parser.add_argument(
         "-q", "--quiet", action="store_true", help="no line per message (use with --rates)"
@@ -262,10 +249,10 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--no-liveliness", action="store_true", help="do not show liveliness tokens"
     )
-    parser.add_argument("--count", type=_positive(int), help="stop after N messages")
+    parser.add_argument("--count", type=integer(1), help="stop after N messages")
     parser.add_argument(
         "--duration",
-        type=_positive(float),
+        type=duration,
         help="stop after S seconds (also bounds the wait for the router)",
     )
 

@@ -21,6 +21,7 @@ from dataclasses import dataclass, field
 from typing import Any, Final
 
 from common import bus, wire
+from services.args import duration
 
 DEFAULT_TIMEOUT: Final = 3.0
 """Seconds to wait for each answer (the master publishes Status twice a second)."""
@@ -174,7 +175,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--run", help="run id (default: the newest run on the bus)")
     parser.add_argument(
         "--timeout",
-        type=float,
+        type=duration,
         default=DEFAULT_TIMEOUT,
         help="seconds to wait for the router and for each answer (default: %(default)s)",
     )
@@ -184,9 +185,6 @@ def configure(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     """Entry point of ``nsres status``."""
     timeout = float(args.timeout)
-    if timeout <= 0:
-        print(f"nsres status: --timeout must be > 0, got {args.timeout}", file=sys.stderr)
-        return 2
     if args.log_level == "info":  # the report is the output: session chatter only on request
         logging.getLogger("nsres.bus").setLevel(logging.WARNING)
     conf = bus.zenoh_config_from_args(args)

@@ -71,6 +71,18 @@ def said(stderr: str) -> str:
         (["master", "--set", "env.id=CartPole-v1", "--set", "novelty.bc=ram-sequence"], "RAM"),
         (["sweep", "--set", "env.id=CartPole-v1", "--set", "novelty.bc=env-trajectory"], "behav"),
         (["run", "--set", "policy.kind=mlp"], "policy.kind = 'mlp' needs vector observations"),
+        (["eval", "runs/x", "--seed", "-1"], "argument --seed: must be an integer in 0.."),
+        (["replay", "runs/x", "--seed", "-1"], "argument --seed: must be an integer in 0.."),
+        (["eval", "runs/x", "--episodes", "0"], "argument --episodes: must be an integer in 1.."),
+        (["replay", "runs/x", "--scale", "500"], "argument --scale: must be an integer in 1..16"),
+        (["replay", "runs/x", "--every", "0"], "argument --every: must be an integer >= 1"),
+        (["status", "--timeout", "nan"], "argument --timeout: must be a finite number"),
+        (["status", "--timeout", "inf"], "argument --timeout: must be a finite number"),
+        (["health", "--role", "router", "--timeout", "nan"], "argument --timeout: must be a"),
+        (["health", "--role", "router", "--timeout", "inf"], "argument --timeout: must be a"),
+        (["health", "--role", "router", "--timeout", "-5"], "argument --timeout: must be a"),
+        (["spy", "--duration", "nan"], "argument --duration: must be a finite number"),
+        (["spy", "--interval", "inf"], "argument --interval: must be a finite number"),
     ],
 )
 def test_bad_values_fail_at_start_naming_the_field(args: list[str], named: str) -> None:
