@@ -27,6 +27,7 @@ __all__ = [
     "JsonFormatter",
     "add_resume_options",
     "check_env",
+    "check_env_values",
     "checked_id",
     "common_options",
     "duration",
@@ -149,21 +150,65 @@ def integer(least: int, most: int | None = None) -> Callable[[str], int]:
     return parse
 
 
+TRUE, FALSE = ("1", "true", "yes", "on"), ("0", "false", "no", "off")
+"""The words an NSRES_* variable of an on/off flag may say."""
+
+ENV_PROBLEM = "env_problem"
+"""The namespace entry that holds what is wrong with an NSRES_* variable (``check_env_values``)."""
+
+
 def env_defaults(parser: argparse.ArgumentParser) -> None:
-    """Let NSRES_<DEST> environment variables provide every option's default."""
+    """Let NSRES_<DEST> environment variables provide every option's default.
+
+    A value goes through the option's own type and choices, as on the command line; one that
+    fails is left out and said by ``check_env_values``, naming the variable. An empty
+    variable is as if unset (compose passes ``NSRES_RUN_ID=`` for "no id"), and a variable
+    that is set stands for a required option.
+    """
+    problems: list[str] = []
     for action in parser._actions:
         if action.dest in ("help", argparse.SUPPRESS) or not action.option_strings:
             continue
-        value = os.environ.get(f"NSRES_{action.dest.upper()}")
-        if value is None:
+        name = f"NSRES_{action.dest.upper()}"
+        value = os.environ.get(name)
+        if not value:
             continue
-        if isinstance(action, argparse._StoreTrueAction):
-            action.default = value.lower() in ("1", "true", "yes", "on")
-        elif isinstance(action, argparse._AppendAction):
-            action.default = [v for v in value.split(",") if v]
-            action.__class__ = AppendOverEnv  # a flag wins over the variable, not adds to it
-        else:
-            action.default = value
+        action.required = False
+        try:
+            _env_default(parser, action, value)
+        except argparse.ArgumentError as err:
+            problems.append(f"{name}={value}: {action.option_strings[-1]}: {err.message}")
+    if problems:
+        parser.set_defaults(**{ENV_PROBLEM: problems[0]})
+
+
+def _env_default(parser: argparse.ArgumentParser, action: argparse.Action, value: str) -> None:
+    """Make value (an NSRES_* variable's) the action's default, or raise ArgumentError."""
+    if isinstance(action, argparse._StoreTrueAction):
+        if value.lower() not in TRUE + FALSE:
+            raise argparse.ArgumentError(action, f"expected one of {', '.join(TRUE + FALSE)}")
+        action.default = value.lower() in TRUE
+    elif isinstance(action, argparse._AppendAction):
+        action.default = [_checked(parser, action, v) for v in value.split(",") if v]
+        action.__class__ = AppendOverEnv  # a flag wins over the variable, not adds to it
+    else:
+        action.default = _checked(parser, action, value)
+
+
+def _checked(parser: argparse.ArgumentParser, action: argparse.Action, text: str) -> Any:
+    """text converted by the action's type and checked against its choices, as argparse
+    does for a flag's value (ArgumentError if it fails)."""
+    value = parser._get_value(action, text)
+    parser._check_value(action, value)
+    return value
+
+
+def check_env_values(args: argparse.Namespace, command: str) -> None:
+    """Exit 2 with one line if an NSRES_* variable of this command holds a bad value."""
+    problem = getattr(args, ENV_PROBLEM, None)
+    if problem is not None:
+        print(f"{command}: {problem}", file=sys.stderr)
+        raise SystemExit(2)
 
 
 def common_options(parser: argparse.ArgumentParser, zenoh_args: bool = True) -> None:

@@ -25,7 +25,7 @@ import sys
 from common.bus import BusError, ZenohArgsError
 from common.config import ConfigError
 from common.version import describe
-from services.args import common_options, env_defaults, setup_logging
+from services.args import check_env_values, common_options, env_defaults, setup_logging
 from services.signals import watch_lifeline
 
 log = logging.getLogger("nsres")
@@ -115,6 +115,7 @@ def main(argv: list[str] | None = None) -> int:
     """Parse argv, run the command, return its exit code (usable in-process)."""
     argv = sys.argv[1:] if argv is None else list(argv)
     args = build_parser(_command(argv)).parse_args(argv)
+    check_env_values(args, f"nsres {args.command}")
     setup_logging(args.log_level, args.log_format)
     watch_lifeline()
     try:

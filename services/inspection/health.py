@@ -163,7 +163,7 @@ def run(args: argparse.Namespace) -> int:
 
 def main(argv: list[str] | None = None) -> int:
     """``python -m services.inspection.health``: this command's options (and NSRES_* vars) only."""
-    from services.args import common_options, env_defaults
+    from services.args import check_env_values, common_options, env_defaults
 
     parser = argparse.ArgumentParser(
         prog="python -m services.inspection.health", description=__doc__
@@ -171,7 +171,9 @@ def main(argv: list[str] | None = None) -> int:
     common_options(parser)
     configure(parser)
     env_defaults(parser)
-    return run(parser.parse_args(argv))
+    args = parser.parse_args(argv)
+    check_env_values(args, "nsres health")
+    return run(args)
 
 
 if __name__ == "__main__":

@@ -334,3 +334,50 @@ def test_a_repeatable_flag_replaces_its_environment_default(monkeypatch) -> None
     assert parser.parse_args(["worker"]).connect == ["tcp/10.0.0.1:7447", "tcp/10.0.0.2:7447"]
     args = parser.parse_args(["worker", "--connect", "tcp/b:1", "--connect", "tcp/c:2"])
     assert args.connect == ["tcp/b:1", "tcp/c:2"]
+
+
+@pytest.mark.usefixtures("no_nsres_environment")
+@pytest.mark.parametrize(
+    ("variable", "value", "argv", "said"),
+    [
+        ("NSRES_LOG_LEVEL", "verbose", ["report", "runs"], "--log-level: invalid choice"),
+        ("NSRES_LOG_FORMAT", "xml", ["status"], "--log-format: invalid choice: 'xml'"),
+        ("NSRES_COLUMN", "bogus", ["plot", "runs"], "--column: invalid choice: 'bogus'"),
+        ("NSRES_FORMAT", "html", ["report", "runs"], "--format: invalid choice: 'html'"),
+        ("NSRES_GENERATIONS", "abc", ["run"], "--generations: invalid int value: 'abc'"),
+        ("NSRES_TIMEOUT", "nan", ["status"], "--timeout: must be a finite number of seconds"),
+        ("NSRES_ROLE", "bogus", ["health"], "--role: invalid choice: 'bogus'"),
+        ("NSRES_JSON", "maybe", ["eval", "runs/x"], "--json: expected one of 1, true"),
+        ("NSRES_SEED", "-1", ["replay", "runs/x"], "--seed: must be an integer in 0.."),
+    ],
+)
+def test_an_environment_variable_is_checked_as_its_flag_and_named(
+    variable: str, value: str, argv: list[str], said: str, monkeypatch, capsys
+) -> None:
+    """NSRES_LOG_LEVEL=verbose was an AttributeError traceback, NSRES_FORMAT=html ignored."""
+    monkeypatch.setenv(variable, value)
+    with pytest.raises(SystemExit) as stopped:
+        cli.main(argv)
+    assert stopped.value.code == 2
+    err = capsys.readouterr().err
+    assert err.startswith(f"nsres {argv[0]}: {variable}={value}: {said}"), err
+    assert err.count("\n") == 1
+
+
+@pytest.mark.usefixtures("no_nsres_environment")
+def test_an_environment_variable_stands_for_a_required_option_and_empty_is_unset(
+    monkeypatch, capsys
+) -> None:
+    from services.inspection import health
+
+    monkeypatch.setenv("NSRES_ROLE", "router")
+    assert cli.build_parser("health").parse_args(["health"]).role == "router"
+    monkeypatch.setenv("NSRES_ROLE", "bogus")  # the healthcheck's own parser checks it too
+    with pytest.raises(SystemExit) as stopped:
+        health.main([])
+    assert stopped.value.code == 2
+    assert capsys.readouterr().err.startswith("nsres health: NSRES_ROLE=bogus: --role: invalid")
+    monkeypatch.setenv("NSRES_RUN_ID", "")  # compose's "no id": not an empty --run-id
+    monkeypatch.setenv("NSRES_LOG_LEVEL", "")
+    args = cli.build_parser("run").parse_args(["run"])
+    assert args.run_id is None and args.log_level == "info"
