@@ -32,6 +32,7 @@ if TYPE_CHECKING:  # the nsres parser imports this module: torch and OpenCV load
     import cv2
     from PIL import Image
 
+    from common.episodes.rollout import EpisodeResult
     from common.playback import CheckpointPlayer
 
 STRIP = 24
@@ -106,7 +107,7 @@ class Mp4Sink:
             fourcc = cv2.VideoWriter.fourcc(*"mp4v")
             self.writer = cv2.VideoWriter(str(self.path), fourcc, self.fps, (width, height))
             if not self.writer.isOpened():
-                raise RuntimeError(f"OpenCV cannot write mp4v video to {self.path}")
+                raise OSError("OpenCV cannot open an mp4v video writer for it")
         self.writer.write(cv2.cvtColor(frame, cv2.COLOR_RGB2BGR))
 
     def close(self) -> None:
@@ -170,6 +171,10 @@ def _describe(player: CheckpointPlayer) -> str:
 
 def run_replay(args: argparse.Namespace) -> int:
     """Play one episode and write it as MP4 or GIF."""
+    out = Path(args.out) if args.out else None
+    if out is not None and out.suffix.lower() not in (".mp4", ".gif"):
+        print(f"nsres replay: --out must end in .mp4 or .gif, got {out}", file=sys.stderr)
+        return 2
     player = _player(args)
     if not player.is_atari:
         print(
@@ -178,14 +183,43 @@ def run_replay(args: argparse.Namespace) -> int:
             file=sys.stderr,
         )
         return 2
-    out = Path(args.out) if args.out else None
-    if out is not None and out.suffix.lower() not in (".mp4", ".gif"):
-        print(f"nsres replay: --out must end in .mp4 or .gif, got {out}", file=sys.stderr)
-        return 2
     name = Path(args.checkpoint).stem
     target = out or Path(args.run) / "replays" / f"{name}-p{player.parent}-seed{args.seed}.mp4"
+    try:
+        check_writable(target)  # before the episode, which may take minutes
+        result, kept, target = _record(player, args, target, rename=out is None)
+    except OSError as err:
+        hint = "; give --out FILE.mp4 in a folder you can write" if out is None else ""
+        print(f"nsres replay: cannot write {target}: {err.strerror or err}{hint}", file=sys.stderr)
+        return 1
+    print(f"{_describe(player)}, seed {args.seed}")
+    print(f"return {result.episode_return:g} in {result.length} steps")
+    print(f"wrote {target} ({kept} frames, {_fps(player):g} fps)")
+    return 0
+
+
+def check_writable(target: Path) -> None:
+    """Raise OSError unless target can be written: its folder is made if missing, and the
+    file opened for appending (so nothing in it is lost), then removed if it is new."""
+    existed = target.exists()
     target.parent.mkdir(parents=True, exist_ok=True)
-    fps = 60.0 / player.config.env.frame_skip
+    with open(target, "ab"):
+        pass
+    if not existed:
+        target.unlink()
+
+
+def _fps(player: CheckpointPlayer) -> float:
+    """Frames per second of the video: one frame per agent step, at 60 emulator frames/s."""
+    return 60.0 / player.config.env.frame_skip
+
+
+def _record(
+    player: CheckpointPlayer, args: argparse.Namespace, target: Path, rename: bool
+) -> tuple[EpisodeResult, int, Path]:
+    """Play the episode into target: (its result, frames kept, the file written), the
+    return added to the file's name if rename."""
+    fps = _fps(player)
     sink: FrameSink = (
         GifSink(target, fps) if target.suffix.lower() == ".gif" else Mp4Sink(target, fps)
     )
@@ -202,13 +236,10 @@ def run_replay(args: argparse.Namespace) -> int:
         result = player.play(args.seed, on_frame)
     finally:
         sink.close()
-    if out is None:  # the default name carries the return
+    if rename:  # the default name carries the return
         final = target.with_name(f"{target.stem}-return{result.episode_return:g}{target.suffix}")
         target = target.replace(final)
-    print(f"{_describe(player)}, seed {args.seed}")
-    print(f"return {result.episode_return:g} in {result.length} steps")
-    print(f"wrote {target} ({count['kept']} frames, {fps:g} fps)")
-    return 0
+    return result, count["kept"], target
 
 
 def episode_stats(returns: list[float]) -> dict[str, float]:

@@ -1,16 +1,20 @@
 """The experiment tools at their edges: the same exit code for the same mistake in every
-command, a quiet end on a closed pipe, and a warning when a group's runs stopped unevenly."""
+command, a quiet end on a closed pipe, a warning when a group's runs stopped unevenly, and
+replay and eval refusing in one line what they cannot write or play."""
 
 from __future__ import annotations
 
 import csv
+import shutil
 import subprocess
 import sys
 from pathlib import Path
 
 import pytest
 
+import nsres
 from common.config import load_config
+from common.playback import CheckpointPlayer
 from common.storage.runfiles import RunFiles
 from services import cli
 
@@ -61,3 +65,77 @@ def test_a_closed_pipe_ends_the_report_quietly(tmp_path: Path) -> None:
                           text=True, timeout=120)  # fmt: skip
     assert done.stdout.startswith("group,") and "Traceback" not in done.stderr, done.stderr
     assert "BrokenPipe" not in done.stderr
+
+
+@pytest.fixture(scope="module")
+def played(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
+    """Two tiny run folders written by nsres.run_local: a Frostbite run (1 M parameters) and
+    a maze run (16), whose latest checkpoints record the config they started with."""
+    root = tmp_path_factory.mktemp("played")
+    tiny = {"strategy.population": 4, "run.generations": 1}
+    frostbite = load_config(
+        "quickstart",
+        tiny
+        | {"env.timestep_limit": 40, "policy.ref_batch_size": 16, "run.run_id": "fb"}
+        | {"strategy.noise_table_size": 2_000_000},
+    )
+    maze = load_config("maze-es", tiny | {"strategy.noise_table_size": 100_000, "run.run_id": "mz"})
+    for config in (frostbite, maze):
+        nsres.run_local(config, out_dir=root)
+    return {"frostbite": root / "fb", "maze": root / "mz"}
+
+
+def refused(argv: list[str], capsys: pytest.CaptureFixture[str]) -> tuple[int, str]:
+    """(exit code, stderr) of an nsres command that stops with SystemExit or returns."""
+    capsys.readouterr()
+    try:
+        code = cli.main(argv)
+    except SystemExit as stop:
+        code = int(stop.code or 0)
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "Traceback" not in err, err
+    return code, err
+
+
+def never_played(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Fail the test if an episode is played."""
+
+    def play(*_: object, **__: object) -> None:
+        raise AssertionError("the episode was played before the output was known writable")
+
+    monkeypatch.setattr(CheckpointPlayer, "play", play)
+
+
+@pytest.mark.parametrize("out", ["/proc/nsres-no-such.mp4", "/proc/nsres-no-such/v.gif"])
+def test_replay_to_an_unwritable_file_says_so_before_playing(
+    out: str, played, capsys, monkeypatch
+) -> None:
+    """It was a RuntimeError traceback for MP4, and for GIF one after the whole episode."""
+    never_played(monkeypatch)
+    code, err = refused(["replay", str(played["frostbite"]), "--out", out], capsys)
+    assert code == 1 and err.startswith(f"nsres replay: cannot write {out}: ")
+
+
+def test_replay_into_a_run_folder_it_cannot_write_says_so_before_playing(
+    played, capsys, monkeypatch, tmp_path
+) -> None:
+    """(As root, chmod cannot make a folder unwritable: a file where replays/ goes can.)"""
+    run = tmp_path / "fb"
+    shutil.copytree(played["frostbite"], run)
+    (run / "replays").write_text("in the way")
+    never_played(monkeypatch)
+    code, err = refused(["replay", str(run)], capsys)
+    assert code == 1 and err.startswith(f"nsres replay: cannot write {run / 'replays'}/best-p")
+    assert err.rstrip().endswith("give --out FILE.mp4 in a folder you can write")
+
+
+def test_the_check_that_out_is_writable_leaves_no_trace(tmp_path) -> None:
+    """An existing file keeps what it held (until the video is written), a new one goes."""
+    video = tmp_path / "v.gif"
+    video.write_bytes(b"old")
+    checked = tmp_path / "new.gif"
+    from services.experiments.replay import check_writable
+
+    check_writable(video)
+    check_writable(checked)
+    assert video.read_bytes() == b"old" and not checked.exists()
