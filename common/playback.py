@@ -6,19 +6,44 @@ be handed to a callback for a video.
 
 from __future__ import annotations
 
+import logging
 from collections.abc import Callable
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from common.storage.runfiles import RunFiles
+from common.config import Config, ConfigError
+from common.storage.runfiles import RESUMABLE, RunFiles
 
 if TYPE_CHECKING:  # torch, ALE and OpenCV load only when a checkpoint is played
     from common.episodes.envs import AtariEnv
     from common.episodes.rollout import EpisodeResult
 
-__all__ = ["CheckpointPlayer"]
+__all__ = ["CheckpointPlayer", "config_change"]
+
+log = logging.getLogger("nsres.playback")
+
+
+def config_change(now: Config, started: Config) -> str | None:
+    """The first field where a run's config.toml differs from the config it started with,
+    as 'key: now, at start', or None; the fields a resumed run may change do not count."""
+    a, b = _flat(now.to_dict()), _flat(started.to_dict())
+    for key in sorted(set(a) | set(b)):
+        if key not in RESUMABLE and a.get(key) != b.get(key):
+            return f"{key}: {a.get(key)!r} in config.toml, {b.get(key)!r} at start"
+    return None
+
+
+def _flat(data: dict[str, Any]) -> dict[str, Any]:
+    """A config's dict with one 'section.field' key per field."""
+    flat: dict[str, Any] = {}
+    for key, value in data.items():
+        if isinstance(value, dict):
+            flat |= {f"{key}.{field}": v for field, v in value.items()}
+        else:
+            flat[key] = value
+    return flat
 
 
 class _FrameTap:
@@ -63,12 +88,57 @@ class CheckpointPlayer:
         path = {"best": files.best, "latest": files.latest}.get(checkpoint, Path(checkpoint))
         self.state, self.extra = load_checkpoint(path)
         self.checkpoint = path
+        self._check_config(files)
         self.parent = self._choose_parent(parent)
         self.theta = self.state.parents[self.parent].theta
         env = env_from_config(self.config)
         # Sign-0 episodes never read the noise table: a minimal one spares building 128 MiB.
         noise = NoiseTable(self.config.strategy.noise_seed, 1024)
         self.evaluator = Evaluator(self.config, reference_batch(self.config, env), noise)
+        self._check_theta(files)
+
+    def _check_config(self, files: RunFiles) -> None:
+        """Refuse a config.toml that is not the config the checkpoint was trained with."""
+        started, source = self._started(files)
+        if started is None:
+            return  # written before checkpoints recorded their config: nothing to check
+        try:
+            difference = config_change(self.config, Config.from_dict(started))
+        except ConfigError as err:
+            log.warning("%s holds a config this nsres cannot read (%s): not checked", source, err)
+            return
+        if difference is not None:
+            raise ValueError(
+                f"{files.config_path} is not the config {self.checkpoint} was trained with"
+                f" ({difference}, as {source} records); restore config.toml, or play the"
+                " checkpoint in its own run folder"
+            )
+
+    def _started(self, files: RunFiles) -> tuple[dict[str, Any] | None, Path]:
+        """The config the run started with, and the checkpoint that records it: this one,
+        else the run's latest.pt (best.pt does not keep it); None if neither says."""
+        if isinstance(self.extra.get("config"), dict):
+            return self.extra["config"], self.checkpoint
+        if self.checkpoint == files.latest or not files.latest.is_file():
+            return None, files.latest
+        from common.storage.checkpoint import CheckpointError, load_checkpoint
+
+        try:
+            started = load_checkpoint(files.latest)[1].get("config")
+        except CheckpointError as err:
+            log.warning("%s: the run's config is not checked", err)
+            return None, files.latest
+        return (started if isinstance(started, dict) else None), files.latest
+
+    def _check_theta(self, files: RunFiles) -> None:
+        """Refuse a θ the run's policy cannot take (a checkpoint of another run)."""
+        have, need = self.theta.size, self.evaluator.policy.num_params
+        if have != need:
+            raise ValueError(
+                f"{self.checkpoint}: its θ has {have} parameters, the policy of"
+                f" {files.config_path} (env {self.config.env.id}) needs {need}: the"
+                " checkpoint is another run's"
+            )
 
     def _choose_parent(self, parent: int | None) -> int:
         """The given parent, else the one with the best evaluation return (ties: extra's)."""

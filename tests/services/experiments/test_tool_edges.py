@@ -139,3 +139,26 @@ def test_the_check_that_out_is_writable_leaves_no_trace(tmp_path) -> None:
     check_writable(video)
     check_writable(checked)
     assert video.read_bytes() == b"old" and not checked.exists()
+
+
+def test_eval_of_another_runs_checkpoint_names_it_and_the_config(played, capsys) -> None:
+    """It was `ValueError: θ has length 16, the policy needs 1009058` with a traceback."""
+    theirs = played["maze"] / "checkpoints" / "best.pt"
+    code, err = refused(["eval", str(played["frostbite"]), "--checkpoint", str(theirs)], capsys)
+    assert code == 2
+    assert err.startswith(f"nsres eval: {theirs}: its θ has 16 parameters, the policy of")
+    assert f"{played['frostbite'] / 'config.toml'} (env Frostbite) needs" in err
+
+
+def test_eval_refuses_a_config_toml_edited_since_the_run_started(played, capsys, tmp_path) -> None:
+    """Frostbite's weights played Alien without a word; more generations are no change."""
+    run = tmp_path / "fb"
+    shutil.copytree(played["frostbite"], run)
+    config = run / "config.toml"
+    config.write_text(config.read_text().replace('id = "Frostbite"', 'id = "Alien"'))
+    code, err = refused(["eval", str(run), "--episodes", "1"], capsys)
+    assert code == 2 and err.startswith(f"nsres eval: {config} is not the config ")
+    assert "(env.id: 'Alien' in config.toml, 'Frostbite' at start, as " in err
+    text = config.read_text().replace('id = "Alien"', 'id = "Frostbite"')
+    config.write_text(text.replace("generations = 1", "generations = 5"))
+    assert cli.main(["eval", str(run), "--episodes", "1"]) == 0
