@@ -12,8 +12,10 @@ import argparse
 import json
 import logging
 import os
+import re
 import sys
 import time
+import tomllib
 from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
@@ -30,6 +32,8 @@ __all__ = [
     "check_env_values",
     "checked_id",
     "common_options",
+    "config_file",
+    "default_run_id",
     "duration",
     "env_defaults",
     "experiment_options",
@@ -267,20 +271,71 @@ def _overrides(args: argparse.Namespace) -> dict[str, object]:
 def resolve_config(args: argparse.Namespace) -> Config:
     """Preset or config file, then overrides; the run id is filled in. With --resume, the
     run's own config.toml with the changes a resumed run may take (``resumed_config``)."""
+    if getattr(args, "run_id", None) == "":
+        raise ConfigError("--run-id is empty: give a run id, or leave it out for <preset>-<time>")
+    args = argparse.Namespace(**{**vars(args), "preset": _preset_flag(args)})
     if getattr(args, "resume", False):
         return check_env(resumed_config(args))
-    overrides = _overrides(args)
-    if args.config:
-        path = Path(args.config)
-        if not path.exists():
-            raise ConfigError(f"--config {path}: no such file")
-        config = load_config(str(path), overrides)
-    else:
-        config = load_config(args.preset or args.default_preset, overrides)
+    config = load_config(_fresh_source(args), _overrides(args))
     if not config.run.run_id:
-        stamp = time.strftime("%Y%m%d-%H%M%S")
-        config = config.replace(**{"run.run_id": f"{config.preset or 'run'}-{stamp}"})
+        config = config.replace(**{"run.run_id": default_run_id(config.preset or "run")})
     return check_env(config)
+
+
+def _fresh_source(args: argparse.Namespace) -> str:
+    """What a fresh run's config is loaded from: --config's file, else the preset."""
+    if not args.config:
+        return _preset(args.preset or args.default_preset)
+    if args.preset:
+        raise ConfigError(
+            f"--config {args.config} and --preset {args.preset} name two configs: give one"
+        )
+    return str(config_file(Path(args.config), "--config"))
+
+
+def _preset_flag(args: argparse.Namespace) -> str | None:
+    """--preset, or None when it is only NSRES_PRESET's value and --config is given: the flag
+    wins over the variable (the master that nsres run starts with --config inherits it)."""
+    if args.config and args.preset == os.environ.get("NSRES_PRESET"):
+        return None
+    return args.preset
+
+
+def _preset(preset: str) -> str:
+    """A preset name as it is, or a preset file once ``config_file`` has checked it."""
+    if "/" in preset or (preset.endswith(".toml") and Path(preset).exists()):
+        config_file(Path(preset), "--preset")
+    return preset
+
+
+def config_file(path: Path, flag: str) -> Path:
+    """path, once it is a readable TOML file whose name ends in .toml; else a ConfigError
+    that says what it is instead."""
+    if not path.exists():
+        raise ConfigError(f"{flag} {path}: no such file")
+    if path.is_dir():
+        inside = path / "config.toml"
+        hint = f"; the run's config is {inside}" if inside.is_file() else ""
+        raise ConfigError(f"{flag} {path}: a directory, not a config file{hint}")
+    if not path.is_file():
+        raise ConfigError(f"{flag} {path}: not a regular file")
+    try:
+        tomllib.loads(path.read_text())
+    except OSError as err:
+        raise ConfigError(f"{flag} {path}: cannot read it: {err.strerror or err}") from None
+    except (UnicodeDecodeError, tomllib.TOMLDecodeError) as err:
+        raise ConfigError(f"{flag} {path}: not a TOML file ({err})") from None
+    if path.suffix != ".toml":
+        raise ConfigError(f"{flag} {path}: the name of a config file ends in .toml")
+    return path
+
+
+def default_run_id(preset: str) -> str:
+    """'<preset>-<time>', the preset's name made a valid run id: any run of characters other
+    than letters, digits, '_' and '-' becomes one '-', and the name is cut to fit 64."""
+    stamp = time.strftime("%Y%m%d-%H%M%S")
+    name = re.sub(r"[^A-Za-z0-9_-]+", "-", preset).strip("-")[: 64 - len(stamp) - 1]
+    return f"{name.strip('-') or 'run'}-{stamp}"
 
 
 def check_env(config: Config) -> Config:
@@ -315,7 +370,7 @@ def resumed_config(args: argparse.Namespace) -> Config:
     (the same command again with --resume). Any other change is refused in one line: a
     resumed run keeps the config it started with.
     """
-    fresh = load_config(args.preset, _overrides(args)) if args.preset else None
+    fresh = load_config(_preset(args.preset), _overrides(args)) if args.preset else None
     path = _resumed_path(args, fresh)
     if not path.is_file():
         raise ConfigError(
@@ -345,7 +400,8 @@ def _resumed_path(args: argparse.Namespace, fresh: Config | None) -> Path:
     if args.config:
         if fresh is not None:
             raise ConfigError("--resume: give --config runs/<id>/config.toml or --preset, not both")
-        return Path(args.config)
+        path = Path(args.config)
+        return config_file(path, "--config") if path.exists() else path
     run_id = args.run_id or (fresh.run.run_id if fresh is not None else "")
     if not run_id:
         raise ConfigError(

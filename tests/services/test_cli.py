@@ -9,9 +9,12 @@ import sys
 
 import pytest
 
+from common.config import CONFIG_DIR
 from services import cli
 from services.processes import free_port
 from tests.support.waiting import wait_for
+
+QUICKSTART = str(CONFIG_DIR / "quickstart.toml")
 
 
 def nsres(*args: str, timeout: float = 60, imports: bool = False) -> subprocess.CompletedProcess:
@@ -83,6 +86,11 @@ def said(stderr: str) -> str:
         (["health", "--role", "router", "--timeout", "-5"], "argument --timeout: must be a"),
         (["spy", "--duration", "nan"], "argument --duration: must be a finite number"),
         (["spy", "--interval", "inf"], "argument --interval: must be a finite number"),
+        (["run", "--config", "/etc/passwd"], "--config /etc/passwd: not a TOML file"),
+        (["run", "--config", "/"], "--config /: a directory, not a config file"),
+        (["master", "--preset", "/"], "--preset /: a directory, not a config file"),
+        (["run", "--preset", "nope", "--config", QUICKSTART], "and --preset nope name two"),
+        (["run", "--run-id", ""], "--run-id is empty"),
     ],
 )
 def test_bad_values_fail_at_start_naming_the_field(args: list[str], named: str) -> None:
@@ -381,3 +389,32 @@ def test_an_environment_variable_stands_for_a_required_option_and_empty_is_unset
     monkeypatch.setenv("NSRES_LOG_LEVEL", "")
     args = cli.build_parser("run").parse_args(["run"])
     assert args.run_id is None and args.log_level == "info"
+
+
+@pytest.mark.usefixtures("no_nsres_environment")
+@pytest.mark.parametrize(
+    ("name", "prefix"),
+    [("my preset é", "my-preset-2"), ("maze.v2", "maze-v2-2"), ("x" * 60, "x" * 48 + "-2")],
+)
+def test_a_preset_files_name_gives_a_valid_default_run_id(name, prefix, tmp_path) -> None:
+    """It was refused as `run.run_id must match ...`, blaming an id the user never gave."""
+    from common import wire
+    from services.args import resolve_config
+
+    preset = tmp_path / f"{name}.toml"
+    preset.write_text((CONFIG_DIR / "quickstart.toml").read_text())
+    config = resolve_config(cli.build_parser("run").parse_args(["run", "--preset", str(preset)]))
+    assert config.run.run_id.startswith(prefix)
+    assert wire.check_run(config.run.run_id) == config.run.run_id
+
+
+@pytest.mark.usefixtures("no_nsres_environment")
+def test_a_config_or_preset_that_is_a_directory_is_one_line(tmp_path, capsys) -> None:
+    """A directory named d.toml was an IsADirectoryError traceback."""
+    folder = tmp_path / "d.toml"
+    folder.mkdir()
+    for flag in ("--config", "--preset"):
+        assert cli.main(["run", flag, str(folder), "--out-dir", str(tmp_path / "runs")]) == 2
+        err = capsys.readouterr().err
+        assert err == f"nsres run: config error: {flag} {folder}: a directory, not a config file\n"
+    assert not (tmp_path / "runs").exists()
