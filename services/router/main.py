@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import os
 import threading
 import time
 from dataclasses import dataclass
@@ -26,6 +27,7 @@ import zenoh
 from common.bus import (
     ENV_MODE,
     WAIT_LOG_PERIOD,
+    ZenohArgsError,
     connect_endpoints,
     listen_endpoints,
     open_session,
@@ -44,11 +46,15 @@ def router_config(args: argparse.Namespace) -> tuple[zenoh.Config, list[str]]:
     """The router's zenoh config and its listen endpoints (loopback unless told otherwise).
 
     Always router mode: a mode from ``NSRES_MODE`` (say ``client``, set for the workers of
-    the same machine) or ``--mode`` is ignored with a warning.
+    the same machine) is ignored with a warning; another ``--mode`` is refused.
     """
     if args.mode not in (None, "router"):
-        log.warning("nsres router runs in router mode; ignoring mode %s (--mode or %s)",
-                    args.mode, ENV_MODE)  # fmt: skip
+        if args.mode != os.environ.get(ENV_MODE):
+            raise ZenohArgsError(
+                f"--mode {args.mode}: nsres router always runs in router mode; leave --mode"
+                " out (its clients take --mode client)"
+            )
+        log.warning("nsres router runs in router mode; ignoring %s=%s", ENV_MODE, args.mode)
     args.mode = "router"
     conf = zenoh_config_from_args(args)
     endpoints = listen_endpoints(conf)

@@ -91,6 +91,7 @@ def said(stderr: str) -> str:
         (["master", "--preset", "/"], "--preset /: a directory, not a config file"),
         (["run", "--preset", "nope", "--config", QUICKSTART], "and --preset nope name two"),
         (["run", "--run-id", ""], "--run-id is empty"),
+        (["router", "--mode", "client"], "--mode client: nsres router always runs in router"),
     ],
 )
 def test_bad_values_fail_at_start_naming_the_field(args: list[str], named: str) -> None:
