@@ -386,6 +386,7 @@ def resumed_config(args: argparse.Namespace) -> Config:
             f"--resume: a resumed run keeps its config ({difference}); only run.generations"
             " may change"
         )
+    _check_generations(RunFiles(path.parent), asked.run.generations)
     return stored.replace(
         **{
             "run.generations": asked.run.generations,
@@ -393,6 +394,17 @@ def resumed_config(args: argparse.Namespace) -> Config:
             "run.run_id": path.parent.name,
         }
     )
+
+
+def _check_generations(files: RunFiles, generations: int) -> None:
+    """Refuse a resumed run fewer generations than its metrics.csv already holds."""
+    done = len({row.get("generation") for row in files.read_metrics()})
+    if generations < done:
+        raise ConfigError(
+            f"--resume: run.generations = {generations} is fewer than the {done} generations"
+            f" run {files.root.name} has done ({files.metrics_path}); give --generations {done}"
+            " or more"
+        )
 
 
 def _resumed_path(args: argparse.Namespace, fresh: Config | None) -> Path:

@@ -70,6 +70,18 @@ def test_resume_refuses_every_change_but_more_generations(capsys, tmp_path) -> N
         assert err.count("\n") == 1  # one line, no traceback
 
 
+def test_resume_refuses_fewer_generations_than_the_run_has_done(capsys, tmp_path) -> None:
+    """It said `finished` and wrote generations = 1 into config.toml beside 2 rows."""
+    _, files = checkpointed(tmp_path, **{"run.generations": 2})
+    before = files.config_path.read_text()
+    for fewer in (["--generations", "1"], ["--set", "run.generations=1"]):
+        code, err = nsres(capsys, "run", "--resume", "--run-id", RUN, "--out-dir", str(tmp_path),
+                          *fewer)  # fmt: skip
+        assert code == 2 and err.count("\n") == 1
+        assert "run.generations = 1 is fewer than the 2 generations run resume-me has done" in err
+    assert files.config_path.read_text() == before
+
+
 def test_the_same_preset_line_again_with_resume_names_the_run(tmp_path) -> None:
     from services.args import resolve_config
 
