@@ -12,9 +12,11 @@ import argparse
 import json
 import logging
 import os
+import re
 import sys
 import time
-from collections.abc import Sequence
+import tomllib
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -27,10 +29,15 @@ __all__ = [
     "JsonFormatter",
     "add_resume_options",
     "check_env",
+    "check_env_values",
     "checked_id",
     "common_options",
+    "config_file",
+    "default_run_id",
+    "duration",
     "env_defaults",
     "experiment_options",
+    "integer",
     "positive_seconds",
     "resolve_config",
     "resumed_config",
@@ -120,21 +127,92 @@ def positive_seconds(value: object, flag: str) -> float:
     return seconds
 
 
+def duration(text: str) -> float:
+    """An argparse type: a finite number of seconds > 0 (not nan, not inf)."""
+    try:
+        return positive_seconds(text, "it")
+    except ConfigError:
+        raise argparse.ArgumentTypeError(
+            f"must be a finite number of seconds > 0, got {text!r}"
+        ) from None
+
+
+def integer(least: int, most: int | None = None) -> Callable[[str], int]:
+    """An argparse type: an integer >= least (and <= most, if given)."""
+
+    def parse(text: str) -> int:
+        try:
+            value = int(text.strip())
+        except ValueError:
+            value = least - 1
+        if value < least or (most is not None and value > most):
+            span = f">= {least}" if most is None else f"in {least}..{most}"
+            raise argparse.ArgumentTypeError(f"must be an integer {span}, got {text!r}")
+        return value
+
+    parse.__name__ = "integer"
+    return parse
+
+
+TRUE, FALSE = ("1", "true", "yes", "on"), ("0", "false", "no", "off")
+"""The words an NSRES_* variable of an on/off flag may say."""
+
+ENV_PROBLEM = "env_problem"
+"""The namespace entry that holds what is wrong with an NSRES_* variable (``check_env_values``)."""
+
+
 def env_defaults(parser: argparse.ArgumentParser) -> None:
-    """Let NSRES_<DEST> environment variables provide every option's default."""
+    """Let NSRES_<DEST> environment variables provide every option's default.
+
+    A value goes through the option's own type and choices, as on the command line; one that
+    fails is left out and said by ``check_env_values``, naming the variable. An empty
+    variable is as if unset (compose passes ``NSRES_RUN_ID=`` for "no id"), and a variable
+    that is set stands for a required option.
+    """
+    problems: list[str] = []
     for action in parser._actions:
         if action.dest in ("help", argparse.SUPPRESS) or not action.option_strings:
             continue
-        value = os.environ.get(f"NSRES_{action.dest.upper()}")
-        if value is None:
+        name = f"NSRES_{action.dest.upper()}"
+        value = os.environ.get(name)
+        if not value:
             continue
-        if isinstance(action, argparse._StoreTrueAction):
-            action.default = value.lower() in ("1", "true", "yes", "on")
-        elif isinstance(action, argparse._AppendAction):
-            action.default = [v for v in value.split(",") if v]
-            action.__class__ = AppendOverEnv  # a flag wins over the variable, not adds to it
-        else:
-            action.default = value
+        action.required = False
+        try:
+            _env_default(parser, action, value)
+        except argparse.ArgumentError as err:
+            problems.append(f"{name}={value}: {action.option_strings[-1]}: {err.message}")
+    if problems:
+        parser.set_defaults(**{ENV_PROBLEM: problems[0]})
+
+
+def _env_default(parser: argparse.ArgumentParser, action: argparse.Action, value: str) -> None:
+    """Make value (an NSRES_* variable's) the action's default, or raise ArgumentError."""
+    if isinstance(action, argparse._StoreTrueAction):
+        if value.lower() not in TRUE + FALSE:
+            raise argparse.ArgumentError(action, f"expected one of {', '.join(TRUE + FALSE)}")
+        action.default = value.lower() in TRUE
+    elif isinstance(action, argparse._AppendAction):
+        action.default = [_checked(parser, action, v) for v in value.split(",") if v]
+        action.__class__ = AppendOverEnv  # a flag wins over the variable, not adds to it
+    else:
+        action.default = _checked(parser, action, value)
+
+
+def _checked(parser: argparse.ArgumentParser, action: argparse.Action, text: str) -> Any:
+    """text converted by the action's type and checked against its choices, as argparse
+    does for a flag's value (ArgumentError if it fails)."""
+    value = parser._get_value(action, text)
+    parser._check_value(action, value)
+    return value
+
+
+def check_env_values(args: argparse.Namespace, command: str) -> None:
+    """Exit 2 with one line if an NSRES_* variable of this command holds a bad value."""
+    problem = getattr(args, ENV_PROBLEM, None)
+    if problem is not None:
+        print(f"{command}: {problem}", file=sys.stderr)
+        raise SystemExit(2)
 
 
 def common_options(parser: argparse.ArgumentParser, zenoh_args: bool = True) -> None:
@@ -193,20 +271,71 @@ def _overrides(args: argparse.Namespace) -> dict[str, object]:
 def resolve_config(args: argparse.Namespace) -> Config:
     """Preset or config file, then overrides; the run id is filled in. With --resume, the
     run's own config.toml with the changes a resumed run may take (``resumed_config``)."""
+    if getattr(args, "run_id", None) == "":
+        raise ConfigError("--run-id is empty: give a run id, or leave it out for <preset>-<time>")
+    args = argparse.Namespace(**{**vars(args), "preset": _preset_flag(args)})
     if getattr(args, "resume", False):
         return check_env(resumed_config(args))
-    overrides = _overrides(args)
-    if args.config:
-        path = Path(args.config)
-        if not path.exists():
-            raise ConfigError(f"--config {path}: no such file")
-        config = load_config(str(path), overrides)
-    else:
-        config = load_config(args.preset or args.default_preset, overrides)
+    config = load_config(_fresh_source(args), _overrides(args))
     if not config.run.run_id:
-        stamp = time.strftime("%Y%m%d-%H%M%S")
-        config = config.replace(**{"run.run_id": f"{config.preset or 'run'}-{stamp}"})
+        config = config.replace(**{"run.run_id": default_run_id(config.preset or "run")})
     return check_env(config)
+
+
+def _fresh_source(args: argparse.Namespace) -> str:
+    """What a fresh run's config is loaded from: --config's file, else the preset."""
+    if not args.config:
+        return _preset(args.preset or args.default_preset)
+    if args.preset:
+        raise ConfigError(
+            f"--config {args.config} and --preset {args.preset} name two configs: give one"
+        )
+    return str(config_file(Path(args.config), "--config"))
+
+
+def _preset_flag(args: argparse.Namespace) -> str | None:
+    """--preset, or None when it is only NSRES_PRESET's value and --config is given: the flag
+    wins over the variable (the master that nsres run starts with --config inherits it)."""
+    if args.config and args.preset == os.environ.get("NSRES_PRESET"):
+        return None
+    return args.preset
+
+
+def _preset(preset: str) -> str:
+    """A preset name as it is, or a preset file once ``config_file`` has checked it."""
+    if "/" in preset or (preset.endswith(".toml") and Path(preset).exists()):
+        config_file(Path(preset), "--preset")
+    return preset
+
+
+def config_file(path: Path, flag: str) -> Path:
+    """path, once it is a readable TOML file whose name ends in .toml; else a ConfigError
+    that says what it is instead."""
+    if not path.exists():
+        raise ConfigError(f"{flag} {path}: no such file")
+    if path.is_dir():
+        inside = path / "config.toml"
+        hint = f"; the run's config is {inside}" if inside.is_file() else ""
+        raise ConfigError(f"{flag} {path}: a directory, not a config file{hint}")
+    if not path.is_file():
+        raise ConfigError(f"{flag} {path}: not a regular file")
+    try:
+        tomllib.loads(path.read_text())
+    except OSError as err:
+        raise ConfigError(f"{flag} {path}: cannot read it: {err.strerror or err}") from None
+    except (UnicodeDecodeError, tomllib.TOMLDecodeError) as err:
+        raise ConfigError(f"{flag} {path}: not a TOML file ({err})") from None
+    if path.suffix != ".toml":
+        raise ConfigError(f"{flag} {path}: the name of a config file ends in .toml")
+    return path
+
+
+def default_run_id(preset: str) -> str:
+    """'<preset>-<time>', the preset's name made a valid run id: any run of characters other
+    than letters, digits, '_' and '-' becomes one '-', and the name is cut to fit 64."""
+    stamp = time.strftime("%Y%m%d-%H%M%S")
+    name = re.sub(r"[^A-Za-z0-9_-]+", "-", preset).strip("-")[: 64 - len(stamp) - 1]
+    return f"{name.strip('-') or 'run'}-{stamp}"
 
 
 def check_env(config: Config) -> Config:
@@ -241,7 +370,7 @@ def resumed_config(args: argparse.Namespace) -> Config:
     (the same command again with --resume). Any other change is refused in one line: a
     resumed run keeps the config it started with.
     """
-    fresh = load_config(args.preset, _overrides(args)) if args.preset else None
+    fresh = load_config(_preset(args.preset), _overrides(args)) if args.preset else None
     path = _resumed_path(args, fresh)
     if not path.is_file():
         raise ConfigError(
@@ -257,6 +386,7 @@ def resumed_config(args: argparse.Namespace) -> Config:
             f"--resume: a resumed run keeps its config ({difference}); only run.generations"
             " may change"
         )
+    _check_generations(RunFiles(path.parent), asked.run.generations)
     return stored.replace(
         **{
             "run.generations": asked.run.generations,
@@ -266,12 +396,24 @@ def resumed_config(args: argparse.Namespace) -> Config:
     )
 
 
+def _check_generations(files: RunFiles, generations: int) -> None:
+    """Refuse a resumed run fewer generations than its metrics.csv already holds."""
+    done = len({row.get("generation") for row in files.read_metrics()})
+    if generations < done:
+        raise ConfigError(
+            f"--resume: run.generations = {generations} is fewer than the {done} generations"
+            f" run {files.root.name} has done ({files.metrics_path}); give --generations {done}"
+            " or more"
+        )
+
+
 def _resumed_path(args: argparse.Namespace, fresh: Config | None) -> Path:
     """runs/<id>/config.toml of the run --resume names (see ``resumed_config``)."""
     if args.config:
         if fresh is not None:
             raise ConfigError("--resume: give --config runs/<id>/config.toml or --preset, not both")
-        return Path(args.config)
+        path = Path(args.config)
+        return config_file(path, "--config") if path.exists() else path
     run_id = args.run_id or (fresh.run.run_id if fresh is not None else "")
     if not run_id:
         raise ConfigError(

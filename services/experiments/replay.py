@@ -26,18 +26,27 @@ from typing import TYPE_CHECKING, Protocol
 
 import numpy as np
 
+from common.limits import MAX_INT, MAX_TASKS
+
 if TYPE_CHECKING:  # the nsres parser imports this module: torch and OpenCV load on use
     import cv2
     from PIL import Image
 
+    from common.episodes.rollout import EpisodeResult
     from common.playback import CheckpointPlayer
 
 STRIP = 24
 """Height in pixels of the text strip above the (scaled) game screen."""
 
 
+MAX_SCALE = 16
+"""Largest --scale: a 16× frame is 3384 × 2560 pixels, already a large video."""
+
+
 def configure(parser: argparse.ArgumentParser) -> None:
     """Arguments of nsres replay or nsres eval (one module serves both commands)."""
+    from services.args import integer
+
     command = parser.prog.split()[-1]
     parser.add_argument("run", metavar="RUN", help="a run folder, e.g. runs/<run-id>")
     parser.add_argument(
@@ -46,17 +55,29 @@ def configure(parser: argparse.ArgumentParser) -> None:
         help="best, latest, or a checkpoint file (default: %(default)s)",
     )
     parser.add_argument("--parent", type=int, help="parent index (default: best eval return)")
-    parser.add_argument("--seed", type=int, default=0, help="episode seed (default: 0)")
+    parser.add_argument(
+        "--seed", type=integer(0, MAX_INT), default=0, help="episode seed (default: 0)"
+    )
     if command == "eval":
-        parser.add_argument("--episodes", type=int, default=10, help="episodes (default: 10)")
+        parser.add_argument(
+            "--episodes",
+            type=integer(1, MAX_TASKS),
+            default=10,
+            help=f"episodes, 1 to {MAX_TASKS} (default: 10)",
+        )
         parser.add_argument("--json", action="store_true", help="one JSON object on stdout")
     else:
         parser.add_argument(
             "--out", help="FILE.mp4 or FILE.gif (default: RUN/replays/<checkpoint>-…-return<R>.mp4)"
         )
-        parser.add_argument("--scale", type=int, default=2, help="pixel scale (default: 2)")
         parser.add_argument(
-            "--every", type=int, default=1, help="keep every Nth frame (default: 1, all)"
+            "--scale",
+            type=integer(1, MAX_SCALE),
+            default=2,
+            help=f"pixel scale, 1 to {MAX_SCALE} (default: 2)",
+        )
+        parser.add_argument(
+            "--every", type=integer(1), default=1, help="keep every Nth frame (default: 1, all)"
         )
 
 
@@ -86,7 +107,7 @@ class Mp4Sink:
             fourcc = cv2.VideoWriter.fourcc(*"mp4v")
             self.writer = cv2.VideoWriter(str(self.path), fourcc, self.fps, (width, height))
             if not self.writer.isOpened():
-                raise RuntimeError(f"OpenCV cannot write mp4v video to {self.path}")
+                raise OSError("OpenCV cannot open an mp4v video writer for it")
         self.writer.write(cv2.cvtColor(frame, cv2.COLOR_RGB2BGR))
 
     def close(self) -> None:
@@ -150,8 +171,9 @@ def _describe(player: CheckpointPlayer) -> str:
 
 def run_replay(args: argparse.Namespace) -> int:
     """Play one episode and write it as MP4 or GIF."""
-    if args.scale < 1 or args.every < 1:
-        print("nsres replay: --scale and --every must be >= 1", file=sys.stderr)
+    out = Path(args.out) if args.out else None
+    if out is not None and out.suffix.lower() not in (".mp4", ".gif"):
+        print(f"nsres replay: --out must end in .mp4 or .gif, got {out}", file=sys.stderr)
         return 2
     player = _player(args)
     if not player.is_atari:
@@ -161,14 +183,43 @@ def run_replay(args: argparse.Namespace) -> int:
             file=sys.stderr,
         )
         return 2
-    out = Path(args.out) if args.out else None
-    if out is not None and out.suffix.lower() not in (".mp4", ".gif"):
-        print(f"nsres replay: --out must end in .mp4 or .gif, got {out}", file=sys.stderr)
-        return 2
     name = Path(args.checkpoint).stem
     target = out or Path(args.run) / "replays" / f"{name}-p{player.parent}-seed{args.seed}.mp4"
+    try:
+        check_writable(target)  # before the episode, which may take minutes
+        result, kept, target = _record(player, args, target, rename=out is None)
+    except OSError as err:
+        hint = "; give --out FILE.mp4 in a folder you can write" if out is None else ""
+        print(f"nsres replay: cannot write {target}: {err.strerror or err}{hint}", file=sys.stderr)
+        return 1
+    print(f"{_describe(player)}, seed {args.seed}")
+    print(f"return {result.episode_return:g} in {result.length} steps")
+    print(f"wrote {target} ({kept} frames, {_fps(player):g} fps)")
+    return 0
+
+
+def check_writable(target: Path) -> None:
+    """Raise OSError unless target can be written: its folder is made if missing, and the
+    file opened for appending (so nothing in it is lost), then removed if it is new."""
+    existed = target.exists()
     target.parent.mkdir(parents=True, exist_ok=True)
-    fps = 60.0 / player.config.env.frame_skip
+    with open(target, "ab"):
+        pass
+    if not existed:
+        target.unlink()
+
+
+def _fps(player: CheckpointPlayer) -> float:
+    """Frames per second of the video: one frame per agent step, at 60 emulator frames/s."""
+    return 60.0 / player.config.env.frame_skip
+
+
+def _record(
+    player: CheckpointPlayer, args: argparse.Namespace, target: Path, rename: bool
+) -> tuple[EpisodeResult, int, Path]:
+    """Play the episode into target: (its result, frames kept, the file written), the
+    return added to the file's name if rename."""
+    fps = _fps(player)
     sink: FrameSink = (
         GifSink(target, fps) if target.suffix.lower() == ".gif" else Mp4Sink(target, fps)
     )
@@ -185,13 +236,10 @@ def run_replay(args: argparse.Namespace) -> int:
         result = player.play(args.seed, on_frame)
     finally:
         sink.close()
-    if out is None:  # the default name carries the return
+    if rename:  # the default name carries the return
         final = target.with_name(f"{target.stem}-return{result.episode_return:g}{target.suffix}")
         target = target.replace(final)
-    print(f"{_describe(player)}, seed {args.seed}")
-    print(f"return {result.episode_return:g} in {result.length} steps")
-    print(f"wrote {target} ({count['kept']} frames, {fps:g} fps)")
-    return 0
+    return result, count["kept"], target
 
 
 def episode_stats(returns: list[float]) -> dict[str, float]:
@@ -202,8 +250,9 @@ def episode_stats(returns: list[float]) -> dict[str, float]:
 
 def run_eval(args: argparse.Namespace) -> int:
     """Play --episodes episodes with seeds S..S+N-1 and report the return's statistics."""
-    if args.episodes < 1:
-        print("nsres eval: --episodes must be >= 1", file=sys.stderr)
+    if args.seed + args.episodes - 1 > MAX_INT:
+        print(f"nsres eval: the seeds --seed S .. S + --episodes - 1 must be <= {MAX_INT}",
+              file=sys.stderr)  # fmt: skip
         return 2
     player = _player(args)
     seeds = list(range(args.seed, args.seed + args.episodes))

@@ -49,6 +49,8 @@ _QUIET.setLevel(logging.ERROR)  # the one line a healthcheck prints is its verdi
 
 def configure(parser: argparse.ArgumentParser) -> None:
     """Add the health options."""
+    from services.args import duration  # here: importing this module stays light
+
     parser.add_argument(
         "--role", required=True, choices=["router", *wire.ROLES], help="what this container runs"
     )
@@ -57,8 +59,8 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--worker-id", help="id of this worker (default: host name prefix)")
     parser.add_argument(
         "--timeout",
-        type=float,
-        default="5",
+        type=duration,
+        default=5.0,
         help="seconds to reach the router and to ask (default 5)",
     )
 
@@ -161,7 +163,7 @@ def run(args: argparse.Namespace) -> int:
 
 def main(argv: list[str] | None = None) -> int:
     """``python -m services.inspection.health``: this command's options (and NSRES_* vars) only."""
-    from services.args import common_options, env_defaults
+    from services.args import check_env_values, common_options, env_defaults
 
     parser = argparse.ArgumentParser(
         prog="python -m services.inspection.health", description=__doc__
@@ -169,7 +171,9 @@ def main(argv: list[str] | None = None) -> int:
     common_options(parser)
     configure(parser)
     env_defaults(parser)
-    return run(parser.parse_args(argv))
+    args = parser.parse_args(argv)
+    check_env_values(args, "nsres health")
+    return run(args)
 
 
 if __name__ == "__main__":

@@ -9,9 +9,12 @@ import sys
 
 import pytest
 
+from common.config import CONFIG_DIR
 from services import cli
 from services.processes import free_port
 from tests.support.waiting import wait_for
+
+QUICKSTART = str(CONFIG_DIR / "quickstart.toml")
 
 
 def nsres(*args: str, timeout: float = 60, imports: bool = False) -> subprocess.CompletedProcess:
@@ -71,6 +74,24 @@ def said(stderr: str) -> str:
         (["master", "--set", "env.id=CartPole-v1", "--set", "novelty.bc=ram-sequence"], "RAM"),
         (["sweep", "--set", "env.id=CartPole-v1", "--set", "novelty.bc=env-trajectory"], "behav"),
         (["run", "--set", "policy.kind=mlp"], "policy.kind = 'mlp' needs vector observations"),
+        (["eval", "runs/x", "--seed", "-1"], "argument --seed: must be an integer in 0.."),
+        (["replay", "runs/x", "--seed", "-1"], "argument --seed: must be an integer in 0.."),
+        (["eval", "runs/x", "--episodes", "0"], "argument --episodes: must be an integer in 1.."),
+        (["replay", "runs/x", "--scale", "500"], "argument --scale: must be an integer in 1..16"),
+        (["replay", "runs/x", "--every", "0"], "argument --every: must be an integer >= 1"),
+        (["status", "--timeout", "nan"], "argument --timeout: must be a finite number"),
+        (["status", "--timeout", "inf"], "argument --timeout: must be a finite number"),
+        (["health", "--role", "router", "--timeout", "nan"], "argument --timeout: must be a"),
+        (["health", "--role", "router", "--timeout", "inf"], "argument --timeout: must be a"),
+        (["health", "--role", "router", "--timeout", "-5"], "argument --timeout: must be a"),
+        (["spy", "--duration", "nan"], "argument --duration: must be a finite number"),
+        (["spy", "--interval", "inf"], "argument --interval: must be a finite number"),
+        (["run", "--config", "/etc/passwd"], "--config /etc/passwd: not a TOML file"),
+        (["run", "--config", "/"], "--config /: a directory, not a config file"),
+        (["master", "--preset", "/"], "--preset /: a directory, not a config file"),
+        (["run", "--preset", "nope", "--config", QUICKSTART], "and --preset nope name two"),
+        (["run", "--run-id", ""], "--run-id is empty"),
+        (["router", "--mode", "client"], "--mode client: nsres router always runs in router"),
     ],
 )
 def test_bad_values_fail_at_start_naming_the_field(args: list[str], named: str) -> None:
@@ -322,3 +343,79 @@ def test_a_repeatable_flag_replaces_its_environment_default(monkeypatch) -> None
     assert parser.parse_args(["worker"]).connect == ["tcp/10.0.0.1:7447", "tcp/10.0.0.2:7447"]
     args = parser.parse_args(["worker", "--connect", "tcp/b:1", "--connect", "tcp/c:2"])
     assert args.connect == ["tcp/b:1", "tcp/c:2"]
+
+
+@pytest.mark.usefixtures("no_nsres_environment")
+@pytest.mark.parametrize(
+    ("variable", "value", "argv", "said"),
+    [
+        ("NSRES_LOG_LEVEL", "verbose", ["report", "runs"], "--log-level: invalid choice"),
+        ("NSRES_LOG_FORMAT", "xml", ["status"], "--log-format: invalid choice: 'xml'"),
+        ("NSRES_COLUMN", "bogus", ["plot", "runs"], "--column: invalid choice: 'bogus'"),
+        ("NSRES_FORMAT", "html", ["report", "runs"], "--format: invalid choice: 'html'"),
+        ("NSRES_GENERATIONS", "abc", ["run"], "--generations: invalid int value: 'abc'"),
+        ("NSRES_TIMEOUT", "nan", ["status"], "--timeout: must be a finite number of seconds"),
+        ("NSRES_ROLE", "bogus", ["health"], "--role: invalid choice: 'bogus'"),
+        ("NSRES_JSON", "maybe", ["eval", "runs/x"], "--json: expected one of 1, true"),
+        ("NSRES_SEED", "-1", ["replay", "runs/x"], "--seed: must be an integer in 0.."),
+    ],
+)
+def test_an_environment_variable_is_checked_as_its_flag_and_named(
+    variable: str, value: str, argv: list[str], said: str, monkeypatch, capsys
+) -> None:
+    """NSRES_LOG_LEVEL=verbose was an AttributeError traceback, NSRES_FORMAT=html ignored."""
+    monkeypatch.setenv(variable, value)
+    with pytest.raises(SystemExit) as stopped:
+        cli.main(argv)
+    assert stopped.value.code == 2
+    err = capsys.readouterr().err
+    assert err.startswith(f"nsres {argv[0]}: {variable}={value}: {said}"), err
+    assert err.count("\n") == 1
+
+
+@pytest.mark.usefixtures("no_nsres_environment")
+def test_an_environment_variable_stands_for_a_required_option_and_empty_is_unset(
+    monkeypatch, capsys
+) -> None:
+    from services.inspection import health
+
+    monkeypatch.setenv("NSRES_ROLE", "router")
+    assert cli.build_parser("health").parse_args(["health"]).role == "router"
+    monkeypatch.setenv("NSRES_ROLE", "bogus")  # the healthcheck's own parser checks it too
+    with pytest.raises(SystemExit) as stopped:
+        health.main([])
+    assert stopped.value.code == 2
+    assert capsys.readouterr().err.startswith("nsres health: NSRES_ROLE=bogus: --role: invalid")
+    monkeypatch.setenv("NSRES_RUN_ID", "")  # compose's "no id": not an empty --run-id
+    monkeypatch.setenv("NSRES_LOG_LEVEL", "")
+    args = cli.build_parser("run").parse_args(["run"])
+    assert args.run_id is None and args.log_level == "info"
+
+
+@pytest.mark.usefixtures("no_nsres_environment")
+@pytest.mark.parametrize(
+    ("name", "prefix"),
+    [("my preset é", "my-preset-2"), ("maze.v2", "maze-v2-2"), ("x" * 60, "x" * 48 + "-2")],
+)
+def test_a_preset_files_name_gives_a_valid_default_run_id(name, prefix, tmp_path) -> None:
+    """It was refused as `run.run_id must match ...`, blaming an id the user never gave."""
+    from common import wire
+    from services.args import resolve_config
+
+    preset = tmp_path / f"{name}.toml"
+    preset.write_text((CONFIG_DIR / "quickstart.toml").read_text())
+    config = resolve_config(cli.build_parser("run").parse_args(["run", "--preset", str(preset)]))
+    assert config.run.run_id.startswith(prefix)
+    assert wire.check_run(config.run.run_id) == config.run.run_id
+
+
+@pytest.mark.usefixtures("no_nsres_environment")
+def test_a_config_or_preset_that_is_a_directory_is_one_line(tmp_path, capsys) -> None:
+    """A directory named d.toml was an IsADirectoryError traceback."""
+    folder = tmp_path / "d.toml"
+    folder.mkdir()
+    for flag in ("--config", "--preset"):
+        assert cli.main(["run", flag, str(folder), "--out-dir", str(tmp_path / "runs")]) == 2
+        err = capsys.readouterr().err
+        assert err == f"nsres run: config error: {flag} {folder}: a directory, not a config file\n"
+    assert not (tmp_path / "runs").exists()
