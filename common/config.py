@@ -457,8 +457,10 @@ def load_config(preset: str | None = None, overrides: dict[str, Any] | None = No
         path = preset_path(preset)
         try:
             loaded = tomllib.loads(path.read_text())
-        except tomllib.TOMLDecodeError as err:
-            raise ConfigError(f"preset {path}: {err}") from None
+        except OSError as err:  # a folder named x.toml, a file it may not read
+            raise ConfigError(f"preset {path}: cannot read it: {err.strerror or err}") from None
+        except (UnicodeDecodeError, tomllib.TOMLDecodeError) as err:
+            raise ConfigError(f"preset {path}: not a TOML file ({err})") from None
         loaded.pop(PROVENANCE, None)
         try:
             for section, values in loaded.items():

@@ -330,12 +330,17 @@ def config_file(path: Path, flag: str) -> Path:
     return path
 
 
+def id_part(name: str, room: int, fallback: str) -> str:
+    """name made a valid part of a run id: any run of characters other than letters,
+    digits, '_' and '-' becomes one '-', cut to room characters (fallback if none are left)."""
+    part = re.sub(r"[^A-Za-z0-9_-]+", "-", name).strip("-")[:room]
+    return part.strip("-") or fallback
+
+
 def default_run_id(preset: str) -> str:
-    """'<preset>-<time>', the preset's name made a valid run id: any run of characters other
-    than letters, digits, '_' and '-' becomes one '-', and the name is cut to fit 64."""
+    """'<preset>-<time>', the preset's name made a valid run id (``id_part``) of at most 64."""
     stamp = time.strftime("%Y%m%d-%H%M%S")
-    name = re.sub(r"[^A-Za-z0-9_-]+", "-", preset).strip("-")[: 64 - len(stamp) - 1]
-    return f"{name.strip('-') or 'run'}-{stamp}"
+    return f"{id_part(preset, 64 - len(stamp) - 1, 'run')}-{stamp}"
 
 
 def check_env(config: Config) -> Config:

@@ -56,7 +56,7 @@ from common.analysis.sweeps import (
 from common.bus import ZenohArgsError, check_endpoint
 from common.config import Config, ConfigError, load_config, parse_overrides
 from common.storage.runfiles import RunFiles
-from services.args import check_env, whole_number
+from services.args import check_env, id_part, whole_number
 from services.launcher import ExternalBus, sigterm_interrupts
 
 log = logging.getLogger("nsres.sweep")
@@ -331,7 +331,9 @@ def plan_sweep(args: argparse.Namespace) -> SweepPlan:
         raise ConfigError(str(err)) from None
     bus = external_bus(args)
     parallel = parallel_runs(args)
-    name = args.name or base.preset or "sweep"
+    # A preset's file name may hold what a run id cannot ('my preset é.toml'); the longest
+    # suffix a run id gets is '-hybrid-k1000-s2147483647' (25 characters).
+    name = args.name or id_part(base.preset or "sweep", 64 - 25, "sweep")
     configs = sweep_configs(base, name, seeds, ks, kinds)
     for config in configs:
         check_folder(config)

@@ -10,7 +10,7 @@ import pytest
 
 from common.analysis.sweeps import parse_kinds, sweep_configs
 from common.bus import ZenohArgsError
-from common.config import ConfigError, NoveltyKind, load_config
+from common.config import ConfigError, NoveltyKind, load_config, preset_path
 from common.storage.runfiles import RunFiles
 from services import cli
 from services.experiments import sweep
@@ -126,6 +126,25 @@ def test_a_sweep_option_that_cannot_be_meant_is_one_line_at_once(extra, message,
     err = capsys.readouterr().err
     assert code == 2 and err.count("\n") == 1
     assert re.search(message, err), err
+
+
+def test_a_preset_file_name_a_run_id_cannot_hold_still_names_the_runs(tmp_path) -> None:
+    preset = tmp_path / ("my preset é." + "x" * 60 + ".toml")
+    preset.write_text(preset_path("maze-es").read_text())
+    args = sweep_args("--preset", str(preset), "--seeds", "0", "--novelty", "hybrid",
+                      "--k", "1000", "--out-dir", str(tmp_path / "o"))  # fmt: skip
+    (config,) = sweep.plan_sweep(args).configs
+    run_id = config.run.run_id
+    assert run_id.startswith("my-preset-x") and run_id.endswith("-hybrid-k1000-s0")
+    assert len(run_id) <= 64 and re.fullmatch(r"[A-Za-z0-9_-]+", run_id)
+
+
+def test_a_folder_named_like_a_preset_file_is_one_line(tmp_path, capsys) -> None:
+    (tmp_path / "d.toml").mkdir()
+    code = cli.main(["sweep", "--preset", str(tmp_path / "d.toml"), "--out-dir", str(tmp_path)])
+    err = capsys.readouterr().err
+    assert code == 2 and err.count("\n") == 1
+    assert f"preset {tmp_path / 'd.toml'}: cannot read it: Is a directory" in err
 
 
 def test_a_sweep_resumes_whatever_its_out_dir_is_spelled(tmp_path, monkeypatch) -> None:
