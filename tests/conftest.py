@@ -16,6 +16,7 @@ package ``common`` and shadow the library under test.
 from __future__ import annotations
 
 import contextlib
+import logging
 import os
 import shutil
 import tempfile
@@ -89,6 +90,21 @@ def pytest_runtest_protocol(item: pytest.Item, nextitem: pytest.Item | None) -> 
         return (yield)
     finally:
         GUARD.running(None)
+
+
+@pytest.fixture(autouse=True)
+def _root_logging_restored() -> Any:
+    """The root logger's handlers and level as they were before the test. ``cli.main`` in
+    this process installs a handler on the sys.stderr of that moment, pytest's capture of
+    this test; left in place, a later log line (a bus thread's "lost peer") is written to
+    that closed file, and logging prints a "Logging error" traceback into the run."""
+    root = logging.getLogger()
+    handlers, level = list(root.handlers), root.level
+    yield
+    for handler in root.handlers:
+        if handler not in handlers:
+            handler.close()
+    root.handlers[:], root.level = handlers, level
 
 
 CARTPOLE = {
