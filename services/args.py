@@ -42,6 +42,7 @@ __all__ = [
     "resolve_config",
     "resumed_config",
     "setup_logging",
+    "source",
     "whole_number",
 ]
 
@@ -95,11 +96,20 @@ class AppendOverEnv(argparse._AppendAction):
         super().__call__(parser, namespace, values, option_string)
 
 
+def source(flag: str, value: object) -> str:
+    """How an error names where value came from: the flag, or ``NSRES_X (--x)`` when the
+    flag's NSRES_* variable holds that value (``env_defaults`` made it the default)."""
+    name = "NSRES_" + flag.lstrip("-").replace("-", "_").upper()
+    if os.environ.get(name) == str(value):
+        return f"{name} ({flag})"
+    return flag
+
+
 def whole_number(value: object, flag: str, least: int) -> int:
     """A flag's (or its NSRES_* variable's) value as an integer >= least, else ConfigError."""
     text = str(value).strip()
     if not text.isdigit() or int(text) < least:
-        raise ConfigError(f"{flag} must be an integer >= {least}, got {value!r}")
+        raise ConfigError(f"{source(flag, value)} must be an integer >= {least}, got {value!r}")
     return int(text)
 
 
@@ -111,7 +121,8 @@ def checked_id(value: str | None, flag: str, run: bool = False) -> str:
     if not value:
         return ""
     try:
-        return wire.check_run(value, flag) if run else wire.check_id(value, flag)
+        label = source(flag, value)
+        return wire.check_run(value, label) if run else wire.check_id(value, label)
     except wire.WireError as err:
         raise ConfigError(str(err)) from None
 
@@ -123,7 +134,7 @@ def positive_seconds(value: object, flag: str) -> float:
     except ValueError:
         seconds = float("nan")
     if not 0 < seconds < float("inf"):
-        raise ConfigError(f"{flag} must be a number of seconds > 0, got {value!r}")
+        raise ConfigError(f"{source(flag, value)} must be a number of seconds > 0, got {value!r}")
     return seconds
 
 

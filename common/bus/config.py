@@ -111,12 +111,14 @@ def check_endpoint(text: str, source: str, listen: bool = False) -> str:
 
 
 def _endpoints(cli: list[str] | None, env: str, flag: str, listen: bool) -> list[str] | None:
-    if cli:
+    """The endpoints of flag (else of its variable env), each checked; an error names the
+    variable when its value is what the flag holds (``env_defaults`` made it the default)."""
+    from_env = [e for e in os.environ.get(env, "").split(",") if e.strip()]
+    if cli and cli != from_env:
         return [check_endpoint(e, flag, listen) for e in cli]
-    raw = os.environ.get(env, "").strip()
-    if not raw:
+    if not from_env:
         return None
-    return [check_endpoint(e, env, listen) for e in raw.split(",") if e.strip()]
+    return [check_endpoint(e, env, listen) for e in from_env]
 
 
 def _insert_json5(conf: zenoh.Config, key: str, text: str, source: str) -> None:

@@ -124,7 +124,7 @@ def test_environment_variables_set_options(tmp_path) -> None:
         timeout=60,
         env={"NSRES_WORKERS": "0", "PATH": "/usr/bin:/bin"},
     )
-    assert env_result.returncode == 2 and "--workers" in env_result.stderr
+    assert env_result.returncode == 2 and "NSRES_WORKERS (--workers)" in env_result.stderr
     listen_result = subprocess.run(
         [sys.executable, "-m", "services.cli", "run"],
         capture_output=True,
@@ -132,7 +132,8 @@ def test_environment_variables_set_options(tmp_path) -> None:
         timeout=60,
         env={"NSRES_LISTEN": "tcp/0.0.0.0:0", "PATH": "/usr/bin:/bin"},
     )
-    assert listen_result.returncode == 2 and "--listen 'tcp/0.0.0.0:0'" in listen_result.stderr
+    assert listen_result.returncode == 2
+    assert "NSRES_LISTEN 'tcp/0.0.0.0:0'" in listen_result.stderr
 
 
 @pytest.mark.process
@@ -371,6 +372,36 @@ def test_an_environment_variable_is_checked_as_its_flag_and_named(
     err = capsys.readouterr().err
     assert err.startswith(f"nsres {argv[0]}: {variable}={value}: {said}"), err
     assert err.count("\n") == 1
+
+
+@pytest.mark.usefixtures("no_nsres_environment")
+@pytest.mark.parametrize(
+    ("variable", "value", "argv", "said"),
+    [
+        ("NSRES_WORKERS", "0", ["run"], "NSRES_WORKERS (--workers) must be an integer >= 1"),
+        ("NSRES_LEASE", "-1", ["master"], "NSRES_LEASE (--lease) must be a number of seconds"),
+        ("NSRES_WORKER_ID", "a/b", ["worker"], "NSRES_WORKER_ID (--worker-id): 'a/b' is not"),
+        ("NSRES_CONNECT", "bogus", ["worker"], "NSRES_CONNECT 'bogus': expected PROTO/ADDRESS"),
+        ("NSRES_LISTEN", "tcp/0.0.0.0:0", ["run"], "NSRES_LISTEN 'tcp/0.0.0.0:0': nsres run"),
+    ],
+)
+def test_a_value_checked_after_parsing_names_the_variable_it_came_from(
+    variable: str, value: str, argv: list[str], said: str, monkeypatch, capsys, tmp_path
+) -> None:
+    """These were checked after argparse, so a bad NSRES_* value was blamed on the flag."""
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setenv(variable, value)
+    assert cli.main(argv) == 2
+    assert said in capsys.readouterr().err
+
+
+def test_the_flag_is_named_when_the_flag_gave_the_bad_value(monkeypatch, capsys) -> None:
+    monkeypatch.setenv("NSRES_WORKERS", "3")
+    monkeypatch.setenv("NSRES_CONNECT", "tcp/127.0.0.1:1")
+    assert cli.main(["run", "--workers", "0"]) == 2
+    assert "config error: --workers must be an integer >= 1" in capsys.readouterr().err
+    assert cli.main(["worker", "--connect", "bogus"]) == 2
+    assert "nsres worker: --connect 'bogus'" in capsys.readouterr().err
 
 
 @pytest.mark.usefixtures("no_nsres_environment")
