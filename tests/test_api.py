@@ -92,8 +92,7 @@ def test_a_stopped_local_run_resumes_to_the_same_metrics_and_theta(tmp_path: Pat
     assert [r["generation"] for r in resumed.metrics] == [0, 1, 2, 3]
     for name in set(whole.metrics[0]) - {"wall_s"}:
         assert resumed.column(name).tolist() == whole.column(name).tolist(), name
-    for a, b in zip(resumed.state.parents, whole.state.parents, strict=True):
-        assert np.array_equal(a.theta, b.theta)
+    assert resumed.state == whole.state  # every θ, Adam moment and BC, the RNG, the weights
     run = nsres.read_run(folder)
     assert run.column("eval_return").tolist() == whole.column("eval_return").tolist()
     player = nsres.Player(folder)

@@ -237,3 +237,24 @@ def test_a_full_disk_is_one_error_naming_it_and_the_last_checkpoint_stays(
         save_checkpoint(path, state, {"generation": "after"})
     assert not list(tmp_path.glob("*.tmp"))
     assert load_checkpoint(path)[1] == {"generation": "before"}
+
+
+def test_states_compare_with_eq_arrays_bit_for_bit(trained, tmp_path: Path) -> None:
+    """``State == State`` raised ("truth value of an array is ambiguous") before Parent
+    compared its arrays itself; a loaded checkpoint equals what was saved."""
+    _, state, _ = trained
+    save_checkpoint(tmp_path / "s.pt", state)
+    loaded = load_checkpoint(tmp_path / "s.pt")[0]
+    assert loaded == state
+    first = state.parents[0]
+    nudged = first.theta.copy()
+    nudged[0] = np.nextafter(nudged[0], np.float32(np.inf))
+    for changed in (
+        dataclasses.replace(first, theta=nudged),
+        dataclasses.replace(first, theta=first.theta.astype(np.float64)),
+        dataclasses.replace(first, bc=None),
+        dataclasses.replace(first, adam_t=first.adam_t + 1),
+    ):
+        other = dataclasses.replace(state, parents=(changed, *state.parents[1:]))
+        assert other != state and changed != first
+    assert first != "a parent" and (first == "a parent") is False
