@@ -66,6 +66,7 @@ __all__ = [
 ]
 
 Progress = bool | Callable[[dict[str, float]], None] | None
+OnGeneration = Callable[[State, dict[str, float]], None] | None
 
 
 def load_config(
@@ -113,20 +114,27 @@ def run_local(
     progress: Progress = None,
     out_dir: str | os.PathLike[str] | None = None,
     resume: bool = False,
+    *,
+    on_generation: OnGeneration = None,
 ) -> Result:
     """Run the experiment in this process and return its metrics.
 
     ``progress``: True prints one line per generation, a callable gets each generation's
-    metrics. ``out_dir``: also write the run folder ``out_dir/<run.run_id>`` (config.toml,
-    metrics.csv, the archive and the latest and best checkpoints), as ``nsres run`` does, so
-    ``nsres report``, ``nsres replay``, ``read_run`` and ``Player`` can read it. ``resume``:
-    go on with the run in that folder from its latest checkpoint (one stopped by an error or
-    Ctrl-C), up to ``run.generations``; the config must be the one it started with but for
+    metrics. ``on_generation(state, row)`` gets the State after each generation (every θ,
+    its Adam moments and BC) with that generation's metrics; an exception it raises stops
+    the run, after the generation's checkpoint when there is an out_dir. ``out_dir``: also
+    write the run folder ``out_dir/<run.run_id>`` (config.toml, metrics.csv, the archive and
+    the latest and best checkpoints), as ``nsres run`` does, so ``nsres report``, ``nsres
+    replay``, ``read_run`` and ``Player`` can read it. ``resume``: go on with the run in that
+    folder from its latest checkpoint (one stopped by an error or Ctrl-C), up to
+    ``run.generations``; the config must be the one it started with but for
     ``run.generations``. A resumed run gives the same metrics and θ as one never stopped.
     """
     from common.local import run_local as _run_local
 
     config = _checked(config, progress, out_dir, resume)
+    if on_generation is not None and not callable(on_generation):
+        raise ConfigError(f"run_local: on_generation is a callable, got {on_generation!r}")
     metrics: list[dict[str, float]] = []
     with contextlib.ExitStack() as held:
         files, archive, start = None, None, None
@@ -135,7 +143,7 @@ def run_local(
             metrics = [_row(row) for row in files.read_metrics()]
         extra = {"run": config.run.run_id, "config": config.to_dict()}
 
-        def on_generation(state: State, row: dict[str, float]) -> None:
+        def record(state: State, row: dict[str, float]) -> None:
             row = dict.fromkeys(FAULT_FIELDS, 0) | row  # no faults in one process
             row = {key: row[key] for key in METRIC_FIELDS if key in row} | row  # csv's order
             metrics.append(row)
@@ -149,8 +157,10 @@ def run_local(
             elif progress:
                 print(f"generation {int(row['generation'])}: eval {row['eval_return']:.4g}, "
                       f"best {row['best_eval_return']:.4g}", flush=True)  # fmt: skip
+            if on_generation is not None:
+                on_generation(state, dict(row))
 
-        state = _run_local(config, on_generation, archive, start)
+        state = _run_local(config, record, archive, start)
     return Result(config, metrics, state)
 
 

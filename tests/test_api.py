@@ -4,6 +4,7 @@ every Python block of docs/api.md and examples/custom_env.py, run as they are wr
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import math
 import re
 import runpy
@@ -111,6 +112,30 @@ def test_metrics_have_every_column_of_metrics_csv_and_a_typo_is_named() -> None:
         result.column("eval_retrun")
 
 
+def test_on_generation_gets_each_generations_state_and_row_and_can_stop_the_run(
+    tmp_path: Path,
+) -> None:
+    """θ per generation is the callback's to keep; raising in it stops the run after that
+    generation's checkpoint, and resume=True goes on to the same end."""
+    config = nsres.load_config("maze-nsr-es-lid", {"run.generations": 3, "run.run_id": "r"})
+    seen: list[tuple[nsres.State, dict[str, float]]] = []
+    result = nsres.run_local(config, on_generation=lambda s, row: seen.append((s, row)))
+    assert [row["generation"] for _, row in seen] == [0, 1, 2]
+    assert [s.generation for s, _ in seen] == [1, 2, 3]
+    assert seen[-1][0] == result.state and [row for _, row in seen] == result.metrics
+    thetas = [np.concatenate([p.theta for p in s.parents]) for s, _ in seen]
+    assert all(not np.array_equal(a, b) for a, b in itertools.pairwise(thetas))  # kept, not reused
+
+    def stop_at_one(state: nsres.State, row: dict[str, float]) -> None:
+        if row["generation"] == 1:
+            raise RuntimeError("enough")
+
+    with pytest.raises(RuntimeError, match="enough"):
+        nsres.run_local(config, out_dir=tmp_path, on_generation=stop_at_one)
+    assert nsres.read_run(tmp_path / "r").column("generation").tolist() == [0, 1]
+    assert nsres.run_local(config, out_dir=tmp_path, resume=True).state == result.state
+
+
 @pytest.mark.parametrize(
     ("call", "message"),
     [
@@ -120,6 +145,7 @@ def test_metrics_have_every_column_of_metrics_csv_and_a_typo_is_named() -> None:
         (lambda: nsres.run_local(MAZE, progress=3), "progress is True, False or a callable"),
         (lambda: nsres.run_local(MAZE, out_dir=5), "out_dir is a folder path, got 5"),
         (lambda: nsres.run_local(MAZE, resume=True), r"resume=True\) needs out_dir"),
+        (lambda: nsres.run_local(MAZE, on_generation=1), "on_generation is a callable, got 1"),
         (
             lambda: nsres.run_local(dataclasses.replace(MAZE, strategy=_bad_sigma())),
             "strategy.sigma must be",
