@@ -17,6 +17,7 @@ fixed order comes out the same everywhere. Everything here is built that way:
 - ``tanh``, from a range-reduced Taylor series of exp − 1, and ``log``, from an atanh
   series after splitting off the exponent: no libm call.
 - ``mean``, ``std`` and ``norm`` on ``fixed_sum``; ``power`` by repeated squaring.
+- ``same``: the equality such results are held to, arrays bit for bit in their dtype.
 
 They are float64 throughout and accurate to a few units in the last place, which is far
 below what a policy needs; what they guarantee is that the rounding is the same on every CPU.
@@ -26,6 +27,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -39,6 +41,7 @@ __all__ = [
     "mean",
     "norm",
     "power",
+    "same",
     "slice_columns",
     "split",
     "std",
@@ -291,3 +294,20 @@ def power(base: float, exponent: int) -> float:
         square *= square
         exponent >>= 1
     return result
+
+
+def same(a: Any, b: Any) -> bool:
+    """a == b, arrays compared by dtype, shape and bits (a NaN equals itself, -0.0 is not
+    0.0) and tuples item by item: "the same result", as a resumed run or a decoded message
+    must give it."""
+    if isinstance(a, np.ndarray) or isinstance(b, np.ndarray):
+        return (
+            isinstance(a, np.ndarray)
+            and isinstance(b, np.ndarray)
+            and a.dtype == b.dtype
+            and a.shape == b.shape
+            and a.tobytes() == b.tobytes()
+        )
+    if isinstance(a, tuple) and isinstance(b, tuple):
+        return len(a) == len(b) and all(map(same, a, b))
+    return bool(a == b)

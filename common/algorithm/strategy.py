@@ -73,25 +73,10 @@ class Parent:
         (a resumed run's with a run never stopped); the dataclass ``==`` raised on arrays."""
         if not isinstance(other, Parent):
             return NotImplemented
-        return all(_same(getattr(self, f.name), getattr(other, f.name)) for f in _PARENT_FIELDS)
+        fields = dataclasses.fields(self)
+        return all(portable.same(getattr(self, f.name), getattr(other, f.name)) for f in fields)
 
     __hash__ = None  # type: ignore[assignment]  # holds arrays: mutable inside, not hashable
-
-
-def _same(a: object, b: object) -> bool:
-    """a == b, arrays (or None) compared by dtype, shape and bits (NaN equals NaN)."""
-    if isinstance(a, np.ndarray) or isinstance(b, np.ndarray):
-        return (
-            isinstance(a, np.ndarray)
-            and isinstance(b, np.ndarray)
-            and a.dtype == b.dtype
-            and a.shape == b.shape
-            and a.tobytes() == b.tobytes()
-        )
-    return a == b
-
-
-_PARENT_FIELDS = dataclasses.fields(Parent)
 
 
 @dataclass(frozen=True)

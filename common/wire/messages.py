@@ -10,7 +10,6 @@ from types import MappingProxyType
 from typing import Annotated, Any, ClassVar, Final, Self, get_type_hints
 
 import msgpack
-import numpy as np
 
 from common.algorithm.tasks import Phase, Task
 from common.limits import (
@@ -18,6 +17,7 @@ from common.limits import (
     MAX_TASKS,
     MAX_THETA,
 )
+from common.portable import same
 from common.wire.arrays import BcForm, _inflate_budget
 from common.wire.codecs import (
     _LEAN_BC,
@@ -61,19 +61,6 @@ from common.wire.schema import (
 _REGISTRY: dict[str, type[Message]] = {}
 
 
-def _same(a: Any, b: Any) -> bool:
-    if isinstance(a, np.ndarray) or isinstance(b, np.ndarray):
-        return (
-            isinstance(a, np.ndarray)
-            and isinstance(b, np.ndarray)
-            and a.dtype == b.dtype
-            and np.array_equal(a, b)
-        )
-    if isinstance(a, tuple) and isinstance(b, tuple):
-        return len(a) == len(b) and all(map(_same, a, b))
-    return bool(a == b)
-
-
 @dataclass(frozen=True, kw_only=True, eq=False)
 class Message:
     """Base of every nsres message: a frozen, validated dataclass with a msgpack form.
@@ -101,7 +88,7 @@ class Message:
     def __eq__(self, other: object) -> bool:
         if type(other) is not type(self):
             return NotImplemented
-        return all(_same(getattr(self, n), getattr(other, n)) for n, _ in _codecs(type(self)))
+        return all(same(getattr(self, n), getattr(other, n)) for n, _ in _codecs(type(self)))
 
     def to_bytes(self) -> bytes:
         """Encode as one msgpack map; raise WireError above :data:`MAX_PAYLOAD`."""

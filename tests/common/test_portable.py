@@ -207,3 +207,15 @@ def test_the_statistics_in_blocks_are_those_of_one_pass_bit_for_bit(
         return [a.tobytes() for pair in policy._portable().statistics() for a in pair]
 
     assert statistics(chunk) == statistics(len(ref))
+
+
+def test_same_is_equality_bit_for_bit() -> None:
+    """What "the same result" means: dtype, shape and bits, so a NaN is itself and -0.0 is
+    not 0.0; tuples item by item; anything else by ==."""
+    a = np.array([1.0, np.nan], np.float32)
+    assert portable.same(a, a.copy()) and not portable.same(a, a.astype(np.float64))
+    assert not portable.same(np.zeros(1), -np.zeros(1))
+    assert not portable.same(np.zeros((2, 1)), np.zeros((1, 2)))
+    assert not portable.same(np.zeros(1), 0.0) and not portable.same(None, np.zeros(0))
+    assert portable.same((1, a), (1, a.copy())) and not portable.same((1, a), (1,))
+    assert portable.same("x", "x") and not portable.same(1, 2)
