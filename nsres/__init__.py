@@ -132,39 +132,52 @@ def run_local(
     """
     from common.local import run_local as _run_local
 
-    config = _checked(config, progress, out_dir, resume)
-    if on_generation is not None and not callable(on_generation):
-        raise ConfigError(f"run_local: on_generation is a callable, got {on_generation!r}")
-    metrics: list[dict[str, float]] = []
+    config = _checked(config, progress, out_dir, resume, on_generation)
     with contextlib.ExitStack() as held:
         files, archive, start = None, None, None
         if out_dir is not None:
             config, files, archive, start = _open_run_folder(config, Path(out_dir), resume, held)
-            metrics = [_row(row) for row in files.read_metrics()]
-        extra = {"run": config.run.run_id, "config": config.to_dict()}
-
-        def record(state: State, row: dict[str, float]) -> None:
-            row = dict.fromkeys(FAULT_FIELDS, 0) | row  # no faults in one process
-            row = {key: row[key] for key in METRIC_FIELDS if key in row} | row  # csv's order
-            metrics.append(row)
-            if files is not None:
-                from common.storage.checkpoint import save_generation
-
-                files.append_metrics(row)
-                save_generation(files, state, row, extra)
-            if callable(progress):
-                progress(dict(row))
-            elif progress:
-                print(f"generation {int(row['generation'])}: eval {row['eval_return']:.4g}, "
-                      f"best {row['best_eval_return']:.4g}", flush=True)  # fmt: skip
-            if on_generation is not None:
-                on_generation(state, dict(row))
-
-        state = _run_local(config, record, archive, start)
-    return Result(config, metrics, state)
+        generations = _Generations(config, files, progress, on_generation)
+        state = _run_local(config, generations, archive, start)
+    return Result(config, generations.metrics, state)
 
 
-def _checked(config: Any, progress: Any, out_dir: Any, resume: bool) -> Config:
+@dataclass
+class _Generations:
+    """What run_local does after each generation: keep its metrics row (after the rows a
+    resumed folder already holds), write it and the checkpoints to the run folder, and tell
+    ``progress`` and ``on_generation``."""
+
+    config: Config
+    files: RunFiles | None
+    progress: Progress
+    on_generation: OnGeneration
+    metrics: list[dict[str, float]] = field(default_factory=list)
+
+    def __post_init__(self) -> None:
+        if self.files is not None:
+            self.metrics = [_row(row) for row in self.files.read_metrics()]
+
+    def __call__(self, state: State, row: dict[str, float]) -> None:
+        row = dict.fromkeys(FAULT_FIELDS, 0) | row  # no faults in one process
+        row = {key: row[key] for key in METRIC_FIELDS if key in row} | row  # csv's order
+        self.metrics.append(row)
+        if self.files is not None:
+            from common.storage.checkpoint import save_generation
+
+            self.files.append_metrics(row)
+            extra = {"run": self.config.run.run_id, "config": self.config.to_dict()}
+            save_generation(self.files, state, row, extra)
+        if callable(self.progress):
+            self.progress(dict(row))
+        elif self.progress:
+            print(f"generation {int(row['generation'])}: eval {row['eval_return']:.4g}, "
+                  f"best {row['best_eval_return']:.4g}", flush=True)  # fmt: skip
+        if self.on_generation is not None:
+            self.on_generation(state, dict(row))
+
+
+def _checked(config: Any, progress: Any, out_dir: Any, resume: bool, on_generation: Any) -> Config:
     """run_local's arguments, each checked up front; the config validated again (one built
     with ``dataclasses.replace`` skipped the checks ``load_config`` makes)."""
     if not isinstance(config, Config):
@@ -173,6 +186,8 @@ def _checked(config: Any, progress: Any, out_dir: Any, resume: bool) -> Config:
         )
     if progress is not None and not isinstance(progress, bool) and not callable(progress):
         raise ConfigError(f"run_local: progress is True, False or a callable, got {progress!r}")
+    if on_generation is not None and not callable(on_generation):
+        raise ConfigError(f"run_local: on_generation is a callable, got {on_generation!r}")
     if out_dir is not None and not isinstance(out_dir, (str, os.PathLike)):
         raise ConfigError(f"run_local: out_dir is a folder path, got {out_dir!r}")
     if resume and out_dir is None:
