@@ -194,7 +194,7 @@ def python_blocks(path: Path) -> list[str]:
 
 @pytest.mark.parametrize(
     ("page", "count", "folders"),
-    [("docs/api.md", 3, {"api-demo", "api-more"}), ("README.md", 1, {"nb"})],
+    [("docs/api.md", 4, {"api-demo", "api-more"}), ("README.md", 1, {"nb"})],
 )
 def test_every_python_block_of_the_api_page_and_readme_runs(
     page: str, count: int, folders: set[str], tmp_path: Path, monkeypatch, capsys
