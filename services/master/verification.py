@@ -7,7 +7,7 @@ import logging
 import struct
 from collections.abc import Callable
 
-from common import wire
+from common import portable, wire
 from common.algorithm.tasks import Phase, Task
 from common.bus import MasterBus
 from common.episodes.rollout import Evaluator
@@ -32,7 +32,7 @@ def same_result(a: wire.Result, b: wire.Result) -> bool:
         x, y = wire.unpack_bc(a.bc), wire.unpack_bc(b.bc)
     except wire.WireError:
         return False  # a BC that does not inflate to its shape agrees with nothing
-    return x.dtype == y.dtype and x.shape == y.shape and x.tobytes() == y.tobytes()
+    return portable.same(x, y)
 
 
 class Verification:
