@@ -23,6 +23,7 @@ register them too (and a worker imports an env's module only with ``--allow-entr
 from __future__ import annotations
 
 import contextlib
+import inspect
 import math
 import os
 import re
@@ -188,11 +189,30 @@ def _checked(config: Any, progress: Any, out_dir: Any, resume: bool, on_generati
         raise ConfigError(f"run_local: progress is True, False or a callable, got {progress!r}")
     if on_generation is not None and not callable(on_generation):
         raise ConfigError(f"run_local: on_generation is a callable, got {on_generation!r}")
+    _check_call(progress, "progress(row)", 1)
+    _check_call(on_generation, "on_generation(state, row)", 2)
     if out_dir is not None and not isinstance(out_dir, (str, os.PathLike)):
         raise ConfigError(f"run_local: out_dir is a folder path, got {out_dir!r}")
     if resume and out_dir is None:
         raise ConfigError("run_local(resume=True) needs out_dir: the folder the run is in")
     return Config.from_dict(config.to_dict())
+
+
+def _check_call(hook: Any, call: str, arguments: int) -> None:
+    """ConfigError now, not after the first generation, if a callable hook cannot be
+    called with that many positional arguments (one whose signature Python cannot read
+    passes)."""
+    if not callable(hook):
+        return
+    try:
+        signature = inspect.signature(hook)
+    except (TypeError, ValueError):
+        return
+    try:
+        signature.bind(*[None] * arguments)
+    except TypeError as err:
+        name = getattr(hook, "__name__", repr(hook))
+        raise ConfigError(f"run_local calls {call}, and {name} cannot take that: {err}") from None
 
 
 def _open_run_folder(

@@ -147,6 +147,14 @@ def test_on_generation_gets_each_generations_state_and_row_and_can_stop_the_run(
         (lambda: nsres.run_local(MAZE, resume=True), r"resume=True\) needs out_dir"),
         (lambda: nsres.run_local(MAZE, on_generation=1), "on_generation is a callable, got 1"),
         (
+            lambda: nsres.run_local(MAZE, on_generation=lambda row: None),
+            r"calls on_generation\(state, row\), and <lambda> cannot take that: too many",
+        ),
+        (
+            lambda: nsres.run_local(MAZE, progress=lambda state, row: None),
+            r"calls progress\(row\), and <lambda> cannot take that: missing a required",
+        ),
+        (
             lambda: nsres.run_local(dataclasses.replace(MAZE, strategy=_bad_sigma())),
             "strategy.sigma must be",
         ),
