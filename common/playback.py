@@ -17,10 +17,11 @@ from common.config import Config, ConfigError
 from common.storage.runfiles import RESUMABLE, RunFiles
 
 if TYPE_CHECKING:  # torch, ALE and OpenCV load only when a checkpoint is played
+    from common.algorithm.strategy import State
     from common.episodes.envs import AtariEnv
     from common.episodes.rollout import EpisodeResult
 
-__all__ = ["CheckpointPlayer", "config_change"]
+__all__ = ["CheckpointPlayer", "StatePlayer", "config_change"]
 
 log = logging.getLogger("nsres.playback")
 
@@ -70,82 +71,47 @@ class _FrameTap:
         return obs, reward, done
 
 
-class CheckpointPlayer:
-    """Plays the unperturbed θ of one parent of a run's checkpoint, as evaluation episodes do."""
+class StatePlayer:
+    """Plays the unperturbed θ of one parent of a state, as evaluation episodes do.
+
+    The state of ``run_local``'s result, say (``Result.player()``); ``CheckpointPlayer``
+    plays one from a run folder's checkpoint."""
 
     def __init__(
-        self, run: str | Path, checkpoint: str = "best", parent: int | None = None
+        self,
+        config: Config,
+        state: State,
+        parent: int | None = None,
+        extra: dict[str, Any] | None = None,
     ) -> None:
         from common.algorithm.noise import NoiseTable
         from common.episodes.rollout import Evaluator, env_from_config
         from common.episodes.setup import reference_batch
-        from common.storage.checkpoint import load_checkpoint
 
-        if not (Path(run) / "config.toml").is_file():
-            raise ValueError(f"{run}: not a run folder (no config.toml in it)")
-        files = RunFiles(run)
-        self.config = files.load_config()
-        path = {"best": files.best, "latest": files.latest}.get(checkpoint, Path(checkpoint))
-        self.state, self.extra = load_checkpoint(path)
-        self.checkpoint = path
-        self._check_config(files)
+        self.config, self.state, self.extra = config, state, extra or {}
         self.parent = self._choose_parent(parent)
         self.theta = self.state.parents[self.parent].theta
         env = env_from_config(self.config)
         # Sign-0 episodes never read the noise table: a minimal one spares building 128 MiB.
         noise = NoiseTable(self.config.strategy.noise_seed, 1024)
         self.evaluator = Evaluator(self.config, reference_batch(self.config, env), noise)
-        self._check_theta(files)
-
-    def _check_config(self, files: RunFiles) -> None:
-        """Refuse a config.toml that is not the config the checkpoint was trained with."""
-        started, source = self._started(files)
-        if started is None:
-            return  # written before checkpoints recorded their config: nothing to check
-        try:
-            difference = config_change(self.config, Config.from_dict(started))
-        except ConfigError as err:
-            log.warning("%s holds a config this nsres cannot read (%s): not checked", source, err)
-            return
-        if difference is not None:
-            raise ValueError(
-                f"{files.config_path} is not the config {self.checkpoint} was trained with"
-                f" ({difference}, as {source} records); restore config.toml, or play the"
-                " checkpoint in its own run folder"
-            )
-
-    def _started(self, files: RunFiles) -> tuple[dict[str, Any] | None, Path]:
-        """The config the run started with, and the checkpoint that records it: this one,
-        else the run's latest.pt (best.pt does not keep it); None if neither says."""
-        if isinstance(self.extra.get("config"), dict):
-            return self.extra["config"], self.checkpoint
-        if self.checkpoint == files.latest or not files.latest.is_file():
-            return None, files.latest
-        from common.storage.checkpoint import CheckpointError, load_checkpoint
-
-        try:
-            started = load_checkpoint(files.latest)[1].get("config")
-        except CheckpointError as err:
-            log.warning("%s: the run's config is not checked", err)
-            return None, files.latest
-        return (started if isinstance(started, dict) else None), files.latest
-
-    def _check_theta(self, files: RunFiles) -> None:
-        """Refuse a θ the run's policy cannot take (a checkpoint of another run)."""
         have, need = self.theta.size, self.evaluator.policy.num_params
         if have != need:
-            raise ValueError(
-                f"{self.checkpoint}: its θ has {have} parameters, the policy of"
-                f" {files.config_path} (env {self.config.env.id}) needs {need}: the"
-                " checkpoint is another run's"
-            )
+            raise ValueError(self._wrong_theta(have, need))
+
+    def _wrong_theta(self, have: int, need: int) -> str:
+        """What is wrong when θ does not fit the config's policy."""
+        return (
+            f"the state's θ has {have} parameters, the policy of env {self.config.env.id}"
+            f" needs {need}: the state is another run's"
+        )
 
     def _choose_parent(self, parent: int | None) -> int:
         """The given parent, else the one with the best evaluation return (ties: extra's)."""
         count = len(self.state.parents)
         if parent is not None:
             if not 0 <= parent < count:
-                raise ValueError(f"parent {parent} out of range: the checkpoint has {count}")
+                raise ValueError(f"parent {parent} out of range: {count} parents (0-{count - 1})")
             return parent
         returns = [p.eval_return for p in self.state.parents]
         best = max(returns)
@@ -186,3 +152,63 @@ class CheckpointPlayer:
             return ev.evaluate(self.theta, task, self.config.strategy.sigma)
         finally:
             ev.env = env
+
+
+class CheckpointPlayer(StatePlayer):
+    """Plays the unperturbed θ of one parent of a run's checkpoint, as evaluation episodes do."""
+
+    def __init__(
+        self, run: str | Path, checkpoint: str = "best", parent: int | None = None
+    ) -> None:
+        from common.storage.checkpoint import load_checkpoint
+
+        if not (Path(run) / "config.toml").is_file():
+            raise ValueError(f"{run}: not a run folder (no config.toml in it)")
+        files = RunFiles(run)
+        self.config = files.load_config()
+        path = {"best": files.best, "latest": files.latest}.get(checkpoint, Path(checkpoint))
+        self.state, self.extra = load_checkpoint(path)
+        self.checkpoint, self.files = path, files
+        self._check_config(files)
+        super().__init__(self.config, self.state, parent, self.extra)
+
+    def _check_config(self, files: RunFiles) -> None:
+        """Refuse a config.toml that is not the config the checkpoint was trained with."""
+        started, source = self._started(files)
+        if started is None:
+            return  # written before checkpoints recorded their config: nothing to check
+        try:
+            difference = config_change(self.config, Config.from_dict(started))
+        except ConfigError as err:
+            log.warning("%s holds a config this nsres cannot read (%s): not checked", source, err)
+            return
+        if difference is not None:
+            raise ValueError(
+                f"{files.config_path} is not the config {self.checkpoint} was trained with"
+                f" ({difference}, as {source} records); restore config.toml, or play the"
+                " checkpoint in its own run folder"
+            )
+
+    def _started(self, files: RunFiles) -> tuple[dict[str, Any] | None, Path]:
+        """The config the run started with, and the checkpoint that records it: this one,
+        else the run's latest.pt (best.pt does not keep it); None if neither says."""
+        if isinstance(self.extra.get("config"), dict):
+            return self.extra["config"], self.checkpoint
+        if self.checkpoint == files.latest or not files.latest.is_file():
+            return None, files.latest
+        from common.storage.checkpoint import CheckpointError, load_checkpoint
+
+        try:
+            started = load_checkpoint(files.latest)[1].get("config")
+        except CheckpointError as err:
+            log.warning("%s: the run's config is not checked", err)
+            return None, files.latest
+        return (started if isinstance(started, dict) else None), files.latest
+
+    def _wrong_theta(self, have: int, need: int) -> str:
+        """A checkpoint of another run."""
+        return (
+            f"{self.checkpoint}: its θ has {have} parameters, the policy of"
+            f" {self.files.config_path} (env {self.config.env.id}) needs {need}: the"
+            " checkpoint is another run's"
+        )

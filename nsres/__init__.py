@@ -39,6 +39,7 @@ from common.config import Config, ConfigError
 from common.config import load_config as _load_config
 from common.episodes.bc import BCRecorder, register_bc
 from common.playback import CheckpointPlayer as Player
+from common.playback import StatePlayer
 from common.storage.runfiles import FAULT_FIELDS, METRIC_FIELDS, RESUMABLE, RunFiles
 from common.version import describe, version
 
@@ -57,6 +58,7 @@ __all__ = [
     "Result",
     "RunData",
     "State",
+    "StatePlayer",
     "describe",
     "load_config",
     "read_run",
@@ -99,7 +101,7 @@ class Result:
     generations included)."""
     state: State
     """The final state: every parent's θ (``state.parents[m].theta``), Adam moments and
-    BC, the RNG, the generation; ``Player`` plays a parent of a run folder's checkpoint."""
+    BC, the RNG, the generation; ``player()`` plays a parent's θ."""
 
     def column(self, name: str) -> np.ndarray:
         """One metrics column over the generations (KeyError naming the columns if unknown)."""
@@ -108,6 +110,12 @@ class Result:
     def to_frame(self) -> Any:
         """The metrics as a pandas DataFrame (pandas is not a dependency of nsres)."""
         return _frame(self.metrics)
+
+    def player(self, parent: int | None = None) -> StatePlayer:
+        """A player of a final parent's θ (by default the one with the best evaluation
+        return): ``play(seed)`` plays one evaluation episode, as ``Player`` does for a
+        run folder's checkpoint."""
+        return StatePlayer(self.config, self.state, parent)
 
 
 def run_local(

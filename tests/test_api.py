@@ -102,6 +102,26 @@ def test_a_stopped_local_run_resumes_to_the_same_metrics_and_theta(tmp_path: Pat
     assert isinstance(player.play(seed=3).episode_return, float)
 
 
+def test_a_results_player_plays_the_final_parents_as_the_latest_checkpoint_does(
+    tmp_path: Path,
+) -> None:
+    """Result.player() needs no folder; it plays what latest.pt's player plays."""
+    config = nsres.load_config("maze-nsr-es-knn", {"run.generations": 2, "run.run_id": "p"})
+    result = nsres.run_local(config, out_dir=tmp_path)
+    returns = [p.eval_return for p in result.state.parents]
+    assert result.player().parent == int(np.argmax(returns))
+    for m in range(len(returns)):
+        mine = result.player(m).play(seed=3)
+        saved = nsres.Player(tmp_path / "p", checkpoint="latest", parent=m).play(seed=3)
+        assert (mine.episode_return, mine.length) == (saved.episode_return, saved.length)
+        assert np.array_equal(mine.bc, saved.bc)
+    with pytest.raises(ValueError, match=r"parent 3 out of range: 3 parents \(0-2\)"):
+        result.player(3)
+    other = nsres.load_config("maze-nsr-es-knn", {"policy.hidden": [4]})
+    with pytest.raises(ValueError, match=r"the state's θ has .* parameters, the policy of env"):
+        nsres.StatePlayer(other, result.state)
+
+
 def test_metrics_have_every_column_of_metrics_csv_and_a_typo_is_named() -> None:
     from common.storage.runfiles import METRIC_FIELDS
 
