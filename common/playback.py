@@ -85,9 +85,15 @@ class StatePlayer:
         extra: dict[str, Any] | None = None,
     ) -> None:
         from common.algorithm.noise import NoiseTable
+        from common.algorithm.strategy import State
         from common.episodes.rollout import Evaluator, env_from_config
         from common.episodes.setup import reference_batch
 
+        if not (isinstance(config, Config) and isinstance(state, State)):
+            raise TypeError(
+                "a player takes a Config and a State (run_local's result.config and"
+                f" result.state), got {type(config).__name__} and {type(state).__name__}"
+            )
         self.config, self.state, self.extra = config, state, extra or {}
         self.parent = self._choose_parent(parent)
         self.theta = self.state.parents[self.parent].theta

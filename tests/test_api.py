@@ -120,6 +120,8 @@ def test_a_results_player_plays_the_final_parents_as_the_latest_checkpoint_does(
     other = nsres.load_config("maze-nsr-es-knn", {"policy.hidden": [4]})
     with pytest.raises(ValueError, match=r"the state's θ has .* parameters, the policy of env"):
         nsres.StatePlayer(other, result.state)
+    with pytest.raises(TypeError, match=r"takes a Config and a State .* got Config and dict"):
+        nsres.StatePlayer(config, {})
 
 
 def test_metrics_have_every_column_of_metrics_csv_and_a_typo_is_named() -> None:
