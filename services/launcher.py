@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import contextlib
 import logging
-import os
 import re
 import shlex
 import signal
@@ -32,10 +31,11 @@ from pathlib import Path
 from types import FrameType
 from typing import Final
 
-from common.bus import ENV_LISTEN, ZenohArgsError, check_endpoint
+from common.bus import ZenohArgsError, check_endpoint
 from common.config import Config
 from common.storage.runfiles import RunFiles
 from common.storage.runlock import RUN_LOCK_ENV, run_lock
+from services.args import source as source_of
 from services.processes import cli_argv, router, spawn, stop
 
 log = logging.getLogger("nsres.run")
@@ -62,8 +62,7 @@ class GiveUp(RuntimeError):
 def check_listen(endpoints: list[str]) -> list[str]:
     """Valid ``--listen`` endpoints with a fixed port (one can attach to them), else raise
     naming the flag, or NSRES_LISTEN when they are its value."""
-    from_env = [e for e in os.environ.get(ENV_LISTEN, "").split(",") if e]
-    source = ENV_LISTEN if endpoints and endpoints == from_env else "--listen"
+    source = source_of("--listen", ",".join(endpoints))
     checked = [check_endpoint(e, source, listen=True) for e in endpoints if e.strip()]
     for endpoint in checked:
         if re.search(r":0(?:[?#].*)?$", endpoint):

@@ -133,7 +133,7 @@ def test_environment_variables_set_options(tmp_path) -> None:
         env={"NSRES_LISTEN": "tcp/0.0.0.0:0", "PATH": "/usr/bin:/bin"},
     )
     assert listen_result.returncode == 2
-    assert "NSRES_LISTEN 'tcp/0.0.0.0:0'" in listen_result.stderr
+    assert "NSRES_LISTEN (--listen) 'tcp/0.0.0.0:0'" in listen_result.stderr
 
 
 @pytest.mark.process
@@ -382,7 +382,7 @@ def test_an_environment_variable_is_checked_as_its_flag_and_named(
         ("NSRES_LEASE", "-1", ["master"], "NSRES_LEASE (--lease) must be a number of seconds"),
         ("NSRES_WORKER_ID", "a/b", ["worker"], "NSRES_WORKER_ID (--worker-id): 'a/b' is not"),
         ("NSRES_CONNECT", "bogus", ["worker"], "NSRES_CONNECT 'bogus': expected PROTO/ADDRESS"),
-        ("NSRES_LISTEN", "tcp/0.0.0.0:0", ["run"], "NSRES_LISTEN 'tcp/0.0.0.0:0': nsres run"),
+        ("NSRES_LISTEN", "tcp/0.0.0.0:0", ["run"], "NSRES_LISTEN (--listen) 'tcp/0.0.0.0:0': "),
     ],
 )
 def test_a_value_checked_after_parsing_names_the_variable_it_came_from(
