@@ -99,17 +99,30 @@ def test_the_thesis_tests_quoted_analysis_is_what_analyse_py_prints_now() -> Non
     assert f"\n\n{block}\n" in page, block
 
 
-STAGE_2 = sorted((THESIS / "runs").glob("thesis-frostbite-knn-k10-s*"), key=lambda d: d.name)
+def _seed(run: Path) -> int:
+    """The seed of a thesis-test run folder ``thesis-<preset>-k10-s<seed>``."""
+    return int(run.name.rsplit("-s", 1)[1])
+
+
+STAGE_2 = sorted(
+    [
+        *(THESIS / "runs").glob("thesis-frostbite-knn-k10-s*"),
+        *(d for d in (THESIS / "runs").glob("thesis-frostbite-lid-k10-s*") if _seed(d) >= 5),
+    ],
+    key=lambda d: (_seed(d), d.name),
+)
+"""Stage 2's landed runs: every KNN run, and the LID runs of its added seeds 5-14."""
 
 
 @pytest.mark.parametrize("run", STAGE_2, ids=[d.name for d in STAGE_2])
 def test_each_stage_2_runs_paragraph_is_what_its_metrics_give(run: Path) -> None:
-    """Each KNN run of stage 2 that has landed has its own paragraph in results.md, whose
-    figures are its metrics.csv's: a run committed without one fails here."""
-    seed = run.name.rsplit("-s", 1)[1]
-    head = f"**KNN seed {seed}**"
+    """Each run of stage 2 that has landed (KNN seeds 0-14, LID seeds 5-14) has its own
+    paragraph in results.md, whose figures are its metrics.csv's: a run committed without
+    one fails here."""
+    arm = "LID" if "-lid-" in run.name else "KNN"
+    head = f"**{arm} seed {_seed(run)}**"
     assert head in RESULTS, head
-    paragraph = RESULTS[RESULTS.index(head) :].split(" **KNN seed ")[0].split(" Next: ")[0]
+    paragraph = re.split(r" \*\*(?:KNN|LID) seed | Next: ", RESULTS[RESULTS.index(head) :])[0]
     rows = list(csv.DictReader((run / "metrics.csv").open()))
     scores = [float(r["eval_return"]) for r in rows]
     walls = [float(r["wall_s"]) for r in rows]
