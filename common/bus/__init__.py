@@ -53,8 +53,11 @@ from common.bus.roles import (
     ArchiveBus,
     MasterBus,
     ObserverBus,
+    Offers,
+    UnreadableRuns,
     WorkerBus,
     discover_runs,
+    find_runs,
     says_done,
 )
 from common.bus.session import (
@@ -95,6 +98,8 @@ __all__ = [
     "MasterBus",
     "NoRouterError",
     "ObserverBus",
+    "Offers",
+    "UnreadableRuns",
     "WorkerBus",
     "ZenohArgsError",
     "add_zenoh_args",
@@ -102,6 +107,7 @@ __all__ = [
     "config_mode",
     "connect_endpoints",
     "discover_runs",
+    "find_runs",
     "give_up_after",
     "limit_rx",
     "listen_endpoints",

@@ -6,7 +6,8 @@ A service holds one role client for its run (:class:`MasterBus`, :class:`WorkerB
 archive learning its run) holds an :class:`ObserverBus`, which serves nothing and is not
 tied to one run.  All key expressions and messages come from :mod:`common.wire`; the
 threads, decoding and serving the run's clients share are :mod:`common.bus.base`.
-:func:`discover_runs` returns a possibly empty list.
+:func:`discover_runs` returns a possibly empty list; :func:`find_runs` also says which runs
+answered with a spec this build cannot read.
 """
 
 from __future__ import annotations
@@ -48,12 +49,20 @@ def _busy_last(error: wire.Error) -> bool:
     return error.reason.startswith(wire.BUSY)
 
 
-def discover_runs(
-    session: zenoh.Session, timeout: float = QUERY_TIMEOUT, run: str | None = None
-) -> list[wire.Spec]:
-    """Specs of the runs served on the network now (only ``run`` if given).
+class Offers(NamedTuple):
+    """What the masters answered to a spec query: the specs this build reads, and the runs
+    whose answer it cannot read, each with why (another nsres version, a damaged answer)."""
 
-    For one run, waits up to ``timeout`` for its master; for all runs it returns whatever
+    specs: list[wire.Spec]
+    unreadable: dict[str, str]
+
+
+def find_runs(
+    session: zenoh.Session, timeout: float = QUERY_TIMEOUT, run: str | None = None
+) -> Offers:
+    """The runs served on the network now (only ``run`` if given), read or not.
+
+    For one run, waits up to ``timeout`` for its master; for all runs it takes whatever
     answers (zenoh 1.10 does not report remote matches for a wildcard querier).
     """
     key = wire.all_specs_key() if run is None else wire.spec_key(run)
@@ -62,18 +71,60 @@ def discover_runs(
         querier = session.declare_querier(key)
         try:
             if not _wait_matched(querier, timeout):
-                return []
+                return Offers([], {})
         finally:
             querier.undeclare()
-    specs = []
+    offers = Offers([], {})
     for reply in _get(session, key, None, timeout - (time.monotonic() - start)):
-        if reply.ok is None:
-            continue
+        if reply.ok is not None:
+            _read_offer(reply.ok, offers)
+    for spec in offers.specs:  # a run some master serves readably is not unreadable
+        offers.unreadable.pop(spec.run, None)
+    return offers
+
+
+def _read_offer(sample: zenoh.Sample, offers: Offers) -> None:
+    """Add one spec answer to offers: its Spec, or its run with why it is unreadable (an
+    answer on no run's key names no run: it is dropped)."""
+    try:
+        offers.specs.append(wire.Spec.from_bytes(sample.payload.to_bytes()))
+    except wire.WireError as exc:
         try:
-            specs.append(wire.Spec.from_bytes(reply.ok.payload.to_bytes()))
-        except wire.WireError as exc:
-            log.warning("discover: rejected spec on %s: %s", reply.ok.key_expr, exc)
-    return specs
+            run = wire.parse_key(sample.key_expr).run
+        except wire.WireError:
+            log.debug("discover: dropped an answer on %s: %s", sample.key_expr, exc)
+            return
+        advice = "; a run's services and the tools that attach to it must run one nsres version"
+        offers.unreadable[run] = f"{exc}{advice if isinstance(exc, wire.VersionError) else ''}"
+
+
+def discover_runs(
+    session: zenoh.Session, timeout: float = QUERY_TIMEOUT, run: str | None = None
+) -> list[wire.Spec]:
+    """Specs of the runs served on the network now (only ``run`` if given): the readable
+    ones of :func:`find_runs`."""
+    return find_runs(session, timeout, run).specs
+
+
+class UnreadableRuns:
+    """Says once for each run and reason why a run's spec cannot be read here, so that a
+    process that looks for runs every second does not repeat it every second. It remembers
+    at most LIMIT of them (a forged answer can name any run)."""
+
+    LIMIT: Final = 256
+
+    def __init__(self, who: str) -> None:
+        self.who = who
+        self._said: set[tuple[str, str]] = set()
+
+    def note(self, offers: Offers) -> None:
+        """Warn of each unreadable run of offers not warned of before."""
+        for run, why in offers.unreadable.items():
+            if (run, why) in self._said or len(self._said) >= self.LIMIT:
+                continue
+            self._said.add((run, why))
+            log.warning("%s: cannot serve run %s: its master's spec is unreadable: %s",
+                        self.who, run, why)  # fmt: skip
 
 
 def says_done(reply: wire.Job | wire.Error | None) -> bool | None:

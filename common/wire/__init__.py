@@ -148,6 +148,7 @@ from common.wire.schema import (
     MAX_TEXT,
     RUN_OVER,
     SCHEMA_VERSION,
+    VersionError,
     WireError,
 )
 
@@ -212,6 +213,7 @@ __all__ = [
     "Task",
     "Text",
     "Theta",
+    "VersionError",
     "WireError",
     "alive_key",
     "alive_keys",

@@ -55,6 +55,7 @@ from common.wire.schema import (
     MAX_QUERY_BCS,
     MAX_TEXT,
     SCHEMA_VERSION,
+    VersionError,
     WireError,
 )
 
@@ -188,7 +189,7 @@ def _unpack_limits() -> dict[str, Any]:
 def _message_class(body: dict[str, Any]) -> type[Message]:
     version = body.get("v")
     if version != SCHEMA_VERSION or isinstance(version, bool):
-        raise WireError(
+        raise VersionError(
             f"unsupported schema version {version!r:.40} (this build speaks v{SCHEMA_VERSION})"
         )
     kind = body.get("type")

@@ -55,3 +55,7 @@ MAX_CONFIG_DEPTH: Final = 16
 
 class WireError(ValueError):
     """A payload, key or message value that does not follow the nsres wire format."""
+
+
+class VersionError(WireError):
+    """A message of another schema version: its sender runs another nsres version."""

@@ -47,7 +47,15 @@ import zenoh
 
 from common import wire
 from common.algorithm.tasks import Phase
-from common.bus import MAX_ARRAYS_PAYLOAD, ArchiveBus, ObserverBus, limit_rx, open_session
+from common.bus import (
+    MAX_ARRAYS_PAYLOAD,
+    ArchiveBus,
+    ObserverBus,
+    UnreadableRuns,
+    find_runs,
+    limit_rx,
+    open_session,
+)
 from common.config import Config
 from common.storage.archive import Archive, replica_dir
 from services.archive.service import (
@@ -84,10 +92,11 @@ def _discover_run(
     """The run to serve: settings.run, or the newest master spec on the bus."""
     if settings.run:
         return settings.run
-    finder = ObserverBus(session)  # declares nothing: there is nothing to close
+    unreadable = UnreadableRuns("archive")
     while not stopping.is_set():
-        specs = finder.discover_runs(settings.query_timeout_s, None)
-        if specs:
+        offers = find_runs(session, settings.query_timeout_s, None)
+        unreadable.note(offers)
+        if specs := offers.specs:
             spec = sorted(specs, key=lambda s: s.created)[-1]
             Config.from_dict(spec.config)
             return spec.run
@@ -96,11 +105,15 @@ def _discover_run(
     return None
 
 
-def _spec_form(bus: ArchiveBus) -> tuple[bool, wire.BcForm | None]:
+def _spec_form(
+    bus: ArchiveBus, unreadable: UnreadableRuns | None = None
+) -> tuple[bool, wire.BcForm | None]:
     """One look for the run's spec (SPEC_WAIT_S): whether its master answered, and the BC
-    form it states (None if it states none)."""
-    specs = ObserverBus(bus.session).discover_runs(SPEC_WAIT_S, bus.run)
-    if not specs:
+    form it states (None if it states none); a spec this build cannot read is said once to
+    ``unreadable``."""
+    offers = find_runs(bus.session, SPEC_WAIT_S, bus.run)
+    (unreadable or UnreadableRuns("archive")).note(offers)
+    if not (specs := offers.specs):
         return False, None
     if not specs[0].bc_form:
         log.warning("run %s states no BC form: novelty queries are not checked", bus.run)
@@ -112,9 +125,9 @@ def _spec_form(bus: ArchiveBus) -> tuple[bool, wire.BcForm | None]:
 
 def _run_form(bus: ArchiveBus, stopping: threading.Event) -> wire.BcForm | None:
     """The BC form the run's spec states, waiting for its master; None if it states none."""
-    looks = 0
+    looks, unreadable = 0, UnreadableRuns("archive")
     while not stopping.is_set():
-        found, form = _spec_form(bus)
+        found, form = _spec_form(bus, unreadable)
         if found:
             return form
         if looks % SPEC_LOG_EVERY == 0:  # once, then once a minute: an idle wait is quiet

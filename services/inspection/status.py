@@ -44,18 +44,21 @@ class Snapshot:
     """BCs in the archive, or None if the archive did not answer."""
     status: dict[str, Any] | None = None
     """The master's last Status as a plain dict, or None if none came in time."""
+    unreadable: str | None = None
+    """Why the master's spec could not be read here (another nsres version), or None."""
 
 
 # ---------------------------------------------------------------------------- asking the bus
 
 
 def newest_run(observer: bus.ObserverBus, timeout: float) -> tuple[str, wire.Spec | None]:
-    """The newest run whose master answers, else one with live tokens; raise if none."""
-    specs = observer.discover_runs(timeout)
-    if specs:
-        spec = max(specs, key=lambda s: s.created)
+    """The newest run whose master answers, else one with live tokens or a master whose
+    spec this build cannot read; raise if none."""
+    offers = bus.find_runs(observer.session, timeout)
+    if offers.specs:
+        spec = max(offers.specs, key=lambda s: s.created)
         return spec.run, spec
-    runs = sorted({alive.run for alive in observer.alive(None, timeout)})
+    runs = sorted({alive.run for alive in observer.alive(None, timeout)} | set(offers.unreadable))
     if not runs:
         raise NothingAnswered(
             f"no nsres run on the bus: no master answered on {wire.all_specs_key()} and no "
@@ -102,10 +105,12 @@ def snapshot(observer: bus.ObserverBus, run: str | None, timeout: float) -> Snap
         run, spec = newest_run(observer, timeout)
     observer.follow_status(run)  # first, so the wait for Status overlaps the queries
     start = time.monotonic()
+    unreadable = None
     if spec is None:
-        found = observer.discover_runs(timeout, run)
-        spec = found[0] if found else None
-    snap = Snapshot(run=run, experiment=experiment_summary(spec) if spec else {})
+        offers = bus.find_runs(observer.session, timeout, run)
+        spec = offers.specs[0] if offers.specs else None
+        unreadable = None if spec else offers.unreadable.get(run)
+    snap = Snapshot(run, experiment_summary(spec) if spec else {}, unreadable=unreadable)
     for alive in observer.alive(run, timeout):
         snap.alive.setdefault(alive.role, []).append(alive.ident)
     info = observer.archive_info(run, timeout)
@@ -113,7 +118,8 @@ def snapshot(observer: bus.ObserverBus, run: str | None, timeout: float) -> Snap
     if snap.alive.get("master") or spec is not None:
         status = observer.next_status(start + timeout - time.monotonic())
         snap.status = None if status is None else status_dict(status)
-    if not (snap.experiment or snap.alive or snap.archive_size is not None or snap.status):
+    heard = snap.experiment or snap.alive or snap.archive_size is not None or snap.status
+    if not heard and unreadable is None:
         raise NothingAnswered(f"nothing on the bus answered for run {run} within {timeout:g} s")
     return snap
 
@@ -138,9 +144,13 @@ def render(snap: Snapshot) -> str:
         for k, v in exp.items()
         if v is not None and k != "num_params"
     )
-    lines = [f"run          {snap.run}" + (f"  ({what})" if what else "  (no master answered)")]
+    master = "no master answered" if snap.unreadable is None else "its master's spec is unreadable"
+    lines = [f"run          {snap.run}  ({what or master})"]
+    if snap.unreadable is not None:
+        lines.append(f"             {snap.unreadable}")
     if status is None:
-        lines.append("generation   ? (no Status from the master)")
+        why = "no Status from the master" if snap.unreadable is None else "unreadable too"
+        lines.append(f"generation   ? ({why})")
     else:
         total = exp.get("generations")
         of = f" of {total}" if total else ""

@@ -22,7 +22,7 @@ from collections.abc import Callable
 import zenoh
 
 from common import wire
-from common.bus import WorkerBus, open_session
+from common.bus import UnreadableRuns, WorkerBus, find_runs, open_session
 from common.protocols.following import Itinerary, RunEnd
 from services.signals import Shutdown
 from services.worker.fit import refusal
@@ -46,11 +46,11 @@ def join_run(
     """Wait until a master offers a run that is not over (settings.run, or the newest one
     the itinerary tries); its bus, on which nothing is declared yet but a querier, and its
     spec."""
-    said = False
+    said, unreadable = False, UnreadableRuns(f"worker {worker_id}")
     while not stopping.is_set():
-        with WorkerBus(session, settings.run or "_", worker_id) as finder:
-            specs = finder.discover_runs(settings.query_timeout_s, settings.run or None)
-        for spec in itinerary.candidates(specs):
+        offers = find_runs(session, settings.query_timeout_s, settings.run or None)
+        unreadable.note(offers)
+        for spec in itinerary.candidates(offers.specs):
             why = refusal(spec, settings.max_noise_table, settings.allow_entry_points)
             if why is not None:
                 if itinerary.refuse(spec):

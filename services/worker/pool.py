@@ -41,7 +41,7 @@ import zenoh
 
 from common import wire
 from common.algorithm.noise import NoiseTable
-from common.bus import WorkerBus, discover_runs
+from common.bus import UnreadableRuns, WorkerBus, find_runs
 from common.config import Config
 from common.protocols.following import Itinerary, RunEnd
 from common.protocols.sharing import FairShare, ranked
@@ -96,6 +96,7 @@ class Pool:
         self.episodes = 0
         """Episodes played in the runs already left."""
         self.itinerary = Itinerary(follow=True)
+        self._unreadable = UnreadableRuns(f"worker {ident}")
         self._reserved: set[str] = set()  # runs the scout is checking or has offered
         self._offers: queue.SimpleQueue[tuple[WorkerBus, wire.Spec]] = queue.SimpleQueue()
         self._noise = NoiseTables(settings.noise_cache)
@@ -247,9 +248,10 @@ class Pool:
     def _look(self) -> bool:
         """One look: offer each run there is room for that this worker can serve; whether
         one was offered."""
-        specs = discover_runs(self.session, self.settings.query_timeout_s)
+        offers = find_runs(self.session, self.settings.query_timeout_s)
+        self._unreadable.note(offers)
         with self._lock:
-            candidates = ranked(self.itinerary.candidates(specs), self.ident)
+            candidates = ranked(self.itinerary.candidates(offers.specs), self.ident)
         offered = False
         for spec in candidates:
             if self.stopping.is_set() or not self._reserve(spec.run):

@@ -14,8 +14,10 @@ import sys
 import threading
 import time
 from pathlib import Path
+from types import SimpleNamespace
 from typing import Any
 
+import msgpack
 import numpy as np
 import pytest
 import zenoh
@@ -321,6 +323,51 @@ def test_current_job_spec_and_discovery(
     assert bus.discover_runs(sessions[1], 0.2, "no-such-run") == []
     master.close()
     worker.close()
+
+
+def answer(key: str, payload: bytes) -> SimpleNamespace:
+    """A zenoh reply to a spec query, as find_runs reads one."""
+    return SimpleNamespace(
+        ok=SimpleNamespace(key_expr=key, payload=SimpleNamespace(to_bytes=lambda: payload))
+    )
+
+
+def test_find_runs_names_each_run_whose_spec_it_cannot_read(
+    monkeypatch: pytest.MonkeyPatch, caplog: pytest.LogCaptureFixture
+) -> None:
+    good = wire.Spec(
+        run="ok", config={"env": {"id": "CartPole-v1"}}, num_params=4, ref_batch=None, created=1.0
+    )
+    old = msgpack.packb({**msgpack.unpackb(good.to_bytes()), "v": 1}, use_bin_type=True)
+    replies = [
+        answer(wire.spec_key("old"), old),  # a master of another nsres version
+        answer(wire.spec_key("ok"), good.to_bytes()),
+        answer(wire.spec_key("ok"), b"forged"),  # beside a readable answer: not unreadable
+        answer(wire.spec_key("bad"), b"\x81\xa1v\x02"),  # this version, but no message
+        answer(wire.all_specs_key(), old),  # on no run's key: dropped
+    ]
+    monkeypatch.setattr("common.bus.roles._get", lambda *args, **kwargs: replies)
+    offers = bus.find_runs(None, 1.0)  # type: ignore[arg-type]
+    assert offers.specs == [good]
+    assert sorted(offers.unreadable) == ["bad", "old"], offers.unreadable
+    assert offers.unreadable["old"] == (
+        "unsupported schema version 1 (this build speaks v2); a run's services and the tools"
+        " that attach to it must run one nsres version"
+    )
+    assert "nsres version" not in offers.unreadable["bad"]  # damaged, not another version
+    assert bus.discover_runs(None, 1.0) == [good]  # type: ignore[arg-type]
+
+    said = bus.UnreadableRuns("worker w")
+    with caplog.at_level(logging.WARNING, logger="nsres.bus"):
+        for _ in range(3):
+            said.note(offers)
+    lines = [r.getMessage() for r in caplog.records]
+    assert len(lines) == 2 and lines[0].startswith("worker w: cannot serve run old: its"), lines
+    caplog.clear()
+    many = bus.Offers([], {f"r{i}": "why" for i in range(2 * bus.UnreadableRuns.LIMIT)})
+    with caplog.at_level(logging.WARNING, logger="nsres.bus"):
+        said.note(many)
+    assert len(caplog.records) == bus.UnreadableRuns.LIMIT - 2  # it remembers LIMIT at most
 
 
 # ---------------------------------------------------------------------------- liveliness

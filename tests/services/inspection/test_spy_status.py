@@ -19,11 +19,12 @@ from dataclasses import dataclass
 from importlib.metadata import entry_points
 from pathlib import Path
 
+import msgpack
 import numpy as np
 import pytest
 import zenoh
 
-from common import wire
+from common import bus, wire
 from services.inspection import spy, status
 from services.processes import free_port
 from tests.support import messages
@@ -133,6 +134,36 @@ def test_render_shows_every_part() -> None:
     assert "workers      2 alive: w1, w2" in text
     assert "archive size 7 BCs" in text
     assert "last returns 1 3; mean 2, best episode so far 9" in text
+
+
+def test_status_says_a_runs_master_speaks_another_nsres_version(
+    sessions: tuple[zenoh.Session, zenoh.Session],
+) -> None:
+    """A master of another wire schema answers: status names the run and why it cannot read
+    it, where it said "no master answered" beside a master it listed as alive."""
+    spec = wire.Spec(
+        run="old", config={"env": {"id": "CartPole-v1"}}, num_params=4, ref_batch=None, created=1.0
+    )
+    body = msgpack.unpackb(spec.to_bytes(), raw=False)
+    payload = msgpack.packb({**body, "v": 1}, use_bin_type=True)
+    served = sessions[0].declare_queryable(
+        wire.spec_key("old"), lambda query: query.reply(wire.spec_key("old"), payload)
+    )
+    try:
+        offers = bus.find_runs(sessions[1], 5.0, "old")  # waits until its master is seen
+        readable = bus.discover_runs(sessions[1], 1.0)
+        snap = status.snapshot(bus.ObserverBus(sessions[1]), None, 1.0)
+    finally:
+        served.undeclare()
+    assert offers.specs == [] and set(offers.unreadable) == {"old"}, offers
+    assert readable == []
+    why = "unsupported schema version 1 (this build speaks v2)"
+    assert snap.run == "old" and (snap.unreadable or "").startswith(why), snap
+    lines = status.render(snap).splitlines()
+    assert lines[0] == "run          old  (its master's spec is unreadable)"
+    assert lines[1].strip().startswith(why)
+    assert "must run one nsres version" in lines[1]
+    assert lines[2] == "generation   ? (unreadable too)"
 
 
 def test_msgpack_decoder_is_registered_for_zenoh_cli() -> None:

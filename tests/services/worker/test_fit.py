@@ -7,9 +7,11 @@ from __future__ import annotations
 import logging
 import threading
 
+import msgpack
 import pytest
 import zenoh
 
+from common import wire
 from common.bus import MasterBus, open_session, zenoh_config
 from common.config import load_config
 from common.protocols.following import Itinerary
@@ -88,3 +90,34 @@ def test_a_following_worker_skips_a_rogue_run_and_says_so_once(
     assert joined is None  # it kept looking instead of joining (and building) the rogue run
     said = [r.message for r in caplog.records if "not serving run rogue" in r.message]
     assert len(said) == 1 and "--max-noise-table" in said[0], said
+
+
+def older(message: wire.Message) -> bytes:
+    """message as a master of another nsres version (wire schema v1) sends it."""
+    body = msgpack.unpackb(message.to_bytes(), raw=False)
+    return msgpack.packb({**body, "v": 1}, use_bin_type=True)
+
+
+def test_a_worker_says_once_that_a_run_of_another_nsres_version_is_unreadable(
+    sessions: tuple[zenoh.Session, zenoh.Session], caplog: pytest.LogCaptureFixture
+) -> None:
+    payload = older(spec("old"))
+    served = sessions[0].declare_queryable(
+        wire.spec_key("old"), lambda query: query.reply(wire.spec_key("old"), payload)
+    )
+    stopping = threading.Event()
+    timer = threading.Timer(3.0, stopping.set)
+    timer.start()
+    settings = WorkerSettings(run="old", query_timeout_s=0.5)
+    with caplog.at_level(logging.INFO):
+        joined = join_run(sessions[1], settings, "w1", stopping, Itinerary(False))
+    timer.cancel()
+    served.undeclare()
+    assert joined is None
+    said = [r.getMessage() for r in caplog.records if r.levelno == logging.WARNING]
+    assert said == [
+        "worker w1: cannot serve run old: its master's spec is unreadable: unsupported schema"
+        " version 1 (this build speaks v2); a run's services and the tools that attach to it"
+        " must run one nsres version"
+    ], said
+    assert any("no run old on the bus yet; waiting" in r.getMessage() for r in caplog.records)
