@@ -113,11 +113,13 @@ def _write_failure(err: BaseException) -> str:
 
 
 def _load_failure(err: Exception) -> str:
-    """torch.load's complaint in one short line."""
+    """torch.load's complaint in one short line: its first sentence (the rest is advice on
+    torch's own bugs), at most 200 characters."""
     lines = str(err).strip().splitlines() or [type(err).__name__]
     if lines[0].startswith("Weights only load failed"):
         return "torch.load (weights_only) refused its contents"
-    return lines[0][:200]
+    first = lines[0].split(". ")[0].rstrip(".")
+    return first if len(first) <= 200 else f"{first[:199]}…"
 
 
 def load_checkpoint(path: str | Path) -> tuple[State, dict[str, Any]]:

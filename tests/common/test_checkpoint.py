@@ -146,7 +146,10 @@ def test_damaged_checkpoint_raises(trained, tmp_path: Path, damage: str) -> None
     path.write_bytes(damaged)
     with pytest.raises(CheckpointError) as raised:
         load_checkpoint(path)
-    assert "\n" not in str(raised.value) and len(str(raised.value)) < 400  # one short line
+    message = str(raised.value)
+    assert "\n" not in message and len(message) < 400  # one short line
+    reason = message.split(" is damaged or not a checkpoint: ")[-1]
+    assert ". " not in reason and not reason.endswith(" is"), reason  # a whole first sentence
 
 
 def test_missing_foreign_and_other_version_checkpoints_raise(tmp_path: Path) -> None:
