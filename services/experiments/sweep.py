@@ -319,13 +319,24 @@ class SweepPlan:
         return Path(self.configs[0].run.out_dir) / f"{self.name}-sweep.csv"
 
 
+def checked(base: Config, key: str, values: list[int], option: str) -> list[int]:
+    """values of the field key, each checked on base: one the config refuses is a
+    ConfigError naming the option that gave it (``--k 0: novelty.k must be ...``)."""
+    for value in values:
+        try:
+            base.replace(**{key: value})
+        except ConfigError as err:
+            raise ConfigError(f"{option} {value}: {err}") from None
+    return values
+
+
 def plan_sweep(args: argparse.Namespace) -> SweepPlan:
     """The sweep's runs from its options; every bad option is one ConfigError line, and a
     run folder holding another experiment is refused before any run starts."""
     base = check_env(base_config(args))
     try:
-        seeds = parse_int_list(args.seeds, "--seeds")
-        ks = sweep_ks(args, base)
+        seeds = checked(base, "run.seed", parse_int_list(args.seeds, "--seeds"), "--seeds")
+        ks = checked(base, "novelty.k", sweep_ks(args, base), "--k")
         kinds = parse_kinds(args.novelty, "--novelty") if args.novelty else []
     except ValueError as err:
         raise ConfigError(str(err)) from None

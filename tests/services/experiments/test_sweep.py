@@ -114,6 +114,8 @@ def test_sweep_takes_the_presets_own_k_unless_told() -> None:
         (["--seeds", "0-40000000"], "'0-40000000' holds more than 10,000 values"),
         (["--seeds", "0-9999,10000"], "holds more than 10,000 values"),
         (["--k", "4-1"], "the range '4-1' runs backwards; write 1-4"),
+        (["--k", "10,0"], r"--k 0: novelty.k must be in \[1, 10000\], got 0"),
+        (["--seeds", "0,99999999999999999999"], r"--seeds 99999999999999999999: run.seed must"),
         (["--set", "run.seed=3"], "--set run.seed: the sweep sets it for each run; use --seeds"),
         (["--set", "run.run_id=x"], "--set run.run_id: the sweep sets it .*; use --name"),
         (["--set", "run.out_dir=x"], "--set run.out_dir: .*; use --out-dir"),
