@@ -56,7 +56,6 @@ from common.bus.roles import (
     Offers,
     UnreadableRuns,
     WorkerBus,
-    discover_runs,
     find_runs,
     says_done,
 )
@@ -106,7 +105,6 @@ __all__ = [
     "check_endpoint",
     "config_mode",
     "connect_endpoints",
-    "discover_runs",
     "find_runs",
     "give_up_after",
     "limit_rx",

@@ -6,8 +6,8 @@ A service holds one role client for its run (:class:`MasterBus`, :class:`WorkerB
 archive learning its run) holds an :class:`ObserverBus`, which serves nothing and is not
 tied to one run.  All key expressions and messages come from :mod:`common.wire`; the
 threads, decoding and serving the run's clients share are :mod:`common.bus.base`.
-:func:`discover_runs` returns a possibly empty list; :func:`find_runs` also says which runs
-answered with a spec this build cannot read.
+:func:`find_runs` returns the specs the masters serve (possibly none) and the runs whose
+spec this build cannot read.
 """
 
 from __future__ import annotations
@@ -96,14 +96,6 @@ def _read_offer(sample: zenoh.Sample, offers: Offers) -> None:
             return
         advice = "; a run's services and the tools that attach to it must run one nsres version"
         offers.unreadable[run] = f"{exc}{advice if isinstance(exc, wire.VersionError) else ''}"
-
-
-def discover_runs(
-    session: zenoh.Session, timeout: float = QUERY_TIMEOUT, run: str | None = None
-) -> list[wire.Spec]:
-    """Specs of the runs served on the network now (only ``run`` if given): the readable
-    ones of :func:`find_runs`."""
-    return find_runs(session, timeout, run).specs
 
 
 class UnreadableRuns:
@@ -375,12 +367,6 @@ class WorkerBus(_NoveltyClient):
         """This worker's id."""
         return self.ident
 
-    def discover_runs(
-        self, timeout: float = QUERY_TIMEOUT, run: str | None = None
-    ) -> list[wire.Spec]:
-        """Specs of every run on the network (or only ``run``); see :func:`discover_runs`."""
-        return discover_runs(self.session, timeout, run)
-
     def fetch_spec(self, timeout: float = QUERY_TIMEOUT) -> wire.Spec | wire.Error | None:
         """Ask the master for this run's Spec."""
         return self._request("spec", wire.spec_key(self.run), None, wire.Spec, timeout)
@@ -573,12 +559,6 @@ class ObserverBus:
     def routers(self) -> list[str]:
         """Zenoh ids of the routers the session is connected to now."""
         return [str(zid) for zid in self.session.info.routers_zid()]
-
-    def discover_runs(
-        self, timeout: float = QUERY_TIMEOUT, run: str | None = None
-    ) -> list[wire.Spec]:
-        """Specs of every run on the network (or only ``run``); see :func:`discover_runs`."""
-        return discover_runs(self.session, timeout, run)
 
     def alive(self, run: str | None = None, timeout: float = QUERY_TIMEOUT) -> list[Alive]:
         """Every liveliness token of ``run`` (of every run if None) that answers in time."""

@@ -105,14 +105,12 @@ def _discover_run(
     return None
 
 
-def _spec_form(
-    bus: ArchiveBus, unreadable: UnreadableRuns | None = None
-) -> tuple[bool, wire.BcForm | None]:
+def _spec_form(bus: ArchiveBus, unreadable: UnreadableRuns) -> tuple[bool, wire.BcForm | None]:
     """One look for the run's spec (SPEC_WAIT_S): whether its master answered, and the BC
     form it states (None if it states none); a spec this build cannot read is said once to
     ``unreadable``."""
     offers = find_runs(bus.session, SPEC_WAIT_S, bus.run)
-    (unreadable or UnreadableRuns("archive")).note(offers)
+    unreadable.note(offers)
     if not (specs := offers.specs):
         return False, None
     if not specs[0].bc_form:
@@ -123,9 +121,11 @@ def _spec_form(
     return True, form
 
 
-def _run_form(bus: ArchiveBus, stopping: threading.Event) -> wire.BcForm | None:
+def _run_form(
+    bus: ArchiveBus, stopping: threading.Event, unreadable: UnreadableRuns
+) -> wire.BcForm | None:
     """The BC form the run's spec states, waiting for its master; None if it states none."""
-    looks, unreadable = 0, UnreadableRuns("archive")
+    looks = 0
     while not stopping.is_set():
         found, form = _spec_form(bus, unreadable)
         if found:
@@ -187,12 +187,14 @@ def _watch_end(bus: ArchiveBus, stopping: threading.Event) -> None:
     threading.Thread(target=watch, name="nsres-archive-end", daemon=True).start()
 
 
-def _learn_form(bus: ArchiveBus, service: ArchiveService, stopping: threading.Event) -> None:
+def _learn_form(
+    bus: ArchiveBus, service: ArchiveService, stopping: threading.Event, unreadable: UnreadableRuns
+) -> None:
     """Learn the run's BC form from its master's spec, on a thread of its own (until then
     novelty queries are answered busy)."""
 
     def learn() -> None:
-        form = _run_form(bus, stopping)
+        form = _run_form(bus, stopping, unreadable)
         if not stopping.is_set():
             service.set_form(form)
 
@@ -212,11 +214,12 @@ def _serve(
     bus.serve_add(service.on_add)  # from now on no add is missed: a gap is fetched
     bus.serve_info(service.on_info)
     if not service.form_known.is_set():
-        found, form = _spec_form(bus)  # a master that is up says it at once
+        unreadable = UnreadableRuns("archive")
+        found, form = _spec_form(bus, unreadable)  # a master that is up says it at once
         if found:
             service.set_form(form)
         else:
-            _learn_form(bus, service, stopping)
+            _learn_form(bus, service, stopping, unreadable)
     fetched = start(service, stopping)
     if fetched is None or stopping.is_set():
         return

@@ -109,7 +109,7 @@ def snapshot(observer: bus.ObserverBus, run: str | None, timeout: float) -> Snap
     if spec is None:
         offers = bus.find_runs(observer.session, timeout, run)
         spec = offers.specs[0] if offers.specs else None
-        unreadable = None if spec else offers.unreadable.get(run)
+        unreadable = offers.unreadable.get(run)  # None beside a readable spec (find_runs)
     snap = Snapshot(run, experiment_summary(spec) if spec else {}, unreadable=unreadable)
     for alive in observer.alive(run, timeout):
         snap.alive.setdefault(alive.role, []).append(alive.ident)

@@ -318,9 +318,9 @@ def test_current_job_spec_and_discovery(
     current.append(job(run, 16))
     assert worker.fetch_current_job(timeout=WAIT) == current[-1]
     assert worker.fetch_spec(WAIT) == spec
-    assert spec in worker.discover_runs(WAIT)
-    assert worker.discover_runs(WAIT, run) == [spec]
-    assert bus.discover_runs(sessions[1], 0.2, "no-such-run") == []
+    assert spec in bus.find_runs(sessions[1], WAIT).specs
+    assert bus.find_runs(sessions[1], WAIT, run).specs == [spec]
+    assert bus.find_runs(sessions[1], 0.2, "no-such-run").specs == []
     master.close()
     worker.close()
 
@@ -355,7 +355,7 @@ def test_find_runs_names_each_run_whose_spec_it_cannot_read(
         " that attach to it must run one nsres version"
     )
     assert "nsres version" not in offers.unreadable["bad"]  # damaged, not another version
-    assert bus.discover_runs(None, 1.0) == [good]  # type: ignore[arg-type]
+    assert bus.find_runs(None, 1.0).specs == [good]  # type: ignore[arg-type]
 
     said = bus.UnreadableRuns("worker w")
     with caplog.at_level(logging.WARNING, logger="nsres.bus"):

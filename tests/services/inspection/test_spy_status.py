@@ -151,7 +151,7 @@ def test_status_says_a_runs_master_speaks_another_nsres_version(
     )
     try:
         offers = bus.find_runs(sessions[1], 5.0, "old")  # waits until its master is seen
-        readable = bus.discover_runs(sessions[1], 1.0)
+        readable = bus.find_runs(sessions[1], 1.0).specs
         snap = status.snapshot(bus.ObserverBus(sessions[1]), None, 1.0)
     finally:
         served.undeclare()
