@@ -17,7 +17,6 @@ from pathlib import Path
 from types import SimpleNamespace
 from typing import Any
 
-import msgpack
 import numpy as np
 import pytest
 import zenoh
@@ -338,7 +337,7 @@ def test_find_runs_names_each_run_whose_spec_it_cannot_read(
     good = wire.Spec(
         run="ok", config={"env": {"id": "CartPole-v1"}}, num_params=4, ref_batch=None, created=1.0
     )
-    old = msgpack.packb({**msgpack.unpackb(good.to_bytes()), "v": 1}, use_bin_type=True)
+    old = messages.older(good)
     replies = [
         answer(wire.spec_key("old"), old),  # a master of another nsres version
         answer(wire.spec_key("ok"), good.to_bytes()),

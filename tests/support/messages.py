@@ -5,6 +5,7 @@ from __future__ import annotations
 
 from typing import Any
 
+import msgpack
 import numpy as np
 
 from common import wire
@@ -69,3 +70,9 @@ def archive_head(run: str, bcs: list[np.ndarray]) -> wire.ArchiveHead:
     """The master's ArchiveHead of an archive that holds ``bcs``."""
     head = Chain(run, bcs).head
     return wire.ArchiveHead(run=run, size=head.size, chain=head.value)
+
+
+def older(message: wire.Message) -> bytes:
+    """message as a peer of another nsres version (wire schema v1) sends it."""
+    body = msgpack.unpackb(message.to_bytes(), raw=False)
+    return msgpack.packb({**body, "v": 1}, use_bin_type=True)

@@ -19,7 +19,6 @@ from dataclasses import dataclass
 from importlib.metadata import entry_points
 from pathlib import Path
 
-import msgpack
 import numpy as np
 import pytest
 import zenoh
@@ -144,8 +143,7 @@ def test_status_says_a_runs_master_speaks_another_nsres_version(
     spec = wire.Spec(
         run="old", config={"env": {"id": "CartPole-v1"}}, num_params=4, ref_batch=None, created=1.0
     )
-    body = msgpack.unpackb(spec.to_bytes(), raw=False)
-    payload = msgpack.packb({**body, "v": 1}, use_bin_type=True)
+    payload = messages.older(spec)
     served = sessions[0].declare_queryable(
         wire.spec_key("old"), lambda query: query.reply(wire.spec_key("old"), payload)
     )

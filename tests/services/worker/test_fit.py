@@ -7,7 +7,6 @@ from __future__ import annotations
 import logging
 import threading
 
-import msgpack
 import pytest
 import zenoh
 
@@ -21,6 +20,7 @@ from services.worker import fit
 from services.worker.loop import WorkerSettings
 from services.worker.main import join_run
 from tests.conftest import CARTPOLE
+from tests.support.messages import older
 
 
 @pytest.fixture
@@ -90,12 +90,6 @@ def test_a_following_worker_skips_a_rogue_run_and_says_so_once(
     assert joined is None  # it kept looking instead of joining (and building) the rogue run
     said = [r.message for r in caplog.records if "not serving run rogue" in r.message]
     assert len(said) == 1 and "--max-noise-table" in said[0], said
-
-
-def older(message: wire.Message) -> bytes:
-    """message as a master of another nsres version (wire schema v1) sends it."""
-    body = msgpack.unpackb(message.to_bytes(), raw=False)
-    return msgpack.packb({**body, "v": 1}, use_bin_type=True)
 
 
 def test_a_worker_says_once_that_a_run_of_another_nsres_version_is_unreadable(
