@@ -72,13 +72,15 @@ def pytest_unconfigure(config: pytest.Config) -> None:
 
 def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
     """Give every test the marks of the fixtures it uses (``process``, ``root``); the
-    ``process`` tier is one xdist group, so its tests run one after another on one worker
-    while the rest share the others (``-n 2 --dist loadgroup``, pyproject.toml)."""
+    ``process`` tests of one module are one xdist group, so they run in order on one worker
+    and share its module-scoped fixtures, while two modules run side by side and the rest
+    fill the gaps (``-n 2 --dist loadgroup``, pyproject.toml; docs/testing.md)."""
     for item in items:
         for mark in sorted(fixture_marks(item)):
             item.add_marker(mark)
         if item.get_closest_marker("process"):
-            item.add_marker(pytest.mark.xdist_group("process"))
+            module = item.nodeid.split("::", 1)[0]
+            item.add_marker(pytest.mark.xdist_group(f"process:{module}"))
 
 
 @pytest.hookimpl(wrapper=True)

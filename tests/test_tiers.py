@@ -46,6 +46,14 @@ def test_a_fixture_that_needs_root_marks_its_tests_process_and_root(
 
 def test_a_test_is_not_marked_by_its_folder(request: pytest.FixtureRequest) -> None:
     assert request.node.get_closest_marker("process") is None
+    assert request.node.get_closest_marker("xdist_group") is None
+
+
+def test_the_process_tests_of_a_module_are_one_xdist_group(
+    request: pytest.FixtureRequest, uses_it: None
+) -> None:
+    group = request.node.get_closest_marker("xdist_group")
+    assert group is not None and group.args == ("process:tests/test_tiers.py",)
 
 
 @pytest.mark.parametrize(
