@@ -40,7 +40,13 @@ from common.config import load_config as _load_config
 from common.episodes.bc import BCRecorder, register_bc
 from common.playback import CheckpointPlayer as Player
 from common.playback import StatePlayer
-from common.storage.runfiles import FAULT_FIELDS, METRIC_FIELDS, RESUMABLE, RunFiles
+from common.storage.runfiles import (
+    FAULT_FIELDS,
+    METRIC_FIELDS,
+    RESUMABLE,
+    RunFiles,
+    say_other_code,
+)
 from common.version import describe, version
 
 __version__ = version()
@@ -88,7 +94,10 @@ def load_config(
             "load_config: overrides are a dict of 'section.field' keys, e.g."
             f" {{'run.generations': 5}}; got {overrides!r}"
         )
-    return _load_config(None if preset is None else os.fspath(preset), dict(overrides or {}))
+    source = None if preset is None else os.fspath(preset)
+    if source is not None and source.endswith(".toml") and Path(source).is_file():
+        say_other_code(Path(source))
+    return _load_config(source, dict(overrides or {}))
 
 
 @dataclass(frozen=True)

@@ -22,7 +22,7 @@ from typing import Any
 
 from common.analysis.sweeps import config_difference
 from common.config import Config, ConfigError, load_config, parse_overrides
-from common.storage.runfiles import RunFiles
+from common.storage.runfiles import RunFiles, say_other_code
 
 __all__ = [
     "AppendOverEnv",
@@ -301,7 +301,9 @@ def _fresh_source(args: argparse.Namespace) -> str:
         raise ConfigError(
             f"--config {args.config} and --preset {args.preset} name two configs: give one"
         )
-    return str(config_file(Path(args.config), "--config"))
+    path = config_file(Path(args.config), "--config")
+    say_other_code(path)
+    return str(path)
 
 
 def _preset_flag(args: argparse.Namespace) -> str | None:

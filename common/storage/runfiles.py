@@ -26,14 +26,19 @@ __all__ = [
     "RESUMABLE",
     "RunFiles",
     "RunFolderError",
+    "describe_code",
     "free_path",
     "fsync_dir",
     "make_dirs",
+    "provenance",
     "replace_durably",
+    "say_other_code",
     "to_toml",
+    "written_by",
 ]
 
 log = logging.getLogger("nsres.run")
+config_log = logging.getLogger("nsres.config")
 
 METRIC_FIELDS = [
     "generation",
@@ -85,9 +90,39 @@ def provenance() -> dict[str, dict[str, str]]:
     return {PROVENANCE: {"nsres_version": version(), "git_commit": git_commit() or "unknown"}}
 
 
+def written_by(path: Path) -> dict[str, Any]:
+    """The ``[provenance]`` table of a config.toml: the code that wrote it ({} when the file
+    has none, as a hand-written config, or cannot be read)."""
+    import tomllib
+
+    try:
+        table = tomllib.loads(path.read_text()).get(PROVENANCE, {})
+    except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError):
+        return {}
+    return table if isinstance(table, dict) else {}
+
+
 def describe_code(table: dict[str, Any]) -> str:
     """``nsres 0.3.0 (commit abc…)`` for a provenance table."""
     return f"nsres {table.get('nsres_version')} (commit {table.get('git_commit')})"
+
+
+def say_other_code(path: Path) -> None:
+    """Log when the config.toml a fresh run starts from was written by other nsres code (its
+    ``[provenance]``): the same config and seed give the same metrics only on code that
+    gives the same results, and CHANGELOG.md says which versions' results differ."""
+    start, here = written_by(path), provenance()[PROVENANCE]
+    if not start or all(start.get(key) == value for key, value in here.items()):
+        return
+    if start.get("nsres_version") == here["nsres_version"]:
+        config_log.info("%s was written by %s; this is %s", path,
+                        describe_code(start), describe_code(here))  # fmt: skip
+        return
+    config_log.warning(
+        "%s was written by %s; this is %s: a run of it gives that run's metrics only if the"
+        " two versions give the same results (CHANGELOG.md says where they differ); run its"
+        " commit to repeat it exactly", path, describe_code(start), describe_code(here),
+    )  # fmt: skip
 
 
 def to_toml(data: dict[str, Any]) -> str:

@@ -82,3 +82,79 @@ def test_the_version_is_the_same_in_pyproject_citation_and_changelog() -> None:
     newest = re.search(r"^## (\S+)", (root / "CHANGELOG.md").read_text(), re.M)
     assert cited is not None and newest is not None
     assert declared == cited[1] == newest[1]
+
+
+def _config_written_by(tmp_path, nsres_version: str, commit: str):
+    """A run folder's config.toml whose [provenance] names the given code."""
+    from common.config import load_config
+    from common.storage.runfiles import RunFiles
+
+    files = RunFiles(tmp_path / "r1")
+    files.create(load_config("quickstart"))
+    text = files.config_path.read_text().replace(
+        f'git_commit = "{version.git_commit() or "unknown"}"', f'git_commit = "{commit}"'
+    )
+    files.config_path.write_text(
+        text.replace(f'nsres_version = "{version.version()}"', f'nsres_version = "{nsres_version}"')
+    )
+    return files.config_path
+
+
+def _fresh_run_of(path, caplog) -> list[tuple[int, str]]:
+    """What ``nsres run --config path`` logs as it resolves the config."""
+    import logging
+
+    from services.args import resolve_config
+    from services.cli import build_parser
+
+    args = build_parser("run").parse_args(["run", "--config", str(path)])
+    with caplog.at_level(logging.INFO, logger="nsres.config"):
+        resolve_config(args)
+    return [(r.levelno, r.getMessage()) for r in caplog.records if r.name == "nsres.config"]
+
+
+def test_a_fresh_run_of_a_config_of_another_version_says_its_metrics_may_differ(
+    tmp_path, caplog
+) -> None:
+    import logging
+
+    path = _config_written_by(tmp_path, "0.2.0", "3d30a80")
+    here = f"nsres {version.version()} (commit {version.git_commit() or 'unknown'})"
+    [(level, message)] = _fresh_run_of(path, caplog)
+    assert level == logging.WARNING
+    assert message.startswith(f"{path} was written by nsres 0.2.0 (commit 3d30a80); this is {here}")
+    assert "gives that run's metrics only if the two versions give the same results" in message
+    assert "run its commit to repeat it exactly" in message
+
+
+def test_a_config_of_another_commit_of_this_version_is_said_at_info(tmp_path, caplog) -> None:
+    import logging
+
+    path = _config_written_by(tmp_path, version.version(), "0ld")
+    [(level, message)] = _fresh_run_of(path, caplog)
+    assert (
+        level == logging.INFO
+        and f"was written by nsres {version.version()} (commit 0ld)" in message
+    )
+
+
+def test_a_config_of_this_code_or_without_provenance_says_nothing(tmp_path, caplog) -> None:
+    path = _config_written_by(tmp_path, version.version(), version.git_commit() or "unknown")
+    assert _fresh_run_of(path, caplog) == []
+    bare = tmp_path / "hand.toml"
+    bare.write_text(path.read_text().split("[provenance]")[0])
+    assert _fresh_run_of(bare, caplog) == []
+
+
+def test_the_api_says_so_for_a_committed_result_of_the_older_version(caplog) -> None:
+    import logging
+
+    import nsres
+
+    path = version.SOURCE / "docs/results/thesis-test/runs/thesis-frostbite-lid-k10-s4/config.toml"
+    with caplog.at_level(logging.INFO, logger="nsres.config"):
+        config = nsres.load_config(path)
+    assert config.run.run_id == "thesis-frostbite-lid-k10-s4"
+    [record] = [r for r in caplog.records if r.name == "nsres.config"]
+    assert record.levelno == logging.WARNING
+    assert "was written by nsres 0.2.0 (commit 3d30a80" in record.getMessage()
