@@ -108,20 +108,17 @@ def describe_code(table: dict[str, Any]) -> str:
 
 
 def say_other_code(path: Path) -> None:
-    """Log when the config.toml a fresh run starts from was written by other nsres code (its
+    """Warn when the config.toml a fresh run starts from was written by other nsres code (its
     ``[provenance]``): the same config and seed give the same metrics only on code that
-    gives the same results, and CHANGELOG.md says which versions' results differ."""
+    gives the same results. CHANGELOG.md says which changes differ; a version label can
+    span such a change while it is unreleased (0.2.0 did), so another commit is said too."""
     start, here = written_by(path), provenance()[PROVENANCE]
     if not start or all(start.get(key) == value for key, value in here.items()):
         return
-    if start.get("nsres_version") == here["nsres_version"]:
-        config_log.info("%s was written by %s; this is %s", path,
-                        describe_code(start), describe_code(here))  # fmt: skip
-        return
     config_log.warning(
         "%s was written by %s; this is %s: a run of it gives that run's metrics only if the"
-        " two versions give the same results (CHANGELOG.md says where they differ); run its"
-        " commit to repeat it exactly", path, describe_code(start), describe_code(here),
+        " two give the same results (CHANGELOG.md says which changes differ); run its commit"
+        " to repeat it exactly", path, describe_code(start), describe_code(here),
     )  # fmt: skip
 
 

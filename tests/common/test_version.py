@@ -123,19 +123,17 @@ def test_a_fresh_run_of_a_config_of_another_version_says_its_metrics_may_differ(
     [(level, message)] = _fresh_run_of(path, caplog)
     assert level == logging.WARNING
     assert message.startswith(f"{path} was written by nsres 0.2.0 (commit 3d30a80); this is {here}")
-    assert "gives that run's metrics only if the two versions give the same results" in message
+    assert "gives that run's metrics only if the two give the same results" in message
     assert "run its commit to repeat it exactly" in message
 
 
-def test_a_config_of_another_commit_of_this_version_is_said_at_info(tmp_path, caplog) -> None:
+def test_a_config_of_another_commit_of_this_version_is_said_too(tmp_path, caplog) -> None:
     import logging
 
     path = _config_written_by(tmp_path, version.version(), "0ld")
     [(level, message)] = _fresh_run_of(path, caplog)
-    assert (
-        level == logging.INFO
-        and f"was written by nsres {version.version()} (commit 0ld)" in message
-    )
+    assert level == logging.WARNING
+    assert f"was written by nsres {version.version()} (commit 0ld)" in message
 
 
 def test_a_config_of_this_code_or_without_provenance_says_nothing(tmp_path, caplog) -> None:
