@@ -315,9 +315,10 @@ def _preset_flag(args: argparse.Namespace) -> str | None:
 
 
 def _preset(preset: str) -> str:
-    """A preset name as it is, or a preset file once ``config_file`` has checked it."""
+    """A preset name as it is, or a preset file once ``config_file`` has checked it (and
+    ``say_other_code`` has said whether other nsres code wrote it)."""
     if "/" in preset or (preset.endswith(".toml") and Path(preset).exists()):
-        config_file(Path(preset), "--preset")
+        say_other_code(config_file(Path(preset), "--preset"))
     return preset
 
 

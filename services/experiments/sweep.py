@@ -55,7 +55,7 @@ from common.analysis.sweeps import (
 )
 from common.bus import ZenohArgsError, check_endpoint
 from common.config import Config, ConfigError, load_config, parse_overrides
-from common.storage.runfiles import RunFiles
+from common.storage.runfiles import RunFiles, say_other_code
 from services.args import check_env, id_part, whole_number
 from services.launcher import ExternalBus, sigterm_interrupts
 
@@ -150,6 +150,8 @@ def base_config(args: argparse.Namespace) -> Config:
     if args.generations is not None:
         overrides["run.generations"] = args.generations
     overrides["run.out_dir"] = args.out_dir
+    if args.preset.endswith(".toml") and Path(args.preset).is_file():
+        say_other_code(Path(args.preset))
     return load_config(args.preset, overrides)
 
 

@@ -156,3 +156,21 @@ def test_the_api_says_so_for_a_committed_result_of_the_older_version(caplog) -> 
     [record] = [r for r in caplog.records if r.name == "nsres.config"]
     assert record.levelno == logging.WARNING
     assert "was written by nsres 0.2.0 (commit 3d30a80" in record.getMessage()
+
+
+def test_a_preset_file_of_other_code_is_said_for_run_and_sweep(tmp_path, caplog) -> None:
+    import logging
+
+    from services.args import resolve_config
+    from services.cli import build_parser
+    from services.experiments.sweep import base_config
+
+    path = _config_written_by(tmp_path, "0.2.0", "3d30a80")
+    run = build_parser("run").parse_args(["run", "--preset", str(path)])
+    sweep = build_parser("sweep").parse_args(["sweep", "--preset", str(path), "--seeds", "0"])
+    for resolve in (lambda: resolve_config(run), lambda: base_config(sweep)):
+        caplog.clear()
+        with caplog.at_level(logging.INFO, logger="nsres.config"):
+            resolve()
+        [record] = [r for r in caplog.records if r.name == "nsres.config"]
+        assert "was written by nsres 0.2.0 (commit 3d30a80)" in record.getMessage()
