@@ -95,8 +95,8 @@ def load_config(
             f" {{'run.generations': 5}}; got {overrides!r}"
         )
     source = None if preset is None else os.fspath(preset)
-    if source is not None and source.endswith(".toml") and Path(source).is_file():
-        say_other_code(Path(source))
+    if source is not None:
+        say_other_code(source)
     return _load_config(source, dict(overrides or {}))
 
 

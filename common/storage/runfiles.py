@@ -107,11 +107,15 @@ def describe_code(table: dict[str, Any]) -> str:
     return f"nsres {table.get('nsres_version')} (commit {table.get('git_commit')})"
 
 
-def say_other_code(path: Path) -> None:
+def say_other_code(preset: str | Path) -> None:
     """Warn when the config.toml a fresh run starts from was written by other nsres code (its
     ``[provenance]``): the same config and seed give the same metrics only on code that
     gives the same results. CHANGELOG.md says which changes differ; a version label can
-    span such a change while it is unreleased (0.2.0 did), so another commit is said too."""
+    span such a change while it is unreleased (0.2.0 did), so another commit is said too.
+    A preset name, or a path that is no TOML file, says nothing."""
+    path = Path(preset)
+    if path.suffix != ".toml" or not path.is_file():
+        return
     start, here = written_by(path), provenance()[PROVENANCE]
     if not start or all(start.get(key) == value for key, value in here.items()):
         return

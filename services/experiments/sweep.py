@@ -150,8 +150,7 @@ def base_config(args: argparse.Namespace) -> Config:
     if args.generations is not None:
         overrides["run.generations"] = args.generations
     overrides["run.out_dir"] = args.out_dir
-    if args.preset.endswith(".toml") and Path(args.preset).is_file():
-        say_other_code(Path(args.preset))
+    say_other_code(args.preset)
     return load_config(args.preset, overrides)
 
 

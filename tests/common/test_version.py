@@ -137,11 +137,22 @@ def test_a_config_of_another_commit_of_this_version_is_said_too(tmp_path, caplog
 
 
 def test_a_config_of_this_code_or_without_provenance_says_nothing(tmp_path, caplog) -> None:
+    import logging
+
     path = _config_written_by(tmp_path, version.version(), version.git_commit() or "unknown")
     assert _fresh_run_of(path, caplog) == []
     bare = tmp_path / "hand.toml"
     bare.write_text(path.read_text().split("[provenance]")[0])
     assert _fresh_run_of(bare, caplog) == []
+    from common.storage.runfiles import say_other_code
+
+    older = _config_written_by(tmp_path / "older", "0.2.0", "3d30a80")
+    with caplog.at_level(logging.INFO, logger="nsres.config"):
+        say_other_code("quickstart")  # a preset name
+        say_other_code(older.with_suffix(".txt"))  # no TOML file there
+        assert not [r for r in caplog.records if r.name == "nsres.config"]
+        say_other_code(older)  # the control: the same call does say it for the file
+    assert [r.name for r in caplog.records].count("nsres.config") == 1
 
 
 def test_the_api_says_so_for_a_committed_result_of_the_older_version(caplog) -> None:
