@@ -173,6 +173,13 @@ class CheckpointPlayer(StatePlayer):
         files = RunFiles(run)
         self.config = files.load_config()
         path = {"best": files.best, "latest": files.latest}.get(checkpoint, Path(checkpoint))
+        if checkpoint in ("best", "latest") and not files.checkpoints.is_dir():
+            raise ValueError(
+                f"{run} has no checkpoints/ folder (a copy of a run's config.toml and metrics,"
+                f" as docs/results keeps?): `nsres run --config {files.config_path} --out-dir"
+                " runs` plays that run again and writes its checkpoints (the same run only on"
+                " the code its config.toml's [provenance] names)"
+            )
         self.state, self.extra = load_checkpoint(path)
         self.checkpoint, self.files = path, files
         self._check_config(files)

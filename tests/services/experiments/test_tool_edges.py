@@ -19,6 +19,7 @@ import pytest
 import nsres
 from common.config import load_config
 from common.playback import CheckpointPlayer
+from common.storage.checkpoint import CheckpointError
 from common.storage.runfiles import RunFiles
 from services import cli
 
@@ -48,6 +49,31 @@ def test_a_missing_run_folder_is_exit_code_2_for_every_tool(
     assert code == EXIT_BAD_INPUT
     err = capsys.readouterr().err
     assert err.startswith(f"nsres {command}: ") and err.count("\n") == 1
+
+
+@pytest.mark.parametrize("command", ["replay", "eval"])
+def test_a_results_copy_without_checkpoints_says_how_to_make_them(
+    command: str, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    fake_run(tmp_path / "made", "r1", 0, rows=3)
+    copy = tmp_path / "results" / "r1"  # what docs/results keeps of a run
+    copy.mkdir(parents=True)
+    for name in ("config.toml", "metrics.csv"):
+        shutil.copy(tmp_path / "made" / "r1" / name, copy / name)
+    try:
+        code = cli.main([command, str(copy)])
+    except SystemExit as stop:
+        code = int(stop.code or 0)
+    err = capsys.readouterr().err
+    assert code == EXIT_BAD_INPUT and err.count("\n") == 1
+    assert f"{copy} has no checkpoints/ folder" in err
+    assert f"`nsres run --config {copy / 'config.toml'} --out-dir runs`" in err
+    with pytest.raises(ValueError, match="has no checkpoints/ folder"):
+        nsres.Player(copy)
+    shutil.rmtree(tmp_path / "made" / "r1" / "checkpoints")  # only the best.pt is missing:
+    (tmp_path / "made" / "r1" / "checkpoints").mkdir()  # the plain message, as before
+    with pytest.raises(CheckpointError, match="no checkpoint at"):
+        nsres.Player(tmp_path / "made" / "r1")
 
 
 def test_a_group_cut_short_by_one_run_is_named(tmp_path: Path, capsys) -> None:
