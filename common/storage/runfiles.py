@@ -102,6 +102,11 @@ def written_by(path: Path) -> dict[str, Any]:
     return table if isinstance(table, dict) else {}
 
 
+def same_code(table: dict[str, Any], here: dict[str, str]) -> bool:
+    """Whether a provenance table names the code ``here`` names (its version and commit)."""
+    return all(table.get(key) == value for key, value in here.items())
+
+
 def describe_code(table: dict[str, Any]) -> str:
     """``nsres 0.3.0 (commit abc…)`` for a provenance table."""
     return f"nsres {table.get('nsres_version')} (commit {table.get('git_commit')})"
@@ -117,7 +122,7 @@ def say_other_code(preset: str | Path) -> None:
     if path.suffix != ".toml" or not path.is_file():
         return
     start, here = written_by(path), provenance()[PROVENANCE]
-    if not start or all(start.get(key) == value for key, value in here.items()):
+    if not start or same_code(start, here):
         return
     config_log.warning(
         "%s was written by %s; this is %s: a run of it gives that run's metrics only if the"
@@ -232,15 +237,10 @@ class RunFiles:
     def _resumed_provenance(self, here: dict[str, str]) -> tuple[dict[str, Any], str | None]:
         """The run's provenance table with ``here`` (this code) recorded if it differs from
         the code the run started with, and a line saying so (None if it does not)."""
-        import tomllib
-
-        try:
-            table = dict(tomllib.loads(self.config_path.read_text()).get(PROVENANCE, {}))
-        except (OSError, tomllib.TOMLDecodeError):
-            return here, None  # no readable start: this code is all that is known
-        start = {k: table.get(k) for k in here}
-        if not table or start == here:
+        table = dict(written_by(self.config_path))
+        if not table or same_code(table, here):  # no readable start: this code is all there is
             return table or here, None
+        start = {k: table.get(k) for k in here}
         seen = list(table.get("resumed_with", []))
         entry = describe_code(here)
         if entry not in seen:

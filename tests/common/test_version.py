@@ -51,6 +51,22 @@ def test_every_run_folder_records_the_version_and_commit(tmp_path) -> None:
     assert load_config(str(files.config_path)).to_dict() == config.to_dict()
 
 
+def _config_written_by(tmp_path, nsres_version: str, commit: str):
+    """A run folder's config.toml whose [provenance] names the given code."""
+    from common.config import load_config
+    from common.storage.runfiles import RunFiles
+
+    files = RunFiles(tmp_path / "r1")
+    files.create(load_config("quickstart"))
+    text = files.config_path.read_text().replace(
+        f'git_commit = "{version.git_commit() or "unknown"}"', f'git_commit = "{commit}"'
+    )
+    files.config_path.write_text(
+        text.replace(f'nsres_version = "{version.version()}"', f'nsres_version = "{nsres_version}"')
+    )
+    return files.config_path
+
+
 def test_a_resumed_run_keeps_the_code_it_started_with_and_records_other_code(tmp_path) -> None:
     import tomllib
 
@@ -60,10 +76,7 @@ def test_a_resumed_run_keeps_the_code_it_started_with_and_records_other_code(tmp
     files, config = RunFiles(tmp_path / "r1"), load_config("quickstart")
     files.create(config)
     assert files.create(config, resume=True) is None  # the same code: nothing to say
-    text = files.config_path.read_text().replace(
-        f'git_commit = "{version.git_commit() or "unknown"}"', 'git_commit = "0ld"'
-    )
-    files.config_path.write_text(text.replace(version.version(), "0.1.0"))
+    assert _config_written_by(tmp_path, "0.1.0", "0ld") == files.config_path
     said = files.create(config, resume=True)
     here = f"nsres {version.version()} (commit {version.git_commit() or 'unknown'})"
     assert said == f"the run started with nsres 0.1.0 (commit 0ld) and resumes with {here}"
@@ -82,22 +95,6 @@ def test_the_version_is_the_same_in_pyproject_citation_and_changelog() -> None:
     newest = re.search(r"^## (\S+)", (root / "CHANGELOG.md").read_text(), re.M)
     assert cited is not None and newest is not None
     assert declared == cited[1] == newest[1]
-
-
-def _config_written_by(tmp_path, nsres_version: str, commit: str):
-    """A run folder's config.toml whose [provenance] names the given code."""
-    from common.config import load_config
-    from common.storage.runfiles import RunFiles
-
-    files = RunFiles(tmp_path / "r1")
-    files.create(load_config("quickstart"))
-    text = files.config_path.read_text().replace(
-        f'git_commit = "{version.git_commit() or "unknown"}"', f'git_commit = "{commit}"'
-    )
-    files.config_path.write_text(
-        text.replace(f'nsres_version = "{version.version()}"', f'nsres_version = "{nsres_version}"')
-    )
-    return files.config_path
 
 
 def _fresh_run_of(path, caplog) -> list[tuple[int, str]]:
