@@ -18,7 +18,7 @@ from common.storage.runfiles import RESUMABLE, RunFiles
 
 if TYPE_CHECKING:  # torch, ALE and OpenCV load only when a checkpoint is played
     from common.algorithm.strategy import State
-    from common.episodes.envs import AtariEnv
+    from common.episodes.envs import AtariEnv, GymEnv
     from common.episodes.rollout import EpisodeResult
 
 __all__ = ["CheckpointPlayer", "StatePlayer", "config_change"]
@@ -50,7 +50,9 @@ def _flat(data: dict[str, Any]) -> dict[str, Any]:
 class _FrameTap:
     """An env that passes everything through and hands each screen to a callback."""
 
-    def __init__(self, env: AtariEnv, on_frame: Callable[[np.ndarray, float], None]) -> None:
+    def __init__(
+        self, env: AtariEnv | GymEnv, on_frame: Callable[[np.ndarray, float], None]
+    ) -> None:
         self._env, self._on_frame, self._return = env, on_frame, 0.0
 
     def __getattr__(self, name: str) -> Any:
@@ -60,14 +62,14 @@ class _FrameTap:
         """Reset the env; the first screen goes to the callback."""
         obs = self._env.reset(seed)
         self._return = 0.0
-        self._on_frame(self._env.ale.getScreenRGB(), self._return)
+        self._on_frame(self._env.screen(), self._return)
         return obs
 
     def step(self, action: np.ndarray | int) -> tuple[np.ndarray, float, bool]:
         """Step the env; the screen after the step goes to the callback."""
         obs, reward, done = self._env.step(action)
         self._return += reward
-        self._on_frame(self._env.ale.getScreenRGB(), self._return)
+        self._on_frame(self._env.screen(), self._return)
         return obs, reward, done
 
 
@@ -127,16 +129,26 @@ class StatePlayer:
         return int(np.argmax(returns))
 
     @property
-    def is_atari(self) -> bool:
-        """Whether the env has an ALE screen to record."""
-        from common.episodes.envs import AtariEnv
+    def env(self) -> AtariEnv | GymEnv:
+        """The env the episodes play (an ALE game or a gymnasium env, as ``env_of`` makes)."""
+        from common.episodes.envs import AtariEnv, GymEnv
 
-        return isinstance(self.evaluator.env, AtariEnv)
+        env = self.evaluator.env
+        if not isinstance(env, (AtariEnv, GymEnv)):  # env_of makes one or the other
+            raise TypeError(f"a player's env is an AtariEnv or a GymEnv, not {env!r}")
+        return env
+
+    @property
+    def frame_rate(self) -> float:
+        """Frames a second of a replay: 60 / frame_skip for Atari, else the env's render_fps."""
+        return self.env.frame_rate
 
     def play(
         self, seed: int, on_frame: Callable[[np.ndarray, float], None] | None = None
     ) -> EpisodeResult:
-        """One episode from seed; on_frame(rgb, return so far) gets every screen (Atari only).
+        """One episode from seed; on_frame(rgb, return so far) gets the screen after the
+        reset and after every step: the ALE screen, or the frame a gymnasium env draws (made
+        with render_mode "rgb_array"; ValueError naming the env if it cannot draw one).
 
         The episode is exactly an evaluation episode (sign 0) of Evaluator.evaluate.
         """
@@ -146,14 +158,8 @@ class StatePlayer:
         task = Task(0, 0, 0, int(seed))
         if on_frame is None:
             return ev.evaluate(self.theta, task, self.config.strategy.sigma)
-        from common.episodes.envs import AtariEnv
-
         env = ev.env
-        if not isinstance(env, AtariEnv):
-            raise ValueError(
-                f"replay records ALE screens; env {self.config.env.id!r} is not an Atari game"
-            )
-        ev.env = _FrameTap(env, on_frame)  # the very same evaluate(), watched from outside
+        ev.env = _FrameTap(self.env.drawing(), on_frame)  # the same evaluate(), watched
         try:
             return ev.evaluate(self.theta, task, self.config.strategy.sigma)
         finally:

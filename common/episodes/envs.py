@@ -167,6 +167,19 @@ class AtariEnv:
         self.ale.getRAM(self.ram)
         return self._stack, reward, done
 
+    def drawing(self) -> AtariEnv:
+        """The env a replay records: this one, whose ALE screen is always there."""
+        return self
+
+    def screen(self) -> np.ndarray:
+        """The ALE screen now, RGB (210 × 160 × 3), before any preprocessing."""
+        return self.ale.getScreenRGB()
+
+    @property
+    def frame_rate(self) -> float:
+        """Frames a second a replay of one frame per agent step plays at: 60 / frame_skip."""
+        return 60.0 / self.frame_skip
+
 
 class GymEnv:
     """A gymnasium env with vector observations; discrete or box actions.
@@ -179,7 +192,7 @@ class GymEnv:
     (±0.07) otherwise moves no action, and every episode of every perturbation is the same.
     """
 
-    def __init__(self, env_id: str, scale: bool = True) -> None:
+    def __init__(self, env_id: str, scale: bool = True, render_mode: str | None = None) -> None:
         import gymnasium as gym
 
         import common.episodes.maze  # noqa: F401 - registers nsres/HardMaze-v0 before gym.make
@@ -191,6 +204,11 @@ class GymEnv:
             raise ValueError(
                 f"unknown env id {env_id!r}: not an ALE game nor a gymnasium id ({err})"
             ) from None
+        self.scale = scale
+        if render_mode is not None:
+            rendering = self._rendering(render_mode)
+            self.env.close()
+            self.env = rendering
         space = self.env.action_space
         self.discrete = isinstance(space, gym.spaces.Discrete)
         self.low: np.ndarray = np.zeros(0, np.float32)
@@ -213,6 +231,47 @@ class GymEnv:
     def unwrapped(self) -> Any:
         """The gymnasium env itself, under its wrappers (a BC recorder reads it)."""
         return self.env.unwrapped
+
+    def _rendering(self, mode: str) -> Any:
+        """The env made again for render mode, which its metadata must list (a replay's)."""
+        import gymnasium as gym
+
+        modes = self.env.metadata.get("render_modes") or []
+        if mode not in modes:
+            raise ValueError(
+                f"env {self.env_id!r} cannot draw its frames: its metadata lists render modes"
+                f" {list(modes)}, not {mode!r}"
+            )
+        try:
+            return gym.make(self.env_id, render_mode=mode)
+        except (gym.error.Error, TypeError, ValueError) as err:
+            raise ValueError(f"env {self.env_id!r} cannot draw its frames: {err}") from None
+
+    def drawing(self) -> GymEnv:
+        """The same env made to draw its frames (render mode "rgb_array"), for a replay."""
+        return GymEnv(self.env_id, self.scale, "rgb_array")
+
+    def screen(self) -> np.ndarray:
+        """The frame the env draws now (made with render_mode "rgb_array"), as RGB uint8;
+        ValueError naming the env if it draws none or cannot (a missing pygame, say)."""
+        import gymnasium as gym
+
+        try:
+            rgb = self.env.render()
+        except gym.error.DependencyNotInstalled as err:
+            raise ValueError(f"env {self.env_id!r} cannot draw its frames: {err}") from None
+        if not (isinstance(rgb, np.ndarray) and rgb.ndim == 3 and rgb.shape[2] == 3):
+            raise ValueError(
+                f"env {self.env_id!r}: render() gave {type(rgb).__name__}"
+                f"{getattr(rgb, 'shape', '')}, not an RGB frame (height, width, 3)"
+            )
+        return np.ascontiguousarray(rgb, dtype=np.uint8)
+
+    @property
+    def frame_rate(self) -> float:
+        """Frames a second a replay plays at: the env's render_fps, else 30."""
+        fps = self.env.metadata.get("render_fps")
+        return float(fps) if isinstance(fps, (int, float)) and fps > 0 else 30.0
 
     def _observe(self, obs: object) -> np.ndarray:
         """The observation as float32, scaled onto [-1, 1] where its bounds are finite;

@@ -21,6 +21,9 @@ right, as in Lehman & Stanley's hard maze (whose walls are more numerous and dia
   policy alone (the seed is accepted and ignored).
 * BC: ``behaviour()`` is the final (x, y), float32, as in Lehman & Stanley; nsres picks it up
   as ``novelty.bc = "env-behaviour"`` (``auto`` chooses it for any env that offers one).
+* Rendering: made with ``render_mode="rgb_array"``, ``render()`` draws the maze, the goal and
+  the path so far (``frame``, ``PIXELS`` a unit), which ``nsres replay`` records. It reads the
+  state only, so an episode is the same with or without it.
 
 ``register()`` makes ``gym.make("nsres/HardMaze-v0")`` work; importing this module calls it,
 and ``common.episodes.envs.GymEnv`` imports this module before every ``gym.make``, so the id
@@ -56,6 +59,7 @@ __all__ = [
     "WALLS",
     "HardMazeEnv",
     "crosses_wall",
+    "frame",
     "register",
 ]
 
@@ -75,6 +79,10 @@ HORIZON = 60
 hand-made route of the tests (up-right under the wall, up-left above it) takes 29."""
 EPS = 1e-6
 """A move that would cross a wall stops this far short of it."""
+PIXELS = 16
+"""Pixels a unit of the world in ``render()``'s frames (160 × 160, as wide as an Atari screen)."""
+RENDER_FPS = 10
+"""Frames a second of a replay: a 60-step episode lasts 6 s."""
 
 Segment = tuple[tuple[float, float], tuple[float, float]]
 WALLS: tuple[Segment, ...] = (
@@ -135,14 +143,22 @@ def _distance(x: float, y: float) -> float:
 class HardMazeEnv(gym.Env):
     """The deceptive maze as a gymnasium env: a point agent, Box(2) velocity actions."""
 
-    metadata: dict[str, Any] = {"render_modes": []}  # noqa: RUF012  (as gym.Env declares it)
+    metadata: dict[str, Any] = {  # noqa: RUF012  (as gym.Env declares it)
+        "render_modes": ["rgb_array"],
+        "render_fps": RENDER_FPS,
+    }
 
-    def __init__(self) -> None:
+    def __init__(self, render_mode: str | None = None) -> None:
+        if render_mode not in (None, "rgb_array"):
+            raise ValueError(f"{ENV_ID} renders rgb_array frames only, not {render_mode!r}")
+        self.render_mode = render_mode
         self.observation_space = gym.spaces.Box(-1.0, 1.0, (7,), np.float32)
         self.action_space = gym.spaces.Box(-1.0, 1.0, (2,), np.float32)
         self.x, self.y = START
         self.dist = _distance(*START)
         self.t = 0
+        self.path: list[tuple[float, float]] = [START]
+        """The positions since reset, kept only when rendering."""
 
     def _obs(self) -> np.ndarray:
         """Scaled position, four rangefinders (east, north, west, south), scaled time."""
@@ -168,6 +184,7 @@ class HardMazeEnv(gym.Env):
         self.x, self.y = START
         self.dist = _distance(*START)
         self.t = 0
+        self.path = [START]
         return self._obs(), {}
 
     def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
@@ -177,6 +194,8 @@ class HardMazeEnv(gym.Env):
         self.x = _move(self.x, self.y, vx, VERTICAL)
         self.y = _move(self.y, self.x, vy, HORIZONTAL)
         self.t += 1
+        if self.render_mode is not None:
+            self.path.append((self.x, self.y))
         dist = _distance(self.x, self.y)
         reward, self.dist = self.dist - dist, dist
         return self._obs(), reward, dist <= GOAL_RADIUS, False, {}
@@ -184,6 +203,33 @@ class HardMazeEnv(gym.Env):
     def behaviour(self) -> np.ndarray:
         """The BC of Lehman & Stanley's maze: the agent's (final) position (x, y)."""
         return np.array((self.x, self.y), dtype=np.float32)
+
+    def render(self) -> np.ndarray | None:
+        """The maze with the path so far, as an RGB frame; None unless made for rgb_array."""
+        return frame(self.path) if self.render_mode == "rgb_array" else None
+
+
+def _pixel(x: float, y: float) -> tuple[int, int]:
+    """(column, row) of a world point in a frame, y up."""
+    top = int(SIZE * PIXELS) - 1
+    return min(top, round(x * PIXELS)), min(top, round((SIZE - y) * PIXELS))
+
+
+def frame(path: Sequence[tuple[float, float]]) -> np.ndarray:
+    """A frame (uint8, 160 × 160 × 3) of a path from the start: walls black, the goal's disc
+    green, the path blue, the start grey and the agent, at the path's last point, red."""
+    import cv2
+
+    side = int(SIZE * PIXELS)
+    rgb = np.full((side, side, 3), 255, np.uint8)
+    cv2.circle(rgb, _pixel(*GOAL), round(GOAL_RADIUS * PIXELS), (170, 230, 170), -1)
+    for a, b in WALLS:
+        cv2.line(rgb, _pixel(*a), _pixel(*b), (0, 0, 0), 2)
+    points = np.array([_pixel(x, y) for x, y in path], np.int32)
+    cv2.polylines(rgb, [points], False, (40, 90, 220), 1, cv2.LINE_AA)
+    cv2.circle(rgb, _pixel(*START), 3, (150, 150, 150), -1)
+    cv2.circle(rgb, _pixel(*path[-1]), 3, (220, 30, 30), -1, cv2.LINE_AA)
+    return rgb
 
 
 def register() -> None:

@@ -10,9 +10,11 @@ the checkpoint's one with the best evaluation return. ``eval`` plays seeds S, S+
 and reports the mean, max and (population) std of the return; ``replay`` plays seed S, so
 its return equals the first episode of ``eval`` with the same seed.
 
-``replay`` records the ALE screen (Atari only) after reset and after every agent step, i.e.
-length + 1 frames at 60 / frame_skip frames per second, with the return so far written in a
-strip above the game. MP4 uses OpenCV's mp4v codec, GIF uses pillow.
+``replay`` records the screen after reset and after every agent step, i.e. length + 1
+frames, with the return so far written in a strip above the game: for Atari the ALE screen at
+60 / frame_skip frames per second, for a gymnasium env the frame it draws in render mode
+``rgb_array`` (the maze's own drawing; CartPole's needs pygame) at its ``render_fps``. MP4
+uses OpenCV's mp4v codec, GIF uses pillow.
 """
 
 from __future__ import annotations
@@ -176,15 +178,9 @@ def run_replay(args: argparse.Namespace) -> int:
         print(f"nsres replay: --out must end in .mp4 or .gif, got {out}", file=sys.stderr)
         return 2
     player = _player(args)
-    if not player.is_atari:
-        print(
-            f"nsres replay: records ALE screens; {player.config.env.id} is not an Atari game"
-            " (nsres eval works for any env)",
-            file=sys.stderr,
-        )
-        return 2
     name = Path(args.checkpoint).stem
     target = out or Path(args.run) / "replays" / f"{name}-p{player.parent}-seed{args.seed}.mp4"
+    existed, folder = target.exists(), target.parent.exists()
     try:
         check_writable(target)  # before the episode, which may take minutes
         result, kept, target = _record(player, args, target, rename=out is None)
@@ -192,6 +188,13 @@ def run_replay(args: argparse.Namespace) -> int:
         hint = "; give --out FILE.mp4 in a folder you can write" if out is None else ""
         print(f"nsres replay: cannot write {target}: {err.strerror or err}{hint}", file=sys.stderr)
         return 1
+    except ValueError as err:  # an env that cannot draw its frames (nsres eval plays any env)
+        if not existed:
+            target.unlink(missing_ok=True)
+        if not folder:
+            target.parent.rmdir()
+        print(f"nsres replay: {err}; nsres eval plays it without frames", file=sys.stderr)
+        return 2
     print(f"{_describe(player)}, seed {args.seed}")
     print(f"return {result.episode_return:g} in {result.length} steps")
     print(f"wrote {target} ({kept} frames, {_fps(player):g} fps)")
@@ -210,8 +213,9 @@ def check_writable(target: Path) -> None:
 
 
 def _fps(player: CheckpointPlayer) -> float:
-    """Frames per second of the video: one frame per agent step, at 60 emulator frames/s."""
-    return 60.0 / player.config.env.frame_skip
+    """Frames per second of the video, one frame per agent step: 60 / frame_skip for Atari
+    (the emulator's 60 frames a second), else the env's own render_fps."""
+    return player.frame_rate
 
 
 def _record(

@@ -125,6 +125,45 @@ def test_episodes_are_deterministic_and_do_not_depend_on_the_seed() -> None:
     np.testing.assert_array_equal(runs[0], runs[2])
 
 
+def drawn(rgb: np.ndarray, x: float, y: float) -> tuple[int, int, int]:
+    """The colour of a frame at world point (x, y)."""
+    column, row = maze._pixel(x, y)
+    return tuple(int(c) for c in rgb[row, column])
+
+
+def test_render_draws_the_walls_the_goal_and_the_agent_where_it_is() -> None:
+    env = maze.HardMazeEnv("rgb_array")
+    env.reset(seed=0)
+    first = env.render()
+    assert first.shape == (160, 160, 3) and first.dtype == np.uint8
+    assert drawn(first, 3.0, maze.TRAP[1]) == (0, 0, 0)  # the wall under the goal
+    assert drawn(first, 8.5, maze.TRAP[1]) == (255, 255, 255)  # the gap to its right
+    assert drawn(first, *maze.GOAL) == (170, 230, 170)
+    assert drawn(first, *maze.START) == (220, 30, 30)  # the agent, at the start
+    for _ in range(10):
+        env.step(np.array((1.0, 1.0), np.float32))  # up-right, sliding under the wall
+    later = env.render()
+    assert drawn(later, env.x, env.y) == (220, 30, 30)
+    assert drawn(later, *maze.START) == (150, 150, 150)  # the start, left behind
+    assert (later[..., 2] > later[..., 0] + 60).any()  # the blue path between them
+    assert maze.HardMazeEnv().render() is None  # made without a render mode: nothing drawn
+    with pytest.raises(ValueError, match="renders rgb_array frames only, not 'human'"):
+        maze.HardMazeEnv("human")
+
+
+def test_rendering_leaves_an_episode_as_it_was() -> None:
+    actions = np.random.default_rng(5).uniform(-1, 1, (maze.HORIZON, 2)).astype(np.float32)
+    traces = []
+    for mode in (None, "rgb_array"):
+        env = gym.make(maze.ENV_ID, render_mode=mode)
+        trace = [env.reset(seed=0)[0]]
+        for action in actions:
+            trace.append(env.step(action)[0])
+            env.render()
+        traces.append(np.array(trace))
+    np.testing.assert_array_equal(traces[0], traces[1])
+
+
 def test_observations_lie_in_the_observation_space() -> None:
     env = maze.HardMazeEnv()
     obs, _ = env.reset(seed=0)

@@ -14,7 +14,10 @@ import subprocess
 import sys
 from pathlib import Path
 
+import gymnasium as gym
+import numpy as np
 import pytest
+from PIL import Image
 
 import nsres
 from common.config import load_config
@@ -297,3 +300,76 @@ def test_eval_refuses_a_config_toml_edited_since_the_run_started(played, capsys,
     text = config.read_text().replace('id = "Alien"', 'id = "Frostbite"')
     config.write_text(text.replace("generations = 1", "generations = 5"))
     assert cli.main(["eval", str(run), "--episodes", "1"]) == 0
+
+
+def test_replay_of_a_maze_run_records_its_drawing_of_the_eval_episode(
+    played, capsys, tmp_path
+) -> None:
+    """It was `records ALE screens; nsres/HardMaze-v0 is not an Atari game`."""
+    gif = tmp_path / "maze.gif"
+    argv = ["replay", str(played["maze"]), "--seed", "3", "--out", str(gif), "--scale", "1"]
+    assert cli.main(argv) == 0
+    out = capsys.readouterr().out
+    episode = nsres.Player(played["maze"]).play(seed=3)
+    assert f"return {episode.episode_return:g} in {episode.length} steps" in out
+    assert f"({episode.length + 1} frames, 10 fps)" in out
+    with Image.open(gif) as image:
+        assert image.n_frames == episode.length + 1 and image.size == (160, 160 + 24)
+        assert image.info["duration"] == 100
+    seen: list[float] = []
+    watched = nsres.Player(played["maze"]).play(3, lambda rgb, so_far: seen.append(so_far))
+    assert (watched.episode_return, watched.length) == (episode.episode_return, episode.length)
+    np.testing.assert_array_equal(watched.bc, episode.bc)  # the same episode, watched
+    assert len(seen) == episode.length + 1
+    assert seen[-1] == pytest.approx(episode.episode_return)
+
+
+class Blind(gym.Env):
+    """A one-step env that declares no render mode."""
+
+    observation_space = gym.spaces.Box(-1.0, 1.0, (1,), np.float32)
+    action_space = gym.spaces.Discrete(2)
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        return np.zeros(1, np.float32), {}
+
+    def step(self, action):
+        return np.zeros(1, np.float32), float(action), True, False, {}
+
+
+class NeedsPygame(Blind):
+    """Declares rgb_array, as CartPole does, but its drawing library is not installed."""
+
+    metadata = {"render_modes": ["rgb_array"]}  # noqa: RUF012
+
+    def __init__(self, render_mode=None):
+        self.render_mode = render_mode
+
+    def render(self):
+        raise gym.error.DependencyNotInstalled("pygame is not installed, run `pip install ...`")
+
+
+@pytest.mark.parametrize(
+    ("env", "says"),
+    [
+        (Blind, "its metadata lists render modes [], not 'rgb_array'"),
+        (NeedsPygame, "pygame is not installed, run `pip install ...`"),
+    ],
+)
+def test_replay_of_an_env_that_cannot_draw_is_one_line_and_leaves_no_file(
+    env: type, says: str, capsys, tmp_path
+) -> None:
+    env_id = f"tests/{env.__name__}-v0"
+    nsres.register_env(env_id, env, disable_env_checker=True)
+    tiny = {"env.id": env_id, "policy.hidden": [], "strategy.population": 4}
+    tiny |= {"strategy.noise_table_size": 10_000, "run.generations": 1, "run.run_id": "b"}
+    nsres.run_local(load_config(None, tiny), out_dir=tmp_path)
+    video = tmp_path / "never.mp4"
+    code, err = refused(["replay", str(tmp_path / "b"), "--out", str(video)], capsys)
+    assert code == 2 and not video.exists()
+    assert err.startswith(f"nsres replay: env {env_id!r} cannot draw its frames: {says}")
+    assert err.rstrip().endswith("nsres eval plays it without frames")
+    assert refused(["replay", str(tmp_path / "b")], capsys)[0] == 2
+    assert not (tmp_path / "b" / "replays").exists()  # the default file's folder is not left
+    assert cli.main(["eval", str(tmp_path / "b"), "--episodes", "1"]) == 0

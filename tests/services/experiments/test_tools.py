@@ -10,6 +10,7 @@ number a command prints is checked against one computed here independently, from
 from __future__ import annotations
 
 import csv
+import importlib.util
 import io
 import json
 import math
@@ -439,9 +440,14 @@ def test_replay_gif_and_default_name_carry_the_return(runs, capsys, tmp_path) ->
     assert written.name.startswith("best-p") and written.name.endswith(f"-seed0-return{ret:g}.mp4")
 
 
-def test_replay_refuses_runs_without_a_screen(runs, capsys) -> None:
-    code, _, stderr = nsres(capsys, "replay", str(runs["knn"][0]))
-    assert code == 2 and "not an Atari game" in stderr
+def test_replay_of_cartpole_draws_it_with_pygame_or_names_what_is_missing(runs, capsys) -> None:
+    """gymnasium draws CartPole with pygame, which nsres does not depend on."""
+    code, stdout, stderr = nsres(capsys, "replay", str(runs["knn"][0]))
+    if importlib.util.find_spec("pygame") is None:
+        assert code == 2 and not (runs["knn"][0] / "replays").exists()
+        assert stderr.startswith("nsres replay: env 'CartPole-v1' cannot draw its frames: pygame")
+    else:
+        assert code == 0 and "wrote " in stdout
 
 
 def test_replay_and_eval_refuse_what_is_not_a_run_or_a_checkpoint(runs, tmp_path, capsys) -> None:
