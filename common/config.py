@@ -429,6 +429,8 @@ def preset_path(name: str) -> Path:
         return path
     candidate = CONFIG_DIR / (name if name.endswith(".toml") else f"{name}.toml")
     if not candidate.exists():
+        if len(path.parts) > 1:  # a path, not a name in configs/
+            raise ConfigError(f"no config file at {name}: check the path")
         known = ", ".join(sorted(p.stem for p in CONFIG_DIR.glob("*.toml")))
         raise ConfigError(f"unknown preset {name!r}; known presets: {known}")
     return candidate

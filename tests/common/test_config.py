@@ -112,6 +112,15 @@ def test_unknown_preset_raises_listing_the_known_ones() -> None:
         preset_path("nosuchpreset.toml")
 
 
+def test_a_config_path_that_is_not_there_is_named_as_a_path(tmp_path: Path) -> None:
+    """A mistyped run folder listed every preset, as if the path were a preset's name."""
+    missing = tmp_path / "runs" / "r1" / "config.toml"
+    for source in (missing, missing.with_suffix(""), "runs/r1/config.toml"):
+        with pytest.raises(ConfigError, match=r"no config file at .*check the path$") as err:
+            load_config(str(source))
+        assert "known presets" not in str(err.value)
+
+
 def test_broken_toml_raises_config_error(tmp_path: Path) -> None:
     bad = tmp_path / "broken.toml"
     bad.write_text("[env\nid = 'Frostbite'\n")
