@@ -45,6 +45,29 @@ def test_the_reduced_frostbite_reports_are_what_nsres_report_gives_now(
     assert capsys.readouterr().out == (REDUCED / name).read_text(), f"re-run collect.sh: {name}"
 
 
+@pytest.mark.learning
+def test_this_code_plays_a_committed_maze_run_again_to_its_metrics(tmp_path: Path) -> None:
+    """A committed run is re-created, not only re-read: the thesis test's NSR-ES (KNN) run
+    of seed 100, which reached the goal, played again by this code from its config.toml,
+    gives its metrics.csv in every column but the timing and fault counters (the code it
+    ran at, e74716a, and this one give the same results: nsres warns only that they may
+    not)."""
+    import nsres
+    from common.storage.runfiles import FAULT_FIELDS
+
+    committed = THESIS / "maze" / "runs" / "nsr-knn-s100"
+    config = nsres.load_config(committed / "config.toml", {"run.out_dir": str(tmp_path)})
+    again = nsres.run_local(config).metrics
+    with open(committed / "metrics.csv", newline="") as f:
+        rows = list(csv.DictReader(f))
+    assert max(float(row["eval_return"]) for row in rows) >= 7.25  # it reached the goal
+    assert len(again) == len(rows) == config.run.generations
+    for generation, (row, played) in enumerate(zip(rows, again, strict=True)):
+        for column, value in row.items():
+            if column != "wall_s" and column not in FAULT_FIELDS:
+                assert float(played[column]) == float(value), (generation, column)
+
+
 @pytest.mark.process
 def test_the_maze_tables_in_results_md_recompute_from_the_committed_runs() -> None:
     out = script(THESIS / "maze.py", "table", THESIS / "maze" / "runs")
