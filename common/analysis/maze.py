@@ -1,7 +1,8 @@
 """The deceptive maze's runs as numbers: success, coverage and spread (quality diversity).
 
 ``coverage`` is the share of a grid's cells holding an archived final position and
-``spread`` the mean pairwise distance between them, as QDax and pyribs report exploration;
+``spread`` the mean pairwise distance between them (one final position per archived BC, for
+the trajectory BC too), as QDax and pyribs report exploration;
 ``summarise_run`` reads one run folder and ``summarise_arm`` gives one arm's row.
 """
 
@@ -41,12 +42,17 @@ def spread(points: np.ndarray) -> float:
 
 
 def archive_points(run_dir: str | Path) -> np.ndarray:
-    """Every archived BC of a maze run (runs/<id>/archive/) as an (n, 2) array, in order."""
+    """The final position (x, y) of every archived BC of a maze run (runs/<id>/archive/), as
+    an (n, 2) array, in order: the last two values of a BC, which are the whole final-position
+    BC (``env-behaviour``) and the last of a trajectory BC's positions (``env-trajectory``),
+    so that coverage and spread count one point per BC whatever the BC."""
     from common.storage.archive import Archive
 
     archive = Archive(Path(run_dir) / "archive")
     try:
-        return np.array([np.asarray(bc, np.float64).reshape(-1) for bc in archive.bcs])
+        return np.array(
+            [np.asarray(bc, np.float64).reshape(-1)[-2:] for bc in archive.bcs]
+        ).reshape(-1, 2)
     finally:
         archive.close()
 

@@ -306,6 +306,28 @@ def test_a_tiny_run_end_to_end(tmp_path) -> None:
     assert (tmp_path / "m.png").stat().st_size > 1000
 
 
+def test_coverage_and_spread_count_one_final_position_per_bc_whatever_the_bc(tmp_path) -> None:
+    """A trajectory BC's 10 positions were all counted, so its arms' coverage (0.68) was not
+    comparable with the final-position arms' (0.26): the committed table said so until
+    the points became the final position of each BC (0.21)."""
+    config = load_config(
+        "maze-ns-es-knn",
+        {"novelty.bc": "env-trajectory", "run.generations": 2, "strategy.population": 6},
+    )
+    files = RunFiles(tmp_path / "traj")
+    files.create(config)
+    archive = Archive(files.archive_dir)
+    run_local(config, lambda _, row: files.append_metrics(row), archive)
+    bcs = [np.asarray(bc, np.float64) for bc in archive.bcs]
+    archive.close()
+    points = maze_analysis.archive_points(files.root)
+    assert [bc.shape for bc in bcs] == [(20,)] * 5 and points.shape == (5, 2)
+    np.testing.assert_array_equal(points, [bc.reshape(10, 2)[-1] for bc in bcs])
+    summary = maze_analysis.summarise_run(files.root)
+    assert summary.coverage == maze_analysis.coverage(points)
+    assert summary.final_distance == pytest.approx(math.dist(points[-1], maze.GOAL))
+
+
 def test_benchmark_reports_steps_per_second() -> None:
     raw = benchmark(20_000)
     wrapped = benchmark(20_000, wrapped=True)
