@@ -45,16 +45,12 @@ def archive_points(run_dir: str | Path) -> np.ndarray:
     """The final position (x, y) of every archived BC of a maze run (runs/<id>/archive/), as
     an (n, 2) array, in order: the last two values of a BC, which are the whole final-position
     BC (``env-behaviour``) and the last of a trajectory BC's positions (``env-trajectory``),
-    so that coverage and spread count one point per BC whatever the BC."""
-    from common.storage.archive import Archive
+    so that coverage and spread count one point per BC whatever the BC. The file is read
+    only: a live run's archive is never touched."""
+    from common.storage.archive_file import read_bcs
 
-    archive = Archive(Path(run_dir) / "archive")
-    try:
-        return np.array(
-            [np.asarray(bc, np.float64).reshape(-1)[-2:] for bc in archive.bcs]
-        ).reshape(-1, 2)
-    finally:
-        archive.close()
+    bcs = read_bcs(Path(run_dir) / "archive" / "archive.bin")
+    return np.array([np.asarray(bc, np.float64).reshape(-1)[-2:] for bc in bcs]).reshape(-1, 2)
 
 
 @dataclass(frozen=True)

@@ -37,6 +37,7 @@ __all__ = [
     "leading_bcs",
     "problem",
     "read_all",
+    "read_bcs",
     "read_record",
     "record_at",
     "salvage",
@@ -228,6 +229,38 @@ def leading_bcs(path: Path, count: int) -> list[np.ndarray]:
         bcs.append(bc)
         offset = end
     return bcs
+
+
+def read_bcs(path: Path) -> list[np.ndarray]:
+    """Every BC of an archive.bin in order, read only (never changed, nor locked), as an
+    analysis reads a run: a torn final record, which a live archive may be appending, is left
+    out; damage anywhere else is an ArchiveError naming the file and the byte offset."""
+    blob = path.read_bytes()
+    bcs: list[np.ndarray] = []
+    offset = 0
+    while offset < len(blob):
+        end = record_at(blob, offset)
+        if end is None:
+            if is_torn_tail(blob, offset):
+                break
+            raise _damage(path, blob, offset, f"{problem(blob, offset)} not at the end")
+        try:
+            index, bc = read_record(blob, offset, end)
+        except ValueError as err:
+            raise _damage(path, blob, offset, str(err)) from None
+        if index != len(bcs):
+            raise _damage(path, blob, offset, f"index {index} where {len(bcs)} belongs")
+        bcs.append(bc)
+        offset = end
+    return bcs
+
+
+def _damage(path: Path, blob: bytes, offset: int, why: str) -> ArchiveError:
+    """The one-line error of a reader for a record that is bad but not a torn tail."""
+    return ArchiveError(
+        f"archive {path} is damaged at byte offset {offset} of {len(blob)}: {why};"
+        f" `nsres archive-repair {path.parent}` copies its good records to a new file"
+    )
 
 
 def read_record(blob: bytes, offset: int, end: int) -> tuple[int, np.ndarray]:

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from common.storage.archive import Archive, ArchiveError, ArchiveFileError
-from common.storage.archive_file import encode_record
+from common.storage.archive_file import encode_record, read_bcs
 from tests.support.archives import damage, filled, flip, ram_bcs, same
 
 
@@ -125,6 +125,37 @@ def test_a_zero_filled_tail_counts_as_torn(tmp_path: Path) -> None:
     with open(tmp_path / "archive.bin", "ab") as f:
         f.write(bytes(4096))  # a crash after the size grew but before the data landed
     assert same(Archive(tmp_path).bcs, bcs)
+
+
+# -- read only: what an analysis reads of a run's archive ----------------------------
+
+
+def test_the_read_only_reader_gives_every_bc_and_leaves_a_torn_tail_where_it_is(
+    tmp_path: Path,
+) -> None:
+    """An analysis of a live run read its archive with Archive, which cut off the tail the
+    archive service was appending (and opened the file for writing)."""
+    bcs, starts = filled(tmp_path, 5)
+    file = tmp_path / "archive.bin"
+    assert same(read_bcs(file), bcs)
+    torn = file.read_bytes()[: starts[4] + 40]  # record 4 half written
+    file.write_bytes(torn)
+    assert same(read_bcs(file), bcs[:4])
+    assert file.read_bytes() == torn and sorted(p.name for p in tmp_path.iterdir()) == [
+        "archive.bin"
+    ]  # nothing cut, nothing set aside
+
+
+@pytest.mark.parametrize("how", MIDDLE_DAMAGE)
+def test_the_read_only_reader_names_damage_elsewhere(tmp_path: Path, how: str) -> None:
+    _, starts = filled(tmp_path, 10)
+    offset, new = MIDDLE_DAMAGE[how](starts[3])
+    blob = flip(tmp_path, offset) if new is None else damage(tmp_path, offset, new)
+    with pytest.raises(ArchiveError) as raised:
+        read_bcs(tmp_path / "archive.bin")
+    assert_one_line_naming(raised.value, tmp_path, starts[3])
+    assert "nsres archive-repair" in str(raised.value)
+    assert (tmp_path / "archive.bin").read_bytes() == blob
 
 
 # -- a failed write or fsync is rolled back and stops the archive ------------------
