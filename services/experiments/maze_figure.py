@@ -3,25 +3,34 @@
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+import textwrap
+from collections.abc import Mapping, Sequence
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from common.episodes.maze import GOAL, GOAL_RADIUS, SIZE, START, TRAP, WALLS
 
-__all__ = ["draw"]
+if TYPE_CHECKING:
+    from matplotlib.figure import Figure
+
+__all__ = ["draw", "figure"]
 
 
-def draw(arms: dict[str, Sequence[np.ndarray]], path: str | Path, columns: int = 3) -> None:
-    """One panel per arm: walls, start (square), goal (disc), trap (cross), archived finals."""
+def figure(arms: Mapping[str, Sequence[np.ndarray]], columns: int = 3, dpi: int = 120) -> Figure:
+    """One panel per arm: walls, start (square), goal (disc), trap (cross), and each run's
+    archived final positions (one colour a run)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    columns = max(1, min(columns, len(arms)))
     rows = max(1, math.ceil(len(arms) / columns))
-    fig, axes = plt.subplots(rows, columns, figsize=(3.2 * columns, 3.3 * rows), squeeze=False)
+    fig, axes = plt.subplots(
+        rows, columns, figsize=(3.2 * columns, 3.3 * rows), squeeze=False, dpi=dpi
+    )
     for ax in axes.flat[len(arms) :]:
         ax.set_visible(False)
     for ax, (name, runs) in zip(axes.flat, arms.items(), strict=False):
@@ -33,9 +42,18 @@ def draw(arms: dict[str, Sequence[np.ndarray]], path: str | Path, columns: int =
         ax.add_patch(plt.Circle(GOAL, GOAL_RADIUS, color="green", alpha=0.4))
         ax.plot(*START, marker="s", color="blue")
         ax.plot(*TRAP, marker="x", color="red", markersize=8)
-        ax.set(title=name, xlim=(-0.3, SIZE + 0.3), ylim=(-0.3, SIZE + 0.3), aspect="equal")
+        ax.set_title(textwrap.fill(name, width=34), fontsize=8)
+        ax.set(xlim=(-0.3, SIZE + 0.3), ylim=(-0.3, SIZE + 0.3), aspect="equal")
         ax.set_xticks([])
         ax.set_yticks([])
     fig.tight_layout()
-    fig.savefig(path, dpi=120)
+    return fig
+
+
+def draw(arms: Mapping[str, Sequence[np.ndarray]], path: str | Path, columns: int = 3) -> None:
+    """The figure of ``figure`` saved to path."""
+    import matplotlib.pyplot as plt
+
+    fig = figure(arms, columns)
+    fig.savefig(path)
     plt.close(fig)

@@ -5,6 +5,8 @@
   each as its mean over the repeats (line) and their per-generation min–max (band).
 - ``novelty``: the mean KNN and mean LID novelty of the perturbations per generation, each
   min–max normalised to [0, 1], one panel per group (Fig. 8, §5.3.3).
+- ``maze``, when there are runs of the deceptive maze (``nsres/HardMaze-v0``): where each
+  run's archived behaviours ended, one panel per group, as Lehman & Stanley draw it.
 
 Legends sit outside the axes, so they never hide a curve. The numbers come from
 ``common.analysis.runs``; this module only draws (Agg backend, no display).
@@ -23,6 +25,7 @@ from typing import TYPE_CHECKING
 from common.analysis.runs import SCORE_COLUMNS, Group, load_groups, novelty_curves, score_band
 
 if TYPE_CHECKING:
+    import numpy as np
     from matplotlib.axes import Axes
     from matplotlib.figure import Figure
 
@@ -185,6 +188,23 @@ def plot_novelty(groups: list[Group], dpi: int) -> Figure:
     return fig
 
 
+def maze_arms(groups: list[Group]) -> dict[str, list[np.ndarray]]:
+    """Each maze group's archived final positions, run by run (``archive_points``, read
+    only), for the maze figure; groups of other envs, of a BC of your own (which need not be
+    a position), and runs without an archive/ (a results copy) are left out."""
+    from common.analysis.maze import archive_points
+    from common.episodes.maze import ENV_ID
+
+    arms: dict[str, list[np.ndarray]] = {}
+    for group in groups:
+        if group.env_id != ENV_ID or group.config.novelty.bc_custom:
+            continue
+        runs = [r for r in group.runs if (r.path / "archive" / "archive.bin").is_file()]
+        if runs:
+            arms[f"{group.short_label} ({_runs(group)})"] = [archive_points(r.path) for r in runs]
+    return arms
+
+
 def write_figure(fig: Figure, out: Path, name: str) -> list[Path]:
     """Save fig as out/name.png and out/name.svg; returns the paths."""
     out.mkdir(parents=True, exist_ok=True)
@@ -199,7 +219,8 @@ def run(args: argparse.Namespace) -> int:
     """Draw the figures of the given runs into --out."""
     try:
         groups = load_groups(args.runs, (args.column, *NEEDED))
-    except (FileNotFoundError, ValueError) as err:
+        maze = maze_arms(groups)
+    except (FileNotFoundError, ValueError) as err:  # an ArchiveError is a ValueError
         print(f"nsres plot: {err}", file=sys.stderr)
         return 2
     for group in groups:
@@ -209,6 +230,10 @@ def run(args: argparse.Namespace) -> int:
     try:
         paths = write_figure(plot_scores(groups, args.column, args.dpi), out, "scores")
         paths += write_figure(plot_novelty(groups, args.dpi), out, "novelty")
+        if maze:
+            from services.experiments.maze_figure import figure
+
+            paths += write_figure(figure(maze, dpi=args.dpi), out, "maze")
     except OSError as err:
         print(f"nsres plot: cannot write the figures to --out {out}: {err}", file=sys.stderr)
         return 1

@@ -373,3 +373,40 @@ def test_replay_of_an_env_that_cannot_draw_is_one_line_and_leaves_no_file(
     assert refused(["replay", str(tmp_path / "b")], capsys)[0] == 2
     assert not (tmp_path / "b" / "replays").exists()  # the default file's folder is not left
     assert cli.main(["eval", str(tmp_path / "b"), "--episodes", "1"]) == 0
+
+
+def test_plot_of_maze_runs_draws_where_their_archives_ended(played, capsys, tmp_path) -> None:
+    """The maze's figure came only from a results script; nsres plot draws it for any maze
+    runs, from their archives read only, and leaves out what has no archive."""
+    from common.analysis.maze import archive_points
+    from common.analysis.runs import load_groups
+    from services.experiments.plot import maze_arms
+
+    groups = load_groups([played["maze"], played["frostbite"]])
+    arms = maze_arms(groups)
+    assert list(arms) == ["ES (1 run)"]  # the Frostbite group has none
+    np.testing.assert_array_equal(arms["ES (1 run)"][0], archive_points(played["maze"]))
+    archive = played["maze"] / "archive" / "archive.bin"
+    before = archive.read_bytes()
+    assert cli.main(["plot", str(played["maze"]), "--out", str(tmp_path / "p")]) == 0
+    assert str(tmp_path / "p" / "maze.png") in capsys.readouterr().out
+    assert (tmp_path / "p" / "maze.svg").is_file() and archive.read_bytes() == before
+    copy = tmp_path / "copy" / "mz"  # a results copy: config and metrics only
+    copy.mkdir(parents=True)
+    for name in ("config.toml", "metrics.csv"):
+        shutil.copy(played["maze"] / name, copy / name)
+    assert maze_arms(load_groups([copy])) == {}
+    assert cli.main(["plot", str(copy), "--out", str(tmp_path / "q")]) == 0
+    assert not (tmp_path / "q" / "maze.png").exists()
+
+
+def test_plot_of_a_maze_run_with_a_damaged_archive_is_one_line(played, capsys, tmp_path) -> None:
+    run = tmp_path / "mz"
+    shutil.copytree(played["maze"], run)
+    archive = run / "archive" / "archive.bin"
+    blob = bytearray(archive.read_bytes())
+    blob[30] ^= 0xFF  # inside the first record
+    archive.write_bytes(bytes(blob))
+    code, err = refused(["plot", str(run), "--out", str(tmp_path / "p")], capsys)
+    assert code == 2 and err.startswith(f"nsres plot: archive {archive} is damaged at byte")
+    assert archive.read_bytes() == bytes(blob)
