@@ -68,6 +68,19 @@ def test_this_code_plays_a_committed_maze_run_again_to_its_metrics(tmp_path: Pat
                 assert float(played[column]) == float(value), (generation, column)
 
 
+def test_nsres_report_of_the_maze_runs_counts_the_tables_successes(capsys) -> None:
+    """With no threshold given, the report counts runs reaching the maze's own solved return
+    (7.25, the plan's endpoint), so its success counts are the table's."""
+    assert cli.main(["report", str(THESIS / "maze" / "runs"), "--format", "csv"]) == 0
+    rows = list(csv.DictReader(capsys.readouterr().out.splitlines()))
+    assert len(rows) == 12 and {row["threshold"] for row in rows} == {"7.25"}
+    table = (THESIS / "maze" / "table.md").read_text()
+    arms = re.findall(r"^\| \d+ [^|]+\| (\d+)/30 \| [^|]+\| [^|]+\| ([\d.]+) \|", table, re.M)
+    assert len(arms) == 12  # (successes, median generations) of each arm
+    reported = [(int(row["runs_reaching"]), float(row["median_reach"])) for row in rows]
+    assert sorted(reported) == sorted((int(x), float(median)) for x, median in arms)
+
+
 @pytest.mark.process
 def test_the_maze_tables_in_results_md_recompute_from_the_committed_runs() -> None:
     out = script(THESIS / "maze.py", "table", THESIS / "maze" / "runs")

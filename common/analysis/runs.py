@@ -34,6 +34,7 @@ __all__ = [
     "Run",
     "check_columns",
     "default_threshold",
+    "env_threshold",
     "find_runs",
     "first_reach",
     "flat_config",
@@ -49,6 +50,7 @@ __all__ = [
     "series",
     "summarise",
     "summary_table",
+    "threshold_for",
 ]
 
 SCORE_COLUMNS = ("eval_return", "best_eval_return", "return_max", "return_mean")
@@ -350,6 +352,35 @@ def first_reach(scores: np.ndarray, threshold: float) -> int | None:
     """Generations run until a score first reached threshold (row g counts g + 1), or None."""
     hits = np.flatnonzero(np.asarray(scores) >= threshold)
     return int(hits[0]) + 1 if hits.size else None
+
+
+def env_threshold(groups: Sequence[Group]) -> tuple[float, str] | None:
+    """The return at which the env counts as solved, gymnasium's ``reward_threshold`` of its
+    spec (CartPole-v1 475, the maze 7.25: its goal reached), with where it comes from; None
+    unless every group plays the one env that has one, each run for the env's full episode
+    (a shorter ``env.timestep_limit`` may make it out of reach)."""
+    import gymnasium as gym
+
+    import common.episodes.maze  # noqa: F401 - registers nsres/HardMaze-v0
+
+    ids = {g.env_id for g in groups}
+    spec = gym.registry.get(next(iter(ids))) if len(ids) == 1 else None
+    if spec is None or spec.reward_threshold is None:
+        return None
+    steps = spec.max_episode_steps
+    limits = (r.config.env.timestep_limit for g in groups for r in g.runs)
+    if steps is not None and any(limit < steps for limit in limits):
+        return None
+    return float(spec.reward_threshold), f"{spec.id}'s reward_threshold"
+
+
+def threshold_for(groups: Sequence[Group], column: str = "eval_return") -> tuple[float, str]:
+    """The threshold a report counts runs reaching when none is given, with where it comes
+    from: the env's own solved return (``env_threshold``), else ``default_threshold``."""
+    return env_threshold(groups) or (
+        default_threshold(groups, column),
+        "median of the runs' maxima",
+    )
 
 
 def default_threshold(groups: Sequence[Group], column: str = "eval_return") -> float:

@@ -70,6 +70,9 @@ START = (1.0, 1.0)
 GOAL = (1.0, 9.25)
 GOAL_RADIUS = 1.0
 """Reaching within this distance of GOAL ends the episode (success)."""
+SUCCESS_RETURN = math.dist(START, GOAL) - GOAL_RADIUS
+"""An evaluation return ≥ this (7.25) means the episode ended at the goal (return = d0 −
+d_final); it is the env's gymnasium ``reward_threshold``, which ``nsres report`` counts."""
 TRAP = (GOAL[0], 6.0)
 """The dead end's point nearest the goal: right under it, through the wall, 3.25 away."""
 MAX_SPEED = 0.4
@@ -236,7 +239,10 @@ def register() -> None:
     """Register ENV_ID with gymnasium (idempotent)."""
     if ENV_ID not in gym.registry:
         gym.register(
-            ENV_ID, entry_point="common.episodes.maze:HardMazeEnv", max_episode_steps=HORIZON
+            ENV_ID,
+            entry_point="common.episodes.maze:HardMazeEnv",
+            max_episode_steps=HORIZON,
+            reward_threshold=SUCCESS_RETURN,
         )
 
 
@@ -260,7 +266,3 @@ def crosses_wall(p: Sequence[float], q: Sequence[float], walls: Iterable[Segment
             if box and max(p[1], q[1]) >= lo_y and min(p[1], q[1]) <= hi_y:
                 return True
     return False
-
-
-SUCCESS_RETURN = _distance(*START) - GOAL_RADIUS
-"""An evaluation return ≥ this means the episode ended at the goal (return = d0 − d_final)."""

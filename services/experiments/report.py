@@ -2,7 +2,9 @@
 
 One row per group of repeated runs (same config up to the seed), thesis §5.3.2–5.3.3:
 maximum and mean score, the final score, how many runs reached a score (``--threshold X``;
-default the median of the runs' maxima) and what share of the group that is, the median and
+by default the env's own solved return, gymnasium's ``reward_threshold``, where the runs
+play one env that has one at its full episode length, else the median of the runs' maxima)
+and what share of the group that is, the median and
 the fewest generations the runs that got there needed, and KNN against LID: their means, the
 correlation of their curves and how much each normalised curve moves per generation (Fig. 8
 says: same trend, KNN fluctuates more).
@@ -23,10 +25,10 @@ from common.analysis import stats
 from common.analysis.runs import (
     SCORE_COLUMNS,
     compare,
-    default_threshold,
     load_groups,
     summarise,
     summary_table,
+    threshold_for,
 )
 
 NEEDED = ("knn_mean", "lid_mean")
@@ -53,7 +55,8 @@ def configure(parser: argparse.ArgumentParser) -> None:
         type=finite_number,
         metavar="X",
         help="score to reach for 'runs reaching X' and 'generations to X'"
-        " (default: median of the runs' maxima)",
+        " (default: the env's reward_threshold, as CartPole's 475 or the maze's 7.25, if the"
+        " runs play one env that has one; else the median of the runs' maxima)",
     )
     # Deprecated name of --threshold: plot's --score was a column, so report's became --threshold.
     parser.add_argument(
@@ -85,9 +88,9 @@ def markdown(rows: list[list[str]]) -> str:
     return "\n".join("| " + " | ".join(cells) + " |" for cells in lines)
 
 
-def footer(column: str, threshold: float, given: bool) -> str:
-    """The note under the Markdown table: the score, the threshold and how reaching counts."""
-    origin = "given" if given else "median of the runs' maxima"
+def footer(column: str, threshold: float, origin: str) -> str:
+    """The note under the Markdown table: the score, the threshold (and where it comes
+    from) and how reaching counts."""
     return (
         f"Score: `{column}`. Threshold {threshold:.4g} ({origin}). A run reaches it in the"
         " generations it ran until its score first reached it (metrics row g counts g + 1);"
@@ -101,10 +104,13 @@ def footer(column: str, threshold: float, given: bool) -> str:
 
 def run(args: argparse.Namespace) -> int:
     """Print the comparison table of the given runs."""
-    given = args.threshold is not None
     try:
         groups = load_groups(args.runs, (args.column, *NEEDED))
-        threshold = args.threshold if given else default_threshold(groups, args.column)
+        threshold, origin = (
+            (args.threshold, "given")
+            if args.threshold is not None
+            else threshold_for(groups, args.column)
+        )
     except (FileNotFoundError, ValueError) as err:
         print(f"nsres report: {err}", file=sys.stderr)
         return 2
@@ -126,5 +132,5 @@ def run(args: argparse.Namespace) -> int:
         return 0
     print(markdown(summary_table(summaries)))
     print()
-    print(footer(args.column, threshold, given))
+    print(footer(args.column, threshold, origin))
     return 0

@@ -158,3 +158,40 @@ def test_the_default_threshold_leaves_out_runs_without_a_score(tmp_path) -> None
     fake_run(tmp_path, "Alien", "nsr-es", "lid", 0, [float("nan")] * 2)
     with pytest.raises(ValueError, match="no run has a score in eval_return: its cells are all"):
         analysis.default_threshold(groups_of(tmp_path)[1:])
+
+
+def maze_run(root: Path, seed: int, scores: list[float], limit: int = 60) -> None:
+    """A hand-made run of the maze (``maze-es``) with this timestep limit."""
+    import csv
+
+    from common.config import load_config
+    from common.storage.runfiles import RunFiles
+
+    run_id = f"maze-s{seed}-t{limit}"
+    overrides = {"run.seed": seed, "run.run_id": run_id, "env.timestep_limit": limit}
+    files = RunFiles(root / run_id)
+    files.create(load_config("maze-es", overrides))
+    with open(files.metrics_path, "w", newline="") as f:
+        writer = csv.writer(f)
+        writer.writerow(["generation", "eval_return", "knn_mean", "lid_mean"])
+        writer.writerows([g, score, 1.0, 1.0] for g, score in enumerate(scores))
+
+
+def test_the_threshold_is_the_envs_own_solved_return_where_it_has_one(tmp_path) -> None:
+    """A report of maze runs counted runs reaching the median of their maxima, not the goal."""
+    maze_run(tmp_path / "maze", 0, [1.0, 7.3])
+    maze_run(tmp_path / "maze", 1, [2.0, 3.0])
+    maze = groups_of(tmp_path / "maze")
+    assert analysis.env_threshold(maze) == (7.25, "nsres/HardMaze-v0's reward_threshold")
+    assert analysis.threshold_for(maze) == (7.25, "nsres/HardMaze-v0's reward_threshold")
+    assert analysis.summarise(maze[0], "eval_return", 7.25).runs_reaching == 1
+    maze_run(tmp_path / "short", 0, [1.0, 3.0], limit=30)  # the goal may be out of reach
+    short = groups_of(tmp_path / "short")
+    assert analysis.env_threshold(short) is None
+    assert analysis.threshold_for(short) == (3.0, "median of the runs' maxima")
+    fake_run(tmp_path / "cartpole", "CartPole-v1", "nsr-es", "lid", 0, [9.0])  # 1,000 steps
+    assert analysis.env_threshold(groups_of(tmp_path / "cartpole"))[0] == 475.0
+    fake_run(tmp_path / "atari", "Frostbite", "nsr-es", "lid", 0, [9.0, 4.0])  # no spec
+    assert analysis.threshold_for(groups_of(tmp_path / "atari"))[0] == 9.0
+    mixed = [*maze, *groups_of(tmp_path / "cartpole")]  # two envs: no one env's threshold
+    assert analysis.env_threshold(mixed) is None

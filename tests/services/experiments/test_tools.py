@@ -306,13 +306,13 @@ def test_report_csv_holds_the_metrics_numbers(runs, capsys) -> None:
         assert (int(row["runs"]), int(row["generations"]), int(row["k"])) == (2, 3, 10)
 
 
-def test_report_markdown_defaults_to_the_median_of_the_maxima(runs, capsys) -> None:
+def test_report_markdown_defaults_to_cartpoles_solved_return(runs, capsys) -> None:
+    """CartPole's runs play its whole 500-step episode: the default threshold is its own."""
     code, stdout, _ = nsres(capsys, "report", str(runs["sweep"]), *map(str, runs["lid"]))
     assert code == 0
-    maxima = [max(column(p, "eval_return")) for p in [*runs["knn"], *runs["lid"]]]
-    threshold = f"{statistics.median(maxima):.4g}"
     lines = stdout.splitlines()
-    assert lines[0].startswith("| group |") and f"generations to {threshold}" in lines[0]
+    assert lines[0].startswith("| group |") and "generations to 475 |" in lines[0]
+    assert "Threshold 475 (CartPole-v1's reward_threshold)." in lines[-1]
     assert lines[1].startswith("| --- |")
     knn_line = next(line for line in lines if line.startswith("| CartPole-v1 NSR-ES (KNN) k=10 |"))
     best = max(max(column(p, "eval_return")) for p in runs["knn"])
@@ -352,6 +352,15 @@ def test_report_success_rate_and_median_generations_on_hand_made_runs(capsys, tm
     cells = dict(zip(head, lid_line, strict=True))
     assert (cells["success rate"], cells["median generations to 5"]) == ("75%", "3")
     assert cells["fewest generations to 5"] == "2" and "success rate is runs reaching" in text
+
+
+def test_report_defaults_to_the_median_of_the_maxima_where_the_env_has_no_threshold(
+    capsys, tmp_path
+) -> None:
+    hand_made_report_runs(tmp_path)  # Frostbite: maxima 5, 6, 9, 1 and 4.9, 4.9
+    code, stdout, _ = nsres(capsys, "report", str(tmp_path))
+    assert code == 0 and "| median generations to 4.95 |" in stdout
+    assert "Threshold 4.95 (median of the runs' maxima)." in stdout
 
 
 def test_report_threshold_option_and_its_old_name(capsys, tmp_path) -> None:
