@@ -158,12 +158,14 @@ class StatePlayer:
         task = Task(0, 0, 0, int(seed))
         if on_frame is None:
             return ev.evaluate(self.theta, task, self.config.strategy.sigma)
-        env = ev.env
-        ev.env = _FrameTap(self.env.drawing(), on_frame)  # the same evaluate(), watched
+        env, drawing = ev.env, self.env.drawing()
+        ev.env = _FrameTap(drawing, on_frame)  # the same evaluate(), watched from outside
         try:
             return ev.evaluate(self.theta, task, self.config.strategy.sigma)
         finally:
             ev.env = env
+            if drawing is not env:
+                drawing.close()
 
 
 class CheckpointPlayer(StatePlayer):

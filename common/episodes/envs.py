@@ -171,6 +171,9 @@ class AtariEnv:
         """The env a replay records: this one, whose ALE screen is always there."""
         return self
 
+    def close(self) -> None:
+        """Nothing to free before the process ends (the emulator goes with the object)."""
+
     def screen(self) -> np.ndarray:
         """The ALE screen now, RGB (210 × 160 × 3), before any preprocessing."""
         return self.ale.getScreenRGB()
@@ -250,6 +253,10 @@ class GymEnv:
     def drawing(self) -> GymEnv:
         """The same env made to draw its frames (render mode "rgb_array"), for a replay."""
         return GymEnv(self.env_id, self.scale, "rgb_array")
+
+    def close(self) -> None:
+        """Close the gymnasium env (a drawing one frees what its renderer holds)."""
+        self.env.close()
 
     def screen(self) -> np.ndarray:
         """The frame the env draws now (made with render_mode "rgb_array"), as RGB uint8;

@@ -21,6 +21,7 @@ from PIL import Image
 
 import nsres
 from common.config import load_config
+from common.episodes.envs import GymEnv
 from common.playback import CheckpointPlayer
 from common.storage.checkpoint import CheckpointError
 from common.storage.runfiles import RunFiles
@@ -303,7 +304,7 @@ def test_eval_refuses_a_config_toml_edited_since_the_run_started(played, capsys,
 
 
 def test_replay_of_a_maze_run_records_its_drawing_of_the_eval_episode(
-    played, capsys, tmp_path
+    played, capsys, tmp_path, monkeypatch
 ) -> None:
     """It was `records ALE screens; nsres/HardMaze-v0 is not an Atari game`."""
     gif = tmp_path / "maze.gif"
@@ -317,7 +318,10 @@ def test_replay_of_a_maze_run_records_its_drawing_of_the_eval_episode(
         assert image.n_frames == episode.length + 1 and image.size == (160, 160 + 24)
         assert image.info["duration"] == 100
     seen: list[float] = []
+    closed: list[str] = []
+    monkeypatch.setattr(GymEnv, "close", lambda env: closed.append(env.env_id))
     watched = nsres.Player(played["maze"]).play(3, lambda rgb, so_far: seen.append(so_far))
+    assert closed == ["nsres/HardMaze-v0"]  # the env made to draw, not the player's own
     assert (watched.episode_return, watched.length) == (episode.episode_return, episode.length)
     np.testing.assert_array_equal(watched.bc, episode.bc)  # the same episode, watched
     assert len(seen) == episode.length + 1
