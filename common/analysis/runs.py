@@ -23,7 +23,7 @@ import numpy as np
 
 from common.analysis import stats
 from common.config import Config
-from common.storage.runfiles import METRIC_FIELDS, RunFiles
+from common.storage.runfiles import METRIC_FIELDS, RunFiles, written_by
 
 __all__ = [
     "GROUP_IGNORED",
@@ -82,6 +82,8 @@ class Run:
     metrics: dict[str, np.ndarray]
     columns: tuple[str, ...] = tuple(METRIC_FIELDS)
     """The columns its metrics.csv has (the others in ``metrics`` are all NaN)."""
+    version: str | None = None
+    """The nsres version its config.toml's ``[provenance]`` names (None: it names none)."""
 
     @property
     def run_id(self) -> str:
@@ -117,7 +119,9 @@ def load_run(path: str | Path) -> Run:
                          f" rows of generation {missing} are missing")  # fmt: skip
     metrics = {c: np.array([metric_value(r.get(c, "")) for r in rows]) for c in METRIC_FIELDS}
     columns = tuple(rows[0]) if rows else ()
-    return Run(Path(path), files.load_config(), metrics, columns)
+    version = written_by(files.config_path).get("nsres_version")
+    config = files.load_config()
+    return Run(Path(path), config, metrics, columns, str(version) if version else None)
 
 
 def find_runs(paths: Iterable[str | Path]) -> list[Run]:
@@ -210,6 +214,22 @@ class Group:
     def generations(self) -> int:
         """Generations every run of the group has reached."""
         return min(r.generations for r in self.runs)
+
+    def mixed_code(self) -> str | None:
+        """A warning naming the nsres versions the group's runs were made with, or None when
+        they name one (or none): a version's results may differ from another's (CHANGELOG.md
+        says which), so such a group may not be repeats of one experiment."""
+        versions: dict[str, list[str]] = {}
+        for run in self.runs:
+            if run.version is not None:
+                versions.setdefault(run.version, []).append(run.run_id)
+        if len(versions) < 2:
+            return None
+        named = "; ".join(f"nsres {v}: {', '.join(ids)}" for v, ids in sorted(versions.items()))
+        return (
+            f"{self.label}: its runs were made by different nsres versions ({named}), whose"
+            " results may differ (CHANGELOG.md says which changes do)"
+        )
 
     def uneven(self) -> str | None:
         """A warning naming the runs that cut the group short, or None when all reached the

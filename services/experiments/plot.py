@@ -224,8 +224,9 @@ def run(args: argparse.Namespace) -> int:
         print(f"nsres plot: {err}", file=sys.stderr)
         return 2
     for group in groups:
-        if (warning := group.uneven()) is not None:
-            print(f"nsres plot: warning: {warning}", file=sys.stderr)
+        for warning in (group.uneven(), group.mixed_code()):
+            if warning is not None:
+                print(f"nsres plot: warning: {warning}", file=sys.stderr)
     out = Path(args.out)
     try:
         paths = write_figure(plot_scores(groups, args.column, args.dpi), out, "scores")

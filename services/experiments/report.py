@@ -115,8 +115,9 @@ def run(args: argparse.Namespace) -> int:
         print(f"nsres report: {err}", file=sys.stderr)
         return 2
     for group in groups:
-        if (warning := group.uneven()) is not None:
-            print(f"nsres report: warning: {warning}", file=sys.stderr)
+        for warning in (group.uneven(), group.mixed_code()):
+            if warning is not None:
+                print(f"nsres report: warning: {warning}", file=sys.stderr)
     if args.against and not stats.available():
         print("nsres report: --against needs SciPy: pip install 'nsres[stats]'", file=sys.stderr)
         return 2

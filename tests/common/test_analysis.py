@@ -195,3 +195,30 @@ def test_the_threshold_is_the_envs_own_solved_return_where_it_has_one(tmp_path) 
     assert analysis.threshold_for(groups_of(tmp_path / "atari"))[0] == 9.0
     mixed = [*maze, *groups_of(tmp_path / "cartpole")]  # two envs: no one env's threshold
     assert analysis.env_threshold(mixed) is None
+
+
+def test_a_group_of_runs_made_by_different_nsres_versions_is_named(tmp_path, capsys) -> None:
+    """0.3.0's results differ from 0.2.0's, and a group mixing them said nothing."""
+    from common.version import version
+    from services import cli
+
+    for seed in (0, 1, 2):
+        fake_run(tmp_path, "Frostbite", "nsr-es", "lid", seed, [1.0, 2.0])
+    (group,) = groups_of(tmp_path)
+    assert group.mixed_code() is None  # one version
+    config = tmp_path / "Frostbite-nsr-es-lid-k10-s1" / "config.toml"
+    here = f'nsres_version = "{version()}"'
+    assert here in config.read_text()
+    config.write_text(config.read_text().replace(here, 'nsres_version = "0.2.0"'))
+    (group,) = groups_of(tmp_path)
+    assert group.mixed_code() == (
+        "Frostbite NSR-ES (LID) k=10: its runs were made by different nsres versions (nsres"
+        f" 0.2.0: Frostbite-nsr-es-lid-k10-s1; nsres {version()}: Frostbite-nsr-es-lid-k10-s0,"
+        " Frostbite-nsr-es-lid-k10-s2), whose results may differ (CHANGELOG.md says which"
+        " changes do)"
+    )
+    assert cli.main(["report", str(tmp_path), "--threshold", "2"]) == 0
+    assert f"nsres report: warning: {group.mixed_code()}\n" in capsys.readouterr().err
+    text = config.read_text()  # a config without provenance names no version: no warning
+    config.write_text(text[: text.index("[provenance]")])
+    assert groups_of(tmp_path)[0].mixed_code() is None
