@@ -414,3 +414,38 @@ def test_plot_of_a_maze_run_with_a_damaged_archive_is_one_line(played, capsys, t
     code, err = refused(["plot", str(run), "--out", str(tmp_path / "p")], capsys)
     assert code == 2 and err.startswith(f"nsres plot: archive {archive} is damaged at byte")
     assert archive.read_bytes() == bytes(blob)
+
+
+class Drawn(Blind):
+    """Draws a 4 × 6 frame whose red channel counts its steps, as the API page says."""
+
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 4}  # noqa: RUF012
+
+    def __init__(self, render_mode=None):
+        self.render_mode, self.steps = render_mode, 0
+
+    def reset(self, *, seed=None, options=None):
+        self.steps = 0
+        return super().reset(seed=seed, options=options)
+
+    def step(self, action):
+        self.steps += 1
+        return super().step(action)
+
+    def render(self):
+        return np.full((4, 6, 3), self.steps, np.uint8)
+
+
+def test_a_registered_env_that_draws_itself_is_recorded(capsys, tmp_path) -> None:
+    nsres.register_env("tests/Drawn-v0", Drawn, disable_env_checker=True)
+    tiny = {"env.id": "tests/Drawn-v0", "policy.hidden": [], "strategy.population": 4}
+    tiny |= {"strategy.noise_table_size": 10_000, "run.generations": 1, "run.run_id": "d"}
+    nsres.run_local(nsres.load_config(None, tiny), out_dir=tmp_path)
+    frames: list[np.ndarray] = []
+    episode = nsres.Player(tmp_path / "d").play(0, lambda rgb, _: frames.append(rgb.copy()))
+    assert episode.length == 1 and [f[0, 0, 0] for f in frames] == [0, 1]
+    gif = tmp_path / "d.gif"
+    assert cli.main(["replay", str(tmp_path / "d"), "--out", str(gif), "--scale", "2"]) == 0
+    assert "(2 frames, 4 fps)" in capsys.readouterr().out
+    with Image.open(gif) as image:
+        assert image.n_frames == 2 and image.size == (12, 8 + 24)
