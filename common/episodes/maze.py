@@ -25,7 +25,9 @@ right, as in Lehman & Stanley's hard maze (whose walls are more numerous and dia
   the path so far (``frame``, ``PIXELS`` a unit), which ``nsres replay`` records. It reads the
   state only, so an episode is the same with or without it.
 
-``register()`` makes ``gym.make("nsres/HardMaze-v0")`` work; importing this module calls it,
+``register()`` makes ``gym.make("nsres/HardMaze-v0")`` work, with ``SUCCESS_RETURN`` (7.25,
+the goal reached) as its ``reward_threshold``, which ``nsres report`` counts runs reaching;
+importing this module calls it,
 and ``common.episodes.envs.GymEnv`` imports this module before every ``gym.make``, so the id
 works in every process that builds an env (master, workers, ``run_local``).
 
