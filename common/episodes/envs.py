@@ -23,10 +23,23 @@ from common.config import EnvConfig, PolicyKind
 if TYPE_CHECKING:
     import ale_py
 
-__all__ = ["AtariEnv", "Env", "GymEnv", "atari_game", "env_of", "make_env", "policy_kind"]
+__all__ = [
+    "AtariEnv",
+    "CannotDraw",
+    "Env",
+    "GymEnv",
+    "atari_game",
+    "env_of",
+    "make_env",
+    "policy_kind",
+]
 
 OBS_SIZE = 84
 STACK = 4
+
+
+class CannotDraw(ValueError):
+    """An env that cannot draw its frames for a replay (no rgb_array mode, pygame missing)."""
 
 
 class Env(Protocol):
@@ -241,14 +254,14 @@ class GymEnv:
 
         modes = self.env.metadata.get("render_modes") or []
         if mode not in modes:
-            raise ValueError(
+            raise CannotDraw(
                 f"env {self.env_id!r} cannot draw its frames: its metadata lists render modes"
                 f" {list(modes)}, not {mode!r}"
             )
         try:
             return gym.make(self.env_id, render_mode=mode)
         except (gym.error.Error, TypeError, ValueError) as err:
-            raise ValueError(f"env {self.env_id!r} cannot draw its frames: {err}") from None
+            raise CannotDraw(f"env {self.env_id!r} cannot draw its frames: {err}") from None
 
     def drawing(self) -> GymEnv:
         """The same env made to draw its frames (render mode "rgb_array"), for a replay."""
@@ -266,10 +279,10 @@ class GymEnv:
         try:
             rgb = self.env.render()
         except gym.error.DependencyNotInstalled as err:
-            raise ValueError(f"env {self.env_id!r} cannot draw its frames: {err}") from None
+            raise CannotDraw(f"env {self.env_id!r} cannot draw its frames: {err}") from None
         if not (isinstance(rgb, np.ndarray) and rgb.ndim == 3 and rgb.shape[2] == 3):
-            raise ValueError(
-                f"env {self.env_id!r}: render() gave {type(rgb).__name__}"
+            raise CannotDraw(
+                f"env {self.env_id!r} cannot draw its frames: render() gave {type(rgb).__name__}"
                 f"{getattr(rgb, 'shape', '')}, not an RGB frame (height, width, 3)"
             )
         return np.ascontiguousarray(rgb, dtype=np.uint8)

@@ -188,12 +188,15 @@ def run_replay(args: argparse.Namespace) -> int:
         hint = "; give --out FILE.mp4 in a folder you can write" if out is None else ""
         print(f"nsres replay: cannot write {target}: {err.strerror or err}{hint}", file=sys.stderr)
         return 1
-    except ValueError as err:  # an env that cannot draw its frames (nsres eval plays any env)
+    except ValueError as err:  # an env that cannot draw its frames, or breaks its API
         if not existed:
             target.unlink(missing_ok=True)
         if not folder:
             target.parent.rmdir()
-        print(f"nsres replay: {err}; nsres eval plays it without frames", file=sys.stderr)
+        from common.episodes.envs import CannotDraw
+
+        hint = "; nsres eval plays it without frames" if isinstance(err, CannotDraw) else ""
+        print(f"nsres replay: {err}{hint}", file=sys.stderr)
         return 2
     print(f"{_describe(player)}, seed {args.seed}")
     print(f"return {result.episode_return:g} in {result.length} steps")

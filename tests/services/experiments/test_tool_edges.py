@@ -354,11 +354,19 @@ class NeedsPygame(Blind):
         raise gym.error.DependencyNotInstalled("pygame is not installed, run `pip install ...`")
 
 
+class GreyFrame(NeedsPygame):
+    """Draws a frame without colour channels."""
+
+    def render(self):
+        return np.zeros((4, 4), np.uint8)
+
+
 @pytest.mark.parametrize(
     ("env", "says"),
     [
         (Blind, "its metadata lists render modes [], not 'rgb_array'"),
         (NeedsPygame, "pygame is not installed, run `pip install ...`"),
+        (GreyFrame, "render() gave ndarray(4, 4), not an RGB frame (height, width, 3)"),
     ],
 )
 def test_replay_of_an_env_that_cannot_draw_is_one_line_and_leaves_no_file(
@@ -449,3 +457,24 @@ def test_a_registered_env_that_draws_itself_is_recorded(capsys, tmp_path) -> Non
     assert "(2 frames, 4 fps)" in capsys.readouterr().out
     with Image.open(gif) as image:
         assert image.n_frames == 2 and image.size == (12, 8 + 24)
+
+
+class BreaksWhenDrawn(Drawn):
+    """Plays well in training; made to draw, its step breaks gymnasium's API."""
+
+    def step(self, action):
+        obs, reward, *rest = super().step(action)
+        return (obs, float("nan") if self.render_mode else reward, *rest)
+
+
+def test_an_env_that_breaks_during_a_replay_is_one_line_without_the_eval_hint(
+    capsys, tmp_path
+) -> None:
+    nsres.register_env("tests/BreaksWhenDrawn-v0", BreaksWhenDrawn, disable_env_checker=True)
+    tiny = {"env.id": "tests/BreaksWhenDrawn-v0", "policy.hidden": [], "strategy.population": 4}
+    tiny |= {"strategy.noise_table_size": 10_000, "run.generations": 1, "run.run_id": "b"}
+    nsres.run_local(nsres.load_config(None, tiny), out_dir=tmp_path)
+    video = tmp_path / "v.gif"
+    code, err = refused(["replay", str(tmp_path / "b"), "--out", str(video)], capsys)
+    assert code == 2 and not video.exists()
+    assert err == "nsres replay: env 'tests/BreaksWhenDrawn-v0': a reward of nan\n"
