@@ -41,6 +41,7 @@ from common.storage.archive_file import (
     ArchiveError,
     ArchiveFileError,
     checked_dtype,
+    damaged,
     encode_record,
     is_torn_tail,
     problem,
@@ -136,11 +137,7 @@ class Archive:
     def _damaged(self, offset: int, size: int, why: str) -> ArchiveFileError:
         """The one-line error for a record that is bad but not a torn tail."""
         path, _ = self._file()
-        return ArchiveFileError(
-            f"archive {path} is damaged at byte offset {offset} of {size}: {why}; the file is"
-            f" left unchanged, and `nsres archive-repair {path.parent}` copies its good"
-            " records to a new file"
-        )
+        return damaged(path, offset, size, why, ArchiveFileError)
 
     def _drop_torn_tail(self, blob: bytes, offset: int) -> None:
         """Save aside and cut off a torn final record; raise if the damage is anything else."""

@@ -18,6 +18,7 @@ import struct
 import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TypeVar
 
 import msgpack
 import numpy as np
@@ -31,6 +32,7 @@ __all__ = [
     "Salvage",
     "checked_dtype",
     "count_records",
+    "damaged",
     "decode_record",
     "encode_record",
     "is_torn_tail",
@@ -59,6 +61,10 @@ class ArchiveError(ValueError):
 
 class ArchiveFileError(ArchiveError, OSError):
     """archive.bin is damaged or locked, or a write to it failed; the message says which."""
+
+
+E = TypeVar("E", bound=ArchiveError)
+"""The error type ``damaged`` makes."""
 
 
 def checked_dtype(dtype: np.dtype) -> np.dtype:
@@ -243,23 +249,28 @@ def read_bcs(path: Path) -> list[np.ndarray]:
         if end is None:
             if is_torn_tail(blob, offset):
                 break
-            raise _damage(path, blob, offset, f"{problem(blob, offset)} not at the end")
+            raise damaged(
+                path, offset, len(blob), f"{problem(blob, offset)} not at the end", ArchiveError
+            )
         try:
             index, bc = read_record(blob, offset, end)
         except ValueError as err:
-            raise _damage(path, blob, offset, str(err)) from None
+            raise damaged(path, offset, len(blob), str(err), ArchiveError) from None
         if index != len(bcs):
-            raise _damage(path, blob, offset, f"index {index} where {len(bcs)} belongs")
+            raise damaged(
+                path, offset, len(blob), f"index {index} where {len(bcs)} belongs", ArchiveError
+            )
         bcs.append(bc)
         offset = end
     return bcs
 
 
-def _damage(path: Path, blob: bytes, offset: int, why: str) -> ArchiveError:
-    """The one-line error of a reader for a record that is bad but not a torn tail."""
-    return ArchiveError(
-        f"archive {path} is damaged at byte offset {offset} of {len(blob)}: {why};"
-        f" `nsres archive-repair {path.parent}` copies its good records to a new file"
+def damaged(path: Path, offset: int, size: int, why: str, error: type[E]) -> E:
+    """The one-line error for a record of archive.bin that is bad but not a torn tail."""
+    return error(
+        f"archive {path} is damaged at byte offset {offset} of {size}: {why}; the file is"
+        f" left unchanged, and `nsres archive-repair {path.parent}` copies its good records"
+        " to a new file"
     )
 
 

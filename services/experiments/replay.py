@@ -200,7 +200,7 @@ def run_replay(args: argparse.Namespace) -> int:
         return 2
     print(f"{_describe(player)}, seed {args.seed}")
     print(f"return {result.episode_return:g} in {result.length} steps")
-    print(f"wrote {target} ({kept} frames, {_fps(player):g} fps)")
+    print(f"wrote {target} ({kept} frames, {player.frame_rate:g} fps)")
     return 0
 
 
@@ -215,18 +215,12 @@ def check_writable(target: Path) -> None:
         target.unlink()
 
 
-def _fps(player: CheckpointPlayer) -> float:
-    """Frames per second of the video, one frame per agent step: 60 / frame_skip for Atari
-    (the emulator's 60 frames a second), else the env's own render_fps."""
-    return player.frame_rate
-
-
 def _record(
     player: CheckpointPlayer, args: argparse.Namespace, target: Path, rename: bool
 ) -> tuple[EpisodeResult, int, Path]:
     """Play the episode into target: (its result, frames kept, the file written), the
     return added to the file's name if rename."""
-    fps = _fps(player)
+    fps = player.frame_rate
     sink: FrameSink = (
         GifSink(target, fps) if target.suffix.lower() == ".gif" else Mp4Sink(target, fps)
     )
