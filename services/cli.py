@@ -59,7 +59,7 @@ COMMANDS: dict[str, tuple[str, str, bool]] = {
     ),
     "plot": (
         "services.experiments.plot",
-        "thesis figures (scores, KNN vs LID) of run folders",
+        "thesis figures (scores, KNN vs LID; the maze's archives) of run folders",
         False,
     ),
     "report": ("services.experiments.report", "comparison table of runs (Markdown or CSV)", False),
@@ -71,7 +71,7 @@ COMMANDS: dict[str, tuple[str, str, bool]] = {
     ),
     "replay": (
         "services.experiments.replay",
-        "play a checkpoint's parent, write MP4 or GIF",
+        "play a checkpoint's parent, write MP4 or GIF (Atari, the maze, any env that draws)",
         False,
     ),
     "eval": ("services.experiments.replay", "mean, max and std of a checkpoint's return", False),
