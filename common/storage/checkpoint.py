@@ -92,14 +92,18 @@ def save_checkpoint(path: str | Path, state: State, extra: dict[str, Any] | None
 def save_generation(
     files: RunFiles, state: State, metrics: dict[str, Any], extra: dict[str, Any]
 ) -> None:
-    """A generation's checkpoints: ``latest.pt`` (state and extra) every generation, and
-    ``best.pt`` (with its parent and evaluation return) when this generation's evaluation
-    return is the best of the run so far, or no best was written yet."""
-    save_checkpoint(files.latest, state, extra)
+    """A generation's checkpoints: ``best.pt`` (with its parent and evaluation return) when
+    this generation's evaluation return is the best of the run so far, or no best was
+    written yet, then ``latest.pt`` (state and extra) every generation.
+
+    best.pt goes first: a save that stops between the two leaves latest.pt at the generation
+    before, so a resume plays this one again, ties its best return and writes best.pt anew.
+    The other order left a latest.pt whose best return counted a θ best.pt never got."""
     if metrics["eval_return"] >= state.best_return or not files.best.exists():
         best = {key: extra[key] for key in ("job_id",) if key in extra}
         best |= {"parent": metrics["parent"], "eval_return": metrics["eval_return"]}
         save_checkpoint(files.best, state, best)
+    save_checkpoint(files.latest, state, extra)
 
 
 def _write_failure(err: BaseException) -> str:

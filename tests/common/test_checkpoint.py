@@ -261,3 +261,37 @@ def test_states_compare_with_eq_arrays_bit_for_bit(trained, tmp_path: Path) -> N
         other = dataclasses.replace(state, parents=(changed, *state.parents[1:]))
         assert other != state and changed != first
     assert first != "a parent" and (first == "a parent") is False
+
+
+def test_a_save_cut_between_its_two_checkpoints_leaves_best_pt_right_after_a_resume(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The second checkpoint write of the run's best generation fails (a full disk, a kill):
+    the resume ends with best.pt holding that generation's state, not an older one's."""
+    import nsres
+    from common.storage import checkpoint
+
+    config = nsres.load_config("maze-nsr-es-lid", {"run.generations": 4, "run.run_id": "r"})
+    states: list[State] = []
+    whole = nsres.run_local(config, on_generation=lambda state, _row: states.append(state))
+    returns = whole.column("eval_return").tolist()
+    best = returns.index(max(returns))
+    assert best >= 1 and max(returns[:best]) < returns[best]  # a new best, never tied after
+    writes: list[Path] = []
+    real_save = checkpoint.save_checkpoint
+
+    def second_write_fails(path: Path, state: State, extra: dict | None = None) -> None:
+        if state.generation == best + 1:
+            writes.append(path)
+            if len(writes) == 2:
+                raise CheckpointError(f"cannot write checkpoint {path}: No space left")
+        real_save(path, state, extra)
+
+    monkeypatch.setattr(checkpoint, "save_checkpoint", second_write_fails)
+    with pytest.raises(CheckpointError, match="No space left"):
+        nsres.run_local(config, out_dir=tmp_path)
+    monkeypatch.undo()
+    resumed = nsres.run_local(config, out_dir=tmp_path, resume=True)
+    assert resumed.state == whole.state
+    saved, extra = load_checkpoint(tmp_path / "r" / "checkpoints" / "best.pt")
+    assert saved == states[best] and extra["eval_return"] == returns[best]
