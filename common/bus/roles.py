@@ -133,7 +133,8 @@ class _NoveltyClient(_Bus):
     taken in turn from a starting point of this client's own (so that many clients spread
     evenly); the replicas are those holding a liveliness token whose own queryable this
     client's querier sees. Should that replica not answer with novelties (gone, refusing,
-    busy), the query goes to the shared key, which zenoh gives to one replica.
+    busy, or a reply with another number of entries than BCs), the query goes to the shared
+    key, which zenoh gives to one replica.
     """
 
     def __init__(self, session: zenoh.Session, run: str, ident: str | None = None) -> None:
@@ -149,20 +150,21 @@ class _NoveltyClient(_Bus):
         cancel: zenoh.CancellationToken | None = None,
     ) -> wire.NoveltyReply | wire.Error | None:
         """Ask the archive for the novelty of ``query.bcs`` (one entry per BC); cancelling
-        ``cancel`` ends the wait with None."""
+        ``cancel`` ends the wait with None. A reply with another number of entries is bad
+        input (rejected, as no answer from that replica): the next key is asked."""
         deadline, reply = time.monotonic() + timeout, None
         for key in self._novelty_keys():
             left = deadline - time.monotonic()
             if left <= 0 or (cancel is not None and cancel.is_cancelled):
                 break
             answer = self._request("novelty", key, query, wire.NoveltyReply, left, cancel)
+            if isinstance(answer, wire.NoveltyReply) and answer.knn.size != len(query.bcs):
+                self._reject("novelty", key, f"{answer.knn.size} novelties for"
+                             f" {len(query.bcs)} BCs")  # fmt: skip
+                answer = None
             reply = answer if answer is not None or reply is None else reply
             if isinstance(answer, wire.NoveltyReply):
                 break
-        if isinstance(reply, wire.NoveltyReply) and reply.knn.size != len(query.bcs):
-            raise BusError(
-                f"{self.run}: archive answered {reply.knn.size} novelties for {len(query.bcs)} BCs"
-            )
         return reply
 
     def novelty_replicas(self) -> list[str]:

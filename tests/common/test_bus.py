@@ -25,6 +25,7 @@ from common import bus, wire
 from services.processes import free_port
 from tests.support import messages
 from tests.support.bus import config
+from tests.support.waiting import wait_for
 
 WAIT = 5.0
 """Upper bound for anything that should happen promptly on loopback."""
@@ -230,6 +231,33 @@ def test_handler_exception_becomes_an_error_reply(
     assert isinstance(reply, wire.Error) and "internal error: 'archive is on fire'" in reply.reason
     assert archive.handler_errors == {"novelty": 1}
     archive.close()
+    worker.close()
+
+
+def test_a_replica_answering_the_wrong_number_of_novelties_is_no_answer(
+    sessions: tuple[zenoh.Session, zenoh.Session], run: str
+) -> None:
+    """A forged replica answers one novelty for two BCs on its own key: rejected, and the
+    query goes on to the shared key (it raised BusError, which ended a master or worker)."""
+    honest = bus.ArchiveBus(sessions[0], run, "honest")
+    honest.serve_novelty(
+        lambda q: wire.NoveltyReply(run=run, version=0, knn=[1.0, 2.0], lid=[0.5, 0.5])
+    )
+    honest.declare_alive()
+    short = wire.NoveltyReply(run=run, version=0, knn=[9.0], lid=[9.0]).to_bytes()
+    liar_key = wire.replica_novelty_key(run, "liar")
+    liar = sessions[0].declare_queryable(liar_key, lambda q: q.reply(liar_key, short))
+    token = sessions[0].liveliness().declare_token(wire.alive_key(run, "archive", "liar"))
+    worker = bus.WorkerBus(sessions[1], run, "w1")
+    wait_for(lambda: worker.novelty_replicas() == ["honest", "liar"], WAIT, "both own keys")
+    bcs = [np.zeros(2, np.float32), np.ones(2, np.float32)]
+    query = wire.NoveltyQuery(run=run, version=0, k=1, bcs=bcs, exclude=None, lid_clip=True)
+    replies = [worker.query_novelty(query, timeout=WAIT) for _ in range(4)]
+    assert all(isinstance(r, wire.NoveltyReply) and r.knn.tolist() == [1.0, 2.0] for r in replies)
+    assert worker.rejected == {"novelty": 2}  # the picks take the two replicas in turn
+    for entity in (token, liar):
+        entity.undeclare()
+    honest.close()
     worker.close()
 
 
