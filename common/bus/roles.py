@@ -332,12 +332,19 @@ class MasterBus(_NoveltyClient):
                             " waits for it", self.run, zid, index, reply.reason)  # fmt: skip
 
     def archive_replicas(self, timeout: float = QUERY_TIMEOUT) -> set[str]:
-        """Ids of the archive replicas alive now (their liveliness tokens)."""
+        """Ids of the archive replicas alive now (their liveliness tokens); a token on no
+        valid key (a forged id) is skipped, counted and logged now and then."""
         found = set()
         key = wire.alive_role_key(self.run, "archive")
         for reply in self.session.liveliness().get(key, timeout=max(timeout, 0.001)):
-            if reply.ok is not None:
+            if reply.ok is None:
+                continue
+            try:
                 found.add(wire.parse_key(reply.ok.key_expr).rest.split("/")[1])
+            except wire.WireError as exc:
+                self.rejected["alive-archive"] += 1
+                self._now_and_then("alive-archive", "%s: skipped an archive replica's token:"
+                                   " %s", self.run, exc)  # fmt: skip
         return found
 
     def serve_archive_head(self, head: Callable[[], wire.ArchiveHead | None]) -> None:

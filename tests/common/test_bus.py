@@ -261,6 +261,21 @@ def test_a_replica_answering_the_wrong_number_of_novelties_is_no_answer(
     worker.close()
 
 
+def test_an_archive_token_on_a_bad_key_is_skipped(
+    sessions: tuple[zenoh.Session, zenoh.Session], run: str
+) -> None:
+    """A token ``alive/archive/bad~id`` raised WireError out of archive_replicas, which
+    ended the master mid-run with a traceback."""
+    prefix = wire.alive_role_key(run, "archive").removesuffix("*")
+    tokens = [sessions[0].liveliness().declare_token(prefix + ident) for ident in ("a1", "bad~id")]
+    master = bus.MasterBus(sessions[1], run)
+    wait_for(lambda: master.archive_replicas(WAIT) == {"a1"}, WAIT, "the good token only")
+    assert master.rejected["alive-archive"] >= 1
+    for token in tokens:
+        token.undeclare()
+    master.close()
+
+
 def test_query_waits_for_a_late_queryable_and_gives_none_when_nobody_answers(
     sessions: tuple[zenoh.Session, zenoh.Session], run: str
 ) -> None:
