@@ -34,6 +34,7 @@ __all__ = [
     "replace_durably",
     "say_other_code",
     "to_toml",
+    "write_durably",
     "written_by",
 ]
 
@@ -170,6 +171,26 @@ def replace_durably(tmp: str | Path, path: str | Path) -> None:
     fsync_dir(Path(path).parent)
 
 
+def write_durably(path: Path, text: str) -> None:
+    """Make path hold text, as a fsynced new file renamed over it (``replace_durably``): a
+    crash or a failed write leaves the old file or the new one, never a torn one. A path
+    that holds text already is left alone."""
+    with contextlib.suppress(OSError, UnicodeDecodeError):
+        if path.read_text() == text:
+            return
+    tmp = path.with_name(path.name + ".tmp")
+    try:
+        with open(tmp, "w") as f:
+            f.write(text)
+            f.flush()
+            os.fsync(f.fileno())
+        replace_durably(tmp, path)
+    except BaseException:  # a full disk, or Ctrl-C: no temporary file stays behind
+        with contextlib.suppress(OSError):
+            tmp.unlink()
+        raise
+
+
 def free_path(path: str | Path, suffix: str) -> Path:
     """``path.suffix``, or ``path.suffix.N`` for the first N that is not taken yet."""
     base = Path(path)
@@ -227,7 +248,7 @@ class RunFiles:
         try:
             for folder in (self.root, self.checkpoints, self.archive_dir, self.logs):
                 make_dirs(folder)
-            self.config_path.write_text(to_toml({**config.to_dict(), PROVENANCE: table}))
+            write_durably(self.config_path, to_toml({**config.to_dict(), PROVENANCE: table}))
         except OSError as err:
             raise ConfigError(
                 f"run.out_dir: cannot write the run folder {self.root}: {err.strerror or err}"

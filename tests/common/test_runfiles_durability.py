@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
+import contextlib
 import os
+import resource
+from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
@@ -140,3 +143,50 @@ def test_a_last_line_a_crash_cut_short_is_left_out_and_a_resume_drops_it(
     files.truncate_metrics(5)
     assert files.metrics_path.read_text().endswith("\n")
     assert len(files.read_metrics()) == 5
+
+
+@contextlib.contextmanager
+def files_at_most(size: int) -> Iterator[None]:
+    """A write that would make any file of this process larger than size fails (EFBIG), as
+    on a full disk (Python ignores the SIGXFSZ that comes with it)."""
+    soft, hard = resource.getrlimit(resource.RLIMIT_FSIZE)
+    resource.setrlimit(resource.RLIMIT_FSIZE, (size, hard))
+    try:
+        yield
+    finally:
+        resource.setrlimit(resource.RLIMIT_FSIZE, (soft, hard))
+
+
+def test_a_failed_rewrite_of_config_toml_leaves_it_whole(tmp_path: Path) -> None:
+    """It was rewritten in place: a write cut short (a full disk, an interrupt) left it torn
+    or empty, and the next --resume was refused."""
+    from common.config import ConfigError, load_config
+
+    files, config = RunFiles(tmp_path / "r1"), load_config("quickstart")
+    files.create(config)
+    before = files.config_path.read_bytes()
+    longer = config.replace(**{"run.generations": config.run.generations + 1})
+    with files_at_most(len(before) // 2), pytest.raises(ConfigError, match="cannot write"):
+        files.create(longer, resume=True)
+    assert files.config_path.read_bytes() == before
+    assert files.load_config() == config
+    assert sorted(p.name for p in files.root.iterdir() if p.is_file()) == ["config.toml"]
+
+
+def test_config_toml_is_written_anew_only_when_it_changes(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from common.config import load_config
+
+    files, config = RunFiles(tmp_path / "r1"), load_config("quickstart")
+    files.create(config)
+    events = spy_fsyncs(monkeypatch)
+    files.create(config, resume=True)
+    assert ("replace", str(files.config_path)) not in events
+    files.create(config.replace(**{"run.generations": config.run.generations + 1}), resume=True)
+    assert events[-3:] == [
+        ("fsync", str(files.config_path) + ".tmp"),
+        ("replace", str(files.config_path)),
+        ("fsync", str(files.root)),
+    ]
+    assert files.load_config().run.generations == config.run.generations + 1
