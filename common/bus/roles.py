@@ -359,8 +359,14 @@ class MasterBus(_NoveltyClient):
         )
 
     def publish_status(self, status: wire.Status) -> None:
-        """Publish progress (best effort: dropped rather than stalling the master)."""
-        self._publisher(wire.status_key(self.run), block=False).put(self._own(status))
+        """Publish progress (best effort: dropped rather than stalling the master); the run's
+        done status blocks rather than drops, as jobs do: it is the run's last word, which a
+        worker without --follow leaves on."""
+        if status.phase == wire.Phase.DONE:
+            self.session.put(wire.status_key(self.run), self._own(status),
+                             congestion_control=zenoh.CongestionControl.BLOCK)  # fmt: skip
+        else:
+            self._publisher(wire.status_key(self.run), block=False).put(self._own(status))
 
 
 class WorkerBus(_NoveltyClient):

@@ -132,6 +132,42 @@ def test_status_reaches_the_worker(sessions: tuple[zenoh.Session, zenoh.Session]
     worker.close()
 
 
+class RecordingSession:
+    """Stands in for a session: records the congestion control each status is sent with."""
+
+    def __init__(self) -> None:
+        self.sent: list[zenoh.CongestionControl] = []
+
+    def put(self, _key: str, _payload: bytes, congestion_control: zenoh.CongestionControl) -> None:
+        self.sent.append(congestion_control)
+
+    def declare_publisher(
+        self, _key: str, congestion_control: zenoh.CongestionControl, **_options: object
+    ) -> SimpleNamespace:
+        def put(_payload: bytes) -> None:
+            self.sent.append(congestion_control)
+
+        return SimpleNamespace(put=put, undeclare=lambda: None)
+
+
+@pytest.mark.parametrize(
+    ("phase", "congestion"),
+    [("train", zenoh.CongestionControl.DROP), ("done", zenoh.CongestionControl.BLOCK)],
+)
+def test_only_the_done_status_blocks_rather_than_drops(
+    run: str, phase: str, congestion: zenoh.CongestionControl
+) -> None:
+    """Progress may be dropped; the done status is the run's last word, which a worker
+    without --follow leaves on (dropped, the worker claimed for ever)."""
+    session = RecordingSession()
+    master = bus.MasterBus(session, run, "m")  # type: ignore[arg-type]
+    status = wire.Status(run=run, generation=3, phase=phase, done=0, total=0, workers=1,
+                         eligible=1, archive_size=4, last_returns=[], best_return=2.0)  # fmt: skip
+    master.publish_status(status)
+    master.close()
+    assert session.sent == [congestion]
+
+
 # ---------------------------------------------------------------------------- queries
 
 
