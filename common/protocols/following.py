@@ -10,7 +10,11 @@ job/current says "run over" while it holds no job (a run joined in its master's 
 second), or after ``UNANSWERED_LIMIT`` claims in a row with no answer and no verdict (a
 router may route queries to a master that has gone for a while). A master also leaves
 right after its last generation, often before its done status arrives: a done status, then
-the leave, is the end of the run.
+the leave, is the end of the run. A worker that does not follow waits for its master to come
+back (``--resume``), but should it miss the done status (a brief disconnect as the run
+ended) it would wait for ever: once its master has been away for ``MASTER_GRACE_S`` (its
+token gone, or its claims unanswered), it asks whether the run is over, and leaves it if
+so, or if no master serves it any more.
 
 Run after run (:class:`Itinerary`). A worker drops everything it held for a run that
 ended. A run whose master said, to this worker, that it is over is never joined again, nor
@@ -25,14 +29,20 @@ from __future__ import annotations
 
 import enum
 import threading
+import time
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from typing import Protocol, TypeVar
 
-__all__ = ["UNANSWERED_LIMIT", "Itinerary", "RunEnd", "RunWatch"]
+__all__ = ["MASTER_GRACE_S", "UNANSWERED_LIMIT", "Itinerary", "RunEnd", "RunWatch"]
 
 UNANSWERED_LIMIT = 3
 """Claims in a row without an answer after which a following worker takes its master as gone."""
+
+MASTER_GRACE_S = 600.0
+"""How long a worker that does not follow waits for an absent master (a restart with
+``--resume``) before it asks whether the run is over: the master's default task lease,
+after which the master would have handed the worker's tasks to others anyway."""
 
 
 class RunEnd(enum.StrEnum):
@@ -40,8 +50,9 @@ class RunEnd(enum.StrEnum):
 
     DONE = "the run is over"
     MASTER_LEFT = "its master left"
-    """Only while following: its liveliness token went, or it stopped answering. A master
-    also leaves right after its last generation, often before its done status arrives."""
+    """While following: its liveliness token went, or it stopped answering (else: for
+    ``grace_s``). A master also leaves right after its last generation, often before its
+    done status arrives."""
     STOPPED = "told to stop"
 
 
@@ -67,6 +78,12 @@ class RunWatch:
     """A status said the run is over; believed once the master confirms it."""
     unanswered: int = field(default=0, init=False)
     """Claims in a row that got no answer (following only)."""
+    grace_s: float = MASTER_GRACE_S
+    """Not following: how long the master may be away before the worker asks about the run."""
+    clock: Callable[[], float] = time.monotonic
+    away_since: float | None = field(default=None, init=False)
+    """Not following: since when the master has been away (its last token gone, or claims
+    unanswered); None while it is there."""
     _lock: threading.Lock = field(default_factory=threading.Lock, init=False, repr=False)
 
     # -- the verdict
@@ -110,14 +127,45 @@ class RunWatch:
     # -- the master
 
     def master_seen(self, ident: str, alive: bool) -> bool:
-        """A master of the run came or went; whether that was the last one (the worker's
-        query in flight then stops waiting)."""
+        """A master of the run came or went; whether that was the last one and the worker
+        follows (the worker's query in flight then stops waiting; else its grace starts)."""
         with self._lock:
             (self.masters.add if alive else self.masters.discard)(ident)
+            if alive:
+                self.away_since = None
             if alive or self.masters:
+                return False
+            if not self.follow:
+                self._away()
                 return False
             self.master_left = True
             return True
+
+    def _away(self) -> None:
+        """The master is away from now on, unless it was already (lock held)."""
+        if self.away_since is None:
+            self.away_since = self.clock()
+
+    def away_s(self) -> float:
+        """Seconds the master has been away (not following; 0 while it is there)."""
+        with self._lock:
+            return 0.0 if self.away_since is None else self.clock() - self.away_since
+
+    def overdue(self) -> bool:
+        """Not following: whether the master has been away for grace_s, and the worker should
+        ask whether the run is over."""
+        return not self.follow and self.away_s() >= self.grace_s and self.end() is None
+
+    def away_checked(self, over: bool | None) -> bool:
+        """The answer to that (None: none): whether the run ends for the worker, because
+        the run is over, no master serves it, or none answers and no token is left. A master
+        that serves a job is back; one with a token that says nothing gets another grace."""
+        with self._lock:
+            if over or (over is None and not self.masters):
+                self.master_left = True
+                return True
+            self.away_since = None if over is False else self.clock()
+            return False
 
     def fetching(self) -> bool:
         """The worker is about to fetch the master's job: whether to check first that a
@@ -136,15 +184,18 @@ class RunWatch:
             self.unreachable()
 
     def claim_answered(self) -> None:
-        """A claim got an answer (a grant or a refusal)."""
+        """A claim got an answer (a grant or a refusal): the master is there."""
         with self._lock:
             self.unanswered = 0
+            self.away_since = None
 
     def claim_unanswered(self) -> bool:
-        """A claim got no answer: whether to ask the master if the run is over (following)."""
-        if not self.follow:
-            return False
+        """A claim got no answer: whether to ask the master if the run is over (following;
+        else the master is away, see overdue)."""
         with self._lock:
+            if not self.follow:
+                self._away()
+                return False
             self.unanswered += 1
         return True
 

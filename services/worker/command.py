@@ -4,8 +4,9 @@ from __future__ import annotations
 
 import argparse
 
+from common.protocols.following import MASTER_GRACE_S
 from common.protocols.pacing import DEFAULT_BATCH
-from services.args import checked_id, whole_number
+from services.args import checked_id, positive_seconds, whole_number
 
 __all__ = ["configure", "run"]
 
@@ -29,6 +30,13 @@ def configure(parser: argparse.ArgumentParser) -> None:
         " an equal share of this worker's time, and the next runs as they come (a resumed"
         " master again; a finished run never); leave only on SIGINT/SIGTERM. With --run,"
         " serve that run and wait for its master to come back. --keep-alive is its old name",
+    )
+    parser.add_argument(
+        "--master-grace",
+        default=f"{MASTER_GRACE_S:g}",
+        help="without --follow: seconds the run's master may be gone (a restart with --resume)"
+        " before this worker asks whether the run is over, and leaves it if so or if no master"
+        " serves it (default: %(default)s)",
     )
     parser.add_argument(
         "--max-runs",
@@ -67,6 +75,7 @@ def run(args: argparse.Namespace) -> int:
     batch = whole_number(args.batch, "--batch", 1)
     max_noise_table = whole_number(args.max_noise_table, "--max-noise-table", 1024)
     max_runs = whole_number(args.max_runs, "--max-runs", 1)
+    master_grace_s = positive_seconds(args.master_grace, "--master-grace")
     noise_cache = cache_folder(args.noise_cache)
     conf = zenoh_config_from_args(args)
     from services.worker.main import WorkerSettings, main
@@ -76,6 +85,7 @@ def run(args: argparse.Namespace) -> int:
         worker_id=worker_id,
         batch=batch,
         follow=args.follow,
+        master_grace_s=master_grace_s,
         max_noise_table=max_noise_table,
         allow_entry_points=args.allow_entry_points,
         max_runs=max_runs,

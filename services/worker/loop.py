@@ -33,7 +33,7 @@ from common.algorithm.tasks import Phase, Task
 from common.bus import WorkerBus, says_done
 from common.config import Config
 from common.episodes.rollout import EpisodeResult, Evaluator
-from common.protocols.following import RunEnd, RunWatch
+from common.protocols.following import MASTER_GRACE_S, RunEnd, RunWatch
 from common.protocols.jobs import HeldJob
 from common.protocols.pacing import DEFAULT_BATCH, idle_wait
 from common.storage.noisefile import noise_table
@@ -58,6 +58,9 @@ class WorkerSettings:
     """Timeout of one archive or master query (retried)."""
     follow: bool = False
     """Serve run after run: when one ends, or its master goes, join the next (see main)."""
+    master_grace_s: float = MASTER_GRACE_S
+    """Not following: how long the run's master may be away (its token gone, or claims
+    unanswered) before the worker asks whether the run is over, and leaves it if so."""
     max_noise_table: int = 2**28
     """Largest noise table (floats) this worker builds for a run (1 GiB); a bigger one is
     refused (``services.worker.fit``)."""
@@ -125,7 +128,8 @@ class Worker:
         self.held: HeldJob[wire.Job] = HeldJob(spec.num_params, self.config.env.timestep_limit)
         """The job this worker plays."""
         self.stopping = stopping or threading.Event()
-        self.watch = RunWatch(settings.follow, self.stopping.is_set)
+        self.watch = RunWatch(settings.follow, self.stopping.is_set,
+                              grace_s=settings.master_grace_s)  # fmt: skip
         """Whether the run goes on for this worker."""
         self.wake = wake or threading.Event()
         self.on_wake = on_wake
@@ -141,13 +145,12 @@ class Worker:
         """Jobs, grants, statuses and tasks this worker could not act on, by kind."""
 
     def listen(self) -> None:
-        """Subscribe to the run's jobs and statuses (following: its master's liveliness),
-        then declare this worker on the run."""
+        """Subscribe to the run's jobs, statuses and its master's liveliness, then declare
+        this worker on the run."""
         self.bus.on_job(self.on_job)
         self.bus.on_status(self.on_status)
-        if self.settings.follow:
-            self.bus.watch_master(lambda m: self.on_master(m, True),
-                                  lambda m: self.on_master(m, False))  # fmt: skip
+        self.bus.watch_master(lambda m: self.on_master(m, True),
+                              lambda m: self.on_master(m, False))  # fmt: skip
         self.bus.declare_alive()
 
     def _ring(self) -> None:
@@ -185,9 +188,19 @@ class Worker:
             self._bad("status", "a 'done' status while the master still serves a job")
 
     def on_master(self, ident: str, alive: bool) -> None:
-        """A master of the run came or went; with none left, a following worker moves on."""
+        """A master of the run came or went; with none left, a following worker moves on (one
+        that does not follow waits for it, see _check_master)."""
         if self.watch.master_seen(ident, alive):
             self._interrupt()
+
+    def _check_master(self) -> None:
+        """Not following: the master has been away for the grace; ask whether the run is
+        over, and leave it if so or if no master serves it any more (a missed done status)."""
+        away = self.watch.away_s()
+        if self.watch.away_checked(self.bus.master_says_done(FINISHED_CHECK_S, self._token())):
+            log.warning("worker %s: run %s: its master has been gone %.0f s (it left or says"
+                        " the run is over); this worker stops serving it", self.bus.worker_id,
+                        self.bus.run, away)  # fmt: skip
 
     def stop(self) -> None:
         """Finish the current task, then leave."""
@@ -241,6 +254,9 @@ class Worker:
         if self.watch.done_unchecked():
             self._check_done()  # no verdict yet: the master did not answer; its leave ends
             return self.settings.idle_poll_s if self.watch.done_unchecked() else 0.0  # the wait
+        if self.watch.overdue():
+            self._check_master()
+            return 0.0
         job, grant = self._claim()
         if job is not None and grant is not None and grant.job_id != job.job_id:
             if grant.job_id < job.job_id or not self._published(grant.job_id):

@@ -131,6 +131,73 @@ def test_a_pinned_worker_does_not_count_unanswered_claims() -> None:
     assert run.unanswered == 0 and run.end() is None
 
 
+class Clock:
+    """A clock the test moves by hand."""
+
+    def __init__(self) -> None:
+        self.now = 0.0
+
+    def __call__(self) -> float:
+        return self.now
+
+
+def lone(grace_s: float = 10.0) -> tuple[RunWatch, Clock]:
+    """The watch of a worker that does not follow, on a hand-moved clock."""
+    clock = Clock()
+    return RunWatch(False, grace_s=grace_s, clock=clock), clock
+
+
+def test_a_lone_worker_waits_for_its_master_then_asks_and_leaves() -> None:
+    """It claimed for ever once it had missed the done status and its master had gone."""
+    run, clock = lone()
+    run.master_seen("m", True)
+    assert run.master_seen("m", False) is False  # no claim cut short: the master may be back
+    clock.now = 9.0
+    assert not run.overdue() and run.end() is None
+    run.master_seen("m2", True)  # restarted with --resume within the grace: served on
+    clock.now = 30.0
+    assert not run.overdue()
+    run.master_seen("m2", False)
+    clock.now = 40.0
+    assert run.overdue() and run.away_s() == 10.0
+    assert run.away_checked(True) is True  # the run is over, or no master serves it
+    assert run.end() == RunEnd.MASTER_LEFT and not run.overdue()
+
+
+@pytest.mark.parametrize(
+    ("token", "over", "end", "overdue_again_at"),
+    [
+        (False, None, RunEnd.MASTER_LEFT, None),  # gone, and nobody answers
+        (True, None, None, 20.0),  # a token that says nothing: another grace
+        (True, False, None, None),  # the master serves a job: it is back
+    ],
+)
+def test_a_lone_worker_whose_claims_go_unanswered_asks_after_the_grace(
+    token: bool, over: bool | None, end: RunEnd | None, overdue_again_at: float | None
+) -> None:
+    run, clock = lone()
+    if token:
+        run.master_seen("m", True)
+    assert run.claim_unanswered() is False  # nothing to ask yet: the grace starts
+    clock.now = 5.0
+    run.claim_answered()  # an answer: the master is there
+    run.claim_unanswered()
+    clock.now = 14.0
+    assert not run.overdue()
+    clock.now = 15.0
+    assert run.overdue()
+    assert run.away_checked(over) is (end is not None) and run.end() == end
+    clock.now = 25.0
+    run.claim_unanswered()
+    assert run.overdue() is (overdue_again_at is not None and clock.now >= overdue_again_at)
+
+
+def test_a_follower_has_no_grace() -> None:
+    run = RunWatch(True, grace_s=0.001, clock=Clock())
+    run.master_seen("m", True)
+    assert run.master_seen("m", False) is True and not run.overdue()
+
+
 @dataclass(frozen=True)
 class Offer:
     """A run on offer, as a spec names it."""
