@@ -4,7 +4,10 @@ A service runs in a fresh interpreter, ``python -m services.cli COMMAND`` (a for
 hangs in ``zenoh.open``), as a client of a router on a free loopback port.  Its output is
 appended to a log file, or stays on the terminal.  It is stopped with SIGTERM, then SIGKILL
 if it does not leave in time, and it stops by itself if this process dies (its lifeline,
-``services.signals.watch_lifeline``).
+``services.signals.watch_lifeline``).  It runs in a session of its own: a terminal's Ctrl-C
+(SIGINT to its foreground process group) or hang-up reaches this process only, which stops
+its children with one SIGTERM each; sharing the group, each child got the terminal's SIGINT
+and then that SIGTERM, a second signal, which ends a service at once (``services.signals``).
 """
 
 from __future__ import annotations
@@ -79,7 +82,8 @@ def spawn(
     ``keep_fds`` hands descriptors on, each named by an environment variable of the child.
 
     A logged child reads nothing (stdin is /dev/null) and writes unbuffered, so its log
-    always shows what it has done so far.
+    always shows what it has done so far. Every child starts a session of its own (see the
+    module docstring); its lifeline still ends it with this process.
     """
     argv = [*(["nice", "-n", str(nice)] if nice else []), *argv]
     fd = lifeline()
@@ -87,14 +91,15 @@ def spawn(
     child_env = dict(os.environ if env is None else env, **{k: str(v) for k, v in handed.items()})
     fds = tuple(handed.values())
     if log_file is None:
-        return subprocess.Popen(argv, env=child_env, pass_fds=fds)
+        return subprocess.Popen(argv, env=child_env, pass_fds=fds, start_new_session=True)
     child_env["PYTHONUNBUFFERED"] = "1"
     with contextlib.ExitStack() as files:  # the child keeps its own copies of the descriptors
         out = files.enter_context(open(log_file, "ab"))
         err = files.enter_context(open(err_file, "ab")) if err_file else subprocess.STDOUT
         return subprocess.Popen(
-            argv, stdout=out, stderr=err, stdin=subprocess.DEVNULL, env=child_env, pass_fds=fds
-        )
+            argv, stdout=out, stderr=err, stdin=subprocess.DEVNULL, env=child_env, pass_fds=fds,
+            start_new_session=True,
+        )  # fmt: skip
 
 
 def stop(procs: Sequence[subprocess.Popen], timeout: float = 15.0) -> None:

@@ -327,6 +327,31 @@ def test_a_killed_master_ends_the_run_with_its_code_and_the_resume_command_finis
     assert deterministic(run.rows()) == undisturbed
 
 
+@pytest.mark.process
+def test_ctrl_c_at_the_terminal_stops_every_service_cleanly(tmp_path: Path) -> None:
+    """A terminal's Ctrl-C is SIGINT to its foreground process group. Children in the
+    launcher's group got it too, then the launcher's SIGTERM: a second signal, which ends a
+    service at once (``leaving now``, exit 143) instead of cleanly."""
+    argv = cli_argv("run", "--workers", "1", "--out-dir", str(tmp_path), "--run-id", "ctrl-c",
+                    *BUDGET, "--generations", "100000")  # fmt: skip
+    files, output = RunFiles(tmp_path / "ctrl-c"), tmp_path / "ctrl-c.stderr"
+    with open(output, "ab") as out:  # a job of its own, as a shell starts it
+        job = subprocess.Popen(argv, stdout=out, stderr=subprocess.STDOUT,
+                               stdin=subprocess.DEVNULL, start_new_session=True)  # fmt: skip
+    try:
+        wait_for(lambda: files.read_metrics() or job.poll() is not None, 120, "a generation")
+        os.killpg(job.pid, signal.SIGINT)
+        assert job.wait(60) == 130, output.read_text()[-3000:]
+    finally:
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(job.pid, signal.SIGKILL)
+    said = output.read_text() + "".join(p.read_text() for p in sorted(files.logs.glob("*.log")))
+    for service in ("master", "archive", "worker"):
+        assert f"{service}: SIGTERM, stopping cleanly" in said, said[-3000:]
+    assert "SIGINT" not in said and "leaving now" not in said, said[-3000:]
+    assert "worker local-0 leaves after" in said, said[-3000:]
+
+
 def test_an_archive_that_keeps_dying_ends_the_run_with_one_error_line(
     runs: list[Run], tmp_path: Path
 ) -> None:
