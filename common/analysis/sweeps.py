@@ -15,7 +15,7 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from common.analysis.runs import flat_config
-from common.config import Config, NoveltyKind
+from common.config import Config, ConfigError, NoveltyKind
 from common.storage.runfiles import RunFiles
 
 __all__ = [
@@ -91,21 +91,32 @@ class RunStatus(enum.StrEnum):
     """Where a sweep's run stands on disk."""
 
     NEW = "new"
-    """No folder, or a folder without a checkpoint: start from scratch."""
+    """No folder, or a folder without a checkpoint and at most the generation-0 row a crash
+    before the first checkpoint leaves: start from scratch."""
     PARTIAL = "partial"
     """A checkpoint but fewer metrics rows than generations: resume."""
     DONE = "done"
-    """Metrics for every generation: skip."""
+    """Metrics for every generation (with or without checkpoints): skip."""
 
 
 def run_status(path: str | Path, generations: int) -> RunStatus:
     """NEW, PARTIAL or DONE for the run folder at path with this generation budget; a
-    damaged metrics.csv is a ConfigError naming its line (``RunFiles.read_metrics``)."""
+    damaged metrics.csv is a ConfigError naming its line (``RunFiles.read_metrics``), and
+    rows beyond generation 0 with no checkpoint to resume them from one naming the folder
+    (a fresh start would throw them away, a resume has nothing to go on from)."""
     files = RunFiles(path)
     rows = {int(r["generation"]) for r in files.read_metrics()}  # checked integers
-    if rows >= set(range(generations)) and files.latest.exists():
+    if rows >= set(range(generations)):
         return RunStatus.DONE
-    return RunStatus.PARTIAL if files.latest.exists() else RunStatus.NEW
+    if files.latest.exists():
+        return RunStatus.PARTIAL
+    if rows - {0}:
+        raise ConfigError(
+            f"{files.root} holds the metrics of generations 0-{max(rows)} of {generations} but"
+            f" no checkpoint ({files.latest}) to resume them from; the sweep neither empties"
+            " nor redoes them: move the folder away, or use another --out-dir or --name"
+        )
+    return RunStatus.NEW
 
 
 def config_difference(

@@ -243,13 +243,12 @@ def run_one(
     from services.launcher import launch
 
     files = RunFiles(Path(config.run.out_dir) / config.run.run_id)
-    status = run_status(files.root, config.run.generations)
-    check_folder(config)
+    status = check_folder(config)
     if status == RunStatus.DONE:
         log.info("sweep: %s is complete; skipped", config.run.run_id)
         return "done", 0
-    if status == RunStatus.NEW and files.metrics_path.exists():
-        files.truncate_metrics(0)  # rows from before any checkpoint are redone from scratch
+    if status == RunStatus.NEW and files.read_metrics():
+        files.truncate_metrics(0)  # generation 0's row, saved before its checkpoint: played again
     resume = status == RunStatus.PARTIAL
     log.info("sweep: %s %s", "resuming" if resume else "starting", config.run.run_id)
     hint = "" if bus is None else "the same nsres sweep again (it resumes this run)"
@@ -268,9 +267,10 @@ def run_one(
     return ("resumed" if resume else "ran") if code == 0 else "failed", code
 
 
-def check_folder(config: Config) -> None:
-    """Refuse a run folder that holds another experiment than the one asked for, or a
-    damaged metrics.csv (before any run of the sweep starts, not when its turn comes)."""
+def check_folder(config: Config) -> RunStatus:
+    """Where the run stands (``run_status``), refusing a run folder that holds another
+    experiment than the one asked for, a damaged metrics.csv, or rows it can neither skip,
+    resume nor redo (before any run of the sweep starts, not when its turn comes)."""
     files = RunFiles(Path(config.run.out_dir) / config.run.run_id)
     files.read_metrics()  # RunFolderError (a ConfigError) naming a damaged line
     if files.config_path.exists():
@@ -281,6 +281,7 @@ def check_folder(config: Config) -> None:
                 f"{files.root} holds another experiment ({difference}); use another --out-dir"
                 " or --name"
             )
+    return run_status(files.root, config.run.generations)
 
 
 def run(args: argparse.Namespace) -> int:

@@ -226,11 +226,14 @@ ROW = {k: 1.0 for k in ("eval_return", "best_eval_return", "return_max", "knn_me
                         "wall_s")}  # fmt: skip
 
 
-def folders(out, generations: dict[int, list[int]]) -> None:
-    """Run folders of the sweep: seed -> the generations its metrics hold (with a checkpoint)."""
+def folders(
+    out, generations: dict[int, list[int]], checkpoint: bool = True, budget: int = 2
+) -> None:
+    """Run folders of the sweep of budget generations: seed -> the generations its metrics
+    hold (with a checkpoint unless told: a results copy holds config.toml and metrics.csv)."""
     from common.storage.runfiles import RunFiles
 
-    args = sweep_args("--out-dir", str(out), *SEEDS)
+    args = sweep_args("--out-dir", str(out), *SEEDS, "--generations", str(budget))
     for config in sweep.plan_sweep(args).configs:
         rows = generations.get(config.run.seed)
         if rows is None:
@@ -239,8 +242,9 @@ def folders(out, generations: dict[int, list[int]]) -> None:
         files.create(config)
         for g in rows:
             files.append_metrics({"generation": g, **ROW})
-        files.latest.parent.mkdir(parents=True, exist_ok=True)
-        files.latest.write_bytes(b"a checkpoint")
+        if checkpoint:
+            files.latest.parent.mkdir(parents=True, exist_ok=True)
+            files.latest.write_bytes(b"a checkpoint")
 
 
 def statuses(out) -> list[str]:
@@ -303,3 +307,53 @@ def test_a_damaged_metrics_csv_is_one_line_naming_it_and_starts_no_run(
     said = f"{metrics} line 2: generation 'garbage' is not a non-negative integer"
     assert err.splitlines()[-1].startswith(f"nsres sweep: config error: {said}")
     assert launches.calls == [] and metrics.read_bytes() == before
+
+
+def test_a_finished_run_without_checkpoints_is_skipped_and_left_whole(
+    tmp_path, monkeypatch, capsys
+) -> None:
+    """A results copy (config.toml and metrics.csv only) of a finished run: done, not
+    emptied and trained again."""
+    launches = Launches(seconds=0.0)
+    monkeypatch.setattr("services.launcher.launch", launches)
+    folders(tmp_path, {0: [0, 1]}, checkpoint=False)
+    metrics = tmp_path / "par-k10-s0" / "metrics.csv"
+    before = metrics.read_bytes()
+    code = cli.main(["sweep", "--connect", ROUTER, "--out-dir", str(tmp_path), *SEEDS])
+    assert code == 0, capsys.readouterr().err
+    assert statuses(tmp_path) == ["done", "ran", "ran", "ran", "ran"]
+    assert "par-k10-s0" not in [c["run"] for c in launches.calls]
+    assert metrics.read_bytes() == before
+
+
+def test_rows_without_a_checkpoint_are_refused_naming_the_folder_and_kept(
+    tmp_path, monkeypatch, capsys
+) -> None:
+    """Rows a fresh start would throw away and a resume cannot go on from: one line, before
+    any run starts, and the rows stay."""
+    launches = Launches(seconds=0.0)
+    monkeypatch.setattr("services.launcher.launch", launches)
+    folders(tmp_path, {3: [0, 1]}, checkpoint=False, budget=3)
+    metrics = tmp_path / "par-k10-s3" / "metrics.csv"
+    before = metrics.read_bytes()
+    argv = ["sweep", "--connect", ROUTER, "--out-dir", str(tmp_path), *SEEDS]
+    code = cli.main([*argv, "--generations", "3"])
+    err = capsys.readouterr().err
+    assert code == 2 and err.count("\n") == 1, err
+    assert f"{tmp_path / 'par-k10-s3'} holds the metrics of generations 0-1 of 3 but" in err
+    assert launches.calls == [] and metrics.read_bytes() == before
+
+
+def test_a_lone_generation_0_row_without_a_checkpoint_is_played_again(
+    tmp_path, monkeypatch, capsys
+) -> None:
+    """What a crash between generation 0's row and its checkpoint leaves: a fresh start,
+    which plays that row again (``nsres run`` would refuse the folder)."""
+    launches = Launches(seconds=0.0)
+    monkeypatch.setattr("services.launcher.launch", launches)
+    folders(tmp_path, {0: [0]}, checkpoint=False)
+    code = cli.main(["sweep", "--connect", ROUTER, "--out-dir", str(tmp_path), *SEEDS])
+    assert code == 0, capsys.readouterr().err
+    assert launches.calls[0] == {"run": "par-k10-s0", "resume": False, "progress": True,
+                                 "cancel": False}  # fmt: skip
+    assert RunFiles(tmp_path / "par-k10-s0").read_metrics() == []
