@@ -10,8 +10,9 @@ run id ``<name>-k<k>-s<seed>``, or ``<name>-<kind>-k<k>-s<seed>`` with ``--novel
 the preset's by default), so running the same sweep again skips the runs whose metrics
 cover every generation, resumes the interrupted ones from their last checkpoint, and starts
 the rest. A run folder whose config differs from the one asked for is refused rather than
-mixed in. The summary, one row per run, goes to ``<out-dir>/<name>-sweep.csv``;
-``nsres report <out-dir>`` and ``nsres plot <out-dir>`` compare.
+mixed in; a larger ``run.generations`` is no other experiment, and resumes the run to it.
+The summary, one row per run, goes to ``<out-dir>/<name>-sweep.csv``; ``nsres report
+<out-dir>`` and ``nsres plot <out-dir>`` compare.
 
 On one machine each run has its own router on loopback and one worker per core. With
 ``--connect`` the runs' archive and master (from this machine) join a lab's router
@@ -55,7 +56,7 @@ from common.analysis.sweeps import (
 )
 from common.bus import ZenohArgsError, check_endpoint
 from common.config import Config, ConfigError, load_config, parse_overrides
-from common.storage.runfiles import RunFiles, say_other_code
+from common.storage.runfiles import RESUMABLE, RunFiles, say_other_code
 from services.args import check_env, id_part, whole_number
 from services.launcher import ExternalBus, sigterm_interrupts
 
@@ -272,15 +273,21 @@ def check_folder(config: Config) -> RunStatus:
     experiment than the one asked for, a damaged metrics.csv, or rows it can neither skip,
     resume nor redo (before any run of the sweep starts, not when its turn comes)."""
     files = RunFiles(Path(config.run.out_dir) / config.run.run_id)
-    files.read_metrics()  # RunFolderError (a ConfigError) naming a damaged line
+    done = len(files.read_metrics())  # RunFolderError (a ConfigError) naming a damaged line
     if files.config_path.exists():
-        # Where the folder lives is not the experiment: swpA/, ./swpA or a moved folder.
-        difference = config_difference(files.load_config(), config, ("preset", "run.out_dir"))
+        # Where the folder lives is not the experiment (swpA/, ./swpA, a moved folder), nor
+        # its budget: a longer one resumes it, as `nsres run --resume --generations N` does.
+        difference = config_difference(files.load_config(), config, RESUMABLE)
         if difference is not None:
             raise ConfigError(
                 f"{files.root} holds another experiment ({difference}); use another --out-dir"
                 " or --name"
             )
+    if config.run.generations < done:  # as `nsres run --resume` refuses it
+        raise ConfigError(
+            f"run.generations = {config.run.generations} is fewer than the {done} generations"
+            f" {files.root} has done; give --generations {done} or more"
+        )
     return run_status(files.root, config.run.generations)
 
 

@@ -357,3 +357,23 @@ def test_a_lone_generation_0_row_without_a_checkpoint_is_played_again(
     assert launches.calls[0] == {"run": "par-k10-s0", "resume": False, "progress": True,
                                  "cancel": False}  # fmt: skip
     assert RunFiles(tmp_path / "par-k10-s0").read_metrics() == []
+
+
+def test_a_larger_budget_resumes_a_run_and_a_smaller_one_is_refused(
+    tmp_path, monkeypatch, capsys
+) -> None:
+    """--generations 3 over a finished 2-generation run: the same experiment, resumed to 3
+    (as `nsres run --resume --generations 3`); --generations 1 is refused, as there."""
+    launches = Launches(seconds=0.0)
+    monkeypatch.setattr("services.launcher.launch", launches)
+    folders(tmp_path, {0: [0, 1]})
+    argv = ["sweep", "--connect", ROUTER, "--out-dir", str(tmp_path), *SEEDS]
+    assert cli.main([*argv, "--seeds", "0", "--generations", "3"]) == 0, capsys.readouterr().err
+    assert [(c["run"], c["resume"]) for c in launches.calls] == [("par-k10-s0", True)]
+    assert statuses(tmp_path) == ["resumed"]
+    launches.calls.clear()
+    capsys.readouterr()
+    assert cli.main([*argv, "--seeds", "0", "--generations", "1"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and launches.calls == [], err
+    assert f"run.generations = 1 is fewer than the 2 generations {tmp_path / 'par-k10-s0'}" in err
