@@ -179,6 +179,8 @@ class Group:
 
     label: str
     runs: tuple[Run, ...]
+    copies: tuple[tuple[Path, Path], ...] = ()
+    """(kept, left out): two folders holding one run (its run id and seed), counted once."""
 
     @property
     def config(self) -> Config:
@@ -231,6 +233,22 @@ class Group:
             " results may differ (CHANGELOG.md says which changes do)"
         )
 
+    def copied(self) -> str | None:
+        """A warning naming the folders that hold one run twice (a copy such as ``r-s1.bak``
+        beside ``r-s1``), each counted once, or None: a copy is not another repeat."""
+        if not self.copies:
+            return None
+        named = "; ".join(f"{extra} is a copy of {kept}" for kept, extra in self.copies)
+        return (
+            f"{self.label}: {named} (the same run id and seed): each run counted once, the"
+            " copy left out"
+        )
+
+    def warnings(self) -> list[str]:
+        """Every warning about the group's runs (``copied``, ``uneven``, ``mixed_code``)."""
+        found = (self.copied(), self.uneven(), self.mixed_code())
+        return [w for w in found if w is not None]
+
     def uneven(self) -> str | None:
         """A warning naming the runs that cut the group short, or None when all reached the
         same generation (a group's curves and table stop where its shortest run stops)."""
@@ -277,18 +295,34 @@ def _labels(configs: list[Config]) -> list[str]:
     return labels
 
 
+def _one_each(runs: list[Run]) -> tuple[list[Run], list[tuple[Path, Path]]]:
+    """Repeats with one folder per run (run id and seed), the one named as its run id first,
+    sorted by seed; and the (kept, left out) folders of each run found twice."""
+    kept: dict[tuple[str, int], Run] = {}
+    copies: list[tuple[Path, Path]] = []
+    for run in sorted(runs, key=lambda r: (r.path.name != r.run_id, str(r.path))):
+        first = kept.setdefault((run.run_id, run.config.run.seed), run)
+        if first is not run:
+            copies.append((first.path, run.path))
+    return sorted(kept.values(), key=lambda r: (r.config.run.seed, r.run_id)), copies
+
+
 def group_runs(runs: Sequence[Run]) -> list[Group]:
     """Runs grouped into repeats, ordered by game, algorithm, novelty (KNN, LID, hybrid), k.
 
-    Runs without any metrics row are left out.
+    Runs without any metrics row are left out, and a run found in two folders (a copy) is
+    counted once (``Group.copied`` names them).
     """
     by_key: dict[str, list[Run]] = {}
     for run in runs:
         if run.generations:
             by_key.setdefault(group_key(run.config), []).append(run)
-    members = [sorted(rs, key=lambda r: (r.config.run.seed, r.run_id)) for rs in by_key.values()]
-    labels = _labels([rs[0].config for rs in members])
-    groups = [Group(label, tuple(rs)) for label, rs in zip(labels, members, strict=True)]
+    members = [_one_each(rs) for rs in by_key.values()]
+    labels = _labels([rs[0].config for rs, _ in members])
+    groups = [
+        Group(label, tuple(rs), tuple(copies))
+        for label, (rs, copies) in zip(labels, members, strict=True)
+    ]
 
     def order(g: Group) -> tuple:
         algorithm = ALGORITHM_ORDER.index(g.algorithm) if g.algorithm in ALGORITHM_ORDER else 99

@@ -223,10 +223,8 @@ def run(args: argparse.Namespace) -> int:
     except (FileNotFoundError, ValueError) as err:  # an ArchiveError is a ValueError
         print(f"nsres plot: {err}", file=sys.stderr)
         return 2
-    for group in groups:
-        for warning in (group.uneven(), group.mixed_code()):
-            if warning is not None:
-                print(f"nsres plot: warning: {warning}", file=sys.stderr)
+    for warning in (w for group in groups for w in group.warnings()):
+        print(f"nsres plot: warning: {warning}", file=sys.stderr)
     out = Path(args.out)
     try:
         paths = write_figure(plot_scores(groups, args.column, args.dpi), out, "scores")

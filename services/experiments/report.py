@@ -114,10 +114,8 @@ def run(args: argparse.Namespace) -> int:
     except (FileNotFoundError, ValueError) as err:
         print(f"nsres report: {err}", file=sys.stderr)
         return 2
-    for group in groups:
-        for warning in (group.uneven(), group.mixed_code()):
-            if warning is not None:
-                print(f"nsres report: warning: {warning}", file=sys.stderr)
+    for warning in (w for group in groups for w in group.warnings()):
+        print(f"nsres report: warning: {warning}", file=sys.stderr)
     if args.against and not stats.available():
         print("nsres report: --against needs SciPy: pip install 'nsres[stats]'", file=sys.stderr)
         return 2

@@ -129,6 +129,33 @@ def test_a_run_folder_named_twice_is_one_run_of_its_group(tmp_path, caplog) -> N
     assert f"run folder {first} is named twice (as {again} too)" in caplog.text
 
 
+def test_a_copy_of_a_run_is_named_and_counted_once(tmp_path, capsys) -> None:
+    """r-s1 and its copy r-s1.bak (the same run id and seed) are one run, not two repeats."""
+    import shutil
+
+    from services import cli
+
+    fake_run(tmp_path, "Alien", "es", "lid", 0, [1.0, 2.0])
+    first = fake_run(tmp_path, "Alien", "es", "lid", 1, [3.0, 4.0])
+    copy = first.with_name(first.name + ".bak")
+    shutil.copytree(first, copy)
+    (group,) = groups_of(tmp_path)
+    assert [r.path for r in group.runs] == [tmp_path / "Alien-es-lid-k10-s0", first]
+    assert analysis.summarise(group, "eval_return", 3.0).mean_score == 2.5  # not 2.83
+    assert group.copies == ((first, copy),)
+    assert group.copied() == (
+        f"Alien ES: {copy} is a copy of {first} (the same run id and seed): each run counted"
+        " once, the copy left out"
+    )
+    assert cli.main(["report", str(tmp_path), "--format", "csv"]) == 0
+    out, err = capsys.readouterr()
+    assert f"nsres report: warning: {group.copied()}\n" in err
+    assert out.splitlines()[1].split(",")[1] == "2"  # runs
+    shutil.rmtree(first)  # the copy alone is the run, with no warning
+    (group,) = groups_of(tmp_path)
+    assert [r.path for r in group.runs][1] == copy and group.copied() is None
+
+
 def test_rows_that_do_not_start_at_generation_0_are_refused(tmp_path) -> None:
     """generations-to-threshold counts rows from generation 0: later rows alone would
     give every run a head start."""
