@@ -35,6 +35,7 @@ __all__ = [
     "check_columns",
     "default_threshold",
     "env_threshold",
+    "env_thresholds",
     "find_runs",
     "first_reach",
     "flat_config",
@@ -437,6 +438,15 @@ def threshold_for(groups: Sequence[Group], column: str = "eval_return") -> tuple
     )
 
 
+def env_thresholds(
+    groups: Sequence[Group], column: str = "eval_return"
+) -> dict[str, tuple[float, str]]:
+    """Each env's threshold when none is given, with where it comes from: ``threshold_for``
+    of that env's groups alone, so that another game's runs never move it."""
+    envs = dict.fromkeys(g.env_id for g in groups)
+    return {env: threshold_for([g for g in groups if g.env_id == env], column) for env in envs}
+
+
 def default_threshold(groups: Sequence[Group], column: str = "eval_return") -> float:
     """The median over all runs of each run's maximum score: half the runs reach it.
     Runs without any score in column are left out; ValueError if no run has one."""
@@ -648,7 +658,9 @@ MACHINE_SPLIT = {
 def summary_table(summaries: Sequence[GroupSummary], machine: bool = False) -> list[list[str]]:
     """Header row plus one row per group; machine=True gives field names and full floats.
 
-    A Fisher p column follows when the summaries were compared against a group.
+    The headers name the threshold when every row has the same one; else a threshold column
+    gives each row's. A Fisher p column follows when the summaries were compared against a
+    group.
     """
     if not summaries:
         return []
@@ -656,8 +668,11 @@ def summary_table(summaries: Sequence[GroupSummary], machine: bool = False) -> l
         fields = [n for f, _ in SUMMARY_HEADERS for n in MACHINE_SPLIT.get(f, (f,))]
         fields += list(MACHINE_EXTRA)
         return [fields] + [[_machine_cell(getattr(s, f)) for f in fields] for s in summaries]
-    threshold = _fmt(summaries[0].threshold)
     headers = list(SUMMARY_HEADERS)
+    values = {s.threshold for s in summaries}
+    threshold = _fmt(values.pop()) if len(values) == 1 else "threshold"
+    if threshold == "threshold":  # each row its own (groups of different envs)
+        headers.insert([f for f, _ in headers].index("runs_reaching"), ("threshold", "threshold"))
     against = next((s.against for s in summaries if s.against), None)
     if against:
         at = [f for f, _ in headers].index("success_ci") + 1

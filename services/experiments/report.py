@@ -2,9 +2,9 @@
 
 One row per group of repeated runs (same config up to the seed), thesis §5.3.2–5.3.3:
 maximum and mean score, the final score, how many runs reached a score (``--threshold X``;
-by default the env's own solved return, gymnasium's ``reward_threshold``, where the runs
-play one env that has one at its full episode length, else the median of the runs' maxima)
-and what share of the group that is, the median and
+by default each env's own: its solved return, gymnasium's ``reward_threshold``, where its
+runs play it at its full episode length, else the median of its runs' maxima; never one
+pooled over games) and what share of the group that is, the median and
 the fewest generations the runs that got there needed, and KNN against LID: their means, the
 correlation of their curves and how much each normalised curve moves per generation (Fig. 8
 says: same trend, KNN fluctuates more).
@@ -24,11 +24,12 @@ import sys
 from common.analysis import stats
 from common.analysis.runs import (
     SCORE_COLUMNS,
+    Group,
     compare,
+    env_thresholds,
     load_groups,
     summarise,
     summary_table,
-    threshold_for,
 )
 
 NEEDED = ("knn_mean", "lid_mean")
@@ -55,8 +56,8 @@ def configure(parser: argparse.ArgumentParser) -> None:
         type=finite_number,
         metavar="X",
         help="score to reach for 'runs reaching X' and 'generations to X'"
-        " (default: the env's reward_threshold, as CartPole's 475 or the maze's 7.25, if the"
-        " runs play one env that has one; else the median of the runs' maxima)",
+        " (default: each env's own: its reward_threshold, as CartPole's 475 or the maze's"
+        " 7.25, if it has one; else the median of its runs' maxima)",
     )
     # Deprecated name of --threshold: plot's --score was a column, so report's became --threshold.
     parser.add_argument(
@@ -88,11 +89,24 @@ def markdown(rows: list[list[str]]) -> str:
     return "\n".join("| " + " | ".join(cells) + " |" for cells in lines)
 
 
-def footer(column: str, threshold: float, origin: str) -> str:
+Thresholds = dict[str, tuple[float, str]]
+"""The threshold of each env (by id), with where it comes from."""
+
+
+def threshold_note(chosen: Thresholds) -> str:
+    """'Threshold X (where it comes from)' for one env or a given X; else each env's own."""
+    threshold, origin = next(iter(chosen.values()))
+    if len(chosen) == 1 or origin == "given":  # a given X is every env's
+        return f"Threshold {threshold:.4g} ({origin})"
+    each = ", ".join(f"{env} {x:.4g} ({origin})" for env, (x, origin) in chosen.items())
+    return f"Thresholds, each env's own: {each}"
+
+
+def footer(column: str, chosen: Thresholds) -> str:
     """The note under the Markdown table: the score, the threshold (and where it comes
     from) and how reaching counts."""
     return (
-        f"Score: `{column}`. Threshold {threshold:.4g} ({origin}). A run reaches it in the"
+        f"Score: `{column}`. {threshold_note(chosen)}. A run reaches it in the"
         " generations it ran until its score first reached it (metrics row g counts g + 1);"
         " success rate is runs reaching / runs, with its exact (Clopper–Pearson) 95 % interval,"
         " and 'median' and 'fewest generations to' are over the runs that reached it ('–' when"
@@ -102,24 +116,39 @@ def footer(column: str, threshold: float, origin: str) -> str:
     )
 
 
+def thresholds(groups: list[Group], column: str, given: float | None) -> Thresholds:
+    """The threshold of each env of the groups: the given one for all, else each env's own
+    (``env_thresholds``)."""
+    if given is None:
+        return env_thresholds(groups, column)
+    return {g.env_id: (given, "given") for g in groups}
+
+
+def one_for_many(chosen: Thresholds) -> str | None:
+    """A warning when one given threshold judges the runs of several games, or None."""
+    if len(chosen) < 2 or any(origin != "given" for _, origin in chosen.values()):
+        return None
+    return (
+        f"--threshold applies one score to runs of different games ({', '.join(chosen)});"
+        " without it, each game has its own"
+    )
+
+
 def run(args: argparse.Namespace) -> int:
     """Print the comparison table of the given runs."""
     try:
         groups = load_groups(args.runs, (args.column, *NEEDED))
-        threshold, origin = (
-            (args.threshold, "given")
-            if args.threshold is not None
-            else threshold_for(groups, args.column)
-        )
+        chosen = thresholds(groups, args.column, args.threshold)
     except (FileNotFoundError, ValueError) as err:
         print(f"nsres report: {err}", file=sys.stderr)
         return 2
-    for warning in (w for group in groups for w in group.warnings()):
+    warnings = [w for group in groups for w in group.warnings()] + [one_for_many(chosen)]
+    for warning in filter(None, warnings):
         print(f"nsres report: warning: {warning}", file=sys.stderr)
     if args.against and not stats.available():
         print("nsres report: --against needs SciPy: pip install 'nsres[stats]'", file=sys.stderr)
         return 2
-    summaries = [summarise(g, args.column, threshold) for g in groups]
+    summaries = [summarise(g, args.column, chosen[g.env_id][0]) for g in groups]
     if args.against:
         try:
             summaries = compare(summaries, args.against)
@@ -131,5 +160,5 @@ def run(args: argparse.Namespace) -> int:
         return 0
     print(markdown(summary_table(summaries)))
     print()
-    print(footer(args.column, threshold, origin))
+    print(footer(args.column, chosen))
     return 0

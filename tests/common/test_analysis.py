@@ -224,6 +224,46 @@ def test_the_threshold_is_the_envs_own_solved_return_where_it_has_one(tmp_path) 
     assert analysis.env_threshold(mixed) is None
 
 
+def test_each_env_has_its_own_default_threshold_whatever_else_is_reported(tmp_path, capsys) -> None:
+    """Atari runs beside a maze run pooled their maxima into one median that judged the maze
+    too, and adding a game moved another game's success count."""
+    from services import cli
+
+    maze_run(tmp_path / "maze", 0, [1.0, 7.3])
+    maze_run(tmp_path / "maze", 1, [2.0, 3.0])
+    fake_run(tmp_path / "atari", "Frostbite", "es", "lid", 0, [9.0, 200.0])
+    fake_run(tmp_path / "atari", "Frostbite", "es", "lid", 1, [9.0, 240.0])
+    both = groups_of(tmp_path / "atari") + groups_of(tmp_path / "maze")
+    assert analysis.env_thresholds(both) == {
+        "Frostbite": (220.0, "median of the runs' maxima"),
+        "nsres/HardMaze-v0": (7.25, "nsres/HardMaze-v0's reward_threshold"),
+    }
+    assert cli.main(["report", str(tmp_path / "atari"), str(tmp_path / "maze")]) == 0
+    out, err = capsys.readouterr()
+    table = [line.split(" | ") for line in out.splitlines() if line.startswith("| ")]
+    head = table[0]
+    assert "runs reaching threshold" in head and err == ""
+    rows = {r[0].removeprefix("| "): dict(zip(head, r, strict=True)) for r in table[2:]}
+    assert rows["Frostbite ES"]["threshold"] == "220"
+    assert rows["nsres/HardMaze-v0 ES"]["threshold"] == "7.25"
+    assert rows["nsres/HardMaze-v0 ES"]["runs reaching threshold"] == "1"  # not 0 at 220
+    assert "Thresholds, each env's own: Frostbite 220 (median of the runs' maxima)," in out
+    assert cli.main(["report", str(tmp_path / "maze"), "--format", "csv"]) == 0
+    alone = capsys.readouterr().out.splitlines()[1]
+    assert cli.main(["report", str(tmp_path / "maze"), str(tmp_path / "atari"), "--format",
+                     "csv"]) == 0  # fmt: skip
+    assert alone in capsys.readouterr().out.splitlines()  # the maze row is unmoved
+    assert (
+        cli.main(["report", str(tmp_path / "atari"), str(tmp_path / "maze"), "--threshold=5"]) == 0
+    )
+    out, err = capsys.readouterr()
+    assert "runs reaching 5 |" in out and "Threshold 5 (given)." in out
+    assert err == (
+        "nsres report: warning: --threshold applies one score to runs of different games"
+        " (Frostbite, nsres/HardMaze-v0); without it, each game has its own\n"
+    )
+
+
 def test_a_group_of_runs_made_by_different_nsres_versions_is_named(tmp_path, capsys) -> None:
     """0.3.0's results differ from 0.2.0's, and a group mixing them said nothing."""
     from common.version import version
