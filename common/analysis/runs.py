@@ -52,6 +52,7 @@ __all__ = [
     "summarise",
     "summary_table",
     "threshold_for",
+    "threshold_text",
 ]
 
 SCORE_COLUMNS = ("eval_return", "best_eval_return", "return_max", "return_mean")
@@ -620,8 +621,15 @@ SUMMARY_HEADERS = (
 """(field, human header) of the comparison table, in order."""
 
 
+def threshold_text(value: float) -> str:
+    """A threshold in full, as given: the shortest text that reads back as it (200, 209.99,
+    12345, -1000), never rounded to a table's 4 digits (which made 209.99 read 210)."""
+    return repr(float(value)).removesuffix(".0")
+
+
 def _fmt(value: Any, field: str = "") -> str:
-    """A table cell: 4 significant digits for floats, rates in %, '–' for missing values."""
+    """A table cell: 4 significant digits for floats (thresholds in full), rates in %, '–'
+    for missing values."""
     if isinstance(value, tuple):
         if any(v is None or math.isnan(v) for v in value):
             return "–"
@@ -632,6 +640,8 @@ def _fmt(value: Any, field: str = "") -> str:
         return "–"
     if field == "success_rate":
         return f"{value:.0%}"
+    if field == "threshold":
+        return threshold_text(value)
     if isinstance(value, float):
         return f"{value:.4g}"
     return str(value)
@@ -670,7 +680,7 @@ def summary_table(summaries: Sequence[GroupSummary], machine: bool = False) -> l
         return [fields] + [[_machine_cell(getattr(s, f)) for f in fields] for s in summaries]
     headers = list(SUMMARY_HEADERS)
     values = {s.threshold for s in summaries}
-    threshold = _fmt(values.pop()) if len(values) == 1 else "threshold"
+    threshold = threshold_text(values.pop()) if len(values) == 1 else "threshold"
     if threshold == "threshold":  # each row its own (groups of different envs)
         headers.insert([f for f, _ in headers].index("runs_reaching"), ("threshold", "threshold"))
     against = next((s.against for s in summaries if s.against), None)

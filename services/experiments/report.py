@@ -19,6 +19,7 @@ from __future__ import annotations
 import argparse
 import csv
 import math
+import re
 import sys
 
 from common.analysis import stats
@@ -30,10 +31,16 @@ from common.analysis.runs import (
     load_groups,
     summarise,
     summary_table,
+    threshold_text,
 )
 
 NEEDED = ("knn_mean", "lid_mean")
 """Columns every row of the table reads, besides the score column."""
+
+
+NEGATIVE_NUMBER = re.compile(r"^-(?:\d+\.?\d*|\.\d+)(?:[eE][-+]?\d+)?$")
+"""What argparse takes for a negative number rather than an option: before Python 3.14 its
+own pattern knew no exponent, so ``--threshold -1e3`` was "expected one argument"."""
 
 
 def finite_number(text: str) -> float:
@@ -49,6 +56,7 @@ def finite_number(text: str) -> float:
 
 def configure(parser: argparse.ArgumentParser) -> None:
     """Arguments of nsres report."""
+    parser._negative_number_matcher = NEGATIVE_NUMBER  # maze returns can be negative
     parser.add_argument("runs", nargs="+", metavar="RUN", help="run folders, or folders of runs")
     parser.add_argument("--format", default="markdown", choices=["markdown", "csv"])
     parser.add_argument(
@@ -97,8 +105,8 @@ def threshold_note(chosen: Thresholds) -> str:
     """'Threshold X (where it comes from)' for one env or a given X; else each env's own."""
     threshold, origin = next(iter(chosen.values()))
     if len(chosen) == 1 or origin == "given":  # a given X is every env's
-        return f"Threshold {threshold:.4g} ({origin})"
-    each = ", ".join(f"{env} {x:.4g} ({origin})" for env, (x, origin) in chosen.items())
+        return f"Threshold {threshold_text(threshold)} ({origin})"
+    each = ", ".join(f"{env} {threshold_text(x)} ({origin})" for env, (x, origin) in chosen.items())
     return f"Thresholds, each env's own: {each}"
 
 

@@ -195,6 +195,25 @@ def test_a_threshold_that_is_not_a_finite_number_is_refused(
     assert f"argument {flag}: must be a" in err and f"number, got '{value}'" in err
 
 
+@pytest.mark.parametrize(
+    ("value", "shown"),
+    [("12345", "12345"), ("209.99", "209.99"), ("-1e3", "-1000"), ("-5", "-5"), ("-.5", "-0.5"),
+     ("-2.5E-1", "-0.25"), ("0.1234567", "0.1234567")],
+)  # fmt: skip
+def test_a_threshold_is_shown_as_given_and_may_be_negative(
+    value: str, shown: str, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """--threshold 209.99 read 210 and 12345 1.234e+04 (4 digits), and -1e3 was taken for
+    an option (maze returns can be negative)."""
+    runs = three_runs(tmp_path)
+    assert tool("report", runs, str(runs), "--threshold", value) == 0, capsys.readouterr().err
+    out = capsys.readouterr().out
+    assert f"| runs reaching {shown} |" in out and f"Threshold {shown} (given)." in out
+    assert tool("report", runs, str(runs), "--format", "csv", "--threshold", value) == 0
+    (row,) = csv.DictReader(capsys.readouterr().out.splitlines())
+    assert float(row["threshold"]) == float(value)
+
+
 @pytest.mark.parametrize("value", ["0", "-5", "9", "1201", "100000", "1e3", "high"])
 def test_a_dpi_out_of_bounds_is_refused_before_drawing(
     value: str, tmp_path: Path, capsys: pytest.CaptureFixture[str]
