@@ -31,12 +31,14 @@ __all__ = [
     "ArchiveFileError",
     "Salvage",
     "checked_dtype",
+    "could_begin_archive",
     "count_records",
     "damaged",
     "decode_record",
     "encode_record",
     "is_torn_tail",
     "leading_bcs",
+    "not_an_archive",
     "problem",
     "read_all",
     "read_bcs",
@@ -237,11 +239,27 @@ def leading_bcs(path: Path, count: int) -> list[np.ndarray]:
     return bcs
 
 
+def not_an_archive(path: Path, size: int) -> str:
+    """Why a file of size bytes holding no archive record is refused, in one line."""
+    return f"{path}: not one archive record in its {size} bytes, so it is not an nsres archive file"
+
+
+def could_begin_archive(blob: bytes) -> bool:
+    """Whether bytes holding no whole record can be an archive's first record cut short by a
+    crash or a live append: too short for a header, all zeros, or a payload that begins as
+    every payload does (``_MAGIC``)."""
+    payload = blob[_HEADER.size : _HEADER.size + len(_MAGIC)]
+    return len(blob) < _HEADER.size or not any(blob) or _MAGIC.startswith(payload)
+
+
 def read_bcs(path: Path) -> list[np.ndarray]:
     """Every BC of an archive.bin in order, read only (never changed, nor locked), as an
     analysis reads a run: a torn final record, which a live archive may be appending, is left
-    out; damage anywhere else is an ArchiveError naming the file and the byte offset."""
+    out; damage anywhere else is an ArchiveError naming the file and the byte offset, and a
+    file of other bytes than records one saying it is no archive (``not_an_archive``)."""
     blob = path.read_bytes()
+    if not could_begin_archive(blob) and not count_records(blob):
+        raise ArchiveError(f"{not_an_archive(path, len(blob))}; the file is left unchanged")
     bcs: list[np.ndarray] = []
     offset = 0
     while offset < len(blob):

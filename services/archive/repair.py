@@ -21,7 +21,14 @@ import sys
 import time
 from pathlib import Path
 
-from common.storage.archive_file import Salvage, count_records, read_all, salvage, try_lock
+from common.storage.archive_file import (
+    Salvage,
+    count_records,
+    not_an_archive,
+    read_all,
+    salvage,
+    try_lock,
+)
 from common.storage.runfiles import free_path, fsync_dir, replace_durably
 
 PROG = "nsres archive-repair"
@@ -111,8 +118,7 @@ def repair(path: Path, dry_run: bool) -> int:
             raise RepairError(f"{path} is open in a running archive service; stop it first")
         blob = read_all(fd)
         if blob and not count_records(blob):
-            raise RepairError(f"{path}: not one archive record in its {len(blob)} bytes, so it"
-                              " is not an nsres archive file; nothing was changed")  # fmt: skip
+            raise RepairError(f"{not_an_archive(path, len(blob))}; nothing was changed")
         result = salvage(blob)
         report(path, len(blob), result)
         if not result.dropped:

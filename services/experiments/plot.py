@@ -101,8 +101,12 @@ def _pyplot() -> ModuleType:
 
 def _runs(group: Group) -> str:
     """'1 run' or 'n runs'."""
-    count = len(group.runs)
-    return f"{count} run{'s' if count > 1 else ''}"
+    return _count(len(group.runs))
+
+
+def _count(runs: int) -> str:
+    """'1 run' or 'n runs'."""
+    return f"{runs} run{'s' if runs != 1 else ''}"
 
 
 def _colours(groups: list[Group]) -> dict[str, str]:
@@ -201,8 +205,15 @@ def maze_arms(groups: list[Group]) -> dict[str, list[np.ndarray]]:
             continue
         runs = [r for r in group.runs if (r.path / "archive" / "archive.bin").is_file()]
         if runs:
-            arms[f"{group.short_label} ({_runs(group)})"] = [archive_points(r.path) for r in runs]
+            arms[_arm_title(group, len(runs))] = [archive_points(r.path) for r in runs]
     return arms
+
+
+def _arm_title(group: Group, drawn: int) -> str:
+    """'ES (3 runs)': the runs a maze panel draws, and those it cannot (no archive/)."""
+    missing = len(group.runs) - drawn
+    without = f"; {missing} without an archive" if missing else ""
+    return f"{group.short_label} ({_count(drawn)}{without})"
 
 
 def write_figure(fig: Figure, out: Path, name: str) -> list[Path]:

@@ -146,6 +146,28 @@ def test_the_read_only_reader_gives_every_bc_and_leaves_a_torn_tail_where_it_is(
     ]  # nothing cut, nothing set aside
 
 
+def test_the_read_only_reader_refuses_a_file_of_other_bytes_and_reads_a_torn_first_record(
+    tmp_path: Path,
+) -> None:
+    """500 random bytes read as an empty archive (a blank maze panel), where archive-repair
+    says they are no archive; a first record cut short (a live archive's first append, or
+    the zeros a crash leaves) is an archive with nothing in it yet."""
+    file = tmp_path / "archive.bin"
+    blob = np.random.default_rng(0).bytes(500)
+    file.write_bytes(blob)
+    with pytest.raises(ArchiveError) as raised:
+        read_bcs(file)
+    assert str(raised.value) == (
+        f"{file}: not one archive record in its 500 bytes, so it is not an nsres archive file;"
+        " the file is left unchanged"
+    )
+    assert file.read_bytes() == blob
+    first = encode_record(0, ram_bcs(1)[0])
+    for torn in (first[:5], first[:8], first[:12], first[:-3], bytes(4096)):
+        file.write_bytes(torn)
+        assert read_bcs(file) == [], len(torn)
+
+
 @pytest.mark.parametrize("how", MIDDLE_DAMAGE)
 def test_the_read_only_reader_names_damage_elsewhere(tmp_path: Path, how: str) -> None:
     _, starts = filled(tmp_path, 10)

@@ -443,6 +443,49 @@ def test_plot_of_a_maze_run_with_a_damaged_archive_is_one_line(played, capsys, t
     assert archive.read_bytes() == bytes(blob)
 
 
+def maze_folder(root: Path, seed: int, archive: bytes | None) -> Path:
+    """A hand-made maze run (``maze-es``, 3 rows) with this archive.bin (None: none)."""
+    files = RunFiles(root / f"mz-s{seed}")
+    files.create(load_config("maze-es", {"run.run_id": f"mz-s{seed}", "run.seed": seed}))
+    with open(files.metrics_path, "w", newline="") as f:
+        writer = csv.writer(f)
+        writer.writerow(["generation", "eval_return", "knn_mean", "lid_mean"])
+        writer.writerows([g, -2.0 + g, 1.0, 1.0] for g in range(3))
+    if archive is not None:
+        (files.archive_dir / "archive.bin").write_bytes(archive)
+    return files.root
+
+
+def test_plot_of_a_maze_archive_of_other_bytes_is_one_line_not_an_empty_panel(
+    capsys, tmp_path
+) -> None:
+    garbage = np.random.default_rng(1).bytes(500)
+    run = maze_folder(tmp_path / "runs", 0, garbage)
+    code, err = refused(["plot", str(run), "--out", str(tmp_path / "p")], capsys)
+    archive = run / "archive" / "archive.bin"
+    assert code == 2 and err == (
+        f"nsres plot: {archive}: not one archive record in its 500 bytes, so it is not an"
+        " nsres archive file; the file is left unchanged\n"
+    )
+    assert archive.read_bytes() == garbage and not (tmp_path / "p").exists()
+
+
+def test_a_maze_panel_counts_the_runs_it_draws(tmp_path) -> None:
+    """A panel said "ES (2 runs)" over one run's archive: it counted a run it did not draw."""
+    from common.analysis.runs import load_groups
+    from common.storage.archive_file import encode_record
+    from services.experiments.plot import maze_arms
+
+    record = encode_record(0, np.array([1.0, 2.0], np.float32))
+    maze_folder(tmp_path, 0, record)
+    maze_folder(tmp_path, 1, None)  # a results copy: no archive
+    arms = maze_arms(load_groups([tmp_path]))
+    assert list(arms) == ["ES (1 run; 1 without an archive)"]
+    np.testing.assert_array_equal(arms["ES (1 run; 1 without an archive)"], [[[1.0, 2.0]]])
+    maze_folder(tmp_path, 1, record)
+    assert list(maze_arms(load_groups([tmp_path]))) == ["ES (2 runs)"]
+
+
 class Drawn(Blind):
     """Draws a 4 × 6 frame whose red channel counts its steps, as the API page says."""
 
