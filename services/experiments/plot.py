@@ -109,25 +109,42 @@ def _count(runs: int) -> str:
     return f"{runs} run{'s' if runs != 1 else ''}"
 
 
-def _colours(groups: list[Group]) -> dict[str, str]:
-    """One colour per group label without its game, the same in every panel."""
+LOOKS = ((0, "-"), (1, "--"), (0, ":"), (1, "-."), (0, "--"), (1, "-"), (0, "-."), (1, ":"))
+"""How each ten groups look, in turn: tab20's dark (0) or light (1) shade of its ten hues,
+and a line style. The first ten are tab10's colours, solid; no two of 80 groups look alike."""
+
+Look = tuple[str, str]
+"""A group's colour and line style."""
+
+
+def _looks(groups: list[Group]) -> dict[str, Look]:
+    """One colour and line style per group label without its game, the same in every panel
+    (``LOOKS``): a colour of its own for each of 20 groups, and a line style beyond 10."""
+    from matplotlib import colormaps
+    from matplotlib.colors import to_hex
+
+    tab20 = colormaps["tab20"]  # an int picks one of its 20 colours
     names = list(dict.fromkeys(g.short_label for g in groups))
-    return {name: f"C{i % 10}" for i, name in enumerate(names)}
+    looks: dict[str, Look] = {}
+    for i, name in enumerate(names):
+        shade, style = LOOKS[i // 10 % len(LOOKS)]
+        looks[name] = (to_hex(tab20(2 * (i % 10) + shade)), style)
+    return looks
 
 
 def _panel_title(game: str, cell: list[Group]) -> str:
     """'Frostbite: ES vs NSR-ES (KNN) vs NSR-ES (LID)', wrapped to fit the panel."""
     methods = " vs ".join(dict.fromkeys(g.method for g in cell))
-    return textwrap.fill(f"{game}: {methods}", width=70)
+    return textwrap.fill(f"{game}: {methods}", width=70, break_on_hyphens=False)  # not NSR-|ES
 
 
-def _draw_scores(ax: Axes, cell: list[Group], column: str, colours: dict[str, str]) -> None:
+def _draw_scores(ax: Axes, cell: list[Group], column: str, looks: dict[str, Look]) -> None:
     """One game's groups as mean lines and min–max bands, legend to the right of the axes."""
     for group in cell:
         band = score_band(group, column)
-        colour = colours[group.short_label]
+        colour, style = looks[group.short_label]
         label = f"{group.short_label} ({_runs(group)})"
-        ax.plot(band.generation, band.mean, color=colour, lw=1.6, label=label)
+        ax.plot(band.generation, band.mean, color=colour, ls=style, lw=1.6, label=label)
         ax.fill_between(band.generation, band.low, band.high, color=colour, alpha=0.2, lw=0)
     ax.set_xlabel("generation")
     ax.set_ylabel(SCORE_LABELS[column])
@@ -150,11 +167,13 @@ def plot_scores(groups: list[Group], column: str, dpi: int) -> Figure:
         dpi=dpi,
         layout="constrained",
     )
-    colours = _colours(groups)
+    looks = _looks(groups)
     for ax, game in zip(axes.flat, games, strict=False):
         cell = [g for g in groups if g.env_id == game]
-        _draw_scores(ax, cell, column, colours)
-        ax.set_title(_panel_title(game, cell), fontsize=10)
+        _draw_scores(ax, cell, column, looks)
+        # From the axes' left edge on: centred over axes that a wide legend narrows, a long
+        # title ran off the figure's left edge.
+        ax.set_title(_panel_title(game, cell), fontsize=10, loc="left")
     for ax in list(axes.flat)[len(games) :]:
         fig.delaxes(ax)
     fig.suptitle("Score per generation: mean over repeats (line), min–max (band)", fontsize=11)
@@ -178,7 +197,8 @@ def plot_novelty(groups: list[Group], dpi: int) -> Figure:
         generation, knn, lid = novelty_curves(group)
         ax.plot(generation, knn, color="C0", lw=1.4, label="KNN (mean, min–max normalised)")
         ax.plot(generation, lid, color="C3", lw=1.4, label="LID (mean, min–max normalised)")
-        ax.set_title(textwrap.fill(f"{group.label}: {_runs(group)}", width=50), fontsize=10)
+        title = textwrap.fill(f"{group.label}: {_runs(group)}", width=50, break_on_hyphens=False)
+        ax.set_title(title, fontsize=10)
         ax.set_xlabel("generation")
         _whole_generations(ax)
         ax.set_ylabel("normalised novelty")

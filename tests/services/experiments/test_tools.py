@@ -209,7 +209,7 @@ def test_plot_puts_es_and_both_nsr_es_of_a_game_in_one_panel(tmp_path) -> None:
         fake_run(tmp_path, "Frostbite", "nsr-es", "lid", seed, [5.0, 6.0 * (1 + seed)])
     fig = plot.plot_scores(analysis.load_groups([tmp_path]), "eval_return", 50)
     (ax,) = fig.axes
-    assert ax.get_title() == "Frostbite: ES vs NSR-ES (KNN) vs NSR-ES (LID)"
+    assert ax.get_title(loc="left") == "Frostbite: ES vs NSR-ES (KNN) vs NSR-ES (LID)"
     assert lines_of(ax) == {
         "ES (2 runs)": [1.5, 2.0],
         "NSR-ES (KNN) k=10 (2 runs)": [3.0, 4.5],
@@ -223,6 +223,41 @@ def test_plot_puts_es_and_both_nsr_es_of_a_game_in_one_panel(tmp_path) -> None:
     plot._pyplot().close(fig)
 
 
+def test_twelve_groups_look_unlike_each_other_and_their_title_fits(tmp_path) -> None:
+    """After 10 groups the colours came round again (the 11th as blue as the 1st), and a
+    long list of methods over axes a wide legend narrows ran off the figure."""
+    from services.experiments import plot
+    from services.experiments.maze_figure import run_colours
+
+    arms = [("es", "lid")] + [(a, kind) for a in ("ns-es", "nsr-es", "nsra-es")
+                              for kind in ("knn", "lid", "hybrid")]  # fmt: skip
+    for algorithm, kind in arms:
+        fake_run(tmp_path, "Frostbite", algorithm, kind, 0, [1.0, 2.0])
+    for sigma in (0.03, 0.04):  # a field in the label: 'sigma=0.03 lid_clip=False'
+        run = fake_run(tmp_path / str(sigma), "Frostbite", "nsr-es", "lid", 0, [1.0, 2.0])
+        config = load_config(run / "config.toml", {"strategy.sigma": sigma,
+                                                   "novelty.lid_clip": False})  # fmt: skip
+        RunFiles(run).create(config)
+        run.rename(tmp_path / f"{run.name}-{sigma}")
+        run.parent.rmdir()
+    groups = analysis.load_groups([tmp_path])
+    assert "NSR-ES (LID) k=10 lid_clip=False sigma=0.03 (1 run)" in [
+        f"{g.short_label} (1 run)" for g in groups
+    ]
+    fig = plot.plot_scores(groups, "eval_return", 50)
+    (ax,) = fig.axes
+    looks = [(ln.get_color(), ln.get_linestyle()) for ln in ax.get_lines()]
+    assert len(looks) == 12 and len(set(looks)) == 12
+    assert looks[:10] == [(f"#{c}", "-") for c in ("1f77b4", "ff7f0e", "2ca02c", "d62728",
+        "9467bd", "8c564b", "e377c2", "7f7f7f", "bcbd22", "17becf")]  # fmt: skip
+    fig.canvas.draw()
+    title = ax.title if ax.get_title() else ax._left_title
+    box = title.get_window_extent()
+    assert fig.bbox.x0 <= box.x0 and box.x1 <= fig.bbox.x1, "the title runs off the figure"
+    plot._pyplot().close(fig)
+    assert len(set(run_colours(30))) == 30 and run_colours(3) == ["C0", "C1", "C2"]
+
+
 def test_plot_titles_es_and_nsra_es_by_their_algorithm_and_has_no_empty_panel(tmp_path) -> None:
     from services.experiments import plot
 
@@ -231,7 +266,7 @@ def test_plot_titles_es_and_nsra_es_by_their_algorithm_and_has_no_empty_panel(tm
     fake_run(tmp_path, "Alien", "nsr-es", "knn", 0, [1.0, 2.0])
     groups = analysis.load_groups([tmp_path])
     fig = plot.plot_scores(groups, "eval_return", 50)
-    titles = [ax.get_title() for ax in fig.axes]
+    titles = [ax.get_title(loc="left") for ax in fig.axes]
     assert titles == ["Alien: NSR-ES (KNN)", "Frostbite: ES", "Seaquest: NSRA-ES (hybrid)"]
     assert [list(lines_of(ax)) for ax in fig.axes] == [
         ["NSR-ES (KNN) k=10 (1 run)"],
