@@ -105,6 +105,15 @@ def source(flag: str, value: object) -> str:
     return flag
 
 
+def error_line(err: Exception) -> str:
+    """An error as one line that names its path: an OSError the system raised as 'PATH:
+    reason' (a folder without permission, a name too long), any other as it says itself."""
+    if isinstance(err, OSError) and err.errno is not None:
+        where = f"{err.filename}: " if err.filename else ""
+        return f"{where}{err.strerror or err}"
+    return str(err)
+
+
 def whole_number(value: object, flag: str, least: int) -> int:
     """A flag's (or its NSRES_* variable's) value as an integer >= least, else ConfigError."""
     text = str(value).strip()

@@ -30,6 +30,7 @@ from common.storage.archive_file import (
     try_lock,
 )
 from common.storage.runfiles import free_path, fsync_dir, replace_durably
+from services.args import error_line
 
 PROG = "nsres archive-repair"
 
@@ -152,6 +153,5 @@ def run(args: argparse.Namespace) -> int:
         print(f"{PROG}: {err}", file=sys.stderr)
         return 2
     except OSError as err:
-        where = f"{err.filename}: " if err.filename else ""
-        print(f"{PROG}: {where}{err.strerror or err}", file=sys.stderr)
+        print(f"{PROG}: {error_line(err)}", file=sys.stderr)
         return 1

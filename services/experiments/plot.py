@@ -23,6 +23,7 @@ from types import ModuleType
 from typing import TYPE_CHECKING
 
 from common.analysis.runs import SCORE_COLUMNS, Group, load_groups, novelty_curves, score_band
+from services.args import error_line
 
 if TYPE_CHECKING:
     import numpy as np
@@ -251,8 +252,8 @@ def run(args: argparse.Namespace) -> int:
     try:
         groups = load_groups(args.runs, (args.column, *NEEDED))
         maze = maze_arms(groups)
-    except (FileNotFoundError, ValueError) as err:  # an ArchiveError is a ValueError
-        print(f"nsres plot: {err}", file=sys.stderr)
+    except (OSError, ValueError) as err:  # a damaged or unreadable run folder or archive
+        print(f"nsres plot: {error_line(err)}", file=sys.stderr)
         return 2
     for warning in (w for group in groups for w in group.warnings()):
         print(f"nsres plot: warning: {warning}", file=sys.stderr)

@@ -29,6 +29,7 @@ from typing import TYPE_CHECKING, Protocol
 import numpy as np
 
 from common.limits import MAX_INT, MAX_TASKS
+from services.args import error_line
 
 if TYPE_CHECKING:  # the nsres parser imports this module: torch and OpenCV load on use
     import cv2
@@ -158,8 +159,8 @@ def _player(args: argparse.Namespace) -> CheckpointPlayer:
 
     try:
         return CheckpointPlayer(args.run, args.checkpoint, args.parent)
-    except (CheckpointError, FileNotFoundError, ValueError) as err:
-        print(f"nsres {args.command}: {err}", file=sys.stderr)
+    except (CheckpointError, OSError, ValueError) as err:
+        print(f"nsres {args.command}: {error_line(err)}", file=sys.stderr)
         raise SystemExit(2) from None
 
 

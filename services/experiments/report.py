@@ -33,6 +33,7 @@ from common.analysis.runs import (
     summary_table,
     threshold_text,
 )
+from services.args import error_line
 
 NEEDED = ("knn_mean", "lid_mean")
 """Columns every row of the table reads, besides the score column."""
@@ -147,8 +148,8 @@ def run(args: argparse.Namespace) -> int:
     try:
         groups = load_groups(args.runs, (args.column, *NEEDED))
         chosen = thresholds(groups, args.column, args.threshold)
-    except (FileNotFoundError, ValueError) as err:
-        print(f"nsres report: {err}", file=sys.stderr)
+    except (OSError, ValueError) as err:  # a damaged or unreadable run folder
+        print(f"nsres report: {error_line(err)}", file=sys.stderr)
         return 2
     warnings = [w for group in groups for w in group.warnings()] + [one_for_many(chosen)]
     for warning in filter(None, warnings):

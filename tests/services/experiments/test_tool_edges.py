@@ -55,6 +55,38 @@ def test_a_missing_run_folder_is_exit_code_2_for_every_tool(
     assert err.startswith(f"nsres {command}: ") and err.count("\n") == 1
 
 
+@pytest.mark.parametrize("command", ["plot", "report", "replay", "eval"])
+def test_a_name_too_long_for_the_system_is_one_line_naming_it(
+    command: str, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """`nsres report aaa…a` (300 characters) was an OSError traceback from Path.exists()."""
+    name = "a" * 300
+    code = tool(command, tmp_path, name)
+    err = capsys.readouterr().err
+    assert code == EXIT_BAD_INPUT and err.count("\n") == 1, err
+    assert err == f"nsres {command}: {name}/config.toml: File name too long\n"
+
+
+def test_an_archive_plot_may_not_read_is_one_line_naming_it(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """chmod 000 archive.bin (as root, simulated): a PermissionError traceback."""
+    from common.storage.archive_file import encode_record
+
+    run = maze_folder(tmp_path, 0, encode_record(0, np.array([1.0, 2.0], np.float32)))
+    archive = run / "archive" / "archive.bin"
+    read_bytes = Path.read_bytes
+
+    def denied(path: Path) -> bytes:
+        if path == archive:
+            raise PermissionError(13, "Permission denied", str(path))
+        return read_bytes(path)
+
+    monkeypatch.setattr(Path, "read_bytes", denied)
+    code, err = refused(["plot", str(run), "--out", str(tmp_path / "p")], capsys)
+    assert code == EXIT_BAD_INPUT and err == f"nsres plot: {archive}: Permission denied\n"
+
+
 @pytest.mark.parametrize("command", ["replay", "eval"])
 def test_a_results_copy_without_checkpoints_says_how_to_make_them(
     command: str, tmp_path: Path, capsys: pytest.CaptureFixture[str]
