@@ -22,6 +22,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import sys
 from pathlib import Path
 from typing import TYPE_CHECKING, Protocol
@@ -181,7 +182,7 @@ def run_replay(args: argparse.Namespace) -> int:
     player = _player(args)
     name = Path(args.checkpoint).stem
     target = out or Path(args.run) / "replays" / f"{name}-p{player.parent}-seed{args.seed}.mp4"
-    existed, folder = target.exists(), target.parent.exists()
+    folder = target.parent.exists()
     try:
         check_writable(target)  # before the episode, which may take minutes
         result, kept, target = _record(player, args, target, rename=out is None)
@@ -190,8 +191,6 @@ def run_replay(args: argparse.Namespace) -> int:
         print(f"nsres replay: cannot write {target}: {err.strerror or err}{hint}", file=sys.stderr)
         return 1
     except ValueError as err:  # an env that cannot draw its frames, or breaks its API
-        if not existed:
-            target.unlink(missing_ok=True)
         if not folder:
             target.parent.rmdir()
         from common.episodes.envs import CannotDraw
@@ -207,24 +206,52 @@ def run_replay(args: argparse.Namespace) -> int:
 
 def check_writable(target: Path) -> None:
     """Raise OSError unless target can be written: its folder is made if missing, and the
-    file opened for appending (so nothing in it is lost), then removed if it is new."""
+    file opened for appending (so nothing in it is lost), then removed if it is new; so is
+    the partial file beside it that the video goes to until it is whole (``partial``)."""
     existed = target.exists()
     target.parent.mkdir(parents=True, exist_ok=True)
     with open(target, "ab"):
         pass
     if not existed:
         target.unlink()
+    with open(partial(target), "wb"):
+        pass
+    partial(target).unlink()
+
+
+def partial(target: Path) -> Path:
+    """Where the video of target is written until its episode is over: a hidden file beside
+    it, of this process, with its suffix (which tells OpenCV and pillow the format)."""
+    return target.with_name(f".{target.stem}.partial-{os.getpid()}{target.suffix}")
 
 
 def _record(
     player: CheckpointPlayer, args: argparse.Namespace, target: Path, rename: bool
 ) -> tuple[EpisodeResult, int, Path]:
     """Play the episode into target: (its result, frames kept, the file written), the
-    return added to the file's name if rename."""
+    return added to the file's name if rename. The video is written to a partial file
+    renamed over target once the episode is whole: an error or Ctrl-C removes it, leaving
+    no cut video that looks complete, and an existing target as it was."""
+    temporary = partial(target)
+    try:
+        result, kept = _play_into(player, args, temporary)
+        if rename:  # the default name carries the return
+            target = target.with_name(
+                f"{target.stem}-return{result.episode_return:g}{target.suffix}"
+            )
+        temporary.replace(target)
+    except BaseException:  # KeyboardInterrupt too
+        temporary.unlink(missing_ok=True)
+        raise
+    return result, kept, target
+
+
+def _play_into(
+    player: CheckpointPlayer, args: argparse.Namespace, path: Path
+) -> tuple[EpisodeResult, int]:
+    """Play the episode into the video file at path: its result and the frames kept."""
     fps = player.frame_rate
-    sink: FrameSink = (
-        GifSink(target, fps) if target.suffix.lower() == ".gif" else Mp4Sink(target, fps)
-    )
+    sink: FrameSink = GifSink(path, fps) if path.suffix.lower() == ".gif" else Mp4Sink(path, fps)
     count = {"seen": 0, "kept": 0}
 
     def on_frame(rgb: np.ndarray, so_far: float) -> None:
@@ -238,10 +265,7 @@ def _record(
         result = player.play(args.seed, on_frame)
     finally:
         sink.close()
-    if rename:  # the default name carries the return
-        final = target.with_name(f"{target.stem}-return{result.episode_return:g}{target.suffix}")
-        target = target.replace(final)
-    return result, count["kept"], target
+    return result, count["kept"]
 
 
 def episode_stats(returns: list[float]) -> dict[str, float]:

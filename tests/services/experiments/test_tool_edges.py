@@ -9,6 +9,7 @@ once."""
 from __future__ import annotations
 
 import csv
+import re
 import shutil
 import subprocess
 import sys
@@ -538,11 +539,18 @@ class Drawn(Blind):
         return np.full((4, 6, 3), self.steps, np.uint8)
 
 
-def test_a_registered_env_that_draws_itself_is_recorded(capsys, tmp_path) -> None:
-    nsres.register_env("tests/Drawn-v0", Drawn, disable_env_checker=True)
+def drawn_run(root: Path) -> Path:
+    """A one-generation run ``d`` of tests/Drawn-v0 (registered once) under root."""
+    if "tests/Drawn-v0" not in gym.registry:
+        nsres.register_env("tests/Drawn-v0", Drawn, disable_env_checker=True)
     tiny = {"env.id": "tests/Drawn-v0", "policy.hidden": [], "strategy.population": 4}
     tiny |= {"strategy.noise_table_size": 10_000, "run.generations": 1, "run.run_id": "d"}
-    nsres.run_local(nsres.load_config(None, tiny), out_dir=tmp_path)
+    nsres.run_local(nsres.load_config(None, tiny), out_dir=root)
+    return root / "d"
+
+
+def test_a_registered_env_that_draws_itself_is_recorded(capsys, tmp_path) -> None:
+    drawn_run(tmp_path)
     frames: list[np.ndarray] = []
     episode = nsres.Player(tmp_path / "d").play(0, lambda rgb, _: frames.append(rgb.copy()))
     assert episode.length == 1 and [f[0, 0, 0] for f in frames] == [0, 1]
@@ -551,6 +559,44 @@ def test_a_registered_env_that_draws_itself_is_recorded(capsys, tmp_path) -> Non
     assert "(2 frames, 4 fps)" in capsys.readouterr().out
     with Image.open(gif) as image:
         assert image.n_frames == 2 and image.size == (12, 8 + 24)
+
+
+@pytest.mark.parametrize("suffix", [".gif", ".mp4"])
+def test_ctrl_c_during_a_replay_leaves_no_cut_video_and_the_old_file_whole(
+    suffix: str, capsys, tmp_path, monkeypatch
+) -> None:
+    """Ctrl-C after the first frame left a cut video that looked complete, written over
+    the --out file that was there."""
+    from services.experiments import replay
+
+    run = str(drawn_run(tmp_path))
+    out = tmp_path / "out"
+    out.mkdir()
+    video = out / f"v{suffix}"
+    video.write_bytes(b"an older video")
+    annotate, frames = replay.annotate, []
+
+    def interrupted(rgb: np.ndarray, scale: int, text: str) -> np.ndarray:
+        if frames:
+            raise KeyboardInterrupt  # after the first frame of two
+        frames.append(rgb)
+        return annotate(rgb, scale, text)
+
+    monkeypatch.setattr(replay, "annotate", interrupted)
+    assert cli.main(["replay", run, "--out", str(video)]) == 130
+    assert video.read_bytes() == b"an older video" and list(out.iterdir()) == [video]
+    new = out / f"new{suffix}"
+    frames.clear()
+    assert cli.main(["replay", run, "--out", str(new)]) == 130
+    assert list(out.iterdir()) == [video]
+    monkeypatch.setattr(replay, "annotate", annotate)
+    capsys.readouterr()
+    assert cli.main(["replay", run, "--out", str(video)]) == 0
+    assert f"wrote {video} (2 frames" in capsys.readouterr().out
+    assert video.stat().st_size > 100 and list(out.iterdir()) == [video]
+    assert cli.main(["replay", run]) == 0  # the default name, which carries the return
+    (made,) = (tmp_path / "d" / "replays").iterdir()
+    assert re.fullmatch(r"best-p\d-seed0-return-?[\d.]+\.mp4", made.name), made.name
 
 
 class BreaksWhenDrawn(Drawn):
