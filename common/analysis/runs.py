@@ -135,11 +135,24 @@ def find_runs(paths: Iterable[str | Path]) -> list[Run]:
         if (path / "config.toml").exists():
             folders.append(path)
             continue
-        children = sorted(p for p in path.glob("*/config.toml")) if path.is_dir() else []
+        children = _run_folders(path) if path.is_dir() else []
         if not children:
             raise FileNotFoundError(f"{path}: not a run folder nor a folder of run folders")
-        folders += [c.parent for c in children]
+        folders += children
     return [load_run(folder) for folder in _once_each(folders)]
+
+
+def _run_folders(path: Path) -> list[Path]:
+    """The subfolders of path that hold a config.toml, in order; one it may not look into
+    is left out with a warning naming it (a glob passed over it without a word)."""
+    folders: list[Path] = []
+    for child in sorted(p for p in path.iterdir() if p.is_dir()):
+        try:
+            if (child / "config.toml").exists():
+                folders.append(child)
+        except OSError as err:
+            log.warning("%s: cannot look into it (%s): left out", child, err.strerror or err)
+    return folders
 
 
 def _once_each(folders: list[Path]) -> list[Path]:
@@ -344,13 +357,24 @@ def check_columns(groups: Sequence[Group], columns: Sequence[str]) -> None:
 
 
 def load_groups(paths: Iterable[str | Path], columns: Sequence[str] = ()) -> list[Group]:
-    """``group_runs(find_runs(paths))``; ValueError if no run has a metrics row yet, or a
-    run lacks one of columns (``check_columns``)."""
-    groups = group_runs(find_runs(paths))
-    if not groups:
-        raise ValueError("none of these runs has a metrics row yet")
+    """``group_runs(find_runs(paths))``, warning of each run left out as it has no metrics
+    row yet; ValueError naming them if none has one, or a run lacks one of columns
+    (``check_columns``)."""
+    runs = find_runs(paths)
+    empty = [r.path for r in runs if not r.generations]
+    if len(empty) == len(runs):
+        raise ValueError(f"none of these runs has a metrics row yet: {_some(empty)}")
+    for path in empty:
+        log.warning("run folder %s has no metrics row yet: left out", path)
+    groups = group_runs(runs)
     check_columns(groups, columns)
     return groups
+
+
+def _some(paths: Sequence[Path], most: int = 5) -> str:
+    """'a, b, c' or, beyond most, 'a, b, c, d, e and 7 more'."""
+    named = ", ".join(map(str, paths[:most]))
+    return named if len(paths) <= most else f"{named} and {len(paths) - most} more"
 
 
 # --- curves (Figs. 5–8) ---------------------------------------------------------------

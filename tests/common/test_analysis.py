@@ -117,6 +117,31 @@ def test_a_folder_without_metrics_rows_is_refused(tmp_path) -> None:
         groups_of(tmp_path)
 
 
+def test_runs_left_out_are_named(tmp_path, caplog, monkeypatch) -> None:
+    """A run without rows beside one with rows, and a folder of runs that may not be looked
+    into, were left out without a word; the error named no run."""
+    good = fake_run(tmp_path, "Alien", "es", "lid", 0, [1.0])
+    empty = fake_run(tmp_path, "Alien", "es", "lid", 1, [])
+    (group,) = analysis.load_groups([good, empty])
+    assert len(group.runs) == 1
+    assert f"run folder {empty} has no metrics row yet: left out" in caplog.text
+    with pytest.raises(ValueError) as raised:
+        analysis.load_groups([empty])
+    assert str(raised.value) == f"none of these runs has a metrics row yet: {empty}"
+    shut = tmp_path / "Alien-es-lid-k10-s2"
+    shut.mkdir()  # as root, chmod 000 cannot shut it: a stat that fails stands in
+    exists = Path.exists
+
+    def denied(path: Path) -> bool:
+        if path.parent == shut:
+            raise PermissionError(13, "Permission denied", str(path))
+        return exists(path)
+
+    monkeypatch.setattr(Path, "exists", denied)
+    assert len(groups_of(tmp_path)[0].runs) == 1
+    assert f"{shut}: cannot look into it (Permission denied): left out" in caplog.text
+
+
 def test_a_run_folder_named_twice_is_one_run_of_its_group(tmp_path, caplog) -> None:
     first = fake_run(tmp_path, "Alien", "es", "lid", 0, [1.0, 2.0])
     fake_run(tmp_path, "Alien", "es", "lid", 1, [3.0, 4.0])
