@@ -704,8 +704,8 @@ def summary_table(summaries: Sequence[GroupSummary], machine: bool = False) -> l
         return [fields] + [[_machine_cell(getattr(s, f)) for f in fields] for s in summaries]
     headers = list(SUMMARY_HEADERS)
     values = {s.threshold for s in summaries}
-    threshold = threshold_text(values.pop()) if len(values) == 1 else "threshold"
-    if threshold == "threshold":  # each row its own (groups of different envs)
+    threshold = threshold_text(min(values)) if len(values) == 1 else "threshold"
+    if len(values) > 1:  # each row its own (groups of different envs)
         headers.insert([f for f, _ in headers].index("runs_reaching"), ("threshold", "threshold"))
     against = next((s.against for s in summaries if s.against), None)
     if against:
