@@ -35,6 +35,7 @@ __all__ = [
     "check_columns",
     "default_threshold",
     "env_threshold",
+    "env_thresholds",
     "find_runs",
     "first_reach",
     "flat_config",
@@ -51,6 +52,7 @@ __all__ = [
     "summarise",
     "summary_table",
     "threshold_for",
+    "threshold_text",
 ]
 
 SCORE_COLUMNS = ("eval_return", "best_eval_return", "return_max", "return_mean")
@@ -133,11 +135,24 @@ def find_runs(paths: Iterable[str | Path]) -> list[Run]:
         if (path / "config.toml").exists():
             folders.append(path)
             continue
-        children = sorted(p for p in path.glob("*/config.toml")) if path.is_dir() else []
+        children = _run_folders(path) if path.is_dir() else []
         if not children:
             raise FileNotFoundError(f"{path}: not a run folder nor a folder of run folders")
-        folders += [c.parent for c in children]
+        folders += children
     return [load_run(folder) for folder in _once_each(folders)]
+
+
+def _run_folders(path: Path) -> list[Path]:
+    """The subfolders of path that hold a config.toml, in order; one it may not look into
+    is left out with a warning naming it (a glob passed over it without a word)."""
+    folders: list[Path] = []
+    for child in sorted(p for p in path.iterdir() if p.is_dir()):
+        try:
+            if (child / "config.toml").exists():
+                folders.append(child)
+        except OSError as err:
+            log.warning("%s: cannot look into it (%s): left out", child, err.strerror or err)
+    return folders
 
 
 def _once_each(folders: list[Path]) -> list[Path]:
@@ -179,6 +194,8 @@ class Group:
 
     label: str
     runs: tuple[Run, ...]
+    copies: tuple[tuple[Path, Path], ...] = ()
+    """(kept, left out): two folders holding one run (its run id and seed), counted once."""
 
     @property
     def config(self) -> Config:
@@ -231,6 +248,22 @@ class Group:
             " results may differ (CHANGELOG.md says which changes do)"
         )
 
+    def copied(self) -> str | None:
+        """A warning naming the folders that hold one run twice (a copy such as ``r-s1.bak``
+        beside ``r-s1``), each counted once, or None: a copy is not another repeat."""
+        if not self.copies:
+            return None
+        named = "; ".join(f"{extra} is a copy of {kept}" for kept, extra in self.copies)
+        return (
+            f"{self.label}: {named} (the same run id and seed): each run counted once, the"
+            " copy left out"
+        )
+
+    def warnings(self) -> list[str]:
+        """Every warning about the group's runs (``copied``, ``uneven``, ``mixed_code``)."""
+        found = (self.copied(), self.uneven(), self.mixed_code())
+        return [w for w in found if w is not None]
+
     def uneven(self) -> str | None:
         """A warning naming the runs that cut the group short, or None when all reached the
         same generation (a group's curves and table stop where its shortest run stops)."""
@@ -277,18 +310,34 @@ def _labels(configs: list[Config]) -> list[str]:
     return labels
 
 
+def _one_each(runs: list[Run]) -> tuple[list[Run], list[tuple[Path, Path]]]:
+    """Repeats with one folder per run (run id and seed), the one named as its run id first,
+    sorted by seed; and the (kept, left out) folders of each run found twice."""
+    kept: dict[tuple[str, int], Run] = {}
+    copies: list[tuple[Path, Path]] = []
+    for run in sorted(runs, key=lambda r: (r.path.name != r.run_id, str(r.path))):
+        first = kept.setdefault((run.run_id, run.config.run.seed), run)
+        if first is not run:
+            copies.append((first.path, run.path))
+    return sorted(kept.values(), key=lambda r: (r.config.run.seed, r.run_id)), copies
+
+
 def group_runs(runs: Sequence[Run]) -> list[Group]:
     """Runs grouped into repeats, ordered by game, algorithm, novelty (KNN, LID, hybrid), k.
 
-    Runs without any metrics row are left out.
+    Runs without any metrics row are left out, and a run found in two folders (a copy) is
+    counted once (``Group.copied`` names them).
     """
     by_key: dict[str, list[Run]] = {}
     for run in runs:
         if run.generations:
             by_key.setdefault(group_key(run.config), []).append(run)
-    members = [sorted(rs, key=lambda r: (r.config.run.seed, r.run_id)) for rs in by_key.values()]
-    labels = _labels([rs[0].config for rs in members])
-    groups = [Group(label, tuple(rs)) for label, rs in zip(labels, members, strict=True)]
+    members = [_one_each(rs) for rs in by_key.values()]
+    labels = _labels([rs[0].config for rs, _ in members])
+    groups = [
+        Group(label, tuple(rs), tuple(copies))
+        for label, (rs, copies) in zip(labels, members, strict=True)
+    ]
 
     def order(g: Group) -> tuple:
         algorithm = ALGORITHM_ORDER.index(g.algorithm) if g.algorithm in ALGORITHM_ORDER else 99
@@ -308,13 +357,24 @@ def check_columns(groups: Sequence[Group], columns: Sequence[str]) -> None:
 
 
 def load_groups(paths: Iterable[str | Path], columns: Sequence[str] = ()) -> list[Group]:
-    """``group_runs(find_runs(paths))``; ValueError if no run has a metrics row yet, or a
-    run lacks one of columns (``check_columns``)."""
-    groups = group_runs(find_runs(paths))
-    if not groups:
-        raise ValueError("none of these runs has a metrics row yet")
+    """``group_runs(find_runs(paths))``, warning of each run left out as it has no metrics
+    row yet; ValueError naming them if none has one, or a run lacks one of columns
+    (``check_columns``)."""
+    runs = find_runs(paths)
+    empty = [r.path for r in runs if not r.generations]
+    if len(empty) == len(runs):
+        raise ValueError(f"none of these runs has a metrics row yet: {_some(empty)}")
+    for path in empty:
+        log.warning("run folder %s has no metrics row yet: left out", path)
+    groups = group_runs(runs)
     check_columns(groups, columns)
     return groups
+
+
+def _some(paths: Sequence[Path], most: int = 5) -> str:
+    """'a, b, c' or, beyond most, 'a, b, c, d, e and 7 more'."""
+    named = ", ".join(map(str, paths[:most]))
+    return named if len(paths) <= most else f"{named} and {len(paths) - most} more"
 
 
 # --- curves (Figs. 5–8) ---------------------------------------------------------------
@@ -401,6 +461,15 @@ def threshold_for(groups: Sequence[Group], column: str = "eval_return") -> tuple
         default_threshold(groups, column),
         "median of the runs' maxima",
     )
+
+
+def env_thresholds(
+    groups: Sequence[Group], column: str = "eval_return"
+) -> dict[str, tuple[float, str]]:
+    """Each env's threshold when none is given, with where it comes from: ``threshold_for``
+    of that env's groups alone, so that another game's runs never move it."""
+    envs = dict.fromkeys(g.env_id for g in groups)
+    return {env: threshold_for([g for g in groups if g.env_id == env], column) for env in envs}
 
 
 def default_threshold(groups: Sequence[Group], column: str = "eval_return") -> float:
@@ -576,8 +645,15 @@ SUMMARY_HEADERS = (
 """(field, human header) of the comparison table, in order."""
 
 
+def threshold_text(value: float) -> str:
+    """A threshold in full, as given: the shortest text that reads back as it (200, 209.99,
+    12345, -1000), never rounded to a table's 4 digits (which made 209.99 read 210)."""
+    return repr(float(value)).removesuffix(".0")
+
+
 def _fmt(value: Any, field: str = "") -> str:
-    """A table cell: 4 significant digits for floats, rates in %, '–' for missing values."""
+    """A table cell: 4 significant digits for floats (thresholds in full), rates in %, '–'
+    for missing values."""
     if isinstance(value, tuple):
         if any(v is None or math.isnan(v) for v in value):
             return "–"
@@ -588,6 +664,8 @@ def _fmt(value: Any, field: str = "") -> str:
         return "–"
     if field == "success_rate":
         return f"{value:.0%}"
+    if field == "threshold":
+        return threshold_text(value)
     if isinstance(value, float):
         return f"{value:.4g}"
     return str(value)
@@ -614,7 +692,9 @@ MACHINE_SPLIT = {
 def summary_table(summaries: Sequence[GroupSummary], machine: bool = False) -> list[list[str]]:
     """Header row plus one row per group; machine=True gives field names and full floats.
 
-    A Fisher p column follows when the summaries were compared against a group.
+    The headers name the threshold when every row has the same one; else a threshold column
+    gives each row's. A Fisher p column follows when the summaries were compared against a
+    group.
     """
     if not summaries:
         return []
@@ -622,8 +702,11 @@ def summary_table(summaries: Sequence[GroupSummary], machine: bool = False) -> l
         fields = [n for f, _ in SUMMARY_HEADERS for n in MACHINE_SPLIT.get(f, (f,))]
         fields += list(MACHINE_EXTRA)
         return [fields] + [[_machine_cell(getattr(s, f)) for f in fields] for s in summaries]
-    threshold = _fmt(summaries[0].threshold)
     headers = list(SUMMARY_HEADERS)
+    values = {s.threshold for s in summaries}
+    threshold = threshold_text(min(values)) if len(values) == 1 else "threshold"
+    if len(values) > 1:  # each row its own (groups of different envs)
+        headers.insert([f for f, _ in headers].index("runs_reaching"), ("threshold", "threshold"))
     against = next((s.against for s in summaries if s.against), None)
     if against:
         at = [f for f, _ in headers].index("success_ci") + 1

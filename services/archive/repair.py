@@ -21,8 +21,16 @@ import sys
 import time
 from pathlib import Path
 
-from common.storage.archive_file import Salvage, count_records, read_all, salvage, try_lock
+from common.storage.archive_file import (
+    Salvage,
+    count_records,
+    not_an_archive,
+    read_all,
+    salvage,
+    try_lock,
+)
 from common.storage.runfiles import free_path, fsync_dir, replace_durably
+from services.args import error_line
 
 PROG = "nsres archive-repair"
 
@@ -111,8 +119,7 @@ def repair(path: Path, dry_run: bool) -> int:
             raise RepairError(f"{path} is open in a running archive service; stop it first")
         blob = read_all(fd)
         if blob and not count_records(blob):
-            raise RepairError(f"{path}: not one archive record in its {len(blob)} bytes, so it"
-                              " is not an nsres archive file; nothing was changed")  # fmt: skip
+            raise RepairError(f"{not_an_archive(path, len(blob))}; nothing was changed")
         result = salvage(blob)
         report(path, len(blob), result)
         if not result.dropped:
@@ -146,6 +153,5 @@ def run(args: argparse.Namespace) -> int:
         print(f"{PROG}: {err}", file=sys.stderr)
         return 2
     except OSError as err:
-        where = f"{err.filename}: " if err.filename else ""
-        print(f"{PROG}: {where}{err.strerror or err}", file=sys.stderr)
+        print(f"{PROG}: {error_line(err)}", file=sys.stderr)
         return 1

@@ -117,6 +117,31 @@ def test_a_folder_without_metrics_rows_is_refused(tmp_path) -> None:
         groups_of(tmp_path)
 
 
+def test_runs_left_out_are_named(tmp_path, caplog, monkeypatch) -> None:
+    """A run without rows beside one with rows, and a folder of runs that may not be looked
+    into, were left out without a word; the error named no run."""
+    good = fake_run(tmp_path, "Alien", "es", "lid", 0, [1.0])
+    empty = fake_run(tmp_path, "Alien", "es", "lid", 1, [])
+    (group,) = analysis.load_groups([good, empty])
+    assert len(group.runs) == 1
+    assert f"run folder {empty} has no metrics row yet: left out" in caplog.text
+    with pytest.raises(ValueError) as raised:
+        analysis.load_groups([empty])
+    assert str(raised.value) == f"none of these runs has a metrics row yet: {empty}"
+    shut = tmp_path / "Alien-es-lid-k10-s2"
+    shut.mkdir()  # as root, chmod 000 cannot shut it: a stat that fails stands in
+    exists = Path.exists
+
+    def denied(path: Path) -> bool:
+        if path.parent == shut:
+            raise PermissionError(13, "Permission denied", str(path))
+        return exists(path)
+
+    monkeypatch.setattr(Path, "exists", denied)
+    assert len(groups_of(tmp_path)[0].runs) == 1
+    assert f"{shut}: cannot look into it (Permission denied): left out" in caplog.text
+
+
 def test_a_run_folder_named_twice_is_one_run_of_its_group(tmp_path, caplog) -> None:
     first = fake_run(tmp_path, "Alien", "es", "lid", 0, [1.0, 2.0])
     fake_run(tmp_path, "Alien", "es", "lid", 1, [3.0, 4.0])
@@ -127,6 +152,33 @@ def test_a_run_folder_named_twice_is_one_run_of_its_group(tmp_path, caplog) -> N
     assert analysis.summarise(group, "eval_return", 3.0).mean_score == 2.5  # not 2.2
     assert f"run folder {first} is named twice: counted once" in caplog.text
     assert f"run folder {first} is named twice (as {again} too)" in caplog.text
+
+
+def test_a_copy_of_a_run_is_named_and_counted_once(tmp_path, capsys) -> None:
+    """r-s1 and its copy r-s1.bak (the same run id and seed) are one run, not two repeats."""
+    import shutil
+
+    from services import cli
+
+    fake_run(tmp_path, "Alien", "es", "lid", 0, [1.0, 2.0])
+    first = fake_run(tmp_path, "Alien", "es", "lid", 1, [3.0, 4.0])
+    copy = first.with_name(first.name + ".bak")
+    shutil.copytree(first, copy)
+    (group,) = groups_of(tmp_path)
+    assert [r.path for r in group.runs] == [tmp_path / "Alien-es-lid-k10-s0", first]
+    assert analysis.summarise(group, "eval_return", 3.0).mean_score == 2.5  # not 2.83
+    assert group.copies == ((first, copy),)
+    assert group.copied() == (
+        f"Alien ES: {copy} is a copy of {first} (the same run id and seed): each run counted"
+        " once, the copy left out"
+    )
+    assert cli.main(["report", str(tmp_path), "--format", "csv"]) == 0
+    out, err = capsys.readouterr()
+    assert f"nsres report: warning: {group.copied()}\n" in err
+    assert out.splitlines()[1].split(",")[1] == "2"  # runs
+    shutil.rmtree(first)  # the copy alone is the run, with no warning
+    (group,) = groups_of(tmp_path)
+    assert [r.path for r in group.runs][1] == copy and group.copied() is None
 
 
 def test_rows_that_do_not_start_at_generation_0_are_refused(tmp_path) -> None:
@@ -195,6 +247,46 @@ def test_the_threshold_is_the_envs_own_solved_return_where_it_has_one(tmp_path) 
     assert analysis.threshold_for(groups_of(tmp_path / "atari"))[0] == 9.0
     mixed = [*maze, *groups_of(tmp_path / "cartpole")]  # two envs: no one env's threshold
     assert analysis.env_threshold(mixed) is None
+
+
+def test_each_env_has_its_own_default_threshold_whatever_else_is_reported(tmp_path, capsys) -> None:
+    """Atari runs beside a maze run pooled their maxima into one median that judged the maze
+    too, and adding a game moved another game's success count."""
+    from services import cli
+
+    maze_run(tmp_path / "maze", 0, [1.0, 7.3])
+    maze_run(tmp_path / "maze", 1, [2.0, 3.0])
+    fake_run(tmp_path / "atari", "Frostbite", "es", "lid", 0, [9.0, 200.0])
+    fake_run(tmp_path / "atari", "Frostbite", "es", "lid", 1, [9.0, 240.0])
+    both = groups_of(tmp_path / "atari") + groups_of(tmp_path / "maze")
+    assert analysis.env_thresholds(both) == {
+        "Frostbite": (220.0, "median of the runs' maxima"),
+        "nsres/HardMaze-v0": (7.25, "nsres/HardMaze-v0's reward_threshold"),
+    }
+    assert cli.main(["report", str(tmp_path / "atari"), str(tmp_path / "maze")]) == 0
+    out, err = capsys.readouterr()
+    table = [line.split(" | ") for line in out.splitlines() if line.startswith("| ")]
+    head = table[0]
+    assert "runs reaching threshold" in head and err == ""
+    rows = {r[0].removeprefix("| "): dict(zip(head, r, strict=True)) for r in table[2:]}
+    assert rows["Frostbite ES"]["threshold"] == "220"
+    assert rows["nsres/HardMaze-v0 ES"]["threshold"] == "7.25"
+    assert rows["nsres/HardMaze-v0 ES"]["runs reaching threshold"] == "1"  # not 0 at 220
+    assert "Thresholds, each env's own: Frostbite 220 (median of the runs' maxima)," in out
+    assert cli.main(["report", str(tmp_path / "maze"), "--format", "csv"]) == 0
+    alone = capsys.readouterr().out.splitlines()[1]
+    assert cli.main(["report", str(tmp_path / "maze"), str(tmp_path / "atari"), "--format",
+                     "csv"]) == 0  # fmt: skip
+    assert alone in capsys.readouterr().out.splitlines()  # the maze row is unmoved
+    assert (
+        cli.main(["report", str(tmp_path / "atari"), str(tmp_path / "maze"), "--threshold=5"]) == 0
+    )
+    out, err = capsys.readouterr()
+    assert "runs reaching 5 |" in out and "Threshold 5 (given)." in out
+    assert err == (
+        "nsres report: warning: --threshold applies one score to runs of different games"
+        " (Frostbite, nsres/HardMaze-v0); without it, each game has its own\n"
+    )
 
 
 def test_a_group_of_runs_made_by_different_nsres_versions_is_named(tmp_path, capsys) -> None:

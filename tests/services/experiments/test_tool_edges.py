@@ -9,6 +9,7 @@ once."""
 from __future__ import annotations
 
 import csv
+import re
 import shutil
 import subprocess
 import sys
@@ -53,6 +54,38 @@ def test_a_missing_run_folder_is_exit_code_2_for_every_tool(
     assert code == EXIT_BAD_INPUT
     err = capsys.readouterr().err
     assert err.startswith(f"nsres {command}: ") and err.count("\n") == 1
+
+
+@pytest.mark.parametrize("command", ["plot", "report", "replay", "eval"])
+def test_a_name_too_long_for_the_system_is_one_line_naming_it(
+    command: str, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """`nsres report aaa…a` (300 characters) was an OSError traceback from Path.exists()."""
+    name = "a" * 300
+    code = tool(command, tmp_path, name)
+    err = capsys.readouterr().err
+    assert code == EXIT_BAD_INPUT and err.count("\n") == 1, err
+    assert err == f"nsres {command}: {name}/config.toml: File name too long\n"
+
+
+def test_an_archive_plot_may_not_read_is_one_line_naming_it(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """chmod 000 archive.bin (as root, simulated): a PermissionError traceback."""
+    from common.storage.archive_file import encode_record
+
+    run = maze_folder(tmp_path, 0, encode_record(0, np.array([1.0, 2.0], np.float32)))
+    archive = run / "archive" / "archive.bin"
+    read_bytes = Path.read_bytes
+
+    def denied(path: Path) -> bytes:
+        if path == archive:
+            raise PermissionError(13, "Permission denied", str(path))
+        return read_bytes(path)
+
+    monkeypatch.setattr(Path, "read_bytes", denied)
+    code, err = refused(["plot", str(run), "--out", str(tmp_path / "p")], capsys)
+    assert code == EXIT_BAD_INPUT and err == f"nsres plot: {archive}: Permission denied\n"
 
 
 @pytest.mark.parametrize("command", ["replay", "eval"])
@@ -193,6 +226,25 @@ def test_a_threshold_that_is_not_a_finite_number_is_refused(
     assert tool("report", runs, str(runs), f"{flag}={value}") == EXIT_BAD_INPUT
     err = capsys.readouterr().err
     assert f"argument {flag}: must be a" in err and f"number, got '{value}'" in err
+
+
+@pytest.mark.parametrize(
+    ("value", "shown"),
+    [("12345", "12345"), ("209.99", "209.99"), ("-1e3", "-1000"), ("-5", "-5"), ("-.5", "-0.5"),
+     ("-2.5E-1", "-0.25"), ("0.1234567", "0.1234567")],
+)  # fmt: skip
+def test_a_threshold_is_shown_as_given_and_may_be_negative(
+    value: str, shown: str, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """--threshold 209.99 read 210 and 12345 1.234e+04 (4 digits), and -1e3 was taken for
+    an option (maze returns can be negative)."""
+    runs = three_runs(tmp_path)
+    assert tool("report", runs, str(runs), "--threshold", value) == 0, capsys.readouterr().err
+    out = capsys.readouterr().out
+    assert f"| runs reaching {shown} |" in out and f"Threshold {shown} (given)." in out
+    assert tool("report", runs, str(runs), "--format", "csv", "--threshold", value) == 0
+    (row,) = csv.DictReader(capsys.readouterr().out.splitlines())
+    assert float(row["threshold"]) == float(value)
 
 
 @pytest.mark.parametrize("value", ["0", "-5", "9", "1201", "100000", "1e3", "high"])
@@ -424,6 +476,49 @@ def test_plot_of_a_maze_run_with_a_damaged_archive_is_one_line(played, capsys, t
     assert archive.read_bytes() == bytes(blob)
 
 
+def maze_folder(root: Path, seed: int, archive: bytes | None) -> Path:
+    """A hand-made maze run (``maze-es``, 3 rows) with this archive.bin (None: none)."""
+    files = RunFiles(root / f"mz-s{seed}")
+    files.create(load_config("maze-es", {"run.run_id": f"mz-s{seed}", "run.seed": seed}))
+    with open(files.metrics_path, "w", newline="") as f:
+        writer = csv.writer(f)
+        writer.writerow(["generation", "eval_return", "knn_mean", "lid_mean"])
+        writer.writerows([g, -2.0 + g, 1.0, 1.0] for g in range(3))
+    if archive is not None:
+        (files.archive_dir / "archive.bin").write_bytes(archive)
+    return files.root
+
+
+def test_plot_of_a_maze_archive_of_other_bytes_is_one_line_not_an_empty_panel(
+    capsys, tmp_path
+) -> None:
+    garbage = np.random.default_rng(1).bytes(500)
+    run = maze_folder(tmp_path / "runs", 0, garbage)
+    code, err = refused(["plot", str(run), "--out", str(tmp_path / "p")], capsys)
+    archive = run / "archive" / "archive.bin"
+    assert code == 2 and err == (
+        f"nsres plot: {archive}: not one archive record in its 500 bytes, so it is not an"
+        " nsres archive file; the file is left unchanged\n"
+    )
+    assert archive.read_bytes() == garbage and not (tmp_path / "p").exists()
+
+
+def test_a_maze_panel_counts_the_runs_it_draws(tmp_path) -> None:
+    """A panel said "ES (2 runs)" over one run's archive: it counted a run it did not draw."""
+    from common.analysis.runs import load_groups
+    from common.storage.archive_file import encode_record
+    from services.experiments.plot import maze_arms
+
+    record = encode_record(0, np.array([1.0, 2.0], np.float32))
+    maze_folder(tmp_path, 0, record)
+    maze_folder(tmp_path, 1, None)  # a results copy: no archive
+    arms = maze_arms(load_groups([tmp_path]))
+    assert list(arms) == ["ES (1 run; 1 without an archive)"]
+    np.testing.assert_array_equal(arms["ES (1 run; 1 without an archive)"], [[[1.0, 2.0]]])
+    maze_folder(tmp_path, 1, record)
+    assert list(maze_arms(load_groups([tmp_path]))) == ["ES (2 runs)"]
+
+
 class Drawn(Blind):
     """Draws a 4 × 6 frame whose red channel counts its steps, as the API page says."""
 
@@ -444,11 +539,18 @@ class Drawn(Blind):
         return np.full((4, 6, 3), self.steps, np.uint8)
 
 
-def test_a_registered_env_that_draws_itself_is_recorded(capsys, tmp_path) -> None:
-    nsres.register_env("tests/Drawn-v0", Drawn, disable_env_checker=True)
+def drawn_run(root: Path) -> Path:
+    """A one-generation run ``d`` of tests/Drawn-v0 (registered once) under root."""
+    if "tests/Drawn-v0" not in gym.registry:
+        nsres.register_env("tests/Drawn-v0", Drawn, disable_env_checker=True)
     tiny = {"env.id": "tests/Drawn-v0", "policy.hidden": [], "strategy.population": 4}
     tiny |= {"strategy.noise_table_size": 10_000, "run.generations": 1, "run.run_id": "d"}
-    nsres.run_local(nsres.load_config(None, tiny), out_dir=tmp_path)
+    nsres.run_local(nsres.load_config(None, tiny), out_dir=root)
+    return root / "d"
+
+
+def test_a_registered_env_that_draws_itself_is_recorded(capsys, tmp_path) -> None:
+    drawn_run(tmp_path)
     frames: list[np.ndarray] = []
     episode = nsres.Player(tmp_path / "d").play(0, lambda rgb, _: frames.append(rgb.copy()))
     assert episode.length == 1 and [f[0, 0, 0] for f in frames] == [0, 1]
@@ -457,6 +559,44 @@ def test_a_registered_env_that_draws_itself_is_recorded(capsys, tmp_path) -> Non
     assert "(2 frames, 4 fps)" in capsys.readouterr().out
     with Image.open(gif) as image:
         assert image.n_frames == 2 and image.size == (12, 8 + 24)
+
+
+@pytest.mark.parametrize("suffix", [".gif", ".mp4"])
+def test_ctrl_c_during_a_replay_leaves_no_cut_video_and_the_old_file_whole(
+    suffix: str, capsys, tmp_path, monkeypatch
+) -> None:
+    """Ctrl-C after the first frame left a cut video that looked complete, written over
+    the --out file that was there."""
+    from services.experiments import replay
+
+    run = str(drawn_run(tmp_path))
+    out = tmp_path / "out"
+    out.mkdir()
+    video = out / f"v{suffix}"
+    video.write_bytes(b"an older video")
+    annotate, frames = replay.annotate, []
+
+    def interrupted(rgb: np.ndarray, scale: int, text: str) -> np.ndarray:
+        if frames:
+            raise KeyboardInterrupt  # after the first frame of two
+        frames.append(rgb)
+        return annotate(rgb, scale, text)
+
+    monkeypatch.setattr(replay, "annotate", interrupted)
+    assert cli.main(["replay", run, "--out", str(video)]) == 130
+    assert video.read_bytes() == b"an older video" and list(out.iterdir()) == [video]
+    new = out / f"new{suffix}"
+    frames.clear()
+    assert cli.main(["replay", run, "--out", str(new)]) == 130
+    assert list(out.iterdir()) == [video]
+    monkeypatch.setattr(replay, "annotate", annotate)
+    capsys.readouterr()
+    assert cli.main(["replay", run, "--out", str(video)]) == 0
+    assert f"wrote {video} (2 frames" in capsys.readouterr().out
+    assert video.stat().st_size > 100 and list(out.iterdir()) == [video]
+    assert cli.main(["replay", run]) == 0  # the default name, which carries the return
+    (made,) = (tmp_path / "d" / "replays").iterdir()
+    assert re.fullmatch(r"best-p\d-seed0-return-?[\d.]+\.mp4", made.name), made.name
 
 
 class BreaksWhenDrawn(Drawn):
