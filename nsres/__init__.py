@@ -383,11 +383,13 @@ class FinalBC:
         self.obs = obs
 
     def result(self) -> np.ndarray:
-        """The summary of the final observation, as a float32 vector."""
+        """The summary of the final observation, as a new float32 vector (never the
+        observation's own buffer, which an env may reuse in the next episode)."""
         if self.obs is None:
             raise ValueError("FinalBC.result() before reset()")
         with np.errstate(over="ignore"):  # beyond float32: inf, which the BC check names
-            return np.asarray(self.summary(self.env, self.obs), dtype=np.float32).reshape(-1)
+            summary = self.summary(self.env, self.obs)
+            return np.array(summary, dtype=np.float32, copy=True).reshape(-1)
 
 
 def _frame(rows: list[dict[str, float]]) -> Any:

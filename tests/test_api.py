@@ -357,3 +357,80 @@ def test_read_run_names_a_metrics_csv_nsres_did_not_write(
         nsres.read_run(tmp_path / "r")
     with pytest.raises(TypeError, match="read_run takes a run folder's path, got 5"):
         nsres.read_run(5)
+
+
+class ReusedBuffer:
+    """A recorder whose result() is its own buffer, overwritten by the next episode."""
+
+    def __init__(self) -> None:
+        self.buffer = np.zeros(1, np.float32)
+
+    def reset(self, env: Any, obs: np.ndarray) -> None:
+        self.buffer[:] = obs
+
+    def step(self, env: Any, obs: np.ndarray) -> None:
+        self.buffer[:] = obs
+
+    def result(self) -> np.ndarray:
+        return self.buffer
+
+
+class CopiedBuffer(ReusedBuffer):
+    def result(self) -> np.ndarray:
+        return self.buffer.copy()
+
+
+class ReusedObsLine(Line):
+    """Line, its observations written into one buffer (gymnasium warns; some envs do it)."""
+
+    def __init__(self) -> None:
+        self.buffer = np.zeros(1, np.float32)
+
+    def reset(self, *, seed=None, options=None):
+        return self._into_buffer(super().reset(seed=seed))
+
+    def step(self, action):
+        return self._into_buffer(super().step(action))
+
+    def _into_buffer(self, out: tuple) -> tuple:
+        self.buffer[:] = out[0]
+        return (self.buffer, *out[1:])
+
+
+nsres.register_env("tests/ReusedObsLine-v0", ReusedObsLine, disable_env_checker=True)
+NOVEL = {"strategy.algorithm": "ns-es", "run.generations": 3}
+
+
+def assert_same_run(a: nsres.Result, b: nsres.Result) -> None:
+    """The same metrics (the wall time aside) and the same final state."""
+    assert len(a.metrics) == len(b.metrics)
+    for name in set(a.metrics[0]) - {"wall_s"}:
+        assert a.column(name).tolist() == b.column(name).tolist(), name
+    assert a.state == b.state
+
+
+def test_a_bc_recorder_may_return_its_own_buffer() -> None:
+    """Each BC is archived as it was when result() returned (the archive kept the buffer:
+    every archived BC became the last episode's, and every novelty 0)."""
+    nsres.register_bc("reused", ReusedBuffer)
+    nsres.register_bc("copied", CopiedBuffer)
+    reused, copied = (
+        nsres.run_local(nsres.load_config(None, LINE | NOVEL | {"novelty.bc_custom": name}))
+        for name in ("reused", "copied")
+    )
+    assert copied.column("knn_mean").min() > 0
+    assert_same_run(reused, copied)
+
+
+def test_final_bc_of_an_env_that_reuses_its_observation_buffer() -> None:
+    nsres.register_bc("final-obs", lambda: nsres.FinalBC(lambda env, obs: obs))
+    reused, fresh = (
+        nsres.run_local(
+            nsres.load_config(
+                None, LINE | NOVEL | {"env.id": env_id, "novelty.bc_custom": "final-obs"}
+            )
+        )
+        for env_id in ("tests/ReusedObsLine-v0", "tests/Line-v0")
+    )
+    assert fresh.column("knn_mean").min() > 0
+    assert_same_run(reused, fresh)

@@ -45,7 +45,8 @@ class BCRecorder(Protocol):
         """Record the state after one agent step."""
 
     def result(self) -> np.ndarray:
-        """The episode's BC, a fresh array."""
+        """The episode's BC (a registered recorder's is copied as it returns, so it may
+        reuse its own buffer or the env's observation)."""
 
 
 class RamSequence:
@@ -207,10 +208,12 @@ class _CheckedBC:
         self.recorder.step(env, obs)
 
     def result(self) -> np.ndarray:
-        """The recorder's result, once it is known to be a BC."""
+        """A copy of the recorder's result, once it is known to be a BC: a recorder may
+        reuse its buffer (or the env's observation) in the next episode, and the archive
+        keeps every BC."""
         where = f"novelty.bc_custom {self.name!r}: result()"
         try:
-            bc = np.asarray(self.recorder.result())
+            bc = np.array(self.recorder.result(), copy=True)
         except (TypeError, ValueError) as err:
             raise ValueError(f"{where} is not an array of numbers ({err})") from None
         if bc.dtype.name not in BC_DTYPES:
