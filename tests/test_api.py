@@ -264,11 +264,19 @@ class Line(gym.Env):
         obs = np.array([self.x, 0.0] if self.spoil == "wide obs" else [self.x], np.float32)
         obs = obs * np.nan if self.spoil == "nan obs" else obs
         reward = {"nan reward": math.nan, "none reward": None}.get(self.spoil, self.x)
-        done = (obs, reward, False, False)
-        return done if self.spoil == "old step" else (*done, {})
+        if self.spoil == "own unpacking":  # a bug of the env's own: its error, as it is
+            obs, reward, *_ = self._unpack_five((obs, reward, False, False))
+        if self.spoil == "old step":  # gym < 0.26: (observation, reward, done, info)
+            return obs, reward, False, {}
+        return obs, reward, False, False, {}
+
+    def _unpack_five(self, values: tuple) -> tuple:
+        obs, reward, terminated, truncated, info = values
+        return obs, reward, terminated, truncated, info
 
 
 nsres.register_env("tests/Line-v0", Line, disable_env_checker=True)
+nsres.register_env("tests/WrappedLine-v0", Line, max_episode_steps=5)  # gymnasium's checks on
 LINE = {"env.id": "tests/Line-v0", "env.timestep_limit": 5, "policy.hidden": [],
         "strategy.population": 4, "strategy.noise_table_size": 10_000,
         "run.generations": 1}  # fmt: skip
@@ -289,6 +297,23 @@ def test_an_env_that_breaks_gymnasiums_api_is_named(spoil: str, message: str, mo
     monkeypatch.setattr(Line, "spoil", spoil)
     with pytest.raises(ValueError, match=f"env 'tests/Line-v0': {message}"):
         nsres.run_local(nsres.load_config(None, LINE))
+
+
+def test_a_4_tuple_step_under_gymnasiums_wrappers_is_named(monkeypatch) -> None:
+    """gymnasium's wrappers (its env checker, TimeLimit) unpack step() first: their
+    'expected 5, got 4' is said as nsres says it, naming the env; the env's own is its own."""
+    config = nsres.load_config(None, LINE | {"env.id": "tests/WrappedLine-v0"})
+    monkeypatch.setattr(Line, "spoil", "old step")
+    message = (
+        r"env 'tests/WrappedLine-v0': step\(\) must return \(observation, reward, terminated,"
+        r" truncated, info\), the 5 values gymnasium >= 0.26 expects; gymnasium could not"
+        r" unpack it \(not enough values to unpack \(expected 5, got 4\)\)"
+    )
+    with pytest.raises(ValueError, match=message):
+        nsres.run_local(config)
+    monkeypatch.setattr(Line, "spoil", "own unpacking")
+    with pytest.raises(ValueError, match=r"^not enough values to unpack \(expected 5, got 4\)$"):
+        nsres.run_local(config)
 
 
 def test_a_bc_recorder_reads_your_env_as_env_unwrapped() -> None:

@@ -12,7 +12,9 @@ ALE (which then reloads the ROM).
 from __future__ import annotations
 
 import math
+import os
 import re
+import traceback
 from typing import TYPE_CHECKING, Any, Protocol
 
 import cv2
@@ -325,14 +327,23 @@ class GymEnv:
         """One env step; terminated or truncated ends the episode."""
         if not self.discrete:
             action = self.low + (np.asarray(action) + 1.0) * 0.5 * (self.high - self.low)
-        step = self.env.step(action)
+        try:
+            step = self.env.step(action)
+        except ValueError as err:  # a 4-tuple (gym < 0.26) that a wrapper could not unpack
+            if _unpacked_by_gymnasium(err):
+                raise ValueError(self._old_step(f"gymnasium could not unpack it ({err})")) from None
+            raise
         if not (isinstance(step, tuple) and len(step) == 5):
-            raise ValueError(
-                f"env {self.env_id!r}: step() must return (observation, reward, terminated,"
-                f" truncated, info), as gymnasium's API says; it returned {step!r:.80}"
-            )
+            raise ValueError(self._old_step(f"it returned {step!r:.80}"))
         obs, reward, terminated, truncated, _ = step
         return self._observe(obs), self._reward(reward), bool(terminated or truncated)
+
+    def _old_step(self, what: str) -> str:
+        """What is wrong with a step() that does not return gymnasium's 5 values."""
+        return (
+            f"env {self.env_id!r}: step() must return (observation, reward, terminated,"
+            f" truncated, info), the 5 values gymnasium >= 0.26 expects; {what}"
+        )
 
     def _reward(self, reward: Any) -> float:
         """The step's reward as a float; ValueError naming the env if it is not a finite
@@ -348,6 +359,17 @@ class GymEnv:
         if not math.isfinite(value):
             raise ValueError(f"env {self.env_id!r}: a reward of {value}")
         return value
+
+
+def _unpacked_by_gymnasium(err: ValueError) -> bool:
+    """Whether err is a gymnasium wrapper failing to unpack an env's step() into its 5
+    values (the env returned another number of them)."""
+    frames = traceback.extract_tb(err.__traceback__)
+    return (
+        "values to unpack (expected 5" in str(err)
+        and bool(frames)
+        and f"{os.sep}gymnasium{os.sep}" in frames[-1].filename
+    )
 
 
 def observation_scaling(
