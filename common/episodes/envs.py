@@ -236,7 +236,7 @@ class GymEnv:
             self.num_actions = int(space.n)
         elif isinstance(space, gym.spaces.Box):
             self.num_actions = int(np.prod(space.shape))
-            self.low, self.high = space.low, space.high
+            self.low, self.high = _bounded_actions(env_id, space)
         else:
             raise ValueError(f"env {env_id!r}: unsupported action space {space}")
         self.observation_shape = tuple(self.env.observation_space.shape or ())
@@ -359,6 +359,19 @@ class GymEnv:
         if not math.isfinite(value):
             raise ValueError(f"env {self.env_id!r}: a reward of {value}")
         return value
+
+
+def _bounded_actions(env_id: str, space: Any) -> tuple[np.ndarray, np.ndarray]:
+    """A Box action space's (low, high); ValueError naming the env if a bound is not
+    finite: the policy's [-1, 1] is mapped onto [low, high], which would be NaN."""
+    low, high = np.asarray(space.low), np.asarray(space.high)
+    if not (np.isfinite(low).all() and np.isfinite(high).all()):
+        raise ValueError(
+            f"env {env_id!r}: its action space {space} is unbounded; nsres maps the policy's"
+            " actions in [-1, 1] onto [low, high], so give the Box finite bounds (the range"
+            " of actions the env should get)"
+        )
+    return low, high
 
 
 def _unpacked_by_gymnasium(err: ValueError) -> bool:

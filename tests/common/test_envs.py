@@ -185,3 +185,43 @@ def test_observations_with_finite_bounds_are_scaled_onto_the_unit_interval() -> 
     # Already in [-1, 1] (the maze): nothing is done at all.
     assert GymEnv("nsres/HardMaze-v0").centre is None
     assert GymEnv("MountainCar-v0", scale=False).centre is None
+
+
+class Recorded(gym.Env):
+    """A one-step env that keeps the actions it is given; its action space is the test's."""
+
+    observation_space = gym.spaces.Box(-1.0, 1.0, (1,), np.float32)
+    action_space = gym.spaces.Discrete(3, start=-1)
+
+    def __init__(self) -> None:
+        self.actions: list = []
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        return np.zeros(1, np.float32), {}
+
+    def step(self, action):
+        assert self.action_space.contains(action), f"{action!r} is not in {self.action_space}"
+        self.actions.append(action)
+        return np.zeros(1, np.float32), 0.0, True, False, {}
+
+
+class Unbounded(Recorded):
+    action_space = gym.spaces.Box(-np.inf, np.inf, (2,), np.float32)
+
+
+class HalfBounded(Recorded):
+    action_space = gym.spaces.Box(np.array([-1.0, 0.0]), np.array([1.0, np.inf]), dtype=np.float32)
+
+
+gym.register("tests/Recorded-v0", Recorded)
+gym.register("tests/Unbounded-v0", Unbounded)
+gym.register("tests/HalfBounded-v0", HalfBounded)
+
+
+@pytest.mark.parametrize("env_id", ["tests/Unbounded-v0", "tests/HalfBounded-v0"])
+def test_an_unbounded_box_action_space_is_refused_naming_the_env(env_id: str) -> None:
+    """The policy's [-1, 1] is mapped onto [low, high]: an infinite bound made NaN actions."""
+    message = f"env '{env_id}': its action space Box.* is unbounded;.* give the Box finite bounds"
+    with pytest.raises(ValueError, match=message):
+        GymEnv(env_id)
