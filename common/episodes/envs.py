@@ -229,11 +229,13 @@ class GymEnv:
             self.env = rendering
         space = self.env.action_space
         self.discrete = isinstance(space, gym.spaces.Discrete)
+        self.first_action = 0
+        """A discrete action space's first action (its ``start``): the policy's action 0."""
         self.low: np.ndarray = np.zeros(0, np.float32)
         self.high: np.ndarray = np.zeros(0, np.float32)
         """A Box action space's bounds (empty for a discrete one)."""
         if isinstance(space, gym.spaces.Discrete):
-            self.num_actions = int(space.n)
+            self.num_actions, self.first_action = int(space.n), int(space.start)
         elif isinstance(space, gym.spaces.Box):
             self.num_actions = int(np.prod(space.shape))
             self.low, self.high = _bounded_actions(env_id, space)
@@ -324,8 +326,12 @@ class GymEnv:
         return self._observe(reset[0])
 
     def step(self, action: np.ndarray | int) -> tuple[np.ndarray, float, bool]:
-        """One env step; terminated or truncated ends the episode."""
-        if not self.discrete:
+        """One env step; terminated or truncated ends the episode. The policy's action
+        i of a discrete space is the space's ``start + i``; a Box action in [-1, 1] is
+        mapped linearly onto [low, high]."""
+        if self.discrete:
+            action = self.first_action + int(action)
+        else:
             action = self.low + (np.asarray(action) + 1.0) * 0.5 * (self.high - self.low)
         try:
             step = self.env.step(action)

@@ -219,6 +219,17 @@ gym.register("tests/Unbounded-v0", Unbounded)
 gym.register("tests/HalfBounded-v0", HalfBounded)
 
 
+def test_a_discrete_space_that_starts_elsewhere_gets_its_own_actions() -> None:
+    """Discrete(3, start=-1): the policy's actions 0, 1, 2 are the env's -1, 0, 1 (it got
+    0, 1, 2, and 2 is none of its actions)."""
+    env = GymEnv("tests/Recorded-v0")
+    assert env.discrete and env.num_actions == 3
+    for action in (0, 1, 2):
+        env.reset(0)
+        env.step(action)
+    assert env.unwrapped.actions == [-1, 0, 1]
+
+
 @pytest.mark.parametrize("env_id", ["tests/Unbounded-v0", "tests/HalfBounded-v0"])
 def test_an_unbounded_box_action_space_is_refused_naming_the_env(env_id: str) -> None:
     """The policy's [-1, 1] is mapped onto [low, high]: an infinite bound made NaN actions."""
