@@ -7,6 +7,7 @@ be handed to a callback for a video.
 from __future__ import annotations
 
 import logging
+import os
 from collections.abc import Callable
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -118,6 +119,9 @@ class StatePlayer:
         """The given parent, else the one with the best evaluation return (ties: extra's)."""
         count = len(self.state.parents)
         if parent is not None:
+            if isinstance(parent, bool) or not isinstance(parent, (int, np.integer)):
+                raise TypeError(f"parent is a parent's index (an int) or None, got {parent!r}")
+            parent = int(parent)
             if not 0 <= parent < count:
                 raise ValueError(f"parent {parent} out of range: {count} parents (0-{count - 1})")
             return parent
@@ -168,19 +172,35 @@ class StatePlayer:
                 drawing.close()
 
 
+def _checkpoint_path(files: RunFiles, checkpoint: str | Path) -> Path:
+    """The file a checkpoint argument names: the run's best.pt or latest.pt, or a file;
+    ValueError listing what it may be if it is none of them (a typo, ``"bestt"``)."""
+    named = {"best": files.best, "latest": files.latest}
+    if isinstance(checkpoint, str) and checkpoint in named:
+        return named[checkpoint]
+    if isinstance(checkpoint, (str, os.PathLike)) and Path(checkpoint).is_file():
+        return Path(checkpoint)
+    raise ValueError(
+        f"{files.root}: checkpoint {checkpoint!r} is not one: a checkpoint is 'best', 'latest'"
+        " or a .pt file path"
+    )
+
+
 class CheckpointPlayer(StatePlayer):
     """Plays the unperturbed θ of one parent of a run's checkpoint, as evaluation episodes do."""
 
     def __init__(
-        self, run: str | Path, checkpoint: str = "best", parent: int | None = None
+        self, run: str | Path, checkpoint: str | Path = "best", parent: int | None = None
     ) -> None:
         from common.storage.checkpoint import load_checkpoint
 
+        if not isinstance(run, (str, os.PathLike)):
+            raise TypeError(f"a checkpoint player takes a run folder's path, got {run!r}")
         if not (Path(run) / "config.toml").is_file():
             raise ValueError(f"{run}: not a run folder (no config.toml in it)")
         files = RunFiles(run)
         self.config = files.load_config()
-        path = {"best": files.best, "latest": files.latest}.get(checkpoint, Path(checkpoint))
+        path = _checkpoint_path(files, checkpoint)
         if checkpoint in ("best", "latest") and not files.checkpoints.is_dir():
             raise ValueError(
                 f"{run} has no checkpoints/ folder (a copy of a run's config.toml and metrics,"

@@ -76,6 +76,9 @@ __all__ = [
 
 Progress = bool | Callable[[dict[str, float]], None] | None
 OnGeneration = Callable[[State, dict[str, float]], None] | None
+PathOrPaths = (
+    str | os.PathLike[str] | list[str | os.PathLike[str]] | tuple[str | os.PathLike[str], ...]
+)
 
 
 def load_config(
@@ -210,6 +213,8 @@ def _checked(config: Any, progress: Any, out_dir: Any, resume: bool, on_generati
     _check_call(on_generation, "on_generation(state, row)", 2)
     if out_dir is not None and not isinstance(out_dir, (str, os.PathLike)):
         raise ConfigError(f"run_local: out_dir is a folder path, got {out_dir!r}")
+    if not isinstance(resume, bool):
+        raise ConfigError(f"run_local: resume is True or False, got {resume!r}")
     if resume and out_dir is None:
         raise ConfigError("run_local(resume=True) needs out_dir: the folder the run is in")
     return Config.from_dict(config.to_dict())
@@ -307,12 +312,25 @@ class RunData:
         return _frame(self.rows)
 
 
-def read_runs(*paths: str | Path) -> list[RunData]:
+def read_runs(*paths: PathOrPaths) -> list[RunData]:
     """Every run under paths, each a run folder or a folder of run folders (as ``nsres
-    report`` takes them); FileNotFoundError naming a path that holds none."""
+    report`` takes them), or a list of them (``glob.glob``'s); FileNotFoundError naming a
+    path that holds none, TypeError naming one that is not a path."""
     from common.analysis.runs import find_runs
 
-    return [_run_data(run) for run in find_runs(paths)]
+    return [_run_data(run) for run in find_runs(_flat_paths(paths))]
+
+
+def _flat_paths(paths: tuple[Any, ...]) -> list[Path]:
+    """read_runs' arguments as one list of paths, a list or tuple given among them flattened."""
+    flat: list[Path] = []
+    for given in paths:
+        for path in given if isinstance(given, (list, tuple)) else [given]:
+            if not isinstance(path, (str, os.PathLike)):
+                raise TypeError(f"read_runs takes run folders' paths (or lists of them), got"
+                                f" {path!r:.80}")  # fmt: skip
+            flat.append(Path(path))
+    return flat
 
 
 def read_run(path: str | Path) -> RunData:

@@ -51,6 +51,13 @@ def test_read_runs_reads_a_folder_of_runs_and_names_an_empty_one(tmp_path: Path)
     runs = nsres.read_runs(tmp_path / "runs")
     assert [r.config.run.seed for r in runs] == [0, 1]
     assert runs[1].rows == nsres.read_run(tmp_path / "runs" / "s1").rows
+    globbed = sorted(str(p) for p in (tmp_path / "runs").glob("s*"))  # glob.glob's list
+    assert [r.path for r in nsres.read_runs(globbed)] == [r.path for r in runs]
+    reversed_ = nsres.read_runs((globbed[1],), globbed[0])  # tuples too, among paths
+    assert [r.path for r in reversed_] == [r.path for r in runs[::-1]]
+    for bad in (5, [globbed[0], 5]):
+        with pytest.raises(TypeError, match=r"read_runs takes run folders' paths .*, got 5"):
+            nsres.read_runs(bad)
     (tmp_path / "empty").mkdir()
     with pytest.raises(FileNotFoundError, match="empty: not a run folder nor a folder of run"):
         nsres.read_runs(tmp_path / "empty")
@@ -117,6 +124,18 @@ def test_a_results_player_plays_the_final_parents_as_the_latest_checkpoint_does(
         assert np.array_equal(mine.bc, saved.bc)
     with pytest.raises(ValueError, match=r"parent 3 out of range: 3 parents \(0-2\)"):
         result.player(3)
+    assert result.player(np.int64(1)).parent == 1
+    for parent in (1.5, True, "1"):
+        with pytest.raises(TypeError, match=f"parent is a parent's index .*, got {parent!r}"):
+            result.player(parent)
+    with pytest.raises(TypeError, match=r"parent is a parent's index .*, got '1'"):
+        nsres.Player(tmp_path / "p", parent="1")
+    for checkpoint in ("bestt", "p/checkpoints/none.pt", None):
+        message = f"checkpoint {checkpoint!r} is not one: a checkpoint is 'best', 'latest' or a"
+        with pytest.raises(ValueError, match=re.escape(message) + r" \.pt file path$"):
+            nsres.Player(tmp_path / "p", checkpoint)
+    latest = tmp_path / "p" / "checkpoints" / "latest.pt"
+    assert nsres.Player(tmp_path / "p", latest).checkpoint == latest
     other = nsres.load_config("maze-nsr-es-knn", {"policy.hidden": [4]})
     with pytest.raises(ValueError, match=r"the state's θ has .* parameters, the policy of env"):
         nsres.StatePlayer(other, result.state)
@@ -167,6 +186,10 @@ def test_on_generation_gets_each_generations_state_and_row_and_can_stop_the_run(
         (lambda: nsres.run_local(MAZE, progress=3), "progress is True, False or a callable"),
         (lambda: nsres.run_local(MAZE, out_dir=5), "out_dir is a folder path, got 5"),
         (lambda: nsres.run_local(MAZE, resume=True), r"resume=True\) needs out_dir"),
+        (
+            lambda: nsres.run_local(MAZE, out_dir="runs", resume="no"),
+            "resume is True or False, got 'no'",
+        ),
         (lambda: nsres.run_local(MAZE, on_generation=1), "on_generation is a callable, got 1"),
         (
             lambda: nsres.run_local(MAZE, on_generation=lambda row: None),
