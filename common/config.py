@@ -41,6 +41,7 @@ __all__ = [
     "PolicyKind",
     "RunConfig",
     "StrategyConfig",
+    "config_difference",
     "load_config",
     "preset_path",
 ]
@@ -305,6 +306,32 @@ class Config:
         for dotted, value in overrides.items():
             _set_dotted(data, dotted, value)
         return Config.from_dict(data)
+
+
+def config_difference(
+    a: Config,
+    b: Config,
+    ignore: tuple[str, ...] = ("preset",),
+    names: tuple[str, str] = ("on disk", "requested"),
+) -> str | None:
+    """The first field (besides those in ignore) where two configs differ, as text, or None:
+    ``key: <a's value> on disk, <b's value> requested`` (``names`` words the two sides)."""
+    fa, fb = _dotted(a.to_dict()), _dotted(b.to_dict())
+    for key in sorted(set(fa) | set(fb)):
+        if key not in ignore and fa.get(key) != fb.get(key):
+            return f"{key}: {fa.get(key)!r} {names[0]}, {fb.get(key)!r} {names[1]}"
+    return None
+
+
+def _dotted(data: dict[str, Any]) -> dict[str, Any]:
+    """A config's dict as {"section.field": value} (top-level fields keep their name)."""
+    out: dict[str, Any] = {}
+    for key, value in data.items():
+        if isinstance(value, dict):
+            out |= {f"{key}.{name}": v for name, v in value.items()}
+        else:
+            out[key] = value
+    return out
 
 
 def _plain(value: Any) -> Any:

@@ -1,11 +1,13 @@
 """Algorithm 1 with every episode played in this process: the reference the distributed
 services reproduce. ``LocalBackend`` is :class:`common.algorithm.loop.Backend` with every
-task played here and an in-memory (or on-disk) archive.
+task played here and an in-memory (or on-disk) archive; ``prepare`` builds and checks what a
+run needs before its first episode, and ``LocalRun.run`` runs it.
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -18,7 +20,7 @@ from common.episodes.rollout import Evaluator, env_from_config
 from common.episodes.setup import check_theta_size, initial_thetas, reference_batch
 from common.storage.archive import Archive
 
-__all__ = ["LocalBackend", "run_local"]
+__all__ = ["LocalBackend", "LocalRun", "prepare", "run_local"]
 
 
 class LocalBackend:
@@ -62,25 +64,54 @@ class LocalBackend:
         self.archive.add(index, bc)
 
 
+@dataclass(frozen=True)
+class LocalRun:
+    """An experiment ready to run in this process: its env, policy and BC recorder built
+    (in the evaluator), its noise table drawn and its initial θ checked."""
+
+    config: Config
+    evaluator: Evaluator
+    noise: NoiseTable
+    thetas: list[np.ndarray]
+
+    def run(
+        self,
+        on_generation: Callable[[State, dict], None] | None = None,
+        archive: Archive | None = None,
+        start: State | None = None,
+    ) -> State:
+        """Run the whole experiment and return the final state; from start (a checkpoint's
+        state, with the archive it was taken with) when given, as a resumed master does,
+        else from a fresh initialised state."""
+        config = self.config
+        backend = LocalBackend(config, self.evaluator, archive)
+        state = start or initialise(config, backend, self.thetas)
+        while state.generation < config.run.generations:
+            state, metrics = run_generation(config, state, backend, self.noise)
+            if on_generation is not None:
+                on_generation(state, metrics)
+        return state
+
+
+def prepare(config: Config) -> LocalRun:
+    """Everything the run is built from, before any episode (and before a caller makes a
+    run folder): an unknown env, a policy or BC it cannot feed and a θ the noise table
+    cannot perturb are a ValueError or ConfigError here."""
+    env = env_from_config(config)
+    ref = reference_batch(config, env)
+    noise = NoiseTable(config.strategy.noise_seed, config.strategy.noise_table_size)
+    evaluator = Evaluator(config, ref, noise)
+    thetas = initial_thetas(config, evaluator.policy)
+    check_theta_size(config, thetas[0].size)
+    return LocalRun(config, evaluator, noise, thetas)
+
+
 def run_local(
     config: Config,
     on_generation: Callable[[State, dict], None] | None = None,
     archive: Archive | None = None,
     start: State | None = None,
 ) -> State:
-    """Run the whole experiment in this process and return the final state; from start (a
-    checkpoint's state, with the archive it was taken with) when given, as a resumed master
-    does, else from a fresh initialised state."""
-    env = env_from_config(config)
-    ref = reference_batch(config, env)
-    noise = NoiseTable(config.strategy.noise_seed, config.strategy.noise_table_size)
-    evaluator = Evaluator(config, ref, noise)
-    backend = LocalBackend(config, evaluator, archive)
-    thetas = initial_thetas(config, evaluator.policy)
-    check_theta_size(config, thetas[0].size)  # before any episode
-    state = start or initialise(config, backend, thetas)
-    while state.generation < config.run.generations:
-        state, metrics = run_generation(config, state, backend, noise)
-        if on_generation is not None:
-            on_generation(state, metrics)
-    return state
+    """Run the whole experiment in this process and return the final state (``prepare``,
+    then ``LocalRun.run``)."""
+    return prepare(config).run(on_generation, archive, start)

@@ -35,7 +35,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from common.algorithm.strategy import Parent, State
-from common.config import Config, ConfigError
+from common.config import Config, ConfigError, config_difference
 from common.config import load_config as _load_config
 from common.episodes.bc import BCRecorder, register_bc
 from common.playback import CheckpointPlayer as Player
@@ -47,6 +47,7 @@ from common.storage.runfiles import (
     RunFiles,
     say_other_code,
 )
+from common.storage.runfolder import RunFlags
 from common.version import describe, version
 
 __version__ = version()
@@ -76,6 +77,8 @@ __all__ = [
 
 Progress = bool | Callable[[dict[str, float]], None] | None
 OnGeneration = Callable[[State, dict[str, float]], None] | None
+_API_FLAGS = RunFlags("resume=True", "run.run_id", "out_dir")
+"""run_local's words for what the run folder's checks ask for (``common.storage.runfolder``)."""
 PathOrPaths = (
     str | os.PathLike[str] | list[str | os.PathLike[str]] | tuple[str | os.PathLike[str], ...]
 )
@@ -144,22 +147,28 @@ def run_local(
     metrics. ``on_generation(state, row)`` gets the State after each generation (every θ,
     its Adam moments and BC) with that generation's metrics; an exception it raises stops
     the run, after the generation's checkpoint when there is an out_dir. ``out_dir``: also
-    write the run folder ``out_dir/<run.run_id>`` (config.toml, metrics.csv, the archive and
-    the latest and best checkpoints), as ``nsres run`` does, so ``nsres report``, ``nsres
-    replay``, ``read_run`` and ``Player`` can read it. ``resume``: go on with the run in that
-    folder from its latest checkpoint (one stopped by an error or Ctrl-C), up to
+    write the run folder ``out_dir/<run.run_id>`` (config.toml, metrics.csv, the archive and the
+    latest and best checkpoints), as ``nsres run`` does, so ``nsres report``, ``nsres
+    replay``, ``read_run`` and ``Player`` can read it; ``run.run_id`` must be set. The env,
+    policy, BC and θ are checked before the folder is made. ``resume``: go on with the run
+    in that folder from its latest checkpoint (one stopped by an error or Ctrl-C), up to
     ``run.generations``; the config must be the one it started with but for
     ``run.generations``. A resumed run gives the same metrics and θ as one never stopped.
+    A run stopped before its first checkpoint has none to resume: run it again without
+    ``resume``.
     """
-    from common.local import run_local as _run_local
+    from common.local import prepare
 
     config = _checked(config, progress, out_dir, resume, on_generation)
+    if out_dir is not None:
+        config = _in_folder(config, Path(out_dir))
+    local = prepare(config)
     with contextlib.ExitStack() as held:
         files, archive, start = None, None, None
         if out_dir is not None:
-            config, files, archive, start = _open_run_folder(config, Path(out_dir), resume, held)
+            files, archive, start = _open_run_folder(config, resume, held)
         generations = _Generations(config, files, progress, on_generation)
-        state = _run_local(config, generations, archive, start)
+        state = local.run(generations, archive, start)
     return Result(config, generations.metrics, state)
 
 
@@ -237,38 +246,39 @@ def _check_call(hook: Any, call: str, arguments: int) -> None:
         raise ConfigError(f"run_local calls {call}, and {name} cannot take that: {err}") from None
 
 
-def _open_run_folder(
-    config: Config, out_dir: Path, resume: bool, held: contextlib.ExitStack
-) -> tuple[Config, RunFiles, Archive, State | None]:
-    """The run folder, locked for this run as ``nsres run`` locks it, its archive and, when
-    resuming, the latest checkpoint's state (its metrics cut back to that generation)."""
-    from common.storage.archive import Archive
-    from common.storage.runlock import run_lock
-
+def _in_folder(config: Config, out_dir: Path) -> Config:
+    """The config of a run written to out_dir, which names its folder by ``run.run_id``."""
     if not config.run.run_id:
         raise ConfigError("run_local(out_dir=...) needs run.run_id: the folder's name")
-    config = config.replace(**{"run.out_dir": str(out_dir)})
-    files = RunFiles(out_dir / config.run.run_id)
+    return config.replace(**{"run.out_dir": str(out_dir)})
+
+
+def _open_run_folder(
+    config: Config, resume: bool, held: contextlib.ExitStack
+) -> tuple[RunFiles, Archive, State | None]:
+    """The run folder, locked for this run as ``nsres run`` locks it, its archive and, when
+    resuming, the latest checkpoint's state (its metrics cut back to that generation). Each
+    check ``nsres run`` makes comes before anything in the folder changes."""
+    from common.storage.archive import Archive
+    from common.storage.runfolder import check_start
+    from common.storage.runlock import run_lock
+
+    files = RunFiles(Path(config.run.out_dir) / config.run.run_id)
     held.enter_context(run_lock(files.root, config.run.run_id))
+    check_start(files, config, resume, _API_FLAGS)
     start = _resumed(config, files) if resume else None
-    if not resume and files.holds_run():
-        raise ConfigError(
-            f"{files.root} already holds a run: choose another run.run_id, or go on with it"
-            " with run_local(..., resume=True)"
-        )
     files.create(config, resume)
     archive = Archive(files.archive_dir)
     held.callback(archive.close)
-    return config, files, archive, start
+    if start is not None:
+        files.truncate_metrics(start.generation)
+    return files, archive, start
 
 
 def _resumed(config: Config, files: RunFiles) -> State:
     """The latest checkpoint's state, once its config is known to be this one."""
-    from common.analysis.sweeps import config_difference
     from common.storage.checkpoint import CheckpointError, load_checkpoint
 
-    if not files.latest.exists():
-        raise ConfigError(f"resume: {files.root} has no checkpoint to go on from")
     try:
         state, extra = load_checkpoint(files.latest)
     except CheckpointError as err:
@@ -278,7 +288,6 @@ def _resumed(config: Config, files: RunFiles) -> State:
     if difference is not None:
         raise ConfigError(f"resume: not the config run {config.run.run_id!r} started with:"
                           f" {difference}")  # fmt: skip
-    files.truncate_metrics(state.generation)
     return state
 
 

@@ -482,3 +482,66 @@ def test_final_bc_of_an_env_that_reuses_its_observation_buffer() -> None:
     )
     assert fresh.column("knn_mean").min() > 0
     assert_same_run(reused, fresh)
+
+
+# --- a run folder: checked before anything in it changes --------------------------------------
+
+
+def folder_files(folder: Path) -> dict[str, bytes]:
+    """Every file of a run folder but its lock, by path: to see that nothing changed."""
+    return {
+        str(p.relative_to(folder)): p.read_bytes()
+        for p in sorted(folder.rglob("*"))
+        if p.is_file() and p.name != ".lock"
+    }
+
+
+def test_a_run_stopped_before_its_first_checkpoint_starts_afresh(
+    tmp_path: Path, monkeypatch
+) -> None:
+    """Ctrl-C in generation 0's first episodes: the folder holds a config.toml and the
+    initial parents' BCs, no checkpoint. resume=True says to start afresh, as ``nsres run
+    --resume`` does; another config is refused before the archive (it was `ArchiveError:
+    archive index 0 already holds a different BC`), the same one starts afresh."""
+    from common.algorithm.tasks import Phase
+    from common.local import LocalBackend
+
+    config = nsres.load_config("maze-nsr-es-knn", {"run.generations": 2, "run.run_id": "r"})
+    played = LocalBackend.evaluate
+
+    def interrupted(self, phase, *args):
+        if phase == Phase.TRAIN:
+            raise KeyboardInterrupt
+        return played(self, phase, *args)
+
+    monkeypatch.setattr(LocalBackend, "evaluate", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        nsres.run_local(config, out_dir=tmp_path)
+    monkeypatch.undo()
+    before = folder_files(tmp_path / "r")
+    assert "archive/archive.bin" in before and "checkpoints/latest.pt" not in before
+    afresh = r"resume=True: no checkpoint at .* starts afresh without resume=True\)$"
+    with pytest.raises(nsres.ConfigError, match=afresh):
+        nsres.run_local(config, out_dir=tmp_path, resume=True)
+    another = r"archive.bin holds the archive of another run \(run.seed: 0 on disk, 1 requested"
+    with pytest.raises(nsres.ConfigError, match=another):
+        nsres.run_local(config.replace(**{"run.seed": 1}), out_dir=tmp_path)
+    assert folder_files(tmp_path / "r") == before
+    assert_same_run(nsres.run_local(config, out_dir=tmp_path), nsres.run_local(config))
+
+
+@pytest.mark.parametrize(
+    "overrides",
+    [
+        {"env.id": "nope/Nope-v0"},
+        {"novelty.bc_custom": "nobody-registered-this"},
+        {"policy.hidden": [64, 64], "strategy.noise_table_size": 1024},
+    ],
+)
+def test_a_config_that_cannot_run_leaves_no_run_folder(tmp_path: Path, overrides) -> None:
+    """The env, policy, BC and θ size are checked before the folder is made (read_runs
+    listed the folder left behind as a run of 0 generations)."""
+    config = nsres.load_config("maze-es", {"run.run_id": "bad"} | overrides)
+    with pytest.raises(ValueError):
+        nsres.run_local(config, out_dir=tmp_path)
+    assert list(tmp_path.iterdir()) == []

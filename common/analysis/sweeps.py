@@ -14,8 +14,7 @@ import re
 from collections.abc import Sequence
 from pathlib import Path
 
-from common.analysis.runs import flat_config
-from common.config import Config, NoveltyKind
+from common.config import Config, NoveltyKind, config_difference
 from common.storage.runfiles import RunFiles
 
 __all__ = [
@@ -106,18 +105,3 @@ def run_status(path: str | Path, generations: int) -> RunStatus:
     if rows >= set(range(generations)) and files.latest.exists():
         return RunStatus.DONE
     return RunStatus.PARTIAL if files.latest.exists() else RunStatus.NEW
-
-
-def config_difference(
-    a: Config,
-    b: Config,
-    ignore: tuple[str, ...] = ("preset",),
-    names: tuple[str, str] = ("on disk", "requested"),
-) -> str | None:
-    """The first field (besides those in ignore) where two configs differ, as text, or None:
-    ``key: <a's value> on disk, <b's value> requested`` (``names`` words the two sides)."""
-    fa, fb = flat_config(a.to_dict()), flat_config(b.to_dict())
-    for key in sorted(set(fa) | set(fb)):
-        if key not in ignore and fa.get(key) != fb.get(key):
-            return f"{key}: {fa.get(key)!r} {names[0]}, {fb.get(key)!r} {names[1]}"
-    return None

@@ -12,12 +12,12 @@ from pathlib import Path
 from typing import Any, NamedTuple
 
 from common.algorithm.strategy import State
-from common.analysis.sweeps import config_difference
-from common.config import Config, ConfigError
+from common.config import Config, ConfigError, config_difference
 from common.protocols.chain import DIGEST_BYTES, Chain, Head
 from common.storage.archive_file import leading_bcs
 from common.storage.checkpoint import CheckpointError, load_checkpoint, save_generation
 from common.storage.runfiles import RESUMABLE, RunFiles
+from common.storage.runfolder import check_start
 from services.master.settings import RunFailure
 
 __all__ = ["Resumed", "check_run_folder", "resumed_state", "save_checkpoints", "saving"]
@@ -29,39 +29,12 @@ log = logging.getLogger("nsres.master")
 
 
 def check_run_folder(config: Config, resume: bool) -> None:
-    """Refuse a --resume with nothing to resume, and a fresh run on top of another run's
-    metrics, checkpoints or archive."""
+    """Refuse a --resume with nothing to resume or another config, and a fresh run on top
+    of another run's metrics, checkpoints or archive (``common.storage.runfolder``)."""
     files = RunFiles(Path(config.run.out_dir) / config.run.run_id)
+    check_start(files, config, resume)
     if resume:
-        if not files.latest.exists():
-            raise ConfigError(
-                f"--resume: no checkpoint at {files.latest}: run {config.run.run_id!r} has"
-                " nothing to continue (check --run-id and --out-dir; a run that stopped before"
-                " its first generation ended starts afresh without --resume)"
-            )
         _check_resumed(config, files, _load(files)[1].get("config"))
-        return
-    if files.holds_run():
-        raise ConfigError(
-            f"run.run_id {config.run.run_id!r}: {files.root} already holds a run; "
-            "pass --resume to continue it, or choose another --run-id"
-        )
-    stale = files.archive_files()
-    if stale and (why := _another_run(files, config)):
-        raise ConfigError(
-            f"run.run_id {config.run.run_id!r}: {stale[0]} holds the archive of another run"
-            f" ({why}); move it away, or choose another --run-id"
-        )
-
-
-def _another_run(files: RunFiles, config: Config) -> str | None:
-    """Why the folder's config is not this run's (no config.toml, or a field that differs)."""
-    if not files.config_path.exists():
-        return f"{files.config_path} is missing"
-    try:
-        return config_difference(files.load_config(), config, ("preset", "run.out_dir"))
-    except ConfigError as err:
-        return str(err)
 
 
 class Resumed(NamedTuple):

@@ -1,0 +1,65 @@
+"""Whether a run may start in its folder: the checks ``nsres run``, its master and
+``nsres.run_local`` make before they change anything there.
+
+A resume needs a checkpoint to go on from; a fresh run refuses a folder that holds another
+run's metrics, checkpoints or archive. A run stopped before its first checkpoint has none to
+go on from: it starts afresh, and its archive, whose BCs the same config plays again, is kept.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+from common.config import Config, ConfigError, config_difference
+from common.storage.runfiles import RunFiles
+
+__all__ = ["CLI_FLAGS", "RunFlags", "check_start"]
+
+
+class RunFlags(NamedTuple):
+    """What the messages tell the user to give: the CLI's flags or the API's arguments."""
+
+    resume: str
+    """How a run is resumed (``--resume``)."""
+    run_id: str
+    """How its id is given (``--run-id``)."""
+    out_dir: str
+    """How its folder's parent is given (``--out-dir``)."""
+
+
+CLI_FLAGS = RunFlags("--resume", "--run-id", "--out-dir")
+
+
+def check_start(files: RunFiles, config: Config, resume: bool, flags: RunFlags = CLI_FLAGS) -> None:
+    """Refuse a resume with no checkpoint to go on from, and a fresh run on top of another
+    run's metrics, checkpoints or archive (ConfigError, one line)."""
+    run = config.run.run_id
+    if resume:
+        if not files.latest.exists():
+            raise ConfigError(
+                f"{flags.resume}: no checkpoint at {files.latest}: run {run!r} has nothing to"
+                f" continue (check {flags.run_id} and {flags.out_dir}; a run that stopped before"
+                f" its first generation ended starts afresh without {flags.resume})"
+            )
+        return
+    if files.holds_run():
+        raise ConfigError(
+            f"run.run_id {run!r}: {files.root} already holds a run; pass {flags.resume} to"
+            f" continue it, or choose another {flags.run_id}"
+        )
+    stale = files.archive_files()
+    if stale and (why := _another_run(files, config)):
+        raise ConfigError(
+            f"run.run_id {run!r}: {stale[0]} holds the archive of another run ({why}); move it"
+            f" away, or choose another {flags.run_id}"
+        )
+
+
+def _another_run(files: RunFiles, config: Config) -> str | None:
+    """Why the folder's config is not this run's (no config.toml, or a field that differs)."""
+    if not files.config_path.exists():
+        return f"{files.config_path} is missing"
+    try:
+        return config_difference(files.load_config(), config, ("preset", "run.out_dir"))
+    except ConfigError as err:
+        return str(err)
