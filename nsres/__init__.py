@@ -276,8 +276,10 @@ def _open_run_folder(
 
 
 def _resumed(config: Config, files: RunFiles) -> State:
-    """The latest checkpoint's state, once its config is known to be this one."""
+    """The latest checkpoint's state, once its config is known to be this one and its
+    archive is in the folder."""
     from common.storage.checkpoint import CheckpointError, load_checkpoint
+    from common.storage.runfolder import check_archive
 
     try:
         state, extra = load_checkpoint(files.latest)
@@ -288,6 +290,7 @@ def _resumed(config: Config, files: RunFiles) -> State:
     if difference is not None:
         raise ConfigError(f"resume: not the config run {config.run.run_id!r} started with:"
                           f" {difference}")  # fmt: skip
+    check_archive(files, state.archive_size, state.generation, _API_FLAGS)
     return state
 
 

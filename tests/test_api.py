@@ -545,3 +545,23 @@ def test_a_config_that_cannot_run_leaves_no_run_folder(tmp_path: Path, overrides
     with pytest.raises(ValueError):
         nsres.run_local(config, out_dir=tmp_path)
     assert list(tmp_path.iterdir()) == []
+
+
+@pytest.mark.parametrize("damage", ["missing", "short"])
+def test_a_resume_without_the_runs_archive_changes_nothing(tmp_path: Path, damage: str) -> None:
+    """It failed deep in novelty (`archive version 9 does not exist (size 0)`) after cutting
+    metrics.csv back and rewriting config.toml."""
+    config = nsres.load_config("maze-nsr-es-knn", {"run.generations": 2, "run.run_id": "r"})
+    nsres.run_local(config, out_dir=tmp_path)
+    archive = tmp_path / "r" / "archive" / "archive.bin"
+    if damage == "missing":
+        archive.unlink()
+    else:
+        archive.write_bytes(archive.read_bytes()[:-1])  # the last record torn
+    before = folder_files(tmp_path / "r")
+    size = int(nsres.read_run(tmp_path / "r").rows[-1]["archive_size"])
+    held = "is missing, and" if damage == "missing" else f"holds {size - 1} of"
+    message = f"resume=True: {archive} {held} the {size} BCs the checkpoint after 2 generations"
+    with pytest.raises(nsres.ConfigError, match=re.escape(message)):
+        nsres.run_local(config.replace(**{"run.generations": 3}), out_dir=tmp_path, resume=True)
+    assert folder_files(tmp_path / "r") == before

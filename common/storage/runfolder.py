@@ -1,9 +1,10 @@
 """Whether a run may start in its folder: the checks ``nsres run``, its master and
 ``nsres.run_local`` make before they change anything there.
 
-A resume needs a checkpoint to go on from; a fresh run refuses a folder that holds another
-run's metrics, checkpoints or archive. A run stopped before its first checkpoint has none to
-go on from: it starts afresh, and its archive, whose BCs the same config plays again, is kept.
+A resume needs a checkpoint to go on from, and in process the archive BCs it counts; a
+fresh run refuses a folder that holds another run's metrics, checkpoints or archive. A run
+stopped before its first checkpoint has none to go on from: it starts afresh, and its
+archive, whose BCs the same config plays again, is kept.
 """
 
 from __future__ import annotations
@@ -11,9 +12,10 @@ from __future__ import annotations
 from typing import NamedTuple
 
 from common.config import Config, ConfigError, config_difference
+from common.storage.archive_file import leading_bcs
 from common.storage.runfiles import RunFiles
 
-__all__ = ["CLI_FLAGS", "RunFlags", "check_start"]
+__all__ = ["CLI_FLAGS", "RunFlags", "check_archive", "check_start"]
 
 
 class RunFlags(NamedTuple):
@@ -63,3 +65,16 @@ def _another_run(files: RunFiles, config: Config) -> str | None:
         return config_difference(files.load_config(), config, ("preset", "run.out_dir"))
     except ConfigError as err:
         return str(err)
+
+
+def check_archive(files: RunFiles, size: int, generations: int, flags: RunFlags) -> None:
+    """Refuse to resume in process when the folder's archive/archive.bin holds fewer than the
+    ``size`` BCs the checkpoint after ``generations`` counts (missing, cut short, damaged)."""
+    path = files.archive_dir / "archive.bin"
+    have = len(leading_bcs(path, size))
+    if have < size:
+        held = f"holds {have} of" if path.exists() else "is missing, and"
+        raise ConfigError(
+            f"{flags.resume}: {path} {held} the {size} BCs the checkpoint after {generations}"
+            " generations needs: put the run's archive back (nothing was changed)"
+        )
