@@ -77,7 +77,7 @@ __all__ = [
 
 Progress = bool | Callable[[dict[str, float]], None] | None
 OnGeneration = Callable[[State, dict[str, float]], None] | None
-_API_FLAGS = RunFlags("resume=True", "run.run_id", "out_dir")
+_API_FLAGS = RunFlags("resume=True", "run.run_id", "out_dir", "run.generations = ")
 """run_local's words for what the run folder's checks ask for (``common.storage.runfolder``)."""
 PathOrPaths = (
     str | os.PathLike[str] | list[str | os.PathLike[str]] | tuple[str | os.PathLike[str], ...]
@@ -153,7 +153,8 @@ def run_local(
     policy, BC and θ are checked before the folder is made. ``resume``: go on with the run
     in that folder from its latest checkpoint (one stopped by an error or Ctrl-C), up to
     ``run.generations``; the config must be the one it started with but for
-    ``run.generations``. A resumed run gives the same metrics and θ as one never stopped.
+    ``run.generations``, which may not be fewer than the generations done. A resumed run
+    gives the same metrics and θ as one never stopped.
     A run stopped before its first checkpoint has none to resume: run it again without
     ``resume``.
     """
@@ -276,10 +277,10 @@ def _open_run_folder(
 
 
 def _resumed(config: Config, files: RunFiles) -> State:
-    """The latest checkpoint's state, once its config is known to be this one and its
-    archive is in the folder."""
+    """The latest checkpoint's state, once its config is known to be this one, its
+    generations no more than ``run.generations`` and its archive in the folder."""
     from common.storage.checkpoint import CheckpointError, load_checkpoint
-    from common.storage.runfolder import check_archive
+    from common.storage.runfolder import check_archive, check_generations
 
     try:
         state, extra = load_checkpoint(files.latest)
@@ -290,6 +291,7 @@ def _resumed(config: Config, files: RunFiles) -> State:
     if difference is not None:
         raise ConfigError(f"resume: not the config run {config.run.run_id!r} started with:"
                           f" {difference}")  # fmt: skip
+    check_generations(files, config.run.generations, state.generation, _API_FLAGS)
     check_archive(files, state.archive_size, state.generation, _API_FLAGS)
     return state
 

@@ -23,6 +23,7 @@ from typing import Any
 from common.analysis.sweeps import config_difference
 from common.config import Config, ConfigError, load_config, parse_overrides
 from common.storage.runfiles import RunFiles, say_other_code
+from common.storage.runfolder import check_generations
 
 __all__ = [
     "AppendOverEnv",
@@ -405,7 +406,7 @@ def resumed_config(args: argparse.Namespace) -> Config:
             f"--resume: a resumed run keeps its config ({difference}); only run.generations"
             " may change"
         )
-    _check_generations(RunFiles(path.parent), asked.run.generations)
+    check_generations(RunFiles(path.parent), asked.run.generations)
     return stored.replace(
         **{
             "run.generations": asked.run.generations,
@@ -413,17 +414,6 @@ def resumed_config(args: argparse.Namespace) -> Config:
             "run.run_id": path.parent.name,
         }
     )
-
-
-def _check_generations(files: RunFiles, generations: int) -> None:
-    """Refuse a resumed run fewer generations than its metrics.csv already holds."""
-    done = len({row.get("generation") for row in files.read_metrics()})
-    if generations < done:
-        raise ConfigError(
-            f"--resume: run.generations = {generations} is fewer than the {done} generations"
-            f" run {files.root.name} has done ({files.metrics_path}); give --generations {done}"
-            " or more"
-        )
 
 
 def _resumed_path(args: argparse.Namespace, fresh: Config | None) -> Path:

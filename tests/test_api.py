@@ -565,3 +565,16 @@ def test_a_resume_without_the_runs_archive_changes_nothing(tmp_path: Path, damag
     with pytest.raises(nsres.ConfigError, match=re.escape(message)):
         nsres.run_local(config.replace(**{"run.generations": 3}), out_dir=tmp_path, resume=True)
     assert folder_files(tmp_path / "r") == before
+
+
+def test_a_resume_to_fewer_generations_than_done_is_refused(tmp_path: Path) -> None:
+    """It returned the rows done and wrote generations = 1 into config.toml, as
+    ``nsres run --resume --generations 1`` did before it was refused the same way."""
+    config = nsres.load_config("maze-es", {"run.generations": 2, "run.run_id": "r"})
+    nsres.run_local(config, out_dir=tmp_path)
+    before = folder_files(tmp_path / "r")
+    fewer = r"run.generations = 1 is fewer than the 2 generations run r has done .*; give run"
+    with pytest.raises(nsres.ConfigError, match=f"^resume=True: {fewer}.generations = 2 or more$"):
+        nsres.run_local(config.replace(**{"run.generations": 1}), out_dir=tmp_path, resume=True)
+    assert folder_files(tmp_path / "r") == before
+    assert len(nsres.run_local(config, out_dir=tmp_path, resume=True).metrics) == 2

@@ -1,10 +1,11 @@
 """Whether a run may start in its folder: the checks ``nsres run``, its master and
 ``nsres.run_local`` make before they change anything there.
 
-A resume needs a checkpoint to go on from, and in process the archive BCs it counts; a
-fresh run refuses a folder that holds another run's metrics, checkpoints or archive. A run
-stopped before its first checkpoint has none to go on from: it starts afresh, and its
-archive, whose BCs the same config plays again, is kept.
+A resume needs a checkpoint to go on from, at least the generations the run has done, and
+in process the archive BCs its checkpoint counts; a fresh run refuses a folder that holds
+another run's metrics, checkpoints or archive. A run stopped before its first checkpoint has
+none to go on from: it starts afresh, and its archive, whose BCs the same config plays
+again, is kept.
 """
 
 from __future__ import annotations
@@ -15,7 +16,7 @@ from common.config import Config, ConfigError, config_difference
 from common.storage.archive_file import leading_bcs
 from common.storage.runfiles import RunFiles
 
-__all__ = ["CLI_FLAGS", "RunFlags", "check_archive", "check_start"]
+__all__ = ["CLI_FLAGS", "RunFlags", "check_archive", "check_generations", "check_start"]
 
 
 class RunFlags(NamedTuple):
@@ -27,9 +28,11 @@ class RunFlags(NamedTuple):
     """How its id is given (``--run-id``)."""
     out_dir: str
     """How its folder's parent is given (``--out-dir``)."""
+    generations: str
+    """How the generations are given, before a number (``--generations ``)."""
 
 
-CLI_FLAGS = RunFlags("--resume", "--run-id", "--out-dir")
+CLI_FLAGS = RunFlags("--resume", "--run-id", "--out-dir", "--generations ")
 
 
 def check_start(files: RunFiles, config: Config, resume: bool, flags: RunFlags = CLI_FLAGS) -> None:
@@ -65,6 +68,20 @@ def _another_run(files: RunFiles, config: Config) -> str | None:
         return config_difference(files.load_config(), config, ("preset", "run.out_dir"))
     except ConfigError as err:
         return str(err)
+
+
+def check_generations(
+    files: RunFiles, generations: int, done: int = 0, flags: RunFlags = CLI_FLAGS
+) -> None:
+    """Refuse a resumed run fewer generations than it has done: its metrics.csv's rows, or
+    ``done`` (its checkpoint's generation) if that is more."""
+    done = max(done, len({row.get("generation") for row in files.read_metrics()}))
+    if generations < done:
+        raise ConfigError(
+            f"{flags.resume}: run.generations = {generations} is fewer than the {done}"
+            f" generations run {files.root.name} has done ({files.metrics_path}); give"
+            f" {flags.generations}{done} or more"
+        )
 
 
 def check_archive(files: RunFiles, size: int, generations: int, flags: RunFlags) -> None:
