@@ -66,6 +66,7 @@ __all__ = [
     "RunData",
     "State",
     "StatePlayer",
+    "Stop",
     "describe",
     "load_config",
     "read_run",
@@ -133,6 +134,11 @@ class Result:
         return StatePlayer(self.config, self.state, parent)
 
 
+class Stop(Exception):
+    """Raise it in ``on_generation`` (or ``progress``) to end the run there: ``run_local``
+    returns the Result so far, and a run folder stays resumable from that generation."""
+
+
 def run_local(
     config: Config,
     progress: Progress = None,
@@ -145,18 +151,18 @@ def run_local(
 
     ``progress``: True prints one line per generation, a callable gets each generation's
     metrics. ``on_generation(state, row)`` gets the State after each generation (every θ,
-    its Adam moments and BC) with that generation's metrics; an exception it raises stops
-    the run, after the generation's checkpoint when there is an out_dir. ``out_dir``: also
-    write the run folder ``out_dir/<run.run_id>`` (config.toml, metrics.csv, the archive and the
+    its Adam moments and BC) with that generation's metrics; raising ``nsres.Stop`` in it
+    ends the run with the Result so far, any other exception propagates; either stops the
+    run after the generation's checkpoint when there is an out_dir. ``out_dir``: also write
+    the run folder ``out_dir/<run.run_id>`` (config.toml, metrics.csv, the archive and the
     latest and best checkpoints), as ``nsres run`` does, so ``nsres report``, ``nsres
     replay``, ``read_run`` and ``Player`` can read it; ``run.run_id`` must be set. The env,
     policy, BC and θ are checked before the folder is made. ``resume``: go on with the run
-    in that folder from its latest checkpoint (one stopped by an error or Ctrl-C), up to
-    ``run.generations``; the config must be the one it started with but for
+    in that folder from its latest checkpoint (one stopped by ``Stop``, an error or
+    Ctrl-C), up to ``run.generations``; the config must be the one it started with but for
     ``run.generations``, which may not be fewer than the generations done. A resumed run
-    gives the same metrics and θ as one never stopped.
-    A run stopped before its first checkpoint has none to resume: run it again without
-    ``resume``.
+    gives the same metrics and θ as one never stopped. A run stopped before its first
+    checkpoint has none to resume: run it again without ``resume``.
     """
     from common.local import prepare
 
@@ -169,7 +175,12 @@ def run_local(
         if out_dir is not None:
             files, archive, start = _open_run_folder(config, resume, held)
         generations = _Generations(config, files, progress, on_generation)
-        state = local.run(generations, archive, start)
+        try:
+            state = local.run(generations, archive, start)
+        except Stop:
+            if generations.state is None:
+                raise
+            state = generations.state
     return Result(config, generations.metrics, state)
 
 
@@ -184,6 +195,8 @@ class _Generations:
     progress: Progress
     on_generation: OnGeneration
     metrics: list[dict[str, float]] = field(default_factory=list)
+    state: State | None = None
+    """The state after the latest generation (None before the first ends)."""
 
     def __post_init__(self) -> None:
         if self.files is not None:
@@ -193,6 +206,7 @@ class _Generations:
         row = dict.fromkeys(FAULT_FIELDS, 0) | row  # no faults in one process
         row = {key: row[key] for key in METRIC_FIELDS if key in row} | row  # csv's order
         self.metrics.append(row)
+        self.state = state
         if self.files is not None:
             from common.storage.checkpoint import save_generation
 

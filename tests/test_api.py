@@ -578,3 +578,22 @@ def test_a_resume_to_fewer_generations_than_done_is_refused(tmp_path: Path) -> N
         nsres.run_local(config.replace(**{"run.generations": 1}), out_dir=tmp_path, resume=True)
     assert folder_files(tmp_path / "r") == before
     assert len(nsres.run_local(config, out_dir=tmp_path, resume=True).metrics) == 2
+
+
+def test_stop_in_on_generation_ends_the_run_with_its_result(tmp_path: Path) -> None:
+    """nsres.Stop returns the rows and state so far (the exception propagated: the results
+    were lost); the folder resumes to the same end as a run never stopped."""
+    config = nsres.load_config("maze-nsr-es-lid", {"run.generations": 3, "run.run_id": "r"})
+    whole = nsres.run_local(config)
+
+    def stop_at_one(state: nsres.State, row: dict[str, float]) -> None:
+        if row["generation"] == 1:
+            raise nsres.Stop
+
+    for out_dir in (None, tmp_path):
+        stopped = nsres.run_local(config, out_dir=out_dir, on_generation=stop_at_one)
+        assert stopped.column("generation").tolist() == [0, 1]
+        assert stopped.state.generation == 2
+        assert stopped.column("eval_return").tolist() == whole.column("eval_return")[:2].tolist()
+    assert nsres.read_run(tmp_path / "r").column("generation").tolist() == [0, 1]
+    assert_same_run(nsres.run_local(config, out_dir=tmp_path, resume=True), whole)
