@@ -41,6 +41,8 @@ __all__ = [
     "PolicyKind",
     "RunConfig",
     "StrategyConfig",
+    "config_difference",
+    "flat_config",
     "load_config",
     "preset_path",
 ]
@@ -305,6 +307,32 @@ class Config:
         for dotted, value in overrides.items():
             _set_dotted(data, dotted, value)
         return Config.from_dict(data)
+
+
+def config_difference(
+    a: Config,
+    b: Config,
+    ignore: tuple[str, ...] = ("preset",),
+    names: tuple[str, str] = ("on disk", "requested"),
+) -> str | None:
+    """The first field (besides those in ignore) where two configs differ, as text, or None:
+    ``key: <a's value> on disk, <b's value> requested`` (``names`` words the two sides)."""
+    fa, fb = flat_config(a.to_dict()), flat_config(b.to_dict())
+    for key in sorted(set(fa) | set(fb)):
+        if key not in ignore and fa.get(key) != fb.get(key):
+            return f"{key}: {fa.get(key)!r} {names[0]}, {fb.get(key)!r} {names[1]}"
+    return None
+
+
+def flat_config(data: dict[str, Any], prefix: str = "") -> dict[str, Any]:
+    """A nested config dict as {dotted.key: value} (top-level fields keep their name)."""
+    out: dict[str, Any] = {}
+    for key, value in data.items():
+        if isinstance(value, dict):
+            out |= flat_config(value, f"{prefix}{key}.")
+        else:
+            out[f"{prefix}{key}"] = value
+    return out
 
 
 def _plain(value: Any) -> Any:

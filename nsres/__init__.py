@@ -35,7 +35,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from common.algorithm.strategy import Parent, State
-from common.config import Config, ConfigError
+from common.config import Config, ConfigError, config_difference
 from common.config import load_config as _load_config
 from common.episodes.bc import BCRecorder, register_bc
 from common.playback import CheckpointPlayer as Player
@@ -47,6 +47,7 @@ from common.storage.runfiles import (
     RunFiles,
     say_other_code,
 )
+from common.storage.runfolder import RunFlags
 from common.version import describe, version
 
 __version__ = version()
@@ -65,6 +66,7 @@ __all__ = [
     "RunData",
     "State",
     "StatePlayer",
+    "Stop",
     "describe",
     "load_config",
     "read_run",
@@ -76,6 +78,11 @@ __all__ = [
 
 Progress = bool | Callable[[dict[str, float]], None] | None
 OnGeneration = Callable[[State, dict[str, float]], None] | None
+_API_FLAGS = RunFlags("resume=True", "run.run_id", "out_dir", "run.generations = ")
+"""run_local's words for what the run folder's checks ask for (``common.storage.runfolder``)."""
+PathOrPaths = (
+    str | os.PathLike[str] | list[str | os.PathLike[str]] | tuple[str | os.PathLike[str], ...]
+)
 
 
 def load_config(
@@ -127,6 +134,11 @@ class Result:
         return StatePlayer(self.config, self.state, parent)
 
 
+class Stop(Exception):
+    """Raise it in ``on_generation`` (or ``progress``) to end the run there: ``run_local``
+    returns the Result so far, and a run folder stays resumable from that generation."""
+
+
 def run_local(
     config: Config,
     progress: Progress = None,
@@ -139,24 +151,36 @@ def run_local(
 
     ``progress``: True prints one line per generation, a callable gets each generation's
     metrics. ``on_generation(state, row)`` gets the State after each generation (every θ,
-    its Adam moments and BC) with that generation's metrics; an exception it raises stops
-    the run, after the generation's checkpoint when there is an out_dir. ``out_dir``: also
-    write the run folder ``out_dir/<run.run_id>`` (config.toml, metrics.csv, the archive and
-    the latest and best checkpoints), as ``nsres run`` does, so ``nsres report``, ``nsres
-    replay``, ``read_run`` and ``Player`` can read it. ``resume``: go on with the run in that
-    folder from its latest checkpoint (one stopped by an error or Ctrl-C), up to
-    ``run.generations``; the config must be the one it started with but for
-    ``run.generations``. A resumed run gives the same metrics and θ as one never stopped.
+    its Adam moments and BC) with that generation's metrics; raising ``nsres.Stop`` in it
+    ends the run with the Result so far, any other exception propagates; either stops the
+    run after the generation's checkpoint when there is an out_dir. ``out_dir``: also write
+    the run folder ``out_dir/<run.run_id>`` (config.toml, metrics.csv, the archive and the
+    latest and best checkpoints), as ``nsres run`` does, so ``nsres report``, ``nsres
+    replay``, ``read_run`` and ``Player`` can read it; ``run.run_id`` must be set. The env,
+    policy, BC and θ are checked before the folder is made. ``resume``: go on with the run
+    in that folder from its latest checkpoint (one stopped by ``Stop``, an error or
+    Ctrl-C), up to ``run.generations``; the config must be the one it started with but for
+    ``run.generations``, which may not be fewer than the generations done. A resumed run
+    gives the same metrics and θ as one never stopped. A run stopped before its first
+    checkpoint has none to resume: run it again without ``resume``.
     """
-    from common.local import run_local as _run_local
+    from common.local import prepare
 
     config = _checked(config, progress, out_dir, resume, on_generation)
+    if out_dir is not None:
+        config = _in_folder(config, Path(out_dir))
+    local = prepare(config)
     with contextlib.ExitStack() as held:
         files, archive, start = None, None, None
         if out_dir is not None:
-            config, files, archive, start = _open_run_folder(config, Path(out_dir), resume, held)
+            files, archive, start = _open_run_folder(config, resume, held)
         generations = _Generations(config, files, progress, on_generation)
-        state = _run_local(config, generations, archive, start)
+        try:
+            state = local.run(generations, archive, start)
+        except Stop:
+            if generations.state is None:
+                raise
+            state = generations.state
     return Result(config, generations.metrics, state)
 
 
@@ -171,6 +195,8 @@ class _Generations:
     progress: Progress
     on_generation: OnGeneration
     metrics: list[dict[str, float]] = field(default_factory=list)
+    state: State | None = None
+    """The state after the latest generation (None before the first ends)."""
 
     def __post_init__(self) -> None:
         if self.files is not None:
@@ -180,6 +206,7 @@ class _Generations:
         row = dict.fromkeys(FAULT_FIELDS, 0) | row  # no faults in one process
         row = {key: row[key] for key in METRIC_FIELDS if key in row} | row  # csv's order
         self.metrics.append(row)
+        self.state = state
         if self.files is not None:
             from common.storage.checkpoint import save_generation
 
@@ -210,6 +237,8 @@ def _checked(config: Any, progress: Any, out_dir: Any, resume: bool, on_generati
     _check_call(on_generation, "on_generation(state, row)", 2)
     if out_dir is not None and not isinstance(out_dir, (str, os.PathLike)):
         raise ConfigError(f"run_local: out_dir is a folder path, got {out_dir!r}")
+    if not isinstance(resume, bool):
+        raise ConfigError(f"run_local: resume is True or False, got {resume!r}")
     if resume and out_dir is None:
         raise ConfigError("run_local(resume=True) needs out_dir: the folder the run is in")
     return Config.from_dict(config.to_dict())
@@ -232,38 +261,41 @@ def _check_call(hook: Any, call: str, arguments: int) -> None:
         raise ConfigError(f"run_local calls {call}, and {name} cannot take that: {err}") from None
 
 
-def _open_run_folder(
-    config: Config, out_dir: Path, resume: bool, held: contextlib.ExitStack
-) -> tuple[Config, RunFiles, Archive, State | None]:
-    """The run folder, locked for this run as ``nsres run`` locks it, its archive and, when
-    resuming, the latest checkpoint's state (its metrics cut back to that generation)."""
-    from common.storage.archive import Archive
-    from common.storage.runlock import run_lock
-
+def _in_folder(config: Config, out_dir: Path) -> Config:
+    """The config of a run written to out_dir, which names its folder by ``run.run_id``."""
     if not config.run.run_id:
         raise ConfigError("run_local(out_dir=...) needs run.run_id: the folder's name")
-    config = config.replace(**{"run.out_dir": str(out_dir)})
-    files = RunFiles(out_dir / config.run.run_id)
+    return config.replace(**{"run.out_dir": str(out_dir)})
+
+
+def _open_run_folder(
+    config: Config, resume: bool, held: contextlib.ExitStack
+) -> tuple[RunFiles, Archive, State | None]:
+    """The run folder, locked for this run as ``nsres run`` locks it, its archive and, when
+    resuming, the latest checkpoint's state (its metrics cut back to that generation). Each
+    check ``nsres run`` makes comes before anything in the folder changes."""
+    from common.storage.archive import Archive
+    from common.storage.runfolder import check_start
+    from common.storage.runlock import run_lock
+
+    files = RunFiles(Path(config.run.out_dir) / config.run.run_id)
     held.enter_context(run_lock(files.root, config.run.run_id))
+    check_start(files, config, resume, _API_FLAGS)
     start = _resumed(config, files) if resume else None
-    if not resume and files.holds_run():
-        raise ConfigError(
-            f"{files.root} already holds a run: choose another run.run_id, or go on with it"
-            " with run_local(..., resume=True)"
-        )
     files.create(config, resume)
     archive = Archive(files.archive_dir)
     held.callback(archive.close)
-    return config, files, archive, start
+    if start is not None:
+        files.truncate_metrics(start.generation)
+    return files, archive, start
 
 
 def _resumed(config: Config, files: RunFiles) -> State:
-    """The latest checkpoint's state, once its config is known to be this one."""
-    from common.analysis.sweeps import config_difference
+    """The latest checkpoint's state, once its config is known to be this one, its
+    generations no more than ``run.generations`` and its archive in the folder."""
     from common.storage.checkpoint import CheckpointError, load_checkpoint
+    from common.storage.runfolder import check_archive, check_generations
 
-    if not files.latest.exists():
-        raise ConfigError(f"resume: {files.root} has no checkpoint to go on from")
     try:
         state, extra = load_checkpoint(files.latest)
     except CheckpointError as err:
@@ -273,7 +305,8 @@ def _resumed(config: Config, files: RunFiles) -> State:
     if difference is not None:
         raise ConfigError(f"resume: not the config run {config.run.run_id!r} started with:"
                           f" {difference}")  # fmt: skip
-    files.truncate_metrics(state.generation)
+    check_generations(files, config.run.generations, state.generation, _API_FLAGS)
+    check_archive(files, state.archive_size, state.generation, _API_FLAGS)
     return state
 
 
@@ -307,12 +340,25 @@ class RunData:
         return _frame(self.rows)
 
 
-def read_runs(*paths: str | Path) -> list[RunData]:
+def read_runs(*paths: PathOrPaths) -> list[RunData]:
     """Every run under paths, each a run folder or a folder of run folders (as ``nsres
-    report`` takes them); FileNotFoundError naming a path that holds none."""
+    report`` takes them), or a list of them (``glob.glob``'s); FileNotFoundError naming a
+    path that holds none, TypeError naming one that is not a path."""
     from common.analysis.runs import find_runs
 
-    return [_run_data(run) for run in find_runs(paths)]
+    return [_run_data(run) for run in find_runs(_flat_paths(paths))]
+
+
+def _flat_paths(paths: tuple[Any, ...]) -> list[Path]:
+    """read_runs' arguments as one list of paths, a list or tuple given among them flattened."""
+    flat: list[Path] = []
+    for given in paths:
+        for path in given if isinstance(given, (list, tuple)) else [given]:
+            if not isinstance(path, (str, os.PathLike)):
+                raise TypeError(f"read_runs takes run folders' paths (or lists of them), got"
+                                f" {path!r:.80}")  # fmt: skip
+            flat.append(Path(path))
+    return flat
 
 
 def read_run(path: str | Path) -> RunData:
@@ -383,11 +429,13 @@ class FinalBC:
         self.obs = obs
 
     def result(self) -> np.ndarray:
-        """The summary of the final observation, as a float32 vector."""
+        """The summary of the final observation, as a new float32 vector (never the
+        observation's own buffer, which an env may reuse in the next episode)."""
         if self.obs is None:
             raise ValueError("FinalBC.result() before reset()")
         with np.errstate(over="ignore"):  # beyond float32: inf, which the BC check names
-            return np.asarray(self.summary(self.env, self.obs), dtype=np.float32).reshape(-1)
+            summary = self.summary(self.env, self.obs)
+            return np.array(summary, dtype=np.float32, copy=True).reshape(-1)
 
 
 def _frame(rows: list[dict[str, float]]) -> Any:

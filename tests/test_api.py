@@ -51,6 +51,13 @@ def test_read_runs_reads_a_folder_of_runs_and_names_an_empty_one(tmp_path: Path)
     runs = nsres.read_runs(tmp_path / "runs")
     assert [r.config.run.seed for r in runs] == [0, 1]
     assert runs[1].rows == nsres.read_run(tmp_path / "runs" / "s1").rows
+    globbed = sorted(str(p) for p in (tmp_path / "runs").glob("s*"))  # glob.glob's list
+    assert [r.path for r in nsres.read_runs(globbed)] == [r.path for r in runs]
+    reversed_ = nsres.read_runs((globbed[1],), globbed[0])  # tuples too, among paths
+    assert [r.path for r in reversed_] == [r.path for r in runs[::-1]]
+    for bad in (5, [globbed[0], 5]):
+        with pytest.raises(TypeError, match=r"read_runs takes run folders' paths .*, got 5"):
+            nsres.read_runs(bad)
     (tmp_path / "empty").mkdir()
     with pytest.raises(FileNotFoundError, match="empty: not a run folder nor a folder of run"):
         nsres.read_runs(tmp_path / "empty")
@@ -117,6 +124,18 @@ def test_a_results_player_plays_the_final_parents_as_the_latest_checkpoint_does(
         assert np.array_equal(mine.bc, saved.bc)
     with pytest.raises(ValueError, match=r"parent 3 out of range: 3 parents \(0-2\)"):
         result.player(3)
+    assert result.player(np.int64(1)).parent == 1
+    for parent in (1.5, True, "1"):
+        with pytest.raises(TypeError, match=f"parent is a parent's index .*, got {parent!r}"):
+            result.player(parent)
+    with pytest.raises(TypeError, match=r"parent is a parent's index .*, got '1'"):
+        nsres.Player(tmp_path / "p", parent="1")
+    for checkpoint in ("bestt", "p/checkpoints/none.pt", None):
+        message = f"checkpoint {checkpoint!r} is not one: a checkpoint is 'best', 'latest' or a"
+        with pytest.raises(ValueError, match=re.escape(message) + r" \.pt file path$"):
+            nsres.Player(tmp_path / "p", checkpoint)
+    latest = tmp_path / "p" / "checkpoints" / "latest.pt"
+    assert nsres.Player(tmp_path / "p", latest).checkpoint == latest
     other = nsres.load_config("maze-nsr-es-knn", {"policy.hidden": [4]})
     with pytest.raises(ValueError, match=r"the state's θ has .* parameters, the policy of env"):
         nsres.StatePlayer(other, result.state)
@@ -167,6 +186,10 @@ def test_on_generation_gets_each_generations_state_and_row_and_can_stop_the_run(
         (lambda: nsres.run_local(MAZE, progress=3), "progress is True, False or a callable"),
         (lambda: nsres.run_local(MAZE, out_dir=5), "out_dir is a folder path, got 5"),
         (lambda: nsres.run_local(MAZE, resume=True), r"resume=True\) needs out_dir"),
+        (
+            lambda: nsres.run_local(MAZE, out_dir="runs", resume="no"),
+            "resume is True or False, got 'no'",
+        ),
         (lambda: nsres.run_local(MAZE, on_generation=1), "on_generation is a callable, got 1"),
         (
             lambda: nsres.run_local(MAZE, on_generation=lambda row: None),
@@ -264,11 +287,19 @@ class Line(gym.Env):
         obs = np.array([self.x, 0.0] if self.spoil == "wide obs" else [self.x], np.float32)
         obs = obs * np.nan if self.spoil == "nan obs" else obs
         reward = {"nan reward": math.nan, "none reward": None}.get(self.spoil, self.x)
-        done = (obs, reward, False, False)
-        return done if self.spoil == "old step" else (*done, {})
+        if self.spoil == "own unpacking":  # a bug of the env's own: its error, as it is
+            obs, reward, *_ = self._unpack_five((obs, reward, False, False))
+        if self.spoil == "old step":  # gym < 0.26: (observation, reward, done, info)
+            return obs, reward, False, {}
+        return obs, reward, False, False, {}
+
+    def _unpack_five(self, values: tuple) -> tuple:
+        obs, reward, terminated, truncated, info = values
+        return obs, reward, terminated, truncated, info
 
 
 nsres.register_env("tests/Line-v0", Line, disable_env_checker=True)
+nsres.register_env("tests/WrappedLine-v0", Line, max_episode_steps=5)  # gymnasium's checks on
 LINE = {"env.id": "tests/Line-v0", "env.timestep_limit": 5, "policy.hidden": [],
         "strategy.population": 4, "strategy.noise_table_size": 10_000,
         "run.generations": 1}  # fmt: skip
@@ -289,6 +320,23 @@ def test_an_env_that_breaks_gymnasiums_api_is_named(spoil: str, message: str, mo
     monkeypatch.setattr(Line, "spoil", spoil)
     with pytest.raises(ValueError, match=f"env 'tests/Line-v0': {message}"):
         nsres.run_local(nsres.load_config(None, LINE))
+
+
+def test_a_4_tuple_step_under_gymnasiums_wrappers_is_named(monkeypatch) -> None:
+    """gymnasium's wrappers (its env checker, TimeLimit) unpack step() first: their
+    'expected 5, got 4' is said as nsres says it, naming the env; the env's own is its own."""
+    config = nsres.load_config(None, LINE | {"env.id": "tests/WrappedLine-v0"})
+    monkeypatch.setattr(Line, "spoil", "old step")
+    message = (
+        r"env 'tests/WrappedLine-v0': step\(\) must return \(observation, reward, terminated,"
+        r" truncated, info\), the 5 values gymnasium >= 0.26 expects; gymnasium could not"
+        r" unpack it \(not enough values to unpack \(expected 5, got 4\)\)"
+    )
+    with pytest.raises(ValueError, match=message):
+        nsres.run_local(config)
+    monkeypatch.setattr(Line, "spoil", "own unpacking")
+    with pytest.raises(ValueError, match=r"^not enough values to unpack \(expected 5, got 4\)$"):
+        nsres.run_local(config)
 
 
 def test_a_bc_recorder_reads_your_env_as_env_unwrapped() -> None:
@@ -357,3 +405,195 @@ def test_read_run_names_a_metrics_csv_nsres_did_not_write(
         nsres.read_run(tmp_path / "r")
     with pytest.raises(TypeError, match="read_run takes a run folder's path, got 5"):
         nsres.read_run(5)
+
+
+class ReusedBuffer:
+    """A recorder whose result() is its own buffer, overwritten by the next episode."""
+
+    def __init__(self) -> None:
+        self.buffer = np.zeros(1, np.float32)
+
+    def reset(self, env: Any, obs: np.ndarray) -> None:
+        self.buffer[:] = obs
+
+    def step(self, env: Any, obs: np.ndarray) -> None:
+        self.buffer[:] = obs
+
+    def result(self) -> np.ndarray:
+        return self.buffer
+
+
+class CopiedBuffer(ReusedBuffer):
+    def result(self) -> np.ndarray:
+        return self.buffer.copy()
+
+
+class ReusedObsLine(Line):
+    """Line, its observations written into one buffer (gymnasium warns; some envs do it)."""
+
+    def __init__(self) -> None:
+        self.buffer = np.zeros(1, np.float32)
+
+    def reset(self, *, seed=None, options=None):
+        return self._into_buffer(super().reset(seed=seed))
+
+    def step(self, action):
+        return self._into_buffer(super().step(action))
+
+    def _into_buffer(self, out: tuple) -> tuple:
+        self.buffer[:] = out[0]
+        return (self.buffer, *out[1:])
+
+
+nsres.register_env("tests/ReusedObsLine-v0", ReusedObsLine, disable_env_checker=True)
+NOVEL = {"strategy.algorithm": "ns-es", "run.generations": 3}
+
+
+def assert_same_run(a: nsres.Result, b: nsres.Result) -> None:
+    """The same metrics (the wall time aside) and the same final state."""
+    assert len(a.metrics) == len(b.metrics)
+    for name in set(a.metrics[0]) - {"wall_s"}:
+        assert a.column(name).tolist() == b.column(name).tolist(), name
+    assert a.state == b.state
+
+
+def test_a_bc_recorder_may_return_its_own_buffer() -> None:
+    """Each BC is archived as it was when result() returned (the archive kept the buffer:
+    every archived BC became the last episode's, and every novelty 0)."""
+    nsres.register_bc("reused", ReusedBuffer)
+    nsres.register_bc("copied", CopiedBuffer)
+    reused, copied = (
+        nsres.run_local(nsres.load_config(None, LINE | NOVEL | {"novelty.bc_custom": name}))
+        for name in ("reused", "copied")
+    )
+    assert copied.column("knn_mean").min() > 0
+    assert_same_run(reused, copied)
+
+
+def test_final_bc_of_an_env_that_reuses_its_observation_buffer() -> None:
+    nsres.register_bc("final-obs", lambda: nsres.FinalBC(lambda env, obs: obs))
+    reused, fresh = (
+        nsres.run_local(
+            nsres.load_config(
+                None, LINE | NOVEL | {"env.id": env_id, "novelty.bc_custom": "final-obs"}
+            )
+        )
+        for env_id in ("tests/ReusedObsLine-v0", "tests/Line-v0")
+    )
+    assert fresh.column("knn_mean").min() > 0
+    assert_same_run(reused, fresh)
+
+
+# --- a run folder: checked before anything in it changes --------------------------------------
+
+
+def folder_files(folder: Path) -> dict[str, bytes]:
+    """Every file of a run folder but its lock, by path: to see that nothing changed."""
+    return {
+        str(p.relative_to(folder)): p.read_bytes()
+        for p in sorted(folder.rglob("*"))
+        if p.is_file() and p.name != ".lock"
+    }
+
+
+def test_a_run_stopped_before_its_first_checkpoint_starts_afresh(
+    tmp_path: Path, monkeypatch
+) -> None:
+    """Ctrl-C in generation 0's first episodes: the folder holds a config.toml and the
+    initial parents' BCs, no checkpoint. resume=True says to start afresh, as ``nsres run
+    --resume`` does; another config is refused before the archive (it was `ArchiveError:
+    archive index 0 already holds a different BC`), the same one starts afresh."""
+    from common.algorithm.tasks import Phase
+    from common.local import LocalBackend
+
+    config = nsres.load_config("maze-nsr-es-knn", {"run.generations": 2, "run.run_id": "r"})
+    played = LocalBackend.evaluate
+
+    def interrupted(self, phase, *args):
+        if phase == Phase.TRAIN:
+            raise KeyboardInterrupt
+        return played(self, phase, *args)
+
+    monkeypatch.setattr(LocalBackend, "evaluate", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        nsres.run_local(config, out_dir=tmp_path)
+    monkeypatch.undo()
+    before = folder_files(tmp_path / "r")
+    assert "archive/archive.bin" in before and "checkpoints/latest.pt" not in before
+    afresh = r"resume=True: no checkpoint at .* starts afresh without resume=True\)$"
+    with pytest.raises(nsres.ConfigError, match=afresh):
+        nsres.run_local(config, out_dir=tmp_path, resume=True)
+    another = r"archive.bin holds the archive of another run \(run.seed: 0 on disk, 1 requested"
+    with pytest.raises(nsres.ConfigError, match=another):
+        nsres.run_local(config.replace(**{"run.seed": 1}), out_dir=tmp_path)
+    assert folder_files(tmp_path / "r") == before
+    assert_same_run(nsres.run_local(config, out_dir=tmp_path), nsres.run_local(config))
+
+
+@pytest.mark.parametrize(
+    "overrides",
+    [
+        {"env.id": "nope/Nope-v0"},
+        {"novelty.bc_custom": "nobody-registered-this"},
+        {"policy.hidden": [64, 64], "strategy.noise_table_size": 1024},
+    ],
+)
+def test_a_config_that_cannot_run_leaves_no_run_folder(tmp_path: Path, overrides) -> None:
+    """The env, policy, BC and θ size are checked before the folder is made (read_runs
+    listed the folder left behind as a run of 0 generations)."""
+    config = nsres.load_config("maze-es", {"run.run_id": "bad"} | overrides)
+    with pytest.raises(ValueError):
+        nsres.run_local(config, out_dir=tmp_path)
+    assert list(tmp_path.iterdir()) == []
+
+
+@pytest.mark.parametrize("damage", ["missing", "short"])
+def test_a_resume_without_the_runs_archive_changes_nothing(tmp_path: Path, damage: str) -> None:
+    """It failed deep in novelty (`archive version 9 does not exist (size 0)`) after cutting
+    metrics.csv back and rewriting config.toml."""
+    config = nsres.load_config("maze-nsr-es-knn", {"run.generations": 2, "run.run_id": "r"})
+    nsres.run_local(config, out_dir=tmp_path)
+    archive = tmp_path / "r" / "archive" / "archive.bin"
+    if damage == "missing":
+        archive.unlink()
+    else:
+        archive.write_bytes(archive.read_bytes()[:-1])  # the last record torn
+    before = folder_files(tmp_path / "r")
+    size = int(nsres.read_run(tmp_path / "r").rows[-1]["archive_size"])
+    held = "is missing, and" if damage == "missing" else f"holds {size - 1} of"
+    message = f"resume=True: {archive} {held} the {size} BCs the checkpoint after 2 generations"
+    with pytest.raises(nsres.ConfigError, match=re.escape(message)):
+        nsres.run_local(config.replace(**{"run.generations": 3}), out_dir=tmp_path, resume=True)
+    assert folder_files(tmp_path / "r") == before
+
+
+def test_a_resume_to_fewer_generations_than_done_is_refused(tmp_path: Path) -> None:
+    """It returned the rows done and wrote generations = 1 into config.toml, as
+    ``nsres run --resume --generations 1`` did before it was refused the same way."""
+    config = nsres.load_config("maze-es", {"run.generations": 2, "run.run_id": "r"})
+    nsres.run_local(config, out_dir=tmp_path)
+    before = folder_files(tmp_path / "r")
+    fewer = r"run.generations = 1 is fewer than the 2 generations run r has done .*; give run"
+    with pytest.raises(nsres.ConfigError, match=f"^resume=True: {fewer}.generations = 2 or more$"):
+        nsres.run_local(config.replace(**{"run.generations": 1}), out_dir=tmp_path, resume=True)
+    assert folder_files(tmp_path / "r") == before
+    assert len(nsres.run_local(config, out_dir=tmp_path, resume=True).metrics) == 2
+
+
+def test_stop_in_on_generation_ends_the_run_with_its_result(tmp_path: Path) -> None:
+    """nsres.Stop returns the rows and state so far (the exception propagated: the results
+    were lost); the folder resumes to the same end as a run never stopped."""
+    config = nsres.load_config("maze-nsr-es-lid", {"run.generations": 3, "run.run_id": "r"})
+    whole = nsres.run_local(config)
+
+    def stop_at_one(state: nsres.State, row: dict[str, float]) -> None:
+        if row["generation"] == 1:
+            raise nsres.Stop
+
+    for out_dir in (None, tmp_path):
+        stopped = nsres.run_local(config, out_dir=out_dir, on_generation=stop_at_one)
+        assert stopped.column("generation").tolist() == [0, 1]
+        assert stopped.state.generation == 2
+        assert stopped.column("eval_return").tolist() == whole.column("eval_return")[:2].tolist()
+    assert nsres.read_run(tmp_path / "r").column("generation").tolist() == [0, 1]
+    assert_same_run(nsres.run_local(config, out_dir=tmp_path, resume=True), whole)

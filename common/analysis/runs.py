@@ -22,7 +22,7 @@ from typing import Any
 import numpy as np
 
 from common.analysis import stats
-from common.config import Config
+from common.config import Config, flat_config
 from common.storage.runfiles import METRIC_FIELDS, RunFiles, written_by
 
 __all__ = [
@@ -164,17 +164,6 @@ def _once_each(folders: list[Path]) -> list[Path]:
             spelt = "" if folder == first else f" (as {folder} too)"
             log.warning("run folder %s is named twice%s: counted once", first, spelt)
     return list(seen.values())
-
-
-def flat_config(data: dict[str, Any], prefix: str = "") -> dict[str, Any]:
-    """A nested config dict as {dotted.key: value}."""
-    out: dict[str, Any] = {}
-    for key, value in data.items():
-        if isinstance(value, dict):
-            out |= flat_config(value, f"{prefix}{key}.")
-        else:
-            out[f"{prefix}{key}"] = value
-    return out
 
 
 def _grouping_fields(config: Config) -> dict[str, Any]:

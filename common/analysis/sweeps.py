@@ -14,13 +14,11 @@ import re
 from collections.abc import Sequence
 from pathlib import Path
 
-from common.analysis.runs import flat_config
 from common.config import Config, ConfigError, NoveltyKind
 from common.storage.runfiles import RunFiles
 
 __all__ = [
     "RunStatus",
-    "config_difference",
     "parse_int_list",
     "parse_kinds",
     "run_status",
@@ -117,18 +115,3 @@ def run_status(path: str | Path, generations: int) -> RunStatus:
             " nor redoes them: move the folder away, or use another --out-dir or --name"
         )
     return RunStatus.NEW
-
-
-def config_difference(
-    a: Config,
-    b: Config,
-    ignore: tuple[str, ...] = ("preset",),
-    names: tuple[str, str] = ("on disk", "requested"),
-) -> str | None:
-    """The first field (besides those in ignore) where two configs differ, as text, or None:
-    ``key: <a's value> on disk, <b's value> requested`` (``names`` words the two sides)."""
-    fa, fb = flat_config(a.to_dict()), flat_config(b.to_dict())
-    for key in sorted(set(fa) | set(fb)):
-        if key not in ignore and fa.get(key) != fb.get(key):
-            return f"{key}: {fa.get(key)!r} {names[0]}, {fb.get(key)!r} {names[1]}"
-    return None

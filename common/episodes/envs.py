@@ -12,7 +12,9 @@ ALE (which then reloads the ROM).
 from __future__ import annotations
 
 import math
+import os
 import re
+import traceback
 from typing import TYPE_CHECKING, Any, Protocol
 
 import cv2
@@ -227,14 +229,16 @@ class GymEnv:
             self.env = rendering
         space = self.env.action_space
         self.discrete = isinstance(space, gym.spaces.Discrete)
+        self.first_action = 0
+        """A discrete action space's first action (its ``start``): the policy's action 0."""
         self.low: np.ndarray = np.zeros(0, np.float32)
         self.high: np.ndarray = np.zeros(0, np.float32)
         """A Box action space's bounds (empty for a discrete one)."""
         if isinstance(space, gym.spaces.Discrete):
-            self.num_actions = int(space.n)
+            self.num_actions, self.first_action = int(space.n), int(space.start)
         elif isinstance(space, gym.spaces.Box):
             self.num_actions = int(np.prod(space.shape))
-            self.low, self.high = space.low, space.high
+            self.low, self.high = _bounded_actions(env_id, space)
         else:
             raise ValueError(f"env {env_id!r}: unsupported action space {space}")
         self.observation_shape = tuple(self.env.observation_space.shape or ())
@@ -322,17 +326,30 @@ class GymEnv:
         return self._observe(reset[0])
 
     def step(self, action: np.ndarray | int) -> tuple[np.ndarray, float, bool]:
-        """One env step; terminated or truncated ends the episode."""
-        if not self.discrete:
+        """One env step; terminated or truncated ends the episode. The policy's action
+        i of a discrete space is the space's ``start + i``; a Box action in [-1, 1] is
+        mapped linearly onto [low, high]."""
+        if self.discrete:
+            action = self.first_action + int(action)
+        else:
             action = self.low + (np.asarray(action) + 1.0) * 0.5 * (self.high - self.low)
-        step = self.env.step(action)
+        try:
+            step = self.env.step(action)
+        except ValueError as err:  # a 4-tuple (gym < 0.26) that a wrapper could not unpack
+            if _unpacked_by_gymnasium(err):
+                raise ValueError(self._old_step(f"gymnasium could not unpack it ({err})")) from None
+            raise
         if not (isinstance(step, tuple) and len(step) == 5):
-            raise ValueError(
-                f"env {self.env_id!r}: step() must return (observation, reward, terminated,"
-                f" truncated, info), as gymnasium's API says; it returned {step!r:.80}"
-            )
+            raise ValueError(self._old_step(f"it returned {step!r:.80}"))
         obs, reward, terminated, truncated, _ = step
         return self._observe(obs), self._reward(reward), bool(terminated or truncated)
+
+    def _old_step(self, what: str) -> str:
+        """What is wrong with a step() that does not return gymnasium's 5 values."""
+        return (
+            f"env {self.env_id!r}: step() must return (observation, reward, terminated,"
+            f" truncated, info), the 5 values gymnasium >= 0.26 expects; {what}"
+        )
 
     def _reward(self, reward: Any) -> float:
         """The step's reward as a float; ValueError naming the env if it is not a finite
@@ -348,6 +365,30 @@ class GymEnv:
         if not math.isfinite(value):
             raise ValueError(f"env {self.env_id!r}: a reward of {value}")
         return value
+
+
+def _bounded_actions(env_id: str, space: Any) -> tuple[np.ndarray, np.ndarray]:
+    """A Box action space's (low, high); ValueError naming the env if a bound is not
+    finite: the policy's [-1, 1] is mapped onto [low, high], which would be NaN."""
+    low, high = np.asarray(space.low), np.asarray(space.high)
+    if not (np.isfinite(low).all() and np.isfinite(high).all()):
+        raise ValueError(
+            f"env {env_id!r}: its action space {space} is unbounded; nsres maps the policy's"
+            " actions in [-1, 1] onto [low, high], so give the Box finite bounds (the range"
+            " of actions the env should get)"
+        )
+    return low, high
+
+
+def _unpacked_by_gymnasium(err: ValueError) -> bool:
+    """Whether err is a gymnasium wrapper failing to unpack an env's step() into its 5
+    values (the env returned another number of them)."""
+    frames = traceback.extract_tb(err.__traceback__)
+    return (
+        "values to unpack (expected 5" in str(err)
+        and bool(frames)
+        and f"{os.sep}gymnasium{os.sep}" in frames[-1].filename
+    )
 
 
 def observation_scaling(

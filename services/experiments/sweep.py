@@ -48,14 +48,13 @@ import numpy as np
 from common.analysis.runs import load_run
 from common.analysis.sweeps import (
     RunStatus,
-    config_difference,
     parse_int_list,
     parse_kinds,
     run_status,
     sweep_configs,
 )
 from common.bus import ZenohArgsError, check_endpoint
-from common.config import Config, ConfigError, load_config, parse_overrides
+from common.config import Config, ConfigError, config_difference, load_config, parse_overrides
 from common.storage.runfiles import RESUMABLE, RunFiles, say_other_code
 from services.args import check_env, id_part, whole_number
 from services.launcher import ExternalBus, sigterm_interrupts
