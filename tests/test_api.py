@@ -530,6 +530,31 @@ def test_a_run_stopped_before_its_first_checkpoint_starts_afresh(
     assert_same_run(nsres.run_local(config, out_dir=tmp_path), nsres.run_local(config))
 
 
+def test_a_run_stopped_between_its_first_row_and_checkpoint_starts_afresh(
+    tmp_path: Path, monkeypatch
+) -> None:
+    """Killed after generation 0's metrics row, before its first checkpoint: the folder
+    held a row, so a fresh start said "already holds a run; pass resume=True" and a resume
+    "no checkpoint ... starts afresh without resume=True". A fresh start now plays that
+    generation again, and the folder ends with one row per generation."""
+    import common.storage.checkpoint as checkpoint
+
+    config = nsres.load_config("maze-nsr-es-knn", {"run.generations": 2, "run.run_id": "r"})
+
+    def killed(*args: object) -> None:
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(checkpoint, "save_generation", killed)
+    with pytest.raises(KeyboardInterrupt):
+        nsres.run_local(config, out_dir=tmp_path)
+    monkeypatch.undo()
+    assert [row["generation"] for row in nsres.read_run(tmp_path / "r").rows] == [0]
+    assert "checkpoints/latest.pt" not in folder_files(tmp_path / "r")
+    result = nsres.run_local(config, out_dir=tmp_path)
+    assert_same_run(result, nsres.run_local(config))
+    assert len(nsres.read_run(tmp_path / "r").rows) == 2
+
+
 @pytest.mark.parametrize(
     "overrides",
     [

@@ -228,8 +228,12 @@ class RunFiles:
         self.logs = self.root / "logs"
 
     def holds_run(self) -> bool:
-        """Whether a run already wrote generations or checkpoints here."""
-        return self.latest.exists() or bool(self.read_metrics())
+        """Whether a run already wrote generations or checkpoints here. Generation 0's row
+        without a checkpoint is not one: a run stopped between that row and its first
+        checkpoint has nothing to resume, and a fresh start plays it again (``create``)."""
+        if self.latest.exists():
+            return True
+        return any(int(row["generation"]) != 0 for row in self.read_metrics())
 
     def archive_files(self) -> list[Path]:
         """The archive.bin of every replica folder (archive/, archive-NAME/) that holds records."""
@@ -242,13 +246,16 @@ class RunFiles:
 
         A resumed run keeps the provenance it started with; when the code that resumes it is
         other code, that code is added to ``resumed_with``, and the return value says so
-        (None when the code is the same, or the run is fresh)."""
+        (None when the code is the same, or the run is fresh). A fresh run drops a generation-0
+        row saved before any checkpoint (``holds_run``): it plays that generation again."""
         here = provenance()[PROVENANCE]
         table, changed = self._resumed_provenance(here) if resume else (here, None)
         try:
             for folder in (self.root, self.checkpoints, self.archive_dir, self.logs):
                 make_dirs(folder)
             write_durably(self.config_path, to_toml({**config.to_dict(), PROVENANCE: table}))
+            if not resume and not self.latest.exists() and self.metrics_path.exists():
+                self.truncate_metrics(0)  # a row saved before any checkpoint: played again
         except OSError as err:
             raise ConfigError(
                 f"run.out_dir: cannot write the run folder {self.root}: {err.strerror or err}"

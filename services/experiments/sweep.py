@@ -242,13 +242,10 @@ def run_one(
     it is one of several runs going at once (see ``services.launcher.launch``)."""
     from services.launcher import launch
 
-    files = RunFiles(Path(config.run.out_dir) / config.run.run_id)
     status = check_folder(config)
     if status == RunStatus.DONE:
         log.info("sweep: %s is complete; skipped", config.run.run_id)
         return "done", 0
-    if status == RunStatus.NEW and files.read_metrics():
-        files.truncate_metrics(0)  # generation 0's row, saved before its checkpoint: played again
     resume = status == RunStatus.PARTIAL
     log.info("sweep: %s %s", "resuming" if resume else "starting", config.run.run_id)
     hint = "" if bus is None else "the same nsres sweep again (it resumes this run)"

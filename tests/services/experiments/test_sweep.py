@@ -356,7 +356,10 @@ def test_a_lone_generation_0_row_without_a_checkpoint_is_played_again(
     assert code == 0, capsys.readouterr().err
     assert launches.calls[0] == {"run": "par-k10-s0", "resume": False, "progress": True,
                                  "cancel": False}  # fmt: skip
-    assert RunFiles(tmp_path / "par-k10-s0").read_metrics() == []
+    files = RunFiles(tmp_path / "par-k10-s0")
+    assert not files.holds_run()  # so the launcher's fresh start may go on there
+    files.create(load_config(files.config_path))
+    assert files.read_metrics() == []  # and plays generation 0 again
 
 
 def test_a_larger_budget_resumes_a_run_and_a_smaller_one_is_refused(
