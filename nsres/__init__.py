@@ -311,8 +311,18 @@ def _resumed(config: Config, files: RunFiles) -> State:
 
 
 def _row(row: dict[str, str]) -> dict[str, float]:
-    """A metrics.csv row as numbers (NaN where a cell is empty)."""
-    return {key: float(value) if value != "" else math.nan for key, value in row.items()}
+    """A metrics.csv row as the numbers it was written from: an int where the cell is one
+    (``generation``, ``parent``, counts, as in the rows a run makes), else a float (NaN where
+    the cell is empty), so a resumed run's rows read as an uninterrupted run's."""
+    return {key: _number(value) for key, value in row.items()}
+
+
+def _number(cell: str) -> float:
+    """A cell's int, or its float (floats are written with a point or an exponent)."""
+    try:
+        return int(cell)
+    except ValueError:
+        return float(cell) if cell != "" else math.nan
 
 
 def _column(rows: list[dict[str, float]], name: str) -> np.ndarray:

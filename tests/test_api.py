@@ -454,6 +454,8 @@ def assert_same_run(a: nsres.Result, b: nsres.Result) -> None:
     assert len(a.metrics) == len(b.metrics)
     for name in set(a.metrics[0]) - {"wall_s"}:
         assert a.column(name).tolist() == b.column(name).tolist(), name
+    kinds = [[(k, type(v)) for k, v in row.items()] for row in (a.metrics[0], b.metrics[0])]
+    assert kinds[0] == kinds[1]  # a resumed run's rows read from metrics.csv: 0, not 0.0
     assert a.state == b.state
 
 

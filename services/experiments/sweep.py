@@ -34,6 +34,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import io
 import logging
 import os
 import sys
@@ -55,7 +56,7 @@ from common.analysis.sweeps import (
 )
 from common.bus import ZenohArgsError, check_endpoint
 from common.config import Config, ConfigError, config_difference, load_config, parse_overrides
-from common.storage.runfiles import RESUMABLE, RunFiles, say_other_code
+from common.storage.runfiles import RESUMABLE, RunFiles, say_other_code, write_durably
 from services.args import check_env, id_part, whole_number
 from services.launcher import ExternalBus, sigterm_interrupts
 
@@ -184,14 +185,14 @@ def summary_row(config: Config, status: str, code: int | None) -> dict[str, obje
 
 
 def write_summary(path: Path, rows: list[dict[str, object]]) -> None:
-    """The sweep summary CSV (rewritten whole after every run)."""
+    """The sweep summary CSV (rewritten whole after every run, durably: a crash leaves the
+    old one or the new one)."""
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "w", newline="") as f:
-        writer = csv.DictWriter(f, fieldnames=SUMMARY_FIELDS)
-        writer.writeheader()
-        writer.writerows(rows)
-    os.replace(tmp, path)
+    text = io.StringIO(newline="")
+    writer = csv.DictWriter(text, fieldnames=SUMMARY_FIELDS)
+    writer.writeheader()
+    writer.writerows(rows)
+    write_durably(path, text.getvalue())
 
 
 def external_bus(args: argparse.Namespace) -> ExternalBus | None:
