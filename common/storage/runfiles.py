@@ -254,7 +254,7 @@ class RunFiles:
             for folder in (self.root, self.checkpoints, self.archive_dir, self.logs):
                 make_dirs(folder)
             write_durably(self.config_path, to_toml({**config.to_dict(), PROVENANCE: table}))
-            if not resume and not self.latest.exists() and self.metrics_path.exists():
+            if not resume and self.metrics_path.exists() and not self.holds_run():
                 self.truncate_metrics(0)  # a row saved before any checkpoint: played again
         except OSError as err:
             raise ConfigError(

@@ -17,6 +17,7 @@ import shlex
 import signal
 import subprocess
 import sys
+import time
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -341,7 +342,13 @@ def test_ctrl_c_at_the_terminal_stops_every_service_cleanly(tmp_path: Path) -> N
     try:
         wait_for(lambda: files.read_metrics() or job.poll() is not None, 120, "a generation")
         os.killpg(job.pid, signal.SIGINT)
-        assert job.wait(60) == 130, output.read_text()[-3000:]
+        try:
+            code = job.wait(120)
+        except subprocess.TimeoutExpired:
+            os.kill(job.pid, signal.SIGUSR1)  # where it waits: every thread's stack
+            time.sleep(2)
+            pytest.fail(f"nsres run still runs 120 s after Ctrl-C:\n{output.read_text()[-6000:]}")
+        assert code == 130, output.read_text()[-3000:]
     finally:
         with contextlib.suppress(ProcessLookupError):
             os.killpg(job.pid, signal.SIGKILL)
