@@ -3,9 +3,7 @@
 from __future__ import annotations
 
 import argparse
-import faulthandler
 import os
-import signal
 
 from services.args import add_resume_options, experiment_options, resolve_config, whole_number
 
@@ -36,8 +34,9 @@ def run(args: argparse.Namespace) -> int:
     """Start router, archive, master and N workers on this machine. SIGUSR1 prints every
     thread's stack and goes on, as in the services (where a run that seems stuck waits)."""
     from services.launcher import launch
+    from services.signals import dump_stacks_on_usr1
 
-    faulthandler.register(signal.SIGUSR1, all_threads=True)
+    dump_stacks_on_usr1()
     from services.master.tensorboard import require_tensorboard
 
     config = resolve_config(args)

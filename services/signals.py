@@ -13,10 +13,13 @@ the pipe reads end-of-file and the child stops as on SIGTERM (``watch_lifeline``
 
 from __future__ import annotations
 
+import contextlib
 import faulthandler
+import io
 import logging
 import os
 import signal
+import sys
 import threading
 from collections.abc import Callable
 from types import FrameType
@@ -45,6 +48,15 @@ def watch_lifeline() -> None:
     threading.Thread(target=watch, name="lifeline", daemon=True).start()
 
 
+def dump_stacks_on_usr1() -> None:
+    """From now on SIGUSR1 prints every thread's stack to this process's stderr and goes on
+    (none when stderr is no file, as under a test's captured output)."""
+    if sys.__stderr__ is None:
+        return
+    with contextlib.suppress(ValueError, io.UnsupportedOperation):
+        faulthandler.register(signal.SIGUSR1, file=sys.__stderr__, all_threads=True)
+
+
 class Shutdown:
     """One per process: ``install()`` it first, call ``opened()`` once the session is up."""
 
@@ -58,7 +70,7 @@ class Shutdown:
         """Handle SIGINT and SIGTERM from now on; SIGUSR1 dumps the threads' stacks."""
         for sig in (signal.SIGINT, signal.SIGTERM):
             signal.signal(sig, self._on_signal)
-        faulthandler.register(signal.SIGUSR1, all_threads=True)
+        dump_stacks_on_usr1()
         return self
 
     def opened(self) -> None:

@@ -336,8 +336,12 @@ def test_ctrl_c_at_the_terminal_stops_every_service_cleanly(tmp_path: Path) -> N
     argv = cli_argv("run", "--workers", "1", "--out-dir", str(tmp_path), "--run-id", "ctrl-c",
                     *BUDGET, "--generations", "100000")  # fmt: skip
     files, output = RunFiles(tmp_path / "ctrl-c"), tmp_path / "ctrl-c.stderr"
-    with open(output, "ab") as out:  # a job of its own, as a shell starts it
-        job = subprocess.Popen(argv, stdout=out, stderr=subprocess.STDOUT,
+    # A foreground job of its own, as a terminal's shell starts it: with SIGINT at its
+    # default, which a suite run in the background (`pytest &`) inherits as ignored.
+    as_job = [sys.executable, "-c", "import os, signal, sys; signal.signal(signal.SIGINT,"
+              " signal.SIG_DFL); os.execv(sys.argv[1], sys.argv[1:])"]  # fmt: skip
+    with open(output, "ab") as out:
+        job = subprocess.Popen([*as_job, *argv], stdout=out, stderr=subprocess.STDOUT,
                                stdin=subprocess.DEVNULL, start_new_session=True)  # fmt: skip
     try:
         wait_for(lambda: files.read_metrics() or job.poll() is not None, 120, "a generation")
