@@ -57,10 +57,14 @@ from common.analysis.sweeps import (
 from common.bus import ZenohArgsError, check_endpoint
 from common.config import Config, ConfigError, config_difference, load_config, parse_overrides
 from common.storage.runfiles import RESUMABLE, RunFiles, say_other_code, write_durably
+from common.storage.runfolder import RunFlags, check_generations
 from services.args import check_env, id_part, whole_number
 from services.launcher import ExternalBus, sigterm_interrupts
 
 log = logging.getLogger("nsres.sweep")
+
+SWEEP_FLAGS = RunFlags("nsres sweep", "--name", "--out-dir", "--generations ")
+"""The sweep's words for what the run folder's checks ask for (``common.storage.runfolder``)."""
 
 SUMMARY_FIELDS = [
     "run_id",
@@ -270,7 +274,7 @@ def check_folder(config: Config) -> RunStatus:
     experiment than the one asked for, a damaged metrics.csv, or rows it can neither skip,
     resume nor redo (before any run of the sweep starts, not when its turn comes)."""
     files = RunFiles(Path(config.run.out_dir) / config.run.run_id)
-    done = len(files.read_metrics())  # RunFolderError (a ConfigError) naming a damaged line
+    files.read_metrics()  # RunFolderError (a ConfigError) naming a damaged line
     if files.config_path.exists():
         # Where the folder lives is not the experiment (swpA/, ./swpA, a moved folder), nor
         # its budget: a longer one resumes it, as `nsres run --resume --generations N` does.
@@ -280,11 +284,7 @@ def check_folder(config: Config) -> RunStatus:
                 f"{files.root} holds another experiment ({difference}); use another --out-dir"
                 " or --name"
             )
-    if config.run.generations < done:  # as `nsres run --resume` refuses it
-        raise ConfigError(
-            f"run.generations = {config.run.generations} is fewer than the {done} generations"
-            f" {files.root} has done; give --generations {done} or more"
-        )
+    check_generations(files, config.run.generations, flags=SWEEP_FLAGS)  # as run --resume
     return run_status(files.root, config.run.generations)
 
 

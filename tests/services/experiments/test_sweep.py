@@ -379,4 +379,5 @@ def test_a_larger_budget_resumes_a_run_and_a_smaller_one_is_refused(
     assert cli.main([*argv, "--seeds", "0", "--generations", "1"]) == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and launches.calls == [], err
-    assert f"run.generations = 1 is fewer than the 2 generations {tmp_path / 'par-k10-s0'}" in err
+    assert "nsres sweep: run.generations = 1 is fewer than the 2 generations run par-k10-s0" in err
+    assert f"has done ({tmp_path / 'par-k10-s0' / 'metrics.csv'}); give --generations 2" in err
