@@ -430,7 +430,15 @@ def _resumed_path(args: argparse.Namespace, fresh: Config | None) -> Path:
         if fresh is not None:
             raise ConfigError("--resume: give --config runs/<id>/config.toml or --preset, not both")
         path = Path(args.config)
-        return config_file(path, "--config") if path.exists() else path
+        if not path.exists():
+            return path
+        config_file(path, "--config")
+        if path.name != "config.toml":  # its folder's config.toml would be another file
+            raise ConfigError(
+                f"--resume --config {path}: not a run folder's config.toml; give"
+                f" --config {_run_config_of(path)}, the run's own copy"
+            )
+        return path
     run_id = args.run_id or (fresh.run.run_id if fresh is not None else "")
     if not run_id:
         raise ConfigError(
@@ -438,6 +446,18 @@ def _resumed_path(args: argparse.Namespace, fresh: Config | None) -> Path:
         )
     out_dir = args.out_dir or (fresh.run.out_dir if fresh is not None else "runs")
     return Path(out_dir) / run_id / "config.toml"
+
+
+def _run_config_of(path: Path) -> str:
+    """Where the run a config file names keeps its config.toml (run.out_dir/run.run_id/),
+    or the pattern when the file names no run."""
+    try:
+        run = load_config(str(path)).run
+    except ConfigError:
+        run = None
+    if run is None or not run.run_id:
+        return "runs/<id>/config.toml"
+    return str(Path(run.out_dir) / run.run_id / "config.toml")
 
 
 def add_resume_options(parser: argparse.ArgumentParser) -> None:

@@ -106,6 +106,19 @@ def test_the_same_preset_line_again_with_resume_names_the_run(tmp_path) -> None:
         resolve_config(args)
 
 
+def test_resume_with_the_config_file_a_run_started_from_names_the_run_s_own(
+    capsys, tmp_path
+) -> None:
+    """It read the config.toml beside the file (a traceback when there was none)."""
+    _, files = checkpointed(tmp_path)
+    started = tmp_path / "experiment.toml"  # the file the master line gave, run id and all
+    started.write_text(files.config_path.read_text())
+    for command in ("run", "master"):
+        code, err = nsres(capsys, command, "--resume", "--config", str(started))
+        assert code == 2 and err.count("\n") == 1 and "Traceback" not in err
+        assert f"not a run folder's config.toml; give --config {files.config_path}" in err
+
+
 def test_a_config_edited_since_the_checkpoint_is_refused_naming_the_field(capsys, tmp_path) -> None:
     _, files = checkpointed(tmp_path)
     text = files.config_path.read_text().replace("hidden = [8]", "hidden = [9]")
