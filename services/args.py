@@ -394,11 +394,12 @@ RESUMABLE = ("preset", "run.generations", "run.out_dir", "run.run_id")
 def resumed_config(args: argparse.Namespace) -> Config:
     """The config.toml of the run that --resume continues, with more generations if asked.
 
-    The run is --config's, or --run-id's under --out-dir, or the one the --preset line names
-    (the same command again with --resume). Any other change is refused in one line: a
-    resumed run keeps the config it started with.
+    The run is --config's run folder copy, or --run-id's under --out-dir, or the one the
+    --preset line or the experiment file --config names (the same command again with
+    --resume). Any other change is refused in one line: a resumed run keeps the config it
+    started with.
     """
-    fresh = load_config(_preset(args.preset), _overrides(args)) if args.preset else None
+    fresh = _fresh_for_resume(args)
     path = _resumed_path(args, fresh)
     if not path.is_file():
         raise ConfigError(
@@ -424,21 +425,27 @@ def resumed_config(args: argparse.Namespace) -> Config:
     )
 
 
+def _fresh_for_resume(args: argparse.Namespace) -> Config | None:
+    """The config the command line would start afresh, which --resume checks against the
+    run's own: --preset's, or --config's when it names an experiment file rather than a run
+    folder's config.toml. None for a run folder's copy (or no file), which is the run."""
+    if args.config and args.preset:
+        raise ConfigError("--resume: give --config runs/<id>/config.toml or --preset, not both")
+    if args.preset:
+        return load_config(_preset(args.preset), _overrides(args))
+    path = Path(args.config) if args.config else None
+    if path is None or not path.exists():
+        return None
+    config_file(path, "--config")
+    if path.name == "config.toml":
+        return None
+    return load_config(str(path), _overrides(args))
+
+
 def _resumed_path(args: argparse.Namespace, fresh: Config | None) -> Path:
     """runs/<id>/config.toml of the run --resume names (see ``resumed_config``)."""
-    if args.config:
-        if fresh is not None:
-            raise ConfigError("--resume: give --config runs/<id>/config.toml or --preset, not both")
-        path = Path(args.config)
-        if not path.exists():
-            return path
-        config_file(path, "--config")
-        if path.name != "config.toml":  # its folder's config.toml would be another file
-            raise ConfigError(
-                f"--resume --config {path}: not a run folder's config.toml; give"
-                f" --config {_run_config_of(path)}, the run's own copy"
-            )
-        return path
+    if args.config and fresh is None:
+        return Path(args.config)
     run_id = args.run_id or (fresh.run.run_id if fresh is not None else "")
     if not run_id:
         raise ConfigError(
@@ -446,18 +453,6 @@ def _resumed_path(args: argparse.Namespace, fresh: Config | None) -> Path:
         )
     out_dir = args.out_dir or (fresh.run.out_dir if fresh is not None else "runs")
     return Path(out_dir) / run_id / "config.toml"
-
-
-def _run_config_of(path: Path) -> str:
-    """Where the run a config file names keeps its config.toml (run.out_dir/run.run_id/),
-    or the pattern when the file names no run."""
-    try:
-        run = load_config(str(path)).run
-    except ConfigError:
-        run = None
-    if run is None or not run.run_id:
-        return "runs/<id>/config.toml"
-    return str(Path(run.out_dir) / run.run_id / "config.toml")
 
 
 def add_resume_options(parser: argparse.ArgumentParser) -> None:

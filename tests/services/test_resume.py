@@ -106,17 +106,26 @@ def test_the_same_preset_line_again_with_resume_names_the_run(tmp_path) -> None:
         resolve_config(args)
 
 
-def test_resume_with_the_config_file_a_run_started_from_names_the_run_s_own(
-    capsys, tmp_path
-) -> None:
-    """It read the config.toml beside the file (a traceback when there was none)."""
-    _, files = checkpointed(tmp_path)
+def test_the_same_config_file_line_again_with_resume_names_the_run(capsys, tmp_path) -> None:
+    """--config exp.toml --resume read the config.toml beside exp.toml: a traceback when there
+    was none, another run's config when there was one. The file is now what --preset's is:
+    the run it names is resumed, and a change made to it since is refused."""
+    from services.args import resolve_config
+
+    config, files = checkpointed(tmp_path)
     started = tmp_path / "experiment.toml"  # the file the master line gave, run id and all
     started.write_text(files.config_path.read_text())
+    (tmp_path / "config.toml").write_text(files.config_path.read_text().replace("[8]", "[9]"))
+    args = argparse.Namespace(config=str(started), preset=None, overrides=[], run_id=None,
+                              generations=9, seed=None, out_dir=None, resume=True)  # fmt: skip
+    resumed = resolve_config(args)
+    assert resumed.run.run_id == RUN and resumed.run.generations == 9
+    assert resumed.replace(**{"run.generations": config.run.generations}) == config
+    started.write_text(files.config_path.read_text().replace("hidden = [8]", "hidden = [9]"))
     for command in ("run", "master"):
         code, err = nsres(capsys, command, "--resume", "--config", str(started))
         assert code == 2 and err.count("\n") == 1 and "Traceback" not in err
-        assert f"not a run folder's config.toml; give --config {files.config_path}" in err
+        assert "a resumed run keeps its config (policy.hidden: [8] in" in err
 
 
 def test_a_config_edited_since_the_checkpoint_is_refused_naming_the_field(capsys, tmp_path) -> None:
