@@ -213,10 +213,22 @@ def _env_default(parser: argparse.ArgumentParser, action: argparse.Action, value
             raise argparse.ArgumentError(action, f"expected one of {', '.join(TRUE + FALSE)}")
         action.default = value.lower() in TRUE
     elif isinstance(action, argparse._AppendAction):
-        action.default = [_checked(parser, action, v) for v in value.split(",") if v]
+        action.default = [_checked(parser, action, v) for v in _items(action, value) if v]
         action.__class__ = AppendOverEnv  # a flag wins over the variable, not adds to it
     else:
         action.default = _checked(parser, action, value)
+
+
+OVERRIDE_START = re.compile(r",(?=\s*[A-Za-z_]\w*\.[A-Za-z_]\w*\s*=)")
+"""A comma that begins another SECTION.FIELD=VALUE in NSRES_OVERRIDES (a list value, such as
+policy.hidden=8,8, keeps its own commas)."""
+
+
+def _items(action: argparse.Action, value: str) -> list[str]:
+    """A repeatable option's comma-separated variable as its items."""
+    if action.dest == "overrides":
+        return OVERRIDE_START.split(value)
+    return value.split(",")
 
 
 def _checked(parser: argparse.ArgumentParser, action: argparse.Action, text: str) -> Any:

@@ -12,6 +12,7 @@ from pathlib import Path
 
 import pytest
 
+from services.args import OVERRIDE_START
 from services.cli import COMMANDS, build_parser
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -165,9 +166,8 @@ def config_fields_named(text: str) -> list[tuple[str, str | None]]:
             if key.rsplit(".", 1)[1] in FILE_SUFFIXES:  # `novelty.png`, a file
                 continue
             if pattern is CONFIG_SPAN and value and re.search(r",\w+\.\w+=", value):
-                first, *more = value.split(",")
-                found.append((key, first))
-                found += [(k, v) for k, _, v in (item.partition("=") for item in more)]
+                items = OVERRIDE_START.split(f"{key}={value}")  # as NSRES_OVERRIDES splits
+                found += [(k, v) for k, _, v in (item.partition("=") for item in items)]
                 continue
             found.append((key, value or None))
     return found

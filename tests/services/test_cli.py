@@ -11,6 +11,7 @@ import pytest
 
 from common.config import CONFIG_DIR
 from services import cli
+from services.args import resolve_config
 from services.processes import free_port
 from tests.support.waiting import wait_for
 
@@ -344,6 +345,15 @@ def test_a_repeatable_flag_replaces_its_environment_default(monkeypatch) -> None
     assert parser.parse_args(["worker"]).connect == ["tcp/10.0.0.1:7447", "tcp/10.0.0.2:7447"]
     args = parser.parse_args(["worker", "--connect", "tcp/b:1", "--connect", "tcp/c:2"])
     assert args.connect == ["tcp/b:1", "tcp/c:2"]
+
+
+def test_nsres_overrides_keeps_a_list_value_s_commas(monkeypatch) -> None:
+    """NSRES_OVERRIDES=policy.hidden=8,8 was split into 'policy.hidden=8' and '8' (a --set
+    error); a comma splits it only before the next SECTION.FIELD=."""
+    monkeypatch.setenv("NSRES_OVERRIDES", "policy.hidden=8,8, strategy.sigma=0.5,run.seed=2")
+    args = cli.build_parser("run").parse_args(["run"])
+    assert args.overrides == ["policy.hidden=8,8", " strategy.sigma=0.5", "run.seed=2"]
+    assert resolve_config(args).policy.hidden == (8, 8)
 
 
 @pytest.mark.usefixtures("no_nsres_environment")
