@@ -169,8 +169,9 @@ class Pool:
             poke = self._poker(spec.run)
             worker = Worker(bus, spec, self.settings, self.stopping, self.wake, poke, noise)
             worker.listen()
-        except (ValueError, MemoryError) as err:  # the spec promised what cannot be built
-            log.warning("worker %s: cannot serve run %s: %s", self.ident, spec.run, err)
+        except Exception as err:  # a spec that promised what cannot be built, or an env's
+            log.warning("worker %s: cannot serve run %s: %s: %s", self.ident, spec.run,
+                        type(err).__name__, err)  # own code that failed  # fmt: skip
             bus.close()
             with self._lock:
                 self._reserved.discard(spec.run)

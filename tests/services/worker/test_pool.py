@@ -131,6 +131,29 @@ def test_a_spec_that_cannot_be_built_is_refused_once_and_the_others_served(
     assert not broken.results and "pool-broken" not in served.pool.workers
 
 
+def test_a_run_whose_env_fails_to_build_is_refused_and_the_worker_serves_the_others(
+    sessions, serve, caplog, tmp_path, monkeypatch
+) -> None:
+    """An env module of the researcher's own (--allow-entry-points) that raises what no one
+    foresaw, not a ValueError: that run is refused, the worker and its other runs go on."""
+    (tmp_path / "nsres_pool_broken_env.py").write_text('raise KeyError("no data file")\n')
+    monkeypatch.syspath_prepend(str(tmp_path))
+    broken = JobMaster(sessions[0], cartpole("pool-env", 10), tasks=3)
+    spec = broken.spec
+    config = {**spec.config, "env": {**spec.config["env"], "id": "nsres_pool_broken_env:B-v0"}}
+    broken.spec = wire.Spec(run=spec.run, config=config, num_params=spec.num_params,
+                            ref_batch=spec.ref_batch, created=spec.created)  # fmt: skip
+    good = JobMaster(sessions[0], cartpole("pool-fine", 11), tasks=6)
+    with caplog.at_level(logging.WARNING, logger="nsres.worker"):
+        served = serve(allow_entry_points=True)
+        wait_for(lambda: good.done, 60, "the good run's tasks")
+        wait_for(lambda: served.pool.itinerary.over, 10, "the broken run to be refused")
+    assert served.thread.is_alive()
+    said = [r.message for r in caplog.records if "cannot serve run pool-env" in r.message]
+    assert len(said) == 1 and "KeyError" in said[0] and "no data file" in said[0], said
+    assert not broken.results and "pool-env" not in served.pool.workers
+
+
 def test_with_room_for_one_run_the_next_is_joined_when_the_first_ends(sessions, serve) -> None:
     first = JobMaster(sessions[0], cartpole("pool-one", 8), tasks=4)
     second = JobMaster(sessions[0], cartpole("pool-two", 9), tasks=4)
