@@ -334,17 +334,26 @@ class MasterBus(_NoveltyClient):
     def archive_replicas(self, timeout: float = QUERY_TIMEOUT) -> set[str]:
         """Ids of the archive replicas alive now (their liveliness tokens); a token on no
         valid key (a forged id) is skipped, counted and logged now and then."""
+        return self._alive_ids("archive", timeout)
+
+    def other_masters(self, timeout: float = QUERY_TIMEOUT) -> set[str]:
+        """Ids of the run's masters alive now other than this one (their liveliness tokens)."""
+        return self._alive_ids("master", timeout) - {self.ident}
+
+    def _alive_ids(self, role: str, timeout: float) -> set[str]:
+        """Ids of the run's processes of role alive now; a token on no valid key is skipped,
+        counted and logged now and then."""
         found = set()
-        key = wire.alive_role_key(self.run, "archive")
+        key = wire.alive_role_key(self.run, role)
         for reply in self.session.liveliness().get(key, timeout=max(timeout, 0.001)):
             if reply.ok is None:
                 continue
             try:
                 found.add(wire.parse_key(reply.ok.key_expr).rest.split("/")[1])
             except wire.WireError as exc:
-                self.rejected["alive-archive"] += 1
-                self._now_and_then("alive-archive", "%s: skipped an archive replica's token:"
-                                   " %s", self.run, exc)  # fmt: skip
+                self.rejected[f"alive-{role}"] += 1
+                self._now_and_then(f"alive-{role}", "%s: skipped a token of the %s role: %s",
+                                   self.run, role, exc)  # fmt: skip
         return found
 
     def serve_archive_head(self, head: Callable[[], wire.ArchiveHead | None]) -> None:

@@ -335,6 +335,23 @@ def test_a_worker_cannot_pose_as_the_master(secure: SecureBus) -> None:
     fake.undeclare()
 
 
+def test_a_starting_master_sees_another_master_of_its_run(secure: SecureBus) -> None:
+    """What makes a second master of a run refuse to start (services.master.main.check_alone)
+    gets through the ACL; an intruder's attempt at a master token does not."""
+    first, second = secure.open("master"), secure.open("master")
+    intruder = secure.open("worker-4")
+    fake = intruder.liveliness().declare_token(wire.alive_key(ACL_RUN, "master", "fake"))
+    serving = bus.MasterBus(first, ACL_RUN)
+    serving.declare_alive()
+    starting = bus.MasterBus(second, ACL_RUN)
+    seen = wait_for(lambda: starting.other_masters(5.0), 10, "the first master's token")
+    assert seen == {serving.ident}
+    serving.close()
+    wait_for(lambda: not starting.other_masters(5.0), 10, "the first master's token to go")
+    starting.close()
+    fake.undeclare()
+
+
 def test_a_worker_login_uses_only_its_own_result_claim_and_token_keys(secure: SecureBus) -> None:
     master, observer, intruder = (secure.open(r) for r in ("master", "observer", "worker-2"))
     results: queue.SimpleQueue[tuple[str, str]] = queue.SimpleQueue()
