@@ -13,6 +13,12 @@ it could not finish honestly (it was told to stop while the archive did not answ
 run ended) is not published: its lease hands it to another worker. Told to stop during an
 episode, it finishes the episode, asks the archive once more and publishes the result if
 the archive answers.
+
+The archive's waits. A lone worker retries a novelty query, backing off, until the archive
+answers. A worker in a pool (``services.worker.pool``) does not spend those waits in its
+run's turn, which would hold up every other run it serves while one run's archive is gone:
+the episode played waits, with the tasks of its grant not played yet, and each of the run's
+next turns asks the archive once more (backing off as alone) until it answers.
 """
 
 from __future__ import annotations
@@ -111,8 +117,11 @@ class Worker:
         wake: threading.Event | None = None,
         on_wake: Callable[[], None] | None = None,
         noise: NoiseTable | None = None,
+        pooled: bool = False,
     ) -> None:
         self.bus, self.spec, self.settings = bus, spec, settings
+        self.pooled = pooled
+        """Served by a pool: a wait for the archive goes to the other runs (see the module)."""
         self.config = Config.from_dict(spec.config)
         ref = None if spec.ref_batch is None else wire.unpack_array(spec.ref_batch)
         strategy = self.config.strategy
@@ -143,6 +152,11 @@ class Worker:
         """The claim, novelty or done-check query in flight, which _interrupt() ends."""
         self.bad_input: Counter[str] = Counter()
         """Jobs, grants, statuses and tasks this worker could not act on, by kind."""
+        self._unscored: tuple[wire.Job, list[Task], EpisodeResult] | None = None
+        """In a pool: an episode whose novelty the archive has not given yet, its job, and
+        its task followed by the grant's tasks not played yet; the next turn goes on there."""
+        self._archive_misses = 0
+        """Novelty queries in a row the archive did not answer (a pool's turns back off)."""
 
     def listen(self) -> None:
         """Subscribe to the run's jobs, statuses and its master's liveliness, then declare
@@ -257,6 +271,8 @@ class Worker:
         if self.watch.overdue():
             self._check_master()
             return 0.0
+        if self._unscored is not None and self._still_held(self._unscored[0]):
+            return self._play_on(*self._unscored)
         job, grant = self._claim()
         if job is not None and grant is not None and grant.job_id != job.job_id:
             if grant.job_id < job.job_id or not self._published(grant.job_id):
@@ -267,8 +283,29 @@ class Worker:
             self.empty_grants += 1
             return idle_wait(self.empty_grants - 1, self.settings.idle_poll_s)
         self.empty_grants = 0
-        for task in self._granted(job, grant):
-            self._play_safely(job, task)
+        return self._play_on(job, self._granted(job, grant))
+
+    def _still_held(self, job: wire.Job) -> bool:
+        """Whether job is still the job held (its tasks are worth playing on); else forget
+        what waited for the archive."""
+        held = self.held.job
+        if held is not None and held.job_id == job.job_id:
+            return True
+        self._unscored = None
+        return False
+
+    def _play_on(
+        self, job: wire.Job, tasks: list[Task], played: EpisodeResult | None = None
+    ) -> float:
+        """Play tasks of job in turn and publish each result (``played``: the first task's
+        episode, from an earlier turn); the seconds to wait before the next turn. In a pool,
+        an episode the archive did not score waits with the tasks after it (_unscored)."""
+        self._unscored = None
+        for i, task in enumerate(tasks):
+            unscored = self._play_safely(job, task, played if i == 0 else None)
+            if unscored is not None:
+                self._unscored = (job, tasks[i:], unscored)
+                return min(0.05 * 2**self._archive_misses, 2.0)  # as a lone worker backs off
             if self.stopping.is_set():
                 break
         return 0.0
@@ -314,12 +351,16 @@ class Worker:
             self._bad("grant", f"task ids {unknown[:8]} are not in job {job.job_id}")
         return tasks
 
-    def _play_safely(self, job: wire.Job, task: Task) -> None:
-        """Play a task; one this worker cannot play is bad input, not the end of the worker."""
+    def _play_safely(
+        self, job: wire.Job, task: Task, played: EpisodeResult | None = None
+    ) -> EpisodeResult | None:
+        """Play a task (see _play); one this worker cannot play is bad input, not the end of
+        the worker."""
         try:
-            self._play(job, task)
+            return self._play(job, task, played)
         except (ValueError, IndexError, wire.WireError) as exc:
             self._bad("task", f"job {job.job_id} task {task.task_id}: {exc}")
+            return None
 
     def on_job_fetched(self, adopt: bool = False) -> wire.Job | wire.Error | None:
         """Ask the master for its current job (late join, a missed or a forged publication);
@@ -332,14 +373,19 @@ class Worker:
             self.on_job(job, adopt)
         return job
 
-    def _play(self, job: wire.Job, task: Task) -> None:
-        """Play one task, score it, publish the result."""
-        result = self.evaluator.evaluate(job.theta, task, job.sigma, job.timestep_limit)
+    def _play(
+        self, job: wire.Job, task: Task, played: EpisodeResult | None = None
+    ) -> EpisodeResult | None:
+        """Play one task (``played``: its episode, played already), score it, publish the
+        result; the episode if, in a pool, the archive did not score it (a later turn asks)."""
+        result = played or self.evaluator.evaluate(job.theta, task, job.sigma, job.timestep_limit)
         scores = self._novelty(job, result) if job.phase == Phase.TRAIN else (0.0, 0.0)
+        if scores is None and self.pooled and self.watch.end() is None:
+            return result
         if scores is None:  # stopped before the archive answered: not an honest result
             log.info("task %d of job %d not published: its lease returns it", task.task_id,
                      job.job_id)  # fmt: skip
-            return
+            return None
         knn, lid = scores
         self.bus.publish_result(
             wire.Result(
@@ -356,6 +402,7 @@ class Worker:
             )
         )
         self.episodes += 1
+        return None
 
     def _novelty(self, job: wire.Job, result: EpisodeResult) -> tuple[float, float] | None:
         """KNN and LID of the episode's BC against the job's archive snapshot.
@@ -363,7 +410,8 @@ class Worker:
         Retried, backing off, while the archive is away, busy or refusing; None once its run
         ends (a following worker's master left: the archive may be gone for good) or, after
         a first query that got no novelty, once the worker is told to stop. A worker told to
-        stop during its episode still asks once, so that the episode it finished counts.
+        stop during its episode still asks once, so that the episode it finished counts. In
+        a pool, None after one query that got no novelty: the run's next turn asks again.
         """
         query = wire.NoveltyQuery(
             run=self.bus.run,
@@ -380,12 +428,16 @@ class Worker:
             if token.is_cancelled:
                 continue  # the watch says why (a stop: the one last query follows)
             if isinstance(reply, wire.NoveltyReply):
+                self._archive_misses = 0
                 return float(reply.knn[0]), float(reply.lid[0])
             attempt += 1
+            self._archive_misses += 1
             if isinstance(reply, wire.Error):
                 level = logging.INFO if reply.reason.startswith(wire.BUSY) else logging.WARNING
                 log.log(level, "archive refused a novelty query (%s); retrying", reply.reason)
             else:
                 log.warning("no answer from the archive of run %s; retrying", self.bus.run)
+            if self.pooled and end is None:
+                return None  # the wait goes to the pool's other runs (see _play)
             self.stopping.wait(min(0.05 * 2**attempt, 2.0))
         return None

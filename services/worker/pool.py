@@ -14,7 +14,9 @@ spec's time, and each run with pending tasks an equal share of the worker's time
   declarations), and gives turns (:meth:`Worker.step`: one claim and the episodes granted,
   or one fetch or check) to the run :class:`~common.protocols.sharing.FairShare` names.
   A turn's result depends only on its task, so a run's metrics are those of the run served
-  alone.
+  alone. A turn never waits for a run's archive: an episode it did not score waits for the
+  run's next turns (``services.worker.loop``), so a run whose archive is gone holds up no
+  other run.
 - **A run ends** for this worker as it does for a lone follower
   (:mod:`common.protocols.following`): its master says it is over, or goes. Its state is
   dropped at once, declarations and all, and the room goes to the next run on offer. A run
@@ -167,7 +169,8 @@ class Pool:
         try:
             noise = self._noise.of(Config.from_dict(spec.config))
             poke = self._poker(spec.run)
-            worker = Worker(bus, spec, self.settings, self.stopping, self.wake, poke, noise)
+            worker = Worker(bus, spec, self.settings, self.stopping, self.wake, poke, noise,
+                            pooled=True)  # fmt: skip
             worker.listen()
         except Exception as err:  # a spec that promised what cannot be built, or an env's
             log.warning("worker %s: cannot serve run %s: %s: %s", self.ident, spec.run,

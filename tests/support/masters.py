@@ -1,8 +1,9 @@
-"""A master of one evaluation job in this process, for tests of how workers serve runs.
+"""A master of one job in this process, for tests of how workers serve runs.
 
-:class:`JobMaster` serves a run's spec, its current job (one eval-phase job: no archive
-needed) and its claims, a task at a time, and keeps every result with the time it came.
-With ``endless`` it grants tasks for ever (a rogue that never runs out of work).
+:class:`JobMaster` serves a run's spec, its current job (an eval-phase job by default: no
+archive needed; a train-phase one makes the workers ask the run's archive for each
+episode's novelty) and its claims, a task at a time, and keeps every result with the time
+it came. With ``endless`` it grants tasks for ever (a rogue that never runs out of work).
 """
 
 from __future__ import annotations
@@ -40,6 +41,8 @@ class JobMaster:
     """Grant tasks for ever, round and round the job."""
     created: float = field(default_factory=time.time)
     """The spec's time (a rogue says 1e12)."""
+    phase: Phase = Phase.EVAL
+    """The job's phase (TRAIN: its episodes need the archive's novelty)."""
     results: list[tuple[float, wire.Result]] = field(default_factory=list, init=False)
     """(time.monotonic() when it came, result), in order."""
 
@@ -51,7 +54,7 @@ class JobMaster:
                               ref_batch=spec.ref_batch, created=self.created)  # fmt: skip
         theta = policy.initial_theta(self.config.run.seed)
         self.job = wire.Job(
-            run=spec.run, job_id=1, generation=0, phase=Phase.EVAL, parent=0,
+            run=spec.run, job_id=1, generation=0, phase=self.phase, parent=0,
             theta=theta.astype(np.float32), archive_version=0,
             tasks=tuple(wire.Task(i, 0, 0, 1000 + i) for i in range(self.tasks)),
             sigma=self.config.strategy.sigma, timestep_limit=self.config.env.timestep_limit,

@@ -209,3 +209,61 @@ def test_a_worker_stopped_during_its_episode_asks_the_archive_once(worker, answe
     worker.stop()  # SIGTERM came while the episode was played
     assert worker._novelty(job, result) == ((2.5, 0.5) if answers else None)
     assert bus.queries == 1  # the finished episode counts if it can; no retries once stopped
+
+
+class PooledRun:
+    """A bus whose master grants one batch of three train tasks, and whose archive answers
+    no novelty query until ``back`` is set; it keeps what was published."""
+
+    run, worker_id = "r", "w1"
+
+    def __init__(self, job: wire.Job) -> None:
+        self.job, self.back, self.claims, self.queries = job, False, 0, 0
+        self.published: list[wire.Result] = []
+
+    def claim(self, job_id: int, _batch: int, cancel: object = None) -> wire.Grant:
+        self.claims += 1
+        ids = (0, 1, 2) if self.claims == 1 else ()
+        return wire.Grant(run="r", job_id=job_id, task_ids=ids, lease_s=60.0)
+
+    def query_novelty(self, query: wire.NoveltyQuery, _timeout: float, _cancel: object) -> object:
+        self.queries += 1
+        if not self.back:
+            return None
+        return wire.NoveltyReply(run="r", version=0, knn=np.array([1.0]), lid=np.array([2.0]))
+
+    def publish_result(self, result: wire.Result) -> None:
+        self.published.append(result)
+
+
+def test_a_pooled_worker_gives_the_archives_waits_back_and_plays_on_where_it_was() -> None:
+    """Each turn asks the archive once and returns; the episode played is kept (not played
+    again), and the grant's other tasks follow once the archive is back."""
+    config = load_config("quickstart", {"env.id": "CartPole-v1", "run.run_id": "r"})
+    spec, policy = make_spec(config)
+    worker = Worker(None, spec, WorkerSettings(follow=True), pooled=True)  # type: ignore[arg-type]
+    theta = policy.initial_theta(0).astype(np.float32)
+    job = wire.Job(
+        run="r", job_id=1, generation=0, phase=Phase.TRAIN, parent=0, theta=theta,
+        archive_version=0, tasks=tuple(wire.Task(i, 7 * i, 1, 100 + i) for i in range(3)),
+        sigma=config.strategy.sigma, timestep_limit=config.env.timestep_limit,
+    )  # fmt: skip
+    bus = worker.bus = PooledRun(job)  # type: ignore[assignment]
+    worker.on_master("m", True)
+    worker.held.offer(job)
+    worker._fetch_next = False
+    played: list[int] = []
+    evaluate = worker.evaluator.evaluate
+
+    def counted(theta: np.ndarray, task: wire.Task, sigma: float, limit: int | None = None):
+        played.append(task.task_id)
+        return evaluate(theta, task, sigma, limit)
+
+    worker.evaluator.evaluate = counted  # type: ignore[method-assign]
+    waits = [worker.step() for _ in range(3)]
+    assert all(0 < wait <= 2.0 for wait in waits) and waits == sorted(waits)  # backing off
+    assert bus.queries == 3 and played == [0] and bus.published == []
+    bus.back = True
+    assert worker.step() == 0.0
+    assert played == [0, 1, 2] and [r.task_id for r in bus.published] == [0, 1, 2]
+    assert bus.claims == 1 and {(r.knn, r.lid) for r in bus.published} == {(1.0, 2.0)}

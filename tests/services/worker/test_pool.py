@@ -11,10 +11,12 @@ import threading
 from collections.abc import Iterator
 from dataclasses import dataclass
 
+import numpy as np
 import pytest
 import zenoh
 
 from common import wire
+from common.algorithm.tasks import Phase
 from services.worker.loop import WorkerSettings
 from services.worker.pool import Pool
 from tests.support.masters import JobMaster, cartpole
@@ -152,6 +154,33 @@ def test_a_run_whose_env_fails_to_build_is_refused_and_the_worker_serves_the_oth
     said = [r.message for r in caplog.records if "cannot serve run pool-env" in r.message]
     assert len(said) == 1 and "KeyError" in said[0] and "no data file" in said[0], said
     assert not broken.results and "pool-env" not in served.pool.workers
+
+
+def novelty_answers(session: zenoh.Session, run: str) -> zenoh.Queryable:
+    """An archive of run that answers every novelty query with KNN 1, LID 2."""
+
+    def answer(query: zenoh.Query) -> None:
+        asked = wire.NoveltyQuery.from_bytes(query.payload.to_bytes())  # type: ignore[union-attr]
+        ones = np.ones(len(asked.bcs))
+        reply = wire.NoveltyReply(run=run, version=asked.version, knn=ones, lid=2 * ones)
+        query.reply(query.key_expr, reply.to_bytes())
+
+    return session.declare_queryable(wire.novelty_key(run), answer)
+
+
+def test_a_run_whose_archive_is_gone_does_not_hold_up_the_other_runs(sessions, serve) -> None:
+    """Its episode waits for the archive's novelty in later turns of that run, not in one
+    turn that blocks the worker; the archive back, the run goes on where it was."""
+    stalled = JobMaster(sessions[0], cartpole("pool-noarchive", 12), tasks=4, phase=Phase.TRAIN)
+    other = JobMaster(sessions[0], cartpole("pool-beside", 13), tasks=8)
+    served = serve()
+    wait_for(lambda: other.done, 30, "the other run's tasks, its archive aside")
+    assert not stalled.results and "pool-noarchive" in served.pool.workers
+    archive = novelty_answers(sessions[0], "pool-noarchive")
+    wait_for(lambda: stalled.done, 30, "the run's tasks, once its archive is back")
+    archive.undeclare()
+    assert {(r.knn, r.lid) for _, r in stalled.results} == {(1.0, 2.0)}
+    assert outcomes(stalled) == stalled.alone()
 
 
 def test_with_room_for_one_run_the_next_is_joined_when_the_first_ends(sessions, serve) -> None:
