@@ -10,7 +10,8 @@ Bad input. A Job, Grant or Status it cannot act on (a θ or timestep limit that 
 fit the spec, task ids not in the job, a ``done`` status while the master still serves a
 job) is logged once per kind, counted in ``Worker.bad_input`` and otherwise ignored. A task
 it could not finish honestly (it was told to stop while the archive did not answer, or its
-run ended) is not published: its lease hands it to another worker. Told to stop during an
+run ended) is not published: its lease hands it to another worker; once its run has ended
+it plays no more of the tasks it was granted. Told to stop during an
 episode, it finishes the episode, asks the archive once more and publishes the result if
 the archive answers.
 
@@ -306,8 +307,8 @@ class Worker:
             if unscored is not None:
                 self._unscored = (job, tasks[i:], unscored)
                 return min(0.05 * 2**self._archive_misses, 2.0)  # as a lone worker backs off
-            if self.stopping.is_set():
-                break
+            if self.watch.end() is not None:  # told to stop, or the run ended: no one waits
+                break  # for the grant's other episodes
         return 0.0
 
     def _claim(self) -> tuple[wire.Job | None, wire.Grant | None]:

@@ -267,3 +267,37 @@ def test_a_pooled_worker_gives_the_archives_waits_back_and_plays_on_where_it_was
     assert worker.step() == 0.0
     assert played == [0, 1, 2] and [r.task_id for r in bus.published] == [0, 1, 2]
     assert bus.claims == 1 and {(r.knn, r.lid) for r in bus.published} == {(1.0, 2.0)}
+
+
+class LeavesAfterOne(PooledRun):
+    """A master that grants three eval tasks and leaves (a crash) as the first result comes."""
+
+    def __init__(self, job: wire.Job, worker: Worker) -> None:
+        super().__init__(job)
+        self.worker = worker
+
+    def publish_result(self, result: wire.Result) -> None:
+        super().publish_result(result)
+        self.worker.on_master("m", False)
+
+
+@pytest.mark.parametrize("pooled", [False, True])
+def test_a_worker_plays_no_more_of_its_grant_once_its_run_ended(pooled: bool) -> None:
+    """Was: it played the grant's other episodes for a master that had gone (time a pool's
+    other runs waited for)."""
+    config = load_config("quickstart", {"env.id": "CartPole-v1", "run.run_id": "r"})
+    spec, policy = make_spec(config)
+    worker = Worker(None, spec, WorkerSettings(follow=True), pooled=pooled)  # type: ignore[arg-type]
+    job = wire.Job(
+        run="r", job_id=1, generation=0, phase=Phase.EVAL, parent=0,
+        theta=policy.initial_theta(0).astype(np.float32), archive_version=0,
+        tasks=tuple(wire.Task(i, 0, 0, 100 + i) for i in range(3)),
+        sigma=config.strategy.sigma, timestep_limit=config.env.timestep_limit,
+    )  # fmt: skip
+    bus = worker.bus = LeavesAfterOne(job, worker)  # type: ignore[assignment]
+    worker.on_master("m", True)
+    worker.held.offer(job)
+    worker._fetch_next = False
+    worker.step()
+    assert worker.watch.end() == RunEnd.MASTER_LEFT
+    assert [r.task_id for r in bus.published] == [0] and worker.episodes == 1
