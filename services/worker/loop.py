@@ -11,9 +11,8 @@ fit the spec, task ids not in the job, a ``done`` status while the master still 
 job) is logged once per kind, counted in ``Worker.bad_input`` and otherwise ignored. A task
 it could not finish honestly (it was told to stop while the archive did not answer, or its
 run ended) is not published: its lease hands it to another worker; once its run has ended
-it plays no more of the tasks it was granted. Told to stop during an
-episode, it finishes the episode, asks the archive once more and publishes the result if
-the archive answers.
+it plays no more of the tasks it was granted. Told to stop during an episode, it finishes
+the episode, asks the archive once more and publishes the result if the archive answers.
 
 The archive's waits. A lone worker retries a novelty query, backing off, until the archive
 answers. A worker in a pool (``services.worker.pool``) does not spend those waits in its
