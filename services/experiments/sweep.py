@@ -115,7 +115,9 @@ def configure(parser: argparse.ArgumentParser) -> None:
         default="1",
         metavar="K",
         help="runs going at once (default: 1, one after the other); each has its own master"
-        " and archive, and with --connect one pool of following workers serves them all",
+        " and archive, and with --connect one pool of following workers serves them all"
+        " (keep K at or below the workers' --max-runs, 4 by default: a run started while"
+        " every worker is full waits for one to end)",
     )
     parser.add_argument(
         "--archive-zenoh-config",
