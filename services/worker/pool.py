@@ -174,7 +174,8 @@ class Pool:
             worker.listen()
         except Exception as err:  # a spec that promised what cannot be built, or an env's
             log.warning("worker %s: cannot serve run %s: %s: %s", self.ident, spec.run,
-                        type(err).__name__, err)  # own code that failed  # fmt: skip
+                        type(err).__name__, err,  # own code that failed (where: its trace)
+                        exc_info=not isinstance(err, ValueError))  # fmt: skip
             bus.close()
             with self._lock:
                 self._reserved.discard(spec.run)

@@ -151,8 +151,9 @@ def test_a_run_whose_env_fails_to_build_is_refused_and_the_worker_serves_the_oth
         wait_for(lambda: good.done, 60, "the good run's tasks")
         wait_for(lambda: served.pool.itinerary.over, 10, "the broken run to be refused")
     assert served.thread.is_alive()
-    said = [r.message for r in caplog.records if "cannot serve run pool-env" in r.message]
-    assert len(said) == 1 and "KeyError" in said[0] and "no data file" in said[0], said
+    said = [r for r in caplog.records if "cannot serve run pool-env" in r.message]
+    assert len(said) == 1 and "KeyError: 'no data file'" in said[0].message, said
+    assert said[0].exc_info is not None  # the env's own code failed: where, for its author
     assert not broken.results and "pool-env" not in served.pool.workers
 
 
