@@ -13,7 +13,11 @@ __all__ = ["configure", "run"]
 
 def configure(parser: argparse.ArgumentParser) -> None:
     """Arguments of nsres worker."""
-    parser.add_argument("--run", help="run id to serve (default: the newest run on the bus)")
+    parser.add_argument(
+        "--run",
+        help="run id to serve (default: the newest run on the bus; with --follow, every live"
+        " run, up to --max-runs)",
+    )
     parser.add_argument(
         "--batch",
         default=str(DEFAULT_BATCH),
