@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import collections
 import logging
-import time
 from collections.abc import Callable
 from pathlib import Path
 
@@ -37,6 +36,7 @@ from common.protocols.taskboard import TaskBoard
 from common.storage.noisefile import noise_table
 from common.storage.runfiles import RunFiles
 from common.storage.runlock import held_lock, run_lock
+from services.master.alone import check_alone
 from services.master.archive_client import ArchiveClient
 from services.master.reporter import (
     Drops,
@@ -48,7 +48,7 @@ from services.master.reporter import (
     summary,
 )
 from services.master.runfolder import check_run_folder, resumed_state, save_checkpoints, saving
-from services.master.settings import BACKUP_FACTOR, MasterSettings, RunFailure
+from services.master.settings import BACKUP_FACTOR, MasterSettings
 from services.master.spec import bc_form, make_spec, misfit, result_bytes
 from services.master.tensorboard import open_writer, require_tensorboard, write_scalars
 from services.master.verification import Verification, same_result
@@ -68,10 +68,6 @@ __all__ = [
 ]
 
 log = logging.getLogger("nsres.master")
-
-SECOND_MASTER_WAIT_S = 12.0
-"""How long a starting master waits for another master of its run to leave the bus before
-it refuses to start: one killed a moment ago goes within the zenoh lease (10 s)."""
 
 
 class BusBackend:
@@ -314,30 +310,10 @@ def _start_state(
     return state
 
 
-def check_alone(bus: MasterBus, wait_s: float) -> None:
-    """Refuse (RunFailure) to serve a run that another master on the bus serves: the two
-    would answer each other's workers and take each other's results. A master that goes
-    within wait_s was one just killed (a restart with --resume)."""
-    deadline = time.monotonic() + wait_s
-    others = bus.other_masters(2.0)
-    if others:
-        log.warning("run %s: another master (%s) serves it on the bus; waiting up to %.0f s"
-                    " for it to go", bus.run, ", ".join(sorted(others)), wait_s)  # fmt: skip
-    while others and time.monotonic() < deadline:
-        time.sleep(min(1.0, max(deadline - time.monotonic(), 0.0)))
-        others = bus.other_masters(2.0)
-    if others:
-        raise RunFailure(
-            f"run {bus.run}: another master ({', '.join(sorted(others))}) serves this run on"
-            " the bus, and two masters of one run would take each other's workers and"
-            " results; stop that one first, or choose another --run-id"
-        )
-
-
 def run_master(bus: MasterBus, settings: MasterSettings) -> State:
     """Serve the spec, then run every generation of Algorithm 1; returns the final state."""
     config = settings.config
-    check_alone(bus, SECOND_MASTER_WAIT_S)  # before anything is written to the run folder
+    check_alone(bus)  # before anything is written to the run folder
     env = env_from_config(config)
     spec, policy = make_spec(config, env)  # a config no run can have fails before the folder
     files = RunFiles(Path(config.run.out_dir) / config.run.run_id)

@@ -336,7 +336,7 @@ def test_a_worker_cannot_pose_as_the_master(secure: SecureBus) -> None:
 
 
 def test_a_starting_master_sees_another_master_of_its_run(secure: SecureBus) -> None:
-    """What makes a second master of a run refuse to start (services.master.main.check_alone)
+    """What makes a second master of a run refuse to start (services.master.alone)
     gets through the ACL; an intruder's attempt at a master token does not."""
     first, second = secure.open("master"), secure.open("master")
     intruder = secure.open("worker-4")

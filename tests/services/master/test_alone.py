@@ -1,7 +1,7 @@
-"""A master refuses to serve a run another master on the bus serves (two masters of one run id,
-e.g. the same sweep started on two hosts): they would answer each other's workers and take
-each other's results. A master that leaves within the wait (one just killed, then resumed)
-is no obstacle. Masters in this process (no processes)."""
+"""A master refuses to serve a run another master on the bus serves (two masters of one
+run id, e.g. the same sweep started on two hosts): they would answer each other's workers
+and take each other's results. A master that leaves within the wait (one just killed,
+then resumed) is no obstacle. Masters in this process (no processes)."""
 
 from __future__ import annotations
 
@@ -12,7 +12,7 @@ import pytest
 import zenoh
 
 from common.bus import MasterBus
-from services.master import main
+from services.master import alone, main
 from services.master.settings import MasterSettings, RunFailure
 from tests.support.masters import JobMaster, cartpole
 from tests.support.waiting import wait_for
@@ -22,7 +22,7 @@ def test_a_second_master_of_a_live_run_refuses_to_start_and_writes_nothing(
     sessions: tuple[zenoh.Session, zenoh.Session], tmp_path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     first = JobMaster(sessions[0], cartpole("twice", 0), tasks=3)
-    monkeypatch.setattr(main, "SECOND_MASTER_WAIT_S", 0.5)
+    monkeypatch.setattr(alone, "SECOND_MASTER_WAIT_S", 0.5)
     config = cartpole("twice", 1).replace(**{"run.out_dir": str(tmp_path)})
     bus = MasterBus(sessions[1], "twice")
     wait_for(lambda: bus.other_masters(1.0), 10, "the first master's token")
@@ -53,7 +53,7 @@ def test_a_master_that_goes_within_the_wait_is_no_obstacle(
     timer = threading.Timer(1.0, first.close)  # killed, and its token goes
     start = time.monotonic()
     timer.start()
-    main.check_alone(bus, 10.0)
+    alone.check_alone(bus, 10.0)
     assert time.monotonic() - start < 8.0
     assert bus.other_masters(1.0) == set()
     bus.close()
