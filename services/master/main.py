@@ -36,6 +36,7 @@ from common.protocols.taskboard import TaskBoard
 from common.storage.noisefile import noise_table
 from common.storage.runfiles import RunFiles
 from common.storage.runlock import held_lock, run_lock
+from services.master.alone import check_alone
 from services.master.archive_client import ArchiveClient
 from services.master.reporter import (
     Drops,
@@ -312,6 +313,7 @@ def _start_state(
 def run_master(bus: MasterBus, settings: MasterSettings) -> State:
     """Serve the spec, then run every generation of Algorithm 1; returns the final state."""
     config = settings.config
+    check_alone(bus)  # before anything is written to the run folder
     env = env_from_config(config)
     spec, policy = make_spec(config, env)  # a config no run can have fails before the folder
     files = RunFiles(Path(config.run.out_dir) / config.run.run_id)
