@@ -305,8 +305,10 @@ def test_an_archive_token_on_a_bad_key_is_skipped(
     prefix = wire.alive_role_key(run, "archive").removesuffix("*")
     tokens = [sessions[0].liveliness().declare_token(prefix + ident) for ident in ("a1", "bad~id")]
     master = bus.MasterBus(sessions[1], run)
-    wait_for(lambda: master.archive_replicas(WAIT) == {"a1"}, WAIT, "the good token only")
-    assert master.rejected["alive-archive"] >= 1
+    def good_only_and_bad_seen() -> bool:  # the bad token may arrive after the good one
+        return master.archive_replicas(WAIT) == {"a1"} and master.rejected["alive-archive"] >= 1
+
+    wait_for(good_only_and_bad_seen, WAIT, "the good token only, the bad one skipped")
     for token in tokens:
         token.undeclare()
     master.close()
