@@ -24,6 +24,7 @@ from common.limits import (
     MAX_NOISE_TABLE,
     MAX_REF_BATCH,
     MAX_TASKS,
+    MAX_THETA,
     RUN_ID_PATTERN,
 )
 
@@ -170,9 +171,9 @@ class EnvConfig:
 
     id: str = "Frostbite"
     """An ALE game name (``Frostbite``, ``SpaceInvaders``) or any gymnasium env id."""
-    frame_skip: int = bounded(4, ge=1)
+    frame_skip: int = bounded(4, ge=1, le=MAX_INT)
     """Atari: emulator frames per agent step (the last two are max-pooled)."""
-    noop_max: int = bounded(30, ge=0)
+    noop_max: int = bounded(30, ge=0, le=MAX_INT)
     """Atari: 1 to this many random no-op frames at reset, drawn from the episode seed (0: none)."""
     sticky_actions: float = bounded(0.0, ge=0.0, le=1.0)
     """Atari: probability of repeating the previous action (0 = off, the thesis setting)."""
@@ -230,7 +231,7 @@ class StrategyConfig:
     """ES, NS-ES, NSR-ES or NSRA-ES."""
     population: int = bounded(1000, ge=2, le=MAX_TASKS, even=True)
     """Perturbed episodes per generation (mirrored pairs, so even)."""
-    meta_population: int = bounded(3, ge=1)
+    meta_population: int = bounded(3, ge=1, le=MAX_INT)
     """M, the number of parents θ_m (thesis Table 1)."""
     learning_rate: float = bounded(0.01, gt=0.0)
     """Adam step size η."""
@@ -250,7 +251,7 @@ class StrategyConfig:
     """NSRA-ES: initial reward weight w (Conti et al. 2018 start at 1)."""
     nsra_delta: float = bounded(0.05, ge=0.0, le=1.0)
     """NSRA-ES: step of w."""
-    patience: int = bounded(10, ge=1)
+    patience: int = bounded(10, ge=1, le=MAX_INT)
     """NSRA-ES and hybrid: generations without a new best eval return before a stall step."""
     noise_table_size: int = bounded(2**25, ge=1024, le=MAX_NOISE_TABLE)
     """Floats in the shared noise table every ε is sliced from (33.5 M = 128 MiB)."""
@@ -266,7 +267,7 @@ class RunConfig:
     """Run id used in bus keys and the run folder; empty means derived from preset and time."""
     seed: int = bounded(0, ge=0, le=MAX_INT)
     """Seed of everything that is random in the run."""
-    generations: int = bounded(100, ge=1)
+    generations: int = bounded(100, ge=1, le=MAX_INT)
     """Generations of Algorithm 1."""
     eval_episodes: int = bounded(1, ge=1, le=MAX_TASKS)
     """Episodes of the unperturbed θ after each update; the first one's BC joins the archive."""
@@ -446,8 +447,8 @@ def _validate(obj: Any, prefix: str) -> None:
             raise ConfigError(f"{prefix}{f.name} must be {bounds}, got {value!r}")
     if prefix == "run." and obj.run_id and not re.fullmatch(RUN_ID_PATTERN, obj.run_id):
         raise ConfigError(f"run.run_id must match {RUN_ID_PATTERN}, got {obj.run_id!r}")
-    if prefix == "policy." and any(h < 1 for h in obj.hidden):
-        raise ConfigError(f"policy.hidden sizes must be >= 1, got {obj.hidden!r}")
+    if prefix == "policy." and any(not 1 <= h <= MAX_THETA for h in obj.hidden):
+        raise ConfigError(f"policy.hidden sizes must be in [1, {MAX_THETA}], got {obj.hidden!r}")
 
 
 def preset_path(name: str) -> Path:

@@ -2,10 +2,12 @@
 
 from __future__ import annotations
 
+import re
 import tomllib
 from pathlib import Path
 from typing import Any
 
+import msgpack
 import pytest
 
 from common.config import (
@@ -16,9 +18,11 @@ from common.config import (
     ConfigError,
     NoveltyKind,
     PolicyKind,
+    flat_config,
     load_config,
     preset_path,
 )
+from common.limits import MAX_INT
 
 PRESETS = sorted(CONFIG_DIR.glob("*.toml"))
 
@@ -231,3 +235,26 @@ def test_to_dict_from_dict_round_trip(path: Path) -> None:
 
 def test_default_round_trip() -> None:
     assert Config.from_dict(Config().to_dict()) == Config()
+
+
+INT_FIELDS = sorted(
+    key
+    for key, value in flat_config(Config().to_dict()).items()
+    if isinstance(value, int) and not isinstance(value, bool)
+)
+
+
+@pytest.mark.parametrize("key", INT_FIELDS)
+def test_no_int_field_takes_more_than_the_wire_carries(key: str) -> None:
+    """Beyond int64 the config travels in no message: ``nsres run --generations 10**20``
+    started every service, and its master died on msgpack's `OverflowError: Integer value
+    out of range`. Now the field is named when the config is loaded."""
+    with pytest.raises(ConfigError, match=rf"^{re.escape(key)} must be "):
+        load_config(None, {key: MAX_INT + 1})
+
+
+def test_a_config_at_the_int64_bounds_packs_as_the_wire_packs_it() -> None:
+    config = load_config(None, {"run.generations": MAX_INT, "strategy.patience": MAX_INT})
+    assert msgpack.unpackb(msgpack.packb(config.to_dict())) == config.to_dict()
+    with pytest.raises(ConfigError, match=r"^policy\.hidden sizes must be in \[1, 50000000\]"):
+        load_config(None, {"policy.hidden": [64, MAX_INT + 1]})
