@@ -40,7 +40,9 @@ def test_a_local_run_writes_a_folder_that_reads_back_the_same(tmp_path: Path) ->
     assert list(run.column("generation")) == [0.0, 1.0]
     with pytest.raises(nsres.ConfigError, match="already holds a run"):
         nsres.run_local(config, out_dir=tmp_path)
-    with pytest.raises(nsres.ConfigError, match=r"run\.generations must be >= 1"):
+    with pytest.raises(
+        nsres.ConfigError, match=r"run\.generations must be in \[1, 9223372036854775807\], got 0"
+    ):
         nsres.load_config("maze-es", {"run.generations": 0})
 
 
@@ -563,6 +565,7 @@ def test_a_run_stopped_between_its_first_row_and_checkpoint_starts_afresh(
         {"env.id": "nope/Nope-v0"},
         {"novelty.bc_custom": "nobody-registered-this"},
         {"policy.hidden": [64, 64], "strategy.noise_table_size": 1024},
+        {"policy.hidden": [10**6, 10**6]},  # was torch's RuntimeError allocating 4 TB
     ],
 )
 def test_a_config_that_cannot_run_leaves_no_run_folder(tmp_path: Path, overrides) -> None:
