@@ -17,7 +17,7 @@ from common.algorithm.strategy import State
 from common.algorithm.tasks import Phase, Task
 from common.config import Config
 from common.episodes.rollout import Evaluator, env_from_config
-from common.episodes.setup import check_theta_size, initial_thetas, reference_batch
+from common.episodes.setup import check_policy_size, initial_thetas, reference_batch
 from common.storage.archive import Archive
 
 __all__ = ["LocalBackend", "LocalRun", "prepare", "run_local"]
@@ -98,11 +98,11 @@ def prepare(config: Config) -> LocalRun:
     run folder): an unknown env, a policy or BC it cannot feed and a θ the noise table
     cannot perturb are a ValueError or ConfigError here."""
     env = env_from_config(config)
+    check_policy_size(config, env)
     ref = reference_batch(config, env)
     noise = NoiseTable(config.strategy.noise_seed, config.strategy.noise_table_size)
     evaluator = Evaluator(config, ref, noise)
     thetas = initial_thetas(config, evaluator.policy)
-    check_theta_size(config, thetas[0].size)
     return LocalRun(config, evaluator, noise, thetas)
 
 

@@ -367,11 +367,12 @@ def default_run_id(preset: str) -> str:
 
 
 def check_env(config: Config) -> Config:
-    """The config, once this machine can build the env it names, and that env can feed its
-    policy and BC: else a ConfigError line, before any service starts or any run folder is
-    made (the master would die on it)."""
+    """The config, once this machine can build the env it names, that env can feed its
+    policy and BC, and that policy's θ fits the wire and the noise table: else a ConfigError
+    line, before any service starts or any run folder is made (the master would die on it)."""
     from common.episodes.bc import make_recorder
     from common.episodes.envs import env_of, policy_kind
+    from common.episodes.layout import check_theta_size, theta_size
 
     try:
         env = env_of(config.env)
@@ -379,11 +380,13 @@ def check_env(config: Config) -> Config:
         raise ConfigError(f"env.id: {err}") from None
     novelty = config.novelty
     try:
-        policy_kind(config.policy.kind, env)
+        kind = policy_kind(config.policy.kind, env)
         make_recorder(novelty.bc, env, config.env.timestep_limit, novelty.trajectory_points,
                       novelty.bc_custom)  # fmt: skip
     except ValueError as err:
         raise ConfigError(f"env.id = {config.env.id!r}: {err}") from None
+    hidden = config.policy.hidden  # counted without torch (setup.check_policy_size needs it)
+    check_theta_size(config, theta_size(kind, env.observation_shape, env.num_actions, hidden))
     return config
 
 

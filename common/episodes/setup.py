@@ -7,13 +7,19 @@ from __future__ import annotations
 
 import numpy as np
 
-from common.config import Config, ConfigError
-from common.episodes.envs import AtariEnv, Env
+from common.config import Config
+from common.episodes.envs import AtariEnv, Env, policy_kind
+from common.episodes.layout import check_theta_size, theta_size
 from common.episodes.policy import Policy
 from common.episodes.rollout import collect_reference_batch, env_from_config, policy_from_config
-from common.limits import MAX_THETA
 
-__all__ = ["check_theta_size", "initial_thetas", "num_params", "reference_batch"]
+__all__ = [
+    "check_policy_size",
+    "check_theta_size",
+    "initial_thetas",
+    "num_params",
+    "reference_batch",
+]
 REF_BATCH_STREAM, THETA_STREAM = 1, 2
 
 
@@ -48,15 +54,9 @@ def num_params(config: Config) -> int:
     return policy_from_config(config, env, ref).num_params
 
 
-def check_theta_size(config: Config, params: int) -> None:
-    """A ConfigError, before any episode or run folder, for a θ no run can have: longer than
-    the wire carries (``MAX_THETA``) or than the noise table its perturbations are cut from."""
-    hidden = f"policy.hidden = {list(config.policy.hidden)}"
-    if params > MAX_THETA:
-        raise ConfigError(f"the policy has {params:,} parameters ({hidden}); a run may have"
-                          f" at most {MAX_THETA:,}")  # fmt: skip
-    if params > config.strategy.noise_table_size:
-        raise ConfigError(
-            f"strategy.noise_table_size ({config.strategy.noise_table_size:,}) is smaller than"
-            f" θ ({params:,} parameters, {hidden})"
-        )
+def check_policy_size(config: Config, env: Env) -> None:
+    """``check_theta_size`` of the policy the config builds for env, counted before it is
+    built (a ``policy.hidden`` of a million units is named, not allocated)."""
+    kind = policy_kind(config.policy.kind, env)
+    hidden = config.policy.hidden
+    check_theta_size(config, theta_size(kind, env.observation_shape, env.num_actions, hidden))

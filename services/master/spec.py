@@ -20,7 +20,7 @@ from common.episodes.bc import make_recorder
 from common.episodes.envs import Env
 from common.episodes.policy import Policy
 from common.episodes.rollout import env_from_config, policy_from_config
-from common.episodes.setup import check_theta_size, reference_batch
+from common.episodes.setup import check_policy_size, reference_batch
 
 __all__ = ["bc_form", "make_spec", "misfit", "result_bytes"]
 
@@ -28,9 +28,9 @@ __all__ = ["bc_form", "make_spec", "misfit", "result_bytes"]
 def make_spec(config: Config, env: Env | None = None) -> tuple[wire.Spec, Policy]:
     """The experiment spec workers need (config, θ length, reference batch)."""
     env = env or env_from_config(config)
+    check_policy_size(config, env)
     ref = reference_batch(config, env)
     policy = policy_from_config(config, env, ref)
-    check_theta_size(config, policy.num_params)
     spec = wire.Spec(
         run=config.run.run_id,
         config=config.to_dict(),

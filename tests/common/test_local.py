@@ -8,11 +8,12 @@ import pytest
 
 from common.algorithm.loop import initialise, run_generation
 from common.algorithm.noise import NoiseTable
-from common.config import load_config
-from common.episodes.envs import GymEnv
-from common.episodes.rollout import Evaluator
+from common.config import ConfigError, load_config
+from common.episodes.envs import GymEnv, policy_kind
+from common.episodes.layout import theta_size
+from common.episodes.rollout import Evaluator, env_from_config
 from common.episodes.setup import initial_thetas, num_params, reference_batch
-from common.local import LocalBackend, run_local
+from common.local import LocalBackend, prepare, run_local
 
 
 def test_initial_thetas_are_seeded_and_distinct(cartpole_config) -> None:
@@ -41,6 +42,39 @@ def test_num_params_of_the_mlp(cartpole_config) -> None:
     assert num_params(cartpole_config(**{"policy.hidden": [16, 4]})) == (4 * 16 + 16) + (
         16 * 4 + 4
     ) + (4 * 2 + 2)
+
+
+@pytest.mark.parametrize(
+    "overrides",
+    [
+        {"env.id": "CartPole-v1", "policy.hidden": [16, 4]},
+        {"env.id": "CartPole-v1", "policy.hidden": []},
+        {"env.id": "MountainCarContinuous-v0", "policy.hidden": [7]},
+        {"env.id": "nsres/HardMaze-v0", "policy.hidden": [3, 5, 2]},
+        {"env.id": "Frostbite"},
+        {"env.id": "Pong"},
+    ],
+)
+def test_theta_size_counts_what_the_built_policy_has(overrides: dict) -> None:
+    """The count that names a θ no run can have before any network is built."""
+    config = load_config(None, {"strategy.noise_table_size": 2_000_000} | overrides)
+    env = env_from_config(config)
+    kind = policy_kind(config.policy.kind, env)
+    size = theta_size(kind, env.observation_shape, env.num_actions, config.policy.hidden)
+    assert size == num_params(config)
+
+
+def test_a_policy_no_run_can_have_is_named_before_it_is_built() -> None:
+    """policy.hidden = [10**6, 10**6] was torch's `RuntimeError: [enforce fail at
+    alloc_cpu.cpp:127] ... you tried to allocate 4000000000000 bytes` (and [20000, 20000]
+    took 1.6 GB per parent before the θ size was checked)."""
+    config = load_config("maze-es", {"policy.hidden": [10**6, 10**6]})
+    huge = r"^the policy has 1,000,011,000,002 parameters .* at most 50,000,000$"
+    with pytest.raises(ConfigError, match=huge):
+        prepare(config)
+    small = load_config("maze-es", {"policy.hidden": [64, 64], "strategy.noise_table_size": 1024})
+    with pytest.raises(ConfigError, match=r"^strategy.noise_table_size \(1,024\) is smaller"):
+        prepare(small)
 
 
 LEARNING = {

@@ -337,6 +337,33 @@ def test_an_env_this_machine_cannot_build_is_refused_before_any_service_or_folde
     assert not (tmp_path / "runs").exists()
 
 
+@pytest.mark.process
+@pytest.mark.parametrize(
+    ("overrides", "message"),
+    [
+        (
+            ["strategy.noise_table_size=1024"],
+            "strategy.noise_table_size (1,024) is smaller than θ (1,009,058 parameters,",
+        ),
+        (
+            ["env.id=CartPole-v1", "policy.hidden=1000000,1000000"],
+            "the policy has 1,000,008,000,002 parameters (policy.hidden = [1000000, 1000000]);",
+        ),
+    ],
+)
+def test_a_theta_no_run_can_have_is_refused_before_any_service_or_folder(
+    tmp_path, overrides: list[str], message: str
+) -> None:
+    """The master refused it (or died on torch's allocation), once the router, archive and
+    workers had started and the run folder was written; still without loading torch."""
+    sets = [arg for override in overrides for arg in ("--set", override)]
+    result = nsres("run", *sets, "--out-dir", str(tmp_path / "runs"), imports=True)
+    assert result.returncode == 2, said(result.stderr)[-3000:]
+    assert said(result.stderr).startswith(f"nsres run: config error: {message}")
+    assert not (tmp_path / "runs").exists()
+    assert not imported_torch(result.stderr)
+
+
 def test_a_repeatable_flag_replaces_its_environment_default(monkeypatch) -> None:
     """NSRES_CONNECT=a with --connect b connects to b only: the flag wins, as documented."""
     monkeypatch.setenv("NSRES_CONNECT", "tcp/10.0.0.1:7447,tcp/10.0.0.2:7447")
