@@ -292,9 +292,10 @@ def _open_run_folder(
 
 def _resumed(config: Config, files: RunFiles) -> State:
     """The latest checkpoint's state, once its config is known to be this one, its
-    generations no more than ``run.generations`` and its archive in the folder."""
+    generations no more than ``run.generations`` and its metrics rows and archive in the
+    folder."""
     from common.storage.checkpoint import CheckpointError, load_checkpoint
-    from common.storage.runfolder import check_archive, check_generations
+    from common.storage.runfolder import check_archive, check_generations, check_metrics
 
     try:
         state, extra = load_checkpoint(files.latest)
@@ -306,6 +307,7 @@ def _resumed(config: Config, files: RunFiles) -> State:
         raise ConfigError(f"resume: not the config run {config.run.run_id!r} started with:"
                           f" {difference}")  # fmt: skip
     check_generations(files, config.run.generations, state.generation, _API_FLAGS)
+    check_metrics(files, state.generation, _API_FLAGS)
     check_archive(files, state.archive_size, state.generation, _API_FLAGS)
     return state
 

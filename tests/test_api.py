@@ -597,6 +597,45 @@ def test_a_resume_without_the_runs_archive_changes_nothing(tmp_path: Path, damag
     assert folder_files(tmp_path / "r") == before
 
 
+@pytest.mark.parametrize("damage", ["missing", "emptied", "cut short", "last line torn"])
+def test_a_resume_whose_metrics_lack_rows_the_checkpoint_has_done_changes_nothing(
+    tmp_path: Path, damage: str
+) -> None:
+    """It resumed and appended after the gap, and read_run then refused the folder (`its
+    first row is generation 3: the rows of generation 0–2 are missing`). With the file put
+    back, the resume ends where a run never stopped ends."""
+    config = nsres.load_config("maze-nsr-es-knn", {"run.generations": 3, "run.run_id": "r"})
+    nsres.run_local(config, out_dir=tmp_path)
+    metrics = tmp_path / "r" / "metrics.csv"
+    text = metrics.read_text()
+    lines = text.splitlines(True)
+    metrics.write_text(
+        {
+            "missing": "",
+            "emptied": "",
+            "cut short": "".join(lines[:2]),
+            "last line torn": text[:-20],
+        }[damage]
+    )
+    if damage == "missing":
+        metrics.unlink()
+    before = folder_files(tmp_path / "r")
+    longer = config.replace(**{"run.generations": 4})
+    lacks = {
+        "missing": "is missing: it held the rows of the 3 generations",
+        "emptied": "lacks the rows of generations 0–2 of the 3",
+        "cut short": "lacks the rows of generations 1–2 of the 3",
+        "last line torn": "lacks the row of generation 2 of the 3",
+    }[damage]
+    message = f"resume=True: {metrics} {lacks}"
+    with pytest.raises(nsres.ConfigError, match=re.escape(message)):
+        nsres.run_local(longer, out_dir=tmp_path, resume=True)
+    assert folder_files(tmp_path / "r") == before
+    metrics.write_text(text)
+    assert_same_run(nsres.run_local(longer, out_dir=tmp_path, resume=True), nsres.run_local(longer))
+    assert nsres.read_run(tmp_path / "r").column("generation").tolist() == [0, 1, 2, 3]
+
+
 def test_a_resume_to_fewer_generations_than_done_is_refused(tmp_path: Path) -> None:
     """It returned the rows done and wrote generations = 1 into config.toml, as
     ``nsres run --resume --generations 1`` did before it was refused the same way."""

@@ -1,8 +1,9 @@
 """Whether a run may start in its folder: the checks ``nsres run``, its master and
 ``nsres.run_local`` make before they change anything there.
 
-A resume needs a checkpoint to go on from, at least the generations the run has done, and
-in process the archive BCs its checkpoint counts; a fresh run refuses a folder that holds
+A resume needs a checkpoint to go on from, at least the generations the run has done, the
+metrics row of every generation its checkpoint has done, and in process the archive BCs its
+checkpoint counts; a fresh run refuses a folder that holds
 another run's metrics, checkpoints or archive. A run stopped before its first checkpoint has
 none to go on from: it starts afresh, and its archive, whose BCs the same config plays
 again, is kept.
@@ -16,7 +17,14 @@ from common.config import Config, ConfigError, config_difference
 from common.storage.archive_file import leading_bcs
 from common.storage.runfiles import RunFiles
 
-__all__ = ["CLI_FLAGS", "RunFlags", "check_archive", "check_generations", "check_start"]
+__all__ = [
+    "CLI_FLAGS",
+    "RunFlags",
+    "check_archive",
+    "check_generations",
+    "check_metrics",
+    "check_start",
+]
 
 
 class RunFlags(NamedTuple):
@@ -95,3 +103,22 @@ def check_archive(files: RunFiles, size: int, generations: int, flags: RunFlags)
             f"{flags.resume}: {path} {held} the {size} BCs the checkpoint after {generations}"
             " generations needs: put the run's archive back (nothing was changed)"
         )
+
+
+def check_metrics(files: RunFiles, done: int, flags: RunFlags = CLI_FLAGS) -> None:
+    """Refuse to resume when metrics.csv lacks the row of a generation the checkpoint after
+    ``done`` generations has done (the file missing, emptied or cut short): the resumed run
+    would append its rows after a gap, and every reader of the folder refuses such a file."""
+    have = {int(row["generation"]) for row in files.read_metrics()}
+    missing = [g for g in range(done) if g not in have]
+    if not missing:
+        return
+    if files.metrics_path.exists():
+        plural = len(missing) > 1
+        span = f"{missing[0]}–{missing[-1]}" if plural else str(missing[0])
+        rows = f"rows of generations {span}" if plural else f"row of generation {span}"
+        what = f"lacks the {rows} of the {done} its checkpoint has done"
+    else:
+        what = f"is missing: it held the rows of the {done} generations its checkpoint has done"
+    raise ConfigError(f"{flags.resume}: {files.metrics_path} {what}; put the run's metrics.csv"
+                      " back (nothing was changed)")  # fmt: skip

@@ -17,7 +17,7 @@ from common.protocols.chain import DIGEST_BYTES, Chain, Head
 from common.storage.archive_file import leading_bcs
 from common.storage.checkpoint import CheckpointError, load_checkpoint, save_generation
 from common.storage.runfiles import RESUMABLE, RunFiles
-from common.storage.runfolder import check_start
+from common.storage.runfolder import check_metrics, check_start
 from services.master.settings import RunFailure
 
 __all__ = ["Resumed", "check_run_folder", "resumed_state", "save_checkpoints", "saving"]
@@ -29,12 +29,15 @@ log = logging.getLogger("nsres.master")
 
 
 def check_run_folder(config: Config, resume: bool) -> None:
-    """Refuse a --resume with nothing to resume or another config, and a fresh run on top
-    of another run's metrics, checkpoints or archive (``common.storage.runfolder``)."""
+    """Refuse a --resume with nothing to resume, another config or a metrics.csv that lacks
+    rows its checkpoint has done, and a fresh run on top of another run's metrics,
+    checkpoints or archive (``common.storage.runfolder``)."""
     files = RunFiles(Path(config.run.out_dir) / config.run.run_id)
     check_start(files, config, resume)
     if resume:
-        _check_resumed(config, files, _load(files)[1].get("config"))
+        state, extra = _load(files)
+        _check_resumed(config, files, extra.get("config"))
+        check_metrics(files, state.generation)
 
 
 class Resumed(NamedTuple):

@@ -146,3 +146,37 @@ def test_a_resumed_run_takes_more_generations(capsys, tmp_path) -> None:
     with open(tmp_path / RUN / "metrics.csv", newline="") as f:
         assert [row["generation"] for row in csv.DictReader(f)] == ["0", "1"]
     assert RunFiles(tmp_path / RUN).load_config().run.generations == 2
+
+
+@pytest.mark.parametrize("damage", ["missing", "header only", "a row cut off"])
+def test_a_resume_whose_metrics_lack_rows_the_checkpoint_has_done_is_refused(
+    capsys, tmp_path, damage: str
+) -> None:
+    """It resumed and appended after the gap: `nsres report` then refused the folder
+    (`generation 2 follows generation 0: the rows of generation 1 are missing`)."""
+    _, files = checkpointed(tmp_path, **{"run.generations": 2})
+    lines = files.metrics_path.read_text().splitlines(True)
+    if damage == "missing":
+        files.metrics_path.unlink()
+    else:
+        files.metrics_path.write_text("".join(lines[: 1 if damage == "header only" else 2]))
+    before = folder_files(files.root)
+    argv = ["run", "--resume", "--run-id", RUN, "--out-dir", str(tmp_path), "--generations", "3"]
+    code, err = nsres(capsys, *argv)
+    said = {
+        "missing": "is missing: it held the rows of the 2 generations its checkpoint has done",
+        "header only": "lacks the rows of generations 0–1 of the 2 its checkpoint has done",
+        "a row cut off": "lacks the row of generation 1 of the 2 its checkpoint has done",
+    }[damage]
+    assert code == 2 and err.count("\n") == 1, err
+    assert f"--resume: {files.metrics_path} {said}; put the run's metrics.csv back" in err
+    assert folder_files(files.root) == before
+
+
+def folder_files(folder: Path) -> dict[str, bytes]:
+    """Every file of a run folder but its lock, by path: to see that nothing changed."""
+    return {
+        str(p.relative_to(folder)): p.read_bytes()
+        for p in sorted(folder.rglob("*"))
+        if p.is_file() and p.name != ".lock"
+    }
