@@ -102,6 +102,11 @@ def load_config(
             f" {{'run.generations': 5}}; got {overrides!r}"
         )
     source = None if preset is None else os.fspath(preset)
+    if source == "":  # common.config.load_config would take it for None: the defaults
+        raise ConfigError(
+            "load_config: the preset is empty; give a name in configs/, a TOML file's path,"
+            " or None for the code's defaults"
+        )
     if source is not None:
         say_other_code(source)
     return _load_config(source, dict(overrides or {}))

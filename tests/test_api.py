@@ -185,6 +185,7 @@ def test_on_generation_gets_each_generations_state_and_row_and_can_stop_the_run(
         (lambda: nsres.run_local("maze-es"), "run_local takes a Config"),
         (lambda: nsres.load_config("maze-es", "run.generations=2"), "overrides are a dict"),
         (lambda: nsres.load_config(123), "a preset is a name or a path, got 123"),
+        (lambda: nsres.load_config(""), "the preset is empty; give a name in configs/"),
         (lambda: nsres.run_local(MAZE, progress=3), "progress is True, False or a callable"),
         (lambda: nsres.run_local(MAZE, out_dir=5), "out_dir is a folder path, got 5"),
         (lambda: nsres.run_local(MAZE, resume=True), r"resume=True\) needs out_dir"),
