@@ -40,7 +40,9 @@ def test_a_local_run_writes_a_folder_that_reads_back_the_same(tmp_path: Path) ->
     assert list(run.column("generation")) == [0.0, 1.0]
     with pytest.raises(nsres.ConfigError, match="already holds a run"):
         nsres.run_local(config, out_dir=tmp_path)
-    with pytest.raises(nsres.ConfigError, match=r"run\.generations must be >= 1"):
+    with pytest.raises(
+        nsres.ConfigError, match=r"run\.generations must be in \[1, 9223372036854775807\], got 0"
+    ):
         nsres.load_config("maze-es", {"run.generations": 0})
 
 
@@ -183,6 +185,7 @@ def test_on_generation_gets_each_generations_state_and_row_and_can_stop_the_run(
         (lambda: nsres.run_local("maze-es"), "run_local takes a Config"),
         (lambda: nsres.load_config("maze-es", "run.generations=2"), "overrides are a dict"),
         (lambda: nsres.load_config(123), "a preset is a name or a path, got 123"),
+        (lambda: nsres.load_config(""), "the preset is empty; give a name in configs/"),
         (lambda: nsres.run_local(MAZE, progress=3), "progress is True, False or a callable"),
         (lambda: nsres.run_local(MAZE, out_dir=5), "out_dir is a folder path, got 5"),
         (lambda: nsres.run_local(MAZE, resume=True), r"resume=True\) needs out_dir"),
@@ -563,6 +566,7 @@ def test_a_run_stopped_between_its_first_row_and_checkpoint_starts_afresh(
         {"env.id": "nope/Nope-v0"},
         {"novelty.bc_custom": "nobody-registered-this"},
         {"policy.hidden": [64, 64], "strategy.noise_table_size": 1024},
+        {"policy.hidden": [10**6, 10**6]},  # was torch's RuntimeError allocating 4 TB
     ],
 )
 def test_a_config_that_cannot_run_leaves_no_run_folder(tmp_path: Path, overrides) -> None:
@@ -592,6 +596,45 @@ def test_a_resume_without_the_runs_archive_changes_nothing(tmp_path: Path, damag
     with pytest.raises(nsres.ConfigError, match=re.escape(message)):
         nsres.run_local(config.replace(**{"run.generations": 3}), out_dir=tmp_path, resume=True)
     assert folder_files(tmp_path / "r") == before
+
+
+@pytest.mark.parametrize("damage", ["missing", "emptied", "cut short", "last line torn"])
+def test_a_resume_whose_metrics_lack_rows_the_checkpoint_has_done_changes_nothing(
+    tmp_path: Path, damage: str
+) -> None:
+    """It resumed and appended after the gap, and read_run then refused the folder (`its
+    first row is generation 3: the rows of generation 0–2 are missing`). With the file put
+    back, the resume ends where a run never stopped ends."""
+    config = nsres.load_config("maze-nsr-es-knn", {"run.generations": 3, "run.run_id": "r"})
+    nsres.run_local(config, out_dir=tmp_path)
+    metrics = tmp_path / "r" / "metrics.csv"
+    text = metrics.read_text()
+    lines = text.splitlines(True)
+    metrics.write_text(
+        {
+            "missing": "",
+            "emptied": "",
+            "cut short": "".join(lines[:2]),
+            "last line torn": text[:-20],
+        }[damage]
+    )
+    if damage == "missing":
+        metrics.unlink()
+    before = folder_files(tmp_path / "r")
+    longer = config.replace(**{"run.generations": 4})
+    lacks = {
+        "missing": "is missing: it held the rows of the 3 generations",
+        "emptied": "lacks the rows of generations 0–2 of the 3",
+        "cut short": "lacks the rows of generations 1–2 of the 3",
+        "last line torn": "lacks the row of generation 2 of the 3",
+    }[damage]
+    message = f"resume=True: {metrics} {lacks}"
+    with pytest.raises(nsres.ConfigError, match=re.escape(message)):
+        nsres.run_local(longer, out_dir=tmp_path, resume=True)
+    assert folder_files(tmp_path / "r") == before
+    metrics.write_text(text)
+    assert_same_run(nsres.run_local(longer, out_dir=tmp_path, resume=True), nsres.run_local(longer))
+    assert nsres.read_run(tmp_path / "r").column("generation").tolist() == [0, 1, 2, 3]
 
 
 def test_a_resume_to_fewer_generations_than_done_is_refused(tmp_path: Path) -> None:
