@@ -305,6 +305,7 @@ def test_an_archive_token_on_a_bad_key_is_skipped(
     prefix = wire.alive_role_key(run, "archive").removesuffix("*")
     tokens = [sessions[0].liveliness().declare_token(prefix + ident) for ident in ("a1", "bad~id")]
     master = bus.MasterBus(sessions[1], run)
+
     def good_only_and_bad_seen() -> bool:  # the bad token may arrive after the good one
         return master.archive_replicas(WAIT) == {"a1"} and master.rejected["alive-archive"] >= 1
 
