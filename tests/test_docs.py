@@ -216,7 +216,7 @@ def test_every_config_field_the_docs_name_exists_and_takes_the_value_shown(path:
 def test_the_config_field_check_catches_a_missing_field_and_a_bad_value() -> None:
     assert config_field_problems("`strategy.popsize` and `--set run.generations=0`") == [
         "strategy.popsize: no such config field",
-        "run.generations = 0: run.generations must be >= 1, got 0",
+        "run.generations = 0: run.generations must be in [1, 9223372036854775807], got 0",
     ]
 
 

@@ -429,15 +429,14 @@ def test_an_extra_worker_and_status_attach_through_listen(runs: list[Run], tmp_p
 
 @pytest.mark.process
 def test_a_config_no_run_can_have_ends_in_one_line_without_a_resume_hint(tmp_path: Path) -> None:
-    """θ longer than the noise table: the master refuses it before the folder holds a run,
-    and the launcher does not offer a `--resume` that would only say it again."""
+    """θ longer than the noise table: it was the master that refused it, after every service
+    had started; nsres run now counts θ first and refuses it in one line, starting nothing,
+    and offers no `--resume` that would only say it again."""
     argv = [*CLI, "run", "--preset", "maze-es", "--run-id", "big", "--workers", "1",
             "--out-dir", str(tmp_path), "--set", "policy.hidden=1024,1024"]  # fmt: skip
     done = subprocess.run(argv, capture_output=True, text=True, timeout=240)
     assert done.returncode == 2, done.stderr[-3000:]
-    said = "nsres master: config error: strategy.noise_table_size (1,000,000) is smaller"
-    assert said in done.stderr and "is smaller than θ" in done.stderr, done.stderr[-3000:]
-    assert "run big: the master refused the config (above)" in done.stderr
+    said = "nsres run: config error: strategy.noise_table_size (1,000,000) is smaller than θ"
+    assert done.stderr.startswith(said) and done.stderr.count("\n") == 1, done.stderr[-3000:]
     assert "continue with" not in done.stderr
-    files = RunFiles(tmp_path / "big")
-    assert not files.holds_run()
+    assert not (tmp_path / "big").exists()
