@@ -40,6 +40,7 @@ from common.algorithm.novelty import as_sequence, sequence_novelty
 from common.storage.archive_file import (
     ArchiveError,
     ArchiveFileError,
+    bc_problem,
     checked_dtype,
     damaged,
     encode_record,
@@ -161,6 +162,8 @@ class Archive:
         """Append bc as entry index, durably; returns False if index already holds this BC."""
         bc = np.ascontiguousarray(bc)
         checked_dtype(bc.dtype)
+        if why := bc_problem(bc):  # before anything is written: every record must read back
+            raise ArchiveError(f"cannot archive {why}")
         if self.bcs and (why := _misfit(bc, self.bcs[0])):
             raise ArchiveError(why)
         if index < len(self.bcs):

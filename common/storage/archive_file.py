@@ -30,6 +30,7 @@ __all__ = [
     "ArchiveError",
     "ArchiveFileError",
     "Salvage",
+    "bc_problem",
     "checked_dtype",
     "could_begin_archive",
     "count_records",
@@ -77,6 +78,31 @@ def checked_dtype(dtype: np.dtype) -> np.dtype:
     return dtype
 
 
+def _shape_problem(shape: tuple[int, ...]) -> str | None:
+    """Why a BC may not have this shape, or None: the wire's limits (``common.limits``), a
+    1-D BC of up to MAX_BC_STEPS entries or a 2-D one of up to MAX_BC_STEPS × MAX_BC_DIM,
+    and not empty."""
+    if (
+        not 1 <= len(shape) <= 2
+        or shape[0] > MAX_BC_STEPS
+        or (len(shape) == 2 and shape[1] > MAX_BC_DIM)
+    ):
+        return f"a BC of shape {list(shape)}, beyond the BC limits"
+    if 0 in shape:
+        return f"an empty BC of shape {list(shape)}"
+    return None
+
+
+def bc_problem(bc: np.ndarray) -> str | None:
+    """Why bc may not be archived (its shape, or NaN or inf in a float BC), or None: what a
+    record may not hold, so that every record the archive writes reads back."""
+    if why := _shape_problem(bc.shape):
+        return why
+    if bc.dtype.kind == "f" and not np.isfinite(bc).all():
+        return f"a {bc.dtype} BC holding NaN or inf"
+    return None
+
+
 def encode_record(index: int, bc: np.ndarray) -> bytes:
     """One framed record: the BC's numpy dtype string, shape and zlib-compressed bytes.
 
@@ -96,19 +122,23 @@ def encode_record(index: int, bc: np.ndarray) -> bytes:
 
 def decode_record(payload: bytes) -> tuple[int, np.ndarray]:
     """(index, BC) of one record payload; ValueError for a dtype or shape a BC may not have,
-    or data that inflates to other than its shape's bytes (never more than that is inflated).
+    data that inflates to other than its shape's bytes (never more than that is inflated),
+    or a float BC holding NaN or inf.
     """
     rec = msgpack.unpackb(payload)
     dtype = checked_dtype(np.dtype(rec["dtype"]))
     shape = tuple(int(n) for n in rec["shape"])
-    if not 1 <= len(shape) <= 2 or shape[0] > MAX_BC_STEPS or shape[-1] > MAX_BC_DIM:
-        raise ValueError(f"a BC of shape {list(shape)}, beyond the BC limits")
+    if why := _shape_problem(shape):
+        raise ValueError(why)
     nbytes = math.prod(shape) * dtype.itemsize
     inflater = zlib.decompressobj()
     data = inflater.decompress(rec["data"], nbytes + 1)
     if len(data) != nbytes or inflater.unconsumed_tail:
         raise ValueError(f"data that does not inflate to the {nbytes} bytes of its shape")
-    return int(rec["index"]), np.frombuffer(data, dtype=dtype).reshape(shape)
+    bc = np.frombuffer(data, dtype=dtype).reshape(shape)
+    if why := bc_problem(bc):
+        raise ValueError(why)
+    return int(rec["index"]), bc
 
 
 def why(err: OSError) -> str:

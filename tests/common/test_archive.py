@@ -9,7 +9,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from common import wire
 from common.algorithm.novelty import sequence_novelty
+from common.limits import MAX_BC_DIM, MAX_BC_STEPS
 from common.storage.archive import Archive, ArchiveError, ArchiveFileError
 
 
@@ -83,6 +85,49 @@ def test_bad_dtype_and_width_raise() -> None:
     archive.add(0, np.zeros((2, 128), dtype=np.uint8))
     with pytest.raises(ArchiveError, match="width"):
         archive.add(1, np.zeros((2, 64), dtype=np.uint8))
+
+
+@pytest.mark.parametrize(
+    "shape",
+    [(MAX_BC_DIM + 1,), (MAX_BC_STEPS,), (MAX_BC_STEPS, 1), (3, MAX_BC_DIM)],
+    ids=["1-D-wider-than-a-row", "1-D-longest", "2-D-longest", "2-D-widest"],
+)
+def test_every_bc_the_wire_takes_is_archived_and_reads_back(tmp_path: Path, shape) -> None:
+    bcs = [np.full(shape, i, np.float32) for i in range(2)]
+    for bc in bcs:
+        wire.unpack_bc(wire.pack_bc(bc))  # a BC a worker may send
+    archive = Archive(tmp_path)
+    for i, bc in enumerate(bcs):
+        archive.add(i, bc)
+    archive.close()
+    assert same(Archive(tmp_path).bcs, bcs)
+
+
+@pytest.mark.parametrize(
+    ("bc", "message"),
+    [
+        (np.zeros((0, 128), np.uint8), "empty BC of shape \\[0, 128\\]"),
+        (np.zeros(0, np.float32), "empty BC of shape \\[0\\]"),
+        (np.zeros((2, 0), np.uint8), "empty BC"),
+        (np.zeros(MAX_BC_STEPS + 1, np.float32), "beyond the BC limits"),
+        (np.zeros((MAX_BC_STEPS + 1, 1), np.uint8), "beyond the BC limits"),
+        (np.zeros((2, MAX_BC_DIM + 1), np.uint8), "beyond the BC limits"),
+        (np.zeros((2, 2, 2), np.uint8), "beyond the BC limits"),
+        (np.array([0.0, np.nan]), "NaN or inf"),
+        (np.array([np.inf, 1.0], np.float32), "NaN or inf"),
+    ],
+)
+def test_a_bc_no_record_could_hold_is_refused_before_anything_is_written(
+    tmp_path: Path, bc: np.ndarray, message: str
+) -> None:
+    archive = Archive(tmp_path)
+    with pytest.raises(ArchiveError, match=f"cannot archive an? .*{message}"):
+        archive.add(0, bc)
+    assert len(archive) == 0 and (tmp_path / "archive.bin").stat().st_size == 0
+    good = np.ones(2, np.float32) if bc.dtype.kind == "f" else np.ones((2, 128), np.uint8)
+    archive.add(0, good)  # the archive takes the next good BC at the same index
+    archive.close()
+    assert same(Archive(tmp_path).bcs, [good])
 
 
 def filled(path: Path, n: int) -> list[np.ndarray]:

@@ -1,6 +1,7 @@
 """A crafted archive.bin is refused at open, in one line, without inflating more than a
 record's shape says: a record whose data inflates far beyond it (a zip bomb), a shape beyond
-the BC limits, and records of two widths or dtypes."""
+the BC limits, records of two widths or dtypes, and records that hold no BC a run may have
+(an empty one, or NaN)."""
 
 from __future__ import annotations
 
@@ -58,5 +59,26 @@ def test_a_shape_beyond_the_bc_limits_is_refused(tmp_path: Path, shape: list[int
 def test_records_of_two_forms_are_refused_at_open(tmp_path: Path, second: bytes, why: str) -> None:
     write(tmp_path, good(0), second, good(2))
     with pytest.raises(ArchiveFileError, match=why) as caught:
+        Archive(tmp_path)
+    assert "\n" not in str(caught.value) and "archive-repair" in str(caught.value)
+
+
+NAN = np.array([np.nan, 1], "<f4").tobytes()
+
+
+@pytest.mark.parametrize(
+    ("dtype", "shape", "data", "why"),
+    [("|u1", [0, 128], b"", "an empty BC of shape \\[0, 128\\]"),
+     ("<f4", [2], NAN, "a float32 BC holding NaN or inf")],
+)  # fmt: skip
+@pytest.mark.parametrize("index", [0, 1])
+def test_a_record_no_bc_may_be_is_damage_named_at_open(
+    tmp_path: Path, dtype: str, shape: list[int], data: bytes, why: str, index: int
+) -> None:
+    """A record an older build wrote (its add checked nothing first): one line naming the
+    offset, as for any other damage, not a traceback from the novelty code."""
+    bad = record(index, dtype, shape, zlib.compress(data))
+    write(tmp_path, *[good(i) for i in range(index)], bad)
+    with pytest.raises(ArchiveFileError, match=f"damaged at byte offset .*{why}") as caught:
         Archive(tmp_path)
     assert "\n" not in str(caught.value) and "archive-repair" in str(caught.value)
