@@ -17,6 +17,9 @@ Degenerate cases, chosen so that no NaN or inf ever escapes:
   upper bound, the dimension d of the BC space; every LID is clipped to [0, d] unless
   ``clip=False`` (``novelty.lid_clip``), which keeps eq. 6's value above d: the thesis has
   no clip, and on a low-dimensional BC such as the maze's final (x, y) the clip binds.
+* a distance beyond float64 (float BC entries of magnitude about 1e154 or more): refused
+  with a ValueError. It would read as +inf, the mark of an excluded entry, so the farthest
+  BCs would count as absent and a BC far from every other would score 0.
 
 ``sequence_distance`` is the plain reference. The archive's fast path for integer (RAM)
 sequences, ``common.sequence_index.SequenceIndex``, finds the same k smallest distances and
@@ -73,7 +76,17 @@ def euclidean_distances(queries: np.ndarray, archive: np.ndarray) -> np.ndarray:
     if a.shape[0] and q.shape[1] != a.shape[1]:
         raise ValueError(f"BC widths differ: queries have {q.shape[1]}, archive has {a.shape[1]}")
     diff = q[:, None, :] - a[None, :, :]
-    return np.sqrt(portable.fixed_sum(diff * diff))
+    return _finite(np.sqrt(portable.fixed_sum(diff * diff)))
+
+
+def _finite(distances: np.ndarray) -> np.ndarray:
+    """distances, or ValueError if one overflowed float64: +inf marks an excluded entry."""
+    if np.isfinite(distances).all():
+        return distances
+    raise ValueError(
+        "a distance between two BCs overflows float64 (BC entries of magnitude about 1e154"
+        " or more): scale the BCs down"
+    )
 
 
 def _nearest(distances: np.ndarray, k: int) -> np.ndarray:
@@ -160,7 +173,7 @@ def sequence_distance(a: np.ndarray, b: np.ndarray) -> float:
     squares = portable.fixed_sum((common * common).ravel()) + portable.fixed_sum(
         (tail * tail).ravel()
     )
-    return float(np.sqrt(squares))
+    return float(_finite(np.sqrt(squares)))
 
 
 def sequence_distance_matrix(

@@ -278,6 +278,23 @@ def test_sequence_novelty_checks_k_and_nan() -> None:
         sequence_novelty([np.zeros((2, 4))], seqs, 1)
 
 
+def test_a_distance_beyond_float64_is_refused_not_read_as_an_excluded_entry() -> None:
+    """+inf marks an excluded entry, so an overflowed distance dropped the farthest BCs: a BC
+    1e200 away from the whole archive scored KNN 0 and LID 0, the least novel of all."""
+    archive = np.array([[0.0, 0.0], [1.0, 0.0]])
+    far = np.array([[1e200, 0.0]])
+    with pytest.raises(ValueError, match="overflows float64"), np.errstate(over="ignore"):
+        knn_novelty(far, archive, 2)
+    with pytest.raises(ValueError, match="overflows float64"), np.errstate(over="ignore"):
+        lid_novelty(far, archive, 2)
+    with pytest.raises(ValueError, match="overflows float64"), np.errstate(over="ignore"):
+        sequence_novelty([np.array([[1e200, 0.0], [0.0, 0.0]])], list(archive), 1)
+    # the largest entries whose distances still fit are measured, not refused
+    near = np.array([[1e150, 0.0]])
+    assert knn_novelty(near, archive, 2)[0] == pytest.approx(1e150)
+    assert sequence_novelty([near[0]], list(archive), 2)[0][0] == pytest.approx(1e150)
+
+
 # --- the padded-sequence distance ----------------------------------------------------------
 
 
