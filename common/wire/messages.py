@@ -159,7 +159,7 @@ def _unpack_body(payload: object) -> dict[str, Any]:
     except msgpack.ExtraData:
         raise WireError("not valid msgpack: trailing bytes after the message") from None
     except (ValueError, TypeError, msgpack.UnpackException) as exc:
-        raise WireError(f"not valid msgpack: {exc or type(exc).__name__}") from None
+        raise WireError(f"not valid msgpack: {str(exc) or type(exc).__name__}") from None
     if not isinstance(body, dict):
         raise WireError(f"expected a msgpack map, got {type(body).__name__}")
     return body

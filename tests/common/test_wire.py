@@ -249,7 +249,7 @@ def raises(payload: bytes, match: str, cls: type[wire.Message] = wire.Message) -
 
 def test_garbage_truncated_empty_and_trailing_bytes_are_refused() -> None:
     good = job().to_bytes()
-    raises(b"\xc1\x00garbage", "not valid msgpack")
+    raises(b"\xc1\x00garbage", "not valid msgpack: FormatError$")  # msgpack says nothing more
     raises(good[: len(good) // 2], "not valid msgpack: Unpack failed: incomplete input")
     raises(b"", "payload is empty")
     raises(good + b"\x00", "trailing bytes")
