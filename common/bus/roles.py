@@ -652,11 +652,17 @@ class ObserverBus:
         return any(reply.ok is not None for reply in replies)
 
     def next_status(self, timeout: float) -> wire.Status | None:
-        """The next valid Status of the followed run within ``timeout`` seconds, or None."""
+        """The next valid Status of the followed run within ``timeout`` seconds, or None.
+
+        One that came in already is taken even when no time is left (``timeout`` <= 0).
+        """
         deadline = time.monotonic() + timeout
-        while (left := deadline - time.monotonic()) > 0:
+        while True:
+            left = deadline - time.monotonic()
             try:
-                payload = self._statuses.get(timeout=left)
+                payload = (
+                    self._statuses.get(timeout=left) if left > 0 else self._statuses.get_nowait()
+                )
             except queue.Empty:
                 break
             try:

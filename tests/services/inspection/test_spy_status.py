@@ -14,6 +14,7 @@ import re
 import shutil
 import subprocess
 import sys
+import threading
 from collections.abc import Iterator
 from dataclasses import dataclass
 from importlib.metadata import entry_points
@@ -162,6 +163,47 @@ def test_status_says_a_runs_master_speaks_another_nsres_version(
     assert lines[1].strip().startswith(why)
     assert "must run one nsres version" in lines[1]
     assert lines[2] == "generation   ? (unreadable too)"
+
+
+def test_status_shows_the_masters_status_while_the_archive_does_not_answer(
+    sessions: tuple[zenoh.Session, zenoh.Session],
+) -> None:
+    """An archive that holds its info query (stopped, stuck) takes the whole --timeout; the
+    Statuses the master published meanwhile are shown, where status said "no Status from the
+    master" beside them (the budget was spent, and what had come in was left unread)."""
+    spec = wire.Spec(
+        run=RUN, config={"env": {"id": "CartPole-v1"}}, num_params=4, ref_batch=None, created=1.0
+    )
+    held: list[zenoh.Query] = []  # a query kept unanswered waits for its whole timeout
+    served = [
+        sessions[0].declare_queryable(
+            wire.spec_key(RUN), lambda query: query.reply(wire.spec_key(RUN), spec.to_bytes())
+        ),
+        sessions[0].declare_queryable(wire.archive_info_key(RUN), held.append),
+    ]
+    publishing = threading.Event()
+    stop = threading.Event()
+
+    def publish() -> None:
+        while not stop.wait(0.05):
+            sessions[0].put(wire.status_key(RUN), a_status(generation=7).to_bytes())
+            publishing.set()
+
+    publisher = threading.Thread(target=publish, daemon=True)
+    publisher.start()
+    try:
+        assert bus.find_runs(sessions[1], 5.0, RUN).specs  # the spec is seen before timing
+        assert publishing.wait(5.0)
+        snap = status.snapshot(bus.ObserverBus(sessions[1]), RUN, 1.0)
+    finally:
+        stop.set()
+        publisher.join(5.0)
+        for declared in served:
+            declared.undeclare()
+    assert held, "the archive info query never reached the stuck queryable"
+    assert snap.archive_size is None
+    assert snap.status is not None and snap.status["generation"] == 7, snap
+    assert "generation   7, phase train" in status.render(snap)
 
 
 def test_msgpack_decoder_is_registered_for_zenoh_cli() -> None:
