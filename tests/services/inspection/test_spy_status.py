@@ -254,14 +254,17 @@ def test_status_says_clearly_that_no_run_is_on_the_bus(
     empty_router: tuple[ProcessGroup, str],
 ) -> None:
     _, endpoint = empty_router
-    done = run_cli("status", "--mode", "client", "--connect", endpoint, "--timeout", "1")
+    doc = " ".join((Path(__file__).parents[3] / "docs" / "inspect.md").read_text().split())
+    done = run_cli("status", "--mode", "client", "--connect", endpoint, "--timeout", "3")
     assert done.returncode == 1, done
     assert "nsres status: no nsres run on the bus: no master answered on nsres/*/spec" in (
         done.stderr
     )
+    assert f"`{done.stderr.strip()}`" in doc  # docs/inspect.md quotes it as it is
     done = run_cli("status", "--mode", "client", "--connect", endpoint, "--run", "nope")
     assert done.returncode == 1, done
     assert "nothing on the bus answered for run nope" in done.stderr
+    assert f"`{done.stderr.strip().replace('nope', 'ID')}`" in doc
 
 
 def test_spy_stops_after_its_duration_on_a_quiet_bus(
