@@ -8,6 +8,7 @@ command as a subprocess; a missing zenoh-cli fails the test (it is in the test e
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import re
@@ -99,6 +100,17 @@ def test_describe_sample_flags_a_message_for_another_run() -> None:
     text = spy.describe_sample(wire.status_key(RUN), a_status(run="other").to_bytes())
     assert "Status run=other" in text
     assert text.endswith("(foreign: message is for run other)")
+
+
+def test_the_message_lines_of_docs_inspect_name_every_field_in_order() -> None:
+    """docs/inspect.md's spy and zenoh-cli lines show each message as describe prints it:
+    its fields, in order (its Spec line lacked bc_form)."""
+    doc = (Path(__file__).parents[3] / "docs" / "inspect.md").read_text()
+    shown = re.findall(r"^(?:\S+ )?nsres/\S+ (?:\S+B )?([A-Z]\w+) (.*)$", doc, flags=re.MULTILINE)
+    assert {kind for kind, _ in shown} >= {"Spec", "Job", "Result", "Status"}, shown
+    for kind, fields in shown:
+        names = [f.name for f in dataclasses.fields(wire.MESSAGE_TYPES[kind])]
+        assert re.findall(r"(?:^| )(\w+)=", fields) == names, (kind, fields)
 
 
 def test_human_size() -> None:
