@@ -83,9 +83,10 @@ def write_records(path: Path, result: Salvage) -> None:
     replace_durably(tmp, path)
 
 
-def checkpoint_note(path: Path, kept: int) -> str | None:
-    """A warning if the run folder's latest checkpoint needs more BCs than were kept."""
-    latest = path.parent.parent / "checkpoints" / "latest.pt"
+def checkpoint_note(path: Path, kept: int, dry_run: bool = False) -> str | None:
+    """A warning if the run folder's latest checkpoint needs more BCs than were kept (or,
+    on a dry run, than a repair would keep)."""
+    latest = path.absolute().parent.parent / "checkpoints" / "latest.pt"  # PATH archive.bin too
     if path.name != "archive.bin" or not latest.is_file():
         return None
     from common.storage.checkpoint import CheckpointError, load_checkpoint
@@ -96,9 +97,11 @@ def checkpoint_note(path: Path, kept: int) -> str | None:
         return f"note: cannot compare with {latest}: {err}"
     if state.archive_size <= kept:
         return None
+    held = f"a repair would keep only {kept}" if dry_run else f"only {kept} are in it"
     return (
-        f"warning: {latest} was taken with {state.archive_size} BCs in the archive and only"
-        f" {kept} are in it, so the run cannot resume from it against this archive"
+        f"warning: {latest} was taken with {state.archive_size} BCs in the archive and {held},"
+        f" so the run cannot resume from it against {'the repaired' if dry_run else 'this'}"
+        " archive"
     )
 
 
@@ -128,6 +131,7 @@ def repair(path: Path, dry_run: bool) -> int:
             return 0
         if dry_run:
             print("dry run: nothing was changed")
+            _note(path, len(result.records), dry_run=True)
             return 0
         aside = keep_aside(path)
         write_records(path, result)
@@ -138,9 +142,9 @@ def repair(path: Path, dry_run: bool) -> int:
     return 0
 
 
-def _note(path: Path, kept: int) -> None:
+def _note(path: Path, kept: int, dry_run: bool = False) -> None:
     """Print the checkpoint's warning, if the archive holds fewer BCs than it needs."""
-    note = checkpoint_note(path, kept)
+    note = checkpoint_note(path, kept, dry_run)
     if note:
         print(note)
 

@@ -140,3 +140,33 @@ def test_an_empty_archive_that_the_checkpoint_needs_bcs_from_is_not_just_intact(
     code, out, _ = repair(capsys, str(run))
     assert code == 0 and "is intact: nothing to repair" in out
     assert "taken with 4 BCs in the archive and only 0 are in it" in out
+
+
+@pytest.mark.parametrize("dry_run", [[], ["--dry-run"]])
+def test_the_checkpoint_warning_comes_on_a_dry_run_and_for_a_path_relative_to_archive(
+    tmp_path: Path,
+    capsys: pytest.CaptureFixture[str],
+    cartpole_config,
+    monkeypatch: pytest.MonkeyPatch,
+    dry_run: list[str],
+) -> None:
+    """`cd runs/R/archive && nsres archive-repair archive.bin` looked for ./checkpoints (in
+    archive/) and said nothing of the checkpoint a repair leaves unresumable; nor did a dry
+    run, which is where one decides."""
+    import dataclasses
+
+    from common.algorithm.strategy import init
+    from common.storage.checkpoint import save_checkpoint
+
+    run = tmp_path / "run"
+    _, starts = filled(run / "archive", 6)
+    state = init(cartpole_config(), [np.zeros(3, np.float32)] * 2, 3)
+    (run / "checkpoints").mkdir()
+    save_checkpoint(run / "checkpoints" / "latest.pt", dataclasses.replace(state, archive_size=6))
+    flip(run / "archive", starts[4] + 30)
+    monkeypatch.chdir(run / "archive")
+    code, out, _ = repair(capsys, "archive.bin", *dry_run)
+    assert code == 0, out
+    latest = run / "checkpoints" / "latest.pt"
+    held = "a repair would keep only 4" if dry_run else "only 4 are in it"
+    assert f"warning: {latest} was taken with 6 BCs in the archive and {held}," in out
