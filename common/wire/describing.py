@@ -11,7 +11,7 @@ import numpy as np
 
 from common.algorithm.tasks import Task
 from common.wire.arrays import _unpack, digest
-from common.wire.keys import _ID_RE
+from common.wire.keys import _ID_RE, parse_key
 from common.wire.messages import Message, _codecs, decode
 from common.wire.schema import WireError
 
@@ -56,10 +56,25 @@ def describe_payload(payload: bytes) -> str:
         return f"<rejected: {exc}>"
 
 
+def foreign_note(key: object, msg: Message) -> str:
+    """``  (foreign: message is for run X)`` if the nsres key names another run than msg's,
+    else empty (for a key that is no nsres key too)."""
+    try:
+        run = parse_key(key).run
+    except WireError:
+        return ""
+    return "" if run == msg.run else f"  (foreign: message is for run {msg.run})"
+
+
 def zenoh_cli_decoder(key: object, value: bytes) -> str:
     """Decoder for zenoh-cli (entry point group ``zenoh_cli.codecs.decoders``).
 
     zenoh-cli 0.7.0 calls ``decoder(sample.key_expr, sample.payload.to_bytes())``: the key is
-    a ``zenoh.KeyExpr``, not a str, and is not used.  A bad payload prints ``<rejected: ...>``.
+    a ``zenoh.KeyExpr``, not a str.  A bad payload prints ``<rejected: ...>``, a message for
+    another run than its key's is flagged as the spy flags it.
     """
-    return describe_payload(value)
+    try:
+        msg = decode(value)
+    except WireError as exc:
+        return f"<rejected: {exc}>"
+    return describe(msg) + foreign_note(key, msg)

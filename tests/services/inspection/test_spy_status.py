@@ -224,6 +224,9 @@ def test_msgpack_decoder_is_registered_for_zenoh_cli() -> None:
     decoder = entry_points(group="zenoh_cli.codecs.decoders")["msgpack"].load()
     assert decoder("nsres/r/status", a_status().to_bytes()).startswith(f"Status run={RUN} ")
     assert decoder("nsres/r/status", b"\xc1").startswith("<rejected: not valid msgpack")
+    assert decoder(wire.status_key(RUN), a_status().to_bytes()).endswith("best_return=9")
+    flagged = decoder(wire.status_key("other"), a_status().to_bytes())  # as the spy does
+    assert flagged.endswith(f"best_return=9  (foreign: message is for run {RUN})"), flagged
 
 
 # ---------------------------------------------------------------------------- nothing there
