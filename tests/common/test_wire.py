@@ -678,7 +678,7 @@ def test_describe_gives_one_line_with_array_digests() -> None:
     assert "phase=train" in line
     assert "bc=uint8[40, 128]#" in wire.describe(result())
     assert wire.describe_payload(b"\xc1").startswith("<rejected: not valid msgpack")
-    assert wire.zenoh_cli_decoder("nsres/x/job", msg.to_bytes()) == line
+    assert wire.zenoh_cli_decoder(wire.job_key("run-1"), msg.to_bytes()) == line
 
 
 def test_no_pickle_anywhere() -> None:
