@@ -83,7 +83,7 @@ from common.wire.codecs import (
     Text,
     Theta,
 )
-from common.wire.describing import describe, describe_payload, zenoh_cli_decoder
+from common.wire.describing import describe, describe_payload, foreign_note, zenoh_cli_decoder
 from common.wire.keys import (
     PREFIX,
     ROLES,
@@ -236,6 +236,7 @@ __all__ = [
     "describe_payload",
     "describing",
     "digest",
+    "foreign_note",
     "job_key",
     "keys",
     "messages",

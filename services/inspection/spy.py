@@ -61,7 +61,7 @@ def describe_sample(key: str, payload: bytes) -> str:
         return f"{size} undecodable: {exc}"
     except Exception as exc:  # a spy never dies of a strange payload
         return f"{size} undecodable: {type(exc).__name__}: {exc}"
-    return f"{size} {line}{wire.describing.foreign_note(key, msg)}"
+    return f"{size} {line}{wire.foreign_note(key, msg)}"
 
 
 def sample_line(when: float, key: str, payload: bytes) -> str:
