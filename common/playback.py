@@ -223,28 +223,37 @@ class CheckpointPlayer(StatePlayer):
         except ConfigError as err:
             log.warning("%s holds a config this nsres cannot read (%s): not checked", source, err)
             return
-        if difference is not None:
+        if difference is None:
+            return
+        if self.checkpoint.resolve().parent != files.checkpoints.resolve():
             raise ValueError(
-                f"{files.config_path} is not the config {self.checkpoint} was trained with"
-                f" ({difference}, as {source} records); restore config.toml, or play the"
-                " checkpoint in its own run folder"
+                f"{self.checkpoint} is another run's: {files.config_path} is not the config it"
+                f" was trained with ({difference}, as {source} records); play it in its own"
+                " run folder"
             )
+        raise ValueError(
+            f"{files.config_path} is not the config {self.checkpoint} was trained with"
+            f" ({difference}, as {source} records); restore config.toml, or play the"
+            " checkpoint in its own run folder"
+        )
 
     def _started(self, files: RunFiles) -> tuple[dict[str, Any] | None, Path]:
         """The config the run started with, and the checkpoint that records it: this one,
-        else the run's latest.pt (best.pt does not keep it); None if neither says."""
+        else the latest.pt beside it (best.pt does not keep it), which is the run folder's
+        own unless --checkpoint names another run's file; None if neither says."""
         if isinstance(self.extra.get("config"), dict):
             return self.extra["config"], self.checkpoint
-        if self.checkpoint == files.latest or not files.latest.is_file():
-            return None, files.latest
+        latest = self.checkpoint.parent / files.latest.name
+        if self.checkpoint == latest or not latest.is_file():
+            return None, latest
         from common.storage.checkpoint import CheckpointError, load_checkpoint
 
         try:
-            started = load_checkpoint(files.latest)[1].get("config")
+            started = load_checkpoint(latest)[1].get("config")
         except CheckpointError as err:
             log.warning("%s: the run's config is not checked", err)
-            return None, files.latest
-        return (started if isinstance(started, dict) else None), files.latest
+            return None, latest
+        return (started if isinstance(started, dict) else None), latest
 
     def _wrong_theta(self, have: int, need: int) -> str:
         """A checkpoint of another run."""

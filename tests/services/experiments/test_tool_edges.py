@@ -332,13 +332,37 @@ def test_the_check_that_out_is_writable_leaves_no_trace(tmp_path) -> None:
     assert video.read_bytes() == b"old" and not checked.exists()
 
 
-def test_eval_of_another_runs_checkpoint_names_it_and_the_config(played, capsys) -> None:
+def test_eval_of_another_runs_checkpoint_names_it_and_the_config(played, capsys, tmp_path) -> None:
     """It was `ValueError: θ has length 16, the policy needs 1009058` with a traceback."""
     theirs = played["maze"] / "checkpoints" / "best.pt"
     code, err = refused(["eval", str(played["frostbite"]), "--checkpoint", str(theirs)], capsys)
     assert code == 2
-    assert err.startswith(f"nsres eval: {theirs}: its θ has 16 parameters, the policy of")
-    assert f"{played['frostbite'] / 'config.toml'} (env Frostbite) needs" in err
+    config = played["frostbite"] / "config.toml"  # the latest.pt beside it says whose it is
+    assert err.startswith(f"nsres eval: {theirs} is another run's: {config} is not the config")
+    assert "(env.id: 'Frostbite' in config.toml, 'nsres/HardMaze-v0' at start, as " in err
+    alone = tmp_path / "best.pt"  # no latest.pt beside it: the θ's size still tells
+    shutil.copyfile(theirs, alone)
+    code, err = refused(["eval", str(played["frostbite"]), "--checkpoint", str(alone)], capsys)
+    assert code == 2
+    assert err.startswith(f"nsres eval: {alone}: its θ has 16 parameters, the policy of")
+    assert f"{config} (env Frostbite) needs" in err
+
+
+def test_eval_refuses_another_maze_runs_best_pt(played, capsys, tmp_path) -> None:
+    """Another run's best.pt of the same θ size was checked against this run's latest.pt,
+    which matches this config.toml, so it played and was reported as this run's best.pt."""
+    tiny = {"strategy.population": 4, "run.generations": 1, "strategy.noise_table_size": 100_000}
+    nsres.run_local(load_config("maze-es", tiny | {"run.run_id": "mz2"}), out_dir=tmp_path)
+    theirs = played["maze"] / "checkpoints" / "best.pt"
+    code, err = refused(["eval", str(tmp_path / "mz2"), "--checkpoint", str(theirs)], capsys)
+    assert code == 2, err
+    config = tmp_path / "mz2" / "config.toml"
+    assert err.startswith(f"nsres eval: {theirs} is another run's: {config} is not the config")
+    assert f"(run.run_id: 'mz2' in config.toml, 'mz' at start, as {theirs.parent}" in err
+    own = tmp_path / "mz2" / "checkpoints" / "best.pt"  # its own best.pt still plays
+    assert (
+        cli.main(["eval", str(tmp_path / "mz2"), "--checkpoint", str(own), "--episodes", "1"]) == 0
+    )
 
 
 def test_eval_refuses_a_config_toml_edited_since_the_run_started(played, capsys, tmp_path) -> None:
