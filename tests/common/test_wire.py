@@ -249,7 +249,7 @@ def raises(payload: bytes, match: str, cls: type[wire.Message] = wire.Message) -
 
 def test_garbage_truncated_empty_and_trailing_bytes_are_refused() -> None:
     good = job().to_bytes()
-    raises(b"\xc1\x00garbage", "not valid msgpack")
+    raises(b"\xc1\x00garbage", "not valid msgpack: FormatError$")  # msgpack says nothing more
     raises(good[: len(good) // 2], "not valid msgpack: Unpack failed: incomplete input")
     raises(b"", "payload is empty")
     raises(good + b"\x00", "trailing bytes")
@@ -678,7 +678,7 @@ def test_describe_gives_one_line_with_array_digests() -> None:
     assert "phase=train" in line
     assert "bc=uint8[40, 128]#" in wire.describe(result())
     assert wire.describe_payload(b"\xc1").startswith("<rejected: not valid msgpack")
-    assert wire.zenoh_cli_decoder("nsres/x/job", msg.to_bytes()) == line
+    assert wire.zenoh_cli_decoder(wire.job_key("run-1"), msg.to_bytes()) == line
 
 
 def test_no_pickle_anywhere() -> None:

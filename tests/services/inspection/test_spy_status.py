@@ -8,12 +8,14 @@ command as a subprocess; a missing zenoh-cli fails the test (it is in the test e
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import re
 import shutil
 import subprocess
 import sys
+import threading
 from collections.abc import Iterator
 from dataclasses import dataclass
 from importlib.metadata import entry_points
@@ -100,6 +102,17 @@ def test_describe_sample_flags_a_message_for_another_run() -> None:
     assert text.endswith("(foreign: message is for run other)")
 
 
+def test_the_message_lines_of_docs_inspect_name_every_field_in_order() -> None:
+    """docs/inspect.md's spy and zenoh-cli lines show each message as describe prints it:
+    its fields, in order (its Spec line lacked bc_form)."""
+    doc = (Path(__file__).parents[3] / "docs" / "inspect.md").read_text()
+    shown = re.findall(r"^(?:\S+ )?nsres/\S+ (?:\S+B )?([A-Z]\w+) (.*)$", doc, flags=re.MULTILINE)
+    assert {kind for kind, _ in shown} >= {"Spec", "Job", "Result", "Status"}, shown
+    for kind, fields in shown:
+        names = [f.name for f in dataclasses.fields(wire.MESSAGE_TYPES[kind])]
+        assert re.findall(r"(?:^| )(\w+)=", fields) == names, (kind, fields)
+
+
 def test_human_size() -> None:
     assert [spy.human_size(n) for n in (0, 999, 1000, 18_432, 2_500_000, 7e12)] == [
         "0B", "999B", "1kB", "18.4kB", "2.5MB", "7e+03GB",
@@ -164,12 +177,56 @@ def test_status_says_a_runs_master_speaks_another_nsres_version(
     assert lines[2] == "generation   ? (unreadable too)"
 
 
+def test_status_shows_the_masters_status_while_the_archive_does_not_answer(
+    sessions: tuple[zenoh.Session, zenoh.Session],
+) -> None:
+    """An archive that holds its info query (stopped, stuck) takes the whole --timeout; the
+    Statuses the master published meanwhile are shown, where status said "no Status from the
+    master" beside them (the budget was spent, and what had come in was left unread)."""
+    spec = wire.Spec(
+        run=RUN, config={"env": {"id": "CartPole-v1"}}, num_params=4, ref_batch=None, created=1.0
+    )
+    held: list[zenoh.Query] = []  # a query kept unanswered waits for its whole timeout
+    served = [
+        sessions[0].declare_queryable(
+            wire.spec_key(RUN), lambda query: query.reply(wire.spec_key(RUN), spec.to_bytes())
+        ),
+        sessions[0].declare_queryable(wire.archive_info_key(RUN), held.append),
+    ]
+    publishing = threading.Event()
+    stop = threading.Event()
+
+    def publish() -> None:
+        while not stop.wait(0.05):
+            sessions[0].put(wire.status_key(RUN), a_status(generation=7).to_bytes())
+            publishing.set()
+
+    publisher = threading.Thread(target=publish, daemon=True)
+    publisher.start()
+    try:
+        assert bus.find_runs(sessions[1], 5.0, RUN).specs  # the spec is seen before timing
+        assert publishing.wait(5.0)
+        snap = status.snapshot(bus.ObserverBus(sessions[1]), RUN, 1.0)
+    finally:
+        stop.set()
+        publisher.join(5.0)
+        for declared in served:
+            declared.undeclare()
+    assert held, "the archive info query never reached the stuck queryable"
+    assert snap.archive_size is None
+    assert snap.status is not None and snap.status["generation"] == 7, snap
+    assert "generation   7, phase train" in status.render(snap)
+
+
 def test_msgpack_decoder_is_registered_for_zenoh_cli() -> None:
     found = {e.name: e.value for e in entry_points(group="zenoh_cli.codecs.decoders")}
     assert found.get("msgpack") == "common.wire:zenoh_cli_decoder"
     decoder = entry_points(group="zenoh_cli.codecs.decoders")["msgpack"].load()
     assert decoder("nsres/r/status", a_status().to_bytes()).startswith(f"Status run={RUN} ")
     assert decoder("nsres/r/status", b"\xc1").startswith("<rejected: not valid msgpack")
+    assert decoder(wire.status_key(RUN), a_status().to_bytes()).endswith("best_return=9")
+    flagged = decoder(wire.status_key("other"), a_status().to_bytes())  # as the spy does
+    assert flagged.endswith(f"best_return=9  (foreign: message is for run {RUN})"), flagged
 
 
 # ---------------------------------------------------------------------------- nothing there
@@ -212,14 +269,17 @@ def test_status_says_clearly_that_no_run_is_on_the_bus(
     empty_router: tuple[ProcessGroup, str],
 ) -> None:
     _, endpoint = empty_router
-    done = run_cli("status", "--mode", "client", "--connect", endpoint, "--timeout", "1")
+    doc = " ".join((Path(__file__).parents[3] / "docs" / "inspect.md").read_text().split())
+    done = run_cli("status", "--mode", "client", "--connect", endpoint, "--timeout", "3")
     assert done.returncode == 1, done
     assert "nsres status: no nsres run on the bus: no master answered on nsres/*/spec" in (
         done.stderr
     )
+    assert f"`{done.stderr.strip()}`" in doc  # docs/inspect.md quotes it as it is
     done = run_cli("status", "--mode", "client", "--connect", endpoint, "--run", "nope")
     assert done.returncode == 1, done
     assert "nothing on the bus answered for run nope" in done.stderr
+    assert f"`{done.stderr.strip().replace('nope', 'ID')}`" in doc
 
 
 def test_spy_stops_after_its_duration_on_a_quiet_bus(
