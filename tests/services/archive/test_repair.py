@@ -10,6 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from common.config import Config
 from common.storage.archive import Archive, ArchiveFileError
 from common.storage.archive_file import try_lock
 from services.cli import main as nsres
@@ -92,9 +93,8 @@ def test_repair_of_a_path_without_an_archive_is_one_line(
     assert err.startswith(f"nsres archive-repair: {target}:")
 
 
-def test_repair_warns_when_the_checkpoint_needs_lost_bcs(
-    tmp_path: Path, capsys: pytest.CaptureFixture[str], cartpole_config
-) -> None:
+def checkpointed_with_a_damaged_archive(tmp_path: Path, config: Config) -> Path:
+    """A run folder whose latest.pt was taken with 6 BCs, of which the 5th is now damaged."""
     import dataclasses
 
     from common.algorithm.strategy import init
@@ -102,10 +102,17 @@ def test_repair_warns_when_the_checkpoint_needs_lost_bcs(
 
     run = tmp_path / "run"
     _, starts = filled(run / "archive", 6)
-    state = init(cartpole_config(), [np.zeros(3, np.float32)] * 2, 3)
+    state = init(config, [np.zeros(3, np.float32)] * 2, 3)
     (run / "checkpoints").mkdir()
     save_checkpoint(run / "checkpoints" / "latest.pt", dataclasses.replace(state, archive_size=6))
     flip(run / "archive", starts[4] + 30)
+    return run
+
+
+def test_repair_warns_when_the_checkpoint_needs_lost_bcs(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], cartpole_config
+) -> None:
+    run = checkpointed_with_a_damaged_archive(tmp_path, cartpole_config())
     code, out, _ = repair(capsys, str(run))
     assert code == 0
     assert "taken with 6 BCs in the archive and only 4 are in it" in out
@@ -153,17 +160,7 @@ def test_the_checkpoint_warning_comes_on_a_dry_run_and_for_a_path_relative_to_ar
     """`cd runs/R/archive && nsres archive-repair archive.bin` looked for ./checkpoints (in
     archive/) and said nothing of the checkpoint a repair leaves unresumable; nor did a dry
     run, which is where one decides."""
-    import dataclasses
-
-    from common.algorithm.strategy import init
-    from common.storage.checkpoint import save_checkpoint
-
-    run = tmp_path / "run"
-    _, starts = filled(run / "archive", 6)
-    state = init(cartpole_config(), [np.zeros(3, np.float32)] * 2, 3)
-    (run / "checkpoints").mkdir()
-    save_checkpoint(run / "checkpoints" / "latest.pt", dataclasses.replace(state, archive_size=6))
-    flip(run / "archive", starts[4] + 30)
+    run = checkpointed_with_a_damaged_archive(tmp_path, cartpole_config())
     monkeypatch.chdir(run / "archive")
     code, out, _ = repair(capsys, "archive.bin", *dry_run)
     assert code == 0, out
