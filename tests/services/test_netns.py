@@ -55,6 +55,8 @@ def test_a_run_completes_across_network_namespaces(lab: Lab, tmp_path: Path) -> 
         start("archive", lab_ns, "archive", *client, "--run", RUN, "--data-dir", str(runs))
         for name, ns in (("w1", w1_ns), ("w2", w2_ns)):
             start(name, ns, "worker", *client, "--run", RUN, "--worker-id", f"netns-{name}")
+        for name in ("w1", "w2"):  # both wait for the run, or the master may end it first
+            procs.wait_log(name, f"no run {RUN} on the bus yet", 120)
         start("master", lab_ns, "master", *client, "--run-id", RUN, "--out-dir", str(runs),
               "--no-progress", *CARTPOLE)  # fmt: skip
         assert procs.wait_exit("master", 60) == 0, procs.tails()
