@@ -454,7 +454,7 @@ def _fresh_for_resume(args: argparse.Namespace) -> Config | None:
     config_file(path, "--config")
     if path.name == "config.toml":
         return None
-    return load_config(str(path), _overrides(args))
+    return load_config(_fresh_source(args), _overrides(args))  # as a fresh start reads it
 
 
 def _resumed_path(args: argparse.Namespace, fresh: Config | None) -> Path:
